@@ -1,0 +1,28 @@
+"""Shared fixtures: the loaded models (expensive, built once per session) and the shared data."""
+
+from pathlib import Path
+
+import pytest
+
+from drakehand.model import load_model
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+SHARED_DATA = PROJECT_ROOT.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def right_model():
+    return load_model("right")
+
+
+@pytest.fixture(scope="session")
+def left_model():
+    return load_model("left")
+
+
+@pytest.fixture
+def shared_data():
+    """The public recordings in ../shared/data (skipped with the reason when absent)."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"shared recordings not present at {SHARED_DATA} (a fresh clone has none)")
+    return SHARED_DATA
