@@ -249,20 +249,24 @@ class ArmHandModel:
             return MarkerKinematics(names, positions)
 
         M = len(selected)
-        # d p / d q: revolute joints (axis x lever arm) and the floating thorax.
         d_q = np.zeros((F, M, 3, self.n_coordinates))
-        pair_m, pair_j = self._pairs_for(selected)
-        if len(pair_m):
-            a = axes[:, pair_j]  # (F, P, 3)
-            r = positions[:, pair_m] - origins[:, pair_j]
-            cross = np.cross(a, r)  # (F, P, 3)
-            primary = self._revolute_coordinate[pair_j]
-            keep = primary >= 0
-            d_q[:, pair_m[keep], :, primary[keep]] = cross[:, keep].transpose(1, 0, 2)
-            for j_local, coordinate, coefficient in self._coupled_terms:
-                sel = pair_j == j_local
-                if np.any(sel):
-                    d_q[:, pair_m[sel], :, coordinate] += coefficient * cross[:, sel].transpose(1, 0, 2)
+        # Revolute coordinates: d p_m / d theta_j = a_j x (p_m - o_j) = a_j x p_m - a_j x o_j for
+        # markers distal to joint j, written component by component as (F, M, J) outer products.
+        mask = self._direct_mask[selected][None]  # (1, M, J)
+        a = axes[:, self._direct_joint]  # (F, J, 3)
+        c = np.cross(a, origins[:, self._direct_joint])  # (F, J, 3)
+        cols = self._direct_columns
+        for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):
+            block = a[:, None, :, y] * positions[:, :, None, z]
+            block -= a[:, None, :, z] * positions[:, :, None, y]
+            block -= c[:, None, :, x]
+            block *= mask
+            d_q[:, :, x, cols] = block
+        for j, column, coefficient, coupled_mask in self._coupled_terms:
+            r = positions - origins[:, j][:, None, :]
+            term = np.cross(axes[:, j][:, None, :], r) * (coefficient * coupled_mask[selected])[
+                None, :, None]
+            d_q[:, :, :, column] += term
         thorax = self._thorax
         r_thorax = positions - origins[:, thorax.index][:, None, :]  # (F, M, 3)
         for k, column in enumerate(thorax.rotation_columns):
@@ -286,10 +290,10 @@ class ArmHandModel:
 
         Returns per compiled body R_W (F,3,3) and p_W (F,3), and per joint (F, J, 3) arrays of
         world axes, joint origins and unscaled levers R_WP @ p_PF (the scale derivatives).
+        Products with constant 3x3 matrices are single (3F, 3) @ (3, 3) products.
         """
         F = qp.shape[0]
-        eye = np.broadcast_to(np.eye(3), (F, 3, 3))
-        R_W = [eye] + [None] * (self._n_bodies - 1)
+        R_W = [np.tile(np.eye(3), (F, 1, 1))] + [None] * (self._n_bodies - 1)
         p_W = [np.zeros((F, 3))] + [None] * (self._n_bodies - 1)
         J = len(self._joints)
         axes = np.zeros((F, J, 3))
@@ -297,24 +301,28 @@ class ArmHandModel:
         lever = np.zeros((F, J, 3))
         for j, joint in enumerate(self._joints):
             R_P, p_P = R_W[joint.parent], p_W[joint.parent]
-            R_F = R_P @ joint.R_PF if joint.has_rotation else R_P
-            if joint.group >= 0:
-                lever[:, j] = R_P @ joint.p_PF
-                origins[:, j] = p_P + scales[joint.group] * lever[:, j]
-            else:
-                origins[:, j] = p_P + R_P @ joint.p_PF
+            R_P2 = R_P.reshape(3 * F, 3)
+            R_F2 = R_P2 @ joint.R_PF if joint.has_rotation else R_P2
+            lever[:, j] = (R_P2 @ joint.p_PF).reshape(F, 3)
+            scale = scales[joint.group] if joint.group >= 0 else 1.0
+            origins[:, j] = p_P + scale * lever[:, j]
             if joint.kind == "revolute":
                 theta = qp[:, joint.q_start]
-                s, c = np.sin(theta)[:, None, None], (1.0 - np.cos(theta))[:, None, None]
-                R_W[joint.child] = R_F + s * (R_F @ joint.K) + c * (R_F @ joint.K2)
-                axes[:, j] = R_F @ joint.axis_F
+                s = np.repeat(np.sin(theta), 3)[:, None]
+                c = np.repeat(1.0 - np.cos(theta), 3)[:, None]
+                R_W[joint.child] = (R_F2 + s * (R_F2 @ joint.K) + c * (R_F2 @ joint.K2)).reshape(
+                    F, 3, 3)
+                axes[:, j] = (R_F2 @ joint.axis_F).reshape(F, 3)
                 p_W[joint.child] = origins[:, j]
             else:  # rpy_floating
+                R_F = R_F2.reshape(F, 3, 3)
                 rpy = qp[:, joint.q_start:joint.q_start + 3]
                 xyz = qp[:, joint.q_start + 3:joint.q_start + 6]
                 R_W[joint.child] = R_F @ _rpy_matrices(rpy)
                 p_W[joint.child] = origins[:, j] + np.einsum("fij,fj->fi", R_F, xyz)
                 origins[:, j] = p_W[joint.child]
+            if joint.group < 0:
+                lever[:, j] = 0.0  # world-attached frames are never scaled
         return R_W, p_W, axes, origins, lever
 
     def _compile_tree(self) -> None:
@@ -381,13 +389,12 @@ class ArmHandModel:
                 if direct < 0:  # coupled joint: contributes coefficient * column of its coordinate
                     for i in np.nonzero(self.coupling_matrix[j.position_start()])[0]:
                         coupled_terms.append(
-                            (local, int(i), float(self.coupling_matrix[j.position_start(), i])))
+                            [local, int(i), float(self.coupling_matrix[j.position_start(), i])])
             else:
                 revolute_coordinate.append(-1)
         self._joints = records
         self._n_bodies = len(body_index)
         self._revolute_coordinate = np.array(revolute_coordinate)
-        self._coupled_terms = coupled_terms
         self._joint_group = np.array([r.group for r in records])
 
         # Ancestry: joint j moves marker m if j's child body is m's body or one of its ancestors.
@@ -406,6 +413,17 @@ class ArmHandModel:
             ancestors.append(chain)
         self._marker_body = np.array(marker_body)
         self._marker_ancestor_joints = ancestors
+        moves = np.zeros((len(table.markers), len(records)))  # moves[m, j]: joint j moves marker m
+        for m, chain in enumerate(ancestors):
+            moves[m, chain] = 1.0
+        direct = sorted((k for k in range(len(records)) if self._revolute_coordinate[k] >= 0),
+                        key=lambda k: self._revolute_coordinate[k])
+        self._direct_joint = np.array(direct, int)
+        columns = self._revolute_coordinate[direct]
+        contiguous = np.array_equal(columns, np.arange(columns[0], columns[0] + len(columns)))
+        self._direct_columns = slice(columns[0], columns[-1] + 1) if contiguous else columns
+        self._direct_mask = moves[:, direct]
+        self._coupled_terms = [(j, i, coef, moves[:, j]) for j, i, coef in coupled_terms]
         self._marker_group = np.array([group_of_segment[m.body] for m in table.markers])
         X_BM = [f.GetFixedPoseInBodyFrame() for f in self.marker_frames]
         self._marker_R0 = [X.rotation().matrix() for X in X_BM]
@@ -433,33 +451,20 @@ class ArmHandModel:
             return w
 
         self._thorax_angular_basis = [basis(k) for k in range(3)]
-        self._pair_cache: dict = {}
-
-    def _pairs_for(self, selected: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(marker position in selection, revolute joint index) pairs where the joint moves it."""
-        key = tuple(int(i) for i in selected)
-        if key not in self._pair_cache:
-            pm, pj = [], []
-            for local, m in enumerate(selected):
-                for k in self._marker_ancestor_joints[m]:
-                    if self._joints[k].kind == "revolute":
-                        pm.append(local)
-                        pj.append(k)
-            self._pair_cache[key] = (np.array(pm, int), np.array(pj, int))
-        return self._pair_cache[key]
+        self._indicator_cache: dict = {}
 
     def _scale_indicator_for(self, selected: np.ndarray) -> np.ndarray:
         """(J, M*G): 1 where joint j's location (group g of its parent) moves selected marker m."""
         key = ("scale",) + tuple(int(i) for i in selected)
-        if key not in self._pair_cache:
+        if key not in self._indicator_cache:
             G = len(self.scale_group_names)
             S = np.zeros((len(self._joints), len(selected), G))
             for local, m in enumerate(selected):
                 for k in self._marker_ancestor_joints[m]:
                     if self._joints[k].group >= 0:
                         S[k, local, self._joints[k].group] = 1.0
-            self._pair_cache[key] = S.reshape(len(self._joints), -1)
-        return self._pair_cache[key]
+            self._indicator_cache[key] = S.reshape(len(self._joints), -1)
+        return self._indicator_cache[key]
 
     # ------------------------------------------------------------------------------------------
     def _check_coordinates(self, q) -> np.ndarray:
