@@ -12,7 +12,6 @@ raised when the rig's size looks implausible for that unit.
 
 from __future__ import annotations
 
-import re
 import warnings
 from pathlib import Path
 from typing import Sequence
@@ -23,6 +22,7 @@ import tomli_w
 
 from drakehand.atomic_files import atomic_write_text
 from drakehand.camera import Camera, CameraRig
+from drakehand.natural_order import natural_key
 from drakehand.strict_toml import TableReader, load_toml
 
 UNITS = {"m": 1.0, "mm": 1e-3}
@@ -33,11 +33,6 @@ _PLAUSIBLE_SPREAD_M = (0.05, 50.0)
 
 class CalibrationUnitWarning(UserWarning):
     """The rig's size looks implausible for the declared length unit."""
-
-
-def natural_key(text: str) -> list:
-    """Sort key that orders embedded numbers numerically: cam_2 before cam_10."""
-    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", text)]
 
 
 def read_calibration(path: str | Path, *, unit: str, camera_order: Sequence[str] | None = None

@@ -135,6 +135,16 @@ class Camera:
         K = self.K
         target = np.stack([(uv[..., 0] - K[0, 2]) / K[0, 0], (uv[..., 1] - K[1, 2]) / K[1, 1]], -1)
         xy = target.copy()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = self._newton_undistort(xy, target, tolerance, max_iterations)
+        distorted, J = _distort(xy, self.distortion)
+        det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+        with np.errstate(invalid="ignore"):
+            failed = ~(np.abs(distorted - target).max(axis=-1) <= 1e-9) | ~(det > 0)
+        xy[failed] = np.nan
+        return xy
+
+    def _newton_undistort(self, xy, target, tolerance, max_iterations):
         for _ in range(max_iterations):
             distorted, J = _distort(xy, self.distortion)
             error = distorted - target
@@ -144,11 +154,6 @@ class Camera:
             step_x = (J[..., 1, 1] * error[..., 0] - J[..., 0, 1] * error[..., 1]) / det
             step_y = (-J[..., 1, 0] * error[..., 0] + J[..., 0, 0] * error[..., 1]) / det
             xy = xy - np.stack([step_x, step_y], axis=-1)
-        distorted, J = _distort(xy, self.distortion)
-        det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-        with np.errstate(invalid="ignore"):
-            failed = ~(np.abs(distorted - target).max(axis=-1) <= 1e-9) | ~(det > 0)
-        xy[failed] = np.nan
         return xy
 
     def rays(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

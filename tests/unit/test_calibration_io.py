@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import tomli_w
 
-from drakehand.calibration_io import (CalibrationUnitWarning, natural_key, read_calibration,
-                                      write_calibration)
+from drakehand.calibration_io import CalibrationUnitWarning, read_calibration, write_calibration
+from drakehand.natural_order import natural_key
 from drakehand.camera import Camera, CameraRig
 
 
