@@ -521,6 +521,9 @@ def simulate_recording(model: ArmHandModel, rig: CameraRig, participant: Partici
     """
     paradigm = paradigm_of(task)
     n_frames = int(round(duration * fps))
+    if n_frames < 2 * repetitions or fps <= 0:
+        raise ValueError(f"duration, fps: expected at least 2 frames per repetition, got "
+                         f"{duration} s at {fps} fps for {repetitions} repetitions")
     times = np.arange(n_frames) / fps
     q, timeline = task_coordinates(model, task, times, repetitions=repetitions, seed=seed)
     kinematics = model.marker_kinematics(q, participant.scales, participant.offsets,
@@ -550,6 +553,11 @@ def make_study(model: ArmHandModel, *, n_participants: int = 2, tasks: Sequence[
                fps: float = 30.0, noise: KeypointNoise = KeypointNoise(), seed: int = 0,
                rig: CameraRig | None = None) -> SyntheticStudy:
     """A whole synthetic study: participants x tasks x recordings, deterministic in ``seed``."""
+    for label, value in (("n_participants", n_participants), ("recordings_per_task", recordings_per_task)):
+        if value < 1:
+            raise ValueError(f"{label}: expected >= 1, got {value}")
+    if not tasks:
+        raise ValueError("tasks: expected at least one task")
     for task in tasks:
         paradigm_of(task)
     rig = rig or make_rig(n_cameras, seed=seed)
