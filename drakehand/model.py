@@ -108,6 +108,12 @@ class ArmHandModel:
         thorax_joint.set_position_limits(
             np.r_[np.radians(lower[:3]), lower[3:]], np.r_[np.radians(upper[:3]), upper[3:]]
         )
+        # World-fixed frames whose poses (Context parameters) hold 3D targets of the markers, so
+        # Drake costs such as InverseKinematics.AddPositionCost can follow new targets per frame.
+        self.target_frames = tuple(
+            plant.AddFrame(FixedOffsetFrame(f"target_{m.name}", plant.world_frame(), RigidTransform()))
+            for m in table.markers
+        )
         plant.Finalize()
         self.plant = plant
         self.coordinate_names: tuple[str, ...] = table.coordinate_names
@@ -115,8 +121,8 @@ class ArmHandModel:
         self.marker_names: tuple[str, ...] = table.marker_names
         self.lower_limits, self.upper_limits = _coordinate_limits(table)
         self.coupling_matrix, self.coupling_offset = _coupling(table, plant, self.model_instance)
-        # For each coordinate, the plant position that equals it (its own joint).
-        self._coordinate_position_index = np.array(
+        # For each coordinate, the plant position that equals it (its own joint), (34,).
+        self.coordinate_position_index = np.array(
             [_own_position(plant, self.model_instance, n) for n in self.coordinate_names])
         self.marker_frames = tuple(
             plant.GetFrameByName(MARKER_FRAME_PREFIX + m.name, self.model_instance)
@@ -171,8 +177,8 @@ class ArmHandModel:
         n = self.plant.num_positions()
         if positions.shape[-1:] != (n,):
             raise ValueError(f"positions: expected shape (..., {n}), got {positions.shape}")
-        q = positions[..., self._coordinate_position_index] - self.coupling_offset[
-            self._coordinate_position_index]
+        q = positions[..., self.coordinate_position_index] - self.coupling_offset[
+            self.coordinate_position_index]
         if np.max(np.abs(self.plant_positions_from_coordinates(q) - positions), initial=0) > 1e-9:
             raise ValueError("positions: coupled joints disagree with A @ q + b")
         return q
@@ -191,6 +197,15 @@ class ArmHandModel:
         p_BM = scales[self._marker_group][:, None] * self._marker_p0 + offsets
         for frame, R_BM, p in zip(self.marker_frames, self._marker_R0, p_BM):
             frame.SetPoseInParentFrame(context, RigidTransform(RotationMatrix(R_BM), p))
+
+    def set_targets(self, context, targets_W: np.ndarray) -> None:
+        """Place the world-fixed target frames at (n_markers, 3) points (m; NaN rows skipped)."""
+        targets_W = np.asarray(targets_W, float)
+        if targets_W.shape != (self.n_markers, 3):
+            raise ValueError(f"targets_W: expected shape ({self.n_markers}, 3), got {targets_W.shape}")
+        for frame, p in zip(self.target_frames, targets_W):
+            if np.all(np.isfinite(p)):
+                frame.SetPoseInParentFrame(context, RigidTransform(p))
 
     def create_context(self, q=None, scales=None, offsets=None):
         """A plant Context posed at coordinates ``q`` (34,) with scales and offsets applied."""
@@ -254,7 +269,7 @@ class ArmHandModel:
         # markers distal to joint j, written component by component as (F, M, J) outer products.
         mask = self._direct_mask[selected][None]  # (1, M, J)
         a = axes[:, self._direct_joint]  # (F, J, 3)
-        c = np.cross(a, origins[:, self._direct_joint])  # (F, J, 3)
+        c = _cross(a, origins[:, self._direct_joint])  # (F, J, 3)
         cols = self._direct_columns
         for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):
             block = a[:, None, :, y] * positions[:, :, None, z]
@@ -264,14 +279,14 @@ class ArmHandModel:
             d_q[:, :, x, cols] = block
         for j, column, coefficient, coupled_mask in self._coupled_terms:
             r = positions - origins[:, j][:, None, :]
-            term = np.cross(axes[:, j][:, None, :], r) * (coefficient * coupled_mask[selected])[
+            term = _cross(axes[:, j][:, None, :], r) * (coefficient * coupled_mask[selected])[
                 None, :, None]
             d_q[:, :, :, column] += term
         thorax = self._thorax
         r_thorax = positions - origins[:, thorax.index][:, None, :]  # (F, M, 3)
         for k, column in enumerate(thorax.rotation_columns):
             w = self._thorax_angular_basis[k](qp, R_W)  # (F, 3)
-            d_q[:, :, :, column] = np.cross(w[:, None, :], r_thorax)
+            d_q[:, :, :, column] = _cross(w[:, None, :], r_thorax)
         for k, column in enumerate(thorax.translation_columns):
             d_q[:, :, k, column] = 1.0
 
@@ -351,7 +366,7 @@ class ArmHandModel:
         default_context = plant.CreateDefaultContext()
         records = []
         revolute_coordinate = []
-        coordinate_of_position = {int(p): i for i, p in enumerate(self._coordinate_position_index)}
+        coordinate_of_position = {int(p): i for i, p in enumerate(self.coordinate_position_index)}
         coupled_terms = []
         for j in order:
             X_PF = j.frame_on_parent().GetFixedPoseInBodyFrame()
@@ -560,6 +575,13 @@ def _indices(names: Sequence[str], wanted, kind: str):
     if isinstance(wanted, str):
         return one(wanted)
     return np.array([one(n) for n in wanted], int)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis with broadcasting (much faster than np.cross here)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:

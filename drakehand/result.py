@@ -1,0 +1,135 @@
+"""The result type both reconstruction methods return, so everything downstream treats them alike.
+
+A :class:`Reconstruction` is one participant session: shared scales and marker offsets, one
+:class:`RecordingFit` per recording (trajectory, per-frame diagnostics, convergence) and the
+solver's :class:`SolverReport`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+
+def _frozen(array) -> np.ndarray:
+    out = np.array(array, dtype=float)
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True)
+class SolverReport:
+    """What a solver said: name, status text, iterations, final cost, wall time (s), converged."""
+
+    solver: str
+    status: str
+    iterations: int
+    final_cost: float
+    seconds: float
+    converged: bool
+    message: str = ""
+
+
+@dataclass(frozen=True)
+class RecordingFit:
+    """One recording's reconstruction.
+
+    Attributes:
+        name: recording label.
+        times: (F,) s.
+        coordinates: (F, 34) rad / m, NaN in frames that failed.
+        coordinate_names: (34,) labels.
+        frame_ok: (F,) True where the frame's solve succeeded.
+        diagnostics: per-frame (F,) arrays, e.g. "reprojection_error_px", "marker_error_mm",
+            "n_markers", "iterations".
+        converged: whether the recording counts as solved.
+        message: why not, when it did not converge.
+    """
+
+    name: str
+    times: np.ndarray
+    coordinates: np.ndarray
+    coordinate_names: tuple[str, ...]
+    frame_ok: np.ndarray
+    diagnostics: Mapping[str, np.ndarray] = field(default_factory=dict)
+    converged: bool = True
+    message: str = ""
+
+    def __post_init__(self):
+        q = _frozen(self.coordinates)
+        F = len(self.times)
+        if q.shape != (F, len(self.coordinate_names)):
+            raise ValueError(f"RecordingFit '{self.name}': coordinates: expected shape "
+                             f"({F}, {len(self.coordinate_names)}), got {q.shape}")
+        ok = np.array(self.frame_ok, dtype=bool)
+        if ok.shape != (F,):
+            raise ValueError(f"RecordingFit '{self.name}': frame_ok: expected shape ({F},), got {ok.shape}")
+        ok.setflags(write=False)
+        diagnostics = {}
+        for key, value in dict(self.diagnostics).items():
+            value = _frozen(value)
+            if value.shape[:1] != (F,):
+                raise ValueError(f"RecordingFit '{self.name}': diagnostics['{key}']: expected "
+                                 f"{F} frames first, got {value.shape}")
+            diagnostics[key] = value
+        object.__setattr__(self, "times", _frozen(self.times))
+        object.__setattr__(self, "coordinates", q)
+        object.__setattr__(self, "coordinate_names", tuple(self.coordinate_names))
+        object.__setattr__(self, "frame_ok", ok)
+        object.__setattr__(self, "diagnostics", diagnostics)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.times)
+
+    def coordinate(self, name: str) -> np.ndarray:
+        """(F,) one coordinate's trajectory."""
+        return self.coordinates[:, self.coordinate_names.index(name)]
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """A participant session reconstructed by one method.
+
+    Attributes:
+        method: "two_stage" or "end_to_end".
+        participant: label.
+        side: "right" or "left".
+        scales: (6,) scale factors, in ``scale_group_names`` order.
+        offsets: (n_markers, 3) marker offsets (m, body frames), in ``marker_names`` order.
+        recordings: one fit per recording.
+        report: the solver's report (for two-stage: a summary over frames and recordings).
+    """
+
+    method: str
+    participant: str
+    side: str
+    scale_group_names: tuple[str, ...]
+    scales: np.ndarray
+    marker_names: tuple[str, ...]
+    offsets: np.ndarray
+    recordings: tuple[RecordingFit, ...]
+    report: SolverReport
+
+    def __post_init__(self):
+        object.__setattr__(self, "scales", _frozen(self.scales))
+        object.__setattr__(self, "offsets", _frozen(self.offsets))
+        object.__setattr__(self, "recordings", tuple(self.recordings))
+        if self.scales.shape != (len(self.scale_group_names),):
+            raise ValueError(f"scales: expected shape ({len(self.scale_group_names)},), got {self.scales.shape}")
+        if self.offsets.shape != (len(self.marker_names), 3):
+            raise ValueError(f"offsets: expected shape ({len(self.marker_names)}, 3), got {self.offsets.shape}")
+
+    def recording(self, name: str) -> RecordingFit:
+        for r in self.recordings:
+            if r.name == name:
+                return r
+        raise ValueError(f"no recording '{name}' in this {self.method} result "
+                         f"(has {[r.name for r in self.recordings]})")
+
+    @property
+    def converged(self) -> bool:
+        """True when every recording converged."""
+        return all(r.converged for r in self.recordings)

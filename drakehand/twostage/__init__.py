@@ -1,0 +1,1 @@
+"""The two-stage baseline: robust triangulation, filtering, scaling, per-frame inverse kinematics."""
