@@ -212,6 +212,24 @@ def _marker_residuals(model, targets, marker_names, weights, scales, offsets):
     return residuals
 
 
+def _chunks(F: int, first: int, lock: int | None, size: int) -> list[tuple[np.ndarray, bool]]:
+    """Frames in solving order, in chunks of at most ``size``: forward from the first
+    well-observed frame (no chunk straddles the start of the thorax lock), then backward to frame 0.
+    The flag marks the chunk that restarts from the first frame's solution (the backward pass)."""
+    forward = np.arange(first, F)
+    runs = [forward] if lock is None else [forward[:lock], forward[lock:]]
+    out = []
+    for run in runs + [np.arange(first - 1, -1, -1)]:
+        if run.size:
+            for k, chunk in enumerate(np.array_split(run, int(np.ceil(run.size / size)))):
+                out.append((chunk, k == 0 and run[0] < first))
+    return out
+
+
+def _locked(chunk: np.ndarray, first: int, lock: int | None) -> bool:
+    return lock is not None and (chunk[0] < first or chunk[0] - first >= lock)
+
+
 def _solve_least_squares(model, targets, marker_names, weights, scales, offsets, config, q_start,
                          first):
     F = targets.shape[0]
@@ -222,24 +240,19 @@ def _solve_least_squares(model, targets, marker_names, weights, scales, offsets,
     options = bls.LMOptions(max_iterations=config.max_iterations,
                             function_tolerance=config.tolerance, step_tolerance=config.tolerance)
     thorax = model.coordinate_index(list(THORAX_COORDINATES))
-    lock = config.lock_thorax_after_frames
-    # Frames are solved forward from the first well-observed frame, then backward to frame 0.
-    order = [np.arange(first, F), np.arange(first - 1, -1, -1)]
-    for direction, frames in enumerate(order):
-        guess = q_start if direction == 0 else q[first]
-        for chunk in np.array_split(frames, max(1, int(np.ceil(len(frames) / config.chunk_frames)))):
-            if chunk.size == 0:
-                continue
-            lower = np.tile(model.lower_limits, (len(chunk), 1))
-            upper = np.tile(model.upper_limits, (len(chunk), 1))
-            if lock is not None and direction == 0 and chunk[0] - first >= lock and np.all(np.isfinite(guess)):
-                lower[:, thorax] = upper[:, thorax] = guess[thorax]
-            residuals = _marker_residuals(model, targets[chunk], marker_names, weights, scales, offsets)
-            x0 = np.tile(guess, (len(chunk), 1))
-            result = bls.solve(residuals, x0, lower, upper, options=options)
-            q[chunk], cost[chunk] = result.x, result.cost
-            iterations[chunk], success[chunk] = result.iterations, True
-            guess = result.x[-1]
+    guess, locked = q_start, None  # locked: thorax coordinates once the lock starts
+    for chunk, restart in _chunks(F, first, config.lock_thorax_after_frames, config.chunk_frames):
+        guess = q[first] if restart else guess
+        lower = np.tile(model.lower_limits, (len(chunk), 1))
+        upper = np.tile(model.upper_limits, (len(chunk), 1))
+        if _locked(chunk, first, config.lock_thorax_after_frames):
+            locked = guess[thorax].copy() if locked is None else locked
+            lower[:, thorax] = upper[:, thorax] = locked
+        residuals = _marker_residuals(model, targets[chunk], marker_names, weights, scales, offsets)
+        result = bls.solve(residuals, np.tile(guess, (len(chunk), 1)), lower, upper, options=options)
+        q[chunk], cost[chunk] = result.x, result.cost
+        iterations[chunk], success[chunk] = result.iterations, True
+        guess = result.x[-1]
     return q, 2.0 * cost, iterations, success
 
 
@@ -370,15 +383,15 @@ def _solve_drake(model, targets, marker_names, weights, scales, offsets, config,
     cost = np.full(F, np.nan)
     iterations = np.zeros(F, int)
     success = np.zeros(F, bool)
-    lock = config.lock_thorax_after_frames
-    for direction, frames in enumerate([range(first, F), range(first - 1, -1, -1)]):
-        guess = q_start if direction == 0 else q[first]
-        for f in frames:
-            if observed[f].sum() == 0:
-                continue
-            fixed = guess if (lock is not None and direction == 0 and f - first >= lock) else None
-            q[f], success[f], cost[f], iterations[f] = solver.solve_frame(
-                targets[f], observed[f], guess, fixed)
-            if success[f]:
-                guess = q[f]
+    guess, locked = q_start, None
+    for chunk, restart in _chunks(F, first, config.lock_thorax_after_frames, 1):
+        (f,) = chunk
+        guess = q[first] if restart else guess
+        if observed[f].sum() == 0:
+            continue
+        if _locked(chunk, first, config.lock_thorax_after_frames):
+            locked = guess.copy() if locked is None else locked
+        q[f], success[f], cost[f], iterations[f] = solver.solve_frame(targets[f], observed[f], guess, locked)
+        if success[f]:
+            guess = q[f]
     return q, cost, iterations, success

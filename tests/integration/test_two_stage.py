@@ -1,0 +1,63 @@
+"""The two-stage method on synthetic recordings: accuracy, scaling and convergence reporting."""
+
+import numpy as np
+import pytest
+
+from drakehand import synthetic as syn
+from drakehand.keypoints import Keypoints2D
+from drakehand.twostage.pipeline import TwoStageConfig, fit_two_stage
+
+
+@pytest.fixture(scope="module")
+def clean_study(right_model):
+    return syn.make_study(right_model, n_participants=1, tasks=("asl_b", "grasp_disk"), duration=5.0,
+                          noise=syn.KeypointNoise.none(), seed=7)
+
+
+def test_clean_keypoints_recover_coordinates_within_two_degrees(right_model, clean_study):
+    participant = clean_study.participants[0]
+    recordings = {r.name: r.keypoints for r in clean_study.recordings}
+    result, stages = fit_two_stage(clean_study.rig, recordings, right_model, participant="P01",
+                                   scales=participant.scales, offsets=participant.offsets,
+                                   config=TwoStageConfig(filter=_no_filter()), return_stages=True)
+    assert result.method == "two_stage" and result.converged
+    for fit, rec in zip(result.recordings, clean_study.recordings):
+        truth = rec.markers_W[:, right_model.marker_index(rec.keypoints.keypoint_names)]
+        tri_error_mm = 1e3 * np.linalg.norm(stages.triangulations[fit.name].points - truth, axis=-1)
+        assert np.nanmax(tri_error_mm) < 1.0
+        assert fit.frame_ok.all()
+        error_deg = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, 3:]
+        assert error_deg.max() < 2.0
+        assert np.nanmax(fit.diagnostics["reprojection_error_px"]) < 0.01
+
+
+def _no_filter():
+    from drakehand.twostage.filtering import FilterConfig
+    return FilterConfig(median_window=1)
+
+
+def test_scaling_recovers_scales_without_offsets(right_model):
+    from dataclasses import replace
+    rig = syn.make_rig(seed=0)
+    participant = syn.make_participant(right_model, "P01", seed=11)
+    participant = replace(participant, offsets=np.zeros_like(participant.offsets))
+    recordings = {t: syn.simulate_recording(right_model, rig, participant, t, duration=4.0,
+                                            noise=syn.KeypointNoise.none(), seed=i).keypoints
+                  for i, t in enumerate(("asl_l", "drinking"))}
+    result = fit_two_stage(rig, recordings, right_model, config=TwoStageConfig(filter=_no_filter()))
+    np.testing.assert_allclose(result.scales, participant.scales, atol=1e-3)
+
+
+def test_a_recording_with_most_keypoints_missing_is_not_converged(right_model, clean_study):
+    rec = clean_study.recordings[0]
+    data = rec.keypoints.data.copy()
+    data[:, 30:, 5:] = np.nan  # after frame 30 only 5 keypoints remain
+    broken = Keypoints2D(data, rec.keypoints.camera_names, rec.keypoints.keypoint_names, 30)
+    participant = clean_study.participants[0]
+    result = fit_two_stage(clean_study.rig, {"broken": broken, "fine": clean_study.recordings[1].keypoints},
+                           right_model, scales=participant.scales, offsets=participant.offsets)
+    broken_fit, fine_fit = result.recordings
+    assert not broken_fit.converged and "frames failed" in broken_fit.message
+    assert np.isnan(broken_fit.coordinates[30:]).all()
+    assert fine_fit.converged
+    assert not result.converged and "1 of 2 recordings not converged" in result.report.status
