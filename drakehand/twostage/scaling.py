@@ -18,7 +18,8 @@ from drakehand.twostage.inverse_kinematics import initial_pose, marker_weight_ve
 class ScalingConfig:
     """Attributes:
         n_frames: frames used, spread over all recordings among the best-observed ones.
-        fit_offsets: also fit marker offsets (with the L2 prior below).
+        fit_offsets: also fit marker offsets (with the L2 prior below); on synthetic data this
+            halves the two-stage joint-angle error (tools/bench_two_stage.py).
         offset_prior_weight: lambda of lambda * |offset|^2 (offsets and marker errors in m).
         scale_prior_weight: weak lambda * (s - 1)^2 keeping unobservable scales at 1.
         scale_bounds: (low, high) for every scale.
@@ -28,7 +29,7 @@ class ScalingConfig:
     """
 
     n_frames: int = 40
-    fit_offsets: bool = False
+    fit_offsets: bool = True
     offset_prior_weight: float = 1e-2
     scale_prior_weight: float = 1e-4
     scale_bounds: tuple[float, float] = (0.7, 1.4)

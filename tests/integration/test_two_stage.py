@@ -44,8 +44,25 @@ def test_scaling_recovers_scales_without_offsets(right_model):
     recordings = {t: syn.simulate_recording(right_model, rig, participant, t, duration=4.0,
                                             noise=syn.KeypointNoise.none(), seed=i).keypoints
                   for i, t in enumerate(("asl_l", "drinking"))}
-    result = fit_two_stage(rig, recordings, right_model, config=TwoStageConfig(filter=_no_filter()))
+    from drakehand.twostage.scaling import ScalingConfig
+    config = TwoStageConfig(filter=_no_filter(), scaling=ScalingConfig(fit_offsets=False))
+    result = fit_two_stage(rig, recordings, right_model, config=config)
     np.testing.assert_allclose(result.scales, participant.scales, atol=1e-3)
+
+
+def test_fitting_offsets_reduces_marker_error_when_markers_are_offset(right_model):
+    rig = syn.make_rig(seed=0)
+    participant = syn.make_participant(right_model, "P01", seed=12, offset_sd=0.004)
+    recordings = {t: syn.simulate_recording(right_model, rig, participant, t, duration=4.0,
+                                            noise=syn.KeypointNoise.none(), seed=i).keypoints
+                  for i, t in enumerate(("asl_b", "grasp_ball"))}
+    from drakehand.twostage.scaling import ScalingConfig
+    errors = {}
+    for fit_offsets in (False, True):
+        config = TwoStageConfig(filter=_no_filter(), scaling=ScalingConfig(fit_offsets=fit_offsets))
+        result = fit_two_stage(rig, recordings, right_model, config=config)
+        errors[fit_offsets] = np.mean([np.nanmedian(f.diagnostics["marker_error_mm"]) for f in result.recordings])
+    assert errors[True] < 0.5 * errors[False]
 
 
 def test_a_recording_with_most_keypoints_missing_is_not_converged(right_model, clean_study):
