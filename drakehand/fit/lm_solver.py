@@ -22,7 +22,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.lapack import dpotrf, dtrtrs
 
 from drakehand.fit.problem import EndToEndProblem
 
@@ -56,17 +57,31 @@ class _Linearization:
 
 
 def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
-             offsets0: np.ndarray, *, verbose: bool = False) -> LMOutcome:
-    """Solve from (q0 per recording (F, 34), scales0 (6,), offsets0 (n_markers, 3))."""
+             offsets0: np.ndarray, *, hold_coordinates: np.ndarray | None = None,
+             verbose: bool = False) -> LMOutcome:
+    """Solve from (q0 per recording (F, 34), scales0 (6,), offsets0 (n_markers, 3)).
+
+    Args:
+        hold_coordinates: indices of coordinates kept at their initial values (e.g. the hand
+            while the arm is placed, in a coarse-to-fine start).
+    """
     config, model = problem.config, problem.model
     start = time.perf_counter()
     bounds = problem.bounds()
     q_lo, q_hi = bounds["q"]
+    if hold_coordinates is not None and len(hold_coordinates):
+        held = np.zeros(N_Q, bool)
+        held[np.asarray(hold_coordinates)] = True
+        q_lo = [np.where(held, np.clip(q, q_lo, q_hi), q_lo) for q in q0]
+        q_hi = [np.where(held, np.clip(q, bounds["q"][0], q_hi), q_hi) for q in q0]
+    else:
+        q_lo = [np.broadcast_to(q_lo, np.shape(q)) for q in q0]
+        q_hi = [np.broadcast_to(q_hi, np.shape(q)) for q in q0]
     G, M = len(model.scale_group_names), model.n_markers
     y_lo = np.r_[bounds["scales"][0], bounds["offsets"][0]]
     y_hi = np.r_[bounds["scales"][1], bounds["offsets"][1]]
     y_free_base = np.r_[np.full(G, config.fit_scales), np.full(3 * M, config.fit_offsets)]
-    Q = [np.clip(np.asarray(q, float), q_lo, q_hi) for q in q0]
+    Q = [np.clip(np.asarray(q, float), lo, hi) for q, lo, hi in zip(q0, q_lo, q_hi)]
     y = np.clip(np.r_[scales0, np.ravel(offsets0)], y_lo, y_hi)
     y = np.where(y_free_base, y, np.r_[scales0, np.ravel(offsets0)])
     w_smooth = problem.smoothness_weight_vector()
@@ -80,7 +95,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     iterations = 0
     lin = _linearize(problem, Q, y, G, w_smooth)
     for iterations in range(1, config.max_iterations + 1):
-        free_q = [_free(q, g, q_lo, q_hi) for q, g in zip(Q, lin.g_frames)]
+        free_q = [_free(q, g, lo, hi) for q, g, lo, hi in zip(Q, lin.g_frames, q_lo, q_hi)]
         free_y = y_free_base & _free(y, lin.g_y, y_lo, y_hi)
         gradient_norm = max(max(np.abs(np.where(f, g, 0)).max(initial=0) for f, g in zip(free_q, lin.g_frames)),
                             np.abs(np.where(free_y, lin.g_y, 0)).max(initial=0))
@@ -89,7 +104,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             break
         while True:
             dQ, dy = _solve_step(lin, P, w_smooth, free_q, free_y, damping)
-            Q_new = [np.clip(q + d, q_lo, q_hi) for q, d in zip(Q, dQ)]
+            Q_new = [np.clip(q + d, lo, hi) for q, d, lo, hi in zip(Q, dQ, q_lo, q_hi)]
             y_new = np.where(y_free_base, np.clip(y + dy, y_lo, y_hi), y)
             steps = [qn - q for qn, q in zip(Q_new, Q)]
             step_y = y_new - y
@@ -162,12 +177,14 @@ def _linearize(problem: EndToEndProblem, Q, y, G, w_smooth) -> _Linearization:
         batch = problem.reprojection(r, q, scales, offsets)
         res, A = batch.irls_form()  # (F, C, K, 2), (F, C, K, 2, 3)
         F, K = q.shape[0], len(marker)
-        AtA = np.einsum("fckai,fckaj->fkij", A, A)  # (F, K, 3, 3)
-        b = np.einsum("fckai,fcka->fki", A, res)  # (F, K, 3)
+        # per keypoint, summed over cameras and u/v: A^T A (F, K, 3, 3) and A^T r (F, K, 3)
+        A_k = A.transpose(0, 2, 1, 3, 4).reshape(F, K, -1, 3)  # (F, K, 2C, 3)
+        AtA = A_k.transpose(0, 1, 3, 2) @ A_k
+        b = (A_k.transpose(0, 1, 3, 2) @ res.transpose(0, 2, 1, 3).reshape(F, K, -1, 1))[..., 0]
         dq, ds, R = batch.dp_dq, batch.dp_ds, batch.R_WB
         T = AtA @ dq  # (F, K, 3, 34)
         H_f = dq.reshape(F, 3 * K, N_Q).transpose(0, 2, 1) @ T.reshape(F, 3 * K, N_Q)
-        g_f = np.einsum("fkin,fki->fn", dq, b)
+        g_f = (dq.reshape(F, 3 * K, N_Q).transpose(0, 2, 1) @ b.reshape(F, 3 * K, 1))[..., 0]
         # smoothness gradient: D2^T W^2 D2 q
         if F > 2:
             e = w_smooth * (q[:-2] - 2.0 * q[1:-1] + q[2:])
@@ -178,15 +195,15 @@ def _linearize(problem: EndToEndProblem, Q, y, G, w_smooth) -> _Linearization:
             g_f = g_f + gs
         Hqy = np.zeros((F, N_Q, m))
         Hqy[:, :, :G] = T.reshape(F, 3 * K, N_Q).transpose(0, 2, 1) @ ds.reshape(F, 3 * K, G)
-        TR = np.einsum("fkin,fkij->fknj", T, R)  # (F, K, 34, 3): dq^T AtA R per keypoint
+        TR = T.transpose(0, 1, 3, 2) @ R  # (F, K, 34, 3): dq^T AtA R per keypoint
         for k, mk in enumerate(marker):
             Hqy[:, :, G + 3 * mk:G + 3 * mk + 3] += TR[:, k]
         Ts = AtA @ ds  # (F, K, 3, 6)
-        H_yy[:G, :G] += np.einsum("fkis,fkit->st", ds, Ts)
-        SR = np.einsum("fkis,fkij->ksj", Ts, R)  # (K, 6, 3) sum over frames
-        RAR = np.einsum("fkia,fkij,fkjb->kab", R, AtA, R)  # (K, 3, 3)
-        gs_y = np.einsum("fkis,fki->s", ds, b)
-        gd_y = np.einsum("fkia,fki->ka", R, b)
+        H_yy[:G, :G] += ds.reshape(-1, G).T @ Ts.reshape(-1, G)
+        SR = (Ts.transpose(0, 1, 3, 2) @ R).sum(axis=0)  # (K, 6, 3) summed over frames
+        RAR = (R.transpose(0, 1, 3, 2) @ AtA @ R).sum(axis=0)  # (K, 3, 3)
+        gs_y = np.einsum("fkis,fki->s", ds, b, optimize=True)
+        gd_y = (R.transpose(0, 1, 3, 2) @ b[..., None])[..., 0].sum(axis=0)  # (K, 3)
         g_y[:G] += gs_y
         for k, mk in enumerate(marker):
             cols = slice(G + 3 * mk, G + 3 * mk + 3)
@@ -248,7 +265,7 @@ def _pair_blocks(H_f: np.ndarray, Pdiag: np.ndarray, w2: np.ndarray, free: np.nd
 
 def _block_tridiagonal_solve(D: np.ndarray, E: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Solve the SPD block tri-diagonal system (diagonal blocks D, sub-diagonal blocks E) for
-    right-hand sides B (N, b, k) by a block Cholesky recursion."""
+    right-hand sides B (N, b, k) by a block Cholesky recursion (LAPACK potrf / trtrs)."""
     N = D.shape[0]
     L = [None] * N
     C = [None] * N
@@ -256,16 +273,23 @@ def _block_tridiagonal_solve(D: np.ndarray, E: np.ndarray, B: np.ndarray) -> np.
     for i in range(N):
         A = D[i]
         if i > 0:
-            C[i] = solve_triangular(L[i - 1], E[i].T, lower=True).T  # E_i L_{i-1}^{-T}
+            C[i] = _trsolve(L[i - 1], E[i].T).T  # C_i = E_i L_{i-1}^{-T}
             A = A - C[i] @ C[i].T
-        L[i] = np.linalg.cholesky(A)
-        rhs = B[i] if i == 0 else B[i] - C[i] @ Y[i - 1]
-        Y[i] = solve_triangular(L[i], rhs, lower=True)
+        L[i], info = dpotrf(A, lower=1, clean=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"block {i}: matrix not positive definite (potrf info {info})")
+        Y[i] = _trsolve(L[i], B[i] if i == 0 else B[i] - C[i] @ Y[i - 1])
     X = np.empty_like(B)
     for i in range(N - 1, -1, -1):
-        rhs = Y[i] if i == N - 1 else Y[i] - C[i + 1].T @ X[i + 1]
-        X[i] = solve_triangular(L[i], rhs, lower=True, trans="T")
+        X[i] = _trsolve(L[i], Y[i] if i == N - 1 else Y[i] - C[i + 1].T @ X[i + 1], trans=1)
     return X
+
+
+def _trsolve(L: np.ndarray, B: np.ndarray, trans: int = 0) -> np.ndarray:
+    x, info = dtrtrs(L, B, lower=1, trans=trans)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"singular triangular factor (trtrs info {info})")
+    return x
 
 
 def _solve_step(lin: _Linearization, P, w_smooth, free_q, free_y, damping):
@@ -283,9 +307,10 @@ def _solve_step(lin: _Linearization, P, w_smooth, free_q, free_y, damping):
         Bq[:F, :, 0] = np.where(free, g_f, 0.0)
         Bq[:F, :, 1:] = np.where(free[..., None] & free_y[None, None, :], Hqy, 0.0)
         X = _block_tridiagonal_solve(D, E, Bq.reshape(N, 2 * N_Q, 1 + m)).reshape(Fp, N_Q, 1 + m)[:F]
-        Hqy_masked = Bq[:F, :, 1:]
-        S -= np.einsum("fnm,fnk->mk", Hqy_masked, X[:, :, 1:])
-        rhs_y += np.einsum("fnm,fn->m", Hqy_masked, X[:, :, 0])
+        Hqy_masked = Bq[:F, :, 1:].reshape(F * N_Q, m)
+        X2 = X.reshape(F * N_Q, 1 + m)
+        S -= Hqy_masked.T @ X2[:, 1:]
+        rhs_y += Hqy_masked.T @ X2[:, 0]
         solved.append(X)
     fixed_y = ~free_y
     S = np.where(fixed_y[:, None] | fixed_y[None, :], 0.0, S)
@@ -303,11 +328,11 @@ def _predicted_decrease(lin: _Linearization, P, w_smooth, steps, step_y) -> floa
     total = float(lin.g_y @ step_y + 0.5 * step_y @ lin.H_yy @ step_y)
     for H_f, g_f, Hqy, Pd, d in zip(lin.H_frames, lin.g_frames, lin.H_qy, P, steps):
         total += float(np.sum(g_f * d))
-        quad = np.einsum("fi,fij,fj->", d, H_f, d)
+        quad = float(np.sum(d * (H_f @ d[..., None])[..., 0]))
         # smoothness quadratic d^T (P kron W^2) d with P's three diagonals
         quad += np.sum(Pd[0][:, None] * w2 * d * d)
         quad += 2.0 * np.sum(Pd[1][:-1, None] * w2 * d[:-1] * d[1:])
         quad += 2.0 * np.sum(Pd[2][:-2, None] * w2 * d[:-2] * d[2:])
-        quad += 2.0 * np.einsum("fi,fim,m->", d, Hqy, step_y)
+        quad += 2.0 * float(d.ravel() @ (Hqy.reshape(-1, Hqy.shape[-1]) @ step_y))
         total += 0.5 * quad
     return -total

@@ -30,7 +30,7 @@ from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
 
 TRANSLATION_SCALE_M = 0.3
-SOLVERS = ("ceres", "snopt", "ipopt")
+SOLVERS = ("lm", "ceres", "snopt", "ipopt")
 
 
 @dataclass(frozen=True)
@@ -45,7 +45,8 @@ class EndToEndConfig:
         smoothness_weight: lambda of the second-difference term, px^2 per rad^2 per frame.
         fit_scales, fit_offsets: free the shared parameters (else held at their initial values).
         scale_bounds: (low, high) for every scale.   offset_bound_m: |offset component| bound.
-        solver: "ceres" (default), "snopt" or "ipopt".
+        solver: "lm" (default: structured Levenberg-Marquardt, fit.lm_solver), "ceres" (the same
+            residuals in pyceres), "snopt" or "ipopt" (the MathematicalProgram lowering).
         max_iterations: solver iterations.   function_tolerance: relative cost change to stop.
         initialization: "two_stage" (triangulation + IK + its scales) or "given" (caller's guess).
     """
@@ -59,7 +60,7 @@ class EndToEndConfig:
     fit_offsets: bool = True
     scale_bounds: tuple[float, float] = (0.7, 1.4)
     offset_bound_m: float = 0.03
-    solver: str = "ceres"
+    solver: str = "lm"
     max_iterations: int = 100
     function_tolerance: float = 1e-9
     initialization: str = "two_stage"
