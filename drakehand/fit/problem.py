@@ -35,7 +35,15 @@ SOLVERS = ("lm", "ceres", "snopt", "ipopt")
 
 @dataclass(frozen=True)
 class EndToEndConfig:
-    """Options of the end-to-end fit (defaults chosen on the synthetic benchmark).
+    """Options of the end-to-end fit.
+
+    Defaults were chosen by joint-angle accuracy against ground truth on synthetic sessions with
+    realistic noise, outliers, occlusion and 3 mm marker offsets: in this objective's units the
+    reference study's lambda = 1e3 over-constrains the offsets (mean joint error 4.5 deg against
+    2.2 deg at 100; 30 gives 1.9 deg but worse scales and shoulder rotation); a smoothness weight of
+    100 removes frame-to-frame jitter without lagging the motion and keeps LM well conditioned.
+    Note the exact gauge freedom between the last joint of a chain (DIP, thumb IP) and the offsets of
+    the markers on its distal segment: only the offset prior decides between them.
 
     Attributes:
         min_confidence: keypoints below are excluded (the reference study: 0.25).
@@ -53,9 +61,9 @@ class EndToEndConfig:
 
     min_confidence: float = 0.25
     loss: RobustLoss = field(default_factory=lambda: RobustLoss("huber", 10.0))
-    offset_prior_weight: float = 1e3
+    offset_prior_weight: float = 100.0
     scale_prior_weight: float = 1.0
-    smoothness_weight: float = 10.0
+    smoothness_weight: float = 100.0
     fit_scales: bool = True
     fit_offsets: bool = True
     scale_bounds: tuple[float, float] = (0.7, 1.4)

@@ -59,12 +59,10 @@ def build_program(problem: EndToEndProblem) -> EndToEndProgram:
         F = rec.keypoints.n_frames
         q = np.empty((F, model.n_coordinates), dtype=object)
         for f in range(F):
-            q[f] = prog.NewContinuousVariables(
-                model.n_coordinates, [f"{rec.name}.q[{f}].{n}" for n in model.coordinate_names])
+            q[f] = _named_variables(prog, [f"{rec.name}.q[{f}].{n}" for n in model.coordinate_names])
         q_vars.append(q)
-    scales = prog.NewContinuousVariables(len(model.scale_group_names),
-                                         [f"scale[{g}]" for g in model.scale_group_names])
-    offsets = np.array([prog.NewContinuousVariables(3, [f"offset[{m}][{i}]" for i in range(3)])
+    scales = _named_variables(prog, [f"scale[{g}]" for g in model.scale_group_names])
+    offsets = np.array([_named_variables(prog, [f"offset[{m}][{i}]" for i in range(3)])
                         for m in model.marker_names])
     bounds = problem.bounds()
     lo, hi = bounds["q"]
@@ -89,6 +87,10 @@ def build_program(problem: EndToEndProblem) -> EndToEndProgram:
         prog.AddQuadraticCost(2 * config.offset_prior_weight * np.eye(n), np.zeros(n), 0.0,
                               offsets.ravel()).evaluator().set_description("offset prior")
     return EndToEndProgram(prog, q_vars, scales, offsets, problem)
+
+
+def _named_variables(prog: MathematicalProgram, names: list[str]) -> np.ndarray:
+    return np.array([prog.NewContinuousVariables(1, name)[0] for name in names], dtype=object)
 
 
 def hold_shared_parameters(program: EndToEndProgram, scales: np.ndarray, offsets: np.ndarray,
@@ -143,8 +145,14 @@ class _FrameReprojectionCost:
 
 
 def solve_program(program: EndToEndProgram, *, solver: str = "snopt", max_iterations: int = 1000,
-                  tolerance: float = 1e-8, options: dict | None = None) -> tuple[MathematicalProgramResult, float]:
-    """Solve with SNOPT or IPOPT from the program's initial guess; returns (result, seconds)."""
+                  tolerance: float = 1e-6, warm_start: bool = False, options: dict | None = None
+                  ) -> tuple[MathematicalProgramResult, float]:
+    """Solve with SNOPT or IPOPT from the program's initial guess; returns (result, seconds).
+
+    ``warm_start`` (IPOPT): start the barrier parameter small and keep bound-active variables at
+    their bounds (monotone barrier, tiny bound push), so a solution stays where it is; without it
+    IPOPT first moves every variable away from its bounds.
+    """
     if solver not in ("snopt", "ipopt"):
         raise ValueError(f"solver: expected 'snopt' or 'ipopt', got {solver!r}")
     engine = SnoptSolver() if solver == "snopt" else IpoptSolver()
@@ -159,6 +167,11 @@ def solve_program(program: EndToEndProgram, *, solver: str = "snopt", max_iterat
         solver_options.SetOption(sid, "max_iter", int(max_iterations))
         solver_options.SetOption(sid, "tol", float(tolerance))
         solver_options.SetOption(sid, "print_level", 0)
+        if warm_start:
+            solver_options.SetOption(sid, "mu_strategy", "monotone")
+            solver_options.SetOption(sid, "mu_init", 1e-8)
+            solver_options.SetOption(sid, "bound_push", 1e-10)
+            solver_options.SetOption(sid, "bound_frac", 1e-10)
     for key, value in (options or {}).items():
         solver_options.SetOption(sid, key, value)
     start = time.perf_counter()

@@ -1,0 +1,164 @@
+"""The end-to-end fit on synthetic ground truth: accuracy, convergence, and agreement between
+its lowerings (structured LM, Ceres, SNOPT, IPOPT)."""
+
+import numpy as np
+import pytest
+
+from drakehand import synthetic as syn
+from drakehand.fit.ceres_lowering import solve_with_ceres
+from drakehand.fit.lm_solver import solve_lm
+from drakehand.fit.problem import EndToEndConfig, EndToEndProblem
+from drakehand.fit.program_lowering import build_program, hold_shared_parameters, solve_program
+from drakehand.fit.solve import fit_end_to_end
+from drakehand.keypoints import Keypoints2D
+from drakehand.twostage.pipeline import fit_two_stage
+
+NOISE_ONLY = syn.KeypointNoise(pixel_sigma=1.0, finger_swap_probability=0, hand_swap_probability=0,
+                               dropout_probability=0, occluded_displacement_probability=0)
+WELL_OBSERVED_SCALES = [2, 3, 4, 5]  # upper arm, forearm, hand, fingers
+
+
+def test_noise_only_keypoints_recover_coordinates_scales_and_offsets(right_model):
+    rig = syn.make_rig(seed=5)
+    participant = syn.make_participant(right_model, "P01", seed=9, offset_sd=0.0)
+    recordings = [syn.simulate_recording(right_model, rig, participant, task, duration=8.0,
+                                         noise=NOISE_ONLY, seed=i)
+                  for i, task in enumerate(("asl_b", "asl_o", "grasp_ball", "drinking"))]
+    result = fit_end_to_end(rig, {r.name: r.keypoints for r in recordings}, right_model)
+    assert result.converged and result.method == "end_to_end"
+    errors = np.concatenate([np.degrees(np.abs(f.coordinates - r.coordinates))[:, 3:]
+                             for f, r in zip(result.recordings, recordings)])
+    assert errors.mean() < 1.0
+    relative = np.abs(result.scales / participant.scales - 1)
+    assert relative[WELL_OBSERVED_SCALES].max() < 0.005
+    assert relative.max() < 0.05  # thorax and girdle scales rest on three trunk keypoints
+    observed = right_model.marker_index(recordings[0].keypoints.keypoint_names)
+    assert 1e3 * np.linalg.norm(result.offsets - participant.offsets, axis=1)[observed].max() < 2.0
+
+
+@pytest.fixture(scope="module")
+def realistic_study(right_model):
+    return syn.make_study(right_model, n_participants=1, tasks=syn.TASKS, duration=5.0, seed=21)
+
+
+def test_every_task_converges_with_noise_outliers_and_occlusion(right_model, realistic_study):
+    recordings = {r.name: r.keypoints for r in realistic_study.recordings}
+    result = fit_end_to_end(realistic_study.rig, recordings, right_model)
+    assert result.converged
+    for fit, rec in zip(result.recordings, realistic_study.recordings):
+        assert fit.converged and np.isfinite(fit.coordinates).all()
+        error = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, 6:]
+        assert error.mean() < 5.0, rec.name
+        assert np.nanmedian(fit.diagnostics["reprojection_error_px"]) < 6.0
+
+
+def test_converges_where_the_two_stage_method_failed(right_model, realistic_study):
+    rec = realistic_study.recordings[realistic_study.recordings.index(
+        next(r for r in realistic_study.recordings if r.task == "grasp_bottle"))]
+    data = rec.keypoints.data.copy()
+    # in the second half the hand is seen by camera 0 only: nothing to triangulate there
+    data[1:, 75:, :21] = np.nan
+    sparse = Keypoints2D(data, rec.keypoints.camera_names, rec.keypoints.keypoint_names, 30)
+    other = realistic_study.recordings[0]
+    recordings = {"sparse": sparse, other.name: other.keypoints}
+    two_stage = fit_two_stage(realistic_study.rig, recordings, right_model)
+    assert not two_stage.recording("sparse").converged
+    result = fit_end_to_end(realistic_study.rig, recordings, right_model, initial=two_stage)
+    assert result.converged
+    fit = result.recording("sparse")
+    error = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, 6:13]  # arm coordinates
+    assert np.isfinite(fit.coordinates).all() and error.mean() < 5.0
+    assert "coarse start" in result.report.message
+
+
+@pytest.fixture(scope="module")
+def small_problem(right_model):
+    """20 frames, every parameter free: LM from a perturbed start."""
+    rig = syn.make_rig(seed=2)
+    participant = syn.make_participant(right_model, "P01", seed=4)
+    rec = syn.simulate_recording(right_model, rig, participant, "asl_l", duration=20 / 30,
+                                 repetitions=1, seed=6)
+    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+    rng = np.random.default_rng(1)
+    q0 = rec.coordinates + np.radians(2) * rng.normal(size=rec.coordinates.shape)
+    lm = solve_lm(problem, [q0], np.ones(6), right_model.default_offsets())
+    return problem, q0, lm
+
+
+@pytest.fixture(scope="module")
+def program_problem(right_model):
+    """10 frames with scales and offsets held (the programs SNOPT / IPOPT handle in seconds)."""
+    rig = syn.make_rig(seed=2)
+    participant = syn.make_participant(right_model, "P01", seed=4)
+    rec = syn.simulate_recording(right_model, rig, participant, "asl_l", duration=10 / 30,
+                                 repetitions=1, seed=6)
+    config = EndToEndConfig(fit_scales=False, fit_offsets=False)
+    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, config)
+    q0 = rec.coordinates + np.radians(2) * np.random.default_rng(1).normal(size=rec.coordinates.shape)
+    lm = solve_lm(problem, [q0], participant.scales, participant.offsets)
+    return problem, participant, q0, lm
+
+
+def _program(problem, participant):
+    program = build_program(problem)
+    hold_shared_parameters(program, participant.scales, participant.offsets, hold_scales=True,
+                           hold_offsets=True)
+    return program
+
+
+def test_ceres_reaches_the_lm_optimum(small_problem, right_model):
+    problem, q0, lm = small_problem
+    warm = solve_with_ceres(problem, lm.q, lm.scales, lm.offsets)
+    assert abs(warm.final_cost - lm.final_cost) / lm.final_cost < 1e-6
+    cold = solve_with_ceres(problem, [q0], np.ones(6), right_model.default_offsets())
+    assert lm.converged and cold.converged
+    assert abs(cold.final_cost - lm.final_cost) / lm.final_cost < 1e-3
+    assert cold.cache_misses == 0  # every frame block was served from the batch
+
+
+@pytest.mark.parametrize("solver", ["snopt", "ipopt"])
+def test_snopt_and_ipopt_stay_at_the_optimum_and_report_cold_starts(program_problem, solver):
+    problem, participant, q0, lm = program_problem
+    program = _program(problem, participant)
+    program.set_initial_guess(lm.q, lm.scales, lm.offsets)
+    result, _ = solve_program(program, solver=solver, max_iterations=60, warm_start=True)
+    warm = problem.cost(*program.solution(result))
+    assert abs(warm - lm.final_cost) / lm.final_cost < 1e-6
+    program.set_initial_guess([q0], participant.scales, participant.offsets)
+    result, _ = solve_program(program, solver=solver, max_iterations=100)
+    cold = problem.cost(*program.solution(result))
+    # cold: within 1 % of the LM optimum, or the solver says it did not succeed
+    assert cold <= lm.final_cost * 1.01 or not result.is_success()
+
+
+def test_a_user_constraint_holds_in_the_program(program_problem, right_model):
+    """Pinch: thumb and index fingertips 1 cm apart at frame 5, on top of the fit."""
+    from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue
+
+    problem, participant, q0, lm = program_problem
+    program = _program(problem, participant)
+    names = ["thumb_tip", "index_tip"]
+
+    def tip_distance(x):
+        ad = x.dtype == object
+        q = ExtractValue(x).ravel() if ad else np.asarray(x, float)
+        kin = right_model.marker_kinematics(q, participant.scales, participant.offsets, markers=names)
+        d = kin.positions[0, 0] - kin.positions[0, 1]
+        distance = np.linalg.norm(d)
+        if not ad:
+            return np.array([distance])
+        gradient = (d / distance) @ (kin.d_coordinates[0, 0] - kin.d_coordinates[0, 1])
+        return np.array([AutoDiffXd(distance, gradient @ ExtractGradient(x))])
+
+    f = 5
+    program.prog.AddConstraint(tip_distance, [0.01], [0.01], program.q[0][f])
+    program.set_initial_guess(lm.q, lm.scales, lm.offsets)
+    result, _ = solve_program(program, solver="snopt", max_iterations=300)
+    q, scales, offsets = program.solution(result)
+    tips = right_model.marker_kinematics(q[0][f], scales, offsets, markers=names,
+                                         with_jacobians=False).positions[0]
+    assert np.linalg.norm(tips[0] - tips[1]) == pytest.approx(0.01, abs=1e-6)
+    before = right_model.marker_kinematics(lm.q[0][f], scales, offsets, markers=names,
+                                           with_jacobians=False).positions[0]
+    assert abs(np.linalg.norm(before[0] - before[1]) - 0.01) > 0.005  # the constraint was active
+    assert problem.cost(q, scales, offsets) >= lm.final_cost * (1 - 1e-9)  # and it costs
