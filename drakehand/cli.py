@@ -11,15 +11,17 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
+
 
 def _demo(args: argparse.Namespace) -> int:
-    """Build the model, simulate a small synthetic study, write it in the real input formats and
-    print what it holds, with a consistency check of the cameras against the ground truth."""
-    import numpy as np
-
+    """Simulate a small synthetic study with exact ground truth, write it in the real input
+    formats, reconstruct every participant with both methods, and compare them with the truth."""
     from drakehand import synthetic
     from drakehand.calibration_io import write_calibration
+    from drakehand.fit.solve import fit_end_to_end
     from drakehand.model import load_model
+    from drakehand.twostage.pipeline import fit_two_stage
 
     start = time.perf_counter()
     out = Path(args.out)
@@ -31,26 +33,136 @@ def _demo(args: argparse.Namespace) -> int:
                                  duration=args.duration, seed=args.seed)
     rig = study.rig
     write_calibration(rig, out / "calibration.toml", unit="m")
-    print(f"rig: {len(rig)} cameras {rig[0].image_size[0]}x{rig[0].image_size[1]}, "
-          f"median {np.median([c.K[0, 0] for c in rig]):.0f} px focal length -> {out / 'calibration.toml'}")
-    header = (f"{'recording':22} {'paradigm':8} {'frames':>6} {'observed':>9} {'conf>=0.25':>10} "
-              f"{'occluded':>9} {'outliers':>9} {'DLT err mm':>10}")
+    for rec in study.recordings:
+        rec.keypoints.to_npz(out / "keypoints" / f"{rec.name}.npz")
+    print(f"synthetic study: {len(study.participants)} participants x {len(args.tasks)} tasks, "
+          f"{len(rig)} cameras {rig[0].image_size[0]}x{rig[0].image_size[1]}; inputs in {out}")
+    header = (f"{'recording':22} {'occluded':>8} | {'two-stage':>9} {'MAE':>6} {'px':>5} | "
+              f"{'end-to-end':>10} {'MAE':>6} {'px':>5}")
+    rows = []
+    for participant in study.participants:
+        recs = study.recordings_of(participant.name)
+        keypoints = {r.name: r.keypoints for r in recs}
+        two_stage = fit_two_stage(rig, keypoints, model, participant=participant.name)
+        end_to_end = fit_end_to_end(rig, keypoints, model, participant=participant.name,
+                                    initial=two_stage)
+        for result in (two_stage, end_to_end):
+            _write_outputs(model, result, out / participant.name)
+        for rec in recs:
+            cells = [f"{rec.name:22} {rec.occluded.mean():>8.1%}"]
+            for result in (two_stage, end_to_end):
+                fit = result.recording(rec.name)
+                error = np.degrees(np.nanmean(np.abs(fit.coordinates - rec.coordinates)[:, 6:]))
+                reprojection = np.nanmedian(fit.diagnostics["reprojection_error_px"])
+                label = "converged" if fit.converged else "FAILED"
+                cells.append(f"{label:>9} {error:>5.1f}° {reprojection:>5.1f}")
+            rows.append(" | ".join(cells))
+    print("\njoint-angle error against ground truth (arm + hand, mean absolute) and median "
+          "reprojection error")
     print(header)
     print("-" * len(header))
-    for rec in study.recordings:
-        kp = rec.keypoints
-        rec.keypoints.to_npz(out / "keypoints" / f"{rec.name}.npz")
-        # Triangulate the exact projections: recovers the ground truth if the cameras are right.
-        names = kp.keypoint_names
-        truth = rec.markers_W[:, model.marker_index(names)]
-        points = rig.triangulate_dlt(rec.clean_uv)
-        error_mm = 1e3 * np.nanmax(np.linalg.norm(points - truth, axis=-1))
-        print(f"{rec.name:22} {rec.paradigm:8} {kp.n_frames:>6} {kp.observed().mean():>9.1%} "
-              f"{kp.observed(0.25).mean():>10.1%} {rec.occluded.mean():>9.1%} "
-              f"{rec.outlier.mean():>9.1%} {error_mm:>10.2g}")
-    print(f"keypoints: {out / 'keypoints'} ({len(study.recordings)} .npz files)")
+    print("\n".join(rows))
+    print(f"\noutputs (angles .csv/.mot, markers .trc, reconstruction.json): {out}/<participant>/<method>/")
     print(f"done in {time.perf_counter() - start:.1f} s")
     return 0
+
+
+def _load_inputs(args: argparse.Namespace):
+    """Calibration, model and keypoints (mapped onto model markers) from the command line."""
+    from drakehand.calibration_io import read_calibration
+    from drakehand.keypoints import read_keypoints
+    from drakehand.model import load_model
+
+    rig = read_calibration(args.calibration, unit=args.unit)
+    model = load_model(args.side)
+    recordings = {}
+    for path in args.keypoints:
+        kp = read_keypoints(path, fps=args.fps)
+        if set(kp.camera_names) != set(rig.names):
+            raise ValueError(f"{path}: cameras {list(kp.camera_names)} differ from the calibration's "
+                             f"{list(rig.names)}")
+        kp = kp.select(cameras=rig.names)
+        if not set(kp.keypoint_names) <= set(model.marker_names):
+            if args.keypoint_map is None:
+                raise ValueError(f"{path}: keypoints are not model markers; pass --keypoint-map "
+                                 "(e.g. coco_wholebody133, hand21, openpose_body25b)")
+            kp = kp.to_markers(args.keypoint_map, model.marker_names, side=args.side)
+        recordings[Path(path).stem if Path(path).is_file() else Path(path).name] = kp
+    return rig, model, recordings
+
+
+def _write_outputs(model, result, out: Path) -> None:
+    from drakehand.results_io import write_angles_csv, write_mot, write_reconstruction_json, write_trc
+
+    folder = out / result.method
+    for fit in result.recordings:
+        write_angles_csv(fit, folder / f"{fit.name}_angles.csv")
+        write_mot(fit, folder / f"{fit.name}.mot")
+        write_trc(model, fit, result.scales, result.offsets, folder / f"{fit.name}_markers.trc")
+    write_reconstruction_json(result, folder / "reconstruction.json")
+
+
+def _print_result(result) -> None:
+    print(f"{result.method} ({result.report.solver}): {result.report.status} in "
+          f"{result.report.seconds:.1f} s, {result.report.iterations} iterations")
+    print("scales: " + ", ".join(f"{g} {s:.3f}" for g, s in zip(result.scale_group_names, result.scales)))
+    print(f"{'recording':28} {'converged':>9} {'frames ok':>9} {'reproj px (median)':>19}")
+    for fit in result.recordings:
+        print(f"{fit.name:28} {str(fit.converged):>9} {fit.frame_ok.mean():>9.1%} "
+              f"{np.nanmedian(fit.diagnostics['reprojection_error_px']):>19.2f}")
+        if fit.message:
+            print(f"  {fit.message}")
+
+
+def _two_stage(args: argparse.Namespace) -> int:
+    """Triangulate, filter, scale and solve inverse kinematics per frame."""
+    from dataclasses import replace
+
+    from drakehand.config import load_methods_config
+    from drakehand.twostage.pipeline import fit_two_stage
+
+    rig, model, recordings = _load_inputs(args)
+    config = load_methods_config(args.config).two_stage
+    if args.solver:
+        config = replace(config, ik=replace(config.ik, solver=args.solver))
+    result = fit_two_stage(rig, recordings, model, config, participant=args.participant)
+    _write_outputs(model, result, Path(args.out))
+    _print_result(result)
+    print(f"outputs: {Path(args.out) / result.method}")
+    return 0 if result.converged else 1
+
+
+def _fit(args: argparse.Namespace) -> int:
+    """Fit trajectories, scales and marker offsets end to end to the 2D keypoints."""
+    from dataclasses import replace
+
+    from drakehand.config import load_methods_config
+    from drakehand.fit.solve import fit_end_to_end
+
+    rig, model, recordings = _load_inputs(args)
+    methods = load_methods_config(args.config)
+    config = methods.end_to_end if not args.solver else replace(methods.end_to_end, solver=args.solver)
+    result = fit_end_to_end(rig, recordings, model, config, participant=args.participant,
+                            two_stage_config=methods.two_stage)
+    _write_outputs(model, result, Path(args.out))
+    _print_result(result)
+    print(f"outputs: {Path(args.out) / result.method}")
+    return 0 if result.converged else 1
+
+
+def _add_input_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--calibration", required=True, help="anipose / Pose2Sim calibration TOML")
+    parser.add_argument("--unit", required=True, choices=("m", "mm"),
+                        help="length unit of the calibration's translations")
+    parser.add_argument("--keypoints", required=True, nargs="+", metavar="PATH",
+                        help="one per recording: .npz, .csv, or a folder of per-camera OpenPose "
+                             "folders / MMPose .json files")
+    parser.add_argument("--fps", type=float, help="frame rate (for CSV, OpenPose, MMPose inputs)")
+    parser.add_argument("--keypoint-map", help="input convention, if keypoints are not model markers")
+    parser.add_argument("--side", choices=("right", "left"), default="right")
+    parser.add_argument("--participant", default="participant")
+    parser.add_argument("--config", help="methods TOML ([two_stage.*], [end_to_end])")
+    parser.add_argument("--out", default="out/results", help="output folder (default out/results)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -72,6 +184,20 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--side", choices=("right", "left"), default="right")
     demo.add_argument("--seed", type=int, default=0)
     demo.set_defaults(run=_demo)
+
+    two_stage = commands.add_parser("two-stage", help="two-stage reconstruction (triangulation + IK)",
+                                    description=_two_stage.__doc__)
+    _add_input_arguments(two_stage)
+    two_stage.add_argument("--solver", choices=("least_squares", "snopt", "ipopt"),
+                           help="IK solver (default from the config: least_squares)")
+    two_stage.set_defaults(run=_two_stage)
+
+    fit = commands.add_parser("fit", help="end-to-end fit to the 2D keypoints",
+                              description=_fit.__doc__)
+    _add_input_arguments(fit)
+    fit.add_argument("--solver", choices=("lm", "ceres", "snopt", "ipopt"),
+                     help="solver (default from the config: lm)")
+    fit.set_defaults(run=_fit)
     return parser
 
 

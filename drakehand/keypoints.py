@@ -455,3 +455,37 @@ def _choose_instance(instances, person, where) -> np.ndarray | None:
                              f"keypoint_scores, got {xy.shape} and {scores.shape}")
         people.append(np.c_[xy, scores])
     return _choose_person(people, person, where)
+
+
+def read_keypoints(path: str | Path, *, fps: float | None = None) -> Keypoints2D:
+    """Read keypoints of one recording, choosing the reader from what ``path`` is.
+
+    - ``*.npz``: written by :meth:`Keypoints2D.to_npz`;
+    - ``*.csv``: tidy CSV (needs ``fps``);
+    - a folder of per-camera subfolders of OpenPose JSON files (needs ``fps``; cameras are the
+      subfolder names);
+    - a folder of per-camera MMPose JSON prediction files ``<camera>.json`` (needs ``fps``).
+
+    Raises:
+        ValueError: naming the path when it is none of these or ``fps`` is missing.
+    """
+    path = Path(path)
+
+    def need_fps():
+        if fps is None:
+            raise ValueError(f"{path}: this format carries no frame rate; pass fps")
+        return fps
+
+    if path.suffix == ".npz":
+        return Keypoints2D.from_npz(path)
+    if path.suffix == ".csv":
+        return Keypoints2D.from_csv(path, fps=need_fps())
+    if path.is_dir():
+        subfolders = sorted((p for p in path.iterdir() if p.is_dir()), key=lambda p: natural_key(p.name))
+        if subfolders:
+            return Keypoints2D.from_openpose({p.name: p for p in subfolders}, fps=need_fps())
+        files = sorted(path.glob("*.json"), key=lambda p: natural_key(p.name))
+        if files:
+            return Keypoints2D.from_mmpose({p.stem: p for p in files}, fps=need_fps())
+    raise ValueError(f"{path}: expected a .npz or .csv file, or a folder of per-camera OpenPose "
+                     "folders or MMPose .json files")

@@ -109,7 +109,12 @@ class TableReader:
 
     def table(self, key: str, *, required: bool = True) -> "TableReader":
         value = self.raw(key, _MISSING if required else {})
-        path = f"{self.path}.{key}" if self.path else f"[{key}]"
+        if not self.path:
+            path = f"[{key}]"
+        elif self.path.startswith("[") and self.path.endswith("]") and not self.path.startswith("[["):
+            path = f"{self.path[:-1]}.{key}]"
+        else:
+            path = f"{self.path}.{key}"
         return TableReader(value, self.file, path)
 
     def table_list(self, key: str) -> list["TableReader"]:

@@ -43,6 +43,7 @@ class LMOutcome:
     seconds: float
     message: str
     history: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)  # seconds in linearisation, linear solves, costs
 
 
 @dataclass
@@ -87,13 +88,21 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     w_smooth = problem.smoothness_weight_vector()
     P = [_second_difference_gram(len(q)) for q in Q]
 
-    cost = _objective(problem, Q, y, G)
+    timings = {"linearize": 0.0, "linear_solve": 0.0, "cost_evaluation": 0.0}
+
+    def timed(key, fun, *args):
+        t0 = time.perf_counter()
+        out = fun(*args)
+        timings[key] += time.perf_counter() - t0
+        return out
+
+    cost = timed("cost_evaluation", _objective, problem, Q, y, G)
     initial = cost
     history = [cost]
     damping, nu = 1e-4, 2.0
     status, message, converged = "NO_CONVERGENCE", "iteration limit reached", False
     iterations = 0
-    lin = _linearize(problem, Q, y, G, w_smooth)
+    lin = timed("linearize", _linearize, problem, Q, y, G, w_smooth)
     for iterations in range(1, config.max_iterations + 1):
         free_q = [_free(q, g, lo, hi) for q, g, lo, hi in zip(Q, lin.g_frames, q_lo, q_hi)]
         free_y = y_free_base & _free(y, lin.g_y, y_lo, y_hi)
@@ -103,13 +112,13 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             status, message, converged = "CONVERGENCE", "gradient tolerance reached", True
             break
         while True:
-            dQ, dy = _solve_step(lin, P, w_smooth, free_q, free_y, damping)
+            dQ, dy = timed("linear_solve", _solve_step, lin, P, w_smooth, free_q, free_y, damping)
             Q_new = [np.clip(q + d, lo, hi) for q, d, lo, hi in zip(Q, dQ, q_lo, q_hi)]
             y_new = np.where(y_free_base, np.clip(y + dy, y_lo, y_hi), y)
             steps = [qn - q for qn, q in zip(Q_new, Q)]
             step_y = y_new - y
             predicted = 2.0 * _predicted_decrease(lin, P, w_smooth, steps, step_y)
-            new_cost = _objective(problem, Q_new, y_new, G)
+            new_cost = timed("cost_evaluation", _objective, problem, Q_new, y_new, G)
             ratio = (cost - new_cost) / predicted if predicted > 0 else -1.0
             if verbose:
                 print(f"{iterations:4d} cost {cost:.8e} -> {new_cost:.8e} ratio {ratio:+.3f} "
@@ -137,9 +146,9 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         if step_size < 1e-12:
             status, message, converged = "CONVERGENCE", "parameter tolerance reached", True
             break
-        lin = _linearize(problem, Q, y, G, w_smooth)
+        lin = timed("linearize", _linearize, problem, Q, y, G, w_smooth)
     return LMOutcome(Q, y[:G].copy(), y[G:].reshape(M, 3).copy(), converged, status, iterations,
-                     initial, cost, time.perf_counter() - start, message, history)
+                     initial, cost, time.perf_counter() - start, message, history, timings)
 
 
 # -------------------------------------------------------------------------------------------------

@@ -1,0 +1,161 @@
+"""Benchmark of the end-to-end fit: one 450-frame recording, a 20-recording session, solvers side
+by side on the same 50-frame program, and accuracy against ground truth (with the two-stage method).
+
+Prints tables and writes JSON.
+Usage: python tools/bench_end_to_end.py [--json out/bench_end_to_end.json] [--quick]
+  --quick: a 4-recording session instead of 20 (for a fast look).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from drakehand import synthetic as syn
+from drakehand.fit.ceres_lowering import solve_with_ceres
+from drakehand.fit.lm_solver import solve_lm
+from drakehand.fit.problem import EndToEndConfig, EndToEndProblem
+from drakehand.fit.program_lowering import build_program, solve_program
+from drakehand.fit.solve import fit_end_to_end
+from drakehand.model import load_model
+from drakehand.twostage.pipeline import fit_two_stage
+
+
+def peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def single_recording(model) -> dict:
+    study = syn.make_study(model, n_participants=1, tasks=("grasp_ball",), seed=11)
+    recordings = {r.name: r.keypoints for r in study.recordings}
+    start = time.perf_counter()
+    init = fit_two_stage(study.rig, recordings, model)
+    t_init = time.perf_counter() - start
+    problem = EndToEndProblem(model, study.rig, recordings, EndToEndConfig())
+    with threadpool_limits(limits=1):
+        out = solve_lm(problem, [r.coordinates for r in init.recordings], init.scales, init.offsets)
+    return dict(case="1 recording x 450 frames", solver="lm", frames=450,
+                init_seconds=t_init, seconds=out.seconds, iterations=out.iterations,
+                final_cost=out.final_cost, converged=out.converged, timings=out.timings,
+                peak_memory_mb=peak_mb())
+
+
+def session(model, n_recordings: int) -> tuple[dict, dict]:
+    tasks = list(syn.TASKS)
+    per_task = int(np.ceil(n_recordings / len(tasks)))
+    study = syn.make_study(model, n_participants=1, tasks=tasks, recordings_per_task=per_task, seed=12)
+    recs = study.recordings[:n_recordings]
+    recordings = {r.name: r.keypoints for r in recs}
+    start = time.perf_counter()
+    init = fit_two_stage(study.rig, recordings, model)
+    t_init = time.perf_counter() - start
+    start = time.perf_counter()
+    result = fit_end_to_end(study.rig, recordings, model, initial=init)
+    t_fit = time.perf_counter() - start
+    row = dict(case=f"session {len(recs)} recordings x 450 frames", solver="lm",
+               frames=sum(r.keypoints.n_frames for r in recs), init_seconds=t_init, seconds=t_fit,
+               iterations=result.report.iterations, final_cost=result.report.final_cost,
+               converged=result.converged, peak_memory_mb=peak_mb())
+    participant = study.participants[0]
+    accuracy = {}
+    for method, res in (("two_stage", init), ("end_to_end", result)):
+        errors = np.concatenate([np.degrees(np.abs(f.coordinates - r.coordinates))
+                                 for f, r in zip(res.recordings, recs)])
+        per_task = {}
+        for f, r in zip(res.recordings, recs):
+            e = np.degrees(np.abs(f.coordinates - r.coordinates))[:, 6:]
+            per_task.setdefault(r.task, []).append(float(np.nanmean(e)))
+        accuracy[method] = dict(
+            per_joint_mae_deg=dict(zip(model.coordinate_names, np.nanmean(errors, axis=0).tolist())),
+            per_task_mae_deg={k: float(np.mean(v)) for k, v in per_task.items()},
+            mean_mae_deg_arm_hand=float(np.nanmean(errors[:, 6:])),
+            scale_error_percent=dict(zip(model.scale_group_names,
+                                         (100 * (res.scales / participant.scales - 1)).tolist())),
+            converged_recordings=int(sum(f.converged for f in res.recordings)))
+    return row, accuracy
+
+
+def solvers_side_by_side(model, frames: int = 50, snopt_iterations: int = 300) -> list[dict]:
+    rig = syn.make_rig(seed=13)
+    participant = syn.make_participant(model, "P01", seed=13)
+    rec = syn.simulate_recording(model, rig, participant, "asl_b", duration=frames / 30,
+                                 repetitions=1, seed=13)
+    problem = EndToEndProblem(model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+    init = fit_two_stage(rig, {rec.name: rec.keypoints}, model)
+    q0, s0, d0 = [init.recordings[0].coordinates], init.scales, init.offsets
+    rows = []
+    with threadpool_limits(limits=1):
+        lm = solve_lm(problem, q0, s0, d0)
+        rows.append(dict(solver="lm (drakehand)", seconds=lm.seconds, iterations=lm.iterations,
+                         final_cost=lm.final_cost, converged=lm.converged, status=lm.status))
+        ceres = solve_with_ceres(problem, q0, s0, d0)
+        rows.append(dict(solver="ceres (pyceres)", seconds=ceres.seconds, iterations=ceres.iterations,
+                         final_cost=ceres.final_cost, converged=ceres.converged, status=ceres.status))
+        program = build_program(problem)
+        program.set_initial_guess(q0, s0, d0)
+        result, seconds = solve_program(program, solver="snopt", max_iterations=snopt_iterations)
+        cost = problem.cost(*program.solution(result))
+        rows.append(dict(solver=f"snopt (Drake, {snopt_iterations} major its max)", seconds=seconds,
+                         iterations=-1, final_cost=cost, converged=bool(result.is_success()),
+                         status=str(result.get_solution_result()).split(".")[-1]))
+    best = min(r["final_cost"] for r in rows)
+    for r in rows:
+        r["cost_ratio_to_best"] = r["final_cost"] / best
+        r["frames"] = frames
+    return rows
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", default="out/bench_end_to_end.json")
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    model = load_model("right")
+    print(f"end-to-end benchmark, {os.cpu_count()} cores, {platform.platform()}")
+    rows = [single_recording(model)]
+    session_row, accuracy = session(model, 4 if args.quick else 20)
+    rows.append(session_row)
+    print(f"\n{'case':36} {'init s':>7} {'fit s':>7} {'its':>4} {'cost':>10} {'conv':>5} {'peak MB':>8}")
+    for r in rows:
+        print(f"{r['case']:36} {r['init_seconds']:>7.1f} {r['seconds']:>7.1f} {r['iterations']:>4} "
+              f"{r['final_cost']:>10.4f} {str(r['converged']):>5} {r['peak_memory_mb']:>8.0f}")
+    t = rows[0]["timings"]
+    print("time in the 450-frame fit: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
+    side = solvers_side_by_side(model)
+    print(f"\nsame 50-frame program (scales and offsets free), from the two-stage start")
+    print(f"{'solver':38} {'s':>8} {'its':>5} {'final cost':>12} {'x best':>8} {'status':>16}")
+    for r in side:
+        print(f"{r['solver']:38} {r['seconds']:>8.2f} {r['iterations']:>5} {r['final_cost']:>12.6f} "
+              f"{r['cost_ratio_to_best']:>8.4f} {r['status']:>16}")
+    print(f"\naccuracy vs ground truth, session of {session_row['frames'] // 450} recordings")
+    names = model.coordinate_names
+    print(f"{'coordinate':14} {'two-stage':>10} {'end-to-end':>11}")
+    for n in names:
+        print(f"{n:14} {accuracy['two_stage']['per_joint_mae_deg'][n]:>9.2f}° "
+              f"{accuracy['end_to_end']['per_joint_mae_deg'][n]:>10.2f}°")
+    for method in ("two_stage", "end_to_end"):
+        a = accuracy[method]
+        print(f"{method}: mean {a['mean_mae_deg_arm_hand']:.2f}° (arm + hand), converged "
+              f"{a['converged_recordings']}, scale error % " + ", ".join(
+                  f"{k} {v:+.1f}" for k, v in a["scale_error_percent"].items()))
+        print("  per task: " + ", ".join(f"{k} {v:.1f}°" for k, v in a["per_task_mae_deg"].items()))
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(dict(benchmark="end_to_end", cpu_count=os.cpu_count(),
+                                   machine=platform.platform(), rows=rows, solvers=side,
+                                   accuracy=accuracy, peak_memory_mb=peak_mb()), indent=2))
+    print(f"\npeak memory {peak_mb():.0f} MB\nwrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
