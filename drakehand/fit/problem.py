@@ -70,7 +70,7 @@ class EndToEndConfig:
     offset_bound_m: float = 0.03
     solver: str = "lm"
     max_iterations: int = 100
-    function_tolerance: float = 1e-9
+    function_tolerance: float = 1e-7
     initialization: str = "two_stage"
 
     def __post_init__(self):

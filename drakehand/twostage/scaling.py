@@ -131,7 +131,7 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
     y_upper = np.r_[np.full(G, config.scale_bounds[1]), np.full(n_offsets, config.offset_bound_m)]
     result = bls.solve(residuals, x0, model.lower_limits, model.upper_limits, y0=y0,
                        y_lower=y_lower, y_upper=y_upper, prior=prior,
-                       options=bls.LMOptions(max_iterations=100, function_tolerance=1e-12))
+                       options=bls.LMOptions(max_iterations=100, function_tolerance=1e-6))
     scales, offsets = unpack(result.y)
     rms = 1e3 * np.sqrt(2 * result.cost.sum() / max(observed.sum(), 1))
     return ScalingResult(scales.copy(), offsets.copy(), float(rms), len(picks),
