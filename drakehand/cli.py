@@ -15,13 +15,13 @@ import numpy as np
 
 
 def _demo(args: argparse.Namespace) -> int:
-    """Simulate a small synthetic study with exact ground truth, write it in the real input
-    formats, reconstruct every participant with both methods, and compare them with the truth."""
+    """Write a small synthetic study with exact ground truth to disk in the real input formats
+    (anipose calibration, MMPose predictions, manifest), run the study runner on it (both methods,
+    metrics, statistics, figures, HTML report) and print a summary."""
     from drakehand import synthetic
-    from drakehand.calibration_io import write_calibration
-    from drakehand.fit.solve import fit_end_to_end
     from drakehand.model import load_model
-    from drakehand.twostage.pipeline import fit_two_stage
+    from drakehand.study import run_study
+    from drakehand.synthetic_files import write_synthetic_study
 
     start = time.perf_counter()
     out = Path(args.out)
@@ -31,39 +31,86 @@ def _demo(args: argparse.Namespace) -> int:
           f"{model.n_markers} markers, {len(model.scale_group_names)} scale groups")
     study = synthetic.make_study(model, n_participants=args.participants, tasks=args.tasks,
                                  duration=args.duration, seed=args.seed)
-    rig = study.rig
-    write_calibration(rig, out / "calibration.toml", unit="m")
-    for rec in study.recordings:
-        rec.keypoints.to_npz(out / "keypoints" / f"{rec.name}.npz")
+    manifest = write_synthetic_study(study, out / "study", name="drakehand demo")
     print(f"synthetic study: {len(study.participants)} participants x {len(args.tasks)} tasks, "
-          f"{len(rig)} cameras {rig[0].image_size[0]}x{rig[0].image_size[1]}; inputs in {out}")
-    header = (f"{'recording':22} {'occluded':>8} | {'two-stage':>9} {'MAE':>6} {'px':>5} | "
-              f"{'end-to-end':>10} {'MAE':>6} {'px':>5}")
-    rows = []
-    for participant in study.participants:
-        recs = study.recordings_of(participant.name)
-        keypoints = {r.name: r.keypoints for r in recs}
-        two_stage = fit_two_stage(rig, keypoints, model, participant=participant.name)
-        end_to_end = fit_end_to_end(rig, keypoints, model, participant=participant.name,
-                                    initial=two_stage)
-        for result in (two_stage, end_to_end):
-            _write_outputs(model, result, out / participant.name)
-        for rec in recs:
-            cells = [f"{rec.name:22} {rec.occluded.mean():>8.1%}"]
-            for result in (two_stage, end_to_end):
-                fit = result.recording(rec.name)
-                error = np.degrees(np.nanmean(np.abs(fit.coordinates - rec.coordinates)[:, 6:]))
-                reprojection = np.nanmedian(fit.diagnostics["reprojection_error_px"])
-                label = "converged" if fit.converged else "FAILED"
-                cells.append(f"{label:>9} {error:>5.1f}° {reprojection:>5.1f}")
-            rows.append(" | ".join(cells))
-    print("\njoint-angle error against ground truth (arm + hand, mean absolute) and median "
-          "reprojection error")
+          f"{len(study.rig)} cameras; inputs and ground truth in {out / 'study'}")
+    status = run_study(manifest, out / "results", jobs=args.jobs, progress=False,
+                       report=args.participants >= 1)
+    _print_study_summary(out / "results", status)
+    print(f"report: {status.get('report')}")
+    print(f"done in {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+def _print_study_summary(results: Path, status: dict) -> None:
+    import pandas as pd
+
+    for participant, info in status["participants"].items():
+        for method in ("two_stage", "end_to_end"):
+            state = info.get(method, {})
+            if state.get("state") == "failed":
+                print(f"{participant} {method}: FAILED: {state.get('reason')}")
+        for failure in info.get("failures", []):
+            print(f"{participant} {failure['recording']}: not read: {failure['reason']}")
+    errors = results / "tables" / "errors_vs_truth.csv"
+    convergence = results / "tables" / "convergence.csv"
+    pck = results / "tables" / "pck.csv"
+    if not (errors.exists() and convergence.exists()):
+        return
+    e = pd.read_csv(errors)
+    e = e[~e["joint"].str.startswith("thorax")]
+    mae = e.groupby(["recording", "method"])["mae"].mean().unstack()
+    conv = pd.read_csv(convergence).set_index(["recording", "method"])["converged"].unstack()
+    p = pd.read_csv(pck).groupby(["recording", "method"])[["n_correct", "n_total"]].sum()
+    p = (100 * p["n_correct"] / p["n_total"]).unstack()
+    header = (f"{'recording':22} | {'two-stage':>9} {'MAE':>6} {'PCK':>6} | "
+              f"{'end-to-end':>10} {'MAE':>6} {'PCK':>6}")
+    print("\njoint-angle error against ground truth (arm + hand, mean absolute) and PCK @ 10 px")
     print(header)
     print("-" * len(header))
-    print("\n".join(rows))
-    print(f"\noutputs (angles .csv/.mot, markers .trc, reconstruction.json): {out}/<participant>/<method>/")
-    print(f"done in {time.perf_counter() - start:.1f} s")
+    for recording in mae.index:
+        cells = [f"{recording:22}"]
+        for method in ("two_stage", "end_to_end"):
+            ok = bool(conv.loc[recording, method]) if method in conv else False
+            cells.append(f"{'converged' if ok else 'FAILED':>9} {mae.loc[recording, method]:>5.1f}° "
+                         f"{p.loc[recording, method]:>5.1f}%")
+        print(" | ".join(cells))
+
+
+def _study(args: argparse.Namespace) -> int:
+    """Run a study manifest (both methods, cached and resumable) or rebuild its report."""
+    from drakehand.study import StudyManifest, run_study
+
+    if args.study_command == "run":
+        status = run_study(args.manifest, args.out, jobs=args.jobs, progress=not args.no_progress)
+        _print_study_summary(Path(args.out), status)
+        print(f"report: {status.get('report')}")
+        failed = [p for p, info in status["participants"].items()
+                  if any(info.get(m, {}).get("state") == "failed" for m in ("two_stage", "end_to_end"))]
+        return 1 if failed else 0
+    from drakehand.report import build_report
+    print(f"report: {build_report(StudyManifest.from_toml(args.manifest), Path(args.out))}")
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    """Mean absolute joint-angle difference between two saved reconstructions, per joint."""
+    from drakehand.metrics import angle_differences
+    from drakehand.results_io import read_reconstruction_json
+
+    a, b = read_reconstruction_json(args.first), read_reconstruction_json(args.second)
+    table = angle_differences(a, b)
+    if table.empty:
+        raise ValueError("the two reconstructions share no recording")
+    by_joint = table.groupby("joint", sort=False)["abs_diff"].mean()
+    print(f"{a.method} vs {b.method}, {table['recording'].nunique()} recordings "
+          "(deg; thorax translations in m)")
+    for joint, value in by_joint.items():
+        print(f"{joint:16} {value:8.3f}")
+    if args.csv:
+        from drakehand.atomic_files import atomic_write_text
+        atomic_write_text(args.csv, table.to_csv(index=False))
+        print(f"table: {args.csv}")
     return 0
 
 
@@ -92,14 +139,9 @@ def _load_inputs(args: argparse.Namespace):
 
 
 def _write_outputs(model, result, out: Path) -> None:
-    from drakehand.results_io import write_angles_csv, write_mot, write_reconstruction_json, write_trc
+    from drakehand.results_io import write_reconstruction_outputs
 
-    folder = out / result.method
-    for fit in result.recordings:
-        write_angles_csv(fit, folder / f"{fit.name}_angles.csv")
-        write_mot(fit, folder / f"{fit.name}.mot")
-        write_trc(model, fit, result.scales, result.offsets, folder / f"{fit.name}_markers.trc")
-    write_reconstruction_json(result, folder / "reconstruction.json")
+    write_reconstruction_outputs(model, result, out)
 
 
 def _print_result(result) -> None:
@@ -183,7 +225,28 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--duration", type=float, default=15.0, help="seconds per recording (15)")
     demo.add_argument("--side", choices=("right", "left"), default="right")
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--jobs", type=int, default=2, help="parallel processes (2)")
     demo.set_defaults(run=_demo)
+
+    study = commands.add_parser("study", help="run a study manifest or rebuild its report",
+                                description=_study.__doc__)
+    study_commands = study.add_subparsers(dest="study_command", required=True, metavar="ACTION")
+    run = study_commands.add_parser("run", help="run both methods on every recording, then report")
+    run.add_argument("manifest", help="study manifest TOML (see drakehand.study)")
+    run.add_argument("--out", default="out/study", help="results folder (default out/study)")
+    run.add_argument("--jobs", type=int, default=1, help="parallel processes, one participant each")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    report = study_commands.add_parser("report", help="rebuild tables, statistics, figures, HTML")
+    report.add_argument("manifest")
+    report.add_argument("--out", default="out/study")
+    study.set_defaults(run=_study)
+
+    compare = commands.add_parser("compare", help="joint-angle differences of two reconstructions",
+                                  description=_compare.__doc__)
+    compare.add_argument("first", help="reconstruction.json")
+    compare.add_argument("second", help="reconstruction.json")
+    compare.add_argument("--csv", help="also write the per recording x joint table here")
+    compare.set_defaults(run=_compare)
 
     two_stage = commands.add_parser("two-stage", help="two-stage reconstruction (triangulation + IK)",
                                     description=_two_stage.__doc__)

@@ -19,10 +19,10 @@ from drakehand.reprojection import reprojection_errors
 from drakehand.result import Reconstruction
 
 TRANSLATIONS = ("thorax_tx", "thorax_ty", "thorax_tz")
-JOINT_LEVELS = {  # the reference study's grouping for the ASL-B extension analysis
-    "distal IP": ("dip2_flex", "dip3_flex", "dip4_flex", "dip5_flex", "ip1_flex"),
-    "proximal IP": ("pip2_flex", "pip3_flex", "pip4_flex", "pip5_flex", "mcp1_flex"),
-    "MCP": ("mcp2_flex", "mcp3_flex", "mcp4_flex", "mcp5_flex", "cmc1_flex"),
+JOINT_LEVELS = {  # the reference study's ASL-B extension analysis: the four fingers
+    "distal IP": ("dip2_flex", "dip3_flex", "dip4_flex", "dip5_flex"),
+    "proximal IP": ("pip2_flex", "pip3_flex", "pip4_flex", "pip5_flex"),
+    "MCP": ("mcp2_flex", "mcp3_flex", "mcp4_flex", "mcp5_flex"),
 }
 
 

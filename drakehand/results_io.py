@@ -72,6 +72,19 @@ def write_trc(model: ArmHandModel, fit: RecordingFit, scales: np.ndarray, offset
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
+def write_reconstruction_outputs(model: ArmHandModel, result: Reconstruction, folder: str | Path
+                                 ) -> Path:
+    """Every output of a reconstruction under ``folder/<method>/``: per recording angles (.csv,
+    .mot) and model markers (.trc), and reconstruction.json. Returns that folder."""
+    folder = Path(folder) / result.method
+    for fit in result.recordings:
+        write_angles_csv(fit, folder / f"{fit.name}_angles.csv")
+        write_mot(fit, folder / f"{fit.name}.mot")
+        write_trc(model, fit, result.scales, result.offsets, folder / f"{fit.name}_markers.trc")
+    write_reconstruction_json(result, folder / "reconstruction.json")
+    return folder
+
+
 def reconstruction_to_json(result: Reconstruction) -> str:
     """Everything in a Reconstruction, as JSON (angles in radians, as in the Python object)."""
     def array(a):

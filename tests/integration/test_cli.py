@@ -5,25 +5,28 @@ import sys
 
 import numpy as np
 
+from drakehand import synthetic as syn
 from drakehand.calibration_io import read_calibration
 from drakehand.cli import main
 from drakehand.keypoints import Keypoints2D
 
 
-def test_demo_writes_calibration_and_keypoints(tmp_path, capsys):
+def test_demo_writes_a_study_and_its_report(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--participants", "1", "--tasks", "asl_b",
-                 "grasp_ball", "--duration", "3"]) == 0
+    assert main(["demo", "--out", str(out), "--participants", "2", "--tasks", "asl_b",
+                 "grasp_ball", "--duration", "2"]) == 0
     text = capsys.readouterr().out
-    assert "P01_grasp_ball_1" in text and "34 coordinates" in text and "end-to-end" in text
-    rig = read_calibration(out / "calibration.toml", unit="m")
-    kp = Keypoints2D.from_npz(out / "keypoints" / "P01_asl_b_1.npz")
-    assert kp.camera_names == rig.names and kp.data.shape == (8, 90, 28, 3)
+    assert "P02_grasp_ball_1" in text and "34 coordinates" in text and "end-to-end" in text
+    assert f"report: {out / 'results' / 'report.html'}" in text
+    rig = read_calibration(out / "study" / "calibration.toml", unit="mm")
+    kp = Keypoints2D.from_mmpose({c: out / "study" / "keypoints" / "P01_asl_b_1" / f"{c}.json"
+                                  for c in rig.names}, fps=30)
+    assert kp.camera_names == rig.names and kp.data.shape == (8, 60, 28, 3)
     assert np.isfinite(kp.uv[kp.observed()]).all()
 
 
-def test_errors_are_one_line_with_exit_status_2(capsys):
-    assert main(["demo", "--participants", "0", "--out", "/tmp/drakehand-none"]) == 2
+def test_errors_are_one_line_with_exit_status_2(capsys, tmp_path):
+    assert main(["demo", "--participants", "0", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("drakehand demo: error:") and "\n" not in err
 
@@ -37,19 +40,25 @@ def test_help_runs_as_a_command():
 def test_two_stage_and_fit_commands_read_files_and_write_outputs(tmp_path, capsys):
     from drakehand.results_io import read_reconstruction_json
 
-    demo = tmp_path / "demo"
-    assert main(["demo", "--out", str(demo), "--participants", "1", "--tasks", "asl_b",
-                 "--duration", "2"]) == 0
-    capsys.readouterr()
-    common = ["--calibration", str(demo / "calibration.toml"), "--unit", "m", "--keypoints",
-              str(demo / "keypoints" / "P01_asl_b_1.npz"), "--participant", "P01"]
+    from drakehand.model import load_model
+    from drakehand.synthetic_files import write_synthetic_study
+
+    model = load_model()
+    demo = tmp_path / "study"
+    write_synthetic_study(syn.make_study(model, n_participants=1, tasks=("asl_b",), duration=2.0), demo)
+    common = ["--calibration", str(demo / "calibration.toml"), "--unit", "mm", "--keypoints",
+              str(demo / "keypoints" / "P01_asl_b_1"), "--fps", "30", "--participant", "P01"]
     out = tmp_path / "results"
     assert main(["two-stage", *common, "--out", str(out)]) == 0
     assert main(["fit", *common, "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "end_to_end (lm): CONVERGENCE" in text
+    assert "end_to_end (lm): CONVERGENCE" in text and "P01_asl_b_1" in text
     result = read_reconstruction_json(out / "end_to_end" / "reconstruction.json")
     assert result.method == "end_to_end" and result.recordings[0].coordinates.shape == (60, 34)
+    assert main(["compare", str(out / "end_to_end" / "reconstruction.json"),
+                 str(out / "two_stage" / "reconstruction.json"), "--csv", str(tmp_path / "d.csv")]) == 0
+    assert "end_to_end vs two_stage, 1 recordings" in capsys.readouterr().out
+    assert (tmp_path / "d.csv").read_text().startswith("recording,participant,joint,abs_diff")
     mot = (out / "end_to_end" / "P01_asl_b_1.mot").read_text().splitlines()
     assert mot[4] == "inDegrees=yes" and mot[6].split("\t")[:3] == ["time", "thorax_tx", "thorax_ty"]
     assert (out / "two_stage" / "P01_asl_b_1_markers.trc").read_text().startswith("PathFileType\t4")

@@ -1,0 +1,86 @@
+"""The study runner through files: both methods, outputs, report, resume, failures."""
+
+import json
+import shutil
+
+import pytest
+
+from drakehand import study as study_module
+from drakehand import synthetic as syn
+from drakehand.study import StudyManifest, run_study
+from drakehand.synthetic_files import write_synthetic_study
+
+
+@pytest.fixture(scope="module")
+def study_folder(right_model, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("study")
+    study = syn.make_study(right_model, n_participants=2, tasks=("asl_b", "grasp_ball"),
+                           duration=2.0, seed=4)
+    manifest = write_synthetic_study(study, folder / "inputs")
+    return manifest
+
+
+@pytest.fixture(scope="module")
+def first_run(study_folder, tmp_path_factory):
+    out = tmp_path_factory.mktemp("results")
+    status = run_study(study_folder, out, jobs=2, progress=False)
+    return out, status
+
+
+def test_runs_both_methods_and_writes_every_output(first_run):
+    out, status = first_run
+    for participant in ("P01", "P02"):
+        info = status["participants"][participant]
+        assert info["two_stage"]["state"] == "done" and info["end_to_end"]["state"] == "done"
+        for method in ("two_stage", "end_to_end"):
+            folder = out / participant / method
+            assert (folder / "reconstruction.json").exists()
+            assert (folder / f"{participant}_asl_b_1.mot").exists()
+            assert (folder / f"{participant}_grasp_ball_1_markers.trc").exists()
+    for name in ("pck", "differences", "errors_vs_truth", "convergence", "extension"):
+        assert (out / "tables" / f"{name}.csv").exists() and (out / "tables" / f"{name}.parquet").exists()
+    assert (out / "stats" / "joint_differences.txt").read_text().startswith("joint differences")
+    page = (out / "report.html").read_text()
+    for figure in ("difference_map", "asl_b_traces", "pck_by_task", "error_vs_truth"):
+        assert f"figures/{figure}.png" in page and (out / "figures" / f"{figure}.png").stat().st_size > 10_000
+    assert "end-to-end: 4 of 4 recordings converged" in page
+
+
+def test_resume_skips_finished_participants(first_run, study_folder, monkeypatch):
+    out, status = first_run
+    calls = []
+    monkeypatch.setattr(study_module, "_run_participant",
+                        lambda *args: calls.append(args[1]) or {"failures": []})
+    run_study(study_folder, out, jobs=1, progress=False, report=False)
+    assert calls == []  # nothing re-run
+    # an interrupted participant (no result on disk) runs again, alone
+    shutil.rmtree(out / "P02" / "end_to_end")
+    run_study(study_folder, out, jobs=1, progress=False, report=False)
+    assert calls == ["P02"]
+
+
+def test_a_broken_recording_is_recorded_and_the_rest_run(study_folder, tmp_path):
+    inputs = tmp_path / "inputs"
+    shutil.copytree(study_folder.parent, inputs)
+    broken = inputs / "keypoints" / "P01_grasp_ball_1" / "cam_3.json"
+    broken.write_text("{ not json")
+    manifest = inputs / "manifest.toml"
+    status = run_study(manifest, tmp_path / "out", jobs=1, progress=False, report=False)
+    info = status["participants"]["P01"]
+    assert info["failures"][0]["recording"] == "P01_grasp_ball_1"
+    assert "cam_3.json: not valid JSON" in info["failures"][0]["reason"]
+    assert info["end_to_end"]["state"] == "done"
+    saved = json.loads((tmp_path / "out" / "status.json").read_text())
+    assert saved["participants"]["P01"]["failures"] == info["failures"]
+
+
+def test_manifest_errors_name_file_and_field(tmp_path):
+    path = tmp_path / "m.toml"
+    path.write_text('[study]\nunit = "mm"\n[[recordings]]\nparticipant = "P1"\nname = "a"\n'
+                    'task = "asl_b"\nparadigm = "postures"\nkeypoints = "k"\n')
+    with pytest.raises(ValueError, match=r"m\.toml: \[\[recordings\]\] #1 \('a'\)\.paradigm: expected one of"):
+        StudyManifest.from_toml(path)
+    path.write_text('[study]\nunit = "mm"\n[[recordings]]\nparticipant = "P1"\nname = "a"\n'
+                    'task = "asl_b"\nparadigm = "posture"\nkeypoints = "k"\n')
+    with pytest.raises(ValueError, match=r"calibration: missing"):
+        StudyManifest.from_toml(path)
