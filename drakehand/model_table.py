@@ -242,6 +242,8 @@ class ModelTable:
         *,
         scales: Mapping[str, float] | Sequence[float] | None = None,
         marker_offsets: np.ndarray | None = None,
+        model_name: str | None = None,
+        color: Sequence[float] | None = None,
     ) -> str:
         """Render the model as SDFormat 1.9 text.
 
@@ -249,6 +251,8 @@ class ModelTable:
             scales: isotropic scale per group (mapping or sequence in ``scale_groups`` order);
                 default all 1. Scales joint locations, marker positions, geometry; mass by s^3.
             marker_offsets: (n_markers, 3) m, added to the scaled marker positions in their body.
+            model_name: the SDF model name (default ``<name>_<side>``).
+            color: RGBA for every visual (default: a colour per scale group).
         """
         scale_of = _scale_map(self.scale_groups, scales)
         offsets = np.zeros((len(self.markers), 3))
@@ -263,10 +267,11 @@ class ModelTable:
             '<?xml version="1.0"?>',
             "<!-- Generated from arm_hand_parameters.toml by tools/generate_model.py: do not edit. -->",
             '<sdf version="1.9">',
-            f'  <model name="{self.name}_{self.side}">',
+            f'  <model name="{model_name or f"{self.name}_{self.side}"}">',
         ]
+        rgba = None if color is None else _fmt(color)
         for segment in self.segments:
-            lines += _segment_sdf(self, segment, scale_of, group_of)
+            lines += _segment_sdf(self, segment, scale_of, group_of, rgba)
         for marker, offset in zip(self.markers, offsets):
             s = scale_of[group_of[marker.body]]
             p = s * np.asarray(marker.position) + offset
@@ -374,7 +379,7 @@ def _scale_map(groups: Sequence[str], scales) -> dict[str, float]:
     return dict(zip(groups, map(float, values)))
 
 
-def _segment_sdf(table: ModelTable, segment: SegmentSpec, scale_of, group_of) -> list[str]:
+def _segment_sdf(table: ModelTable, segment: SegmentSpec, scale_of, group_of, rgba=None) -> list[str]:
     s = scale_of[segment.group]
     parent_scale = scale_of.get(group_of.get(segment.parent, ""), 1.0)
     location = parent_scale * np.asarray(segment.location)
@@ -398,7 +403,7 @@ def _segment_sdf(table: ModelTable, segment: SegmentSpec, scale_of, group_of) ->
             "<ixy>0</ixy><ixz>0</ixz><iyz>0</iyz></inertia></inertial>"
         )
         if is_segment:
-            out += _visuals_sdf(segment, s)
+            out += _visuals_sdf(segment, s, rgba)
         out.append("    </link>")
     for k, joint in enumerate(segment.joints):
         parent = segment.parent if k == 0 else link_names[k - 1]
@@ -413,8 +418,8 @@ def _segment_sdf(table: ModelTable, segment: SegmentSpec, scale_of, group_of) ->
     return out
 
 
-def _visuals_sdf(segment: SegmentSpec, s: float) -> list[str]:
-    color = _COLORS[segment.group]
+def _visuals_sdf(segment: SegmentSpec, s: float, rgba: str | None = None) -> list[str]:
+    color = rgba or _COLORS[segment.group]
     out: list[str] = []
     material = f"<material><diffuse>{color}</diffuse></material>"
     for i, (a, b, r) in enumerate(segment.capsules):

@@ -1,0 +1,67 @@
+"""Meshcat scenes: export to a self-contained HTML file, and a real browser renders the model."""
+
+import shutil
+import subprocess
+
+import cv2
+import numpy as np
+import pytest
+
+from drakehand import synthetic as syn
+from drakehand.twostage.pipeline import fit_two_stage
+from drakehand.viz import show_reconstructions, start_meshcat
+
+
+@pytest.fixture(scope="module")
+def scene(right_model, tmp_path_factory):
+    study = syn.make_study(right_model, n_participants=1, tasks=("grasp_ball",), duration=1.0, seed=1)
+    rec = study.recordings[0]
+    result = fit_two_stage(study.rig, {rec.name: rec.keypoints}, right_model)
+    participant = study.participants[0]
+    path = tmp_path_factory.mktemp("scene") / "scene.html"
+    meshcat = start_meshcat()
+    show_reconstructions(right_model, [result], rec.name, truth=rec.coordinates,
+                         true_scales=participant.scales, true_offsets=participant.offsets,
+                         rig=study.rig, keypoints=rec.keypoints, rays_frame=0, meshcat=meshcat,
+                         html_path=path)
+    return meshcat, path
+
+
+def test_meshcat_serves_on_localhost_and_exports_a_self_contained_recording(scene):
+    meshcat, path = scene
+    assert meshcat.web_url().startswith("http://localhost:")
+    for scene_path in ("/drake/model/two_stage_0", "/drake/model/truth_1", "/drake/cameras/cam_1",
+                       "/drake/markers/two_stage_0/index_tip", "/drake/rays/cam_1"):
+        assert meshcat.HasPath(scene_path), scene_path
+    text = path.read_text()
+    assert len(text) > 1_000_000  # three.js and the scene (with its animation) are inlined
+    assert "<script src=\"http" not in text  # nothing fetched: opens offline
+
+
+def screenshot(html, png, attempts=3):
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None:
+        pytest.skip("chromium is not installed (.ci/run installs the Debian packages)")
+    for attempt in range(attempts):
+        subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu",
+                        "--disable-dev-shm-usage", "--enable-unsafe-swiftshader",
+                        "--disable-background-networking", "--disable-component-update",
+                        "--disable-sync", "--no-first-run", f"--user-data-dir={png.parent / f'profile{attempt}'}",
+                        "--window-size=1280,900", "--virtual-time-budget=20000",
+                        f"--screenshot={png}", f"file://{html}"],
+                       capture_output=True, timeout=120)
+        if png.exists():
+            return cv2.imread(str(png))
+    pytest.fail(f"chromium wrote no screenshot after {attempts} attempts")
+
+
+def test_a_headless_browser_shows_the_model(scene, tmp_path):
+    _, path = scene
+    image = screenshot(path, tmp_path / "shot.png")
+    assert image.shape[:2] == (900, 1280)
+    b, g, r = (image[..., i].astype(int) for i in range(3))
+    orange = (r > 200) & (g > 80) & (g < 190) & (b < 90)  # two-stage model (1.0, 0.5, 0.05)
+    green = (g > 120) & (r < 140) & (b < 140) & (g - r > 30)  # ground truth (0.2, 0.7, 0.3)
+    assert orange.sum() > 2000, f"only {orange.sum()} pixels of the model's colour"
+    assert green.sum() > 500
+    assert image.std() > 20  # not a blank or error page
