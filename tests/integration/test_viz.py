@@ -1,7 +1,7 @@
 """Meshcat scenes: export to a self-contained HTML file, and a real browser renders the model."""
 
 import shutil
-import subprocess
+import time
 
 import cv2
 import numpy as np
@@ -38,30 +38,52 @@ def test_meshcat_serves_on_localhost_and_exports_a_self_contained_recording(scen
     assert "<script src=\"http" not in text  # nothing fetched: opens offline
 
 
-def screenshot(html, png, attempts=3):
+def model_pixels(image):
+    b, g, r = (image[..., i].astype(int) for i in range(3))
+    orange = (r > 200) & (g > 80) & (g < 190) & (b < 90)  # two-stage model (1.0, 0.5, 0.05)
+    green = (g > 120) & (r < 140) & (b < 140) & (g - r > 30)  # ground truth (0.2, 0.7, 0.3)
+    return orange.sum(), green.sum()
+
+
+def screenshot(html, png, wait_s=30.0):
+    """Open the page in headless Chromium through ChromeDriver, wait until the scene is drawn
+    (a WebGL canvas showing the model's colours), and save a screenshot."""
+    selenium = pytest.importorskip("selenium", reason="selenium is in the test extra")
+    from selenium.webdriver.chrome.options import Options
+    from selenium.webdriver.chrome.service import Service
+
     browser = shutil.which("chromium") or shutil.which("chromium-browser")
-    if browser is None:
-        pytest.skip("chromium is not installed (.ci/run installs the Debian packages)")
-    for attempt in range(attempts):
-        subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu",
-                        "--disable-dev-shm-usage", "--enable-unsafe-swiftshader",
-                        "--disable-background-networking", "--disable-component-update",
-                        "--disable-sync", "--no-first-run", f"--user-data-dir={png.parent / f'profile{attempt}'}",
-                        "--window-size=1280,900", "--virtual-time-budget=20000",
-                        f"--screenshot={png}", f"file://{html}"],
-                       capture_output=True, timeout=120)
-        if png.exists():
-            return cv2.imread(str(png))
-    pytest.fail(f"chromium wrote no screenshot after {attempts} attempts")
+    driver_path = shutil.which("chromedriver")
+    if browser is None or driver_path is None:
+        pytest.skip("chromium / chromedriver are not installed (.ci/run installs the Debian packages)")
+    options = Options()
+    options.binary_location = browser
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                 "--enable-unsafe-swiftshader", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run",
+                 "--window-size=1280,900", f"--user-data-dir={png.parent / 'profile'}"):
+        options.add_argument(flag)
+    driver = selenium.webdriver.Chrome(service=Service(driver_path), options=options)
+    try:
+        driver.set_page_load_timeout(60)
+        driver.get(f"file://{html}")
+        deadline = time.monotonic() + wait_s
+        while True:
+            driver.save_screenshot(str(png))
+            image = cv2.imread(str(png))
+            canvases = driver.execute_script("return document.getElementsByTagName('canvas').length")
+            if (canvases and model_pixels(image)[0] > 2000) or time.monotonic() > deadline:
+                return image
+            time.sleep(1.0)
+    finally:
+        driver.quit()
 
 
 def test_a_headless_browser_shows_the_model(scene, tmp_path):
     _, path = scene
     image = screenshot(path, tmp_path / "shot.png")
-    assert image.shape[:2] == (900, 1280)
-    b, g, r = (image[..., i].astype(int) for i in range(3))
-    orange = (r > 200) & (g > 80) & (g < 190) & (b < 90)  # two-stage model (1.0, 0.5, 0.05)
-    green = (g > 120) & (r < 140) & (b < 140) & (g - r > 30)  # ground truth (0.2, 0.7, 0.3)
-    assert orange.sum() > 2000, f"only {orange.sum()} pixels of the model's colour"
-    assert green.sum() > 500
+    assert image.shape[1] == 1280 and image.shape[0] > 600
+    orange, green = model_pixels(image)
+    assert orange > 2000, f"only {orange} pixels of the model's colour"
+    assert green > 500
     assert image.std() > 20  # not a blank or error page
