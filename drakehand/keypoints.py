@@ -144,6 +144,22 @@ class Keypoints2D:
                              f"are in these keypoints {list(self.keypoint_names[:6])}...")
         return Keypoints2D(out, self.camera_names, tuple(marker_names), self.fps)
 
+    @classmethod
+    def merge_observations(cls, *parts: "Keypoints2D") -> "Keypoints2D":
+        """Combine keypoints of the same cameras, frames and names (e.g. body and hand detectors
+        mapped onto model markers): each keypoint comes from the first part that observed it."""
+        first = parts[0]
+        for other in parts[1:]:
+            if (other.camera_names, other.keypoint_names) != (first.camera_names, first.keypoint_names) \
+                    or other.n_frames != first.n_frames or other.fps != first.fps:
+                raise ValueError("merge_observations: parts must share cameras, keypoint names, "
+                                 "frame count and fps")
+        data = first.data.copy()
+        for other in parts[1:]:
+            fill = ~(data[..., 2] > 0) & other.observed()
+            data[fill] = other.data[fill]
+        return cls(data, first.camera_names, first.keypoint_names, first.fps)
+
     # ------------------------------------------------------------------------------------------
     def to_npz(self, path: str | Path) -> Path:
         """Write ``keypoints``, ``camera_names``, ``keypoint_names``, ``fps`` (no pickles)."""

@@ -1,0 +1,82 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Quickstart: a synthetic recording, the end-to-end fit, Meshcat, joint angles
+#
+# A recording of the ASL letter "B" is simulated with exact ground truth (8 cameras, realistic
+# keypoint noise), reconstructed end to end (initialised by the two-stage method), shown in
+# Meshcat and compared with the truth.
+
+# %%
+import os
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from drakehand import synthetic
+from drakehand.fit.solve import fit_end_to_end
+from drakehand.model import load_model
+from drakehand.viz import show_reconstructions, start_meshcat
+
+QUICK = os.environ.get("DRAKEHAND_QUICK") == "1"  # the tests run a shorter recording
+OUT = Path("out/notebooks")
+model = load_model("right")
+rig = synthetic.make_rig(seed=0)
+participant = synthetic.make_participant(model, "P01", seed=1)
+recording = synthetic.simulate_recording(model, rig, participant, "asl_b",
+                                         duration=3.0 if QUICK else 15.0, repetitions=1 if QUICK else 3)
+keypoints = recording.keypoints
+print(keypoints.data.shape, "(cameras, frames, keypoints, u/v/confidence)")
+
+# %% [markdown]
+# ## Fit
+# `fit_end_to_end` takes the keypoints of every recording of a participant (here one) and returns
+# trajectories, scales, marker offsets, diagnostics and the solver's report.
+
+# %%
+result = fit_end_to_end(rig, {recording.name: keypoints}, model)
+print(result.report)
+fit = result.recording(recording.name)
+error = np.degrees(np.abs(fit.coordinates - recording.coordinates))
+print(f"mean joint-angle error vs ground truth: {error[:, 6:].mean():.2f} deg")
+print("scales:", dict(zip(model.scale_group_names, np.round(result.scales, 3))))
+print("true scales:", dict(zip(model.scale_group_names, np.round(participant.scales, 3))))
+
+# %% [markdown]
+# ## Meshcat
+# The fit (blue) and the ground truth (green), with the cameras; the recording plays with
+# Meshcat's animation controls and is saved as a self-contained HTML file.
+
+# %%
+meshcat = start_meshcat()
+show_reconstructions(model, [result], recording.name, truth=recording.coordinates,
+                     true_scales=participant.scales, true_offsets=participant.offsets,
+                     rig=rig, meshcat=meshcat, frame_step=2, html_path=OUT / "01_quickstart.html")
+print("live scene:", meshcat.web_url(), "| offline:", OUT / "01_quickstart.html")
+
+# %% [markdown]
+# ## Joint angles
+
+# %%
+fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
+for ax, name in zip(axes.ravel(), ["pro_sup", "elbow_flexion", "pip3_flex", "dip3_flex"]):
+    i = model.coordinate_index(name)
+    ax.plot(fit.times, np.degrees(fit.coordinates[:, i]), label="end-to-end")
+    ax.plot(fit.times, np.degrees(recording.coordinates[:, i]), "k--", lw=1, label="truth")
+    ax.set_title(name)
+    ax.set_ylabel("deg")
+axes[0, 0].legend()
+for ax in axes[1]:
+    ax.set_xlabel("time (s)")
+fig.tight_layout()
+OUT.mkdir(parents=True, exist_ok=True)
+fig.savefig(OUT / "01_angles.png", dpi=80)

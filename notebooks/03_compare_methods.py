@@ -1,0 +1,101 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Comparing the methods on a synthetic study
+#
+# A small study (participants x tasks, with exact ground truth) is reconstructed by both methods;
+# then the reference study's analysis: joint-angle differences between methods, deviation from
+# full extension in the ASL "B" posture, PCK by task paradigm — with mixed-effects models — and,
+# because the data are synthetic, the error of each method against the truth.
+
+# %%
+import os
+from pathlib import Path
+
+import numpy as np
+
+from drakehand import metrics, stats, synthetic
+from drakehand.fit.solve import fit_end_to_end
+from drakehand.model import load_model
+from drakehand.twostage.pipeline import fit_two_stage
+
+QUICK = os.environ.get("DRAKEHAND_QUICK") == "1"
+model = load_model("right")
+tasks = ("asl_b", "grasp_bottle") if QUICK else ("asl_b", "asl_o", "grasp_ball", "grasp_bottle", "drinking")
+study = synthetic.make_study(model, n_participants=2 if QUICK else 4, tasks=tasks,
+                             duration=3.0 if QUICK else 15.0, seed=7)
+print(len(study.recordings), "recordings")
+
+# %% [markdown]
+# ## Both methods, per participant session
+
+# %%
+results = {"two_stage": {}, "end_to_end": {}}
+for participant in study.participants:
+    keypoints = {r.name: r.keypoints for r in study.recordings_of(participant.name)}
+    two_stage = fit_two_stage(study.rig, keypoints, model, participant=participant.name)
+    results["two_stage"][participant.name] = two_stage
+    results["end_to_end"][participant.name] = fit_end_to_end(
+        study.rig, keypoints, model, participant=participant.name, initial=two_stage)
+for method, by_participant in results.items():
+    converged = sum(f.converged for r in by_participant.values() for f in r.recordings)
+    print(f"{method}: {converged} of {len(study.recordings)} recordings converged")
+
+# %% [markdown]
+# ## Metrics
+
+# %%
+import pandas as pd
+
+entries = {r.name: r for r in study.recordings}
+differences, errors, pck, extension = [], [], [], []
+for participant in study.participants:
+    keypoints = {r.name: r.keypoints for r in study.recordings_of(participant.name)}
+    truth = {r.name: r.coordinates for r in study.recordings_of(participant.name)}
+    hold = {r.name: r.posture_hold for r in study.recordings_of(participant.name)}
+    tasks_of = {r.name: r.task for r in study.recordings_of(participant.name)}
+    for method, by_participant in results.items():
+        result = by_participant[participant.name]
+        errors.append(metrics.errors_against_truth(result, truth))
+        pck.append(metrics.pck_table(result, study.rig, keypoints, model))
+        extension.append(metrics.extension_table(result, hold, tasks_of))
+    differences.append(metrics.angle_differences(results["end_to_end"][participant.name],
+                                                 results["two_stage"][participant.name]))
+differences, errors = pd.concat(differences), pd.concat(errors)
+extension = pd.concat(extension)
+pck_recordings = metrics.pck_per_recording(pd.concat(pck))
+pck_recordings["paradigm"] = pck_recordings["recording"].map(lambda n: entries[n].paradigm)
+rotations = errors[~errors["joint"].str.startswith("thorax_t")]
+print(rotations.groupby("method")["mae"].mean().rename("mean absolute error vs truth (deg)"))
+
+# %% [markdown]
+# ## Mixed-effects statistics (random intercept per participant)
+
+# %%
+for model_result in (stats.joint_difference_model(differences), stats.extension_model(extension),
+                     stats.pck_model(pck_recordings)):
+    print(model_result.summary)
+
+# %% [markdown]
+# ## Figures, as in the reference study
+# The same figures the study runner writes (`drakehand study run`): here through its report
+# builder on a study written to disk.
+
+# %%
+from drakehand.report import build_report
+from drakehand.study import StudyManifest, run_study
+from drakehand.synthetic_files import write_synthetic_study
+
+out = Path("out/notebooks/03_study")
+manifest = write_synthetic_study(study, out / "inputs")
+status = run_study(manifest, out / "results", jobs=2, progress=False)
+print("report:", status["report"])
+print(sorted(p.name for p in (out / "results" / "figures").glob("*.png")))
