@@ -350,7 +350,6 @@ class ArmHandModel:
             return group_of_segment[body.name().split("__")[0]]
 
         joints = [plant.get_joint(i) for i in plant.GetJointIndices()]
-        joint_by_child = {j.child_body().index(): j for j in joints}
         order: list = []
         body_index = {plant.world_body().index(): 0}
         frontier = [plant.world_body().index()]

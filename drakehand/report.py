@@ -112,7 +112,7 @@ def build_report(manifest, out: str | Path) -> Path:
 
 def _write_parquet(table: pd.DataFrame, path: Path) -> None:
     try:
-        import pyarrow  # noqa: F401
+        import pyarrow  # noqa: F401  (pandas needs it for Parquet)
     except ImportError:  # the report extra is not installed: CSV only
         return
     atomic_write(path, lambda p: table.to_parquet(p, index=False))

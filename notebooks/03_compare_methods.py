@@ -20,8 +20,6 @@
 import os
 from pathlib import Path
 
-import numpy as np
-
 from drakehand import metrics, stats, synthetic
 from drakehand.fit.solve import fit_end_to_end
 from drakehand.model import load_model
@@ -90,8 +88,7 @@ for model_result in (stats.joint_difference_model(differences), stats.extension_
 # builder on a study written to disk.
 
 # %%
-from drakehand.report import build_report
-from drakehand.study import StudyManifest, run_study
+from drakehand.study import run_study
 from drakehand.synthetic_files import write_synthetic_study
 
 out = Path("out/notebooks/03_study")

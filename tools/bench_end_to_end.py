@@ -131,7 +131,7 @@ def main() -> int:
     t = rows[0]["timings"]
     print("time in the 450-frame fit: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
     side = solvers_side_by_side(model)
-    print(f"\nsame 50-frame program (scales and offsets free), from the two-stage start")
+    print("\nsame 50-frame program (scales and offsets free), from the two-stage start")
     print(f"{'solver':38} {'s':>8} {'its':>5} {'final cost':>12} {'x best':>8} {'status':>16}")
     for r in side:
         print(f"{r['solver']:38} {r['seconds']:>8.2f} {r['iterations']:>5} {r['final_cost']:>12.6f} "

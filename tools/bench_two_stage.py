@@ -156,7 +156,7 @@ def main() -> int:
     print("scale error (%): " + ", ".join(f"{k} {v:+.1f}" for k, v in acc["scale_error_percent"].items()))
     real = real_triangulation()
     if real:
-        print(f"\nreal data (pose2sim_demo balancing trial, 4 cameras)")
+        print("\nreal data (pose2sim_demo balancing trial, 4 cameras)")
         print(f"{'data':24} {'method':18} {'frames/s':>9} {'points':>7} {'median px':>10} {'p90 px':>8}")
         for r in real:
             print(f"{r['data']:24} {r['method']:18} {r['frames_per_second']:>9.0f} {r['points']:>7} "

@@ -23,7 +23,6 @@ def test_both_methods_on_a_blank_canvas(right_model, tmp_path):
     assert capture.get(cv2.CAP_PROP_FRAME_COUNT) == 30
     image = cv2.imread(str(out["png"][1]))
     assert image.shape == (1536, 2048, 3)
-    uv = result.recording(rec.name).coordinates  # noqa: F841 (drawn layer below)
     marker = rec.clean_uv[1, 15, rec.keypoints.keypoint_names.index("index_mcp")]
     x, y = np.round(marker).astype(int)
     patch = image[y - 6:y + 7, x - 6:x + 7].reshape(-1, 3)

@@ -4,7 +4,6 @@ import shutil
 import time
 
 import cv2
-import numpy as np
 import pytest
 
 from drakehand import synthetic as syn
