@@ -124,7 +124,8 @@ def make_figures(manifest, out: Path, tables: dict[str, pd.DataFrame]) -> dict[s
     matplotlib.use("Agg", force=False)
     figures = {}
     for name, draw in (("difference_map", _difference_map), ("asl_b_traces", _asl_b_traces),
-                       ("pck_by_task", _pck_by_task), ("error_vs_truth", _error_vs_truth)):
+                       ("object_task_traces", _object_task_traces), ("pck_by_task", _pck_by_task),
+                       ("error_vs_truth", _error_vs_truth)):
         fig = draw(manifest, out, tables)
         if fig is not None:
             figures[name] = _save(fig, out / "figures" / f"{name}.png")
@@ -207,6 +208,51 @@ def _asl_b_traces(manifest, out, tables):
     for ax in axes[:, 0]:
         ax.set_ylabel("flexion (deg)")
     fig.suptitle(f"ASL 'B' posture, {len(trials)} trials: mean ± s.d. across trials")
+    fig.tight_layout()
+    return fig
+
+
+GROUPS = {  # the reference study's Fig. 5 averages
+    "distal (DIP 2-5, thumb IP)": ("dip2_flex", "dip3_flex", "dip4_flex", "dip5_flex", "ip1_flex"),
+    "proximal (PIP 2-5, thumb MCP)": ("pip2_flex", "pip3_flex", "pip4_flex", "pip5_flex", "mcp1_flex"),
+    "base (MCP 2-5, thumb CMC)": ("mcp2_flex", "mcp3_flex", "mcp4_flex", "mcp5_flex", "cmc1_flex"),
+}
+
+
+def _object_task_traces(manifest, out, tables):
+    """Group-averaged joint angles through an object task (ball if present), mean ± s.d."""
+    import matplotlib.pyplot as plt
+    from drakehand.study import load_results
+    object_tasks = [e.task for e in manifest.recordings if e.paradigm == "object"]
+    if not object_tasks:
+        return None
+    task = "grasp_ball" if "grasp_ball" in object_tasks else object_tasks[0]
+    trials = [e for e in manifest.recordings if e.task == task]
+    results = load_results(manifest, out)
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    drawn = False
+    for method, by_participant in results.items():
+        series = [by_participant[e.participant].recording(e.name) for e in trials
+                  if e.participant in by_participant]
+        if not series:
+            continue
+        n = min(s.n_frames for s in series)
+        t = series[0].times[:n]
+        for ax, (label, joints) in zip(axes, GROUPS.items()):
+            values = np.degrees(np.stack([np.mean([s.coordinate(j)[:n] for j in joints], axis=0)
+                                          for s in series]))
+            mean, sd = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+            ax.plot(t, mean, color=COLORS[method], lw=2, ls="-" if method == "two_stage" else "--",
+                    label=LABELS[method])
+            ax.fill_between(t, mean - sd, mean + sd, color=COLORS[method], alpha=0.15)
+            ax.set_title(label, fontsize=9)
+            ax.set_ylabel("deg")
+            drawn = True
+    if not drawn:
+        return None
+    axes[0].legend(fontsize=8)
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle(f"{task}: group-averaged joint angles, mean ± s.d. across {len(trials)} trials")
     fig.tight_layout()
     return fig
 

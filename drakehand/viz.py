@@ -59,7 +59,7 @@ def start_meshcat(port: int | None = None):
 def show_poses(model: ArmHandModel, poses: Sequence[Pose], times: np.ndarray, *, meshcat=None,
                rig: CameraRig | None = None, keypoints: Keypoints2D | None = None,
                points_W: np.ndarray | None = None, rays_frame: int | None = None,
-               frame_step: int = 1, html_path: str | Path | None = None):
+               frame_step: int = 1, side_by_side_m: float = 0.0, html_path: str | Path | None = None):
     """Draw and animate ``poses`` (each a separately scaled copy of the model in its colour).
 
     Args:
@@ -68,6 +68,7 @@ def show_poses(model: ArmHandModel, poses: Sequence[Pose], times: np.ndarray, *,
         keypoints: observed keypoints named after model markers, for the rays.
         points_W: (F, K, 3) triangulated points to animate as small grey spheres.
         frame_step: animate every n-th frame.
+        side_by_side_m: place pose k shifted by k times this along world y (0: overlaid).
         html_path: also write the recording as a self-contained HTML file.
 
     Returns:
@@ -119,14 +120,19 @@ def show_poses(model: ArmHandModel, poses: Sequence[Pose], times: np.ndarray, *,
     frames = range(0, len(times), max(1, frame_step))
     fps = float(1.0 / np.median(np.diff(times)) / frame_step) if len(times) > 1 else 30.0
     meshcat.StartRecording(frames_per_second=fps, set_visualizations_while_recording=False)
+    shifts = [np.array([0.0, k * side_by_side_m, 0.0]) for k in range(len(poses))]
     kinematics = [model.marker_kinematics(np.nan_to_num(pose.coordinates), pose.scales, pose.offsets,
-                                          with_jacobians=False).positions for pose in poses]
+                                          with_jacobians=False).positions + shift
+                  for pose, shift in zip(poses, shifts)]
+    translation = model.coordinate_index(["thorax_tx", "thorax_ty", "thorax_tz"])
     for f in frames:
         t = float(times[f])
         context.SetTime(t)
         q = np.zeros(plant.num_positions())
-        for pose, (rows, cols) in zip(poses, layout):
-            values = model.plant_positions_from_coordinates(np.nan_to_num(pose.coordinates[f]))
+        for pose, (rows, cols), shift in zip(poses, layout, shifts):
+            coordinates = np.nan_to_num(pose.coordinates[f]).copy()
+            coordinates[translation] += shift  # the thorax joint's parent is the world frame
+            values = model.plant_positions_from_coordinates(coordinates)
             q[rows] = values[cols]
         plant.SetPositions(plant_context, q)
         diagram.ForcedPublish(context)

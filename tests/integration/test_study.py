@@ -41,7 +41,8 @@ def test_runs_both_methods_and_writes_every_output(first_run):
         assert (out / "tables" / f"{name}.csv").exists() and (out / "tables" / f"{name}.parquet").exists()
     assert (out / "stats" / "joint_differences.txt").read_text().startswith("joint differences")
     page = (out / "report.html").read_text()
-    for figure in ("difference_map", "asl_b_traces", "pck_by_task", "error_vs_truth"):
+    for figure in ("difference_map", "asl_b_traces", "object_task_traces", "pck_by_task",
+                   "error_vs_truth"):
         assert f"figures/{figure}.png" in page and (out / "figures" / f"{figure}.png").stat().st_size > 10_000
     assert "end-to-end: 4 of 4 recordings converged" in page
 

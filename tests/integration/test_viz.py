@@ -22,6 +22,7 @@ def scene(right_model, tmp_path_factory):
     show_reconstructions(right_model, [result], rec.name, truth=rec.coordinates,
                          true_scales=participant.scales, true_offsets=participant.offsets,
                          rig=study.rig, keypoints=rec.keypoints, rays_frame=0, meshcat=meshcat,
+                         side_by_side_m=0.0,
                          html_path=path)
     return meshcat, path
 
