@@ -114,6 +114,29 @@ def solvers_side_by_side(model, frames: int = 50, snopt_iterations: int = 300) -
     return rows
 
 
+def trajectory_choice(model) -> list[dict]:
+    """Per-frame coordinates vs cubic B-splines (knot every k frames) on the same two recordings
+    (realistic noise, outliers, occlusion), from the same two-stage start."""
+    study = syn.make_study(model, n_participants=1, tasks=("asl_o", "grasp_bottle"), duration=8.0,
+                           seed=14)
+    recordings = {r.name: r.keypoints for r in study.recordings}
+    init = fit_two_stage(study.rig, recordings, model)
+    q0 = [r.coordinates for r in init.recordings]
+    rows = []
+    with threadpool_limits(limits=1):
+        for trajectory, spacing in (("per_frame", 1), ("bspline", 2), ("bspline", 3), ("bspline", 5)):
+            config = EndToEndConfig(trajectory=trajectory, knot_spacing_frames=spacing)
+            problem = EndToEndProblem(model, study.rig, recordings, config)
+            out = solve_lm(problem, q0, init.scales, init.offsets)
+            errors = np.concatenate([np.degrees(np.abs(q - r.coordinates))[:, 6:]
+                                     for q, r in zip(out.q, study.recordings)])
+            rows.append(dict(trajectory=trajectory if trajectory == "per_frame" else f"bspline k={spacing}",
+                             variables=int(sum(b.n_variables for b in problem.bases)),
+                             seconds=out.seconds, iterations=out.iterations,
+                             converged=out.converged, mae_deg=float(np.nanmean(errors))))
+    return rows
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", default="out/bench_end_to_end.json")
@@ -136,6 +159,12 @@ def main() -> int:
     for r in side:
         print(f"{r['solver']:38} {r['seconds']:>8.2f} {r['iterations']:>5} {r['final_cost']:>12.6f} "
               f"{r['cost_ratio_to_best']:>8.4f} {r['status']:>16}")
+    choice = trajectory_choice(model)
+    print("\ntrajectory parameterisation (2 recordings x 240 frames, same two-stage start)")
+    print(f"{'trajectory':16} {'variables':>9} {'s':>7} {'its':>4} {'conv':>5} {'MAE arm+hand':>13}")
+    for r in choice:
+        print(f"{r['trajectory']:16} {r['variables']:>9} {r['seconds']:>7.2f} {r['iterations']:>4} "
+              f"{str(r['converged']):>5} {r['mae_deg']:>12.2f}°")
     print(f"\naccuracy vs ground truth, session of {session_row['frames'] // 450} recordings")
     names = model.coordinate_names
     print(f"{'coordinate':14} {'two-stage':>10} {'end-to-end':>11}")
@@ -152,6 +181,7 @@ def main() -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(dict(benchmark="end_to_end", cpu_count=os.cpu_count(),
                                    machine=platform.platform(), rows=rows, solvers=side,
+                                   trajectory_choice=choice,
                                    accuracy=accuracy, peak_memory_mb=peak_mb()), indent=2))
     print(f"\npeak memory {peak_mb():.0f} MB\nwrote {out}")
     return 0

@@ -42,6 +42,10 @@ class EndToEndConfig:
     reference study's lambda = 1e3 over-constrains the offsets (mean joint error 4.5 deg against
     2.2 deg at 100; 30 gives 1.9 deg but worse scales and shoulder rotation); a smoothness weight of
     100 removes frame-to-frame jitter without lagging the motion and keeps LM well conditioned.
+    Per-frame trajectories are the default: on two realistic 240-frame recordings from the same
+    two-stage start they were as accurate as cubic B-splines (3.29 deg vs 3.28 / 3.23 / 3.65 deg with
+    a knot every 2 / 3 / 5 frames), faster (3.2 s vs 3.8 / 3.9 / 7.3 s), better from a poor start
+    (3.6 vs 3.8-6.3 deg from a 3 deg perturbation), and every lowering handles them.
     Note the exact gauge freedom between the last joint of a chain (DIP, thumb IP) and the offsets of
     the markers on its distal segment: only the offset prior decides between them.
 
@@ -55,6 +59,9 @@ class EndToEndConfig:
         scale_bounds: (low, high) for every scale.   offset_bound_m: |offset component| bound.
         solver: "lm" (default: structured Levenberg-Marquardt, fit.lm_solver), "ceres" (the same
             residuals in pyceres), "snopt" or "ipopt" (the MathematicalProgram lowering).
+        trajectory: "per_frame" (a coordinate vector per frame, with the second-difference term) or
+            "bspline" (cubic B-spline control points every ``knot_spacing_frames`` frames, the
+            second differences taken on the control points); "bspline" needs solver "lm".
         max_iterations: solver iterations.   function_tolerance: relative cost change to stop.
         initialization: "two_stage" (triangulation + IK + its scales) or "given" (caller's guess).
     """
@@ -69,6 +76,8 @@ class EndToEndConfig:
     scale_bounds: tuple[float, float] = (0.7, 1.4)
     offset_bound_m: float = 0.03
     solver: str = "lm"
+    trajectory: str = "per_frame"
+    knot_spacing_frames: int = 3
     max_iterations: int = 100
     function_tolerance: float = 1e-7
     initialization: str = "two_stage"
@@ -76,6 +85,10 @@ class EndToEndConfig:
     def __post_init__(self):
         if self.solver not in SOLVERS:
             raise ValueError(f"solver: expected one of {list(SOLVERS)}, got {self.solver!r}")
+        if self.trajectory not in ("per_frame", "bspline"):
+            raise ValueError(f"trajectory: expected 'per_frame' or 'bspline', got {self.trajectory!r}")
+        if self.trajectory == "bspline" and self.solver != "lm":
+            raise ValueError("trajectory 'bspline' is solved by solver 'lm' only")
         if self.initialization not in ("two_stage", "given"):
             raise ValueError(f"initialization: expected 'two_stage' or 'given', got {self.initialization!r}")
         for name in ("offset_prior_weight", "scale_prior_weight", "smoothness_weight"):
@@ -190,6 +203,12 @@ class EndToEndProblem:
         if self.n_observations == 0:
             raise ValueError(f"no keypoint has confidence >= {config.min_confidence}")
         self.n_frames_total = sum(r.keypoints.n_frames for r in self.recordings)
+        from drakehand.fit import trajectory
+
+        self.bases = tuple(
+            trajectory.per_frame(r.keypoints.n_frames) if config.trajectory == "per_frame"
+            else trajectory.bspline(r.keypoints.n_frames, config.knot_spacing_frames)
+            for r in self.recordings)
         self._smooth_scale = np.ones(model.n_coordinates)
         self._smooth_scale[model.coordinate_index(["thorax_tx", "thorax_ty", "thorax_tz"])] = (
             1.0 / TRANSLATION_SCALE_M)
@@ -223,27 +242,35 @@ class EndToEndProblem:
         return ReprojectionBatch(self.config.loss, to_batch(e), to_batch(weight), to_batch(error),
                                  to_batch(J_pi), kin.d_coordinates, kin.d_scales, kin.d_offsets)
 
-    def smoothness_residuals(self, q: np.ndarray) -> np.ndarray:
-        """(F - 2, 34) weighted second differences of one recording's (F, 34) coordinates."""
-        weight = np.sqrt(self.config.smoothness_weight / self.n_frames_total)
-        return weight * self._smooth_scale * (q[:-2] - 2.0 * q[1:-1] + q[2:])
+    def smoothness_weight_vector(self, r: int = 0) -> np.ndarray:
+        """(34,) the factor multiplying each coordinate's second difference of recording r's
+        trajectory variables: per frame sqrt(lambda / F_total); for control points k frames apart
+        the same second derivative, with k frames per residual (sqrt(lambda k / F_total) / k^2)."""
+        k = self.bases[r].spacing
+        return np.sqrt(self.config.smoothness_weight * k / self.n_frames_total) * self._smooth_scale / k**2
 
-    def smoothness_weight_vector(self) -> np.ndarray:
-        """(34,) the factor multiplying each coordinate's second difference."""
-        return np.sqrt(self.config.smoothness_weight / self.n_frames_total) * self._smooth_scale
+    def smoothness_residuals(self, V: np.ndarray, r: int = 0) -> np.ndarray:
+        """(n_variables - 2, 34) weighted second differences of recording r's variables."""
+        return self.smoothness_weight_vector(r) * (V[:-2] - 2.0 * V[1:-1] + V[2:])
 
     def prior_residuals(self, scales: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         """(6 + 3 n_markers,) the scale and offset priors."""
         return np.r_[np.sqrt(self.config.scale_prior_weight) * (scales - 1.0),
                      np.sqrt(self.config.offset_prior_weight) * np.ravel(offsets)]
 
-    def cost(self, q: Sequence[np.ndarray], scales: np.ndarray, offsets: np.ndarray) -> float:
-        """The objective (sum of squared residuals) at per-recording (F, 34) coordinates."""
+    def coordinates(self, r: int, V: np.ndarray) -> np.ndarray:
+        """(F, 34) coordinates of recording r from its trajectory variables."""
+        return self.bases[r].evaluate(V)
+
+    def cost(self, V: Sequence[np.ndarray], scales: np.ndarray, offsets: np.ndarray) -> float:
+        """The objective (sum of squared residuals) at per-recording trajectory variables (the
+        (F, 34) coordinates themselves for per-frame trajectories)."""
         total = 0.0
-        for r, q_r in enumerate(q):
-            total += self.reprojection(r, q_r, scales, offsets, jacobians=False).cost()
-            if len(q_r) > 2:
-                total += float(np.sum(self.smoothness_residuals(q_r) ** 2))
+        for r, V_r in enumerate(V):
+            total += self.reprojection(r, self.coordinates(r, V_r), scales, offsets,
+                                       jacobians=False).cost()
+            if len(V_r) > 2:
+                total += float(np.sum(self.smoothness_residuals(V_r, r) ** 2))
         return total + float(np.sum(self.prior_residuals(scales, offsets) ** 2))
 
     def bounds(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:

@@ -162,3 +162,20 @@ def test_a_user_constraint_holds_in_the_program(program_problem, right_model):
                                            with_jacobians=False).positions[0]
     assert abs(np.linalg.norm(before[0] - before[1]) - 0.01) > 0.005  # the constraint was active
     assert problem.cost(q, scales, offsets) >= lm.final_cost * (1 - 1e-9)  # and it costs
+
+
+def test_bspline_trajectories_fit_noise_only_keypoints(right_model):
+    rig = syn.make_rig(seed=5)
+    participant = syn.make_participant(right_model, "P01", seed=9, offset_sd=0.0)
+    rec = syn.simulate_recording(right_model, rig, participant, "asl_o", duration=2.0,
+                                 noise=NOISE_ONLY, repetitions=1, seed=3)
+    config = EndToEndConfig(trajectory="bspline", knot_spacing_frames=2, fit_scales=False,
+                            fit_offsets=False)
+    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, config)
+    start = rec.coordinates + np.radians(1) * np.random.default_rng(0).normal(size=rec.coordinates.shape)
+    out = solve_lm(problem, [start], participant.scales, participant.offsets)
+    assert out.converged
+    error = np.degrees(np.abs(out.q[0] - rec.coordinates))[:, 3:]
+    assert error.mean() < 1.0
+    assert np.all(out.q[0] >= right_model.lower_limits - 1e-12)
+    assert np.all(out.q[0] <= right_model.upper_limits + 1e-12)

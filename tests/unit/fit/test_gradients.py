@@ -34,7 +34,7 @@ def test_lm_gradient_matches_the_objective(setup):
     problem, q, scales, offsets = setup
     G = 6
     y = np.r_[scales, offsets.ravel()]
-    lin = lm_solver._linearize(problem, [q], y, G, problem.smoothness_weight_vector())
+    lin = lm_solver._linearize(problem, [q], y, G)
 
     def half_cost(q_, y_):
         return 0.5 * problem.cost([q_], y_[:G], y_[G:].reshape(-1, 3))
@@ -43,7 +43,7 @@ def test_lm_gradient_matches_the_objective(setup):
     for f in (0, 4):
         numeric = np.array([(half_cost(q + h * _unit(q.shape, f, i), y) -
                              half_cost(q - h * _unit(q.shape, f, i), y)) / (2 * h) for i in range(34)])
-        assert relative_error(lin.g_frames[0][f], numeric) < 1e-6
+        assert relative_error(lin.g_vars[0][f], numeric) < 1e-6
     idx = np.concatenate([np.arange(G), (G + 3 * problem.marker_index[[0, 8, 20]][:, None]
                                          + np.arange(3)).ravel()])
     numeric = np.array([(half_cost(q, y + h * np.eye(y.size)[i]) - half_cost(q, y - h * np.eye(y.size)[i]))
@@ -108,3 +108,25 @@ def test_program_costs_match_the_problem_and_their_gradients(setup):
     numeric = np.array([(cost(z + h * np.eye(z.size)[i]) - cost(z - h * np.eye(z.size)[i])) / (2 * h)
                         for i in idx])
     assert relative_error(gradient[idx], numeric) < 1e-6
+
+
+def test_lm_gradient_in_bspline_control_points(right_model):
+    rig = syn.make_rig(seed=1)
+    participant = syn.make_participant(right_model, "P01", seed=2)
+    rec = syn.simulate_recording(right_model, rig, participant, "asl_b", duration=0.5,
+                                 repetitions=1, seed=3)
+    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints},
+                              EndToEndConfig(trajectory="bspline", knot_spacing_frames=3))
+    V = problem.bases[0].fit(rec.coordinates) + np.radians(1) * np.random.default_rng(0).normal(
+        size=(problem.bases[0].n_variables, 34))
+    y = np.r_[participant.scales, participant.offsets.ravel()]
+    lin = lm_solver._linearize(problem, [V], y, 6)
+    h = 1e-6
+
+    def half_cost(V_):
+        return 0.5 * problem.cost([V_], y[:6], y[6:].reshape(-1, 3))
+
+    for i in (0, 2):
+        numeric = np.array([(half_cost(V + h * _unit(V.shape, i, j)) - half_cost(V - h * _unit(V.shape, i, j)))
+                            / (2 * h) for j in range(34)])
+        assert relative_error(lin.g_vars[0][i], numeric) < 1e-6
