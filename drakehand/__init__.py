@@ -1,3 +1,63 @@
-"""drakehand: biomechanics-aware multi-view markerless motion capture of the arm and hand."""
+"""drakehand: biomechanics-aware multi-view markerless motion capture of the arm and hand.
+
+The public API, importable from here (loaded on first use, so ``import drakehand`` stays light)::
+
+    from drakehand import load_model, read_calibration, read_keypoints, fit_two_stage, fit_end_to_end
+
+    model = load_model("right")
+    rig = read_calibration("calibration.toml", unit="mm")
+    keypoints = read_keypoints("trial_1/", fps=30).to_markers(model, "coco_wholebody133")
+    two_stage = fit_two_stage(model, rig, {"trial_1": keypoints})
+    end_to_end = fit_end_to_end(model, rig, {"trial_1": keypoints}, initial=two_stage)
+
+The folders are the pipeline: ``io`` and ``model`` (with the shared types ``camera``,
+``keypoints``, ``result``) at the bottom, the methods ``two_stage`` and ``end_to_end`` above them,
+``study`` and ``viz`` above the methods, the CLI on top; ``synthetic`` makes studies with ground
+truth.
+"""
+
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
+
+# Public name -> the module that defines it.
+_PUBLIC = {
+    "ArmHandModel": "drakehand.model",
+    "load_model": "drakehand.model",
+    "Camera": "drakehand.camera",
+    "CameraRig": "drakehand.camera",
+    "Keypoints2D": "drakehand.keypoints",
+    "Reconstruction": "drakehand.result",
+    "RecordingFit": "drakehand.result",
+    "SolverReport": "drakehand.result",
+    "read_calibration": "drakehand.io.calibration",
+    "write_calibration": "drakehand.io.calibration",
+    "read_keypoints": "drakehand.io.keypoint_files",
+    "load_keypoint_map": "drakehand.io.keypoint_maps",
+    "read_reconstruction_json": "drakehand.io.results_files",
+    "write_reconstruction_outputs": "drakehand.io.results_files",
+    "TwoStageConfig": "drakehand.two_stage",
+    "fit_two_stage": "drakehand.two_stage",
+    "EndToEndConfig": "drakehand.end_to_end",
+    "EndToEndProblem": "drakehand.end_to_end",
+    "fit_end_to_end": "drakehand.end_to_end",
+    "MethodsConfig": "drakehand.study.methods_config",
+    "load_methods_config": "drakehand.study.methods_config",
+    "StudyManifest": "drakehand.study.manifest",
+    "run_study": "drakehand.study.runner",
+    "show_reconstructions": "drakehand.viz.meshcat_scene",
+}
+__all__ = sorted(_PUBLIC) + ["__version__"]
+
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        value = getattr(importlib.import_module(_PUBLIC[name]), name)
+        return value
+    raise AttributeError(f"module 'drakehand' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_PUBLIC))

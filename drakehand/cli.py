@@ -20,8 +20,7 @@ def _demo(args: argparse.Namespace) -> int:
     metrics, statistics, figures, HTML report) and print a summary."""
     from drakehand import synthetic
     from drakehand.model import load_model
-    from drakehand.study import run_study
-    from drakehand.synthetic_files import write_synthetic_study
+    from drakehand.study.runner import run_study
 
     start = time.perf_counter()
     out = Path(args.out)
@@ -31,18 +30,18 @@ def _demo(args: argparse.Namespace) -> int:
           f"{model.n_markers} markers, {len(model.scale_group_names)} scale groups")
     study = synthetic.make_study(model, n_participants=args.participants, tasks=args.tasks,
                                  duration=args.duration, seed=args.seed)
-    manifest = write_synthetic_study(study, out / "study", name="drakehand demo")
+    manifest = synthetic.write_synthetic_study(study, out / "study", name="drakehand demo")
     print(f"synthetic study: {len(study.participants)} participants x {len(args.tasks)} tasks, "
           f"{len(study.rig)} cameras; inputs and ground truth in {out / 'study'}")
     status = run_study(manifest, out / "results", jobs=args.jobs, progress=False,
                        report=args.participants >= 1)
-    _print_study_summary(out / "results", status)
+    _print_study_summary(model, out / "results", status)
     print(f"report: {status.get('report')}")
     print(f"done in {time.perf_counter() - start:.1f} s")
     return 0
 
 
-def _print_study_summary(results: Path, status: dict) -> None:
+def _print_study_summary(model, results: Path, status: dict) -> None:
     import pandas as pd
 
     for participant, info in status["participants"].items():
@@ -58,7 +57,7 @@ def _print_study_summary(results: Path, status: dict) -> None:
     if not (errors.exists() and convergence.exists()):
         return
     e = pd.read_csv(errors)
-    e = e[~e["joint"].str.startswith("thorax")]
+    e = e[e["group"] != model.base_group]
     mae = e.groupby(["recording", "method"])["mae"].mean().unstack()
     conv = pd.read_csv(convergence).set_index(["recording", "method"])["converged"].unstack()
     p = pd.read_csv(pck).groupby(["recording", "method"])[["n_correct", "n_total"]].sum()
@@ -79,36 +78,42 @@ def _print_study_summary(results: Path, status: dict) -> None:
 
 def _study(args: argparse.Namespace) -> int:
     """Run a study manifest (both methods, cached and resumable) or rebuild its report."""
-    from drakehand.study import StudyManifest, run_study
+    from drakehand.model import load_model
+    from drakehand.study.manifest import StudyManifest
+    from drakehand.study.runner import run_study
 
     if args.study_command == "run":
         status = run_study(args.manifest, args.out, jobs=args.jobs, progress=not args.no_progress)
-        _print_study_summary(Path(args.out), status)
+        model = load_model(StudyManifest.from_toml(args.manifest).side)
+        _print_study_summary(model, Path(args.out), status)
         print(f"report: {status.get('report')}")
         failed = [p for p, info in status["participants"].items()
                   if any(info.get(m, {}).get("state") == "failed" for m in ("two_stage", "end_to_end"))]
         return 1 if failed else 0
-    from drakehand.report import build_report
+    from drakehand.study.report import build_report
     print(f"report: {build_report(StudyManifest.from_toml(args.manifest), Path(args.out))}")
     return 0
 
 
 def _compare(args: argparse.Namespace) -> int:
     """Mean absolute joint-angle difference between two saved reconstructions, per joint."""
-    from drakehand.metrics import angle_differences
-    from drakehand.results_io import read_reconstruction_json
+    from drakehand.io.results_files import read_reconstruction_json
+    from drakehand.model import load_model
+    from drakehand.study.metrics import angle_differences
 
     a, b = read_reconstruction_json(args.first), read_reconstruction_json(args.second)
-    table = angle_differences(a, b)
+    if a.side != b.side:
+        raise ValueError(f"{args.first} is a {a.side} arm, {args.second} a {b.side} arm")
+    table = angle_differences(load_model(a.side), a, b)
     if table.empty:
         raise ValueError("the two reconstructions share no recording")
     by_joint = table.groupby("joint", sort=False)["abs_diff"].mean()
     print(f"{a.method} vs {b.method}, {table['recording'].nunique()} recordings "
-          "(deg; thorax translations in m)")
+          "(deg; translations in m)")
     for joint, value in by_joint.items():
         print(f"{joint:16} {value:8.3f}")
     if args.csv:
-        from drakehand.atomic_files import atomic_write_text
+        from drakehand.io.atomic_files import atomic_write_text
         atomic_write_text(args.csv, table.to_csv(index=False))
         print(f"table: {args.csv}")
     return 0
@@ -116,8 +121,8 @@ def _compare(args: argparse.Namespace) -> int:
 
 def _load_inputs(args: argparse.Namespace):
     """Calibration, model and keypoints (mapped onto model markers) from the command line."""
-    from drakehand.calibration_io import read_calibration
-    from drakehand.keypoints import read_keypoints
+    from drakehand.io.calibration import read_calibration
+    from drakehand.io.keypoint_files import read_keypoints
     from drakehand.model import load_model
 
     rig = read_calibration(args.calibration, unit=args.unit)
@@ -133,13 +138,13 @@ def _load_inputs(args: argparse.Namespace):
             if args.keypoint_map is None:
                 raise ValueError(f"{path}: keypoints are not model markers; pass --keypoint-map "
                                  "(e.g. coco_wholebody133, hand21, openpose_body25b)")
-            kp = kp.to_markers(args.keypoint_map, model.marker_names, side=args.side)
+            kp = kp.to_markers(model, args.keypoint_map)
         recordings[Path(path).stem if Path(path).is_file() else Path(path).name] = kp
     return rig, model, recordings
 
 
 def _write_outputs(model, result, out: Path) -> None:
-    from drakehand.results_io import write_reconstruction_outputs
+    from drakehand.io.results_files import write_reconstruction_outputs
 
     write_reconstruction_outputs(model, result, out)
 
@@ -160,14 +165,14 @@ def _two_stage(args: argparse.Namespace) -> int:
     """Triangulate, filter, scale and solve inverse kinematics per frame."""
     from dataclasses import replace
 
-    from drakehand.config import load_methods_config
-    from drakehand.twostage.pipeline import fit_two_stage
+    from drakehand.study.methods_config import load_methods_config
+    from drakehand.two_stage import fit_two_stage
 
     rig, model, recordings = _load_inputs(args)
     config = load_methods_config(args.config).two_stage
     if args.solver:
         config = replace(config, ik=replace(config.ik, solver=args.solver))
-    result = fit_two_stage(rig, recordings, model, config, participant=args.participant)
+    result = fit_two_stage(model, rig, recordings, config, participant=args.participant)
     _write_outputs(model, result, Path(args.out))
     _print_result(result)
     print(f"outputs: {Path(args.out) / result.method}")
@@ -178,13 +183,13 @@ def _fit(args: argparse.Namespace) -> int:
     """Fit trajectories, scales and marker offsets end to end to the 2D keypoints."""
     from dataclasses import replace
 
-    from drakehand.config import load_methods_config
-    from drakehand.fit.solve import fit_end_to_end
+    from drakehand.end_to_end import fit_end_to_end
+    from drakehand.study.methods_config import load_methods_config
 
     rig, model, recordings = _load_inputs(args)
     methods = load_methods_config(args.config)
     config = methods.end_to_end if not args.solver else replace(methods.end_to_end, solver=args.solver)
-    result = fit_end_to_end(rig, recordings, model, config, participant=args.participant,
+    result = fit_end_to_end(model, rig, recordings, config, participant=args.participant,
                             two_stage_config=methods.two_stage)
     _write_outputs(model, result, Path(args.out))
     _print_result(result)
@@ -208,13 +213,16 @@ def _add_input_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from drakehand import __version__
-    from drakehand.synthetic import TASKS
+    from importlib.metadata import version
+
+    from drakehand.end_to_end.problem import SOLVERS as END_TO_END_SOLVERS
+    from drakehand.synthetic.tasks import TASKS
+    from drakehand.two_stage.inverse_kinematics import SOLVERS as IK_SOLVERS
 
     parser = argparse.ArgumentParser(
         prog="drakehand",
         description="Biomechanics-aware multi-view markerless motion capture of the arm and hand.")
-    parser.add_argument("--version", action="version", version=f"drakehand {__version__}")
+    parser.add_argument("--version", action="version", version=f"drakehand {version('drakehand')}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     demo = commands.add_parser("demo", help="run the pipeline on a small built-in synthetic study",
                                description=_demo.__doc__)
@@ -251,15 +259,15 @@ def build_parser() -> argparse.ArgumentParser:
     two_stage = commands.add_parser("two-stage", help="two-stage reconstruction (triangulation + IK)",
                                     description=_two_stage.__doc__)
     _add_input_arguments(two_stage)
-    two_stage.add_argument("--solver", choices=("least_squares", "snopt", "ipopt"),
-                           help="IK solver (default from the config: least_squares)")
+    two_stage.add_argument("--solver", choices=IK_SOLVERS,
+                           help=f"IK solver (default from the config: {IK_SOLVERS[0]})")
     two_stage.set_defaults(run=_two_stage)
 
     fit = commands.add_parser("fit", help="end-to-end fit to the 2D keypoints",
                               description=_fit.__doc__)
     _add_input_arguments(fit)
-    fit.add_argument("--solver", choices=("lm", "ceres", "snopt", "ipopt"),
-                     help="solver (default from the config: lm)")
+    fit.add_argument("--solver", choices=END_TO_END_SOLVERS,
+                     help=f"solver (default from the config: {END_TO_END_SOLVERS[0]})")
     fit.set_defaults(run=_fit)
     return parser
 

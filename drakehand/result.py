@@ -39,8 +39,8 @@ class RecordingFit:
     Attributes:
         name: recording label.
         times: (F,) s.
-        coordinates: (F, 34) rad / m, NaN in frames that failed.
-        coordinate_names: (34,) labels.
+        coordinates: (F, n_coordinates) rad / m, NaN in frames that failed.
+        coordinate_names: (n_coordinates,) labels, the model's.
         frame_ok: (F,) True where the frame's solve succeeded.
         diagnostics: per-frame (F,) arrays, e.g. "reprojection_error_px", "marker_error_mm",
             "n_markers", "iterations".

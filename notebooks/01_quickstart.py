@@ -23,9 +23,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from drakehand import synthetic
-from drakehand.fit.solve import fit_end_to_end
+from drakehand.end_to_end import fit_end_to_end
 from drakehand.model import load_model
-from drakehand.viz import show_reconstructions, start_meshcat
+from drakehand.viz.meshcat_scene import show_reconstructions, start_meshcat
 
 QUICK = os.environ.get("DRAKEHAND_QUICK") == "1"  # the tests run a shorter recording
 OUT = Path("out/notebooks")
@@ -43,7 +43,7 @@ print(keypoints.data.shape, "(cameras, frames, keypoints, u/v/confidence)")
 # trajectories, scales, marker offsets, diagnostics and the solver's report.
 
 # %%
-result = fit_end_to_end(rig, {recording.name: keypoints}, model)
+result = fit_end_to_end(model, rig, {recording.name: keypoints})
 print(result.report)
 fit = result.recording(recording.name)
 error = np.degrees(np.abs(fit.coordinates - recording.coordinates))

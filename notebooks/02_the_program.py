@@ -23,9 +23,9 @@ import numpy as np
 from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue
 
 from drakehand import synthetic
-from drakehand.fit.lm_solver import solve_lm
-from drakehand.fit.problem import EndToEndConfig, EndToEndProblem
-from drakehand.fit.program_lowering import build_program, hold_shared_parameters, solve_program
+from drakehand.end_to_end.lm_solver import solve_lm
+from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+from drakehand.end_to_end.program_lowering import build_program, hold_shared_parameters, solve_program
 from drakehand.model import load_model
 
 QUICK = os.environ.get("DRAKEHAND_QUICK") == "1"

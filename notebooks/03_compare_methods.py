@@ -20,10 +20,11 @@
 import os
 from pathlib import Path
 
-from drakehand import metrics, stats, synthetic
-from drakehand.fit.solve import fit_end_to_end
+from drakehand import synthetic
+from drakehand.end_to_end import fit_end_to_end
 from drakehand.model import load_model
-from drakehand.twostage.pipeline import fit_two_stage
+from drakehand.study import metrics, stats
+from drakehand.two_stage import fit_two_stage
 
 QUICK = os.environ.get("DRAKEHAND_QUICK") == "1"
 model = load_model("right")
@@ -39,10 +40,10 @@ print(len(study.recordings), "recordings")
 results = {"two_stage": {}, "end_to_end": {}}
 for participant in study.participants:
     keypoints = {r.name: r.keypoints for r in study.recordings_of(participant.name)}
-    two_stage = fit_two_stage(study.rig, keypoints, model, participant=participant.name)
+    two_stage = fit_two_stage(model, study.rig, keypoints, participant=participant.name)
     results["two_stage"][participant.name] = two_stage
     results["end_to_end"][participant.name] = fit_end_to_end(
-        study.rig, keypoints, model, participant=participant.name, initial=two_stage)
+        model, study.rig, keypoints, participant=participant.name, initial=two_stage)
 for method, by_participant in results.items():
     converged = sum(f.converged for r in by_participant.values() for f in r.recordings)
     print(f"{method}: {converged} of {len(study.recordings)} recordings converged")
@@ -60,18 +61,18 @@ for participant in study.participants:
     truth = {r.name: r.coordinates for r in study.recordings_of(participant.name)}
     hold = {r.name: r.posture_hold for r in study.recordings_of(participant.name)}
     tasks_of = {r.name: r.task for r in study.recordings_of(participant.name)}
-    for method, by_participant in results.items():
+    for by_participant in results.values():
         result = by_participant[participant.name]
-        errors.append(metrics.errors_against_truth(result, truth))
-        pck.append(metrics.pck_table(result, study.rig, keypoints, model))
+        errors.append(metrics.errors_against_truth(model, result, truth))
+        pck.append(metrics.pck_table(model, study.rig, result, keypoints))
         extension.append(metrics.extension_table(result, hold, tasks_of))
-    differences.append(metrics.angle_differences(results["end_to_end"][participant.name],
+    differences.append(metrics.angle_differences(model, results["end_to_end"][participant.name],
                                                  results["two_stage"][participant.name]))
 differences, errors = pd.concat(differences), pd.concat(errors)
 extension = pd.concat(extension)
 pck_recordings = metrics.pck_per_recording(pd.concat(pck))
 pck_recordings["paradigm"] = pck_recordings["recording"].map(lambda n: entries[n].paradigm)
-rotations = errors[~errors["joint"].str.startswith("thorax_t")]
+rotations = errors[errors["unit"] == "deg"]
 print(rotations.groupby("method")["mae"].mean().rename("mean absolute error vs truth (deg)"))
 
 # %% [markdown]
@@ -88,8 +89,8 @@ for model_result in (stats.joint_difference_model(differences), stats.extension_
 # builder on a study written to disk.
 
 # %%
-from drakehand.study import run_study
-from drakehand.synthetic_files import write_synthetic_study
+from drakehand.study.runner import run_study
+from drakehand.synthetic.files import write_synthetic_study
 
 out = Path("out/notebooks/03_study")
 manifest = write_synthetic_study(study, out / "inputs")

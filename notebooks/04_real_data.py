@@ -27,13 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from drakehand.calibration_io import read_calibration
 from drakehand.camera import Camera, CameraRig
-from drakehand.fit.solve import fit_end_to_end
+from drakehand.end_to_end import fit_end_to_end
+from drakehand.io.calibration import read_calibration
+from drakehand.io.keypoint_files import read_openpose
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import load_model
-from drakehand.overlay import overlay_reconstructions
-from drakehand.twostage.pipeline import fit_two_stage
+from drakehand.two_stage import fit_two_stage
+from drakehand.viz.overlay import overlay_reconstructions
 
 QUICK = os.environ.get("DRAKEHAND_QUICK") == "1"
 SHARED = Path(os.environ.get("DRAKEHAND_SHARED_DATA", "../shared/data"))
@@ -50,7 +51,7 @@ model = load_model("right")
 demo = SHARED / "pose2sim_demo"
 rig = read_calibration(demo / "S00_Calibration" / "Calib_qualisys.toml", unit="m")
 trial = demo / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial"
-body = Keypoints2D.from_openpose(
+body = read_openpose(
     {name: trial / "pose-associated" / f"cam{name[-2:]}_json" for name in rig.names}, fps=60)
 holistic = np.load(demo / "derived" / "mediapipe_holistic_balancing.npz")
 xy = holistic["keypoints2d"][:, :, 33:54]  # the right hand, in the 21-point order
@@ -62,14 +63,14 @@ hand = Keypoints2D(np.concatenate([xy, np.where(np.isfinite(xy[..., :1]), 0.8, 0
                    HAND21, body.fps)
 frames = slice(0, 30 if QUICK else 100)
 markers = Keypoints2D.merge_observations(
-    body.to_markers("openpose_body25b", model.marker_names).select(frames=frames),
-    hand.to_markers("hand21", model.marker_names).select(frames=frames))
+    body.to_markers(model, "openpose_body25b").select(frames=frames),
+    hand.to_markers(model, "hand21").select(frames=frames))
 print("observed markers:", [n for n, o in zip(markers.keypoint_names, markers.observed().any(axis=(0, 1))) if o])
 
 # %%
 recordings = {"balancing": markers}
-two_stage = fit_two_stage(rig, recordings, model, participant="S00_P00")
-end_to_end = fit_end_to_end(rig, recordings, model, participant="S00_P00", initial=two_stage)
+two_stage = fit_two_stage(model, rig, recordings, participant="S00_P00")
+end_to_end = fit_end_to_end(model, rig, recordings, participant="S00_P00", initial=two_stage)
 for result in (two_stage, end_to_end):
     fit = result.recording("balancing")
     print(f"{result.method}: converged {fit.converged}, frames solved {fit.frame_ok.mean():.0%}, "
@@ -94,8 +95,8 @@ rig2 = CameraRig(tuple(Camera(f"c{i}", data["K"][i], data["dist"][i], data["R"][
                               tuple(data["image_size_wh"][i])) for i in range(2)))
 xy = data["keypoints2d"][:, : 60 if QUICK else 378]
 hand2 = Keypoints2D(np.concatenate([xy, np.where(np.isfinite(xy[..., :1]), 0.8, 0.0)], -1), rig2.names,
-                    HAND21, float(data["fps"])).to_markers("hand21", model.marker_names)
-result2 = fit_end_to_end(rig2, {"mouse": hand2}, model, participant="handpose3d")
+                    HAND21, float(data["fps"])).to_markers(model, "hand21")
+result2 = fit_end_to_end(model, rig2, {"mouse": hand2}, participant="handpose3d")
 fit2 = result2.recording("mouse")
 print(f"end-to-end: converged {fit2.converged}, median reprojection "
       f"{np.nanmedian(fit2.diagnostics['reprojection_error_px']):.1f} px, hand scale {result2.scales[4]:.2f}")

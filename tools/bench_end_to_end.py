@@ -21,13 +21,13 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand import synthetic as syn
-from drakehand.fit.ceres_lowering import solve_with_ceres
-from drakehand.fit.lm_solver import solve_lm
-from drakehand.fit.problem import EndToEndConfig, EndToEndProblem
-from drakehand.fit.program_lowering import build_program, solve_program
-from drakehand.fit.solve import fit_end_to_end
+from drakehand.end_to_end import fit_end_to_end
+from drakehand.end_to_end.ceres_lowering import solve_with_ceres
+from drakehand.end_to_end.lm_solver import solve_lm
+from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+from drakehand.end_to_end.program_lowering import build_program, solve_program
 from drakehand.model import load_model
-from drakehand.twostage.pipeline import fit_two_stage
+from drakehand.two_stage import fit_two_stage
 
 
 def peak_mb() -> float:
@@ -38,7 +38,7 @@ def single_recording(model) -> dict:
     study = syn.make_study(model, n_participants=1, tasks=("grasp_ball",), seed=11)
     recordings = {r.name: r.keypoints for r in study.recordings}
     start = time.perf_counter()
-    init = fit_two_stage(study.rig, recordings, model)
+    init = fit_two_stage(model, study.rig, recordings)
     t_init = time.perf_counter() - start
     problem = EndToEndProblem(model, study.rig, recordings, EndToEndConfig())
     with threadpool_limits(limits=1):
@@ -56,10 +56,10 @@ def session(model, n_recordings: int) -> tuple[dict, dict]:
     recs = study.recordings[:n_recordings]
     recordings = {r.name: r.keypoints for r in recs}
     start = time.perf_counter()
-    init = fit_two_stage(study.rig, recordings, model)
+    init = fit_two_stage(model, study.rig, recordings)
     t_init = time.perf_counter() - start
     start = time.perf_counter()
-    result = fit_end_to_end(study.rig, recordings, model, initial=init)
+    result = fit_end_to_end(model, study.rig, recordings, initial=init)
     t_fit = time.perf_counter() - start
     row = dict(case=f"session {len(recs)} recordings x 450 frames", solver="lm",
                frames=sum(r.keypoints.n_frames for r in recs), init_seconds=t_init, seconds=t_fit,
@@ -90,7 +90,7 @@ def solvers_side_by_side(model, frames: int = 50, snopt_iterations: int = 300) -
     rec = syn.simulate_recording(model, rig, participant, "asl_b", duration=frames / 30,
                                  repetitions=1, seed=13)
     problem = EndToEndProblem(model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
-    init = fit_two_stage(rig, {rec.name: rec.keypoints}, model)
+    init = fit_two_stage(model, rig, {rec.name: rec.keypoints})
     q0, s0, d0 = [init.recordings[0].coordinates], init.scales, init.offsets
     rows = []
     with threadpool_limits(limits=1):
@@ -120,7 +120,7 @@ def trajectory_choice(model) -> list[dict]:
     study = syn.make_study(model, n_participants=1, tasks=("asl_o", "grasp_bottle"), duration=8.0,
                            seed=14)
     recordings = {r.name: r.keypoints for r in study.recordings}
-    init = fit_two_stage(study.rig, recordings, model)
+    init = fit_two_stage(model, study.rig, recordings)
     q0 = [r.coordinates for r in init.recordings]
     rows = []
     with threadpool_limits(limits=1):

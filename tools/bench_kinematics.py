@@ -99,7 +99,8 @@ def main() -> None:
 
     header = f"{'method':26} {'outputs':36} {'BLAS':>8} {'frames':>7} {'ms/call':>9} {'frames/s':>10}"
     print(f"kinematics of {len(markers)} markers, {model.n_coordinates} coordinates, "
-          f"{len(model.scale_group_names)} scales, {os.cpu_count()} cores, {platform.processor() or platform.machine()}")
+          f"{len(model.scale_group_names)} scales, {os.cpu_count()} cores, "
+          f"{platform.processor() or platform.machine()}")
     print(header)
     print("-" * len(header))
     for r in rows:

@@ -20,13 +20,14 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand import synthetic as syn
-from drakehand.calibration_io import read_calibration
+from drakehand.io.calibration import read_calibration
+from drakehand.io.keypoint_files import read_openpose
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import load_model
-from drakehand.twostage.filtering import filter_trajectories
-from drakehand.twostage.inverse_kinematics import IKConfig, solve_ik
-from drakehand.twostage.pipeline import TwoStageConfig, fit_two_stage
-from drakehand.twostage.triangulation import triangulate
+from drakehand.two_stage import TwoStageConfig, fit_two_stage
+from drakehand.two_stage.filtering import filter_trajectories
+from drakehand.two_stage.inverse_kinematics import IKConfig, solve_ik
+from drakehand.two_stage.triangulation import triangulate
 
 SHARED = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 
@@ -69,7 +70,7 @@ def accuracy(model) -> dict:
     study = syn.make_study(model, n_participants=1, tasks=syn.TASKS, seed=3)
     recordings = {r.name: r.keypoints for r in study.recordings}
     start = time.perf_counter()
-    result = fit_two_stage(study.rig, recordings, model, TwoStageConfig(), participant="P01")
+    result = fit_two_stage(model, study.rig, recordings, TwoStageConfig(), participant="P01")
     seconds = time.perf_counter() - start
     per_task, per_joint = {}, []
     for fit, rec in zip(result.recordings, study.recordings):
@@ -95,7 +96,7 @@ def real_triangulation() -> list[dict]:
     demo = SHARED / "pose2sim_demo"
     rig = read_calibration(demo / "S00_Calibration" / "Calib_qualisys.toml", unit="m")
     trial = demo / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial"
-    body = Keypoints2D.from_openpose(
+    body = read_openpose(
         {name: trial / "pose-associated" / f"cam{name[-2:]}_json" for name in rig.names}, fps=60)
     holistic = np.load(demo / "derived" / "mediapipe_holistic_balancing.npz")
     xy = holistic["keypoints2d"][:, :, 33:54]  # right hand, 21 points, NaN = missing
@@ -131,7 +132,7 @@ def real_triangulation() -> list[dict]:
 
 
 def _config_without_confidence():
-    from drakehand.twostage.triangulation import TriangulationConfig
+    from drakehand.two_stage.triangulation import TriangulationConfig
     return TriangulationConfig(min_confidence=0.0, weight_by_confidence=False)
 
 

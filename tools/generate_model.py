@@ -1,4 +1,4 @@
-"""Render models/arm_hand_parameters.toml into models/arm_hand_right.sdf and arm_hand_left.sdf.
+"""Render the model's parameter table into arm_hand_right.sdf and arm_hand_left.sdf (drakehand/model/data/).
 
 Usage: python tools/generate_model.py [--check]
   --check  exit 1 (and write nothing) if the committed files differ from the table.
@@ -9,11 +9,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from drakehand.model_table import DEFAULT_TABLE_PATH, MODELS_DIR, ModelTable
+from drakehand.model.data_files import data_dir, parameter_table_path
+from drakehand.model.table import ModelTable
 
 
 def rendered_models() -> dict[str, str]:
-    right = ModelTable.from_toml(DEFAULT_TABLE_PATH)
+    right = ModelTable.from_toml(parameter_table_path())
     return {
         "arm_hand_right.sdf": right.to_sdformat(),
         "arm_hand_left.sdf": right.mirrored().to_sdformat(),
@@ -26,7 +27,7 @@ def main() -> int:
     args = parser.parse_args()
     stale = []
     for name, text in rendered_models().items():
-        path = MODELS_DIR / name
+        path = data_dir() / name
         current = path.read_text() if path.exists() else None
         if current != text:
             stale.append(name)

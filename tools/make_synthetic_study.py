@@ -12,7 +12,7 @@ import sys
 
 from drakehand import synthetic
 from drakehand.model import load_model
-from drakehand.synthetic_files import write_synthetic_study
+from drakehand.synthetic.files import write_synthetic_study
 
 
 def main() -> int:

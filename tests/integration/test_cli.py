@@ -6,9 +6,9 @@ import sys
 import numpy as np
 
 from drakehand import synthetic as syn
-from drakehand.calibration_io import read_calibration
 from drakehand.cli import main
-from drakehand.keypoints import Keypoints2D
+from drakehand.io.calibration import read_calibration
+from drakehand.io.keypoint_files import read_mmpose
 
 
 def test_demo_writes_a_study_and_its_report(tmp_path, capsys):
@@ -19,7 +19,7 @@ def test_demo_writes_a_study_and_its_report(tmp_path, capsys):
     assert "P02_grasp_ball_1" in text and "34 coordinates" in text and "end-to-end" in text
     assert f"report: {out / 'results' / 'report.html'}" in text
     rig = read_calibration(out / "study" / "calibration.toml", unit="mm")
-    kp = Keypoints2D.from_mmpose({c: out / "study" / "keypoints" / "P01_asl_b_1" / f"{c}.json"
+    kp = read_mmpose({c: out / "study" / "keypoints" / "P01_asl_b_1" / f"{c}.json"
                                   for c in rig.names}, fps=30)
     assert kp.camera_names == rig.names and kp.data.shape == (8, 60, 28, 3)
     assert np.isfinite(kp.uv[kp.observed()]).all()
@@ -38,10 +38,9 @@ def test_help_runs_as_a_command():
 
 
 def test_two_stage_and_fit_commands_read_files_and_write_outputs(tmp_path, capsys):
-    from drakehand.results_io import read_reconstruction_json
-
+    from drakehand.io.results_files import read_reconstruction_json
     from drakehand.model import load_model
-    from drakehand.synthetic_files import write_synthetic_study
+    from drakehand.synthetic.files import write_synthetic_study
 
     model = load_model()
     demo = tmp_path / "study"
@@ -58,7 +57,7 @@ def test_two_stage_and_fit_commands_read_files_and_write_outputs(tmp_path, capsy
     assert main(["compare", str(out / "end_to_end" / "reconstruction.json"),
                  str(out / "two_stage" / "reconstruction.json"), "--csv", str(tmp_path / "d.csv")]) == 0
     assert "end_to_end vs two_stage, 1 recordings" in capsys.readouterr().out
-    assert (tmp_path / "d.csv").read_text().startswith("recording,participant,joint,abs_diff")
+    assert (tmp_path / "d.csv").read_text().startswith("recording,participant,joint,group,unit,abs_diff,n\n")
     mot = (out / "end_to_end" / "P01_asl_b_1.mot").read_text().splitlines()
     assert mot[4] == "inDegrees=yes" and mot[6].split("\t")[:3] == ["time", "thorax_tx", "thorax_ty"]
     assert (out / "two_stage" / "P01_asl_b_1_markers.trc").read_text().startswith("PathFileType\t4")

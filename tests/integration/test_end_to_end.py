@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 
 from drakehand import synthetic as syn
-from drakehand.fit.ceres_lowering import solve_with_ceres
-from drakehand.fit.lm_solver import solve_lm
-from drakehand.fit.problem import EndToEndConfig, EndToEndProblem
-from drakehand.fit.program_lowering import build_program, hold_shared_parameters, solve_program
-from drakehand.fit.solve import fit_end_to_end
+from drakehand.end_to_end import fit_end_to_end
+from drakehand.end_to_end.ceres_lowering import solve_with_ceres
+from drakehand.end_to_end.lm_solver import solve_lm
+from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+from drakehand.end_to_end.program_lowering import build_program, hold_shared_parameters, solve_program
 from drakehand.keypoints import Keypoints2D
-from drakehand.twostage.pipeline import fit_two_stage
+from drakehand.two_stage import fit_two_stage
 
 NOISE_ONLY = syn.KeypointNoise(pixel_sigma=1.0, finger_swap_probability=0, hand_swap_probability=0,
                                dropout_probability=0, occluded_displacement_probability=0)
@@ -24,7 +24,7 @@ def test_noise_only_keypoints_recover_coordinates_scales_and_offsets(right_model
     recordings = [syn.simulate_recording(right_model, rig, participant, task, duration=8.0,
                                          noise=NOISE_ONLY, seed=i)
                   for i, task in enumerate(("asl_b", "asl_o", "grasp_ball", "drinking"))]
-    result = fit_end_to_end(rig, {r.name: r.keypoints for r in recordings}, right_model)
+    result = fit_end_to_end(right_model, rig, {r.name: r.keypoints for r in recordings})
     assert result.converged and result.method == "end_to_end"
     errors = np.concatenate([np.degrees(np.abs(f.coordinates - r.coordinates))[:, 3:]
                              for f, r in zip(result.recordings, recordings)])
@@ -43,7 +43,7 @@ def realistic_study(right_model):
 
 def test_every_task_converges_with_noise_outliers_and_occlusion(right_model, realistic_study):
     recordings = {r.name: r.keypoints for r in realistic_study.recordings}
-    result = fit_end_to_end(realistic_study.rig, recordings, right_model)
+    result = fit_end_to_end(right_model, realistic_study.rig, recordings)
     assert result.converged
     for fit, rec in zip(result.recordings, realistic_study.recordings):
         assert fit.converged and np.isfinite(fit.coordinates).all()
@@ -61,9 +61,9 @@ def test_converges_where_the_two_stage_method_failed(right_model, realistic_stud
     sparse = Keypoints2D(data, rec.keypoints.camera_names, rec.keypoints.keypoint_names, 30)
     other = realistic_study.recordings[0]
     recordings = {"sparse": sparse, other.name: other.keypoints}
-    two_stage = fit_two_stage(realistic_study.rig, recordings, right_model)
+    two_stage = fit_two_stage(right_model, realistic_study.rig, recordings)
     assert not two_stage.recording("sparse").converged
-    result = fit_end_to_end(realistic_study.rig, recordings, right_model, initial=two_stage)
+    result = fit_end_to_end(right_model, realistic_study.rig, recordings, initial=two_stage)
     assert result.converged
     fit = result.recording("sparse")
     error = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, 6:13]  # arm coordinates
@@ -113,7 +113,7 @@ def test_ceres_reaches_the_lm_optimum(small_problem, right_model):
     cold = solve_with_ceres(problem, [q0], np.ones(6), right_model.default_offsets())
     assert lm.converged and cold.converged
     assert abs(cold.final_cost - lm.final_cost) / lm.final_cost < 1e-3
-    assert cold.cache_misses == 0  # every frame block was served from the batch
+    assert cold.details["cache_misses"] == 0  # every frame block was served from the batch
 
 
 @pytest.mark.parametrize("solver", ["snopt", "ipopt"])

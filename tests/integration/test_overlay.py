@@ -5,18 +5,19 @@ import numpy as np
 import pytest
 
 from drakehand import synthetic as syn
-from drakehand.calibration_io import read_calibration
 from drakehand.camera import Camera, CameraRig
+from drakehand.io.calibration import read_calibration
+from drakehand.io.keypoint_files import read_openpose
 from drakehand.keypoints import Keypoints2D
-from drakehand.overlay import BGR, overlay_reconstructions, write_overlay
-from drakehand.twostage.pipeline import fit_two_stage
-from drakehand.twostage.triangulation import TriangulationConfig, triangulate
+from drakehand.two_stage import fit_two_stage
+from drakehand.two_stage.triangulation import TriangulationConfig, triangulate
+from drakehand.viz.overlay import BGR, overlay_reconstructions, write_overlay
 
 
 def test_both_methods_on_a_blank_canvas(right_model, tmp_path):
     study = syn.make_study(right_model, n_participants=1, tasks=("asl_b",), duration=1.0, seed=2)
     rec = study.recordings[0]
-    result = fit_two_stage(study.rig, {rec.name: rec.keypoints}, right_model)
+    result = fit_two_stage(right_model, study.rig, {rec.name: rec.keypoints})
     out = overlay_reconstructions(right_model, study.rig, "cam_2", [result], rec.name,
                                   tmp_path / "o.mp4", keypoints=rec.keypoints, png_frames=[0, 15])
     capture = cv2.VideoCapture(str(out["mp4"]))
@@ -58,7 +59,7 @@ def test_on_the_pose2sim_videos(shared_data, tmp_path):
     demo = shared_data / "pose2sim_demo"
     rig = read_calibration(demo / "S00_Calibration" / "Calib_qualisys.toml", unit="m")
     trial = demo / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial"
-    kp = Keypoints2D.from_openpose({n: trial / "pose-associated" / f"cam{n[-2:]}_json" for n in rig.names},
+    kp = read_openpose({n: trial / "pose-associated" / f"cam{n[-2:]}_json" for n in rig.names},
                                    fps=60).select(frames=slice(0, 20))
     tri = triangulate(rig, kp)
     uv = rig.project(np.nan_to_num(tri.points))

@@ -5,10 +5,10 @@ import shutil
 
 import pytest
 
-from drakehand import study as study_module
 from drakehand import synthetic as syn
-from drakehand.study import StudyManifest, run_study
-from drakehand.synthetic_files import write_synthetic_study
+from drakehand.study import runner as study_module
+from drakehand.study.runner import StudyManifest, run_study
+from drakehand.synthetic.files import write_synthetic_study
 
 
 @pytest.fixture(scope="module")

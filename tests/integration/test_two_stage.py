@@ -5,7 +5,7 @@ import pytest
 
 from drakehand import synthetic as syn
 from drakehand.keypoints import Keypoints2D
-from drakehand.twostage.pipeline import TwoStageConfig, fit_two_stage
+from drakehand.two_stage import TwoStageConfig, fit_two_stage
 
 
 @pytest.fixture(scope="module")
@@ -17,7 +17,7 @@ def clean_study(right_model):
 def test_clean_keypoints_recover_coordinates_within_two_degrees(right_model, clean_study):
     participant = clean_study.participants[0]
     recordings = {r.name: r.keypoints for r in clean_study.recordings}
-    result, stages = fit_two_stage(clean_study.rig, recordings, right_model, participant="P01",
+    result, stages = fit_two_stage(right_model, clean_study.rig, recordings, participant="P01",
                                    scales=participant.scales, offsets=participant.offsets,
                                    config=TwoStageConfig(filter=_no_filter()), return_stages=True)
     assert result.method == "two_stage" and result.converged
@@ -32,7 +32,7 @@ def test_clean_keypoints_recover_coordinates_within_two_degrees(right_model, cle
 
 
 def _no_filter():
-    from drakehand.twostage.filtering import FilterConfig
+    from drakehand.two_stage.filtering import FilterConfig
     return FilterConfig(median_window=1)
 
 
@@ -44,9 +44,9 @@ def test_scaling_recovers_scales_without_offsets(right_model):
     recordings = {t: syn.simulate_recording(right_model, rig, participant, t, duration=4.0,
                                             noise=syn.KeypointNoise.none(), seed=i).keypoints
                   for i, t in enumerate(("asl_l", "drinking"))}
-    from drakehand.twostage.scaling import ScalingConfig
+    from drakehand.two_stage.scaling import ScalingConfig
     config = TwoStageConfig(filter=_no_filter(), scaling=ScalingConfig(fit_offsets=False))
-    result = fit_two_stage(rig, recordings, right_model, config=config)
+    result = fit_two_stage(right_model, rig, recordings, config=config)
     np.testing.assert_allclose(result.scales, participant.scales, atol=1e-3)
 
 
@@ -56,11 +56,11 @@ def test_fitting_offsets_reduces_marker_error_when_markers_are_offset(right_mode
     recordings = {t: syn.simulate_recording(right_model, rig, participant, t, duration=4.0,
                                             noise=syn.KeypointNoise.none(), seed=i).keypoints
                   for i, t in enumerate(("asl_b", "grasp_ball"))}
-    from drakehand.twostage.scaling import ScalingConfig
+    from drakehand.two_stage.scaling import ScalingConfig
     errors = {}
     for fit_offsets in (False, True):
         config = TwoStageConfig(filter=_no_filter(), scaling=ScalingConfig(fit_offsets=fit_offsets))
-        result = fit_two_stage(rig, recordings, right_model, config=config)
+        result = fit_two_stage(right_model, rig, recordings, config=config)
         errors[fit_offsets] = np.mean([np.nanmedian(f.diagnostics["marker_error_mm"]) for f in result.recordings])
     assert errors[True] < 0.5 * errors[False]
 
@@ -71,8 +71,9 @@ def test_a_recording_with_most_keypoints_missing_is_not_converged(right_model, c
     data[:, 30:, 5:] = np.nan  # after frame 30 only 5 keypoints remain
     broken = Keypoints2D(data, rec.keypoints.camera_names, rec.keypoints.keypoint_names, 30)
     participant = clean_study.participants[0]
-    result = fit_two_stage(clean_study.rig, {"broken": broken, "fine": clean_study.recordings[1].keypoints},
-                           right_model, scales=participant.scales, offsets=participant.offsets)
+    result = fit_two_stage(right_model, clean_study.rig,
+                           {"broken": broken, "fine": clean_study.recordings[1].keypoints},
+                           scales=participant.scales, offsets=participant.offsets)
     broken_fit, fine_fit = result.recordings
     assert not broken_fit.converged and "frames failed" in broken_fit.message
     assert np.isnan(broken_fit.coordinates[30:]).all()

@@ -7,15 +7,15 @@ import cv2
 import pytest
 
 from drakehand import synthetic as syn
-from drakehand.twostage.pipeline import fit_two_stage
-from drakehand.viz import show_reconstructions, start_meshcat
+from drakehand.two_stage import fit_two_stage
+from drakehand.viz.meshcat_scene import show_reconstructions, start_meshcat
 
 
 @pytest.fixture(scope="module")
 def scene(right_model, tmp_path_factory):
     study = syn.make_study(right_model, n_participants=1, tasks=("grasp_ball",), duration=1.0, seed=1)
     rec = study.recordings[0]
-    result = fit_two_stage(study.rig, {rec.name: rec.keypoints}, right_model)
+    result = fit_two_stage(right_model, study.rig, {rec.name: rec.keypoints})
     participant = study.participants[0]
     path = tmp_path_factory.mktemp("scene") / "scene.html"
     meshcat = start_meshcat()

@@ -1,6 +1,5 @@
-"""Keypoints2D: schema checks, readers (OpenPose, MMPose, npz, CSV), writers, marker mapping."""
+"""Keypoints2D: schema checks, selection, mapping onto model markers."""
 
-import json
 
 import numpy as np
 import pytest
@@ -23,7 +22,8 @@ def test_missing_is_normalised_and_shape_errors():
     kp = Keypoints2D(data, ("a",), ("x", "y"), 30)
     assert np.isnan(kp.uv[0, 0, 0]).all() and kp.confidence[0, 1, 1] == 0
     assert kp.observed().sum() == 2
-    with pytest.raises(ValueError, match=r"data: expected shape \(n_cameras, n_frames, n_keypoints, 3\), got \(2, 2, 3\)"):
+    with pytest.raises(ValueError,
+                       match=r"data: expected shape \(n_cameras, n_frames, n_keypoints, 3\), got \(2, 2, 3\)"):
         Keypoints2D(np.ones((2, 2, 3)), ("a", "b"), ("x", "y"), 30)
     with pytest.raises(ValueError, match="keypoint_names: expected 2 names, got 1"):
         Keypoints2D(data, ("a",), ("x",), 30)
@@ -46,133 +46,19 @@ def test_threshold_and_select():
         kp.select(cameras=["cam_9"])
 
 
-def test_npz_and_csv_round_trips(tmp_path):
-    kp = make_keypoints()
-    back = Keypoints2D.from_npz(kp.to_npz(tmp_path / "k.npz"))
-    np.testing.assert_array_equal(back.data, kp.data)
-    assert (back.camera_names, back.keypoint_names, back.fps) == (kp.camera_names, kp.keypoint_names, 30.0)
-    back = Keypoints2D.from_csv(kp.to_csv(tmp_path / "k.csv"), fps=30.0,
-                                keypoint_names=kp.keypoint_names, n_frames=kp.n_frames)
-    np.testing.assert_allclose(back.data, kp.data)
-    assert back.camera_names == kp.camera_names
-
-
-def test_bad_files_name_the_file(tmp_path):
-    path = tmp_path / "k.csv"
-    path.write_text("camera,frame,keypoint,u,v\ncam_0,0,a,1,2\n")
-    with pytest.raises(ValueError, match=r"k\.csv: missing columns \['confidence'\]"):
-        Keypoints2D.from_csv(path, fps=30)
-    path.write_text("camera,frame,keypoint,u,v,confidence\ncam_0,0.5,a,1,2,1\n")
-    with pytest.raises(ValueError, match=r"k\.csv: column 'frame': expected integers >= 0"):
-        Keypoints2D.from_csv(path, fps=30)
-    np.savez(tmp_path / "k.npz", something=np.zeros(3))
-    with pytest.raises(ValueError, match=r"k\.npz: missing arrays \['keypoints'"):
-        Keypoints2D.from_npz(tmp_path / "k.npz")
-    np.savez(tmp_path / "p.npz", keypoints=np.zeros((1, 1, 1, 3)), camera_names=np.array([{"a": 1}]),
-             keypoint_names=np.array(["k"]), fps=np.array(30.0))
-    with pytest.raises(ValueError, match=r"p\.npz"):
-        Keypoints2D.from_npz(tmp_path / "p.npz")  # object arrays need pickles: refused
-
-
-def write_openpose(folder, frames, n=25, people_per_frame=1):
-    folder.mkdir(parents=True)
-    truth = {}
-    for f in frames:
-        people = []
-        for p in range(people_per_frame):
-            pts = np.c_[rng.uniform(0, 1000, (n, 2)), np.full(n, 0.3 + 0.3 * p)]
-            pts[3] = 0.0  # undetected keypoint
-            people.append({"person_id": [-1], "pose_keypoints_2d": pts.ravel().tolist()})
-            truth[f] = pts  # the last (most confident) person is the best
-        (folder / f"video_{f:012d}_keypoints.json").write_text(json.dumps({"version": 1.3, "people": people}))
-    return truth
-
-
-def test_openpose_folders(tmp_path):
-    t0 = write_openpose(tmp_path / "cam_10", [0, 1, 2], people_per_frame=2)
-    t1 = write_openpose(tmp_path / "cam_2", [0, 2])  # frame 1 absent
-    kp = Keypoints2D.from_openpose({"cam_2": tmp_path / "cam_2", "cam_10": tmp_path / "cam_10"}, fps=60)
-    assert kp.data.shape == (2, 3, 25, 3)
-    assert kp.keypoint_names[10] == "RWrist"  # 25 points default to BODY_25B names
-    np.testing.assert_allclose(kp.data[1, 2, 5], t0[2][5])
-    np.testing.assert_allclose(kp.data[0, 2, 0], t1[2][0])
-    assert not kp.observed()[0, 1].any()  # absent file -> missing frame
-    assert not kp.observed()[:, :, 3].any()  # 0, 0, 0 -> missing
-    first = Keypoints2D.from_openpose({"a": tmp_path / "cam_10"}, fps=60, person=0)
-    np.testing.assert_allclose(first.confidence[0, 0, 0], 0.3)
-
-
-def test_openpose_errors(tmp_path):
-    (tmp_path / "cam").mkdir()
-    (tmp_path / "cam" / "f_0.json").write_text("{broken")
-    with pytest.raises(ValueError, match=r"f_0\.json: not valid JSON"):
-        Keypoints2D.from_openpose([tmp_path / "cam"], fps=30)
-    (tmp_path / "cam" / "f_0.json").write_text(json.dumps({"people": [{"pose_keypoints_2d": [1, 2]}]}))
-    with pytest.raises(ValueError, match=r"f_0\.json: people\[0\]\.pose_keypoints_2d: expected x, y, c triplets"):
-        Keypoints2D.from_openpose([tmp_path / "cam"], fps=30)
-    (tmp_path / "empty").mkdir()
-    with pytest.raises(ValueError, match=r"empty: no \.json files"):
-        Keypoints2D.from_openpose([tmp_path / "empty"], fps=30)
-
-
-def mmpose_instances(n, score):
-    return [{"keypoints": rng.uniform(0, 500, (n, 2)).tolist(), "keypoint_scores": [score] * n,
-             "bbox": [[0, 0, 1, 1]], "bbox_score": 0.9}]
-
-
-def test_mmpose_layouts(tmp_path):
-    video = [{"frame_id": i, "instances": mmpose_instances(21, 0.8) + mmpose_instances(21, 0.2)}
-             for i in range(4)]
-    (tmp_path / "cam_0.json").write_text(json.dumps(video))
-    demo = {"meta_info": {"keypoint_id2name": {str(i): f"p{i}" for i in range(21)}},
-            "instance_info": [{"frame_id": i, "instances": mmpose_instances(21, 0.5)} for i in range(4)]}
-    (tmp_path / "cam_1.json").write_text(json.dumps(demo))
-    kp = Keypoints2D.from_mmpose([tmp_path / "cam_0.json", tmp_path / "cam_1.json"], fps=30)
-    assert kp.camera_names == ("cam_0", "cam_1") and kp.data.shape == (2, 4, 21, 3)
-    assert kp.keypoint_names[0] == "p0"  # from meta_info
-    np.testing.assert_allclose(kp.data[0, 2, :, :2], video[2]["instances"][0]["keypoints"])
-    np.testing.assert_allclose(kp.confidence[0], 0.8)  # the best instance
-    hand = Keypoints2D.from_mmpose([tmp_path / "cam_0.json"], fps=30, convention="hand21")
-    assert hand.keypoint_names[8] == "index_finger_tip"
-    folder = tmp_path / "cam_2"
-    folder.mkdir()
-    for i in (0, 3):
-        (folder / f"frame_{i:04d}.json").write_text(json.dumps(mmpose_instances(21, 0.7)))
-    images = Keypoints2D.from_mmpose({"cam_2": folder}, fps=30)
-    assert images.n_frames == 4 and not images.observed()[0, 1].any()
-    (tmp_path / "bad.json").write_text(json.dumps([{"frame_id": 0, "instances": [{"keypoints": [[1, 2]],
-                                                                                 "keypoint_scores": [1, 1]}]}]))
-    with pytest.raises(ValueError, match=r"bad\.json: \[0\]: instances\[0\]: expected keypoints"):
-        Keypoints2D.from_mmpose([tmp_path / "bad.json"], fps=30)
-
-
-def test_to_markers(right_model):
+def test_to_markers_takes_the_side_from_the_model(right_model, left_model):
     names = ("RShoulder", "RElbow", "RWrist", "LWrist")
     data = np.ones((2, 3, 4, 3))
     for k in range(4):
         data[:, :, k, 0] = k
     kp = Keypoints2D(data, ("a", "b"), names, 30)
-    markers = kp.to_markers("openpose_body25b", right_model.marker_names, side="right")
+    markers = kp.to_markers(right_model, "openpose_body25b")
     assert markers.keypoint_names == right_model.marker_names
     observed = [n for n, o in zip(markers.keypoint_names, markers.observed()[0, 0]) if o]
     assert sorted(observed) == ["elbow", "shoulder", "wrist_center"]
     assert markers.uv[0, 0, right_model.marker_index("wrist_center"), 0] == 2
-    left = kp.to_markers("openpose_body25b", right_model.marker_names, side="left")
-    assert left.uv[0, 0, right_model.marker_index("wrist_center"), 0] == 3
+    left = kp.to_markers(left_model, "openpose_body25b")
+    assert left.keypoint_names == left_model.marker_names
+    assert left.uv[0, 0, left_model.marker_index("wrist_center"), 0] == 3  # LWrist
     with pytest.raises(ValueError, match="none of its input keypoints"):
-        kp.to_markers("hand21", right_model.marker_names)
-
-
-@pytest.mark.shared_data
-def test_reads_pose2sim_openpose_folders(shared_data):
-    trial = shared_data / "pose2sim_demo" / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial"
-    folders = {f"cam_0{i}": trial / "pose-associated" / f"cam0{i}_json" for i in range(1, 5)}
-    kp = Keypoints2D.from_openpose(folders, fps=60)
-    assert kp.data.shape == (4, 100, 25, 3)
-    reference = np.load(shared_data / "pose2sim_demo" / "derived" / "pose2sim_s00_arrays.npz")
-    expected = reference["balancing_keypoints2d"]
-    observed = expected[..., 2] > 0
-    np.testing.assert_array_equal(kp.observed(), observed)
-    np.testing.assert_allclose(kp.data[observed], expected[observed], atol=1e-9)
-    assert not kp.observed()[2, 52].any()  # cam03.0052.json holds an empty person {}
-    assert list(kp.keypoint_names) == [str(n) for n in reference["keypoint_names"]]
+        kp.to_markers(right_model, "hand21")

@@ -1,0 +1,116 @@
+"""``fit_end_to_end``: the end-to-end fit of one recording or a whole participant session."""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Mapping
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from drakehand.camera import CameraRig
+from drakehand.end_to_end.ceres_lowering import solve_with_ceres
+from drakehand.end_to_end.lm_solver import solve_lm
+from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+from drakehand.end_to_end.program_lowering import solve_with_program
+from drakehand.keypoints import Keypoints2D
+from drakehand.model import ArmHandModel
+from drakehand.model.reprojection import reprojection_diagnostics
+from drakehand.result import Reconstruction, RecordingFit, SolverReport
+from drakehand.two_stage import TwoStageConfig, fit_two_stage
+
+if TYPE_CHECKING:
+    from drakehand.end_to_end.outcome import SolverOutcome
+
+# Every solver takes (problem, q0, scales0, offsets0) and returns a SolverOutcome.
+_SOLVE = {"lm": solve_lm, "ceres": solve_with_ceres, "snopt": solve_with_program,
+          "ipopt": solve_with_program}
+
+
+def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
+                   config: EndToEndConfig = EndToEndConfig(), *, participant: str = "participant",
+                   initial: Reconstruction | None = None,
+                   two_stage_config: TwoStageConfig | None = None,
+                   verbose: bool = False) -> Reconstruction:
+    """Fit trajectories of every recording and the participant's shared scales and offsets.
+
+    Args:
+        model: the arm + hand model.
+        rig: the cameras, in the keypoints' camera order.
+        recordings: name -> keypoints named after model markers (``Keypoints2D.to_markers``).
+        config: options (solver, loss, priors, ...).
+        initial: a reconstruction to start from (required when config.initialization == "given");
+            by default the two-stage method provides it.
+        two_stage_config: options of the two-stage initialisation.
+
+    Returns:
+        a Reconstruction (method "end_to_end"); ``report.converged`` says whether the solver
+        reached its tolerance, and every recording carries that flag.
+
+    Initialisation: the two-stage result (triangulation, scaling, IK), its failed frames filled
+    from their valid neighbours. Recordings where the two-stage method did not converge first get a
+    coarse fit with the digits held (thorax, arm and wrist placed), then the full fit.
+    """
+    problem = EndToEndProblem(model, rig, dict(recordings), config)
+    start = time.perf_counter()
+    with threadpool_limits(limits=1):
+        if initial is None:
+            if config.initialization == "given":
+                raise ValueError("initialization 'given' needs an initial reconstruction")
+            initial = fit_two_stage(model, rig, recordings, two_stage_config or TwoStageConfig(),
+                                    participant=participant)
+        init_seconds = time.perf_counter() - start
+        q0, weak = _initial_trajectories(model, problem, initial)
+        scales0, offsets0 = np.asarray(initial.scales), np.asarray(initial.offsets)
+        messages = [f"initialised from {initial.method} in {init_seconds:.1f} s"]
+        if weak:
+            digits = model.coordinates_in(*model.digit_groups)
+            coarse = solve_lm(problem, q0, scales0, offsets0, hold_coordinates=digits)
+            q0 = coarse.q
+            messages.append(f"coarse start (digits held) for {len(weak)} recording(s) the "
+                            f"initialisation did not solve: {', '.join(weak)}")
+        outcome: SolverOutcome = _SOLVE[config.solver](problem, q0, scales0, offsets0,
+                                                       verbose=verbose)
+    messages.append(outcome.message)
+    report = SolverReport(solver=config.solver, status=outcome.status, iterations=outcome.iterations,
+                          final_cost=outcome.final_cost, seconds=time.perf_counter() - start,
+                          converged=outcome.converged, message="; ".join(messages))
+    fits = []
+    for r, rec in enumerate(problem.recordings):
+        q = outcome.q[r]
+        frame_cost = problem.reprojection(r, q, outcome.scales, outcome.offsets,
+                                          jacobians=False).frame_cost()
+        diagnostics = reprojection_diagnostics(model, rig, q, outcome.scales, outcome.offsets,
+                                               rec.keypoints)
+        fits.append(RecordingFit(
+            name=rec.name, times=rec.keypoints.times, coordinates=q,
+            coordinate_names=model.coordinate_names,
+            frame_ok=(rec.weights > 0).any(axis=(0, 2)),
+            diagnostics={**diagnostics, "frame_cost": frame_cost},
+            converged=outcome.converged,
+            message="" if outcome.converged else f"solver did not converge: {outcome.message}"))
+    return Reconstruction(method="end_to_end", participant=participant, side=model.side,
+                          scale_group_names=model.scale_group_names, scales=outcome.scales,
+                          marker_names=model.marker_names, offsets=outcome.offsets,
+                          recordings=tuple(fits), report=report)
+
+
+def _initial_trajectories(model: ArmHandModel, problem: EndToEndProblem, initial: Reconstruction
+                          ) -> tuple[list[np.ndarray], list[str]]:
+    """Per-recording starting trajectories (failed frames filled); names of weak recordings."""
+    q0, weak = [], []
+    for rec in problem.recordings:
+        fit = initial.recording(rec.name)
+        q = np.array(fit.coordinates)
+        valid = np.isfinite(q).all(axis=1)
+        if not fit.converged or not valid.all():
+            if not fit.converged:
+                weak.append(rec.name)
+            if valid.any():
+                frames = np.arange(len(q))
+                for i in range(q.shape[1]):
+                    q[~valid, i] = np.interp(frames[~valid], frames[valid], q[valid, i])
+            else:
+                q[:] = model.neutral_coordinates()
+        q0.append(np.clip(q, model.lower_limits, model.upper_limits))
+    return q0, weak

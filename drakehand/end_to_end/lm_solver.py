@@ -1,0 +1,362 @@
+"""Structured Levenberg-Marquardt for :class:`EndToEndProblem` (the default solver).
+
+The same residuals as the Ceres and MathematicalProgram lowerings, solved with the structure of
+the problem in mind:
+
+- the Gauss-Newton model uses Ceres' treatment of robust losses (for Huber and Cauchy, whose
+  rho'' <= 0, the residuals and Jacobians are scaled by sqrt(rho')), and the exact robust cost
+  decides whether a step is accepted;
+- the Hessian of a recording's trajectory variables (a coordinate vector per frame, or B-spline
+  control points) is block banded (coupled by the second differences and by the spline's support);
+  grouping the variables makes it block tri-diagonal, factorised by a block Cholesky recursion with
+  dense LAPACK calls;
+- the shared scales and offsets are solved by a Schur complement over all recordings;
+- bounds are exact: variables at a bound whose gradient points outward are held for the step, and
+  steps are projected onto the box.
+
+The kinematics of all frames is evaluated in one batch per linearisation.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.lapack import dpotrf, dtrtrs
+
+from drakehand.end_to_end.outcome import SolverOutcome
+from drakehand.end_to_end.problem import EndToEndProblem
+
+
+@dataclass
+class _Linearization:
+    """Normal-equation pieces at the current point (H, g of 0.5 * objective) in the trajectory
+    variables: per recording the banded blocks Hb[d][i] = H(v_i, v_{i+d}), d = 0..bandwidth."""
+
+    H_bands: list  # per recording: list of (n - d, n_q, n_q), n_q coordinates per variable
+    g_vars: list  # per recording (n, n_q), reprojection + smoothness
+    H_vy: list  # per recording (n, n_q, m)
+    H_yy: np.ndarray  # (m, m)
+    g_y: np.ndarray  # (m,)
+
+
+def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
+             offsets0: np.ndarray, *, hold_coordinates: np.ndarray | None = None,
+             verbose: bool = False) -> SolverOutcome:
+    """Solve from q0 (per recording (F, n_coordinates)), scales0 (n_scale_groups,) and offsets0
+    (n_markers, 3).
+
+    Args:
+        hold_coordinates: indices of coordinates kept at their initial values (e.g. the hand
+            while the arm is placed, in a coarse-to-fine start).
+
+    Returns:
+        the outcome; ``q`` are the coordinates of every frame (for B-splines: the curve).
+    """
+    config, model = problem.config, problem.model
+    start = time.perf_counter()
+    bounds = problem.bounds()
+    lo_q, hi_q = bounds["q"]
+    V = [np.clip(basis.fit(np.clip(np.asarray(q, float), lo_q, hi_q)), lo_q, hi_q)
+         for basis, q in zip(problem.bases, q0)]
+    v_lo = [np.broadcast_to(lo_q, v.shape).copy() for v in V]
+    v_hi = [np.broadcast_to(hi_q, v.shape).copy() for v in V]
+    if hold_coordinates is not None and len(hold_coordinates):
+        held = np.asarray(hold_coordinates)
+        for v, lo, hi in zip(V, v_lo, v_hi):
+            lo[:, held] = hi[:, held] = v[:, held]
+    G, M = len(model.scale_group_names), model.n_markers
+    y_lo = np.r_[bounds["scales"][0], bounds["offsets"][0]]
+    y_hi = np.r_[bounds["scales"][1], bounds["offsets"][1]]
+    y_free_base = np.r_[np.full(G, config.fit_scales), np.full(3 * M, config.fit_offsets)]
+    y = np.clip(np.r_[scales0, np.ravel(offsets0)], y_lo, y_hi)
+    y = np.where(y_free_base, y, np.r_[scales0, np.ravel(offsets0)])
+
+    timings = {"linearize": 0.0, "linear_solve": 0.0, "cost_evaluation": 0.0}
+
+    def timed(key, fun, *args):
+        t0 = time.perf_counter()
+        out = fun(*args)
+        timings[key] += time.perf_counter() - t0
+        return out
+
+    cost = timed("cost_evaluation", _objective, problem, V, y, G)
+    initial = cost
+    history = [cost]
+    damping, nu = 1e-4, 2.0
+    status, message, converged = "NO_CONVERGENCE", "iteration limit reached", False
+    iterations = 0
+    lin = timed("linearize", _linearize, problem, V, y, G)
+    for iterations in range(1, config.max_iterations + 1):
+        free_v = [_free(v, g, lo, hi) for v, g, lo, hi in zip(V, lin.g_vars, v_lo, v_hi)]
+        free_y = y_free_base & _free(y, lin.g_y, y_lo, y_hi)
+        gradient_norm = max(max(np.abs(np.where(f, g, 0)).max(initial=0) for f, g in zip(free_v, lin.g_vars)),
+                            np.abs(np.where(free_y, lin.g_y, 0)).max(initial=0))
+        if gradient_norm < 1e-12:
+            status, message, converged = "CONVERGENCE", "gradient tolerance reached", True
+            break
+        while True:
+            dV, dy = timed("linear_solve", _solve_step, lin, free_v, free_y, damping)
+            V_new = [np.clip(v + d, lo, hi) for v, d, lo, hi in zip(V, dV, v_lo, v_hi)]
+            y_new = np.where(y_free_base, np.clip(y + dy, y_lo, y_hi), y)
+            steps = [vn - v for vn, v in zip(V_new, V)]
+            step_y = y_new - y
+            predicted = 2.0 * _predicted_decrease(lin, steps, step_y)
+            new_cost = timed("cost_evaluation", _objective, problem, V_new, y_new, G)
+            ratio = (cost - new_cost) / predicted if predicted > 0 else -1.0
+            if verbose:
+                print(f"{iterations:4d} cost {cost:.8e} -> {new_cost:.8e} ratio {ratio:+.3f} "
+                      f"damping {damping:.2e}")
+            if ratio > 1e-3:
+                relative = (cost - new_cost) / max(cost, 1e-300)
+                step_size = max(max(np.abs(s).max(initial=0) for s in steps), np.abs(step_y).max(initial=0))
+                V, y, cost = V_new, y_new, new_cost
+                history.append(cost)
+                damping *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+                nu = 2.0
+                break
+            damping *= nu
+            nu *= 2.0
+            if damping > 1e16:
+                relative, step_size = 0.0, 0.0
+                break
+        if damping > 1e16:
+            status, message, converged = "CONVERGENCE", "no further decrease possible (damping limit)", True
+            break
+        if relative < config.function_tolerance:
+            status, message, converged = "CONVERGENCE", (
+                f"function tolerance reached (|cost change| / cost = {relative:.2e})"), True
+            break
+        if step_size < 1e-12:
+            status, message, converged = "CONVERGENCE", "parameter tolerance reached", True
+            break
+        lin = timed("linearize", _linearize, problem, V, y, G)
+    q = [problem.coordinates(r, v) for r, v in enumerate(V)]
+    return SolverOutcome("lm", q, y[:G].copy(), y[G:].reshape(M, 3).copy(), converged, status,
+                         iterations, initial, cost, time.perf_counter() - start, message, history,
+                         timings)
+
+
+# -------------------------------------------------------------------------------------------------
+def _objective(problem: EndToEndProblem, V, y, G) -> float:
+    return problem.cost(V, y[:G], y[G:].reshape(-1, 3))
+
+
+def _free(v, g, lo, hi, tolerance=1e-12):
+    return ~(((v <= lo + tolerance) & (g > 0)) | ((v >= hi - tolerance) & (g < 0)))
+
+
+def _second_difference_gram(n: int) -> np.ndarray:
+    """The three diagonals (3, n) of D2^T D2 for the (n-2, n) second-difference matrix D2:
+    row 0 the diagonal, row k the k-th off-diagonal (entry i couples i and i + k)."""
+    out = np.zeros((3, n))
+    c = (1.0, -2.0, 1.0)
+    for i in range(n - 2):  # residual v_i - 2 v_{i+1} + v_{i+2}
+        for a in range(3):
+            out[0, i + a] += c[a] ** 2
+            for b in range(a + 1, 3):
+                out[b - a, i + a] += c[a] * c[b]
+    return out
+
+
+def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray, G: int):
+    """Per-frame Gauss-Newton pieces of the reprojection term: H_f (F, n_q, n_q), g_f (F, n_q),
+    H_qy (F, n_q, m), and the recording's contributions to H_yy (m, m) and g_y (m,)."""
+    M, n_q = problem.model.n_markers, problem.model.n_coordinates
+    m = G + 3 * M
+    scales, offsets = y[:G], y[G:].reshape(M, 3)
+    marker = problem.marker_index
+    batch = problem.reprojection(r, q, scales, offsets)
+    res, A = batch.irls_form()  # (F, C, K, 2), (F, C, K, 2, 3)
+    F, K = q.shape[0], len(marker)
+    # per keypoint, summed over cameras and u/v: A^T A (F, K, 3, 3) and A^T r (F, K, 3)
+    A_k = A.transpose(0, 2, 1, 3, 4).reshape(F, K, -1, 3)  # (F, K, 2C, 3)
+    AtA = A_k.transpose(0, 1, 3, 2) @ A_k
+    b = (A_k.transpose(0, 1, 3, 2) @ res.transpose(0, 2, 1, 3).reshape(F, K, -1, 1))[..., 0]
+    dq, ds, R = batch.dp_dq, batch.dp_ds, batch.R_WB
+    T = AtA @ dq  # (F, K, 3, n_q)
+    Tt = T.reshape(F, 3 * K, n_q).transpose(0, 2, 1)
+    H_f = dq.reshape(F, 3 * K, n_q).transpose(0, 2, 1) @ T.reshape(F, 3 * K, n_q)
+    g_f = (dq.reshape(F, 3 * K, n_q).transpose(0, 2, 1) @ b.reshape(F, 3 * K, 1))[..., 0]
+    Hqy = np.zeros((F, n_q, m))
+    Hqy[:, :, :G] = Tt @ ds.reshape(F, 3 * K, G)
+    TR = T.transpose(0, 1, 3, 2) @ R  # (F, K, n_q, 3): dq^T AtA R per keypoint
+    for k, mk in enumerate(marker):
+        Hqy[:, :, G + 3 * mk:G + 3 * mk + 3] += TR[:, k]
+    H_yy = np.zeros((m, m))
+    g_y = np.zeros(m)
+    Ts = AtA @ ds  # (F, K, 3, G)
+    H_yy[:G, :G] = ds.reshape(-1, G).T @ Ts.reshape(-1, G)
+    SR = (Ts.transpose(0, 1, 3, 2) @ R).sum(axis=0)  # (K, G, 3) summed over frames
+    RAR = (R.transpose(0, 1, 3, 2) @ AtA @ R).sum(axis=0)  # (K, 3, 3)
+    g_y[:G] = np.einsum("fkis,fki->s", ds, b, optimize=True)
+    gd_y = (R.transpose(0, 1, 3, 2) @ b[..., None])[..., 0].sum(axis=0)  # (K, 3)
+    for k, mk in enumerate(marker):
+        cols = slice(G + 3 * mk, G + 3 * mk + 3)
+        H_yy[:G, cols] += SR[k]
+        H_yy[cols, :G] += SR[k].T
+        H_yy[cols, cols] += RAR[k]
+        g_y[cols] += gd_y[k]
+    return H_f, g_f, Hqy, H_yy, g_y
+
+
+def _linearize(problem: EndToEndProblem, V, y, G) -> _Linearization:
+    M, n_q = problem.model.n_markers, problem.model.n_coordinates
+    m = G + 3 * M
+    bands, g_vars, H_vy = [], [], []
+    H_yy = np.zeros((m, m))
+    g_y = np.zeros(m)
+    for r, v in enumerate(V):
+        basis = problem.bases[r]
+        H_f, g_f, Hqy, Hyy_r, gy_r = _frame_terms(problem, r, basis.evaluate(v), y, G)
+        H_yy += Hyy_r
+        g_y += gy_r
+        n, bw = basis.n_variables, basis.bandwidth
+        Hb = [np.zeros((n - d, n_q, n_q)) for d in range(bw + 1)]
+        g = np.zeros((n, n_q))
+        Hvy = np.zeros((n, n_q, m))
+        idx, wts = basis.index, basis.weight
+        if idx.shape[1] == 1 and n == len(idx):  # per frame: the identity
+            Hb[0] += H_f
+            g += g_f
+            Hvy += Hqy
+        else:
+            for j1 in range(idx.shape[1]):
+                np.add.at(g, idx[:, j1], wts[:, j1, None] * g_f)
+                np.add.at(Hvy, idx[:, j1], wts[:, j1, None, None] * Hqy)
+                for j2 in range(j1, idx.shape[1]):  # consecutive support: block (a, a + j2 - j1)
+                    np.add.at(Hb[j2 - j1], idx[:, j1], (wts[:, j1] * wts[:, j2])[:, None, None] * H_f)
+        if n > 2:  # smoothness on the variables: D2^T W^2 D2
+            w = problem.smoothness_weight_vector(r)
+            P = _second_difference_gram(n)
+            for d in range(3):
+                Hb[d][:, np.arange(n_q), np.arange(n_q)] += P[d][:n - d, None] * w**2
+            e = w * (v[:-2] - 2.0 * v[1:-1] + v[2:])
+            g[:-2] += w * e
+            g[1:-1] -= 2.0 * w * e
+            g[2:] += w * e
+        bands.append(Hb)
+        g_vars.append(g)
+        H_vy.append(Hvy)
+    c = problem.config
+    prior_w = np.r_[np.full(G, c.scale_prior_weight), np.full(3 * M, c.offset_prior_weight)]
+    prior_center = np.r_[np.ones(G), np.zeros(3 * M)]
+    H_yy[np.diag_indices(m)] += prior_w
+    g_y += prior_w * (y - prior_center)
+    return _Linearization(bands, g_vars, H_vy, H_yy, g_y)
+
+
+def _grouped_blocks(Hb: list, free: np.ndarray, damping: float):
+    """Block tri-diagonal form of the banded variable Hessian with groups of ``bandwidth``
+    variables: D (N, b, b), E (N, b, b) (E[k] couples group k with k - 1), the padded free mask
+    (N, b) and the padded length; padding variables are held (identity)."""
+    bw = len(Hb) - 1
+    n, n_q = Hb[0].shape[:2]
+    size = bw
+    N = -(-n // size)
+    npad = N * size
+    b = size * n_q
+
+    def padded(a):
+        out = np.zeros((npad,) + a.shape[1:])
+        out[:len(a)] = a
+        return out
+
+    bands = [padded(h) for h in Hb]
+    diag = np.einsum("nii->ni", bands[0])
+    bands[0][:, np.arange(n_q), np.arange(n_q)] += damping * np.clip(diag, 1e-6, 1e32)
+    D = np.zeros((N, b, b))
+    E = np.zeros((N, b, b))
+    for a in range(size):
+        for c in range(size):
+            rows, cols = slice(a * n_q, (a + 1) * n_q), slice(c * n_q, (c + 1) * n_q)
+            d = c - a
+            if d >= 0:
+                D[:, rows, cols] = bands[d][np.arange(N) * size + a]
+            else:
+                D[:, rows, cols] = bands[-d][np.arange(N) * size + c].transpose(0, 2, 1)
+            d = size + a - c  # row i = k*size + a, column j = (k-1)*size + c
+            if d <= bw:
+                E[1:, rows, cols] = bands[d][np.arange(N - 1) * size + c].transpose(0, 2, 1)
+    fr = np.zeros((npad, n_q), bool)
+    fr[:n] = free
+    free2 = fr.reshape(N, b)
+    fixed = ~free2
+    D = np.where(fixed[:, :, None] | fixed[:, None, :], 0.0, D)
+    D[:, np.arange(b), np.arange(b)] += fixed
+    E = np.where(fixed[:, :, None], 0.0, E)
+    E[1:] = np.where(fixed[:-1][:, None, :], 0.0, E[1:])
+    return D, E, npad
+
+
+def _block_tridiagonal_solve(D: np.ndarray, E: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Solve the SPD block tri-diagonal system (diagonal blocks D, sub-diagonal blocks E) for
+    right-hand sides B (N, b, k) by a block Cholesky recursion (LAPACK potrf / trtrs)."""
+    N = D.shape[0]
+    L = [None] * N
+    C = [None] * N
+    Y = np.empty_like(B)
+    for i in range(N):
+        A = D[i]
+        if i > 0:
+            C[i] = _trsolve(L[i - 1], E[i].T).T  # C_i = E_i L_{i-1}^{-T}
+            A = A - C[i] @ C[i].T
+        L[i], info = dpotrf(A, lower=1, clean=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"block {i}: matrix not positive definite (potrf info {info})")
+        Y[i] = _trsolve(L[i], B[i] if i == 0 else B[i] - C[i] @ Y[i - 1])
+    X = np.empty_like(B)
+    for i in range(N - 1, -1, -1):
+        X[i] = _trsolve(L[i], Y[i] if i == N - 1 else Y[i] - C[i + 1].T @ X[i + 1], trans=1)
+    return X
+
+
+def _trsolve(L: np.ndarray, B: np.ndarray, trans: int = 0) -> np.ndarray:
+    x, info = dtrtrs(L, B, lower=1, trans=trans)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"singular triangular factor (trtrs info {info})")
+    return x
+
+
+def _solve_step(lin: _Linearization, free_v, free_y, damping):
+    m = lin.H_yy.shape[0]
+    S = lin.H_yy.copy()
+    S[np.diag_indices(m)] += damping * np.clip(np.diag(lin.H_yy), 1e-6, 1e32)
+    rhs_y = -lin.g_y.copy()
+    solved = []
+    for Hb, g, Hvy, free in zip(lin.H_bands, lin.g_vars, lin.H_vy, free_v):
+        n, n_q = g.shape
+        D, E, npad = _grouped_blocks(Hb, free, damping)
+        N = D.shape[0]
+        B = np.zeros((npad, n_q, 1 + m))
+        B[:n, :, 0] = np.where(free, g, 0.0)
+        B[:n, :, 1:] = np.where(free[..., None] & free_y[None, None, :], Hvy, 0.0)
+        X = _block_tridiagonal_solve(D, E, B.reshape(N, -1, 1 + m)).reshape(npad, n_q, 1 + m)[:n]
+        H_masked = B[:n, :, 1:].reshape(n * n_q, m)
+        X2 = X.reshape(n * n_q, 1 + m)
+        S -= H_masked.T @ X2[:, 1:]
+        rhs_y += H_masked.T @ X2[:, 0]
+        solved.append(X)
+    fixed_y = ~free_y
+    S = np.where(fixed_y[:, None] | fixed_y[None, :], 0.0, S)
+    S[np.diag_indices(m)] += fixed_y
+    rhs_y = np.where(free_y, rhs_y, 0.0)
+    dy = cho_solve(cho_factor(S), rhs_y) if m else np.zeros(0)
+    dy = np.where(free_y, dy, 0.0)
+    dV = [np.where(free, -X[:, :, 0] - X[:, :, 1:] @ dy, 0.0) for X, free in zip(solved, free_v)]
+    return dV, dy
+
+
+def _predicted_decrease(lin: _Linearization, steps, step_y) -> float:
+    """-(g^T d + 0.5 d^T H d) of the undamped model for the (projected) step."""
+    total = float(lin.g_y @ step_y + 0.5 * step_y @ lin.H_yy @ step_y)
+    for Hb, g, Hvy, d in zip(lin.H_bands, lin.g_vars, lin.H_vy, steps):
+        total += float(np.sum(g * d))
+        quad = float(np.sum(d * (Hb[0] @ d[..., None])[..., 0]))
+        for k in range(1, len(Hb)):
+            quad += 2.0 * float(np.sum(d[:-k] * (Hb[k] @ d[k:, :, None])[..., 0]))
+        quad += 2.0 * float(d.ravel() @ (Hvy.reshape(-1, Hvy.shape[-1]) @ step_y))
+        total += 0.5 * quad
+    return -total

@@ -1,0 +1,287 @@
+"""The end-to-end problem: one definition, lowered to Ceres and to a Drake MathematicalProgram.
+
+Parameter blocks: per recording, one coordinate vector q_f (n_coordinates,) per frame; per
+participant (shared by all recordings) the scales (n_scale_groups,) and n_markers x 3 marker offsets
+(m, in body frames).
+
+Objective (the sum of squares of every residual below):
+
+- reprojection, one robust term per observed keypoint (camera c, frame f, keypoint k) with
+  confidence w >= ``min_confidence``: (w / N) * rho(|project_c(p_k(q_f, s, d)) - y_cfk|^2), where
+  N is the number of such observations in the session (so the term is the confidence-weighted
+  mean, in px^2, as in the reference study) and rho the robust loss;
+- smoothness: (lambda_smooth / F_total) * |D2 q_f|^2 with D2 q_f = q_{f-1} - 2 q_f + q_{f+1} and
+  translations (``model.is_translation``) divided by ``TRANSLATION_SCALE_M`` (0.3 m counts like
+  1 rad);
+- offset prior: lambda_offset * sum |d_m|^2 (d in m, lambda in px^2 per m^2; paper: 1e3);
+- scale prior: lambda_scale * sum (s_g - 1)^2 (weak; keeps unobservable scales at 1);
+
+with joint limits as hard bounds on q and box bounds on scales and offsets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from drakehand.camera import CameraRig
+from drakehand.end_to_end.losses import RobustLoss
+from drakehand.keypoints import Keypoints2D
+from drakehand.model import ArmHandModel
+
+TRANSLATION_SCALE_M = 0.3
+SOLVERS = ("lm", "ceres", "snopt", "ipopt")
+
+
+@dataclass(frozen=True)
+class EndToEndConfig:
+    """Options of the end-to-end fit.
+
+    Defaults were chosen by joint-angle accuracy against ground truth on synthetic sessions with
+    realistic noise, outliers, occlusion and 3 mm marker offsets: in this objective's units the
+    reference study's lambda = 1e3 over-constrains the offsets (mean joint error 4.5 deg against
+    2.2 deg at 100; 30 gives 1.9 deg but worse scales and shoulder rotation); a smoothness weight of
+    100 removes frame-to-frame jitter without lagging the motion and keeps LM well conditioned.
+    Per-frame trajectories are the default: on two realistic 240-frame recordings from the same
+    two-stage start they were as accurate as cubic B-splines (3.29 deg vs 3.28 / 3.23 / 3.65 deg with
+    a knot every 2 / 3 / 5 frames), faster (3.2 s vs 3.8 / 3.9 / 7.3 s), better from a poor start
+    (3.6 vs 3.8-6.3 deg from a 3 deg perturbation), and every lowering handles them.
+    Note the exact gauge freedom between the last joint of a chain (DIP, thumb IP) and the offsets of
+    the markers on its distal segment: only the offset prior decides between them.
+
+    Attributes:
+        min_confidence: keypoints below are excluded (the reference study: 0.25).
+        loss: robust loss per keypoint observation (kind, scale in px).
+        offset_prior_weight: lambda of the L2 offset prior, px^2 per m^2 (paper: 1e3).
+        scale_prior_weight: lambda of (s - 1)^2, px^2.
+        smoothness_weight: lambda of the second-difference term, px^2 per rad^2 per frame.
+        fit_scales, fit_offsets: free the shared parameters (else held at their initial values).
+        scale_bounds: (low, high) for every scale.   offset_bound_m: |offset component| bound.
+        solver: "lm" (default: structured Levenberg-Marquardt, fit.lm_solver), "ceres" (the same
+            residuals in pyceres), "snopt" or "ipopt" (the MathematicalProgram lowering).
+        trajectory: "per_frame" (a coordinate vector per frame, with the second-difference term) or
+            "bspline" (cubic B-spline control points every ``knot_spacing_frames`` frames, the
+            second differences taken on the control points); "bspline" needs solver "lm".
+        max_iterations: solver iterations.   function_tolerance: relative cost change to stop.
+        initialization: "two_stage" (triangulation + IK + its scales) or "given" (caller's guess).
+    """
+
+    min_confidence: float = 0.25
+    loss: RobustLoss = field(default_factory=lambda: RobustLoss("huber", 10.0))
+    offset_prior_weight: float = 100.0
+    scale_prior_weight: float = 1.0
+    smoothness_weight: float = 100.0
+    fit_scales: bool = True
+    fit_offsets: bool = True
+    scale_bounds: tuple[float, float] = (0.7, 1.4)
+    offset_bound_m: float = 0.03
+    solver: str = "lm"
+    trajectory: str = "per_frame"
+    knot_spacing_frames: int = 3
+    max_iterations: int = 100
+    function_tolerance: float = 1e-7
+    initialization: str = "two_stage"
+
+    def __post_init__(self):
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver: expected one of {list(SOLVERS)}, got {self.solver!r}")
+        if self.trajectory not in ("per_frame", "bspline"):
+            raise ValueError(f"trajectory: expected 'per_frame' or 'bspline', got {self.trajectory!r}")
+        if self.trajectory == "bspline" and self.solver != "lm":
+            raise ValueError("trajectory 'bspline' is solved by solver 'lm' only")
+        if self.initialization not in ("two_stage", "given"):
+            raise ValueError(f"initialization: expected 'two_stage' or 'given', got {self.initialization!r}")
+        for name in ("offset_prior_weight", "scale_prior_weight", "smoothness_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class ReprojectionBatch:
+    """Reprojection errors of frames of one recording, with compact Jacobian factors.
+
+    For frame b, observation (c, k): e = project_c(p_k) - y (px), s = |e|^2, and the term of the
+    objective is weight * rho(s), weight = w / N (0 where unobserved). Jacobians factor as
+    d e / d q = J_pi[b, c, k] @ dp_dq[b, k] (likewise for scales and offsets).
+
+    Attributes:
+        e: (B, C, K, 2) pixel errors (0 where unobserved).
+        weight: (B, C, K) w / N, 0 where unobserved or behind the camera.
+        error_px: (B, C, K) |e|, NaN where unobserved.
+        J_pi: (B, C, K, 2, 3) d e / d p (or None without Jacobians).
+        dp_dq: (B, K, 3, n_coordinates).   dp_ds: (B, K, 3, n_scale_groups).
+        R_WB: (B, K, 3, 3) = dp / d offset.
+    """
+
+    loss: RobustLoss
+    e: np.ndarray
+    weight: np.ndarray
+    error_px: np.ndarray
+    J_pi: np.ndarray | None = None
+    dp_dq: np.ndarray | None = None
+    dp_ds: np.ndarray | None = None
+    R_WB: np.ndarray | None = None
+
+    @property
+    def squared(self) -> np.ndarray:
+        return np.sum(self.e * self.e, axis=-1)
+
+    def cost(self) -> float:
+        """sum weight * rho(s) over the batch."""
+        return float(np.sum(self.weight * self.loss.rho(self.squared)[0]))
+
+    def frame_cost(self) -> np.ndarray:
+        """(B,) per-frame sum of weight * rho(s)."""
+        return np.sum(self.weight * self.loss.rho(self.squared)[0], axis=(1, 2))
+
+    def sqrt_form(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """Residuals r~ = sqrt(weight) g(s) e with |r~|^2 = weight * rho(s), (B, C, K, 2), and
+        d r~ / d p (B, C, K, 2, 3): the exact least-squares form of the robust objective."""
+        s = self.squared
+        g, dg = self.loss.sqrt_factor(s)
+        root = np.sqrt(self.weight)
+        residuals = (root * g)[..., None] * self.e
+        if self.J_pi is None:
+            return residuals, None
+        M = (root * g)[..., None, None] * np.eye(2) + (2.0 * root * dg)[..., None, None] * (
+            self.e[..., :, None] * self.e[..., None, :])
+        return residuals, M @ self.J_pi
+
+    def irls_form(self) -> tuple[np.ndarray, np.ndarray]:
+        """sqrt(weight rho'(s)) e and sqrt(weight rho'(s)) J_pi: the Gauss-Newton model Ceres
+        uses for Huber and Cauchy losses (their rho'' <= 0, so its correction reduces to this)."""
+        _, drho = self.loss.rho(self.squared)
+        root = np.sqrt(self.weight * drho)
+        return root[..., None] * self.e, root[..., None, None] * self.J_pi
+
+    def gradient_factor(self) -> np.ndarray:
+        """d (weight rho(s)) / d p per observation, (B, C, K, 3) = 2 weight rho'(s) J_pi^T e."""
+        _, drho = self.loss.rho(self.squared)
+        return np.einsum("bcka,bckai->bcki", (2.0 * self.weight * drho)[..., None] * self.e, self.J_pi)
+
+
+@dataclass(frozen=True)
+class RecordingData:
+    """One recording's observations, in the problem's form."""
+
+    name: str
+    keypoints: Keypoints2D
+    weights: np.ndarray  # (C, F, K) confidence where used, else 0
+
+
+class EndToEndProblem:
+    """The problem definition for one participant session (see the module docstring).
+
+    Args:
+        model: the arm + hand model.
+        rig: the cameras (the keypoints' camera order).
+        recordings: name -> keypoints named after model markers.
+        config: options.
+    """
+
+    def __init__(self, model: ArmHandModel, rig: CameraRig, recordings: dict[str, Keypoints2D],
+                 config: EndToEndConfig = EndToEndConfig()):
+        if not recordings:
+            raise ValueError("recordings: expected at least one recording")
+        names = {kp.keypoint_names for kp in recordings.values()}
+        if len(names) != 1:
+            raise ValueError("recordings: every recording must have the same keypoints, in order")
+        self.keypoint_names: tuple[str, ...] = next(iter(names))
+        unknown = [k for k in self.keypoint_names if k not in model.marker_names]
+        if unknown:
+            raise ValueError(f"keypoints {unknown} are not model markers (map them with "
+                             "Keypoints2D.to_markers first)")
+        for name, kp in recordings.items():
+            if kp.camera_names != rig.names:
+                raise ValueError(f"recording '{name}': cameras {list(kp.camera_names)} differ from "
+                                 f"the rig's {list(rig.names)}")
+        self.model, self.rig, self.config = model, rig, config
+        self.marker_index = model.marker_index(list(self.keypoint_names))  # keypoint k -> model marker
+        self.recordings = tuple(
+            RecordingData(name, kp, np.where(kp.observed(config.min_confidence), kp.confidence, 0.0))
+            for name, kp in recordings.items())
+        self.n_observations = int(sum((r.weights > 0).sum() for r in self.recordings))
+        if self.n_observations == 0:
+            raise ValueError(f"no keypoint has confidence >= {config.min_confidence}")
+        self.n_frames_total = sum(r.keypoints.n_frames for r in self.recordings)
+        from drakehand.end_to_end import trajectory
+
+        self.bases = tuple(
+            trajectory.per_frame(r.keypoints.n_frames) if config.trajectory == "per_frame"
+            else trajectory.bspline(r.keypoints.n_frames, config.knot_spacing_frames)
+            for r in self.recordings)
+        self._smooth_scale = np.where(model.is_translation, 1.0 / TRANSLATION_SCALE_M, 1.0)
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def n_cameras(self) -> int:
+        return len(self.rig)
+
+    def reprojection(self, r: int, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray,
+                     frames: np.ndarray | None = None, *, jacobians: bool = True) -> ReprojectionBatch:
+        """Reprojection residuals of recording r at coordinates q (B, n_coordinates) of
+        ``frames`` (default all frames), with the shared scales (n_scale_groups,) and offsets
+        (n_markers, 3)."""
+        rec = self.recordings[r]
+        frames = np.arange(rec.keypoints.n_frames) if frames is None else np.asarray(frames)
+        kin = self.model.marker_kinematics(q, scales, offsets, markers=self.keypoint_names,
+                                           with_jacobians=jacobians)
+        y = rec.keypoints.uv[:, frames]  # (C, B, K, 2)
+        w = rec.weights[:, frames]  # (C, B, K)
+        if jacobians:
+            uv, J_pi = self.rig.project_with_jacobian(kin.positions)  # (C,B,K,2), (C,B,K,2,3)
+        else:
+            uv, J_pi = self.rig.project(kin.positions), None
+        used = (w > 0) & self.rig.in_front(kin.positions)  # a marker behind a camera is not used
+        e = np.where(used[..., None], uv - np.nan_to_num(y), 0.0)
+        error = np.where(used, np.linalg.norm(e, axis=-1), np.nan)
+        weight = np.where(used, w / self.n_observations, 0.0)
+        to_batch = lambda a: None if a is None else np.moveaxis(a, 0, 1)  # noqa: E731 (C,B,..)->(B,C,..)
+        if not jacobians:
+            return ReprojectionBatch(self.config.loss, to_batch(e), to_batch(weight), to_batch(error))
+        return ReprojectionBatch(self.config.loss, to_batch(e), to_batch(weight), to_batch(error),
+                                 to_batch(J_pi), kin.d_coordinates, kin.d_scales, kin.d_offsets)
+
+    def smoothness_weight_vector(self, r: int = 0) -> np.ndarray:
+        """(n_coordinates,) the factor multiplying each coordinate's second difference of recording r's
+        trajectory variables: per frame sqrt(lambda / F_total); for control points k frames apart
+        the same second derivative, with k frames per residual (sqrt(lambda k / F_total) / k^2)."""
+        k = self.bases[r].spacing
+        return np.sqrt(self.config.smoothness_weight * k / self.n_frames_total) * self._smooth_scale / k**2
+
+    def smoothness_residuals(self, V: np.ndarray, r: int = 0) -> np.ndarray:
+        """(n_variables - 2, n_coordinates) weighted second differences of recording r's
+        variables."""
+        return self.smoothness_weight_vector(r) * (V[:-2] - 2.0 * V[1:-1] + V[2:])
+
+    def prior_residuals(self, scales: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        """(n_scale_groups + 3 n_markers,) the scale and offset priors."""
+        return np.r_[np.sqrt(self.config.scale_prior_weight) * (scales - 1.0),
+                     np.sqrt(self.config.offset_prior_weight) * np.ravel(offsets)]
+
+    def coordinates(self, r: int, V: np.ndarray) -> np.ndarray:
+        """(F, n_coordinates) coordinates of recording r from its trajectory variables."""
+        return self.bases[r].evaluate(V)
+
+    def cost(self, V: Sequence[np.ndarray], scales: np.ndarray, offsets: np.ndarray) -> float:
+        """The objective (sum of squared residuals) at per-recording trajectory variables (the
+        (F, n_coordinates) coordinates themselves for per-frame trajectories)."""
+        total = 0.0
+        for r, V_r in enumerate(V):
+            total += self.reprojection(r, self.coordinates(r, V_r), scales, offsets,
+                                       jacobians=False).cost()
+            if len(V_r) > 2:
+                total += float(np.sum(self.smoothness_residuals(V_r, r) ** 2))
+        return total + float(np.sum(self.prior_residuals(scales, offsets) ** 2))
+
+    def bounds(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Box bounds: "q" (n_coordinates,) joint limits, "scales" (n_scale_groups,), "offsets"
+        (n_markers * 3,)."""
+        G, M = len(self.model.scale_group_names), self.model.n_markers
+        lo, hi = self.config.scale_bounds
+        b = self.config.offset_bound_m
+        return {"q": (self.model.lower_limits, self.model.upper_limits),
+                "scales": (np.full(G, lo), np.full(G, hi)),
+                "offsets": (np.full(3 * M, -b), np.full(3 * M, b))}

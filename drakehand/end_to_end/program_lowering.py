@@ -1,0 +1,205 @@
+"""Lowering of :class:`EndToEndProblem` to a Drake ``MathematicalProgram``.
+
+Decision variables are named after recordings, frames and coordinates (``P01_asl_b_1.q[12].pro_sup``),
+``scale[fingers]`` and ``offset[index_tip][1]``. Costs: one per frame for the reprojection term, a
+Python cost returning the analytic gradient computed from double kinematics (no AutoDiff plant);
+``QuadraticCost`` for the smoothness and the priors. Joint limits and parameter bounds are
+``BoundingBoxConstraint``s. The program is returned for users to inspect, extend with their own
+costs and constraints, and solve with SNOPT or IPOPT.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue
+from pydrake.solvers import (
+    IpoptSolver,
+    MathematicalProgram,
+    MathematicalProgramResult,
+    SnoptSolver,
+    SolverOptions,
+)
+
+from drakehand.end_to_end.outcome import SolverOutcome
+from drakehand.end_to_end.problem import EndToEndProblem
+
+
+@dataclass
+class EndToEndProgram:
+    """The program and its variables.
+
+    Attributes:
+        prog: the MathematicalProgram.
+        q: per recording, (F, n_coordinates) array of decision variables.
+        scales: (n_scale_groups,) variables.   offsets: (n_markers, 3) variables.
+        problem: the problem it lowers.
+    """
+
+    prog: MathematicalProgram
+    q: list
+    scales: np.ndarray
+    offsets: np.ndarray
+    problem: EndToEndProblem
+
+    def set_initial_guess(self, q: list, scales: np.ndarray, offsets: np.ndarray) -> None:
+        for variables, values in zip(self.q, q):
+            self.prog.SetInitialGuess(variables, np.asarray(values))
+        self.prog.SetInitialGuess(self.scales, np.asarray(scales))
+        self.prog.SetInitialGuess(self.offsets, np.asarray(offsets))
+
+    def solution(self, result: MathematicalProgramResult) -> tuple[list, np.ndarray, np.ndarray]:
+        """(q per recording (F, n_coordinates), scales (n_scale_groups,), offsets (n_markers, 3))
+        from a result."""
+        return ([result.GetSolution(v) for v in self.q], result.GetSolution(self.scales),
+                result.GetSolution(self.offsets))
+
+
+def build_program(problem: EndToEndProblem) -> EndToEndProgram:
+    """The MathematicalProgram of ``problem`` (objective = the problem's sum of squares)."""
+    model, config = problem.model, problem.config
+    prog = MathematicalProgram()
+    q_vars = []
+    for rec in problem.recordings:
+        F = rec.keypoints.n_frames
+        q = np.empty((F, model.n_coordinates), dtype=object)
+        for f in range(F):
+            q[f] = _named_variables(prog, [f"{rec.name}.q[{f}].{n}" for n in model.coordinate_names])
+        q_vars.append(q)
+    scales = _named_variables(prog, [f"scale[{g}]" for g in model.scale_group_names])
+    offsets = np.array([_named_variables(prog, [f"offset[{m}][{i}]" for i in range(3)])
+                        for m in model.marker_names])
+    bounds = problem.bounds()
+    lo, hi = bounds["q"]
+    for r, q in enumerate(q_vars):
+        for f in range(q.shape[0]):
+            cost = _FrameReprojectionCost(problem, r, f)
+            prog.AddCost(cost, vars=np.r_[q[f], scales, offsets.ravel()]).evaluator().set_description(
+                f"reprojection {problem.recordings[r].name}[{f}]")
+            prog.AddBoundingBoxConstraint(lo, hi, q[f])
+        _add_smoothness(prog, problem, q)
+    s_lo, s_hi = bounds["scales"]
+    d_lo, d_hi = bounds["offsets"]
+    prog.AddBoundingBoxConstraint(s_lo, s_hi, scales)
+    prog.AddBoundingBoxConstraint(d_lo, d_hi, offsets.ravel())
+    G = len(scales)
+    if config.scale_prior_weight > 0:
+        prog.AddQuadraticCost(2 * config.scale_prior_weight * np.eye(G),
+                              -2 * config.scale_prior_weight * np.ones(G),
+                              config.scale_prior_weight * G, scales).evaluator().set_description("scale prior")
+    if config.offset_prior_weight > 0:
+        n = offsets.size
+        prog.AddQuadraticCost(2 * config.offset_prior_weight * np.eye(n), np.zeros(n), 0.0,
+                              offsets.ravel()).evaluator().set_description("offset prior")
+    return EndToEndProgram(prog, q_vars, scales, offsets, problem)
+
+
+def _named_variables(prog: MathematicalProgram, names: list[str]) -> np.ndarray:
+    return np.array([prog.NewContinuousVariables(1, name)[0] for name in names], dtype=object)
+
+
+def hold_shared_parameters(program: EndToEndProgram, scales: np.ndarray, offsets: np.ndarray,
+                           *, hold_scales: bool, hold_offsets: bool) -> None:
+    """Fix scales and/or offsets at the given values (equal bounds)."""
+    if hold_scales:
+        program.prog.AddBoundingBoxConstraint(scales, scales, program.scales)
+    if hold_offsets:
+        flat = np.ravel(offsets)
+        program.prog.AddBoundingBoxConstraint(flat, flat, program.offsets.ravel())
+
+
+def _add_smoothness(prog, problem: EndToEndProblem, q) -> None:
+    F = q.shape[0]
+    if F < 3 or problem.config.smoothness_weight == 0:
+        return
+    w = problem.smoothness_weight_vector()
+    n = q.shape[1]
+    A = np.hstack([np.diag(w), np.diag(-2 * w), np.diag(w)])  # (n, 3 n)
+    Q = 2.0 * A.T @ A
+    for f in range(1, F - 1):
+        prog.AddQuadraticCost(Q, np.zeros(3 * n), 0.0, np.r_[q[f - 1], q[f], q[f + 1]],
+                              is_convex=True).evaluator().set_description(f"smoothness [{f}]")
+
+
+class _FrameReprojectionCost:
+    """Python cost of one frame: value and analytic gradient from double kinematics."""
+
+    def __init__(self, problem: EndToEndProblem, r: int, f: int):
+        self.problem, self.r, self.f = problem, r, f
+        self.n_q = problem.model.n_coordinates
+        self.G = len(problem.model.scale_group_names)
+
+    def value_and_gradient(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        q = x[:self.n_q]
+        scales = x[self.n_q:self.n_q + self.G]
+        offsets = x[self.n_q + self.G:].reshape(-1, 3)
+        batch = self.problem.reprojection(self.r, q[None], scales, offsets, np.array([self.f]))
+        per_point = batch.gradient_factor()[0].sum(axis=0)  # (K, 3) d cost / d p
+        g_q = np.einsum("ki,kin->n", per_point, batch.dp_dq[0])
+        g_s = np.einsum("ki,kin->n", per_point, batch.dp_ds[0])
+        g_d = np.zeros_like(offsets)
+        g_d[self.problem.marker_index] += np.einsum("ki,kij->kj", per_point, batch.R_WB[0])
+        return batch.cost(), np.r_[g_q, g_s, g_d.ravel()]
+
+    def __call__(self, x):
+        if x.dtype == object:  # AutoDiffXd: chain the analytic gradient through x's derivatives
+            values = ExtractValue(x).ravel()
+            value, gradient = self.value_and_gradient(values)
+            return AutoDiffXd(value, gradient @ ExtractGradient(x))
+        return self.value_and_gradient(np.asarray(x, float))[0]
+
+
+def solve_program(program: EndToEndProgram, *, solver: str = "snopt", max_iterations: int = 1000,
+                  tolerance: float = 1e-6, warm_start: bool = False, options: dict | None = None
+                  ) -> tuple[MathematicalProgramResult, float]:
+    """Solve with SNOPT or IPOPT from the program's initial guess; returns (result, seconds).
+
+    ``warm_start`` (IPOPT): start the barrier parameter small and keep bound-active variables at
+    their bounds (monotone barrier, tiny bound push), so a solution stays where it is; without it
+    IPOPT first moves every variable away from its bounds.
+    """
+    if solver not in ("snopt", "ipopt"):
+        raise ValueError(f"solver: expected 'snopt' or 'ipopt', got {solver!r}")
+    engine = SnoptSolver() if solver == "snopt" else IpoptSolver()
+    solver_options = SolverOptions()
+    sid = engine.solver_id()
+    if solver == "snopt":
+        solver_options.SetOption(sid, "Major iterations limit", int(max_iterations))
+        solver_options.SetOption(sid, "Major optimality tolerance", float(tolerance))
+        solver_options.SetOption(sid, "Iterations limit", int(max_iterations) * 1000)
+        solver_options.SetOption(sid, "Superbasics limit", int(program.prog.num_vars()) + 1)
+    else:
+        solver_options.SetOption(sid, "max_iter", int(max_iterations))
+        solver_options.SetOption(sid, "tol", float(tolerance))
+        solver_options.SetOption(sid, "print_level", 0)
+        if warm_start:
+            solver_options.SetOption(sid, "mu_strategy", "monotone")
+            solver_options.SetOption(sid, "mu_init", 1e-8)
+            solver_options.SetOption(sid, "bound_push", 1e-10)
+            solver_options.SetOption(sid, "bound_frac", 1e-10)
+    for key, value in (options or {}).items():
+        solver_options.SetOption(sid, key, value)
+    start = time.perf_counter()
+    result = engine.Solve(program.prog, None, solver_options)
+    return result, time.perf_counter() - start
+
+
+def solve_with_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
+                       offsets0: np.ndarray, *, verbose: bool = False) -> SolverOutcome:
+    """Build the program, hold what the config does not fit, and solve it with the config's
+    solver ("snopt" or "ipopt") from the given start (q0 per recording (F, n_coordinates),
+    scales0 (n_scale_groups,), offsets0 (n_markers, 3)). ``verbose`` is accepted for a common
+    signature; the solvers print nothing."""
+    config = problem.config
+    program = build_program(problem)
+    hold_shared_parameters(program, scales0, offsets0, hold_scales=not config.fit_scales,
+                           hold_offsets=not config.fit_offsets)
+    program.set_initial_guess(q0, scales0, offsets0)
+    result, seconds = solve_program(program, solver=config.solver, max_iterations=config.max_iterations)
+    q, scales, offsets = program.solution(result)
+    status = str(result.get_solution_result()).split(".")[-1]
+    return SolverOutcome(config.solver, q, scales, offsets, bool(result.is_success()), status, -1,
+                         problem.cost(q0, scales0, offsets0), problem.cost(q, scales, offsets),
+                         seconds, f"{config.solver}: {status}")

@@ -1,0 +1,192 @@
+"""Read and write camera calibrations: the anipose TOML and its Pose2Sim flavour.
+
+anipose: ``[cam_0] … [cam_N]`` tables with ``name``, ``size = [w, h]``, ``matrix`` (3x3),
+``distortions`` (5 values), ``rotation`` (Rodrigues vector, world->camera) and ``translation``
+(world->camera, in the calibration board's unit, often millimetres), plus ``[metadata]``.
+Pose2Sim: the same fields in tables named after the cameras, 4 distortion coefficients,
+translations in metres and ``fisheye = false``. ``rotation`` may also be a 3x3 matrix.
+
+The length unit is never guessed: callers state it (``unit="m"`` or ``"mm"``) and a warning is
+raised when the rig's size looks implausible for that unit.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+import tomli_w
+
+from drakehand.camera import Camera, CameraRig
+from drakehand.io.atomic_files import atomic_write_text
+from drakehand.io.natural_order import natural_key
+from drakehand.io.strict_toml import TableReader, load_toml
+
+UNITS = {"m": 1.0, "mm": 1e-3}
+_CAMERA_FIELDS = ("name", "size", "matrix", "distortions", "rotation", "translation", "fisheye")
+# Plausible distance between camera centres for a motion-capture rig, in metres.
+_PLAUSIBLE_SPREAD_M = (0.05, 50.0)
+
+
+class CalibrationUnitWarning(UserWarning):
+    """The rig's size looks implausible for the declared length unit."""
+
+
+def read_calibration(path: str | Path, *, unit: str, camera_order: Sequence[str] | None = None
+                     ) -> CameraRig:
+    """Read an anipose / Pose2Sim calibration TOML.
+
+    Args:
+        path: the TOML file.
+        unit: length unit of ``translation`` in the file: "m" or "mm" (converted to metres).
+        camera_order: camera names in the order wanted; default natural order of the table names.
+
+    Raises:
+        ValueError: naming the file, table and field that is missing or malformed.
+
+    Warns:
+        CalibrationUnitWarning: if the distances between camera centres look implausible for
+            ``unit`` (e.g. a rig of 3000 "metres").
+    """
+    path = Path(path)
+    if unit not in UNITS:
+        raise ValueError(f"unit: expected one of {list(UNITS)}, got {unit!r}")
+    data = load_toml(path)
+    root = TableReader(data, str(path))
+    sections = [k for k, v in data.items() if isinstance(v, dict) and "matrix" in v]
+    if not sections:
+        raise ValueError(f"{path}: no camera tables (tables with a 'matrix' field) found")
+    for key in data:
+        if key not in sections and key != "metadata":
+            raise ValueError(f"{path}: unexpected top-level entry '{key}' (expected camera tables "
+                             "and [metadata])")
+    root.raw("metadata", default={})
+    cameras = [_read_camera(root.table(key), key, UNITS[unit]) for key in sections]
+    by_name = {c.name: c for c in cameras}
+    if len(by_name) != len(cameras):
+        raise ValueError(f"{path}: duplicate camera names {[c.name for c in cameras]}")
+    if camera_order is None:
+        order = sorted(by_name, key=natural_key)
+    else:
+        missing = [n for n in camera_order if n not in by_name]
+        if missing:
+            raise ValueError(f"camera_order: {missing} not in {path} (has {sorted(by_name)})")
+        order = list(camera_order)
+    rig = CameraRig(tuple(by_name[n] for n in order))
+    _check_unit_plausible(rig, unit, path)
+    return rig
+
+
+def _read_camera(t: TableReader, key: str, to_metres: float) -> Camera:
+    name = t.str("name", default=key)
+    size = t.raw("size")
+    if not (isinstance(size, list) and len(size) == 2 and all(_is_number(v) for v in size)):
+        raise ValueError(f"{t.where}.size: expected [width, height], got {size!r}")
+    K = _matrix(t, "matrix", (3, 3))
+    distortion = np.asarray(t.raw("distortions"), dtype=object)
+    if distortion.ndim != 1 or not all(_is_number(v) for v in distortion):
+        raise ValueError(f"{t.where}.distortions: expected 4 or 5 numbers, got {t.raw('distortions')!r}")
+    distortion = distortion.astype(float)
+    if distortion.size > 5:
+        if np.any(distortion[5:] != 0):
+            raise ValueError(f"{t.where}.distortions: {distortion.size} coefficients with non-zero "
+                             "rational/thin-prism terms are not supported (expected k1, k2, p1, p2[, k3])")
+        distortion = distortion[:5]
+    if distortion.size not in (4, 5):
+        raise ValueError(f"{t.where}.distortions: expected 4 or 5 numbers, got {distortion.size}")
+    rotation = np.asarray(t.raw("rotation"), dtype=object)
+    if rotation.shape == (3,) and all(_is_number(v) for v in rotation):
+        R, _ = cv2.Rodrigues(rotation.astype(float))
+    elif rotation.shape == (3, 3) and all(_is_number(v) for v in rotation.ravel()):
+        R = rotation.astype(float)
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise ValueError(f"{t.where}.rotation: the 3x3 matrix is not a rotation")
+    else:
+        raise ValueError(f"{t.where}.rotation: expected a Rodrigues vector (3 numbers) or a 3x3 "
+                         f"matrix, got {t.raw('rotation')!r}")
+    translation = t.vector("translation", 3)
+    if t.bool("fisheye", default=False):
+        raise ValueError(f"{t.where}.fisheye: fisheye cameras are not supported")
+    for extra in set(t.keys()) - set(_CAMERA_FIELDS):
+        t.raw(extra)  # tolerated anipose extras are read but unused
+        warnings.warn(f"{t.where}: ignoring unknown field '{extra}'", stacklevel=3)
+    t.finish()
+    try:
+        return Camera(name=name, K=K, distortion=distortion, R_CW=R,
+                      p_CW=np.asarray(translation) * to_metres,
+                      image_size=(int(round(size[0])), int(round(size[1]))))
+    except ValueError as error:
+        raise ValueError(f"{t.where}: {error}") from None
+
+
+def _matrix(t: TableReader, key: str, shape) -> np.ndarray:
+    value = t.raw(key)
+    array = np.asarray(value, dtype=object)
+    if array.shape != shape or not all(_is_number(v) for v in array.ravel()):
+        raise ValueError(f"{t.where}.{key}: expected a {shape[0]}x{shape[1]} array of numbers, got {value!r}")
+    return array.astype(float)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def rig_spread_m(rig: CameraRig) -> float:
+    """Median distance between camera centres (m); 0 for a single camera."""
+    centers = rig.centers_W
+    if len(centers) < 2:
+        return 0.0
+    i, j = np.triu_indices(len(centers), 1)
+    return float(np.median(np.linalg.norm(centers[i] - centers[j], axis=1)))
+
+
+def _check_unit_plausible(rig: CameraRig, unit: str, path) -> None:
+    spread = rig_spread_m(rig)
+    if len(rig) < 2:
+        return
+    low, high = _PLAUSIBLE_SPREAD_M
+    if not low <= spread <= high:
+        other = "mm" if unit == "m" else "m"
+        warnings.warn(
+            f"{path}: with unit='{unit}' the cameras are a median {spread:.4g} m apart, implausible "
+            f"for a motion-capture rig ({low}-{high} m); is the unit '{other}'?",
+            CalibrationUnitWarning, stacklevel=3)
+
+
+def write_calibration(rig: CameraRig, path: str | Path, *, unit: str = "m",
+                      flavour: str = "anipose") -> None:
+    """Write a rig as an anipose (``[cam_0]``…, 5 distortions) or Pose2Sim (tables named after the
+    cameras, 4 distortions, ``fisheye = false``) TOML, atomically. Translations in ``unit``.
+
+    Raises:
+        ValueError: for an unknown unit or flavour, or Pose2Sim output of a camera with k3 != 0.
+    """
+    if unit not in UNITS:
+        raise ValueError(f"unit: expected one of {list(UNITS)}, got {unit!r}")
+    if flavour not in ("anipose", "pose2sim"):
+        raise ValueError(f"flavour: expected 'anipose' or 'pose2sim', got {flavour!r}")
+    document: dict = {}
+    for i, camera in enumerate(rig):
+        rvec, _ = cv2.Rodrigues(camera.R_CW)
+        entry = {
+            "name": camera.name,
+            "size": [float(camera.image_size[0]), float(camera.image_size[1])],
+            "matrix": camera.K.tolist(),
+            "distortions": camera.distortion.tolist(),
+            "rotation": rvec.ravel().tolist(),
+            "translation": (camera.p_CW / UNITS[unit]).tolist(),
+        }
+        if flavour == "pose2sim":
+            if camera.distortion[4] != 0:
+                raise ValueError(f"camera '{camera.name}': k3 = {camera.distortion[4]} cannot be "
+                                 "written in the Pose2Sim flavour (4 coefficients)")
+            entry["distortions"] = camera.distortion[:4].tolist()
+            entry["fisheye"] = False
+            document[camera.name] = entry
+        else:
+            document[f"cam_{i}"] = entry
+    document["metadata"] = {"adjusted": False, "error": 0.0}
+    atomic_write_text(path, tomli_w.dumps(document))

@@ -1,0 +1,150 @@
+"""Writing reconstructions for people and for other tools (all writes atomic).
+
+- joint angles as CSV (time, then one column per coordinate: degrees, translations in m) and as
+  OpenSim ``.mot`` (inDegrees=yes);
+- model markers as OpenSim ``.trc`` (mm);
+- scales, offsets, solver report and per-frame diagnostics as JSON;
+- and a reader for the JSON, so a saved reconstruction can be loaded back.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from drakehand.io.atomic_files import atomic_write_text
+from drakehand.model import ArmHandModel
+from drakehand.result import Reconstruction, RecordingFit, SolverReport
+
+
+def angles_table(model: ArmHandModel, fit: RecordingFit) -> pd.DataFrame:
+    """One row per frame: time (s) and every coordinate (deg; translations in m), frame_ok."""
+    if fit.coordinate_names != model.coordinate_names:
+        raise ValueError(f"recording '{fit.name}': its coordinates are not the model's")
+    data = {"time": fit.times}
+    data.update(zip(fit.coordinate_names, model.to_display_units(fit.coordinates).T))
+    data["frame_ok"] = fit.frame_ok
+    return pd.DataFrame(data)
+
+
+def write_angles_csv(model: ArmHandModel, fit: RecordingFit, path: str | Path) -> Path:
+    return atomic_write_text(path, angles_table(model, fit).to_csv(index=False, float_format="%.6g"))
+
+
+def write_mot(model: ArmHandModel, fit: RecordingFit, path: str | Path) -> Path:
+    """OpenSim motion file; failed frames are written as NaN (OpenSim reads them as missing)."""
+    table = angles_table(model, fit).drop(columns=["frame_ok"])
+    header = (f"{Path(path).stem}\nversion=1\nnRows={len(table)}\nnColumns={table.shape[1]}\n"
+              "inDegrees=yes\nendheader\n")
+    body = io.StringIO()
+    table.to_csv(body, sep="\t", index=False, float_format="%.6f", na_rep="NaN")
+    return atomic_write_text(path, header + body.getvalue())
+
+
+def write_trc(model: ArmHandModel, fit: RecordingFit, scales: np.ndarray, offsets: np.ndarray,
+              path: str | Path, *, markers=None) -> Path:
+    """OpenSim marker file of the model's markers along the fitted trajectory (mm)."""
+    names = list(markers or model.marker_names)
+    q = fit.coordinates
+    valid = np.isfinite(q).all(axis=1)
+    positions = np.full((len(q), len(names), 3), np.nan)
+    if valid.any():
+        positions[valid] = model.marker_kinematics(q[valid], scales, offsets, markers=names,
+                                                   with_jacobians=False).positions
+    rate = 1.0 / np.median(np.diff(fit.times)) if len(fit.times) > 1 else 1.0
+    lines = [
+        f"PathFileType\t4\t(X/Y/Z)\t{Path(path).name}",
+        "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames",
+        f"{rate:.6g}\t{rate:.6g}\t{len(q)}\t{len(names)}\tmm\t{rate:.6g}\t1\t{len(q)}",
+        "Frame#\tTime\t" + "\t\t\t".join(names) + "\t\t",
+        "\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(len(names))),
+        "",
+    ]
+    for f in range(len(q)):
+        values = "\t".join("NaN" if not np.isfinite(v) else f"{v:.4f}" for v in 1e3 * positions[f].ravel())
+        lines.append(f"{f + 1}\t{fit.times[f]:.6f}\t{values}")
+    return atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def write_reconstruction_outputs(model: ArmHandModel, result: Reconstruction, folder: str | Path
+                                 ) -> Path:
+    """Every output of a reconstruction under ``folder/<method>/``: per recording angles (.csv,
+    .mot) and model markers (.trc), and reconstruction.json. Returns that folder."""
+    folder = Path(folder) / result.method
+    for fit in result.recordings:
+        write_angles_csv(model, fit, folder / f"{fit.name}_angles.csv")
+        write_mot(model, fit, folder / f"{fit.name}.mot")
+        write_trc(model, fit, result.scales, result.offsets, folder / f"{fit.name}_markers.trc")
+    write_reconstruction_json(result, folder / "reconstruction.json")
+    return folder
+
+
+def reconstruction_to_json(result: Reconstruction) -> str:
+    """Everything in a Reconstruction, as JSON (angles in radians, as in the Python object)."""
+    def array(a):
+        return np.where(np.isfinite(a), a, None).tolist() if np.size(a) else []
+
+    document = {
+        "method": result.method, "participant": result.participant, "side": result.side,
+        "scale_group_names": list(result.scale_group_names), "scales": result.scales.tolist(),
+        "marker_names": list(result.marker_names), "offsets_m": result.offsets.tolist(),
+        "report": result.report.__dict__,
+        "recordings": [{
+            "name": f.name, "converged": f.converged, "message": f.message,
+            "times": f.times.tolist(), "coordinate_names": list(f.coordinate_names),
+            "coordinates": array(f.coordinates), "frame_ok": f.frame_ok.tolist(),
+            "diagnostics": {k: array(v) for k, v in f.diagnostics.items()},
+        } for f in result.recordings],
+    }
+    return json.dumps(document, indent=1)
+
+
+def write_reconstruction_json(result: Reconstruction, path: str | Path) -> Path:
+    return atomic_write_text(path, reconstruction_to_json(result))
+
+
+def read_reconstruction_json(path: str | Path) -> Reconstruction:
+    """Load a reconstruction written by :func:`write_reconstruction_json`.
+
+    Raises:
+        ValueError: naming the file and the missing or malformed field.
+    """
+    path = Path(path)
+    try:
+        document = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: not a readable reconstruction JSON ({error})") from None
+
+    def need(d, key, where):
+        if key not in d:
+            raise ValueError(f"{path}: {where}: missing field '{key}'")
+        return d[key]
+
+    def array(value):
+        return np.array([[np.nan if v is None else v for v in row] for row in value], float) \
+            if value and isinstance(value[0], list) else np.array(
+                [np.nan if v is None else v for v in value], float)
+
+    fits = []
+    for i, rec in enumerate(need(document, "recordings", "top level")):
+        where = f"recordings[{i}]"
+        fits.append(RecordingFit(
+            name=need(rec, "name", where), times=np.array(need(rec, "times", where), float),
+            coordinates=array(need(rec, "coordinates", where)),
+            coordinate_names=tuple(need(rec, "coordinate_names", where)),
+            frame_ok=np.array(need(rec, "frame_ok", where), bool),
+            diagnostics={k: array(v) for k, v in rec.get("diagnostics", {}).items()},
+            converged=bool(need(rec, "converged", where)), message=rec.get("message", "")))
+    report = SolverReport(**need(document, "report", "top level"))
+    return Reconstruction(
+        method=need(document, "method", "top level"), participant=document.get("participant", ""),
+        side=document.get("side", "right"),
+        scale_group_names=tuple(need(document, "scale_group_names", "top level")),
+        scales=np.array(need(document, "scales", "top level"), float),
+        marker_names=tuple(need(document, "marker_names", "top level")),
+        offsets=np.array(need(document, "offsets_m", "top level"), float),
+        recordings=tuple(fits), report=report)

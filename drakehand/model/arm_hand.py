@@ -1,0 +1,665 @@
+"""The arm + hand model as a Drake ``MultibodyPlant``: coordinates, coupling, scaling, markers.
+
+Two views of one model, kept exactly equal (tested):
+
+- the Drake plant, loaded from the generated SDFormat file, with the thorax on an
+  ``RpyFloatingJoint``. Scales and marker offsets are Context parameters: every joint's parent frame
+  and every marker frame is a ``FixedOffsetFrame`` whose pose is set with ``SetPoseInParentFrame``,
+  so any Drake algorithm (``InverseKinematics``, ``CalcPointsPositions``, Meshcat) sees the scaled
+  model without a rebuild;
+- a batched evaluator of the same kinematic tree (:meth:`ArmHandModel.marker_kinematics`), which
+  reads the tree from the plant once and evaluates marker positions and their exact Jacobians with
+  respect to coordinates, scales and offsets for many frames in a few vectorised numpy calls. This is
+  the hot path of every fit.
+
+Definitions. Coordinates ``q`` (n_coordinates,) map to plant positions ``A @ q + b``. A scale
+``s_g`` multiplies the location of every joint whose parent body is in group ``g`` and the position
+of every marker on a body of group ``g``. A marker offset ``d_m`` (m, in the marker's body frame) is added after
+scaling: ``p_BM = s_g(B) * p0_BM + d_m``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import FixedOffsetFrame, RpyFloatingJoint
+
+from drakehand.model.data_files import sdf_path as shipped_sdf_path
+from drakehand.model.table import ModelTable
+
+MARKER_FRAME_PREFIX = "marker_"
+_IDENTITY_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class MarkerKinematics:
+    """Marker positions and their Jacobians for a batch of frames (world frame, metres).
+
+    Attributes:
+        marker_names: (M,) labels of the second axis.
+        positions: (F, M, 3) p_WM.
+        d_coordinates: (F, M, 3, n_coordinates) d p_WM / d q (m/rad, or m/m for translations),
+            or None.
+        d_scales: (F, M, 3, n_scale_groups) d p_WM / d s (m per unit scale), or None.
+        d_offsets: (F, M, 3, 3) d p_WM / d d_M = R_WB of the marker's body; marker m depends only
+            on its own offset, so this block diagonal is the whole Jacobian. None if not computed.
+    """
+
+    marker_names: tuple[str, ...]
+    positions: np.ndarray
+    d_coordinates: np.ndarray | None = None
+    d_scales: np.ndarray | None = None
+    d_offsets: np.ndarray | None = None
+
+    def d_offsets_dense(self) -> np.ndarray:
+        """(F, M, 3, M*3): the offset Jacobian with the block-diagonal zeros written out."""
+        if self.d_offsets is None:
+            raise ValueError("d_offsets was not computed (with_jacobians=False)")
+        F, M = self.positions.shape[:2]
+        dense = np.zeros((F, M, 3, M, 3))
+        dense[:, np.arange(M), :, np.arange(M), :] = self.d_offsets.transpose(1, 0, 2, 3)
+        return dense.reshape(F, M, 3, M * 3)
+
+
+@dataclass(frozen=True)
+class _JointRecord:
+    """One joint of the compiled tree (everything needed for batched evaluation)."""
+
+    name: str
+    kind: str  # "revolute" | "rpy_floating"
+    parent: int  # compiled body index (0 = world)
+    child: int
+    group: int  # scale group of the parent body, -1 for world
+    R_PF: np.ndarray  # (3, 3) parent-frame orientation in the parent body
+    p_PF: np.ndarray  # (3,) unscaled parent-frame location in the parent body
+    has_rotation: bool
+    axis_F: np.ndarray  # (3,) revolute axis in F (unused for floating)
+    K: np.ndarray  # (3, 3) skew(axis_F)
+    K2: np.ndarray  # (3, 3) K @ K
+    q_start: int  # first plant position index
+    frame_on_parent: object  # the Drake frame (for setting Context parameters)
+
+
+class ArmHandModel:
+    """The plant, its coordinates, limits, coupling, scale groups and markers.
+
+    Build with :func:`load_model`. Attributes are read-only views of the loaded model. The model
+    says what its coordinates are (groups, translations, the floating base, distal joints) and how
+    many there are; no other module hard-codes sizes or tests coordinate names.
+    """
+
+    def __init__(self, table: ModelTable, sdf_path: str | Path):
+        self.table = table
+        self.sdf_path = Path(sdf_path)
+        plant = MultibodyPlant(time_step=0.0)
+        (self.model_instance,) = Parser(plant).AddModels(str(self.sdf_path))
+        root = plant.GetBodyByName(table.segments[0].name, self.model_instance)
+        # The root segment floats on an RpyFloatingJoint named after it.
+        self.floating_joint_name = table.segments[0].name
+        thorax_joint = plant.AddJoint(
+            RpyFloatingJoint(self.floating_joint_name, plant.world_frame(), root.body_frame())
+        )
+        coordinate_of = {c.name: c for c in table.coordinates}
+        lower = [coordinate_of[n].lower for n in table.floating_base]
+        upper = [coordinate_of[n].upper for n in table.floating_base]
+        thorax_joint.set_position_limits(
+            np.r_[np.radians(lower[:3]), lower[3:]], np.r_[np.radians(upper[:3]), upper[3:]]
+        )
+        # World-fixed frames whose poses (Context parameters) hold 3D targets of the markers, so
+        # Drake costs such as InverseKinematics.AddPositionCost can follow new targets per frame.
+        self.target_frames = tuple(
+            plant.AddFrame(FixedOffsetFrame(f"target_{m.name}", plant.world_frame(), RigidTransform()))
+            for m in table.markers
+        )
+        plant.Finalize()
+        self.plant = plant
+        self.coordinate_names: tuple[str, ...] = table.coordinate_names
+        self.scale_group_names: tuple[str, ...] = table.scale_groups
+        self.marker_names: tuple[str, ...] = table.marker_names
+        self.lower_limits, self.upper_limits = _coordinate_limits(table)
+        self.coupling_matrix, self.coupling_offset = _coupling(table, plant, self.model_instance,
+                                                               self.floating_joint_name)
+        # For each coordinate, the plant position that equals it (its own joint), (n_coordinates,).
+        self.coordinate_position_index = np.array(
+            [_own_position(plant, self.model_instance, table, self.floating_joint_name, n)
+             for n in self.coordinate_names])
+        self.is_translation = np.array([c.kind == "translation" for c in table.coordinates])
+        self.is_translation.setflags(write=False)
+        groups: dict[str, list[str]] = {}
+        for c in table.coordinates:
+            groups.setdefault(c.group, []).append(c.name)
+        self.coordinate_groups: dict[str, tuple[str, ...]] = {g: tuple(n) for g, n in groups.items()}
+        self.coordinate_group_of: tuple[str, ...] = tuple(c.group for c in table.coordinates)
+        self.distal_coordinates: tuple[str, ...] = table.distal_coordinates
+        self.digit_groups: tuple[str, ...] = table.digit_groups
+        base = self.coordinate_index(list(table.floating_base))
+        self.base_rotation_index, self.base_translation_index = base[:3], base[3:]
+        self.base_group = table.coordinates[int(base[0])].group
+        self.marker_frames = tuple(
+            plant.GetFrameByName(MARKER_FRAME_PREFIX + m.name, self.model_instance)
+            for m in table.markers
+        )
+        self._compile_tree()
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def n_coordinates(self) -> int:
+        return len(self.coordinate_names)
+
+    @property
+    def n_markers(self) -> int:
+        return len(self.marker_names)
+
+    @property
+    def n_scale_groups(self) -> int:
+        return len(self.scale_group_names)
+
+    def coordinates_in(self, *groups: str) -> np.ndarray:
+        """Indices of the coordinates of the named groups (see ``coordinate_groups``), in model
+        order."""
+        unknown = [g for g in groups if g not in self.coordinate_groups]
+        if unknown:
+            raise ValueError(f"unknown coordinate group(s) {unknown}; expected some of "
+                             f"{list(self.coordinate_groups)}")
+        return np.array([i for i, g in enumerate(self.coordinate_group_of) if g in groups], int)
+
+    @property
+    def coordinate_units(self) -> tuple[str, ...]:
+        """(n_coordinates,) the unit of each coordinate in tables and files: "deg" or "m"."""
+        return tuple("m" if t else "deg" for t in self.is_translation)
+
+    def to_display_units(self, q: np.ndarray) -> np.ndarray:
+        """(..., n_coordinates) coordinates with rotations in degrees (translations stay in m)."""
+        q = np.array(self._check_coordinates(q), float)
+        q[..., ~self.is_translation] = np.degrees(q[..., ~self.is_translation])
+        return q
+
+    @property
+    def side(self) -> str:
+        return self.table.side
+
+    def coordinate_index(self, names: str | Sequence[str]) -> np.ndarray | int:
+        """Index of one coordinate name, or an array of indices for a sequence of names."""
+        return _indices(self.coordinate_names, names, "coordinate")
+
+    def marker_index(self, names: str | Sequence[str]) -> np.ndarray | int:
+        return _indices(self.marker_names, names, "marker")
+
+    def default_scales(self) -> np.ndarray:
+        return np.ones(len(self.scale_group_names))
+
+    def default_offsets(self) -> np.ndarray:
+        return np.zeros((self.n_markers, 3))
+
+    def neutral_coordinates(self) -> np.ndarray:
+        """(n_coordinates,) all coordinates zero, clipped into their limits (e.g. shoulder_elv >=
+        0)."""
+        return np.clip(np.zeros(self.n_coordinates), self.lower_limits, self.upper_limits)
+
+    # ------------------------------------------------------------------------------------------
+    def plant_positions_from_coordinates(self, q: np.ndarray) -> np.ndarray:
+        """(..., n_coordinates) -> (..., n_plant_positions) plant positions ``A @ q + b``."""
+        q = self._check_coordinates(q)
+        return q @ self.coupling_matrix.T + self.coupling_offset
+
+    def coordinates_from_plant_positions(self, positions: np.ndarray) -> np.ndarray:
+        """(..., n_plant_positions) -> (..., n_coordinates): reads each coordinate's own joint.
+
+        Raises:
+            ValueError: if the shape is wrong or coupled joints disagree with the coordinates
+                by more than 1e-9 (the positions are not of the form ``A @ q + b``).
+        """
+        positions = np.asarray(positions, float)
+        n = self.plant.num_positions()
+        if positions.shape[-1:] != (n,):
+            raise ValueError(f"positions: expected shape (..., {n}), got {positions.shape}")
+        q = positions[..., self.coordinate_position_index] - self.coupling_offset[
+            self.coordinate_position_index]
+        if np.max(np.abs(self.plant_positions_from_coordinates(q) - positions), initial=0) > 1e-9:
+            raise ValueError("positions: coupled joints disagree with A @ q + b")
+        return q
+
+    # ------------------------------------------------------------------------------------------
+    def set_scales_and_offsets(self, context, scales: np.ndarray, offsets: np.ndarray) -> None:
+        """Write scales (n_scale_groups,) and marker offsets (n_markers, 3) m into a plant
+        Context's frame parameters."""
+        scales, offsets = self._check_parameters(scales, offsets)
+        for joint in self._joints:
+            frame = joint.frame_on_parent
+            if joint.group < 0 or not isinstance(frame, FixedOffsetFrame):
+                continue
+            frame.SetPoseInParentFrame(
+                context, RigidTransform(RotationMatrix(joint.R_PF), scales[joint.group] * joint.p_PF)
+            )
+        p_BM = scales[self._marker_group][:, None] * self._marker_p0 + offsets
+        for frame, R_BM, p in zip(self.marker_frames, self._marker_R0, p_BM):
+            frame.SetPoseInParentFrame(context, RigidTransform(RotationMatrix(R_BM), p))
+
+    def set_targets(self, context, targets_W: np.ndarray) -> None:
+        """Place the world-fixed target frames at (n_markers, 3) points (m; NaN rows skipped)."""
+        targets_W = np.asarray(targets_W, float)
+        if targets_W.shape != (self.n_markers, 3):
+            raise ValueError(f"targets_W: expected shape ({self.n_markers}, 3), got {targets_W.shape}")
+        for frame, p in zip(self.target_frames, targets_W):
+            if np.all(np.isfinite(p)):
+                frame.SetPoseInParentFrame(context, RigidTransform(p))
+
+    def create_context(self, q=None, scales=None, offsets=None):
+        """A plant Context posed at coordinates ``q`` (n_coordinates,) with scales and offsets."""
+        context = self.plant.CreateDefaultContext()
+        self.set_scales_and_offsets(
+            context,
+            self.default_scales() if scales is None else scales,
+            self.default_offsets() if offsets is None else offsets,
+        )
+        q = self.neutral_coordinates() if q is None else q
+        self.plant.SetPositions(context, self.plant_positions_from_coordinates(q))
+        return context
+
+    # ------------------------------------------------------------------------------------------
+    def marker_kinematics(
+        self,
+        q: np.ndarray,
+        scales: np.ndarray | None = None,
+        offsets: np.ndarray | None = None,
+        *,
+        markers: Sequence[str] | None = None,
+        with_jacobians: bool = True,
+    ) -> MarkerKinematics:
+        """Marker positions (and Jacobians) for a batch of frames.
+
+        Args:
+            q: (F, n_coordinates) or (n_coordinates,) coordinates (rad, m).
+            scales: (n_scale_groups,) scale factors, default ones.
+            offsets: (n_markers, 3) marker offsets (m), default zeros; rows follow
+                ``self.marker_names`` whatever ``markers`` selects.
+            markers: names of the markers to evaluate (default all, in model order).
+            with_jacobians: also compute d/dq, d/ds and d/d offsets.
+
+        Returns:
+            MarkerKinematics with (F, M, ...) arrays; a 1-D input gives F = 1.
+        """
+        q = np.atleast_2d(self._check_coordinates(q))
+        scales, offsets = self._check_parameters(
+            self.default_scales() if scales is None else scales,
+            self.default_offsets() if offsets is None else offsets,
+        )
+        selected = np.arange(self.n_markers) if markers is None else np.atleast_1d(
+            self.marker_index(markers))
+        qp = self.plant_positions_from_coordinates(q)
+        F = q.shape[0]
+        R_W, p_W, axes, origins, lever = self._forward(qp, scales)
+
+        bodies = self._marker_body[selected]
+        R_m = np.stack([R_W[b] for b in bodies], axis=1)  # (F, M, 3, 3)
+        p_body = np.stack([p_W[b] for b in bodies], axis=1)  # (F, M, 3)
+        p0 = self._marker_p0[selected]
+        p_BM = scales[self._marker_group[selected]][:, None] * p0 + offsets[selected]
+        positions = p_body + np.einsum("fmij,mj->fmi", R_m, p_BM)
+        names = tuple(self.marker_names[i] for i in selected)
+        if not with_jacobians:
+            return MarkerKinematics(names, positions)
+
+        M = len(selected)
+        d_q = np.zeros((F, M, 3, self.n_coordinates))
+        # Revolute coordinates: d p_m / d theta_j = a_j x (p_m - o_j) = a_j x p_m - a_j x o_j for
+        # markers distal to joint j, written component by component as (F, M, J) outer products.
+        mask = self._direct_mask[selected][None]  # (1, M, J)
+        a = axes[:, self._direct_joint]  # (F, J, 3)
+        c = _cross(a, origins[:, self._direct_joint])  # (F, J, 3)
+        cols = self._direct_columns
+        for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):
+            block = a[:, None, :, y] * positions[:, :, None, z]
+            block -= a[:, None, :, z] * positions[:, :, None, y]
+            block -= c[:, None, :, x]
+            block *= mask
+            d_q[:, :, x, cols] = block
+        for j, column, coefficient, coupled_mask in self._coupled_terms:
+            r = positions - origins[:, j][:, None, :]
+            term = _cross(axes[:, j][:, None, :], r) * (coefficient * coupled_mask[selected])[
+                None, :, None]
+            d_q[:, :, :, column] += term
+        thorax = self._thorax
+        r_thorax = positions - origins[:, thorax.index][:, None, :]  # (F, M, 3)
+        for k, column in enumerate(thorax.rotation_columns):
+            w = self._thorax_angular_basis[k](qp, R_W)  # (F, 3)
+            d_q[:, :, :, column] = _cross(w[:, None, :], r_thorax)
+        for k, column in enumerate(thorax.translation_columns):
+            d_q[:, :, k, column] = 1.0
+
+        # d p / d s: each joint location scaled by its parent's group, plus the marker's own term.
+        G = len(self.scale_group_names)
+        S = self._scale_indicator_for(selected)  # (J, M*G)
+        d_s = (lever.transpose(0, 2, 1).reshape(F * 3, -1) @ S).reshape(F, 3, M, G)
+        d_s = d_s.transpose(0, 2, 1, 3).copy()
+        own = np.einsum("fmij,mj->fmi", R_m, p0)
+        d_s[:, np.arange(M), :, self._marker_group[selected]] += own.transpose(1, 0, 2)
+        return MarkerKinematics(names, positions, d_q, d_s, R_m)
+
+    # ------------------------------------------------------------------------------------------
+    def _forward(self, qp: np.ndarray, scales: np.ndarray):
+        """Batched forward kinematics over the compiled tree.
+
+        Returns per compiled body R_W (F,3,3) and p_W (F,3), and per joint (F, J, 3) arrays of
+        world axes, joint origins and unscaled levers R_WP @ p_PF (the scale derivatives).
+        Products with constant 3x3 matrices are single (3F, 3) @ (3, 3) products.
+        """
+        F = qp.shape[0]
+        R_W = [np.tile(np.eye(3), (F, 1, 1))] + [None] * (self._n_bodies - 1)
+        p_W = [np.zeros((F, 3))] + [None] * (self._n_bodies - 1)
+        J = len(self._joints)
+        axes = np.zeros((F, J, 3))
+        origins = np.empty((F, J, 3))
+        lever = np.zeros((F, J, 3))
+        for j, joint in enumerate(self._joints):
+            R_P, p_P = R_W[joint.parent], p_W[joint.parent]
+            R_P2 = R_P.reshape(3 * F, 3)
+            R_F2 = R_P2 @ joint.R_PF if joint.has_rotation else R_P2
+            lever[:, j] = (R_P2 @ joint.p_PF).reshape(F, 3)
+            scale = scales[joint.group] if joint.group >= 0 else 1.0
+            origins[:, j] = p_P + scale * lever[:, j]
+            if joint.kind == "revolute":
+                theta = qp[:, joint.q_start]
+                s = np.repeat(np.sin(theta), 3)[:, None]
+                c = np.repeat(1.0 - np.cos(theta), 3)[:, None]
+                R_W[joint.child] = (R_F2 + s * (R_F2 @ joint.K) + c * (R_F2 @ joint.K2)).reshape(
+                    F, 3, 3)
+                axes[:, j] = (R_F2 @ joint.axis_F).reshape(F, 3)
+                p_W[joint.child] = origins[:, j]
+            else:  # rpy_floating
+                R_F = R_F2.reshape(F, 3, 3)
+                rpy = qp[:, joint.q_start:joint.q_start + 3]
+                xyz = qp[:, joint.q_start + 3:joint.q_start + 6]
+                R_W[joint.child] = R_F @ _rpy_matrices(rpy)
+                p_W[joint.child] = origins[:, j] + np.einsum("fij,fj->fi", R_F, xyz)
+                origins[:, j] = p_W[joint.child]
+            if joint.group < 0:
+                lever[:, j] = 0.0  # world-attached frames are never scaled
+        return R_W, p_W, axes, origins, lever
+
+    def _compile_tree(self) -> None:
+        plant, table = self.plant, self.table
+        group_of_segment = {s.name: table.scale_groups.index(s.group) for s in table.segments}
+
+        def group_of_body(body) -> int:
+            if body.index() == plant.world_body().index():
+                return -1
+            return group_of_segment[body.name().split("__")[0]]
+
+        joints = [plant.get_joint(i) for i in plant.GetJointIndices()]
+        order: list = []
+        body_index = {plant.world_body().index(): 0}
+        frontier = [plant.world_body().index()]
+        while frontier:
+            parent = frontier.pop(0)
+            for j in joints:
+                if j.parent_body().index() == parent:
+                    body_index[j.child_body().index()] = len(body_index)
+                    order.append(j)
+                    frontier.append(j.child_body().index())
+        if len(body_index) != plant.num_bodies():
+            raise ValueError(f"{self.sdf_path}: the model is not one tree rooted at the world")
+        default_context = plant.CreateDefaultContext()
+        records = []
+        revolute_coordinate = []
+        coordinate_of_position = {int(p): i for i, p in enumerate(self.coordinate_position_index)}
+        coupled_terms = []
+        for j in order:
+            X_PF = j.frame_on_parent().GetFixedPoseInBodyFrame()
+            X_CM = j.frame_on_child().GetFixedPoseInBodyFrame()
+            if not np.allclose(X_CM.GetAsMatrix4(), np.eye(4), atol=_IDENTITY_TOLERANCE):
+                raise ValueError(
+                    f"{self.sdf_path}: joint '{j.name()}': the joint frame must coincide with the "
+                    "child body frame (generate the model with tools/generate_model.py)"
+                )
+            frame = j.frame_on_parent()
+            if isinstance(frame, FixedOffsetFrame):
+                in_parent = frame.GetPoseInParentFrame(default_context).GetAsMatrix4()
+                if not np.allclose(in_parent, X_PF.GetAsMatrix4(), atol=1e-12):
+                    raise ValueError(
+                        f"{self.sdf_path}: joint '{j.name()}': its parent frame must be attached "
+                        "directly to the parent body"
+                    )
+            kind = j.type_name()
+            if kind not in ("revolute", "rpy_floating"):
+                raise ValueError(f"{self.sdf_path}: joint '{j.name()}': unsupported type {kind}")
+            axis = np.asarray(j.revolute_axis(), float) if kind == "revolute" else np.zeros(3)
+            K = _skew(axis)
+            R_PF = X_PF.rotation().matrix()
+            records.append(_JointRecord(
+                name=j.name(), kind=kind, parent=body_index[j.parent_body().index()],
+                child=body_index[j.child_body().index()], group=group_of_body(j.parent_body()),
+                R_PF=R_PF, p_PF=np.asarray(X_PF.translation(), float),
+                has_rotation=not np.allclose(R_PF, np.eye(3), atol=1e-15),
+                axis_F=axis, K=K, K2=K @ K, q_start=j.position_start(), frame_on_parent=frame,
+            ))
+            if kind == "revolute":
+                local = len(records) - 1
+                direct = coordinate_of_position.get(j.position_start(), -1)
+                revolute_coordinate.append(direct)
+                if direct < 0:  # coupled joint: contributes coefficient * column of its coordinate
+                    for i in np.nonzero(self.coupling_matrix[j.position_start()])[0]:
+                        coupled_terms.append(
+                            [local, int(i), float(self.coupling_matrix[j.position_start(), i])])
+            else:
+                revolute_coordinate.append(-1)
+        self._joints = records
+        self._n_bodies = len(body_index)
+        self._revolute_coordinate = np.array(revolute_coordinate)
+        self._joint_group = np.array([r.group for r in records])
+
+        # Ancestry: joint j moves marker m if j's child body is m's body or one of its ancestors.
+        parent_joint_of_body = {r.child: k for k, r in enumerate(records)}
+        marker_body = []
+        ancestors = []
+        for marker in table.markers:
+            body = plant.GetBodyByName(marker.body, self.model_instance)
+            b = body_index[body.index()]
+            marker_body.append(b)
+            chain = []
+            while b in parent_joint_of_body:
+                k = parent_joint_of_body[b]
+                chain.append(k)
+                b = records[k].parent
+            ancestors.append(chain)
+        self._marker_body = np.array(marker_body)
+        self._marker_ancestor_joints = ancestors
+        moves = np.zeros((len(table.markers), len(records)))  # moves[m, j]: joint j moves marker m
+        for m, chain in enumerate(ancestors):
+            moves[m, chain] = 1.0
+        direct = sorted((k for k in range(len(records)) if self._revolute_coordinate[k] >= 0),
+                        key=lambda k: self._revolute_coordinate[k])
+        self._direct_joint = np.array(direct, int)
+        columns = self._revolute_coordinate[direct]
+        contiguous = np.array_equal(columns, np.arange(columns[0], columns[0] + len(columns)))
+        self._direct_columns = slice(columns[0], columns[-1] + 1) if contiguous else columns
+        self._direct_mask = moves[:, direct]
+        self._coupled_terms = [(j, i, coef, moves[:, j]) for j, i, coef in coupled_terms]
+        self._marker_group = np.array([group_of_segment[m.body] for m in table.markers])
+        X_BM = [f.GetFixedPoseInBodyFrame() for f in self.marker_frames]
+        self._marker_R0 = [X.rotation().matrix() for X in X_BM]
+        self._marker_p0 = np.array([m.position for m in table.markers], float)
+        for marker, X in zip(table.markers, X_BM):
+            if not np.allclose(X.translation(), marker.position, atol=1e-9):
+                raise ValueError(
+                    f"{self.sdf_path}: marker '{marker.name}' is at {X.translation()} in the file "
+                    f"but {marker.position} in the table (regenerate the model)"
+                )
+        thorax_k = next(k for k, r in enumerate(records) if r.kind == "rpy_floating")
+        if records[thorax_k].parent != 0 or records[thorax_k].has_rotation:
+            raise ValueError("model: the thorax joint must connect the world frame to the thorax")
+        start = records[thorax_k].q_start
+        self._thorax = _ThoraxColumns(
+            index=thorax_k,
+            rotation_columns=list(self.base_rotation_index),
+            translation_columns=list(self.base_translation_index),
+        )
+        R_F_of_thorax = records[thorax_k].R_PF
+
+        def basis(k):
+            def w(qp, R_W):
+                return _rpy_angular_basis(qp[:, start:start + 3], k) @ R_F_of_thorax.T
+            return w
+
+        self._thorax_angular_basis = [basis(k) for k in range(3)]
+        self._indicator_cache: dict = {}
+
+    def _scale_indicator_for(self, selected: np.ndarray) -> np.ndarray:
+        """(J, M*G): 1 where joint j's location (group g of its parent) moves selected marker m."""
+        key = ("scale",) + tuple(int(i) for i in selected)
+        if key not in self._indicator_cache:
+            G = len(self.scale_group_names)
+            S = np.zeros((len(self._joints), len(selected), G))
+            for local, m in enumerate(selected):
+                for k in self._marker_ancestor_joints[m]:
+                    if self._joints[k].group >= 0:
+                        S[k, local, self._joints[k].group] = 1.0
+            self._indicator_cache[key] = S.reshape(len(self._joints), -1)
+        return self._indicator_cache[key]
+
+    # ------------------------------------------------------------------------------------------
+    def _check_coordinates(self, q) -> np.ndarray:
+        q = np.asarray(q, float)
+        if q.shape[-1:] != (self.n_coordinates,) or q.ndim > 2:
+            raise ValueError(
+                f"q: expected shape (n_frames, {self.n_coordinates}) or ({self.n_coordinates},), "
+                f"got {q.shape}"
+            )
+        return q
+
+    def _check_parameters(self, scales, offsets) -> tuple[np.ndarray, np.ndarray]:
+        scales = np.asarray(scales, float)
+        offsets = np.asarray(offsets, float)
+        G = len(self.scale_group_names)
+        if scales.shape != (G,):
+            raise ValueError(f"scales: expected shape ({G},) {self.scale_group_names}, got {scales.shape}")
+        if offsets.shape != (self.n_markers, 3):
+            raise ValueError(f"offsets: expected shape ({self.n_markers}, 3), got {offsets.shape}")
+        return scales, offsets
+
+
+@dataclass(frozen=True)
+class _ThoraxColumns:
+    index: int
+    rotation_columns: list
+    translation_columns: list
+
+
+def load_model(side: str = "right", *, table_path: str | Path | None = None,
+               sdf_path: str | Path | None = None) -> ArmHandModel:
+    """Load the arm + hand model.
+
+    Args:
+        side: "right" or "left" (the mirror image, same coordinate names and signs).
+        table_path: a parameter table (default: the shipped ``arm_hand_parameters.toml``).
+        sdf_path: the SDFormat file (default: the shipped ``arm_hand_<side>.sdf``).
+    """
+    if side not in ("right", "left"):
+        raise ValueError(f"side: expected 'right' or 'left', got {side!r}")
+    table = ModelTable.from_toml(table_path)
+    if table.side != side:
+        table = table.mirrored()
+    return ArmHandModel(table, sdf_path or shipped_sdf_path(side))
+
+
+# -------------------------------------------------------------------------------------------------
+def _coordinate_limits(table: ModelTable) -> tuple[np.ndarray, np.ndarray]:
+    lower, upper = [], []
+    for c in table.coordinates:
+        k = np.pi / 180 if c.kind == "rotation" else 1.0
+        lower.append(c.lower * k)
+        upper.append(c.upper * k)
+    return np.array(lower), np.array(upper)
+
+
+def _coupling(table: ModelTable, plant: MultibodyPlant, instance, floating_joint: str
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """A (n_plant_positions, n_coordinates) and b (n_plant_positions,): positions = A q + b."""
+    n = plant.num_positions()
+    names = table.coordinate_names
+    A = np.zeros((n, len(names)))
+    b = np.zeros(n)
+    thorax = plant.GetJointByName(floating_joint)
+    for k, name in enumerate(table.floating_base):
+        A[thorax.position_start() + k, names.index(name)] = 1.0
+    for c in table.coordinates:
+        if c.axis is not None:
+            A[plant.GetJointByName(c.name, instance).position_start(), names.index(c.name)] = 1.0
+    for c in table.coupled_joints:
+        row = plant.GetJointByName(c.name, instance).position_start()
+        A[row, names.index(c.coordinate)] = c.coefficient
+        b[row] = np.radians(c.offset)
+    if np.any(np.all(A == 0, axis=1)):
+        raise ValueError("model: a plant position is driven by no coordinate")
+    return A, b
+
+
+def _own_position(plant: MultibodyPlant, instance, table: ModelTable, floating_joint: str,
+                  coordinate: str) -> int:
+    if coordinate in table.floating_base:
+        return (plant.GetJointByName(floating_joint).position_start()
+                + table.floating_base.index(coordinate))
+    return plant.GetJointByName(coordinate, instance).position_start()
+
+
+def _indices(names: Sequence[str], wanted, kind: str):
+    lookup = {n: i for i, n in enumerate(names)}
+
+    def one(n):
+        if n not in lookup:
+            raise ValueError(f"unknown {kind} '{n}'; expected one of {list(names)}")
+        return lookup[n]
+
+    if isinstance(wanted, str):
+        return one(wanted)
+    return np.array([one(n) for n in wanted], int)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis with broadcasting (much faster than np.cross here)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _rpy_matrices(rpy: np.ndarray) -> np.ndarray:
+    """(F, 3) roll-pitch-yaw -> (F, 3, 3) R = Rz(yaw) Ry(pitch) Rx(roll) (Drake RollPitchYaw)."""
+    cr, sr = np.cos(rpy[:, 0]), np.sin(rpy[:, 0])
+    cp, sp = np.cos(rpy[:, 1]), np.sin(rpy[:, 1])
+    cy, sy = np.cos(rpy[:, 2]), np.sin(rpy[:, 2])
+    R = np.empty((rpy.shape[0], 3, 3))
+    R[:, 0, 0] = cy * cp
+    R[:, 0, 1] = cy * sp * sr - sy * cr
+    R[:, 0, 2] = cy * sp * cr + sy * sr
+    R[:, 1, 0] = sy * cp
+    R[:, 1, 1] = sy * sp * sr + cy * cr
+    R[:, 1, 2] = sy * sp * cr - cy * sr
+    R[:, 2, 0] = -sp
+    R[:, 2, 1] = cp * sr
+    R[:, 2, 2] = cp * cr
+    return R
+
+
+def _rpy_angular_basis(rpy: np.ndarray, k: int) -> np.ndarray:
+    """(F, 3): angular velocity (in the joint's parent frame F) per unit rate of angle k.
+
+    With R = Rz(y) Ry(p) Rx(r): w = rdot Rz Ry ex + pdot Rz ey + ydot ez.
+    """
+    F = rpy.shape[0]
+    cp, sp = np.cos(rpy[:, 1]), np.sin(rpy[:, 1])
+    cy, sy = np.cos(rpy[:, 2]), np.sin(rpy[:, 2])
+    if k == 0:
+        return np.stack([cy * cp, sy * cp, -sp], axis=1)
+    if k == 1:
+        return np.stack([-sy, cy, np.zeros(F)], axis=1)
+    return np.tile([0.0, 0.0, 1.0], (F, 1))

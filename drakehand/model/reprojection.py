@@ -1,0 +1,78 @@
+"""Reprojection of a model's markers into the cameras, and its error against 2D keypoints.
+
+:func:`reprojection_diagnostics` is the one per-frame reprojection error both methods report (the
+same keypoints, the same threshold), so their diagnostics are comparable by construction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drakehand.camera import CameraRig
+from drakehand.keypoints import Keypoints2D
+from drakehand.model.arm_hand import ArmHandModel
+
+# Keypoints counted in the reported error: the reference study's likelihood threshold.
+REPORTED_MIN_CONFIDENCE = 0.25
+
+
+def project_markers(model: ArmHandModel, rig: CameraRig, q: np.ndarray, scales: np.ndarray,
+                    offsets: np.ndarray, marker_names) -> np.ndarray:
+    """(C, F, M, 2) pixels of the named markers at coordinates q (F, n_coordinates); NaN for
+    frames whose q is NaN and for markers behind a camera."""
+    q = np.asarray(q, float)
+    valid = np.isfinite(q).all(axis=1)
+    positions = np.full((q.shape[0], len(marker_names), 3), np.nan)
+    if np.any(valid):
+        positions[valid] = model.marker_kinematics(q[valid], scales, offsets, markers=marker_names,
+                                                   with_jacobians=False).positions
+    uv = rig.project(np.nan_to_num(positions))
+    uv[~rig.in_front(np.nan_to_num(positions)) | ~valid[None, :, None]] = np.nan
+    return uv
+
+
+def reprojection_errors(model: ArmHandModel, rig: CameraRig, q: np.ndarray, scales: np.ndarray,
+                        offsets: np.ndarray, keypoints: Keypoints2D, *, min_confidence: float = 0.0
+                        ) -> np.ndarray:
+    """(C, F, K) pixel distance between each observed keypoint (confidence >= min_confidence) and
+    its reprojected model marker; NaN where not observed or not reconstructed.
+
+    Raises:
+        ValueError: if the keypoints are not named after model markers or not on the rig's cameras.
+    """
+    if keypoints.camera_names != rig.names:
+        raise ValueError(f"keypoints cameras {list(keypoints.camera_names)} differ from the rig's "
+                         f"{list(rig.names)}")
+    unknown = [k for k in keypoints.keypoint_names if k not in model.marker_names]
+    if unknown:
+        raise ValueError(f"keypoints {unknown} are not model markers (map them with "
+                         "Keypoints2D.to_markers first)")
+    uv = project_markers(model, rig, q, scales, offsets, keypoints.keypoint_names)
+    error = np.linalg.norm(uv - keypoints.uv, axis=-1)
+    error[~keypoints.observed(min_confidence)] = np.nan
+    return error
+
+
+def mean_over_keypoints(errors: np.ndarray) -> np.ndarray:
+    """(C, F, K) -> (F,) mean over cameras and keypoints, NaN where nothing was observed."""
+    count = np.isfinite(errors).sum(axis=(0, 2))
+    total = np.nansum(errors, axis=(0, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / count, np.nan)
+
+
+def reprojection_diagnostics(model: ArmHandModel, rig: CameraRig, q: np.ndarray,
+                             scales: np.ndarray, offsets: np.ndarray, keypoints: Keypoints2D
+                             ) -> dict[str, np.ndarray]:
+    """The per-frame reprojection diagnostics every method reports, over the keypoints with
+    confidence >= ``REPORTED_MIN_CONFIDENCE``:
+
+    - "reprojection_error_px": (F,) mean pixel error (NaN where nothing was observed or the frame
+      was not reconstructed);
+    - "n_observations": (F,) number of such keypoint observations over all cameras.
+    """
+    errors = reprojection_errors(model, rig, q, scales, offsets, keypoints,
+                                 min_confidence=REPORTED_MIN_CONFIDENCE)
+    observed = keypoints.observed(REPORTED_MIN_CONFIDENCE).sum(axis=(0, 2))
+    return {"reprojection_error_px": mean_over_keypoints(errors),
+            "n_observations": observed.astype(float)}

@@ -1,0 +1,186 @@
+"""The reference study's 11 tasks as joint-angle trajectories: ASL postures formed with the forearm
+supinated, held through a pronation and back; object tasks (reach, grasp, lift, release; key pinch;
+drinking). Minimum-jerk motion between keyframes (degrees), seeded variability."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drakehand.model import ArmHandModel
+
+POSTURE_TASKS = ("asl_a", "asl_b", "asl_d", "asl_f", "asl_l", "asl_o")
+OBJECT_TASKS = ("grasp_ball", "grasp_bottle", "grasp_disk", "key_pinch", "drinking")
+TASKS = POSTURE_TASKS + OBJECT_TASKS
+FINGERS = ("index", "middle", "ring", "little")
+_FINGER_NUMBER = {"index": 2, "middle": 3, "ring": 4, "little": 5}
+
+
+def paradigm_of(task: str) -> str:
+    """"posture" for the ASL letters, "object" for the object tasks."""
+    if task in POSTURE_TASKS:
+        return "posture"
+    if task in OBJECT_TASKS:
+        return "object"
+    raise ValueError(f"unknown task '{task}'; expected one of {list(TASKS)}")
+
+
+THORAX_ORIGIN_W = np.array([0.0, 0.0, 1.10])  # jugular notch of a seated adult, m
+
+
+# -------------------------------------------------------------------------------------------------
+# Postures (degrees) and task timelines
+# -------------------------------------------------------------------------------------------------
+def _hand(mcp=0.0, pip=0.0, dip=0.0, abd=0.0, fingers=FINGERS, **extra) -> dict[str, float]:
+    out = {}
+    for f in fingers:
+        n = _FINGER_NUMBER[f]
+        out.update({f"mcp{n}_flex": mcp, f"pip{n}_flex": pip, f"dip{n}_flex": dip, f"mcp{n}_abd": abd})
+    out.update(extra)
+    return out
+
+
+def _thumb(cmc_flex, cmc_abd, mcp_flex, ip_flex, mcp_abd=0.0) -> dict[str, float]:
+    return dict(cmc1_flex=cmc_flex, cmc1_abd=cmc_abd, mcp1_flex=mcp_flex, ip1_flex=ip_flex,
+                mcp1_abd=mcp_abd)
+
+
+REST_ARM = dict(elv_angle=60.0, shoulder_elv=15.0, shoulder_rot=10.0, elbow_flexion=95.0,
+                pro_sup=-55.0, deviation=0.0, flexion=-10.0)
+RELAXED_HAND = {**_hand(20, 25, 10), **_thumb(10, 15, 10, 10)}
+OPEN_HAND = {**_hand(-5, 5, 0, 8), **_thumb(-10, 35, 0, 0)}
+PRESENT_ARM = dict(elv_angle=70.0, shoulder_elv=25.0, shoulder_rot=0.0, elbow_flexion=125.0,
+                   deviation=0.0, flexion=0.0)
+
+ASL_SHAPES: dict[str, dict[str, float]] = {
+    "asl_a": {**_hand(85, 95, 50), **_thumb(5, 10, 15, 10)},
+    "asl_b": {**_hand(3, 0, 0), "mcp4_abd": -3.0, "mcp5_abd": -3.0, **_thumb(35, 10, 45, 30)},
+    "asl_d": {**_hand(70, 80, 40, fingers=("middle", "ring", "little")), **_hand(5, 0, 0, fingers=("index",)),
+              **_thumb(30, 30, 30, 20)},
+    "asl_f": {**_hand(5, 3, 0, 10, fingers=("middle", "ring", "little")),
+              **_hand(50, 60, 40, fingers=("index",)), **_thumb(25, 35, 20, 25)},
+    "asl_l": {**_hand(85, 95, 50, fingers=("middle", "ring", "little")), **_hand(0, 0, 0, fingers=("index",)),
+              **_thumb(-20, 40, 0, 0)},
+    "asl_o": {**_hand(40, 60, 35), **_thumb(25, 35, 25, 25)},
+}
+
+_GRASPS = {
+    "grasp_ball": {**_hand(35, 40, 25, 10), **_thumb(30, 40, 20, 15)},
+    "grasp_bottle": {**_hand(45, 60, 30), **_thumb(30, 30, 15, 15)},
+    "grasp_disk": {**_hand(40, 30, 15, 5), **_thumb(25, 35, 20, 15)},
+    "key_pinch": {**_hand(60, 80, 40, fingers=("middle", "ring", "little")),
+                  **_hand(45, 70, 30, fingers=("index",)), **_thumb(20, 10, 20, 20)},
+    "drinking": {**_hand(45, 55, 30), **_thumb(30, 30, 15, 15)},
+}
+_REACH_ARM = {
+    "grasp_ball": dict(elv_angle=80.0, shoulder_elv=35.0, shoulder_rot=5.0, elbow_flexion=60.0,
+                       pro_sup=-35.0, flexion=-20.0),
+    "grasp_bottle": dict(elv_angle=75.0, shoulder_elv=35.0, shoulder_rot=0.0, elbow_flexion=60.0,
+                         pro_sup=0.0, flexion=-15.0),
+    "grasp_disk": dict(elv_angle=80.0, shoulder_elv=32.0, shoulder_rot=10.0, elbow_flexion=65.0,
+                       pro_sup=-70.0, flexion=-10.0),
+    "key_pinch": dict(elv_angle=75.0, shoulder_elv=30.0, shoulder_rot=0.0, elbow_flexion=75.0,
+                      pro_sup=30.0, flexion=0.0),
+    "drinking": dict(elv_angle=75.0, shoulder_elv=35.0, shoulder_rot=0.0, elbow_flexion=62.0,
+                     pro_sup=0.0, flexion=-15.0),
+}
+
+
+@dataclass(frozen=True)
+class _Timeline:
+    keyframes: list  # (time s, {coordinate: degrees}) full postures
+    hold: list  # (start, end) s of a held ASL posture
+    grasp: list  # (grasp time, release time) s
+
+
+def _repetition(task: str, start: float, period: float, rng) -> _Timeline:
+    """Keyframes of one repetition of a task, starting at ``start`` and lasting ``period`` s."""
+    jitter = lambda: rng.uniform(-0.04, 0.04) * period  # noqa: E731
+    vary = lambda posture, sd=4.0: {k: v + rng.normal(scale=sd) for k, v in posture.items()}  # noqa: E731
+    rest = {**REST_ARM, **RELAXED_HAND}
+    t = lambda fraction: start + fraction * period + (jitter() if 0 < fraction < 1 else 0.0)  # noqa: E731
+    if task in POSTURE_TASKS:
+        shape = vary(ASL_SHAPES[task], 3.0)
+        supinated = {**vary(PRESENT_ARM, 3.0), "pro_sup": 75.0 + rng.normal(scale=4), **shape}
+        pronated = {**supinated, "pro_sup": -75.0 + rng.normal(scale=4)}
+        t_formed, t_pronated, t_back = t(0.22), t(0.50), t(0.78)
+        keyframes = [(start, rest), (t_formed, supinated), (t(0.30), supinated),
+                     (t_pronated, pronated), (t_back, supinated), (start + period, rest)]
+        return _Timeline(keyframes, [(t(0.30), t_back)], [])
+    reach = {**REST_ARM, **vary(_REACH_ARM[task], 3.0), **OPEN_HAND}
+    grasp = {**reach, **vary(_GRASPS[task], 3.0)}
+    if task == "key_pinch":
+        turned = {**grasp, "pro_sup": grasp["pro_sup"] - 110.0, "shoulder_rot": grasp["shoulder_rot"] + 25.0}
+        t_grasp, t_release = t(0.30), t(0.80)
+        keyframes = [(start, rest), (t(0.22), reach), (t_grasp, grasp), (t(0.55), turned),
+                     (t(0.75), grasp), (t_release, reach), (start + period, rest)]
+        return _Timeline(keyframes, [], [(t_grasp, t_release)])
+    if task == "drinking":
+        mouth = {**grasp, "elv_angle": 85.0, "shoulder_elv": 40.0, "elbow_flexion": 135.0,
+                 "pro_sup": 10.0, "flexion": 0.0, "shoulder_rot": -5.0}
+        t_grasp, t_release = t(0.30), t(0.80)
+        keyframes = [(start, rest), (t(0.22), reach), (t_grasp, grasp), (t(0.48), mouth),
+                     (t(0.58), mouth), (t(0.75), grasp), (t_release, reach), (start + period, rest)]
+        return _Timeline(keyframes, [], [(t_grasp, t_release)])
+    lifted = {**grasp, "shoulder_elv": grasp["shoulder_elv"] + 10.0,
+              "elbow_flexion": grasp["elbow_flexion"] + 20.0}
+    t_grasp, t_release = t(0.30), t(0.75)
+    keyframes = [(start, rest), (t(0.22), reach), (t_grasp, grasp), (t(0.45), lifted),
+                 (t(0.55), lifted), (t(0.70), grasp), (t_release, reach), (start + period, rest)]
+    return _Timeline(keyframes, [], [(t_grasp, t_release)])
+
+
+def task_coordinates(model: ArmHandModel, task: str, times: np.ndarray, *, repetitions: int = 3,
+                     seed: int = 0) -> tuple[np.ndarray, _Timeline]:
+    """(F, n_coordinates) coordinates (rad, m) of ``repetitions`` repetitions of ``task`` over ``times``.
+
+    Minimum-jerk motion between keyframes, small smooth variability on every joint, a seated
+    thorax with slow sway; clipped inside the joint limits.
+    """
+    paradigm_of(task)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 3]))
+    duration = float(times[-1] - times[0]) + (times[1] - times[0] if len(times) > 1 else 0.0)
+    period = duration / repetitions
+    keyframes, hold, grasp = [], [], []
+    for r in range(repetitions):
+        rep = _repetition(task, times[0] + r * period, period, rng)
+        keyframes += rep.keyframes if r == 0 else rep.keyframes[1:]
+        hold += rep.hold
+        grasp += rep.grasp
+    names = model.coordinate_names
+    q = np.zeros((len(times), len(names)))
+    key_t = np.array([k[0] for k in keyframes])
+    base = set(model.coordinates_in(model.base_group))
+    for i, name in enumerate(names):
+        if i in base:
+            continue
+        values = np.array([k[1].get(name, 0.0) for k in keyframes])
+        q[:, i] = np.radians(_min_jerk(times, key_t, values))
+    # natural variability: two slow sinusoids of about 1.5 deg per joint
+    for i in range(len(names)):
+        if i not in base:
+            for _ in range(2):
+                q[:, i] += np.radians(rng.uniform(0.5, 1.5)) * np.sin(
+                    2 * np.pi * rng.uniform(0.1, 0.6) * times + rng.uniform(0, 2 * np.pi))
+    # a seated thorax: its origin near THORAX_ORIGIN_W, small roll, pitch and yaw, slow sway
+    origin = [THORAX_ORIGIN_W[k] + rng.normal(scale=0.02) for k in range(3)]
+    angles = [np.radians(rng.normal(scale=sd)) for sd in (2.0, 3.0, 5.0)]  # roll, pitch, yaw
+    start = np.r_[origin, angles]
+    sway = np.r_[np.full(3, 0.01), np.full(3, np.radians(1.5))]
+    for i, base_value, amplitude in zip(np.r_[model.base_translation_index, model.base_rotation_index],
+                                        start, sway):
+        q[:, i] = base_value + amplitude * np.sin(
+            2 * np.pi * rng.uniform(0.05, 0.2) * times + rng.uniform(0, 2 * np.pi))
+    margin = np.radians(0.5)
+    q = np.clip(q, model.lower_limits + margin, model.upper_limits - margin)
+    return q, _Timeline(keyframes, hold, grasp)
+
+
+def _min_jerk(t: np.ndarray, key_t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Piecewise minimum-jerk interpolation through (key_t, values), constant outside."""
+    k = np.clip(np.searchsorted(key_t, t, side="right") - 1, 0, len(key_t) - 2)
+    span = key_t[k + 1] - key_t[k]
+    s = np.clip((t - key_t[k]) / np.where(span > 0, span, 1.0), 0.0, 1.0)
+    w = s**3 * (10 - 15 * s + 6 * s**2)
+    return values[k] + w * (values[k + 1] - values[k])

@@ -1,0 +1,243 @@
+"""Bounded Levenberg-Marquardt for least squares made of per-frame blocks and shared parameters.
+
+Minimises  sum_f |r_f(x_f, y)|^2 + |r_p(y)|^2  over per-frame variables x_f (n,) and shared
+variables y (m,), with box bounds on both. The normal equations are solved by eliminating the
+per-frame blocks (Schur complement on y), so the cost is linear in the number of frames.
+
+Without shared variables (m = 0) every frame is an independent problem with its own damping and
+its own convergence test, and all frames are solved together in vectorised steps: this is how
+per-frame inverse kinematics reaches thousands of frames per second.
+
+Bounds are exact: variables at a bound whose gradient points outward are held fixed for the step
+(an active set), and steps are projected onto the box, so the solution satisfies the bounds and the
+first-order optimality conditions of the bounded problem.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+FrameResiduals = Callable[[np.ndarray, np.ndarray, np.ndarray],
+                          tuple[np.ndarray, np.ndarray, np.ndarray | None]]
+"""(x (B, n), y (m,), frames (B,)) -> r (B, R), d r/d x (B, R, n), d r/d y (B, R, m) or None."""
+PriorResiduals = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+"""y (m,) -> r (P,), d r / d y (P, m)."""
+
+
+@dataclass(frozen=True)
+class LMOptions:
+    """Attributes:
+        max_iterations: per problem.
+        function_tolerance: stop when the relative cost decrease of an accepted step is below it.
+        gradient_tolerance: stop when the projected gradient's max-norm is below it.
+        step_tolerance: stop when the step's max-norm is below it (variables' units).
+        initial_damping: LM lambda (relative to the diagonal of J^T J).
+    """
+
+    max_iterations: int = 100
+    function_tolerance: float = 1e-10
+    gradient_tolerance: float = 1e-10
+    step_tolerance: float = 1e-10
+    initial_damping: float = 1e-3
+
+
+@dataclass(frozen=True)
+class LMResult:
+    """Attributes:
+        x: (F, n) per-frame solution.   y: (m,) shared solution.
+        cost: (F,) per-frame cost 0.5 |r_f|^2 at the solution (plus the prior in ``total_cost``).
+        iterations: (F,) iterations used (all equal when shared variables exist).
+        converged: (F,) a tolerance was met before the iteration limit.
+        total_cost: the whole objective 0.5 (sum |r_f|^2 + |r_p|^2).
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    cost: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    total_cost: float
+
+
+def solve(residuals: FrameResiduals, x0: np.ndarray, x_lower: np.ndarray, x_upper: np.ndarray, *,
+          y0: np.ndarray | None = None, y_lower: np.ndarray | None = None,
+          y_upper: np.ndarray | None = None, prior: PriorResiduals | None = None,
+          options: LMOptions = LMOptions()) -> LMResult:
+    """Solve the bounded block least-squares problem from (x0 (F, n), y0 (m,)).
+
+    Bounds broadcast against x0 / y0 (pass (n,) or (F, n)); x0, y0 are clipped into them.
+    """
+    x0 = np.asarray(x0, float)
+    if x0.ndim != 2:
+        raise ValueError(f"x0: expected shape (n_frames, n), got {x0.shape}")
+    x_lower = np.broadcast_to(np.asarray(x_lower, float), x0.shape)
+    x_upper = np.broadcast_to(np.asarray(x_upper, float), x0.shape)
+    if np.any(x_lower > x_upper):
+        raise ValueError("x bounds: expected lower <= upper")
+    x = np.clip(x0, x_lower, x_upper)
+    if y0 is None or np.size(y0) == 0:
+        return _solve_independent(residuals, x, x_lower, x_upper, options)
+    y0 = np.asarray(y0, float)
+    y_lower = np.broadcast_to(-np.inf if y_lower is None else np.asarray(y_lower, float), y0.shape)
+    y_upper = np.broadcast_to(np.inf if y_upper is None else np.asarray(y_upper, float), y0.shape)
+    return _solve_shared(residuals, x, x_lower, x_upper, np.clip(y0, y_lower, y_upper), y_lower,
+                         y_upper, prior, options)
+
+
+# -------------------------------------------------------------------------------------------------
+def _free_mask(v, g, lower, upper, tolerance=1e-12):
+    """False for variables held at a bound because the gradient pushes them outward."""
+    at_lower = (v <= lower + tolerance) & (g > 0)
+    at_upper = (v >= upper - tolerance) & (g < 0)
+    return ~(at_lower | at_upper)
+
+
+def _projected_gradient(v, g, lower, upper):
+    return np.where(_free_mask(v, g, lower, upper), g, 0.0)
+
+
+def _damped_solve(H, g, free, damping):
+    """Solve (H + damping * diag) step = -g on the free variables (batched over leading axes)."""
+    n = H.shape[-1]
+    diag = np.maximum(np.diagonal(H, axis1=-2, axis2=-1), 1e-12)
+    A = H + (damping[..., None, None] if np.ndim(damping) else damping) * (
+        diag[..., :, None] * np.eye(n))
+    # Hold fixed variables: zero their rows and columns, unit diagonal, zero right-hand side.
+    fixed = ~free
+    A = np.where(fixed[..., :, None] | fixed[..., None, :], 0.0, A)
+    A = A + fixed[..., :, None] * np.eye(n)
+    rhs = np.where(free, -g, 0.0)
+    return np.linalg.solve(A, rhs[..., None])[..., 0]
+
+
+def _solve_independent(residuals, x, lower, upper, options) -> LMResult:
+    F, n = x.shape
+    all_frames = np.arange(F)
+    r, J, _ = residuals(x, np.zeros(0), all_frames)
+    cost = 0.5 * np.einsum("fr,fr->f", r, r)
+    damping = np.full(F, options.initial_damping)
+    iterations = np.zeros(F, int)
+    converged = np.zeros(F, bool)
+    active = np.ones(F, bool)
+    for _ in range(options.max_iterations):
+        idx = np.nonzero(active)[0]
+        if idx.size == 0:
+            break
+        Ja, ra = J[idx], r[idx]
+        Jt = Ja.transpose(0, 2, 1)
+        H = Jt @ Ja
+        g = (Jt @ ra[..., None])[..., 0]
+        pg = _projected_gradient(x[idx], g, lower[idx], upper[idx])
+        done = np.abs(pg).max(axis=1) <= options.gradient_tolerance
+        converged[idx[done]] = True
+        active[idx[done]] = False
+        keep = ~done
+        idx, H, g = idx[keep], H[keep], g[keep]
+        if idx.size == 0:
+            break
+        free = _free_mask(x[idx], g, lower[idx], upper[idx])
+        step = _damped_solve(H, g, free, damping[idx])
+        trial = np.clip(x[idx] + step, lower[idx], upper[idx])
+        r_t, J_t, _ = residuals(trial, np.zeros(0), idx)
+        cost_t = 0.5 * np.sum(r_t * r_t, axis=1)
+        iterations[idx] += 1
+        better = cost_t < cost[idx]
+        accepted = idx[better]
+        decrease = (cost[accepted] - cost_t[better]) / np.maximum(cost[accepted], 1e-300)
+        step_size = np.abs(trial[better] - x[accepted]).max(axis=1)
+        x[accepted], r[accepted], J[accepted], cost[accepted] = trial[better], r_t[better], J_t[better], cost_t[better]
+        damping[accepted] = np.maximum(damping[accepted] / 3.0, 1e-12)
+        damping[idx[~better]] *= 4.0
+        small = (decrease < options.function_tolerance) | (step_size < options.step_tolerance)
+        converged[accepted[small]] = True
+        active[accepted[small]] = False
+        stuck = idx[~better][damping[idx[~better]] > 1e12]  # no descent possible: at a minimum
+        converged[stuck] = True
+        active[stuck] = False
+        active &= iterations < options.max_iterations
+    return LMResult(x, np.zeros(0), cost, iterations, converged, float(cost.sum()))
+
+
+def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, options) -> LMResult:
+    F, n = x.shape
+    m = y.size
+    frames = np.arange(F)
+
+    def evaluate(x_, y_):
+        r, Jx, Jy = residuals(x_, y_, frames)
+        if prior is not None:
+            rp, Jp = prior(y_)
+        else:
+            rp, Jp = np.zeros(0), np.zeros((0, m))
+        return r, Jx, Jy, rp, Jp
+
+    def total(r, rp):
+        return 0.5 * (np.einsum("fr,fr->", r, r) + rp @ rp)
+
+    r, Jx, Jy, rp, Jp = evaluate(x, y)
+    cost = total(r, rp)
+    damping = options.initial_damping
+    iterations = 0
+    converged = False
+    while iterations < options.max_iterations:
+        iterations += 1
+        Jxt = Jx.transpose(0, 2, 1)
+        Hxx = Jxt @ Jx
+        Hxy = Jxt @ Jy
+        Jy2 = Jy.reshape(-1, Jy.shape[-1])
+        Hyy = Jy2.T @ Jy2 + Jp.T @ Jp
+        gx = (Jxt @ r[..., None])[..., 0]
+        gy = Jy2.T @ r.reshape(-1) + Jp.T @ rp
+        free_x = _free_mask(x, gx, x_lower, x_upper)
+        free_y = _free_mask(y, gy, y_lower, y_upper)
+        pg = max(np.abs(np.where(free_x, gx, 0)).max(initial=0), np.abs(np.where(free_y, gy, 0)).max(initial=0))
+        if pg <= options.gradient_tolerance:
+            converged = True
+            break
+        while True:
+            dx, dy = _schur_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping)
+            x_t = np.clip(x + dx, x_lower, x_upper)
+            y_t = np.clip(y + dy, y_lower, y_upper)
+            r_t, Jx_t, Jy_t, rp_t, Jp_t = evaluate(x_t, y_t)
+            cost_t = total(r_t, rp_t)
+            if cost_t < cost:
+                decrease = (cost - cost_t) / max(cost, 1e-300)
+                step = max(np.abs(x_t - x).max(initial=0), np.abs(y_t - y).max(initial=0))
+                x, y, r, Jx, Jy, rp, Jp, cost = x_t, y_t, r_t, Jx_t, Jy_t, rp_t, Jp_t, cost_t
+                damping = max(damping / 3.0, 1e-12)
+                break
+            damping *= 4.0
+            if damping > 1e12:
+                decrease, step = 0.0, 0.0
+                break
+        if damping > 1e12 or decrease < options.function_tolerance or step < options.step_tolerance:
+            converged = True
+            break
+    frame_cost = 0.5 * np.einsum("fr,fr->f", r, r)
+    return LMResult(x, y, frame_cost, np.full(F, iterations), np.full(F, converged), float(cost))
+
+
+def _schur_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping):
+    """LM step for [Hxx Hxy; Hyx Hyy] with block-diagonal Hxx, eliminating the x blocks."""
+    n, m = Hxx.shape[-1], Hyy.shape[0]
+    diag_x = np.maximum(np.diagonal(Hxx, axis1=1, axis2=2), 1e-12)
+    Axx = Hxx + damping * diag_x[:, :, None] * np.eye(n)
+    fixed_x = ~free_x
+    Axx = np.where(fixed_x[:, :, None] | fixed_x[:, None, :], 0.0, Axx) + fixed_x[:, :, None] * np.eye(n)
+    Bxy = np.where(fixed_x[:, :, None] | ~free_y[None, None, :], 0.0, Hxy)
+    rx = np.where(free_x, -gx, 0.0)
+    Ayy = Hyy + damping * np.maximum(np.diag(Hyy), 1e-12) * np.eye(m)
+    fixed_y = ~free_y
+    Ayy = np.where(fixed_y[:, None] | fixed_y[None, :], 0.0, Ayy) + np.diag(fixed_y.astype(float))
+    ry = np.where(free_y, -gy, 0.0)
+    # Eliminate x: S dy = ry - sum_f Byx_f Axx_f^-1 rx_f,  S = Ayy - sum_f Byx_f Axx_f^-1 Bxy_f
+    inv_B = np.linalg.solve(Axx, Bxy)  # (F, n, m)
+    inv_r = np.linalg.solve(Axx, rx[..., None])[..., 0]  # (F, n)
+    S = Ayy - np.einsum("fni,fnj->ij", Bxy, inv_B)
+    rhs = ry - np.einsum("fni,fn->i", Bxy, inv_r)
+    dy = np.linalg.solve(S, rhs)
+    dx = inv_r - np.einsum("fnm,m->fn", inv_B, dy)
+    return dx, np.where(free_y, dy, 0.0)

@@ -1,0 +1,401 @@
+"""Per-frame inverse kinematics: model markers to 3D targets, inside the joint limits.
+
+Two solvers of the same problem,
+    min_q  sum_m w_m |p_m(q) - t_m|^2   s.t.  joint limits (and the coupling A q + b),
+one frame at a time:
+
+- ``"snopt"`` / ``"ipopt"``: Drake's ``InverseKinematics`` with ``AddPositionCost`` per observed
+  marker (targets are world-fixed frames whose poses are Context parameters, so one program serves
+  every frame), ``with_joint_limits=True``, linear equalities for the coupled joints, warm-started
+  from the previous frame;
+- ``"least_squares"``: the same residuals solved by bounded Levenberg-Marquardt on all frames of a
+  chunk at once (vectorised kinematics), each chunk warm-started from the previous one.
+
+A frame fails when too few markers are observed, the solver reports failure, or the RMS marker
+error exceeds a limit; failures are marked, never filled.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from drakehand.model import ArmHandModel
+from drakehand.two_stage import block_least_squares as bls
+
+SOLVERS = ("least_squares", "snopt", "ipopt")
+_COST_SCALE = 1e6  # Drake costs in mm^2 (m^2 * 1e6) keep SNOPT's tolerances meaningful
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    """Attributes:
+        solver: "least_squares" (fast default), "snopt" or "ipopt" (Drake InverseKinematics).
+        marker_weights: weight per marker name (default 1).
+        lock_thorax_after_frames: hold the thorax pose (the model's floating base) fixed after this
+            many frames (the reference study locked it to make OpenSim IK converge); None = never.
+        min_markers: a frame with fewer observed markers fails.
+        max_rms_error_mm: a frame whose RMS marker error exceeds this fails.
+        max_failed_fraction: a recording with more failed frames than this is not converged.
+        chunk_frames: frames solved together by "least_squares" from one warm start.
+        max_iterations: per frame (LM iterations or SNOPT major iterations).
+        tolerance: LM function/step tolerance; SNOPT major optimality tolerance.
+    """
+
+    solver: str = "least_squares"
+    marker_weights: Mapping[str, float] = field(default_factory=dict)
+    lock_thorax_after_frames: int | None = None
+    min_markers: int = 8
+    max_rms_error_mm: float = 25.0
+    max_failed_fraction: float = 0.2
+    chunk_frames: int = 32
+    max_iterations: int = 100
+    tolerance: float = 1e-8
+
+    def __post_init__(self):
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver: expected one of {list(SOLVERS)}, got {self.solver!r}")
+        if any(w < 0 for w in self.marker_weights.values()):
+            raise ValueError("marker_weights: expected weights >= 0")
+        if self.chunk_frames < 1:
+            raise ValueError(f"chunk_frames: expected >= 1, got {self.chunk_frames}")
+
+
+@dataclass(frozen=True)
+class IKSolution:
+    """Per-frame IK results. q: (F, n_coordinates) (NaN where failed); the rest (F,)."""
+
+    q: np.ndarray
+    ok: np.ndarray
+    cost: np.ndarray
+    rms_error_mm: np.ndarray
+    n_markers: np.ndarray
+    iterations: np.ndarray
+    solver_success: np.ndarray
+    seconds: float
+    solver: str
+
+    @property
+    def failed_fraction(self) -> float:
+        return float(1.0 - self.ok.mean()) if self.ok.size else 1.0
+
+
+def marker_weight_vector(model: ArmHandModel, marker_names: Sequence[str],
+                         weights: Mapping[str, float]) -> np.ndarray:
+    unknown = set(weights) - set(model.marker_names)
+    if unknown:
+        raise ValueError(f"marker_weights: unknown markers {sorted(unknown)}")
+    return np.array([float(weights.get(m, 1.0)) for m in marker_names])
+
+
+def solve_ik(model: ArmHandModel, targets_W: np.ndarray, marker_names: Sequence[str],
+             scales: np.ndarray, offsets: np.ndarray, config: IKConfig = IKConfig(), *,
+             q_start: np.ndarray | None = None) -> IKSolution:
+    """Solve IK for every frame of (F, M, 3) targets (m, NaN = missing) named ``marker_names``.
+
+    Args:
+        q_start: (n_coordinates,) initial guess for the first frame; default
+            :func:`initial_pose`.
+    """
+    targets_W = np.asarray(targets_W, float)
+    marker_names = tuple(marker_names)
+    if targets_W.ndim != 3 or targets_W.shape[1:] != (len(marker_names), 3):
+        raise ValueError(f"targets_W: expected shape (n_frames, {len(marker_names)}, 3), got "
+                         f"{targets_W.shape}")
+    weights = marker_weight_vector(model, marker_names, config.marker_weights)
+    observed = np.isfinite(targets_W).all(axis=-1) & (weights > 0)
+    first = int(np.argmax(observed.sum(axis=1) >= config.min_markers)) if np.any(
+        observed.sum(axis=1) >= config.min_markers) else 0
+    if q_start is None:
+        q_start = initial_pose(model, targets_W[first], marker_names, scales, offsets, weights)
+    start = time.perf_counter()
+    if config.solver == "least_squares":
+        q, cost, iterations, success = _solve_least_squares(
+            model, targets_W, marker_names, weights, scales, offsets, config, q_start, first)
+    else:
+        q, cost, iterations, success = _solve_drake(
+            model, targets_W, marker_names, weights, scales, offsets, config, q_start, first)
+    seconds = time.perf_counter() - start
+    positions = model.marker_kinematics(np.nan_to_num(q), scales, offsets, markers=marker_names,
+                                        with_jacobians=False).positions
+    squared = np.where(observed, np.sum((positions - np.nan_to_num(targets_W)) ** 2, axis=-1), 0.0)
+    n = observed.sum(axis=1)
+    rms = 1e3 * np.sqrt(squared.sum(axis=1) / np.maximum(n, 1))
+    ok = success & (n >= config.min_markers) & (rms <= config.max_rms_error_mm)
+    q = np.where(ok[:, None], q, np.nan)
+    return IKSolution(q, ok, cost, rms, n, iterations, success, seconds, config.solver)
+
+
+# -------------------------------------------------------------------------------------------------
+# Initial pose
+# -------------------------------------------------------------------------------------------------
+_START_POSTURES_DEG = (
+    {},
+    dict(elv_angle=60, shoulder_elv=20, elbow_flexion=90, pro_sup=-50),
+    dict(elv_angle=80, shoulder_elv=35, elbow_flexion=60, pro_sup=0),
+    dict(elv_angle=70, shoulder_elv=25, elbow_flexion=120, pro_sup=60),
+    dict(elv_angle=20, shoulder_elv=40, elbow_flexion=30, pro_sup=-30),
+)
+
+
+def initial_pose(model: ArmHandModel, targets_W: np.ndarray, marker_names: Sequence[str],
+                 scales: np.ndarray, offsets: np.ndarray, weights: np.ndarray | None = None
+                 ) -> np.ndarray:
+    """(n_coordinates,) a starting pose for one frame of (M, 3) targets without a prior solution.
+
+    The thorax is placed by a rigid (Kabsch) fit of the model's markers in each of a few arm
+    postures to the targets, each start is refined by bounded least squares, and the best is kept.
+    """
+    targets_W = np.asarray(targets_W, float)
+    observed = np.isfinite(targets_W).all(axis=1)
+    if observed.sum() < 3:
+        return model.neutral_coordinates()
+    weights = np.ones(len(marker_names)) if weights is None else weights
+    starts = []
+    for posture in _START_POSTURES_DEG:
+        q = model.neutral_coordinates()
+        for name, value in posture.items():
+            q[model.coordinate_index(name)] = np.radians(value)
+        q = np.clip(q, model.lower_limits, model.upper_limits)
+        model_points = model.marker_kinematics(q, scales, offsets, markers=marker_names,
+                                               with_jacobians=False).positions[0]
+        R, t = _kabsch(model_points[observed], targets_W[observed])
+        q[_base_index(model)] = np.r_[t, _rpy_from_matrix(R)]
+        starts.append(np.clip(q, model.lower_limits, model.upper_limits))
+    starts = np.array(starts)
+    targets = np.broadcast_to(targets_W, (len(starts),) + targets_W.shape)
+    residuals = _marker_residuals(model, targets, marker_names, weights, scales, offsets)
+    result = bls.solve(residuals, starts, model.lower_limits, model.upper_limits,
+                       options=bls.LMOptions(max_iterations=200))
+    return result.x[int(np.argmin(result.cost))]
+
+
+def _base_index(model: ArmHandModel) -> np.ndarray:
+    """(6,) the floating base's coordinates: translations x, y, z, then roll, pitch, yaw."""
+    return np.r_[model.base_translation_index, model.base_rotation_index]
+
+
+def _kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t minimising |R @ source_i + t - target_i| (the model's thorax starts at the origin,
+    unrotated, so R, t is the thorax pose)."""
+    cs, ct = source.mean(axis=0), target.mean(axis=0)
+    H = (source - cs).T @ (target - ct)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, ct - R @ cs
+
+
+def _rpy_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Roll-pitch-yaw with R = Rz(y) Ry(p) Rx(r) (pitch in [-pi/2, pi/2])."""
+    pitch = np.arcsin(np.clip(-R[2, 0], -1.0, 1.0))
+    roll = np.arctan2(R[2, 1], R[2, 2])
+    yaw = np.arctan2(R[1, 0], R[0, 0])
+    return np.array([roll, pitch, yaw])
+
+
+# -------------------------------------------------------------------------------------------------
+# Least squares (batched bounded LM)
+# -------------------------------------------------------------------------------------------------
+def _marker_residuals(model, targets, marker_names, weights, scales, offsets):
+    """Residual function for block_least_squares: sqrt(w) (p(q) - t), zero for missing markers."""
+    observed = np.isfinite(targets).all(axis=-1)
+    sqrt_w = np.sqrt(weights)[None, :] * observed  # (F, M)
+    clean_targets = np.nan_to_num(targets)
+
+    def residuals(x, y, frames):
+        kin = model.marker_kinematics(x, scales, offsets, markers=marker_names)
+        w = sqrt_w[frames]
+        r = (kin.positions - clean_targets[frames]) * w[..., None]
+        J = kin.d_coordinates * w[..., None, None]
+        B = x.shape[0]
+        return r.reshape(B, -1), J.reshape(B, -1, model.n_coordinates), None
+
+    return residuals
+
+
+def _chunks(F: int, first: int, lock: int | None, size: int) -> list[tuple[np.ndarray, bool]]:
+    """Frames in solving order, in chunks of at most ``size``: forward from the first
+    well-observed frame (no chunk straddles the start of the thorax lock), then backward to frame 0.
+    The flag marks the chunk that restarts from the first frame's solution (the backward pass)."""
+    forward = np.arange(first, F)
+    runs = [forward] if lock is None else [forward[:lock], forward[lock:]]
+    out = []
+    for run in runs + [np.arange(first - 1, -1, -1)]:
+        if run.size:
+            for k, chunk in enumerate(np.array_split(run, int(np.ceil(run.size / size)))):
+                out.append((chunk, k == 0 and run[0] < first))
+    return out
+
+
+def _locked(chunk: np.ndarray, first: int, lock: int | None) -> bool:
+    return lock is not None and (chunk[0] < first or chunk[0] - first >= lock)
+
+
+def _solve_least_squares(model, targets, marker_names, weights, scales, offsets, config, q_start,
+                         first):
+    F = targets.shape[0]
+    q = np.full((F, model.n_coordinates), np.nan)
+    cost = np.full(F, np.nan)
+    iterations = np.zeros(F, int)
+    success = np.zeros(F, bool)
+    options = bls.LMOptions(max_iterations=config.max_iterations,
+                            function_tolerance=config.tolerance, step_tolerance=config.tolerance)
+    thorax = _base_index(model)
+    guess, locked = q_start, None  # locked: thorax coordinates once the lock starts
+    for chunk, restart in _chunks(F, first, config.lock_thorax_after_frames, config.chunk_frames):
+        guess = q[first] if restart else guess
+        lower = np.tile(model.lower_limits, (len(chunk), 1))
+        upper = np.tile(model.upper_limits, (len(chunk), 1))
+        if _locked(chunk, first, config.lock_thorax_after_frames):
+            locked = guess[thorax].copy() if locked is None else locked
+            lower[:, thorax] = upper[:, thorax] = locked
+        residuals = _marker_residuals(model, targets[chunk], marker_names, weights, scales, offsets)
+        result = bls.solve(residuals, np.tile(guess, (len(chunk), 1)), lower, upper, options=options)
+        q[chunk], cost[chunk] = result.x, result.cost
+        iterations[chunk], success[chunk] = result.iterations, True
+        guess = result.x[-1]
+    return q, 2.0 * cost, iterations, success
+
+
+# -------------------------------------------------------------------------------------------------
+# Drake InverseKinematics (SNOPT / IPOPT)
+# -------------------------------------------------------------------------------------------------
+class DrakeMarkerIK:
+    """Drake ``InverseKinematics`` programs for marker targets, one per set of observed markers
+    (built on first use), sharing one plant Context that carries the scales, offsets and targets."""
+
+    def __init__(self, model: ArmHandModel, marker_names: Sequence[str], weights: np.ndarray,
+                 scales: np.ndarray, offsets: np.ndarray, *, solver: str = "snopt",
+                 max_iterations: int = 100, tolerance: float = 1e-8):
+        from pydrake.solvers import IpoptSolver, SnoptSolver, SolverOptions
+
+        self.model = model
+        self.marker_index = model.marker_index(list(marker_names))
+        self.weights = np.asarray(weights, float)
+        self.context = model.create_context(scales=scales, offsets=offsets)
+        self._solver = SnoptSolver() if solver == "snopt" else IpoptSolver()
+        if not self._solver.available():
+            raise ValueError(f"solver '{solver}' is not available in this Drake build")
+        self._options = SolverOptions()
+        if solver == "snopt":
+            # Tuned on synthetic 28-marker frames (tools/bench_two_stage.py): with the variable
+            # scaling below these roughly halve SNOPT's evaluations at the same optimum.
+            sid = SnoptSolver().solver_id()
+            self._options.SetOption(sid, "Major iterations limit", int(max_iterations) * 10)
+            self._options.SetOption(sid, "Major optimality tolerance", float(max(tolerance, 1e-10) ** 0.5 / 10))
+            self._options.SetOption(sid, "Major feasibility tolerance", 1e-8)
+            self._options.SetOption(sid, "Linesearch tolerance", 0.5)
+            self._options.SetOption(sid, "Hessian updates", 5)
+        else:
+            sid = IpoptSolver().solver_id()
+            self._options.SetOption(sid, "max_iter", int(max_iterations) * 10)
+            self._options.SetOption(sid, "tol", float(max(tolerance, 1e-10) ** 0.5))
+            self._options.SetOption(sid, "print_level", 0)
+        self._programs: dict = {}
+        self._variable_scaling: np.ndarray | None = None
+        self._coupled_rows = [j for j in range(model.plant.num_positions())
+                              if not np.any(model.coordinate_position_index == j)]
+        self._thorax_positions = model.coordinate_position_index[_base_index(model)]
+
+    def _program(self, observed: np.ndarray):
+        key = observed.tobytes()
+        if key in self._programs:
+            return self._programs[key]
+        from pydrake.multibody.inverse_kinematics import InverseKinematics
+
+        model, plant = self.model, self.model.plant
+        ik = InverseKinematics(plant, self.context, with_joint_limits=True)
+        for local in np.nonzero(observed)[0]:
+            m = self.marker_index[local]
+            ik.AddPositionCost(model.target_frames[m], np.zeros(3), model.marker_frames[m], np.zeros(3),
+                               _COST_SCALE * self.weights[local] * np.eye(3))
+        prog = ik.get_mutable_prog()
+        q = ik.q()
+        A, b = model.coupling_matrix, model.coupling_offset
+        own = model.coordinate_position_index
+        for row in self._coupled_rows:
+            (cols,) = np.nonzero(A[row])
+            # q_row - sum_i A[row, i] q_own(i) = b_row
+            variables = [q[row]] + [q[own[i]] for i in cols]
+            prog.AddLinearEqualityConstraint(np.r_[1.0, -A[row, cols]][None, :], [b[row]], variables)
+        if self._variable_scaling is not None:
+            for variable, scale in zip(q, self._variable_scaling):
+                prog.SetVariableScaling(variable, float(scale))
+        thorax = prog.AddBoundingBoxConstraint(
+            plant.GetPositionLowerLimits()[self._thorax_positions],
+            plant.GetPositionUpperLimits()[self._thorax_positions], q[self._thorax_positions])
+        entry = (ik, prog, thorax)
+        self._programs[key] = entry
+        return entry
+
+    def set_variable_scaling(self, q_reference: np.ndarray) -> None:
+        """Scale each plant position by 1/sqrt of its diagonal of J^T J (J: weighted marker
+        Jacobian at ``q_reference``), so a unit step moves the markers alike in every variable;
+        SNOPT's quasi-Newton needs far fewer evaluations on the scaled problem."""
+        from pydrake.multibody.tree import JacobianWrtVariable
+
+        model, plant = self.model, self.model.plant
+        context = plant.CreateDefaultContext()
+        plant.SetPositions(context, model.plant_positions_from_coordinates(q_reference))
+        world = plant.world_frame()
+        diagonal = np.zeros(plant.num_positions())
+        for local, m in enumerate(self.marker_index):
+            J = plant.CalcJacobianTranslationalVelocity(context, JacobianWrtVariable.kQDot,
+                                                        model.marker_frames[m], np.zeros(3), world, world)
+            diagonal += self.weights[local] * (J**2).sum(axis=0)
+        scaling = 1.0 / np.sqrt(np.maximum(diagonal, 1e-12 * diagonal.max()))
+        self._variable_scaling = scaling / scaling.max()
+        for ik, prog, _ in self._programs.values():
+            for variable, scale in zip(ik.q(), self._variable_scaling):
+                prog.SetVariableScaling(variable, float(scale))
+
+    def solve_frame(self, targets_W: np.ndarray, observed: np.ndarray, q_guess: np.ndarray,
+                    thorax_fixed: np.ndarray | None = None) -> tuple[np.ndarray, bool, float, int]:
+        """One frame: (M, 3) targets, (M,) observed mask, (n_coordinates,) guess -> (q, success,
+        cost (m^2), iterations)."""
+        model, plant = self.model, self.model.plant
+        full = np.full((model.n_markers, 3), np.nan)
+        full[self.marker_index] = targets_W
+        model.set_targets(self.context, full)
+        ik, prog, thorax = self._program(observed)
+        if thorax_fixed is not None:
+            value = thorax_fixed[_base_index(model)]
+            thorax.evaluator().set_bounds(value, value)
+        else:
+            thorax.evaluator().set_bounds(plant.GetPositionLowerLimits()[self._thorax_positions],
+                                          plant.GetPositionUpperLimits()[self._thorax_positions])
+        guess = model.plant_positions_from_coordinates(q_guess)
+        result = self._solver.Solve(prog, guess, self._options)
+        q_plant = result.GetSolution(ik.q())
+        q = q_plant[model.coordinate_position_index] - model.coupling_offset[model.coordinate_position_index]
+        details = result.get_solver_details()
+        iterations = int(getattr(details, "iterations", 0) or 0) if details is not None else 0
+        return q, bool(result.is_success()), float(result.get_optimal_cost()) / _COST_SCALE, iterations
+
+
+def _solve_drake(model, targets, marker_names, weights, scales, offsets, config, q_start, first):
+    F = targets.shape[0]
+    solver = DrakeMarkerIK(model, marker_names, weights, scales, offsets, solver=config.solver,
+                           max_iterations=config.max_iterations, tolerance=config.tolerance)
+    solver.set_variable_scaling(q_start)
+    observed = np.isfinite(targets).all(axis=-1) & (weights > 0)
+    q = np.full((F, model.n_coordinates), np.nan)
+    cost = np.full(F, np.nan)
+    iterations = np.zeros(F, int)
+    success = np.zeros(F, bool)
+    guess, locked = q_start, None
+    for chunk, restart in _chunks(F, first, config.lock_thorax_after_frames, 1):
+        (f,) = chunk
+        guess = q[first] if restart else guess
+        if observed[f].sum() == 0:
+            continue
+        if _locked(chunk, first, config.lock_thorax_after_frames):
+            locked = guess.copy() if locked is None else locked
+        q[f], success[f], cost[f], iterations[f] = solver.solve_frame(targets[f], observed[f], guess, locked)
+        if success[f]:
+            guess = q[f]
+    return q, cost, iterations, success

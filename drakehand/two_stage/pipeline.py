@@ -1,0 +1,139 @@
+"""The two-stage method end to end: triangulate, filter, scale, then inverse kinematics per frame.
+
+``fit_two_stage`` takes the model, the rig and the recordings of one participant (keypoints named
+after model markers, see ``Keypoints2D.to_markers``) and returns a
+:class:`drakehand.result.Reconstruction`, the same type the end-to-end fit returns.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from drakehand.camera import CameraRig
+from drakehand.keypoints import Keypoints2D
+from drakehand.model import ArmHandModel
+from drakehand.model.reprojection import mean_over_keypoints, reprojection_diagnostics
+from drakehand.result import Reconstruction, RecordingFit, SolverReport
+from drakehand.two_stage.filtering import FilterConfig, filter_trajectories
+from drakehand.two_stage.inverse_kinematics import IKConfig, solve_ik
+from drakehand.two_stage.scaling import ScalingConfig, fit_scales
+from drakehand.two_stage.triangulation import Triangulation, TriangulationConfig, triangulate
+
+
+@dataclass(frozen=True)
+class TwoStageConfig:
+    """The sections of the two-stage method, each with its own defaults."""
+
+    triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    scaling: ScalingConfig = field(default_factory=ScalingConfig)
+    ik: IKConfig = field(default_factory=IKConfig)
+
+
+@dataclass(frozen=True)
+class TwoStageStages:
+    """Intermediate products per recording, for inspection: triangulation and filtered targets."""
+
+    triangulations: Mapping[str, Triangulation]
+    targets: Mapping[str, np.ndarray]  # (F, K, 3) filtered, m
+    stage_seconds: Mapping[str, float]
+
+
+def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
+                  config: TwoStageConfig = TwoStageConfig(), *, participant: str = "participant",
+                  scales: np.ndarray | None = None, offsets: np.ndarray | None = None,
+                  return_stages: bool = False) -> Reconstruction | tuple[Reconstruction, TwoStageStages]:
+    """Reconstruct every recording of one participant with the two-stage method.
+
+    Args:
+        model: the arm + hand model.
+        rig: the cameras, in the keypoints' camera order.
+        recordings: name -> keypoints named after model markers.
+        config: options of every stage.
+        scales, offsets: use these instead of fitting them (e.g. known ground truth).
+        return_stages: also return the triangulations and filtered targets.
+
+    A recording is not converged when more than ``config.ik.max_failed_fraction`` of its frames
+    fail; its failed frames are NaN, never filled.
+    """
+    if not recordings:
+        raise ValueError("recordings: expected at least one recording")
+    names = {kp.keypoint_names for kp in recordings.values()}
+    if len(names) != 1:
+        raise ValueError("recordings: every recording must have the same keypoints (in order)")
+    marker_names = next(iter(names))
+    unknown = [k for k in marker_names if k not in model.marker_names]
+    if unknown:
+        raise ValueError(f"keypoints {unknown} are not model markers (map them with "
+                         "Keypoints2D.to_markers first)")
+    start = time.perf_counter()
+    seconds = {"triangulation": 0.0, "filter": 0.0, "scaling": 0.0, "ik": 0.0}
+    with threadpool_limits(limits=1):
+        triangulations, targets = {}, {}
+        for name, keypoints in recordings.items():
+            t0 = time.perf_counter()
+            triangulations[name] = triangulate(rig, keypoints, config.triangulation)
+            t1 = time.perf_counter()
+            targets[name] = filter_trajectories(triangulations[name].points, keypoints.fps, config.filter)
+            seconds["triangulation"] += t1 - t0
+            seconds["filter"] += time.perf_counter() - t1
+        t0 = time.perf_counter()
+        scaling_message = "given"
+        if scales is None:
+            scaled = fit_scales(model, list(targets.values()), marker_names, config.scaling)
+            scales, fitted_offsets = scaled.scales, scaled.offsets
+            offsets = fitted_offsets if offsets is None else offsets
+            scaling_message = (f"fitted on {scaled.n_frames} frames, RMS {scaled.rms_error_mm:.1f} mm"
+                               + ("" if scaled.converged else " (did not converge)"))
+        offsets = model.default_offsets() if offsets is None else np.asarray(offsets, float)
+        seconds["scaling"] = time.perf_counter() - t0
+        fits, iterations, total_cost = [], 0, 0.0
+        for name, keypoints in recordings.items():
+            t0 = time.perf_counter()
+            solution = solve_ik(model, targets[name], marker_names, scales, offsets, config.ik)
+            seconds["ik"] += time.perf_counter() - t0
+            fits.append(_recording_fit(name, model, rig, keypoints, triangulations[name], solution,
+                                       scales, offsets, config))
+            iterations += int(solution.iterations.sum())
+            total_cost += float(np.nansum(solution.cost))
+    failed = [f.name for f in fits if not f.converged]
+    report = SolverReport(
+        solver=f"two-stage ({config.ik.solver})",
+        status="converged" if not failed else f"{len(failed)} of {len(fits)} recordings not converged",
+        iterations=iterations, final_cost=total_cost, seconds=time.perf_counter() - start,
+        converged=not failed,
+        message=f"scaling {scaling_message}; stage seconds " + ", ".join(
+            f"{k} {v:.2f}" for k, v in seconds.items()))
+    result = Reconstruction(
+        method="two_stage", participant=participant, side=model.side,
+        scale_group_names=model.scale_group_names, scales=scales, marker_names=model.marker_names,
+        offsets=offsets, recordings=tuple(fits), report=report)
+    if return_stages:
+        return result, TwoStageStages(triangulations, targets, seconds)
+    return result
+
+
+def _recording_fit(name, model, rig, keypoints, triangulation, solution, scales, offsets, config
+                   ) -> RecordingFit:
+    failed = int((~solution.ok).sum())
+    converged = solution.failed_fraction <= config.ik.max_failed_fraction
+    message = "" if converged else (
+        f"{failed} of {len(solution.ok)} frames failed ({solution.failed_fraction:.0%} > "
+        f"{config.ik.max_failed_fraction:.0%}): too few triangulated markers or IK error above "
+        f"{config.ik.max_rms_error_mm} mm")
+    return RecordingFit(
+        name=name, times=keypoints.times, coordinates=solution.q, coordinate_names=model.coordinate_names,
+        frame_ok=solution.ok,
+        diagnostics={
+            **reprojection_diagnostics(model, rig, solution.q, scales, offsets, keypoints),
+            "marker_error_mm": solution.rms_error_mm,
+            "n_markers": solution.n_markers,
+            "iterations": solution.iterations,
+            "triangulation_error_px": mean_over_keypoints(triangulation.reprojection_error_px[None]),
+        },
+        converged=converged, message=message)

@@ -1,0 +1,138 @@
+"""Participant scaling for the two-stage method: the segment scales (and optionally marker
+offsets) fitted to triangulated markers by least squares over a set of frames, the pose of every
+frame free (bounded LM with the frames eliminated by a Schur complement)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from drakehand.model import ArmHandModel
+from drakehand.two_stage import block_least_squares as bls
+from drakehand.two_stage.inverse_kinematics import initial_pose, marker_weight_vector
+
+
+@dataclass(frozen=True)
+class ScalingConfig:
+    """Attributes:
+        n_frames: frames used, spread over all recordings among the best-observed ones.
+        fit_offsets: also fit marker offsets (with the L2 prior below); on synthetic data this
+            halves the two-stage joint-angle error (tools/bench_two_stage.py).
+        offset_prior_weight: lambda of lambda * |offset|^2 (offsets and marker errors in m).
+        scale_prior_weight: weak lambda * (s - 1)^2 keeping unobservable scales at 1.
+        scale_bounds: (low, high) for every scale.
+        offset_bound_m: |offset component| <= this (m).
+        marker_weights: per marker (default 1).
+        min_markers: frames with fewer observed markers are not used.
+    """
+
+    n_frames: int = 40
+    fit_offsets: bool = True
+    offset_prior_weight: float = 1e-2
+    scale_prior_weight: float = 1e-4
+    scale_bounds: tuple[float, float] = (0.7, 1.4)
+    offset_bound_m: float = 0.03
+    marker_weights: Mapping[str, float] = field(default_factory=dict)
+    min_markers: int = 10
+
+
+@dataclass(frozen=True)
+class ScalingResult:
+    scales: np.ndarray  # (n_scale_groups,)
+    offsets: np.ndarray  # (n_markers, 3) m
+    rms_error_mm: float  # over the frames used
+    n_frames: int
+    iterations: int
+    converged: bool
+
+
+def select_frames(targets_per_recording: Sequence[np.ndarray], n_frames: int, min_markers: int
+                  ) -> list[tuple[int, int]]:
+    """(recording, frame) pairs: the best-observed frames, spread evenly in time."""
+    candidates = []
+    for r, targets in enumerate(targets_per_recording):
+        counts = np.isfinite(targets).all(axis=-1).sum(axis=1)
+        good = np.nonzero(counts >= max(min_markers, counts.max() - 2))[0]
+        candidates += [(r, int(f)) for f in good]
+    if not candidates:
+        return []
+    picks = np.linspace(0, len(candidates) - 1, min(n_frames, len(candidates))).round().astype(int)
+    return [candidates[i] for i in np.unique(picks)]
+
+
+def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
+               marker_names: Sequence[str], config: ScalingConfig = ScalingConfig(), *,
+               initial_scales: np.ndarray | None = None) -> ScalingResult:
+    """Fit scales (and offsets) to (F, M, 3) targets (m, NaN = missing) of one participant.
+
+    Raises:
+        ValueError: if no frame has at least ``config.min_markers`` observed markers.
+    """
+    marker_names = tuple(marker_names)
+    picks = select_frames(targets_per_recording, config.n_frames, config.min_markers)
+    if not picks:
+        raise ValueError(f"scaling: no frame has {config.min_markers} or more triangulated markers")
+    targets = np.stack([targets_per_recording[r][f] for r, f in picks])  # (B, M, 3)
+    weights = marker_weight_vector(model, marker_names, config.marker_weights)
+    observed = np.isfinite(targets).all(axis=-1)
+    sqrt_w = np.sqrt(weights)[None] * observed
+    clean = np.nan_to_num(targets)
+    scales0 = model.default_scales() if initial_scales is None else np.asarray(initial_scales, float)
+    G = len(model.scale_group_names)
+    M = model.n_markers
+    selected = model.marker_index(list(marker_names))
+    n_offsets = 3 * M if config.fit_offsets else 0
+
+    def unpack(y):
+        offsets = np.zeros((M, 3))
+        if config.fit_offsets:
+            offsets = y[G:].reshape(M, 3)
+        return y[:G], offsets
+
+    def residuals(x, y, frames):
+        scales, offsets = unpack(y)
+        kin = model.marker_kinematics(x, scales, offsets, markers=marker_names)
+        w = sqrt_w[frames][..., None]
+        r = (kin.positions - clean[frames]) * w
+        Jx = kin.d_coordinates * w[..., None]
+        Jy = [kin.d_scales * w[..., None]]
+        if config.fit_offsets:
+            d_offsets = np.zeros(kin.positions.shape + (M, 3))
+            d_offsets[:, np.arange(len(selected)), :, selected, :] = (
+                kin.d_offsets * w[..., None]).transpose(1, 0, 2, 3)
+            Jy.append(d_offsets.reshape(kin.positions.shape + (3 * M,)))
+        B = len(x)
+        return (r.reshape(B, -1), Jx.reshape(B, -1, model.n_coordinates),
+                np.concatenate(Jy, axis=-1).reshape(B, -1, G + n_offsets))
+
+    def prior(y):
+        scales, offsets = unpack(y)
+        r = [np.sqrt(config.scale_prior_weight) * (scales - 1.0)]
+        J = [np.c_[np.sqrt(config.scale_prior_weight) * np.eye(G), np.zeros((G, n_offsets))]]
+        if config.fit_offsets:
+            r.append(np.sqrt(config.offset_prior_weight) * offsets.ravel())
+            J.append(np.c_[np.zeros((n_offsets, G)), np.sqrt(config.offset_prior_weight) * np.eye(n_offsets)])
+        return np.concatenate(r), np.concatenate(J)
+
+    # Initial poses: a multi-start pose for the first frame of each recording, then warm starts.
+    x0 = np.empty((len(picks), model.n_coordinates))
+    previous = {}
+    for b, (r, _) in enumerate(picks):
+        if r not in previous:
+            previous[r] = initial_pose(model, targets[b], marker_names, scales0, model.default_offsets(),
+                                       weights)
+        single = bls.solve(lambda x, y, fr, b=b: residuals(x, np.r_[scales0, np.zeros(n_offsets)], fr + b)[:2]
+                           + (None,), previous[r][None], model.lower_limits, model.upper_limits)
+        x0[b] = previous[r] = single.x[0]
+    y0 = np.r_[scales0, np.zeros(n_offsets)]
+    y_lower = np.r_[np.full(G, config.scale_bounds[0]), np.full(n_offsets, -config.offset_bound_m)]
+    y_upper = np.r_[np.full(G, config.scale_bounds[1]), np.full(n_offsets, config.offset_bound_m)]
+    result = bls.solve(residuals, x0, model.lower_limits, model.upper_limits, y0=y0,
+                       y_lower=y_lower, y_upper=y_upper, prior=prior,
+                       options=bls.LMOptions(max_iterations=100, function_tolerance=1e-6))
+    scales, offsets = unpack(result.y)
+    rms = 1e3 * np.sqrt(2 * result.cost.sum() / max(observed.sum(), 1))
+    return ScalingResult(scales.copy(), offsets.copy(), float(rms), len(picks),
+                         int(result.iterations[0]), bool(result.converged[0]))

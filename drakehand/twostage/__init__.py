@@ -1,1 +1,0 @@
-"""The two-stage baseline: robust triangulation, filtering, scaling, per-frame inverse kinematics."""

@@ -1,0 +1,134 @@
+"""anipose / Pose2Sim calibration files: round trips, units, natural order, errors, real data."""
+
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+import tomli_w
+import tomllib
+
+from drakehand.camera import Camera, CameraRig
+from drakehand.io.calibration import CalibrationUnitWarning, read_calibration, write_calibration
+from drakehand.io.natural_order import natural_key
+
+
+def make_rig(n=3, k3=0.01):
+    cams = []
+    for i in range(n):
+        angle = 2 * np.pi * i / n
+        R, _ = cv2.Rodrigues(np.array([0.1, angle, 0.05]))
+        cams.append(Camera(name=f"cam_{i + 1}", K=np.array([[1500.0, 0, 1024], [0, 1501, 768], [0, 0, 1]]),
+                           distortion=np.array([-0.1, 0.02, 0.001, -0.002, k3]), R_CW=R,
+                           p_CW=np.array([0.1 * i, -0.2, 2.5]), image_size=(2048, 1536)))
+    return CameraRig(tuple(cams))
+
+
+def assert_same_rig(a, b):
+    assert a.names == b.names
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x.K, y.K)
+        np.testing.assert_allclose(x.distortion, y.distortion)
+        np.testing.assert_allclose(x.R_CW, y.R_CW, atol=1e-12)
+        np.testing.assert_allclose(x.p_CW, y.p_CW, atol=1e-12)
+        assert x.image_size == y.image_size
+
+
+@pytest.mark.parametrize("unit", ["m", "mm"])
+def test_anipose_round_trip(tmp_path, unit):
+    rig = make_rig()
+    path = tmp_path / "calibration.toml"
+    write_calibration(rig, path, unit=unit)
+    assert_same_rig(read_calibration(path, unit=unit), rig)
+    if unit == "mm":
+        assert "2500.0" in path.read_text()
+
+
+def test_pose2sim_round_trip_and_k3_refused(tmp_path):
+    rig = make_rig(k3=0.0)
+    path = tmp_path / "Calib.toml"
+    write_calibration(rig, path, flavour="pose2sim")
+    text = path.read_text()
+    assert "[cam_1]" in text and "fisheye = false" in text
+    assert_same_rig(read_calibration(path, unit="m"), rig)
+    with pytest.raises(ValueError, match="k3 = 0.01 cannot be written in the Pose2Sim flavour"):
+        write_calibration(make_rig(k3=0.01), path, flavour="pose2sim")
+
+
+def test_natural_camera_order(tmp_path):
+    rig = make_rig(12, k3=0.0)
+    shuffled = CameraRig(tuple(rig[i] for i in [10, 2, 0, 11, 1, 9, 3, 4, 5, 6, 7, 8]))
+    path = tmp_path / "c.toml"
+    write_calibration(shuffled, path, flavour="pose2sim")
+    names = read_calibration(path, unit="m").names
+    assert names == tuple(f"cam_{i}" for i in range(1, 13))  # cam_2 before cam_10
+    assert sorted(["cam_10", "cam_2", "cam_1"], key=natural_key) == ["cam_1", "cam_2", "cam_10"]
+    explicit = read_calibration(path, unit="m", camera_order=["cam_3", "cam_1"])
+    assert explicit.names == ("cam_3", "cam_1")
+
+
+def test_rotation_as_matrix(tmp_path):
+    rig = make_rig(2)
+    path = tmp_path / "c.toml"
+    write_calibration(rig, path)
+    document = tomllib.loads(path.read_text())
+    assert len(document["cam_0"]["rotation"]) == 3  # written as a Rodrigues vector
+    document["cam_0"]["rotation"] = rig[0].R_CW.tolist()
+    path.write_text(tomli_w.dumps(document))
+    assert_same_rig(read_calibration(path, unit="m"), rig)
+
+
+def test_implausible_unit_warns(tmp_path):
+    path = tmp_path / "c.toml"
+    write_calibration(make_rig(), path, unit="mm")  # translations written in mm
+    with pytest.warns(CalibrationUnitWarning, match=r"is the unit 'mm'\?"):
+        read_calibration(path, unit="m")
+    write_calibration(make_rig(), path, unit="m")
+    with pytest.warns(CalibrationUnitWarning, match=r"is the unit 'm'\?"):
+        read_calibration(path, unit="mm")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_calibration(path, unit="m")
+    with pytest.raises(ValueError, match=r"unit: expected one of \['m', 'mm'\], got 'cm'"):
+        read_calibration(path, unit="cm")
+
+
+def test_malformed_files_name_file_table_and_field(tmp_path):
+    path = tmp_path / "bad.toml"
+    write_calibration(make_rig(2), path)
+    good = path.read_text()
+    path.write_text(good.replace("matrix = [", "matrix = [[1.0, 2.0], ", 1))
+    with pytest.raises(ValueError, match=r"bad\.toml: \[cam_0\]\.matrix: expected a 3x3 array"):
+        read_calibration(path, unit="m")
+    path.write_text(good.replace("translation", "translatio", 1))
+    with pytest.raises(ValueError, match=r"bad\.toml: \[cam_0\]\.translation: missing field"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            read_calibration(path, unit="m")
+    path.write_text("[cam_0]\nmatrix = 3\n[cam_0.x]\n")
+    with pytest.raises(ValueError, match=r"bad\.toml"):
+        read_calibration(path, unit="m")
+    path.write_text("not toml ===")
+    with pytest.raises(ValueError, match=r"bad\.toml: not valid TOML"):
+        read_calibration(path, unit="m")
+    with pytest.raises(ValueError, match=r"missing\.toml: file not found"):
+        read_calibration(tmp_path / "missing.toml", unit="m")
+
+
+@pytest.mark.shared_data
+def test_reads_the_pose2sim_demo_calibration(shared_data):
+    path = shared_data / "pose2sim_demo" / "S00_Calibration" / "Calib_qualisys.toml"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # metres are plausible for this rig: no warning
+        rig = read_calibration(path, unit="m")
+    assert rig.names == ("cam_01", "cam_02", "cam_03", "cam_04")
+    cam = rig["cam_01"]
+    assert cam.image_size == (1088, 1920)
+    np.testing.assert_allclose(cam.K[0, 0], 1681.244873046875)
+    np.testing.assert_allclose(cam.distortion, [-0.000721609375, 0.002187234375, 9.5e-06,
+                                                1.078125e-05, 0.0])
+    R, _ = cv2.Rodrigues(np.array([1.6882754799999993, 1.0483220499999997, -0.41955852000000016]))
+    np.testing.assert_allclose(cam.R_CW, R)
+    # Cameras a few metres from the lab origin (Qualisys, Z up).
+    distances = np.linalg.norm(rig.centers_W, axis=1)
+    assert np.all((distances > 1.0) & (distances < 10.0))

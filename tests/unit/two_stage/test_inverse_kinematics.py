@@ -1,0 +1,76 @@
+"""Per-frame IK: exact recovery on clean targets; least squares and SNOPT reach the same optimum."""
+
+import numpy as np
+import pytest
+
+from drakehand import synthetic as syn
+from drakehand.two_stage.inverse_kinematics import IKConfig, solve_ik
+
+
+@pytest.fixture(scope="module")
+def clean(right_model):
+    rig = syn.make_rig(seed=0)
+    participant = syn.make_participant(right_model, "P01", seed=4)
+    rec = syn.simulate_recording(right_model, rig, participant, "grasp_ball", duration=4.0,
+                                 noise=syn.KeypointNoise.none(), seed=5)
+    names = rec.keypoints.keypoint_names
+    return participant, rec, names, rec.markers_W[:, right_model.marker_index(names)]
+
+
+def test_least_squares_recovers_the_coordinates(right_model, clean):
+    participant, rec, names, targets = clean
+    sol = solve_ik(right_model, targets, names, participant.scales, participant.offsets)
+    assert sol.ok.all()
+    error_deg = np.degrees(np.abs(sol.q - rec.coordinates))
+    assert error_deg[:, 3:].max() < 0.01  # well inside the required 2 degrees
+    assert 1e3 * np.abs(sol.q - rec.coordinates)[:, :3].max() < 0.01  # thorax translation, mm
+    assert np.all(sol.q >= right_model.lower_limits) and np.all(sol.q <= right_model.upper_limits)
+
+
+def test_snopt_and_least_squares_reach_the_same_per_frame_optimum(right_model, clean):
+    participant, rec, names, targets = clean
+    rng = np.random.default_rng(0)
+    noisy = targets[::12] + rng.normal(scale=0.003, size=targets[::12].shape)
+    noisy[2, 5] = np.nan  # a missing marker is dropped from the costs
+    start = rec.coordinates[0]
+    ls = solve_ik(right_model, noisy, names, participant.scales, participant.offsets,
+                  IKConfig(tolerance=1e-12), q_start=start)
+    snopt = solve_ik(right_model, noisy, names, participant.scales, participant.offsets,
+                     IKConfig(solver="snopt", tolerance=1e-12), q_start=start)
+    assert ls.ok.all() and snopt.solver_success.all()
+    np.testing.assert_allclose(snopt.cost, ls.cost, rtol=1e-5)
+    assert np.degrees(np.abs(snopt.q - ls.q)).max() < 0.05
+
+
+def test_joint_limits_hold_when_targets_ask_for_more(right_model, clean):
+    participant, rec, names, targets = clean
+    q = rec.coordinates[:1].copy()
+    i = right_model.coordinate_index("dip2_flex")
+    q[0, i] = np.radians(130)  # beyond the 90 deg limit: unreachable targets
+    far = right_model.marker_kinematics(q, participant.scales, participant.offsets, markers=names,
+                                        with_jacobians=False).positions
+    for solver in ("least_squares", "snopt"):
+        sol = solve_ik(right_model, far, names, participant.scales, participant.offsets,
+                       IKConfig(solver=solver), q_start=rec.coordinates[0])
+        assert np.degrees(sol.q[0, i]) == pytest.approx(90.0, abs=1e-4)
+
+
+def test_thorax_lock_holds_the_thorax(right_model, clean):
+    participant, rec, names, targets = clean
+    sol = solve_ik(right_model, targets[:40], names, participant.scales, participant.offsets,
+                   IKConfig(lock_thorax_after_frames=5))
+    thorax = right_model.coordinate_index(["thorax_tx", "thorax_ty", "thorax_tz", "thorax_rx",
+                                           "thorax_ry", "thorax_rz"])
+    locked = sol.q[5:, thorax]
+    assert np.ptp(locked, axis=0).max() < 1e-12
+    assert np.ptp(rec.coordinates[5:40, thorax], axis=0).max() > 1e-3  # the truth did move
+
+
+def test_failed_frames_are_marked_not_filled(right_model, clean):
+    participant, rec, names, targets = clean
+    sparse = targets[:20].copy()
+    sparse[10:, 4:] = np.nan  # only 4 markers left in frames 10..19
+    sol = solve_ik(right_model, sparse, names, participant.scales, participant.offsets)
+    assert sol.ok[:10].all() and not sol.ok[10:].any()
+    assert np.isnan(sol.q[10:]).all()
+    assert sol.failed_fraction == pytest.approx(0.5)
