@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean-venv
+.PHONY: demo test test-fast lint wheel-check bench clean-venv
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,8 +15,20 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/drakehand demo
 
-test: $(STAMP)
+# Everything CI runs: lint, every test, and the wheel installed outside the checkout.
+test: lint $(STAMP)
 	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python tools/check_wheel.py
+
+# Unit tests only (well under 30 s).
+test-fast: $(STAMP)
+	$(VENV)/bin/python -m pytest -q tests/unit
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+wheel-check: $(STAMP)
+	$(VENV)/bin/python tools/check_wheel.py
 
 bench: $(STAMP)
 	$(VENV)/bin/python tools/bench_kinematics.py

@@ -9,6 +9,7 @@ and method (Fig. 6), and, when the study has ground truth, the error of each met
 from __future__ import annotations
 
 import html
+import importlib.util
 import io
 from pathlib import Path
 
@@ -84,6 +85,8 @@ def compute_statistics(tables: dict[str, pd.DataFrame]) -> dict:
             out[name] = fun(table)
         except (ValueError, np.linalg.LinAlgError) as error:
             out[name] = f"not computed: {error}"
+        except ImportError:
+            out[name] = "not computed: statsmodels is not installed (pip install 'drakehand[stats]')"
     return out
 
 
@@ -118,8 +121,11 @@ def _write_parquet(table: pd.DataFrame, path: Path) -> None:
 def make_figures(model: ArmHandModel, manifest: StudyManifest, out: Path,
                  tables: dict[str, pd.DataFrame]) -> dict[str, Path]:
     """The report's PNG figures (drawn on ``matplotlib.figure.Figure`` objects: the process's
-    plotting backend and pyplot state are left alone)."""
+    plotting backend and pyplot state are left alone); none without matplotlib (the "report"
+    extra)."""
     figures = {}
+    if importlib.util.find_spec("matplotlib") is None:
+        return figures
     for name, draw in (("difference_map", _difference_map), ("asl_b_traces", _asl_b_traces),
                        ("object_task_traces", _object_task_traces), ("pck_by_task", _pck_by_task),
                        ("error_vs_truth", _error_vs_truth)):
@@ -337,6 +343,9 @@ def write_html(manifest, out: Path, tables, statistics, figures) -> Path:
             parts.append(f"<h3>{html.escape(result.name)}</h3><p>{html.escape(result.summary)}</p>")
             parts.append(result.coefficients.to_html(float_format=lambda v: f"{v:.3g}", border=0, classes="t"))
     parts.append("<h2>Figures</h2>")
+    if not figures:
+        parts.append("<p><em>No figures: they need matplotlib (pip install 'drakehand[report]').</em></p>"
+                     if importlib.util.find_spec("matplotlib") is None else "<p><em>no data</em></p>")
     for name, path in figures.items():
         parts.append(f'<figure><img src="{path.relative_to(out).as_posix()}" alt="{name}">'
                      f"<figcaption>{name.replace('_', ' ')}</figcaption></figure>")

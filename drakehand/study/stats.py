@@ -44,11 +44,10 @@ class MixedModelResult:
 
 
 def _fit(name: str, data: pd.DataFrame, formula: str, test_prefix: str, describe) -> MixedModelResult:
-    import statsmodels.formula.api as smf
-
     if data["participant"].nunique() < 2:
         raise ValueError(f"{name}: a random intercept per participant needs at least 2 participants, "
                          f"got {data['participant'].nunique()}")
+    import statsmodels.formula.api as smf  # the "stats" extra
     model = smf.mixedlm(formula, data, groups=data["participant"])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # boundary / convergence warnings are reported below
