@@ -122,24 +122,15 @@ def _compare(args: argparse.Namespace) -> int:
 def _load_inputs(args: argparse.Namespace):
     """Calibration, model and keypoints (mapped onto model markers) from the command line."""
     from drakehand.io.calibration import read_calibration
-    from drakehand.io.keypoint_files import read_keypoints
+    from drakehand.io.keypoint_files import read_recording
     from drakehand.model import load_model
 
     rig = read_calibration(args.calibration, unit=args.unit)
     model = load_model(args.side)
     recordings = {}
     for path in args.keypoints:
-        kp = read_keypoints(path, fps=args.fps)
-        if set(kp.camera_names) != set(rig.names):
-            raise ValueError(f"{path}: cameras {list(kp.camera_names)} differ from the calibration's "
-                             f"{list(rig.names)}")
-        kp = kp.select(cameras=rig.names)
-        if not set(kp.keypoint_names) <= set(model.marker_names):
-            if args.keypoint_map is None:
-                raise ValueError(f"{path}: keypoints are not model markers; pass --keypoint-map "
-                                 "(e.g. coco_wholebody133, hand21, openpose_body25b)")
-            kp = kp.to_markers(model, args.keypoint_map)
-        recordings[Path(path).stem if Path(path).is_file() else Path(path).name] = kp
+        name = Path(path).stem if Path(path).is_file() else Path(path).name
+        recordings[name] = read_recording(model, rig, path, fps=args.fps, keypoint_map=args.keypoint_map)
     return rig, model, recordings
 
 

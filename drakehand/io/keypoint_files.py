@@ -15,10 +15,12 @@ from typing import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from drakehand.camera import CameraRig
 from drakehand.io.atomic_files import atomic_write, atomic_write_text
 from drakehand.io.keypoint_maps import KeypointMap, load_keypoint_map
 from drakehand.io.natural_order import natural_key
 from drakehand.keypoints import Keypoints2D
+from drakehand.model import ArmHandModel
 
 CSV_COLUMNS = ("camera", "frame", "keypoint", "u", "v", "confidence")
 _OPENPOSE_SETS = ("pose_keypoints_2d", "hand_right_keypoints_2d", "hand_left_keypoints_2d",
@@ -34,6 +36,7 @@ def write_npz(keypoints: Keypoints2D, path: str | Path) -> Path:
                                 fps=np.array(keypoints.fps))
     return atomic_write(path, write)
 
+
 def read_npz(path: str | Path) -> Keypoints2D:
     """Read a file written by :meth:`to_npz` (pickles refused)."""
     path = Path(path)
@@ -48,9 +51,11 @@ def read_npz(path: str | Path) -> Keypoints2D:
     except (OSError, EOFError) as error:
         raise ValueError(f"{path}: not a readable .npz file ({error})") from None
 
+
 def write_csv(keypoints: Keypoints2D, path: str | Path) -> Path:
     """Tidy CSV with columns camera, frame, keypoint, u, v, confidence (observed rows only)."""
     return atomic_write_text(path, keypoints.to_dataframe().to_csv(index=False))
+
 
 def read_csv(path: str | Path, *, fps: float, camera_names: Sequence[str] | None = None,
              keypoint_names: Sequence[str] | None = None, n_frames: int | None = None
@@ -110,6 +115,8 @@ def write_mmpose_predictions(keypoints: Keypoints2D, folder: str | Path) -> list
 
 
 # ------------------------------------------------------------------------------------------
+
+
 def read_openpose(folders: Mapping[str, str | Path] | Sequence[str | Path], *, fps: float,
                   convention: str | KeypointMap | None = None,
                   keypoint_set: str = "pose_keypoints_2d", person: int | str = "best"
@@ -156,6 +163,7 @@ def read_openpose(folders: Mapping[str, str | Path] | Sequence[str | Path], *, f
     names = _keypoint_names(convention, n_points, keypoint_set)
     return Keypoints2D(_stack_frames(per_camera, n_points), tuple(named), names, fps)
 
+
 def read_mmpose(files: Mapping[str, str | Path] | Sequence[str | Path], *, fps: float,
                 convention: str | KeypointMap | None = None, person: int | str = "best"
                 ) -> Keypoints2D:
@@ -194,6 +202,8 @@ def read_mmpose(files: Mapping[str, str | Path] | Sequence[str | Path], *, fps: 
 
 
 # -------------------------------------------------------------------------------------------------
+
+
 def _wrap(path: Path, build):
     try:
         return build()
@@ -366,3 +376,29 @@ def read_keypoints(path: str | Path, *, fps: float | None = None) -> Keypoints2D
             return read_mmpose({p.stem: p for p in files}, fps=need_fps())
     raise ValueError(f"{path}: expected a .npz or .csv file, or a folder of per-camera OpenPose "
                      "folders or MMPose .json files")
+
+
+def read_recording(model: ArmHandModel, rig: CameraRig, path: str | Path, *, fps: float | None = None,
+                   keypoint_map: str | KeypointMap | None = None) -> Keypoints2D:
+    """One recording's keypoints ready for either method: read (:func:`read_keypoints`), in the
+    rig's camera order, named after the model's markers (mapped with ``keypoint_map`` unless they
+    already are).
+
+    Raises:
+        ValueError: naming the path when its cameras are not the rig's, or when its keypoints are not
+            model markers and no keypoint map is given.
+    """
+    keypoints = read_keypoints(path, fps=fps)
+    if set(keypoints.camera_names) != set(rig.names):
+        missing = sorted(set(rig.names) - set(keypoints.camera_names))
+        extra = sorted(set(keypoints.camera_names) - set(rig.names))
+        raise ValueError(f"{path}: cameras {list(keypoints.camera_names)} are not the calibration's "
+                         f"{list(rig.names)}" + (f"; missing {missing}" if missing else "")
+                         + (f"; not calibrated {extra}" if extra else ""))
+    keypoints = keypoints.select(cameras=rig.names)
+    if set(keypoints.keypoint_names) <= set(model.marker_names):
+        return keypoints
+    if keypoint_map is None:
+        raise ValueError(f"{path}: keypoints are not model markers; name a keypoint map (e.g. "
+                         "coco_wholebody133, hand21, openpose_body25b, or a map file)")
+    return keypoints.to_markers(model, keypoint_map)

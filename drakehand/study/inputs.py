@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from drakehand.io.calibration import read_calibration
-from drakehand.io.keypoint_files import read_keypoints
+from drakehand.io.keypoint_files import read_recording
 from drakehand.io.results_files import read_reconstruction_json
 from drakehand.model import load_model
 from drakehand.study.manifest import RecordingEntry, StudyManifest
@@ -29,17 +29,8 @@ def load_inputs(manifest: StudyManifest, participant: str, failures: list) -> tu
     recordings = {}
     for e in entries:
         try:
-            kp = read_keypoints(e.keypoints, fps=manifest.fps)
-            missing = set(rig.names) - set(kp.camera_names)
-            if missing:
-                raise ValueError(f"{e.keypoints}: cameras {sorted(missing)} of the calibration are missing")
-            kp = kp.select(cameras=rig.names)
-            if not set(kp.keypoint_names) <= set(model.marker_names):
-                if manifest.keypoint_map is None:
-                    raise ValueError(f"{e.keypoints}: keypoints are not model markers and the "
-                                     "manifest sets no [study].keypoint_map")
-                kp = kp.to_markers(model, manifest.keypoint_map)
-            recordings[e.name] = kp
+            recordings[e.name] = read_recording(model, rig, e.keypoints, fps=manifest.fps,
+                                                keypoint_map=manifest.keypoint_map)
         except ValueError as error:
             failures.append({"recording": e.name, "stage": "read", "reason": str(error)})
     return rig, model, recordings

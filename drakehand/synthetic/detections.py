@@ -48,7 +48,6 @@ class KeypointNoise:
                    finger_swap_probability=0.0, hand_swap_probability=0.0, dropout_probability=0.0)
 
 
-
 def simulate_detections(rig: CameraRig, markers_W: np.ndarray, marker_names: Sequence[str],
                         occluded: np.ndarray, noise: KeypointNoise, rng, *, mirror_W: np.ndarray,
                         fps: float) -> tuple[Keypoints2D, np.ndarray, np.ndarray]:

@@ -24,7 +24,6 @@ class SyntheticObject:
     held: np.ndarray  # (F,) True while it moves with the hand
 
 
-
 _OBJECTS = {
     "grasp_ball": ("ball", Sphere(0.033), True),
     "grasp_bottle": ("bottle", Cylinder(0.035, 0.20), True),
@@ -32,7 +31,6 @@ _OBJECTS = {
     "key_pinch": ("deadbolt", Cylinder(0.028, 0.05), False),
     "drinking": ("cup", Cylinder(0.040, 0.10), True),
 }
-
 
 
 def object_track(model: ArmHandModel, task: str, q: np.ndarray, scales: np.ndarray,

@@ -31,12 +31,11 @@ from drakehand.synthetic.tasks import TASKS, paradigm_of, task_coordinates
 
 @dataclass(frozen=True)
 class Participant:
-    """A synthetic participant: true scales (6,) and marker offsets (n_markers, 3) m."""
+    """A synthetic participant: true scales (n_scale_groups,) and marker offsets (n_markers, 3) m."""
 
     name: str
     scales: np.ndarray
     offsets: np.ndarray
-
 
 
 @dataclass(frozen=True)
@@ -91,7 +90,6 @@ class SyntheticStudy:
         return tuple(r for r in self.recordings if r.participant == participant)
 
 
-
 def make_participant(model: ArmHandModel, name: str, seed: int, *, scale_range: float = 0.10,
                      offset_sd: float = 0.003) -> Participant:
     """Scales uniform in 1 +- scale_range, offsets Gaussian (sd m, clipped at 3 sd)."""
@@ -100,7 +98,6 @@ def make_participant(model: ArmHandModel, name: str, seed: int, *, scale_range: 
     offsets = np.clip(rng.normal(scale=offset_sd, size=(model.n_markers, 3)), -3 * offset_sd,
                       3 * offset_sd)
     return Participant(name, scales, offsets)
-
 
 
 def simulate_recording(model: ArmHandModel, rig: CameraRig, participant: Participant, task: str,

@@ -2,12 +2,15 @@
 
 import json
 import shutil
+import subprocess
+import sys
 
 import pytest
 
 from drakehand import synthetic as syn
 from drakehand.study import runner as study_module
-from drakehand.study.runner import StudyManifest, run_study
+from drakehand.study.manifest import StudyManifest
+from drakehand.study.runner import run_study
 from drakehand.synthetic.files import write_synthetic_study
 
 
@@ -45,6 +48,20 @@ def test_runs_both_methods_and_writes_every_output(first_run):
                    "error_vs_truth"):
         assert f"figures/{figure}.png" in page and (out / "figures" / f"{figure}.png").stat().st_size > 10_000
     assert "end-to-end: 4 of 4 recordings converged" in page
+
+
+def test_the_report_leaves_the_plotting_state_alone(first_run, study_folder):
+    """Figures are drawn on matplotlib Figure objects: pyplot is never imported and the backend
+    the user chose is kept."""
+    out, _ = first_run
+    code = ("import sys, matplotlib\nmatplotlib.use('svg')\n"
+            "from drakehand.study.manifest import StudyManifest\n"
+            "from drakehand.study.report import build_report\n"
+            f"build_report(StudyManifest.from_toml({str(study_folder)!r}), {str(out)!r})\n"
+            "print(matplotlib.get_backend(), 'matplotlib.pyplot' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["svg", "False"]
 
 
 def test_resume_skips_finished_participants(first_run, study_folder, monkeypatch):
