@@ -1,6 +1,8 @@
 """The ``drakehand`` command line. Each subcommand only composes library calls.
 
-Errors in the user's input are reported as one line on stderr with exit status 2.
+Exit status (also in ``drakehand --help``): 0 every recording converged; 3 finished with warnings
+(e.g. an iteration limit on a plateau, flagged frames); 1 a failure (a recording did not converge, or
+failed); 2 bad input (one line on stderr naming the file and the field, before any fit).
 """
 
 from __future__ import annotations
@@ -8,10 +10,17 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import traceback
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_WARNINGS = 0, 1, 2, 3
+EXIT_STATUS_HELP = ("exit status: 0 every recording converged; 3 finished with warnings (see each "
+                    "recording's status); 1 a recording did not converge or a fit failed; 2 bad input "
+                    "(nothing was fitted)")
+_EXIT_OF_SEVERITY = {"ok": EXIT_OK, "warning": EXIT_WARNINGS, "failure": EXIT_FAILURE}
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -19,11 +28,12 @@ def _demo(args: argparse.Namespace) -> int:
     (anipose calibration, MMPose predictions, manifest), run the study runner on it (both methods,
     metrics, statistics, figures, HTML report) and print a summary."""
     from drakehand import synthetic
+    from drakehand.io.atomic_files import check_writable_folder
     from drakehand.model import load_model
     from drakehand.study.runner import run_study
 
     start = time.perf_counter()
-    out = Path(args.out)
+    out = check_writable_folder(args.out)
     model = load_model(args.side)
     print(f"model: {model.sdf_path.name}, {model.n_coordinates} coordinates, "
           f"{model.plant.num_positions()} plant positions (coupled joints included), "
@@ -38,10 +48,12 @@ def _demo(args: argparse.Namespace) -> int:
     _print_study_summary(model, out / "results", status)
     print(f"report: {status.get('report')}")
     print(f"done in {time.perf_counter() - start:.1f} s")
-    return 0
+    return _EXIT_OF_SEVERITY[status["severity"]]
 
 
 def _print_study_summary(model, results: Path, status: dict) -> None:
+    """Per recording and method: status, PCK @ 10 px, median reprojection error and, when the
+    study has ground truth, the mean absolute joint-angle error of the arm and hand."""
     import pandas as pd
 
     for participant, info in status["participants"].items():
@@ -51,28 +63,41 @@ def _print_study_summary(model, results: Path, status: dict) -> None:
                 print(f"{participant} {method}: FAILED: {state.get('reason')}")
         for failure in info.get("failures", []):
             print(f"{participant} {failure['recording']}: not read: {failure['reason']}")
-    errors = results / "tables" / "errors_vs_truth.csv"
-    convergence = results / "tables" / "convergence.csv"
-    pck = results / "tables" / "pck.csv"
-    if not (errors.exists() and convergence.exists()):
+
+    def table(name):
+        path = results / "tables" / f"{name}.csv"
+        try:
+            return pd.read_csv(path)
+        except (FileNotFoundError, pd.errors.EmptyDataError):
+            return pd.DataFrame()
+
+    convergence, pck, reprojection = table("convergence"), table("pck"), table("reprojection")
+    if convergence.empty:
         return
-    e = pd.read_csv(errors)
-    e = e[e["group"] != model.base_group]
-    mae = e.groupby(["recording", "method"])["mae"].mean().unstack()
-    conv = pd.read_csv(convergence).set_index(["recording", "method"])["converged"].unstack()
-    p = pd.read_csv(pck).groupby(["recording", "method"])[["n_correct", "n_total"]].sum()
-    p = (100 * p["n_correct"] / p["n_total"]).unstack()
-    header = (f"{'recording':22} | {'two-stage':>9} {'MAE':>6} {'PCK':>6} | "
-              f"{'end-to-end':>10} {'MAE':>6} {'PCK':>6}")
-    print("\njoint-angle error against ground truth (arm + hand, mean absolute) and PCK @ 10 px")
+    state = convergence.set_index(["recording", "method"])["status"]
+    columns = {}
+    if not pck.empty:
+        p = pck.groupby(["recording", "method"])[["n_correct", "n_total"]].sum()
+        columns["PCK"] = (100 * p["n_correct"] / p["n_total"]).map(lambda v: f"{v:5.1f}%")
+    if not reprojection.empty:
+        columns["px"] = reprojection.set_index(["recording", "method"])["median_px"].map(lambda v: f"{v:5.1f}")
+    errors = table("errors_vs_truth")
+    if not errors.empty:
+        errors = errors[errors["group"] != model.base_group]
+        columns["MAE"] = errors.groupby(["recording", "method"])["mae"].mean().map(lambda v: f"{v:5.1f}°")
+    names = list(columns)
+    print("\nper recording: status, PCK @ 10 px, median reprojection error (px)"
+          + (", mean absolute joint-angle error against ground truth (arm + hand)" if "MAE" in names else ""))
+    header = f"{'recording':22} | " + " | ".join(
+        f"{label:>24} " + " ".join(f"{n:>6}" for n in names) for label in ("two-stage", "end-to-end"))
     print(header)
     print("-" * len(header))
-    for recording in mae.index:
+    for recording in dict.fromkeys(convergence["recording"]):
         cells = [f"{recording:22}"]
         for method in ("two_stage", "end_to_end"):
-            ok = bool(conv.loc[recording, method]) if method in conv else False
-            cells.append(f"{'converged' if ok else 'FAILED':>9} {mae.loc[recording, method]:>5.1f}° "
-                         f"{p.loc[recording, method]:>5.1f}%")
+            key = (recording, method)
+            word = state.get(key, "missing")
+            cells.append(f"{word:>24} " + " ".join(f"{columns[n].get(key, '-'):>6}" for n in names))
         print(" | ".join(cells))
 
 
@@ -87,12 +112,10 @@ def _study(args: argparse.Namespace) -> int:
         model = load_model(StudyManifest.from_toml(args.manifest).side)
         _print_study_summary(model, Path(args.out), status)
         print(f"report: {status.get('report')}")
-        failed = [p for p, info in status["participants"].items()
-                  if any(info.get(m, {}).get("state") == "failed" for m in ("two_stage", "end_to_end"))]
-        return 1 if failed else 0
+        return _EXIT_OF_SEVERITY[status["severity"]]
     from drakehand.study.report import build_report
     print(f"report: {build_report(StudyManifest.from_toml(args.manifest), Path(args.out))}")
-    return 0
+    return EXIT_OK
 
 
 def _compare(args: argparse.Namespace) -> int:
@@ -125,12 +148,13 @@ def _load_inputs(args: argparse.Namespace):
     from drakehand.io.keypoint_files import read_recording
     from drakehand.model import load_model
 
-    rig = read_calibration(args.calibration, unit=args.unit)
+    rig = read_calibration(args.calibration, unit=args.unit, force_unit=args.force_unit)
     model = load_model(args.side)
     recordings = {}
     for path in args.keypoints:
         name = Path(path).stem if Path(path).is_file() else Path(path).name
-        recordings[name] = read_recording(model, rig, path, fps=args.fps, keypoint_map=args.keypoint_map)
+        recordings[name] = read_recording(model, rig, path, fps=args.fps, keypoint_map=args.keypoint_map,
+                                          align=args.align)
     return rig, model, recordings
 
 
@@ -140,34 +164,42 @@ def _write_outputs(model, result, out: Path) -> None:
     write_reconstruction_outputs(model, result, out)
 
 
-def _print_result(result) -> None:
+def _print_result(result) -> int:
+    """Print what the method did; returns the exit status of its worst recording."""
     print(f"{result.method} ({result.report.solver}): {result.report.status} in "
           f"{result.report.seconds:.1f} s, {result.report.iterations} iterations")
     print("scales: " + ", ".join(f"{g} {s:.3f}" for g, s in zip(result.scale_group_names, result.scales)))
-    print(f"{'recording':28} {'converged':>9} {'frames ok':>9} {'reproj px (median)':>19}")
+    print(f"{'recording':28} {'status':>24} {'frames ok':>9} {'reproj px (median)':>19} {'rejected':>8}")
     for fit in result.recordings:
-        print(f"{fit.name:28} {str(fit.converged):>9} {fit.frame_ok.mean():>9.1%} "
-              f"{np.nanmedian(fit.diagnostics['reprojection_error_px']):>19.2f}")
+        error = fit.diagnostics["reprojection_error_px"]
+        median = np.nanmedian(error) if np.isfinite(error).any() else np.nan
+        rejected = int(fit.diagnostics.get("n_rejected_outside_image", np.zeros(1)).sum())
+        print(f"{fit.name:28} {fit.status:>24} {fit.frame_ok.mean():>9.1%} {median:>19.2f} {rejected:>8}")
         if fit.message:
             print(f"  {fit.message}")
+    return _EXIT_OF_SEVERITY[result.severity]
 
 
 def _two_stage(args: argparse.Namespace) -> int:
     """Triangulate, filter, scale and solve inverse kinematics per frame."""
     from dataclasses import replace
 
+    from drakehand.io.atomic_files import check_writable_folder
     from drakehand.study.methods_config import load_methods_config
     from drakehand.two_stage import fit_two_stage
 
+    out = check_writable_folder(args.out)
+    methods = load_methods_config(args.config)
     rig, model, recordings = _load_inputs(args)
-    config = load_methods_config(args.config).two_stage
+    config = methods.two_stage
     if args.solver:
         config = replace(config, ik=replace(config.ik, solver=args.solver))
-    result = fit_two_stage(model, rig, recordings, config, participant=args.participant)
-    _write_outputs(model, result, Path(args.out))
-    _print_result(result)
-    print(f"outputs: {Path(args.out) / result.method}")
-    return 0 if result.converged else 1
+    result = fit_two_stage(model, rig, recordings, config, participant=args.participant,
+                           health=methods.health)
+    _write_outputs(model, result, out)
+    code = _print_result(result)
+    print(f"outputs: {out / result.method}")
+    return code
 
 
 def _fit(args: argparse.Namespace) -> int:
@@ -175,27 +207,36 @@ def _fit(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from drakehand.end_to_end import fit_end_to_end
+    from drakehand.io.atomic_files import check_writable_folder
     from drakehand.study.methods_config import load_methods_config
 
-    rig, model, recordings = _load_inputs(args)
+    out = check_writable_folder(args.out)
     methods = load_methods_config(args.config)
+    rig, model, recordings = _load_inputs(args)
     config = methods.end_to_end if not args.solver else replace(methods.end_to_end, solver=args.solver)
     result = fit_end_to_end(model, rig, recordings, config, participant=args.participant,
-                            two_stage_config=methods.two_stage)
-    _write_outputs(model, result, Path(args.out))
-    _print_result(result)
-    print(f"outputs: {Path(args.out) / result.method}")
-    return 0 if result.converged else 1
+                            two_stage_config=methods.two_stage, health=methods.health)
+    _write_outputs(model, result, out)
+    code = _print_result(result)
+    print(f"outputs: {out / result.method}")
+    return code
 
 
 def _add_input_arguments(parser: argparse.ArgumentParser) -> None:
+    from drakehand.io.keypoint_files import ALIGNMENTS
+
     parser.add_argument("--calibration", required=True, help="anipose / Pose2Sim calibration TOML")
     parser.add_argument("--unit", required=True, choices=("m", "mm"),
                         help="length unit of the calibration's translations")
+    parser.add_argument("--force-unit", action="store_true",
+                        help="accept a rig whose size is implausible for --unit (normally an error)")
     parser.add_argument("--keypoints", required=True, nargs="+", metavar="PATH",
                         help="one per recording: .npz, .csv, or a folder of per-camera OpenPose "
                              "folders / MMPose .json files")
     parser.add_argument("--fps", type=float, help="frame rate (for CSV, OpenPose, MMPose inputs)")
+    parser.add_argument("--align", choices=ALIGNMENTS, default=ALIGNMENTS[0],
+                        help="synchronise cameras by equal frame numbers (frame_id, default) or count "
+                             "each camera from its first frame (first_frame)")
     parser.add_argument("--keypoint-map", help="input convention, if keypoints are not model markers")
     parser.add_argument("--side", choices=("right", "left"), default="right")
     parser.add_argument("--participant", default="participant")
@@ -212,11 +253,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(
         prog="drakehand",
-        description="Biomechanics-aware multi-view markerless motion capture of the arm and hand.")
+        description="Biomechanics-aware multi-view markerless motion capture of the arm and hand.",
+        epilog=EXIT_STATUS_HELP)
     parser.add_argument("--version", action="version", version=f"drakehand {version('drakehand')}")
+    parser.add_argument("--traceback", action="store_true",
+                        help="on an unexpected error, print the full traceback (for a bug report)")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     demo = commands.add_parser("demo", help="run the pipeline on a small built-in synthetic study",
-                               description=_demo.__doc__)
+                               description=_demo.__doc__, epilog=EXIT_STATUS_HELP)
     demo.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
     demo.add_argument("--participants", type=int, default=2, help="synthetic participants (2)")
     demo.add_argument("--tasks", nargs="+", default=["asl_b", "asl_o", "grasp_ball", "grasp_bottle"],
@@ -230,7 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
     study = commands.add_parser("study", help="run a study manifest or rebuild its report",
                                 description=_study.__doc__)
     study_commands = study.add_subparsers(dest="study_command", required=True, metavar="ACTION")
-    run = study_commands.add_parser("run", help="run both methods on every recording, then report")
+    run = study_commands.add_parser("run", help="run both methods on every recording, then report",
+                                    epilog=EXIT_STATUS_HELP)
     run.add_argument("manifest", help="study manifest TOML (see drakehand.study)")
     run.add_argument("--out", default="out/study", help="results folder (default out/study)")
     run.add_argument("--jobs", type=int, default=1, help="parallel processes, one participant each")
@@ -248,14 +293,14 @@ def build_parser() -> argparse.ArgumentParser:
     compare.set_defaults(run=_compare)
 
     two_stage = commands.add_parser("two-stage", help="two-stage reconstruction (triangulation + IK)",
-                                    description=_two_stage.__doc__)
+                                    description=_two_stage.__doc__, epilog=EXIT_STATUS_HELP)
     _add_input_arguments(two_stage)
     two_stage.add_argument("--solver", choices=IK_SOLVERS,
                            help=f"IK solver (default from the config: {IK_SOLVERS[0]})")
     two_stage.set_defaults(run=_two_stage)
 
     fit = commands.add_parser("fit", help="end-to-end fit to the 2D keypoints",
-                              description=_fit.__doc__)
+                              description=_fit.__doc__, epilog=EXIT_STATUS_HELP)
     _add_input_arguments(fit)
     fit.add_argument("--solver", choices=END_TO_END_SOLVERS,
                      help=f"solver (default from the config: {END_TO_END_SOLVERS[0]})")
@@ -268,12 +313,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.run(args)
-    except (ValueError, FileNotFoundError) as error:
+    except (ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as error:
         print(f"drakehand {args.command}: error: {error}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"drakehand {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the output was piped into a command that stopped reading (e.g. head)
+        _silence_stdout()
+        return EXIT_OK
+    except Exception as error:  # noqa: BLE001 - one line, not a traceback, unless asked for
+        if args.traceback:
+            traceback.print_exc()
+        print(f"drakehand {args.command}: failed: {type(error).__name__}: {error} (rerun with "
+              "--traceback for the details)", file=sys.stderr)
+        return EXIT_FAILURE
+
+
+def _silence_stdout() -> None:
+    """After a broken pipe, send what Python still flushes at exit to /dev/null."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == "__main__":

@@ -1,8 +1,10 @@
 """2D keypoints from several cameras: the ``Keypoints2D`` schema every reader returns.
 
 Shape ``(n_cameras, n_frames, n_keypoints, 3)`` as (u, v, confidence), pixels. A missing keypoint
-has u = v = NaN and confidence 0 (both forms are accepted on input and normalised). Readers and
-writers of keypoint files are in :mod:`drakehand.io.keypoint_files`.
+has u = v = NaN and confidence 0 (both forms are accepted on input and normalised). Confidences are
+detector scores in [0, ``MAX_CONFIDENCE``]: detectors give scores a little above 1 (heatmap and
+SimCC heads, OpenPose), which the methods count as 1 (:meth:`Keypoints2D.screened`); anything
+larger is an error. Readers and writers of keypoint files are in :mod:`drakehand.io.keypoint_files`.
 """
 
 from __future__ import annotations
@@ -15,8 +17,12 @@ import pandas as pd
 
 from drakehand.io.keypoint_maps import KeypointMap, load_keypoint_map
 
-if TYPE_CHECKING:  # the model is only read (marker names, side), never imported at run time
+if TYPE_CHECKING:  # only read (marker names, side; image sizes), never imported at run time
+    from drakehand.camera import CameraRig
     from drakehand.model import ArmHandModel
+
+MAX_CONFIDENCE = 10.0  # no detector gives scores near this: a larger value is a misread file
+OUTSIDE_IMAGE_MARGIN = 0.1  # keypoints further than this fraction of the image size outside are rejected
 
 
 @dataclass(frozen=True)
@@ -50,11 +56,17 @@ class Keypoints2D:
                 raise ValueError(f"{label}: names must be unique, got {list(names)}")
         if not (np.isfinite(self.fps) and self.fps > 0):
             raise ValueError(f"fps: expected a positive number, got {self.fps}")
+        if data.shape[1] == 0:
+            raise ValueError("data: expected at least one frame, got 0")
         conf = data[..., 2]
         if np.any(np.isnan(conf)):
             conf[np.isnan(conf)] = 0.0
-        if np.any(conf < 0) or np.any(~np.isfinite(conf)):
-            raise ValueError("data[..., 2] (confidence): expected finite values >= 0")
+        bad = (conf < 0) | (conf > MAX_CONFIDENCE) | ~np.isfinite(conf)
+        if np.any(bad):
+            c, f, k = (int(i[0]) for i in np.nonzero(bad))
+            raise ValueError(f"confidence: expected scores in [0, {MAX_CONFIDENCE:g}], got {conf[c, f, k]!r} "
+                             f"(camera '{cameras[c]}', frame {f}, keypoint '{keypoints[k]}'; "
+                             f"{int(bad.sum())} such values)")
         missing = (conf <= 0) | ~np.isfinite(data[..., :2]).all(axis=-1)
         data[missing, :2] = np.nan
         data[missing, 2] = 0.0
@@ -91,6 +103,36 @@ class Keypoints2D:
     def times(self) -> np.ndarray:
         """(F,) seconds from the first frame."""
         return np.arange(self.n_frames) / self.fps
+
+    def screened(self, rig: "CameraRig", *, margin: float = OUTSIDE_IMAGE_MARGIN
+                 ) -> tuple["Keypoints2D", dict[str, np.ndarray]]:
+        """The keypoints a method may use, with per-frame counts of what was set aside.
+
+        Keypoints outside their camera's image by more than ``margin`` times its width or height
+        are rejected (a detection at 1e6 px is no detection); scores above 1 count as 1.
+
+        Args:
+            rig: the cameras, in this object's camera order (their image sizes are used).
+
+        Returns:
+            the screened keypoints and (F,) counts over cameras and keypoints:
+            "n_rejected_outside_image" and "n_confidence_clipped".
+        """
+        if tuple(rig.names) != self.camera_names:
+            raise ValueError(f"keypoints cameras {list(self.camera_names)} differ from the rig's "
+                             f"{list(rig.names)}")
+        size = np.array([camera.image_size for camera in rig], float)[:, None, None, :]  # (C,1,1,2)
+        uv = self.uv
+        with np.errstate(invalid="ignore"):
+            outside = ((uv < -margin * size) | (uv > (1 + margin) * size)).any(axis=-1)
+        outside &= self.observed()
+        clipped = self.confidence > 1.0
+        data = self.data.copy()
+        data[outside] = [np.nan, np.nan, 0.0]
+        data[..., 2] = np.minimum(data[..., 2], 1.0)
+        counts = {"n_rejected_outside_image": outside.sum(axis=(0, 2)).astype(float),
+                  "n_confidence_clipped": (clipped & ~outside).sum(axis=(0, 2)).astype(float)}
+        return Keypoints2D(data, self.camera_names, self.keypoint_names, self.fps), counts
 
     def observed(self, min_confidence: float = 0.0) -> np.ndarray:
         """(C, F, K) True where a keypoint is present with confidence >= min_confidence."""

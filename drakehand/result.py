@@ -12,6 +12,23 @@ from typing import Mapping
 
 import numpy as np
 
+# A recording's status and its severity (the meaning of each: drakehand.health).
+SEVERITY = {"converged": 0, "iteration_limit_small_change": 1, "frames_flagged": 1, "not_converged": 2,
+            "too_many_frames_flagged": 2, "reprojection_too_large": 2, "failed": 2}
+SEVERITY_NAMES = ("ok", "warning", "failure")
+
+
+def status_summary(recordings) -> str:
+    """"converged", or how many recordings ended otherwise, by status."""
+    counts: dict[str, int] = {}
+    for r in recordings:
+        if r.status != "converged":
+            counts[r.status] = counts.get(r.status, 0) + 1
+    if not counts:
+        return "converged"
+    return f"{sum(counts.values())} of {len(recordings)} recordings not converged (" + ", ".join(
+        f"{n} {s}" for s, n in sorted(counts.items())) + ")"
+
 
 def _frozen(array) -> np.ndarray:
     out = np.array(array, dtype=float)
@@ -41,11 +58,12 @@ class RecordingFit:
         times: (F,) s.
         coordinates: (F, n_coordinates) rad / m, NaN in frames that failed.
         coordinate_names: (n_coordinates,) labels, the model's.
-        frame_ok: (F,) True where the frame's solve succeeded.
-        diagnostics: per-frame (F,) arrays, e.g. "reprojection_error_px", "marker_error_mm",
-            "n_markers", "iterations".
-        converged: whether the recording counts as solved.
-        message: why not, when it did not converge.
+        frame_ok: (F,) True where the frame is solved and trusted (see ``drakehand.health``).
+        diagnostics: per-frame (F,) arrays, e.g. "reprojection_error_px", "n_observations",
+            "frame_flags", "marker_error_mm", "iterations".
+        status: "converged" or what happened instead (``drakehand.health``: a warning such as
+            "iteration_limit_small_change" or "frames_flagged", or a failure).
+        message: why, when the status is not "converged".
     """
 
     name: str
@@ -54,10 +72,13 @@ class RecordingFit:
     coordinate_names: tuple[str, ...]
     frame_ok: np.ndarray
     diagnostics: Mapping[str, np.ndarray] = field(default_factory=dict)
-    converged: bool = True
+    status: str = "converged"
     message: str = ""
 
     def __post_init__(self):
+        if self.status not in SEVERITY:
+            raise ValueError(f"RecordingFit '{self.name}': status: expected one of {list(SEVERITY)}, "
+                             f"got {self.status!r}")
         q = _frozen(self.coordinates)
         F = len(self.times)
         if q.shape != (F, len(self.coordinate_names)):
@@ -83,6 +104,16 @@ class RecordingFit:
     @property
     def n_frames(self) -> int:
         return len(self.times)
+
+    @property
+    def converged(self) -> bool:
+        """The solver met its tolerance and the result passed every health check."""
+        return self.status == "converged"
+
+    @property
+    def severity(self) -> str:
+        """"ok", "warning" or "failure"."""
+        return SEVERITY_NAMES[SEVERITY[self.status]]
 
     def coordinate(self, name: str) -> np.ndarray:
         """(F,) one coordinate's trajectory."""
@@ -133,3 +164,9 @@ class Reconstruction:
     def converged(self) -> bool:
         """True when every recording converged."""
         return all(r.converged for r in self.recordings)
+
+    @property
+    def severity(self) -> str:
+        """The worst of the recordings': "ok", "warning" or "failure"."""
+        worst = max((SEVERITY[r.status] for r in self.recordings), default=2)
+        return SEVERITY_NAMES[worst]

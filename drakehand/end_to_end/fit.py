@@ -13,10 +13,10 @@ from drakehand.end_to_end.ceres_lowering import solve_with_ceres
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import solve_with_program
+from drakehand.health import HealthConfig, SolverVerdict, recording_fit
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
-from drakehand.model.reprojection import reprojection_diagnostics
-from drakehand.result import Reconstruction, RecordingFit, SolverReport
+from drakehand.result import Reconstruction, SolverReport, status_summary
 from drakehand.two_stage import TwoStageConfig, fit_two_stage
 
 if TYPE_CHECKING:
@@ -31,7 +31,7 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                    config: EndToEndConfig = EndToEndConfig(), *, participant: str = "participant",
                    initial: Reconstruction | None = None,
                    two_stage_config: TwoStageConfig | None = None,
-                   verbose: bool = False) -> Reconstruction:
+                   health: HealthConfig = HealthConfig(), verbose: bool = False) -> Reconstruction:
     """Fit trajectories of every recording and the participant's shared scales and offsets.
 
     Args:
@@ -42,23 +42,32 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
         initial: a reconstruction to start from (required when config.initialization == "given");
             by default the two-stage method provides it.
         two_stage_config: options of the two-stage initialisation.
+        health: the checks a recording passes before it is called converged (``drakehand.health``).
 
     Returns:
         a Reconstruction (method "end_to_end"); ``report.converged`` says whether the solver
-        reached its tolerance, and every recording carries that flag.
+        reached its tolerance; each recording's ``status`` says whether it also passed the health
+        checks, and names what happened otherwise.
+
+    Keypoints far outside their image are rejected first and scores above 1 count as 1
+    (``Keypoints2D.screened``; the counts are per-frame diagnostics).
 
     Initialisation: the two-stage result (triangulation, scaling, IK), its failed frames filled
     from their valid neighbours. Recordings where the two-stage method did not converge first get a
     coarse fit with the digits held (thorax, arm and wrist placed), then the full fit.
     """
-    problem = EndToEndProblem(model, rig, dict(recordings), config)
+    screening = {}
+    recordings = dict(recordings)
+    for name, keypoints in recordings.items():
+        recordings[name], screening[name] = keypoints.screened(rig)
+    problem = EndToEndProblem(model, rig, recordings, config)
     start = time.perf_counter()
     with threadpool_limits(limits=1):
         if initial is None:
             if config.initialization == "given":
                 raise ValueError("initialization 'given' needs an initial reconstruction")
             initial = fit_two_stage(model, rig, recordings, two_stage_config or TwoStageConfig(),
-                                    participant=participant)
+                                    participant=participant, health=health)
         init_seconds = time.perf_counter() - start
         q0, weak = _initial_trajectories(model, problem, initial)
         scales0, offsets0 = np.asarray(initial.scales), np.asarray(initial.offsets)
@@ -72,23 +81,20 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
         outcome: SolverOutcome = _SOLVE[config.solver](problem, q0, scales0, offsets0,
                                                        verbose=verbose)
     messages.append(outcome.message)
-    report = SolverReport(solver=config.solver, status=outcome.status, iterations=outcome.iterations,
-                          final_cost=outcome.final_cost, seconds=time.perf_counter() - start,
-                          converged=outcome.converged, message="; ".join(messages))
+    verdict = SolverVerdict.from_history(outcome.converged, f"{config.solver}: {outcome.message}",
+                                         outcome.history, health)
     fits = []
     for r, rec in enumerate(problem.recordings):
         q = outcome.q[r]
         frame_cost = problem.reprojection(r, q, outcome.scales, outcome.offsets,
                                           jacobians=False).frame_cost()
-        diagnostics = reprojection_diagnostics(model, rig, q, outcome.scales, outcome.offsets,
-                                               rec.keypoints)
-        fits.append(RecordingFit(
-            name=rec.name, times=rec.keypoints.times, coordinates=q,
-            coordinate_names=model.coordinate_names,
-            frame_ok=(rec.weights > 0).any(axis=(0, 2)),
-            diagnostics={**diagnostics, "frame_cost": frame_cost},
-            converged=outcome.converged,
-            message="" if outcome.converged else f"solver did not converge: {outcome.message}"))
+        fits.append(recording_fit(model, rig, rec.name, rec.keypoints, q, outcome.scales, outcome.offsets,
+                                  verdict, solved=(rec.weights > 0).any(axis=(0, 2)), config=health,
+                                  diagnostics={**screening[rec.name], "frame_cost": frame_cost}))
+    report = SolverReport(solver=config.solver, status=f"{outcome.status}; {status_summary(fits)}",
+                          iterations=outcome.iterations, final_cost=outcome.final_cost,
+                          seconds=time.perf_counter() - start, converged=outcome.converged,
+                          message="; ".join(messages))
     return Reconstruction(method="end_to_end", participant=participant, side=model.side,
                           scale_group_names=model.scale_group_names, scales=outcome.scales,
                           marker_names=model.marker_names, offsets=outcome.offsets,
@@ -103,8 +109,8 @@ def _initial_trajectories(model: ArmHandModel, problem: EndToEndProblem, initial
         fit = initial.recording(rec.name)
         q = np.array(fit.coordinates)
         valid = np.isfinite(q).all(axis=1)
-        if not fit.converged or not valid.all():
-            if not fit.converged:
+        if fit.severity == "failure" or not valid.all():
+            if fit.severity == "failure":
                 weak.append(rec.name)
             if valid.any():
                 frames = np.arange(len(q))

@@ -214,7 +214,7 @@ def _linearize(problem: EndToEndProblem, V, y, G) -> _Linearization:
         H_yy += Hyy_r
         g_y += gy_r
         n, bw = basis.n_variables, basis.bandwidth
-        Hb = [np.zeros((n - d, n_q, n_q)) for d in range(bw + 1)]
+        Hb = [np.zeros((max(n - d, 0), n_q, n_q)) for d in range(bw + 1)]
         g = np.zeros((n, n_q))
         Hvy = np.zeros((n, n_q, m))
         idx, wts = basis.index, basis.weight

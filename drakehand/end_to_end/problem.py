@@ -93,9 +93,21 @@ class EndToEndConfig:
             raise ValueError("trajectory 'bspline' is solved by solver 'lm' only")
         if self.initialization not in ("two_stage", "given"):
             raise ValueError(f"initialization: expected 'two_stage' or 'given', got {self.initialization!r}")
-        for name in ("offset_prior_weight", "scale_prior_weight", "smoothness_weight"):
-            if getattr(self, name) < 0:
+        for name in ("offset_prior_weight", "scale_prior_weight", "smoothness_weight", "min_confidence"):
+            if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
+        low, high = self.scale_bounds
+        if not 0 < low < 1 < high:
+            raise ValueError(f"scale_bounds: expected (low, high) with 0 < low < 1 < high, got {self.scale_bounds}")
+        if not self.offset_bound_m > 0:
+            raise ValueError(f"offset_bound_m: expected > 0, got {self.offset_bound_m}")
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations: expected >= 1, got {self.max_iterations}")
+        if not 0 <= self.function_tolerance < 1:
+            raise ValueError(f"function_tolerance: expected a relative change in [0, 1), got "
+                             f"{self.function_tolerance}")
+        if self.knot_spacing_frames < 1:
+            raise ValueError(f"knot_spacing_frames: expected >= 1, got {self.knot_spacing_frames}")
 
 
 @dataclass(frozen=True)

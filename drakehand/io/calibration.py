@@ -6,8 +6,10 @@ anipose: ``[cam_0] … [cam_N]`` tables with ``name``, ``size = [w, h]``, ``matr
 Pose2Sim: the same fields in tables named after the cameras, 4 distortion coefficients,
 translations in metres and ``fisheye = false``. ``rotation`` may also be a 3x3 matrix.
 
-The length unit is never guessed: callers state it (``unit="m"`` or ``"mm"``) and a warning is
-raised when the rig's size looks implausible for that unit.
+The length unit is never guessed: callers state it (``unit="m"`` or ``"mm"``), and a rig whose size
+is implausible for that unit (camera centres a median of under 5 cm or over 50 m apart) is an error
+unless ``force_unit=True``. Every value must be finite, focal lengths positive and of a plausible
+size for the image, the principal point near the image.
 """
 
 from __future__ import annotations
@@ -32,24 +34,26 @@ _PLAUSIBLE_SPREAD_M = (0.05, 50.0)
 
 
 class CalibrationUnitWarning(UserWarning):
-    """The rig's size looks implausible for the declared length unit."""
+    """The rig's size looks implausible for the declared length unit (with ``force_unit``)."""
 
 
-def read_calibration(path: str | Path, *, unit: str, camera_order: Sequence[str] | None = None
-                     ) -> CameraRig:
+def read_calibration(path: str | Path, *, unit: str, camera_order: Sequence[str] | None = None,
+                     force_unit: bool = False) -> CameraRig:
     """Read an anipose / Pose2Sim calibration TOML.
 
     Args:
         path: the TOML file.
         unit: length unit of ``translation`` in the file: "m" or "mm" (converted to metres).
         camera_order: camera names in the order wanted; default natural order of the table names.
+        force_unit: accept a rig whose size is implausible for ``unit`` (with a warning).
 
     Raises:
-        ValueError: naming the file, table and field that is missing or malformed.
+        ValueError: naming the file, table and field that is missing or malformed, or the unit
+            when the distances between camera centres are implausible for it (e.g. a rig of 3000
+            "metres", or of 3 mm) and ``force_unit`` is not set.
 
     Warns:
-        CalibrationUnitWarning: if the distances between camera centres look implausible for
-            ``unit`` (e.g. a rig of 3000 "metres").
+        CalibrationUnitWarning: with ``force_unit``, where the rig's size is implausible.
     """
     path = Path(path)
     if unit not in UNITS:
@@ -76,7 +80,7 @@ def read_calibration(path: str | Path, *, unit: str, camera_order: Sequence[str]
             raise ValueError(f"camera_order: {missing} not in {path} (has {sorted(by_name)})")
         order = list(camera_order)
     rig = CameraRig(tuple(by_name[n] for n in order))
-    _check_unit_plausible(rig, unit, path)
+    _check_unit_plausible(rig, unit, path, force_unit)
     return rig
 
 
@@ -108,6 +112,21 @@ def _read_camera(t: TableReader, key: str, to_metres: float) -> Camera:
         raise ValueError(f"{t.where}.rotation: expected a Rodrigues vector (3 numbers) or a 3x3 "
                          f"matrix, got {t.raw('rotation')!r}")
     translation = t.vector("translation", 3)
+    for field_name, value in (("matrix", K), ("distortions", distortion), ("rotation", R),
+                              ("translation", np.asarray(translation))):
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"{t.where}.{field_name}: expected finite numbers, got {np.asarray(value).tolist()}")
+    width, height = (float(v) for v in size)
+    if not (width >= 1 and height >= 1 and width == round(width) and height == round(height)):
+        raise ValueError(f"{t.where}.size: expected [width, height] in whole pixels >= 1, got {size!r}")
+    diagonal = float(np.hypot(width, height))
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (0.05 * diagonal <= fx <= 50 * diagonal and 0.05 * diagonal <= fy <= 50 * diagonal):
+        raise ValueError(f"{t.where}.matrix: focal lengths fx = {fx:.6g}, fy = {fy:.6g} px are implausible "
+                         f"for a {width:g}x{height:g} image (expected {0.05 * diagonal:.0f}-{50 * diagonal:.0f} px)")
+    if not (-0.5 * width <= cx <= 1.5 * width and -0.5 * height <= cy <= 1.5 * height):
+        raise ValueError(f"{t.where}.matrix: principal point ({cx:.6g}, {cy:.6g}) px lies far outside the "
+                         f"{width:g}x{height:g} image")
     if t.bool("fisheye", default=False):
         raise ValueError(f"{t.where}.fisheye: fisheye cameras are not supported")
     for extra in set(t.keys()) - set(_CAMERA_FIELDS):
@@ -143,17 +162,18 @@ def rig_spread_m(rig: CameraRig) -> float:
     return float(np.median(np.linalg.norm(centers[i] - centers[j], axis=1)))
 
 
-def _check_unit_plausible(rig: CameraRig, unit: str, path) -> None:
+def _check_unit_plausible(rig: CameraRig, unit: str, path, force: bool) -> None:
     spread = rig_spread_m(rig)
     if len(rig) < 2:
         return
     low, high = _PLAUSIBLE_SPREAD_M
     if not low <= spread <= high:
         other = "mm" if unit == "m" else "m"
-        warnings.warn(
-            f"{path}: with unit='{unit}' the cameras are a median {spread:.4g} m apart, implausible "
-            f"for a motion-capture rig ({low}-{high} m); is the unit '{other}'?",
-            CalibrationUnitWarning, stacklevel=3)
+        message = (f"{path}: unit: with unit='{unit}' the cameras are a median {spread:.4g} m apart, "
+                   f"implausible for a motion-capture rig ({low}-{high} m); is the unit '{other}'?")
+        if not force:
+            raise ValueError(message + " (force_unit / --force-unit accepts it)")
+        warnings.warn(message, CalibrationUnitWarning, stacklevel=3)
 
 
 def write_calibration(rig: CameraRig, path: str | Path, *, unit: str = "m",

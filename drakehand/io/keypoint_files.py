@@ -3,6 +3,17 @@
 Readers: OpenPose JSON folders (one file per frame per camera), MMPose / RTMPose JSON predictions,
 ``.npz`` and tidy CSV, and :func:`read_keypoints`, which picks the reader from what a path is.
 Writers (atomic): ``.npz``, tidy CSV and MMPose video predictions.
+
+Synchronisation of cameras whose files carry frame numbers (OpenPose file names, MMPose
+``frame_id``), the ``align`` option:
+
+- ``"frame_id"`` (default): equal frame numbers are the same instant; a frame a camera lacks is
+  missing for that camera. Cameras whose frame numbers barely overlap (less than half of the
+  shortest camera's span in common, e.g. one camera numbered from 1000) are an error, as is a
+  camera with frames on less than ``min_camera_coverage`` (default half) of the recording's span
+  (a truncated file), and a frame number twice in one camera.
+- ``"first_frame"``: each camera's first frame is frame 0 (cameras started together, numbered
+  from different offsets).
 """
 
 from __future__ import annotations
@@ -19,10 +30,11 @@ from drakehand.camera import CameraRig
 from drakehand.io.atomic_files import atomic_write, atomic_write_text
 from drakehand.io.keypoint_maps import KeypointMap, load_keypoint_map
 from drakehand.io.natural_order import natural_key
-from drakehand.keypoints import Keypoints2D
+from drakehand.keypoints import MAX_CONFIDENCE, Keypoints2D
 from drakehand.model import ArmHandModel
 
 CSV_COLUMNS = ("camera", "frame", "keypoint", "u", "v", "confidence")
+ALIGNMENTS = ("frame_id", "first_frame")
 _OPENPOSE_SETS = ("pose_keypoints_2d", "hand_right_keypoints_2d", "hand_left_keypoints_2d",
                   "face_keypoints_2d")
 
@@ -88,6 +100,12 @@ def read_csv(path: str | Path, *, fps: float, camera_names: Sequence[str] | None
     ci = pd.Index(cams).get_indexer(table["camera"])
     ki = pd.Index(kps).get_indexer(table["keypoint"])
     fi = table["frame"].to_numpy(int)
+    duplicated = table.duplicated(["camera", "frame", "keypoint"])
+    if duplicated.any():
+        row = table[duplicated].iloc[0]
+        raise ValueError(f"{path}: row {int(duplicated.to_numpy().argmax()) + 2}: camera '{row['camera']}', frame "
+                         f"{int(row['frame'])}, keypoint '{row['keypoint']}' appears twice "
+                         f"({int(duplicated.sum())} duplicated rows)")
     keep = (ci >= 0) & (ki >= 0) & (fi < F)
     data = np.full((len(cams), F, len(kps), 3), np.nan)
     data[..., 2] = 0.0
@@ -119,8 +137,8 @@ def write_mmpose_predictions(keypoints: Keypoints2D, folder: str | Path) -> list
 
 def read_openpose(folders: Mapping[str, str | Path] | Sequence[str | Path], *, fps: float,
                   convention: str | KeypointMap | None = None,
-                  keypoint_set: str = "pose_keypoints_2d", person: int | str = "best"
-                  ) -> Keypoints2D:
+                  keypoint_set: str = "pose_keypoints_2d", person: int | str = "best",
+                  align: str = "frame_id", min_camera_coverage: float = 0.5) -> Keypoints2D:
     """Read OpenPose JSON folders, one per camera, one file per frame.
 
     Args:
@@ -130,6 +148,7 @@ def read_openpose(folders: Mapping[str, str | Path] | Sequence[str | Path], *, f
             "openpose_body25b" for 25-point bodies, "hand21" for hands, else kp_0, kp_1, ...
         keypoint_set: which array of each person to read (pose, hand_right, hand_left, face).
         person: "best" (highest mean confidence of the set) or an index into "people".
+        align, min_camera_coverage: how cameras are synchronised (see the module docstring).
 
     The frame number of a file is the last number in its name (``cam01.0052.json`` -> 52);
     frames absent from a camera's folder are missing.
@@ -143,9 +162,12 @@ def read_openpose(folders: Mapping[str, str | Path] | Sequence[str | Path], *, f
         files = sorted(Path(folder).glob("*.json"), key=lambda p: natural_key(p.name))
         if not files:
             raise ValueError(f"{folder}: no .json files (camera '{camera}')")
-        frames = {}
+        frames, file_of = {}, {}
         for path in files:
             number = _frame_number(path)
+            if number in file_of:
+                raise ValueError(f"{path}: frame {number} of camera '{camera}' again (also {file_of[number].name})")
+            file_of[number] = path
             arrays = _openpose_people(path, keypoint_set)
             chosen = _choose_person(arrays, person, path)
             if chosen is not None:
@@ -161,19 +183,20 @@ def read_openpose(folders: Mapping[str, str | Path] | Sequence[str | Path], *, f
     if n_points is None:
         raise ValueError(f"no person with '{keypoint_set}' in any file of {list(named.values())}")
     names = _keypoint_names(convention, n_points, keypoint_set)
-    return Keypoints2D(_stack_frames(per_camera, n_points), tuple(named), names, fps)
+    data = _stack_frames(per_camera, n_points, named, align, min_camera_coverage)
+    return Keypoints2D(data, tuple(named), names, fps)
 
 
 def read_mmpose(files: Mapping[str, str | Path] | Sequence[str | Path], *, fps: float,
-                convention: str | KeypointMap | None = None, person: int | str = "best"
-                ) -> Keypoints2D:
+                convention: str | KeypointMap | None = None, person: int | str = "best",
+                align: str = "frame_id", min_camera_coverage: float = 0.5) -> Keypoints2D:
     """Read MMPose / RTMPose JSON predictions, one file (or folder) per camera.
 
     Accepted layouts: a video prediction file (a list of ``{"frame_id", "instances"}``), the
     ``{"meta_info", "instance_info"}`` file of MMPose's demo scripts (keypoint names from its
     ``keypoint_id2name``), or a folder of per-image files (each a list of instances, frame
     number = last number in the file name). Each instance has ``keypoints`` [[x, y], ...] and
-    ``keypoint_scores``.
+    ``keypoint_scores``. ``align``, ``min_camera_coverage``: see the module docstring.
     """
     named = _named_folders(files)
     per_camera: dict[str, dict[int, np.ndarray]] = {}
@@ -198,7 +221,8 @@ def read_mmpose(files: Mapping[str, str | Path] | Sequence[str | Path], *, fps: 
         names = tuple(meta_names)
     else:
         names = _keypoint_names(convention, n_points, None)
-    return Keypoints2D(_stack_frames(per_camera, n_points), tuple(named), names, fps)
+    data = _stack_frames(per_camera, n_points, named, align, min_camera_coverage)
+    return Keypoints2D(data, tuple(named), names, fps)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -249,11 +273,12 @@ def _openpose_people(path: Path, keypoint_set: str) -> list[np.ndarray]:
         values = person.get(keypoint_set)
         if not values:  # e.g. an empty person {}
             continue
-        flat = np.asarray(values, dtype=float)
+        flat = _numbers(values, f"{path}: people[{i}].{keypoint_set}")
         if flat.ndim != 1 or flat.size % 3:
             raise ValueError(f"{path}: people[{i}].{keypoint_set}: expected x, y, c triplets, got "
                              f"{flat.size} numbers")
         points = flat.reshape(-1, 3)
+        _check_scores(points[:, 2], f"{path}: people[{i}].{keypoint_set}")
         undetected = points[:, 2] <= 0
         points[undetected] = [np.nan, np.nan, 0.0]
         out.append(points)
@@ -287,16 +312,54 @@ def _keypoint_names(convention, n_points: int, keypoint_set: str | None) -> tupl
     return kmap.keypoints
 
 
-def _stack_frames(per_camera: dict[str, dict[int, np.ndarray | None]], n_points: int) -> np.ndarray:
-    first = min(min(f) for f in per_camera.values() if f)
-    last = max(max(f) for f in per_camera.values() if f)
-    data = np.full((len(per_camera), last - first + 1, n_points, 3), np.nan)
+def _stack_frames(per_camera: dict[str, dict[int, np.ndarray | None]], n_points: int,
+                  sources: Mapping[str, Path], align: str, min_coverage: float) -> np.ndarray:
+    """(C, F, n_points, 3) from each camera's {frame number: points}, synchronised by ``align``."""
+    if align not in ALIGNMENTS:
+        raise ValueError(f"align: expected one of {list(ALIGNMENTS)}, got {align!r}")
+    for camera, frames in per_camera.items():
+        if not frames:
+            raise ValueError(f"{sources[camera]}: no frames (camera '{camera}')")
+    if align == "first_frame":
+        per_camera = {c: {n - min(f): p for n, p in f.items()} for c, f in per_camera.items()}
+    spans = {c: (min(f), max(f)) for c, f in per_camera.items()}
+    first = min(a for a, _ in spans.values())
+    last = max(b for _, b in spans.values())
+    common = min(b for _, b in spans.values()) - max(a for a, _ in spans.values()) + 1
+    shortest = min(b - a + 1 for a, b in spans.values())
+    described = ", ".join(f"'{c}' {a}-{b}" for c, (a, b) in spans.items())
+    if len(per_camera) > 1 and common < 0.5 * shortest:
+        raise ValueError(f"{sources[next(iter(per_camera))].parent}: the cameras' frame numbers do not line up "
+                         f"({described}); if every camera's first frame is the same instant, use "
+                         "align='first_frame' (--align first_frame)")
+    span = last - first + 1
+    for camera, frames in per_camera.items():
+        if len(frames) < min_coverage * span:
+            raise ValueError(f"{sources[camera]}: camera '{camera}' has {len(frames)} frames where the "
+                             f"recording spans {span} ({described}): a truncated file? (min_camera_coverage "
+                             f"{min_coverage:g})")
+    data = np.full((len(per_camera), span, n_points, 3), np.nan)
     data[..., 2] = 0.0
     for c, frames in enumerate(per_camera.values()):
         for number, points in frames.items():
             if points is not None:
                 data[c, number - first] = points
     return data
+
+
+def _numbers(value, where: str) -> np.ndarray:
+    """A nested list of numbers as a float array, or a ValueError naming ``where``."""
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: expected numbers, got {str(value)[:60]}") from None
+    return array
+
+
+def _check_scores(scores: np.ndarray, where: str) -> None:
+    bad = (scores < 0) | (scores > MAX_CONFIDENCE)
+    if np.any(bad):
+        raise ValueError(f"{where}: expected scores in [0, {MAX_CONFIDENCE:g}], got {scores[bad][0]:g}")
 
 
 def _read_mmpose_source(source: Path, person) -> tuple[dict[int, np.ndarray | None], list | None]:
@@ -311,7 +374,10 @@ def _read_mmpose_source(source: Path, person) -> tuple[dict[int, np.ndarray | No
         meta = document.get("meta_info", {})
         id2name = meta.get("keypoint_id2name") if isinstance(meta, dict) else None
         if isinstance(id2name, dict):
-            names = [id2name[k] for k in sorted(id2name, key=lambda k: int(k))]
+            if not all(str(k).isdigit() for k in id2name):
+                raise ValueError(f"{source}: meta_info.keypoint_id2name: expected keys 0, 1, 2, ..., got "
+                                 f"{list(id2name)[:5]}")
+            names = [str(id2name[k]) for k in sorted(id2name, key=int)]
         document = document["instance_info"]
     if not isinstance(document, list):
         raise ValueError(f"{source}: expected a list of frames or instances (MMPose predictions)")
@@ -320,8 +386,14 @@ def _read_mmpose_source(source: Path, person) -> tuple[dict[int, np.ndarray | No
         for i, entry in enumerate(document):
             if not isinstance(entry, dict) or "instances" not in entry:
                 raise ValueError(f"{source}: [{i}]: expected an object with 'instances'")
-            frames[int(entry.get("frame_id", i))] = _choose_instance(entry["instances"], person,
-                                                                     f"{source}: [{i}]")
+            number = entry.get("frame_id", i)
+            if isinstance(number, bool) or not isinstance(number, int) or number < 0:
+                raise ValueError(f"{source}: [{i}].frame_id: expected an integer >= 0, got {number!r}")
+            if number in frames:
+                raise ValueError(f"{source}: [{i}].frame_id: frame {number} appears twice")
+            frames[number] = _choose_instance(entry["instances"], person, f"{source}: [{i}]")
+        if not frames:
+            raise ValueError(f"{source}: no frames")
         return frames, names
     return {0: _choose_instance(document, person, source)}, names
 
@@ -333,18 +405,20 @@ def _choose_instance(instances, person, where) -> np.ndarray | None:
     for i, instance in enumerate(instances):
         if not isinstance(instance, dict) or "keypoints" not in instance:
             raise ValueError(f"{where}: instances[{i}]: expected an object with 'keypoints'")
-        xy = np.asarray(instance["keypoints"], dtype=float)
+        xy = _numbers(instance["keypoints"], f"{where}: instances[{i}].keypoints")
         if xy.ndim == 3:  # some versions nest one more level: [[[x, y], ...]]
             xy = xy[0]
-        scores = np.asarray(instance.get("keypoint_scores", np.ones(len(xy))), dtype=float).ravel()
+        scores = _numbers(instance.get("keypoint_scores", np.ones(len(xy))),
+                          f"{where}: instances[{i}].keypoint_scores").ravel()
         if xy.ndim != 2 or xy.shape[1] != 2 or len(scores) != len(xy):
             raise ValueError(f"{where}: instances[{i}]: expected keypoints [[x, y], ...] and as many "
                              f"keypoint_scores, got {xy.shape} and {scores.shape}")
+        _check_scores(scores, f"{where}: instances[{i}].keypoint_scores")
         people.append(np.c_[xy, scores])
     return _choose_person(people, person, where)
 
 
-def read_keypoints(path: str | Path, *, fps: float | None = None) -> Keypoints2D:
+def read_keypoints(path: str | Path, *, fps: float | None = None, align: str = "frame_id") -> Keypoints2D:
     """Read keypoints of one recording, choosing the reader from what ``path`` is.
 
     - ``*.npz``: written by :func:`write_npz`;
@@ -353,14 +427,20 @@ def read_keypoints(path: str | Path, *, fps: float | None = None) -> Keypoints2D
       subfolder names);
     - a folder of per-camera MMPose JSON prediction files ``<camera>.json`` (needs ``fps``).
 
+    ``align``: how the cameras of OpenPose and MMPose files are synchronised (module docstring).
+
     Raises:
         ValueError: naming the path when it is none of these or ``fps`` is missing.
     """
     path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path}: no such file or folder")
 
     def need_fps():
         if fps is None:
             raise ValueError(f"{path}: this format carries no frame rate; pass fps")
+        if not (isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0):
+            raise ValueError(f"fps: expected a positive number, got {fps!r}")
         return fps
 
     if path.suffix == ".npz":
@@ -370,16 +450,16 @@ def read_keypoints(path: str | Path, *, fps: float | None = None) -> Keypoints2D
     if path.is_dir():
         subfolders = sorted((p for p in path.iterdir() if p.is_dir()), key=lambda p: natural_key(p.name))
         if subfolders:
-            return read_openpose({p.name: p for p in subfolders}, fps=need_fps())
+            return read_openpose({p.name: p for p in subfolders}, fps=need_fps(), align=align)
         files = sorted(path.glob("*.json"), key=lambda p: natural_key(p.name))
         if files:
-            return read_mmpose({p.stem: p for p in files}, fps=need_fps())
+            return read_mmpose({p.stem: p for p in files}, fps=need_fps(), align=align)
     raise ValueError(f"{path}: expected a .npz or .csv file, or a folder of per-camera OpenPose "
                      "folders or MMPose .json files")
 
 
 def read_recording(model: ArmHandModel, rig: CameraRig, path: str | Path, *, fps: float | None = None,
-                   keypoint_map: str | KeypointMap | None = None) -> Keypoints2D:
+                   keypoint_map: str | KeypointMap | None = None, align: str = "frame_id") -> Keypoints2D:
     """One recording's keypoints ready for either method: read (:func:`read_keypoints`), in the
     rig's camera order, named after the model's markers (mapped with ``keypoint_map`` unless they
     already are).
@@ -388,7 +468,7 @@ def read_recording(model: ArmHandModel, rig: CameraRig, path: str | Path, *, fps
         ValueError: naming the path when its cameras are not the rig's, or when its keypoints are not
             model markers and no keypoint map is given.
     """
-    keypoints = read_keypoints(path, fps=fps)
+    keypoints = read_keypoints(path, fps=fps, align=align)
     if set(keypoints.camera_names) != set(rig.names):
         missing = sorted(set(rig.names) - set(keypoints.camera_names))
         extra = sorted(set(keypoints.camera_names) - set(rig.names))

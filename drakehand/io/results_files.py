@@ -83,24 +83,28 @@ def write_reconstruction_outputs(model: ArmHandModel, result: Reconstruction, fo
     return folder
 
 
+SCHEMA = "drakehand.reconstruction/2"  # changes whenever the document's fields change
+
+
 def reconstruction_to_json(result: Reconstruction) -> str:
     """Everything in a Reconstruction, as JSON (angles in radians, as in the Python object)."""
     def array(a):
         return np.where(np.isfinite(a), a, None).tolist() if np.size(a) else []
 
     document = {
+        "schema": SCHEMA,
         "method": result.method, "participant": result.participant, "side": result.side,
         "scale_group_names": list(result.scale_group_names), "scales": result.scales.tolist(),
         "marker_names": list(result.marker_names), "offsets_m": result.offsets.tolist(),
         "report": result.report.__dict__,
         "recordings": [{
-            "name": f.name, "converged": f.converged, "message": f.message,
+            "name": f.name, "status": f.status, "message": f.message,
             "times": f.times.tolist(), "coordinate_names": list(f.coordinate_names),
             "coordinates": array(f.coordinates), "frame_ok": f.frame_ok.tolist(),
             "diagnostics": {k: array(v) for k, v in f.diagnostics.items()},
         } for f in result.recordings],
     }
-    return json.dumps(document, indent=1)
+    return json.dumps(document, indent=1, allow_nan=False)
 
 
 def write_reconstruction_json(result: Reconstruction, path: str | Path) -> Path:
@@ -111,40 +115,57 @@ def read_reconstruction_json(path: str | Path) -> Reconstruction:
     """Load a reconstruction written by :func:`write_reconstruction_json`.
 
     Raises:
-        ValueError: naming the file and the missing or malformed field.
+        ValueError: naming the file and the missing or malformed field (a truncated or foreign
+            file, or one of an older schema, is an error, never a partial result).
     """
     path = Path(path)
     try:
-        document = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as error:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ValueError(f"{path}: not a readable reconstruction JSON ({error})") from None
+    if not isinstance(document, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(document).__name__}")
+    if document.get("schema") != SCHEMA:
+        raise ValueError(f"{path}: schema: expected {SCHEMA!r}, got {document.get('schema')!r} (written by "
+                         "another version of drakehand: run the fit again)")
 
-    def need(d, key, where):
-        if key not in d:
+    def need(d, key, where, kind=None):
+        if not isinstance(d, dict) or key not in d:
             raise ValueError(f"{path}: {where}: missing field '{key}'")
+        if kind is not None and not isinstance(d[key], kind):
+            raise ValueError(f"{path}: {where}.{key}: expected {kind.__name__}, got {type(d[key]).__name__}")
         return d[key]
 
-    def array(value):
-        return np.array([[np.nan if v is None else v for v in row] for row in value], float) \
-            if value and isinstance(value[0], list) else np.array(
-                [np.nan if v is None else v for v in value], float)
+    def array(value, where):
+        try:
+            if value and isinstance(value[0], list):
+                return np.array([[np.nan if v is None else v for v in row] for row in value], float)
+            return np.array([np.nan if v is None else v for v in value], float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: {where}: expected numbers (null for missing)") from None
 
-    fits = []
-    for i, rec in enumerate(need(document, "recordings", "top level")):
-        where = f"recordings[{i}]"
-        fits.append(RecordingFit(
-            name=need(rec, "name", where), times=np.array(need(rec, "times", where), float),
-            coordinates=array(need(rec, "coordinates", where)),
-            coordinate_names=tuple(need(rec, "coordinate_names", where)),
-            frame_ok=np.array(need(rec, "frame_ok", where), bool),
-            diagnostics={k: array(v) for k, v in rec.get("diagnostics", {}).items()},
-            converged=bool(need(rec, "converged", where)), message=rec.get("message", "")))
-    report = SolverReport(**need(document, "report", "top level"))
-    return Reconstruction(
-        method=need(document, "method", "top level"), participant=document.get("participant", ""),
-        side=document.get("side", "right"),
-        scale_group_names=tuple(need(document, "scale_group_names", "top level")),
-        scales=np.array(need(document, "scales", "top level"), float),
-        marker_names=tuple(need(document, "marker_names", "top level")),
-        offsets=np.array(need(document, "offsets_m", "top level"), float),
-        recordings=tuple(fits), report=report)
+    try:
+        fits = []
+        for i, rec in enumerate(need(document, "recordings", "top level", list)):
+            where = f"recordings[{i}]"
+            diagnostics = need(rec, "diagnostics", where, dict)
+            fits.append(RecordingFit(
+                name=need(rec, "name", where, str), times=array(need(rec, "times", where, list), where + ".times"),
+                coordinates=array(need(rec, "coordinates", where, list), where + ".coordinates"),
+                coordinate_names=tuple(need(rec, "coordinate_names", where, list)),
+                frame_ok=np.array(need(rec, "frame_ok", where, list), bool),
+                diagnostics={k: array(v, f"{where}.diagnostics.{k}") for k, v in diagnostics.items()},
+                status=need(rec, "status", where, str), message=need(rec, "message", where, str)))
+        report = SolverReport(**need(document, "report", "top level", dict))
+        return Reconstruction(
+            method=need(document, "method", "top level", str),
+            participant=need(document, "participant", "top level", str),
+            side=need(document, "side", "top level", str),
+            scale_group_names=tuple(need(document, "scale_group_names", "top level", list)),
+            scales=array(need(document, "scales", "top level", list), "scales"),
+            marker_names=tuple(need(document, "marker_names", "top level", list)),
+            offsets=array(need(document, "offsets_m", "top level", list), "offsets_m"),
+            recordings=tuple(fits), report=report)
+    except (TypeError, ValueError) as error:
+        message = str(error)
+        raise ValueError(message if message.startswith(str(path)) else f"{path}: {message}") from None

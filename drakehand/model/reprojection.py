@@ -1,7 +1,8 @@
 """Reprojection of a model's markers into the cameras, and its error against 2D keypoints.
 
-:func:`reprojection_diagnostics` is the one per-frame reprojection error both methods report (the
-same keypoints, the same threshold), so their diagnostics are comparable by construction.
+Both methods report the reprojection error of the same keypoints (confidence >=
+``REPORTED_MIN_CONFIDENCE``, see :func:`drakehand.health.recording_fit`), so their diagnostics are
+comparable by construction.
 """
 
 from __future__ import annotations
@@ -59,20 +60,3 @@ def mean_over_keypoints(errors: np.ndarray) -> np.ndarray:
     total = np.nansum(errors, axis=(0, 2))
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(count > 0, total / count, np.nan)
-
-
-def reprojection_diagnostics(model: ArmHandModel, rig: CameraRig, q: np.ndarray,
-                             scales: np.ndarray, offsets: np.ndarray, keypoints: Keypoints2D
-                             ) -> dict[str, np.ndarray]:
-    """The per-frame reprojection diagnostics every method reports, over the keypoints with
-    confidence >= ``REPORTED_MIN_CONFIDENCE``:
-
-    - "reprojection_error_px": (F,) mean pixel error (NaN where nothing was observed or the frame
-      was not reconstructed);
-    - "n_observations": (F,) number of such keypoint observations over all cameras.
-    """
-    errors = reprojection_errors(model, rig, q, scales, offsets, keypoints,
-                                 min_confidence=REPORTED_MIN_CONFIDENCE)
-    observed = keypoints.observed(REPORTED_MIN_CONFIDENCE).sum(axis=(0, 2))
-    return {"reprojection_error_px": mean_over_keypoints(errors),
-            "n_observations": observed.astype(float)}

@@ -25,31 +25,65 @@ def load_inputs(manifest: StudyManifest, participant: str, failures: list) -> tu
     if len(calibrations) != 1:
         raise ValueError(f"participant {participant}: recordings use different calibrations "
                          f"{sorted(map(str, calibrations))}; a session needs one rig")
-    rig = read_calibration(next(iter(calibrations)), unit=manifest.unit)
+    rig = read_calibration(next(iter(calibrations)), unit=manifest.unit, force_unit=manifest.force_unit)
     recordings = {}
     for e in entries:
         try:
             recordings[e.name] = read_recording(model, rig, e.keypoints, fps=manifest.fps,
-                                                keypoint_map=manifest.keypoint_map)
+                                                keypoint_map=manifest.keypoint_map, align=manifest.align)
         except ValueError as error:
             failures.append({"recording": e.name, "stage": "read", "reason": str(error)})
     return rig, model, recordings
 
 
-def load_results(manifest: StudyManifest, out: str | Path) -> dict:
-    """{method: {participant: Reconstruction}} of every cached result."""
-    out = Path(out)
+def result_path(out: str | Path, participant: str, method: str) -> Path:
+    """Where a participant's result of one method is saved."""
+    return Path(out) / participant / method / "reconstruction.json"
+
+
+def load_result(manifest: StudyManifest, out: str | Path, participant: str, method: str):
+    """A saved result that is complete and belongs to this manifest, else None with the reason:
+    (Reconstruction | None, reason)."""
+    path = result_path(out, participant, method)
+    if not path.exists():
+        return None, "no result"
+    try:
+        result = read_reconstruction_json(path)
+    except ValueError as error:
+        return None, str(error)
+    expected = {e.name for e in manifest.recordings_of(participant)}
+    if result.method != method or result.participant != participant or result.side != manifest.side:
+        return None, f"{path}: holds a {result.side} {result.method} result of '{result.participant}'"
+    unknown = sorted({r.name for r in result.recordings} - expected)
+    if unknown:
+        return None, f"{path}: recordings {unknown} are not in the manifest"
+    return result, ""
+
+
+def load_results(manifest: StudyManifest, out: str | Path, problems: list | None = None) -> dict:
+    """{method: {participant: Reconstruction}} of every valid saved result; what is missing or
+    invalid is appended to ``problems`` as (participant, method, reason)."""
     results = {m: {} for m in METHODS}
     for participant in manifest.participants:
         for m in METHODS:
-            path = out / participant / m / "reconstruction.json"
-            if path.exists():
-                results[m][participant] = read_reconstruction_json(path)
+            result, reason = load_result(manifest, out, participant, m)
+            if result is not None:
+                results[m][participant] = result
+            elif problems is not None:
+                problems.append((participant, m, reason))
     return results
 
 
 def load_truth(entry: RecordingEntry) -> dict | None:
-    if entry.truth is None or not entry.truth.exists():
+    """The ground truth of a synthetic recording (None without one).
+
+    Raises:
+        ValueError: naming the file when it is not a readable .npz (pickles refused).
+    """
+    if entry.truth is None:
         return None
-    with np.load(entry.truth, allow_pickle=False) as f:
-        return {k: f[k] for k in f.files}
+    try:
+        with np.load(entry.truth, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except (OSError, ValueError, EOFError) as error:
+        raise ValueError(f"{entry.truth}: not a readable ground-truth .npz ({error})") from None

@@ -9,8 +9,10 @@ Manifest (TOML; paths relative to the manifest)::
     calibration = "calibration.toml"   # default for every recording
     unit = "mm"                        # of the calibration's translations
     fps = 30.0                         # for keypoint formats that carry none
-    keypoint_map = "coco_wholebody133" # input convention -> model markers
-    methods = "methods.toml"           # optional method options (drakehand.config)
+    keypoint_map = "coco_wholebody133" # input convention -> model markers (or a map .toml)
+    force_unit = false                 # accept a rig implausible for the unit (normally an error)
+    align = "frame_id"                 # or "first_frame" (drakehand.io.keypoint_files)
+    methods = "methods.toml"           # optional method options (drakehand.study.methods_config)
 
     [[participants]]                   # optional: ground truth (synthetic studies)
     name = "P01"
@@ -24,6 +26,9 @@ Manifest (TOML; paths relative to the manifest)::
     keypoints = "keypoints/P01_asl_b_1"
     calibration = "..."                # optional override
     truth = "truth/P01_asl_b_1.npz"    # optional: coordinates, markers_W, posture_hold
+
+Participant and recording names become folder and file names: a name with a separator, a leading
+dot or ``..`` is refused when the manifest is read, before any work.
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
+from drakehand.io.file_names import check_file_name
+from drakehand.io.keypoint_files import ALIGNMENTS
 from drakehand.io.strict_toml import TableReader, load_toml
 
 
@@ -57,6 +64,8 @@ class StudyManifest:
     methods: Path | None
     recordings: tuple[RecordingEntry, ...]
     participant_truth: dict
+    force_unit: bool = False
+    align: str = "frame_id"
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "StudyManifest":
@@ -70,17 +79,22 @@ class StudyManifest:
         fps = study.float("fps") if "fps" in study else None
         name = study.str("name", default=path.stem)
         side = study.choice("side", ("right", "left"), default="right")
-        keypoint_map = study.str("keypoint_map") if "keypoint_map" in study else None
+        keypoint_map = study.str("keypoint_map", default=None)
+        if keypoint_map is not None and keypoint_map.endswith(".toml"):  # a map file, beside the manifest
+            keypoint_map = str(base / keypoint_map)
         methods = base / study.str("methods") if "methods" in study else None
+        force_unit = study.bool("force_unit", default=False)
+        align = study.choice("align", ALIGNMENTS, default="frame_id")
         study.finish()
         truths = {}
         for t in root.table_list("participants"):
-            truths[t.str("name")] = base / t.str("truth")
+            truths[check_file_name(t.str("name"), f"{t.where}.name")] = base / t.str("truth")
             t.finish()
         entries, seen = [], set()
         for t in root.table_list("recordings"):
             entry = RecordingEntry(
-                participant=t.str("participant"), name=t.str("name"), task=t.str("task"),
+                participant=check_file_name(t.str("participant"), f"{t.where}.participant"),
+                name=check_file_name(t.str("name"), f"{t.where}.name"), task=t.str("task"),
                 paradigm=t.choice("paradigm", ("posture", "object")),
                 keypoints=base / t.str("keypoints"),
                 calibration=base / t.str("calibration", default=calibration or ""),
@@ -95,7 +109,8 @@ class StudyManifest:
         root.finish()
         if not entries:
             raise ValueError(f"{path}: [[recordings]]: expected at least one recording")
-        return cls(path, name, side, unit, fps, keypoint_map, methods, tuple(entries), truths)
+        return cls(path, name, side, unit, fps, keypoint_map, methods, tuple(entries), truths, force_unit,
+                   align)
 
     @property
     def participants(self) -> tuple[str, ...]:
@@ -104,17 +119,36 @@ class StudyManifest:
     def recordings_of(self, participant: str) -> tuple[RecordingEntry, ...]:
         return tuple(e for e in self.recordings if e.participant == participant)
 
-    def digest(self, participant: str) -> str:
-        """Identifies a participant's inputs (entries, file sizes and times, method options)."""
-        h = hashlib.sha256()
+    def digest(self, participant: str, *, salt: str = "") -> str:
+        """Identifies everything a participant's results depend on: the entries, the content of
+        every input file (keypoints, calibration, methods options, a keypoint map given as a path),
+        the study options and ``salt`` (e.g. the package version and result schema). Times and
+        sizes are not used: touching a file changes nothing, editing it re-runs the participant."""
+        h = hashlib.sha256(salt.encode())
         for e in self.recordings_of(participant):
-            h.update(repr((e.name, e.task, str(e.keypoints), str(e.calibration))).encode())
+            h.update(repr((e.name, e.task, e.paradigm)).encode())
             for p in (e.keypoints, e.calibration):
-                for f in sorted(p.rglob("*")) if p.is_dir() else [p]:
-                    if f.exists() and f.is_file():
-                        stat = f.stat()
-                        h.update(f"{f.name}:{stat.st_size}:{stat.st_mtime_ns}".encode())
-        if self.methods is not None and self.methods.exists():
-            h.update(self.methods.read_bytes())
-        h.update(f"{self.side}:{self.unit}:{self.fps}:{self.keypoint_map}".encode())
+                files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
+                for f in files:
+                    h.update(str(f.relative_to(p) if p.is_dir() else f.name).encode())
+                    h.update(_content_hash(f))
+        options = [self.methods] if self.methods is not None else []
+        if self.keypoint_map is not None and self.keypoint_map.endswith(".toml"):
+            options.append(Path(self.keypoint_map))
+        for f in options:
+            h.update(_content_hash(f))
+        h.update(f"{self.side}:{self.unit}:{self.fps}:{self.keypoint_map}:{self.force_unit}:{self.align}".encode())
         return h.hexdigest()[:16]
+
+
+def _content_hash(path: Path) -> bytes:
+    """SHA-256 of a file's bytes (a fixed marker for a file that is missing or unreadable: the
+    run then records why it could not read it)."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError as error:
+        h.update(f"unreadable:{type(error).__name__}".encode())
+    return h.digest()

@@ -15,6 +15,9 @@ a file sets what it changes. Unknown keys and wrong types are errors naming the 
     [end_to_end.loss]
     kind = "cauchy"
     scale_px = 8.0
+
+    [health]                           # what "converged" requires (drakehand.health)
+    max_median_reprojection = 0.03
 """
 
 from __future__ import annotations
@@ -23,14 +26,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from drakehand.end_to_end import EndToEndConfig
+from drakehand.health import HealthConfig
 from drakehand.io.strict_toml import TableReader, dataclass_from_table, load_toml
 from drakehand.two_stage import TwoStageConfig
 
 
 @dataclass(frozen=True)
 class MethodsConfig:
+    """Both methods' options, and the health checks both pass before a result is "converged"."""
+
     two_stage: TwoStageConfig = field(default_factory=TwoStageConfig)
     end_to_end: EndToEndConfig = field(default_factory=EndToEndConfig)
+    health: HealthConfig = field(default_factory=HealthConfig)
 
 
 def load_methods_config(path: str | Path | None) -> MethodsConfig:

@@ -228,6 +228,7 @@ def convergence_table(results: Sequence[Reconstruction]) -> pd.DataFrame:
     for result in results:
         for fit in result.recordings:
             rows.append(dict(recording=fit.name, participant=result.participant, method=result.method,
-                             converged=bool(fit.converged), frames_ok=float(fit.frame_ok.mean()),
+                             converged=bool(fit.converged), status=fit.status, severity=fit.severity,
+                             frames_ok=float(fit.frame_ok.mean()),
                              message=fit.message))
     return pd.DataFrame(rows)

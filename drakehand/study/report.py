@@ -11,6 +11,8 @@ from __future__ import annotations
 import html
 import importlib.util
 import io
+import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,22 +28,40 @@ COLORS = {"end_to_end": "#1f77b4", "two_stage": "#ff7f0e"}
 LABELS = {"end_to_end": "end-to-end", "two_stage": "two-stage"}
 
 
-def compute_tables(manifest: StudyManifest, out: Path) -> dict[str, pd.DataFrame]:
-    """Every metric table of a study run (from the cached results in ``out``)."""
+def compute_tables(manifest: StudyManifest, out: Path, status: dict | None = None,
+                   problems: list | None = None) -> dict[str, pd.DataFrame]:
+    """Every metric table of a study run, from the saved results in ``out``: whatever subset
+    finished. What could not be used is appended to ``problems`` as (participant, what, reason);
+    the convergence table has a row for every recording and method of the manifest, "failed" with
+    the reason where no result exists."""
+    problems = [] if problems is None else problems
     results = load_results(manifest, out)
     entries = {e.name: e for e in manifest.recordings}
     tables: dict[str, list] = {k: [] for k in (
         "pck", "reprojection", "differences", "errors_vs_truth", "extension", "limit_proximity",
         "smoothness", "scale_errors")}
-    convergence = metrics.convergence_table([r for m in results.values() for r in m.values()])
+    convergence = _convergence(manifest, results, status or {})
     for participant in manifest.participants:
         available = {m: results[m][participant] for m in results if participant in results[m]}
         if not available:
             continue
-        rig, model, keypoints = load_inputs(manifest, participant, [])
-        truth = {name: load_truth(entries[name]) for name in keypoints}
+        failures: list = []
+        try:
+            rig, model, keypoints = load_inputs(manifest, participant, failures)
+        except (ValueError, OSError) as error:
+            problems.append((participant, "inputs", str(error)))
+            continue
+        problems += [(participant, f["recording"], f["reason"]) for f in failures]
+        truth = {}
+        for name in keypoints:
+            try:
+                truth[name] = load_truth(entries[name])
+            except ValueError as error:
+                problems.append((participant, name, str(error)))
         hold = {n: t["posture_hold"] for n, t in truth.items() if t is not None and "posture_hold" in t}
         tasks = {n: entries[n].task for n in keypoints}
+        available = {m: replace(r, recordings=tuple(f for f in r.recordings if f.name in keypoints))
+                     for m, r in available.items()}
         for result in available.values():
             tables["pck"].append(metrics.pck_table(model, rig, result, keypoints))
             tables["reprojection"].append(metrics.reprojection_table(model, rig, result, keypoints))
@@ -53,9 +73,12 @@ def compute_tables(manifest: StudyManifest, out: Path) -> dict[str, pd.DataFrame
                 tables["errors_vs_truth"].append(metrics.errors_against_truth(model, result,
                                                                              coordinates))
             true_params = manifest.participant_truth.get(participant)
-            if true_params is not None and true_params.exists():
-                with np.load(true_params, allow_pickle=False) as f:
-                    tables["scale_errors"].append(metrics.scale_errors(result, f["scales"]))
+            if true_params is not None:
+                try:
+                    with np.load(true_params, allow_pickle=False) as f:
+                        tables["scale_errors"].append(metrics.scale_errors(result, f["scales"]))
+                except (OSError, ValueError, KeyError) as error:
+                    problems.append((participant, "truth", f"{true_params}: {error}"))
         if len(available) == 2:
             tables["differences"].append(metrics.angle_differences(
                 model, available["end_to_end"], available["two_stage"]))
@@ -67,6 +90,27 @@ def compute_tables(manifest: StudyManifest, out: Path) -> dict[str, pd.DataFrame
             table["task"] = table["recording"].map(lambda n: entries[n].task if n in entries else "")
             table["paradigm"] = table["recording"].map(lambda n: entries[n].paradigm if n in entries else "")
     return out_tables
+
+
+def _convergence(manifest: StudyManifest, results: dict, status: dict) -> pd.DataFrame:
+    """A row for every recording and method: the result's status, or "failed" and why not."""
+    table = metrics.convergence_table([r for m in results.values() for r in m.values()])
+    have = set(zip(table["recording"], table["method"])) if not table.empty else set()
+    rows = []
+    for participant in manifest.participants:
+        info = status.get("participants", {}).get(participant, {})
+        unread = {f["recording"]: f["reason"] for f in info.get("failures", [])}
+        for entry in manifest.recordings_of(participant):
+            for method in results:
+                if (entry.name, method) in have:
+                    continue
+                state = info.get(method, {})
+                reason = unread.get(entry.name) or state.get("reason") or (
+                    "no result (not run yet, or its result file is damaged)")
+                rows.append(dict(recording=entry.name, participant=participant, method=method,
+                                 converged=False, status="failed", severity="failure", frames_ok=0.0,
+                                 message=reason))
+    return pd.concat([table, pd.DataFrame(rows)], ignore_index=True) if rows else table
 
 
 def compute_statistics(tables: dict[str, pd.DataFrame]) -> dict:
@@ -90,11 +134,19 @@ def compute_statistics(tables: dict[str, pd.DataFrame]) -> dict:
     return out
 
 
-def build_report(manifest: StudyManifest, out: str | Path) -> Path:
-    """Tables, statistics, figures and ``report.html`` under ``out``; returns the HTML path."""
+def build_report(manifest: StudyManifest, out: str | Path, *, status: dict | None = None) -> Path:
+    """Tables, statistics, figures and ``report.html`` under ``out`` from whatever results exist;
+    the page says what did not finish and why. ``status``: the run's status document (default:
+    ``<out>/status.json`` if present). Returns the HTML path."""
     out = Path(out)
     model = load_model(manifest.side)
-    tables = compute_tables(manifest, out)
+    if status is None:
+        try:
+            status = json.loads((out / "status.json").read_text())
+        except (OSError, ValueError):
+            status = {}
+    problems: list = []
+    tables = compute_tables(manifest, out, status, problems)
     for name, table in tables.items():
         atomic_write_text(out / "tables" / f"{name}.csv", table.to_csv(index=False))
         _write_parquet(table, out / "tables" / f"{name}.parquet")
@@ -106,7 +158,7 @@ def build_report(manifest: StudyManifest, out: str | Path) -> Path:
             atomic_write_text(out / "stats" / f"{name}.txt", result.to_text())
             atomic_write_text(out / "stats" / f"{name}.csv", result.coefficients.to_csv())
     figures = make_figures(model, manifest, out, tables)
-    return write_html(manifest, out, tables, statistics, figures)
+    return write_html(manifest, out, tables, statistics, figures, problems)
 
 
 def _write_parquet(table: pd.DataFrame, path: Path) -> None:
@@ -246,8 +298,8 @@ def _object_task_traces(model, manifest, out, tables):
     axes = fig.subplots(3, 1, sharex=True)
     drawn = False
     for method, by_participant in results.items():
-        series = [by_participant[e.participant].recording(e.name) for e in trials
-                  if e.participant in by_participant]
+        series = [r for e in trials if e.participant in by_participant
+                  for r in by_participant[e.participant].recordings if r.name == e.name]
         if not series:
             continue
         n = min(s.n_frames for s in series)
@@ -318,7 +370,7 @@ def _error_vs_truth(model, manifest, out, tables):
 
 
 # -------------------------------------------------------------------------------------------------
-def write_html(manifest, out: Path, tables, statistics, figures) -> Path:
+def write_html(manifest, out: Path, tables, statistics, figures, problems=()) -> Path:
     def table_html(df: pd.DataFrame, max_rows: int = 60) -> str:
         if df.empty:
             return "<p><em>no data</em></p>"
@@ -334,7 +386,15 @@ def write_html(manifest, out: Path, tables, statistics, figures) -> Path:
         parts.append("<h2>Convergence</h2><p>" + "; ".join(
             f"{LABELS.get(m, m)}: {int(r['sum'])} of {int(r['count'])} recordings converged"
             for m, r in summary.iterrows()) + "</p>")
+        unfinished = conv[conv["status"] != "converged"]
+        if not unfinished.empty:
+            parts.append("<h3>Not converged or not finished</h3>")
+            parts.append(table_html(unfinished[["recording", "method", "status", "message"]], max_rows=500))
         parts.append(table_html(conv))
+    if problems:
+        parts.append("<h3>Inputs left out of the tables</h3><ul>" + "".join(
+            f"<li>{html.escape(str(p))} / {html.escape(str(w))}: {html.escape(str(r))}</li>"
+            for p, w, r in problems) + "</ul>")
     parts.append("<h2>Statistics</h2>")
     for name, result in statistics.items():
         if isinstance(result, str):

@@ -15,9 +15,21 @@ import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from drakehand.io.atomic_files import atomic_write_text
-from drakehand.study.inputs import METHODS, load_inputs
+from drakehand.io.atomic_files import atomic_write_text, check_writable_folder
+from drakehand.io.results_files import SCHEMA
+from drakehand.result import SEVERITY_NAMES
+from drakehand.study.inputs import METHODS, load_inputs, load_result, result_path
 from drakehand.study.manifest import StudyManifest
+from drakehand.study.methods_config import load_methods_config
+
+
+def _package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("drakehand")
+    except PackageNotFoundError:  # running from a source tree that is not installed
+        return "source"
 
 
 # -------------------------------------------------------------------------------------------------
@@ -25,23 +37,32 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
               report: bool = True) -> dict:
     """Run both methods on every participant (cached, resumable), then the report.
 
-    Returns the status document also written to ``<out>/status.json``.
+    A participant's saved results are reused when the content of every input they depend on is
+    unchanged (``StudyManifest.digest``) and each result file is complete and of this manifest;
+    otherwise the participant runs again. Failures are recorded with their reason and never
+    reused: a failed participant runs again next time.
+
+    Returns the status document also written to ``<out>/status.json``; its "severity" ("ok",
+    "warning", "failure") is the worst of every recording, read failure and method failure.
+
+    Raises:
+        ValueError: for a bad manifest or an output folder that cannot be written (before any fit).
     """
     manifest = StudyManifest.from_toml(manifest_path)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    load_methods_config(manifest.methods)  # a bad options file is bad input, refused before any fit
+    out = check_writable_folder(out)
     status_path = out / "status.json"
-    status = json.loads(status_path.read_text()) if status_path.exists() else {"participants": {}}
+    status = _read_status(status_path)
     status["manifest"] = str(manifest.path)
+    status["participants"] = {p: v for p, v in status["participants"].items() if p in manifest.participants}
     todo = []
     for participant in manifest.participants:
-        digest = manifest.digest(participant)
+        digest = manifest.digest(participant, salt=_SALT)
         previous = status["participants"].get(participant, {})
-        done = previous.get("digest") == digest and all(
-            previous.get(m, {}).get("state") in ("done", "failed")
-            and (out / participant / m / "reconstruction.json").exists() == (previous.get(m, {}).get("state") == "done")
-            for m in METHODS)
-        if not done:
+        reusable = previous.get("digest") == digest and all(
+            previous.get(m, {}).get("state") == "done" and load_result(manifest, out, participant, m)[0]
+            is not None for m in METHODS)
+        if not reusable:
             todo.append((participant, digest))
     bar = _progress(len(todo) * len(METHODS), progress, "participants x methods")
     if todo:
@@ -60,11 +81,41 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
                 _write_status(status_path, status)
                 bar.update(len(METHODS))
     bar.close()
+    status["severity"] = _study_severity(status)
     if report:
         from drakehand.study.report import build_report
-        status["report"] = str(build_report(manifest, out))
+        status["report"] = str(build_report(manifest, out, status=status))
     _write_status(status_path, status)
     return status
+
+
+# Results depend on the package too: a new version or result schema re-runs every participant.
+_SALT = f"{_package_version()}:{SCHEMA}"
+
+
+def _study_severity(status: dict) -> str:
+    worst = 0
+    for info in status["participants"].values():
+        if info.get("failures"):
+            worst = 2
+        for m in METHODS:
+            state = info.get(m, {})
+            if state.get("state") != "done":
+                worst = 2
+            else:
+                worst = max(worst, SEVERITY_NAMES.index(state.get("severity", "failure")))
+    return SEVERITY_NAMES[worst]
+
+
+def _read_status(path: Path) -> dict:
+    """The previous run's status (a damaged file counts as none: everything is checked anyway)."""
+    try:
+        status = json.loads(path.read_text())
+        if isinstance(status, dict) and isinstance(status.get("participants"), dict):
+            return status
+    except (OSError, ValueError):
+        pass
+    return {"participants": {}}
 
 
 def _write_status(path: Path, status: dict) -> None:
@@ -92,16 +143,16 @@ def _run_participant(manifest_path: str, participant: str, out: str) -> dict:
     returned with their reason."""
     from drakehand.end_to_end import fit_end_to_end
     from drakehand.io.results_files import write_reconstruction_outputs
-    from drakehand.study.methods_config import load_methods_config
     from drakehand.two_stage import fit_two_stage
 
     manifest = StudyManifest.from_toml(manifest_path)
-    out = Path(out) / participant
     result: dict = {"failures": []}
+    for m in METHODS:  # a result of an earlier run is never mistaken for this one's
+        result_path(out, participant, m).unlink(missing_ok=True)
     try:
         rig, model, recordings = load_inputs(manifest, participant, result["failures"])
         methods = load_methods_config(manifest.methods)
-    except ValueError as error:
+    except (ValueError, OSError) as error:
         for m in METHODS:
             result[m] = {"state": "failed", "reason": str(error)}
         return result
@@ -115,20 +166,18 @@ def _run_participant(manifest_path: str, participant: str, out: str) -> dict:
         try:
             if method == "two_stage":
                 reconstruction = fit_two_stage(model, rig, recordings, methods.two_stage,
-                                               participant=participant)
+                                               participant=participant, health=methods.health)
                 two_stage = reconstruction
             else:
                 reconstruction = fit_end_to_end(model, rig, recordings, methods.end_to_end,
                                                 participant=participant, initial=two_stage,
-                                                two_stage_config=methods.two_stage)
-            write_reconstruction_outputs(model, reconstruction, out)
+                                                two_stage_config=methods.two_stage, health=methods.health)
+            write_reconstruction_outputs(model, reconstruction, Path(out) / participant)
             result[method] = {"state": "done", "seconds": time.perf_counter() - start,
-                              "converged": reconstruction.converged,
-                              "not_converged": [f.name for f in reconstruction.recordings if not f.converged]}
+                              "severity": reconstruction.severity,
+                              "recordings": {f.name: f.status for f in reconstruction.recordings}}
         except Exception as error:  # noqa: BLE001 - a study run continues past any failure
             result[method] = {"state": "failed", "reason": f"{type(error).__name__}: {error}",
                               "traceback": traceback.format_exc(limit=5)}
-            stale = out / method / "reconstruction.json"
-            if stale.exists():
-                stale.unlink()
+            result_path(out, participant, method).unlink(missing_ok=True)
     return result

@@ -39,7 +39,6 @@ class IKConfig:
             many frames (the reference study locked it to make OpenSim IK converge); None = never.
         min_markers: a frame with fewer observed markers fails.
         max_rms_error_mm: a frame whose RMS marker error exceeds this fails.
-        max_failed_fraction: a recording with more failed frames than this is not converged.
         chunk_frames: frames solved together by "least_squares" from one warm start.
         max_iterations: per frame (LM iterations or SNOPT major iterations).
         tolerance: LM function/step tolerance; SNOPT major optimality tolerance.
@@ -50,7 +49,6 @@ class IKConfig:
     lock_thorax_after_frames: int | None = None
     min_markers: int = 8
     max_rms_error_mm: float = 25.0
-    max_failed_fraction: float = 0.2
     chunk_frames: int = 32
     max_iterations: int = 100
     tolerance: float = 1e-8
@@ -62,6 +60,16 @@ class IKConfig:
             raise ValueError("marker_weights: expected weights >= 0")
         if self.chunk_frames < 1:
             raise ValueError(f"chunk_frames: expected >= 1, got {self.chunk_frames}")
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations: expected >= 1, got {self.max_iterations}")
+        if self.min_markers < 0:
+            raise ValueError(f"min_markers: expected >= 0, got {self.min_markers}")
+        if not self.max_rms_error_mm > 0:
+            raise ValueError(f"max_rms_error_mm: expected > 0, got {self.max_rms_error_mm}")
+        if not 0 < self.tolerance < 1:
+            raise ValueError(f"tolerance: expected in (0, 1), got {self.tolerance}")
+        if self.lock_thorax_after_frames is not None and self.lock_thorax_after_frames < 0:
+            raise ValueError(f"lock_thorax_after_frames: expected >= 0, got {self.lock_thorax_after_frames}")
 
 
 @dataclass(frozen=True)

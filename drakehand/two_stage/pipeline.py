@@ -15,10 +15,11 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand.camera import CameraRig
+from drakehand.health import HealthConfig, SolverVerdict, recording_fit
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
-from drakehand.model.reprojection import mean_over_keypoints, reprojection_diagnostics
-from drakehand.result import Reconstruction, RecordingFit, SolverReport
+from drakehand.model.reprojection import mean_over_keypoints
+from drakehand.result import Reconstruction, SolverReport, status_summary
 from drakehand.two_stage.filtering import FilterConfig, filter_trajectories
 from drakehand.two_stage.inverse_kinematics import IKConfig, solve_ik
 from drakehand.two_stage.scaling import ScalingConfig, fit_scales
@@ -47,7 +48,8 @@ class TwoStageStages:
 def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
                   config: TwoStageConfig = TwoStageConfig(), *, participant: str = "participant",
                   scales: np.ndarray | None = None, offsets: np.ndarray | None = None,
-                  return_stages: bool = False) -> Reconstruction | tuple[Reconstruction, TwoStageStages]:
+                  health: HealthConfig = HealthConfig(), return_stages: bool = False
+                  ) -> Reconstruction | tuple[Reconstruction, TwoStageStages]:
     """Reconstruct every recording of one participant with the two-stage method.
 
     Args:
@@ -56,10 +58,12 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
         recordings: name -> keypoints named after model markers.
         config: options of every stage.
         scales, offsets: use these instead of fitting them (e.g. known ground truth).
+        health: the checks a recording passes before it is called converged (``drakehand.health``).
         return_stages: also return the triangulations and filtered targets.
 
-    A recording is not converged when more than ``config.ik.max_failed_fraction`` of its frames
-    fail; its failed frames are NaN, never filled.
+    Keypoints far outside their image are rejected first and scores above 1 count as 1
+    (``Keypoints2D.screened``; the counts are per-frame diagnostics). Frames that fail (too few
+    triangulated markers, IK error above ``config.ik.max_rms_error_mm``) are NaN, never filled.
     """
     if not recordings:
         raise ValueError("recordings: expected at least one recording")
@@ -73,6 +77,10 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
                          "Keypoints2D.to_markers first)")
     start = time.perf_counter()
     seconds = {"triangulation": 0.0, "filter": 0.0, "scaling": 0.0, "ik": 0.0}
+    screening = {}
+    recordings = dict(recordings)
+    for name, keypoints in recordings.items():
+        recordings[name], screening[name] = keypoints.screened(rig)
     with threadpool_limits(limits=1):
         triangulations, targets = {}, {}
         for name, keypoints in recordings.items():
@@ -84,12 +92,16 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
             seconds["filter"] += time.perf_counter() - t1
         t0 = time.perf_counter()
         scaling_message = "given"
+        verdict = SolverVerdict("converged")
         if scales is None:
             scaled = fit_scales(model, list(targets.values()), marker_names, config.scaling)
             scales, fitted_offsets = scaled.scales, scaled.offsets
             offsets = fitted_offsets if offsets is None else offsets
             scaling_message = (f"fitted on {scaled.n_frames} frames, RMS {scaled.rms_error_mm:.1f} mm"
                                + ("" if scaled.converged else " (did not converge)"))
+            if not scaled.converged:
+                verdict = SolverVerdict("not_converged", f"scaling did not converge in {scaled.iterations} "
+                                        "iterations")
         offsets = model.default_offsets() if offsets is None else np.asarray(offsets, float)
         seconds["scaling"] = time.perf_counter() - t0
         fits, iterations, total_cost = [], 0, 0.0
@@ -97,16 +109,21 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
             t0 = time.perf_counter()
             solution = solve_ik(model, targets[name], marker_names, scales, offsets, config.ik)
             seconds["ik"] += time.perf_counter() - t0
-            fits.append(_recording_fit(name, model, rig, keypoints, triangulations[name], solution,
-                                       scales, offsets, config))
+            fits.append(recording_fit(
+                model, rig, name, keypoints, solution.q, scales, offsets, verdict, solved=solution.ok,
+                config=health, diagnostics={
+                    **screening[name],
+                    "marker_error_mm": solution.rms_error_mm,
+                    "n_markers": solution.n_markers,
+                    "iterations": solution.iterations,
+                    "triangulation_error_px": mean_over_keypoints(
+                        triangulations[name].reprojection_error_px[None])}))
             iterations += int(solution.iterations.sum())
             total_cost += float(np.nansum(solution.cost))
-    failed = [f.name for f in fits if not f.converged]
     report = SolverReport(
-        solver=f"two-stage ({config.ik.solver})",
-        status="converged" if not failed else f"{len(failed)} of {len(fits)} recordings not converged",
+        solver=f"two-stage ({config.ik.solver})", status=status_summary(fits),
         iterations=iterations, final_cost=total_cost, seconds=time.perf_counter() - start,
-        converged=not failed,
+        converged=verdict.status == "converged",
         message=f"scaling {scaling_message}; stage seconds " + ", ".join(
             f"{k} {v:.2f}" for k, v in seconds.items()))
     result = Reconstruction(
@@ -116,24 +133,3 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
     if return_stages:
         return result, TwoStageStages(triangulations, targets, seconds)
     return result
-
-
-def _recording_fit(name, model, rig, keypoints, triangulation, solution, scales, offsets, config
-                   ) -> RecordingFit:
-    failed = int((~solution.ok).sum())
-    converged = solution.failed_fraction <= config.ik.max_failed_fraction
-    message = "" if converged else (
-        f"{failed} of {len(solution.ok)} frames failed ({solution.failed_fraction:.0%} > "
-        f"{config.ik.max_failed_fraction:.0%}): too few triangulated markers or IK error above "
-        f"{config.ik.max_rms_error_mm} mm")
-    return RecordingFit(
-        name=name, times=keypoints.times, coordinates=solution.q, coordinate_names=model.coordinate_names,
-        frame_ok=solution.ok,
-        diagnostics={
-            **reprojection_diagnostics(model, rig, solution.q, scales, offsets, keypoints),
-            "marker_error_mm": solution.rms_error_mm,
-            "n_markers": solution.n_markers,
-            "iterations": solution.iterations,
-            "triangulation_error_px": mean_over_keypoints(triangulation.reprojection_error_px[None]),
-        },
-        converged=converged, message=message)

@@ -37,6 +37,22 @@ class ScalingConfig:
     marker_weights: Mapping[str, float] = field(default_factory=dict)
     min_markers: int = 10
 
+    def __post_init__(self):
+        if self.n_frames < 1:
+            raise ValueError(f"n_frames: expected >= 1, got {self.n_frames}")
+        for name in ("offset_prior_weight", "scale_prior_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
+        low, high = self.scale_bounds
+        if not 0 < low < 1 < high:
+            raise ValueError(f"scale_bounds: expected (low, high) with 0 < low < 1 < high, got {self.scale_bounds}")
+        if not self.offset_bound_m > 0:
+            raise ValueError(f"offset_bound_m: expected > 0, got {self.offset_bound_m}")
+        if any(not w >= 0 for w in self.marker_weights.values()):
+            raise ValueError("marker_weights: expected weights >= 0")
+        if self.min_markers < 1:
+            raise ValueError(f"min_markers: expected >= 1, got {self.min_markers}")
+
 
 @dataclass(frozen=True)
 class ScalingResult:

@@ -36,8 +36,12 @@ class TriangulationConfig:
     def __post_init__(self):
         if self.min_cameras < 2:
             raise ValueError(f"min_cameras: expected >= 2, got {self.min_cameras}")
-        if self.reprojection_threshold_px <= 0:
+        if not self.reprojection_threshold_px > 0:
             raise ValueError(f"reprojection_threshold_px: expected > 0, got {self.reprojection_threshold_px}")
+        if not 0 <= self.min_confidence <= 1:
+            raise ValueError(f"min_confidence: expected in [0, 1], got {self.min_confidence}")
+        if self.refine_iterations < 0:
+            raise ValueError(f"refine_iterations: expected >= 0, got {self.refine_iterations}")
 
 
 @dataclass(frozen=True)

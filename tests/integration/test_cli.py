@@ -14,14 +14,14 @@ from drakehand.io.keypoint_files import read_mmpose
 def test_demo_writes_a_study_and_its_report(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--participants", "2", "--tasks", "asl_b",
-                 "grasp_ball", "--duration", "2"]) == 0
+                 "grasp_ball", "--duration", "5"]) == 0
     text = capsys.readouterr().out
     assert "P02_grasp_ball_1" in text and "34 coordinates" in text and "end-to-end" in text
     assert f"report: {out / 'results' / 'report.html'}" in text
     rig = read_calibration(out / "study" / "calibration.toml", unit="mm")
     kp = read_mmpose({c: out / "study" / "keypoints" / "P01_asl_b_1" / f"{c}.json"
                                   for c in rig.names}, fps=30)
-    assert kp.camera_names == rig.names and kp.data.shape == (8, 60, 28, 3)
+    assert kp.camera_names == rig.names and kp.data.shape == (8, 150, 28, 3)
     assert np.isfinite(kp.uv[kp.observed()]).all()
 
 
@@ -44,16 +44,16 @@ def test_two_stage_and_fit_commands_read_files_and_write_outputs(tmp_path, capsy
 
     model = load_model()
     demo = tmp_path / "study"
-    write_synthetic_study(syn.make_study(model, n_participants=1, tasks=("asl_b",), duration=2.0), demo)
+    write_synthetic_study(syn.make_study(model, n_participants=1, tasks=("asl_b",), duration=5.0), demo)
     common = ["--calibration", str(demo / "calibration.toml"), "--unit", "mm", "--keypoints",
               str(demo / "keypoints" / "P01_asl_b_1"), "--fps", "30", "--participant", "P01"]
     out = tmp_path / "results"
     assert main(["two-stage", *common, "--out", str(out)]) == 0
     assert main(["fit", *common, "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "end_to_end (lm): CONVERGENCE" in text and "P01_asl_b_1" in text
+    assert "end_to_end (lm): CONVERGENCE; converged" in text and "P01_asl_b_1" in text
     result = read_reconstruction_json(out / "end_to_end" / "reconstruction.json")
-    assert result.method == "end_to_end" and result.recordings[0].coordinates.shape == (60, 34)
+    assert result.method == "end_to_end" and result.recordings[0].coordinates.shape == (150, 34)
     assert main(["compare", str(out / "end_to_end" / "reconstruction.json"),
                  str(out / "two_stage" / "reconstruction.json"), "--csv", str(tmp_path / "d.csv")]) == 0
     assert "end_to_end vs two_stage, 1 recordings" in capsys.readouterr().out
@@ -62,7 +62,7 @@ def test_two_stage_and_fit_commands_read_files_and_write_outputs(tmp_path, capsy
     assert mot[4] == "inDegrees=yes" and mot[6].split("\t")[:3] == ["time", "thorax_tx", "thorax_ty"]
     assert (out / "two_stage" / "P01_asl_b_1_markers.trc").read_text().startswith("PathFileType\t4")
     angles = (out / "two_stage" / "P01_asl_b_1_angles.csv").read_text().splitlines()
-    assert angles[0].startswith("time,thorax_tx") and len(angles) == 61
+    assert angles[0].startswith("time,thorax_tx") and len(angles) == 151
 
 
 def test_input_errors_are_one_line(tmp_path, capsys):

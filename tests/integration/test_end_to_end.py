@@ -62,13 +62,18 @@ def test_converges_where_the_two_stage_method_failed(right_model, realistic_stud
     other = realistic_study.recordings[0]
     recordings = {"sparse": sparse, other.name: other.keypoints}
     two_stage = fit_two_stage(right_model, realistic_study.rig, recordings)
-    assert not two_stage.recording("sparse").converged
+    assert two_stage.recording("sparse").status == "too_many_frames_flagged"
     result = fit_end_to_end(right_model, realistic_study.rig, recordings, initial=two_stage)
-    assert result.converged
+    assert result.report.converged and result.recording(other.name).converged
     fit = result.recording("sparse")
-    error = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, 6:13]  # arm coordinates
+    arm = right_model.coordinates_in("arm")
+    error = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, arm]
     assert np.isfinite(fit.coordinates).all() and error.mean() < 5.0
     assert "coarse start" in result.report.message
+    # The solver converged, but a hand seen by one camera is not trusted: said, not hidden.
+    assert fit.status == "too_many_frames_flagged" and not fit.converged
+    assert "seen by fewer than two cameras" in fit.message and not fit.frame_ok[75:].any()
+    assert fit.frame_ok[:70].mean() > 0.95
 
 
 @pytest.fixture(scope="module")

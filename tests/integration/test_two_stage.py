@@ -75,7 +75,7 @@ def test_a_recording_with_most_keypoints_missing_is_not_converged(right_model, c
                            {"broken": broken, "fine": clean_study.recordings[1].keypoints},
                            scales=participant.scales, offsets=participant.offsets)
     broken_fit, fine_fit = result.recordings
-    assert not broken_fit.converged and "frames failed" in broken_fit.message
+    assert broken_fit.status == "too_many_frames_flagged" and "120 not solved" in broken_fit.message
     assert np.isnan(broken_fit.coordinates[30:]).all()
     assert fine_fit.converged
     assert not result.converged and "1 of 2 recordings not converged" in result.report.status

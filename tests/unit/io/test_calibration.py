@@ -78,13 +78,16 @@ def test_rotation_as_matrix(tmp_path):
     assert_same_rig(read_calibration(path, unit="m"), rig)
 
 
-def test_implausible_unit_warns(tmp_path):
+def test_implausible_unit_is_an_error_unless_forced(tmp_path):
     path = tmp_path / "c.toml"
     write_calibration(make_rig(), path, unit="mm")  # translations written in mm
-    with pytest.warns(CalibrationUnitWarning, match=r"is the unit 'mm'\?"):
+    with pytest.raises(ValueError, match=r"c\.toml: unit: with unit='m' the cameras are a median 4297 m apart, "
+                                         r"implausible .*is the unit 'mm'\? \(force_unit / --force-unit accepts it\)"):
         read_calibration(path, unit="m")
+    with pytest.warns(CalibrationUnitWarning, match=r"is the unit 'mm'\?"):
+        read_calibration(path, unit="m", force_unit=True)
     write_calibration(make_rig(), path, unit="m")
-    with pytest.warns(CalibrationUnitWarning, match=r"is the unit 'm'\?"):
+    with pytest.raises(ValueError, match=r"is the unit 'm'\?"):
         read_calibration(path, unit="mm")
     with warnings.catch_warnings():
         warnings.simplefilter("error")

@@ -23,11 +23,11 @@ def reconstruction(model, fits, method="end_to_end", scales=None):
                           report=SolverReport(method, "CONVERGENCE", 1, 0.0, 0.0, True))
 
 
-def fit(model, name, q, frame_ok=None, converged=True, message=""):
+def fit(model, name, q, frame_ok=None, status="converged", message=""):
     q = np.array(q, float)
     ok = np.isfinite(q).all(axis=1) if frame_ok is None else np.asarray(frame_ok)
     return RecordingFit(name, np.arange(len(q)) / 30.0, q, model.coordinate_names, ok,
-                        converged=converged, message=message)
+                        status=status, message=message)
 
 
 @pytest.fixture(scope="module")
@@ -146,12 +146,13 @@ def test_convergence_scales_and_extension(right_model):
     q = np.tile(model.neutral_coordinates(), (4, 1))
     dip = model.coordinate_index("dip3_flex")
     q[:, dip] = np.radians([30.0, 10.0, 20.0, 50.0])
-    result = reconstruction(model, [fit(model, "b1", q), fit(model, "x", q, converged=False,
+    result = reconstruction(model, [fit(model, "b1", q), fit(model, "x", q, status="not_converged",
                                                                message="iteration limit")],
                             scales=np.r_[1.1, np.ones(model.n_scale_groups - 1)])
     convergence = metrics.convergence_table([result]).set_index("recording")
     assert bool(convergence.loc["b1", "converged"]) and not bool(convergence.loc["x", "converged"])
     assert convergence.loc["x", "message"] == "iteration limit"
+    assert (convergence.loc["x", "status"], convergence.loc["x", "severity"]) == ("not_converged", "failure")
     scales = metrics.scale_errors(result, np.ones(model.n_scale_groups)).set_index("group")
     assert scales.loc[model.scale_group_names[0], "error_percent"] == pytest.approx(10.0)
     hold = {"b1": np.array([False, True, True, False])}

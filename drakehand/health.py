@@ -1,0 +1,218 @@
+"""What "converged" means, the same for both methods, every table and the command line.
+
+A recording's status is ``"converged"`` only when its solver met its tolerance AND the result passes
+the health checks below; otherwise it is named after what happened:
+
+==============================  ========  =====================================================
+status                          severity  when
+==============================  ========  =====================================================
+``converged``                   ok        the solver met its tolerance and every check passed
+``iteration_limit_small_change`` warning  iteration limit, but the cost changed by less than
+                                          ``small_change`` over the last ``small_change_window``
+                                          iterations (the message gives the change)
+``frames_flagged``              warning   more than ``warn_flagged_fraction`` of the frames are not
+                                          trusted (not solved, a reprojection outlier of the rest,
+                                          or seen by fewer than two cameras), at most
+                                          ``max_flagged_fraction``
+``not_converged``               failure   the solver stopped without meeting its tolerance
+``too_many_frames_flagged``     failure   more than ``max_flagged_fraction`` of the frames
+``reprojection_too_large``      failure   the median reprojection error exceeds
+                                          ``max_median_reprojection`` of the image diagonal (e.g. a
+                                          calibration in the wrong unit)
+``failed``                      failure   the method raised an error (the message says which)
+==============================  ========  =====================================================
+
+A reconstruction's worst severity decides the command line's exit status: 0 ok, 3 warning,
+1 failure (2 is bad input, refused before any fit).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from drakehand.camera import CameraRig
+from drakehand.keypoints import Keypoints2D
+from drakehand.model import ArmHandModel
+from drakehand.model.reprojection import REPORTED_MIN_CONFIDENCE, mean_over_keypoints, reprojection_errors
+from drakehand.result import SEVERITY, RecordingFit
+
+# Why a frame is not trusted (bits of the "frame_flags" diagnostic).
+NOT_SOLVED, REPROJECTION_OUTLIER, FEW_VIEWS = 1, 2, 4
+
+
+@dataclass(frozen=True)
+class HealthConfig:
+    """The checks every reconstruction passes before it is called converged.
+
+    Attributes:
+        max_median_reprojection: largest median reprojection error over a recording's observations,
+            as a fraction of the image diagonal (0.02: 51 px at 2048x1536, 29 px at 1280x720).
+        warn_flagged_fraction, max_flagged_fraction: fractions of flagged frames that make a
+            warning and a failure.
+        outlier_ratio, outlier_margin_px: a frame whose median reprojection error (over its
+            observations: a few wrong detections do not move it, a wrong pose does) exceeds both
+            ``outlier_ratio`` x the recording's typical (median) frame error and that + the margin
+            is an outlier of the rest.
+        min_multiview_fraction: a frame where fewer than this fraction of the observed markers are
+            seen by two or more cameras rests on single views (depth undetermined).
+        small_change, small_change_window: at the iteration limit, a relative cost change below
+            ``small_change`` over the last ``small_change_window`` iterations is a plateau.
+    """
+
+    max_median_reprojection: float = 0.02
+    warn_flagged_fraction: float = 0.05
+    max_flagged_fraction: float = 0.2
+    outlier_ratio: float = 3.0
+    outlier_margin_px: float = 5.0
+    min_multiview_fraction: float = 0.5
+    small_change: float = 1e-3
+    small_change_window: int = 10
+
+    def __post_init__(self):
+        for name in ("max_median_reprojection", "outlier_ratio", "small_change"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        if not 0 <= self.warn_flagged_fraction <= self.max_flagged_fraction <= 1:
+            raise ValueError("warn_flagged_fraction, max_flagged_fraction: expected 0 <= warn <= max <= 1, "
+                             f"got {self.warn_flagged_fraction}, {self.max_flagged_fraction}")
+        if not 0 <= self.min_multiview_fraction <= 1:
+            raise ValueError(f"min_multiview_fraction: expected a fraction, got {self.min_multiview_fraction}")
+        if self.small_change_window < 1:
+            raise ValueError(f"small_change_window: expected >= 1, got {self.small_change_window}")
+
+
+@dataclass(frozen=True)
+class SolverVerdict:
+    """What the solver alone says: ``status`` one of "converged", "iteration_limit_small_change",
+    "not_converged", with the solver's ``message``."""
+
+    status: str
+    message: str = ""
+
+    @classmethod
+    def from_history(cls, converged: bool, message: str, history, config: HealthConfig) -> "SolverVerdict":
+        """A solver's verdict from its convergence flag and its cost after every accepted step:
+        stopped at the iteration limit on a plateau is ``iteration_limit_small_change``."""
+        if converged:
+            return cls("converged", message)
+        window = config.small_change_window
+        if len(history) > window and history[-1] > 0:
+            change = (history[-1 - window] - history[-1]) / history[-1]
+            if change < config.small_change:
+                return cls("iteration_limit_small_change",
+                           f"{message}; the cost changed by {100 * change:.2g}% over the last {window} "
+                           "iterations")
+        return cls("not_converged", message)
+
+
+@dataclass(frozen=True)
+class Assessment:
+    """A recording's status (see the module docstring), why, and which frames are not trusted."""
+
+    status: str
+    message: str
+    frame_flags: np.ndarray  # (F,) bits NOT_SOLVED | REPROJECTION_OUTLIER | FEW_VIEWS
+
+    @property
+    def frame_ok(self) -> np.ndarray:
+        return self.frame_flags == 0
+
+
+def assess(verdict: SolverVerdict, solved: np.ndarray, errors_px: np.ndarray, multiview_fraction: np.ndarray,
+           image_diagonal_px: float, config: HealthConfig = HealthConfig()) -> Assessment:
+    """Health-check one recording.
+
+    Args:
+        verdict: the solver's own verdict.
+        solved: (F,) frames the method reconstructed.
+        errors_px: (C, F, K) reprojection error of every observation (NaN where none).
+        multiview_fraction: (F,) fraction of the frame's observed markers seen by 2+ cameras.
+        image_diagonal_px: the median image diagonal of the cameras.
+    """
+    solved = np.asarray(solved, bool)
+    F = solved.shape[0]
+    flags = np.where(solved, 0, NOT_SOLVED)
+    frame_error = _frame_medians(errors_px)
+    with np.errstate(invalid="ignore"):
+        typical = np.nanmedian(frame_error[solved]) if np.isfinite(frame_error[solved]).any() else np.nan
+        outlier = solved & (frame_error > config.outlier_ratio * typical) & (
+            frame_error > typical + config.outlier_margin_px)
+        few_views = solved & (np.asarray(multiview_fraction) < config.min_multiview_fraction)
+    flags = flags | np.where(outlier, REPROJECTION_OUTLIER, 0) | np.where(few_views, FEW_VIEWS, 0)
+    reasons: list[tuple[str, str]] = []  # (status, why)
+    if verdict.status != "converged":
+        reasons.append((verdict.status, verdict.message))
+    solved_errors = errors_px[:, solved][np.isfinite(errors_px[:, solved])]
+    median = float(np.median(solved_errors)) if solved_errors.size else np.nan
+    limit = config.max_median_reprojection * image_diagonal_px
+    if solved_errors.size and median > limit:
+        reasons.append(("reprojection_too_large",
+                        f"median reprojection error {median:.4g} px > {limit:.3g} px "
+                        f"({100 * config.max_median_reprojection:g}% of the image diagonal); a calibration "
+                        "in the wrong unit or keypoints of another rig?"))
+    flagged = flags != 0
+    fraction = float(flagged.mean()) if F else 1.0
+    if fraction > config.warn_flagged_fraction:
+        parts = [f"{int(n)} {what}" for n, what in (
+            ((flags & NOT_SOLVED).astype(bool).sum(), "not solved"),
+            ((flags & REPROJECTION_OUTLIER).astype(bool).sum(), "reprojection outliers of the rest"),
+            ((flags & FEW_VIEWS).astype(bool).sum(), "seen by fewer than two cameras")) if n]
+        status = "too_many_frames_flagged" if fraction > config.max_flagged_fraction else "frames_flagged"
+        reasons.append((status, f"{int(flagged.sum())} of {F} frames not trusted ({fraction:.0%}): "
+                        + ", ".join(parts) + _frame_ranges(flagged)))
+    if not reasons:
+        return Assessment("converged", "", flags)
+    status = max(reasons, key=lambda r: SEVERITY[r[0]])[0]
+    return Assessment(status, "; ".join(f"{s}: {why}" if why else s for s, why in reasons), flags)
+
+
+def recording_fit(model: ArmHandModel, rig: CameraRig, name: str, keypoints: Keypoints2D, q: np.ndarray,
+                  scales: np.ndarray, offsets: np.ndarray, verdict: SolverVerdict, *, solved: np.ndarray,
+                  diagnostics: Mapping[str, np.ndarray] = {}, config: HealthConfig = HealthConfig()
+                  ) -> RecordingFit:
+    """A recording's reconstruction as both methods report it: the coordinates (F, n_coordinates),
+    the same reprojection diagnostics (over keypoints with confidence >= REPORTED_MIN_CONFIDENCE),
+    the health checks, and the method's own per-frame ``diagnostics``.
+
+    Diagnostics added: "reprojection_error_px" (mean over the frame's observations),
+    "n_observations", "multiview_fraction" (of the observed markers, those seen by 2+ cameras) and
+    "frame_flags" (bits NOT_SOLVED, REPROJECTION_OUTLIER, FEW_VIEWS).
+    """
+    errors = reprojection_errors(model, rig, q, scales, offsets, keypoints,
+                                 min_confidence=REPORTED_MIN_CONFIDENCE)
+    observed = keypoints.observed(REPORTED_MIN_CONFIDENCE)
+    views = observed.sum(axis=0)  # (F, K) cameras seeing each keypoint
+    seen = (views >= 1).sum(axis=1)
+    multiview = np.where(seen > 0, (views >= 2).sum(axis=1) / np.maximum(seen, 1), 0.0)
+    diagonal = float(np.median([np.hypot(*camera.image_size) for camera in rig]))
+    assessment = assess(verdict, solved, errors, multiview, diagonal, config)
+    return RecordingFit(
+        name=name, times=keypoints.times, coordinates=q, coordinate_names=model.coordinate_names,
+        frame_ok=assessment.frame_ok,
+        diagnostics={"reprojection_error_px": mean_over_keypoints(errors),
+                     "n_observations": observed.sum(axis=(0, 2)).astype(float),
+                     "multiview_fraction": multiview, "frame_flags": assessment.frame_flags.astype(float),
+                     **diagnostics},
+        status=assessment.status, message=assessment.message)
+
+
+def _frame_medians(errors_px: np.ndarray) -> np.ndarray:
+    """(C, F, K) -> (F,) median over each frame's observations (NaN where none)."""
+    per_frame = np.moveaxis(errors_px, 1, 0).reshape(errors_px.shape[1], -1)
+    out = np.full(per_frame.shape[0], np.nan)
+    has = np.isfinite(per_frame).any(axis=1)
+    out[has] = np.nanmedian(per_frame[has], axis=1)
+    return out
+
+
+def _frame_ranges(mask: np.ndarray, most: int = 4) -> str:
+    """' (frames 3-9, 120-239)' for the first runs of True."""
+    edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(int), 0]))
+    runs = list(zip(edges[::2], edges[1::2] - 1))
+    if not runs:
+        return ""
+    text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:most])
+    return f" (frames {text}{', ...' if len(runs) > most else ''})"
