@@ -64,7 +64,7 @@ class Keypoints2D:
         bad = (conf < 0) | (conf > MAX_CONFIDENCE) | ~np.isfinite(conf)
         if np.any(bad):
             c, f, k = (int(i[0]) for i in np.nonzero(bad))
-            raise ValueError(f"confidence: expected scores in [0, {MAX_CONFIDENCE:g}], got {conf[c, f, k]!r} "
+            raise ValueError(f"confidence: expected scores in [0, {MAX_CONFIDENCE:g}], got {float(conf[c, f, k])!r} "
                              f"(camera '{cameras[c]}', frame {f}, keypoint '{keypoints[k]}'; "
                              f"{int(bad.sum())} such values)")
         missing = (conf <= 0) | ~np.isfinite(data[..., :2]).all(axis=-1)

@@ -47,7 +47,11 @@ result = fit_end_to_end(model, rig, {recording.name: keypoints})
 print(result.report)
 fit = result.recording(recording.name)
 error = np.degrees(np.abs(fit.coordinates - recording.coordinates))
-print(f"mean joint-angle error vs ground truth: {error[:, 6:].mean():.2f} deg")
+arm_and_hand = model.coordinates_in("arm", "wrist", *model.digit_groups)
+print(f"status: {fit.status}; mean joint-angle error vs ground truth: {error[:, arm_and_hand].mean():.2f} deg")
+# What to expect (checked when the tests run this notebook): the fit converged, within a few degrees.
+assert fit.converged, fit.message
+assert error[:, arm_and_hand].mean() < 4.0
 print("scales:", dict(zip(model.scale_group_names, np.round(result.scales, 3))))
 print("true scales:", dict(zip(model.scale_group_names, np.round(participant.scales, 3))))
 

@@ -73,7 +73,11 @@ extension = pd.concat(extension)
 pck_recordings = metrics.pck_per_recording(pd.concat(pck))
 pck_recordings["paradigm"] = pck_recordings["recording"].map(lambda n: entries[n].paradigm)
 rotations = errors[errors["unit"] == "deg"]
-print(rotations.groupby("method")["mae"].mean().rename("mean absolute error vs truth (deg)"))
+mae = rotations.groupby("method")["mae"].mean().rename("mean absolute error vs truth (deg)")
+print(mae)
+# What to expect: the end-to-end fit converges on every recording and is the more accurate.
+assert all(f.converged for r in results["end_to_end"].values() for f in r.recordings)
+assert mae["end_to_end"] < mae["two_stage"]
 
 # %% [markdown]
 # ## Mixed-effects statistics (random intercept per participant)

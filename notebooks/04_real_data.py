@@ -73,9 +73,12 @@ two_stage = fit_two_stage(model, rig, recordings, participant="S00_P00")
 end_to_end = fit_end_to_end(model, rig, recordings, participant="S00_P00", initial=two_stage)
 for result in (two_stage, end_to_end):
     fit = result.recording("balancing")
-    print(f"{result.method}: converged {fit.converged}, frames solved {fit.frame_ok.mean():.0%}, "
+    print(f"{result.method}: {fit.status}, frames trusted {fit.frame_ok.mean():.0%}, "
           f"median reprojection {np.nanmedian(fit.diagnostics['reprojection_error_px']):.1f} px "
           f"{fit.message}")
+# What to expect: on these real detections neither method is "converged" (the hand is seen by too
+# few cameras in many frames, and the statuses say so), but the end-to-end fit trusts more frames.
+assert end_to_end.recording("balancing").frame_ok.mean() > two_stage.recording("balancing").frame_ok.mean()
 
 # %%
 overlay = overlay_reconstructions(model, rig, "cam_01", [two_stage, end_to_end], "balancing",
@@ -98,5 +101,7 @@ hand2 = Keypoints2D(np.concatenate([xy, np.where(np.isfinite(xy[..., :1]), 0.8, 
                     HAND21, float(data["fps"])).to_markers(model, "hand21")
 result2 = fit_end_to_end(model, rig2, {"mouse": hand2}, participant="handpose3d")
 fit2 = result2.recording("mouse")
-print(f"end-to-end: converged {fit2.converged}, median reprojection "
-      f"{np.nanmedian(fit2.diagnostics['reprojection_error_px']):.1f} px, hand scale {result2.scales[4]:.2f}")
+median2 = np.nanmedian(fit2.diagnostics["reprojection_error_px"])
+print(f"end-to-end: {fit2.status} {fit2.message}; median reprojection {median2:.1f} px, hand scale "
+      f"{result2.scales[model.scale_group_names.index('hand')]:.2f}")
+assert median2 < 5.0  # the model reprojects onto the detections within a few pixels

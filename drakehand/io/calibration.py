@@ -4,7 +4,9 @@ anipose: ``[cam_0] … [cam_N]`` tables with ``name``, ``size = [w, h]``, ``matr
 ``distortions`` (5 values), ``rotation`` (Rodrigues vector, world->camera) and ``translation``
 (world->camera, in the calibration board's unit, often millimetres), plus ``[metadata]``.
 Pose2Sim: the same fields in tables named after the cameras, 4 distortion coefficients,
-translations in metres and ``fisheye = false``. ``rotation`` may also be a 3x3 matrix.
+translations in metres and ``fisheye = false``. ``rotation`` may also be a 3x3 matrix. Entries that
+are no camera field (e.g. a ``CreationDate`` a recording tool adds) are ignored with one warning
+that lists them.
 
 The length unit is never guessed: callers state it (``unit="m"`` or ``"mm"``), and a rig whose size
 is implausible for that unit (camera centres a median of under 5 cm or over 50 m apart) is an error
@@ -60,15 +62,22 @@ def read_calibration(path: str | Path, *, unit: str, camera_order: Sequence[str]
         raise ValueError(f"unit: expected one of {list(UNITS)}, got {unit!r}")
     data = load_toml(path)
     root = TableReader(data, str(path))
-    sections = [k for k, v in data.items() if isinstance(v, dict) and "matrix" in v]
+    sections = [k for k, v in data.items() if isinstance(v, dict) and (
+        "matrix" in v or set(v) & set(_CAMERA_FIELDS) - {"name", "fisheye"})]
     if not sections:
         raise ValueError(f"{path}: no camera tables (tables with a 'matrix' field) found")
-    for key in data:
-        if key not in sections and key != "metadata":
-            raise ValueError(f"{path}: unexpected top-level entry '{key}' (expected camera tables "
-                             "and [metadata])")
+    ignored = [key for key in data if key not in sections and key != "metadata"]
+    for key in ignored:  # e.g. CreationDate written by a recording tool: read, unused, reported
+        root.raw(key)
     root.raw("metadata", default={})
-    cameras = [_read_camera(root.table(key), key, UNITS[unit]) for key in sections]
+    cameras = []
+    for key in sections:
+        camera, extras = _read_camera(root.table(key), key, UNITS[unit])
+        cameras.append(camera)
+        ignored += [f"[{key}].{e}" for e in extras]
+    if ignored:
+        warnings.warn(f"{path}: ignoring entries that are not camera fields: {', '.join(ignored)}",
+                      stacklevel=2)
     by_name = {c.name: c for c in cameras}
     if len(by_name) != len(cameras):
         raise ValueError(f"{path}: duplicate camera names {[c.name for c in cameras]}")
@@ -84,7 +93,8 @@ def read_calibration(path: str | Path, *, unit: str, camera_order: Sequence[str]
     return rig
 
 
-def _read_camera(t: TableReader, key: str, to_metres: float) -> Camera:
+def _read_camera(t: TableReader, key: str, to_metres: float) -> tuple[Camera, list[str]]:
+    """A camera table, and the names of the fields it holds beyond the camera fields."""
     name = t.str("name", default=key)
     size = t.raw("size")
     if not (isinstance(size, list) and len(size) == 2 and all(_is_number(v) for v in size)):
@@ -129,16 +139,17 @@ def _read_camera(t: TableReader, key: str, to_metres: float) -> Camera:
                          f"{width:g}x{height:g} image")
     if t.bool("fisheye", default=False):
         raise ValueError(f"{t.where}.fisheye: fisheye cameras are not supported")
-    for extra in set(t.keys()) - set(_CAMERA_FIELDS):
-        t.raw(extra)  # tolerated anipose extras are read but unused
-        warnings.warn(f"{t.where}: ignoring unknown field '{extra}'", stacklevel=3)
+    extras = sorted(set(t.keys()) - set(_CAMERA_FIELDS))
+    for extra in extras:
+        t.raw(extra)  # tolerated extras are read but unused (reported by the caller)
     t.finish()
     try:
-        return Camera(name=name, K=K, distortion=distortion, R_CW=R,
-                      p_CW=np.asarray(translation) * to_metres,
-                      image_size=(int(round(size[0])), int(round(size[1]))))
+        camera = Camera(name=name, K=K, distortion=distortion, R_CW=R,
+                        p_CW=np.asarray(translation) * to_metres,
+                        image_size=(int(round(size[0])), int(round(size[1]))))
     except ValueError as error:
         raise ValueError(f"{t.where}: {error}") from None
+    return camera, extras
 
 
 def _matrix(t: TableReader, key: str, shape) -> np.ndarray:

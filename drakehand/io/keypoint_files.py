@@ -50,18 +50,26 @@ def write_npz(keypoints: Keypoints2D, path: str | Path) -> Path:
 
 
 def read_npz(path: str | Path) -> Keypoints2D:
-    """Read a file written by :meth:`to_npz` (pickles refused)."""
+    """Read a file written by :func:`write_npz` (pickles refused)."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as f:
-            missing = [k for k in ("keypoints", "camera_names", "keypoint_names", "fps")
-                       if k not in f.files]
-            if missing:
-                raise ValueError(f"{path}: missing arrays {missing} (has {f.files})")
-            return _wrap(path, lambda: Keypoints2D(f["keypoints"], tuple(f["camera_names"]),
-                                           tuple(f["keypoint_names"]), float(f["fps"])))
-    except (OSError, EOFError) as error:
-        raise ValueError(f"{path}: not a readable .npz file ({error})") from None
+        archive = np.load(path, allow_pickle=False)
+    except (OSError, EOFError, ValueError) as error:
+        raise ValueError(f"{path}: not a readable .npz file ({str(error).split('. ')[0]})") from None
+    if not hasattr(archive, "files"):
+        raise ValueError(f"{path}: not a readable .npz file (a single array, not an archive)")
+    with archive as f:
+        missing = [k for k in ("keypoints", "camera_names", "keypoint_names", "fps") if k not in f.files]
+        if missing:
+            raise ValueError(f"{path}: missing arrays {missing} (has {f.files})")
+        try:
+            arrays = {k: f[k] for k in ("keypoints", "camera_names", "keypoint_names", "fps")}
+        except ValueError as error:  # object arrays need pickles: refused
+            raise ValueError(f"{path}: not a readable .npz file ({str(error).split('. ')[0]})") from None
+    if arrays["fps"].size != 1:
+        raise ValueError(f"{path}: fps: expected one number, got {arrays['fps'].size}")
+    return _wrap(path, lambda: Keypoints2D(arrays["keypoints"], tuple(arrays["camera_names"]),
+                                           tuple(arrays["keypoint_names"]), float(arrays["fps"])))
 
 
 def write_csv(keypoints: Keypoints2D, path: str | Path) -> Path:
@@ -85,8 +93,10 @@ def read_csv(path: str | Path, *, fps: float, camera_names: Sequence[str] | None
     missing = [c for c in CSV_COLUMNS if c not in table.columns]
     if missing:
         raise ValueError(f"{path}: missing columns {missing}; expected {list(CSV_COLUMNS)}")
+    if table.empty and n_frames is None:
+        raise ValueError(f"{path}: no rows (pass n_frames to read a recording with nothing observed)")
     for column in ("frame", "u", "v", "confidence"):
-        if not pd.api.types.is_numeric_dtype(table[column]):
+        if not table.empty and not pd.api.types.is_numeric_dtype(table[column]):
             raise ValueError(f"{path}: column '{column}': expected numbers")
     if (table["frame"] < 0).any() or (table["frame"] % 1 != 0).any():
         raise ValueError(f"{path}: column 'frame': expected integers >= 0")
@@ -370,7 +380,8 @@ def _read_mmpose_source(source: Path, person) -> tuple[dict[int, np.ndarray | No
         return {_frame_number(p): _choose_instance(_load_json(p), person, p) for p in files}, None
     document = _load_json(source)
     names = None
-    if isinstance(document, dict) and "instance_info" in document:
+    video = isinstance(document, dict) and "instance_info" in document
+    if video:
         meta = document.get("meta_info", {})
         id2name = meta.get("keypoint_id2name") if isinstance(meta, dict) else None
         if isinstance(id2name, dict):
@@ -381,7 +392,7 @@ def _read_mmpose_source(source: Path, person) -> tuple[dict[int, np.ndarray | No
         document = document["instance_info"]
     if not isinstance(document, list):
         raise ValueError(f"{source}: expected a list of frames or instances (MMPose predictions)")
-    if document and isinstance(document[0], dict) and "instances" in document[0]:
+    if video or (document and isinstance(document[0], dict) and "instances" in document[0]):
         frames = {}
         for i, entry in enumerate(document):
             if not isinstance(entry, dict) or "instances" not in entry:

@@ -59,7 +59,7 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
     for participant in manifest.participants:
         digest = manifest.digest(participant, salt=_SALT)
         previous = status["participants"].get(participant, {})
-        reusable = previous.get("digest") == digest and all(
+        reusable = previous.get("digest") == digest and not previous.get("failures") and all(
             previous.get(m, {}).get("state") == "done" and load_result(manifest, out, participant, m)[0]
             is not None for m in METHODS)
         if not reusable:

@@ -132,8 +132,12 @@ def test_snopt_and_ipopt_stay_at_the_optimum_and_report_cold_starts(program_prob
     program.set_initial_guess([q0], participant.scales, participant.offsets)
     result, _ = solve_program(program, solver=solver, max_iterations=100)
     cold = problem.cost(*program.solution(result))
-    # cold: within 1 % of the LM optimum, or the solver says it did not succeed
-    assert cold <= lm.final_cost * 1.01 or not result.is_success()
+    start = problem.cost([q0], participant.scales, participant.offsets)
+    # From a 2 deg perturbation in 100 iterations neither quasi-Newton solver reaches the LM optimum
+    # (SNOPT ends at 1.05x, IPOPT at 1.25x): it must say so, and still have removed most of the cost.
+    assert not result.is_success() and str(result.get_solution_result()).endswith("kIterationLimit")
+    assert cold > lm.final_cost * (1 + 1e-3)
+    assert (start - cold) / (start - lm.final_cost) > 0.9
 
 
 def test_a_user_constraint_holds_in_the_program(program_problem, right_model):
@@ -180,7 +184,9 @@ def test_bspline_trajectories_fit_noise_only_keypoints(right_model):
     start = rec.coordinates + np.radians(1) * np.random.default_rng(0).normal(size=rec.coordinates.shape)
     out = solve_lm(problem, [start], participant.scales, participant.offsets)
     assert out.converged
-    error = np.degrees(np.abs(out.q[0] - rec.coordinates))[:, 3:]
-    assert error.mean() < 1.0
+    rotations = ~right_model.is_translation
+    start_error = np.degrees(np.abs(start - rec.coordinates))[:, rotations].mean()
+    error = np.degrees(np.abs(out.q[0] - rec.coordinates))[:, rotations]
+    assert start_error > 0.75 and error.mean() < 0.6 * start_error  # the fit removed most of the error
     assert np.all(out.q[0] >= right_model.lower_limits - 1e-12)
     assert np.all(out.q[0] <= right_model.upper_limits + 1e-12)

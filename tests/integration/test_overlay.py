@@ -6,9 +6,11 @@ import pytest
 
 from drakehand import synthetic as syn
 from drakehand.camera import Camera, CameraRig
+from drakehand.end_to_end import fit_end_to_end
 from drakehand.io.calibration import read_calibration
 from drakehand.io.keypoint_files import read_openpose
 from drakehand.keypoints import Keypoints2D
+from drakehand.model.reprojection import project_markers
 from drakehand.two_stage import fit_two_stage
 from drakehand.two_stage.triangulation import TriangulationConfig, triangulate
 from drakehand.viz.overlay import BGR, overlay_reconstructions, write_overlay
@@ -17,17 +19,26 @@ from drakehand.viz.overlay import BGR, overlay_reconstructions, write_overlay
 def test_both_methods_on_a_blank_canvas(right_model, tmp_path):
     study = syn.make_study(right_model, n_participants=1, tasks=("asl_b",), duration=1.0, seed=2)
     rec = study.recordings[0]
-    result = fit_two_stage(right_model, study.rig, {rec.name: rec.keypoints})
-    out = overlay_reconstructions(right_model, study.rig, "cam_2", [result], rec.name,
+    two_stage = fit_two_stage(right_model, study.rig, {rec.name: rec.keypoints})
+    end_to_end = fit_end_to_end(right_model, study.rig, {rec.name: rec.keypoints}, initial=two_stage)
+    out = overlay_reconstructions(right_model, study.rig, "cam_2", [two_stage, end_to_end], rec.name,
                                   tmp_path / "o.mp4", keypoints=rec.keypoints, png_frames=[0, 15])
     capture = cv2.VideoCapture(str(out["mp4"]))
     assert capture.get(cv2.CAP_PROP_FRAME_COUNT) == 30
     image = cv2.imread(str(out["png"][1]))
     assert image.shape == (1536, 2048, 3)
-    marker = rec.clean_uv[1, 15, rec.keypoints.keypoint_names.index("index_mcp")]
-    x, y = np.round(marker).astype(int)
-    patch = image[y - 6:y + 7, x - 6:x + 7].reshape(-1, 3)
-    assert np.any(np.all(np.abs(patch.astype(int) - BGR["two_stage"]) < 40, axis=1))
+    uv = {result.method: project_markers(right_model, study.rig.subset(["cam_2"]),
+                                         result.recording(rec.name).coordinates, result.scales, result.offsets,
+                                         right_model.marker_names)[0, 15] for result in (two_stage, end_to_end)}
+    apart = np.linalg.norm(uv["two_stage"] - uv["end_to_end"], axis=-1)
+    marker = int(np.nanargmax(apart))  # where the two methods disagree most, both dots are visible
+    assert apart[marker] > 10
+    for method, points in uv.items():  # each layer is drawn at its own reprojected markers
+        x, y = np.round(points[marker]).astype(int)
+        patch = image[y - 2:y + 3, x - 2:x + 3].reshape(-1, 3).astype(int)
+        assert np.any(np.all(np.abs(patch - BGR[method]) < 40, axis=1)), method
+    blank = np.all(image == 40, axis=-1)  # the canvas grey
+    assert 0.9 < blank.mean() < 0.9999  # drawn on, but only where the arm is
 
 
 def test_on_the_handpose3d_videos(shared_data, tmp_path):
@@ -67,7 +78,16 @@ def test_on_the_pose2sim_videos(shared_data, tmp_path):
     out = write_overlay({"two_stage": uv[0]}, kp.keypoint_names, rig[0].image_size,
                         tmp_path / "cam01.mp4", fps=60, video=trial / "videos" / "cam01.mp4",
                         keypoints=kp.uv[0], png_frames=[10])
-    assert cv2.imread(str(out["png"][0])).shape == (1920, 1088, 3)
+    frame = cv2.imread(str(out["png"][0]))
+    original = cv2.VideoCapture(str(trial / "videos" / "cam01.mp4"))
+    original.set(cv2.CAP_PROP_POS_FRAMES, 10)
+    ok, raw = original.read()
+    assert ok and frame.shape == (1920, 1088, 3)
+    raw = cv2.resize(raw, (1088, 1920))  # the video is 1080 wide, the calibration's image 1088
+    changed = np.abs(frame.astype(int) - raw.astype(int)).sum(-1) > 60
+    assert 100 < changed.sum() < 0.05 * changed.size  # the skeleton drawn over the video, not a blank
+    keypoint = np.round(kp.uv[0, 10][np.isfinite(kp.uv[0, 10]).all(-1)][0]).astype(int)
+    assert changed[keypoint[1] - 4:keypoint[1] + 5, keypoint[0] - 4:keypoint[0] + 5].any()
     with pytest.raises(ValueError, match="cannot be opened as a video"):
         write_overlay({"two_stage": uv[0]}, kp.keypoint_names, rig[0].image_size,
                       tmp_path / "x.mp4", fps=60, video=tmp_path / "missing.mp4")

@@ -64,8 +64,9 @@ def test_the_report_leaves_the_plotting_state_alone(first_run, study_folder):
     assert done.stdout.split() == ["svg", "False"]
 
 
-def test_resume_skips_finished_participants(first_run, study_folder, monkeypatch):
-    out, status = first_run
+def test_resume_skips_finished_participants(first_run, study_folder, monkeypatch, tmp_path):
+    out = tmp_path / "results"
+    shutil.copytree(first_run[0], out)  # the shared first run stays as it is for the other tests
     calls = []
     monkeypatch.setattr(study_module, "_run_participant",
                         lambda *args: calls.append(args[1]) or {"failures": []})

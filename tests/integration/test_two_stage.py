@@ -24,11 +24,11 @@ def test_clean_keypoints_recover_coordinates_within_two_degrees(right_model, cle
     for fit, rec in zip(result.recordings, clean_study.recordings):
         truth = rec.markers_W[:, right_model.marker_index(rec.keypoints.keypoint_names)]
         tri_error_mm = 1e3 * np.linalg.norm(stages.triangulations[fit.name].points - truth, axis=-1)
-        assert np.nanmax(tri_error_mm) < 1.0
+        assert np.nanmax(tri_error_mm) < 1e-6  # exact keypoints: exact points (measured 3e-13 mm)
         assert fit.frame_ok.all()
-        error_deg = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, 3:]
-        assert error_deg.max() < 2.0
-        assert np.nanmax(fit.diagnostics["reprojection_error_px"]) < 0.01
+        error_deg = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, ~right_model.is_translation]
+        assert error_deg.max() < 1e-3  # and exact angles (measured 1.3e-5 deg)
+        assert np.nanmax(fit.diagnostics["reprojection_error_px"]) < 1e-5  # (measured 3e-7 px)
 
 
 def _no_filter():

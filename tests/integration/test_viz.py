@@ -1,5 +1,6 @@
 """Meshcat scenes: export to a self-contained HTML file, and a real browser renders the model."""
 
+import os
 import shutil
 import time
 
@@ -55,7 +56,10 @@ def screenshot(html, png, wait_s=30.0):
     browser = shutil.which("chromium") or shutil.which("chromium-browser")
     driver_path = shutil.which("chromedriver")
     if browser is None or driver_path is None:
-        pytest.skip("chromium / chromedriver are not installed (.ci/run installs the Debian packages)")
+        message = "chromium / chromedriver are not installed (.ci/run installs the Debian packages)"
+        if os.environ.get("DRAKEHAND_REQUIRE_BROWSER") == "1":  # set by .ci/run: CI must run this test
+            pytest.fail(message)
+        pytest.skip(message)
     options = Options()
     options.binary_location = browser
     for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",

@@ -62,3 +62,34 @@ def test_to_markers_takes_the_side_from_the_model(right_model, left_model):
     assert left.uv[0, 0, left_model.marker_index("wrist_center"), 0] == 3  # LWrist
     with pytest.raises(ValueError, match="none of its input keypoints"):
         kp.to_markers(right_model, "hand21")
+
+
+def test_merge_observations_takes_each_keypoint_from_the_first_part_that_saw_it():
+    names, cameras = ("a", "b"), ("c1", "c2")
+    first = np.full((2, 3, 2, 3), np.nan)
+    first[..., 2] = 0.0
+    first[0, 0, 0] = [1, 1, 0.9]
+    second = np.full((2, 3, 2, 3), np.nan)
+    second[..., 2] = 0.0
+    second[0, 0, 0] = [5, 5, 0.99]  # also seen by the first part: the first part wins
+    second[1, 2, 1] = [7, 8, 0.4]  # seen only here: taken
+    merged = Keypoints2D.merge_observations(Keypoints2D(first, cameras, names, 30), Keypoints2D(second, cameras, names, 30))
+    np.testing.assert_array_equal(merged.data[0, 0, 0], [1, 1, 0.9])
+    np.testing.assert_array_equal(merged.data[1, 2, 1], [7, 8, 0.4])
+    assert merged.observed().sum() == 2
+    with pytest.raises(ValueError, match="merge_observations: parts must share cameras, keypoint names"):
+        Keypoints2D.merge_observations(Keypoints2D(first, cameras, names, 30), Keypoints2D(second, cameras, names, 60))
+
+
+def test_screening_rejects_far_outside_keypoints_and_clips_scores():
+    from drakehand.camera import Camera, CameraRig
+
+    camera = Camera("c1", np.array([[1000.0, 0, 500], [0, 1000.0, 400], [0, 0, 1]]), np.zeros(5), np.eye(3),
+                    np.zeros(3), (1000, 800))
+    data = np.array([[[[500, 400, 0.9], [1099, 400, 1.2], [1101, 400, 0.9], [-200, 50, 0.8], [3e5, 1, 0.5]]]], float)
+    kp = Keypoints2D(data, ("c1",), ("a", "b", "c", "d", "e"), 30)
+    screened, counts = kp.screened(CameraRig((camera,)))
+    # 10 % margin: u in [-100, 1100], v in [-80, 880]
+    np.testing.assert_array_equal(screened.observed()[0, 0], [True, True, False, False, False])
+    assert screened.confidence[0, 0, 1] == 1.0 and screened.confidence[0, 0, 0] == 0.9
+    assert counts["n_rejected_outside_image"].tolist() == [3] and counts["n_confidence_clipped"].tolist() == [1]

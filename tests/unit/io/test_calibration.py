@@ -135,3 +135,77 @@ def test_reads_the_pose2sim_demo_calibration(shared_data):
     # Cameras a few metres from the lab origin (Qualisys, Z up).
     distances = np.linalg.norm(rig.centers_W, axis=1)
     assert np.all((distances > 1.0) & (distances < 10.0))
+
+
+HAND_WRITTEN = """# two cameras as anipose writes them (translations in mm), with an extra metadata table
+[cam_0]
+name = "left"
+size = [1280, 720]
+matrix = [[900.0, 0.0, 640.5], [0.0, 905.0, 359.5], [0.0, 0.0, 1.0]]
+distortions = [-0.12, 0.03, 0.001, -0.0005, 0.0]
+rotation = [0.05, -0.3, 0.02]
+translation = [120.0, -40.0, 2100.0]
+
+[cam_1]
+name = "right"
+size = [1280, 720]
+matrix = [[910.0, 0.0, 630.0], [0.0, 912.0, 362.0], [0.0, 0.0, 1.0]]
+distortions = [-0.1, 0.02, 0.0, 0.0, 0.001]
+rotation = [[0.9950041652780258, 0.0, 0.09983341664682815], [0.0, 1.0, 0.0], [-0.09983341664682815, 0.0, 0.9950041652780258]]
+translation = [-300.0, 10.0, 2000.0]
+
+[metadata]
+adjusted = true
+error = 0.31
+"""
+
+
+def test_a_hand_written_calibration_projects_as_opencv(tmp_path):
+    """Without ../shared: every value of a hand-written file reaches the rig, and projecting through
+    it equals cv2.projectPoints with the file's own numbers."""
+    path = tmp_path / "calibration.toml"
+    path.write_text(HAND_WRITTEN)
+    rig = read_calibration(path, unit="mm")
+    assert rig.names == ("left", "right") and rig["left"].image_size == (1280, 720)
+    points = np.array([[0.1, 0.05, 0.2], [-0.2, 0.1, -0.1], [0.0, 0.0, 0.0]])
+    for camera, (rvec, tvec_mm, K, dist) in zip(rig, (
+            ([0.05, -0.3, 0.02], [120.0, -40.0, 2100.0], [[900.0, 0, 640.5], [0, 905.0, 359.5], [0, 0, 1]],
+             [-0.12, 0.03, 0.001, -0.0005, 0.0]),
+            (cv2.Rodrigues(np.array([[0.9950041652780258, 0.0, 0.09983341664682815], [0.0, 1.0, 0.0],
+                                     [-0.09983341664682815, 0.0, 0.9950041652780258]]))[0].ravel(),
+             [-300.0, 10.0, 2000.0], [[910.0, 0, 630.0], [0, 912.0, 362.0], [0, 0, 1]], [-0.1, 0.02, 0, 0, 0.001]))):
+        expected, _ = cv2.projectPoints(points, np.array(rvec, float), np.array(tvec_mm) / 1000.0,
+                                        np.array(K), np.array(dist))
+        np.testing.assert_allclose(camera.project(points), expected[:, 0], atol=1e-6)
+    np.testing.assert_allclose(rig["right"].R_CW[0, 2], 0.09983341664682815)
+
+
+def test_calibration_error_branches(tmp_path):
+    path = tmp_path / "c.toml"
+    cases = {
+        HAND_WRITTEN.replace("matrix = [[900.0, 0.0, 640.5], [0.0, 905.0, 359.5], [0.0, 0.0, 1.0]]", "matrix = 3", 1):
+            r"c\.toml: \[cam_0\]\.matrix: expected a 3x3 array of numbers, got 3",
+        HAND_WRITTEN.replace("matrix = [[910.0, 0.0, 630.0], [0.0, 912.0, 362.0], [0.0, 0.0, 1.0]]\n", "", 1):
+            r"c\.toml: \[cam_1\]\.matrix: missing field",
+        HAND_WRITTEN.replace('size = [1280, 720]', 'size = "hd"', 1): r"\[cam_0\]\.size: expected \[width, height\]",
+        HAND_WRITTEN.replace("rotation = [0.05, -0.3, 0.02]", "rotation = [0.05, true, 0.02]", 1):
+            r"\[cam_0\]\.rotation: expected a Rodrigues vector",
+        HAND_WRITTEN.replace("translation = [120.0, -40.0, 2100.0]", "translation = [120.0, -40.0]", 1):
+            r"\[cam_0\]\.translation: expected 3 numbers",
+        HAND_WRITTEN.replace('name = "right"', 'name = 7', 1): r"\[cam_1\]\.name: expected a string, got 7",
+        HAND_WRITTEN.replace("distortions = [-0.12, 0.03, 0.001, -0.0005, 0.0]", "distortions = [0.1, 0.2, 0.3]", 1):
+            r"\[cam_0\]\.distortions: expected 4 or 5 numbers, got 3",
+    }
+    for text, message in cases.items():
+        path.write_text(text)
+        with pytest.raises(ValueError, match=message):
+            read_calibration(path, unit="mm")
+    path.write_text('CreationDate = 2026-01-01T10:00:00\n' + HAND_WRITTEN.replace('[cam_1]', '[cam_1]\ncolour = "red"', 1))
+    with pytest.warns(UserWarning) as caught:  # one warning listing everything ignored
+        rig = read_calibration(path, unit="mm")
+    assert [str(w.message).split(": ", 1)[1] for w in caught] == [
+        "ignoring entries that are not camera fields: CreationDate, [cam_1].colour"]
+    assert rig.names == ("left", "right")
+    with pytest.raises(ValueError, match=r"camera_order: \['middle'\] not in"):
+        path.write_text(HAND_WRITTEN)
+        read_calibration(path, unit="mm", camera_order=["middle"])

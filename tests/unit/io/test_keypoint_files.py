@@ -130,3 +130,25 @@ def test_reads_pose2sim_openpose_folders(shared_data):
     np.testing.assert_allclose(kp.data[observed], expected[observed], atol=1e-9)
     assert not kp.observed()[2, 52].any()  # cam03.0052.json holds an empty person {}
     assert list(kp.keypoint_names) == [str(n) for n in reference["keypoint_names"]]
+
+
+def test_read_keypoints_picks_the_reader_from_the_path(tmp_path):
+    from drakehand.io.keypoint_files import read_keypoints, write_mmpose_predictions
+
+    kp = make_keypoints(C=2, F=3, K=21)
+    np.testing.assert_array_equal(read_keypoints(write_npz(kp, tmp_path / "k.npz")).data, kp.data)
+    csv = read_keypoints(write_csv(kp, tmp_path / "k.csv"), fps=30).select(keypoints=kp.keypoint_names)
+    np.testing.assert_allclose(csv.data[csv.observed()], kp.data[kp.observed()])
+    write_mmpose_predictions(kp, tmp_path / "mm")
+    mm = read_keypoints(tmp_path / "mm", fps=30)
+    assert mm.camera_names == kp.camera_names and mm.keypoint_names == kp.keypoint_names
+    np.testing.assert_allclose(mm.uv[mm.observed()], kp.uv[kp.observed()], atol=1e-3)
+    write_openpose(tmp_path / "op" / "cam_1", [0, 1])
+    assert read_keypoints(tmp_path / "op", fps=30).camera_names == ("cam_1",)
+    with pytest.raises(ValueError, match=r"k\.csv: this format carries no frame rate; pass fps"):
+        read_keypoints(tmp_path / "k.csv")
+    (tmp_path / "x.txt").write_text("")
+    with pytest.raises(ValueError, match=r"x\.txt: expected a \.npz or \.csv file, or a folder"):
+        read_keypoints(tmp_path / "x.txt")
+    with pytest.raises(ValueError, match=r"fps: expected a positive number, got -3"):
+        read_keypoints(tmp_path / "mm", fps=-3)

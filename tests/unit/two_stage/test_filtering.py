@@ -44,7 +44,10 @@ def test_lowpass_attenuates_high_frequency():
 def test_config_validation_and_pipeline_order():
     with pytest.raises(ValueError, match="median_window: expected an odd number"):
         FilterConfig(median_window=4)
+    # A spike beside a gap: the median comes first (frame 3 -> median(0, 10) = 5), then the gap is
+    # filled between its neighbours (2.5); gap filling first would give 5 and 5.
     x = np.zeros((10, 1, 3))
+    x[3] = 10.0
     x[4] = np.nan
     y = filter_trajectories(x, 30.0, FilterConfig(median_window=3, max_gap_frames=2))
-    assert np.isfinite(y).all()
+    np.testing.assert_allclose(y[:, 0, 0], [0, 0, 0, 5, 2.5, 0, 0, 0, 0, 0])

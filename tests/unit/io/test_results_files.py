@@ -1,0 +1,95 @@
+"""Reconstruction files: the JSON round trip keeps every field (NaN too), .trc holds the model's
+markers in mm, .mot the coordinates in degrees (translations in m), damaged files are refused."""
+
+import json
+
+import numpy as np
+import pytest
+
+from drakehand.io.results_files import (SCHEMA, angles_table, read_reconstruction_json, write_mot,
+                                        write_reconstruction_json, write_trc)
+from drakehand.result import Reconstruction, RecordingFit, SolverReport
+
+
+@pytest.fixture
+def result(right_model):
+    model = right_model
+    rng = np.random.default_rng(0)
+    q = np.tile(model.neutral_coordinates(), (5, 1)) + 0.01 * rng.normal(size=(5, model.n_coordinates))
+    q[2] = np.nan  # a failed frame
+    fit = RecordingFit("rec", np.arange(5) / 30.0, q, model.coordinate_names, np.isfinite(q).all(axis=1),
+                       diagnostics={"reprojection_error_px": np.array([1.0, 2.0, np.nan, 3.0, 4.0]),
+                                    "frame_flags": np.array([0.0, 0, 1, 0, 0])},
+                       status="frames_flagged", message="frames_flagged: 1 of 5 frames not trusted")
+    return Reconstruction("two_stage", "P01", "right", model.scale_group_names,
+                          np.linspace(0.9, 1.1, model.n_scale_groups), model.marker_names,
+                          0.001 * rng.normal(size=(model.n_markers, 3)), (fit,),
+                          SolverReport("two-stage (least_squares)", "1 of 1 recordings not converged", 12, 0.5,
+                                       1.25, True, "scaling fitted"))
+
+
+def test_json_round_trip_keeps_every_field(result, tmp_path):
+    back = read_reconstruction_json(write_reconstruction_json(result, tmp_path / "r.json"))
+    assert (back.method, back.participant, back.side, back.report) == (
+        result.method, result.participant, result.side, result.report)
+    np.testing.assert_array_equal(back.scales, result.scales)
+    np.testing.assert_array_equal(back.offsets, result.offsets)
+    a, b = back.recordings[0], result.recordings[0]
+    assert (a.name, a.status, a.message, a.coordinate_names) == (b.name, b.status, b.message, b.coordinate_names)
+    np.testing.assert_array_equal(a.coordinates, b.coordinates)  # NaN where failed, bit for bit elsewhere
+    np.testing.assert_array_equal(a.frame_ok, b.frame_ok)
+    np.testing.assert_array_equal(a.times, b.times)
+    assert set(a.diagnostics) == set(b.diagnostics)
+    for key in a.diagnostics:
+        np.testing.assert_array_equal(a.diagnostics[key], b.diagnostics[key])
+
+
+def test_damaged_or_foreign_files_are_refused(result, tmp_path):
+    path = write_reconstruction_json(result, tmp_path / "r.json")
+    text = path.read_text()
+    path.write_text(text[:len(text) // 2])
+    with pytest.raises(ValueError, match=r"r\.json: not a readable reconstruction JSON"):
+        read_reconstruction_json(path)
+    document = json.loads(text)
+    document["schema"] = "drakehand.reconstruction/1"
+    path.write_text(json.dumps(document))
+    with pytest.raises(ValueError, match=rf"r\.json: schema: expected '{SCHEMA}', got 'drakehand.reconstruction/1'"):
+        read_reconstruction_json(path)
+    document = json.loads(text)
+    document["recordings"][0]["status"] = "fine"
+    path.write_text(json.dumps(document))
+    with pytest.raises(ValueError, match=r"r\.json: RecordingFit 'rec': status: expected one of"):
+        read_reconstruction_json(path)
+    document = json.loads(text)
+    document["recordings"][0]["coordinates"][0][3] = "x"
+    path.write_text(json.dumps(document))
+    with pytest.raises(ValueError, match=r"r\.json: recordings\[0\]\.coordinates: expected numbers"):
+        read_reconstruction_json(path)
+    document = json.loads(text)
+    del document["recordings"][0]["frame_ok"]
+    path.write_text(json.dumps(document))
+    with pytest.raises(ValueError, match=r"r\.json: recordings\[0\]: missing field 'frame_ok'"):
+        read_reconstruction_json(path)
+
+
+def test_mot_is_in_degrees_and_trc_is_the_models_markers_in_mm(result, right_model, tmp_path):
+    model = right_model
+    fit = result.recordings[0]
+    lines = write_mot(model, fit, tmp_path / "a.mot").read_text().splitlines()
+    assert lines[:6] == ["a", "version=1", "nRows=5", f"nColumns={model.n_coordinates + 1}", "inDegrees=yes",
+                         "endheader"]
+    header = lines[6].split("\t")
+    row = np.array(lines[8].split("\t"), float)  # frame 1
+    i, t = header.index("pro_sup"), header.index("thorax_tx")
+    assert row[i] == pytest.approx(np.degrees(fit.coordinates[1, model.coordinate_index("pro_sup")]), abs=1e-6)
+    assert row[t] == pytest.approx(fit.coordinates[1, model.coordinate_index("thorax_tx")], abs=1e-6)
+    assert lines[9].split("\t")[1:] == ["NaN"] * model.n_coordinates  # the failed frame
+    table = angles_table(model, fit)
+    assert list(table.columns) == ["time", *model.coordinate_names, "frame_ok"]
+    trc = write_trc(model, fit, result.scales, result.offsets, tmp_path / "a.trc").read_text().splitlines()
+    assert trc[2].split("\t")[3:5] == [str(model.n_markers), "mm"]
+    values = np.array(trc[6].split("\t")[2:], float).reshape(-1, 3)
+    expected = model.marker_kinematics(fit.coordinates[0], result.scales, result.offsets,
+                                       with_jacobians=False).positions[0]
+    np.testing.assert_allclose(values, 1e3 * expected, atol=1e-4)
+    assert trc[8].split("\t")[2:] == ["NaN"] * (3 * model.n_markers)

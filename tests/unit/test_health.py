@@ -1,0 +1,93 @@
+"""What "converged" means: the solver's verdict and the health checks, on hand-made cases."""
+
+import numpy as np
+import pytest
+
+from drakehand.health import (FEW_VIEWS, NOT_SOLVED, REPROJECTION_OUTLIER, HealthConfig, SolverVerdict,
+                              assess)
+from drakehand.result import SEVERITY
+
+DIAGONAL = 2560.0  # a 2048 x 1536 image
+
+
+def errors(n_frames=100, value=2.0, cameras=4, keypoints=10):
+    return np.full((cameras, n_frames, keypoints), value)
+
+
+def test_a_clean_recording_is_converged():
+    a = assess(SolverVerdict("converged"), np.ones(100, bool), errors(), np.ones(100), DIAGONAL)
+    assert (a.status, a.message) == ("converged", "") and a.frame_ok.all()
+
+
+def test_iteration_limit_on_a_plateau_is_a_warning_and_elsewhere_a_failure():
+    config = HealthConfig(small_change=1e-3, small_change_window=10)
+    plateau = [100.0] * 5 + list(10.0 + 1e-3 * np.arange(20, 0, -1))  # 0.01 % over the last 10 steps
+    verdict = SolverVerdict.from_history(False, "iteration limit reached", plateau, config)
+    change = (plateau[-11] - plateau[-1]) / plateau[-1]
+    assert change < 1e-3 and verdict.status == "iteration_limit_small_change"
+    assert f"the cost changed by {100 * change:.2g}% over the last 10 iterations" in verdict.message
+    falling = list(100.0 * 0.9 ** np.arange(30))
+    assert SolverVerdict.from_history(False, "limit", falling, config).status == "not_converged"
+    assert SolverVerdict.from_history(False, "limit", plateau[:5], config).status == "not_converged"
+    assert SolverVerdict.from_history(True, "tolerance", falling, config).status == "converged"
+    a = assess(verdict, np.ones(100, bool), errors(), np.ones(100), DIAGONAL)
+    assert a.status == "iteration_limit_small_change" and SEVERITY[a.status] == 1
+
+
+def test_a_reprojection_error_too_large_for_the_image_is_a_failure():
+    a = assess(SolverVerdict("converged"), np.ones(100, bool), errors(value=6000.0), np.ones(100), DIAGONAL)
+    assert a.status == "reprojection_too_large" and SEVERITY[a.status] == 2
+    assert "median reprojection error 6000 px > 51.2 px (2% of the image diagonal)" in a.message
+    assert assess(SolverVerdict("converged"), np.ones(100, bool), errors(value=50.0), np.ones(100),
+                  DIAGONAL).status == "converged"
+
+
+def test_outlier_frames_single_views_and_unsolved_frames_are_flagged():
+    e = errors()
+    e[:, 10] = 30.0  # one frame's pose is off: every observation 15x the rest
+    e[0, 20, :3] = 500.0  # a few wrong detections in frame 20 do not make it an outlier
+    views = np.ones(100)
+    views[40:43] = 0.2  # three frames where most markers are seen by one camera
+    solved = np.ones(100, bool)
+    solved[90:92] = False
+    a = assess(SolverVerdict("converged"), solved, e, views, DIAGONAL)
+    assert a.frame_flags[10] == REPROJECTION_OUTLIER and a.frame_flags[20] == 0
+    assert (a.frame_flags[40:43] == FEW_VIEWS).all() and (a.frame_flags[90:92] == NOT_SOLVED).all()
+    assert a.frame_ok.sum() == 94
+    assert a.status == "frames_flagged"  # 6 % flagged: above the 5 % warning, below the 20 % failure
+    assert a.message == ("frames_flagged: 6 of 100 frames not trusted (6%): 2 not solved, 1 reprojection "
+                         "outliers of the rest, 3 seen by fewer than two cameras (frames 10, 40-42, 90-91)")
+
+
+def test_flagged_fractions_decide_warning_and_failure():
+    config = HealthConfig(warn_flagged_fraction=0.05, max_flagged_fraction=0.2)
+    for n_unsolved, expected in ((5, "converged"), (6, "frames_flagged"), (20, "frames_flagged"),
+                                 (21, "too_many_frames_flagged")):
+        solved = np.ones(100, bool)
+        solved[:n_unsolved] = False
+        e = errors()
+        e[:, ~solved] = np.nan
+        a = assess(SolverVerdict("converged"), solved, e, np.ones(100), DIAGONAL, config)
+        assert a.status == expected, n_unsolved
+    a = assess(SolverVerdict("converged"), np.zeros(100, bool), np.full((4, 100, 10), np.nan),
+               np.zeros(100), DIAGONAL, config)
+    assert a.status == "too_many_frames_flagged" and "100 of 100 frames not trusted" in a.message
+
+
+def test_the_worst_reason_names_the_status_and_every_reason_is_listed():
+    solved = np.ones(100, bool)
+    solved[:30] = False
+    e = errors(value=6000.0)
+    e[:, ~solved] = np.nan
+    a = assess(SolverVerdict("not_converged", "snopt: kIterationLimit"), solved, e, np.ones(100), DIAGONAL)
+    assert a.status == "not_converged"  # the first of the equally severe reasons
+    for part in ("not_converged: snopt: kIterationLimit", "reprojection_too_large: median",
+                 "too_many_frames_flagged: 30 of 100"):
+        assert part in a.message
+
+
+def test_config_is_checked():
+    with pytest.raises(ValueError, match=r"warn_flagged_fraction, max_flagged_fraction: expected 0 <= warn"):
+        HealthConfig(warn_flagged_fraction=0.5, max_flagged_fraction=0.2)
+    with pytest.raises(ValueError, match="max_median_reprojection: expected > 0"):
+        HealthConfig(max_median_reprojection=0)
