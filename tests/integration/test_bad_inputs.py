@@ -106,7 +106,8 @@ KEYPOINTS = [  # (id, change of the recording's keypoint folder, expected messag
         "keypoint_scores"].__setitem__(4, -0.5)),
      r"cam_2\.json: \[3\]: instances\[0\]\.keypoint_scores: expected scores in \[0, 10\], got -0\.5"),
     ("scores-count", lambda f: json_edit(f / "cam_2.json", lambda d: frames(d)[3]["instances"][0].update(
-        keypoint_scores=[0.9])), r"cam_2\.json: \[3\]: instances\[0\]: expected keypoints \[\[x, y\], \.\.\.\] and as many"),
+        keypoint_scores=[0.9])),
+     r"cam_2\.json: \[3\]: instances\[0\]: expected keypoints \[\[x, y\], \.\.\.\] and as many"),
     ("frame-id-string", lambda f: json_edit(f / "cam_2.json", lambda d: frames(d)[3].update(frame_id="three")),
      r"cam_2\.json: \[3\]\.frame_id: expected an integer >= 0, got 'three'"),
     ("frame-id-duplicate", lambda f: json_edit(f / "cam_2.json", lambda d: frames(d)[3].update(frame_id=2)),

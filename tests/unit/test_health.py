@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from drakehand.health import (FEW_VIEWS, NOT_SOLVED, REPROJECTION_OUTLIER, HealthConfig, SolverVerdict,
-                              assess)
+from drakehand.health import FEW_VIEWS, NOT_SOLVED, REPROJECTION_OUTLIER, HealthConfig, SolverVerdict, assess
 from drakehand.result import SEVERITY
 
 DIAGONAL = 2560.0  # a 2048 x 1536 image

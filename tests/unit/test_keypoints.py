@@ -73,7 +73,8 @@ def test_merge_observations_takes_each_keypoint_from_the_first_part_that_saw_it(
     second[..., 2] = 0.0
     second[0, 0, 0] = [5, 5, 0.99]  # also seen by the first part: the first part wins
     second[1, 2, 1] = [7, 8, 0.4]  # seen only here: taken
-    merged = Keypoints2D.merge_observations(Keypoints2D(first, cameras, names, 30), Keypoints2D(second, cameras, names, 30))
+    merged = Keypoints2D.merge_observations(Keypoints2D(first, cameras, names, 30),
+                                            Keypoints2D(second, cameras, names, 30))
     np.testing.assert_array_equal(merged.data[0, 0, 0], [1, 1, 0.9])
     np.testing.assert_array_equal(merged.data[1, 2, 1], [7, 8, 0.4])
     assert merged.observed().sum() == 2

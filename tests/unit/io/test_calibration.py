@@ -151,7 +151,8 @@ name = "right"
 size = [1280, 720]
 matrix = [[910.0, 0.0, 630.0], [0.0, 912.0, 362.0], [0.0, 0.0, 1.0]]
 distortions = [-0.1, 0.02, 0.0, 0.0, 0.001]
-rotation = [[0.9950041652780258, 0.0, 0.09983341664682815], [0.0, 1.0, 0.0], [-0.09983341664682815, 0.0, 0.9950041652780258]]
+rotation = [[0.9950041652780258, 0.0, 0.09983341664682815], [0.0, 1.0, 0.0],
+            [-0.09983341664682815, 0.0, 0.9950041652780258]]
 translation = [-300.0, 10.0, 2000.0]
 
 [metadata]
@@ -200,7 +201,8 @@ def test_calibration_error_branches(tmp_path):
         path.write_text(text)
         with pytest.raises(ValueError, match=message):
             read_calibration(path, unit="mm")
-    path.write_text('CreationDate = 2026-01-01T10:00:00\n' + HAND_WRITTEN.replace('[cam_1]', '[cam_1]\ncolour = "red"', 1))
+    extras = HAND_WRITTEN.replace('[cam_1]', '[cam_1]\ncolour = "red"', 1)
+    path.write_text('CreationDate = 2026-01-01T10:00:00\n' + extras)
     with pytest.warns(UserWarning) as caught:  # one warning listing everything ignored
         rig = read_calibration(path, unit="mm")
     assert [str(w.message).split(": ", 1)[1] for w in caught] == [

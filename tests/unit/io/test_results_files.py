@@ -6,8 +6,14 @@ import json
 import numpy as np
 import pytest
 
-from drakehand.io.results_files import (SCHEMA, angles_table, read_reconstruction_json, write_mot,
-                                        write_reconstruction_json, write_trc)
+from drakehand.io.results_files import (
+    SCHEMA,
+    angles_table,
+    read_reconstruction_json,
+    write_mot,
+    write_reconstruction_json,
+    write_trc,
+)
 from drakehand.result import Reconstruction, RecordingFit, SolverReport
 
 
