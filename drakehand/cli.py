@@ -146,17 +146,34 @@ def _compare(args: argparse.Namespace) -> int:
 def _load_inputs(args: argparse.Namespace):
     """Calibration, model and keypoints (mapped onto model markers) from the command line."""
     from drakehand.io.calibration import read_calibration
-    from drakehand.io.keypoint_files import read_recording
+    from drakehand.io.keypoint_files import keypoint_sources, read_recording
     from drakehand.model import load_model
 
     rig = read_calibration(args.calibration, unit=args.unit, force_unit=args.force_unit)
     model = load_model(args.side)
     recordings = {}
-    for path in args.keypoints:
-        name = Path(path).stem if Path(path).is_file() else Path(path).name
-        recordings[name] = read_recording(model, rig, path, fps=args.fps, keypoint_map=args.keypoint_map,
-                                          align=args.align)
+    camera_names = _pairs(args.camera_names, "--camera-names")
+    for spec in args.keypoints:
+        path = keypoint_sources(spec)[0][0]
+        name = path.stem if path.is_file() else path.name
+        if name in recordings:
+            raise ValueError(f"--keypoints: two recordings are named '{name}' (from {spec})")
+        recordings[name] = read_recording(model, rig, spec, fps=args.fps, keypoint_map=args.keypoint_map,
+                                          align=args.align, camera_names=camera_names)
     return rig, model, recordings
+
+
+def _pairs(text: str | None, option: str) -> dict[str, str]:
+    """'a=b,c=d' -> {'a': 'b', 'c': 'd'}."""
+    if not text:
+        return {}
+    pairs = {}
+    for item in text.split(","):
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise ValueError(f"{option}: expected FOUND=CALIBRATED pairs separated by commas, got {item!r}")
+        pairs[key.strip()] = value.strip()
+    return pairs
 
 
 def _write_outputs(model, result, out: Path) -> None:
@@ -225,6 +242,7 @@ def _fit(args: argparse.Namespace) -> int:
 
 def _add_input_arguments(parser: argparse.ArgumentParser) -> None:
     from drakehand.io.keypoint_files import ALIGNMENTS
+    from drakehand.io.keypoint_maps import available_keypoint_maps
 
     parser.add_argument("--calibration", required=True, help="anipose / Pose2Sim calibration TOML")
     parser.add_argument("--unit", required=True, choices=("m", "mm"),
@@ -232,13 +250,21 @@ def _add_input_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force-unit", action="store_true",
                         help="accept a rig whose size is implausible for --unit (normally an error)")
     parser.add_argument("--keypoints", required=True, nargs="+", metavar="PATH",
-                        help="one per recording: .npz, .csv, or a folder of per-camera OpenPose "
-                             "folders / MMPose .json files")
+                        help="one per recording: .npz, .csv (long format: camera, frame, keypoint or id, "
+                             "x, y[, confidence]), or a folder of per-camera OpenPose folders / MMPose .json "
+                             "files; PATH@MAP+PATH@MAP merges several detectors' outputs of one recording, "
+                             "each with its keypoint map")
     parser.add_argument("--fps", type=float, help="frame rate (for CSV, OpenPose, MMPose inputs)")
     parser.add_argument("--align", choices=ALIGNMENTS, default=ALIGNMENTS[0],
                         help="synchronise cameras by equal frame numbers (frame_id, default) or count "
                              "each camera from its first frame (first_frame)")
-    parser.add_argument("--keypoint-map", help="input convention, if keypoints are not model markers")
+    parser.add_argument("--keypoint-map", metavar="NAME|PATH",
+                        help="the keypoints' convention, a shipped name (" + ", ".join(available_keypoint_maps())
+                             + ") or a map .toml file")
+    parser.add_argument("--camera-names", metavar="FOUND=CALIBRATED,...",
+                        help="pair keypoint camera names with calibrated ones where the automatic rule "
+                             "(equal names, or equal once case, '_json' and leading zeros are dropped: "
+                             "cam01_json = cam_01) does not")
     parser.add_argument("--side", choices=("right", "left"), default="right")
     parser.add_argument("--participant", default="participant")
     parser.add_argument("--config", help="methods TOML ([two_stage.*], [end_to_end])")

@@ -52,7 +52,8 @@ demo = SHARED / "pose2sim_demo"
 rig = read_calibration(demo / "S00_Calibration" / "Calib_qualisys.toml", unit="m")
 trial = demo / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial"
 body = read_openpose(
-    {name: trial / "pose-associated" / f"cam{name[-2:]}_json" for name in rig.names}, fps=60)
+    {name: trial / "pose-associated" / f"cam{name[-2:]}_json" for name in rig.names}, fps=60,
+        convention="openpose_body25b")
 holistic = np.load(demo / "derived" / "mediapipe_holistic_balancing.npz")
 xy = holistic["keypoints2d"][:, :, 33:54]  # the right hand, in the 21-point order
 # MediaPipe gives no per-keypoint confidence here: present keypoints get 0.8

@@ -34,7 +34,12 @@ from drakehand.keypoints import MAX_CONFIDENCE, Keypoints2D
 from drakehand.model import ArmHandModel
 
 CSV_COLUMNS = ("camera", "frame", "keypoint", "u", "v", "confidence")
+_CSV_ALIASES = {"camera": ("camera",), "frame": ("frame",),
+                "keypoint": ("keypoint", "landmark", "name", "id", "landmark_id"),
+                "u": ("u", "x"), "v": ("v", "y"), "confidence": ("confidence", "visibility", "score", "likelihood")}
+DEFAULT_CONFIDENCE = 1.0  # the score of a present keypoint where a detector gives none
 ALIGNMENTS = ("frame_id", "first_frame")
+_OPENPOSE_SET_SIZES = {"hand_right_keypoints_2d": 21, "hand_left_keypoints_2d": 21, "face_keypoints_2d": 70}
 _OPENPOSE_SETS = ("pose_keypoints_2d", "hand_right_keypoints_2d", "hand_left_keypoints_2d",
                   "face_keypoints_2d")
 
@@ -78,34 +83,73 @@ def write_csv(keypoints: Keypoints2D, path: str | Path) -> Path:
 
 
 def read_csv(path: str | Path, *, fps: float, camera_names: Sequence[str] | None = None,
-             keypoint_names: Sequence[str] | None = None, n_frames: int | None = None
-             ) -> Keypoints2D:
-    """Read a tidy CSV (columns camera, frame, keypoint, u, v, confidence).
+             keypoint_names: Sequence[str] | None = None, n_frames: int | None = None,
+             convention: str | KeypointMap | None = None,
+             default_confidence: float = DEFAULT_CONFIDENCE) -> Keypoints2D:
+    """Read a long-format keypoint table, one row per observed (camera, frame, keypoint).
 
-    Cameras default to natural order of the names present, keypoints to order of appearance,
-    frames to 0 .. max(frame). Absent rows are missing keypoints.
+    Columns (any order; the names in brackets are accepted for the same column): ``camera``,
+    ``frame``, ``keypoint`` [``landmark``, ``name``] holding names, or ``id`` [``landmark_id``]
+    holding indices into ``convention``'s keypoints, ``u`` [``x``], ``v`` [``y``] in pixels, and
+    optionally ``confidence`` [``visibility``, ``score``, ``likelihood``]. Where a detector gives no
+    score (no such column, or an empty cell) a present keypoint gets ``default_confidence`` (1.0:
+    as sure as its best detections). Duplicated (camera, frame, keypoint) rows are an error.
+
+    Order: cameras as ``camera_names``, else natural order of the names present; keypoints as
+    ``keypoint_names``, else ``convention``'s order, else order of first appearance; frames 0 ..
+    max(frame) (or ``n_frames``). Absent rows are missing keypoints.
     """
     path = Path(path)
     try:
         table = pd.read_csv(path)
-    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError) as error:
+    except (OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError) as error:
         raise ValueError(f"{path}: not a readable CSV file ({error})") from None
-    missing = [c for c in CSV_COLUMNS if c not in table.columns]
+    table = table.rename(columns={c: c.strip().lower() for c in table.columns})
+    columns = {}
+    for column, aliases in _CSV_ALIASES.items():
+        found = [a for a in aliases if a in table.columns]
+        if len(found) > 1:
+            raise ValueError(f"{path}: columns {found} both mean '{column}'; keep one")
+        if found:
+            columns[column] = found[0]
+    missing = [c for c in ("camera", "frame", "keypoint", "u", "v") if c not in columns]
     if missing:
-        raise ValueError(f"{path}: missing columns {missing}; expected {list(CSV_COLUMNS)}")
+        raise ValueError(f"{path}: missing columns {missing}; expected camera, frame, keypoint (or landmark, "
+                         "id), u (or x), v (or y)[, confidence (or visibility, score)]")
+    table = table.rename(columns={v: k for k, v in columns.items()})
     if table.empty and n_frames is None:
         raise ValueError(f"{path}: no rows (pass n_frames to read a recording with nothing observed)")
+    if "confidence" not in table:
+        table["confidence"] = np.nan
     for column in ("frame", "u", "v", "confidence"):
-        if not table.empty and not pd.api.types.is_numeric_dtype(table[column]):
-            raise ValueError(f"{path}: column '{column}': expected numbers")
+        if not table.empty and not (pd.api.types.is_numeric_dtype(table[column]) or table[column].isna().all()):
+            raise ValueError(f"{path}: column '{columns.get(column, column)}': expected numbers")
+    table["confidence"] = table["confidence"].astype(float)
     if (table["frame"] < 0).any() or (table["frame"] % 1 != 0).any():
         raise ValueError(f"{path}: column 'frame': expected integers >= 0")
+    kmap = load_keypoint_map(convention) if isinstance(convention, str) else convention
+    if columns["keypoint"] in ("id", "landmark_id") or pd.api.types.is_integer_dtype(table["keypoint"]):
+        if kmap is None:
+            raise ValueError(f"{path}: column '{columns['keypoint']}' holds indices: name the convention (keypoint "
+                             "map) they index")
+        ids = table["keypoint"].to_numpy()
+        if not pd.api.types.is_integer_dtype(table["keypoint"]) or ids.min() < 0 or ids.max() >= len(kmap.keypoints):
+            raise ValueError(f"{path}: column '{columns['keypoint']}': expected indices 0-{len(kmap.keypoints) - 1} "
+                             f"of convention '{kmap.name}'")
+        table["keypoint"] = np.array(kmap.keypoints)[ids]
     table["camera"] = table["camera"].astype(str)
     table["keypoint"] = table["keypoint"].astype(str)
-    cams = list(camera_names) if camera_names is not None else sorted(
-        table["camera"].unique(), key=natural_key)
-    kps = list(keypoint_names) if keypoint_names is not None else list(
-        dict.fromkeys(table["keypoint"]))
+    table["confidence"] = table["confidence"].fillna(float(default_confidence))
+    cams = list(camera_names) if camera_names is not None else sorted(table["camera"].unique(), key=natural_key)
+    if keypoint_names is not None:
+        kps = list(keypoint_names)
+    elif kmap is not None:
+        kps = list(kmap.keypoints)
+        unknown = sorted(set(table["keypoint"]) - set(kps))
+        if unknown:
+            raise ValueError(f"{path}: keypoints {unknown[:5]} are not in convention '{kmap.name}'")
+    else:
+        kps = list(dict.fromkeys(table["keypoint"]))
     F = int(table["frame"].max()) + 1 if n_frames is None else int(n_frames)
     ci = pd.Index(cams).get_indexer(table["camera"])
     ki = pd.Index(kps).get_indexer(table["keypoint"])
@@ -147,27 +191,35 @@ def write_mmpose_predictions(keypoints: Keypoints2D, folder: str | Path) -> list
 
 def read_openpose(folders: Mapping[str, str | Path] | Sequence[str | Path], *, fps: float,
                   convention: str | KeypointMap | None = None,
-                  keypoint_set: str = "pose_keypoints_2d", person: int | str = "best",
+                  keypoint_set: str | Sequence[str] | None = None, person: int | str = "best",
                   align: str = "frame_id", min_camera_coverage: float = 0.5) -> Keypoints2D:
     """Read OpenPose JSON folders, one per camera, one file per frame.
 
     Args:
         folders: camera name -> folder, or a sequence of folders (named after the folders).
         fps: frames per second.
-        convention: a keypoint map (or its name) naming the keypoints in order; default
-            "openpose_body25b" for 25-point bodies, "hand21" for hands, else kp_0, kp_1, ...
-        keypoint_set: which array of each person to read (pose, hand_right, hand_left, face).
-        person: "best" (highest mean confidence of the set) or an index into "people".
+        convention: a keypoint map (or its name) naming the keypoints in order. Needed for 25-point
+            bodies, which are BODY_25 ("openpose_body25") or BODY_25B ("openpose_body25b"); 21-point
+            hands default to "hand21".
+        keypoint_set: the array(s) of each person to read, concatenated in order (pose, hand_right,
+            hand_left, face); default the pose, or pose + right hand + left hand when the
+            convention has 67 keypoints ("openpose_body25b_hands", "openpose_body25_hands").
+        person: "best" (highest mean confidence over the sets) or an index into "people".
         align, min_camera_coverage: how cameras are synchronised (see the module docstring).
 
     The frame number of a file is the last number in its name (``cam01.0052.json`` -> 52);
-    frames absent from a camera's folder are missing.
+    frames absent from a camera's folder are missing, as are the sets a person lacks.
     """
-    if keypoint_set not in _OPENPOSE_SETS:
-        raise ValueError(f"keypoint_set: expected one of {list(_OPENPOSE_SETS)}, got {keypoint_set!r}")
+    kmap = load_keypoint_map(convention) if isinstance(convention, str) else convention
+    if keypoint_set is None:
+        keypoint_set = _OPENPOSE_SETS[:3] if kmap is not None and len(kmap.keypoints) == 67 else _OPENPOSE_SETS[0]
+    sets = (keypoint_set,) if isinstance(keypoint_set, str) else tuple(keypoint_set)
+    for name in sets:
+        if name not in _OPENPOSE_SETS:
+            raise ValueError(f"keypoint_set: expected some of {list(_OPENPOSE_SETS)}, got {name!r}")
     named = _named_folders(folders)
-    per_camera: dict[str, dict[int, np.ndarray]] = {}
-    n_points = None
+    per_camera: dict[str, dict[int, dict | None]] = {}
+    sizes: dict[str, int] = {}  # points of each set, from the first file that has it
     for camera, folder in named.items():
         files = sorted(Path(folder).glob("*.json"), key=lambda p: natural_key(p.name))
         if not files:
@@ -178,22 +230,33 @@ def read_openpose(folders: Mapping[str, str | Path] | Sequence[str | Path], *, f
             if number in file_of:
                 raise ValueError(f"{path}: frame {number} of camera '{camera}' again (also {file_of[number].name})")
             file_of[number] = path
-            arrays = _openpose_people(path, keypoint_set)
-            chosen = _choose_person(arrays, person, path)
+            chosen = _choose_person(_openpose_people(path, sets), person, path)
             if chosen is not None:
-                if n_points is None:
-                    n_points = len(chosen)
-                elif len(chosen) != n_points:
-                    raise ValueError(f"{path}: {keypoint_set}: expected {n_points} keypoints "
-                                     f"like the other files, got {len(chosen)}")
-                frames[number] = chosen
-            else:
-                frames.setdefault(number, None)
+                for name, points in chosen.items():
+                    if sizes.setdefault(name, len(points)) != len(points):
+                        raise ValueError(f"{path}: {name}: expected {sizes[name]} keypoints like the other "
+                                         f"files, got {len(points)}")
+            frames[number] = chosen
         per_camera[camera] = frames
-    if n_points is None:
-        raise ValueError(f"no person with '{keypoint_set}' in any file of {list(named.values())}")
-    names = _keypoint_names(convention, n_points, keypoint_set)
-    data = _stack_frames(per_camera, n_points, named, align, min_camera_coverage)
+    for name in sets:  # a set nobody showed (e.g. the left hand, never in view) is missing throughout
+        if name not in sizes and name in _OPENPOSE_SET_SIZES:
+            sizes[name] = _OPENPOSE_SET_SIZES[name]
+    if sets[0] == "pose_keypoints_2d" and "pose_keypoints_2d" not in sizes and kmap is not None:
+        sizes["pose_keypoints_2d"] = len(kmap.keypoints) - sum(sizes.get(s, 0) for s in sets[1:])
+    missing = [name for name in sets if name not in sizes]
+    if missing:
+        raise ValueError(f"no person with {missing} in any file of {[str(p) for p in named.values()]}")
+    n_points = sum(sizes[name] for name in sets)
+
+    def joined(chosen):
+        if chosen is None:
+            return None
+        parts = [chosen.get(name, np.tile([np.nan, np.nan, 0.0], (sizes[name], 1))) for name in sets]
+        return np.concatenate(parts)
+
+    per_camera_points = {c: {n: joined(p) for n, p in f.items()} for c, f in per_camera.items()}
+    names = _keypoint_names(kmap, n_points, sets[0] if len(sets) == 1 else None)
+    data = _stack_frames(per_camera_points, n_points, named, align, min_camera_coverage)
     return Keypoints2D(data, tuple(named), names, fps)
 
 
@@ -272,7 +335,8 @@ def _load_json(path: Path):
         raise ValueError(f"{path}: cannot be read ({error})") from None
 
 
-def _openpose_people(path: Path, keypoint_set: str) -> list[np.ndarray]:
+def _openpose_people(path: Path, sets: Sequence[str]) -> list[dict[str, np.ndarray]]:
+    """Each person of a file: {set name: (n, 3) points} of the sets it has (undetected: NaN, 0)."""
     document = _load_json(path)
     if not isinstance(document, dict) or not isinstance(document.get("people"), list):
         raise ValueError(f"{path}: expected an object with a 'people' list (OpenPose JSON)")
@@ -280,36 +344,44 @@ def _openpose_people(path: Path, keypoint_set: str) -> list[np.ndarray]:
     for i, person in enumerate(document["people"]):
         if not isinstance(person, dict):
             raise ValueError(f"{path}: people[{i}]: expected an object")
-        values = person.get(keypoint_set)
-        if not values:  # e.g. an empty person {}
-            continue
-        flat = _numbers(values, f"{path}: people[{i}].{keypoint_set}")
-        if flat.ndim != 1 or flat.size % 3:
-            raise ValueError(f"{path}: people[{i}].{keypoint_set}: expected x, y, c triplets, got "
-                             f"{flat.size} numbers")
-        points = flat.reshape(-1, 3)
-        _check_scores(points[:, 2], f"{path}: people[{i}].{keypoint_set}")
-        undetected = points[:, 2] <= 0
-        points[undetected] = [np.nan, np.nan, 0.0]
-        out.append(points)
+        arrays = {}
+        for name in sets:
+            values = person.get(name)
+            if not values:  # e.g. an empty person {}, or no hand found
+                continue
+            flat = _numbers(values, f"{path}: people[{i}].{name}")
+            if flat.ndim != 1 or flat.size % 3:
+                raise ValueError(f"{path}: people[{i}].{name}: expected x, y, c triplets, got {flat.size} numbers")
+            points = flat.reshape(-1, 3)
+            _check_scores(points[:, 2], f"{path}: people[{i}].{name}")
+            points[points[:, 2] <= 0] = [np.nan, np.nan, 0.0]
+            arrays[name] = points
+        if arrays:
+            out.append(arrays)
     return out
 
 
-def _choose_person(people: list[np.ndarray], person, path) -> np.ndarray | None:
+def _choose_person(people: list, person, path):
+    """The chosen person of a frame (an (n, 3) array, or a {set: array} dict), or None."""
     if not people:
         return None
     if person == "best":
-        return max(people, key=lambda p: float(np.mean(p[:, 2])))
+        def score(p):
+            arrays = list(p.values()) if isinstance(p, dict) else [p]
+            return float(np.mean(np.concatenate([a[:, 2] for a in arrays])))
+        return max(people, key=score)
     if isinstance(person, int) and not isinstance(person, bool):
         return people[person] if person < len(people) else None
     raise ValueError(f"person: expected 'best' or an index, got {person!r}")
 
 
 def _keypoint_names(convention, n_points: int, keypoint_set: str | None) -> tuple[str, ...]:
+    """The names of ``n_points`` keypoints: the convention's, or the one their count implies."""
     if convention is None:
         if keypoint_set == "pose_keypoints_2d" and n_points == 25:
-            convention = "openpose_body25b"
-        elif keypoint_set in ("hand_right_keypoints_2d", "hand_left_keypoints_2d") or n_points == 21:
+            raise ValueError("25 OpenPose body keypoints are BODY_25 or BODY_25B, whose orders differ: name "
+                             "the convention (keypoint map openpose_body25 or openpose_body25b)")
+        if keypoint_set in ("hand_right_keypoints_2d", "hand_left_keypoints_2d") or n_points == 21:
             convention = "hand21"
         elif n_points == 133:
             convention = "coco_wholebody133"
@@ -429,16 +501,19 @@ def _choose_instance(instances, person, where) -> np.ndarray | None:
     return _choose_person(people, person, where)
 
 
-def read_keypoints(path: str | Path, *, fps: float | None = None, align: str = "frame_id") -> Keypoints2D:
+def read_keypoints(path: str | Path, *, fps: float | None = None, align: str = "frame_id",
+                   convention: str | KeypointMap | None = None) -> Keypoints2D:
     """Read keypoints of one recording, choosing the reader from what ``path`` is.
 
     - ``*.npz``: written by :func:`write_npz`;
-    - ``*.csv``: tidy CSV (needs ``fps``);
+    - ``*.csv``: a long-format table (:func:`read_csv`; needs ``fps``);
     - a folder of per-camera subfolders of OpenPose JSON files (needs ``fps``; cameras are the
       subfolder names);
     - a folder of per-camera MMPose JSON prediction files ``<camera>.json`` (needs ``fps``).
 
     ``align``: how the cameras of OpenPose and MMPose files are synchronised (module docstring).
+    ``convention``: the keypoint map naming the keypoints in order where the files do not (OpenPose,
+    CSV indices); it also sets the order of a CSV's keypoints.
 
     Raises:
         ValueError: naming the path when it is none of these or ``fps`` is missing.
@@ -457,39 +532,118 @@ def read_keypoints(path: str | Path, *, fps: float | None = None, align: str = "
     if path.suffix == ".npz":
         return read_npz(path)
     if path.suffix == ".csv":
-        return read_csv(path, fps=need_fps())
+        return read_csv(path, fps=need_fps(), convention=convention)
     if path.is_dir():
         subfolders = sorted((p for p in path.iterdir() if p.is_dir()), key=lambda p: natural_key(p.name))
         if subfolders:
-            return read_openpose({p.name: p for p in subfolders}, fps=need_fps(), align=align)
+            return _wrap(path, lambda: read_openpose({p.name: p for p in subfolders}, fps=need_fps(),
+                                                     align=align, convention=convention))
         files = sorted(path.glob("*.json"), key=lambda p: natural_key(p.name))
         if files:
-            return read_mmpose({p.stem: p for p in files}, fps=need_fps(), align=align)
+            return read_mmpose({p.stem: p for p in files}, fps=need_fps(), align=align, convention=convention)
     raise ValueError(f"{path}: expected a .npz or .csv file, or a folder of per-camera OpenPose "
                      "folders or MMPose .json files")
 
 
-def read_recording(model: ArmHandModel, rig: CameraRig, path: str | Path, *, fps: float | None = None,
-                   keypoint_map: str | KeypointMap | None = None, align: str = "frame_id") -> Keypoints2D:
-    """One recording's keypoints ready for either method: read (:func:`read_keypoints`), in the
-    rig's camera order, named after the model's markers (mapped with ``keypoint_map`` unless they
-    already are).
+def keypoint_sources(spec: str | Path, keypoint_map: str | None = None) -> list[tuple[Path, str | None]]:
+    """The parts of one recording's keypoints: ``PATH[@MAP]`` joined by ``+`` (e.g.
+    ``body_json@openpose_body25b+hands.csv@hand21``), each with its keypoint map (default
+    ``keypoint_map``). A path that exists is taken whole, whatever characters it holds."""
+    if Path(spec).exists():
+        return [(Path(spec), keypoint_map)]
+    parts = []
+    for part in str(spec).split("+"):
+        path, _, name = part.partition("@")
+        if not path:
+            raise ValueError(f"{spec}: expected PATH[@MAP] parts joined by '+', got an empty part")
+        parts.append((Path(path), name or keypoint_map))
+    return parts
+
+
+def match_camera_names(found: Sequence[str], calibrated: Sequence[str],
+                       explicit: Mapping[str, str] | None = None) -> dict[str, str]:
+    """Which calibrated camera each keypoint camera is: {found name: calibrated name}.
+
+    Rule: ``explicit`` pairs first, then equal names, then names equal once lower-cased, stripped of
+    a ``_json`` / ``_keypoints`` suffix and of everything but letters and numbers, numbers without
+    leading zeros (``cam01_json`` is ``cam_01``; ``Cam-1`` is ``cam1``); a camera matched by no rule,
+    or two cameras matched to one, is an error.
+    """
+    explicit = dict(explicit or {})
+    unknown = sorted(set(explicit) - set(found)) + sorted(set(explicit.values()) - set(calibrated))
+    if unknown:
+        raise ValueError(f"camera names: {unknown} are neither keypoint cameras {list(found)} nor calibrated "
+                         f"cameras {list(calibrated)}")
+    match = {f: explicit[f] for f in found if f in explicit}
+    for f in found:
+        if f not in match and f in calibrated:
+            match[f] = f
+    keys = {}
+    for c in calibrated:
+        keys.setdefault(_camera_key(c), []).append(c)
+    for f in found:
+        if f not in match and len(keys.get(_camera_key(f), [])) == 1:
+            match[f] = keys[_camera_key(f)][0]
+    taken = [c for c in match.values()]
+    doubled = sorted({c for c in taken if taken.count(c) > 1})
+    if doubled:
+        raise ValueError(f"camera names: several keypoint cameras match {doubled}; give the pairs explicitly")
+    return match
+
+
+def _camera_key(name: str) -> str:
+    name = re.sub(r"(_|-|\.)(json|keypoints)$", "", name.lower())
+    name = re.sub(r"[^a-z0-9]", "", name)
+    return re.sub(r"\d+", lambda m: str(int(m.group())), name)
+
+
+def read_recording(model: ArmHandModel, rig: CameraRig, source: str | Path, *, fps: float | None = None,
+                   keypoint_map: str | KeypointMap | None = None, align: str = "frame_id",
+                   camera_names: Mapping[str, str] | None = None) -> Keypoints2D:
+    """One recording's keypoints ready for either method: read (:func:`read_keypoints`) from every
+    part of ``source`` (:func:`keypoint_sources`), each part's cameras matched to the rig
+    (:func:`match_camera_names`, ``camera_names`` for explicit pairs) and put in its order, named
+    after the model's markers with the part's keypoint map (unless they already are), and the
+    parts merged (:meth:`Keypoints2D.merge_observations`: each marker from the first part that saw it).
 
     Raises:
-        ValueError: naming the path when its cameras are not the rig's, or when its keypoints are not
-            model markers and no keypoint map is given.
+        ValueError: naming the path when its cameras are not the rig's, when its keypoints are not
+            model markers and no keypoint map is given, or when parts do not share frames.
     """
-    keypoints = read_keypoints(path, fps=fps, align=align)
-    if set(keypoints.camera_names) != set(rig.names):
-        missing = sorted(set(rig.names) - set(keypoints.camera_names))
-        extra = sorted(set(keypoints.camera_names) - set(rig.names))
-        raise ValueError(f"{path}: cameras {list(keypoints.camera_names)} are not the calibration's "
-                         f"{list(rig.names)}" + (f"; missing {missing}" if missing else "")
-                         + (f"; not calibrated {extra}" if extra else ""))
-    keypoints = keypoints.select(cameras=rig.names)
-    if set(keypoints.keypoint_names) <= set(model.marker_names):
-        return keypoints
-    if keypoint_map is None:
-        raise ValueError(f"{path}: keypoints are not model markers; name a keypoint map (e.g. "
-                         "coco_wholebody133, hand21, openpose_body25b, or a map file)")
-    return keypoints.to_markers(model, keypoint_map)
+    parts = keypoint_sources(source, keypoint_map) if not isinstance(keypoint_map, KeypointMap) else [
+        (Path(source), keypoint_map)]
+    mapped = []
+    for path, part_map in parts:
+        keypoints = read_keypoints(path, fps=fps, align=align, convention=part_map)
+        match = match_camera_names(keypoints.camera_names, rig.names, camera_names)
+        if set(match.values()) != set(rig.names) or len(match) != len(keypoints.camera_names):
+            missing = sorted(set(rig.names) - set(match.values()))
+            extra = sorted(set(keypoints.camera_names) - set(match))
+            raise ValueError(f"{path}: cameras {list(keypoints.camera_names)} are not the calibration's "
+                             f"{list(rig.names)}" + (f"; missing {missing}" if missing else "")
+                             + (f"; not calibrated {extra}" if extra else "")
+                             + " (name the pairs with camera_names / --camera-names FOUND=CALIBRATED,...)")
+        keypoints = Keypoints2D(keypoints.data, tuple(match[c] for c in keypoints.camera_names),
+                                keypoints.keypoint_names, keypoints.fps).select(cameras=rig.names)
+        if not set(keypoints.keypoint_names) <= set(model.marker_names):
+            if part_map is None:
+                raise ValueError(f"{path}: keypoints are not model markers; name a keypoint map (e.g. "
+                                 "coco_wholebody133, mediapipe_holistic75, openpose_body25b, hand21, or a map "
+                                 "file)")
+            keypoints = keypoints.to_markers(model, part_map)
+        mapped.append((path, keypoints))
+    if len(mapped) == 1:
+        return mapped[0][1]
+    frames = {k.n_frames for _, k in mapped}
+    if len(frames) != 1:
+        raise ValueError(f"{source}: its parts have different frame counts "
+                         f"{[(str(p), k.n_frames) for p, k in mapped]}")
+    return Keypoints2D.merge_observations(*(_as_markers(model, k) for _, k in mapped))
+
+
+def _as_markers(model: ArmHandModel, keypoints: Keypoints2D) -> Keypoints2D:
+    """Keypoints named after some model markers, widened to all of them (the rest missing)."""
+    data = np.full((keypoints.n_cameras, keypoints.n_frames, model.n_markers, 3), np.nan)
+    data[..., 2] = 0.0
+    data[:, :, model.marker_index(list(keypoints.keypoint_names))] = keypoints.data
+    return Keypoints2D(data, keypoints.camera_names, model.marker_names, keypoints.fps)

@@ -30,7 +30,8 @@ def load_inputs(manifest: StudyManifest, participant: str, failures: list) -> tu
     for e in entries:
         try:
             recordings[e.name] = read_recording(model, rig, e.keypoints, fps=manifest.fps,
-                                                keypoint_map=manifest.keypoint_map, align=manifest.align)
+                                                keypoint_map=manifest.keypoint_map, align=manifest.align,
+                                                camera_names=manifest.camera_names)
         except ValueError as error:
             failures.append({"recording": e.name, "stage": "read", "reason": str(error)})
     return rig, model, recordings

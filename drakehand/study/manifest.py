@@ -12,6 +12,8 @@ Manifest (TOML; paths relative to the manifest)::
     keypoint_map = "coco_wholebody133" # input convention -> model markers (or a map .toml)
     force_unit = false                 # accept a rig implausible for the unit (normally an error)
     align = "frame_id"                 # or "first_frame" (drakehand.io.keypoint_files)
+    [study.camera_names]               # optional pairs where names differ beyond the rule
+    cam01_json = "cam_01"
     methods = "methods.toml"           # optional method options (drakehand.study.methods_config)
 
     [[participants]]                   # optional: ground truth (synthetic studies)
@@ -23,7 +25,7 @@ Manifest (TOML; paths relative to the manifest)::
     name = "P01_asl_b_1"
     task = "asl_b"
     paradigm = "posture"               # or "object"
-    keypoints = "keypoints/P01_asl_b_1"
+    keypoints = "keypoints/P01_asl_b_1"   # or PATH@MAP+PATH@MAP: parts merged
     calibration = "..."                # optional override
     truth = "truth/P01_asl_b_1.npz"    # optional: coordinates, markers_W, posture_hold
 
@@ -34,11 +36,11 @@ dot or ``..`` is refused when the manifest is read, before any work.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from drakehand.io.file_names import check_file_name
-from drakehand.io.keypoint_files import ALIGNMENTS
+from drakehand.io.keypoint_files import ALIGNMENTS, keypoint_sources
 from drakehand.io.strict_toml import TableReader, load_toml
 
 
@@ -48,7 +50,7 @@ class RecordingEntry:
     name: str
     task: str
     paradigm: str
-    keypoints: Path
+    keypoints: Path | str  # a path, or PATH@MAP+PATH@MAP (drakehand.io.keypoint_files.keypoint_sources)
     calibration: Path
     truth: Path | None
 
@@ -66,6 +68,7 @@ class StudyManifest:
     participant_truth: dict
     force_unit: bool = False
     align: str = "frame_id"
+    camera_names: dict = field(default_factory=dict)
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "StudyManifest":
@@ -85,6 +88,9 @@ class StudyManifest:
         methods = base / study.str("methods") if "methods" in study else None
         force_unit = study.bool("force_unit", default=False)
         align = study.choice("align", ALIGNMENTS, default="frame_id")
+        pairs = study.table("camera_names", required=False)
+        camera_names = {key: pairs.str(key) for key in pairs.keys()}
+        pairs.finish()
         study.finish()
         truths = {}
         for t in root.table_list("participants"):
@@ -96,7 +102,7 @@ class StudyManifest:
                 participant=check_file_name(t.str("participant"), f"{t.where}.participant"),
                 name=check_file_name(t.str("name"), f"{t.where}.name"), task=t.str("task"),
                 paradigm=t.choice("paradigm", ("posture", "object")),
-                keypoints=base / t.str("keypoints"),
+                keypoints=_keypoints_source(base, t.str("keypoints")),
                 calibration=base / t.str("calibration", default=calibration or ""),
                 truth=base / t.str("truth") if "truth" in t else None)
             if entry.calibration == base:
@@ -110,7 +116,7 @@ class StudyManifest:
         if not entries:
             raise ValueError(f"{path}: [[recordings]]: expected at least one recording")
         return cls(path, name, side, unit, fps, keypoint_map, methods, tuple(entries), truths, force_unit,
-                   align)
+                   align, camera_names)
 
     @property
     def participants(self) -> tuple[str, ...]:
@@ -126,8 +132,10 @@ class StudyManifest:
         sizes are not used: touching a file changes nothing, editing it re-runs the participant."""
         h = hashlib.sha256(salt.encode())
         for e in self.recordings_of(participant):
-            h.update(repr((e.name, e.task, e.paradigm)).encode())
-            for p in (e.keypoints, e.calibration):
+            h.update(repr((e.name, e.task, e.paradigm, str(e.keypoints))).encode())
+            parts = [path for path, _ in keypoint_sources(e.keypoints)]
+            parts += [Path(m) for _, m in keypoint_sources(e.keypoints) if m and m.endswith(".toml")]
+            for p in parts + [e.calibration]:
                 files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
                 for f in files:
                     h.update(str(f.relative_to(p) if p.is_dir() else f.name).encode())
@@ -137,8 +145,22 @@ class StudyManifest:
             options.append(Path(self.keypoint_map))
         for f in options:
             h.update(_content_hash(f))
-        h.update(f"{self.side}:{self.unit}:{self.fps}:{self.keypoint_map}:{self.force_unit}:{self.align}".encode())
+        h.update(f"{self.side}:{self.unit}:{self.fps}:{self.keypoint_map}:{self.force_unit}:{self.align}:"
+                 f"{sorted(self.camera_names.items())}".encode())
         return h.hexdigest()[:16]
+
+
+def _keypoints_source(base: Path, text: str) -> Path | str:
+    """A recording's keypoints relative to the manifest: a path, or parts PATH@MAP joined by '+'
+    whose paths (and map files) are resolved against the manifest's folder."""
+    if (base / text).exists() or ("+" not in text and "@" not in text):
+        return base / text
+    resolved = []
+    for path, name in keypoint_sources(text):
+        if name and name.endswith(".toml"):
+            name = str(base / name)
+        resolved.append(f"{base / path}@{name}" if name else str(base / path))
+    return "+".join(resolved)
 
 
 def _content_hash(path: Path) -> bytes:

@@ -166,8 +166,12 @@ def write_csv(folder, text):
 
 
 FILES = [  # (id, writes a keypoint file and returns its path, expected message)
-    ("csv-missing-column", lambda f: write_csv(f, "camera,frame,keypoint,u,v\ncam_1,0,wrist,1,2\n"),
-     r"k\.csv: missing columns \['confidence'\]"),
+    ("csv-missing-column", lambda f: write_csv(f, "camera,frame,keypoint,u,confidence\ncam_1,0,wrist,1,0.9\n"),
+     r"k\.csv: missing columns \['v'\]"),
+    ("csv-two-names", lambda f: write_csv(f, "camera,frame,keypoint,u,x,v,confidence\ncam_1,0,wrist,1,1,2,0.9\n"),
+     r"k\.csv: columns \['u', 'x'\] both mean 'u'; keep one"),
+    ("csv-ids-no-map", lambda f: write_csv(f, "camera,frame,id,x,y\ncam_1,0,3,1,2\n"),
+     r"k\.csv: column 'id' holds indices: name the convention"),
     ("csv-strings", lambda f: write_csv(f, "camera,frame,keypoint,u,v,confidence\ncam_1,0,wrist,left,2,0.9\n"),
      r"k\.csv: column 'u': expected numbers"),
     ("csv-duplicates", lambda f: write_csv(f, "camera,frame,keypoint,u,v,confidence\n" + "cam_1,0,wrist,1,2,0.9\n" * 2),

@@ -71,7 +71,7 @@ def test_on_the_pose2sim_videos(shared_data, tmp_path):
     rig = read_calibration(demo / "S00_Calibration" / "Calib_qualisys.toml", unit="m")
     trial = demo / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial"
     kp = read_openpose({n: trial / "pose-associated" / f"cam{n[-2:]}_json" for n in rig.names},
-                                   fps=60).select(frames=slice(0, 20))
+                       fps=60, convention="openpose_body25b").select(frames=slice(0, 20))
     tri = triangulate(rig, kp)
     uv = rig.project(np.nan_to_num(tri.points))
     uv[:, ~np.isfinite(tri.points).all(-1)] = np.nan

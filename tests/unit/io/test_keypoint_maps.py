@@ -4,8 +4,10 @@ import pytest
 
 from drakehand.io.keypoint_maps import available_keypoint_maps, load_keypoint_map
 
-SIZES = {"hand21": 21, "paper28": 28, "openpose_body25b": 25, "mediapipe_blazepose33": 33,
-         "coco_wholebody133": 133}
+SIZES = {"hand21": 21, "paper28": 28, "openpose_body25b": 25, "openpose_body25": 25,
+         "openpose_body25b_hands": 67, "openpose_body25_hands": 67, "mediapipe_blazepose33": 33,
+         "mediapipe_holistic75": 75, "coco_wholebody133": 133}
+THORAX = {"shoulder_other", "hip", "hip_other"}  # what makes the thorax determined
 
 
 def test_all_conventions_are_shipped():
@@ -31,6 +33,23 @@ def test_side_specific_inputs():
     assert body.keypoints.index("RWrist") == 10 and body.right["wrist_center"] == "RWrist"
     paper = load_keypoint_map("paper28")
     assert all(marker == keypoint for marker, keypoint in paper.right.items())
+    standard = load_keypoint_map("openpose_body25")  # BODY_25 and BODY_25B differ in order
+    assert standard.keypoints.index("RWrist") == 4 and standard.right["mid_hip"] == "MidHip"
+    holistic = load_keypoint_map("mediapipe_holistic75")
+    assert holistic.keypoints[33] == "right_hand_wrist" and holistic.keypoints[54] == "left_hand_wrist"
+    assert holistic.right["wrist"] == "right_hand_wrist" and holistic.right["wrist_center"] == "right_wrist"
+    assert "index_mcp" not in load_keypoint_map("openpose_body25b").right
+
+
+@pytest.mark.parametrize("name", ["openpose_body25b", "openpose_body25", "openpose_body25b_hands",
+                                  "mediapipe_blazepose33", "mediapipe_holistic75", "coco_wholebody133"])
+def test_whole_body_maps_observe_the_thorax_and_mirror_sides(name):
+    kmap = load_keypoint_map(name)
+    assert THORAX <= set(kmap.right) and THORAX <= set(kmap.left)
+    # the other shoulder of the right arm is the left arm's own shoulder, and vice versa
+    assert kmap.right["shoulder_other"] == kmap.left["shoulder"]
+    assert kmap.left["shoulder_other"] == kmap.right["shoulder"]
+    assert kmap.right["hip"] == kmap.left["hip_other"]
 
 
 def test_unknown_convention_and_bad_map(tmp_path):

@@ -27,7 +27,7 @@ def test_dimensions(model):
     assert model.plant.num_positions() == 38  # 34 coordinates + 4 coupled joints
     assert model.coupling_matrix.shape == (38, 34)
     assert len(model.scale_group_names) == 6
-    assert model.n_markers == 30
+    assert model.n_markers == 35  # 28 of the reference study, 2 joint centres, 5 on the thorax
 
 
 def test_positions_equal_drake_on_the_scaled_model(model):
@@ -155,7 +155,7 @@ def test_bad_shapes_are_clear_errors(right_model):
         right_model.marker_kinematics(np.zeros((5, 33)))
     with pytest.raises(ValueError, match=r"scales: expected shape \(6,\)"):
         right_model.marker_kinematics(np.zeros(34), np.ones(5))
-    with pytest.raises(ValueError, match=r"offsets: expected shape \(30, 3\)"):
+    with pytest.raises(ValueError, match=r"offsets: expected shape \(35, 3\)"):
         right_model.marker_kinematics(np.zeros(34), np.ones(6), np.zeros((28, 3)))
     with pytest.raises(ValueError, match="unknown marker 'pinky_tip'"):
         right_model.marker_kinematics(np.zeros(34), markers=["pinky_tip"])
