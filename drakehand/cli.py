@@ -84,7 +84,7 @@ def _print_study_summary(model, results: Path, status: dict) -> None:
         columns["px"] = reprojection.set_index(["recording", "method"])["median_px"].map(lambda v: f"{v:5.1f}")
     errors = table("errors_vs_truth")
     if not errors.empty:
-        errors = errors[errors["group"] != model.base_group]
+        errors = errors[(errors["group"] != model.base_group) & ~errors["held"]]
         columns["MAE"] = errors.groupby(["recording", "method"])["mae"].mean().map(lambda v: f"{v:5.1f}°")
     names = list(columns)
     print("\nper recording: status, PCK @ 10 px, median reprojection error (px)"

@@ -29,7 +29,7 @@ A reconstruction's worst severity decides the command line's exit status: 0 ok, 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -171,11 +171,11 @@ def assess(verdict: SolverVerdict, solved: np.ndarray, errors_px: np.ndarray, mu
 
 def recording_fit(model: ArmHandModel, rig: CameraRig, name: str, keypoints: Keypoints2D, q: np.ndarray,
                   scales: np.ndarray, offsets: np.ndarray, verdict: SolverVerdict, *, solved: np.ndarray,
-                  diagnostics: Mapping[str, np.ndarray] = {}, config: HealthConfig = HealthConfig()
-                  ) -> RecordingFit:
+                  diagnostics: Mapping[str, np.ndarray] = {}, config: HealthConfig = HealthConfig(),
+                  held: Sequence[str] = ()) -> RecordingFit:
     """A recording's reconstruction as both methods report it: the coordinates (F, n_coordinates),
     the same reprojection diagnostics (over keypoints with confidence >= REPORTED_MIN_CONFIDENCE),
-    the health checks, and the method's own per-frame ``diagnostics``.
+    the health checks, the method's own per-frame ``diagnostics`` and the ``held`` coordinates.
 
     Diagnostics added: "reprojection_error_px" (mean over the frame's observations),
     "n_observations", "multiview_fraction" (of the observed markers, those seen by 2+ cameras) and
@@ -196,7 +196,7 @@ def recording_fit(model: ArmHandModel, rig: CameraRig, name: str, keypoints: Key
                      "n_observations": observed.sum(axis=(0, 2)).astype(float),
                      "multiview_fraction": multiview, "frame_flags": assessment.frame_flags.astype(float),
                      **diagnostics},
-        status=assessment.status, message=assessment.message)
+        status=assessment.status, message=assessment.message, held=tuple(held))
 
 
 def _frame_medians(errors_px: np.ndarray) -> np.ndarray:

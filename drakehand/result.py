@@ -64,6 +64,8 @@ class RecordingFit:
         status: "converged" or what happened instead (``drakehand.health``: a warning such as
             "iteration_limit_small_change" or "frames_flagged", or a failure).
         message: why, when the status is not "converged".
+        held: coordinates the observed keypoints do not determine, held at their initial estimate
+            (``drakehand.model.observability``): not measurements.
     """
 
     name: str
@@ -74,8 +76,13 @@ class RecordingFit:
     diagnostics: Mapping[str, np.ndarray] = field(default_factory=dict)
     status: str = "converged"
     message: str = ""
+    held: tuple[str, ...] = ()
 
     def __post_init__(self):
+        object.__setattr__(self, "held", tuple(self.held))
+        unknown = [n for n in self.held if n not in tuple(self.coordinate_names)]
+        if unknown:
+            raise ValueError(f"RecordingFit '{self.name}': held: {unknown} are not coordinates")
         if self.status not in SEVERITY:
             raise ValueError(f"RecordingFit '{self.name}': status: expected one of {list(SEVERITY)}, "
                              f"got {self.status!r}")

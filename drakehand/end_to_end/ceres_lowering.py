@@ -214,8 +214,18 @@ def solve_with_ceres(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np
         for i in range(array.size):
             ceres_problem.set_parameter_lower_bound(array, i, lo_b[i])
             ceres_problem.set_parameter_upper_bound(array, i, hi_b[i])
-    if not config.fit_scales:
+    manifolds = []  # kept alive with the problem
+    for r, blocks in enumerate(q_blocks):
+        held = np.flatnonzero(problem.held[r]).tolist()
+        if held:
+            for block in blocks:
+                manifolds.append(pyceres.SubsetManifold(n_q, held))
+                ceres_problem.set_manifold(block, manifolds[-1])
+    if not config.fit_scales or problem.held_scales.all():
         ceres_problem.set_parameter_block_constant(scales)
+    elif problem.held_scales.any():
+        manifolds.append(pyceres.SubsetManifold(scales.size, np.flatnonzero(problem.held_scales).tolist()))
+        ceres_problem.set_manifold(scales, manifolds[-1])
     if not config.fit_offsets:
         ceres_problem.set_parameter_block_constant(offsets)
     options = pyceres.SolverOptions()

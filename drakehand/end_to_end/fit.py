@@ -16,6 +16,7 @@ from drakehand.end_to_end.program_lowering import solve_with_program
 from drakehand.health import HealthConfig, SolverVerdict, recording_fit
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
+from drakehand.model.observability import held_coordinates, held_scales, observed_markers
 from drakehand.result import Reconstruction, SolverReport, status_summary
 from drakehand.two_stage import TwoStageConfig, fit_two_stage
 
@@ -60,7 +61,16 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
     recordings = dict(recordings)
     for name, keypoints in recordings.items():
         recordings[name], screening[name] = keypoints.screened(rig)
-    problem = EndToEndProblem(model, rig, recordings, config)
+    # What the keypoints do not determine is held (drakehand.model.observability): coordinates no
+    # keypoint measures at their neutral value, those held for trading against others at the
+    # initialisation's estimate (its median over the recording).
+    observed = {name: observed_markers(kp, min_confidence=config.min_confidence) for name, kp in recordings.items()}
+    holds = [held_coordinates(model, model.default_scales(), model.default_offsets(), markers, at_neutral=True)
+             for markers in observed.values()]
+    held = [h for h, _ in holds]
+    unmeasured = held_scales(model, model.default_scales(), model.default_offsets(),
+                             sorted(set().union(*observed.values())), np.logical_and.reduce(held))
+    problem = EndToEndProblem(model, rig, recordings, config, held=held, held_scales=unmeasured)
     start = time.perf_counter()
     with threadpool_limits(limits=1):
         if initial is None:
@@ -70,7 +80,13 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                                     participant=participant, health=health)
         init_seconds = time.perf_counter() - start
         q0, weak = _initial_trajectories(model, problem, initial)
-        scales0, offsets0 = np.asarray(initial.scales), np.asarray(initial.offsets)
+        neutral = model.neutral_coordinates()
+        for q, (mask, at_neutral) in zip(q0, holds):
+            q[:, at_neutral] = neutral[at_neutral]
+            estimated = mask & ~at_neutral
+            q[:, estimated] = np.median(q[:, estimated], axis=0)  # one estimate per recording
+        scales0, offsets0 = np.asarray(initial.scales).copy(), np.asarray(initial.offsets)
+        scales0[unmeasured] = 1.0
         messages = [f"initialised from {initial.method} in {init_seconds:.1f} s"]
         if weak:
             digits = model.coordinates_in(*model.digit_groups)
@@ -90,6 +106,7 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                                           jacobians=False).frame_cost()
         fits.append(recording_fit(model, rig, rec.name, rec.keypoints, q, outcome.scales, outcome.offsets,
                                   verdict, solved=(rec.weights > 0).any(axis=(0, 2)), config=health,
+                                  held=[model.coordinate_names[i] for i in np.flatnonzero(problem.held[r])],
                                   diagnostics={**screening[rec.name], "frame_cost": frame_cost}))
     report = SolverReport(solver=config.solver, status=f"{outcome.status}; {status_summary(fits)}",
                           iterations=outcome.iterations, final_cost=outcome.final_cost,

@@ -49,8 +49,9 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     (n_markers, 3).
 
     Args:
-        hold_coordinates: indices of coordinates kept at their initial values (e.g. the hand
-            while the arm is placed, in a coarse-to-fine start).
+        hold_coordinates: indices of coordinates kept at their initial values in every recording
+            (e.g. the hand while the arm is placed, in a coarse-to-fine start), on top of the
+            problem's own ``held`` coordinates and ``held_scales``.
 
     Returns:
         the outcome; ``q`` are the coordinates of every frame (for B-splines: the curve).
@@ -63,14 +64,15 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
          for basis, q in zip(problem.bases, q0)]
     v_lo = [np.broadcast_to(lo_q, v.shape).copy() for v in V]
     v_hi = [np.broadcast_to(hi_q, v.shape).copy() for v in V]
-    if hold_coordinates is not None and len(hold_coordinates):
-        held = np.asarray(hold_coordinates)
-        for v, lo, hi in zip(V, v_lo, v_hi):
-            lo[:, held] = hi[:, held] = v[:, held]
+    for r, (v, lo, hi) in enumerate(zip(V, v_lo, v_hi)):
+        held = problem.held[r].copy()
+        if hold_coordinates is not None and len(hold_coordinates):
+            held[np.asarray(hold_coordinates)] = True
+        lo[:, held] = hi[:, held] = v[:, held]
     G, M = len(model.scale_group_names), model.n_markers
     y_lo = np.r_[bounds["scales"][0], bounds["offsets"][0]]
     y_hi = np.r_[bounds["scales"][1], bounds["offsets"][1]]
-    y_free_base = np.r_[np.full(G, config.fit_scales), np.full(3 * M, config.fit_offsets)]
+    y_free_base = np.r_[np.full(G, config.fit_scales) & ~problem.held_scales, np.full(3 * M, config.fit_offsets)]
     y = np.clip(np.r_[scales0, np.ravel(offsets0)], y_lo, y_hi)
     y = np.where(y_free_base, y, np.r_[scales0, np.ravel(offsets0)])
 

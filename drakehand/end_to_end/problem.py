@@ -191,10 +191,14 @@ class EndToEndProblem:
         rig: the cameras (the keypoints' camera order).
         recordings: name -> keypoints named after model markers.
         config: options.
+        held: per recording, (n_coordinates,) True for coordinates every solver keeps at its
+            starting value (the keypoints do not determine them, ``drakehand.model.observability``).
+        held_scales: (n_scale_groups,) True for scale groups kept at their starting value.
     """
 
     def __init__(self, model: ArmHandModel, rig: CameraRig, recordings: dict[str, Keypoints2D],
-                 config: EndToEndConfig = EndToEndConfig()):
+                 config: EndToEndConfig = EndToEndConfig(), *, held: Sequence[np.ndarray] | None = None,
+                 held_scales: np.ndarray | None = None):
         if not recordings:
             raise ValueError("recordings: expected at least one recording")
         names = {kp.keypoint_names for kp in recordings.values()}
@@ -214,6 +218,14 @@ class EndToEndProblem:
         self.recordings = tuple(
             RecordingData(name, kp, np.where(kp.observed(config.min_confidence), kp.confidence, 0.0))
             for name, kp in recordings.items())
+        self.held = tuple(np.zeros(model.n_coordinates, bool) if held is None else np.asarray(h, bool)
+                          for h in (held if held is not None else [None] * len(self.recordings)))
+        self.held_scales = (np.zeros(model.n_scale_groups, bool) if held_scales is None
+                            else np.asarray(held_scales, bool))
+        if len(self.held) != len(self.recordings) or any(h.shape != (model.n_coordinates,) for h in self.held):
+            raise ValueError(f"held: expected one ({model.n_coordinates},) mask per recording")
+        if self.held_scales.shape != (model.n_scale_groups,):
+            raise ValueError(f"held_scales: expected shape ({model.n_scale_groups},), got {self.held_scales.shape}")
         self.n_observations = int(sum((r.weights > 0).sum() for r in self.recordings))
         if self.n_observations == 0:
             raise ValueError(f"no keypoint has confidence >= {config.min_confidence}")

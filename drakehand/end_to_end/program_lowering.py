@@ -196,6 +196,13 @@ def solve_with_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: 
     program = build_program(problem)
     hold_shared_parameters(program, scales0, offsets0, hold_scales=not config.fit_scales,
                            hold_offsets=not config.fit_offsets)
+    for variables, start, held in zip(program.q, q0, problem.held):
+        if held.any():
+            values = np.asarray(start)[:, held]
+            program.prog.AddBoundingBoxConstraint(values.ravel(), values.ravel(), variables[:, held].ravel())
+    if config.fit_scales and problem.held_scales.any():
+        held = problem.held_scales
+        program.prog.AddBoundingBoxConstraint(scales0[held], scales0[held], program.scales[held])
     program.set_initial_guess(q0, scales0, offsets0)
     result, seconds = solve_program(program, solver=config.solver, max_iterations=config.max_iterations)
     q, scales, offsets = program.solution(result)

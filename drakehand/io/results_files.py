@@ -83,7 +83,7 @@ def write_reconstruction_outputs(model: ArmHandModel, result: Reconstruction, fo
     return folder
 
 
-SCHEMA = "drakehand.reconstruction/2"  # changes whenever the document's fields change
+SCHEMA = "drakehand.reconstruction/3"  # changes whenever the document's fields change
 
 
 def reconstruction_to_json(result: Reconstruction) -> str:
@@ -98,7 +98,7 @@ def reconstruction_to_json(result: Reconstruction) -> str:
         "marker_names": list(result.marker_names), "offsets_m": result.offsets.tolist(),
         "report": result.report.__dict__,
         "recordings": [{
-            "name": f.name, "status": f.status, "message": f.message,
+            "name": f.name, "status": f.status, "message": f.message, "held": list(f.held),
             "times": f.times.tolist(), "coordinate_names": list(f.coordinate_names),
             "coordinates": array(f.coordinates), "frame_ok": f.frame_ok.tolist(),
             "diagnostics": {k: array(v) for k, v in f.diagnostics.items()},
@@ -155,7 +155,8 @@ def read_reconstruction_json(path: str | Path) -> Reconstruction:
                 coordinate_names=tuple(need(rec, "coordinate_names", where, list)),
                 frame_ok=np.array(need(rec, "frame_ok", where, list), bool),
                 diagnostics={k: array(v, f"{where}.diagnostics.{k}") for k, v in diagnostics.items()},
-                status=need(rec, "status", where, str), message=need(rec, "message", where, str)))
+                status=need(rec, "status", where, str), message=need(rec, "message", where, str),
+                held=tuple(need(rec, "held", where, list))))
         report = SolverReport(**need(document, "report", "top level", dict))
         return Reconstruction(
             method=need(document, "method", "top level", str),

@@ -1,7 +1,8 @@
 """Metrics of reconstructions as tidy pandas tables (one row per recording x joint / keypoint).
 
 Conventions: angles in degrees in every table, translations in metres; joint tables carry the
-coordinate's ``group`` and ``unit`` from the model. PCK counts keypoints with confidence strictly
+coordinate's ``group`` and ``unit`` from the model, and ``held`` where a fit held the coordinate
+(the keypoints do not determine it). PCK counts keypoints with confidence strictly
 above ``min_confidence`` (the reference study: > 0.5) and calls a reprojected marker correct when
 its distance to the keypoint is at most ``threshold_px`` (10 px); a frame the method did not
 reconstruct counts as a miss.
@@ -18,7 +19,7 @@ from drakehand.camera import CameraRig
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
 from drakehand.model.reprojection import reprojection_errors
-from drakehand.result import Reconstruction
+from drakehand.result import Reconstruction, RecordingFit
 
 JOINT_LEVELS = {  # the reference study's ASL-B extension analysis: the four fingers
     "distal IP": ("dip2_flex", "dip3_flex", "dip4_flex", "dip5_flex"),
@@ -27,10 +28,12 @@ JOINT_LEVELS = {  # the reference study's ASL-B extension analysis: the four fin
 }
 
 
-def _joint_columns(model: ArmHandModel, i: int) -> dict:
-    """The columns that describe coordinate i in every joint table."""
-    return dict(joint=model.coordinate_names[i], group=model.coordinate_group_of[i],
-                unit=model.coordinate_units[i])
+def _joint_columns(model: ArmHandModel, i: int, *fits: RecordingFit) -> dict:
+    """The columns that describe coordinate i in every joint table; ``held``: a fit held it (the
+    keypoints do not determine it: not a measurement)."""
+    name = model.coordinate_names[i]
+    return dict(joint=name, group=model.coordinate_group_of[i], unit=model.coordinate_units[i],
+                held=any(name in fit.held for fit in fits))
 
 
 def _check_coordinates(model: ArmHandModel, result: Reconstruction) -> None:
@@ -107,7 +110,7 @@ def angle_differences(model: ArmHandModel, a: Reconstruction, b: Reconstruction)
                       - model.to_display_units(fit_b.coordinates[both]))
         for i in range(model.n_coordinates):
             rows.append(dict(recording=fit_a.name, participant=a.participant,
-                             **_joint_columns(model, i),
+                             **_joint_columns(model, i, fit_a, fit_b),
                              abs_diff=float(diff[:, i].mean()) if both.any() else np.nan,
                              n=int(both.sum())))
     return pd.DataFrame(rows)
@@ -128,7 +131,7 @@ def errors_against_truth(model: ArmHandModel, result: Reconstruction,
         for i in range(model.n_coordinates):
             e = error[:, i]
             rows.append(dict(recording=fit.name, method=result.method, participant=result.participant,
-                             **_joint_columns(model, i),
+                             **_joint_columns(model, i, fit),
                              mae=float(np.abs(e).mean()) if e.size else np.nan,
                              rmse=float(np.sqrt(np.mean(e**2))) if e.size else np.nan))
     return pd.DataFrame(rows)
@@ -199,7 +202,7 @@ def limit_proximity_table(model: ArmHandModel, result: Reconstruction, margin_de
             q = fit.coordinates[ok, i]
             near = (q <= model.lower_limits[i] + margin) | (q >= model.upper_limits[i] - margin)
             rows.append(dict(recording=fit.name, method=result.method, participant=result.participant,
-                             **_joint_columns(model, i),
+                             **_joint_columns(model, i, fit),
                              near_limit_fraction=float(near.mean()) if q.size else np.nan))
     return pd.DataFrame(rows)
 
@@ -216,7 +219,7 @@ def smoothness_table(model: ArmHandModel, result: Reconstruction) -> pd.DataFram
         for i in np.nonzero(~model.is_translation)[0]:
             j = jerk[ok[:len(jerk)], i]
             rows.append(dict(recording=fit.name, method=result.method, participant=result.participant,
-                             **_joint_columns(model, i),
+                             **_joint_columns(model, i, fit),
                              rms_jerk=float(np.sqrt(np.mean(j**2))) if j.size else np.nan))
     return pd.DataFrame(rows)
 

@@ -352,7 +352,7 @@ def _error_vs_truth(model, manifest, out, tables):
     e = tables["errors_vs_truth"]
     if e.empty:
         return None
-    e = e[e["unit"] == "deg"]
+    e = e[(e["unit"] == "deg") & ~e["held"].astype(bool)]
     means = e.groupby(["joint", "method"])["mae"].mean().unstack()
     joints = [j for j in e["joint"].unique()]
     fig = _figure((12, 4))

@@ -90,8 +90,11 @@ def _significance(p: float) -> str:
 
 def joint_difference_model(differences: pd.DataFrame) -> MixedModelResult:
     """abs_diff ~ C(joint) + (1 | participant) on :func:`drakehand.metrics.angle_differences`
-    rows (rotational joints only)."""
-    data = differences[differences["unit"] == "deg"].dropna(subset=["abs_diff"])
+    rows (rotational joints only, held coordinates left out)."""
+    measured = differences["unit"] == "deg"
+    if "held" in differences:
+        measured &= ~differences["held"].astype(bool)
+    data = differences[measured].dropna(subset=["abs_diff"])
     overall = data["abs_diff"].mean()
     spread = data["abs_diff"].std()
 

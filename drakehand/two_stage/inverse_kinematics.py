@@ -24,6 +24,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from drakehand.model import ArmHandModel
+from drakehand.model.observability import required_markers
 from drakehand.two_stage import block_least_squares as bls
 
 SOLVERS = ("least_squares", "snopt", "ipopt")
@@ -101,12 +102,16 @@ def marker_weight_vector(model: ArmHandModel, marker_names: Sequence[str],
 
 def solve_ik(model: ArmHandModel, targets_W: np.ndarray, marker_names: Sequence[str],
              scales: np.ndarray, offsets: np.ndarray, config: IKConfig = IKConfig(), *,
-             q_start: np.ndarray | None = None) -> IKSolution:
+             q_start: np.ndarray | None = None, held: np.ndarray | None = None) -> IKSolution:
     """Solve IK for every frame of (F, M, 3) targets (m, NaN = missing) named ``marker_names``.
 
     Args:
         q_start: (n_coordinates,) initial guess for the first frame; default
             :func:`initial_pose`.
+        held: (n_coordinates,) True for coordinates held at ``q_start``'s value in every frame.
+
+    A frame fails with fewer than ``config.min_markers`` observed markers, or 80 % of the markers
+    observed at all when that is fewer (``required_markers``).
     """
     targets_W = np.asarray(targets_W, float)
     marker_names = tuple(marker_names)
@@ -115,24 +120,26 @@ def solve_ik(model: ArmHandModel, targets_W: np.ndarray, marker_names: Sequence[
                          f"{targets_W.shape}")
     weights = marker_weight_vector(model, marker_names, config.marker_weights)
     observed = np.isfinite(targets_W).all(axis=-1) & (weights > 0)
-    first = int(np.argmax(observed.sum(axis=1) >= config.min_markers)) if np.any(
-        observed.sum(axis=1) >= config.min_markers) else 0
+    min_markers = required_markers(int(observed.any(axis=0).sum()), config.min_markers)
+    first = int(np.argmax(observed.sum(axis=1) >= min_markers)) if np.any(
+        observed.sum(axis=1) >= min_markers) else 0
     if q_start is None:
         q_start = initial_pose(model, targets_W[first], marker_names, scales, offsets, weights)
+    held = np.zeros(model.n_coordinates, bool) if held is None else np.asarray(held, bool)
     start = time.perf_counter()
     if config.solver == "least_squares":
         q, cost, iterations, success = _solve_least_squares(
-            model, targets_W, marker_names, weights, scales, offsets, config, q_start, first)
+            model, targets_W, marker_names, weights, scales, offsets, config, q_start, first, held)
     else:
         q, cost, iterations, success = _solve_drake(
-            model, targets_W, marker_names, weights, scales, offsets, config, q_start, first)
+            model, targets_W, marker_names, weights, scales, offsets, config, q_start, first, held)
     seconds = time.perf_counter() - start
     positions = model.marker_kinematics(np.nan_to_num(q), scales, offsets, markers=marker_names,
                                         with_jacobians=False).positions
     squared = np.where(observed, np.sum((positions - np.nan_to_num(targets_W)) ** 2, axis=-1), 0.0)
     n = observed.sum(axis=1)
     rms = 1e3 * np.sqrt(squared.sum(axis=1) / np.maximum(n, 1))
-    ok = success & (n >= config.min_markers) & (rms <= config.max_rms_error_mm)
+    ok = success & (n >= min_markers) & (rms <= config.max_rms_error_mm)
     q = np.where(ok[:, None], q, np.nan)
     return IKSolution(q, ok, cost, rms, n, iterations, success, seconds, config.solver)
 
@@ -150,12 +157,14 @@ _START_POSTURES_DEG = (
 
 
 def initial_pose(model: ArmHandModel, targets_W: np.ndarray, marker_names: Sequence[str],
-                 scales: np.ndarray, offsets: np.ndarray, weights: np.ndarray | None = None
-                 ) -> np.ndarray:
+                 scales: np.ndarray, offsets: np.ndarray, weights: np.ndarray | None = None, *,
+                 neutral: np.ndarray | None = None) -> np.ndarray:
     """(n_coordinates,) a starting pose for one frame of (M, 3) targets without a prior solution.
 
     The thorax is placed by a rigid (Kabsch) fit of the model's markers in each of a few arm
     postures to the targets, each start is refined by bounded least squares, and the best is kept.
+    ``neutral``: (n_coordinates,) True for coordinates kept at their neutral value (0, or the nearest
+    limit), e.g. those the targets do not determine.
     """
     targets_W = np.asarray(targets_W, float)
     observed = np.isfinite(targets_W).all(axis=1)
@@ -173,11 +182,13 @@ def initial_pose(model: ArmHandModel, targets_W: np.ndarray, marker_names: Seque
         R, t = _kabsch(model_points[observed], targets_W[observed])
         q[_base_index(model)] = np.r_[t, _rpy_from_matrix(R)]
         starts.append(np.clip(q, model.lower_limits, model.upper_limits))
-    starts = np.array(starts)
+    lower, upper = model.lower_limits.copy(), model.upper_limits.copy()
+    if neutral is not None:
+        lower[neutral] = upper[neutral] = model.neutral_coordinates()[neutral]
+    starts = np.clip(np.array(starts), lower, upper)
     targets = np.broadcast_to(targets_W, (len(starts),) + targets_W.shape)
     residuals = _marker_residuals(model, targets, marker_names, weights, scales, offsets)
-    result = bls.solve(residuals, starts, model.lower_limits, model.upper_limits,
-                       options=bls.LMOptions(max_iterations=200))
+    result = bls.solve(residuals, starts, lower, upper, options=bls.LMOptions(max_iterations=200))
     return result.x[int(np.argmin(result.cost))]
 
 
@@ -244,7 +255,7 @@ def _locked(chunk: np.ndarray, first: int, lock: int | None) -> bool:
 
 
 def _solve_least_squares(model, targets, marker_names, weights, scales, offsets, config, q_start,
-                         first):
+                         first, held):
     F = targets.shape[0]
     q = np.full((F, model.n_coordinates), np.nan)
     cost = np.full(F, np.nan)
@@ -258,6 +269,7 @@ def _solve_least_squares(model, targets, marker_names, weights, scales, offsets,
         guess = q[first] if restart else guess
         lower = np.tile(model.lower_limits, (len(chunk), 1))
         upper = np.tile(model.upper_limits, (len(chunk), 1))
+        lower[:, held] = upper[:, held] = q_start[held]
         if _locked(chunk, first, config.lock_thorax_after_frames):
             locked = guess[thorax].copy() if locked is None else locked
             lower[:, thorax] = upper[:, thorax] = locked
@@ -278,7 +290,7 @@ class DrakeMarkerIK:
 
     def __init__(self, model: ArmHandModel, marker_names: Sequence[str], weights: np.ndarray,
                  scales: np.ndarray, offsets: np.ndarray, *, solver: str = "snopt",
-                 max_iterations: int = 100, tolerance: float = 1e-8):
+                 max_iterations: int = 100, tolerance: float = 1e-8, held: Mapping[int, float] | None = None):
         from pydrake.solvers import IpoptSolver, SnoptSolver, SolverOptions
 
         self.model = model
@@ -308,6 +320,7 @@ class DrakeMarkerIK:
         self._coupled_rows = [j for j in range(model.plant.num_positions())
                               if not np.any(model.coordinate_position_index == j)]
         self._thorax_positions = model.coordinate_position_index[_base_index(model)]
+        self._held = dict(held or {})  # coordinate index -> value, for every frame
 
     def _program(self, observed: np.ndarray):
         key = observed.tobytes()
@@ -336,6 +349,8 @@ class DrakeMarkerIK:
         thorax = prog.AddBoundingBoxConstraint(
             plant.GetPositionLowerLimits()[self._thorax_positions],
             plant.GetPositionUpperLimits()[self._thorax_positions], q[self._thorax_positions])
+        for index, value in self._held.items():
+            prog.AddBoundingBoxConstraint(value, value, q[own[index]])
         entry = (ik, prog, thorax)
         self._programs[key] = entry
         return entry
@@ -385,10 +400,11 @@ class DrakeMarkerIK:
         return q, bool(result.is_success()), float(result.get_optimal_cost()) / _COST_SCALE, iterations
 
 
-def _solve_drake(model, targets, marker_names, weights, scales, offsets, config, q_start, first):
+def _solve_drake(model, targets, marker_names, weights, scales, offsets, config, q_start, first, held):
     F = targets.shape[0]
     solver = DrakeMarkerIK(model, marker_names, weights, scales, offsets, solver=config.solver,
-                           max_iterations=config.max_iterations, tolerance=config.tolerance)
+                           max_iterations=config.max_iterations, tolerance=config.tolerance,
+                           held={int(i): float(q_start[i]) for i in np.flatnonzero(held)})
     solver.set_variable_scaling(q_start)
     observed = np.isfinite(targets).all(axis=-1) & (weights > 0)
     q = np.full((F, model.n_coordinates), np.nan)

@@ -18,10 +18,11 @@ from drakehand.camera import CameraRig
 from drakehand.health import HealthConfig, SolverVerdict, recording_fit
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
+from drakehand.model.observability import held_coordinates, held_scales
 from drakehand.model.reprojection import mean_over_keypoints
 from drakehand.result import Reconstruction, SolverReport, status_summary
 from drakehand.two_stage.filtering import FilterConfig, filter_trajectories
-from drakehand.two_stage.inverse_kinematics import IKConfig, solve_ik
+from drakehand.two_stage.inverse_kinematics import IKConfig, initial_pose, marker_weight_vector, solve_ik
 from drakehand.two_stage.scaling import ScalingConfig, fit_scales
 from drakehand.two_stage.triangulation import Triangulation, TriangulationConfig, triangulate
 
@@ -90,15 +91,38 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
             targets[name] = filter_trajectories(triangulations[name].points, keypoints.fps, config.filter)
             seconds["triangulation"] += t1 - t0
             seconds["filter"] += time.perf_counter() - t1
+        # What the triangulated markers cannot determine is held (drakehand.model.observability):
+        # coordinates no marker measures at their neutral value, those held for trading against
+        # others (the thorax against the shoulder) at a first estimate, a rigid fit of the model to
+        # the recording's best-observed frame.
+        starts, held = {}, {}
+        for name, points in targets.items():
+            seen = np.isfinite(points).all(axis=-1).mean(axis=0) >= 0.1
+            observed = [m for m, s in zip(marker_names, seen) if s]
+            held[name], neutral = held_coordinates(model, model.default_scales(), model.default_offsets(),
+                                                   observed, at_neutral=True)
+            counts = np.isfinite(points).all(axis=-1).sum(axis=1)
+            starts[name] = initial_pose(model, points[int(np.argmax(counts))], marker_names,
+                                        model.default_scales(), model.default_offsets(),
+                                        marker_weight_vector(model, marker_names, config.ik.marker_weights),
+                                        neutral=neutral)
+        seen_anywhere = [m for k, m in enumerate(marker_names)
+                         if any((np.isfinite(p[:, k]).all(axis=-1)).mean() >= 0.1 for p in targets.values())]
+        unmeasured = held_scales(model, model.default_scales(), model.default_offsets(), seen_anywhere,
+                                 np.logical_and.reduce(list(held.values())))
         t0 = time.perf_counter()
         scaling_message = "given"
         verdict = SolverVerdict("converged")
         if scales is None:
-            scaled = fit_scales(model, list(targets.values()), marker_names, config.scaling)
+            scaled = fit_scales(model, list(targets.values()), marker_names, config.scaling,
+                                starts=list(starts.values()), held=list(held.values()),
+                                held_scales=unmeasured)
             scales, fitted_offsets = scaled.scales, scaled.offsets
             offsets = fitted_offsets if offsets is None else offsets
+            fixed = [g for g, h in zip(model.scale_group_names, unmeasured) if h]
             scaling_message = (f"fitted on {scaled.n_frames} frames, RMS {scaled.rms_error_mm:.1f} mm"
-                               + ("" if scaled.converged else " (did not converge)"))
+                               + ("" if scaled.converged else " (did not converge)")
+                               + (f"; held at 1: {', '.join(fixed)}" if fixed else ""))
             if not scaled.converged:
                 verdict = SolverVerdict("not_converged", f"scaling did not converge in {scaled.iterations} "
                                         "iterations")
@@ -107,11 +131,13 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
         fits, iterations, total_cost = [], 0, 0.0
         for name, keypoints in recordings.items():
             t0 = time.perf_counter()
-            solution = solve_ik(model, targets[name], marker_names, scales, offsets, config.ik)
+            solution = solve_ik(model, targets[name], marker_names, scales, offsets, config.ik,
+                                q_start=starts[name], held=held[name])
             seconds["ik"] += time.perf_counter() - t0
             fits.append(recording_fit(
                 model, rig, name, keypoints, solution.q, scales, offsets, verdict, solved=solution.ok,
-                config=health, diagnostics={
+                config=health, held=[model.coordinate_names[i] for i in np.flatnonzero(held[name])],
+                diagnostics={
                     **screening[name],
                     "marker_error_mm": solution.rms_error_mm,
                     "n_markers": solution.n_markers,

@@ -10,6 +10,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from drakehand.model import ArmHandModel
+from drakehand.model.observability import required_markers
 from drakehand.two_stage import block_least_squares as bls
 from drakehand.two_stage.inverse_kinematics import initial_pose, marker_weight_vector
 
@@ -80,16 +81,29 @@ def select_frames(targets_per_recording: Sequence[np.ndarray], n_frames: int, mi
 
 def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
                marker_names: Sequence[str], config: ScalingConfig = ScalingConfig(), *,
-               initial_scales: np.ndarray | None = None) -> ScalingResult:
+               initial_scales: np.ndarray | None = None, starts: Sequence[np.ndarray] | None = None,
+               held: Sequence[np.ndarray] | None = None, held_scales: np.ndarray | None = None) -> ScalingResult:
     """Fit scales (and offsets) to (F, M, 3) targets (m, NaN = missing) of one participant.
 
+    Args:
+        starts: per recording, (n_coordinates,) a starting pose (default :func:`initial_pose` of
+            its first selected frame).
+        held: per recording, (n_coordinates,) True for coordinates held at their start's value
+            (undetermined by the recording's markers, ``drakehand.model.observability``).
+        held_scales: (n_scale_groups,) True for groups held at their initial scale (unmeasurable).
+
+    A frame is used when it has ``config.min_markers`` markers, or 80 % of the markers triangulated
+    at all when that is fewer (``required_markers``).
+
     Raises:
-        ValueError: if no frame has at least ``config.min_markers`` observed markers.
+        ValueError: if no frame has enough observed markers.
     """
     marker_names = tuple(marker_names)
-    picks = select_frames(targets_per_recording, config.n_frames, config.min_markers)
+    available = int(max(np.isfinite(t).all(axis=-1).any(axis=0).sum() for t in targets_per_recording))
+    min_markers = required_markers(available, config.min_markers)
+    picks = select_frames(targets_per_recording, config.n_frames, min_markers)
     if not picks:
-        raise ValueError(f"scaling: no frame has {config.min_markers} or more triangulated markers")
+        raise ValueError(f"scaling: no frame has {min_markers} or more triangulated markers")
     targets = np.stack([targets_per_recording[r][f] for r, f in picks])  # (B, M, 3)
     weights = marker_weight_vector(model, marker_names, config.marker_weights)
     observed = np.isfinite(targets).all(axis=-1)
@@ -132,20 +146,29 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
             J.append(np.c_[np.zeros((n_offsets, G)), np.sqrt(config.offset_prior_weight) * np.eye(n_offsets)])
         return np.concatenate(r), np.concatenate(J)
 
-    # Initial poses: a multi-start pose for the first frame of each recording, then warm starts.
+    # Initial poses: a multi-start pose for the first frame of each recording, then warm starts;
+    # held coordinates keep their start's value in every frame.
     x0 = np.empty((len(picks), model.n_coordinates))
+    x_lower = np.tile(model.lower_limits, (len(picks), 1))
+    x_upper = np.tile(model.upper_limits, (len(picks), 1))
     previous = {}
     for b, (r, _) in enumerate(picks):
         if r not in previous:
-            previous[r] = initial_pose(model, targets[b], marker_names, scales0, model.default_offsets(),
-                                       weights)
+            previous[r] = starts[r] if starts is not None else initial_pose(
+                model, targets[b], marker_names, scales0, model.default_offsets(), weights)
+        if held is not None:
+            x_lower[b, held[r]] = x_upper[b, held[r]] = starts[r][held[r]] if starts is not None else (
+                previous[r][held[r]])
         single = bls.solve(lambda x, y, fr, b=b: residuals(x, np.r_[scales0, np.zeros(n_offsets)], fr + b)[:2]
-                           + (None,), previous[r][None], model.lower_limits, model.upper_limits)
+                           + (None,), np.clip(previous[r], x_lower[b], x_upper[b])[None], x_lower[b:b + 1],
+                           x_upper[b:b + 1])
         x0[b] = previous[r] = single.x[0]
     y0 = np.r_[scales0, np.zeros(n_offsets)]
     y_lower = np.r_[np.full(G, config.scale_bounds[0]), np.full(n_offsets, -config.offset_bound_m)]
     y_upper = np.r_[np.full(G, config.scale_bounds[1]), np.full(n_offsets, config.offset_bound_m)]
-    result = bls.solve(residuals, x0, model.lower_limits, model.upper_limits, y0=y0,
+    if held_scales is not None:
+        y_lower[:G][held_scales] = y_upper[:G][held_scales] = scales0[held_scales]
+    result = bls.solve(residuals, x0, x_lower, x_upper, y0=y0,
                        y_lower=y_lower, y_upper=y_upper, prior=prior,
                        options=bls.LMOptions(max_iterations=100, function_tolerance=1e-6))
     scales, offsets = unpack(result.y)
