@@ -49,8 +49,8 @@ def test_body_keypoints_alone_fit_the_arm_and_hold_the_hand(right_model, scene):
         assert fit.converged, fit.message
         assert set(fit.held) == digits | {"pro_sup", "deviation", "flexion"}
         held = right_model.coordinate_index(list(fit.held))
-        np.testing.assert_array_equal(fit.coordinates[:, held],
-                                      np.broadcast_to(right_model.neutral_coordinates()[held], (rec.keypoints.n_frames, len(held))))
+        neutral = np.broadcast_to(right_model.neutral_coordinates()[held], (rec.keypoints.n_frames, len(held)))
+        np.testing.assert_array_equal(fit.coordinates[:, held], neutral)
         measured = errors_deg(right_model, fit, rec, [right_model.base_group, "arm"])
         determined = measured[:, [0, 1, 2, 3, 4, 5, 6]]  # thorax rotation, shoulder, elbow flexion
         assert determined.mean() < 2.5 and determined.mean(axis=0).max() < 5.0

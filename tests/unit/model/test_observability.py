@@ -4,8 +4,14 @@ answers, checked against the rank of the remaining Jacobian."""
 import numpy as np
 import pytest
 
-from drakehand.model.observability import (generic_pose, held_coordinates, held_scales, hold_order,
-                                           observed_markers, required_markers)
+from drakehand.model.observability import (
+    generic_pose,
+    held_coordinates,
+    held_scales,
+    hold_order,
+    observed_markers,
+    required_markers,
+)
 
 HAND = ("wrist", "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip") + tuple(
     f"{f}_{j}" for f in ("index", "middle", "ring", "little") for j in ("mcp", "pip", "dip", "tip"))
