@@ -12,8 +12,9 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# Exit status 3 is a finished demo whose summary lists warnings (see `drakehand --help`).
 demo: $(STAMP)
-	$(VENV)/bin/drakehand demo
+	$(VENV)/bin/drakehand demo || [ $$? -eq 3 ]
 
 # Everything CI runs: lint, every test, and the wheel installed outside the checkout.
 test: lint $(STAMP)

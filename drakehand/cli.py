@@ -100,6 +100,12 @@ def _print_study_summary(model, results: Path, status: dict) -> None:
             word = state.get(key, "missing")
             cells.append(f"{word:>24} " + " ".join(f"{columns[n].get(key, '-'):>6}" for n in names))
         print(" | ".join(cells))
+    if "warnings" in convergence:
+        warned = convergence[convergence["warnings"].fillna("").astype(str) != ""]
+        if not warned.empty:
+            print("\nplausibility warnings (the result is there, but check it):")
+            for row in warned.itertuples():
+                print(f"  {row.recording} {row.method}: {row.warnings}")
 
 
 def _study(args: argparse.Namespace) -> int:

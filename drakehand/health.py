@@ -14,6 +14,9 @@ status                          severity  when
                                           trusted (not solved, a reprojection outlier of the rest,
                                           or seen by fewer than two cameras), at most
                                           ``max_flagged_fraction``
+``implausible``                 warning   the solver and the checks above passed, but the result
+                                          fails a plausibility check (below); the recording's
+                                          ``warnings`` list each
 ``not_converged``               failure   the solver stopped without meeting its tolerance
 ``too_many_frames_flagged``     failure   more than ``max_flagged_fraction`` of the frames
 ``reprojection_too_large``      failure   the median reprojection error exceeds
@@ -24,11 +27,19 @@ status                          severity  when
 
 A reconstruction's worst severity decides the command line's exit status: 0 ok, 3 warning,
 1 failure (2 is bad input, refused before any fit).
+
+Plausibility checks (:func:`plausibility_warnings`), whatever the status: a scale at its bound
+(the data wanted more: a wrong unit, a wrong keypoint convention, noisy detections lengthening
+short bones); a joint within ``limit_margin_deg`` of a limit in more than ``limit_fraction`` of the
+trusted frames (the model fights the data: a left hand seen by the right model, a wrong map; limits
+the resting pose lies at, such as the elbow's full extension, are not suspect); a
+jump of more than ``max_jump_deg`` between consecutive trusted frames (a flipped solution); and a
+hand whose 3D keypoints show the other hand (``drakehand.model.chirality``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -36,6 +47,7 @@ import numpy as np
 from drakehand.camera import CameraRig
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
+from drakehand.model.chirality import Chirality
 from drakehand.model.reprojection import REPORTED_MIN_CONFIDENCE, mean_over_keypoints, reprojection_errors
 from drakehand.result import SEVERITY, RecordingFit
 
@@ -60,6 +72,10 @@ class HealthConfig:
             seen by two or more cameras rests on single views (depth undetermined).
         small_change, small_change_window: at the iteration limit, a relative cost change below
             ``small_change`` over the last ``small_change_window`` iterations is a plateau.
+        limit_fraction, limit_margin_deg: a joint within the margin of a limit (translations:
+            the margin in cm) in more than this fraction of the trusted frames is a warning.
+        max_jump_deg: a larger change of a rotation between consecutive trusted frames is a warning.
+        check_chirality: warn when the hand's 3D keypoints show the other hand than the model's.
     """
 
     max_median_reprojection: float = 0.02
@@ -70,6 +86,10 @@ class HealthConfig:
     min_multiview_fraction: float = 0.5
     small_change: float = 1e-3
     small_change_window: int = 10
+    limit_fraction: float = 0.2
+    limit_margin_deg: float = 1.0
+    max_jump_deg: float = 60.0
+    check_chirality: bool = True
 
     def __post_init__(self):
         for name in ("max_median_reprojection", "outlier_ratio", "small_change"):
@@ -80,6 +100,11 @@ class HealthConfig:
                              f"got {self.warn_flagged_fraction}, {self.max_flagged_fraction}")
         if not 0 <= self.min_multiview_fraction <= 1:
             raise ValueError(f"min_multiview_fraction: expected a fraction, got {self.min_multiview_fraction}")
+        if not 0 <= self.limit_fraction <= 1:
+            raise ValueError(f"limit_fraction: expected a fraction, got {self.limit_fraction}")
+        for name in ("limit_margin_deg", "max_jump_deg"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
         if self.small_change_window < 1:
             raise ValueError(f"small_change_window: expected >= 1, got {self.small_change_window}")
 
@@ -197,6 +222,63 @@ def recording_fit(model: ArmHandModel, rig: CameraRig, name: str, keypoints: Key
                      "multiview_fraction": multiview, "frame_flags": assessment.frame_flags.astype(float),
                      **diagnostics},
         status=assessment.status, message=assessment.message, held=tuple(held))
+
+
+def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.ndarray,
+                          scale_bounds: tuple[float, float] | None, *, chirality: Chirality | None = None,
+                          config: HealthConfig = HealthConfig()) -> tuple[str, ...]:
+    """One line per failed plausibility check of one recording (module docstring).
+
+    Args:
+        scales: (n_scale_groups,) the participant's scales, ``scale_bounds`` their (low, high)
+            when they were fitted (None: given, not checked).
+        chirality: the hand the recording's 3D keypoints show (``hand_chirality``), if known.
+    """
+    warnings = []
+    for name, s in zip(model.scale_group_names, scales):
+        for bound, which in zip(scale_bounds or (), ("lower", "upper")):
+            if abs(s - bound) <= 1e-3 * bound:
+                warnings.append(f"scale_at_bound: {name} scale {s:.3f} at its {which} bound")
+    trusted = fit.frame_ok & np.isfinite(fit.coordinates).all(axis=1)
+    held = set(fit.held)
+    free = [i for i, n in enumerate(model.coordinate_names) if n not in held]
+    if trusted.any() and free:
+        q = fit.coordinates[trusted][:, free]
+        margin = np.where(model.is_translation[free], 0.01, np.radians(config.limit_margin_deg))
+        lower, upper = model.lower_limits[free], model.upper_limits[free]
+        # a limit the neutral (resting) pose lies at, e.g. the elbow's full extension, is not suspect
+        neutral = model.neutral_coordinates()[free]
+        at_lower = np.where(neutral <= lower + margin, 0.0, (q <= lower + margin).mean(axis=0))
+        at_upper = np.where(neutral >= upper - margin, 0.0, (q >= upper - margin).mean(axis=0))
+        parts = [f"{model.coordinate_names[i]} {100 * max(a, b):.0f}% at its {'lower' if a >= b else 'upper'} limit"
+                 for i, a, b in zip(free, at_lower, at_upper) if max(a, b) > config.limit_fraction]
+        if parts:
+            warnings.append(f"joint_at_limit: {', '.join(parts)} of the trusted frames")
+    consecutive = trusted[1:] & trusted[:-1]
+    rotations = [i for i in free if not model.is_translation[i]]
+    if consecutive.any() and rotations:
+        step = np.abs(np.diff(fit.coordinates[:, rotations], axis=0))[consecutive]
+        jumps = (step > np.radians(config.max_jump_deg)).sum(axis=0)
+        if jumps.any():
+            parts = [f"{model.coordinate_names[i]} {n}" for i, n in zip(rotations, jumps) if n]
+            warnings.append(f"frame_jump: jumps > {config.max_jump_deg:g} deg between consecutive frames "
+                            f"({', '.join(parts)})")
+    if config.check_chirality and chirality is not None and chirality.side not in (None, model.side):
+        warnings.append(f"chirality: the hand's keypoints show a {chirality.side} hand (fingers on the "
+                        f"{model.side} hand's dorsal side in {100 * chirality.dorsal_share:.0f}% of "
+                        f"{chirality.frames} frames); fit it with the {chirality.side} model, or check the "
+                        "keypoint map's sides")
+    return tuple(warnings)
+
+
+def with_warnings(fit: RecordingFit, warnings: Sequence[str]) -> RecordingFit:
+    """``fit`` carrying ``warnings``: a converged recording becomes "implausible"; any other keeps
+    its status, its message extended."""
+    if not warnings:
+        return fit
+    status = "implausible" if fit.status == "converged" else fit.status
+    message = "; ".join([m for m in (fit.message, "implausible: " + "; ".join(warnings)) if m])
+    return replace(fit, status=status, message=message, warnings=tuple(fit.warnings) + tuple(warnings))
 
 
 def _frame_medians(errors_px: np.ndarray) -> np.ndarray:

@@ -13,8 +13,8 @@ from typing import Mapping
 import numpy as np
 
 # A recording's status and its severity (the meaning of each: drakehand.health).
-SEVERITY = {"converged": 0, "iteration_limit_small_change": 1, "frames_flagged": 1, "not_converged": 2,
-            "too_many_frames_flagged": 2, "reprojection_too_large": 2, "failed": 2}
+SEVERITY = {"converged": 0, "iteration_limit_small_change": 1, "frames_flagged": 1, "implausible": 1,
+            "not_converged": 2, "too_many_frames_flagged": 2, "reprojection_too_large": 2, "failed": 2}
 SEVERITY_NAMES = ("ok", "warning", "failure")
 
 
@@ -66,6 +66,9 @@ class RecordingFit:
         message: why, when the status is not "converged".
         held: coordinates the observed keypoints do not determine, held at their initial estimate
             (``drakehand.model.observability``): not measurements.
+        warnings: one line per plausibility check the result fails (``drakehand.health``: a
+            scale at its bound, a joint at a limit, frame-to-frame jumps, the other hand's
+            chirality).
     """
 
     name: str
@@ -77,9 +80,11 @@ class RecordingFit:
     status: str = "converged"
     message: str = ""
     held: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
 
     def __post_init__(self):
         object.__setattr__(self, "held", tuple(self.held))
+        object.__setattr__(self, "warnings", tuple(str(w) for w in self.warnings))
         unknown = [n for n in self.held if n not in tuple(self.coordinate_names)]
         if unknown:
             raise ValueError(f"RecordingFit '{self.name}': held: {unknown} are not coordinates")

@@ -32,7 +32,10 @@ OUT = Path("out/notebooks")
 model = load_model("right")
 rig = synthetic.make_rig(seed=0)
 participant = synthetic.make_participant(model, "P01", seed=1)
-recording = synthetic.simulate_recording(model, rig, participant, "asl_b",
+# The letter O of the American Sign Language alphabet (fingers curved). A flat hand alone ("asl_b")
+# would leave the finger angles confounded with the fingertip markers' offsets: drakehand then
+# warns that fingers sit at their hyperextension limits; fit it with the participant's other tasks.
+recording = synthetic.simulate_recording(model, rig, participant, "asl_o",
                                          duration=3.0 if QUICK else 15.0, repetitions=1 if QUICK else 3)
 keypoints = recording.keypoints
 print(keypoints.data.shape, "(cameras, frames, keypoints, u/v/confidence)")

@@ -47,6 +47,8 @@ for participant in study.participants:
 for method, by_participant in results.items():
     converged = sum(f.converged for r in by_participant.values() for f in r.recordings)
     print(f"{method}: {converged} of {len(study.recordings)} recordings converged")
+    for fit in (f for r in by_participant.values() for f in r.recordings if f.warnings):
+        print(f"  {fit.name}: {fit.status}: {'; '.join(fit.warnings)}")
 
 # %% [markdown]
 # ## Metrics
@@ -75,8 +77,9 @@ pck_recordings["paradigm"] = pck_recordings["recording"].map(lambda n: entries[n
 rotations = errors[errors["unit"] == "deg"]
 mae = rotations.groupby("method")["mae"].mean().rename("mean absolute error vs truth (deg)")
 print(mae)
-# What to expect: the end-to-end fit converges on every recording and is the more accurate.
-assert all(f.converged for r in results["end_to_end"].values() for f in r.recordings)
+# What to expect: the end-to-end fit fails on no recording and is the more accurate (a flat hand
+# alone can leave fingers at a limit: a warning, listed above).
+assert all(f.severity != "failure" for r in results["end_to_end"].values() for f in r.recordings)
 assert mae["end_to_end"] < mae["two_stage"]
 
 # %% [markdown]

@@ -159,23 +159,24 @@ class _PriorCost(pyceres.CostFunction):
         self.problem = problem
         self.n_offsets = 3 * problem.model.n_markers
         self.G = problem.model.n_scale_groups
-        self.set_num_residuals(self.G + self.n_offsets)
+        self.A, _ = problem.scale_prior_rows()
+        self.P = len(self.A)
+        self.set_num_residuals(self.P + self.n_offsets)
         self.set_parameter_block_sizes([self.G, self.n_offsets])
-        c = problem.config
-        self.ws, self.wd = np.sqrt(c.scale_prior_weight), np.sqrt(c.offset_prior_weight)
+        self.wd = np.sqrt(problem.config.offset_prior_weight)
 
     def Evaluate(self, parameters, residuals, jacobians):
         residuals[:] = self.problem.prior_residuals(parameters[0], parameters[1])
         if jacobians is not None:
-            G, n = self.G, self.G + self.n_offsets
+            G, P, n = self.G, self.P, self.P + self.n_offsets
             if jacobians[0].ctypes.data:
                 J = jacobians[0].reshape(n, G)
                 J[:] = 0.0
-                J[:G] = self.ws * np.eye(G)
+                J[:P] = self.A
             if jacobians[1].ctypes.data:
                 J = jacobians[1].reshape(n, self.n_offsets)
                 J[:] = 0.0
-                J[G:] = self.wd * np.eye(self.n_offsets)
+                J[P:] = self.wd * np.eye(self.n_offsets)
         return True
 
 

@@ -13,12 +13,14 @@ from drakehand.end_to_end.ceres_lowering import solve_with_ceres
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import solve_with_program
-from drakehand.health import HealthConfig, SolverVerdict, recording_fit
+from drakehand.health import HealthConfig, SolverVerdict, plausibility_warnings, recording_fit, with_warnings
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
+from drakehand.model.chirality import hand_chirality
 from drakehand.model.observability import held_coordinates, held_scales, observed_markers
 from drakehand.result import Reconstruction, SolverReport, status_summary
 from drakehand.two_stage import TwoStageConfig, fit_two_stage
+from drakehand.two_stage.triangulation import triangulate
 
 if TYPE_CHECKING:
     from drakehand.end_to_end.outcome import SolverOutcome
@@ -104,10 +106,14 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
         q = outcome.q[r]
         frame_cost = problem.reprojection(r, q, outcome.scales, outcome.offsets,
                                           jacobians=False).frame_cost()
-        fits.append(recording_fit(model, rig, rec.name, rec.keypoints, q, outcome.scales, outcome.offsets,
-                                  verdict, solved=(rec.weights > 0).any(axis=(0, 2)), config=health,
-                                  held=[model.coordinate_names[i] for i in np.flatnonzero(problem.held[r])],
-                                  diagnostics={**screening[rec.name], "frame_cost": frame_cost}))
+        fit = recording_fit(model, rig, rec.name, rec.keypoints, q, outcome.scales, outcome.offsets,
+                            verdict, solved=(rec.weights > 0).any(axis=(0, 2)), config=health,
+                            held=[model.coordinate_names[i] for i in np.flatnonzero(problem.held[r])],
+                            diagnostics={**screening[rec.name], "frame_cost": frame_cost})
+        points = triangulate(rig, rec.keypoints, (two_stage_config or TwoStageConfig()).triangulation).points
+        fits.append(with_warnings(fit, plausibility_warnings(
+            model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,
+            chirality=hand_chirality(model, points, rec.keypoints.keypoint_names), config=health)))
     report = SolverReport(solver=config.solver, status=f"{outcome.status}; {status_summary(fits)}",
                           iterations=outcome.iterations, final_cost=outcome.final_cost,
                           seconds=time.perf_counter() - start, converged=outcome.converged,

@@ -243,10 +243,11 @@ def _linearize(problem: EndToEndProblem, V, y, G) -> _Linearization:
         g_vars.append(g)
         H_vy.append(Hvy)
     c = problem.config
-    prior_w = np.r_[np.full(G, c.scale_prior_weight), np.full(3 * M, c.offset_prior_weight)]
-    prior_center = np.r_[np.ones(G), np.zeros(3 * M)]
-    H_yy[np.diag_indices(m)] += prior_w
-    g_y += prior_w * (y - prior_center)
+    A, b = problem.scale_prior_rows()  # scales: A s - b; offsets: sqrt(w) d
+    H_yy[:G, :G] += A.T @ A
+    g_y[:G] += A.T @ (A @ y[:G] - b)
+    H_yy[np.arange(G, m), np.arange(G, m)] += c.offset_prior_weight
+    g_y[G:] += c.offset_prior_weight * y[G:]
     return _Linearization(bands, g_vars, H_vy, H_yy, g_y)
 
 

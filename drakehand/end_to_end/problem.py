@@ -15,6 +15,8 @@ Objective (the sum of squares of every residual below):
   1 rad);
 - offset prior: lambda_offset * sum |d_m|^2 (d in m, lambda in px^2 per m^2; paper: 1e3);
 - scale prior: lambda_scale * sum (s_g - 1)^2 (weak; keeps unobservable scales at 1);
+- ratio priors: lambda_ratio * ((s_a - s_b) / sd)^2 for each anthropometric ratio "a/b" with
+  standard deviation sd (``drakehand.model.anthropometry``: one person's segments scale together);
 
 with joint limits as hard bounds on q and box bounds on scales and offsets.
 """
@@ -22,7 +24,7 @@ with joint limits as hard bounds on q and box bounds on scales and offsets.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -30,6 +32,7 @@ from drakehand.camera import CameraRig
 from drakehand.end_to_end.losses import RobustLoss
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
+from drakehand.model.anthropometry import RATIO_PRIORS, ratio_prior_rows
 
 TRANSLATION_SCALE_M = 0.3
 SOLVERS = ("lm", "ceres", "snopt", "ipopt")
@@ -56,6 +59,10 @@ class EndToEndConfig:
         loss: robust loss per keypoint observation (kind, scale in px).
         offset_prior_weight: lambda of the L2 offset prior, px^2 per m^2 (paper: 1e3).
         scale_prior_weight: lambda of (s - 1)^2, px^2.
+        ratio_priors: "group/group" -> standard deviation of the scales' ratio around 1; {} for none.
+        ratio_prior_weight: lambda of each ratio prior, px^2 per squared standard deviation (0.1: a
+            ratio 10 % off, two standard deviations, costs 0.4 px^2 of the mean squared
+            reprojection error).
         smoothness_weight: lambda of the second-difference term, px^2 per rad^2 per frame.
         fit_scales, fit_offsets: free the shared parameters (else held at their initial values).
         scale_bounds: (low, high) for every scale.   offset_bound_m: |offset component| bound.
@@ -72,6 +79,8 @@ class EndToEndConfig:
     loss: RobustLoss = field(default_factory=lambda: RobustLoss("huber", 10.0))
     offset_prior_weight: float = 100.0
     scale_prior_weight: float = 1.0
+    ratio_priors: Mapping[str, float] = field(default_factory=lambda: dict(RATIO_PRIORS))
+    ratio_prior_weight: float = 0.1
     smoothness_weight: float = 100.0
     fit_scales: bool = True
     fit_offsets: bool = True
@@ -93,7 +102,8 @@ class EndToEndConfig:
             raise ValueError("trajectory 'bspline' is solved by solver 'lm' only")
         if self.initialization not in ("two_stage", "given"):
             raise ValueError(f"initialization: expected 'two_stage' or 'given', got {self.initialization!r}")
-        for name in ("offset_prior_weight", "scale_prior_weight", "smoothness_weight", "min_confidence"):
+        for name in ("offset_prior_weight", "scale_prior_weight", "ratio_prior_weight", "smoothness_weight",
+                     "min_confidence"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
         low, high = self.scale_bounds
@@ -237,6 +247,7 @@ class EndToEndProblem:
             else trajectory.bspline(r.keypoints.n_frames, config.knot_spacing_frames)
             for r in self.recordings)
         self._smooth_scale = np.where(model.is_translation, 1.0 / TRANSLATION_SCALE_M, 1.0)
+        self._scale_prior = self.scale_prior_rows()
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -280,10 +291,17 @@ class EndToEndProblem:
         variables."""
         return self.smoothness_weight_vector(r) * (V[:-2] - 2.0 * V[1:-1] + V[2:])
 
+    def scale_prior_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """The scale and ratio priors as linear residuals A s - b: A (P, n_scale_groups), b (P,)."""
+        G = self.model.n_scale_groups
+        ratio_A, ratio_b = ratio_prior_rows(self.model, self.config.ratio_priors)
+        w_s, w_r = np.sqrt(self.config.scale_prior_weight), np.sqrt(self.config.ratio_prior_weight)
+        return np.r_[w_s * np.eye(G), w_r * ratio_A], np.r_[w_s * np.ones(G), w_r * ratio_b]
+
     def prior_residuals(self, scales: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-        """(n_scale_groups + 3 n_markers,) the scale and offset priors."""
-        return np.r_[np.sqrt(self.config.scale_prior_weight) * (scales - 1.0),
-                     np.sqrt(self.config.offset_prior_weight) * np.ravel(offsets)]
+        """(P + 3 n_markers,) the scale and ratio priors (``scale_prior_rows``), then the offset prior."""
+        A, b = self._scale_prior
+        return np.r_[A @ scales - b, np.sqrt(self.config.offset_prior_weight) * np.ravel(offsets)]
 
     def coordinates(self, r: int, V: np.ndarray) -> np.ndarray:
         """(F, n_coordinates) coordinates of recording r from its trajectory variables."""

@@ -84,11 +84,10 @@ def build_program(problem: EndToEndProblem) -> EndToEndProgram:
     d_lo, d_hi = bounds["offsets"]
     prog.AddBoundingBoxConstraint(s_lo, s_hi, scales)
     prog.AddBoundingBoxConstraint(d_lo, d_hi, offsets.ravel())
-    G = len(scales)
-    if config.scale_prior_weight > 0:
-        prog.AddQuadraticCost(2 * config.scale_prior_weight * np.eye(G),
-                              -2 * config.scale_prior_weight * np.ones(G),
-                              config.scale_prior_weight * G, scales).evaluator().set_description("scale prior")
+    A, b = problem.scale_prior_rows()  # |A s - b|^2 = s^T A^T A s - 2 b^T A s + b^T b
+    if np.any(A):
+        prog.AddQuadraticCost(2 * A.T @ A, -2 * A.T @ b, float(b @ b), scales).evaluator().set_description(
+            "scale and ratio priors")
     if config.offset_prior_weight > 0:
         n = offsets.size
         prog.AddQuadraticCost(2 * config.offset_prior_weight * np.eye(n), np.zeros(n), 0.0,

@@ -83,7 +83,7 @@ def write_reconstruction_outputs(model: ArmHandModel, result: Reconstruction, fo
     return folder
 
 
-SCHEMA = "drakehand.reconstruction/3"  # changes whenever the document's fields change
+SCHEMA = "drakehand.reconstruction/4"  # changes whenever the document's fields change
 
 
 def reconstruction_to_json(result: Reconstruction) -> str:
@@ -99,6 +99,7 @@ def reconstruction_to_json(result: Reconstruction) -> str:
         "report": result.report.__dict__,
         "recordings": [{
             "name": f.name, "status": f.status, "message": f.message, "held": list(f.held),
+            "warnings": list(f.warnings),
             "times": f.times.tolist(), "coordinate_names": list(f.coordinate_names),
             "coordinates": array(f.coordinates), "frame_ok": f.frame_ok.tolist(),
             "diagnostics": {k: array(v) for k, v in f.diagnostics.items()},
@@ -156,7 +157,8 @@ def read_reconstruction_json(path: str | Path) -> Reconstruction:
                 frame_ok=np.array(need(rec, "frame_ok", where, list), bool),
                 diagnostics={k: array(v, f"{where}.diagnostics.{k}") for k, v in diagnostics.items()},
                 status=need(rec, "status", where, str), message=need(rec, "message", where, str),
-                held=tuple(need(rec, "held", where, list))))
+                held=tuple(need(rec, "held", where, list)),
+                warnings=tuple(need(rec, "warnings", where, list))))
         report = SolverReport(**need(document, "report", "top level", dict))
         return Reconstruction(
             method=need(document, "method", "top level", str),

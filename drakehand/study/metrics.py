@@ -225,13 +225,13 @@ def smoothness_table(model: ArmHandModel, result: Reconstruction) -> pd.DataFram
 
 
 def convergence_table(results: Sequence[Reconstruction]) -> pd.DataFrame:
-    """Which recordings each method solved: recording, participant, method, converged,
-    frames_ok (fraction), message."""
+    """Which recordings each method solved: recording, participant, method, converged, status,
+    severity, frames_ok (fraction), warnings (plausibility checks failed, "; "-separated), message."""
     rows = []
     for result in results:
         for fit in result.recordings:
             rows.append(dict(recording=fit.name, participant=result.participant, method=result.method,
                              converged=bool(fit.converged), status=fit.status, severity=fit.severity,
-                             frames_ok=float(fit.frame_ok.mean()),
+                             frames_ok=float(fit.frame_ok.mean()), warnings="; ".join(fit.warnings),
                              message=fit.message))
     return pd.DataFrame(rows)

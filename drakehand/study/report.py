@@ -109,7 +109,7 @@ def _convergence(manifest: StudyManifest, results: dict, status: dict) -> pd.Dat
                     "no result (not run yet, or its result file is damaged)")
                 rows.append(dict(recording=entry.name, participant=participant, method=method,
                                  converged=False, status="failed", severity="failure", frames_ok=0.0,
-                                 message=reason))
+                                 warnings="", message=reason))
     return pd.concat([table, pd.DataFrame(rows)], ignore_index=True) if rows else table
 
 
@@ -390,6 +390,12 @@ def write_html(manifest, out: Path, tables, statistics, figures, problems=()) ->
         if not unfinished.empty:
             parts.append("<h3>Not converged or not finished</h3>")
             parts.append(table_html(unfinished[["recording", "method", "status", "message"]], max_rows=500))
+        warned = conv[conv["warnings"].fillna("").astype(str) != ""]
+        if not warned.empty:
+            parts.append("<h3>Plausibility warnings</h3><p>A scale at its bound, a joint at a limit in more "
+                         "than a fifth of the frames, jumps between consecutive frames, or the other hand's "
+                         "chirality: the result is there, but check it.</p>")
+            parts.append(table_html(warned[["recording", "method", "status", "warnings"]], max_rows=500))
         parts.append(table_html(conv))
     if problems:
         parts.append("<h3>Inputs left out of the tables</h3><ul>" + "".join(

@@ -91,10 +91,13 @@ class SyntheticStudy:
 
 
 def make_participant(model: ArmHandModel, name: str, seed: int, *, scale_range: float = 0.10,
-                     offset_sd: float = 0.003) -> Participant:
-    """Scales uniform in 1 +- scale_range, offsets Gaussian (sd m, clipped at 3 sd)."""
+                     proportion_range: float = 0.05, offset_sd: float = 0.003) -> Participant:
+    """Scales: a body size uniform in 1 +- scale_range times each group's proportion, uniform in
+    1 +- proportion_range (one person's segments scale together: ``drakehand.model.anthropometry``);
+    offsets Gaussian (sd m, clipped at 3 sd)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 2]))
-    scales = rng.uniform(1 - scale_range, 1 + scale_range, size=len(model.scale_group_names))
+    size = rng.uniform(1 - scale_range, 1 + scale_range)
+    scales = size * rng.uniform(1 - proportion_range, 1 + proportion_range, size=len(model.scale_group_names))
     offsets = np.clip(rng.normal(scale=offset_sd, size=(model.n_markers, 3)), -3 * offset_sd,
                       3 * offset_sd)
     return Participant(name, scales, offsets)

@@ -136,7 +136,7 @@ def task_coordinates(model: ArmHandModel, task: str, times: np.ndarray, *, repet
     """(F, n_coordinates) coordinates (rad, m) of ``repetitions`` repetitions of ``task`` over ``times``.
 
     Minimum-jerk motion between keyframes, small smooth variability on every joint, a seated
-    thorax with slow sway; clipped inside the joint limits.
+    thorax with slow sway; clipped 4 degrees inside the joint limits.
     """
     paradigm_of(task)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 3]))
@@ -172,7 +172,9 @@ def task_coordinates(model: ArmHandModel, task: str, times: np.ndarray, *, repet
                                         start, sway):
         q[:, i] = base_value + amplitude * np.sin(
             2 * np.pi * rng.uniform(0.05, 0.2) * times + rng.uniform(0, 2 * np.pi))
-    margin = np.radians(0.5)
+    # Inside the limits by more than a fit's typical error, so that a fit held at a limit is a
+    # finding (drakehand.health's joint_at_limit), not the truth.
+    margin = np.minimum(np.radians(4.0), 0.1 * (model.upper_limits - model.lower_limits))
     q = np.clip(q, model.lower_limits + margin, model.upper_limits - margin)
     return q, _Timeline(keyframes, hold, grasp)
 

@@ -15,9 +15,10 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand.camera import CameraRig
-from drakehand.health import HealthConfig, SolverVerdict, recording_fit
+from drakehand.health import HealthConfig, SolverVerdict, plausibility_warnings, recording_fit, with_warnings
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
+from drakehand.model.chirality import hand_chirality
 from drakehand.model.observability import held_coordinates, held_scales
 from drakehand.model.reprojection import mean_over_keypoints
 from drakehand.result import Reconstruction, SolverReport, status_summary
@@ -113,10 +114,13 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
         t0 = time.perf_counter()
         scaling_message = "given"
         verdict = SolverVerdict("converged")
+        scale_bounds = None
         if scales is None:
+            scale_bounds = config.scaling.scale_bounds
             scaled = fit_scales(model, list(targets.values()), marker_names, config.scaling,
                                 starts=list(starts.values()), held=list(held.values()),
-                                held_scales=unmeasured)
+                                held_scales=unmeasured,
+                                views_per_recording=[t.n_cameras_used for t in triangulations.values()])
             scales, fitted_offsets = scaled.scales, scaled.offsets
             offsets = fitted_offsets if offsets is None else offsets
             fixed = [g for g, h in zip(model.scale_group_names, unmeasured) if h]
@@ -134,7 +138,7 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
             solution = solve_ik(model, targets[name], marker_names, scales, offsets, config.ik,
                                 q_start=starts[name], held=held[name])
             seconds["ik"] += time.perf_counter() - t0
-            fits.append(recording_fit(
+            fit = recording_fit(
                 model, rig, name, keypoints, solution.q, scales, offsets, verdict, solved=solution.ok,
                 config=health, held=[model.coordinate_names[i] for i in np.flatnonzero(held[name])],
                 diagnostics={
@@ -143,7 +147,10 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
                     "n_markers": solution.n_markers,
                     "iterations": solution.iterations,
                     "triangulation_error_px": mean_over_keypoints(
-                        triangulations[name].reprojection_error_px[None])}))
+                        triangulations[name].reprojection_error_px[None])})
+            fits.append(with_warnings(fit, plausibility_warnings(
+                model, fit, scales, scale_bounds, chirality=hand_chirality(model, targets[name], marker_names),
+                config=health)))
             iterations += int(solution.iterations.sum())
             total_cost += float(np.nansum(solution.cost))
     report = SolverReport(

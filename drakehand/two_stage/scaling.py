@@ -1,6 +1,14 @@
 """Participant scaling for the two-stage method: the segment scales (and optionally marker
 offsets) fitted to triangulated markers by least squares over a set of frames, the pose of every
-frame free (bounded LM with the frames eliminated by a Schur complement)."""
+frame free (bounded LM with the frames eliminated by a Schur complement).
+
+Made to survive real detectors: only markers triangulated from ``min_views`` consistent views
+(when the rig has them) are used; the fit starts from the median bone lengths
+(``drakehand.model.bones``); a Huber loss on each marker's 3D error (iteratively reweighted) keeps
+wrong triangulations from stretching segments; and anthropometric priors on scale ratios
+(``drakehand.model.anthropometry``) decide what the markers leave open. The priors are in the
+data's units: each is worth one marker observation of ``marker_noise_m``.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +18,8 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from drakehand.model import ArmHandModel
+from drakehand.model.anthropometry import RATIO_PRIORS, ratio_prior_rows
+from drakehand.model.bones import scales_from_bone_lengths
 from drakehand.model.observability import required_markers
 from drakehand.two_stage import block_least_squares as bls
 from drakehand.two_stage.inverse_kinematics import initial_pose, marker_weight_vector
@@ -21,8 +31,18 @@ class ScalingConfig:
         n_frames: frames used, spread over all recordings among the best-observed ones.
         fit_offsets: also fit marker offsets (with the L2 prior below); on synthetic data this
             halves the two-stage joint-angle error (tools/bench_two_stage.py).
-        offset_prior_weight: lambda of lambda * |offset|^2 (offsets and marker errors in m).
+        offset_prior_weight: lambda of lambda * |offset|^2 (offsets and marker errors in m): the
+            squared ratio of marker noise to offset spread, (5 mm / 10 mm)^2. Offsets of a segment's
+            markers can mimic its scale; the prior keeps the scale, not the offsets, explaining
+            the segment's length.
         scale_prior_weight: weak lambda * (s - 1)^2 keeping unobservable scales at 1.
+        ratio_priors: "group/group" -> standard deviation of the ratio of the two scales around 1
+            (``drakehand.model.anthropometry``); {} for none.
+        marker_noise_m: the triangulated markers' noise (m) in which the ratio priors are stated.
+        huber_m: a marker's 3D error above max(huber_m, 3 x the median error) counts linearly
+            (Huber loss, reweighted twice).
+        min_views: markers triangulated from fewer cameras are not used when the rig has this
+            many and enough frames remain (consistent views: ``drakehand.two_stage.triangulation``).
         scale_bounds: (low, high) for every scale.
         offset_bound_m: |offset component| <= this (m).
         marker_weights: per marker (default 1).
@@ -31,8 +51,12 @@ class ScalingConfig:
 
     n_frames: int = 40
     fit_offsets: bool = True
-    offset_prior_weight: float = 1e-2
+    offset_prior_weight: float = 0.25
     scale_prior_weight: float = 1e-4
+    ratio_priors: Mapping[str, float] = field(default_factory=lambda: dict(RATIO_PRIORS))
+    marker_noise_m: float = 0.005
+    huber_m: float = 0.01
+    min_views: int = 3
     scale_bounds: tuple[float, float] = (0.7, 1.4)
     offset_bound_m: float = 0.03
     marker_weights: Mapping[str, float] = field(default_factory=dict)
@@ -49,6 +73,11 @@ class ScalingConfig:
             raise ValueError(f"scale_bounds: expected (low, high) with 0 < low < 1 < high, got {self.scale_bounds}")
         if not self.offset_bound_m > 0:
             raise ValueError(f"offset_bound_m: expected > 0, got {self.offset_bound_m}")
+        for name in ("marker_noise_m", "huber_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        if self.min_views < 2:
+            raise ValueError(f"min_views: expected >= 2, got {self.min_views}")
         if any(not w >= 0 for w in self.marker_weights.values()):
             raise ValueError("marker_weights: expected weights >= 0")
         if self.min_markers < 1:
@@ -82,15 +111,19 @@ def select_frames(targets_per_recording: Sequence[np.ndarray], n_frames: int, mi
 def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
                marker_names: Sequence[str], config: ScalingConfig = ScalingConfig(), *,
                initial_scales: np.ndarray | None = None, starts: Sequence[np.ndarray] | None = None,
-               held: Sequence[np.ndarray] | None = None, held_scales: np.ndarray | None = None) -> ScalingResult:
+               held: Sequence[np.ndarray] | None = None, held_scales: np.ndarray | None = None,
+               views_per_recording: Sequence[np.ndarray] | None = None) -> ScalingResult:
     """Fit scales (and offsets) to (F, M, 3) targets (m, NaN = missing) of one participant.
 
     Args:
+        initial_scales: (n_scale_groups,) where the fit starts (default: the median bone lengths,
+            ``scales_from_bone_lengths``, within the bounds).
         starts: per recording, (n_coordinates,) a starting pose (default :func:`initial_pose` of
             its first selected frame).
         held: per recording, (n_coordinates,) True for coordinates held at their start's value
             (undetermined by the recording's markers, ``drakehand.model.observability``).
         held_scales: (n_scale_groups,) True for groups held at their initial scale (unmeasurable).
+        views_per_recording: per recording, (F, M) cameras each target was triangulated from.
 
     A frame is used when it has ``config.min_markers`` markers, or 80 % of the markers triangulated
     at all when that is fewer (``required_markers``).
@@ -99,6 +132,7 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
         ValueError: if no frame has enough observed markers.
     """
     marker_names = tuple(marker_names)
+    targets_per_recording = _consistent_targets(targets_per_recording, views_per_recording, config)
     available = int(max(np.isfinite(t).all(axis=-1).any(axis=0).sum() for t in targets_per_recording))
     min_markers = required_markers(available, config.min_markers)
     picks = select_frames(targets_per_recording, config.n_frames, min_markers)
@@ -108,12 +142,21 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
     weights = marker_weight_vector(model, marker_names, config.marker_weights)
     observed = np.isfinite(targets).all(axis=-1)
     sqrt_w = np.sqrt(weights)[None] * observed
+    robust = np.ones(observed.shape)  # Huber weights, (B, M)
     clean = np.nan_to_num(targets)
-    scales0 = model.default_scales() if initial_scales is None else np.asarray(initial_scales, float)
     G = len(model.scale_group_names)
+    low, high = config.scale_bounds
+    held_scales = np.zeros(G, bool) if held_scales is None else np.asarray(held_scales, bool)
+    if initial_scales is None:
+        from_bones, _ = scales_from_bone_lengths(model, targets_per_recording, marker_names)
+        scales0 = np.where(held_scales, model.default_scales(), np.clip(from_bones, low, high))
+    else:
+        scales0 = np.asarray(initial_scales, float)
     M = model.n_markers
     selected = model.marker_index(list(marker_names))
     n_offsets = 3 * M if config.fit_offsets else 0
+    ratio_A, _ = ratio_prior_rows(model, config.ratio_priors)
+    ratio_A = config.marker_noise_m * ratio_A
 
     def unpack(y):
         offsets = np.zeros((M, 3))
@@ -124,7 +167,7 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
     def residuals(x, y, frames):
         scales, offsets = unpack(y)
         kin = model.marker_kinematics(x, scales, offsets, markers=marker_names)
-        w = sqrt_w[frames][..., None]
+        w = (sqrt_w * np.sqrt(robust))[frames][..., None]
         r = (kin.positions - clean[frames]) * w
         Jx = kin.d_coordinates * w[..., None]
         Jy = [kin.d_scales * w[..., None]]
@@ -139,8 +182,9 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
 
     def prior(y):
         scales, offsets = unpack(y)
-        r = [np.sqrt(config.scale_prior_weight) * (scales - 1.0)]
-        J = [np.c_[np.sqrt(config.scale_prior_weight) * np.eye(G), np.zeros((G, n_offsets))]]
+        r = [np.sqrt(config.scale_prior_weight) * (scales - 1.0), ratio_A @ scales]
+        J = [np.c_[np.sqrt(config.scale_prior_weight) * np.eye(G), np.zeros((G, n_offsets))],
+             np.c_[ratio_A, np.zeros((len(ratio_A), n_offsets))]]
         if config.fit_offsets:
             r.append(np.sqrt(config.offset_prior_weight) * offsets.ravel())
             J.append(np.c_[np.zeros((n_offsets, G)), np.sqrt(config.offset_prior_weight) * np.eye(n_offsets)])
@@ -164,14 +208,44 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
                            x_upper[b:b + 1])
         x0[b] = previous[r] = single.x[0]
     y0 = np.r_[scales0, np.zeros(n_offsets)]
-    y_lower = np.r_[np.full(G, config.scale_bounds[0]), np.full(n_offsets, -config.offset_bound_m)]
-    y_upper = np.r_[np.full(G, config.scale_bounds[1]), np.full(n_offsets, config.offset_bound_m)]
-    if held_scales is not None:
-        y_lower[:G][held_scales] = y_upper[:G][held_scales] = scales0[held_scales]
-    result = bls.solve(residuals, x0, x_lower, x_upper, y0=y0,
-                       y_lower=y_lower, y_upper=y_upper, prior=prior,
-                       options=bls.LMOptions(max_iterations=100, function_tolerance=1e-6))
+    y_lower = np.r_[np.full(G, low), np.full(n_offsets, -config.offset_bound_m)]
+    y_upper = np.r_[np.full(G, high), np.full(n_offsets, config.offset_bound_m)]
+    y_lower[:G][held_scales] = y_upper[:G][held_scales] = scales0[held_scales]
+    options = bls.LMOptions(max_iterations=100, function_tolerance=1e-6)
+    iterations = 0
+    for _ in range(1 + HUBER_ROUNDS):
+        result = bls.solve(residuals, x0, x_lower, x_upper, y0=y0, y_lower=y_lower, y_upper=y_upper,
+                           prior=prior, options=options)
+        iterations += int(result.iterations[0])
+        x0, y0 = result.x, result.y
+        scales, offsets = unpack(result.y)
+        positions = model.marker_kinematics(result.x, scales, offsets, markers=marker_names,
+                                            with_jacobians=False).positions
+        error = np.where(observed, np.linalg.norm(positions - clean, axis=-1), np.nan)
+        if not np.isfinite(error).any():
+            break
+        delta = max(config.huber_m, 3.0 * float(np.nanmedian(error)))
+        robust = np.where(observed, np.minimum(1.0, delta / np.maximum(np.nan_to_num(error), 1e-12)), 1.0)
     scales, offsets = unpack(result.y)
-    rms = 1e3 * np.sqrt(2 * result.cost.sum() / max(observed.sum(), 1))
-    return ScalingResult(scales.copy(), offsets.copy(), float(rms), len(picks),
-                         int(result.iterations[0]), bool(result.converged[0]))
+    rms = 1e3 * float(np.sqrt(np.nanmean(error**2))) if np.isfinite(error).any() else float("nan")
+    return ScalingResult(scales.copy(), offsets.copy(), rms, len(picks), iterations, bool(result.converged[0]))
+
+
+HUBER_ROUNDS = 2  # reweightings of the Huber loss after the first least-squares fit
+
+
+def _consistent_targets(targets_per_recording: Sequence[np.ndarray], views_per_recording, config: ScalingConfig
+                        ) -> list[np.ndarray]:
+    """The targets with markers of fewer than ``min_views`` cameras removed, when the rig has that
+    many cameras and every recording keeps a frame with ``min_markers`` (else unchanged)."""
+    targets = [np.asarray(t, float) for t in targets_per_recording]
+    if views_per_recording is None:
+        return targets
+    most = max(int(np.max(v)) if np.size(v) else 0 for v in views_per_recording)
+    needed = min(config.min_views, most)
+    kept = [np.where((np.asarray(v) >= needed)[..., None], t, np.nan) for t, v in zip(targets, views_per_recording)]
+    enough = all(
+        (np.isfinite(k).all(axis=-1).sum(axis=1) >= required_markers(
+            int(np.isfinite(t).all(axis=-1).any(axis=0).sum()), config.min_markers)).any()
+        for k, t in zip(kept, targets))
+    return kept if enough else targets

@@ -5,6 +5,16 @@ then iterative exclusion of the worst camera while its reprojection error exceed
 threshold (never below ``min_cameras``), re-admission of excluded cameras that agree with the final
 point, and a few Gauss-Newton steps on the weighted reprojection error. Each step runs on all points
 at once, so the cost grows linearly with the number of cameras (no search over camera subsets).
+
+The threshold is relative to the detections' own spread: a first pass with the floor
+``reprojection_threshold_px`` gives every keypoint's typical disagreement between views (the median
+reprojection error of all its candidate views at the first-pass points, robust to up to half of them
+being wrong), and the next pass uses ``spread_factor`` x that spread as the keypoint's threshold,
+between the floor and ``max_threshold_px``; the spread is re-read from each pass's points (which
+rest on more views than the first's) until the thresholds change by less than 5 %, at most three
+times. A detector whose hands disagree by 20-40 px between
+views so keeps every consistent view instead of resting each hand point on the two that happen to
+agree best; gross errors stay far outside the threshold.
 """
 
 from __future__ import annotations
@@ -21,7 +31,13 @@ from drakehand.keypoints import Keypoints2D
 class TriangulationConfig:
     """Attributes:
         min_confidence: keypoints below it are not used (the reference study: 0.25).
-        reprojection_threshold_px: a camera whose reprojection error exceeds it is an outlier.
+        reprojection_threshold_px: a camera whose reprojection error exceeds it is an outlier (the
+            floor of the adaptive threshold).
+        adaptive_threshold: raise each keypoint's threshold to ``spread_factor`` x its spread
+            between views (module docstring).
+        spread_factor: threshold in units of the spread sigma (px per image axis) estimated from the
+            median error (a 2D Gaussian error's norm has median 1.177 sigma; 3 sigma keeps 99 % of it).
+        max_threshold_px: the adaptive threshold's ceiling.
         min_cameras: fewest cameras a point may rest on (>= 2).
         weight_by_confidence: weight each camera's DLT rows and residuals by its confidence.
         refine_iterations: Gauss-Newton steps on the reprojection error (0 = plain DLT result).
@@ -29,6 +45,9 @@ class TriangulationConfig:
 
     min_confidence: float = 0.25
     reprojection_threshold_px: float = 15.0
+    adaptive_threshold: bool = True
+    spread_factor: float = 3.0
+    max_threshold_px: float = 60.0
     min_cameras: int = 2
     weight_by_confidence: bool = True
     refine_iterations: int = 3
@@ -38,6 +57,11 @@ class TriangulationConfig:
             raise ValueError(f"min_cameras: expected >= 2, got {self.min_cameras}")
         if not self.reprojection_threshold_px > 0:
             raise ValueError(f"reprojection_threshold_px: expected > 0, got {self.reprojection_threshold_px}")
+        if not self.max_threshold_px >= self.reprojection_threshold_px:
+            raise ValueError(f"max_threshold_px: expected >= reprojection_threshold_px "
+                             f"({self.reprojection_threshold_px}), got {self.max_threshold_px}")
+        if not self.spread_factor > 0:
+            raise ValueError(f"spread_factor: expected > 0, got {self.spread_factor}")
         if not 0 <= self.min_confidence <= 1:
             raise ValueError(f"min_confidence: expected in [0, 1], got {self.min_confidence}")
         if self.refine_iterations < 0:
@@ -54,6 +78,7 @@ class Triangulation:
         camera_error_px: (C, F, K) reprojection error of every camera that saw the point (NaN
             elsewhere), used or not.
         reprojection_error_px: (F, K) mean reprojection error over the used cameras.
+        threshold_px: (K,) the outlier threshold each keypoint was triangulated with.
         keypoint_names, camera_names: labels.
         fps: frames per second.
     """
@@ -62,6 +87,7 @@ class Triangulation:
     cameras_used: np.ndarray
     camera_error_px: np.ndarray
     reprojection_error_px: np.ndarray
+    threshold_px: np.ndarray
     keypoint_names: tuple[str, ...]
     camera_names: tuple[str, ...]
     fps: float
@@ -70,6 +96,12 @@ class Triangulation:
     def n_cameras_used(self) -> np.ndarray:
         """(F, K) number of cameras each point rests on."""
         return self.cameras_used.sum(axis=0)
+
+    @property
+    def fraction_of_views_kept(self) -> float:
+        """Of the views whose keypoint was seen (finite error at the final point), those used."""
+        seen = np.isfinite(self.camera_error_px)
+        return float(self.cameras_used[seen].mean()) if seen.any() else float("nan")
 
 
 def triangulate(rig: CameraRig, keypoints: Keypoints2D,
@@ -87,9 +119,56 @@ def triangulate(rig: CameraRig, keypoints: Keypoints2D,
     confidence = keypoints.confidence.reshape(C, F * K)
     candidate = keypoints.observed(config.min_confidence).reshape(C, F * K)
     weight = confidence if config.weight_by_confidence else np.ones_like(confidence)
-    used = candidate.copy()
-    threshold = config.reprojection_threshold_px
+    threshold = np.full(K, config.reprojection_threshold_px)
+    points, used, error = _robust_pass(rig, uv, weight, candidate, np.tile(threshold, F), config)
+    n_views = candidate.sum(axis=0).reshape(F, K)
+    for _ in range(ADAPTIVE_PASSES if config.adaptive_threshold else 0):
+        new = _spread_thresholds(error.reshape(C, F, K), n_views, config)
+        if np.all(np.abs(new - threshold) <= 0.05 * threshold):
+            break
+        threshold = new
+        points, used, error = _robust_pass(rig, uv, weight, candidate, np.tile(threshold, F), config)
+    valid = used.any(axis=0)
+    with np.errstate(invalid="ignore"):
+        mean_error = np.where(valid, np.nansum(np.where(used, error, 0.0), axis=0) /
+                              np.maximum(used.sum(axis=0), 1), np.nan)
+    return Triangulation(
+        points=points.reshape(F, K, 3), cameras_used=used.reshape(C, F, K),
+        camera_error_px=error.reshape(C, F, K), reprojection_error_px=mean_error.reshape(F, K),
+        threshold_px=threshold, keypoint_names=keypoints.keypoint_names,
+        camera_names=keypoints.camera_names, fps=keypoints.fps)
 
+
+ADAPTIVE_PASSES = 3  # re-estimations of the spread; each starts from points that kept more views
+RAYLEIGH_MEDIAN = np.sqrt(2 * np.log(2))  # median of |e| / sigma for a 2D Gaussian error e
+
+
+def _spread_thresholds(error: np.ndarray, n_views: np.ndarray, config: TriangulationConfig) -> np.ndarray:
+    """(C, F, K) candidate views' errors at the first-pass points, (F, K) candidate views per point
+    -> (K,) thresholds (px).
+
+    A point fitted to n views leaves 2n - 3 of its 2n residual degrees of freedom, so its errors
+    are scaled by sqrt(2n / (2n - 3)) before the spread is read from them.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inflation = np.sqrt(2 * n_views / np.maximum(2 * n_views - 3, 1))
+    error = error * inflation[None]
+    per_keypoint = np.moveaxis(error, 2, 0).reshape(error.shape[2], -1)
+    threshold = np.full(error.shape[2], config.reprojection_threshold_px)
+    has = np.isfinite(per_keypoint).sum(axis=1) >= 10
+    if np.any(has):
+        sigma = np.nanmedian(per_keypoint[has], axis=1) / RAYLEIGH_MEDIAN
+        threshold[has] = config.spread_factor * sigma
+    return np.clip(threshold, config.reprojection_threshold_px, config.max_threshold_px)
+
+
+def _robust_pass(rig: CameraRig, uv: np.ndarray, weight: np.ndarray, candidate: np.ndarray,
+                 threshold: np.ndarray, config: TriangulationConfig):
+    """One pass of exclusion, re-admission and refinement over (C, N) observations with (N,)
+    thresholds -> points (N, 3) (NaN where rejected), used (C, N), error (C, N) px of every candidate
+    view at the final point."""
+    C = uv.shape[0]
+    used = candidate.copy()
     points = _dlt(rig, uv, weight * used)
     active = np.nonzero(used.sum(axis=0) > config.min_cameras)[0]
     for _ in range(C):
@@ -98,7 +177,7 @@ def triangulate(rig: CameraRig, keypoints: Keypoints2D,
         error = _camera_errors(rig, points[active], uv[:, active], used[:, active])
         worst = np.argmax(np.where(used[:, active], error, -np.inf), axis=0)
         worst_error = error[worst, np.arange(active.size)]
-        drop = worst_error > threshold
+        drop = worst_error > threshold[active]
         if not np.any(drop):
             break
         changed = active[drop]
@@ -120,14 +199,7 @@ def triangulate(rig: CameraRig, keypoints: Keypoints2D,
     valid = (used.sum(axis=0) >= config.min_cameras) & np.isfinite(points).all(axis=1)
     points[~valid] = np.nan
     used[:, ~valid] = False
-    with np.errstate(invalid="ignore"):
-        mean_error = np.where(valid, np.nansum(np.where(used, error, 0.0), axis=0) /
-                              np.maximum(used.sum(axis=0), 1), np.nan)
-    return Triangulation(
-        points=points.reshape(F, K, 3), cameras_used=used.reshape(C, F, K),
-        camera_error_px=error.reshape(C, F, K), reprojection_error_px=mean_error.reshape(F, K),
-        keypoint_names=keypoints.keypoint_names, camera_names=keypoints.camera_names,
-        fps=keypoints.fps)
+    return points, used, error
 
 
 def _dlt(rig: CameraRig, uv: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -1,5 +1,6 @@
 """The command line: demo end to end, help, and one-line errors."""
 
+import json
 import subprocess
 import sys
 
@@ -13,9 +14,12 @@ from drakehand.io.keypoint_files import read_mmpose
 
 def test_demo_writes_a_study_and_its_report(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--participants", "2", "--tasks", "asl_b",
-                 "grasp_ball", "--duration", "5"]) == 0
+    status = main(["demo", "--out", str(out), "--participants", "2", "--tasks", "asl_b",
+                   "grasp_ball", "--duration", "5"])
     text = capsys.readouterr().out
+    severity = json.loads((out / "results" / "status.json").read_text())["severity"]
+    assert status == {"ok": 0, "warning": 3}[severity]  # the exit status is the study's severity
+    assert ("plausibility warnings" in text) == ("implausible" in text)
     assert "P02_grasp_ball_1" in text and "34 coordinates" in text and "end-to-end" in text
     assert f"report: {out / 'results' / 'report.html'}" in text
     rig = read_calibration(out / "study" / "calibration.toml", unit="mm")
@@ -48,7 +52,9 @@ def test_two_stage_and_fit_commands_read_files_and_write_outputs(tmp_path, capsy
     common = ["--calibration", str(demo / "calibration.toml"), "--unit", "mm", "--keypoints",
               str(demo / "keypoints" / "P01_asl_b_1"), "--fps", "30", "--participant", "P01"]
     out = tmp_path / "results"
-    assert main(["two-stage", *common, "--out", str(out)]) == 0
+    status = main(["two-stage", *common, "--out", str(out)])
+    two_stage = read_reconstruction_json(out / "two_stage" / "reconstruction.json")
+    assert status == {"ok": 0, "warning": 3}[two_stage.severity]
     assert main(["fit", *common, "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "end_to_end (lm): CONVERGENCE; converged" in text and "P01_asl_b_1" in text

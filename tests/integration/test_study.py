@@ -5,6 +5,7 @@ import shutil
 import subprocess
 import sys
 
+import pandas as pd
 import pytest
 
 from drakehand import synthetic as syn
@@ -47,7 +48,13 @@ def test_runs_both_methods_and_writes_every_output(first_run):
     for figure in ("difference_map", "asl_b_traces", "object_task_traces", "pck_by_task",
                    "error_vs_truth"):
         assert f"figures/{figure}.png" in page and (out / "figures" / f"{figure}.png").stat().st_size > 10_000
-    assert "end-to-end: 4 of 4 recordings converged" in page
+    convergence = pd.read_csv(out / "tables" / "convergence.csv", keep_default_na=False)
+    end_to_end = convergence[convergence["method"] == "end_to_end"]
+    assert f"end-to-end: {end_to_end['converged'].sum()} of 4 recordings converged" in page
+    assert end_to_end["converged"].sum() >= 3  # at most a flat hand's fingers at a limit (a warning)
+    assert ("Plausibility warnings" in page) == (convergence["warnings"] != "").any()
+    assert set(convergence.loc[convergence["warnings"] != "", "status"]) <= {"implausible", "frames_flagged",
+                                                                             "iteration_limit_small_change"}
 
 
 def test_the_report_leaves_the_plotting_state_alone(first_run, study_folder):

@@ -90,3 +90,48 @@ def test_config_is_checked():
         HealthConfig(warn_flagged_fraction=0.5, max_flagged_fraction=0.2)
     with pytest.raises(ValueError, match="max_median_reprojection: expected > 0"):
         HealthConfig(max_median_reprojection=0)
+
+
+def _fit(model, q, *, held=(), ok=None, status="converged"):
+    from drakehand.result import RecordingFit
+
+    F = len(q)
+    return RecordingFit("r", np.arange(F) / 30, q, model.coordinate_names,
+                        np.ones(F, bool) if ok is None else ok, status=status, held=held)
+
+
+def test_plausibility_checks_name_what_is_wrong(right_model):
+    from drakehand.health import plausibility_warnings, with_warnings
+    from drakehand.model.chirality import Chirality
+
+    model = right_model
+    q = np.tile(model.neutral_coordinates(), (100, 1))
+    assert plausibility_warnings(model, _fit(model, q), model.default_scales(), (0.7, 1.4)) == ()
+    pip, dip = model.coordinate_index("pip3_flex"), model.coordinate_index("dip2_flex")
+    q[:25, pip] = model.lower_limits[pip]  # 25 % of the frames at the hyperextension limit
+    q[50, dip] = np.radians(70.0)  # one frame 70 deg away from its neighbours: two jumps
+    scales = model.default_scales().copy()
+    scales[model.scale_group_names.index("fingers")] = 1.4
+    warnings = plausibility_warnings(model, _fit(model, q), scales, (0.7, 1.4),
+                                     chirality=Chirality("left", 0.0, 0.8, 90))
+    assert warnings[0] == "scale_at_bound: fingers scale 1.400 at its upper bound"
+    assert warnings[1] == "joint_at_limit: pip3_flex 25% at its lower limit of the trusted frames"
+    assert warnings[2] == "frame_jump: jumps > 60 deg between consecutive frames (dip2_flex 2)"
+    assert warnings[3].startswith("chirality: the hand's keypoints show a left hand")
+    # held coordinates are not measurements; untrusted frames are not counted; given scales not checked
+    ok = np.ones(100, bool)
+    ok[50] = False
+    quiet = plausibility_warnings(model, _fit(model, q, held=("pip3_flex",), ok=ok), scales, None,
+                                  chirality=Chirality(None, 0.1, 0.1, 90))
+    assert quiet == ()
+    below = q.copy()
+    below[:19, pip] = model.lower_limits[pip]
+    below[19:25, pip] = model.lower_limits[pip] + np.radians(1.5)  # 1.5 deg inside: not at the limit
+    assert not any(w.startswith("joint_at_limit") for w in plausibility_warnings(
+        model, _fit(model, below), model.default_scales(), (0.7, 1.4)))
+    fit = with_warnings(_fit(model, q), warnings)
+    assert fit.status == "implausible" and fit.severity == "warning" and fit.warnings == warnings
+    assert fit.message.startswith("implausible: scale_at_bound")
+    failed = with_warnings(_fit(model, q, status="not_converged"), warnings[:1])
+    assert failed.status == "not_converged" and failed.warnings == warnings[:1]
+    assert with_warnings(_fit(model, q), ()).status == "converged"

@@ -24,7 +24,11 @@ def test_rig_looks_at_the_workspace(rig):
 
 
 def test_participant_ranges(right_model, participant):
-    assert np.all(np.abs(participant.scales - 1) <= 0.10)
+    assert np.all(np.abs(participant.scales - 1) <= 1.10 * 1.05 - 1)  # body size x proportion
+    proportions = participant.scales / np.exp(np.mean(np.log(participant.scales)))
+    assert np.all(np.abs(proportions - 1) <= 0.105)  # segments scale together
+    sizes = [syn.make_participant(right_model, "P", seed=s).scales for s in range(20)]
+    assert np.ptp([np.mean(np.log(x)) for x in sizes]) > 0.1  # participants differ in size
     assert participant.offsets.shape == (right_model.n_markers, 3)
     assert 0 < np.abs(participant.offsets).max() <= 0.009
 

@@ -73,3 +73,36 @@ def test_minimum_cameras_and_confidence_threshold(scene):
         TriangulationConfig(min_cameras=1)
     with pytest.raises(ValueError, match="differ from the rig"):
         triangulate(rig.subset(rig.names[:3]), kp)
+
+
+def test_threshold_follows_the_detections_spread(right_model):
+    """Views that disagree by 10 px per axis (real hand detectors: 10-50 px between views) are all
+    kept, where a fixed 15 px threshold drops about a tenth of them and the points get worse; the
+    threshold read from the data is 3 sigma; gross outliers are still rejected."""
+    rig = syn.make_rig(seed=0)
+    rig = rig.subset(rig.names[:4])
+    participant = syn.make_participant(right_model, "P01", seed=1)
+    noise = syn.KeypointNoise(pixel_sigma=10.0, occluded_displacement_probability=0.0, finger_swap_probability=0.0,
+                              hand_swap_probability=0.0)
+    rec = syn.simulate_recording(right_model, rig, participant, "asl_a", duration=4.0, noise=noise, seed=3)
+    data = rec.keypoints.data.copy()
+    rng = np.random.default_rng(1)
+    bad = rng.random(data.shape[1:3]) < 0.1  # camera 2: a tenth of its keypoints 120-300 px off
+    data[2, :, :, :2] += np.where(bad[..., None], rng.uniform(120, 300, bad.shape + (2,)), 0.0)
+    kp = Keypoints2D(data, rec.keypoints.camera_names, rec.keypoints.keypoint_names, 30)
+    truth = rec.markers_W[:, right_model.marker_index(kp.keypoint_names)]
+    fixed = triangulate(rig, kp, TriangulationConfig(adaptive_threshold=False))
+    adaptive = triangulate(rig, kp)
+    error = {name: 1e3 * np.linalg.norm(t.points - truth, axis=-1) for name, t in (("fixed", fixed),
+                                                                                     ("adaptive", adaptive))}
+    corrupted = np.zeros(kp.observed().shape, bool)
+    corrupted[2] = bad
+    good = kp.observed() & ~corrupted
+    assert adaptive.cameras_used[good].mean() > 0.97 > 0.92 > fixed.cameras_used[good].mean()
+    # a wrong view is kept only where it happens to agree with the one other view of a point
+    assert adaptive.cameras_used[corrupted & kp.observed()].mean() < 0.02
+    assert np.nanmedian(error["adaptive"]) < 0.9 * np.nanmedian(error["fixed"])
+    assert np.nanpercentile(error["adaptive"], 99) < np.nanpercentile(error["fixed"], 99)
+    sigma_threshold = np.median(adaptive.threshold_px) / 3
+    assert 8.5 < sigma_threshold < 11.5
+    assert np.all(fixed.threshold_px == 15.0)

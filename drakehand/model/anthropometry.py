@@ -1,0 +1,61 @@
+"""What adult proportions say about a participant's segment scales.
+
+The model's segment lengths are those of an average adult (the parameter table's sources: Winter,
+Biomechanics and Motor Control of Human Movement, 4th ed. 2009, Table 4.1, for upper arm 0.186 H,
+forearm 0.146 H and hand 0.108 H; Buryanov & Kotiuk, Int J Morphol 28:755-758, 2010, for the
+phalanges). Segments of one person scale together far more than they scale apart, so a scale far
+from its neighbour's is more likely a fitting artefact (noisy detections lengthening short finger
+bones, a wrong keypoint convention) than anatomy. :data:`RATIO_PRIORS` states that as a prior on
+the ratio of two groups' scales: s_a / s_b ~ 1 with a standard deviation of 5 %, deliberately
+looser than the few per cent by which adult proportions vary, so it decides only what the data
+leave open.
+
+:data:`ADULT_LENGTHS_M` gives the range of bone lengths an adult's fit may have, for checks: the
+fractions of height above over heights 1.45-2.00 m, phalanges in proportion to the hand.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from drakehand.model.arm_hand import ArmHandModel
+
+RATIO_PRIORS: Mapping[str, float] = {"fingers/hand": 0.05, "forearm/upper_arm": 0.05}
+ADULT_HEIGHT_M = (1.45, 2.00)
+# The height the model's default lengths belong to: humerus 0.315 m = 0.186 H, forearm 0.245 m =
+# 0.146 H, hand (wrist to middle fingertip) 0.18 m = 0.108 H give 1.67-1.69 m.
+MODEL_HEIGHT_M = 1.69
+
+
+def ratio_prior_rows(model: ArmHandModel, priors: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The ratio priors as linear residuals on the scales, A s - b (b = 0): the row of "a/b" with
+    standard deviation sd is (s_a - s_b) / sd, the ratio's deviation from 1 linearised at s = 1.
+
+    Returns:
+        A: (n_priors, n_scale_groups);  b: (n_priors,) zeros.
+
+    Raises:
+        ValueError: for a key that is not "group/group" of the model's scale groups, or sd <= 0.
+    """
+    groups = list(model.scale_group_names)
+    A = np.zeros((len(priors), len(groups)))
+    for row, (key, sd) in enumerate(priors.items()):
+        parts = key.split("/")
+        if len(parts) != 2 or not all(p in groups for p in parts) or parts[0] == parts[1]:
+            raise ValueError(f"ratio prior '{key}': expected 'group/group' of two of {groups}")
+        if not sd > 0:
+            raise ValueError(f"ratio prior '{key}': expected a standard deviation > 0, got {sd}")
+        A[row, groups.index(parts[0])] = 1.0 / sd
+        A[row, groups.index(parts[1])] = -1.0 / sd
+    return A, np.zeros(len(priors))
+
+
+def adult_length_range(model: ArmHandModel, group: str, length_m: float) -> tuple[float, float]:
+    """(low, high) metres a bone of ``length_m`` at the model's default scale may have in an adult:
+    the model's lengths belong to a :data:`MODEL_HEIGHT_M` adult, scaled to 1.45-2.00 m."""
+    if group not in model.scale_group_names:
+        raise ValueError(f"unknown scale group '{group}'")
+    low, high = ADULT_HEIGHT_M
+    return length_m * low / MODEL_HEIGHT_M, length_m * high / MODEL_HEIGHT_M

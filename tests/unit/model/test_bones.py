@@ -1,0 +1,66 @@
+"""Bones, chirality and anthropometric priors against the model's own kinematics."""
+
+import numpy as np
+import pytest
+
+from drakehand import synthetic as syn
+from drakehand.model.anthropometry import adult_length_range, ratio_prior_rows
+from drakehand.model.bones import bone_lengths, rigid_bones, scales_from_bone_lengths
+from drakehand.model.chirality import hand_chirality
+
+
+def test_bones_keep_their_length_in_every_pose_and_scale_with_their_group(right_model):
+    bones = rigid_bones(right_model)
+    names = {b.name: b for b in bones}
+    # the proximal phalanx, the forearm and the upper arm as a user would name them
+    assert names["middle_mcp-middle_pip"].group == "fingers"
+    assert names["elbow-wrist_center"].group == "forearm"
+    assert names["shoulder-elbow"].group == "upper_arm"
+    assert "wrist-middle_tip" not in names  # changes with finger flexion
+    rng = np.random.default_rng(3)
+    q = right_model.lower_limits + (right_model.upper_limits - right_model.lower_limits) * rng.uniform(size=(50, 34))
+    scales = rng.uniform(0.8, 1.2, right_model.n_scale_groups)
+    positions = right_model.marker_kinematics(q, scales, right_model.default_offsets(), with_jacobians=False).positions
+    lengths = bone_lengths(positions, right_model.marker_names, bones)
+    expected = np.array([b.length_m * scales[right_model.scale_group_names.index(b.group)] for b in bones])
+    # within 1 % (the rigidity tolerance) in every pose, and within 5 % for the share of other groups
+    assert np.all(np.abs(lengths / expected - 1) < 0.05)
+    assert np.median(np.abs(lengths / expected - 1)) < 1e-6
+
+
+def test_scales_from_bone_lengths_are_robust_to_wrong_points(right_model):
+    rng = np.random.default_rng(4)
+    scales = right_model.default_scales() * rng.uniform(0.85, 1.15, right_model.n_scale_groups)
+    q = np.tile(right_model.neutral_coordinates(), (60, 1))
+    q[:, right_model.coordinates_in(*right_model.digit_groups)] += rng.uniform(0, 0.8, (60, 21))
+    points = right_model.marker_kinematics(q, scales, right_model.default_offsets(), with_jacobians=False).positions
+    points[rng.random(points.shape[:2]) < 0.2] += rng.normal(scale=0.1, size=3)  # a fifth of the points 10 cm off
+    estimate, samples = scales_from_bone_lengths(right_model, [points], right_model.marker_names)
+    measured = [right_model.scale_group_names.index(g) for g in ("upper_arm", "forearm", "hand", "fingers")]
+    np.testing.assert_allclose(estimate[measured], scales[measured], rtol=0.01)
+    assert samples[measured].min() > 100
+
+
+def test_chirality_tells_a_left_hand_from_a_right_one(right_model, left_model):
+    rig = syn.make_rig(seed=0)
+    for task in ("asl_a", "grasp_bottle"):
+        for model, other in ((right_model, left_model), (left_model, right_model)):
+            participant = syn.make_participant(model, "P01", seed=1)
+            rec = syn.simulate_recording(model, rig, participant, task, duration=3.0, seed=2)
+            assert hand_chirality(model, rec.markers_W, model.marker_names).side == model.side
+            assert hand_chirality(other, rec.markers_W, model.marker_names).side == model.side
+    flat = np.zeros((30, 3, 3))
+    assert hand_chirality(right_model, flat, ("wrist", "index_mcp", "little_mcp")).side is None  # no fingers
+
+
+def test_ratio_priors_are_linear_rows_and_checked(right_model):
+    A, b = ratio_prior_rows(right_model, {"fingers/hand": 0.05})
+    s = right_model.default_scales().copy()
+    s[right_model.scale_group_names.index("fingers")] = 1.1
+    assert (A @ s - b)[0] == pytest.approx(0.1 / 0.05)
+    with pytest.raises(ValueError, match="expected 'group/group'"):
+        ratio_prior_rows(right_model, {"fingers/palm": 0.05})
+    with pytest.raises(ValueError, match="standard deviation > 0"):
+        ratio_prior_rows(right_model, {"fingers/hand": 0.0})
+    low, high = adult_length_range(right_model, "upper_arm", 0.315)
+    assert low == pytest.approx(0.27, abs=0.005) and high == pytest.approx(0.373, abs=0.005)
