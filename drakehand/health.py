@@ -30,11 +30,12 @@ A reconstruction's worst severity decides the command line's exit status: 0 ok, 
 
 Plausibility checks (:func:`plausibility_warnings`), whatever the status: a scale at its bound
 (the data wanted more: a wrong unit, a wrong keypoint convention, noisy detections lengthening
-short bones); a joint within ``limit_margin_deg`` of a limit in more than ``limit_fraction`` of the
-trusted frames (the model fights the data: a left hand seen by the right model, a wrong map; limits
-the resting pose lies at, such as the elbow's full extension, are not suspect); a
-jump of more than ``max_jump_deg`` between consecutive trusted frames (a flipped solution); and a
-hand whose 3D keypoints show the other hand (``drakehand.model.chirality``).
+short bones) or outside an adult's (segments of a person 1.45-2.00 m tall,
+``drakehand.model.anthropometry``); a joint within ``limit_margin_deg`` of a limit in more than
+``limit_fraction`` of the trusted frames (the model fights the data: a left hand seen by the
+right model, a wrong map; limits the resting pose lies at, such as the elbow's full extension, are
+not suspect); a jump of more than ``max_jump_deg`` between consecutive trusted frames (a flipped
+solution); and a hand whose 3D keypoints show the other hand (``drakehand.model.chirality``).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ import numpy as np
 from drakehand.camera import CameraRig
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
+from drakehand.model.anthropometry import ADULT_HEIGHT_M, MODEL_HEIGHT_M, adult_scale_range
 from drakehand.model.chirality import Chirality
 from drakehand.model.reprojection import REPORTED_MIN_CONFIDENCE, mean_over_keypoints, reprojection_errors
 from drakehand.result import SEVERITY, RecordingFit
@@ -235,40 +237,64 @@ def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.nda
         chirality: the hand the recording's 3D keypoints show (``hand_chirality``), if known.
     """
     warnings = []
+    adult_low, adult_high = adult_scale_range()
     for name, s in zip(model.scale_group_names, scales):
         for bound, which in zip(scale_bounds or (), ("lower", "upper")):
             if abs(s - bound) <= 1e-3 * bound:
                 warnings.append(f"scale_at_bound: {name} scale {s:.3f} at its {which} bound")
-    trusted = fit.frame_ok & np.isfinite(fit.coordinates).all(axis=1)
-    held = set(fit.held)
-    free = [i for i, n in enumerate(model.coordinate_names) if n not in held]
-    if trusted.any() and free:
-        q = fit.coordinates[trusted][:, free]
-        margin = np.where(model.is_translation[free], 0.01, np.radians(config.limit_margin_deg))
-        lower, upper = model.lower_limits[free], model.upper_limits[free]
-        # a limit the neutral (resting) pose lies at, e.g. the elbow's full extension, is not suspect
-        neutral = model.neutral_coordinates()[free]
-        at_lower = np.where(neutral <= lower + margin, 0.0, (q <= lower + margin).mean(axis=0))
-        at_upper = np.where(neutral >= upper - margin, 0.0, (q >= upper - margin).mean(axis=0))
-        parts = [f"{model.coordinate_names[i]} {100 * max(a, b):.0f}% at its {'lower' if a >= b else 'upper'} limit"
-                 for i, a, b in zip(free, at_lower, at_upper) if max(a, b) > config.limit_fraction]
-        if parts:
-            warnings.append(f"joint_at_limit: {', '.join(parts)} of the trusted frames")
-    consecutive = trusted[1:] & trusted[:-1]
-    rotations = [i for i in free if not model.is_translation[i]]
-    if consecutive.any() and rotations:
-        step = np.abs(np.diff(fit.coordinates[:, rotations], axis=0))[consecutive]
-        jumps = (step > np.radians(config.max_jump_deg)).sum(axis=0)
-        if jumps.any():
-            parts = [f"{model.coordinate_names[i]} {n}" for i, n in zip(rotations, jumps) if n]
-            warnings.append(f"frame_jump: jumps > {config.max_jump_deg:g} deg between consecutive frames "
-                            f"({', '.join(parts)})")
+        if scale_bounds is not None and not adult_low <= s <= adult_high:
+            warnings.append(f"segment_length: {name} scale {s:.3f} makes its segments an adult's of "
+                            f"{s * MODEL_HEIGHT_M:.2f} m height, outside {ADULT_HEIGHT_M[0]}-{ADULT_HEIGHT_M[1]} m "
+                            "(noisy detections lengthen short bones; a detector's joint centres may sit "
+                            "elsewhere than the model's markers)")
+    at_limit = limit_fractions(model, fit, config)
+    parts = [f"{name} {100 * share:.0f}% at its {which} limit" for name, (share, which) in at_limit.items()
+             if share > config.limit_fraction]
+    if parts:
+        warnings.append(f"joint_at_limit: {', '.join(parts)} of the trusted frames")
+    jumps = frame_jumps(model, fit, config)
+    if jumps:
+        warnings.append(f"frame_jump: jumps > {config.max_jump_deg:g} deg between consecutive frames "
+                        f"({', '.join(f'{name} {n}' for name, n in jumps.items())})")
     if config.check_chirality and chirality is not None and chirality.side not in (None, model.side):
         warnings.append(f"chirality: the hand's keypoints show a {chirality.side} hand (fingers on the "
                         f"{model.side} hand's dorsal side in {100 * chirality.dorsal_share:.0f}% of "
                         f"{chirality.frames} frames); fit it with the {chirality.side} model, or check the "
                         "keypoint map's sides")
     return tuple(warnings)
+
+
+def limit_fractions(model: ArmHandModel, fit: RecordingFit, config: HealthConfig = HealthConfig()
+                    ) -> dict[str, tuple[float, str]]:
+    """Coordinate -> (share of the trusted frames within ``limit_margin_deg`` of a limit, "lower" or
+    "upper") for the coordinates not held; limits the neutral (resting) pose lies at, e.g. the
+    elbow's full extension, are not counted."""
+    trusted = fit.frame_ok & np.isfinite(fit.coordinates).all(axis=1)
+    free = [i for i, n in enumerate(model.coordinate_names) if n not in set(fit.held)]
+    if not trusted.any() or not free:
+        return {}
+    q = fit.coordinates[trusted][:, free]
+    margin = np.where(model.is_translation[free], 0.01, np.radians(config.limit_margin_deg))
+    lower, upper = model.lower_limits[free], model.upper_limits[free]
+    neutral = model.neutral_coordinates()[free]
+    at_lower = np.where(neutral <= lower + margin, 0.0, (q <= lower + margin).mean(axis=0))
+    at_upper = np.where(neutral >= upper - margin, 0.0, (q >= upper - margin).mean(axis=0))
+    return {model.coordinate_names[i]: (float(max(a, b)), "lower" if a >= b else "upper")
+            for i, a, b in zip(free, at_lower, at_upper)}
+
+
+def frame_jumps(model: ArmHandModel, fit: RecordingFit, config: HealthConfig = HealthConfig()) -> dict[str, int]:
+    """Rotation -> number of changes larger than ``max_jump_deg`` between consecutive trusted
+    frames, for the rotations not held that jump at all."""
+    trusted = fit.frame_ok & np.isfinite(fit.coordinates).all(axis=1)
+    consecutive = trusted[1:] & trusted[:-1]
+    rotations = [i for i, n in enumerate(model.coordinate_names)
+                 if n not in set(fit.held) and not model.is_translation[i]]
+    if not consecutive.any() or not rotations:
+        return {}
+    step = np.abs(np.diff(fit.coordinates[:, rotations], axis=0))[consecutive]
+    jumps = (step > np.radians(config.max_jump_deg)).sum(axis=0)
+    return {model.coordinate_names[i]: int(n) for i, n in zip(rotations, jumps) if n}
 
 
 def with_warnings(fit: RecordingFit, warnings: Sequence[str]) -> RecordingFit:

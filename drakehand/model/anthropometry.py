@@ -52,6 +52,12 @@ def ratio_prior_rows(model: ArmHandModel, priors: Mapping[str, float]) -> tuple[
     return A, np.zeros(len(priors))
 
 
+def adult_scale_range() -> tuple[float, float]:
+    """(low, high) scale of any segment group in an adult of 1.45-2.00 m (the model: 1.69 m)."""
+    low, high = ADULT_HEIGHT_M
+    return low / MODEL_HEIGHT_M, high / MODEL_HEIGHT_M
+
+
 def adult_length_range(model: ArmHandModel, group: str, length_m: float) -> tuple[float, float]:
     """(low, high) metres a bone of ``length_m`` at the model's default scale may have in an adult:
     the model's lengths belong to a :data:`MODEL_HEIGHT_M` adult, scaled to 1.45-2.00 m."""

@@ -115,9 +115,14 @@ def test_plausibility_checks_name_what_is_wrong(right_model):
     warnings = plausibility_warnings(model, _fit(model, q), scales, (0.7, 1.4),
                                      chirality=Chirality("left", 0.0, 0.8, 90))
     assert warnings[0] == "scale_at_bound: fingers scale 1.400 at its upper bound"
-    assert warnings[1] == "joint_at_limit: pip3_flex 25% at its lower limit of the trusted frames"
-    assert warnings[2] == "frame_jump: jumps > 60 deg between consecutive frames (dip2_flex 2)"
-    assert warnings[3].startswith("chirality: the hand's keypoints show a left hand")
+    assert warnings[1].startswith("segment_length: fingers scale 1.400 makes its segments an adult's of 2.37 m")
+    assert warnings[2] == "joint_at_limit: pip3_flex 25% at its lower limit of the trusted frames"
+    assert warnings[3] == "frame_jump: jumps > 60 deg between consecutive frames (dip2_flex 2)"
+    assert warnings[4].startswith("chirality: the hand's keypoints show a left hand")
+    scales[model.scale_group_names.index("fingers")] = 1.15  # 1.94 m: an adult's
+    assert plausibility_warnings(model, _fit(model, np.tile(model.neutral_coordinates(), (100, 1))), scales,
+                                 (0.7, 1.4)) == ()
+    scales[model.scale_group_names.index("fingers")] = 1.4
     # held coordinates are not measurements; untrusted frames are not counted; given scales not checked
     ok = np.ones(100, bool)
     ok[50] = False
