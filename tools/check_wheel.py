@@ -36,11 +36,12 @@ def expected_files() -> set[str]:
     return out
 
 
-def run(command: list[str], cwd: Path, env: dict, label: str) -> str:
+def run(command: list[str], cwd: Path, env: dict, label: str, ok: tuple[int, ...] = (0,)) -> str:
+    """Run `command`; any exit status outside `ok` fails the check with its output."""
     start = time.perf_counter()
     done = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True)
     print(f"  {label:58} {time.perf_counter() - start:6.1f} s  exit {done.returncode}")
-    if done.returncode != 0:
+    if done.returncode not in ok:
         print(done.stdout[-2000:], done.stderr[-4000:], sep="\n", file=sys.stderr)
         raise SystemExit(f"check_wheel: '{label}' failed")
     return done.stdout
@@ -101,7 +102,8 @@ def main() -> int:
         for command in subcommands(python, work, env):
             run([str(cli), *command, "--help"], work, env, f"drakehand {' '.join(command)} --help")
         output = run([str(cli), "demo", "--participants", "1", "--tasks", "asl_b", "--duration", "3",
-                      "--jobs", "1", "--out", str(work / "demo")], work, env, "drakehand demo (short)")
+                      "--jobs", "1", "--out", str(work / "demo")], work, env, "drakehand demo (short)",
+                     ok=(0, 3))  # 3: finished, with plausibility warnings in the summary
         if "report:" not in output or not (work / "demo" / "results" / "report.html").is_file():
             raise SystemExit(f"check_wheel: the demo wrote no report:\n{output}")
         print("wheel check passed")

@@ -60,9 +60,12 @@ class EndToEndConfig:
         offset_prior_weight: lambda of the L2 offset prior, px^2 per m^2 (paper: 1e3).
         scale_prior_weight: lambda of (s - 1)^2, px^2.
         ratio_priors: "group/group" -> standard deviation of the scales' ratio around 1; {} for none.
-        ratio_prior_weight: lambda of each ratio prior, px^2 per squared standard deviation (0.1: a
-            ratio 10 % off, two standard deviations, costs 0.4 px^2 of the mean squared
-            reprojection error).
+        ratio_prior_weight: lambda of each ratio prior, px^2 per squared standard deviation (0.01:
+            a ratio 10 % off, two standard deviations, costs 0.04 px^2 of the mean squared
+            reprojection error, so it decides little more than what the keypoints barely see. 0.1
+            moved the upper-arm and forearm scales by 2 % and the shoulder's elevation plane and
+            rotation by 12 deg on synthetic sessions; 1e-3 let a real hand's middle phalanx grow
+            past an adult's, on the Pose2Sim demo).
         smoothness_weight: lambda of the second-difference term, px^2 per rad^2 per frame.
         fit_scales, fit_offsets: free the shared parameters (else held at their initial values).
         scale_bounds: (low, high) for every scale.   offset_bound_m: |offset component| bound.
@@ -80,7 +83,7 @@ class EndToEndConfig:
     offset_prior_weight: float = 100.0
     scale_prior_weight: float = 1.0
     ratio_priors: Mapping[str, float] = field(default_factory=lambda: dict(RATIO_PRIORS))
-    ratio_prior_weight: float = 0.1
+    ratio_prior_weight: float = 1e-2
     smoothness_weight: float = 100.0
     fit_scales: bool = True
     fit_offsets: bool = True

@@ -67,8 +67,8 @@ def test_a_hand_alone_fits_the_fingers_and_the_base_carries_it(right_model, scen
         assert np.ptp(fit.coordinates[:, between], axis=0).max() == 0.0
         fingers = errors_deg(right_model, fit, rec, right_model.digit_groups)
         fingers_with_arm = errors_deg(right_model, reference, rec, right_model.digit_groups)
-        # nearly as well as with the reference study's 28 keypoints (measured 4.46 / 4.27 deg vs
-        # 4.35 / 3.19): the arm keypoints add only the forearm's orientation to the hand's
+        # nearly as well as with the reference study's 28 keypoints (measured 4.46 / 4.30 deg vs
+        # 4.35 / 3.38): the arm keypoints add only the forearm's orientation to the hand's
         assert fingers.mean() < min(1.5 * fingers_with_arm.mean(), 5.0), (fingers.mean(), fingers_with_arm.mean())
 
 

@@ -31,12 +31,12 @@ def test_noise_only_keypoints_recover_coordinates_scales_and_offsets(right_model
     assert errors.mean() < 1.0
     relative = np.abs(result.scales / participant.scales - 1)
     # within 1 %: the finger scale trades with the fingertip markers' offsets (0.5 mm on a 45 mm
-    # phalanx), which only the weak offset prior pins
+    # phalanx), which only the weak offset and ratio priors pin (measured 0.8 %; the others < 0.4 %)
     assert relative[WELL_OBSERVED_SCALES].max() < 0.01
     assert relative.max() < 0.05  # thorax and girdle scales rest on three trunk keypoints
     observed = right_model.marker_index(recordings[0].keypoints.keypoint_names)
     # the trunk markers' offsets trade with the shoulder girdle's and upper arm's scales, which only
-    # the priors decide (measured 3.0 mm at the shoulder, 2.4 mm at the clavicle; the rest < 1 mm)
+    # the priors decide (measured 2.2 mm at the shoulder, 1.9 mm at the clavicle; the rest < 1.2 mm)
     names = recordings[0].keypoints.keypoint_names
     offset_error_mm = dict(zip(names, 1e3 * np.linalg.norm(result.offsets - participant.offsets, axis=1)[observed]))
     trunk = ("sternum", "clavicle", "shoulder")

@@ -181,7 +181,7 @@ def test_exit_status_says_converged_warning_failure_or_bad_input(files, tmp_path
     manifest, study = files
     assert main(["fit", *cli_inputs(manifest, study), "--out", str(tmp_path / "a")]) == 0
     plateau = tmp_path / "plateau.toml"  # an iteration limit long after the cost stopped moving
-    plateau.write_text("[end_to_end]\nmax_iterations = 25\nfunction_tolerance = 0.0\n")
+    plateau.write_text("[end_to_end]\nmax_iterations = 15\nfunction_tolerance = 0.0\n")
     assert main(["fit", *cli_inputs(manifest, study), "--config", str(plateau), "--out", str(tmp_path / "b")]) == 3
     assert "iteration_limit_small_change" in capsys.readouterr().out
     assert main(["fit", *cli_inputs(manifest, study, unit="m"), "--force-unit", "--out", str(tmp_path / "c")]) == 1
