@@ -85,10 +85,16 @@ def _print_study_summary(model, results: Path, status: dict) -> None:
     errors = table("errors_vs_truth")
     if not errors.empty:
         errors = errors[(errors["group"] != model.base_group) & ~errors["held"]]
-        columns["MAE"] = errors.groupby(["recording", "method"])["mae"].mean().map(lambda v: f"{v:5.1f}°")
+        sides = [s for s in model.sides if "side" in errors and (errors["side"] == s).any()]
+        for side in sides if len(sides) > 1 else [None]:
+            rows = errors if side is None else errors[errors["side"] == side]
+            columns["MAE" if side is None else f"MAE {side[0].upper()}"] = rows.groupby(
+                ["recording", "method"])["mae"].mean().map(lambda v: f"{v:5.1f}°")
     names = list(columns)
     print("\nper recording: status, PCK @ 10 px, median reprojection error (px)"
-          + (", mean absolute joint-angle error against ground truth (arm + hand)" if "MAE" in names else ""))
+          + (", mean absolute joint-angle error against ground truth (arm + hand)" if "MAE" in names
+             else ", mean absolute joint-angle error against ground truth per arm (R, L: arm + hand)"
+             if "MAE R" in names else ""))
     header = f"{'recording':22} | " + " | ".join(
         f"{label:>24} " + " ".join(f"{n:>6}" for n in names) for label in ("two-stage", "end-to-end"))
     print(header)
@@ -271,7 +277,8 @@ def _add_input_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pair keypoint camera names with calibrated ones where the automatic rule "
                              "(equal names, or equal once case, '_json' and leading zeros are dropped: "
                              "cam01_json = cam_01) does not")
-    parser.add_argument("--side", choices=("right", "left"), default="right")
+    parser.add_argument("--side", choices=("right", "left", "both"), default="right",
+                        help="the arm fitted, or both on one thorax (default right)")
     parser.add_argument("--participant", default="participant")
     parser.add_argument("--config", help="methods TOML ([two_stage.*], [end_to_end])")
     parser.add_argument("--out", default="out/results", help="output folder (default out/results)")
@@ -281,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     from importlib.metadata import version
 
     from drakehand.end_to_end.problem import SOLVERS as END_TO_END_SOLVERS
-    from drakehand.synthetic.tasks import TASKS
+    from drakehand.synthetic.tasks import ALL_TASKS
     from drakehand.two_stage.inverse_kinematics import SOLVERS as IK_SOLVERS
 
     parser = argparse.ArgumentParser(
@@ -297,9 +304,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
     demo.add_argument("--participants", type=int, default=2, help="synthetic participants (2)")
     demo.add_argument("--tasks", nargs="+", default=["asl_b", "asl_o", "grasp_ball", "grasp_bottle"],
-                      choices=TASKS, metavar="TASK", help=f"tasks, from {', '.join(TASKS)}")
+                      choices=ALL_TASKS, metavar="TASK",
+                      help=f"tasks, from {', '.join(ALL_TASKS)} (the last three need --side both)")
     demo.add_argument("--duration", type=float, default=15.0, help="seconds per recording (15)")
-    demo.add_argument("--side", choices=("right", "left"), default="right")
+    demo.add_argument("--side", choices=("right", "left", "both"), default="right",
+                      help="the arm, or both arms on one thorax (default right)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--jobs", type=int, default=2, help="parallel processes (2)")
     demo.set_defaults(run=_demo)

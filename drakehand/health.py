@@ -227,14 +227,16 @@ def recording_fit(model: ArmHandModel, rig: CameraRig, name: str, keypoints: Key
 
 
 def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.ndarray,
-                          scale_bounds: tuple[float, float] | None, *, chirality: Chirality | None = None,
+                          scale_bounds: tuple[float, float] | None, *,
+                          chirality: Chirality | Sequence[Chirality] | None = None,
                           config: HealthConfig = HealthConfig()) -> tuple[str, ...]:
     """One line per failed plausibility check of one recording (module docstring).
 
     Args:
         scales: (n_scale_groups,) the participant's scales, ``scale_bounds`` their (low, high)
             when they were fitted (None: given, not checked).
-        chirality: the hand the recording's 3D keypoints show (``hand_chirality``), if known.
+        chirality: the hand the recording's 3D keypoints show (``hand_chirality``), one per side
+            of the model, if known.
     """
     warnings = []
     adult_low, adult_high = adult_scale_range()
@@ -256,11 +258,15 @@ def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.nda
     if jumps:
         warnings.append(f"frame_jump: jumps > {config.max_jump_deg:g} deg between consecutive frames "
                         f"({', '.join(f'{name} {n}' for name, n in jumps.items())})")
-    if config.check_chirality and chirality is not None and chirality.side not in (None, model.side):
-        warnings.append(f"chirality: the hand's keypoints show a {chirality.side} hand (fingers on the "
-                        f"{model.side} hand's dorsal side in {100 * chirality.dorsal_share:.0f}% of "
-                        f"{chirality.frames} frames); fit it with the {chirality.side} model, or check the "
-                        "keypoint map's sides")
+    hands = () if chirality is None else (chirality,) if isinstance(chirality, Chirality) else chirality
+    for hand in hands if config.check_chirality else ():
+        if hand.side not in (None, hand.expected):
+            fix = (f"fit it with the {hand.side} model" if len(model.sides) == 1
+                   else "the detector may have swapped the hands")
+            warnings.append(f"chirality: the {hand.expected} hand's keypoints show a {hand.side} hand "
+                            f"(fingers on the {hand.expected} hand's dorsal side in "
+                            f"{100 * hand.dorsal_share:.0f}% of {hand.frames} frames); {fix}, or check "
+                            "the keypoint map's sides")
     return tuple(warnings)
 
 

@@ -158,15 +158,15 @@ class Keypoints2D:
     def to_markers(self, model: "ArmHandModel", keypoint_map: KeypointMap | str) -> "Keypoints2D":
         """Rename and reorder into the model's markers: (C, F, model.n_markers, 3).
 
-        The map's correspondence for the model's side is used (``model.side``), so a left-arm
-        model takes the left arm's keypoints. Markers without an input keypoint in the map (or
-        absent from these keypoints) are missing.
+        The map's correspondence for the model's side is used (:meth:`KeypointMap.for_model`), so
+        a left-arm model takes the left arm's keypoints and the two-arm model both sides'. Markers
+        without an input keypoint in the map (or absent from these keypoints) are missing.
 
         Raises:
             ValueError: if none of the map's input keypoints for that side are present.
         """
         kmap = load_keypoint_map(keypoint_map) if isinstance(keypoint_map, str) else keypoint_map
-        mapping = kmap.for_side(model.side)
+        mapping = kmap.for_model(model)
         index = {n: i for i, n in enumerate(self.keypoint_names)}
         marker_names = model.marker_names
         out = np.full((self.n_cameras, self.n_frames, len(marker_names), 3), np.nan)

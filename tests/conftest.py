@@ -20,6 +20,11 @@ def left_model():
     return load_model("left")
 
 
+@pytest.fixture(scope="session")
+def both_model():
+    return load_model("both")
+
+
 @pytest.fixture
 def shared_data():
     """The public recordings in ../shared/data (skipped with the reason when absent)."""

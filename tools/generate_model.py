@@ -1,4 +1,4 @@
-"""Render the model's parameter table into arm_hand_right.sdf and arm_hand_left.sdf (drakehand/model/data/).
+"""Render the model's parameter table into arm_hand_{right,left,both}.sdf (drakehand/model/data/).
 
 Usage: python tools/generate_model.py [--check]
   --check  exit 1 (and write nothing) if the committed files differ from the table.
@@ -18,6 +18,7 @@ def rendered_models() -> dict[str, str]:
     return {
         "arm_hand_right.sdf": right.to_sdformat(),
         "arm_hand_left.sdf": right.mirrored().to_sdformat(),
+        "arm_hand_both.sdf": right.bilateral_table().to_sdformat(),
     }
 
 

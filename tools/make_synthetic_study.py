@@ -19,10 +19,11 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out")
     parser.add_argument("--participants", type=int, default=6)
-    parser.add_argument("--tasks", nargs="+", default=list(synthetic.TASKS), choices=synthetic.TASKS)
+    parser.add_argument("--tasks", nargs="+", default=list(synthetic.TASKS), choices=synthetic.ALL_TASKS,
+                        help="tasks (bottle_cap, ball_pass and lock_and_key need --side both)")
     parser.add_argument("--recordings", type=int, default=1, help="recordings per task")
     parser.add_argument("--duration", type=float, default=15.0)
-    parser.add_argument("--side", choices=("right", "left"), default="right")
+    parser.add_argument("--side", choices=("right", "left", "both"), default="right")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     model = load_model(args.side)

@@ -19,6 +19,7 @@ from drakehand.model import ArmHandModel
 from drakehand.model.chirality import hand_chirality
 from drakehand.model.observability import held_coordinates, held_scales, observed_markers
 from drakehand.result import Reconstruction, SolverReport, status_summary
+from drakehand.side_assignment import assign_sides, swap_groups
 from drakehand.two_stage import TwoStageConfig, fit_two_stage
 from drakehand.two_stage.triangulation import triangulate
 
@@ -63,16 +64,6 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
     recordings = dict(recordings)
     for name, keypoints in recordings.items():
         recordings[name], screening[name] = keypoints.screened(rig)
-    # What the keypoints do not determine is held (drakehand.model.observability): coordinates no
-    # keypoint measures at their neutral value, those held for trading against others at the
-    # initialisation's estimate (its median over the recording).
-    observed = {name: observed_markers(kp, min_confidence=config.min_confidence) for name, kp in recordings.items()}
-    holds = [held_coordinates(model, model.default_scales(), model.default_offsets(), markers, at_neutral=True)
-             for markers in observed.values()]
-    held = [h for h, _ in holds]
-    unmeasured = held_scales(model, model.default_scales(), model.default_offsets(),
-                             sorted(set().union(*observed.values())), np.logical_and.reduce(held))
-    problem = EndToEndProblem(model, rig, recordings, config, held=held, held_scales=unmeasured)
     start = time.perf_counter()
     with threadpool_limits(limits=1):
         if initial is None:
@@ -81,6 +72,12 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
             initial = fit_two_stage(model, rig, recordings, two_stage_config or TwoStageConfig(),
                                     participant=participant, health=health)
         init_seconds = time.perf_counter() - start
+        two_arms = config.undo_side_swaps and bool(swap_groups(model, next(iter(recordings.values())).keypoint_names))
+        if two_arms:  # left-right label swaps undone against the initialisation's markers
+            solved = {f.name: np.where(f.frame_ok[:, None], f.coordinates, np.nan) for f in initial.recordings}
+            recordings, swaps = _undo_side_swaps(model, rig, recordings, solved, initial.scales,
+                                                 initial.offsets, two_stage_config)
+        problem, holds, unmeasured = _problem(model, rig, recordings, config)
         q0, weak = _initial_trajectories(model, problem, initial)
         neutral = model.neutral_coordinates()
         for q, (mask, at_neutral) in zip(q0, holds):
@@ -98,6 +95,20 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                             f"initialisation did not solve: {', '.join(weak)}")
         outcome: SolverOutcome = _SOLVE[config.solver](problem, q0, scales0, offsets0,
                                                        verbose=verbose)
+        if two_arms:  # and once more against the fit's own markers: refit where labels changed
+            fitted = {rec.name: q for rec, q in zip(problem.recordings, outcome.q)}
+            relabelled, more = _undo_side_swaps(model, rig, recordings, fitted, outcome.scales,
+                                                outcome.offsets, two_stage_config)
+            if sum(int(n.sum()) for n in more.values()):
+                recordings = relabelled
+                swaps = {name: swaps[name] + more[name] for name in swaps}
+                problem, holds, unmeasured = _problem(model, rig, recordings, config)
+                outcome = _SOLVE[config.solver](problem, outcome.q, outcome.scales, outcome.offsets,
+                                                verbose=verbose)
+                messages.append(f"refitted after {sum(int(n.sum()) for n in more.values())} more "
+                                "left-right label swaps were undone")
+            for name in recordings:
+                screening[name]["n_side_swaps"] = swaps[name]
     messages.append(outcome.message)
     verdict = SolverVerdict.from_history(outcome.converged, f"{config.solver}: {outcome.message}",
                                          outcome.history, health)
@@ -113,7 +124,8 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
         points = triangulate(rig, rec.keypoints, (two_stage_config or TwoStageConfig()).triangulation).points
         fits.append(with_warnings(fit, plausibility_warnings(
             model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,
-            chirality=hand_chirality(model, points, rec.keypoints.keypoint_names), config=health)))
+            chirality=[hand_chirality(model, points, rec.keypoints.keypoint_names, side)
+                       for side in model.sides], config=health)))
     report = SolverReport(solver=config.solver, status=f"{outcome.status}; {status_summary(fits)}",
                           iterations=outcome.iterations, final_cost=outcome.final_cost,
                           seconds=time.perf_counter() - start, converged=outcome.converged,
@@ -122,6 +134,43 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                           scale_group_names=model.scale_group_names, scales=outcome.scales,
                           marker_names=model.marker_names, offsets=outcome.offsets,
                           recordings=tuple(fits), report=report)
+
+
+def _problem(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
+             config: EndToEndConfig):
+    """The problem, with what the keypoints do not determine held (drakehand.model.observability):
+    coordinates no keypoint measures at their neutral value, those held for trading against others
+    at the initialisation's estimate (its median over the recording). Returns (problem, holds per
+    recording as (held, at_neutral), held scales)."""
+    observed = {name: observed_markers(kp, min_confidence=config.min_confidence) for name, kp in recordings.items()}
+    holds = [held_coordinates(model, model.default_scales(), model.default_offsets(), markers, at_neutral=True)
+             for markers in observed.values()]
+    held = [h for h, _ in holds]
+    unmeasured = held_scales(model, model.default_scales(), model.default_offsets(),
+                             sorted(set().union(*observed.values())), np.logical_and.reduce(held))
+    return EndToEndProblem(model, rig, recordings, config, held=held, held_scales=unmeasured), holds, unmeasured
+
+
+def _undo_side_swaps(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
+                     trajectories: Mapping[str, np.ndarray], scales: np.ndarray, offsets: np.ndarray,
+                     two_stage_config: TwoStageConfig | None):
+    """Keypoints relabelled where a camera's sides are swapped against the model markers of
+    ``trajectories`` (name -> (F, n_coordinates), NaN rows unsolved: there the keypoints' own
+    triangulation predicts), and per recording the (F,) count of swaps undone per frame."""
+    out, swaps = {}, {}
+    for name, keypoints in recordings.items():
+        names = list(keypoints.keypoint_names)
+        predicted = triangulate(rig, keypoints, (two_stage_config or TwoStageConfig()).triangulation).points
+        q = trajectories.get(name)
+        if q is not None:
+            solved = np.isfinite(q).all(axis=1)
+            markers = model.marker_kinematics(np.nan_to_num(q), scales, offsets, markers=names,
+                                              with_jacobians=False).positions
+            predicted = np.where(solved[:, None, None], markers, predicted)
+        assignment = assign_sides(model, rig, keypoints, predicted)
+        out[name] = assignment.keypoints
+        swaps[name] = sum(s.sum(axis=0) for s in assignment.swapped.values()).astype(float)
+    return out, swaps
 
 
 def _initial_trajectories(model: ArmHandModel, problem: EndToEndProblem, initial: Reconstruction

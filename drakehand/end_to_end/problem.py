@@ -76,6 +76,9 @@ class EndToEndConfig:
             second differences taken on the control points); "bspline" needs solver "lm".
         max_iterations: solver iterations.   function_tolerance: relative cost change to stop.
         initialization: "two_stage" (triangulation + IK + its scales) or "given" (caller's guess).
+        undo_side_swaps: with two arms, undo a camera's left-right label swaps against the
+            initialisation's markers, and again against the fit's own, refitting where labels
+            changed (``drakehand.side_assignment``).
     """
 
     min_confidence: float = 0.25
@@ -95,6 +98,7 @@ class EndToEndConfig:
     max_iterations: int = 100
     function_tolerance: float = 1e-7
     initialization: str = "two_stage"
+    undo_side_swaps: bool = True
 
     def __post_init__(self):
         if self.solver not in SOLVERS:

@@ -39,6 +39,41 @@ class KeypointMap:
             raise ValueError(f"side: expected 'right' or 'left', got {side!r}")
         return self.right if side == "right" else self.left
 
+    def for_model(self, model) -> dict[str, str]:
+        """model marker -> input keypoint for every marker of ``model`` the map observes.
+
+        A one-arm model takes its side's correspondence; the two-arm model takes each marker's
+        side's correspondence of its one-arm name (``wrist_l`` <- ``[left].wrist``), and a shared
+        thorax marker the keypoint both sides name.
+
+        Raises:
+            ValueError: if two markers would take one input keypoint (a convention that names
+                one arm only, such as paper28, used with the two-arm model), or the sides name
+                different keypoints for a shared marker.
+        """
+        if model.side != "both":
+            return {m: k for m, k in self.for_side(model.side).items() if m in model.marker_names}
+        out: dict[str, str] = {}
+        for name, side, base in zip(model.marker_names, model.marker_sides, model.marker_base_names):
+            if side:
+                source = self.for_side(side).get(base)
+            else:
+                right, left = self.right.get(base), self.left.get(base)
+                if right is not None and left is not None and right != left:
+                    raise ValueError(f"keypoint map '{self.name}': [right].{base} = '{right}' and "
+                                     f"[left].{base} = '{left}' differ for the shared marker '{name}'")
+                source = right if right is not None else left
+            if source is not None:
+                out[name] = source
+        taken: dict[str, str] = {}
+        for marker, source in out.items():
+            if source in taken:
+                raise ValueError(f"keypoint map '{self.name}': markers '{taken[source]}' and '{marker}' "
+                                 f"would both take keypoint '{source}': it names one arm's keypoints "
+                                 "only; for both arms use a convention naming each side's")
+            taken[source] = marker
+        return out
+
     @classmethod
     def from_toml(cls, path: str | Path) -> "KeypointMap":
         """Read a map file; raises ValueError naming the file and field on any inconsistency."""

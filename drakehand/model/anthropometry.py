@@ -33,23 +33,35 @@ def ratio_prior_rows(model: ArmHandModel, priors: Mapping[str, float]) -> tuple[
     """The ratio priors as linear residuals on the scales, A s - b (b = 0): the row of "a/b" with
     standard deviation sd is (s_a - s_b) / sd, the ratio's deviation from 1 linearised at s = 1.
 
+    Keys name one-arm scale groups ("forearm/upper_arm") or the model's own: on the two-arm model
+    a prior holds on each side ("forearm_r/upper_arm_r", "forearm_l/upper_arm_l"), once where both
+    groups are shared ("fingers/hand").
+
     Returns:
-        A: (n_priors, n_scale_groups);  b: (n_priors,) zeros.
+        A: (n_rows, n_scale_groups);  b: (n_rows,) zeros.
 
     Raises:
         ValueError: for a key that is not "group/group" of the model's scale groups, or sd <= 0.
     """
     groups = list(model.scale_group_names)
-    A = np.zeros((len(priors), len(groups)))
-    for row, (key, sd) in enumerate(priors.items()):
+    rows: dict[tuple[int, int], float] = {}
+    for key, sd in priors.items():
         parts = key.split("/")
-        if len(parts) != 2 or not all(p in groups for p in parts) or parts[0] == parts[1]:
+        if len(parts) != 2 or parts[0] == parts[1]:
             raise ValueError(f"ratio prior '{key}': expected 'group/group' of two of {groups}")
         if not sd > 0:
             raise ValueError(f"ratio prior '{key}': expected a standard deviation > 0, got {sd}")
-        A[row, groups.index(parts[0])] = 1.0 / sd
-        A[row, groups.index(parts[1])] = -1.0 / sd
-    return A, np.zeros(len(priors))
+        for side in model.sides:
+            try:
+                a, b = (p if p in groups else model.scale_group_name(side, p) for p in parts)
+            except ValueError:
+                raise ValueError(f"ratio prior '{key}': expected 'group/group' of two of {groups}"
+                                 ) from None
+            rows.setdefault((groups.index(a), groups.index(b)), float(sd))
+    A = np.zeros((len(rows), len(groups)))
+    for row, ((a, b), sd) in enumerate(rows.items()):
+        A[row, a], A[row, b] = 1.0 / sd, -1.0 / sd
+    return A, np.zeros(len(rows))
 
 
 def adult_scale_range() -> tuple[float, float]:

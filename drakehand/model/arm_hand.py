@@ -31,7 +31,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import FixedOffsetFrame, RpyFloatingJoint
 
 from drakehand.model.data_files import sdf_path as shipped_sdf_path
-from drakehand.model.table import ModelTable
+from drakehand.model.table import SIDE_SUFFIX, ModelTable
 
 MARKER_FRAME_PREFIX = "marker_"
 _IDENTITY_TOLERANCE = 1e-9
@@ -145,6 +145,25 @@ class ArmHandModel:
             plant.GetFrameByName(MARKER_FRAME_PREFIX + m.name, self.model_instance)
             for m in table.markers
         )
+        # Which arm each entry belongs to ("" for the shared thorax) and its one-arm name: the
+        # two-arm model says so per entry; in a one-arm model everything off the root is its side.
+        root = table.segments[0].name
+        one_arm = table.side != "both"
+        segment_side = {s.name: ("" if s.name == root else table.side) if one_arm else s.side
+                        for s in table.segments}
+        self.sides: tuple[str, ...] = table.sides
+        self.coordinate_sides: tuple[str, ...] = tuple(
+            "" if c.group == self.base_group else (table.side if one_arm else c.side)
+            for c in table.coordinates)
+        self.coordinate_base_names: tuple[str, ...] = tuple(c.base or c.name for c in table.coordinates)
+        self.marker_sides: tuple[str, ...] = tuple(segment_side[m.body] if one_arm else m.side
+                                                   for m in table.markers)
+        self.marker_base_names: tuple[str, ...] = tuple(m.base or m.name for m in table.markers)
+        self.scale_group_sides: tuple[str, ...] = table.scale_group_sides or tuple(
+            "" if all(s.name == root for s in table.segments if s.group == g) else table.side
+            for g in table.scale_groups)
+        self.scale_group_base_names: tuple[str, ...] = tuple(
+            table.scale_group_base(g) for g in table.scale_groups)
         self._compile_tree()
 
     # ------------------------------------------------------------------------------------------
@@ -182,7 +201,60 @@ class ArmHandModel:
 
     @property
     def side(self) -> str:
+        """"right", "left", or "both" (the two-arm model); see :attr:`sides`."""
         return self.table.side
+
+    def marker_name(self, side: str, base: str) -> str:
+        """The model's marker that is one-arm marker ``base`` (e.g. "wrist") on ``side``; shared
+        thorax markers ("sternum") are found from either side.
+
+        Raises:
+            ValueError: if the model has no such marker on that side.
+        """
+        return self._name_on_side(self.marker_names, self.marker_sides, self.marker_base_names,
+                                  side, base, "marker")
+
+    def coordinate_name(self, side: str, base: str) -> str:
+        """The model's coordinate that is one-arm coordinate ``base`` (e.g. "elbow_flexion") on
+        ``side``; thorax coordinates are found from either side."""
+        return self._name_on_side(self.coordinate_names, self.coordinate_sides,
+                                  self.coordinate_base_names, side, base, "coordinate")
+
+    def segment_name(self, side: str, base: str) -> str:
+        """The model's segment (a plant body) that is one-arm segment ``base`` (e.g. "hand") on
+        ``side``; the shared thorax from either side."""
+        segments = self.table.segments
+        one_arm = self.table.side != "both"
+        return self._name_on_side([s.name for s in segments],
+                                  [(self.side if one_arm else s.side) if s is not segments[0] else ""
+                                   for s in segments],
+                                  [s.base or s.name for s in segments], side, base, "segment")
+
+    def scale_group_name(self, side: str, base: str) -> str:
+        """The model's scale group that is one-arm group ``base`` (e.g. "forearm") on ``side``
+        (shared groups such as "hand" in the two-arm model from either side)."""
+        return self._name_on_side(self.scale_group_names, self.scale_group_sides,
+                                  self.scale_group_base_names, side, base, "scale group")
+
+    def side_groups(self, side: str, groups: Sequence[str]) -> tuple[str, ...]:
+        """The coordinate groups of ``side`` that are the one-arm groups ``groups`` (e.g. "arm",
+        "wrist" -> "arm_r", "wrist_r"); the base group stays itself."""
+        out = []
+        for base in groups:
+            found = {self.coordinate_group_of[i] for i in range(self.n_coordinates)
+                     if self.coordinate_sides[i] in (side, "") and _one_arm_group(self.table, i) == base}
+            if not found:
+                raise ValueError(f"no coordinate group '{base}' on the {side} side; expected some "
+                                 f"of {sorted({_one_arm_group(self.table, i) for i in range(self.n_coordinates)})}")
+            out += sorted(found)
+        return tuple(out)
+
+    @staticmethod
+    def _name_on_side(names, sides, bases, side: str, base: str, kind: str) -> str:
+        for name, s, b in zip(names, sides, bases):
+            if b == base and s in (side, ""):
+                return name
+        raise ValueError(f"no {kind} '{base}' on the {side} side of the model")
 
     def coordinate_index(self, names: str | Sequence[str]) -> np.ndarray | int:
         """Index of one coordinate name, or an array of indices for a sequence of names."""
@@ -342,6 +414,30 @@ class ArmHandModel:
         d_s[:, np.arange(M), :, self._marker_group[selected]] += own.transpose(1, 0, 2)
         return MarkerKinematics(names, positions, d_q, d_s, R_m)
 
+    def body_poses(self, q: np.ndarray, scales: np.ndarray | None = None,
+                   bodies: Sequence[str] = ()) -> tuple[np.ndarray, np.ndarray]:
+        """World poses of segments (plant bodies) for a batch of frames.
+
+        Args:
+            q: (F, n_coordinates) coordinates.   scales: (n_scale_groups,), default ones.
+            bodies: segment names (e.g. ``model.segment_name("left", "hand")``).
+
+        Returns:
+            R_WB (F, B, 3, 3) and p_WB (F, B, 3) m.
+        """
+        q = np.atleast_2d(self._check_coordinates(q))
+        scales, _ = self._check_parameters(self.default_scales() if scales is None else scales,
+                                           self.default_offsets())
+        unknown = [b for b in bodies if b not in self._compiled_body]
+        if unknown:
+            raise ValueError(f"unknown segment(s) {unknown}")
+        R_W, p_W, *_ = self._forward(self.plant_positions_from_coordinates(q), scales)
+        index = [self._compiled_body[b] for b in bodies]
+        F = q.shape[0]
+        if not index:
+            return np.zeros((F, 0, 3, 3)), np.zeros((F, 0, 3))
+        return np.stack([R_W[k] for k in index], axis=1), np.stack([p_W[k] for k in index], axis=1)
+
     # ------------------------------------------------------------------------------------------
     def _forward(self, qp: np.ndarray, scales: np.ndarray):
         """Batched forward kinematics over the compiled tree.
@@ -451,6 +547,7 @@ class ArmHandModel:
                 revolute_coordinate.append(-1)
         self._joints = records
         self._n_bodies = len(body_index)
+        self._compiled_body = {plant.get_body(i).name(): k for i, k in body_index.items()}
         self._revolute_coordinate = np.array(revolute_coordinate)
         self._joint_group = np.array([r.group for r in records])
 
@@ -552,23 +649,38 @@ class _ThoraxColumns:
 
 
 def load_model(side: str = "right", *, table_path: str | Path | None = None,
-               sdf_path: str | Path | None = None) -> ArmHandModel:
+               sdf_path: str | Path | None = None,
+               shared_scale_groups: Sequence[str] | None = None) -> ArmHandModel:
     """Load the arm + hand model.
 
     Args:
-        side: "right" or "left" (the mirror image, same coordinate names and signs).
+        side: "right" or "left" (the mirror image, same coordinate names and signs), or "both":
+            both arms on one thorax (6 thorax + 2 x 28 coordinates; names ``<one-arm name>_r`` /
+            ``_l``, see :meth:`ModelTable.bilateral_table`).
         table_path: a parameter table (default: the shipped ``arm_hand_parameters.toml``).
         sdf_path: the SDFormat file (default: the shipped ``arm_hand_<side>.sdf``).
+        shared_scale_groups: "both" only: scale groups with one scale for both sides (default the
+            table's ``[bilateral].shared_scale_groups``, hand and fingers); ``()`` for one per side.
     """
-    if side not in ("right", "left"):
-        raise ValueError(f"side: expected 'right' or 'left', got {side!r}")
+    if side not in ("right", "left", "both"):
+        raise ValueError(f"side: expected 'right', 'left' or 'both', got {side!r}")
+    if shared_scale_groups is not None and side != "both":
+        raise ValueError("shared_scale_groups: only the two-arm model (side='both') shares scales")
     table = ModelTable.from_toml(table_path)
-    if table.side != side:
+    if side == "both":
+        table = table.bilateral_table(shared_scale_groups)
+    elif table.side != side:
         table = table.mirrored()
     return ArmHandModel(table, sdf_path or shipped_sdf_path(side))
 
 
 # -------------------------------------------------------------------------------------------------
+def _one_arm_group(table: ModelTable, i: int) -> str:
+    """The one-arm name of coordinate i's group ("arm_r" -> "arm")."""
+    c = table.coordinates[i]
+    return c.group[: -len(SIDE_SUFFIX[c.side])] if c.side else c.group
+
+
 def _coordinate_limits(table: ModelTable) -> tuple[np.ndarray, np.ndarray]:
     lower, upper = [], []
     for c in table.coordinates:

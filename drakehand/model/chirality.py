@@ -34,37 +34,53 @@ class Chirality:
         palmar_share, dorsal_share: of the frames evaluated, those whose fingers lie on the palmar /
             dorsal side of the model's hand (> 5 mm off the palm plane).
         frames: frames evaluated (palm and at least four finger points seen).
+        expected: the model's hand these keypoints are labelled as ("right" or "left").
     """
 
     side: str | None
     palmar_share: float
     dorsal_share: float
     frames: int
+    expected: str = "right"
 
 
-def hand_chirality(model: ArmHandModel, points: np.ndarray, marker_names: Sequence[str]) -> Chirality:
-    """The hand (F, M, 3) marker positions (m, NaN = missing) show, read against ``model``'s side."""
+def hand_chirality(model: ArmHandModel, points: np.ndarray, marker_names: Sequence[str],
+                   side: str | None = None) -> Chirality:
+    """The hand (F, M, 3) marker positions (m, NaN = missing) of the model's ``side`` show (default:
+    a one-arm model's own side; the two-arm model needs one)."""
+    if side is None:
+        if len(model.sides) != 1:
+            raise ValueError("side: the two-arm model has two hands; name one ('right' or 'left')")
+        side = model.sides[0]
     names = list(marker_names)
-    if not all(n in names for n in PALM):
-        return Chirality(None, 0.0, 0.0, 0)
-    fingers = [n for n in FINGER_POINTS if n in names]
-    palmar = _palmar_sign(model)
-    depth = _finger_depth(points[:, [names.index(n) for n in PALM]], points[:, [names.index(n) for n in fingers]])
+    palm = [_on_side(model, side, n) for n in PALM]
+    if not all(n in names for n in palm):
+        return Chirality(None, 0.0, 0.0, 0, side)
+    fingers = [m for m in (_on_side(model, side, n) for n in FINGER_POINTS) if m in names]
+    palmar = _palmar_sign(model, side)
+    depth = _finger_depth(points[:, [names.index(n) for n in palm]], points[:, [names.index(n) for n in fingers]])
     depth = palmar * depth
     evaluated = np.isfinite(depth)
     n = int(evaluated.sum())
     if n == 0:
-        return Chirality(None, 0.0, 0.0, 0)
+        return Chirality(None, 0.0, 0.0, 0, side)
     palmar_share = float((depth[evaluated] > _MIN_DEPTH_M).mean())
     dorsal_share = float((depth[evaluated] < -_MIN_DEPTH_M).mean())
-    side = None
+    shown = None
     if n >= _MIN_FRAMES:
-        other = "left" if model.side == "right" else "right"
+        other = "left" if side == "right" else "right"
         if palmar_share >= _MIN_SHARE and palmar_share >= _DOMINANCE * dorsal_share:
-            side = model.side
+            shown = side
         elif dorsal_share >= _MIN_SHARE and dorsal_share >= _DOMINANCE * palmar_share:
-            side = other
-    return Chirality(side, palmar_share, dorsal_share, n)
+            shown = other
+    return Chirality(shown, palmar_share, dorsal_share, n, side)
+
+
+def _on_side(model: ArmHandModel, side: str, base: str) -> str:
+    try:
+        return model.marker_name(side, base)
+    except ValueError:
+        return ""
 
 
 def _finger_depth(palm: np.ndarray, fingers: np.ndarray) -> np.ndarray:
@@ -82,15 +98,16 @@ def _finger_depth(palm: np.ndarray, fingers: np.ndarray) -> np.ndarray:
     return out
 
 
-def _palmar_sign(model: ArmHandModel) -> float:
-    """+1 when the model's flexed fingers lie along (index - wrist) x (little - wrist), else -1.
+def _palmar_sign(model: ArmHandModel, side: str) -> float:
+    """+1 when the flexed fingers of the model's ``side`` lie along (index - wrist) x (little -
+    wrist), else -1.
 
     Every digit coordinate at half its upper limit: flexions at 45-50 degrees, abductions at a
     few degrees (they move the fingers within the palm plane's side, not across it)."""
     q = model.neutral_coordinates()
     digits = model.coordinates_in(*model.digit_groups)
     q[digits] = 0.5 * model.upper_limits[digits]
-    names = list(PALM) + list(FINGER_POINTS)
+    names = [model.marker_name(side, n) for n in PALM + FINGER_POINTS]
     positions = model.marker_kinematics(q[None], model.default_scales(), model.default_offsets(),
                                         markers=names, with_jacobians=False).positions
     depth = _finger_depth(positions[:, :3], positions[:, 3:])[0]

@@ -11,7 +11,7 @@ from importlib import resources
 from pathlib import Path
 
 PARAMETER_TABLE = "arm_hand_parameters.toml"
-MODEL_VARIANTS = ("right", "left")
+MODEL_VARIANTS = ("right", "left", "both")
 
 
 def data_dir() -> Path:
@@ -34,7 +34,7 @@ def parameter_table_path() -> Path:
 
 
 def sdf_path(variant: str) -> Path:
-    """The generated SDFormat file of a model variant ("right" or "left")."""
+    """The generated SDFormat file of a model variant ("right", "left" or "both" arms)."""
     if variant not in MODEL_VARIANTS:
         raise ValueError(f"variant: expected one of {list(MODEL_VARIANTS)}, got {variant!r}")
     return data_dir() / f"arm_hand_{variant}.sdf"

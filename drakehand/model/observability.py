@@ -49,7 +49,7 @@ def hold_order(model: ArmHandModel, markers: Sequence[str] = ()) -> np.ndarray:
     first instead: the floating base then carries the hand, which it can place anywhere, while a
     held thorax would leave the hand only the poses the arm's joint limits reach."""
     base = list(model.base_rotation_index) + list(model.base_translation_index)
-    group_of = {s.name: s.group for s in model.table.segments}
+    group_of = {s.name: model.table.scale_group_base(s.group) for s in model.table.segments}
     body_of = {m.name: m.body for m in model.table.markers}
     hand_only = len(markers) > 0 and all(group_of[body_of[m]] in _HAND_GROUPS for m in markers)
     if hand_only:
@@ -95,7 +95,7 @@ def held_coordinates(model: ArmHandModel, scales: np.ndarray, offsets: np.ndarra
     q = generic_pose(model) if q is None else np.asarray(q, float)
     kinematics = model.marker_kinematics(q, scales, offsets, markers=list(markers))
     J = kinematics.d_coordinates.reshape(-1, model.n_coordinates)  # (M * 3, n)
-    group_of = {s.name: s.group for s in model.table.segments}
+    group_of = {s.name: model.table.scale_group_base(s.group) for s in model.table.segments}
     body_of = {m.name: m.body for m in model.table.markers}
     noise = np.repeat([_HAND_NOISE_M if group_of[body_of[name]] in _HAND_GROUPS else _BODY_NOISE_M
                        for name in markers], 3)

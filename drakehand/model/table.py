@@ -34,6 +34,8 @@ class CoordinateSpec:
     meaning: str
     limits_source: str
     axis: tuple[float, float, float] | None = None  # in the joint frame; None for the thorax
+    side: str = ""  # "right" | "left" in the two-arm model; "" when shared or in a one-arm model
+    base: str = ""  # the one-arm model's name of a two-arm model's entry ("" = ``name``)
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,8 @@ class CoupledJointSpec:
     offset: float
     meaning: str
     source: str
+    side: str = ""
+    base: str = ""
 
 
 @dataclass(frozen=True)
@@ -63,6 +67,8 @@ class SegmentSpec:
     capsules: tuple = ()  # ((from xyz), (to xyz), radius)
     ellipsoids: tuple = ()  # ((center xyz), (radii xyz))
     spheres: tuple = ()  # ((center xyz), radius)
+    side: str = ""
+    base: str = ""
 
 
 @dataclass(frozen=True)
@@ -72,6 +78,31 @@ class MarkerSpec:
     name: str
     body: str
     position: tuple[float, float, float]
+    side: str = ""
+    base: str = ""
+
+
+@dataclass(frozen=True)
+class BilateralSpec:
+    """How the two-arm model is made from a one-arm table (``[bilateral]``).
+
+    Attributes:
+        shared_segments: segments both arms hang from (the thorax), kept once.
+        lateral_markers: markers on shared segments that each side has (e.g. the hip), kept once
+            per side, the other side's at the mirror image.
+        dropped_markers: the one-arm model's stand-ins for the other side (e.g. ``shoulder_other``
+            on the thorax), left out: the other arm's own markers replace them.
+        shared_scale_groups: scale groups with one scale for both sides by default (the hand and
+            the fingers of one person are alike); the others get one scale per side.
+    """
+
+    shared_segments: tuple[str, ...]
+    lateral_markers: tuple[str, ...]
+    dropped_markers: tuple[str, ...]
+    shared_scale_groups: tuple[str, ...]
+
+
+SIDE_SUFFIX = {"right": "_r", "left": "_l"}  # the two-arm model's names: one-arm name + suffix
 
 
 @dataclass(frozen=True)
@@ -79,7 +110,7 @@ class ModelTable:
     """The whole parameter table. See ``arm_hand_parameters.toml`` for the conventions."""
 
     name: str
-    side: str
+    side: str  # "right" | "left" | "both"
     scale_groups: tuple[str, ...]
     floating_base: tuple[str, ...]  # the root's RpyFloatingJoint: roll, pitch, yaw, x, y, z
     digit_groups: tuple[str, ...]  # coordinate groups of the digits, thumb first
@@ -87,6 +118,9 @@ class ModelTable:
     coupled_joints: tuple[CoupledJointSpec, ...]
     segments: tuple[SegmentSpec, ...]
     markers: tuple[MarkerSpec, ...]
+    bilateral: BilateralSpec | None = None  # one-arm tables: how to make the two-arm one
+    scale_group_sides: tuple[str, ...] = ()  # two-arm tables: per scale group, its side or ""
+    scale_group_bases: tuple[str, ...] = ()  # two-arm tables: per scale group, its one-arm name
     source_path: str = field(default="", compare=False)
 
     # ----------------------------------------------------------------------------------------
@@ -111,6 +145,7 @@ class ModelTable:
             coupled_joints=tuple(_read_coupled(t) for t in root.table_list("coupled_joints")),
             segments=tuple(_read_segment(t) for t in root.table_list("segments")),
             markers=tuple(_read_marker(t) for t in root.table_list("markers")),
+            bilateral=_read_bilateral(root.table("bilateral")) if "bilateral" in root else None,
             source_path=str(path),
         )
         model.finish()
@@ -180,6 +215,23 @@ class ModelTable:
                 raise ValueError(
                     f"{where}: markers '{marker.name}'.body: expected a segment, got '{marker.body}'"
                 )
+        if self.bilateral is not None:
+            b = self.bilateral
+            for key, names, known in (
+                    ("shared_segments", b.shared_segments, seen),
+                    ("lateral_markers", b.lateral_markers, set(self.marker_names)),
+                    ("dropped_markers", b.dropped_markers, set(self.marker_names)),
+                    ("shared_scale_groups", b.shared_scale_groups, set(self.scale_groups))):
+                unknown = sorted(set(names) - known)
+                if unknown:
+                    raise ValueError(f"{where}: [bilateral].{key}: {unknown} are not in the model")
+            if self.segments[0].name not in b.shared_segments:
+                raise ValueError(f"{where}: [bilateral].shared_segments: expected the root segment "
+                                 f"'{self.segments[0].name}' among them")
+            body_of = {m.name: m.body for m in self.markers}
+            off = [m for m in b.lateral_markers + b.dropped_markers if body_of[m] not in b.shared_segments]
+            if off:
+                raise ValueError(f"{where}: [bilateral]: markers {off} are not on a shared segment")
 
     # ----------------------------------------------------------------------------------------
     @property
@@ -201,6 +253,18 @@ class ModelTable:
             if segment.name not in parents and segment.joints and segment.joints[-1] in own:
                 out.append(segment.joints[-1])
         return tuple(out)
+
+    @property
+    def sides(self) -> tuple[str, ...]:
+        """The arms this table models: ("right",), ("left",) or ("right", "left")."""
+        return ("right", "left") if self.side == "both" else (self.side,)
+
+    def scale_group_base(self, group: str) -> str:
+        """The one-arm name of a scale group (``upper_arm_r`` -> ``upper_arm``; itself in a one-arm
+        table)."""
+        if not self.scale_group_bases:
+            return group
+        return self.scale_group_bases[self.scale_groups.index(group)]
 
     def segment(self, name: str) -> SegmentSpec:
         for segment in self.segments:
@@ -255,6 +319,8 @@ class ModelTable:
             )
             for s in self.segments
         )
+        if self.side == "both":
+            raise ValueError("mirrored: the two-arm model is its own mirror image")
         return replace(
             self,
             side="left" if self.side == "right" else "right",
@@ -263,6 +329,103 @@ class ModelTable:
             segments=segments,
             markers=tuple(replace(m, position=point(m.position)) for m in self.markers),
         )
+
+    def bilateral_table(self, shared_scale_groups: Sequence[str] | None = None) -> "ModelTable":
+        """The two-arm model: both arms (this table and its mirror image) on one thorax.
+
+        The shared segments (``[bilateral].shared_segments``: the thorax) and their markers are kept
+        once, with the floating base; every other segment, joint, coordinate, coordinate group and
+        marker exists once per side, named ``<one-arm name>_r`` / ``_l`` (see :data:`SIDE_SUFFIX`)
+        and carrying its ``side`` and one-arm name (``base``). Limits and couplings are the one-arm
+        model's, mirrored as in :meth:`mirrored`.
+
+        Args:
+            shared_scale_groups: scale groups with one scale for both sides (default
+                ``[bilateral].shared_scale_groups``: hand and fingers); ``()`` for one per side.
+                Groups of the shared segments are always shared.
+
+        Raises:
+            ValueError: if the table has no ``[bilateral]`` section or is already two-armed.
+        """
+        where = self.source_path or "model table"
+        if self.side == "both":
+            raise ValueError(f"{where}: the table is already two-armed")
+        if self.bilateral is None:
+            raise ValueError(f"{where}: [bilateral]: expected the section that says how both arms "
+                             "share the thorax (shared_segments, lateral_markers, dropped_markers, "
+                             "shared_scale_groups)")
+        spec = self.bilateral
+        shared_groups = set(spec.shared_scale_groups if shared_scale_groups is None else shared_scale_groups)
+        unknown = sorted(shared_groups - set(self.scale_groups))
+        if unknown:
+            raise ValueError(f"shared_scale_groups: {unknown} are not scale groups of {list(self.scale_groups)}")
+        by_side = {"right": self if self.side == "right" else self.mirrored()}
+        by_side["left"] = by_side["right"].mirrored()
+        shared_segments = set(spec.shared_segments)
+        shared_groups |= {s.group for s in self.segments if s.name in shared_segments}
+        lateral_groups = {s.group for s in self.segments if s.name not in shared_segments} - shared_groups
+        shared_joints = {j for s in self.segments if s.name in shared_segments for j in s.joints}
+        shared_coordinates = set(self.floating_base) | shared_joints
+
+        def renamed(name: str, side: str, shared: set) -> str:
+            return name if name in shared else name + SIDE_SUFFIX[side]
+
+        def group(name: str, side: str) -> str:
+            return name + SIDE_SUFFIX[side] if name in lateral_groups else name
+
+        scale_groups, group_sides, group_bases = [], [], []
+        coordinates, coupled, segments, markers = [], [], [], []
+        for side, table in by_side.items():
+            for g in table.scale_groups:
+                if group(g, side) not in scale_groups:
+                    scale_groups.append(group(g, side))
+                    group_sides.append(side if g in lateral_groups else "")
+                    group_bases.append(g)
+            for c in table.coordinates:
+                if c.name in shared_coordinates:
+                    if side == "right":
+                        coordinates.append(c)
+                    continue
+                coordinates.append(replace(c, name=c.name + SIDE_SUFFIX[side],
+                                           group=c.group + SIDE_SUFFIX[side], side=side, base=c.name))
+            for c in table.coupled_joints:
+                if c.name not in shared_joints:
+                    coupled.append(replace(c, name=c.name + SIDE_SUFFIX[side],
+                                           coordinate=renamed(c.coordinate, side, shared_coordinates),
+                                           side=side, base=c.name))
+                elif side == "right":
+                    coupled.append(c)
+            for s in table.segments:
+                if s.name in shared_segments:
+                    if side == "right":
+                        segments.append(s)
+                    continue
+                segments.append(replace(
+                    s, name=s.name + SIDE_SUFFIX[side], parent=renamed(s.parent, side, shared_segments | {"world"}),
+                    group=group(s.group, side), side=side, base=s.name,
+                    joints=tuple(renamed(j, side, shared_joints) for j in s.joints)))
+            for m in table.markers:
+                if m.name in spec.dropped_markers:
+                    continue
+                if m.body in shared_segments and m.name not in spec.lateral_markers:
+                    if side == "right":
+                        markers.append(m)
+                    continue
+                markers.append(replace(m, name=m.name + SIDE_SUFFIX[side],
+                                       body=renamed(m.body, side, shared_segments), side=side, base=m.name))
+        mirror_of_shared = {s.name: s for s in by_side["left"].segments if s.name in shared_segments}
+        for s in segments:
+            if s.name in shared_segments and replace(mirror_of_shared[s.name]) != s:
+                raise ValueError(f"{where}: [bilateral].shared_segments: '{s.name}' is not symmetric "
+                                 "about the sagittal plane (its mirror image differs)")
+        table = replace(
+            self, side="both", scale_groups=tuple(scale_groups),
+            digit_groups=tuple(g + SIDE_SUFFIX[side] for side in by_side for g in self.digit_groups),
+            coordinates=tuple(coordinates), coupled_joints=tuple(coupled), segments=tuple(segments),
+            markers=tuple(markers), bilateral=None, scale_group_sides=tuple(group_sides),
+            scale_group_bases=tuple(group_bases))
+        table.validate()
+        return table
 
     # ----------------------------------------------------------------------------------------
     def to_sdformat(
@@ -299,7 +462,8 @@ class ModelTable:
         ]
         rgba = None if color is None else _fmt(color)
         for segment in self.segments:
-            lines += _segment_sdf(self, segment, scale_of, group_of, rgba)
+            lines += _segment_sdf(self, segment, scale_of, group_of,
+                                  rgba or _COLORS[self.scale_group_base(segment.group)])
         for marker, offset in zip(self.markers, offsets):
             s = scale_of[group_of[marker.body]]
             p = s * np.asarray(marker.position) + offset
@@ -373,6 +537,17 @@ def _read_marker(t: TableReader) -> MarkerSpec:
     return spec
 
 
+def _read_bilateral(t: TableReader) -> BilateralSpec:
+    spec = BilateralSpec(
+        shared_segments=tuple(t.str_list("shared_segments")),
+        lateral_markers=tuple(t.str_list("lateral_markers")),
+        dropped_markers=tuple(t.str_list("dropped_markers")),
+        shared_scale_groups=tuple(t.str_list("shared_scale_groups")),
+    )
+    t.finish()
+    return spec
+
+
 def _require_unique(where: str, field_name: str, names: list[str]) -> None:
     seen: set[str] = set()
     for name in names:
@@ -408,7 +583,7 @@ def _scale_map(groups: Sequence[str], scales) -> dict[str, float]:
     return dict(zip(groups, map(float, values)))
 
 
-def _segment_sdf(table: ModelTable, segment: SegmentSpec, scale_of, group_of, rgba=None) -> list[str]:
+def _segment_sdf(table: ModelTable, segment: SegmentSpec, scale_of, group_of, rgba: str) -> list[str]:
     s = scale_of[segment.group]
     parent_scale = scale_of.get(group_of.get(segment.parent, ""), 1.0)
     location = parent_scale * np.asarray(segment.location)
@@ -447,8 +622,7 @@ def _segment_sdf(table: ModelTable, segment: SegmentSpec, scale_of, group_of, rg
     return out
 
 
-def _visuals_sdf(segment: SegmentSpec, s: float, rgba: str | None = None) -> list[str]:
-    color = rgba or _COLORS[segment.group]
+def _visuals_sdf(segment: SegmentSpec, s: float, color: str) -> list[str]:
     out: list[str] = []
     material = f"<material><diffuse>{color}</diffuse></material>"
     for i, (a, b, r) in enumerate(segment.capsules):

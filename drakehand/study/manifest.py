@@ -5,7 +5,7 @@ Manifest (TOML; paths relative to the manifest)::
 
     [study]
     name = "my study"
-    side = "right"
+    side = "right"                     # or "left", or "both" (two arms on one thorax)
     calibration = "calibration.toml"   # default for every recording
     unit = "mm"                        # of the calibration's translations
     fps = 30.0                         # for keypoint formats that carry none
@@ -81,7 +81,7 @@ class StudyManifest:
         unit = study.choice("unit", ("m", "mm"))
         fps = study.float("fps") if "fps" in study else None
         name = study.str("name", default=path.stem)
-        side = study.choice("side", ("right", "left"), default="right")
+        side = study.choice("side", ("right", "left", "both"), default="right")
         keypoint_map = study.str("keypoint_map", default=None)
         if keypoint_map is not None and keypoint_map.endswith(".toml"):  # a map file, beside the manifest
             keypoint_map = str(base / keypoint_map)

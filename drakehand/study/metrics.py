@@ -1,7 +1,8 @@
 """Metrics of reconstructions as tidy pandas tables (one row per recording x joint / keypoint).
 
 Conventions: angles in degrees in every table, translations in metres; joint tables carry the
-coordinate's ``group`` and ``unit`` from the model, and ``held`` where a fit held the coordinate
+coordinate's ``group``, ``side`` ("right", "left"; "" for the thorax) and ``unit`` from the model,
+and ``held`` where a fit held the coordinate
 (the keypoints do not determine it). PCK counts keypoints with confidence strictly
 above ``min_confidence`` (the reference study: > 0.5) and calls a reprojected marker correct when
 its distance to the keypoint is at most ``threshold_px`` (10 px); a frame the method did not
@@ -32,8 +33,8 @@ def _joint_columns(model: ArmHandModel, i: int, *fits: RecordingFit) -> dict:
     """The columns that describe coordinate i in every joint table; ``held``: a fit held it (the
     keypoints do not determine it: not a measurement)."""
     name = model.coordinate_names[i]
-    return dict(joint=name, group=model.coordinate_group_of[i], unit=model.coordinate_units[i],
-                held=any(name in fit.held for fit in fits))
+    return dict(joint=name, group=model.coordinate_group_of[i], side=model.coordinate_sides[i],
+                unit=model.coordinate_units[i], held=any(name in fit.held for fit in fits))
 
 
 def _check_coordinates(model: ArmHandModel, result: Reconstruction) -> None:
@@ -167,9 +168,13 @@ def scale_errors(result: Reconstruction, true_scales: np.ndarray) -> pd.DataFram
 
 
 def extension_table(result: Reconstruction, hold_frames: Mapping[str, np.ndarray],
-                    tasks: Mapping[str, str], task: str = "asl_b") -> pd.DataFrame:
+                    tasks: Mapping[str, str], task: str = "asl_b", *,
+                    model: ArmHandModel | None = None) -> pd.DataFrame:
     """Deviation from full extension (flexion, deg) of DIP/PIP/MCP-level joints while the posture
-    of ``task`` is held: recording, participant, method, joint, level, flexion (mean over hold)."""
+    of ``task`` is held: recording, participant, method, joint, level, side, flexion (mean over
+    hold). ``model``: the model fitted (needed for the two-arm one: the joints of the side that
+    forms the posture, its first)."""
+    side = model.sides[0] if model is not None else ""
     rows = []
     for fit in result.recordings:
         if tasks.get(fit.name) != task or fit.name not in hold_frames:
@@ -178,10 +183,11 @@ def extension_table(result: Reconstruction, hold_frames: Mapping[str, np.ndarray
         if not hold.any():
             continue
         for level, joints in JOINT_LEVELS.items():
-            for joint in joints:
+            for one_arm in joints:
+                joint = model.coordinate_name(side, one_arm) if model is not None else one_arm
                 value = np.degrees(fit.coordinate(joint)[hold])
                 rows.append(dict(recording=fit.name, participant=result.participant,
-                                 method=result.method, joint=joint, level=level,
+                                 method=result.method, joint=joint, level=level, side=side,
                                  flexion=float(np.nanmean(value))))
     return pd.DataFrame(rows)
 

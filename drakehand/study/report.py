@@ -65,7 +65,7 @@ def compute_tables(manifest: StudyManifest, out: Path, status: dict | None = Non
         for result in available.values():
             tables["pck"].append(metrics.pck_table(model, rig, result, keypoints))
             tables["reprojection"].append(metrics.reprojection_table(model, rig, result, keypoints))
-            tables["extension"].append(metrics.extension_table(result, hold, tasks))
+            tables["extension"].append(metrics.extension_table(result, hold, tasks, model=model))
             tables["limit_proximity"].append(metrics.limit_proximity_table(model, result))
             tables["smoothness"].append(metrics.smoothness_table(model, result))
             coordinates = {n: t["coordinates"] for n, t in truth.items() if t is not None}
@@ -241,7 +241,8 @@ def _asl_b_traces(model, manifest, out, tables):
     """Middle, ring and little finger joints through the held ASL-B posture, mean ± s.d."""
     results = load_results(manifest, out)
     trials = [e for e in manifest.recordings if e.task == "asl_b"]
-    joints = [j for j in ASL_B_JOINTS if j in model.coordinate_names]
+    joints = [model.coordinate_name(model.sides[0], j) for j in ASL_B_JOINTS
+              if j in model.coordinate_base_names]  # the side that forms the posture
     if not trials or not joints:
         return None
     fig = _figure((10, 7))
@@ -285,9 +286,12 @@ GROUPS = {  # the reference study's Fig. 5 averages
 
 
 def _object_task_traces(model, manifest, out, tables):
-    """Group-averaged joint angles through an object task (ball if present), mean ± s.d."""
-    if not all(j in model.coordinate_names for joints in GROUPS.values() for j in joints):
+    """Group-averaged joint angles through an object task (ball if present), mean ± s.d., of the
+    model's first side (the one that does a one-arm task)."""
+    if not all(j in model.coordinate_base_names for joints in GROUPS.values() for j in joints):
         return None
+    groups = {label: [model.coordinate_name(model.sides[0], j) for j in joints]
+              for label, joints in GROUPS.items()}
     object_tasks = [e.task for e in manifest.recordings if e.paradigm == "object"]
     if not object_tasks:
         return None
@@ -304,7 +308,7 @@ def _object_task_traces(model, manifest, out, tables):
             continue
         n = min(s.n_frames for s in series)
         t = series[0].times[:n]
-        for ax, (label, joints) in zip(axes, GROUPS.items()):
+        for ax, (label, joints) in zip(axes, groups.items()):
             values = np.degrees(np.stack([np.mean([s.coordinate(j)[:n] for j in joints], axis=0)
                                           for s in series]))
             mean, sd = np.nanmean(values, axis=0), np.nanstd(values, axis=0)

@@ -42,7 +42,7 @@ def write_synthetic_study(study: SyntheticStudy, folder: str | Path, *, name: st
         participants.append({"name": p.name, "truth": f"truth/{p.name}.npz"})
     fps = study.recordings[0].keypoints.fps if study.recordings else 30.0
     manifest = {"study": {"name": name, "side": study.side, "calibration": "calibration.toml",
-                          "unit": "mm", "fps": fps, "keypoint_map": "paper28"},
+                          "unit": "mm", "fps": fps, "keypoint_map": study.keypoint_convention},
                 "participants": participants, "recordings": recordings}
     return atomic_write_text(folder / "manifest.toml", tomli_w.dumps(manifest))
 

@@ -17,7 +17,7 @@ from drakehand.synthetic.shapes import Box, Cylinder, Sphere, segment_entry_worl
 class SyntheticObject:
     """The manipulated object: its shape and its pose in every frame."""
 
-    kind: str  # "ball", "bottle", "disk", "deadbolt", "cup"
+    kind: str  # "ball", "bottle", "disk", "deadbolt", "cup", "padlock"
     shape: Sphere | Cylinder | Box
     R_WO: np.ndarray  # (F, 3, 3)
     p_WO: np.ndarray  # (F, 3) m
@@ -30,38 +30,59 @@ _OBJECTS = {
     "grasp_disk": ("disk", Cylinder(0.045, 0.015), True),
     "key_pinch": ("deadbolt", Cylinder(0.028, 0.05), False),
     "drinking": ("cup", Cylinder(0.040, 0.10), True),
+    "bottle_cap": ("bottle", Cylinder(0.035, 0.20), True),
+    "ball_pass": ("ball", Sphere(0.033), True),
+    "lock_and_key": ("padlock", Box((0.025, 0.012, 0.032)), True),
 }
 
 
 def object_track(model: ArmHandModel, task: str, q: np.ndarray, scales: np.ndarray,
-                 offsets: np.ndarray, grasps: list, times: np.ndarray) -> SyntheticObject:
+                 offsets: np.ndarray, grasps: list, times: np.ndarray, side: str | None = None
+                 ) -> SyntheticObject:
     """The object of ``task`` along the true motion q (F, n_coordinates) of a participant with
-    these scales and offsets; ``grasps`` are the (grasp, release) times (s)."""
+    these scales and offsets; ``grasps`` are (grasp, release) times (s) of the hand of ``side``
+    (default the model's first), or (grasp, release, side) of either hand: a grasp while the other
+    hand still holds the object takes it over (a hand-over) where it is."""
     kind, shape, carried = _OBJECTS[task]
+    default_side = side or model.sides[0]
     plant = model.plant
-    hand = plant.GetBodyByName("hand", model.model_instance)
     context = model.create_context(q[0], scales, offsets)
 
-    def hand_pose(f):
+    def hand_pose(f, side):
         plant.SetPositions(context, model.plant_positions_from_coordinates(q[f]))
-        return hand.EvalPoseInWorld(context)
+        return plant.GetBodyByName(model.segment_name(side, "hand"), model.model_instance).EvalPoseInWorld(context)
 
-    markers = model.marker_kinematics(q, scales, offsets,
-                                      markers=["thumb_tip", "index_tip", "middle_tip", "ring_tip"],
-                                      with_jacobians=False).positions
+    tips = {s: model.marker_kinematics(q, scales, offsets,
+                                       markers=[model.marker_name(s, n) for n in
+                                                ("thumb_tip", "index_tip", "middle_tip", "ring_tip")],
+                                       with_jacobians=False).positions for s in model.sides}
     F = len(times)
     R = np.tile(np.eye(3), (F, 1, 1))
     p = np.zeros((F, 3))
     held = np.zeros(F, bool)
     current = None  # (R, p) where the object rests
-    for t_grasp, t_release in grasps:
+    held_until = -1  # last frame a hand holds the object
+    for grasp in grasps:
+        t_grasp, t_release = grasp[:2]
+        side = grasp[2] if len(grasp) > 2 else default_side
+        markers = tips[side]
         f_grasp = int(np.clip(np.searchsorted(times, t_grasp), 0, F - 1))
         f_release = int(np.clip(np.searchsorted(times, t_release), 0, F - 1))
-        X_WH = hand_pose(f_grasp)
+        X_WH = hand_pose(f_grasp, side)
+        if f_grasp <= held_until:  # a hand-over: the second hand takes the object where it is
+            X_HO = X_WH.inverse().multiply(RigidTransform(RotationMatrix(R[f_grasp]), p[f_grasp]))
+            for f in range(f_grasp, F):
+                X = hand_pose(f, side).multiply(X_HO) if f <= f_release else RigidTransform(
+                    RotationMatrix(R[f_release]), p[f_release])
+                R[f], p[f] = X.rotation().matrix(), X.translation()
+            held[f_grasp:f_release + 1] = True
+            held_until = f_release
+            continue
         R_WH = X_WH.rotation().matrix()
         # Held objects touch the palm: centre one radius (+ soft tissue) in front of the palm
         # centre, along the palm normal (+y of the hand frame).
-        palm = X_WH.multiply(np.array([0.0, 0.015, -0.06]) * scales[model.scale_group_names.index("hand")])
+        palm = X_WH.multiply(np.array([0.0, 0.015, -0.06]) * scales[model.scale_group_names.index(
+            model.scale_group_name(side, "hand"))])
         radius = shape.radius if hasattr(shape, "radius") else 0.03
         grip = palm + (radius + 0.01) * R_WH[:, 1]
         if kind == "deadbolt":  # fixed lock just beyond the pinched key, axis along the hand
@@ -80,10 +101,11 @@ def object_track(model: ArmHandModel, task: str, q: np.ndarray, scales: np.ndarr
         X_HO = X_WH.inverse().multiply(RigidTransform(RotationMatrix(rest[0]), rest[1]))
         if carried:
             for f in range(f_grasp, F):
-                X = hand_pose(f).multiply(X_HO) if f <= f_release else RigidTransform(
+                X = hand_pose(f, side).multiply(X_HO) if f <= f_release else RigidTransform(
                     RotationMatrix(R[f_release]), p[f_release])
                 R[f], p[f] = X.rotation().matrix(), X.translation()
             held[f_grasp:f_release + 1] = True
+            held_until = f_release
         else:
             R[f_grasp:], p[f_grasp:] = rest
     return SyntheticObject(kind, shape, R, p, held)

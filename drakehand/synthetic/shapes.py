@@ -1,7 +1,7 @@
-"""Primitive solids (sphere, cylinder, box) in their own frame O, and segment intersection tests
-used to decide which markers an object hides from which camera.
+"""Primitive solids (sphere, cylinder, box, capsule, ellipsoid) in their own frame O, and segment
+intersection tests used to decide which markers an object or a body segment hides from which camera.
 
-Shapes are centred at O's origin; a cylinder's axis is O's z axis. Poses are given as
+Shapes are centred at O's origin; a cylinder's and a capsule's axis is O's z axis. Poses are given as
 ``R_WO`` (..., 3, 3) and ``p_WO`` (..., 3); lengths in metres.
 """
 
@@ -72,6 +72,33 @@ class Box:
             lo = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
             hi = np.where(parallel, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
         return _interval_entry(lo.max(axis=-1), hi.min(axis=-1))
+
+
+@dataclass(frozen=True)
+class Capsule:
+    """A cylinder of ``length`` along z with hemispherical caps of its ``radius``."""
+
+    radius: float
+    length: float
+
+    def segment_entry(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Smallest t in [0, 1] inside the capsule: the first entry into its cylinder or caps."""
+        cap = np.array([0.0, 0.0, 0.5 * self.length])
+        sphere = Sphere(self.radius)
+        return np.minimum.reduce([Cylinder(self.radius, self.length).segment_entry(a, b),
+                                  sphere.segment_entry(a - cap, b - cap),
+                                  sphere.segment_entry(a + cap, b + cap)])
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    radii: tuple[float, float, float]
+
+    def segment_entry(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Smallest t in [0, 1] inside the ellipsoid (a unit sphere once each axis is divided by
+        its radius: the map is linear, so t is unchanged)."""
+        r = np.asarray(self.radii, float)
+        return Sphere(1.0).segment_entry(a / r, b / r)
 
 
 def segment_entry_world(shape, R_WO: np.ndarray, p_WO: np.ndarray, a_W: np.ndarray,

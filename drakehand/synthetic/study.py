@@ -23,6 +23,7 @@ from drakehand.camera import CameraRig
 from drakehand.io.keypoint_maps import load_keypoint_map
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
+from drakehand.synthetic.arm_occlusion import arm_occlusion_mask
 from drakehand.synthetic.detections import KeypointNoise, mirror_through_thorax, simulate_detections
 from drakehand.synthetic.objects import SyntheticObject, object_track, occlusion_mask
 from drakehand.synthetic.rig import make_rig
@@ -79,6 +80,7 @@ class SyntheticStudy:
     participants: tuple[Participant, ...]
     recordings: tuple[SyntheticRecording, ...]
     marker_names: tuple[str, ...] = field(default=())
+    keypoint_convention: str = "paper28"  # the keypoint map that names the recordings' keypoints
 
     def participant(self, name: str) -> Participant:
         for p in self.participants:
@@ -106,12 +108,14 @@ def make_participant(model: ArmHandModel, name: str, seed: int, *, scale_range: 
 def simulate_recording(model: ArmHandModel, rig: CameraRig, participant: Participant, task: str,
                        *, name: str | None = None, duration: float = 15.0, fps: float = 30.0,
                        repetitions: int = 3, noise: KeypointNoise = KeypointNoise(),
-                       keypoint_convention: str = "paper28", seed: int = 0) -> SyntheticRecording:
+                       keypoint_convention: str | None = None, seed: int = 0) -> SyntheticRecording:
     """One recording of ``task`` by ``participant`` seen by ``rig``, with its ground truth.
 
     The detected keypoints are the model markers that ``keypoint_convention`` observes (default:
-    the reference study's 28), named after the markers.
+    the reference study's 28 per arm, ``paper28`` or for two arms ``paper56``), named after the
+    markers.
     """
+    keypoint_convention = keypoint_convention or default_convention(model)
     paradigm = paradigm_of(task)
     n_frames = int(round(duration * fps))
     if n_frames < 2 * repetitions or fps <= 0:
@@ -122,17 +126,21 @@ def simulate_recording(model: ArmHandModel, rig: CameraRig, participant: Partici
     kinematics = model.marker_kinematics(q, participant.scales, participant.offsets,
                                          with_jacobians=False)
     markers_W = kinematics.positions
-    kmap = load_keypoint_map(keypoint_convention).for_side(model.side)
+    kmap = load_keypoint_map(keypoint_convention).for_model(model)
     observed = [m for m in model.marker_names if m in kmap]
     idx = model.marker_index(observed)
     obj = object_track(model, task, q, participant.scales, participant.offsets,
                        timeline.grasp, times) if paradigm == "object" else None
     occluded = (occlusion_mask(rig, obj, markers_W[:, idx]) if obj is not None
                 else np.zeros((len(rig), n_frames, len(idx)), bool))
+    occluded |= arm_occlusion_mask(model, rig, q, participant.scales, markers_W[:, idx], observed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 4]))
     keypoints, clean, outlier = simulate_detections(
         rig, markers_W[:, idx], observed, occluded, noise, rng,
-        mirror_W=mirror_through_thorax(model, q, markers_W[:, idx]), fps=fps)
+        mirror_W=mirror_through_thorax(model, q, markers_W[:, idx]), fps=fps,
+        base_names=[model.marker_base_names[i] for i in idx],
+        hands=_sides_alike(model, observed, tuple(load_keypoint_map("hand21").right)),
+        arms=_sides_alike(model, observed, None))
     hold = np.zeros(n_frames, bool)
     for start, end in timeline.hold:
         hold |= (times >= start) & (times <= end)
@@ -140,6 +148,30 @@ def simulate_recording(model: ArmHandModel, rig: CameraRig, participant: Partici
         name=name or f"{participant.name}_{task}", participant=participant.name, task=task,
         paradigm=paradigm, coordinates=q, markers_W=markers_W, keypoints=keypoints,
         clean_uv=clean, occluded=occluded, outlier=outlier, posture_hold=hold, object=obj)
+
+
+def default_convention(model: ArmHandModel) -> str:
+    """The reference study's keypoints on every arm of ``model``: paper28, or paper56 for two."""
+    return "paper28" if len(model.sides) == 1 else "paper56"
+
+
+def _sides_alike(model: ArmHandModel, observed: list[str], bases: Sequence[str] | None) -> list[np.ndarray]:
+    """Per side, the indices into ``observed`` of the markers with one-arm names ``bases`` (default:
+    every lateral one) that every side has, in one order."""
+    sides = model.sides
+    lateral = [model.marker_base_names[model.marker_index(n)] for n in observed
+               if model.marker_sides[model.marker_index(n)]]
+    bases = [b for b in (lateral if bases is None else bases) if b in lateral]
+    common = [b for b in dict.fromkeys(bases)
+              if all(_on_side(model, s, b) in observed for s in sides)]
+    return [np.array([observed.index(_on_side(model, s, b)) for b in common], int) for s in sides]
+
+
+def _on_side(model: ArmHandModel, side: str, base: str) -> str | None:
+    try:
+        return model.marker_name(side, base)
+    except ValueError:
+        return None
 
 
 def make_study(model: ArmHandModel, *, n_participants: int = 2, tasks: Sequence[str] = TASKS,
@@ -166,4 +198,5 @@ def make_study(model: ArmHandModel, *, n_participants: int = 2, tasks: Sequence[
                     duration=duration, fps=fps, noise=noise,
                     seed=int(np.random.SeedSequence([seed, p, t, r]).generate_state(1)[0])))
     return SyntheticStudy(rig, model.side, participants, tuple(recordings),
-                          recordings[0].keypoints.keypoint_names if recordings else ())
+                          recordings[0].keypoints.keypoint_names if recordings else (),
+                          default_convention(model))

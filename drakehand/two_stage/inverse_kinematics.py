@@ -174,8 +174,9 @@ def initial_pose(model: ArmHandModel, targets_W: np.ndarray, marker_names: Seque
     starts = []
     for posture in _START_POSTURES_DEG:
         q = model.neutral_coordinates()
-        for name, value in posture.items():
-            q[model.coordinate_index(name)] = np.radians(value)
+        for side in model.sides:  # one-arm names: the same posture on every arm
+            for name, value in posture.items():
+                q[model.coordinate_index(model.coordinate_name(side, name))] = np.radians(value)
         q = np.clip(q, model.lower_limits, model.upper_limits)
         model_points = model.marker_kinematics(q, scales, offsets, markers=marker_names,
                                                with_jacobians=False).positions[0]

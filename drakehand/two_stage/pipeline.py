@@ -22,6 +22,7 @@ from drakehand.model.chirality import hand_chirality
 from drakehand.model.observability import held_coordinates, held_scales
 from drakehand.model.reprojection import mean_over_keypoints
 from drakehand.result import Reconstruction, SolverReport, status_summary
+from drakehand.side_assignment import assign_sides, swap_groups
 from drakehand.two_stage.filtering import FilterConfig, filter_trajectories
 from drakehand.two_stage.inverse_kinematics import IKConfig, initial_pose, marker_weight_vector, solve_ik
 from drakehand.two_stage.scaling import ScalingConfig, fit_scales
@@ -30,12 +31,15 @@ from drakehand.two_stage.triangulation import Triangulation, TriangulationConfig
 
 @dataclass(frozen=True)
 class TwoStageConfig:
-    """The sections of the two-stage method, each with its own defaults."""
+    """The sections of the two-stage method, each with its own defaults; ``undo_side_swaps``: with
+    two arms, undo a camera's left-right label swaps against a first triangulation
+    (``drakehand.side_assignment``) and triangulate again."""
 
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
     scaling: ScalingConfig = field(default_factory=ScalingConfig)
     ik: IKConfig = field(default_factory=IKConfig)
+    undo_side_swaps: bool = True
 
 
 @dataclass(frozen=True)
@@ -88,6 +92,12 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
         for name, keypoints in recordings.items():
             t0 = time.perf_counter()
             triangulations[name] = triangulate(rig, keypoints, config.triangulation)
+            if config.undo_side_swaps and swap_groups(model, marker_names):  # two arms: undo label swaps
+                assignment = assign_sides(model, rig, keypoints, triangulations[name].points)
+                if assignment.n_swapped:
+                    recordings[name] = keypoints = assignment.keypoints
+                    triangulations[name] = triangulate(rig, keypoints, config.triangulation)
+                screening[name]["n_side_swaps"] = sum(s.sum(axis=0) for s in assignment.swapped.values())
             t1 = time.perf_counter()
             targets[name] = filter_trajectories(triangulations[name].points, keypoints.fps, config.filter)
             seconds["triangulation"] += t1 - t0
@@ -149,8 +159,8 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
                     "triangulation_error_px": mean_over_keypoints(
                         triangulations[name].reprojection_error_px[None])})
             fits.append(with_warnings(fit, plausibility_warnings(
-                model, fit, scales, scale_bounds, chirality=hand_chirality(model, targets[name], marker_names),
-                config=health)))
+                model, fit, scales, scale_bounds, config=health,
+                chirality=[hand_chirality(model, targets[name], marker_names, side) for side in model.sides])))
             iterations += int(solution.iterations.sum())
             total_cost += float(np.nansum(solution.cost))
     report = SolverReport(

@@ -31,19 +31,36 @@ SKELETON = (
     ("wrist", f"{f}_mcp"), (f"{f}_mcp", f"{f}_pip"), (f"{f}_pip", f"{f}_dip"), (f"{f}_dip", f"{f}_tip")))
 
 
+def model_skeleton(model: ArmHandModel) -> tuple[tuple[str, str], ...]:
+    """:data:`SKELETON` (one-arm marker names) on every side of ``model``, in its marker names."""
+    out = []
+    for side in model.sides:
+        for a, b in SKELETON:
+            try:
+                pair = (model.marker_name(side, a), model.marker_name(side, b))
+            except ValueError:
+                continue
+            if pair not in out:
+                out.append(pair)
+    return tuple(out)
+
+
 def draw_frame(image: np.ndarray, layers: Mapping[str, np.ndarray], marker_names: Sequence[str], *,
-               keypoints: np.ndarray | None = None, thickness: int = 2) -> np.ndarray:
+               keypoints: np.ndarray | None = None, thickness: int = 2,
+               skeleton: Sequence[tuple[str, str]] = SKELETON) -> np.ndarray:
     """Draw on a copy of ``image`` (H, W, 3) uint8 BGR.
 
     Args:
         layers: label -> (K, 2) pixels of ``marker_names`` (NaN = not drawn); colour from BGR.
         keypoints: (K, 2) observed keypoints, drawn as crosses.
+        skeleton: pairs of marker names joined by lines (default the one-arm model's; see
+            :func:`model_skeleton`).
     """
     out = image.copy()
     index = {n: i for i, n in enumerate(marker_names)}
     for label, uv in layers.items():
         color = BGR.get(label, (200, 200, 200))
-        for a, b in SKELETON:
+        for a, b in skeleton:
             if a in index and b in index:
                 p, q = uv[index[a]], uv[index[b]]
                 if np.isfinite(p).all() and np.isfinite(q).all():
@@ -66,7 +83,8 @@ def write_overlay(layers: Mapping[str, np.ndarray], marker_names: Sequence[str],
                   image_size: tuple[int, int], out_mp4: str | Path, *, fps: float,
                   video: str | Path | None = None, keypoints: np.ndarray | None = None,
                   png_frames: Sequence[int] = (), png_folder: str | Path | None = None,
-                  crop: tuple[int, int, int, int] | None = None) -> dict:
+                  crop: tuple[int, int, int, int] | None = None,
+                  skeleton: Sequence[tuple[str, str]] = SKELETON) -> dict:
     """Write an MP4 (and PNGs of ``png_frames``) of the overlays through all frames.
 
     Args:
@@ -75,6 +93,7 @@ def write_overlay(layers: Mapping[str, np.ndarray], marker_names: Sequence[str],
         video: the camera's video; frames beyond its end are drawn on a blank canvas.
         keypoints: (F, K, 2) observed keypoints.
         crop: (x, y, w, h) region of interest written instead of the whole frame.
+        skeleton: pairs of marker names joined by lines (see :func:`draw_frame`).
 
     Returns:
         {"mp4": path, "png": [paths], "frames": n}
@@ -97,7 +116,7 @@ def write_overlay(layers: Mapping[str, np.ndarray], marker_names: Sequence[str],
         if image is None:
             image = np.full((height, width, 3), 40, np.uint8)
         drawn = draw_frame(image, {k: v[f] for k, v in layers.items()}, marker_names,
-                           keypoints=None if keypoints is None else keypoints[f])
+                           keypoints=None if keypoints is None else keypoints[f], skeleton=skeleton)
         frames.append(drawn[y0:y0 + h, x0:x0 + w])
     if capture is not None:
         capture.release()
@@ -149,4 +168,5 @@ def overlay_reconstructions(model: ArmHandModel, rig: CameraRig, camera: str,
                 observed[:, names.index(name)] = uv
     fps = 1.0 / float(np.median(np.diff(results[0].recording(recording).times)))
     return write_overlay(layers, names, rig[camera].image_size, out_mp4, fps=fps, video=video,
-                         keypoints=observed, png_frames=png_frames, crop=crop)
+                         keypoints=observed, png_frames=png_frames, crop=crop,
+                         skeleton=model_skeleton(model))

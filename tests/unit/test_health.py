@@ -118,7 +118,7 @@ def test_plausibility_checks_name_what_is_wrong(right_model):
     assert warnings[1].startswith("segment_length: fingers scale 1.400 makes its segments an adult's of 2.37 m")
     assert warnings[2] == "joint_at_limit: pip3_flex 25% at its lower limit of the trusted frames"
     assert warnings[3] == "frame_jump: jumps > 60 deg between consecutive frames (dip2_flex 2)"
-    assert warnings[4].startswith("chirality: the hand's keypoints show a left hand")
+    assert warnings[4].startswith("chirality: the right hand's keypoints show a left hand")
     scales[model.scale_group_names.index("fingers")] = 1.15  # 1.94 m: an adult's
     assert plausibility_warnings(model, _fit(model, np.tile(model.neutral_coordinates(), (100, 1))), scales,
                                  (0.7, 1.4)) == ()

@@ -15,7 +15,7 @@ PACKAGE_DIR = Path(drakehand.__file__).resolve().parent
 # below its own; never a layer above, nor a peer subpackage of its own layer.
 LAYERS = (
     ("drakehand.camera", "drakehand.keypoints", "drakehand.result", "drakehand.health", "drakehand.io",
-     "drakehand.model"),
+     "drakehand.model", "drakehand.side_assignment"),
     ("drakehand.two_stage", "drakehand.synthetic"),
     ("drakehand.end_to_end",),  # initialised from the two-stage result
     ("drakehand.study", "drakehand.viz"),

@@ -4,7 +4,7 @@ import pytest
 
 from drakehand.io.keypoint_maps import available_keypoint_maps, load_keypoint_map
 
-SIZES = {"hand21": 21, "paper28": 28, "openpose_body25b": 25, "openpose_body25": 25,
+SIZES = {"hand21": 21, "paper28": 28, "paper56": 55, "openpose_body25b": 25, "openpose_body25": 25,
          "openpose_body25b_hands": 67, "openpose_body25_hands": 67, "mediapipe_blazepose33": 33,
          "mediapipe_holistic75": 75, "coco_wholebody133": 133}
 THORAX = {"shoulder_other", "hip", "hip_other"}  # what makes the thorax determined
@@ -50,6 +50,27 @@ def test_whole_body_maps_observe_the_thorax_and_mirror_sides(name):
     assert kmap.right["shoulder_other"] == kmap.left["shoulder"]
     assert kmap.left["shoulder_other"] == kmap.right["shoulder"]
     assert kmap.right["hip"] == kmap.left["hip_other"]
+
+
+@pytest.mark.parametrize("name", ["coco_wholebody133", "mediapipe_holistic75", "openpose_body25b_hands",
+                                  "paper56"])
+def test_two_arm_model_takes_each_sides_keypoints(name, both_model):
+    kmap = load_keypoint_map(name)
+    mapping = kmap.for_model(both_model)
+    for marker, keypoint in mapping.items():
+        side = both_model.marker_sides[both_model.marker_index(marker)]
+        base = both_model.marker_base_names[both_model.marker_index(marker)]
+        assert keypoint == kmap.for_side(side or "right")[base]
+    for side in ("right", "left"):  # every marker a side's one-arm map observes, on that side
+        assert len([m for m in mapping if both_model.marker_sides[both_model.marker_index(m)] == side]) == len(
+            [b for b in kmap.for_side(side) if b not in ("shoulder_other", "hip_other", "sternum", "neck", "mid_hip")])
+    assert len(set(mapping.values())) == len(mapping)  # no keypoint read twice
+
+
+@pytest.mark.parametrize("name", ["paper28", "hand21"])
+def test_one_arm_conventions_are_refused_for_two_arms(name, both_model):
+    with pytest.raises(ValueError, match="would both take keypoint 'wrist': it names one arm's keypoints only"):
+        load_keypoint_map(name).for_model(both_model)
 
 
 def test_unknown_convention_and_bad_map(tmp_path):

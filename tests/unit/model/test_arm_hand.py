@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 from pydrake.multibody.tree import JacobianWrtVariable
 
+from drakehand.model import load_model
+
 N_FRAMES = 4
 
 
@@ -12,17 +14,23 @@ def random_state(model, seed, n=N_FRAMES):
     q = rng.uniform(model.lower_limits, model.upper_limits, size=(n, model.n_coordinates))
     q[:, :3] = rng.normal(scale=0.5, size=(n, 3))  # thorax translation (m)
     q[:, 3:6] = rng.uniform(-1.2, 1.2, size=(n, 3))  # thorax rotation away from the singularity
-    scales = rng.uniform(0.9, 1.1, size=6)
+    scales = rng.uniform(0.9, 1.1, size=model.n_scale_groups)
     offsets = rng.normal(scale=0.005, size=(model.n_markers, 3))
     return q, scales, offsets
 
 
-@pytest.fixture(params=["right", "left"])
-def model(request, right_model, left_model):
-    return right_model if request.param == "right" else left_model
+@pytest.fixture(params=["right", "left", "both"])
+def model(request, right_model, left_model, both_model):
+    return {"right": right_model, "left": left_model, "both": both_model}[request.param]
 
 
 def test_dimensions(model):
+    if model.side == "both":  # 6 thorax + 2 x 28; thorax markers sternum, neck, mid hip, hips
+        assert (model.n_coordinates, model.plant.num_positions(), model.n_markers) == (62, 70, 63)
+        assert model.scale_group_names == ("thorax", "shoulder_girdle_r", "upper_arm_r", "forearm_r",
+                                           "hand", "fingers", "shoulder_girdle_l", "upper_arm_l",
+                                           "forearm_l")
+        return
     assert model.n_coordinates == 34
     assert model.plant.num_positions() == 38  # 34 coordinates + 4 coupled joints
     assert model.coupling_matrix.shape == (38, 34)
@@ -91,7 +99,7 @@ def test_jacobians_match_central_differences(model, seed):
 def test_marker_subset_matches_full_evaluation(model):
     q, scales, offsets = random_state(model, 3)
     full = model.marker_kinematics(q, scales, offsets)
-    subset = ["index_tip", "sternum", "thumb_cmc"]
+    subset = [model.marker_name(model.sides[-1], n) for n in ("index_tip", "sternum", "thumb_cmc")]
     part = model.marker_kinematics(q, scales, offsets, markers=subset)
     idx = model.marker_index(subset)
     assert part.marker_names == tuple(subset)
@@ -128,6 +136,52 @@ def test_left_arm_is_the_mirror_image(right_model, left_model):
     right = right_model.marker_kinematics(q, scales, offsets).positions
     left = left_model.marker_kinematics(q, scales, offsets @ mirror).positions
     np.testing.assert_allclose(left, right @ mirror, atol=1e-12)
+
+
+def test_both_arms_move_as_the_one_arm_models(right_model, left_model, both_model):
+    """Each side of the two-arm model is the one-arm model of that side: same coordinates, scales
+    and offsets give the same markers (thorax markers included); the sides are independent."""
+    q2, _, _ = random_state(both_model, 8)
+    rng = np.random.default_rng(9)
+    scales2 = rng.uniform(0.9, 1.1, both_model.n_scale_groups)
+    offsets2 = rng.normal(scale=0.005, size=(both_model.n_markers, 3))
+    positions2 = both_model.marker_kinematics(q2, scales2, offsets2).positions
+    for one in (right_model, left_model):
+        side = one.side
+        q = q2[:, [both_model.coordinate_index(both_model.coordinate_name(side, n))
+                   for n in one.coordinate_names]]
+        scales = scales2[[both_model.scale_group_names.index(both_model.scale_group_name(side, g))
+                          for g in one.scale_group_names]]
+        common = [n for n in one.marker_names if n not in ("shoulder_other", "hip_other")]
+        index2 = both_model.marker_index([both_model.marker_name(side, n) for n in common])
+        offsets = one.default_offsets()
+        offsets[one.marker_index(common)] = offsets2[index2]
+        positions = one.marker_kinematics(q, scales, offsets, markers=common).positions
+        np.testing.assert_allclose(positions2[:, index2], positions, atol=1e-12)
+    # the right arm's coordinates move no left-side marker
+    J = both_model.marker_kinematics(q2, scales2, offsets2).d_coordinates
+    right_columns = [i for i, s in enumerate(both_model.coordinate_sides) if s == "right"]
+    left_markers = [i for i, s in enumerate(both_model.marker_sides) if s == "left"]
+    assert np.abs(J[:, left_markers][..., right_columns]).max() == 0.0
+
+
+def test_the_two_arm_model_names_sides_and_shares_hand_scales(both_model):
+    m = both_model
+    assert m.sides == ("right", "left") and m.side == "both"
+    assert m.coordinate_name("left", "elbow_flexion") == "elbow_flexion_l"
+    assert m.coordinate_name("left", "thorax_rz") == "thorax_rz"  # shared
+    assert m.marker_name("right", "hip") == "hip_r" and m.marker_name("left", "neck") == "neck"
+    assert m.scale_group_name("left", "hand") == m.scale_group_name("right", "hand") == "hand"
+    assert m.side_groups("left", ["arm", "wrist"]) == ("arm_l", "wrist_l")
+    for side in m.sides:  # limits are the one-arm model's, mirrored (same values)
+        i = m.coordinate_index(m.coordinate_name(side, "pro_sup"))
+        assert np.degrees([m.lower_limits[i], m.upper_limits[i]]).round().tolist() == [-90, 90]
+    separate = load_model("both", shared_scale_groups=())
+    assert {"hand_r", "hand_l", "fingers_r", "fingers_l"} <= set(separate.scale_group_names)
+    with pytest.raises(ValueError, match="no marker 'hip_other' on the left side"):
+        m.marker_name("left", "hip_other")
+    with pytest.raises(ValueError, match="only the two-arm model"):
+        load_model("right", shared_scale_groups=())
 
 
 def test_anatomical_signs(right_model):
@@ -176,8 +230,8 @@ def test_the_model_says_what_its_coordinates_are(model):
     assert model.coordinates_in(model.base_group).tolist() == sorted(
         np.r_[model.base_rotation_index, model.base_translation_index].tolist())
     digits = model.coordinates_in(*model.digit_groups)
-    assert [model.coordinate_names[i] for i in digits[:2]] == ["cmc1_flex", "cmc1_abd"]
-    assert len(digits) == 21
+    assert [model.coordinate_base_names[i] for i in digits[:2]] == ["cmc1_flex", "cmc1_abd"]
+    assert len(digits) == 21 * len(model.sides)
     with pytest.raises(ValueError, match=r"unknown coordinate group\(s\) \['toes'\]"):
         model.coordinates_in("toes")
 

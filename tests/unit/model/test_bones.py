@@ -53,6 +53,22 @@ def test_chirality_tells_a_left_hand_from_a_right_one(right_model, left_model):
     assert hand_chirality(right_model, flat, ("wrist", "index_mcp", "little_mcp")).side is None  # no fingers
 
 
+def test_chirality_reads_each_hand_of_two_arms(both_model):
+    m = both_model
+    participant = syn.make_participant(m, "P01", seed=1)
+    rec = syn.simulate_recording(m, syn.make_rig(seed=0), participant, "asl_a", duration=3.0, seed=2)
+    for side in m.sides:  # the right hand forms the letter, the left rests
+        assert hand_chirality(m, rec.markers_W, m.marker_names, side).side == side
+    other = {"right": "left", "left": "right"}
+    swapped = [m.marker_name(other[s], b) if s else n
+               for n, s, b in zip(m.marker_names, m.marker_sides, m.marker_base_names)]
+    for side in m.sides:  # a detector that swapped the hands' labels
+        shown = hand_chirality(m, rec.markers_W, swapped, side)
+        assert (shown.side, shown.expected) == (other[side], side)
+    with pytest.raises(ValueError, match="two hands"):
+        hand_chirality(m, rec.markers_W, m.marker_names)
+
+
 def test_ratio_priors_are_linear_rows_and_checked(right_model):
     A, b = ratio_prior_rows(right_model, {"fingers/hand": 0.05})
     s = right_model.default_scales().copy()
@@ -64,3 +80,12 @@ def test_ratio_priors_are_linear_rows_and_checked(right_model):
         ratio_prior_rows(right_model, {"fingers/hand": 0.0})
     low, high = adult_length_range(right_model, "upper_arm", 0.315)
     assert low == pytest.approx(0.27, abs=0.005) and high == pytest.approx(0.373, abs=0.005)
+
+
+def test_ratio_priors_hold_on_each_side_of_two_arms(both_model):
+    m = both_model
+    A, _ = ratio_prior_rows(m, {"forearm/upper_arm": 0.05, "fingers/hand": 0.05})
+    assert A.shape == (3, m.n_scale_groups)  # forearm/upper arm per side, the shared hand once
+    pairs = {tuple(m.scale_group_names[i] for i in np.flatnonzero(row > 0).tolist()
+                   + np.flatnonzero(row < 0).tolist()) for row in A}
+    assert pairs == {("forearm_r", "upper_arm_r"), ("forearm_l", "upper_arm_l"), ("fingers", "hand")}

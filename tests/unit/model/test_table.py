@@ -20,6 +20,34 @@ def table():
 def test_committed_sdf_files_are_the_rendered_table(table):
     assert (data_dir() / "arm_hand_right.sdf").read_text() == table.to_sdformat()
     assert (data_dir() / "arm_hand_left.sdf").read_text() == table.mirrored().to_sdformat()
+    assert (data_dir() / "arm_hand_both.sdf").read_text() == table.bilateral_table().to_sdformat()
+
+
+def test_the_two_arm_table_is_both_one_arm_tables_on_one_thorax(table):
+    both = table.bilateral_table()
+    assert both.side == "both" and both.sides == ("right", "left")
+    for side, one in (("right", table), ("left", table.mirrored())):
+        suffix = {"right": "_r", "left": "_l"}[side]
+        for spec in one.segments[1:]:  # every segment but the thorax, renamed, same geometry
+            twin = both.segment(spec.name + suffix)
+            assert (twin.location, twin.orientation, twin.capsules, twin.side, twin.base) == (
+                spec.location, spec.orientation, spec.capsules, side, spec.name)
+        coupled = {c.name: c for c in both.coupled_joints}
+        for c in one.coupled_joints:
+            assert (coupled[c.name + suffix].coordinate, coupled[c.name + suffix].axis) == (
+                c.coordinate + suffix, c.axis)
+        limits = {c.name: (c.lower, c.upper, c.axis) for c in both.coordinates}
+        for c in one.coordinates[6:]:
+            assert limits[c.name + suffix] == (c.lower, c.upper, c.axis)
+    assert both.segments[0] == table.segments[0]
+    markers = {m.name: m for m in both.markers}
+    assert "shoulder_other" not in markers and "hip_other_l" not in markers
+    assert markers["hip_l"].position == table.mirrored().markers[table.marker_names.index("hip")].position
+    assert markers["hip_l"].body == "thorax" and markers["neck"].side == ""
+    with pytest.raises(ValueError, match="already two-armed"):
+        both.bilateral_table()
+    with pytest.raises(ValueError, match="shared_scale_groups: \\['toes'\\] are not scale groups"):
+        table.bilateral_table(["toes"])
 
 
 def test_generator_check_mode_reports_up_to_date():
@@ -81,10 +109,10 @@ def test_floating_base_and_digit_groups_are_checked(tmp_path):
         ModelTable.from_toml(path)
 
 
-@pytest.mark.parametrize("side", ["right", "left"])
+@pytest.mark.parametrize("side", ["right", "left", "both"])
 def test_sdf_values_match_the_table(table, side):
     """Read the .sdf as XML, independently of the renderer, and compare every joint and marker."""
-    t = table if side == "right" else table.mirrored()
+    t = {"right": table, "left": table.mirrored(), "both": table.bilateral_table()}[side]
     root = ET.parse(data_dir() / f"arm_hand_{side}.sdf").getroot()
     joints = {j.get("name"): j for j in root.iter("joint")}
     expected_joints = [c.name for c in t.coordinates if c.axis is not None] + [

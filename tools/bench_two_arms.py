@@ -1,0 +1,145 @@
+"""Benchmark of the two-arm model against one arm, on the same keypoints: end-to-end fit time of a
+450-frame recording (target: two arms in at most 2.2 x one arm's time), memory against frames
+(150, 300, 450: linear), and accuracy per side against ground truth, both methods.
+
+The two-arm recording is one synthetic recording of the two-arm model; the one-arm fits take its
+right side's keypoints (with the shared thorax keypoints), renamed to the right-arm model's markers,
+so both models see exactly the same detections of the right arm.
+
+Prints tables and writes JSON.
+Usage: python tools/bench_two_arms.py [--json out/bench/two_arms.json] [--task grasp_ball]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from drakehand import synthetic as syn
+from drakehand.end_to_end.lm_solver import solve_lm
+from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+from drakehand.keypoints import Keypoints2D
+from drakehand.model import load_model
+from drakehand.two_stage import fit_two_stage
+
+
+def right_side_of(both, keypoints: Keypoints2D) -> Keypoints2D:
+    """The right arm's and the thorax's keypoints, named as the right-arm model's markers."""
+    keep = [i for i, n in enumerate(keypoints.keypoint_names)
+            if both.marker_sides[both.marker_index(n)] in ("right", "")]
+    names = tuple(both.marker_base_names[both.marker_index(keypoints.keypoint_names[i])] for i in keep)
+    return Keypoints2D(keypoints.data[:, :, keep], keypoints.camera_names, names, keypoints.fps)
+
+
+def right_truth(both, right, q: np.ndarray) -> np.ndarray:
+    return q[:, [both.coordinate_index(both.coordinate_name("right", n)) for n in right.coordinate_names]]
+
+
+def errors_per_side(model, q_fit: np.ndarray, q_true: np.ndarray) -> dict:
+    """Mean absolute error (deg) per side over the arm + hand coordinates, frames both solved."""
+    ok = np.isfinite(q_fit).all(axis=1)
+    error = np.degrees(np.abs(q_fit[ok] - q_true[ok]))
+    out = {}
+    for side in model.sides:
+        columns = [i for i, s in enumerate(model.coordinate_sides) if s == side]
+        arm = [i for i in columns if model.coordinate_group_of[i] in model.side_groups(side, ["arm", "wrist"])]
+        hand = [i for i in columns if i not in arm]
+        out[side] = {"all": float(error[:, columns].mean()), "arm": float(error[:, arm].mean()),
+                     "hand": float(error[:, hand].mean())}
+    return out
+
+
+def timed_fit(model, rig, keypoints: Keypoints2D, name: str) -> dict:
+    recordings = {name: keypoints}
+    start = time.perf_counter()
+    init = fit_two_stage(model, rig, recordings)
+    t_init = time.perf_counter() - start
+    problem = EndToEndProblem(model, rig, recordings, EndToEndConfig())
+    q0 = [np.where(np.isfinite(r.coordinates), r.coordinates, np.nanmedian(r.coordinates, axis=0))
+          for r in init.recordings]
+    with threadpool_limits(limits=1):
+        out = solve_lm(problem, q0, init.scales, init.offsets)
+    return dict(init=init, outcome=out, init_seconds=t_init, seconds=out.seconds,
+                iterations=out.iterations, converged=out.converged,
+                seconds_per_iteration=out.seconds / max(out.iterations, 1))
+
+
+def memory_of_fit(model, rig, keypoints: Keypoints2D, q0, scales, offsets, iterations: int = 3) -> float:
+    """Peak traced memory (MB) of building the problem and a few LM iterations."""
+    tracemalloc.start()
+    problem = EndToEndProblem(model, rig, {"r": keypoints}, EndToEndConfig(max_iterations=iterations))
+    with threadpool_limits(limits=1):
+        solve_lm(problem, [q0], scales, offsets)
+    peak = tracemalloc.get_traced_memory()[1] / 2**20
+    tracemalloc.stop()
+    return peak
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", default="out/bench/two_arms.json")
+    parser.add_argument("--task", default="grasp_ball")
+    args = parser.parse_args()
+    both, right = load_model("both"), load_model("right")
+    rig = syn.make_rig(seed=11)
+    participant = syn.make_participant(both, "P01", seed=11)
+    rec = syn.simulate_recording(both, rig, participant, args.task, duration=15.0, seed=11)
+    frames = rec.keypoints.n_frames
+    one = right_side_of(both, rec.keypoints)
+    runs = {"one arm (right)": (right, one, right_truth(both, right, rec.coordinates)),
+            "two arms": (both, rec.keypoints, rec.coordinates)}
+    rows = {}
+    for label, (model, keypoints, truth) in runs.items():
+        fit = timed_fit(model, rig, keypoints, rec.name)
+        q_e2e, q_two = fit["outcome"].q[0], fit["init"].recordings[0].coordinates
+        rows[label] = dict(
+            coordinates=model.n_coordinates, keypoints=keypoints.n_keypoints, frames=frames,
+            init_seconds=fit["init_seconds"], seconds=fit["seconds"], iterations=fit["iterations"],
+            seconds_per_iteration=fit["seconds_per_iteration"], converged=bool(fit["converged"]),
+            accuracy={"end_to_end": errors_per_side(model, q_e2e, truth),
+                      "two_stage": errors_per_side(model, q_two, truth)},
+            _start=(q_e2e, fit["outcome"].scales, fit["outcome"].offsets))
+    ratio = rows["two arms"]["seconds"] / rows["one arm (right)"]["seconds"]
+    ratio_per_iteration = rows["two arms"]["seconds_per_iteration"] / rows["one arm (right)"]["seconds_per_iteration"]
+
+    memory = []
+    q_full, scales, offsets = rows["two arms"].pop("_start")
+    rows["one arm (right)"].pop("_start")
+    for n in (150, 300, 450):
+        kp = rec.keypoints.select(frames=slice(0, n))
+        memory.append(dict(frames=n, peak_mb=memory_of_fit(both, rig, kp, q_full[:n], scales, offsets)))
+
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    print(f"two arms vs one arm, {args.task}, {frames} frames, 8 cameras; {machine}\n")
+    print(f"{'model':16} {'coords':>6} {'kp':>4} {'init s':>7} {'fit s':>7} {'its':>4} {'s/it':>6}  "
+          f"{'e2e R':>6} {'e2e L':>6} {'2st R':>6} {'2st L':>6}  (MAE deg, arm + hand)")
+    for label, r in rows.items():
+        acc = r["accuracy"]
+        cells = [f"{acc[m].get(s, {}).get('all', float('nan')):6.2f}" for m in ("end_to_end", "two_stage")
+                 for s in ("right", "left")]
+        print(f"{label:16} {r['coordinates']:6d} {r['keypoints']:4d} {r['init_seconds']:7.1f} {r['seconds']:7.1f} "
+              f"{r['iterations']:4d} {r['seconds_per_iteration']:6.2f}  " + " ".join(cells))
+    print(f"\ntwo arms / one arm: fit time {ratio:.2f} x, per iteration {ratio_per_iteration:.2f} x (target <= 2.2 x)")
+    print("memory of the two-arm fit (tracemalloc peak): " + ", ".join(
+        f"{m['frames']} frames {m['peak_mb']:.0f} MB" for m in memory))
+    per_frame = [m["peak_mb"] / m["frames"] for m in memory]
+    print(f"  per frame {', '.join(f'{v:.2f}' for v in per_frame)} MB")
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(dict(machine=machine, task=args.task, runs=rows, ratio=ratio,
+                                               ratio_per_iteration=ratio_per_iteration, memory=memory),
+                                          indent=2, default=float))
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
