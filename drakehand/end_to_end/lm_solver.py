@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.blas import dsyrk
 from scipy.linalg.lapack import dpotrf, dtrtrs
 
 from drakehand.end_to_end.outcome import SolverOutcome
@@ -40,6 +41,8 @@ class _Linearization:
     H_vy: list  # per recording (n, n_q, m)
     H_yy: np.ndarray  # (m, m)
     g_y: np.ndarray  # (m,)
+    coupled_y: np.ndarray  # (m,) True for the shared parameters the keypoints see (scales, the
+    # observed markers' offsets); the others only have their diagonal prior
 
 
 def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
@@ -178,15 +181,21 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     AtA = A_k.transpose(0, 1, 3, 2) @ A_k
     b = (A_k.transpose(0, 1, 3, 2) @ res.transpose(0, 2, 1, 3).reshape(F, K, -1, 1))[..., 0]
     dq, ds, R = batch.dp_dq, batch.dp_ds, batch.R_WB
-    T = AtA @ dq  # (F, K, 3, n_q)
-    Tt = T.reshape(F, 3 * K, n_q).transpose(0, 2, 1)
-    H_f = dq.reshape(F, 3 * K, n_q).transpose(0, 2, 1) @ T.reshape(F, 3 * K, n_q)
-    g_f = (dq.reshape(F, 3 * K, n_q).transpose(0, 2, 1) @ b.reshape(F, 3 * K, 1))[..., 0]
+    H_f = np.zeros((F, n_q, n_q))
+    g_f = np.zeros((F, n_q))
     Hqy = np.zeros((F, n_q, m))
-    Hqy[:, :, :G] = Tt @ ds.reshape(F, 3 * K, G)
-    TR = T.transpose(0, 1, 3, 2) @ R  # (F, K, n_q, 3): dq^T AtA R per keypoint
-    for k, mk in enumerate(marker):
-        Hqy[:, :, G + 3 * mk:G + 3 * mk + 3] += TR[:, k]
+    for keys, cols in problem.column_groups:  # each side's keypoints on the columns that move them
+        Kg, ng = len(keys), len(cols)
+        dq_g = dq[:, keys][..., cols]  # (F, Kg, 3, ng)
+        T = AtA[:, keys] @ dq_g
+        flat_dq, flat_T = dq_g.reshape(F, 3 * Kg, ng), T.reshape(F, 3 * Kg, ng)
+        H_f[:, cols[:, None], cols] += flat_dq.transpose(0, 2, 1) @ flat_T
+        g_f[:, cols] += (flat_dq.transpose(0, 2, 1) @ b[:, keys].reshape(F, 3 * Kg, 1))[..., 0]
+        Hqy[:, cols, :G] += flat_T.transpose(0, 2, 1) @ ds[:, keys].reshape(F, 3 * Kg, G)
+        TR = T.transpose(0, 1, 3, 2) @ R[:, keys]  # (F, Kg, ng, 3): dq^T AtA R per keypoint
+        for local, k in enumerate(keys):
+            mk = marker[k]
+            Hqy[:, cols, G + 3 * mk:G + 3 * mk + 3] += TR[:, local]
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
     Ts = AtA @ ds  # (F, K, 3, G)
@@ -248,7 +257,11 @@ def _linearize(problem: EndToEndProblem, V, y, G) -> _Linearization:
     g_y[:G] += A.T @ (A @ y[:G] - b)
     H_yy[np.arange(G, m), np.arange(G, m)] += c.offset_prior_weight
     g_y[G:] += c.offset_prior_weight * y[G:]
-    return _Linearization(bands, g_vars, H_vy, H_yy, g_y)
+    coupled_y = np.zeros(m, bool)
+    coupled_y[:G] = True
+    for mk in problem.marker_index:
+        coupled_y[G + 3 * mk:G + 3 * mk + 3] = True
+    return _Linearization(bands, g_vars, H_vy, H_yy, g_y, coupled_y)
 
 
 def _grouped_blocks(Hb: list, free: np.ndarray, damping: float):
@@ -297,6 +310,12 @@ def _grouped_blocks(Hb: list, free: np.ndarray, damping: float):
 def _block_tridiagonal_solve(D: np.ndarray, E: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Solve the SPD block tri-diagonal system (diagonal blocks D, sub-diagonal blocks E) for
     right-hand sides B (N, b, k) by a block Cholesky recursion (LAPACK potrf / trtrs)."""
+    return _block_cholesky_backward(*_block_cholesky_forward(D, E, B))
+
+
+def _block_cholesky_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray):
+    """Factor the SPD block tri-diagonal T = L L^T (L block lower bi-diagonal: diagonal blocks
+    L_i, sub-diagonal C_i) and forward-substitute Y = L^{-1} B (N, b, k). Returns (L, C, Y)."""
     N = D.shape[0]
     L = [None] * N
     C = [None] * N
@@ -310,7 +329,13 @@ def _block_tridiagonal_solve(D: np.ndarray, E: np.ndarray, B: np.ndarray) -> np.
         if info != 0:
             raise np.linalg.LinAlgError(f"block {i}: matrix not positive definite (potrf info {info})")
         Y[i] = _trsolve(L[i], B[i] if i == 0 else B[i] - C[i] @ Y[i - 1])
-    X = np.empty_like(B)
+    return L, C, Y
+
+
+def _block_cholesky_backward(L: list, C: list, Y: np.ndarray) -> np.ndarray:
+    """X = L^{-T} Y (N, b, k) for the factor of :func:`_block_cholesky_forward`."""
+    N = len(L)
+    X = np.empty_like(Y)
     for i in range(N - 1, -1, -1):
         X[i] = _trsolve(L[i], Y[i] if i == N - 1 else Y[i] - C[i + 1].T @ X[i + 1], trans=1)
     return X
@@ -324,32 +349,49 @@ def _trsolve(L: np.ndarray, B: np.ndarray, trans: int = 0) -> np.ndarray:
 
 
 def _solve_step(lin: _Linearization, free_v, free_y, damping):
+    """The damped Gauss-Newton step: each recording's variables eliminated by the block Cholesky
+    factor T = L L^T of its banded block, leaving the Schur complement of the shared parameters
+    the keypoints see, S = H_yy - sum (L^{-1} H_vy)^T (L^{-1} H_vy) (a symmetric rank-k update);
+    the others (unobserved markers' offsets) only have their diagonal prior. Then each
+    recording's step by one back substitution, dV = -L^{-T} (L^{-1} g + L^{-1} H_vy dy)."""
     m = lin.H_yy.shape[0]
-    S = lin.H_yy.copy()
-    S[np.diag_indices(m)] += damping * np.clip(np.diag(lin.H_yy), 1e-6, 1e32)
+    diagonal = np.diag(lin.H_yy) + damping * np.clip(np.diag(lin.H_yy), 1e-6, 1e32)
+    active = np.flatnonzero(lin.coupled_y & free_y)
+    ma = len(active)
+    S = lin.H_yy[np.ix_(active, active)].copy()
+    S[np.diag_indices(ma)] = diagonal[active]
     rhs_y = -lin.g_y.copy()
-    solved = []
+    factors = []
     for Hb, g, Hvy, free in zip(lin.H_bands, lin.g_vars, lin.H_vy, free_v):
         n, n_q = g.shape
         D, E, npad = _grouped_blocks(Hb, free, damping)
         N = D.shape[0]
-        B = np.zeros((npad, n_q, 1 + m))
+        B = np.zeros((npad, n_q, 1 + ma))
         B[:n, :, 0] = np.where(free, g, 0.0)
-        B[:n, :, 1:] = np.where(free[..., None] & free_y[None, None, :], Hvy, 0.0)
-        X = _block_tridiagonal_solve(D, E, B.reshape(N, -1, 1 + m)).reshape(npad, n_q, 1 + m)[:n]
-        H_masked = B[:n, :, 1:].reshape(n * n_q, m)
-        X2 = X.reshape(n * n_q, 1 + m)
-        S -= H_masked.T @ X2[:, 1:]
-        rhs_y += H_masked.T @ X2[:, 0]
-        solved.append(X)
-    fixed_y = ~free_y
-    S = np.where(fixed_y[:, None] | fixed_y[None, :], 0.0, S)
-    S[np.diag_indices(m)] += fixed_y
-    rhs_y = np.where(free_y, rhs_y, 0.0)
-    dy = cho_solve(cho_factor(S), rhs_y) if m else np.zeros(0)
-    dy = np.where(free_y, dy, 0.0)
-    dV = [np.where(free, -X[:, :, 0] - X[:, :, 1:] @ dy, 0.0) for X, free in zip(solved, free_v)]
+        B[:n, :, 1:] = np.where(free[..., None], Hvy[:, :, active], 0.0)
+        L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, 1 + ma))
+        Y2 = Y.reshape(npad * n_q, 1 + ma)
+        Y1 = np.asfortranarray(Y2[:, 1:])
+        S -= _gram(Y1)
+        rhs_y[active] += Y1.T @ Y2[:, 0]
+        factors.append((L, C, Y, n, npad, n_q))
+    dy = np.zeros(m)
+    if ma:
+        dy[active] = cho_solve(cho_factor(S), rhs_y[active])
+    others = np.flatnonzero(free_y & ~lin.coupled_y)
+    dy[others] = rhs_y[others] / diagonal[others]
+    dV = []
+    for (L, C, Y, n, npad, n_q), free in zip(factors, free_v):
+        Z = Y[..., :1] + Y[..., 1:] @ dy[active, None]
+        X = _block_cholesky_backward(L, C, Z).reshape(npad, n_q)[:n]
+        dV.append(np.where(free, -X, 0.0))
     return dV, dy
+
+
+def _gram(Y: np.ndarray) -> np.ndarray:
+    """Y^T Y for a Fortran-ordered (rows, k) Y by BLAS syrk (half the products of Y.T @ Y)."""
+    upper = dsyrk(1.0, Y, trans=1)
+    return np.triu(upper) + np.triu(upper, 1).T
 
 
 def _predicted_decrease(lin: _Linearization, steps, step_y) -> float:

@@ -232,6 +232,14 @@ class EndToEndProblem:
                                  f"the rig's {list(rig.names)}")
         self.model, self.rig, self.config = model, rig, config
         self.marker_index = model.marker_index(list(self.keypoint_names))  # keypoint k -> model marker
+        # Keypoints grouped by side with the coordinates that can move them: a side's keypoints
+        # never depend on the other arm's coordinates (the Gauss-Newton blocks skip those zeros).
+        support = model.coordinate_support(list(self.keypoint_names))
+        sides = [model.marker_sides[i] for i in self.marker_index]
+        self.column_groups = tuple(
+            (np.flatnonzero([s == side for s in sides]),
+             np.flatnonzero(support[[s == side for s in sides]].any(axis=0)))
+            for side in dict.fromkeys(sides))
         self.recordings = tuple(
             RecordingData(name, kp, np.where(kp.observed(config.min_confidence), kp.confidence, 0.0))
             for name, kp in recordings.items())

@@ -414,6 +414,19 @@ class ArmHandModel:
         d_s[:, np.arange(M), :, self._marker_group[selected]] += own.transpose(1, 0, 2)
         return MarkerKinematics(names, positions, d_q, d_s, R_m)
 
+    def coordinate_support(self, markers: Sequence[str] | None = None) -> np.ndarray:
+        """(M, n_coordinates) True where a coordinate can move a marker (its joint, or a joint it
+        drives through the coupling, is an ancestor of the marker's body; the floating base moves
+        every marker): the sparsity of ``marker_kinematics(...).d_coordinates``."""
+        selected = np.arange(self.n_markers) if markers is None else np.atleast_1d(self.marker_index(markers))
+        support = np.zeros((len(selected), self.n_coordinates), bool)
+        columns = np.arange(self.n_coordinates)[self._direct_columns]
+        support[:, columns] = self._direct_mask[selected] > 0
+        for _, column, _, coupled_mask in self._coupled_terms:
+            support[:, column] |= coupled_mask[selected] > 0
+        support[:, self._thorax.rotation_columns + self._thorax.translation_columns] = True
+        return support
+
     def body_poses(self, q: np.ndarray, scales: np.ndarray | None = None,
                    bodies: Sequence[str] = ()) -> tuple[np.ndarray, np.ndarray]:
         """World poses of segments (plant bodies) for a batch of frames.

@@ -96,6 +96,15 @@ def test_jacobians_match_central_differences(model, seed):
     assert np.abs(kin.d_offsets_dense() - d_d).max() < 1e-8  # zeros really are zeros
 
 
+def test_coordinate_support_is_the_jacobians_sparsity(model):
+    q, scales, offsets = random_state(model, 6)
+    moves = (np.abs(model.marker_kinematics(q, scales, offsets).d_coordinates) > 0).any(axis=(0, 2))
+    np.testing.assert_array_equal(model.coordinate_support(), moves)
+    if model.side == "both":  # a side's markers never move with the other arm
+        support = model.coordinate_support([model.marker_name("left", "index_tip")])[0]
+        assert not support[[i for i, s in enumerate(model.coordinate_sides) if s == "right"]].any()
+
+
 def test_marker_subset_matches_full_evaluation(model):
     q, scales, offsets = random_state(model, 3)
     full = model.marker_kinematics(q, scales, offsets)
