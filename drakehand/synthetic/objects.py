@@ -62,6 +62,16 @@ def object_track(model: ArmHandModel, task: str, q: np.ndarray, scales: np.ndarr
     held = np.zeros(F, bool)
     current = None  # (R, p) where the object rests
     held_until = -1  # last frame a hand holds the object
+
+    def carry(side, f_grasp, f_release, X_HO) -> int:
+        """The object moves with the hand from the grasp to the release, then stays there."""
+        for f in range(f_grasp, F):
+            X = hand_pose(f, side).multiply(X_HO) if f <= f_release else RigidTransform(
+                RotationMatrix(R[f_release]), p[f_release])
+            R[f], p[f] = X.rotation().matrix(), X.translation()
+        held[f_grasp:f_release + 1] = True
+        return f_release
+
     for grasp in grasps:
         t_grasp, t_release = grasp[:2]
         side = grasp[2] if len(grasp) > 2 else default_side
@@ -71,12 +81,7 @@ def object_track(model: ArmHandModel, task: str, q: np.ndarray, scales: np.ndarr
         X_WH = hand_pose(f_grasp, side)
         if f_grasp <= held_until:  # a hand-over: the second hand takes the object where it is
             X_HO = X_WH.inverse().multiply(RigidTransform(RotationMatrix(R[f_grasp]), p[f_grasp]))
-            for f in range(f_grasp, F):
-                X = hand_pose(f, side).multiply(X_HO) if f <= f_release else RigidTransform(
-                    RotationMatrix(R[f_release]), p[f_release])
-                R[f], p[f] = X.rotation().matrix(), X.translation()
-            held[f_grasp:f_release + 1] = True
-            held_until = f_release
+            held_until = carry(side, f_grasp, f_release, X_HO)
             continue
         R_WH = X_WH.rotation().matrix()
         # Held objects touch the palm: centre one radius (+ soft tissue) in front of the palm
@@ -100,12 +105,7 @@ def object_track(model: ArmHandModel, task: str, q: np.ndarray, scales: np.ndarr
             current = rest
         X_HO = X_WH.inverse().multiply(RigidTransform(RotationMatrix(rest[0]), rest[1]))
         if carried:
-            for f in range(f_grasp, F):
-                X = hand_pose(f, side).multiply(X_HO) if f <= f_release else RigidTransform(
-                    RotationMatrix(R[f_release]), p[f_release])
-                R[f], p[f] = X.rotation().matrix(), X.translation()
-            held[f_grasp:f_release + 1] = True
-            held_until = f_release
+            held_until = carry(side, f_grasp, f_release, X_HO)
         else:
             R[f_grasp:], p[f_grasp:] = rest
     return SyntheticObject(kind, shape, R, p, held)

@@ -5,6 +5,7 @@ import shutil
 import time
 
 import cv2
+import numpy as np
 import pytest
 
 from drakehand import synthetic as syn
@@ -91,3 +92,25 @@ def test_a_headless_browser_shows_the_model(scene, tmp_path):
     assert orange > 2000, f"only {orange} pixels of the model's colour"
     assert green > 500
     assert image.std() > 20  # not a blank or error page
+
+
+def test_both_arms_are_drawn_in_meshcat_and_on_video(both_model, tmp_path):
+    from drakehand.viz.overlay import SKELETON, model_skeleton, overlay_reconstructions
+
+    study = syn.make_study(both_model, n_participants=1, tasks=("ball_pass",), duration=1.0, seed=2)
+    rec = study.recordings[0]
+    result = fit_two_stage(both_model, study.rig, {rec.name: rec.keypoints})
+    meshcat = start_meshcat()
+    participant = study.participants[0]
+    show_reconstructions(both_model, [result], rec.name, truth=rec.coordinates, meshcat=meshcat,
+                         true_scales=participant.scales, true_offsets=participant.offsets)
+    for side in ("r", "l"):  # both arms' segments and markers are in the scene
+        assert meshcat.HasPath(f"/drake/markers/two_stage_0/index_tip_{side}")
+    skeleton = model_skeleton(both_model)
+    assert len(skeleton) == 2 * len(SKELETON) and ("sternum", "clavicle_l") in skeleton
+    out = overlay_reconstructions(both_model, study.rig, "cam_1", [result], rec.name, tmp_path / "o.mp4",
+                                  keypoints=rec.keypoints, png_frames=[0])
+    image = cv2.imread(str(out["png"][0]))
+    orange = (image[..., 2] > 200) & (image[..., 1] > 80) & (image[..., 1] < 190) & (image[..., 0] < 90)
+    u = np.nonzero(orange)[1]
+    assert orange.sum() > 200 and np.ptp(u) > 200  # both arms drawn, apart in the image
