@@ -185,17 +185,25 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     g_f = np.zeros((F, n_q))
     Hqy = np.zeros((F, n_q, m))
     for keys, cols in problem.column_groups:  # each side's keypoints on the columns that move them
-        Kg, ng = len(keys), len(cols)
-        dq_g = dq[:, keys][..., cols]  # (F, Kg, 3, ng)
+        # (None: all keypoints / all columns, taken as views)
+        keys = slice(None) if keys is None else keys
+        dq_g = dq[:, keys] if cols is None else dq[:, keys][..., cols]  # (F, Kg, 3, ng)
+        Kg, ng = dq_g.shape[1], dq_g.shape[3]
         T = AtA[:, keys] @ dq_g
         flat_dq, flat_T = dq_g.reshape(F, 3 * Kg, ng), T.reshape(F, 3 * Kg, ng)
-        H_f[:, cols[:, None], cols] += flat_dq.transpose(0, 2, 1) @ flat_T
-        g_f[:, cols] += (flat_dq.transpose(0, 2, 1) @ b[:, keys].reshape(F, 3 * Kg, 1))[..., 0]
-        Hqy[:, cols, :G] += flat_T.transpose(0, 2, 1) @ ds[:, keys].reshape(F, 3 * Kg, G)
+        block = flat_dq.transpose(0, 2, 1) @ flat_T
+        if cols is None:
+            rows = slice(None)
+            H_f += block
+        else:
+            rows = cols
+            H_f[:, cols[:, None], cols] += block
+        g_f[:, rows] += (flat_dq.transpose(0, 2, 1) @ b[:, keys].reshape(F, 3 * Kg, 1))[..., 0]
+        Hqy[:, rows, :G] += flat_T.transpose(0, 2, 1) @ ds[:, keys].reshape(F, 3 * Kg, G)
         TR = T.transpose(0, 1, 3, 2) @ R[:, keys]  # (F, Kg, ng, 3): dq^T AtA R per keypoint
-        for local, k in enumerate(keys):
+        for local, k in enumerate(np.arange(K)[keys]):
             mk = marker[k]
-            Hqy[:, cols, G + 3 * mk:G + 3 * mk + 3] += TR[:, local]
+            Hqy[:, rows, G + 3 * mk:G + 3 * mk + 3] += TR[:, local]
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
     Ts = AtA @ ds  # (F, K, 3, G)

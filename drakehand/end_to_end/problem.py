@@ -234,12 +234,17 @@ class EndToEndProblem:
         self.marker_index = model.marker_index(list(self.keypoint_names))  # keypoint k -> model marker
         # Keypoints grouped by side with the coordinates that can move them: a side's keypoints
         # never depend on the other arm's coordinates (the Gauss-Newton blocks skip those zeros).
+        # (Shared thorax keypoints join the first side; a group on every column is kept whole.)
         support = model.coordinate_support(list(self.keypoint_names))
         sides = [model.marker_sides[i] for i in self.marker_index]
-        self.column_groups = tuple(
-            (np.flatnonzero([s == side for s in sides]),
-             np.flatnonzero(support[[s == side for s in sides]].any(axis=0)))
-            for side in dict.fromkeys(sides))
+        lateral = [s for s in dict.fromkeys(sides) if s]
+        owner = np.array([s or (lateral[0] if lateral else "") for s in sides])
+        self.column_groups = []
+        for side in dict.fromkeys(owner):
+            keys = np.flatnonzero(owner == side)
+            columns = np.flatnonzero(support[keys].any(axis=0))
+            self.column_groups.append((None if len(keys) == len(sides) else keys,
+                                       None if len(columns) == model.n_coordinates else columns))
         self.recordings = tuple(
             RecordingData(name, kp, np.where(kp.observed(config.min_confidence), kp.confidence, 0.0))
             for name, kp in recordings.items())
