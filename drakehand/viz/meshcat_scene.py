@@ -164,6 +164,8 @@ def show_reconstructions(model: ArmHandModel, results: Sequence[Reconstruction],
     """Overlay several reconstructions of one recording (and the true coordinates, if known)."""
     poses = [Pose.from_reconstruction(r, recording) for r in results]
     if truth is not None:
+        if "true_scales" not in kwargs or "true_offsets" not in kwargs:
+            raise ValueError("truth: the true pose needs its true_scales and true_offsets as well")
         true_scales, true_offsets = kwargs.pop("true_scales"), kwargs.pop("true_offsets")
         poses.append(Pose("truth", np.asarray(truth), true_scales, true_offsets, COLORS["truth"]))
     times = results[0].recording(recording).times

@@ -102,6 +102,8 @@ def test_both_arms_are_drawn_in_meshcat_and_on_video(both_model, tmp_path):
     result = fit_two_stage(both_model, study.rig, {rec.name: rec.keypoints})
     meshcat = start_meshcat()
     participant = study.participants[0]
+    with pytest.raises(ValueError, match="needs its true_scales and true_offsets"):
+        show_reconstructions(both_model, [result], rec.name, truth=rec.coordinates, meshcat=meshcat)
     show_reconstructions(both_model, [result], rec.name, truth=rec.coordinates, meshcat=meshcat,
                          true_scales=participant.scales, true_offsets=participant.offsets)
     for side in ("r", "l"):  # both arms' segments and markers are in the scene
