@@ -228,15 +228,15 @@ def recording_fit(model: ArmHandModel, rig: CameraRig, name: str, keypoints: Key
 
 def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.ndarray,
                           scale_bounds: tuple[float, float] | None, *,
-                          chirality: Chirality | Sequence[Chirality] | None = None,
+                          chirality: Sequence[Chirality] = (),
                           config: HealthConfig = HealthConfig()) -> tuple[str, ...]:
     """One line per failed plausibility check of one recording (module docstring).
 
     Args:
         scales: (n_scale_groups,) the participant's scales, ``scale_bounds`` their (low, high)
             when they were fitted (None: given, not checked).
-        chirality: the hand the recording's 3D keypoints show (``hand_chirality``), one per side
-            of the model, if known.
+        chirality: what each hand's 3D keypoints show (``hand_chirality``, one per side of the
+            model), where known.
     """
     warnings = []
     adult_low, adult_high = adult_scale_range()
@@ -258,8 +258,7 @@ def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.nda
     if jumps:
         warnings.append(f"frame_jump: jumps > {config.max_jump_deg:g} deg between consecutive frames "
                         f"({', '.join(f'{name} {n}' for name, n in jumps.items())})")
-    hands = () if chirality is None else (chirality,) if isinstance(chirality, Chirality) else chirality
-    for hand in hands if config.check_chirality else ():
+    for hand in chirality if config.check_chirality else ():
         if hand.side not in (None, hand.expected):
             fix = (f"fit it with the {hand.side} model" if len(model.sides) == 1
                    else "the detector may have swapped the hands")

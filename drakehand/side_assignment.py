@@ -61,31 +61,38 @@ class SideAssignment:
     swapped: dict[str, np.ndarray]
 
     @property
-    def n_swapped(self) -> int:
-        return int(sum(s.sum() for s in self.swapped.values()))
+    def swaps_per_frame(self) -> np.ndarray:
+        """(F,) label exchanges undone in each frame, over cameras and groups."""
+        return sum((s.sum(axis=0) for s in self.swapped.values()),
+                   np.zeros(self.keypoints.n_frames)).astype(float)
+
+
+def hand_keypoints() -> tuple[str, ...]:
+    """The one-arm names of the 21 keypoints a hand detector returns (the hand21 convention)."""
+    return tuple(load_keypoint_map("hand21").right)
+
+
+def twin_indices(model: ArmHandModel, names: Sequence[str], bases: Sequence[str] | None = None
+                 ) -> list[np.ndarray]:
+    """Per side of ``model``, the indices into ``names`` (model markers) of the lateral markers with
+    one-arm names ``bases`` (default: every lateral one) that every side has, in one order: twin
+    markers of the two arms line up."""
+    names = list(names)
+    lateral = [model.marker_base_names[model.marker_index(n)] for n in names
+               if model.marker_sides[model.marker_index(n)]]
+    wanted = lateral if bases is None else [b for b in bases if b in lateral]
+    common = [b for b in dict.fromkeys(wanted)
+              if all(model.find_marker(s, b) in names for s in model.sides)]
+    return [np.array([names.index(model.find_marker(s, b)) for b in common], int) for s in model.sides]
 
 
 def swap_groups(model: ArmHandModel, keypoint_names: Sequence[str]) -> tuple[SwapGroup, ...]:
     """The arm and hand groups among ``keypoint_names`` (model markers); () for one arm."""
     if len(model.sides) != 2:
         return ()
-    names = list(keypoint_names)
-    hand = set(load_keypoint_map("hand21").right)  # the keypoints a hand detector returns
-    pairs = []
-    for name in names:
-        i = model.marker_index(name)
-        if model.marker_sides[i] != "right":
-            continue
-        base = model.marker_base_names[i]
-        try:
-            twin = model.marker_name("left", base)
-        except ValueError:
-            continue
-        if twin in names:
-            pairs.append((names.index(name), names.index(twin), base in hand))
-    if not pairs:
-        return ()
-    right, left, on_hand = (np.array(v) for v in zip(*pairs))
+    right, left = twin_indices(model, keypoint_names)
+    on_hand = np.isin([model.marker_base_names[model.marker_index(keypoint_names[i])] for i in right],
+                      hand_keypoints())
     groups = [SwapGroup("arm", right, left, ~on_hand)]
     if on_hand.any():
         groups.append(SwapGroup("hand", right[on_hand], left[on_hand], np.ones(on_hand.sum(), bool)))
@@ -102,7 +109,6 @@ def assign_sides(model: ArmHandModel, rig: CameraRig, keypoints: Keypoints2D, pr
     """
     groups = swap_groups(model, keypoints.keypoint_names)
     data = keypoints.data.copy()
-    C, F = keypoints.n_cameras, keypoints.n_frames
     swapped = {}
     predicted = rig.project(np.asarray(predicted_W, float))  # (C, F, K, 2)
     for group in groups:
@@ -119,7 +125,7 @@ def assign_sides(model: ArmHandModel, rig: CameraRig, keypoints: Keypoints2D, pr
         right, left = group.right, group.left
         data[c[:, None], f[:, None], right], data[c[:, None], f[:, None], left] = (
             data[c[:, None], f[:, None], left].copy(), data[c[:, None], f[:, None], right].copy())
-        swapped[group.name] = swap.reshape(C, F)
+        swapped[group.name] = swap
     return SideAssignment(Keypoints2D(data, keypoints.camera_names, keypoints.keypoint_names, keypoints.fps),
                           swapped)
 

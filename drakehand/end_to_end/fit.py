@@ -155,21 +155,24 @@ def _undo_side_swaps(model: ArmHandModel, rig: CameraRig, recordings: Mapping[st
                      trajectories: Mapping[str, np.ndarray], scales: np.ndarray, offsets: np.ndarray,
                      two_stage_config: TwoStageConfig | None):
     """Keypoints relabelled where a camera's sides are swapped against the model markers of
-    ``trajectories`` (name -> (F, n_coordinates), NaN rows unsolved: there the keypoints' own
-    triangulation predicts), and per recording the (F,) count of swaps undone per frame."""
+    ``trajectories`` (name -> (F, n_coordinates), NaN rows unsolved: there, and for recordings
+    without a trajectory, the keypoints' own triangulation predicts), and per recording the (F,)
+    count of swaps undone per frame."""
     out, swaps = {}, {}
     for name, keypoints in recordings.items():
         names = list(keypoints.keypoint_names)
-        predicted = triangulate(rig, keypoints, (two_stage_config or TwoStageConfig()).triangulation).points
         q = trajectories.get(name)
-        if q is not None:
-            solved = np.isfinite(q).all(axis=1)
-            markers = model.marker_kinematics(np.nan_to_num(q), scales, offsets, markers=names,
-                                              with_jacobians=False).positions
-            predicted = np.where(solved[:, None, None], markers, predicted)
+        solved = np.zeros(keypoints.n_frames, bool) if q is None else np.isfinite(q).all(axis=1)
+        predicted = np.full((keypoints.n_frames, len(names), 3), np.nan)
+        if solved.any():
+            predicted[solved] = model.marker_kinematics(q[solved], scales, offsets, markers=names,
+                                                        with_jacobians=False).positions
+        if not solved.all():
+            points = triangulate(rig, keypoints, (two_stage_config or TwoStageConfig()).triangulation).points
+            predicted[~solved] = points[~solved]
         assignment = assign_sides(model, rig, keypoints, predicted)
         out[name] = assignment.keypoints
-        swaps[name] = sum(s.sum(axis=0) for s in assignment.swapped.values()).astype(float)
+        swaps[name] = assignment.swaps_per_frame
     return out, swaps
 
 

@@ -149,8 +149,9 @@ class ArmHandModel:
         # two-arm model says so per entry; in a one-arm model everything off the root is its side.
         root = table.segments[0].name
         one_arm = table.side != "both"
-        segment_side = {s.name: ("" if s.name == root else table.side) if one_arm else s.side
-                        for s in table.segments}
+        self.segment_sides: tuple[str, ...] = tuple(
+            ("" if s.name == root else table.side) if one_arm else s.side for s in table.segments)
+        segment_side = dict(zip((s.name for s in table.segments), self.segment_sides))
         self.sides: tuple[str, ...] = table.sides
         self.coordinate_sides: tuple[str, ...] = tuple(
             "" if c.group == self.base_group else (table.side if one_arm else c.side)
@@ -214,6 +215,13 @@ class ArmHandModel:
         return self._name_on_side(self.marker_names, self.marker_sides, self.marker_base_names,
                                   side, base, "marker")
 
+    def find_marker(self, side: str, base: str) -> str | None:
+        """:meth:`marker_name`, or None where the model has no such marker on that side."""
+        try:
+            return self.marker_name(side, base)
+        except ValueError:
+            return None
+
     def coordinate_name(self, side: str, base: str) -> str:
         """The model's coordinate that is one-arm coordinate ``base`` (e.g. "elbow_flexion") on
         ``side``; thorax coordinates are found from either side."""
@@ -224,10 +232,7 @@ class ArmHandModel:
         """The model's segment (a plant body) that is one-arm segment ``base`` (e.g. "hand") on
         ``side``; the shared thorax from either side."""
         segments = self.table.segments
-        one_arm = self.table.side != "both"
-        return self._name_on_side([s.name for s in segments],
-                                  [(self.side if one_arm else s.side) if s is not segments[0] else ""
-                                   for s in segments],
+        return self._name_on_side([s.name for s in segments], self.segment_sides,
                                   [s.base or s.name for s in segments], side, base, "segment")
 
     def scale_group_name(self, side: str, base: str) -> str:

@@ -53,10 +53,10 @@ def hand_chirality(model: ArmHandModel, points: np.ndarray, marker_names: Sequen
             raise ValueError("side: the two-arm model has two hands; name one ('right' or 'left')")
         side = model.sides[0]
     names = list(marker_names)
-    palm = [_on_side(model, side, n) for n in PALM]
+    palm = [model.find_marker(side, n) for n in PALM]
     if not all(n in names for n in palm):
         return Chirality(None, 0.0, 0.0, 0, side)
-    fingers = [m for m in (_on_side(model, side, n) for n in FINGER_POINTS) if m in names]
+    fingers = [m for m in (model.find_marker(side, n) for n in FINGER_POINTS) if m in names]
     palmar = _palmar_sign(model, side)
     depth = _finger_depth(points[:, [names.index(n) for n in palm]], points[:, [names.index(n) for n in fingers]])
     depth = palmar * depth
@@ -74,13 +74,6 @@ def hand_chirality(model: ArmHandModel, points: np.ndarray, marker_names: Sequen
         elif dorsal_share >= _MIN_SHARE and dorsal_share >= _DOMINANCE * palmar_share:
             shown = other
     return Chirality(shown, palmar_share, dorsal_share, n, side)
-
-
-def _on_side(model: ArmHandModel, side: str, base: str) -> str:
-    try:
-        return model.marker_name(side, base)
-    except ValueError:
-        return ""
 
 
 def _finger_depth(palm: np.ndarray, fingers: np.ndarray) -> np.ndarray:

@@ -373,6 +373,14 @@ class ModelTable:
         def group(name: str, side: str) -> str:
             return name + SIDE_SUFFIX[side] if name in lateral_groups else name
 
+        def take(out: list, item, side: str, shared: bool, **renamed) -> None:
+            """A shared entry once (the right side's), any other once per side, renamed."""
+            if not shared:
+                out.append(replace(item, name=item.name + SIDE_SUFFIX[side], side=side, base=item.name,
+                                   **renamed))
+            elif side == "right":
+                out.append(item)
+
         scale_groups, group_sides, group_bases = [], [], []
         coordinates, coupled, segments, markers = [], [], [], []
         for side, table in by_side.items():
@@ -382,40 +390,21 @@ class ModelTable:
                     group_sides.append(side if g in lateral_groups else "")
                     group_bases.append(g)
             for c in table.coordinates:
-                if c.name in shared_coordinates:
-                    if side == "right":
-                        coordinates.append(c)
-                    continue
-                coordinates.append(replace(c, name=c.name + SIDE_SUFFIX[side],
-                                           group=c.group + SIDE_SUFFIX[side], side=side, base=c.name))
+                take(coordinates, c, side, c.name in shared_coordinates, group=c.group + SIDE_SUFFIX[side])
             for c in table.coupled_joints:
-                if c.name not in shared_joints:
-                    coupled.append(replace(c, name=c.name + SIDE_SUFFIX[side],
-                                           coordinate=renamed(c.coordinate, side, shared_coordinates),
-                                           side=side, base=c.name))
-                elif side == "right":
-                    coupled.append(c)
+                take(coupled, c, side, c.name in shared_joints,
+                     coordinate=renamed(c.coordinate, side, shared_coordinates))
             for s in table.segments:
-                if s.name in shared_segments:
-                    if side == "right":
-                        segments.append(s)
-                    continue
-                segments.append(replace(
-                    s, name=s.name + SIDE_SUFFIX[side], parent=renamed(s.parent, side, shared_segments | {"world"}),
-                    group=group(s.group, side), side=side, base=s.name,
-                    joints=tuple(renamed(j, side, shared_joints) for j in s.joints)))
+                take(segments, s, side, s.name in shared_segments,
+                     parent=renamed(s.parent, side, shared_segments | {"world"}), group=group(s.group, side),
+                     joints=tuple(renamed(j, side, shared_joints) for j in s.joints))
             for m in table.markers:
-                if m.name in spec.dropped_markers:
-                    continue
-                if m.body in shared_segments and m.name not in spec.lateral_markers:
-                    if side == "right":
-                        markers.append(m)
-                    continue
-                markers.append(replace(m, name=m.name + SIDE_SUFFIX[side],
-                                       body=renamed(m.body, side, shared_segments), side=side, base=m.name))
+                if m.name not in spec.dropped_markers:
+                    take(markers, m, side, m.body in shared_segments and m.name not in spec.lateral_markers,
+                         body=renamed(m.body, side, shared_segments))
         mirror_of_shared = {s.name: s for s in by_side["left"].segments if s.name in shared_segments}
         for s in segments:
-            if s.name in shared_segments and replace(mirror_of_shared[s.name]) != s:
+            if s.name in shared_segments and mirror_of_shared[s.name] != s:
                 raise ValueError(f"{where}: [bilateral].shared_segments: '{s.name}' is not symmetric "
                                  "about the sagittal plane (its mirror image differs)")
         table = replace(

@@ -23,6 +23,7 @@ from drakehand.camera import CameraRig
 from drakehand.io.keypoint_maps import load_keypoint_map
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
+from drakehand.side_assignment import hand_keypoints, twin_indices
 from drakehand.synthetic.arm_occlusion import arm_occlusion_mask
 from drakehand.synthetic.detections import KeypointNoise, mirror_through_thorax, simulate_detections
 from drakehand.synthetic.objects import SyntheticObject, object_track, occlusion_mask
@@ -139,8 +140,7 @@ def simulate_recording(model: ArmHandModel, rig: CameraRig, participant: Partici
         rig, markers_W[:, idx], observed, occluded, noise, rng,
         mirror_W=mirror_through_thorax(model, q, markers_W[:, idx]), fps=fps,
         base_names=[model.marker_base_names[i] for i in idx],
-        hands=_sides_alike(model, observed, tuple(load_keypoint_map("hand21").right)),
-        arms=_sides_alike(model, observed, None))
+        hands=twin_indices(model, observed, hand_keypoints()), arms=twin_indices(model, observed))
     hold = np.zeros(n_frames, bool)
     for start, end in timeline.hold:
         hold |= (times >= start) & (times <= end)
@@ -153,25 +153,6 @@ def simulate_recording(model: ArmHandModel, rig: CameraRig, participant: Partici
 def default_convention(model: ArmHandModel) -> str:
     """The reference study's keypoints on every arm of ``model``: paper28, or paper56 for two."""
     return "paper28" if len(model.sides) == 1 else "paper56"
-
-
-def _sides_alike(model: ArmHandModel, observed: list[str], bases: Sequence[str] | None) -> list[np.ndarray]:
-    """Per side, the indices into ``observed`` of the markers with one-arm names ``bases`` (default:
-    every lateral one) that every side has, in one order."""
-    sides = model.sides
-    lateral = [model.marker_base_names[model.marker_index(n)] for n in observed
-               if model.marker_sides[model.marker_index(n)]]
-    bases = [b for b in (lateral if bases is None else bases) if b in lateral]
-    common = [b for b in dict.fromkeys(bases)
-              if all(_on_side(model, s, b) in observed for s in sides)]
-    return [np.array([observed.index(_on_side(model, s, b)) for b in common], int) for s in sides]
-
-
-def _on_side(model: ArmHandModel, side: str, base: str) -> str | None:
-    try:
-        return model.marker_name(side, base)
-    except ValueError:
-        return None
 
 
 def make_study(model: ArmHandModel, *, n_participants: int = 2, tasks: Sequence[str] = TASKS,

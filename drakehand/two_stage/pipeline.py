@@ -94,10 +94,10 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
             triangulations[name] = triangulate(rig, keypoints, config.triangulation)
             if config.undo_side_swaps and swap_groups(model, marker_names):  # two arms: undo label swaps
                 assignment = assign_sides(model, rig, keypoints, triangulations[name].points)
-                if assignment.n_swapped:
+                screening[name]["n_side_swaps"] = assignment.swaps_per_frame
+                if assignment.swaps_per_frame.any():
                     recordings[name] = keypoints = assignment.keypoints
                     triangulations[name] = triangulate(rig, keypoints, config.triangulation)
-                screening[name]["n_side_swaps"] = sum(s.sum(axis=0) for s in assignment.swapped.values())
             t1 = time.perf_counter()
             targets[name] = filter_trajectories(triangulations[name].points, keypoints.fps, config.filter)
             seconds["triangulation"] += t1 - t0

@@ -113,7 +113,7 @@ def test_plausibility_checks_name_what_is_wrong(right_model):
     scales = model.default_scales().copy()
     scales[model.scale_group_names.index("fingers")] = 1.4
     warnings = plausibility_warnings(model, _fit(model, q), scales, (0.7, 1.4),
-                                     chirality=Chirality("left", 0.0, 0.8, 90))
+                                     chirality=[Chirality("left", 0.0, 0.8, 90)])
     assert warnings[0] == "scale_at_bound: fingers scale 1.400 at its upper bound"
     assert warnings[1].startswith("segment_length: fingers scale 1.400 makes its segments an adult's of 2.37 m")
     assert warnings[2] == "joint_at_limit: pip3_flex 25% at its lower limit of the trusted frames"
@@ -127,7 +127,7 @@ def test_plausibility_checks_name_what_is_wrong(right_model):
     ok = np.ones(100, bool)
     ok[50] = False
     quiet = plausibility_warnings(model, _fit(model, q, held=("pip3_flex",), ok=ok), scales, None,
-                                  chirality=Chirality(None, 0.1, 0.1, 90))
+                                  chirality=[Chirality(None, 0.1, 0.1, 90)])
     assert quiet == ()
     below = q.copy()
     below[:19, pip] = model.lower_limits[pip]
