@@ -11,6 +11,9 @@ the problem in mind:
   grouping the variables makes it block tri-diagonal, factorised by a block Cholesky recursion with
   dense LAPACK calls;
 - the shared scales and offsets are solved by a Schur complement over all recordings;
+- with two arms, the thorax-arm coupling of the second arm is removed per frame by a change of
+  variables, so the step factors two chains (thorax and first arm, second arm) instead of one, and
+  preconditions conjugate gradients on the exact system (:func:`_solve_step`);
 - bounds are exact: variables at a bound whose gradient points outward are held for the step, and
   steps are projected onto the box.
 
@@ -43,6 +46,8 @@ class _Linearization:
     g_y: np.ndarray  # (m,)
     coupled_y: np.ndarray  # (m,) True for the shared parameters the keypoints see (scales, the
     # observed markers' offsets); the others only have their diagonal prior
+    smoothness_diagonal: list  # per recording (n, n_q): the smoothness term's part of diag(H_bands[0])
+    per_frame: list  # per recording: True when the variables are the frames' coordinates
 
 
 def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
@@ -61,6 +66,8 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     """
     config, model = problem.config, problem.model
     start = time.perf_counter()
+    G, M = len(model.scale_group_names), model.n_markers
+    blocks = _step_blocks(problem)
     bounds = problem.bounds()
     lo_q, hi_q = bounds["q"]
     V = [np.clip(basis.fit(np.clip(np.asarray(q, float), lo_q, hi_q)), lo_q, hi_q)
@@ -72,7 +79,6 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         if hold_coordinates is not None and len(hold_coordinates):
             held[np.asarray(hold_coordinates)] = True
         lo[:, held] = hi[:, held] = v[:, held]
-    G, M = len(model.scale_group_names), model.n_markers
     y_lo = np.r_[bounds["scales"][0], bounds["offsets"][0]]
     y_hi = np.r_[bounds["scales"][1], bounds["offsets"][1]]
     y_free_base = np.r_[np.full(G, config.fit_scales) & ~problem.held_scales, np.full(3 * M, config.fit_offsets)]
@@ -102,13 +108,21 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         if gradient_norm < 1e-12:
             status, message, converged = "CONVERGENCE", "gradient tolerance reached", True
             break
+        first_attempt, decrement = True, None
         while True:
-            dV, dy = timed("linear_solve", _solve_step, lin, free_v, free_y, damping)
+            dV, dy = timed("linear_solve", _solve_step, lin, free_v, free_y, damping, blocks)
             V_new = [np.clip(v + d, lo, hi) for v, d, lo, hi in zip(V, dV, v_lo, v_hi)]
             y_new = np.where(y_free_base, np.clip(y + dy, y_lo, y_hi), y)
             steps = [vn - v for vn, v in zip(V_new, V)]
             step_y = y_new - y
             predicted = 2.0 * _predicted_decrease(lin, steps, step_y)
+            if first_attempt and damping <= 1e-2:  # the Newton decrement test: the (nearly undamped)
+                # Gauss-Newton model promises less than the tolerance for the step before projection
+                newton = 2.0 * _predicted_decrease(lin, dV, dy)
+                if 0.0 <= newton < config.function_tolerance * cost:
+                    decrement = newton / max(cost, 1e-300)
+                    break
+            first_attempt = False
             new_cost = timed("cost_evaluation", _objective, problem, V_new, y_new, G)
             ratio = (cost - new_cost) / predicted if predicted > 0 else -1.0
             if verbose:
@@ -127,6 +141,10 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             if damping > 1e16:
                 relative, step_size = 0.0, 0.0
                 break
+        if decrement is not None:
+            status, message, converged = "CONVERGENCE", (
+                f"function tolerance reached (predicted decrease / cost = {decrement:.2e})"), True
+            break
         if damping > 1e16:
             status, message, converged = "CONVERGENCE", "no further decrease possible (damping limit)", True
             break
@@ -145,6 +163,14 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
 
 
 # -------------------------------------------------------------------------------------------------
+def _step_blocks(problem: EndToEndProblem) -> list:
+    """The problem's coordinate blocks with the shared parameters (indices into y: the scales,
+    then the offsets of the markers its keypoints show) each block's keypoints see."""
+    G = problem.model.n_scale_groups
+    return [(cols, seen, np.r_[np.arange(G), (G + 3 * problem.marker_index[keys][:, None] + np.arange(3)).ravel()])
+            for cols, seen, keys in problem.coordinate_blocks]
+
+
 def _objective(problem: EndToEndProblem, V, y, G) -> float:
     return problem.cost(V, y[:G], y[G:].reshape(-1, 3))
 
@@ -201,9 +227,12 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
         g_f[:, rows] += (flat_dq.transpose(0, 2, 1) @ b[:, keys].reshape(F, 3 * Kg, 1))[..., 0]
         Hqy[:, rows, :G] += flat_T.transpose(0, 2, 1) @ ds[:, keys].reshape(F, 3 * Kg, G)
         TR = T.transpose(0, 1, 3, 2) @ R[:, keys]  # (F, Kg, ng, 3): dq^T AtA R per keypoint
-        for local, k in enumerate(np.arange(K)[keys]):
-            mk = marker[k]
-            Hqy[:, rows, G + 3 * mk:G + 3 * mk + 3] += TR[:, local]
+        offset_columns = (G + 3 * marker[keys][:, None] + np.arange(3)).ravel()  # distinct markers
+        TR = TR.transpose(0, 2, 1, 3).reshape(F, ng, 3 * Kg)
+        if cols is None:
+            Hqy[:, :, offset_columns] += TR
+        else:
+            Hqy[:, cols[:, None], offset_columns] += TR
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
     Ts = AtA @ ds  # (F, K, 3, G)
@@ -224,7 +253,7 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
 def _linearize(problem: EndToEndProblem, V, y, G) -> _Linearization:
     M, n_q = problem.model.n_markers, problem.model.n_coordinates
     m = G + 3 * M
-    bands, g_vars, H_vy = [], [], []
+    bands, g_vars, H_vy, smooth, per_frame = [], [], [], [], []
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
     for r, v in enumerate(V):
@@ -234,22 +263,23 @@ def _linearize(problem: EndToEndProblem, V, y, G) -> _Linearization:
         g_y += gy_r
         n, bw = basis.n_variables, basis.bandwidth
         Hb = [np.zeros((max(n - d, 0), n_q, n_q)) for d in range(bw + 1)]
-        g = np.zeros((n, n_q))
-        Hvy = np.zeros((n, n_q, m))
         idx, wts = basis.index, basis.weight
-        if idx.shape[1] == 1 and n == len(idx):  # per frame: the identity
-            Hb[0] += H_f
-            g += g_f
-            Hvy += Hqy
+        per_frame.append(idx.shape[1] == 1 and n == len(idx))
+        if per_frame[-1]:  # per frame: the identity
+            Hb[0], g, Hvy = H_f, g_f, Hqy
         else:
+            g = np.zeros((n, n_q))
+            Hvy = np.zeros((n, n_q, m))
             for j1 in range(idx.shape[1]):
                 np.add.at(g, idx[:, j1], wts[:, j1, None] * g_f)
                 np.add.at(Hvy, idx[:, j1], wts[:, j1, None, None] * Hqy)
                 for j2 in range(j1, idx.shape[1]):  # consecutive support: block (a, a + j2 - j1)
                     np.add.at(Hb[j2 - j1], idx[:, j1], (wts[:, j1] * wts[:, j2])[:, None, None] * H_f)
+        smooth.append(np.zeros((n, n_q)))
         if n > 2:  # smoothness on the variables: D2^T W^2 D2
             w = problem.smoothness_weight_vector(r)
             P = _second_difference_gram(n)
+            smooth[-1] = P[0][:, None] * w**2
             for d in range(3):
                 Hb[d][:, np.arange(n_q), np.arange(n_q)] += P[d][:n - d, None] * w**2
             e = w * (v[:-2] - 2.0 * v[1:-1] + v[2:])
@@ -269,7 +299,7 @@ def _linearize(problem: EndToEndProblem, V, y, G) -> _Linearization:
     coupled_y[:G] = True
     for mk in problem.marker_index:
         coupled_y[G + 3 * mk:G + 3 * mk + 3] = True
-    return _Linearization(bands, g_vars, H_vy, H_yy, g_y, coupled_y)
+    return _Linearization(bands, g_vars, H_vy, H_yy, g_y, coupled_y, smooth, per_frame)
 
 
 def _grouped_blocks(Hb: list, free: np.ndarray, damping: float):
@@ -356,44 +386,253 @@ def _trsolve(L: np.ndarray, B: np.ndarray, trans: int = 0) -> np.ndarray:
     return x
 
 
-def _solve_step(lin: _Linearization, free_v, free_y, damping):
-    """The damped Gauss-Newton step: each recording's variables eliminated by the block Cholesky
-    factor T = L L^T of its banded block, leaving the Schur complement of the shared parameters
-    the keypoints see, S = H_yy - sum (L^{-1} H_vy)^T (L^{-1} H_vy) (a symmetric rank-k update);
-    the others (unobserved markers' offsets) only have their diagonal prior. Then each
-    recording's step by one back substitution, dV = -L^{-T} (L^{-1} g + L^{-1} H_vy dy)."""
-    m = lin.H_yy.shape[0]
-    diagonal = np.diag(lin.H_yy) + damping * np.clip(np.diag(lin.H_yy), 1e-6, 1e32)
-    active = np.flatnonzero(lin.coupled_y & free_y)
-    ma = len(active)
-    S = lin.H_yy[np.ix_(active, active)].copy()
-    S[np.diag_indices(ma)] = diagonal[active]
-    rhs_y = -lin.g_y.copy()
-    factors = []
-    for Hb, g, Hvy, free in zip(lin.H_bands, lin.g_vars, lin.H_vy, free_v):
-        n, n_q = g.shape
-        D, E, npad = _grouped_blocks(Hb, free, damping)
-        N = D.shape[0]
-        B = np.zeros((npad, n_q, 1 + ma))
-        B[:n, :, 0] = np.where(free, g, 0.0)
-        B[:n, :, 1:] = np.where(free[..., None], Hvy[:, :, active], 0.0)
-        L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, 1 + ma))
-        Y2 = Y.reshape(npad * n_q, 1 + ma)
-        Y1 = np.asfortranarray(Y2[:, 1:])
-        S -= _gram(Y1)
-        rhs_y[active] += Y1.T @ Y2[:, 0]
-        factors.append((L, C, Y, n, npad, n_q))
-    dy = np.zeros(m)
-    if ma:
-        dy[active] = cho_solve(cho_factor(S), rhs_y[active])
-    others = np.flatnonzero(free_y & ~lin.coupled_y)
-    dy[others] = rhs_y[others] / diagonal[others]
-    dV = []
-    for (L, C, Y, n, npad, n_q), free in zip(factors, free_v):
-        Z = Y[..., :1] + Y[..., 1:] @ dy[active, None]
-        X = _block_cholesky_backward(L, C, Z).reshape(npad, n_q)[:n]
-        dV.append(np.where(free, -X, 0.0))
-    return dV, dy
+def _solve_step(lin: _Linearization, free_v, free_y, damping, blocks):
+    """The damped Gauss-Newton step on the free variables, dV (per recording (n, n_q)), dy (m,).
+
+    Each recording's variables are eliminated by the block Cholesky factor T = L L^T of their
+    banded block, leaving the Schur complement of the shared parameters the keypoints see,
+    S = H_yy - sum (L^{-1} H_vy)^T (L^{-1} H_vy) (a symmetric rank-k update); the others
+    (unobserved markers' offsets) only have their diagonal prior.
+
+    With one coordinate block (one arm) that is the step. With several (two arms: thorax and right
+    arm, left arm; ``blocks`` from :attr:`EndToEndProblem.coordinate_blocks`), the left arm's
+    keypoints couple its coordinates l to the thorax's t in every frame, so one chain of all the
+    coordinates would be factored (five times the work of one arm). Instead, per frame,
+    l = l' - M t with M = (G_ll + damping)^{-1} G_lt from the keypoints' Gram G, which removes that
+    coupling exactly; what is left between t and l' is the left arm's smoothness term, whose
+    cross blocks are dropped (its diagonal blocks kept: positive semi-definite). That system
+    factors as two chains (about half the work) and preconditions conjugate gradients on the
+    exact one, stopped by the Nash-Sofer test on the quadratic model (Ceres' truncated Newton
+    rule).
+
+    Args:
+        blocks: [(columns, first-block columns its keypoints see, shared parameters (indices into
+            y) its keypoints see)]; the first block sees every shared parameter.
+    """
+    system = _StepSystem(lin, free_v, free_y, damping, blocks)
+    x = system.preconditioned_rhs()
+    if system.decoupled:
+        x = system.conjugate_gradients(first=x)
+    return system.unpack(x)
+
+
+@dataclass
+class _Chain:
+    """One coordinate block's (transformed) trajectory in one recording, factored: T = L L^T
+    (block lower bi-diagonal L_i, C_i), Y1 = L^{-1} H_vy on the shared parameters it couples to
+    (``ys``, indices into the active ones), Yb = L^{-1} b_v."""
+
+    L: list
+    C: list
+    Y1: np.ndarray  # (npad * len(cols), len(ys)), Fortran order
+    Yb: np.ndarray  # (N, b, 1)
+    cols: np.ndarray
+    ys: np.ndarray
+    n: int
+    npad: int
+
+
+class _StepSystem:
+    """The damped normal equations A x = b of a Gauss-Newton step over the free trajectory
+    variables of every recording and the coupled free shared parameters, in the variables
+    x' = W^{-1} x of :func:`_solve_step` (x' packed flat), with the preconditioner P (W^T A W
+    without the smoothness couplings between blocks) factored block by block."""
+
+    def __init__(self, lin: _Linearization, free_v, free_y, damping: float, blocks):
+        self.lin, self.free_v, self.m = lin, free_v, lin.H_yy.shape[0]
+        n_q = lin.g_vars[0].shape[1] if lin.g_vars else 0
+        if not all(lin.per_frame):  # (B-spline variables couple across frames: one block)
+            blocks = [(np.arange(n_q), np.zeros(0, int), np.arange(self.m))]
+        self.decoupled = any(len(seen) for _, seen, _ in blocks)
+        self.diagonal_y = np.diag(lin.H_yy) + damping * np.clip(np.diag(lin.H_yy), 1e-6, 1e32)
+        self.active = active = np.flatnonzero(lin.coupled_y & free_y)
+        self.others = np.flatnonzero(free_y & ~lin.coupled_y)
+        self.H_yy = lin.H_yy[np.ix_(active, active)].copy()
+        self.H_yy[np.diag_indices(len(active))] = self.diagonal_y[active]
+        S = self.H_yy.copy()
+        self.b_y = -lin.g_y[active]  # the Schur right-hand side, b_y - sum Y1^T Yb
+        self.factors, self.diagonal_v, self.transforms, b_v = [], [], [], []
+        for Hb, g, Hvy, free, smooth in zip(lin.H_bands, lin.g_vars, lin.H_vy, free_v, lin.smoothness_diagonal):
+            n = g.shape[0]
+            lam = damping * np.clip(np.einsum("nii->ni", Hb[0]), 1e-6, 1e32)
+            self.diagonal_v.append(lam)
+            transforms = [(cols, seen, _decoupling(Hb[0], smooth, lam, free, cols, seen))
+                          for cols, seen, _ in blocks[1:] if len(seen)]
+            self.transforms.append(transforms)
+            b_v.append(self.transform_back(np.where(free, -g, 0.0), transforms))
+            first = blocks[0][0]
+            chains = []
+            for index, (cols, _, y_seen) in enumerate(blocks):
+                whole = len(cols) == n_q
+                ys = np.arange(len(active)) if index == 0 else np.flatnonzero(np.isin(active, y_seen))
+                bands = [h if whole else _take2(h, cols, cols) for h in Hb]
+                bands[0] = bands[0] + _diagonal_matrices(lam[:, cols])
+                npad = -(-n // max(len(Hb) - 1, 1)) * max(len(Hb) - 1, 1)
+                B = np.zeros((npad, len(cols), 1 + len(ys)))
+                B[:n, :, 0] = b_v[-1][:, cols]
+                B[:n, :, 1:] = _take2(Hvy, cols, active[ys])
+                if index == 0:
+                    for cols_b, seen, M_b in transforms:
+                        at = np.searchsorted(first, seen)
+                        Mt = M_b.transpose(0, 2, 1)
+                        G_lt = _take2(Hb[0], cols_b, seen) * free[:, cols_b, None]
+                        bands[0][:, at[:, None], at] -= G_lt.transpose(0, 2, 1) @ M_b
+                        for d, h in enumerate(bands):  # M^T (the left arm's smoothness) M
+                            s_d = smooth[:, cols_b] if d == 0 else np.einsum("nii->ni", _take2(Hb[d], cols_b, cols_b))
+                            h[:, at[:, None], at] += (Mt[:n - d] * s_d[:, None, :]) @ M_b[d:]
+                        B[:n, at, 1:] -= Mt @ _take2(Hvy, cols_b, active[ys])
+                B[:n, :, 1:] *= free[:, cols, None]
+                D, E, npad = _grouped_blocks(bands, free[:, cols], 0.0)
+                N, k = D.shape[0], 1 + len(ys)
+                L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k))
+                Y1 = np.asfortranarray(Y.reshape(npad * len(cols), k)[:, 1:])
+                S[np.ix_(ys, ys)] -= _gram(Y1)
+                self.b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
+                chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad))
+            self.factors.append(chains)
+        self.S = cho_factor(S) if len(active) else None
+        self.b = self.pack(b_v, -lin.g_y[active])
+
+    @staticmethod
+    def transform(v: np.ndarray, transforms) -> np.ndarray:
+        """W v': each decoupled block's l = l' - M t."""
+        out = v.copy()
+        for cols, seen, M in transforms:
+            out[:, cols] -= np.einsum("nlt,nt->nl", M, v[:, seen])
+        return out
+
+    @staticmethod
+    def transform_back(v: np.ndarray, transforms) -> np.ndarray:
+        """W^T v: t - M^T l for each decoupled block."""
+        out = v.copy()
+        for cols, seen, M in transforms:
+            out[:, seen] -= np.einsum("nlt,nl->nt", M, v[:, cols])
+        return out
+
+    def pack(self, v: list, y: np.ndarray) -> np.ndarray:
+        return np.concatenate([a.ravel() for a in v] + [y])
+
+    def split(self, x: np.ndarray):
+        v, at = [], 0
+        for g in self.lin.g_vars:
+            v.append(x[at:at + g.size].reshape(g.shape))
+            at += g.size
+        return v, x[at:]
+
+    def unpack(self, x: np.ndarray):
+        """(dV, dy) in the original variables."""
+        v, y_active = self.split(x)
+        dy = np.zeros(self.m)
+        dy[self.active] = y_active
+        dy[self.others] = -self.lin.g_y[self.others] / self.diagonal_y[self.others]
+        return [np.where(f, self.transform(d, t), 0.0) for f, d, t in zip(self.free_v, v, self.transforms)], dy
+
+    def _solve_reduced(self, forward: list, b_y: np.ndarray) -> np.ndarray:
+        """P^{-1} r given each chain's forward substitution L^{-1} r_v (N, b, 1) and the Schur
+        right-hand side b_y = r_y - sum Y1^T L^{-1} r_v."""
+        w = cho_solve(self.S, b_y) if self.S is not None else b_y
+        v = []
+        for chains, fw, g in zip(self.factors, forward, self.lin.g_vars):
+            out = np.zeros(g.shape)
+            for c, Yr in zip(chains, fw):
+                Z = Yr - (c.Y1 @ w[c.ys]).reshape(Yr.shape)
+                out[:, c.cols] = _block_cholesky_backward(c.L, c.C, Z).reshape(c.npad, len(c.cols))[:c.n]
+            v.append(out)
+        return self.pack(v, w)
+
+    def preconditioned_rhs(self) -> np.ndarray:
+        """P^{-1} b, from the right-hand side carried through the factorisation."""
+        return self._solve_reduced([[c.Yb for c in chains] for chains in self.factors], self.b_y)
+
+    def apply_preconditioner(self, r: np.ndarray) -> np.ndarray:
+        """P^{-1} r."""
+        r_v, b_y = self.split(r)
+        b_y = b_y.copy()
+        forward = []
+        for chains, rv in zip(self.factors, r_v):
+            fw = []
+            for c in chains:
+                padded = np.zeros((c.npad, len(c.cols)))
+                padded[:c.n] = rv[:, c.cols]
+                Yr = _block_forward(c.L, c.C, padded.reshape(len(c.L), -1, 1))
+                b_y[c.ys] -= c.Y1.T @ Yr.ravel()
+                fw.append(Yr)
+            forward.append(fw)
+        return self._solve_reduced(forward, b_y)
+
+    def multiply(self, x: np.ndarray) -> np.ndarray:
+        """W^T A W x' (A the damped Hessian on the free variables)."""
+        x_v, x_y = self.split(x)
+        out_y = self.H_yy @ x_y
+        y_full = np.zeros(self.m)
+        y_full[self.active] = x_y
+        out_v = []
+        for Hb, lam, Hvy, free, xv, t in zip(self.lin.H_bands, self.diagonal_v, self.lin.H_vy, self.free_v,
+                                             x_v, self.transforms):
+            xv = np.where(free, self.transform(xv, t), 0.0)
+            out = np.einsum("nij,nj->ni", Hb[0], xv) + lam * xv + Hvy @ y_full
+            for k in range(1, len(Hb)):
+                out[:-k] += np.einsum("nij,nj->ni", Hb[k], xv[k:])
+                out[k:] += np.einsum("nji,nj->ni", Hb[k], xv[:-k])
+            out_v.append(self.transform_back(np.where(free, out, 0.0), t))
+            out_y += (xv.ravel() @ Hvy.reshape(-1, self.m))[self.active]
+        return self.pack(out_v, out_y)
+
+    def conjugate_gradients(self, first: np.ndarray, eta: float = 1e-1, max_iterations: int = 50) -> np.ndarray:
+        """Preconditioned conjugate gradients from x = 0 (its first direction ``first`` = P^{-1} b),
+        stopped when i (Q_i - Q_{i-1}) / Q_i < eta for the model decrease Q = b^T x - x^T A x / 2."""
+        b = self.b
+        x, r, z = np.zeros_like(b), b.copy(), first
+        p, rz, Q_previous = z.copy(), float(b @ z), 0.0
+        for i in range(1, max_iterations + 1):
+            Ap = self.multiply(p)
+            curvature = float(p @ Ap)
+            if curvature <= 0 or rz <= 0:
+                break
+            alpha = rz / curvature
+            x += alpha * p
+            r -= alpha * Ap
+            Q = 0.5 * float(b @ x + r @ x)
+            if Q <= 0 or i * (Q - Q_previous) / Q < eta:
+                break
+            Q_previous = Q
+            z = self.apply_preconditioner(r)
+            rz_new = float(r @ z)
+            p = z + (rz_new / rz) * p
+            rz = rz_new
+        return x
+
+
+def _take2(a: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """a[:, rows][:, :, cols] for a (n, r, c) (two takes: faster than one fancy index)."""
+    return np.take(np.take(a, rows, axis=1), cols, axis=2)
+
+
+def _diagonal_matrices(d: np.ndarray) -> np.ndarray:
+    """(n, k) -> (n, k, k) diagonal matrices."""
+    out = np.zeros(d.shape + d.shape[-1:])
+    out[:, np.arange(d.shape[1]), np.arange(d.shape[1])] = d
+    return out
+
+
+def _decoupling(H0: np.ndarray, smooth: np.ndarray, lam: np.ndarray, free: np.ndarray, cols: np.ndarray,
+                seen: np.ndarray) -> np.ndarray:
+    """M (n, |cols|, |seen|) = (G_ll + damping)^{-1} G_lt per frame, G the keypoints' Gram (the
+    diagonal band H0 (n, n_q, n_q) without the smoothness diagonal), l the block's free
+    coordinates, t the first-block coordinates ``seen`` (held ones: rows / columns of zeros)."""
+    fl, ft = free[:, cols], free[:, seen]
+    G_ll = _take2(H0, cols, cols) * fl[:, :, None] * fl[:, None, :]
+    G_ll += _diagonal_matrices((lam[:, cols] - smooth[:, cols]) * fl + ~fl)
+    G_lt = _take2(H0, cols, seen) * fl[:, :, None] * ft[:, None, :]
+    return np.linalg.solve(G_ll, G_lt)
+
+
+def _block_forward(L: list, C: list, B: np.ndarray) -> np.ndarray:
+    """Y = L^{-1} B (N, b, k) for the factor of :func:`_block_cholesky_forward`."""
+    Y = np.empty_like(B)
+    for i in range(len(L)):
+        Y[i] = _trsolve(L[i], B[i] if i == 0 else B[i] - C[i] @ Y[i - 1])
+    return Y
 
 
 def _gram(Y: np.ndarray) -> np.ndarray:

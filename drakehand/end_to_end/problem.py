@@ -245,6 +245,28 @@ class EndToEndProblem:
             columns = np.flatnonzero(support[keys].any(axis=0))
             self.column_groups.append((None if len(keys) == len(sides) else keys,
                                        None if len(columns) == model.n_coordinates else columns))
+        # The coordinates in blocks for the Gauss-Newton step (``lm_solver``): the first group's
+        # columns (the thorax and the first side), then each further group's own columns, whose
+        # keypoints may also see the first block's (e.g. the second arm's on the thorax). With
+        # any other overlap all coordinates form one block.
+        n_q = model.n_coordinates
+        claimed = [np.arange(n_q) if columns is None else columns for _, columns in self.column_groups]
+        first = np.isin(np.arange(n_q), claimed[0])
+        none = np.zeros(0, int)
+        all_keys = np.arange(len(sides))
+        self.coordinate_blocks = [(np.flatnonzero(first), none, all_keys)]  # (columns, columns of the
+        # first block its keypoints see, the keypoints that see it)
+        separable = True
+        for index, ((keys, _), columns) in enumerate(zip(self.column_groups[1:], claimed[1:]), start=1):
+            own = columns[~first[columns]]
+            seen_elsewhere = any(np.isin(own, c).any() for j, c in enumerate(claimed) if j != index)
+            separable &= len(own) > 0 and not seen_elsewhere
+            self.coordinate_blocks.append((own, columns[first[columns]], keys))
+        moved = np.isin(np.arange(n_q), np.concatenate(claimed))
+        if not moved.all():  # coordinates no keypoint moves: a block of their own
+            self.coordinate_blocks.append((np.flatnonzero(~moved), none, none))
+        if not separable:
+            self.coordinate_blocks = [(np.arange(n_q), none, all_keys)]
         self.recordings = tuple(
             RecordingData(name, kp, np.where(kp.observed(config.min_confidence), kp.confidence, 0.0))
             for name, kp in recordings.items())

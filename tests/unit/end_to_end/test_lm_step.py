@@ -1,0 +1,89 @@
+"""The Gauss-Newton step of the structured LM solver against a dense solve of the same damped
+normal equations: exact for one arm (block Cholesky + Schur complement), and for two arms the
+decoupled-preconditioned conjugate gradients converging to it."""
+
+import numpy as np
+import pytest
+
+from drakehand import synthetic as syn
+from drakehand.end_to_end import lm_solver
+from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+
+
+def linearization(model, task, seed, frames_s=1.0):
+    rig = syn.make_rig(seed=seed)
+    participant = syn.make_participant(model, "P01", seed=seed + 1)
+    rec = syn.simulate_recording(model, rig, participant, task, duration=frames_s, seed=seed + 2)
+    problem = EndToEndProblem(model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+    rng = np.random.default_rng(seed)
+    q = rec.coordinates + np.radians(3) * rng.normal(size=rec.coordinates.shape)
+    y = np.r_[participant.scales + 0.02 * rng.normal(size=model.n_scale_groups),
+              (participant.offsets + 0.003 * rng.normal(size=participant.offsets.shape)).ravel()]
+    return problem, lm_solver._linearize(problem, [q], y, model.n_scale_groups)
+
+
+def dense_step(lin, free_v, free_y, damping):
+    """The damped system assembled densely on the free variables and solved by numpy."""
+    Hb, g, Hvy, free = lin.H_bands[0], lin.g_vars[0], lin.H_vy[0], free_v[0]
+    n, n_q = g.shape
+    K = np.zeros((n * n_q, n * n_q))
+    for d, block in enumerate(Hb):
+        for i in range(n - d):
+            K[i * n_q:(i + 1) * n_q, (i + d) * n_q:(i + d + 1) * n_q] = block[i]
+            if d:
+                K[(i + d) * n_q:(i + d + 1) * n_q, i * n_q:(i + 1) * n_q] = block[i].T
+    K[np.diag_indices_from(K)] += damping * np.clip(np.diag(K), 1e-6, 1e32)
+    y_diag = np.diag(lin.H_yy)
+    H_yy = lin.H_yy + np.diag(damping * np.clip(y_diag, 1e-6, 1e32))
+    A = np.block([[K, Hvy.reshape(n * n_q, -1)], [Hvy.reshape(n * n_q, -1).T, H_yy]])
+    b = -np.r_[g.ravel(), lin.g_y]
+    keep = np.r_[free.ravel(), free_y]
+    x = np.zeros_like(b)
+    x[keep] = np.linalg.solve(A[np.ix_(keep, keep)], b[keep])
+    return x[:n * n_q].reshape(n, n_q), x[n * n_q:], A, b
+
+
+@pytest.fixture(scope="module")
+def two_arms(both_model):
+    return linearization(both_model, "bottle_cap", seed=4)
+
+
+@pytest.mark.parametrize("damping", [1e-6, 1e-3, 1e-1])
+def test_one_arm_step_is_the_exact_solution(right_model, damping):
+    problem, lin = linearization(right_model, "grasp_ball", seed=7, frames_s=0.8)
+    free_v = [np.ones_like(lin.g_vars[0], bool)]
+    free_y = np.ones(lin.g_y.size, bool)
+    assert len(problem.coordinate_blocks) == 1
+    dV, dy = lm_solver._solve_step(lin, free_v, free_y, damping, lm_solver._step_blocks(problem))
+    dV_ref, dy_ref, _, _ = dense_step(lin, free_v, free_y, damping)
+    np.testing.assert_allclose(dV[0], dV_ref, atol=1e-8 * np.abs(dV_ref).max())
+    np.testing.assert_allclose(dy, dy_ref, atol=1e-8 * np.abs(dy_ref).max())
+
+
+@pytest.mark.parametrize("damping", [1e-6, 1e-3, 1e-1])
+def test_two_arm_step_converges_to_the_exact_solution(two_arms, damping):
+    problem, lin = two_arms
+    blocks = lm_solver._step_blocks(problem)
+    assert [len(cols) for cols, _, _ in blocks] == [34, 28]  # thorax + right arm, left arm
+    rng = np.random.default_rng(1)
+    free_v = [rng.random(lin.g_vars[0].shape) > 0.05]  # some coordinates held at a bound
+    free_y = np.ones(lin.g_y.size, bool)
+    dV_ref, dy_ref, A, b = dense_step(lin, free_v, free_y, damping)
+    x_ref = np.r_[dV_ref.ravel(), dy_ref]
+
+    system = lm_solver._StepSystem(lin, free_v, free_y, damping, blocks)
+    first = system.preconditioned_rhs()
+    x_cg = system.conjugate_gradients(first, eta=1e-12, max_iterations=400)
+    for x_prime, tolerance in ((x_cg, 1e-6), (first, None)):
+        dV, dy = system.unpack(x_prime)
+        x = np.r_[dV[0].ravel(), dy]
+        assert np.all(dV[0][~free_v[0]] == 0)
+        decrease, best = b @ x - 0.5 * x @ A @ x, b @ x_ref - 0.5 * x_ref @ A @ x_ref
+        if tolerance is None:  # the preconditioner alone is already a good step
+            assert 0.9 * best < decrease <= best * (1 + 1e-9)
+        else:
+            assert np.linalg.norm(x - x_ref) < tolerance * np.linalg.norm(x_ref)
+
+    dV, dy = lm_solver._solve_step(lin, free_v, free_y, damping, blocks)  # the default rule (eta = 0.1)
+    x = np.r_[dV[0].ravel(), dy]
+    assert b @ x - 0.5 * x @ A @ x > 0.97 * (b @ x_ref - 0.5 * x_ref @ A @ x_ref)
