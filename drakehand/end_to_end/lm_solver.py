@@ -15,7 +15,8 @@ the problem in mind:
   variables, so the step factors two chains (thorax and first arm, second arm) instead of one, and
   preconditions conjugate gradients on the exact system (:func:`_solve_step`);
 - bounds are exact: variables at a bound whose gradient points outward are held for the step, and
-  steps are projected onto the box.
+  steps are projected onto the box; when the projection leaves no predicted decrease, the
+  variables it clipped are moved to their bounds and held, and the others solved again.
 
 The kinematics of all frames is evaluated in one batch per linearisation.
 """
@@ -23,7 +24,7 @@ The kinematics of all frames is evaluated in one batch per linearisation.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
@@ -108,9 +109,13 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         if gradient_norm < 1e-12:
             status, message, converged = "CONVERGENCE", "gradient tolerance reached", True
             break
-        first_attempt, decrement = True, None
+        first_attempt, decrement, refinements = True, None, 0
+        shifted, to_bound_v, to_bound_y = lin, [np.zeros_like(v) for v in V], np.zeros_like(y)
+        free_v0, free_y0 = free_v, free_y
         while True:
-            dV, dy = timed("linear_solve", _solve_step, lin, free_v, free_y, damping, blocks)
+            dV, dy = timed("linear_solve", _solve_step, shifted, free_v, free_y, damping, blocks)
+            dV = [d + b for d, b in zip(dV, to_bound_v)]
+            dy = dy + to_bound_y
             V_new = [np.clip(v + d, lo, hi) for v, d, lo, hi in zip(V, dV, v_lo, v_hi)]
             y_new = np.where(y_free_base, np.clip(y + dy, y_lo, y_hi), y)
             steps = [vn - v for vn, v in zip(V_new, V)]
@@ -123,6 +128,20 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
                     decrement = newton / max(cost, 1e-300)
                     break
             first_attempt = False
+            if predicted <= 0 and refinements < 3:  # the projection spoiled the step: the variables
+                # it clipped go to their bounds and are held, the others solved again for the model
+                # there (g + H d_bound), at the same damping (an active-set refinement)
+                clipped_v = [f & ((v + d < lo) | (v + d > hi)) for f, v, d, lo, hi in zip(free_v, V, dV, v_lo, v_hi)]
+                clipped_y = free_y & y_free_base & ((y + dy < y_lo) | (y + dy > y_hi))
+                if any(c.any() for c in clipped_v) or clipped_y.any():
+                    to_bound_v = [b + np.where(c, s_ - b, 0.0) for b, c, s_ in zip(to_bound_v, clipped_v, steps)]
+                    to_bound_y = to_bound_y + np.where(clipped_y, step_y - to_bound_y, 0.0)
+                    free_v = [f & ~c for f, c in zip(free_v, clipped_v)]
+                    free_y = free_y & ~clipped_y
+                    Hd_v, Hd_y = _hessian_product(lin, to_bound_v, to_bound_y)
+                    shifted = replace(lin, g_vars=[g + h for g, h in zip(lin.g_vars, Hd_v)], g_y=lin.g_y + Hd_y)
+                    refinements += 1
+                    continue
             new_cost = timed("cost_evaluation", _objective, problem, V_new, y_new, G)
             ratio = (cost - new_cost) / predicted if predicted > 0 else -1.0
             if verbose:
@@ -138,6 +157,9 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
                 break
             damping *= nu
             nu *= 2.0
+            if refinements:  # a larger damping shortens the step: start again from the free set
+                free_v, free_y, shifted = free_v0, free_y0, lin
+                to_bound_v, to_bound_y = [np.zeros_like(v) for v in V], np.zeros_like(y)
             if damping > 1e16:
                 relative, step_size = 0.0, 0.0
                 break
@@ -639,6 +661,19 @@ def _gram(Y: np.ndarray) -> np.ndarray:
     """Y^T Y for a Fortran-ordered (rows, k) Y by BLAS syrk (half the products of Y.T @ Y)."""
     upper = dsyrk(1.0, Y, trans=1)
     return np.triu(upper) + np.triu(upper, 1).T
+
+
+def _hessian_product(lin: _Linearization, steps, step_y):
+    """H d (undamped) for trajectory steps (per recording (n, n_q)) and shared step_y (m,)."""
+    out_v, out_y = [], lin.H_yy @ step_y
+    for Hb, Hvy, d in zip(lin.H_bands, lin.H_vy, steps):
+        out = (Hb[0] @ d[..., None])[..., 0] + Hvy @ step_y
+        for k in range(1, len(Hb)):
+            out[:-k] += (Hb[k] @ d[k:, :, None])[..., 0]
+            out[k:] += (Hb[k].transpose(0, 2, 1) @ d[:-k, :, None])[..., 0]
+        out_v.append(out)
+        out_y = out_y + d.ravel() @ Hvy.reshape(-1, Hvy.shape[-1])
+    return out_v, out_y
 
 
 def _predicted_decrease(lin: _Linearization, steps, step_y) -> float:
