@@ -1,5 +1,6 @@
 """Benchmark of the two-arm model against one arm, on the same keypoints: end-to-end fit time of a
-450-frame recording (target: two arms in at most 2.2 x one arm's time), memory against frames
+450-frame recording (target: two arms in at most 2.2 x one arm's time), the LM solve from the same
+two-stage start and the whole ``fit_end_to_end`` (median of alternating repeats), memory against frames
 (150, 300, 450: linear), and accuracy per side against ground truth, both methods.
 
 The two-arm recording is one synthetic recording of the two-arm model; the one-arm fits take its
@@ -7,7 +8,7 @@ right side's keypoints (with the shared thorax keypoints), renamed to the right-
 so both models see exactly the same detections of the right arm.
 
 Prints tables and writes JSON.
-Usage: python tools/bench_two_arms.py [--json out/bench/two_arms.json] [--task grasp_ball]
+Usage: python tools/bench_two_arms.py [--json out/bench/two_arms.json] [--task grasp_ball] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand import synthetic as syn
+from drakehand.end_to_end import fit_end_to_end
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.keypoints import Keypoints2D
@@ -58,19 +60,20 @@ def errors_per_side(model, q_fit: np.ndarray, q_true: np.ndarray) -> dict:
     return out
 
 
-def timed_fit(model, rig, keypoints: Keypoints2D, name: str) -> dict:
+def initial_fit(model, rig, keypoints: Keypoints2D, name: str) -> dict:
+    """The two-stage start of the end-to-end fit (timed)."""
     recordings = {name: keypoints}
     start = time.perf_counter()
     init = fit_two_stage(model, rig, recordings)
-    t_init = time.perf_counter() - start
-    problem = EndToEndProblem(model, rig, recordings, EndToEndConfig())
     q0 = [np.where(np.isfinite(r.coordinates), r.coordinates, np.nanmedian(r.coordinates, axis=0))
           for r in init.recordings]
+    return dict(init=init, q0=q0, recordings=recordings, init_seconds=time.perf_counter() - start)
+
+
+def timed_fit(model, rig, start: dict):
+    problem = EndToEndProblem(model, rig, start["recordings"], EndToEndConfig())
     with threadpool_limits(limits=1):
-        out = solve_lm(problem, q0, init.scales, init.offsets)
-    return dict(init=init, outcome=out, init_seconds=t_init, seconds=out.seconds,
-                iterations=out.iterations, converged=out.converged,
-                seconds_per_iteration=out.seconds / max(out.iterations, 1))
+        return solve_lm(problem, start["q0"], start["init"].scales, start["init"].offsets)
 
 
 def memory_of_fit(model, rig, keypoints: Keypoints2D, q0, scales, offsets, iterations: int = 3) -> float:
@@ -88,6 +91,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", default="out/bench/two_arms.json")
     parser.add_argument("--task", default="grasp_ball")
+    parser.add_argument("--repeats", type=int, default=3, help="fits of each model, alternating (median)")
     args = parser.parse_args()
     both, right = load_model("both"), load_model("right")
     rig = syn.make_rig(seed=11)
@@ -97,19 +101,35 @@ def main() -> int:
     one = right_side_of(both, rec.keypoints)
     runs = {"one arm (right)": (right, one, right_truth(both, right, rec.coordinates)),
             "two arms": (both, rec.keypoints, rec.coordinates)}
+    starts = {label: initial_fit(model, rig, keypoints, rec.name) for label, (model, keypoints, _) in runs.items()}
+    seconds = {label: [] for label in runs}
+    whole = {label: [] for label in runs}
+    outcomes = {}
+    for _ in range(args.repeats):  # alternating, so both see the machine in the same state
+        for label, (model, _, _) in runs.items():
+            outcomes[label] = timed_fit(model, rig, starts[label])
+            seconds[label].append(outcomes[label].seconds)
+            t0 = time.perf_counter()  # what a user calls: two-stage start, swap undo, LM, checks
+            fit_end_to_end(model, rig, starts[label]["recordings"])
+            whole[label].append(time.perf_counter() - t0)
     rows = {}
     for label, (model, keypoints, truth) in runs.items():
-        fit = timed_fit(model, rig, keypoints, rec.name)
-        q_e2e, q_two = fit["outcome"].q[0], fit["init"].recordings[0].coordinates
+        out, init = outcomes[label], starts[label]["init"]
+        q_e2e, q_two = out.q[0], init.recordings[0].coordinates
+        median = float(np.median(seconds[label]))
         rows[label] = dict(
             coordinates=model.n_coordinates, keypoints=keypoints.n_keypoints, frames=frames,
-            init_seconds=fit["init_seconds"], seconds=fit["seconds"], iterations=fit["iterations"],
-            seconds_per_iteration=fit["seconds_per_iteration"], converged=bool(fit["converged"]),
+            init_seconds=starts[label]["init_seconds"], seconds=median, seconds_all=seconds[label],
+            whole_fit_seconds=float(np.median(whole[label])), whole_fit_seconds_all=whole[label],
+            iterations=out.iterations, seconds_per_iteration=median / max(out.iterations, 1),
+            converged=bool(out.converged), message=out.message, timings=out.timings,
             accuracy={"end_to_end": errors_per_side(model, q_e2e, truth),
                       "two_stage": errors_per_side(model, q_two, truth)},
-            _start=(q_e2e, fit["outcome"].scales, fit["outcome"].offsets))
+            _start=(q_e2e, out.scales, out.offsets))
     ratio = rows["two arms"]["seconds"] / rows["one arm (right)"]["seconds"]
     ratio_per_iteration = rows["two arms"]["seconds_per_iteration"] / rows["one arm (right)"]["seconds_per_iteration"]
+    ratios = [b / a for a, b in zip(seconds["one arm (right)"], seconds["two arms"])]
+    whole_ratio = rows["two arms"]["whole_fit_seconds"] / rows["one arm (right)"]["whole_fit_seconds"]
 
     memory = []
     q_full, scales, offsets = rows["two arms"].pop("_start")
@@ -128,14 +148,22 @@ def main() -> int:
                  for s in ("right", "left")]
         print(f"{label:16} {r['coordinates']:6d} {r['keypoints']:4d} {r['init_seconds']:7.1f} {r['seconds']:7.1f} "
               f"{r['iterations']:4d} {r['seconds_per_iteration']:6.2f}  " + " ".join(cells))
-    print(f"\ntwo arms / one arm: fit time {ratio:.2f} x, per iteration {ratio_per_iteration:.2f} x (target <= 2.2 x)")
+    print(f"\ntwo arms / one arm: fit time {ratio:.2f} x (median of {args.repeats} alternating fits each; "
+          f"pairs {min(ratios):.2f}-{max(ratios):.2f} x), per iteration {ratio_per_iteration:.2f} x (target <= 2.2 x)")
+    print(f"whole fit_end_to_end (two-stage start, swap undo, LM, checks): {whole_ratio:.2f} x, " + ", ".join(
+        f"{label} {r['whole_fit_seconds']:.1f} s" for label, r in rows.items()))
+    for label, r in rows.items():
+        print(f"  {label}: {', '.join(f'{t:.2f}' for t in r['seconds_all'])} s; " + ", ".join(
+            f"{k} {v:.2f} s" for k, v in r["timings"].items()) + f" (last fit); {r['message']}")
     print("memory of the two-arm fit (tracemalloc peak): " + ", ".join(
         f"{m['frames']} frames {m['peak_mb']:.0f} MB" for m in memory))
     per_frame = [m["peak_mb"] / m["frames"] for m in memory]
     print(f"  per frame {', '.join(f'{v:.2f}' for v in per_frame)} MB")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(dict(machine=machine, task=args.task, runs=rows, ratio=ratio,
-                                               ratio_per_iteration=ratio_per_iteration, memory=memory),
+                                               ratio_per_iteration=ratio_per_iteration, ratios=ratios,
+                                               whole_fit_ratio=whole_ratio,
+                                               memory=memory),
                                           indent=2, default=float))
     print(f"wrote {args.json}")
     return 0
