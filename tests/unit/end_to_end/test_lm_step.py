@@ -10,11 +10,15 @@ from drakehand.end_to_end import lm_solver
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 
 
-def linearization(model, task, seed, frames_s=1.0):
+def scene(model, task, seed, frames_s=1.0):
     rig = syn.make_rig(seed=seed)
     participant = syn.make_participant(model, "P01", seed=seed + 1)
     rec = syn.simulate_recording(model, rig, participant, task, duration=frames_s, seed=seed + 2)
-    problem = EndToEndProblem(model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+    return EndToEndProblem(model, rig, {rec.name: rec.keypoints}, EndToEndConfig()), rec, participant
+
+
+def linearization(model, task, seed, frames_s=1.0):
+    problem, rec, participant = scene(model, task, seed, frames_s)
     rng = np.random.default_rng(seed)
     q = rec.coordinates + np.radians(3) * rng.normal(size=rec.coordinates.shape)
     y = np.r_[participant.scales + 0.02 * rng.normal(size=model.n_scale_groups),
@@ -87,3 +91,22 @@ def test_two_arm_step_converges_to_the_exact_solution(two_arms, damping):
     dV, dy = lm_solver._solve_step(lin, free_v, free_y, damping, blocks)  # the default rule (eta = 0.1)
     x = np.r_[dV[0].ravel(), dy]
     assert b @ x - 0.5 * x @ A @ x > 0.97 * (b @ x_ref - 0.5 * x_ref @ A @ x_ref)
+
+
+def test_two_arm_fit_reaches_the_exact_steps_optimum(both_model):
+    """The whole LM fit with the decoupled steps ends where the fit with exact steps ends."""
+    problem, rec, _ = scene(both_model, "ball_pass", seed=9)
+    q0 = rec.coordinates + np.radians(2) * np.random.default_rng(2).normal(size=rec.coordinates.shape)
+    start = (np.ones(both_model.n_scale_groups), both_model.default_offsets())
+    decoupled = lm_solver.solve_lm(problem, [q0], *start)
+    problem.coordinate_blocks = [(np.arange(both_model.n_coordinates), np.zeros(0, int),
+                                  np.arange(len(problem.keypoint_names)))]
+    exact = lm_solver.solve_lm(problem, [q0], *start)
+    assert decoupled.converged and exact.converged
+    assert abs(decoupled.final_cost - exact.final_cost) < 1e-5 * exact.final_cost
+    difference = np.degrees(np.abs(decoupled.q[0] - exact.q[0]))
+    digits = both_model.coordinates_in(*both_model.digit_groups)
+    arms = np.setdiff1d(np.arange(both_model.n_coordinates), digits)
+    # the same optimum; fingers differ most along the DIP / fingertip-offset trade (only the offset
+    # prior decides it, so the cost is flat there)
+    assert difference[:, arms].max() < 0.5 and difference.mean() < 0.2
