@@ -481,7 +481,7 @@ class _StepSystem:
             transforms = [(cols, seen, _decoupling(Hb[0], smooth, lam, free, cols, seen))
                           for cols, seen, _ in blocks[1:] if len(seen)]
             self.transforms.append(transforms)
-            b_v.append(self.transform_back(np.where(free, -g, 0.0), transforms))
+            b_v.append(self.transform(np.where(free, -g, 0.0), transforms, transpose=True))
             first = blocks[0][0]
             chains = []
             for index, (cols, _, y_seen) in enumerate(blocks):
@@ -516,19 +516,14 @@ class _StepSystem:
         self.b = self.pack(b_v, -lin.g_y[active])
 
     @staticmethod
-    def transform(v: np.ndarray, transforms) -> np.ndarray:
-        """W v': each decoupled block's l = l' - M t."""
+    def transform(v: np.ndarray, transforms, transpose: bool = False) -> np.ndarray:
+        """W v' (each decoupled block's l = l' - M t), or W^T v (t - M^T l) with ``transpose``."""
         out = v.copy()
         for cols, seen, M in transforms:
-            out[:, cols] -= np.einsum("nlt,nt->nl", M, v[:, seen])
-        return out
-
-    @staticmethod
-    def transform_back(v: np.ndarray, transforms) -> np.ndarray:
-        """W^T v: t - M^T l for each decoupled block."""
-        out = v.copy()
-        for cols, seen, M in transforms:
-            out[:, seen] -= np.einsum("nlt,nl->nt", M, v[:, cols])
+            if transpose:
+                out[:, seen] -= np.einsum("nlt,nl->nt", M, v[:, cols])
+            else:
+                out[:, cols] -= np.einsum("nlt,nt->nl", M, v[:, seen])
         return out
 
     def pack(self, v: list, y: np.ndarray) -> np.ndarray:
@@ -596,7 +591,7 @@ class _StepSystem:
             for k in range(1, len(Hb)):
                 out[:-k] += np.einsum("nij,nj->ni", Hb[k], xv[k:])
                 out[k:] += np.einsum("nji,nj->ni", Hb[k], xv[:-k])
-            out_v.append(self.transform_back(np.where(free, out, 0.0), t))
+            out_v.append(self.transform(np.where(free, out, 0.0), t, transpose=True))
             out_y += (xv.ravel() @ Hvy.reshape(-1, self.m))[self.active]
         return self.pack(out_v, out_y)
 
