@@ -221,7 +221,7 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     m = G + 3 * M
     scales, offsets = y[:G], y[G:].reshape(M, 3)
     marker = problem.marker_index
-    batch = problem.reprojection(r, q, scales, offsets)
+    batch = problem.reprojection(r, q, scales, offsets, grouped=True)
     res, A = batch.irls_form()  # (F, C, K, 2), (F, C, K, 2, 3)
     F, K = q.shape[0], len(marker)
     # per keypoint, summed over cameras and u/v: A^T A (F, K, 3, 3) and A^T r (F, K, 3)
@@ -232,10 +232,9 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     H_f = np.zeros((F, n_q, n_q))
     g_f = np.zeros((F, n_q))
     Hqy = np.zeros((F, n_q, m))
-    for keys, cols in problem.column_groups:  # each side's keypoints on the columns that move them
-        # (None: all keypoints / all columns, taken as views)
+    for (keys, cols), dq_g in zip(problem.column_groups, dq):  # each side's keypoints on the
+        # columns that move them, dq_g (F, Kg, 3, ng) (None: all keypoints / all columns)
         keys = slice(None) if keys is None else keys
-        dq_g = dq[:, keys] if cols is None else dq[:, keys][..., cols]  # (F, Kg, 3, ng)
         Kg, ng = dq_g.shape[1], dq_g.shape[3]
         T = AtA[:, keys] @ dq_g
         flat_dq, flat_T = dq_g.reshape(F, 3 * Kg, ng), T.reshape(F, 3 * Kg, ng)

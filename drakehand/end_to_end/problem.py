@@ -140,8 +140,9 @@ class ReprojectionBatch:
         weight: (B, C, K) w / N, 0 where unobserved or behind the camera.
         error_px: (B, C, K) |e|, NaN where unobserved.
         J_pi: (B, C, K, 2, 3) d e / d p (or None without Jacobians).
-        dp_dq: (B, K, 3, n_coordinates).   dp_ds: (B, K, 3, n_scale_groups).
-        R_WB: (B, K, 3, 3) = dp / d offset.
+        dp_dq: (B, K, 3, n_coordinates), or grouped (``reprojection(grouped=True)``) a tuple with
+            one (B, K_g, 3, n_g) per ``EndToEndProblem.column_groups`` entry.
+        dp_ds: (B, K, 3, n_scale_groups).   R_WB: (B, K, 3, 3) = dp / d offset.
     """
 
     loss: RobustLoss
@@ -149,7 +150,7 @@ class ReprojectionBatch:
     weight: np.ndarray
     error_px: np.ndarray
     J_pi: np.ndarray | None = None
-    dp_dq: np.ndarray | None = None
+    dp_dq: np.ndarray | tuple | None = None
     dp_ds: np.ndarray | None = None
     R_WB: np.ndarray | None = None
 
@@ -297,14 +298,20 @@ class EndToEndProblem:
         return len(self.rig)
 
     def reprojection(self, r: int, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray,
-                     frames: np.ndarray | None = None, *, jacobians: bool = True) -> ReprojectionBatch:
+                     frames: np.ndarray | None = None, *, jacobians: bool = True,
+                     grouped: bool = False) -> ReprojectionBatch:
         """Reprojection residuals of recording r at coordinates q (B, n_coordinates) of
         ``frames`` (default all frames), with the shared scales (n_scale_groups,) and offsets
-        (n_markers, 3)."""
+        (n_markers, 3); ``grouped``: dp_dq per ``column_groups`` entry, each (B, K_g, 3, n_g)."""
         rec = self.recordings[r]
         frames = np.arange(rec.keypoints.n_frames) if frames is None else np.asarray(frames)
+        groups = None
+        if grouped:
+            K, n_q = len(self.keypoint_names), self.model.n_coordinates
+            groups = [(np.arange(K) if keys is None else keys, np.arange(n_q) if cols is None else cols)
+                      for keys, cols in self.column_groups]
         kin = self.model.marker_kinematics(q, scales, offsets, markers=self.keypoint_names,
-                                           with_jacobians=jacobians)
+                                           with_jacobians=jacobians, jacobian_groups=groups)
         y = rec.keypoints.uv[:, frames]  # (C, B, K, 2)
         w = rec.weights[:, frames]  # (C, B, K)
         if jacobians:

@@ -45,7 +45,7 @@ class MarkerKinematics:
         marker_names: (M,) labels of the second axis.
         positions: (F, M, 3) p_WM.
         d_coordinates: (F, M, 3, n_coordinates) d p_WM / d q (m/rad, or m/m for translations),
-            or None.
+            a tuple of (F, M_g, 3, n_g) with ``jacobian_groups``, or None.
         d_scales: (F, M, 3, n_scale_groups) d p_WM / d s (m per unit scale), or None.
         d_offsets: (F, M, 3, 3) d p_WM / d d_M = R_WB of the marker's body; marker m depends only
             on its own offset, so this block diagonal is the whole Jacobian. None if not computed.
@@ -53,7 +53,7 @@ class MarkerKinematics:
 
     marker_names: tuple[str, ...]
     positions: np.ndarray
-    d_coordinates: np.ndarray | None = None
+    d_coordinates: np.ndarray | tuple | None = None
     d_scales: np.ndarray | None = None
     d_offsets: np.ndarray | None = None
 
@@ -348,6 +348,7 @@ class ArmHandModel:
         *,
         markers: Sequence[str] | None = None,
         with_jacobians: bool = True,
+        jacobian_groups: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
     ) -> MarkerKinematics:
         """Marker positions (and Jacobians) for a batch of frames.
 
@@ -358,6 +359,9 @@ class ArmHandModel:
                 ``self.marker_names`` whatever ``markers`` selects.
             markers: names of the markers to evaluate (default all, in model order).
             with_jacobians: also compute d/dq, d/ds and d/d offsets.
+            jacobian_groups: d/dq only of these (rows into the selected markers, sorted coordinate
+                columns) pairs, as a tuple of (F, rows, 3, columns) arrays (e.g. each side's
+                markers on the coordinates that move them) instead of the dense array.
 
         Returns:
             MarkerKinematics with (F, M, ...) arrays; a 1-D input gives F = 1.
@@ -384,31 +388,11 @@ class ArmHandModel:
             return MarkerKinematics(names, positions)
 
         M = len(selected)
-        d_q = np.zeros((F, M, 3, self.n_coordinates))
-        # Revolute coordinates: d p_m / d theta_j = a_j x (p_m - o_j) = a_j x p_m - a_j x o_j for
-        # markers distal to joint j, written component by component as (F, M, J) outer products.
-        mask = self._direct_mask[selected][None]  # (1, M, J)
-        a = axes[:, self._direct_joint]  # (F, J, 3)
-        c = _cross(a, origins[:, self._direct_joint])  # (F, J, 3)
-        cols = self._direct_columns
-        for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):
-            block = a[:, None, :, y] * positions[:, :, None, z]
-            block -= a[:, None, :, z] * positions[:, :, None, y]
-            block -= c[:, None, :, x]
-            block *= mask
-            d_q[:, :, x, cols] = block
-        for j, column, coefficient, coupled_mask in self._coupled_terms:
-            r = positions - origins[:, j][:, None, :]
-            term = _cross(axes[:, j][:, None, :], r) * (coefficient * coupled_mask[selected])[
-                None, :, None]
-            d_q[:, :, :, column] += term
-        thorax = self._thorax
-        r_thorax = positions - origins[:, thorax.index][:, None, :]  # (F, M, 3)
-        for k, column in enumerate(thorax.rotation_columns):
-            w = self._thorax_angular_basis[k](qp, R_W)  # (F, 3)
-            d_q[:, :, :, column] = _cross(w[:, None, :], r_thorax)
-        for k, column in enumerate(thorax.translation_columns):
-            d_q[:, :, k, column] = 1.0
+        if jacobian_groups is None:
+            d_q = self._coordinate_jacobian(qp, R_W, axes, origins, positions, selected, np.arange(self.n_coordinates))
+        else:
+            d_q = tuple(self._coordinate_jacobian(qp, R_W, axes, origins, positions[:, rows], selected[rows], columns)
+                        for rows, columns in jacobian_groups)
 
         # d p / d s: each joint location scaled by its parent's group, plus the marker's own term.
         G = len(self.scale_group_names)
@@ -418,6 +402,48 @@ class ArmHandModel:
         own = np.einsum("fmij,mj->fmi", R_m, p0)
         d_s[:, np.arange(M), :, self._marker_group[selected]] += own.transpose(1, 0, 2)
         return MarkerKinematics(names, positions, d_q, d_s, R_m)
+
+    def _coordinate_jacobian(self, qp, R_W, axes, origins, positions: np.ndarray, markers: np.ndarray,
+                             columns: np.ndarray) -> np.ndarray:
+        """d p / d q (F, len(markers), 3, len(columns)) of the markers (model indices) at
+        ``positions`` (F, len(markers), 3) on the coordinates ``columns`` (sorted)."""
+        F, M = positions.shape[:2]
+        d_q = np.zeros((F, M, 3, len(columns)))
+        local = np.full(self.n_coordinates, -1)
+        local[columns] = np.arange(len(columns))
+        direct_columns = np.arange(self.n_coordinates)[self._direct_columns]
+        moving = self._direct_mask[markers]
+        joints = np.flatnonzero(moving.any(axis=0) & (local[direct_columns] >= 0))
+        at = local[direct_columns[joints]]
+        if 0 < len(joints) == len(direct_columns) and np.array_equal(at, np.arange(at[0], at[0] + len(at))):
+            at = slice(at[0], at[0] + len(at))  # contiguous: a view (one arm, or the dense form)
+        # Revolute coordinates: d p_m / d theta_j = a_j x (p_m - o_j) = a_j x p_m - a_j x o_j for
+        # markers distal to joint j, written component by component as (F, M, J) outer products.
+        mask = moving[:, joints][None]  # (1, M, J)
+        a = axes[:, self._direct_joint[joints]]  # (F, J, 3)
+        c = _cross(a, origins[:, self._direct_joint[joints]])  # (F, J, 3)
+        for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1)) if len(joints) else ()):
+            block = a[:, None, :, y] * positions[:, :, None, z]
+            block -= a[:, None, :, z] * positions[:, :, None, y]
+            block -= c[:, None, :, x]
+            block *= mask
+            d_q[:, :, x, at] = block
+        for j, column, coefficient, coupled_mask in self._coupled_terms:
+            if local[column] < 0 or not coupled_mask[markers].any():
+                continue
+            r = positions - origins[:, j][:, None, :]
+            term = _cross(axes[:, j][:, None, :], r) * (coefficient * coupled_mask[markers])[None, :, None]
+            d_q[:, :, :, local[column]] += term
+        thorax = self._thorax
+        r_thorax = positions - origins[:, thorax.index][:, None, :]  # (F, M, 3)
+        for k, column in enumerate(thorax.rotation_columns):
+            if local[column] >= 0:
+                w = self._thorax_angular_basis[k](qp, R_W)  # (F, 3)
+                d_q[:, :, :, local[column]] = _cross(w[:, None, :], r_thorax)
+        for k, column in enumerate(thorax.translation_columns):
+            if local[column] >= 0:
+                d_q[:, :, k, local[column]] = 1.0
+        return d_q
 
     def coordinate_support(self, markers: Sequence[str] | None = None) -> np.ndarray:
         """(M, n_coordinates) True where a coordinate can move a marker (its joint, or a joint it
