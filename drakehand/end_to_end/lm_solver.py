@@ -28,7 +28,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
-from scipy.linalg.blas import dsyrk
 from scipy.linalg.lapack import dpotrf, dtrtrs
 
 from drakehand.end_to_end.outcome import SolverOutcome
@@ -445,7 +444,7 @@ class _Chain:
 
     L: list
     C: list
-    Y1: np.ndarray  # (npad * len(cols), len(ys)), Fortran order
+    Y1: np.ndarray  # (npad * len(cols), len(ys))
     Yb: np.ndarray  # (N, b, 1)
     cols: np.ndarray
     ys: np.ndarray
@@ -477,11 +476,14 @@ class _StepSystem:
             n = g.shape[0]
             lam = damping * np.clip(np.einsum("nii->ni", Hb[0]), 1e-6, 1e32)
             self.diagonal_v.append(lam)
-            transforms = [(cols, seen, _decoupling(Hb[0], smooth, lam, free, cols, seen))
-                          for cols, seen, _ in blocks[1:] if len(seen)]
+            decoupled = [i for i, (_, seen, _) in enumerate(blocks) if i > 0 and len(seen)]
+            transforms = [(blocks[i][0], blocks[i][1], _decoupling(Hb[0], smooth, lam, free, *blocks[i][:2]))
+                          for i in decoupled]
             self.transforms.append(transforms)
             b_v.append(self.transform(np.where(free, -g, 0.0), transforms, transpose=True))
             first = blocks[0][0]
+            Hva = np.take(Hvy, active, axis=2)  # (n, n_q, active); the blocks' rows taken once
+            Hva_rows = [Hva if len(cols) == n_q else np.take(Hva, cols, axis=1) for cols, _, _ in blocks]
             chains = []
             for index, (cols, _, y_seen) in enumerate(blocks):
                 whole = len(cols) == n_q
@@ -491,9 +493,9 @@ class _StepSystem:
                 npad = -(-n // max(len(Hb) - 1, 1)) * max(len(Hb) - 1, 1)
                 B = np.zeros((npad, len(cols), 1 + len(ys)))
                 B[:n, :, 0] = b_v[-1][:, cols]
-                B[:n, :, 1:] = _take2(Hvy, cols, active[ys])
+                B[:n, :, 1:] = Hva_rows[index] if index == 0 else np.take(Hva_rows[index], ys, axis=2)
                 if index == 0:
-                    for cols_b, seen, M_b in transforms:
+                    for b, (cols_b, seen, M_b) in zip(decoupled, transforms):
                         at = np.searchsorted(first, seen)
                         Mt = M_b.transpose(0, 2, 1)
                         G_lt = _take2(Hb[0], cols_b, seen) * free[:, cols_b, None]
@@ -501,13 +503,13 @@ class _StepSystem:
                         for d, h in enumerate(bands):  # M^T (the left arm's smoothness) M
                             s_d = smooth[:, cols_b] if d == 0 else np.einsum("nii->ni", _take2(Hb[d], cols_b, cols_b))
                             h[:, at[:, None], at] += (Mt[:n - d] * s_d[:, None, :]) @ M_b[d:]
-                        B[:n, at, 1:] -= Mt @ _take2(Hvy, cols_b, active[ys])
+                        B[:n, at, 1:] -= Mt @ Hva_rows[b]
                 B[:n, :, 1:] *= free[:, cols, None]
                 D, E, npad = _grouped_blocks(bands, free[:, cols], 0.0)
                 N, k = D.shape[0], 1 + len(ys)
                 L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k))
-                Y1 = np.asfortranarray(Y.reshape(npad * len(cols), k)[:, 1:])
-                S[np.ix_(ys, ys)] -= _gram(Y1)
+                Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
+                S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
                 self.b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
                 chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad))
             self.factors.append(chains)
@@ -649,12 +651,6 @@ def _block_forward(L: list, C: list, B: np.ndarray) -> np.ndarray:
     for i in range(len(L)):
         Y[i] = _trsolve(L[i], B[i] if i == 0 else B[i] - C[i] @ Y[i - 1])
     return Y
-
-
-def _gram(Y: np.ndarray) -> np.ndarray:
-    """Y^T Y for a Fortran-ordered (rows, k) Y by BLAS syrk (half the products of Y.T @ Y)."""
-    upper = dsyrk(1.0, Y, trans=1)
-    return np.triu(upper) + np.triu(upper, 1).T
 
 
 def _hessian_product(lin: _Linearization, steps, step_y):
