@@ -365,19 +365,12 @@ def _grouped_blocks(Hb: list, free: np.ndarray, damping: float):
     return D, E, npad
 
 
-def _block_tridiagonal_solve(D: np.ndarray, E: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Solve the SPD block tri-diagonal system (diagonal blocks D, sub-diagonal blocks E) for
-    right-hand sides B (N, b, k) by a block Cholesky recursion (LAPACK potrf / trtrs)."""
-    return _block_cholesky_backward(*_block_cholesky_forward(D, E, B))
-
-
 def _block_cholesky_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray):
     """Factor the SPD block tri-diagonal T = L L^T (L block lower bi-diagonal: diagonal blocks
     L_i, sub-diagonal C_i) and forward-substitute Y = L^{-1} B (N, b, k). Returns (L, C, Y)."""
     N = D.shape[0]
     L = [None] * N
     C = [None] * N
-    Y = np.empty_like(B)
     for i in range(N):
         A = D[i]
         if i > 0:
@@ -386,8 +379,15 @@ def _block_cholesky_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray):
         L[i], info = dpotrf(A, lower=1, clean=1)
         if info != 0:
             raise np.linalg.LinAlgError(f"block {i}: matrix not positive definite (potrf info {info})")
+    return L, C, _block_forward(L, C, B)
+
+
+def _block_forward(L: list, C: list, B: np.ndarray) -> np.ndarray:
+    """Y = L^{-1} B (N, b, k) for the factor of :func:`_block_cholesky_forward`."""
+    Y = np.empty_like(B)
+    for i in range(len(L)):
         Y[i] = _trsolve(L[i], B[i] if i == 0 else B[i] - C[i] @ Y[i - 1])
-    return L, C, Y
+    return Y
 
 
 def _block_cholesky_backward(L: list, C: list, Y: np.ndarray) -> np.ndarray:
@@ -467,21 +467,21 @@ class _StepSystem:
         self.diagonal_y = np.diag(lin.H_yy) + damping * np.clip(np.diag(lin.H_yy), 1e-6, 1e32)
         self.active = active = np.flatnonzero(lin.coupled_y & free_y)
         self.others = np.flatnonzero(free_y & ~lin.coupled_y)
-        self.H_yy = lin.H_yy[np.ix_(active, active)].copy()
-        self.H_yy[np.diag_indices(len(active))] = self.diagonal_y[active]
-        S = self.H_yy.copy()
+        S = lin.H_yy[np.ix_(active, active)].copy()
+        S[np.diag_indices(len(active))] = self.diagonal_y[active]
+        self.damping_y = self.diagonal_y[active] - np.diag(lin.H_yy)[active]
         self.b_y = -lin.g_y[active]  # the Schur right-hand side, b_y - sum Y1^T Yb
         self.factors, self.diagonal_v, self.transforms, b_v = [], [], [], []
+        decoupled = [i for i, (_, seen, _) in enumerate(blocks) if i > 0 and len(seen)]
+        first = blocks[0][0]
         for Hb, g, Hvy, free, smooth in zip(lin.H_bands, lin.g_vars, lin.H_vy, free_v, lin.smoothness_diagonal):
             n = g.shape[0]
             lam = damping * np.clip(np.einsum("nii->ni", Hb[0]), 1e-6, 1e32)
             self.diagonal_v.append(lam)
-            decoupled = [i for i, (_, seen, _) in enumerate(blocks) if i > 0 and len(seen)]
             transforms = [(blocks[i][0], blocks[i][1], _decoupling(Hb[0], smooth, lam, free, *blocks[i][:2]))
                           for i in decoupled]
             self.transforms.append(transforms)
             b_v.append(self.transform(np.where(free, -g, 0.0), transforms, transpose=True))
-            first = blocks[0][0]
             Hva = np.take(Hvy, active, axis=2)  # (n, n_q, active); the blocks' rows taken once
             Hva_rows = [Hva if len(cols) == n_q else np.take(Hva, cols, axis=1) for cols, _, _ in blocks]
             chains = []
@@ -490,10 +490,7 @@ class _StepSystem:
                 ys = np.arange(len(active)) if index == 0 else np.flatnonzero(np.isin(active, y_seen))
                 bands = [h if whole else _take2(h, cols, cols) for h in Hb]
                 bands[0] = bands[0] + _diagonal_matrices(lam[:, cols])
-                npad = -(-n // max(len(Hb) - 1, 1)) * max(len(Hb) - 1, 1)
-                B = np.zeros((npad, len(cols), 1 + len(ys)))
-                B[:n, :, 0] = b_v[-1][:, cols]
-                B[:n, :, 1:] = Hva_rows[index] if index == 0 else np.take(Hva_rows[index], ys, axis=2)
+                H_vy_c = Hva_rows[index] if index == 0 else np.take(Hva_rows[index], ys, axis=2)  # (a copy)
                 if index == 0:
                     for b, (cols_b, seen, M_b) in zip(decoupled, transforms):
                         at = np.searchsorted(first, seen)
@@ -503,10 +500,12 @@ class _StepSystem:
                         for d, h in enumerate(bands):  # M^T (the left arm's smoothness) M
                             s_d = smooth[:, cols_b] if d == 0 else np.einsum("nii->ni", _take2(Hb[d], cols_b, cols_b))
                             h[:, at[:, None], at] += (Mt[:n - d] * s_d[:, None, :]) @ M_b[d:]
-                        B[:n, at, 1:] -= Mt @ Hva_rows[b]
-                B[:n, :, 1:] *= free[:, cols, None]
+                        H_vy_c[:, at] -= Mt @ Hva_rows[b]
                 D, E, npad = _grouped_blocks(bands, free[:, cols], 0.0)
                 N, k = D.shape[0], 1 + len(ys)
+                B = np.zeros((npad, len(cols), k))
+                B[:n, :, 0] = b_v[-1][:, cols]
+                B[:n, :, 1:] = H_vy_c * free[:, cols, None]
                 L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k))
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
                 S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
@@ -581,20 +580,13 @@ class _StepSystem:
     def multiply(self, x: np.ndarray) -> np.ndarray:
         """W^T A W x' (A the damped Hessian on the free variables)."""
         x_v, x_y = self.split(x)
-        out_y = self.H_yy @ x_y
         y_full = np.zeros(self.m)
         y_full[self.active] = x_y
-        out_v = []
-        for Hb, lam, Hvy, free, xv, t in zip(self.lin.H_bands, self.diagonal_v, self.lin.H_vy, self.free_v,
-                                             x_v, self.transforms):
-            xv = np.where(free, self.transform(xv, t), 0.0)
-            out = np.einsum("nij,nj->ni", Hb[0], xv) + lam * xv + Hvy @ y_full
-            for k in range(1, len(Hb)):
-                out[:-k] += np.einsum("nij,nj->ni", Hb[k], xv[k:])
-                out[k:] += np.einsum("nji,nj->ni", Hb[k], xv[:-k])
-            out_v.append(self.transform(np.where(free, out, 0.0), t, transpose=True))
-            out_y += (xv.ravel() @ Hvy.reshape(-1, self.m))[self.active]
-        return self.pack(out_v, out_y)
+        xs = [np.where(free, self.transform(xv, t), 0.0) for free, xv, t in zip(self.free_v, x_v, self.transforms)]
+        Hx_v, Hx_y = _hessian_product(self.lin, xs, y_full)
+        out_v = [self.transform(np.where(free, h + lam * xv, 0.0), t, transpose=True)
+                 for free, h, lam, xv, t in zip(self.free_v, Hx_v, self.diagonal_v, xs, self.transforms)]
+        return self.pack(out_v, Hx_y[self.active] + self.damping_y * x_y)
 
     def conjugate_gradients(self, first: np.ndarray, eta: float = 1e-1, max_iterations: int = 50) -> np.ndarray:
         """Preconditioned conjugate gradients from x = 0 (its first direction ``first`` = P^{-1} b),
@@ -645,14 +637,6 @@ def _decoupling(H0: np.ndarray, smooth: np.ndarray, lam: np.ndarray, free: np.nd
     return np.linalg.solve(G_ll, G_lt)
 
 
-def _block_forward(L: list, C: list, B: np.ndarray) -> np.ndarray:
-    """Y = L^{-1} B (N, b, k) for the factor of :func:`_block_cholesky_forward`."""
-    Y = np.empty_like(B)
-    for i in range(len(L)):
-        Y[i] = _trsolve(L[i], B[i] if i == 0 else B[i] - C[i] @ Y[i - 1])
-    return Y
-
-
 def _hessian_product(lin: _Linearization, steps, step_y):
     """H d (undamped) for trajectory steps (per recording (n, n_q)) and shared step_y (m,)."""
     out_v, out_y = [], lin.H_yy @ step_y
@@ -668,12 +652,8 @@ def _hessian_product(lin: _Linearization, steps, step_y):
 
 def _predicted_decrease(lin: _Linearization, steps, step_y) -> float:
     """-(g^T d + 0.5 d^T H d) of the undamped model for the (projected) step."""
-    total = float(lin.g_y @ step_y + 0.5 * step_y @ lin.H_yy @ step_y)
-    for Hb, g, Hvy, d in zip(lin.H_bands, lin.g_vars, lin.H_vy, steps):
-        total += float(np.sum(g * d))
-        quad = float(np.sum(d * (Hb[0] @ d[..., None])[..., 0]))
-        for k in range(1, len(Hb)):
-            quad += 2.0 * float(np.sum(d[:-k] * (Hb[k] @ d[k:, :, None])[..., 0]))
-        quad += 2.0 * float(d.ravel() @ (Hvy.reshape(-1, Hvy.shape[-1]) @ step_y))
-        total += 0.5 * quad
+    Hd_v, Hd_y = _hessian_product(lin, steps, step_y)
+    total = float(step_y @ (lin.g_y + 0.5 * Hd_y))
+    for g, d, h in zip(lin.g_vars, steps, Hd_v):
+        total += float(np.sum(d * (g + 0.5 * h)))
     return -total

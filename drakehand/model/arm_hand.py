@@ -388,10 +388,11 @@ class ArmHandModel:
             return MarkerKinematics(names, positions)
 
         M = len(selected)
+        w_thorax = [basis(qp, R_W) for basis in self._thorax_angular_basis]  # (F, 3) each
         if jacobian_groups is None:
-            d_q = self._coordinate_jacobian(qp, R_W, axes, origins, positions, selected, np.arange(self.n_coordinates))
+            d_q = self._coordinate_jacobian(w_thorax, axes, origins, positions, selected, np.arange(self.n_coordinates))
         else:
-            d_q = tuple(self._coordinate_jacobian(qp, R_W, axes, origins, positions[:, rows], selected[rows], columns)
+            d_q = tuple(self._coordinate_jacobian(w_thorax, axes, origins, positions[:, rows], selected[rows], columns)
                         for rows, columns in jacobian_groups)
 
         # d p / d s: each joint location scaled by its parent's group, plus the marker's own term.
@@ -403,23 +404,23 @@ class ArmHandModel:
         d_s[:, np.arange(M), :, self._marker_group[selected]] += own.transpose(1, 0, 2)
         return MarkerKinematics(names, positions, d_q, d_s, R_m)
 
-    def _coordinate_jacobian(self, qp, R_W, axes, origins, positions: np.ndarray, markers: np.ndarray,
+    def _coordinate_jacobian(self, w_thorax: list, axes, origins, positions: np.ndarray, markers: np.ndarray,
                              columns: np.ndarray) -> np.ndarray:
         """d p / d q (F, len(markers), 3, len(columns)) of the markers (model indices) at
-        ``positions`` (F, len(markers), 3) on the coordinates ``columns`` (sorted)."""
+        ``positions`` (F, len(markers), 3) on the coordinates ``columns`` (sorted); w_thorax: the
+        thorax rotation coordinates' angular velocity bases (F, 3) each."""
         F, M = positions.shape[:2]
         d_q = np.zeros((F, M, 3, len(columns)))
         local = np.full(self.n_coordinates, -1)
         local[columns] = np.arange(len(columns))
         direct_columns = np.arange(self.n_coordinates)[self._direct_columns]
-        moving = self._direct_mask[markers]
-        joints = np.flatnonzero(moving.any(axis=0) & (local[direct_columns] >= 0))
+        joints = np.flatnonzero(local[direct_columns] >= 0)  # (a group's columns are those that move it)
         at = local[direct_columns[joints]]
         if 0 < len(joints) == len(direct_columns) and np.array_equal(at, np.arange(at[0], at[0] + len(at))):
             at = slice(at[0], at[0] + len(at))  # contiguous: a view (one arm, or the dense form)
         # Revolute coordinates: d p_m / d theta_j = a_j x (p_m - o_j) = a_j x p_m - a_j x o_j for
         # markers distal to joint j, written component by component as (F, M, J) outer products.
-        mask = moving[:, joints][None]  # (1, M, J)
+        mask = self._direct_mask[markers][:, joints][None]  # (1, M, J)
         a = axes[:, self._direct_joint[joints]]  # (F, J, 3)
         c = _cross(a, origins[:, self._direct_joint[joints]])  # (F, J, 3)
         for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1)) if len(joints) else ()):
@@ -438,8 +439,7 @@ class ArmHandModel:
         r_thorax = positions - origins[:, thorax.index][:, None, :]  # (F, M, 3)
         for k, column in enumerate(thorax.rotation_columns):
             if local[column] >= 0:
-                w = self._thorax_angular_basis[k](qp, R_W)  # (F, 3)
-                d_q[:, :, :, local[column]] = _cross(w[:, None, :], r_thorax)
+                d_q[:, :, :, local[column]] = _cross(w_thorax[k][:, None, :], r_thorax)
         for k, column in enumerate(thorax.translation_columns):
             if local[column] >= 0:
                 d_q[:, :, k, local[column]] = 1.0
