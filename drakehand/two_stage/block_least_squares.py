@@ -236,8 +236,9 @@ def _schur_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping):
     # Eliminate x: S dy = ry - sum_f Byx_f Axx_f^-1 rx_f,  S = Ayy - sum_f Byx_f Axx_f^-1 Bxy_f
     inv_B = np.linalg.solve(Axx, Bxy)  # (F, n, m)
     inv_r = np.linalg.solve(Axx, rx[..., None])[..., 0]  # (F, n)
-    S = Ayy - np.einsum("fni,fnj->ij", Bxy, inv_B)
-    rhs = ry - np.einsum("fni,fn->i", Bxy, inv_r)
+    B_flat = Bxy.reshape(-1, m)  # the frames' sums as single matrix products (BLAS)
+    S = Ayy - B_flat.T @ inv_B.reshape(-1, m)
+    rhs = ry - B_flat.T @ inv_r.ravel()
     dy = np.linalg.solve(S, rhs)
-    dx = inv_r - np.einsum("fnm,m->fn", inv_B, dy)
+    dx = inv_r - inv_B @ dy
     return dx, np.where(free_y, dy, 0.0)
