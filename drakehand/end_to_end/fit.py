@@ -13,6 +13,7 @@ from drakehand.end_to_end.ceres_lowering import solve_with_ceres
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import solve_with_program
+from drakehand.end_to_end.program_solver import solve_with_augmented_lagrangian
 from drakehand.health import HealthConfig, SolverVerdict, plausibility_warnings, recording_fit, with_warnings
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
@@ -28,7 +29,7 @@ if TYPE_CHECKING:
 
 # Every solver takes (problem, q0, scales0, offsets0) and returns a SolverOutcome.
 _SOLVE = {"lm": solve_lm, "ceres": solve_with_ceres, "snopt": solve_with_program,
-          "ipopt": solve_with_program}
+          "ipopt": solve_with_program, "al": solve_with_augmented_lagrangian}
 
 
 def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],

@@ -52,7 +52,8 @@ class _Linearization:
 
 def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
              offsets0: np.ndarray, *, hold_coordinates: np.ndarray | None = None,
-             verbose: bool = False) -> SolverOutcome:
+             terms: ExtraTerms | None = None, bounds: Bounds | None = None,
+             function_tolerance: float | None = None, verbose: bool = False) -> SolverOutcome:
     """Solve from q0 (per recording (F, n_coordinates)), scales0 (n_scale_groups,) and offsets0
     (n_markers, 3).
 
@@ -60,30 +61,54 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         hold_coordinates: indices of coordinates kept at their initial values in every recording
             (e.g. the hand while the arm is placed, in a coarse-to-fine start), on top of the
             problem's own ``held`` coordinates and ``held_scales``.
+        terms: more terms of the objective (e.g. a program's user costs and constraint penalties,
+            ``program_solver``); per-frame variables only.
+        bounds: the box of every variable instead of the problem's (limits, held coordinates and
+            the config's fixed scales / offsets); equal bounds hold a variable.
+        function_tolerance: instead of the config's.
 
     Returns:
         the outcome; ``q`` are the coordinates of every frame (for B-splines: the curve).
     """
     config, model = problem.config, problem.model
+    tolerance = config.function_tolerance if function_tolerance is None else function_tolerance
     start = time.perf_counter()
     G, M = len(model.scale_group_names), model.n_markers
-    blocks = _step_blocks(problem)
-    bounds = problem.bounds()
-    lo_q, hi_q = bounds["q"]
-    V = [np.clip(basis.fit(np.clip(np.asarray(q, float), lo_q, hi_q)), lo_q, hi_q)
-         for basis, q in zip(problem.bases, q0)]
-    v_lo = [np.broadcast_to(lo_q, v.shape).copy() for v in V]
-    v_hi = [np.broadcast_to(hi_q, v.shape).copy() for v in V]
-    for r, (v, lo, hi) in enumerate(zip(V, v_lo, v_hi)):
-        held = problem.held[r].copy()
+    n_q = model.n_coordinates
+    if terms is None:
+        blocks = _step_blocks(problem)
+    else:  # the terms may couple any coordinates of a frame: one exact block
+        if not all(b.index.shape[1] == 1 and b.n_variables == b.n_frames for b in problem.bases):
+            raise ValueError("extra terms need per-frame trajectory variables (trajectory 'per_frame')")
+        blocks = [(np.arange(n_q), np.zeros(0, int), np.arange(G + 3 * M))]
+    if bounds is None:
+        box = problem.bounds()
+        lo_q, hi_q = box["q"]
+        V = [np.clip(basis.fit(np.clip(np.asarray(q, float), lo_q, hi_q)), lo_q, hi_q)
+             for basis, q in zip(problem.bases, q0)]
+        v_lo = [np.broadcast_to(lo_q, v.shape).copy() for v in V]
+        v_hi = [np.broadcast_to(hi_q, v.shape).copy() for v in V]
+        for r, (v, lo, hi) in enumerate(zip(V, v_lo, v_hi)):
+            held = problem.held[r].copy()
+            if hold_coordinates is not None and len(hold_coordinates):
+                held[np.asarray(hold_coordinates)] = True
+            lo[:, held] = hi[:, held] = v[:, held]
+        y_lo = np.r_[box["scales"][0], box["offsets"][0]]
+        y_hi = np.r_[box["scales"][1], box["offsets"][1]]
+        y_free_base = np.r_[np.full(G, config.fit_scales) & ~problem.held_scales, np.full(3 * M, config.fit_offsets)]
+    else:
+        v_lo = [np.array(a, float) for a in bounds.v_lower]
+        v_hi = [np.array(a, float) for a in bounds.v_upper]
+        y_lo, y_hi = np.asarray(bounds.y_lower, float), np.asarray(bounds.y_upper, float)
+        V = [np.clip(basis.fit(np.asarray(q, float)), lo, hi)
+             for basis, q, lo, hi in zip(problem.bases, q0, v_lo, v_hi)]
         if hold_coordinates is not None and len(hold_coordinates):
-            held[np.asarray(hold_coordinates)] = True
-        lo[:, held] = hi[:, held] = v[:, held]
-    y_lo = np.r_[bounds["scales"][0], bounds["offsets"][0]]
-    y_hi = np.r_[bounds["scales"][1], bounds["offsets"][1]]
-    y_free_base = np.r_[np.full(G, config.fit_scales) & ~problem.held_scales, np.full(3 * M, config.fit_offsets)]
+            for v, lo, hi in zip(V, v_lo, v_hi):
+                lo[:, hold_coordinates] = hi[:, hold_coordinates] = v[:, hold_coordinates]
+        y_free_base = y_lo < y_hi
     y = np.clip(np.r_[scales0, np.ravel(offsets0)], y_lo, y_hi)
-    y = np.where(y_free_base, y, np.r_[scales0, np.ravel(offsets0)])
+    y = np.where(y_free_base, y, np.clip(np.r_[scales0, np.ravel(offsets0)], y_lo, y_hi) if bounds is not None
+                 else np.r_[scales0, np.ravel(offsets0)])
 
     timings = {"linearize": 0.0, "linear_solve": 0.0, "cost_evaluation": 0.0}
 
@@ -93,13 +118,13 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         timings[key] += time.perf_counter() - t0
         return out
 
-    cost = timed("cost_evaluation", _objective, problem, V, y, G)
+    cost = timed("cost_evaluation", _objective, problem, V, y, G, terms)
     initial = cost
     history = [cost]
     damping, nu = 1e-4, 2.0
     status, message, converged = "NO_CONVERGENCE", "iteration limit reached", False
     iterations = 0
-    lin = timed("linearize", _linearize, problem, V, y, G)
+    lin = timed("linearize", _linearize, problem, V, y, G, terms)
     for iterations in range(1, config.max_iterations + 1):
         free_v = [_free(v, g, lo, hi) for v, g, lo, hi in zip(V, lin.g_vars, v_lo, v_hi)]
         free_y = y_free_base & _free(y, lin.g_y, y_lo, y_hi)
@@ -123,7 +148,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             if first_attempt and damping <= 1e-2:  # the Newton decrement test: the (nearly undamped)
                 # Gauss-Newton model promises less than the tolerance for the step before projection
                 newton = 2.0 * _predicted_decrease(lin, dV, dy)
-                if 0.0 <= newton < config.function_tolerance * cost:
+                if 0.0 <= newton < tolerance * cost:
                     decrement = newton / max(cost, 1e-300)
                     break
             first_attempt = False
@@ -141,7 +166,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
                     shifted = replace(lin, g_vars=[g + h for g, h in zip(lin.g_vars, Hd_v)], g_y=lin.g_y + Hd_y)
                     refinements += 1
                     continue
-            new_cost = timed("cost_evaluation", _objective, problem, V_new, y_new, G)
+            new_cost = timed("cost_evaluation", _objective, problem, V_new, y_new, G, terms)
             ratio = (cost - new_cost) / predicted if predicted > 0 else -1.0
             if verbose:
                 print(f"{iterations:4d} cost {cost:.8e} -> {new_cost:.8e} ratio {ratio:+.3f} "
@@ -169,18 +194,61 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         if damping > 1e16:
             status, message, converged = "CONVERGENCE", "no further decrease possible (damping limit)", True
             break
-        if relative < config.function_tolerance:
+        if relative < tolerance:
             status, message, converged = "CONVERGENCE", (
                 f"function tolerance reached (|cost change| / cost = {relative:.2e})"), True
             break
         if step_size < 1e-12:
             status, message, converged = "CONVERGENCE", "parameter tolerance reached", True
             break
-        lin = timed("linearize", _linearize, problem, V, y, G)
+        lin = timed("linearize", _linearize, problem, V, y, G, terms)
     q = [problem.coordinates(r, v) for r, v in enumerate(V)]
     return SolverOutcome("lm", q, y[:G].copy(), y[G:].reshape(M, 3).copy(), converged, status,
                          iterations, initial, cost, time.perf_counter() - start, message, history,
                          timings)
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """The box of the variables in the solver's layout: per recording (n, n_coordinates) lower
+    and upper trajectory bounds, and (n_scale_groups + 3 n_markers,) shared bounds (scales, then
+    the offsets marker by marker)."""
+
+    v_lower: list
+    v_upper: list
+    y_lower: np.ndarray
+    y_upper: np.ndarray
+
+
+@dataclass(frozen=True)
+class VariableRefs:
+    """Where k variables live: recording (k,) (-1 for shared), frame (k,) (-1 for shared) and
+    index (k,) (the coordinate, or the shared index: scale group, or G + 3 marker + axis)."""
+
+    recording: np.ndarray
+    frame: np.ndarray
+    index: np.ndarray
+
+
+@dataclass(frozen=True)
+class TermModel:
+    """A term's local quadratic model at its k variables: gradient (k,) and positive
+    semi-definite Hessian (k, k) of its contribution to the objective."""
+
+    at: VariableRefs
+    gradient: np.ndarray
+    hessian: np.ndarray
+
+
+class ExtraTerms:
+    """Terms added to the objective: ``cost(V, y)`` and ``linearize(V, y)`` -> [TermModel] at
+    per-recording trajectory variables V and shared y (see :func:`solve_lm`)."""
+
+    def cost(self, V: list, y: np.ndarray) -> float:
+        raise NotImplementedError
+
+    def linearize(self, V: list, y: np.ndarray) -> list:
+        raise NotImplementedError
 
 
 # -------------------------------------------------------------------------------------------------
@@ -192,12 +260,22 @@ def _step_blocks(problem: EndToEndProblem) -> list:
             for cols, seen, keys in problem.coordinate_blocks]
 
 
-def _objective(problem: EndToEndProblem, V, y, G) -> float:
-    return problem.cost(V, y[:G], y[G:].reshape(-1, 3))
+def objective_gradient(problem: EndToEndProblem, V: list, y: np.ndarray, terms: ExtraTerms | None = None):
+    """The objective's gradient (the problem's plus ``terms``'): per recording (n, n_coordinates)
+    on the trajectory variables V, and (n_scale_groups + 3 n_markers,) on the shared y; then the
+    diagonal of its Gauss-Newton Hessian in the same layout."""
+    lin = _linearize(problem, V, y, problem.model.n_scale_groups, terms)
+    return ([2.0 * g for g in lin.g_vars], 2.0 * lin.g_y, [2.0 * np.einsum("nii->ni", Hb[0]) for Hb in lin.H_bands],
+            2.0 * np.diag(lin.H_yy))
+
+
+def _objective(problem: EndToEndProblem, V, y, G, terms=None) -> float:
+    cost = problem.cost(V, y[:G], y[G:].reshape(-1, 3))
+    return cost if terms is None else cost + terms.cost(V, y)
 
 
 def _free(v, g, lo, hi, tolerance=1e-12):
-    return ~(((v <= lo + tolerance) & (g > 0)) | ((v >= hi - tolerance) & (g < 0)))
+    return ~(((v <= lo + tolerance) & (g > 0)) | ((v >= hi - tolerance) & (g < 0)) | (lo >= hi))
 
 
 def _second_difference_gram(n: int) -> np.ndarray:
@@ -270,7 +348,7 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     return H_f, g_f, Hqy, H_yy, g_y
 
 
-def _linearize(problem: EndToEndProblem, V, y, G) -> _Linearization:
+def _linearize(problem: EndToEndProblem, V, y, G, terms=None) -> _Linearization:
     M, n_q = problem.model.n_markers, problem.model.n_coordinates
     m = G + 3 * M
     bands, g_vars, H_vy, smooth, per_frame = [], [], [], [], []
@@ -319,7 +397,39 @@ def _linearize(problem: EndToEndProblem, V, y, G) -> _Linearization:
     coupled_y[:G] = True
     for mk in problem.marker_index:
         coupled_y[G + 3 * mk:G + 3 * mk + 3] = True
-    return _Linearization(bands, g_vars, H_vy, H_yy, g_y, coupled_y, smooth, per_frame)
+    lin = _Linearization(bands, g_vars, H_vy, H_yy, g_y, coupled_y, smooth, per_frame)
+    if terms is not None:
+        for term in terms.linearize(V, y):
+            _add_term(lin, term)
+    return lin
+
+
+def _add_term(lin: _Linearization, term: TermModel) -> None:
+    """Add a term's gradient and Hessian (of the objective; the linearisation holds half of it)
+    at its variables: frames' coordinates of one recording within the bandwidth, shared ones."""
+    at = term.at
+    shared = at.recording < 0
+    q = np.flatnonzero(~shared)
+    ys = at.index[shared]
+    g, H = 0.5 * term.gradient, 0.5 * term.hessian
+    if len(q):
+        r = int(at.recording[q[0]])
+        frames, cols = at.frame[q], at.index[q]
+        Hb, gv, Hvy = lin.H_bands[r], lin.g_vars[r], lin.H_vy[r]
+        np.add.at(gv, (frames, cols), g[q])
+        f1, f2 = np.meshgrid(frames, frames, indexing="ij")
+        c1, c2 = np.meshgrid(cols, cols, indexing="ij")
+        Hqq = H[np.ix_(q, q)]
+        for d in range(len(Hb)):
+            pick = f2 - f1 == d  # block (f, f + d) of the band; d = 0 takes both orders
+            np.add.at(Hb[d], (f1[pick], c1[pick], c2[pick]), Hqq[pick])
+        if len(ys):
+            np.add.at(Hvy, (frames[:, None], cols[:, None], ys[None, :]), H[np.ix_(q, np.flatnonzero(shared))])
+    if len(ys):
+        s = np.flatnonzero(shared)
+        np.add.at(lin.g_y, ys, g[s])
+        np.add.at(lin.H_yy, (ys[:, None], ys[None, :]), H[np.ix_(s, s)])
+        lin.coupled_y[ys] = True
 
 
 def _grouped_blocks(Hb: list, free: np.ndarray, damping: float):

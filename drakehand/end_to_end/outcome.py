@@ -13,7 +13,7 @@ class SolverOutcome:
     """A solve of an :class:`~drakehand.end_to_end.problem.EndToEndProblem`.
 
     Attributes:
-        solver: "lm", "ceres", "snopt" or "ipopt".
+        solver: "lm", "ceres", "snopt", "ipopt" or "al".
         q: per recording, (F, n_coordinates) coordinates of every frame (rad, m).
         scales: (n_scale_groups,).   offsets: (n_markers, 3) m.
         converged: the solver met its own tolerance.

@@ -35,7 +35,7 @@ from drakehand.model import ArmHandModel
 from drakehand.model.anthropometry import RATIO_PRIORS, ratio_prior_rows
 
 TRANSLATION_SCALE_M = 0.3
-SOLVERS = ("lm", "ceres", "snopt", "ipopt")
+SOLVERS = ("lm", "ceres", "snopt", "ipopt", "al")
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,8 @@ class EndToEndConfig:
         fit_scales, fit_offsets: free the shared parameters (else held at their initial values).
         scale_bounds: (low, high) for every scale.   offset_bound_m: |offset component| bound.
         solver: "lm" (default: structured Levenberg-Marquardt, fit.lm_solver), "ceres" (the same
-            residuals in pyceres), "snopt" or "ipopt" (the MathematicalProgram lowering).
+            residuals in pyceres), "snopt" or "ipopt" (the MathematicalProgram lowering), "al"
+            (that program by an augmented Lagrangian around the structured LM, program_solver).
         trajectory: "per_frame" (a coordinate vector per frame, with the second-difference term) or
             "bspline" (cubic B-spline control points every ``knot_spacing_frames`` frames, the
             second differences taken on the control points); "bspline" needs solver "lm".

@@ -36,6 +36,8 @@ class EndToEndProgram:
         q: per recording, (F, n_coordinates) array of decision variables.
         scales: (n_scale_groups,) variables.   offsets: (n_markers, 3) variables.
         problem: the problem it lowers.
+        own_costs: how many of ``prog.generic_costs()`` and of ``prog.quadratic_costs()`` are the
+            problem's (the first ones); costs added later are the user's.
     """
 
     prog: MathematicalProgram
@@ -43,6 +45,7 @@ class EndToEndProgram:
     scales: np.ndarray
     offsets: np.ndarray
     problem: EndToEndProblem
+    own_costs: tuple[int, int] = (0, 0)
 
     def set_initial_guess(self, q: list, scales: np.ndarray, offsets: np.ndarray) -> None:
         for variables, values in zip(self.q, q):
@@ -92,7 +95,8 @@ def build_program(problem: EndToEndProblem) -> EndToEndProgram:
         n = offsets.size
         prog.AddQuadraticCost(2 * config.offset_prior_weight * np.eye(n), np.zeros(n), 0.0,
                               offsets.ravel()).evaluator().set_description("offset prior")
-    return EndToEndProgram(prog, q_vars, scales, offsets, problem)
+    return EndToEndProgram(prog, q_vars, scales, offsets, problem,
+                           (len(prog.generic_costs()), len(prog.quadratic_costs())))
 
 
 def _named_variables(prog: MathematicalProgram, names: list[str]) -> np.ndarray:
@@ -160,7 +164,8 @@ def solve_program(program: EndToEndProgram, *, solver: str = "snopt", max_iterat
     IPOPT first moves every variable away from its bounds.
     """
     if solver not in ("snopt", "ipopt"):
-        raise ValueError(f"solver: expected 'snopt' or 'ipopt', got {solver!r}")
+        raise ValueError(f"solver: expected 'snopt' or 'ipopt', got {solver!r} (solver 'al': "
+                         "program_solver.solve_augmented_lagrangian)")
     engine = SnoptSolver() if solver == "snopt" else IpoptSolver()
     solver_options = SolverOptions()
     sid = engine.solver_id()
@@ -185,12 +190,11 @@ def solve_program(program: EndToEndProgram, *, solver: str = "snopt", max_iterat
     return result, time.perf_counter() - start
 
 
-def solve_with_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
-                       offsets0: np.ndarray, *, verbose: bool = False) -> SolverOutcome:
-    """Build the program, hold what the config does not fit, and solve it with the config's
-    solver ("snopt" or "ipopt") from the given start (q0 per recording (F, n_coordinates),
-    scales0 (n_scale_groups,), offsets0 (n_markers, 3)). ``verbose`` is accepted for a common
-    signature; the solvers print nothing."""
+def build_held_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
+                       offsets0: np.ndarray) -> EndToEndProgram:
+    """The program with what the config does not fit and the problem's held coordinates and
+    scales fixed (equal bounds) at the start (q0 per recording (F, n_coordinates), scales0
+    (n_scale_groups,), offsets0 (n_markers, 3)), which is its initial guess."""
     config = problem.config
     program = build_program(problem)
     hold_shared_parameters(program, scales0, offsets0, hold_scales=not config.fit_scales,
@@ -203,6 +207,16 @@ def solve_with_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: 
         held = problem.held_scales
         program.prog.AddBoundingBoxConstraint(scales0[held], scales0[held], program.scales[held])
     program.set_initial_guess(q0, scales0, offsets0)
+    return program
+
+
+def solve_with_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
+                       offsets0: np.ndarray, *, verbose: bool = False) -> SolverOutcome:
+    """Solve the held program (:func:`build_held_program`) with the config's solver ("snopt" or
+    "ipopt") from the given start. ``verbose`` is accepted for a common signature; the solvers
+    print nothing."""
+    config = problem.config
+    program = build_held_program(problem, q0, scales0, offsets0)
     result, seconds = solve_program(program, solver=config.solver, max_iterations=config.max_iterations)
     q, scales, offsets = program.solution(result)
     status = str(result.get_solution_result()).split(".")[-1]

@@ -248,7 +248,7 @@ CONFIGS = [  # (id, methods TOML text, expected message)
      r"m\.toml: \[end_to_end\]: max_iterations: expected >= 1, got -5"),
     ("solver-type", "[end_to_end]\nsolver = 3\n", r"m\.toml: \[end_to_end\]\.solver: expected a string, got 3"),
     ("solver-name", "[end_to_end]\nsolver = \"newton\"\n",
-     r"m\.toml: \[end_to_end\]: solver: expected one of \['lm', 'ceres', 'snopt', 'ipopt'\]"),
+     r"m\.toml: \[end_to_end\]: solver: expected one of \['lm', 'ceres', 'snopt', 'ipopt', 'al'\]"),
     ("health-fractions", "[health]\nwarn_flagged_fraction = 0.5\nmax_flagged_fraction = 0.1\n",
      r"m\.toml: \[health\]: warn_flagged_fraction, max_flagged_fraction: expected 0 <= warn <= max <= 1"),
     ("ik-tolerance", "[two_stage.ik]\ntolerance = 0.0\n",

@@ -1,0 +1,499 @@
+"""The end-to-end ``MathematicalProgram`` as the user extended it, solved by an augmented
+Lagrangian around the structured Levenberg-Marquardt (solver "al").
+
+The program of :func:`~drakehand.end_to_end.program_lowering.build_program` is read back: its own
+costs (reprojection per frame, smoothness, priors) are the problem's residuals, solved with the
+structure of :mod:`~drakehand.end_to_end.lm_solver`; every bounding box (joint limits, held
+parameters, the user's) becomes the exact box of that solver; what the user added through
+Drake's API is taken as it is:
+
+- costs: ``QuadraticCost`` (its Hessian, made positive semi-definite if it is not) and
+  ``LinearCost`` exactly; any other cost by its AutoDiff gradient, with a Hessian from central
+  differences of that gradient (projected onto the positive semi-definite cone);
+- constraints (linear, or nonlinear evaluated with AutoDiff or the user's own gradients),
+  lower <= c(x) <= upper, by the Powell-Hestenes-Rockafellar augmented Lagrangian: an equality
+  row adds lambda h + mu h^2 / 2 (h = c - bound), an inequality row
+  (max(0, lambda + mu h)^2 - lambda^2) / (2 mu) with h = c - upper or lower - c; the inner problem
+  is solved by the structured LM with the Gauss-Newton Hessian mu J^T J of the active rows; then
+  lambda <- lambda + mu h (inequalities: clipped at 0), and mu grows 10-fold when the violation
+  did not fall to a quarter.
+
+Terms may couple the coordinates of frames up to the trajectory's bandwidth (2) apart and the
+shared scales and offsets; new decision variables, cone and matrix constraints are refused with
+a one-line error (solve those programs with SNOPT or IPOPT). The result has the KKT residuals.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.solvers import (
+    BoundingBoxConstraint,
+    LinearComplementarityConstraint,
+    LinearConstraint,
+    LinearCost,
+    LinearMatrixInequalityConstraint,
+    PositiveSemidefiniteConstraint,
+    QuadraticCost,
+)
+
+from drakehand.end_to_end.lm_solver import Bounds, ExtraTerms, TermModel, VariableRefs, objective_gradient, solve_lm
+from drakehand.end_to_end.outcome import SolverOutcome
+from drakehand.end_to_end.problem import EndToEndProblem
+from drakehand.end_to_end.program_lowering import EndToEndProgram, build_held_program
+
+_REFUSED = (PositiveSemidefiniteConstraint, LinearMatrixInequalityConstraint, LinearComplementarityConstraint)
+
+
+@dataclass(frozen=True)
+class ProgramResult:
+    """The solution of an end-to-end program, in the manner of Drake's ``MathematicalProgramResult``.
+
+    Attributes:
+        outcome: the solve as every end-to-end solver reports it (q, scales, offsets, status, ...;
+            ``final_cost`` is the program's objective: the problem's plus the user's costs).
+        x: (num_vars,) the solution in the program's variable order.
+        multipliers: per user constraint (in ``prog.GetAllConstraints()`` order, bounding boxes
+            left out), (rows,) lambda with grad f + sum lambda grad c = 0 on the free variables:
+            > 0 at an active upper bound, < 0 at an active lower bound.
+        kkt: "stationarity" (max |projected gradient of the Lagrangian|), "stationarity_scaled"
+            (max |g_i| / sqrt(H_ii f): g that gradient, H the Gauss-Newton Hessian of the objective
+            f without the constraints; dimensionless, about sqrt(2 x the relative decrease one
+            variable's step could still make)), "primal" (max constraint violation, the
+            constraints' units), "complementarity" (max |lambda h| of inequality rows).
+        outer_iterations: multiplier updates.
+    """
+
+    outcome: SolverOutcome
+    x: np.ndarray
+    multipliers: list
+    kkt: dict
+    outer_iterations: int
+    _index: dict = field(repr=False, default_factory=dict)
+
+    def is_success(self) -> bool:
+        return bool(self.outcome.converged)
+
+    def get_solution_result(self) -> str:
+        return self.outcome.status
+
+    def get_optimal_cost(self) -> float:
+        return float(self.outcome.final_cost)
+
+    def GetSolution(self, variables):  # noqa: N802 (Drake's name)
+        """The value of a decision variable or an array of them."""
+        array = np.asarray(variables, dtype=object)
+        flat = np.array([self.x[self._index[v.get_id()]] for v in array.ravel()])
+        return flat.reshape(array.shape) if array.ndim else float(flat[0])
+
+
+@dataclass
+class _Layout:
+    """Program variables <-> the solver's: q_index per recording (n, n_q), y_index (m,) program
+    indices; refs (num_vars,) where each program variable lives."""
+
+    q_index: list
+    y_index: np.ndarray
+    refs: VariableRefs
+    bandwidth: int
+
+    def gather(self, V: list, y: np.ndarray) -> np.ndarray:
+        x = np.empty(len(self.refs.index))
+        for index, v in zip(self.q_index, V):
+            x[index] = v
+        x[self.y_index] = y
+        return x
+
+    def scatter(self, x: np.ndarray) -> tuple[list, np.ndarray]:
+        return [x[index] for index in self.q_index], x[self.y_index]
+
+
+@dataclass
+class _Term:
+    """One user binding: its evaluator, program variable indices, where they live, kind
+    ("quadratic", "linear", "cost", "linear_constraint", "constraint") and bounds."""
+
+    evaluator: object
+    index: np.ndarray
+    at: VariableRefs
+    kind: str
+    description: str
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+    A: np.ndarray | None = None
+
+    def values(self, x: np.ndarray, jacobian: bool = True):
+        """Constraint rows c (rows,) and d c / d x (rows, k), or the cost's value and gradient (k,)."""
+        xb = x[self.index]
+        if self.kind == "quadratic":
+            Q, b = self.evaluator.Q(), self.evaluator.b()
+            return 0.5 * xb @ Q @ xb + b @ xb + self.evaluator.c(), Q @ xb + b
+        if self.kind == "linear":
+            a = self.evaluator.a()
+            return float(a @ xb + self.evaluator.b()), a
+        if self.kind == "linear_constraint":
+            return self.A @ xb, self.A
+        if not jacobian:
+            out = np.asarray(self.evaluator.Eval(xb), float).ravel()
+            return (float(out[0]), None) if self.kind == "cost" else (out, None)
+        out = np.atleast_1d(self.evaluator.Eval(InitializeAutoDiff(xb)))
+        value = ExtractValue(out).ravel()
+        J = ExtractGradient(out).reshape(len(value), -1)
+        if J.shape[1] != len(xb):  # constant rows carry no derivatives
+            J = np.zeros((len(value), len(xb)))
+        return (float(value[0]), J[0]) if self.kind == "cost" else (value, J)
+
+    def hessian(self, x: np.ndarray) -> np.ndarray:
+        """A cost's Hessian (k, k), positive semi-definite."""
+        if self.kind == "quadratic":
+            H = self.evaluator.Q()
+            return H if self.evaluator.is_convex() else _psd(H)
+        if self.kind == "linear":
+            return np.zeros((len(self.index), len(self.index)))
+        H = np.empty((len(self.index), len(self.index)))
+        x = x.copy()
+        for i, j in enumerate(self.index):  # central differences of the AutoDiff gradient
+            h = 1e-6 * max(1.0, abs(x[j]))
+            x[j] += h
+            up = self.values(x)[1]
+            x[j] -= 2 * h
+            down = self.values(x)[1]
+            x[j] += h
+            H[:, i] = (up - down) / (2 * h)
+        return _psd(0.5 * (H + H.T))
+
+
+def _psd(H: np.ndarray) -> np.ndarray:
+    w, U = np.linalg.eigh(H)
+    return (U * np.maximum(w, 0.0)) @ U.T
+
+
+class _UserTerms(ExtraTerms):
+    """The user's costs and the augmented Lagrangian of the user's constraints, at multipliers
+    (per constraint: upper-bound and lower-bound rows, >= 0; equality rows in ``upper``) and
+    penalty ``mu``."""
+
+    def __init__(self, layout: _Layout, costs: list, constraints: list, penalty: float):
+        self.layout, self.costs, self.constraints, self.penalty = layout, costs, constraints, penalty
+        self.lam_upper = [np.zeros(len(t.lower)) for t in constraints]
+        self.lam_lower = [np.zeros(len(t.lower)) for t in constraints]
+        # per constraint: a symmetric-rank-one estimate of sum_rows slope * Hessian(c_row) from
+        # the Jacobians at successive points (a partitioned quasi-Newton update), and that point
+        self.curvature = [np.zeros((len(t.index),) * 2) for t in constraints]
+        self.previous = [None] * len(constraints)
+
+    def _rows(self, t: _Term, c: np.ndarray, lam_u: np.ndarray, lam_l: np.ndarray):
+        """Per row: penalty value, d/dc and d2/dc2 of the augmented Lagrangian."""
+        mu = self.penalty
+        equal = t.lower == t.upper
+        value, slope, curvature = np.zeros(len(c)), np.zeros(len(c)), np.zeros(len(c))
+        h = c - t.upper
+        value[equal] = lam_u[equal] * h[equal] + 0.5 * mu * h[equal] ** 2
+        slope[equal] = lam_u[equal] + mu * h[equal]
+        curvature[equal] = mu
+        for sign, bound, lam in ((1.0, t.upper, lam_u), (-1.0, t.lower, lam_l)):
+            rows = ~equal & np.isfinite(bound)
+            h = sign * (c[rows] - bound[rows])
+            shifted = np.maximum(0.0, lam[rows] + mu * h)
+            value[rows] += (shifted**2 - lam[rows] ** 2) / (2 * mu)
+            slope[rows] += sign * shifted
+            curvature[rows] += np.where(shifted > 0, mu, 0.0)
+        return value, slope, curvature
+
+    def cost(self, V: list, y: np.ndarray) -> float:
+        x = self.layout.gather(V, y)
+        total = sum(t.values(x, jacobian=False)[0] for t in self.costs)
+        for t, lu, ll in zip(self.constraints, self.lam_upper, self.lam_lower):
+            total += float(self._rows(t, t.values(x, jacobian=False)[0], lu, ll)[0].sum())
+        return float(total)
+
+    def linearize(self, V: list, y: np.ndarray) -> list:
+        x = self.layout.gather(V, y)
+        out = [TermModel(t.at, t.values(x)[1], t.hessian(x)) for t in self.costs]
+        for i, (t, lu, ll) in enumerate(zip(self.constraints, self.lam_upper, self.lam_lower)):
+            c, J = t.values(x)
+            _, slope, curvature = self._rows(t, c, lu, ll)
+            xb = x[t.index]
+            if t.kind == "constraint" and self.previous[i] is not None:
+                x_prev, J_prev = self.previous[i]
+                step, change = xb - x_prev, (J - J_prev).T @ slope
+                r = change - self.curvature[i] @ step
+                if abs(step @ r) > 1e-8 * np.linalg.norm(step) * np.linalg.norm(r):
+                    self.curvature[i] = self.curvature[i] + np.outer(r, r) / (step @ r)
+            self.previous[i] = (xb, J)
+            if np.any(slope) or np.any(curvature):
+                out.append(TermModel(t.at, J.T @ slope, (J.T * curvature) @ J + _psd(self.curvature[i])))
+        return out
+
+    def violations(self, x: np.ndarray) -> list:
+        """Per constraint (rows,) violation max(c - upper, lower - c, 0) (equality: |h|)."""
+        out = []
+        for t in self.constraints:
+            c = t.values(x, jacobian=False)[0]
+            out.append(np.maximum(np.maximum(c - t.upper, t.lower - c), 0.0))
+        return out
+
+    def infeasibility(self, x: np.ndarray) -> float:
+        """max over rows of |h| (equalities) and |max(h, -lambda / mu)| (inequalities): zero
+        exactly at a feasible point where every row with a multiplier is active."""
+        worst = 0.0
+        for t, lu, ll in zip(self.constraints, self.lam_upper, self.lam_lower):
+            c = t.values(x, jacobian=False)[0]
+            equal = t.lower == t.upper
+            rows = [np.abs(c - t.upper)[equal]]
+            for h, lam, bound in ((c - t.upper, lu, t.upper), (t.lower - c, ll, t.lower)):
+                finite = ~equal & np.isfinite(bound)
+                rows.append(np.abs(np.maximum(h[finite], -lam[finite] / self.penalty)))
+            worst = max(worst, float(np.concatenate(rows).max(initial=0.0)))
+        return worst
+
+    def update_multipliers(self, x: np.ndarray) -> None:
+        mu = self.penalty
+        for i, t in enumerate(self.constraints):
+            c = t.values(x, jacobian=False)[0]
+            equal = t.lower == t.upper
+            up = np.where(equal, self.lam_upper[i] + mu * (c - t.upper),
+                          np.maximum(0.0, self.lam_upper[i] + mu * (c - t.upper)))
+            self.lam_upper[i] = np.where(np.isfinite(t.upper), up, 0.0)
+            low = np.maximum(0.0, self.lam_lower[i] + mu * (t.lower - c))
+            self.lam_lower[i] = np.where(~equal & np.isfinite(t.lower), low, 0.0)
+
+    def multipliers(self) -> list:
+        return [u - lo for u, lo in zip(self.lam_upper, self.lam_lower)]
+
+
+class _Lagrangian(ExtraTerms):
+    """The user's costs plus sum lambda c (for the KKT residual)."""
+
+    def __init__(self, terms: _UserTerms):
+        self.terms = terms
+
+    def cost(self, V, y) -> float:
+        return 0.0
+
+    def linearize(self, V, y) -> list:
+        x = self.terms.layout.gather(V, y)
+        out = [TermModel(t.at, t.values(x)[1], np.zeros((len(t.index),) * 2)) for t in self.terms.costs]
+        for t, lam in zip(self.terms.constraints, self.terms.multipliers()):
+            out.append(TermModel(t.at, t.values(x)[1].T @ lam, np.zeros((len(t.index),) * 2)))
+        return out
+
+
+def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance: float = 1e-8,
+                               max_outer_iterations: int = 30, inner_tolerance: float = 1e-10,
+                               verbose: bool = False) -> ProgramResult:
+    """Solve the program from its initial guess (``program.set_initial_guess``).
+
+    Args:
+        constraint_tolerance: the largest violation accepted (the constraints' units, e.g. m).
+        max_outer_iterations: multiplier updates.
+        inner_tolerance: the structured LM's relative function tolerance in each inner solve
+            (without user constraints: the problem config's).
+
+    Raises:
+        ValueError: for what the structured solver cannot take (new decision variables, cone or
+            matrix constraints, terms over frames further apart than the bandwidth), or no
+            initial guess.
+    """
+    prog, problem = program.prog, program.problem
+    layout = _layout(program)
+    costs, constraints = _user_terms(program, layout)
+    bounds, lower, upper = _box(program, layout)
+    x0 = prog.GetInitialGuess(prog.decision_variables())
+    if not np.all(np.isfinite(x0)):
+        missing = [prog.decision_variable(i).get_name() for i in np.flatnonzero(~np.isfinite(x0))[:3]]
+        raise ValueError(f"program: no initial guess for {', '.join(missing)}, ... (set_initial_guess)")
+    x0 = np.clip(x0, lower, upper)
+    V, y = layout.scatter(x0)
+    G = problem.model.n_scale_groups
+    f0_terms = _UserTerms(layout, costs, [], 1.0)
+    f0 = problem.cost(V, y[:G], y[G:].reshape(-1, 3)) + f0_terms.cost(V, y)
+    terms = _UserTerms(layout, costs, constraints, 1.0)
+    violation = terms.infeasibility(x0)
+    squares = sum(float(np.sum(v**2)) for v in terms.violations(x0))
+    terms.penalty = float(np.clip(2.0 * max(f0, 1.0) / max(squares, 1e-12), 1e2, 1e12))
+    scales0, offsets0 = y[:G], y[G:].reshape(-1, 3)
+    total_iterations, seconds, history, outer = 0, 0.0, [], 0
+    messages = []
+    inner = None
+    for outer in range(1, max_outer_iterations + 1):
+        inner = solve_lm(problem, V, scales0, offsets0, terms=terms, bounds=bounds,
+                         function_tolerance=inner_tolerance if constraints else None, verbose=verbose)
+        total_iterations += inner.iterations
+        seconds += inner.seconds
+        V, y = inner.q, np.r_[inner.scales, inner.offsets.ravel()]
+        scales0, offsets0 = inner.scales, inner.offsets
+        x = layout.gather(V, y)
+        previous, violation = violation, terms.infeasibility(x)
+        history.append(inner.final_cost)
+        if verbose:
+            print(f"outer {outer}: infeasibility {violation:.3e}, penalty {terms.penalty:.2e}, "
+                  f"{inner.iterations} LM iterations, {inner.message}")
+        if not constraints:
+            break
+        terms.update_multipliers(x)
+        if terms.infeasibility(x) <= constraint_tolerance and inner.converged:
+            break
+        if violation > 0.25 * previous:
+            terms.penalty *= 10.0
+    x = layout.gather(V, y)
+    violation = max((float(v.max(initial=0.0)) for v in terms.violations(x)), default=0.0)
+    final = problem.cost(V, y[:G], y[G:].reshape(-1, 3)) + f0_terms.cost(V, y)
+    stationarity = _projected_gradient(problem, V, y, _Lagrangian(terms), bounds)
+    scaled = _projected_gradient(problem, V, y, _Lagrangian(terms), bounds, f0_terms, final)
+    violations = terms.violations(x)
+    complementarity = 0.0
+    for t, lam, c in zip(constraints, terms.multipliers(), (t.values(x, jacobian=False)[0] for t in constraints)):
+        inequality = t.lower != t.upper
+        gap = np.where(lam > 0, t.upper - c, c - t.lower)
+        complementarity = max(complementarity, float(np.abs(np.where(inequality & (lam != 0), lam * gap, 0)).max(
+            initial=0.0)))
+    kkt = {"stationarity": stationarity, "stationarity_scaled": scaled,
+           "primal": violation, "complementarity": complementarity}
+    feasible = terms.infeasibility(x) <= constraint_tolerance
+    converged = bool(inner.converged and feasible)
+    if converged:
+        status = "CONVERGENCE"
+        messages.append(f"{inner.message}; constraint violation {violation:.1e} <= {constraint_tolerance:.0e}"
+                        if constraints else inner.message)
+    elif not feasible:
+        status = "INFEASIBLE_OR_NOT_CONVERGED"
+        messages.append(f"constraint violation {violation:.1e} > {constraint_tolerance:.0e} after {outer} "
+                        f"multiplier updates (penalty {terms.penalty:.1e})")
+    else:
+        status = inner.status
+        messages.append(f"inner solve: {inner.message}")
+    outcome = SolverOutcome("al", [problem.coordinates(r, v) for r, v in enumerate(V)], y[:G].copy(),
+                            y[G:].reshape(-1, 3).copy(), converged, status, total_iterations, f0, final,
+                            seconds, "; ".join(messages), history,
+                            details={"outer_iterations": outer, "penalty": terms.penalty, "kkt": kkt,
+                                     "max_violation_per_constraint": [float(v.max(initial=0)) for v in violations]})
+    index = {prog.decision_variable(i).get_id(): i for i in range(prog.num_vars())}
+    return ProgramResult(outcome, x, terms.multipliers(), kkt, outer, index)
+
+
+def solve_with_augmented_lagrangian(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
+                                    offsets0: np.ndarray, *, verbose: bool = False) -> SolverOutcome:
+    """Solver "al" of :func:`~drakehand.end_to_end.fit_end_to_end`: the held program
+    (``build_held_program``) from the given start, as lowered (no user terms)."""
+    program = build_held_program(problem, q0, scales0, offsets0)
+    return solve_augmented_lagrangian(program, verbose=verbose).outcome
+
+
+def _projected_gradient(problem, V, y, terms, bounds: Bounds, curvature_terms=None, objective: float = 1.0):
+    """max |gradient| of the problem's objective plus ``terms`` over the variables not held at a
+    bound by it; with ``curvature_terms``, max |g_i| / sqrt(H_ii objective), H the Gauss-Newton
+    Hessian with those terms (the square root of twice the relative decrease a step of variable i
+    alone could still make)."""
+    g_v, g_y, _, _ = objective_gradient(problem, V, y, terms)
+    if curvature_terms is not None:
+        _, _, d_v, d_y = objective_gradient(problem, V, y, curvature_terms)
+    worst = 0.0
+    for i, (g, v, lo, hi) in enumerate([*zip(g_v, V, bounds.v_lower, bounds.v_upper),
+                                        (g_y, y, bounds.y_lower, bounds.y_upper)]):
+        held = (lo >= hi) | ((v <= lo + 1e-12) & (g > 0)) | ((v >= hi - 1e-12) & (g < 0))
+        g = np.abs(np.where(held, 0.0, g))
+        if curvature_terms is not None:
+            d = d_v[i] if i < len(d_v) else d_y
+            g = g / np.sqrt(np.maximum(d, 1e-300) * max(objective, 1e-300))
+        worst = max(worst, float(g.max(initial=0.0)))
+    return worst
+
+
+def _layout(program: EndToEndProgram) -> _Layout:
+    prog, problem = program.prog, program.problem
+    model = problem.model
+    G, M = model.n_scale_groups, model.n_markers
+    n = prog.num_vars()
+    recording, frame, index = np.full(n, -2), np.full(n, -1), np.full(n, -1)
+    q_index = []
+    for r, q in enumerate(program.q):
+        at = np.asarray(prog.FindDecisionVariableIndices(q.ravel()), int).reshape(q.shape)
+        q_index.append(at)
+        recording[at] = r
+        frame[at] = np.arange(q.shape[0])[:, None]
+        index[at] = np.arange(q.shape[1])[None, :]
+    y_index = np.asarray(prog.FindDecisionVariableIndices(np.r_[program.scales, program.offsets.ravel()]), int)
+    recording[y_index] = -1
+    index[y_index] = np.arange(G + 3 * M)
+    unknown = np.flatnonzero(recording == -2)
+    if len(unknown):
+        names = ", ".join(prog.decision_variable(int(i)).get_name() for i in unknown[:3])
+        raise ValueError(f"program: decision variables the end-to-end problem does not have ({names}"
+                         f"{', ...' if len(unknown) > 3 else ''}): solver 'al' fits the problem's own "
+                         "variables; solve with 'snopt' or 'ipopt'")
+    bandwidth = min(b.bandwidth for b in problem.bases)
+    return _Layout(q_index, y_index, VariableRefs(recording, frame, index), bandwidth)
+
+
+def _binding_term(program: EndToEndProgram, layout: _Layout, binding, kind: str) -> _Term:
+    index = np.asarray(program.prog.FindDecisionVariableIndices(binding.variables()), int)
+    refs = layout.refs
+    at = VariableRefs(refs.recording[index], refs.frame[index], refs.index[index])
+    evaluator = binding.evaluator()
+    description = evaluator.get_description() or type(evaluator).__name__
+    q = at.recording >= 0
+    if q.any():
+        if len(np.unique(at.recording[q])) > 1:
+            raise ValueError(f"program: {kind} '{description}' couples recordings; solver 'al' takes terms "
+                             "within one recording (solve with 'snopt' or 'ipopt')")
+        span = int(at.frame[q].max() - at.frame[q].min())
+        if span > layout.bandwidth:
+            raise ValueError(f"program: {kind} '{description}' couples frames {span} apart; solver 'al' takes "
+                             f"terms over at most {layout.bandwidth + 1} consecutive frames (solve with 'snopt' "
+                             "or 'ipopt')")
+    return _Term(evaluator, index, at, kind, description)
+
+
+def _user_terms(program: EndToEndProgram, layout: _Layout) -> tuple[list, list]:
+    prog = program.prog
+    own_generic, own_quadratic = program.own_costs
+    generic, quadratic, linear = prog.generic_costs(), prog.quadratic_costs(), prog.linear_costs()
+    if len(prog.GetAllCosts()) != len(generic) + len(quadratic) + len(linear):
+        kinds = sorted({type(b.evaluator()).__name__ for b in prog.GetAllCosts()}
+                       - {"QuadraticCost", "LinearCost"} - {type(b.evaluator()).__name__ for b in generic})
+        raise ValueError(f"program: costs of kind {', '.join(kinds)} are not taken by solver 'al' (use quadratic, "
+                         "linear or generic costs, or solve with 'snopt' or 'ipopt')")
+    costs = [_binding_term(program, layout, b, "cost") for b in generic[own_generic:]]
+    costs += [_binding_term(program, layout, b, "quadratic") for b in quadratic[own_quadratic:]]
+    costs += [_binding_term(program, layout, b, "linear") for b in linear]
+    constraints = []
+    for binding in prog.GetAllConstraints():
+        evaluator = binding.evaluator()
+        if isinstance(evaluator, BoundingBoxConstraint):
+            continue
+        if isinstance(evaluator, _REFUSED):
+            raise ValueError(f"program: {type(evaluator).__name__} '{evaluator.get_description()}' is not taken by "
+                             "solver 'al' (solve with 'snopt' or 'ipopt')")
+        linear_rows = isinstance(evaluator, LinearConstraint)
+        term = _binding_term(program, layout, binding, "linear_constraint" if linear_rows else "constraint")
+        term.lower = np.asarray(evaluator.lower_bound(), float)
+        term.upper = np.asarray(evaluator.upper_bound(), float)
+        if linear_rows:
+            term.A = np.asarray(evaluator.GetDenseA(), float)
+        constraints.append(term)
+    for t in costs:
+        if t.kind == "quadratic" and not isinstance(t.evaluator, QuadraticCost) or (
+                t.kind == "linear" and not isinstance(t.evaluator, LinearCost)):
+            raise ValueError(f"program: cost '{t.description}' is not of its listed kind")
+    return costs, constraints
+
+
+def _box(program: EndToEndProgram, layout: _Layout) -> tuple[Bounds, np.ndarray, np.ndarray]:
+    """Every bounding box intersected: the solver's Bounds and (num_vars,) lower, upper."""
+    prog = program.prog
+    lower, upper = np.full(prog.num_vars(), -np.inf), np.full(prog.num_vars(), np.inf)
+    for binding in prog.bounding_box_constraints():
+        index = np.asarray(prog.FindDecisionVariableIndices(binding.variables()), int)
+        e = binding.evaluator()
+        np.maximum.at(lower, index, np.asarray(e.lower_bound(), float))
+        np.minimum.at(upper, index, np.asarray(e.upper_bound(), float))
+    bad = np.flatnonzero(lower > upper)
+    if len(bad):
+        raise ValueError(f"program: bounding boxes of {prog.decision_variable(int(bad[0])).get_name()} do not "
+                         f"intersect (lower {lower[bad[0]]:g} > upper {upper[bad[0]]:g})")
+    v_lo, y_lo = layout.scatter(lower)
+    v_hi, y_hi = layout.scatter(upper)
+    return Bounds(v_lo, v_hi, y_lo, y_hi), lower, upper

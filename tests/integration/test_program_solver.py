@@ -1,0 +1,146 @@
+"""Solver "al": the end-to-end MathematicalProgram with the user's costs and constraints, by an
+augmented Lagrangian around the structured LM. Known answers: the LM's optimum (no user terms),
+the LM with a coordinate fixed by its bounds (a linear equality or an active inequality on that
+coordinate is the same problem), and constraints checked with the model's kinematics."""
+
+import numpy as np
+import pytest
+from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue
+
+from drakehand import synthetic as syn
+from drakehand.end_to_end import fit_end_to_end
+from drakehand.end_to_end.lm_solver import Bounds, solve_lm
+from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+from drakehand.end_to_end.program_lowering import build_held_program, build_program, hold_shared_parameters
+from drakehand.end_to_end.program_solver import solve_augmented_lagrangian
+
+
+@pytest.fixture(scope="module")
+def recording(right_model):
+    rig = syn.make_rig(seed=2)
+    participant = syn.make_participant(right_model, "P01", seed=4)
+    rec = syn.simulate_recording(right_model, rig, participant, "grasp_ball", duration=12 / 30,
+                                 repetitions=1, seed=6)
+    q0 = rec.coordinates + np.radians(2) * np.random.default_rng(1).normal(size=rec.coordinates.shape)
+    return rig, participant, rec, q0
+
+
+def _held_program(model, rig, participant, rec, q_start):
+    problem = EndToEndProblem(model, rig, {rec.name: rec.keypoints}, EndToEndConfig(fit_scales=False,
+                                                                                    fit_offsets=False))
+    program = build_program(problem)
+    hold_shared_parameters(program, participant.scales, participant.offsets, hold_scales=True, hold_offsets=True)
+    program.set_initial_guess(q_start, participant.scales, participant.offsets)
+    return problem, program
+
+
+def test_without_user_terms_it_reaches_the_lm_optimum(right_model, recording):
+    rig, participant, rec, q0 = recording
+    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+    scales0, offsets0 = np.ones(right_model.n_scale_groups), right_model.default_offsets()
+    lm = solve_lm(problem, [q0], scales0, offsets0)
+    program = build_held_program(problem, [q0], scales0, offsets0)
+    result = solve_augmented_lagrangian(program)
+    assert lm.converged and result.is_success()
+    assert abs(result.get_optimal_cost() - lm.final_cost) / lm.final_cost < 1e-6
+    np.testing.assert_allclose(result.GetSolution(program.q[0]), result.outcome.q[0])
+    np.testing.assert_allclose(result.GetSolution(program.scales), lm.scales, atol=1e-3)
+    assert result.kkt["stationarity_scaled"] < 1e-3 and result.kkt["primal"] == 0.0
+    fitted = fit_end_to_end(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig(solver="al"))
+    assert fitted.report.converged and fitted.report.solver == "al"
+
+
+def test_a_linear_equality_or_an_active_inequality_is_the_bound_it_states(right_model, recording):
+    """q[f][elbow] == v and q[f][elbow] <= v (v below the optimum) are the LM with that
+    coordinate's bounds [v, v] / [lower, v]: same optimum, multiplier = minus the gradient there."""
+    rig, participant, rec, q0 = recording
+    problem, program = _held_program(right_model, rig, participant, rec, [q0])
+    lm = solve_lm(problem, [q0], participant.scales, participant.offsets)
+    f, i = 5, right_model.coordinate_index("elbow_flexion")
+    v = lm.q[0][f, i] - 0.1
+    for kind in ("equality", "inequality"):
+        _, program = _held_program(right_model, rig, participant, rec, lm.q)
+        x = program.q[0][f, i]
+        if kind == "equality":  # (the matrix forms: an expression of one variable becomes a bounding box)
+            program.prog.AddLinearEqualityConstraint(np.ones((1, 1)), [v], [x])
+        else:
+            program.prog.AddLinearConstraint(np.ones((1, 1)), [-np.inf], [v], [x])
+        result = solve_augmented_lagrangian(program)
+        lo, hi = right_model.lower_limits.copy(), right_model.upper_limits.copy()
+        v_lo, v_hi = np.tile(lo, (rec.keypoints.n_frames, 1)), np.tile(hi, (rec.keypoints.n_frames, 1))
+        v_hi[f, i] = v
+        if kind == "equality":
+            v_lo[f, i] = v
+        G, M = right_model.n_scale_groups, right_model.n_markers
+        y = np.r_[participant.scales, participant.offsets.ravel()]
+        bounded = solve_lm(problem, lm.q, participant.scales, participant.offsets,
+                           bounds=Bounds([v_lo], [v_hi], y, y), function_tolerance=1e-10)
+        assert result.is_success(), result.outcome.message
+        assert abs(result.GetSolution(x) - v) < 1e-8
+        assert abs(result.get_optimal_cost() - bounded.final_cost) / bounded.final_cost < 1e-6
+        assert result.get_optimal_cost() > lm.final_cost  # the constraint costs something
+        np.testing.assert_allclose(result.outcome.q[0], bounded.q[0], atol=2e-3)
+        assert G + 3 * M == len(y) and result.multipliers[0][0] > 0  # pushes x down: active upper bound
+        assert result.kkt["stationarity_scaled"] < 1e-3
+
+
+def test_nonlinear_user_constraints_hold_at_the_solution(right_model, recording):
+    """Fingertip on a sphere (equality per frame) and a thumb-index distance of at least 4 cm
+    (inequality), checked with the model's kinematics; a user quadratic cost is minimised too."""
+    rig, participant, rec, q0 = recording
+    problem, program = _held_program(right_model, rig, participant, rec, [q0])
+    lm = solve_lm(problem, [q0], participant.scales, participant.offsets)
+    program.set_initial_guess(lm.q, participant.scales, participant.offsets)
+    frames = [2, 3, 4]
+    tips = right_model.marker_kinematics(lm.q[0][frames], participant.scales, participant.offsets,
+                                         markers=["index_tip", "thumb_tip"], with_jacobians=False).positions
+    center = tips[:, 0] + np.array([0.0, 0.0, 0.05])  # the sphere's surface 1 cm from the fitted tip
+    radius = 0.04
+
+    def distance_constraint(markers, target):
+        def constraint(x):
+            ad = x.dtype == object
+            q = ExtractValue(x).ravel() if ad else np.asarray(x, float)
+            kin = right_model.marker_kinematics(q, participant.scales, participant.offsets, markers=markers)
+            p = kin.positions[0]
+            d = p[0] - (target if target is not None else p[1])
+            dist = np.linalg.norm(d)
+            if not ad:
+                return np.array([dist])
+            J = kin.d_coordinates[0, 0] - (0 if target is not None else kin.d_coordinates[0, 1])
+            return np.array([AutoDiffXd(dist, ((d / dist) @ J) @ ExtractGradient(x))])
+        return constraint
+
+    for k, f in enumerate(frames):
+        program.prog.AddConstraint(distance_constraint(["index_tip"], center[k]), [radius], [radius],
+                                   program.q[0][f])
+    program.prog.AddConstraint(distance_constraint(["index_tip", "thumb_tip"], None), [0.04], [np.inf],
+                               program.q[0][3])
+    i = right_model.coordinate_index("flexion")
+    program.prog.AddQuadraticCost(np.eye(1) * 10.0, np.zeros(1), 0.0, program.q[0][6, i:i + 1])
+    result = solve_augmented_lagrangian(program)
+    assert result.is_success(), result.outcome.message
+    q = result.outcome.q[0]
+    at = right_model.marker_kinematics(q, participant.scales, participant.offsets,
+                                       markers=["index_tip", "thumb_tip"], with_jacobians=False).positions
+    gaps = np.linalg.norm(at[frames, 0] - center, axis=1) - radius
+    assert np.abs(gaps).max() < 1e-6
+    assert np.linalg.norm(at[3, 0] - at[3, 1]) > 0.04 - 1e-6
+    assert result.kkt["primal"] < 1e-6 and result.kkt["stationarity_scaled"] < 1e-3
+    assert result.kkt["complementarity"] < 1e-6
+    cost = problem.cost([q], participant.scales, participant.offsets) + 5.0 * q[6, i] ** 2
+    assert abs(result.get_optimal_cost() - cost) < 1e-9 * cost
+    assert cost > lm.final_cost
+
+
+def test_what_it_cannot_take_is_named(right_model, recording):
+    rig, participant, rec, q0 = recording
+    _, program = _held_program(right_model, rig, participant, rec, [q0])
+    ball = program.prog.NewContinuousVariables(1, "ball_x")
+    program.prog.SetInitialGuess(ball, [0.0])
+    with pytest.raises(ValueError, match=r"decision variables the end-to-end problem does not have \(ball_x"):
+        solve_augmented_lagrangian(program)
+    _, program = _held_program(right_model, rig, participant, rec, [q0])
+    program.prog.AddLinearEqualityConstraint(program.q[0][0, 0] - program.q[0][5, 0] == 0)
+    with pytest.raises(ValueError, match="couples frames 5 apart"):
+        solve_augmented_lagrangian(program)
