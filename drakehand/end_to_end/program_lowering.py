@@ -11,7 +11,7 @@ costs and constraints, and solve with SNOPT or IPOPT.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue
@@ -38,6 +38,8 @@ class EndToEndProgram:
         problem: the problem it lowers.
         own_costs: how many of ``prog.generic_costs()`` and of ``prog.quadratic_costs()`` are the
             problem's (the first ones); costs added later are the user's.
+        frame_constraints: name -> the program's ``frame_constraints.FrameConstraint`` (constraints
+            written once for many frames).
     """
 
     prog: MathematicalProgram
@@ -46,6 +48,7 @@ class EndToEndProgram:
     offsets: np.ndarray
     problem: EndToEndProblem
     own_costs: tuple[int, int] = (0, 0)
+    frame_constraints: dict = field(default_factory=dict)
 
     def set_initial_guess(self, q: list, scales: np.ndarray, offsets: np.ndarray) -> None:
         for variables, values in zip(self.q, q):

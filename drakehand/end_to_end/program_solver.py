@@ -123,9 +123,14 @@ class _Term:
     lower: np.ndarray | None = None
     upper: np.ndarray | None = None
     A: np.ndarray | None = None
+    family: tuple | None = None  # (FrameConstraint, its variables' program indices (F, k), frame)
 
     def values(self, x: np.ndarray, jacobian: bool = True):
         """Constraint rows c (rows,) and d c / d x (rows, k), or the cost's value and gradient (k,)."""
+        if self.family is not None:  # every frame of a frame constraint in one call
+            constraint, index, f = self.family
+            c, J = constraint.evaluate_all(x, index)
+            return c[f], J[f]
         xb = x[self.index]
         if self.kind == "quadratic":
             Q, b = self.evaluator.Q(), self.evaluator.b()
@@ -460,6 +465,11 @@ def _user_terms(program: EndToEndProgram, layout: _Layout) -> tuple[list, list]:
     costs += [_binding_term(program, layout, b, "quadratic") for b in quadratic[own_quadratic:]]
     costs += [_binding_term(program, layout, b, "linear") for b in linear]
     constraints = []
+    families = {}
+    for constraint in program.frame_constraints.values():
+        index = np.asarray(prog.FindDecisionVariableIndices(constraint.variables.ravel()), int).reshape(
+            constraint.variables.shape)
+        families.update({f"{constraint.name}[{f}]": (constraint, index, f) for f in range(len(index))})
     for binding in prog.GetAllConstraints():
         evaluator = binding.evaluator()
         if isinstance(evaluator, BoundingBoxConstraint):
@@ -473,6 +483,9 @@ def _user_terms(program: EndToEndProgram, layout: _Layout) -> tuple[list, list]:
         term.upper = np.asarray(evaluator.upper_bound(), float)
         if linear_rows:
             term.A = np.asarray(evaluator.GetDenseA(), float)
+        term.family = families.get(evaluator.get_description())
+        if term.family is not None and not np.array_equal(term.family[1][term.family[2]], term.index):
+            raise ValueError(f"program: constraint '{term.description}' is not on its frame constraint's variables")
         constraints.append(term)
     for t in costs:
         if t.kind == "quadratic" and not isinstance(t.evaluator, QuadraticCost) or (

@@ -5,10 +5,11 @@ coordinate is the same problem), and constraints checked with the model's kinema
 
 import numpy as np
 import pytest
-from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue
+from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, InitializeAutoDiff
 
 from drakehand import synthetic as syn
 from drakehand.end_to_end import fit_end_to_end
+from drakehand.end_to_end.frame_constraints import add_marker_distance
 from drakehand.end_to_end.lm_solver import Bounds, solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import build_held_program, build_program, hold_shared_parameters
@@ -144,3 +145,49 @@ def test_what_it_cannot_take_is_named(right_model, recording):
     program.prog.AddLinearEqualityConstraint(program.q[0][0, 0] - program.q[0][5, 0] == 0)
     with pytest.raises(ValueError, match="couples frames 5 apart"):
         solve_augmented_lagrangian(program)
+
+
+def test_frame_constraints_match_per_frame_ones_and_finite_differences(right_model, recording):
+    """add_marker_distance: the per-frame binding's AutoDiff gradient against central differences
+    of its value, and the same optimum as the hand-written per-frame constraints of the test above."""
+    rig, participant, rec, q0 = recording
+    problem, program = _held_program(right_model, rig, participant, rec, [q0])
+    lm = solve_lm(problem, [q0], participant.scales, participant.offsets)
+    frames = [2, 3, 4]
+    tips = right_model.marker_kinematics(lm.q[0][frames], participant.scales, participant.offsets,
+                                         markers=["index_tip"], with_jacobians=False).positions[:, 0]
+    center, radius = tips + np.array([0.0, 0.0, 0.05]), 0.04
+    results = []
+    for coding in ("frame constraint", "per frame"):
+        _, program = _held_program(right_model, rig, participant, rec, lm.q)
+        if coding == "frame constraint":
+            sphere = add_marker_distance(program, "index_tip", points=center, frames=frames, lower=radius,
+                                         upper=radius)
+            evaluator = sphere.bindings[1].evaluator()
+            x = np.r_[lm.q[0][3], participant.scales, participant.offsets[right_model.marker_index("index_tip")]]
+            gradient = ExtractGradient(evaluator.Eval(InitializeAutoDiff(x)))[0]
+            h = 1e-6
+            numeric = [(evaluator.Eval(x + h * e)[0] - evaluator.Eval(x - h * e)[0]) / (2 * h) for e in np.eye(len(x))]
+            np.testing.assert_allclose(gradient, numeric, atol=1e-7)
+        else:
+            for k, f in enumerate(frames):
+                def on_sphere(z, k=k):
+                    ad = z.dtype == object
+                    q = ExtractValue(z).ravel() if ad else np.asarray(z, float)
+                    kin = right_model.marker_kinematics(q, participant.scales, participant.offsets,
+                                                        markers=["index_tip"])
+                    d = kin.positions[0, 0] - center[k]
+                    dist = np.linalg.norm(d)
+                    if not ad:
+                        return np.array([dist])
+                    return np.array([AutoDiffXd(dist, ((d / dist) @ kin.d_coordinates[0, 0]) @ ExtractGradient(z))])
+                program.prog.AddConstraint(on_sphere, [radius], [radius], program.q[0][f])
+        result = solve_augmented_lagrangian(program)
+        assert result.is_success(), result.outcome.message
+        results.append(result)
+    a, b = results
+    assert abs(a.get_optimal_cost() - b.get_optimal_cost()) < 1e-6 * b.get_optimal_cost()
+    np.testing.assert_allclose(a.outcome.q[0], b.outcome.q[0], atol=2e-3)
+    at = right_model.marker_kinematics(a.outcome.q[0][frames], participant.scales, participant.offsets,
+                                       markers=["index_tip"], with_jacobians=False).positions[:, 0]
+    assert np.abs(np.linalg.norm(at - center, axis=1) - radius).max() < 1e-6
