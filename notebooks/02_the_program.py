@@ -14,18 +14,21 @@
 # The same problem the default solver minimises is available as a `MathematicalProgram`: named
 # decision variables, one analytic-gradient cost per frame, quadratic smoothness and priors,
 # bounding boxes for the joint limits. Here we add a constraint of our own — the index fingertip
-# touches the ball's surface while it is held — and solve with SNOPT, warm-started from the fit.
+# touches the ball's surface in every frame the ball is held — and solve the program as we left it
+# with solver "al" (an augmented Lagrangian around the structured Levenberg-Marquardt, which reads
+# the program back), then compare with the unconstrained fit.
 
 # %%
 import os
 
 import numpy as np
-from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue
 
 from drakehand import synthetic
+from drakehand.end_to_end.frame_constraints import add_marker_distance
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
-from drakehand.end_to_end.program_lowering import build_program, hold_shared_parameters, solve_program
+from drakehand.end_to_end.program_lowering import build_program, hold_shared_parameters
+from drakehand.end_to_end.program_solver import solve_augmented_lagrangian
 from drakehand.model import load_model
 
 QUICK = os.environ.get("DRAKEHAND_QUICK") == "1"
@@ -33,19 +36,19 @@ model = load_model("right")
 rig = synthetic.make_rig(seed=0)
 participant = synthetic.make_participant(model, "P01", seed=1)
 full = synthetic.simulate_recording(model, rig, participant, "grasp_ball", seed=3)
-held = np.nonzero(full.object.held)[0]
-frames = held[:8] if QUICK else held[:20]  # a short stretch while the ball is held
+frames = np.arange(60) if QUICK else np.arange(full.keypoints.n_frames)  # the whole recording
 keypoints = full.keypoints.select(frames=frames)
-print(f"{len(frames)} frames while the ball is held")
+held = np.flatnonzero(full.object.held[frames])
+print(f"{len(frames)} frames, the ball held in {len(held)}")
 
 # %% [markdown]
 # ## The problem and its default solution
-# Scales and offsets are held at the participant's values to keep the program small.
+# Scales and offsets are held at the participant's values (a calibrated participant).
 
 # %%
 config = EndToEndConfig(fit_scales=False, fit_offsets=False)
 problem = EndToEndProblem(model, rig, {"ball": keypoints}, config)
-q0 = full.coordinates[frames] + np.radians(2) * np.random.default_rng(0).normal(size=(len(frames), 34))
+q0 = full.coordinates[frames] + np.radians(2) * np.random.default_rng(0).normal(size=(len(frames), model.n_coordinates))
 lm = solve_lm(problem, [q0], participant.scales, participant.offsets)
 print(f"LM: cost {lm.final_cost:.4f} in {lm.iterations} iterations, {lm.seconds:.2f} s")
 
@@ -63,46 +66,44 @@ print(len(prog.bounding_box_constraints()), "bounding-box constraints (joint lim
 
 # %% [markdown]
 # ## A constraint of our own: fingertip on the ball
-# distance(index_tip, ball centre) = ball radius, in every frame of the stretch. The constraint
-# returns its gradient analytically from drakehand's kinematics. (The synthetic ball rests against
-# the palm and the simulated grasp does not wrap the fingertips around it, so the constraint has
-# work to do: the cost below shows how far the keypoints disagree with a fingertip contact.)
+# distance(index_tip, ball centre) = ball radius in every frame the ball is held. A frame
+# constraint is written once for all those frames: the program gets one ordinary Drake binding per
+# frame (SNOPT and IPOPT would see them like any other), and solver "al" evaluates them in one
+# batch. (The synthetic ball rests against the palm and the simulated grasp does not wrap the
+# fingertips around it, so the constraint has work to do: the cost below shows how far the
+# keypoints disagree with a fingertip contact.) Any constraint added with Drake's own
+# `prog.AddConstraint` is taken as well.
 
 # %%
-center = full.object.p_WO[frames]
+center = full.object.p_WO[frames][held]
 radius = full.object.shape.radius
-
-
-def on_ball(f):
-    def constraint(x):
-        ad = x.dtype == object
-        q = ExtractValue(x).ravel() if ad else np.asarray(x, float)
-        kin = model.marker_kinematics(q, participant.scales, participant.offsets, markers=["index_tip"])
-        d = kin.positions[0, 0] - center[f]
-        distance = np.linalg.norm(d)
-        if not ad:
-            return np.array([distance])
-        gradient = (d / distance) @ kin.d_coordinates[0, 0]
-        return np.array([AutoDiffXd(distance, gradient @ ExtractGradient(x))])
-    return constraint
-
-
-for f in range(len(frames)):
-    prog.AddConstraint(on_ball(f), [radius], [radius], program.q[0][f])
+add_marker_distance(program, "index_tip", points=center, frames=held, lower=radius, upper=radius, name="on ball")
+print(len(prog.GetAllConstraints()) - len(prog.bounding_box_constraints()), "constraint bindings added")
 program.set_initial_guess(lm.q, lm.scales, lm.offsets)
-result, seconds = solve_program(program, solver="snopt", max_iterations=300)
-q, scales, offsets = program.solution(result)
-print(f"SNOPT: {result.get_solution_result()} in {seconds:.1f} s")
+result = solve_augmented_lagrangian(program)
+print(f"al: {result.get_solution_result()}, {result.outcome.message}")
+print(f"  {result.outcome.seconds:.1f} s, {result.outcome.iterations} LM iterations, "
+      f"{result.outer_iterations} multiplier updates; KKT: " + ", ".join(f"{k} {v:.1e}" for k, v in result.kkt.items()))
+assert result.is_success()
 
 # %% [markdown]
 # ## Compare
 
 # %%
-tips = model.marker_kinematics(q[0], scales, offsets, markers=["index_tip"], with_jacobians=False).positions[:, 0]
-before = model.marker_kinematics(lm.q[0], scales, offsets, markers=["index_tip"], with_jacobians=False).positions[:, 0]
+q = result.outcome.q[0]
+tips = model.marker_kinematics(q[held], participant.scales, participant.offsets, markers=["index_tip"],
+                               with_jacobians=False).positions[:, 0]
+before = model.marker_kinematics(lm.q[0][held], participant.scales, participant.offsets, markers=["index_tip"],
+                                 with_jacobians=False).positions[:, 0]
 gap_after = 1e3 * (np.linalg.norm(tips - center, axis=1) - radius)
 gap_before = 1e3 * (np.linalg.norm(before - center, axis=1) - radius)
-print("fingertip-to-surface gap (mm), unconstrained fit:", np.round(gap_before, 1))
-print("fingertip-to-surface gap (mm), with the constraint:", np.round(gap_after, 4))
-print(f"cost: unconstrained {lm.final_cost:.4f}, constrained {problem.cost(q, scales, offsets):.4f}")
+print(f"fingertip-to-surface gap (mm), unconstrained fit: median {np.median(np.abs(gap_before)):.1f}, "
+      f"max {np.abs(gap_before).max():.1f}")
+print(f"fingertip-to-surface gap (mm), with the constraint: max {np.abs(gap_after).max():.1e}")
+change = np.degrees(np.abs(q - lm.q[0]))[held]
+largest = np.argsort(change.mean(axis=0))[::-1][:5]
+print("largest mean joint-angle changes in the held frames (deg):",
+      ", ".join(f"{model.coordinate_names[i]} {change[:, i].mean():.2f}" for i in largest))
+constrained = problem.cost([q], participant.scales, participant.offsets)
+print(f"reprojection cost paid: unconstrained {lm.final_cost:.4f}, constrained {constrained:.4f}")
 assert np.abs(gap_after).max() < 1e-3

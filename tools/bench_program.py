@@ -1,0 +1,136 @@
+"""Benchmark of the end-to-end MathematicalProgram with and without a user constraint: the
+structured LM (no constraints), solver "al" (augmented Lagrangian around the LM, reading the
+program) and SNOPT / IPOPT on the same program, on 50- and 450-frame recordings.
+
+Constraints: "ball" (the index fingertip on the ball's surface in every frame the ball is held, a
+frame constraint) and "pinch" (thumb-index tip distance at most 3 cm in those frames).
+Per run: wall time, iterations, final cost relative to the best of its row group, the largest
+violation (m, from the model's kinematics), the status and the process's peak memory so far.
+All start from the two-stage fit.
+Prints a table and writes JSON.
+Usage: python tools/bench_program.py [--frames 50 450] [--program-solvers-up-to 50] [--json out/bench/program.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from drakehand import synthetic as syn
+from drakehand.end_to_end.frame_constraints import add_marker_distance
+from drakehand.end_to_end.lm_solver import solve_lm
+from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+from drakehand.end_to_end.program_lowering import build_held_program, solve_program
+from drakehand.end_to_end.program_solver import solve_augmented_lagrangian
+from drakehand.model import load_model
+from drakehand.two_stage import fit_two_stage
+
+
+def constrain(program, rec, kind: str, frames: np.ndarray) -> None:
+    if kind == "ball":
+        add_marker_distance(program, "index_tip", points=rec.object.p_WO[frames], frames=frames,
+                            lower=rec.object.shape.radius, upper=rec.object.shape.radius, name="ball")
+    elif kind == "pinch":
+        add_marker_distance(program, "index_tip", other="thumb_tip", frames=frames, lower=0.0, upper=0.03,
+                            name="pinch")
+
+
+def violation(model, rec, kind: str, frames, q, scales, offsets) -> float:
+    if kind == "none":
+        return 0.0
+    p = model.marker_kinematics(q[frames], scales, offsets, markers=["index_tip", "thumb_tip"],
+                                with_jacobians=False).positions
+    if kind == "ball":
+        return float(np.abs(np.linalg.norm(p[:, 0] - rec.object.p_WO[frames], axis=1) - rec.object.shape.radius).max())
+    return float(np.maximum(np.linalg.norm(p[:, 0] - p[:, 1], axis=1) - 0.03, 0.0).max())
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, nargs="+", default=[50, 450])
+    parser.add_argument("--program-solvers-up-to", type=int, default=50,
+                        help="run SNOPT and IPOPT on recordings of at most this many frames")
+    parser.add_argument("--max-iterations", type=int, default=300, help="SNOPT major / IPOPT iterations")
+    parser.add_argument("--json", default="out/bench/program.json")
+    args = parser.parse_args()
+    model = load_model("right")
+    rig = syn.make_rig(seed=11)
+    participant = syn.make_participant(model, "P01", seed=11)
+    rows = []
+    for n in args.frames:
+        rec = syn.simulate_recording(model, rig, participant, "grasp_ball", duration=n / 30, seed=11)
+        init = fit_two_stage(model, rig, {rec.name: rec.keypoints})
+        r = init.recordings[0]
+        q0 = [np.where(np.isfinite(r.coordinates), r.coordinates, np.nanmedian(r.coordinates, axis=0))]
+        problem = EndToEndProblem(model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+        held = np.flatnonzero(rec.object.held)
+        solvers = ["lm", "al"] + (["snopt", "ipopt"] if n <= args.program_solvers_up_to else [])
+        for kind in ("none", "ball", "pinch"):
+            group = []
+            for solver in solvers:
+                if solver == "lm" and kind != "none":
+                    continue
+                with threadpool_limits(limits=1):
+                    start = time.perf_counter()
+                    if solver == "lm":
+                        out = solve_lm(problem, q0, init.scales, init.offsets)
+                        q, scales, offsets = out.q, out.scales, out.offsets
+                        iterations, status, cost = out.iterations, out.status, out.final_cost
+                    else:
+                        program = build_held_program(problem, q0, init.scales, init.offsets)
+                        if kind != "none":
+                            constrain(program, rec, kind, held)
+                        if solver == "al":
+                            result = solve_augmented_lagrangian(program)
+                            o = result.outcome
+                            q, scales, offsets = o.q, o.scales, o.offsets
+                            iterations = f"{o.iterations} ({result.outer_iterations} outer)"
+                            status, cost = o.status, o.final_cost
+                        else:
+                            result, _ = solve_program(program, solver=solver, max_iterations=args.max_iterations)
+                            q, scales, offsets = program.solution(result)
+                            iterations, status = -1, str(result.get_solution_result()).split(".")[-1]
+                            cost = problem.cost(q, scales, offsets)
+                    seconds = time.perf_counter() - start
+                peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MB, the process so far
+                row = dict(frames=n, constraint=kind, constrained_frames=0 if kind == "none" else len(held),
+                           solver=solver, seconds=seconds, iterations=iterations, final_cost=float(cost),
+                           violation_m=violation(model, rec, kind, held, q[0], scales, offsets), status=status,
+                           peak_mb=peak)
+                group.append(row)
+                print(f"  {n} frames, {kind}, {solver}: {seconds:.1f} s, {status}", flush=True)
+            best = min(g["final_cost"] for g in group)
+            for g in group:
+                g["cost_relative_to_best"] = (g["final_cost"] - best) / best
+            rows += group
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    print(f"\nthe end-to-end program, grasp_ball, 8 cameras, right arm; {machine}\n")
+    print(f"{'frames':>6} {'constraint':10} {'solver':6} {'time s':>8} {'iterations':>16} {'cost':>11} "
+          f"{'rel. best':>9} {'violation m':>11} {'max RSS MB':>10}  status")
+    for r in rows:
+        print(f"{r['frames']:6d} {r['constraint']:10} {r['solver']:6} {r['seconds']:8.1f} {str(r['iterations']):>16} "
+              f"{r['final_cost']:11.6f} {r['cost_relative_to_best']:9.1e} {r['violation_m']:11.1e} "
+              f"{r['peak_mb']:10.0f}  {r['status']}")
+    for n in args.frames:
+        base = [r for r in rows if r["frames"] == n and r["solver"] == "lm"]
+        for r in rows:
+            if r["frames"] == n and r["solver"] == "al" and r["constraint"] != "none" and base:
+                print(f"{n} frames, {r['constraint']}: solver 'al' {r['seconds'] / base[0]['seconds']:.1f} x the "
+                      f"unconstrained LM (target <= 3 x)")
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(dict(machine=machine, rows=rows), indent=2, default=str))
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
