@@ -2,8 +2,11 @@
 structured LM (no constraints), solver "al" (augmented Lagrangian around the LM, reading the
 program) and SNOPT / IPOPT on the same program, on 50- and 450-frame recordings.
 
-Constraints: "ball" (the index fingertip on the ball's surface in every frame the ball is held, a
-frame constraint) and "pinch" (thumb-index tip distance at most 3 cm in those frames).
+Constraints, in every frame the ball is held (frame constraints, equalities per frame): "contact"
+(the index fingertip at its true distance from the ball's centre: a known object pose and contact),
+"aperture" (the thumb-index tip distance at its true value: a measured grip aperture), and
+"on_surface" (the fingertip on the ball's surface, which the synthetic grasp never reaches: 5 cm or
+more from the truth, so the constraint fights the detections).
 Per run: wall time, iterations, final cost relative to the best of its row group, the largest
 violation (m, from the model's kinematics), the status and the process's peak memory so far.
 All start from the two-stage fit.
@@ -35,23 +38,39 @@ from drakehand.model import load_model
 from drakehand.two_stage import fit_two_stage
 
 
-def constrain(program, rec, kind: str, frames: np.ndarray) -> None:
-    if kind == "ball":
-        add_marker_distance(program, "index_tip", points=rec.object.p_WO[frames], frames=frames,
-                            lower=rec.object.shape.radius, upper=rec.object.shape.radius, name="ball")
-    elif kind == "pinch":
-        add_marker_distance(program, "index_tip", other="thumb_tip", frames=frames, lower=0.0, upper=0.03,
-                            name="pinch")
+def truth_tips(model, participant, rec, frames) -> np.ndarray:
+    """(len(frames), 2, 3) true index and thumb tip positions."""
+    return model.marker_kinematics(rec.coordinates[frames], participant.scales, participant.offsets,
+                                   markers=["index_tip", "thumb_tip"], with_jacobians=False).positions
 
 
-def violation(model, rec, kind: str, frames, q, scales, offsets) -> float:
+def targets(model, participant, rec, kind: str, frames) -> np.ndarray:
+    """Per frame, the distance the constraint asks for (m)."""
+    truth = truth_tips(model, participant, rec, frames)
+    if kind == "contact":
+        return np.linalg.norm(truth[:, 0] - rec.object.p_WO[frames], axis=1)
+    if kind == "on_surface":
+        return np.full(len(frames), rec.object.shape.radius)
+    return np.linalg.norm(truth[:, 0] - truth[:, 1], axis=1)
+
+
+def constrain(program, model, participant, rec, kind: str, frames: np.ndarray) -> None:
+    d = targets(model, participant, rec, kind, frames)
+    if kind in ("contact", "on_surface"):
+        add_marker_distance(program, "index_tip", points=rec.object.p_WO[frames], frames=frames, lower=d, upper=d,
+                            name=kind)
+    else:
+        add_marker_distance(program, "index_tip", other="thumb_tip", frames=frames, lower=d, upper=d, name=kind)
+
+
+def violation(model, participant, rec, kind: str, frames, q, scales, offsets) -> float:
     if kind == "none":
         return 0.0
     p = model.marker_kinematics(q[frames], scales, offsets, markers=["index_tip", "thumb_tip"],
                                 with_jacobians=False).positions
-    if kind == "ball":
-        return float(np.abs(np.linalg.norm(p[:, 0] - rec.object.p_WO[frames], axis=1) - rec.object.shape.radius).max())
-    return float(np.maximum(np.linalg.norm(p[:, 0] - p[:, 1], axis=1) - 0.03, 0.0).max())
+    d = targets(model, participant, rec, kind, frames)
+    other = p[:, 1] if kind == "aperture" else rec.object.p_WO[frames]
+    return float(np.abs(np.linalg.norm(p[:, 0] - other, axis=1) - d).max())
 
 
 def main() -> int:
@@ -60,6 +79,7 @@ def main() -> int:
     parser.add_argument("--program-solvers-up-to", type=int, default=50,
                         help="run SNOPT and IPOPT on recordings of at most this many frames")
     parser.add_argument("--max-iterations", type=int, default=300, help="SNOPT major / IPOPT iterations")
+    parser.add_argument("--time-limit", type=float, default=300.0, help="IPOPT wall-time limit (s)")
     parser.add_argument("--json", default="out/bench/program.json")
     args = parser.parse_args()
     model = load_model("right")
@@ -74,7 +94,7 @@ def main() -> int:
         problem = EndToEndProblem(model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
         held = np.flatnonzero(rec.object.held)
         solvers = ["lm", "al"] + (["snopt", "ipopt"] if n <= args.program_solvers_up_to else [])
-        for kind in ("none", "ball", "pinch"):
+        for kind in ("none", "contact", "aperture", "on_surface"):
             group = []
             for solver in solvers:
                 if solver == "lm" and kind != "none":
@@ -88,7 +108,7 @@ def main() -> int:
                     else:
                         program = build_held_program(problem, q0, init.scales, init.offsets)
                         if kind != "none":
-                            constrain(program, rec, kind, held)
+                            constrain(program, model, participant, rec, kind, held)
                         if solver == "al":
                             result = solve_augmented_lagrangian(program)
                             o = result.outcome
@@ -96,7 +116,9 @@ def main() -> int:
                             iterations = f"{o.iterations} ({result.outer_iterations} outer)"
                             status, cost = o.status, o.final_cost
                         else:
-                            result, _ = solve_program(program, solver=solver, max_iterations=args.max_iterations)
+                            options = {"max_wall_time": float(args.time_limit)} if solver == "ipopt" else {}
+                            result, _ = solve_program(program, solver=solver, max_iterations=args.max_iterations,
+                                                      options=options)
                             q, scales, offsets = program.solution(result)
                             iterations, status = -1, str(result.get_solution_result()).split(".")[-1]
                             cost = problem.cost(q, scales, offsets)
@@ -104,7 +126,8 @@ def main() -> int:
                 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MB, the process so far
                 row = dict(frames=n, constraint=kind, constrained_frames=0 if kind == "none" else len(held),
                            solver=solver, seconds=seconds, iterations=iterations, final_cost=float(cost),
-                           violation_m=violation(model, rec, kind, held, q[0], scales, offsets), status=status,
+                           violation_m=violation(model, participant, rec, kind, held, q[0], scales,
+                                                                 offsets), status=status,
                            peak_mb=peak)
                 group.append(row)
                 print(f"  {n} frames, {kind}, {solver}: {seconds:.1f} s, {status}", flush=True)

@@ -25,8 +25,8 @@ list) -> values (B, rows), Jacobians (B, rows, k)."""
 
 @dataclass
 class FrameConstraint:
-    """One frame constraint of a program: its function, variables (F, k) per frame, bounds (rows,)
-    and the per-frame bindings' descriptions ("<name>[<frame>]")."""
+    """One frame constraint of a program: its function, variables (F, k) per frame, bounds
+    (F, rows) and the per-frame bindings (described "<name>[<frame>]")."""
 
     name: str
     function: FrameFunction
@@ -49,7 +49,8 @@ class FrameConstraint:
 def add_frame_constraint(program: EndToEndProgram, name: str, function: FrameFunction, variables: np.ndarray,
                          lower, upper) -> FrameConstraint:
     """Add lower <= function(X_f) <= upper for every row f of ``variables`` (F, k) (decision
-    variables, the same kind in every row), one binding per frame, described "<name>[f]".
+    variables, the same kind in every row), one binding per frame, described "<name>[f]"; the
+    bounds are (rows,) for every frame or (F, rows) per frame.
 
     Raises:
         ValueError: if the name is taken or the bounds do not match the function's rows.
@@ -57,10 +58,12 @@ def add_frame_constraint(program: EndToEndProgram, name: str, function: FrameFun
     if name in program.frame_constraints:
         raise ValueError(f"frame constraint {name!r}: the program has one of that name already")
     variables = np.asarray(variables, dtype=object)
-    lower, upper = np.atleast_1d(np.asarray(lower, float)), np.atleast_1d(np.asarray(upper, float))
+    F = len(variables)
+    lower, upper = (np.asarray(b, float).reshape(F, -1) if np.ndim(b) == 2 else
+                    np.tile(np.atleast_1d(np.asarray(b, float)), (F, 1)) for b in (lower, upper))
     constraint = FrameConstraint(name, function, variables, lower, upper)
     for f, row in enumerate(variables):
-        binding = program.prog.AddConstraint(_one_frame(function, f), lower, upper, row)
+        binding = program.prog.AddConstraint(_one_frame(function, f), lower[f], upper[f], row)
         binding.evaluator().set_description(f"{name}[{f}]")
         constraint.bindings.append(binding)
     program.frame_constraints[name] = constraint
@@ -78,11 +81,12 @@ def _one_frame(function: FrameFunction, f: int):
 
 
 def add_marker_distance(program: EndToEndProgram, marker: str, *, points: np.ndarray | None = None,
-                        other: str | None = None, frames=None, recording: int = 0, lower: float,
-                        upper: float, name: str | None = None) -> FrameConstraint:
-    """lower <= |p_marker - target| <= upper (m) in the given frames (default all) of a recording,
-    the target a point per frame (``points`` (len(frames), 3), m, world) or a second marker
-    (``other``). Depends on the frame's coordinates, the scales and the markers' offsets."""
+                        other: str | None = None, frames=None, recording: int = 0, lower, upper,
+                        name: str | None = None) -> FrameConstraint:
+    """lower <= |p_marker - target| <= upper (m; scalars, or (len(frames),) per frame) in the
+    given frames (default all) of a recording, the target a point per frame (``points``
+    (len(frames), 3), m, world) or a second marker (``other``). Depends on the frame's
+    coordinates, the scales and the markers' offsets."""
     if (points is None) == (other is None):
         raise ValueError("add_marker_distance: give points or other, not both")
     model = program.problem.model
@@ -115,4 +119,5 @@ def add_marker_distance(program: EndToEndProgram, marker: str, *, points: np.nda
         return length[:, None], J[:, None, :]
 
     label = name or f"distance {marker}-{other or 'point'}"
-    return add_frame_constraint(program, label, distance, variables, [lower], [upper])
+    bounds = [np.reshape(b, (-1, 1)) if np.ndim(b) == 1 else [b] for b in (lower, upper)]
+    return add_frame_constraint(program, label, distance, variables, *bounds)

@@ -323,9 +323,12 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
     total_iterations, seconds, history, outer = 0, 0.0, [], 0
     messages = []
     inner = None
+    tolerance = inner_tolerance
     for outer in range(1, max_outer_iterations + 1):
+        if constraints:  # inexact inner solves while far from feasible, then the full tolerance
+            tolerance = max(inner_tolerance, min(1e-4 * 0.1 ** (outer - 1), violation))
         inner = solve_lm(problem, V, scales0, offsets0, terms=terms, bounds=bounds,
-                         function_tolerance=inner_tolerance if constraints else None, verbose=verbose)
+                         function_tolerance=tolerance if constraints else None, verbose=verbose)
         total_iterations += inner.iterations
         seconds += inner.seconds
         V, y = inner.q, np.r_[inner.scales, inner.offsets.ravel()]
@@ -339,7 +342,7 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
         if not constraints:
             break
         terms.update_multipliers(x)
-        if terms.infeasibility(x) <= constraint_tolerance and inner.converged:
+        if terms.infeasibility(x) <= constraint_tolerance and inner.converged and tolerance <= inner_tolerance:
             break
         if violation > 0.25 * previous:
             terms.penalty *= 10.0
