@@ -14,9 +14,12 @@ Drake's API is taken as it is:
   lower <= c(x) <= upper, by the Powell-Hestenes-Rockafellar augmented Lagrangian: an equality
   row adds lambda h + mu h^2 / 2 (h = c - bound), an inequality row
   (max(0, lambda + mu h)^2 - lambda^2) / (2 mu) with h = c - upper or lower - c; the inner problem
-  is solved by the structured LM with the Gauss-Newton Hessian mu J^T J of the active rows; then
+  is solved by the structured LM with the Gauss-Newton Hessian mu J^T J of the active rows (the
+  constraints' own curvature left out: on the benchmark's constraints that converged in fewer
+  iterations than a partitioned SR1 estimate of it or its exact value by differences); then
   lambda <- lambda + mu h (inequalities: clipped at 0), and mu grows 10-fold when the violation
-  did not fall to a quarter.
+  did not fall to a quarter. Inner solves are inexact (relative tolerance 1e-4, tightened 10-fold
+  per update, never looser than the violation) until the last.
 
 Terms may couple the coordinates of frames up to the trajectory's bandwidth (2) apart and the
 shared scales and offsets; new decision variables, cone and matrix constraints are refused with
@@ -184,10 +187,6 @@ class _UserTerms(ExtraTerms):
         self.layout, self.costs, self.constraints, self.penalty = layout, costs, constraints, penalty
         self.lam_upper = [np.zeros(len(t.lower)) for t in constraints]
         self.lam_lower = [np.zeros(len(t.lower)) for t in constraints]
-        # per constraint: a symmetric-rank-one estimate of sum_rows slope * Hessian(c_row) from
-        # the Jacobians at successive points (a partitioned quasi-Newton update), and that point
-        self.curvature = [np.zeros((len(t.index),) * 2) for t in constraints]
-        self.previous = [None] * len(constraints)
 
     def _rows(self, t: _Term, c: np.ndarray, lam_u: np.ndarray, lam_l: np.ndarray):
         """Per row: penalty value, d/dc and d2/dc2 of the augmented Lagrangian."""
@@ -217,19 +216,11 @@ class _UserTerms(ExtraTerms):
     def linearize(self, V: list, y: np.ndarray) -> list:
         x = self.layout.gather(V, y)
         out = [TermModel(t.at, t.values(x)[1], t.hessian(x)) for t in self.costs]
-        for i, (t, lu, ll) in enumerate(zip(self.constraints, self.lam_upper, self.lam_lower)):
+        for t, lu, ll in zip(self.constraints, self.lam_upper, self.lam_lower):
             c, J = t.values(x)
             _, slope, curvature = self._rows(t, c, lu, ll)
-            xb = x[t.index]
-            if t.kind == "constraint" and self.previous[i] is not None:
-                x_prev, J_prev = self.previous[i]
-                step, change = xb - x_prev, (J - J_prev).T @ slope
-                r = change - self.curvature[i] @ step
-                if abs(step @ r) > 1e-8 * np.linalg.norm(step) * np.linalg.norm(r):
-                    self.curvature[i] = self.curvature[i] + np.outer(r, r) / (step @ r)
-            self.previous[i] = (xb, J)
-            if np.any(slope) or np.any(curvature):
-                out.append(TermModel(t.at, J.T @ slope, (J.T * curvature) @ J + _psd(self.curvature[i])))
+            if np.any(slope) or np.any(curvature):  # Gauss-Newton: mu J^T J of the active rows
+                out.append(TermModel(t.at, J.T @ slope, (J.T * curvature) @ J))
         return out
 
     def violations(self, x: np.ndarray) -> list:
