@@ -35,6 +35,7 @@ class FrameConstraint:
     upper: np.ndarray
     bindings: list = field(default_factory=list)
     _cache: tuple = field(default=(None, None), repr=False)
+
     def evaluate_all(self, x: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Values (F, rows) and Jacobians (F, rows, k) at the program's variables x (num_vars,),
         ``index`` (F, k) the constraint's variables' indices; kept for the same (unchanged) x."""

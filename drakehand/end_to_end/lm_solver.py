@@ -78,7 +78,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     if terms is None:
         blocks = _step_blocks(problem)
     else:  # the terms may couple any coordinates of a frame: one exact block
-        if not all(b.index.shape[1] == 1 and b.n_variables == b.n_frames for b in problem.bases):
+        if not all(b.is_per_frame for b in problem.bases):
             raise ValueError("extra terms need per-frame trajectory variables (trajectory 'per_frame')")
         blocks = [(np.arange(n_q), np.zeros(0, int), np.arange(G + 3 * M))]
     if bounds is None:
@@ -96,6 +96,8 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         y_lo = np.r_[box["scales"][0], box["offsets"][0]]
         y_hi = np.r_[box["scales"][1], box["offsets"][1]]
         y_free_base = np.r_[np.full(G, config.fit_scales) & ~problem.held_scales, np.full(3 * M, config.fit_offsets)]
+        y = np.where(y_free_base, np.clip(np.r_[scales0, np.ravel(offsets0)], y_lo, y_hi),
+                     np.r_[scales0, np.ravel(offsets0)])
     else:
         v_lo = [np.array(a, float) for a in bounds.v_lower]
         v_hi = [np.array(a, float) for a in bounds.v_upper]
@@ -106,9 +108,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             for v, lo, hi in zip(V, v_lo, v_hi):
                 lo[:, hold_coordinates] = hi[:, hold_coordinates] = v[:, hold_coordinates]
         y_free_base = y_lo < y_hi
-    y = np.clip(np.r_[scales0, np.ravel(offsets0)], y_lo, y_hi)
-    y = np.where(y_free_base, y, np.clip(np.r_[scales0, np.ravel(offsets0)], y_lo, y_hi) if bounds is not None
-                 else np.r_[scales0, np.ravel(offsets0)])
+        y = np.clip(np.r_[scales0, np.ravel(offsets0)], y_lo, y_hi)
 
     timings = {"linearize": 0.0, "linear_solve": 0.0, "cost_evaluation": 0.0}
 
@@ -362,7 +362,7 @@ def _linearize(problem: EndToEndProblem, V, y, G, terms=None) -> _Linearization:
         n, bw = basis.n_variables, basis.bandwidth
         Hb = [np.zeros((max(n - d, 0), n_q, n_q)) for d in range(bw + 1)]
         idx, wts = basis.index, basis.weight
-        per_frame.append(idx.shape[1] == 1 and n == len(idx))
+        per_frame.append(basis.is_per_frame)
         if per_frame[-1]:  # per frame: the identity
             Hb[0], g, Hvy = H_f, g_f, Hqy
         else:

@@ -36,10 +36,8 @@ from pydrake.solvers import (
     BoundingBoxConstraint,
     LinearComplementarityConstraint,
     LinearConstraint,
-    LinearCost,
     LinearMatrixInequalityConstraint,
     PositiveSemidefiniteConstraint,
-    QuadraticCost,
 )
 
 from drakehand.end_to_end.lm_solver import Bounds, ExtraTerms, TermModel, VariableRefs, objective_gradient, solve_lm
@@ -223,20 +221,19 @@ class _UserTerms(ExtraTerms):
                 out.append(TermModel(t.at, J.T @ slope, (J.T * curvature) @ J))
         return out
 
-    def violations(self, x: np.ndarray) -> list:
-        """Per constraint (rows,) violation max(c - upper, lower - c, 0) (equality: |h|)."""
-        out = []
-        for t in self.constraints:
-            c = t.values(x, jacobian=False)[0]
-            out.append(np.maximum(np.maximum(c - t.upper, t.lower - c), 0.0))
-        return out
+    def constraint_values(self, x: np.ndarray) -> list:
+        """Per constraint, its rows' values c (rows,) at the program's variables x."""
+        return [t.values(x, jacobian=False)[0] for t in self.constraints]
 
-    def infeasibility(self, x: np.ndarray) -> float:
+    def row_violations(self, values: list) -> list:
+        """Per constraint, (rows,) max(c - upper, lower - c, 0) (the constraint's units)."""
+        return [np.maximum(np.maximum(c - t.upper, t.lower - c), 0.0) for t, c in zip(self.constraints, values)]
+
+    def infeasibility(self, values: list) -> float:
         """max over rows of |h| (equalities) and |max(h, -lambda / mu)| (inequalities): zero
         exactly at a feasible point where every row with a multiplier is active."""
         worst = 0.0
-        for t, lu, ll in zip(self.constraints, self.lam_upper, self.lam_lower):
-            c = t.values(x, jacobian=False)[0]
+        for t, c, lu, ll in zip(self.constraints, values, self.lam_upper, self.lam_lower):
             equal = t.lower == t.upper
             rows = [np.abs(c - t.upper)[equal]]
             for h, lam, bound in ((c - t.upper, lu, t.upper), (t.lower - c, ll, t.lower)):
@@ -245,10 +242,9 @@ class _UserTerms(ExtraTerms):
             worst = max(worst, float(np.concatenate(rows).max(initial=0.0)))
         return worst
 
-    def update_multipliers(self, x: np.ndarray) -> None:
+    def update_multipliers(self, values: list) -> None:
         mu = self.penalty
-        for i, t in enumerate(self.constraints):
-            c = t.values(x, jacobian=False)[0]
+        for i, (t, c) in enumerate(zip(self.constraints, values)):
             equal = t.lower == t.upper
             up = np.where(equal, self.lam_upper[i] + mu * (c - t.upper),
                           np.maximum(0.0, self.lam_upper[i] + mu * (c - t.upper)))
@@ -258,6 +254,15 @@ class _UserTerms(ExtraTerms):
 
     def multipliers(self) -> list:
         return [u - lo for u, lo in zip(self.lam_upper, self.lam_lower)]
+
+    def complementarity(self, values: list) -> float:
+        """max |lambda x distance to the bound it holds| over inequality rows."""
+        worst = 0.0
+        for t, lam, c in zip(self.constraints, self.multipliers(), values):
+            gap = np.where(lam > 0, t.upper - c, c - t.lower)
+            worst = max(worst, float(np.abs(np.where((t.lower != t.upper) & (lam != 0), lam * gap, 0.0)).max(
+                initial=0.0)))
+        return worst
 
 
 class _Lagrangian(ExtraTerms):
@@ -301,74 +306,67 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
     if not np.all(np.isfinite(x0)):
         missing = [prog.decision_variable(i).get_name() for i in np.flatnonzero(~np.isfinite(x0))[:3]]
         raise ValueError(f"program: no initial guess for {', '.join(missing)}, ... (set_initial_guess)")
-    x0 = np.clip(x0, lower, upper)
-    V, y = layout.scatter(x0)
+    V, y = layout.scatter(np.clip(x0, lower, upper))
     G = problem.model.n_scale_groups
-    f0_terms = _UserTerms(layout, costs, [], 1.0)
-    f0 = problem.cost(V, y[:G], y[G:].reshape(-1, 3)) + f0_terms.cost(V, y)
+    user_costs = _UserTerms(layout, costs, [], 1.0)
+
+    def objective(V, y) -> float:  # the program's: the problem's plus the user's costs
+        return problem.cost(V, y[:G], y[G:].reshape(-1, 3)) + user_costs.cost(V, y)
+
+    f0 = objective(V, y)
     terms = _UserTerms(layout, costs, constraints, 1.0)
-    violation = terms.infeasibility(x0)
-    squares = sum(float(np.sum(v**2)) for v in terms.violations(x0))
+    values = terms.constraint_values(layout.gather(V, y))
+    infeasible = terms.infeasibility(values)
+    squares = sum(float(np.sum(v**2)) for v in terms.row_violations(values))
     terms.penalty = float(np.clip(2.0 * max(f0, 1.0) / max(squares, 1e-12), 1e2, 1e12))
-    scales0, offsets0 = y[:G], y[G:].reshape(-1, 3)
     total_iterations, seconds, history, outer = 0, 0.0, [], 0
-    messages = []
     inner = None
     tolerance = inner_tolerance
     for outer in range(1, max_outer_iterations + 1):
         if constraints:  # inexact inner solves while far from feasible, then the full tolerance
-            tolerance = max(inner_tolerance, min(1e-4 * 0.1 ** (outer - 1), violation))
-        inner = solve_lm(problem, V, scales0, offsets0, terms=terms, bounds=bounds,
+            tolerance = max(inner_tolerance, min(1e-4 * 0.1 ** (outer - 1), infeasible))
+        inner = solve_lm(problem, V, y[:G], y[G:].reshape(-1, 3), terms=terms, bounds=bounds,
                          function_tolerance=tolerance if constraints else None, verbose=verbose)
         total_iterations += inner.iterations
         seconds += inner.seconds
         V, y = inner.q, np.r_[inner.scales, inner.offsets.ravel()]
-        scales0, offsets0 = inner.scales, inner.offsets
-        x = layout.gather(V, y)
-        previous, violation = violation, terms.infeasibility(x)
+        values = terms.constraint_values(layout.gather(V, y))
+        previous, infeasible = infeasible, terms.infeasibility(values)
         history.append(inner.final_cost)
         if verbose:
-            print(f"outer {outer}: infeasibility {violation:.3e}, penalty {terms.penalty:.2e}, "
+            print(f"outer {outer}: infeasibility {infeasible:.3e}, penalty {terms.penalty:.2e}, "
                   f"{inner.iterations} LM iterations, {inner.message}")
         if not constraints:
             break
-        terms.update_multipliers(x)
-        if terms.infeasibility(x) <= constraint_tolerance and inner.converged and tolerance <= inner_tolerance:
+        terms.update_multipliers(values)
+        if terms.infeasibility(values) <= constraint_tolerance and inner.converged and tolerance <= inner_tolerance:
             break
-        if violation > 0.25 * previous:
+        if infeasible > 0.25 * previous:
             terms.penalty *= 10.0
     x = layout.gather(V, y)
-    violation = max((float(v.max(initial=0.0)) for v in terms.violations(x)), default=0.0)
-    final = problem.cost(V, y[:G], y[G:].reshape(-1, 3)) + f0_terms.cost(V, y)
-    stationarity = _projected_gradient(problem, V, y, _Lagrangian(terms), bounds)
-    scaled = _projected_gradient(problem, V, y, _Lagrangian(terms), bounds, f0_terms, final)
-    violations = terms.violations(x)
-    complementarity = 0.0
-    for t, lam, c in zip(constraints, terms.multipliers(), (t.values(x, jacobian=False)[0] for t in constraints)):
-        inequality = t.lower != t.upper
-        gap = np.where(lam > 0, t.upper - c, c - t.lower)
-        complementarity = max(complementarity, float(np.abs(np.where(inequality & (lam != 0), lam * gap, 0)).max(
-            initial=0.0)))
+    per_constraint = [float(v.max(initial=0.0)) for v in terms.row_violations(values)]
+    violation = max(per_constraint, default=0.0)
+    final = objective(V, y)
+    stationarity, scaled = _stationarity(problem, V, y, _Lagrangian(terms), user_costs, bounds, final)
     kkt = {"stationarity": stationarity, "stationarity_scaled": scaled,
-           "primal": violation, "complementarity": complementarity}
-    feasible = terms.infeasibility(x) <= constraint_tolerance
+           "primal": violation, "complementarity": terms.complementarity(values)}
+    feasible = terms.infeasibility(values) <= constraint_tolerance
     converged = bool(inner.converged and feasible)
     if converged:
         status = "CONVERGENCE"
-        messages.append(f"{inner.message}; constraint violation {violation:.1e} <= {constraint_tolerance:.0e}"
-                        if constraints else inner.message)
+        message = (f"{inner.message}; constraint violation {violation:.1e} <= {constraint_tolerance:.0e}"
+                   if constraints else inner.message)
     elif not feasible:
         status = "INFEASIBLE_OR_NOT_CONVERGED"
-        messages.append(f"constraint violation {violation:.1e} > {constraint_tolerance:.0e} after {outer} "
-                        f"multiplier updates (penalty {terms.penalty:.1e})")
+        message = (f"constraint violation {violation:.1e} > {constraint_tolerance:.0e} after {outer} "
+                   f"multiplier updates (penalty {terms.penalty:.1e})")
     else:
-        status = inner.status
-        messages.append(f"inner solve: {inner.message}")
+        status, message = inner.status, f"inner solve: {inner.message}"
     outcome = SolverOutcome("al", [problem.coordinates(r, v) for r, v in enumerate(V)], y[:G].copy(),
                             y[G:].reshape(-1, 3).copy(), converged, status, total_iterations, f0, final,
-                            seconds, "; ".join(messages), history,
+                            seconds, message, history,
                             details={"outer_iterations": outer, "penalty": terms.penalty, "kkt": kkt,
-                                     "max_violation_per_constraint": [float(v.max(initial=0)) for v in violations]})
+                                     "max_violation_per_constraint": per_constraint})
     index = {prog.decision_variable(i).get_id(): i for i in range(prog.num_vars())}
     return ProgramResult(outcome, x, terms.multipliers(), kkt, outer, index)
 
@@ -381,24 +379,21 @@ def solve_with_augmented_lagrangian(problem: EndToEndProblem, q0: list[np.ndarra
     return solve_augmented_lagrangian(program, verbose=verbose).outcome
 
 
-def _projected_gradient(problem, V, y, terms, bounds: Bounds, curvature_terms=None, objective: float = 1.0):
-    """max |gradient| of the problem's objective plus ``terms`` over the variables not held at a
-    bound by it; with ``curvature_terms``, max |g_i| / sqrt(H_ii objective), H the Gauss-Newton
-    Hessian with those terms (the square root of twice the relative decrease a step of variable i
-    alone could still make)."""
-    g_v, g_y, _, _ = objective_gradient(problem, V, y, terms)
-    if curvature_terms is not None:
-        _, _, d_v, d_y = objective_gradient(problem, V, y, curvature_terms)
-    worst = 0.0
-    for i, (g, v, lo, hi) in enumerate([*zip(g_v, V, bounds.v_lower, bounds.v_upper),
-                                        (g_y, y, bounds.y_lower, bounds.y_upper)]):
+def _stationarity(problem, V, y, lagrangian, curvature_terms, bounds: Bounds, objective: float):
+    """(max |g_i|, max |g_i| / sqrt(H_ii objective)) over the variables not held at a bound, g the
+    gradient of the problem's objective plus ``lagrangian``, H the Gauss-Newton Hessian with
+    ``curvature_terms`` (the second: the square root of twice the relative decrease a step of
+    variable i alone could still make)."""
+    g_v, g_y, _, _ = objective_gradient(problem, V, y, lagrangian)
+    _, _, d_v, d_y = objective_gradient(problem, V, y, curvature_terms)
+    absolute = scaled = 0.0
+    for g, d, v, lo, hi in [*zip(g_v, d_v, V, bounds.v_lower, bounds.v_upper),
+                            (g_y, d_y, y, bounds.y_lower, bounds.y_upper)]:
         held = (lo >= hi) | ((v <= lo + 1e-12) & (g > 0)) | ((v >= hi - 1e-12) & (g < 0))
         g = np.abs(np.where(held, 0.0, g))
-        if curvature_terms is not None:
-            d = d_v[i] if i < len(d_v) else d_y
-            g = g / np.sqrt(np.maximum(d, 1e-300) * max(objective, 1e-300))
-        worst = max(worst, float(g.max(initial=0.0)))
-    return worst
+        absolute = max(absolute, float(g.max(initial=0.0)))
+        scaled = max(scaled, float((g / np.sqrt(np.maximum(d, 1e-300) * max(objective, 1e-300))).max(initial=0.0)))
+    return absolute, scaled
 
 
 def _layout(program: EndToEndProgram) -> _Layout:
@@ -481,10 +476,6 @@ def _user_terms(program: EndToEndProgram, layout: _Layout) -> tuple[list, list]:
         if term.family is not None and not np.array_equal(term.family[1][term.family[2]], term.index):
             raise ValueError(f"program: constraint '{term.description}' is not on its frame constraint's variables")
         constraints.append(term)
-    for t in costs:
-        if t.kind == "quadratic" and not isinstance(t.evaluator, QuadraticCost) or (
-                t.kind == "linear" and not isinstance(t.evaluator, LinearCost)):
-            raise ValueError(f"program: cost '{t.description}' is not of its listed kind")
     return costs, constraints
 
 

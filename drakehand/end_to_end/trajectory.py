@@ -33,6 +33,11 @@ class TrajectoryBasis:
         return self.index.shape[0]
 
     @property
+    def is_per_frame(self) -> bool:
+        """True when the variables are the frames' coordinates (the identity)."""
+        return self.index.shape[1] == 1 and self.n_variables == self.n_frames
+
+    @property
     def bandwidth(self) -> int:
         """Largest index distance coupled by a frame or by the second differences (>= 2)."""
         return max(int(np.max(self.index[:, -1] - self.index[:, 0])), 2)
@@ -43,7 +48,7 @@ class TrajectoryBasis:
 
     def fit(self, q: np.ndarray) -> np.ndarray:
         """Least-squares variables (n_variables, n) reproducing (F, n) coordinates."""
-        if self.index.shape[1] == 1 and self.n_variables == self.n_frames:
+        if self.is_per_frame:
             return np.array(q, float)
         B = np.zeros((self.n_frames, self.n_variables))
         np.add.at(B, (np.arange(self.n_frames)[:, None], self.index), self.weight)
