@@ -7,11 +7,16 @@ Constraints, in every frame the ball is held (frame constraints, equalities per 
 "aperture" (the thumb-index tip distance at its true value: a measured grip aperture), and
 "on_surface" (the fingertip on the ball's surface, which the synthetic grasp never reaches: 5 cm or
 more from the truth, so the constraint fights the detections).
-Per run: wall time, iterations, final cost relative to the best of its row group, the largest
-violation (m, from the model's kinematics), the status and the process's peak memory so far.
-All start from the two-stage fit.
+Per run: wall time, iterations (SNOPT / IPOPT: objective evaluations), final cost relative to the
+best of its row group, the largest violation (m, from the model's kinematics), the status and the
+process's peak memory so far. All start from the two-stage fit.
+``--options-frames N`` adds the measured effect of each SNOPT / IPOPT setting on the unconstrained
+N-frame program, one setting added at a time: the reprojection cost per frame or in runs of 16
+frames, SNOPT's variable scaling from the Gauss-Newton diagonal and its dense quasi-Newton Hessian,
+IPOPT's quasi-Newton memory (limited_memory_max_history).
 Prints a table and writes JSON.
-Usage: python tools/bench_program.py [--frames 50 450] [--program-solvers-up-to 50] [--json out/bench/program.json]
+Usage: python tools/bench_program.py [--frames 50 450] [--program-solvers-up-to 50] [--options-frames 50]
+       [--json out/bench/program.json]
 """
 
 from __future__ import annotations
@@ -73,6 +78,43 @@ def violation(model, participant, rec, kind: str, frames, q, scales, offsets) ->
     return float(np.abs(np.linalg.norm(p[:, 0] - other, axis=1) - d).max())
 
 
+#: the settings compared by --options-frames: (solver, label, frames per cost, scaling, dense Hessian, options)
+SETTINGS = [
+    ("snopt", "per-frame costs, no scaling, limited-memory Hessian", 1, False, False, {}),
+    ("snopt", "+ variable scaling", 1, True, False, {}),
+    ("snopt", "+ dense Hessian", 1, True, True, {}),
+    ("snopt", "+ runs of 16 frames (the default)", 16, True, True, {}),
+    ("ipopt", "per-frame costs", 1, False, None, {}),
+    ("ipopt", "+ runs of 16 frames (the default)", 16, False, None, {}),
+    ("ipopt", "+ limited_memory_max_history 50", 16, False, None, {"limited_memory_max_history": 50}),
+]
+
+
+def count_evaluations(program) -> list:
+    """Add a zero cost that counts the objective's evaluations (it changes neither the objective
+    nor its gradient); returns the counter [n]."""
+    count = [0]
+
+    def zero(x):
+        count[0] += 1
+        return 0.0 * x[0]
+    program.prog.AddCost(zero, vars=program.scales[:1])
+    return count
+
+
+def run_program_solver(program, solver: str, args, scaling: bool = True, dense_hessian: bool | None = None,
+                       options: dict | None = None):
+    """(q, scales, offsets, evaluations, status) of SNOPT / IPOPT on the program."""
+    count = count_evaluations(program)
+    options = dict(options or {})
+    if solver == "ipopt":
+        options["max_wall_time"] = float(args.time_limit)
+    result, _ = solve_program(program, solver=solver, max_iterations=args.max_iterations, scaling=scaling,
+                              dense_hessian=dense_hessian, options=options)
+    q, scales, offsets = program.solution(result)
+    return q, scales, offsets, f"{count[0]} evaluations", str(result.get_solution_result()).split(".")[-1]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, nargs="+", default=[50, 450])
@@ -80,19 +122,47 @@ def main() -> int:
                         help="run SNOPT and IPOPT on recordings of at most this many frames")
     parser.add_argument("--max-iterations", type=int, default=300, help="SNOPT major / IPOPT iterations")
     parser.add_argument("--time-limit", type=float, default=300.0, help="IPOPT wall-time limit (s)")
+    parser.add_argument("--options-frames", type=int, default=0,
+                        help="measure each SNOPT / IPOPT setting on the unconstrained program of this many frames")
     parser.add_argument("--json", default="out/bench/program.json")
     args = parser.parse_args()
     model = load_model("right")
     rig = syn.make_rig(seed=11)
     participant = syn.make_participant(model, "P01", seed=11)
     rows = []
-    for n in args.frames:
+    for n in ([args.options_frames] if args.options_frames else []) + list(args.frames):
+        options_study = bool(args.options_frames) and not rows
         rec = syn.simulate_recording(model, rig, participant, "grasp_ball", duration=n / 30, seed=11)
         init = fit_two_stage(model, rig, {rec.name: rec.keypoints})
         r = init.recordings[0]
         q0 = [np.where(np.isfinite(r.coordinates), r.coordinates, np.nanmedian(r.coordinates, axis=0))]
         problem = EndToEndProblem(model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
         held = np.flatnonzero(rec.object.held)
+        if options_study:
+            group = []
+            for solver, label, frames_per_cost, scaling, dense, options in [("lm", "reference", 0, 0, 0, 0)] + SETTINGS:
+                with threadpool_limits(limits=1):
+                    start = time.perf_counter()
+                    if solver == "lm":
+                        out = solve_lm(problem, q0, init.scales, init.offsets)
+                        q, scales, offsets, iterations, status = out.q, out.scales, out.offsets, out.iterations, \
+                            out.status
+                    else:
+                        program = build_held_program(problem, q0, init.scales, init.offsets,
+                                                     frames_per_cost=frames_per_cost)
+                        q, scales, offsets, iterations, status = run_program_solver(program, solver, args, scaling,
+                                                                                    dense, options)
+                    seconds = time.perf_counter() - start
+                group.append(dict(frames=n, constraint="none", constrained_frames=0, solver=solver, setting=label,
+                                  seconds=seconds, iterations=iterations,
+                                  final_cost=float(problem.cost(q, scales, offsets)), violation_m=0.0,
+                                  status=status, peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+                print(f"  {n} frames, {solver} {label}: {seconds:.1f} s, {status}", flush=True)
+            best = min(g["final_cost"] for g in group)
+            for g in group:
+                g["cost_relative_to_best"] = (g["final_cost"] - best) / best
+            rows += group
+            continue
         solvers = ["lm", "al"] + (["snopt", "ipopt"] if n <= args.program_solvers_up_to else [])
         for kind in ("none", "contact", "aperture", "on_surface"):
             group = []
@@ -116,16 +186,12 @@ def main() -> int:
                             iterations = f"{o.iterations} ({result.outer_iterations} outer)"
                             status, cost = o.status, o.final_cost
                         else:
-                            options = {"max_wall_time": float(args.time_limit)} if solver == "ipopt" else {}
-                            result, _ = solve_program(program, solver=solver, max_iterations=args.max_iterations,
-                                                      options=options)
-                            q, scales, offsets = program.solution(result)
-                            iterations, status = -1, str(result.get_solution_result()).split(".")[-1]
+                            q, scales, offsets, iterations, status = run_program_solver(program, solver, args)
                             cost = problem.cost(q, scales, offsets)
                     seconds = time.perf_counter() - start
                 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MB, the process so far
                 row = dict(frames=n, constraint=kind, constrained_frames=0 if kind == "none" else len(held),
-                           solver=solver, seconds=seconds, iterations=iterations, final_cost=float(cost),
+                           solver=solver, setting="", seconds=seconds, iterations=iterations, final_cost=float(cost),
                            violation_m=violation(model, participant, rec, kind, held, q[0], scales,
                                                                  offsets), status=status,
                            peak_mb=peak)
@@ -138,13 +204,13 @@ def main() -> int:
     machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     print(f"\nthe end-to-end program, grasp_ball, 8 cameras, right arm; {machine}\n")
     print(f"{'frames':>6} {'constraint':10} {'solver':6} {'time s':>8} {'iterations':>16} {'cost':>11} "
-          f"{'rel. best':>9} {'violation m':>11} {'max RSS MB':>10}  status")
+          f"{'rel. best':>9} {'violation m':>11} {'max RSS MB':>10}  status  setting")
     for r in rows:
         print(f"{r['frames']:6d} {r['constraint']:10} {r['solver']:6} {r['seconds']:8.1f} {str(r['iterations']):>16} "
               f"{r['final_cost']:11.6f} {r['cost_relative_to_best']:9.1e} {r['violation_m']:11.1e} "
-              f"{r['peak_mb']:10.0f}  {r['status']}")
+              f"{r['peak_mb']:10.0f}  {r['status']}  {r['setting']}")
     for n in args.frames:
-        base = [r for r in rows if r["frames"] == n and r["solver"] == "lm"]
+        base = [r for r in rows if r["frames"] == n and r["solver"] == "lm" and not r["setting"]]
         for r in rows:
             if r["frames"] == n and r["solver"] == "al" and r["constraint"] != "none" and base:
                 print(f"{n} frames, {r['constraint']}: solver 'al' {r['seconds'] / base[0]['seconds']:.1f} x the "

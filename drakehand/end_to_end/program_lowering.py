@@ -1,11 +1,11 @@
 """Lowering of :class:`EndToEndProblem` to a Drake ``MathematicalProgram``.
 
 Decision variables are named after recordings, frames and coordinates (``P01_asl_b_1.q[12].pro_sup``),
-``scale[fingers]`` and ``offset[index_tip][1]``. Costs: one per frame for the reprojection term, a
-Python cost returning the analytic gradient computed from double kinematics (no AutoDiff plant);
-``QuadraticCost`` for the smoothness and the priors. Joint limits and parameter bounds are
-``BoundingBoxConstraint``s. The program is returned for users to inspect, extend with their own
-costs and constraints, and solve with SNOPT or IPOPT.
+``scale[fingers]`` and ``offset[index_tip][1]``. Costs: the reprojection term in runs of consecutive
+frames (``frames_per_cost``; one Python cost per run returning the analytic gradient computed from
+batched double kinematics, no AutoDiff plant); ``QuadraticCost`` for the smoothness and the
+priors. Joint limits and parameter bounds are ``BoundingBoxConstraint``s. The program is returned
+for users to inspect, extend with their own costs and constraints, and solve with SNOPT or IPOPT.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from pydrake.solvers import (
     SolverOptions,
 )
 
+from drakehand.end_to_end.lm_solver import objective_gradient
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
 
@@ -63,8 +64,14 @@ class EndToEndProgram:
                 result.GetSolution(self.offsets))
 
 
-def build_program(problem: EndToEndProblem) -> EndToEndProgram:
-    """The MathematicalProgram of ``problem`` (objective = the problem's sum of squares)."""
+def build_program(problem: EndToEndProblem, *, frames_per_cost: int = 16) -> EndToEndProgram:
+    """The MathematicalProgram of ``problem`` (objective = the problem's sum of squares).
+
+    ``frames_per_cost``: consecutive frames per reprojection cost binding. One frame per binding
+    gives the finest structure; runs of frames evaluate the kinematics batched, which makes each
+    evaluation by SNOPT / IPOPT several times faster (see ``tools/bench_program.py``)."""
+    if frames_per_cost < 1:
+        raise ValueError(f"frames_per_cost: expected a positive number of frames, got {frames_per_cost}")
     model, config = problem.model, problem.config
     prog = MathematicalProgram()
     q_vars = []
@@ -80,10 +87,12 @@ def build_program(problem: EndToEndProblem) -> EndToEndProgram:
     bounds = problem.bounds()
     lo, hi = bounds["q"]
     for r, q in enumerate(q_vars):
+        for start in range(0, q.shape[0], frames_per_cost):
+            frames = np.arange(start, min(start + frames_per_cost, q.shape[0]))
+            cost = _ReprojectionCost(problem, r, frames)
+            prog.AddCost(cost, vars=np.r_[q[frames].ravel(), scales, offsets.ravel()]).evaluator().set_description(
+                f"reprojection {problem.recordings[r].name}[{frames[0]}:{frames[-1] + 1}]")
         for f in range(q.shape[0]):
-            cost = _FrameReprojectionCost(problem, r, f)
-            prog.AddCost(cost, vars=np.r_[q[f], scales, offsets.ravel()]).evaluator().set_description(
-                f"reprojection {problem.recordings[r].name}[{f}]")
             prog.AddBoundingBoxConstraint(lo, hi, q[f])
         _add_smoothness(prog, problem, q)
     s_lo, s_hi = bounds["scales"]
@@ -129,25 +138,26 @@ def _add_smoothness(prog, problem: EndToEndProblem, q) -> None:
                               is_convex=True).evaluator().set_description(f"smoothness [{f}]")
 
 
-class _FrameReprojectionCost:
-    """Python cost of one frame: value and analytic gradient from double kinematics."""
+class _ReprojectionCost:
+    """Python cost of consecutive frames of one recording: value and analytic gradient from
+    batched double kinematics. Variables: the frames' coordinates (row by row), scales, offsets."""
 
-    def __init__(self, problem: EndToEndProblem, r: int, f: int):
-        self.problem, self.r, self.f = problem, r, f
-        self.n_q = problem.model.n_coordinates
+    def __init__(self, problem: EndToEndProblem, r: int, frames: np.ndarray):
+        self.problem, self.r, self.frames = problem, r, np.asarray(frames)
+        self.n_q = problem.model.n_coordinates * len(self.frames)
         self.G = len(problem.model.scale_group_names)
 
     def value_and_gradient(self, x: np.ndarray) -> tuple[float, np.ndarray]:
-        q = x[:self.n_q]
+        q = x[:self.n_q].reshape(len(self.frames), -1)
         scales = x[self.n_q:self.n_q + self.G]
         offsets = x[self.n_q + self.G:].reshape(-1, 3)
-        batch = self.problem.reprojection(self.r, q[None], scales, offsets, np.array([self.f]))
-        per_point = batch.gradient_factor()[0].sum(axis=0)  # (K, 3) d cost / d p
-        g_q = np.einsum("ki,kin->n", per_point, batch.dp_dq[0])
-        g_s = np.einsum("ki,kin->n", per_point, batch.dp_ds[0])
+        batch = self.problem.reprojection(self.r, q, scales, offsets, self.frames)
+        per_point = batch.gradient_factor().sum(axis=1)  # (F, K, 3) d cost / d p
+        g_q = np.einsum("fki,fkin->fn", per_point, batch.dp_dq)
+        g_s = np.einsum("fki,fkin->n", per_point, batch.dp_ds)
         g_d = np.zeros_like(offsets)
-        g_d[self.problem.marker_index] += np.einsum("ki,kij->kj", per_point, batch.R_WB[0])
-        return batch.cost(), np.r_[g_q, g_s, g_d.ravel()]
+        np.add.at(g_d, self.problem.marker_index, np.einsum("fki,fkij->kj", per_point, batch.R_WB))
+        return batch.cost(), np.r_[g_q.ravel(), g_s, g_d.ravel()]
 
     def __call__(self, x):
         if x.dtype == object:  # AutoDiffXd: chain the analytic gradient through x's derivatives
@@ -157,14 +167,54 @@ class _FrameReprojectionCost:
         return self.value_and_gradient(np.asarray(x, float))[0]
 
 
+def scale_variables(program: EndToEndProgram) -> tuple[list, np.ndarray]:
+    """Set the program's variable scaling (``MathematicalProgram.SetVariableScaling``, used by
+    SNOPT) from the diagonal of the objective's Gauss-Newton Hessian at the initial guess.
+
+    Variable i gets s_i = sqrt(h / H_ii), h the median of the coordinates' H_ii, so that in the
+    solver's variables x_i / s_i the Hessian's diagonal is h throughout: a joint angle the cameras
+    barely see and a marker offset in metres move on the scale of the well-seen coordinates.
+    H_ii is floored at 1e-6 h (a variable the objective does not see keeps s = 1000 at most).
+    Returns the scaling, (q per recording (F, n_coordinates), shared (n_scale_groups + 3 n_markers,)).
+    """
+    prog, problem = program.prog, program.problem
+    guess = lambda v: prog.GetInitialGuess(v)  # noqa: E731
+    q = [guess(v) for v in program.q]
+    y = np.r_[guess(program.scales), np.ravel(guess(program.offsets))]
+    if not all(np.all(np.isfinite(v)) for v in q) or not np.all(np.isfinite(y)):
+        raise ValueError("program: set an initial guess of every variable before scaling "
+                         "(EndToEndProgram.set_initial_guess)")
+    _, _, d_q, d_y = objective_gradient(problem, q, y)
+    h = float(np.median(np.concatenate([d.ravel() for d in d_q])))
+    scale = lambda d: np.sqrt(h / np.maximum(d, 1e-6 * h))  # noqa: E731
+    s_q, s_y = [scale(d) for d in d_q], scale(d_y)
+    for variables, s in zip(program.q, s_q):
+        for v, value in zip(variables.ravel(), s.ravel()):
+            prog.SetVariableScaling(v, float(value))
+    for v, value in zip(np.r_[program.scales, program.offsets.ravel()], s_y):
+        prog.SetVariableScaling(v, float(value))
+    return s_q, s_y
+
+
+#: SNOPT keeps a dense quasi-Newton Hessian ("Hessian full memory") up to this many variables
+#: (8 bytes x n^2: 200 MB at 5000), a limited-memory one above.
+FULL_MEMORY_HESSIAN_UP_TO = 5000
+
+
 def solve_program(program: EndToEndProgram, *, solver: str = "snopt", max_iterations: int = 1000,
-                  tolerance: float = 1e-6, warm_start: bool = False, options: dict | None = None
+                  tolerance: float = 1e-6, warm_start: bool = False, scaling: bool = True,
+                  dense_hessian: bool | None = None, options: dict | None = None
                   ) -> tuple[MathematicalProgramResult, float]:
     """Solve with SNOPT or IPOPT from the program's initial guess; returns (result, seconds).
 
-    ``warm_start`` (IPOPT): start the barrier parameter small and keep bound-active variables at
-    their bounds (monotone barrier, tiny bound push), so a solution stays where it is; without it
-    IPOPT first moves every variable away from its bounds.
+    SNOPT: ``scaling`` sets the variable scaling from the Gauss-Newton diagonal
+    (:func:`scale_variables`) unless the program already has one; ``dense_hessian`` keeps a dense
+    quasi-Newton Hessian (default: up to ``FULL_MEMORY_HESSIAN_UP_TO`` variables). Both are
+    measured in ``tools/bench_program.py``.
+    IPOPT (Drake passes it no variable scaling): ``warm_start`` starts the barrier parameter
+    small and keeps bound-active variables at their bounds (monotone barrier, tiny bound push), so
+    a solution stays where it is; without it IPOPT first moves every variable away from its bounds.
+    ``options`` (solver option name -> value) are set last, over these.
     """
     if solver not in ("snopt", "ipopt"):
         raise ValueError(f"solver: expected 'snopt' or 'ipopt', got {solver!r} (solver 'al': "
@@ -177,6 +227,11 @@ def solve_program(program: EndToEndProgram, *, solver: str = "snopt", max_iterat
         solver_options.SetOption(sid, "Major optimality tolerance", float(tolerance))
         solver_options.SetOption(sid, "Iterations limit", int(max_iterations) * 1000)
         solver_options.SetOption(sid, "Superbasics limit", int(program.prog.num_vars()) + 1)
+        if dense_hessian is None:
+            dense_hessian = program.prog.num_vars() <= FULL_MEMORY_HESSIAN_UP_TO
+        solver_options.SetOption(sid, "Hessian full memory" if dense_hessian else "Hessian limited memory", 1)
+        if scaling and not program.prog.GetVariableScaling():
+            scale_variables(program)
     else:
         solver_options.SetOption(sid, "max_iter", int(max_iterations))
         solver_options.SetOption(sid, "tol", float(tolerance))
@@ -194,12 +249,12 @@ def solve_program(program: EndToEndProgram, *, solver: str = "snopt", max_iterat
 
 
 def build_held_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
-                       offsets0: np.ndarray) -> EndToEndProgram:
+                       offsets0: np.ndarray, *, frames_per_cost: int = 16) -> EndToEndProgram:
     """The program with what the config does not fit and the problem's held coordinates and
     scales fixed (equal bounds) at the start (q0 per recording (F, n_coordinates), scales0
     (n_scale_groups,), offsets0 (n_markers, 3)), which is its initial guess."""
     config = problem.config
-    program = build_program(problem)
+    program = build_program(problem, frames_per_cost=frames_per_cost)
     hold_shared_parameters(program, scales0, offsets0, hold_scales=not config.fit_scales,
                            hold_offsets=not config.fit_offsets)
     for variables, start, held in zip(program.q, q0, problem.held):

@@ -130,19 +130,36 @@ def test_ceres_reaches_the_lm_optimum(small_problem, right_model):
 
 
 @pytest.mark.parametrize("solver", ["snopt", "ipopt"])
-def test_snopt_and_ipopt_stay_at_the_optimum_and_report_cold_starts(program_problem, solver):
+def test_snopt_and_ipopt_stay_at_the_optimum(program_problem, solver):
     problem, participant, q0, lm = program_problem
     program = _program(problem, participant)
     program.set_initial_guess(lm.q, lm.scales, lm.offsets)
     result, _ = solve_program(program, solver=solver, max_iterations=60, warm_start=True)
     warm = problem.cost(*program.solution(result))
     assert abs(warm - lm.final_cost) / lm.final_cost < 1e-6
+
+
+def test_snopt_converges_from_a_cold_start_with_its_scaling(program_problem):
+    """Variable scaling from the Gauss-Newton diagonal and a dense quasi-Newton Hessian (the
+    defaults): SNOPT reaches its optimality tolerance and the LM's optimum from 2 deg off."""
+    problem, participant, q0, lm = program_problem
+    program = _program(problem, participant)
     program.set_initial_guess([q0], participant.scales, participant.offsets)
-    result, _ = solve_program(program, solver=solver, max_iterations=100)
+    result, _ = solve_program(program, solver="snopt", max_iterations=1000)
+    assert result.is_success(), result.get_solution_result()
+    assert abs(problem.cost(*program.solution(result)) - lm.final_cost) / lm.final_cost < 1e-6
+    assert len(program.prog.GetVariableScaling()) == program.prog.num_vars()  # every variable scaled
+
+
+def test_ipopt_reports_a_cold_start_it_does_not_finish(program_problem):
+    problem, participant, q0, lm = program_problem
+    program = _program(problem, participant)
+    program.set_initial_guess([q0], participant.scales, participant.offsets)
+    result, _ = solve_program(program, solver="ipopt", max_iterations=100)
     cold = problem.cost(*program.solution(result))
     start = problem.cost([q0], participant.scales, participant.offsets)
-    # From a 2 deg perturbation in 100 iterations neither quasi-Newton solver reaches the LM optimum
-    # (SNOPT ends at 1.05x, IPOPT at 1.25x): it must say so, and still have removed most of the cost.
+    # From a 2 deg perturbation in 100 iterations IPOPT's limited-memory quasi-Newton ends at 1.25x
+    # the LM optimum: it must say so, and still have removed most of the cost.
     assert not result.is_success() and str(result.get_solution_result()).endswith("kIterationLimit")
     assert cold > lm.final_cost * (1 + 1e-3)
     assert (start - cold) / (start - lm.final_cost) > 0.9

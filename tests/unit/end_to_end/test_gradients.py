@@ -8,7 +8,7 @@ from drakehand import synthetic as syn
 from drakehand.end_to_end import ceres_lowering, lm_solver
 from drakehand.end_to_end.losses import RobustLoss
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
-from drakehand.end_to_end.program_lowering import _FrameReprojectionCost, build_program
+from drakehand.end_to_end.program_lowering import _ReprojectionCost, build_program
 
 
 @pytest.fixture(scope="module", params=["huber", "cauchy"])
@@ -99,12 +99,12 @@ def test_program_costs_match_the_problem_and_their_gradients(setup):
         values[program.prog.FindDecisionVariableIndex(v)] = value
     total = sum(program.prog.EvalBinding(b, values)[0] for b in program.prog.GetAllCosts())
     assert total == pytest.approx(problem.cost([q], scales, offsets), rel=1e-10)
-    cost = _FrameReprojectionCost(problem, 0, 3)
-    z = np.r_[q[3], scales, offsets.ravel()]
+    cost = _ReprojectionCost(problem, 0, np.array([3, 4]))  # a run of two frames
+    z = np.r_[q[3:5].ravel(), scales, offsets.ravel()]
     _, gradient = cost.value_and_gradient(z)
     h = 1e-6
-    idx = np.concatenate([np.arange(40), (40 + 3 * problem.marker_index[[4, 27]][:, None]
-                                          + np.arange(3)).ravel()])
+    n = 2 * q.shape[1] + scales.size  # both frames' coordinates, the scales, two markers' offsets
+    idx = np.concatenate([np.arange(n), (n + 3 * problem.marker_index[[4, 27]][:, None] + np.arange(3)).ravel()])
     numeric = np.array([(cost(z + h * np.eye(z.size)[i]) - cost(z - h * np.eye(z.size)[i])) / (2 * h)
                         for i in idx])
     assert relative_error(gradient[idx], numeric) < 1e-6
