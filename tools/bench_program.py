@@ -90,6 +90,9 @@ SETTINGS = [
 ]
 
 
+KINDS = ("none", "contact", "aperture", "on_surface")
+
+
 def count_evaluations(program) -> list:
     """Add a zero cost that counts the objective's evaluations (it changes neither the objective
     nor its gradient); returns the counter [n]."""
@@ -103,14 +106,14 @@ def count_evaluations(program) -> list:
 
 
 def run_program_solver(program, solver: str, args, scaling: bool = True, dense_hessian: bool | None = None,
-                       options: dict | None = None):
+                       options: dict | None = None, max_iterations: int | None = None):
     """(q, scales, offsets, evaluations, status) of SNOPT / IPOPT on the program."""
     count = count_evaluations(program)
     options = dict(options or {})
     if solver == "ipopt":
         options["max_wall_time"] = float(args.time_limit)
-    result, _ = solve_program(program, solver=solver, max_iterations=args.max_iterations, scaling=scaling,
-                              dense_hessian=dense_hessian, options=options)
+    result, _ = solve_program(program, solver=solver, max_iterations=max_iterations or args.max_iterations,
+                              scaling=scaling, dense_hessian=dense_hessian, options=options)
     q, scales, offsets = program.solution(result)
     return q, scales, offsets, f"{count[0]} evaluations", str(result.get_solution_result()).split(".")[-1]
 
@@ -124,6 +127,9 @@ def main() -> int:
     parser.add_argument("--time-limit", type=float, default=300.0, help="IPOPT wall-time limit (s)")
     parser.add_argument("--options-frames", type=int, default=0,
                         help="measure each SNOPT / IPOPT setting on the unconstrained program of this many frames")
+    parser.add_argument("--options-iterations", type=int, default=300,
+                        help="SNOPT major / IPOPT iterations of each setting measured by --options-frames")
+    parser.add_argument("--constraints", nargs="+", default=list(KINDS), choices=KINDS)
     parser.add_argument("--json", default="out/bench/program.json")
     args = parser.parse_args()
     model = load_model("right")
@@ -150,8 +156,8 @@ def main() -> int:
                     else:
                         program = build_held_program(problem, q0, init.scales, init.offsets,
                                                      frames_per_cost=frames_per_cost)
-                        q, scales, offsets, iterations, status = run_program_solver(program, solver, args, scaling,
-                                                                                    dense, options)
+                        q, scales, offsets, iterations, status = run_program_solver(
+                            program, solver, args, scaling, dense, options, args.options_iterations)
                     seconds = time.perf_counter() - start
                 group.append(dict(frames=n, constraint="none", constrained_frames=0, solver=solver, setting=label,
                                   seconds=seconds, iterations=iterations,
@@ -164,7 +170,7 @@ def main() -> int:
             rows += group
             continue
         solvers = ["lm", "al"] + (["snopt", "ipopt"] if n <= args.program_solvers_up_to else [])
-        for kind in ("none", "contact", "aperture", "on_surface"):
+        for kind in args.constraints:
             group = []
             for solver in solvers:
                 if solver == "lm" and kind != "none":
