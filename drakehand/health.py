@@ -78,6 +78,10 @@ class HealthConfig:
             the margin in cm) in more than this fraction of the trusted frames is a warning.
         max_jump_deg: a larger change of a rotation between consecutive trusted frames is a warning.
         check_chirality: warn when the hand's 3D keypoints show the other hand than the model's.
+        max_coordinate_sd_deg: where a method estimates standard deviations, a rotation whose
+            standard deviation exceeds this in a frame counts in that frame's
+            ``n_uncertain_coordinates``, and is named in the report when it does in more than
+            ``warn_flagged_fraction`` of the trusted frames.
     """
 
     max_median_reprojection: float = 0.02
@@ -92,6 +96,7 @@ class HealthConfig:
     limit_margin_deg: float = 1.0
     max_jump_deg: float = 60.0
     check_chirality: bool = True
+    max_coordinate_sd_deg: float = 10.0
 
     def __post_init__(self):
         for name in ("max_median_reprojection", "outlier_ratio", "small_change"):

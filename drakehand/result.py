@@ -69,6 +69,10 @@ class RecordingFit:
         warnings: one line per plausibility check the result fails (``drakehand.health``: a
             scale at its bound, a joint at a limit, frame-to-frame jumps, the other hand's
             chirality).
+        coordinate_sd: (F, n_coordinates) standard deviations of the coordinates (rad / m) where
+            the method estimates them (end-to-end: the Laplace approximation,
+            ``drakehand.end_to_end.uncertainty``), 0 for held coordinates, NaN where not
+            determined (a coordinate at a limit, a failed frame); None when not estimated.
     """
 
     name: str
@@ -81,6 +85,7 @@ class RecordingFit:
     message: str = ""
     held: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()
+    coordinate_sd: np.ndarray | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "held", tuple(self.held))
@@ -100,6 +105,11 @@ class RecordingFit:
         if ok.shape != (F,):
             raise ValueError(f"RecordingFit '{self.name}': frame_ok: expected shape ({F},), got {ok.shape}")
         ok.setflags(write=False)
+        if self.coordinate_sd is not None:
+            sd = _frozen(self.coordinate_sd)
+            if sd.shape != q.shape:
+                raise ValueError(f"RecordingFit '{self.name}': coordinate_sd: expected shape {q.shape}, got {sd.shape}")
+            object.__setattr__(self, "coordinate_sd", sd)
         diagnostics = {}
         for key, value in dict(self.diagnostics).items():
             value = _frozen(value)
@@ -144,6 +154,8 @@ class Reconstruction:
         offsets: (n_markers, 3) marker offsets (m, body frames), in ``marker_names`` order.
         recordings: one fit per recording.
         report: the solver's report (for two-stage: a summary over frames and recordings).
+        scale_sd: (6,) standard deviations of the scales, offset_sd: (n_markers, 3) of the offsets
+            (m); NaN where not determined, 0 where held; None when the method does not estimate them.
     """
 
     method: str
@@ -155,9 +167,19 @@ class Reconstruction:
     offsets: np.ndarray
     recordings: tuple[RecordingFit, ...]
     report: SolverReport
+    scale_sd: np.ndarray | None = None
+    offset_sd: np.ndarray | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "scales", _frozen(self.scales))
+        for name, shape in (("scale_sd", (len(self.scale_group_names),)),
+                            ("offset_sd", (len(self.marker_names), 3))):
+            value = getattr(self, name)
+            if value is not None:
+                value = _frozen(value)
+                if value.shape != shape:
+                    raise ValueError(f"{name}: expected shape {shape}, got {value.shape}")
+                object.__setattr__(self, name, value)
         object.__setattr__(self, "offsets", _frozen(self.offsets))
         object.__setattr__(self, "recordings", tuple(self.recordings))
         if self.scales.shape != (len(self.scale_group_names),):

@@ -118,6 +118,12 @@ def run_program_solver(program, solver: str, args, scaling: bool = True, dense_h
     return q, scales, offsets, f"{count[0]} evaluations", str(result.get_solution_result()).split(".")[-1]
 
 
+def save(path: str, machine: str, rows: list) -> None:
+    """The rows so far as JSON (after every run: an interrupted benchmark keeps what it measured)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(dict(machine=machine, rows=rows), indent=2, default=str))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, nargs="+", default=[50, 450])
@@ -135,6 +141,7 @@ def main() -> int:
     model = load_model("right")
     rig = syn.make_rig(seed=11)
     participant = syn.make_participant(model, "P01", seed=11)
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     rows = []
     for n in ([args.options_frames] if args.options_frames else []) + list(args.frames):
         options_study = bool(args.options_frames) and not rows
@@ -164,6 +171,7 @@ def main() -> int:
                                   final_cost=float(problem.cost(q, scales, offsets)), violation_m=0.0,
                                   status=status, peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
                 print(f"  {n} frames, {solver} {label}: {seconds:.1f} s, {status}", flush=True)
+                save(args.json, machine, rows + group)
             best = min(g["final_cost"] for g in group)
             for g in group:
                 g["cost_relative_to_best"] = (g["final_cost"] - best) / best
@@ -203,11 +211,11 @@ def main() -> int:
                            peak_mb=peak)
                 group.append(row)
                 print(f"  {n} frames, {kind}, {solver}: {seconds:.1f} s, {status}", flush=True)
+                save(args.json, machine, rows + group)
             best = min(g["final_cost"] for g in group)
             for g in group:
                 g["cost_relative_to_best"] = (g["final_cost"] - best) / best
             rows += group
-    machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     print(f"\nthe end-to-end program, grasp_ball, 8 cameras, right arm; {machine}\n")
     print(f"{'frames':>6} {'constraint':10} {'solver':6} {'time s':>8} {'iterations':>16} {'cost':>11} "
           f"{'rel. best':>9} {'violation m':>11} {'max RSS MB':>10}  status  setting")
@@ -221,8 +229,7 @@ def main() -> int:
             if r["frames"] == n and r["solver"] == "al" and r["constraint"] != "none" and base:
                 print(f"{n} frames, {r['constraint']}: solver 'al' {r['seconds'] / base[0]['seconds']:.1f} x the "
                       f"unconstrained LM (target <= 3 x)")
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(dict(machine=machine, rows=rows), indent=2, default=str))
+    save(args.json, machine, rows)
     print(f"wrote {args.json}")
     return 0
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import TYPE_CHECKING, Mapping
 
@@ -14,6 +15,7 @@ from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import solve_with_program
 from drakehand.end_to_end.program_solver import solve_with_augmented_lagrangian
+from drakehand.end_to_end.uncertainty import laplace_covariance, strong_correlations
 from drakehand.health import HealthConfig, SolverVerdict, plausibility_warnings, recording_fit, with_warnings
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
@@ -111,6 +113,15 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
             for name in recordings:
                 screening[name]["n_side_swaps"] = swaps[name]
     messages.append(outcome.message)
+    uncertainty = None
+    if config.uncertainty and config.trajectory == "per_frame":
+        with threadpool_limits(limits=1):
+            uncertainty = laplace_covariance(problem, outcome)
+        messages.append(f"standard deviations (Laplace approximation) in {uncertainty.seconds:.2f} s")
+        pairs = strong_correlations(uncertainty, model.coordinate_names, model.scale_group_names, model.marker_names)
+        if pairs:
+            messages.append(f"{len(pairs)} pairs of parameters the keypoints barely tell apart (|correlation| >= 0.9): "
+                            + ", ".join(pairs[:5]) + (", ..." if len(pairs) > 5 else ""))
     verdict = SolverVerdict.from_history(outcome.converged, f"{config.solver}: {outcome.message}",
                                          outcome.history, health)
     fits = []
@@ -122,6 +133,11 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                             verdict, solved=(rec.weights > 0).any(axis=(0, 2)), config=health,
                             held=[model.coordinate_names[i] for i in np.flatnonzero(problem.held[r])],
                             diagnostics={**screening[rec.name], "frame_cost": frame_cost})
+        if uncertainty is not None:
+            fit, uncertain = _with_standard_deviations(model, fit, uncertainty.coordinate_sd[r], health)
+            if uncertain:
+                messages.append(f"{rec.name}: standard deviation above {health.max_coordinate_sd_deg:g} deg in more "
+                                f"than {100 * health.warn_flagged_fraction:g} % of the frames: {', '.join(uncertain)}")
         points = triangulate(rig, rec.keypoints, (two_stage_config or TwoStageConfig()).triangulation).points
         fits.append(with_warnings(fit, plausibility_warnings(
             model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,
@@ -134,7 +150,24 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
     return Reconstruction(method="end_to_end", participant=participant, side=model.side,
                           scale_group_names=model.scale_group_names, scales=outcome.scales,
                           marker_names=model.marker_names, offsets=outcome.offsets,
-                          recordings=tuple(fits), report=report)
+                          recordings=tuple(fits), report=report,
+                          scale_sd=None if uncertainty is None else uncertainty.scale_sd,
+                          offset_sd=None if uncertainty is None else uncertainty.offset_sd)
+
+
+def _with_standard_deviations(model: ArmHandModel, fit, sd: np.ndarray, health: HealthConfig):
+    """``fit`` with its coordinates' standard deviations (F, n_coordinates; NaN in untrusted
+    frames) and the per-frame count of rotations above ``health.max_coordinate_sd_deg``; and the
+    rotations above it in more than ``health.warn_flagged_fraction`` of the trusted frames."""
+    sd = np.where(fit.frame_ok[:, None], sd, np.nan)
+    with np.errstate(invalid="ignore"):
+        above = (np.degrees(sd) > health.max_coordinate_sd_deg) & ~model.is_translation
+    trusted = max(int(fit.frame_ok.sum()), 1)
+    uncertain = [model.coordinate_names[i] for i in np.flatnonzero(above.sum(axis=0) > health.warn_flagged_fraction
+                                                                   * trusted)]
+    fit = dataclasses.replace(fit, coordinate_sd=sd,
+                              diagnostics={**fit.diagnostics, "n_uncertain_coordinates": above.sum(axis=1)})
+    return fit, uncertain
 
 
 def _problem(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],

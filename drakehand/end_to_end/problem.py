@@ -80,6 +80,9 @@ class EndToEndConfig:
         undo_side_swaps: with two arms, undo a camera's left-right label swaps against the
             initialisation's markers, and again against the fit's own, refitting where labels
             changed (``drakehand.side_assignment``).
+        uncertainty: estimate the standard deviations of every coordinate, scale and offset (the
+            Laplace approximation at the optimum, ``drakehand.end_to_end.uncertainty``; per-frame
+            trajectories).
     """
 
     min_confidence: float = 0.25
@@ -100,6 +103,7 @@ class EndToEndConfig:
     function_tolerance: float = 1e-7
     initialization: str = "two_stage"
     undo_side_swaps: bool = True
+    uncertainty: bool = True
 
     def __post_init__(self):
         if self.solver not in SOLVERS:

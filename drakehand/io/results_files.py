@@ -1,7 +1,8 @@
 """Writing reconstructions for people and for other tools (all writes atomic).
 
-- joint angles as CSV (time, then one column per coordinate: degrees, translations in m) and as
-  OpenSim ``.mot`` (inDegrees=yes);
+- joint angles as CSV (time, then one column per coordinate: degrees, translations in m; then, where
+  the method estimates them, each coordinate's standard deviation ``<coordinate>_sd`` in the same
+  units) and as OpenSim ``.mot`` (inDegrees=yes, the angles only);
 - model markers as OpenSim ``.trc`` (mm);
 - scales, offsets, solver report and per-frame diagnostics as JSON;
 - and a reader for the JSON, so a saved reconstruction can be loaded back.
@@ -21,13 +22,16 @@ from drakehand.model import ArmHandModel
 from drakehand.result import Reconstruction, RecordingFit, SolverReport
 
 
-def angles_table(model: ArmHandModel, fit: RecordingFit) -> pd.DataFrame:
-    """One row per frame: time (s) and every coordinate (deg; translations in m), frame_ok."""
+def angles_table(model: ArmHandModel, fit: RecordingFit, *, with_sd: bool = True) -> pd.DataFrame:
+    """One row per frame: time (s) and every coordinate (deg; translations in m), frame_ok, then
+    (``with_sd``, where the fit has them) the standard deviations ``<coordinate>_sd``."""
     if fit.coordinate_names != model.coordinate_names:
         raise ValueError(f"recording '{fit.name}': its coordinates are not the model's")
     data = {"time": fit.times}
     data.update(zip(fit.coordinate_names, model.to_display_units(fit.coordinates).T))
     data["frame_ok"] = fit.frame_ok
+    if with_sd and fit.coordinate_sd is not None:
+        data.update(zip((f"{n}_sd" for n in fit.coordinate_names), model.to_display_units(fit.coordinate_sd).T))
     return pd.DataFrame(data)
 
 
@@ -37,7 +41,7 @@ def write_angles_csv(model: ArmHandModel, fit: RecordingFit, path: str | Path) -
 
 def write_mot(model: ArmHandModel, fit: RecordingFit, path: str | Path) -> Path:
     """OpenSim motion file; failed frames are written as NaN (OpenSim reads them as missing)."""
-    table = angles_table(model, fit).drop(columns=["frame_ok"])
+    table = angles_table(model, fit, with_sd=False).drop(columns=["frame_ok"])
     header = (f"{Path(path).stem}\nversion=1\nnRows={len(table)}\nnColumns={table.shape[1]}\n"
               "inDegrees=yes\nendheader\n")
     body = io.StringIO()
@@ -83,7 +87,7 @@ def write_reconstruction_outputs(model: ArmHandModel, result: Reconstruction, fo
     return folder
 
 
-SCHEMA = "drakehand.reconstruction/4"  # changes whenever the document's fields change
+SCHEMA = "drakehand.reconstruction/5"  # changes whenever the document's fields change
 
 
 def reconstruction_to_json(result: Reconstruction) -> str:
@@ -91,17 +95,22 @@ def reconstruction_to_json(result: Reconstruction) -> str:
     def array(a):
         return np.where(np.isfinite(a), a, None).tolist() if np.size(a) else []
 
+    def optional(a):
+        return None if a is None else array(a)
+
     document = {
         "schema": SCHEMA,
         "method": result.method, "participant": result.participant, "side": result.side,
         "scale_group_names": list(result.scale_group_names), "scales": result.scales.tolist(),
         "marker_names": list(result.marker_names), "offsets_m": result.offsets.tolist(),
+        "scale_sd": optional(result.scale_sd), "offset_sd_m": optional(result.offset_sd),
         "report": result.report.__dict__,
         "recordings": [{
             "name": f.name, "status": f.status, "message": f.message, "held": list(f.held),
             "warnings": list(f.warnings),
             "times": f.times.tolist(), "coordinate_names": list(f.coordinate_names),
-            "coordinates": array(f.coordinates), "frame_ok": f.frame_ok.tolist(),
+            "coordinates": array(f.coordinates), "coordinate_sd": optional(f.coordinate_sd),
+            "frame_ok": f.frame_ok.tolist(),
             "diagnostics": {k: array(v) for k, v in f.diagnostics.items()},
         } for f in result.recordings],
     }
@@ -137,6 +146,14 @@ def read_reconstruction_json(path: str | Path) -> Reconstruction:
             raise ValueError(f"{path}: {where}.{key}: expected {kind.__name__}, got {type(d[key]).__name__}")
         return d[key]
 
+    def optional(d, key, where):
+        value = need(d, key, where)
+        if value is None:
+            return None
+        if not isinstance(value, list):
+            raise ValueError(f"{path}: {where}.{key}: expected a list or null, got {type(value).__name__}")
+        return array(value, f"{where}.{key}")
+
     def array(value, where):
         try:
             if value and isinstance(value[0], list):
@@ -158,7 +175,8 @@ def read_reconstruction_json(path: str | Path) -> Reconstruction:
                 diagnostics={k: array(v, f"{where}.diagnostics.{k}") for k, v in diagnostics.items()},
                 status=need(rec, "status", where, str), message=need(rec, "message", where, str),
                 held=tuple(need(rec, "held", where, list)),
-                warnings=tuple(need(rec, "warnings", where, list))))
+                warnings=tuple(need(rec, "warnings", where, list)),
+                coordinate_sd=optional(rec, "coordinate_sd", where)))
         report = SolverReport(**need(document, "report", "top level", dict))
         return Reconstruction(
             method=need(document, "method", "top level", str),
@@ -168,7 +186,9 @@ def read_reconstruction_json(path: str | Path) -> Reconstruction:
             scales=array(need(document, "scales", "top level", list), "scales"),
             marker_names=tuple(need(document, "marker_names", "top level", list)),
             offsets=array(need(document, "offsets_m", "top level", list), "offsets_m"),
-            recordings=tuple(fits), report=report)
+            recordings=tuple(fits), report=report,
+            scale_sd=optional(document, "scale_sd", "top level"),
+            offset_sd=optional(document, "offset_sd_m", "top level"))
     except (TypeError, ValueError) as error:
         message = str(error)
         raise ValueError(message if message.startswith(str(path)) else f"{path}: {message}") from None

@@ -1,6 +1,7 @@
 """Reconstruction files: the JSON round trip keeps every field (NaN too), .trc holds the model's
 markers in mm, .mot the coordinates in degrees (translations in m), damaged files are refused."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -99,3 +100,33 @@ def test_mot_is_in_degrees_and_trc_is_the_models_markers_in_mm(result, right_mod
                                        with_jacobians=False).positions[0]
     np.testing.assert_allclose(values, 1e3 * expected, atol=1e-4)
     assert trc[8].split("\t")[2:] == ["NaN"] * (3 * model.n_markers)
+
+
+def test_standard_deviations_reach_the_json_and_the_angle_table(result, right_model, tmp_path):
+    model = right_model
+    fit = result.recordings[0]
+    sd = np.full(fit.coordinates.shape, np.radians(1.5))
+    sd[:, 0] = 0.002  # a translation, in m
+    sd[2] = np.nan  # the failed frame
+    sd[:, 5] = 0.0  # held
+    with_sd = dataclasses.replace(result, recordings=(dataclasses.replace(fit, coordinate_sd=sd),),
+                                  scale_sd=np.linspace(0.01, 0.06, model.n_scale_groups),
+                                  offset_sd=np.full((model.n_markers, 3), 0.004))
+    back = read_reconstruction_json(write_reconstruction_json(with_sd, tmp_path / "r.json"))
+    np.testing.assert_array_equal(back.recordings[0].coordinate_sd, sd)
+    np.testing.assert_array_equal(back.scale_sd, with_sd.scale_sd)
+    np.testing.assert_array_equal(back.offset_sd, with_sd.offset_sd)
+    table = angles_table(model, back.recordings[0])
+    name = model.coordinate_names[7]
+    np.testing.assert_allclose(table[f"{name}_sd"].to_numpy()[[0, 1, 3, 4]], 1.5)  # degrees, as the angles
+    assert table[f"{model.coordinate_names[0]}_sd"].iloc[0] == pytest.approx(0.002)  # metres
+    assert np.isnan(table[f"{name}_sd"].iloc[2])
+    # and without standard deviations: none in the file, no columns
+    plain = read_reconstruction_json(write_reconstruction_json(result, tmp_path / "p.json"))
+    assert plain.scale_sd is None and plain.recordings[0].coordinate_sd is None
+    assert not any(c.endswith("_sd") for c in angles_table(model, plain.recordings[0]).columns)
+    document = json.loads((tmp_path / "r.json").read_text())
+    document["scale_sd"] = [0.1]
+    (tmp_path / "r.json").write_text(json.dumps(document))
+    with pytest.raises(ValueError, match=r"r\.json: scale_sd: expected shape \(6,\), got \(1,\)"):
+        read_reconstruction_json(tmp_path / "r.json")

@@ -1,0 +1,204 @@
+"""Uncertainty of the end-to-end fit: the Laplace approximation at the optimum.
+
+The objective f (the problem's cost: reprojection with its robust loss, smoothness, priors) is read
+as the negative log posterior N f / (2 sigma^2) of Gaussian pixel noise of variance sigma^2 per
+image coordinate (confidences as precision multipliers, N observations). Its Gauss-Newton Hessian
+H (of f / 2, robust-loss weights included, the one the structured LM factors) gives the
+covariance sigma^2 / N H^{-1}, with sigma^2 estimated from the fit: the data term's
+sum w rho(|e|^2) over 2 N - p degrees of freedom (p free parameters).
+
+H is block-banded in the frames with a dense border of shared parameters (scales, offsets). The
+covariance is computed in that structure: the frames are eliminated by the block Cholesky factor
+of their banded part T = L L^T, leaving the Schur complement S of the shared parameters
+(cov(shared) = S^{-1}); the frames' diagonal blocks are the diagonal blocks of T^{-1} (selected
+inversion: Takahashi's backward recursion on L, never the dense inverse) plus W S^{-1} W^T with
+W = T^{-1} H_vy. The work is that of one Gauss-Newton step plus a backward sweep over the frames.
+
+Variables held by the problem (equal bounds, fixed scales or offsets) have standard deviation 0;
+variables at a bound of their box have NaN (the Laplace approximation does not hold there).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import cho_solve
+
+from drakehand.end_to_end.lm_solver import _block_cholesky_backward, _linearize, _StepSystem, _trsolve
+from drakehand.end_to_end.outcome import SolverOutcome
+from drakehand.end_to_end.problem import EndToEndProblem
+
+
+@dataclass
+class EndToEndUncertainty:
+    """Covariance of an end-to-end fit.
+
+    Attributes:
+        coordinate_covariance: per recording (F, n_coordinates, n_coordinates), rad^2 (m^2 for
+            translations), each frame's block (marginal over everything else).
+        shared_covariance: (n_scale_groups + 3 n_markers,)^2 covariance of the scales and the
+            offsets (row-major per marker), the order of ``np.r_[scales, offsets.ravel()]``.
+        coordinate_shared_covariance: per recording (F, n_coordinates, n_scale_groups +
+            3 n_markers), each frame's coordinates against the shared parameters.
+        residual_variance_px2: sigma^2, the estimated pixel noise variance per image coordinate.
+        degrees_of_freedom: 2 N - p.
+        seconds: wall time of the computation.
+    """
+
+    coordinate_covariance: list
+    shared_covariance: np.ndarray
+    coordinate_shared_covariance: list
+    residual_variance_px2: float
+    degrees_of_freedom: int
+    seconds: float
+    n_scale_groups: int
+
+    @property
+    def coordinate_sd(self) -> list:
+        """Per recording (F, n_coordinates) standard deviations (rad, or m for translations)."""
+        return [np.sqrt(np.einsum("fii->fi", c)) for c in self.coordinate_covariance]
+
+    @property
+    def scale_sd(self) -> np.ndarray:
+        """(n_scale_groups,) standard deviations of the scales."""
+        return np.sqrt(np.diag(self.shared_covariance)[:self.n_scale_groups])
+
+    @property
+    def offset_sd(self) -> np.ndarray:
+        """(n_markers, 3) standard deviations of the marker offsets (m)."""
+        return np.sqrt(np.diag(self.shared_covariance)[self.n_scale_groups:]).reshape(-1, 3)
+
+
+def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndToEndUncertainty:
+    """The Laplace covariance at ``outcome``'s solution of ``problem`` (per-frame trajectories)."""
+    start = time.perf_counter()
+    if not all(b.is_per_frame for b in problem.bases):
+        raise ValueError("uncertainty: the Laplace covariance needs per-frame trajectory variables "
+                         "(trajectory 'per_frame')")
+    model, config = problem.model, problem.config
+    G, M, n_q = model.n_scale_groups, model.n_markers, model.n_coordinates
+    m = G + 3 * M
+    V = [np.asarray(q, float) for q in outcome.q]
+    y = np.r_[outcome.scales, np.ravel(outcome.offsets)]
+    box = problem.bounds()
+    lo_q, hi_q = box["q"]
+    y_lo = np.r_[box["scales"][0], box["offsets"][0]]
+    y_hi = np.r_[box["scales"][1], box["offsets"][1]]
+    tol = 1e-9
+    held_y = ~np.r_[np.full(G, config.fit_scales) & ~problem.held_scales, np.full(3 * M, config.fit_offsets)]
+    at_bound_y = ~held_y & ((y <= y_lo + tol) | (y >= y_hi - tol))
+    free_y = ~held_y & ~at_bound_y
+    free_v, at_bound_v = [], []
+    for r, v in enumerate(V):
+        held = np.broadcast_to(problem.held[r], v.shape)
+        at = ~held & ((v <= lo_q + tol) | (v >= hi_q - tol))
+        free_v.append(~held & ~at)
+        at_bound_v.append(at)
+    lin = _linearize(problem, V, y, G)
+    system = _StepSystem(lin, free_v, free_y, 0.0, [(np.arange(n_q), np.zeros(0, int), np.arange(m))])
+    active = system.active
+    S_inv = cho_solve(system.S, np.eye(len(active))) if system.S is not None else np.zeros((0, 0))
+
+    # sigma^2 from the data term: sum w rho(|e|^2) = N * (reprojection cost)
+    data = sum(problem.reprojection(r, v, outcome.scales, outcome.offsets, jacobians=False).cost()
+               for r, v in enumerate(V))
+    p = int(sum(f.sum() for f in free_v) + free_y.sum())
+    dof = 2 * problem.n_observations - p
+    if dof <= 0:
+        raise ValueError(f"uncertainty: {p} free parameters for {problem.n_observations} keypoint "
+                         "observations: the fit has no residual degrees of freedom")
+    sigma2 = problem.n_observations * data / dof
+    factor = sigma2 / problem.n_observations  # cov = sigma^2 / N H^{-1}
+
+    shared = np.zeros((m, m))
+    shared[np.ix_(active, active)] = S_inv
+    others = system.others
+    shared[others, others] = 1.0 / system.diagonal_y[others]
+    shared *= factor
+    nan_y = np.flatnonzero(at_bound_y)
+    shared[nan_y, :] = shared[:, nan_y] = np.nan
+
+    covariances, cross = [], []
+    for chains, free, at in zip(system.factors, free_v, at_bound_v):
+        c = chains[0]
+        N, b = len(c.L), c.L[0].shape[0]
+        Z = _selected_inverse_diagonal(c.L, c.C)  # (N, b, b) diagonal blocks of T^{-1}
+        per_frame = b // n_q
+        blocks = np.stack([Z[:, a * n_q:(a + 1) * n_q, a * n_q:(a + 1) * n_q] for a in range(per_frame)], axis=1)
+        blocks = blocks.reshape(N * per_frame, n_q, n_q)[:c.n]
+        vy = np.zeros((c.n, n_q, m))
+        if len(active):
+            W = _block_cholesky_backward(c.L, c.C, c.Y1.reshape(N, b, -1))  # T^{-1} H_vy
+            W = W.reshape(N * per_frame, n_q, -1)[:c.n]
+            WS = W @ S_inv
+            blocks = blocks + WS @ W.transpose(0, 2, 1)
+            vy[:, :, active] = -WS * free[:, :, None] * factor
+        blocks = blocks * (free[:, :, None] & free[:, None, :]) * factor
+        rows, cols = np.nonzero(at)
+        blocks[rows, cols, :] = np.nan
+        blocks[rows, :, cols] = np.nan
+        vy[rows, cols, :] = np.nan
+        vy[:, :, nan_y] = np.nan
+        covariances.append(blocks)
+        cross.append(vy)
+    return EndToEndUncertainty(covariances, shared, cross, float(sigma2), int(dof), time.perf_counter() - start, G)
+
+
+def strong_correlations(uncertainty: EndToEndUncertainty, coordinate_names, scale_group_names, marker_names,
+                        *, threshold: float = 0.9) -> list[str]:
+    """The parameters the fit cannot tell apart, by name, strongest first:
+
+    - pairs of shared parameters whose correlation is at least ``threshold`` in magnitude
+      ("scale[hand] vs offset[wrist][2]: +0.93");
+    - coordinates whose uncertainty the shared parameters explain: the squared multiple
+      correlation R^2 = c^T C_yy^{-1} c / var(q) of the coordinate with all shared parameters (c
+      their covariance), median over the frames, at least ``threshold``^2, with the three shared
+      parameters that explain most of it ("dip2_flex vs offset[index_tip][1], offset[index_pip][1],
+      offset[index_dip][1]: R^2 0.97"): the distal gauge between a DIP angle and the offsets of the
+      markers around it.
+    """
+    names = [f"scale[{g}]" for g in scale_group_names] + [f"offset[{m}][{i}]" for m in marker_names for i in range(3)]
+    found = []
+    C = uncertainty.shared_covariance
+    sd = np.sqrt(np.diag(C))
+    known = np.isfinite(sd) & (sd > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        R = C / np.outer(sd, sd)
+    for i, j in zip(*np.triu_indices(len(names), 1)):
+        if known[i] and known[j] and abs(R[i, j]) >= threshold:
+            found.append((abs(R[i, j]), f"{names[i]} vs {names[j]}: {R[i, j]:+.2f}"))
+    P = np.linalg.pinv(C[np.ix_(known, known)], hermitian=True)
+    shared_names = [n for n, k in zip(names, known) if k]
+    for blocks, vy in zip(uncertainty.coordinate_covariance, uncertainty.coordinate_shared_covariance):
+        c = np.nan_to_num(vy[:, :, known])  # (F, n_q, k)
+        part = (c @ P) * c  # each shared parameter's share of the explained variance
+        var = np.einsum("fii->fi", blocks)
+        with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)  # held coordinates: 0 / 0 in every frame
+            r2 = np.nanmedian(np.where(var > 0, part.sum(axis=2) / var, np.nan), axis=0)  # (n_q,)
+            share = np.nanmedian(np.where((var > 0)[..., None], part, np.nan), axis=0)  # (n_q, k)
+        for i in np.flatnonzero(np.nan_to_num(r2) >= threshold**2):
+            top = np.argsort(-share[i])[:3]
+            found.append((np.sqrt(r2[i]), f"{coordinate_names[i]} vs " + ", ".join(shared_names[j] for j in top)
+                          + f": R^2 {r2[i]:.2f}"))
+    return [text for _, text in sorted(found, key=lambda t: -t[0])]
+
+
+def _selected_inverse_diagonal(L: list, C: list) -> np.ndarray:
+    """Diagonal blocks (N, b, b) of T^{-1} for T = L L^T, L block lower bi-diagonal (diagonal
+    blocks L_i, sub-diagonal C_i, C_0 unused): from the last block, Z_NN = L_N^{-T} L_N^{-1} and
+    Z_{i+1,i} = -Z_{i+1,i+1} C_{i+1} L_i^{-1},  Z_ii = L_i^{-T} (L_i^{-1} - C_{i+1}^T Z_{i+1,i})."""
+    N, b = len(L), L[0].shape[0]
+    Z = np.empty((N, b, b))
+    eye = np.eye(b)
+    L_inv = _trsolve(L[N - 1], eye)
+    Z[N - 1] = L_inv.T @ L_inv
+    for i in range(N - 2, -1, -1):
+        L_inv = _trsolve(L[i], eye)
+        lower = -Z[i + 1] @ C[i + 1] @ L_inv  # Z_{i+1, i}
+        Z[i] = L_inv.T @ (L_inv - C[i + 1].T @ lower)
+        Z[i] = 0.5 * (Z[i] + Z[i].T)
+    return Z

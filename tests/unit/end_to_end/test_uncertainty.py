@@ -1,0 +1,109 @@
+"""The Laplace covariance of the end-to-end fit against the dense inverse of its Hessian."""
+
+import numpy as np
+import pytest
+
+from drakehand import synthetic as syn
+from drakehand.end_to_end.lm_solver import _linearize, solve_lm
+from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+from drakehand.end_to_end.uncertainty import laplace_covariance
+
+
+def _dense_hessian(lin, n: int, n_q: int) -> np.ndarray:
+    m = lin.H_yy.shape[0]
+    H = np.zeros((n * n_q + m, n * n_q + m))
+    for d, band in enumerate(lin.H_bands[0]):
+        for i in range(n - d):
+            a, b = slice(i * n_q, (i + 1) * n_q), slice((i + d) * n_q, (i + d + 1) * n_q)
+            H[a, b] = band[i]
+            H[b, a] = band[i].T
+    H[:n * n_q, n * n_q:] = lin.H_vy[0].reshape(n * n_q, m)
+    H[n * n_q:, :n * n_q] = H[:n * n_q, n * n_q:].T
+    H[n * n_q:, n * n_q:] = lin.H_yy
+    return H
+
+
+@pytest.mark.parametrize("n_frames", [7, 8])  # an odd count pads the last group of frames
+def test_selected_inversion_matches_the_dense_inverse(right_model, n_frames):
+    rig = syn.make_rig(seed=3)
+    participant = syn.make_participant(right_model, "P01", seed=3)
+    rec = syn.simulate_recording(right_model, rig, participant, "asl_l", duration=n_frames / 30, repetitions=1,
+                                 seed=3)
+    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+    out = solve_lm(problem, [rec.coordinates], participant.scales, participant.offsets)
+    uncertainty = laplace_covariance(problem, out)
+
+    G, n_q = right_model.n_scale_groups, right_model.n_coordinates
+    y = np.r_[out.scales, out.offsets.ravel()]
+    lin = _linearize(problem, out.q, y, G)
+    H = _dense_hessian(lin, n_frames, n_q)
+    box = problem.bounds()
+    lo, hi = box["q"]
+    q = out.q[0]
+    held = np.broadcast_to(problem.held[0], q.shape)
+    free_q = ~held & (q > lo + 1e-9) & (q < hi - 1e-9)
+    free_y = (y > np.r_[box["scales"][0], box["offsets"][0]] + 1e-9) & (y < np.r_[box["scales"][1], box["offsets"][1]]
+                                                                         - 1e-9)
+    free = np.r_[free_q.ravel(), free_y]
+    assert free_q.sum() > 0.8 * q.size  # the comparison covers most coordinates
+    factor = uncertainty.residual_variance_px2 / problem.n_observations
+    dense = np.zeros_like(H)
+    dense[np.ix_(free, free)] = factor * np.linalg.inv(H[np.ix_(free, free)])
+
+    blocks = uncertainty.coordinate_covariance[0]
+    for f in range(n_frames):
+        expected = dense[f * n_q:(f + 1) * n_q, f * n_q:(f + 1) * n_q]
+        ok = free_q[f][:, None] & free_q[f][None, :]
+        np.testing.assert_allclose(blocks[f][ok], expected[ok], rtol=1e-6, atol=1e-14)
+    shared = uncertainty.shared_covariance
+    np.testing.assert_allclose(shared[np.ix_(free_y, free_y)], dense[n_frames * n_q:, n_frames * n_q:][
+        np.ix_(free_y, free_y)], rtol=1e-6, atol=1e-16)
+    assert np.isnan(np.diag(shared)[~free_y]).all()  # at a bound: not a Laplace estimate
+    cross = uncertainty.coordinate_shared_covariance[0]
+    for f in range(n_frames):
+        expected = dense[f * n_q:(f + 1) * n_q, n_frames * n_q:]
+        ok = free_q[f][:, None] & free_y[None, :]
+        np.testing.assert_allclose(cross[f][ok], expected[ok], rtol=1e-6, atol=1e-14)
+    at_bound = ~held & ~free_q
+    assert np.isnan(uncertainty.coordinate_sd[0][at_bound]).all()
+    assert (uncertainty.coordinate_sd[0][held] == 0).all()
+
+
+def test_the_residual_variance_recovers_the_pixel_noise(right_model):
+    """Gaussian pixel noise of 2 px only: sigma^2 per unit weight is the mean weight times 4 px^2
+    (weights act as precisions). Over 2 s; in a 0.7 s repetition the smoothness term pulls the fit
+    off the keypoints and sigma^2 is 1.8 x that."""
+    rig = syn.make_rig(seed=4)
+    participant = syn.make_participant(right_model, "P01", seed=4)
+    noise = syn.KeypointNoise(pixel_sigma=2.0, confidence_sd=0.0, occluded_displacement_probability=0.0,
+                              finger_swap_probability=0.0, hand_swap_probability=0.0, dropout_probability=0.0)
+    rec = syn.simulate_recording(right_model, rig, participant, "asl_l", duration=60 / 30, repetitions=1,
+                                 noise=noise, seed=4)
+    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+    out = solve_lm(problem, [rec.coordinates], participant.scales, participant.offsets)
+    uncertainty = laplace_covariance(problem, out)
+    w = problem.recordings[0].weights
+    expected = 4.0 * float(w[w > 0].mean())
+    assert uncertainty.residual_variance_px2 == pytest.approx(expected, rel=0.1)
+
+
+def test_the_distal_gauge_is_named(right_model):
+    """A DIP flexion and the offsets across the flexion plane (body y: the axis is x, the phalanx
+    along -z) of the fingertip marker and its neighbours trade: the fit names them."""
+    from drakehand.end_to_end.uncertainty import strong_correlations
+
+    rig = syn.make_rig(seed=5)
+    participant = syn.make_participant(right_model, "P01", seed=5)
+    rec = syn.simulate_recording(right_model, rig, participant, "asl_l", duration=12 / 30, repetitions=1, seed=5)
+    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+    out = solve_lm(problem, [rec.coordinates], participant.scales, participant.offsets)
+    uncertainty = laplace_covariance(problem, out)
+    pairs = strong_correlations(uncertainty, right_model.coordinate_names, right_model.scale_group_names,
+                                right_model.marker_names)
+    dip = [p for p in pairs if p.startswith("dip2_flex vs ")]
+    assert len(dip) == 1 and "offset[index_tip][1]" in dip[0], pairs
+    assert float(dip[0].rsplit("R^2", 1)[1]) >= 0.81
+    # the weakly determined angle is the uncertain one: its sd well above the PIP's
+    sd = uncertainty.coordinate_sd[0]
+    dip, pip = right_model.coordinate_names.index("dip2_flex"), right_model.coordinate_names.index("pip2_flex")
+    assert np.nanmedian(sd[:, dip]) > 1.5 * np.nanmedian(sd[:, pip])
