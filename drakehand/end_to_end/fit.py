@@ -115,11 +115,18 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
     messages.append(outcome.message)
     uncertainty = None
     if config.uncertainty and config.trajectory == "per_frame":
-        with threadpool_limits(limits=1):
-            uncertainty = laplace_covariance(problem, outcome)
-        messages.append(f"standard deviations (Laplace approximation) in {uncertainty.seconds:.2f} s")
-        pairs = strong_correlations(uncertainty, model.coordinate_names, model.scale_group_names, model.marker_names)
-        if pairs:
+        try:
+            with threadpool_limits(limits=1):
+                uncertainty = laplace_covariance(problem, outcome)
+        except (np.linalg.LinAlgError, ValueError) as error:
+            messages.append(f"standard deviations not estimated: {error}")
+        if uncertainty is not None:
+            messages.append(f"standard deviations (Laplace approximation) in {uncertainty.seconds:.2f} s"
+                            + (f", the Hessian singular: damped by {uncertainty.regularised:g}"
+                               if uncertainty.regularised else ""))
+            pairs = strong_correlations(uncertainty, model.coordinate_names, model.scale_group_names,
+                                        model.marker_names)
+        if uncertainty is not None and pairs:
             messages.append(f"{len(pairs)} pairs of parameters the keypoints barely tell apart (|correlation| >= 0.9): "
                             + ", ".join(pairs[:5]) + (", ..." if len(pairs) > 5 else ""))
     verdict = SolverVerdict.from_history(outcome.converged, f"{config.solver}: {outcome.message}",

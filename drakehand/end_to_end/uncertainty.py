@@ -46,6 +46,8 @@ class EndToEndUncertainty:
         residual_variance_px2: sigma^2, the estimated pixel noise variance per image coordinate.
         degrees_of_freedom: 2 N - p.
         seconds: wall time of the computation.
+        regularised: 0, or the relative damping added to a Hessian singular to working precision
+            (its open directions then get a huge variance rather than an infinite one).
     """
 
     coordinate_covariance: list
@@ -55,6 +57,7 @@ class EndToEndUncertainty:
     degrees_of_freedom: int
     seconds: float
     n_scale_groups: int
+    regularised: float = 0.0
 
     @property
     def coordinate_sd(self) -> list:
@@ -98,7 +101,14 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         free_v.append(~held & ~at)
         at_bound_v.append(at)
     lin = _linearize(problem, V, y, G)
-    system = _StepSystem(lin, free_v, free_y, 0.0, [(np.arange(n_q), np.zeros(0, int), np.arange(m))])
+    one_block = [(np.arange(n_q), np.zeros(0, int), np.arange(m))]
+    regularised = 0.0
+    try:
+        system = _StepSystem(lin, free_v, free_y, 0.0, one_block)
+    except np.linalg.LinAlgError:  # H singular to working precision: directions the data and the
+        # priors leave open get the variance of a tiny relative damping, huge (and flagged) not infinite
+        regularised = 1e-9
+        system = _StepSystem(lin, free_v, free_y, regularised, one_block)
     active = system.active
     S_inv = cho_solve(system.S, np.eye(len(active))) if system.S is not None else np.zeros((0, 0))
 
@@ -144,7 +154,8 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         vy[:, :, nan_y] = np.nan
         covariances.append(blocks)
         cross.append(vy)
-    return EndToEndUncertainty(covariances, shared, cross, float(sigma2), int(dof), time.perf_counter() - start, G)
+    return EndToEndUncertainty(covariances, shared, cross, float(sigma2), int(dof), time.perf_counter() - start, G,
+                               regularised)
 
 
 def strong_correlations(uncertainty: EndToEndUncertainty, coordinate_names, scale_group_names, marker_names,
