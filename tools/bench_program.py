@@ -118,6 +118,12 @@ def run_program_solver(program, solver: str, args, scaling: bool = True, dense_h
     return q, scales, offsets, f"{count[0]} evaluations", str(result.get_solution_result()).split(".")[-1]
 
 
+def with_cost_relative_to_best(group: list) -> list:
+    """The rows of one group with their final cost relative to the group's lowest."""
+    best = min(g["final_cost"] for g in group)
+    return [dict(g, cost_relative_to_best=(g["final_cost"] - best) / best) for g in group]
+
+
 def save(path: str, machine: str, rows: list) -> None:
     """The rows so far as JSON (after every run: an interrupted benchmark keeps what it measured)."""
     Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -172,10 +178,7 @@ def main() -> int:
                                   status=status, peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
                 print(f"  {n} frames, {solver} {label}: {seconds:.1f} s, {status}", flush=True)
                 save(args.json, machine, rows + group)
-            best = min(g["final_cost"] for g in group)
-            for g in group:
-                g["cost_relative_to_best"] = (g["final_cost"] - best) / best
-            rows += group
+            rows += with_cost_relative_to_best(group)
             continue
         solvers = ["lm", "al"] + (["snopt", "ipopt"] if n <= args.program_solvers_up_to else [])
         for kind in args.constraints:
@@ -212,10 +215,7 @@ def main() -> int:
                 group.append(row)
                 print(f"  {n} frames, {kind}, {solver}: {seconds:.1f} s, {status}", flush=True)
                 save(args.json, machine, rows + group)
-            best = min(g["final_cost"] for g in group)
-            for g in group:
-                g["cost_relative_to_best"] = (g["final_cost"] - best) / best
-            rows += group
+            rows += with_cost_relative_to_best(group)
     print(f"\nthe end-to-end program, grasp_ball, 8 cameras, right arm; {machine}\n")
     print(f"{'frames':>6} {'constraint':10} {'solver':6} {'time s':>8} {'iterations':>16} {'cost':>11} "
           f"{'rel. best':>9} {'violation m':>11} {'max RSS MB':>10}  status  setting")
