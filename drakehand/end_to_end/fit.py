@@ -124,11 +124,12 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
             messages.append(f"standard deviations (Laplace approximation) in {uncertainty.seconds:.2f} s"
                             + (f", the Hessian singular: damped by {uncertainty.regularised:g}"
                                if uncertainty.regularised else ""))
-            pairs = strong_correlations(uncertainty, model.coordinate_names, model.scale_group_names,
-                                        model.marker_names)
-        if uncertainty is not None and pairs:
-            messages.append(f"{len(pairs)} pairs of parameters the keypoints barely tell apart (|correlation| >= 0.9): "
-                            + ", ".join(pairs[:5]) + (", ..." if len(pairs) > 5 else ""))
+            traded = strong_correlations(uncertainty, model.coordinate_names, model.scale_group_names,
+                                         model.marker_names)
+            if traded:
+                messages.append(f"{len(traded)} parameters the keypoints barely tell apart from others "
+                                "(|correlation| or multiple correlation >= 0.9): "
+                                + ", ".join(traded[:5]) + (", ..." if len(traded) > 5 else ""))
     verdict = SolverVerdict.from_history(outcome.converged, f"{config.solver}: {outcome.message}",
                                          outcome.history, health)
     fits = []

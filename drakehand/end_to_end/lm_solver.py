@@ -95,7 +95,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             lo[:, held] = hi[:, held] = v[:, held]
         y_lo = np.r_[box["scales"][0], box["offsets"][0]]
         y_hi = np.r_[box["scales"][1], box["offsets"][1]]
-        y_free_base = np.r_[np.full(G, config.fit_scales) & ~problem.held_scales, np.full(3 * M, config.fit_offsets)]
+        y_free_base = problem.fitted_shared
         y = np.where(y_free_base, np.clip(np.r_[scales0, np.ravel(offsets0)], y_lo, y_hi),
                      np.r_[scales0, np.ravel(offsets0)])
     else:

@@ -372,6 +372,13 @@ class EndToEndProblem:
                 total += float(np.sum(self.smoothness_residuals(V_r, r) ** 2))
         return total + float(np.sum(self.prior_residuals(scales, offsets) ** 2))
 
+    @property
+    def fitted_shared(self) -> np.ndarray:
+        """(n_scale_groups + 3 n_markers,) True for the shared parameters (scales, then offsets)
+        the config fits and the problem does not hold."""
+        G, M = self.model.n_scale_groups, self.model.n_markers
+        return np.r_[np.full(G, self.config.fit_scales) & ~self.held_scales, np.full(3 * M, self.config.fit_offsets)]
+
     def bounds(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Box bounds: "q" (n_coordinates,) joint limits, "scales" (n_scale_groups,), "offsets"
         (n_markers * 3,)."""

@@ -81,7 +81,7 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     if not all(b.is_per_frame for b in problem.bases):
         raise ValueError("uncertainty: the Laplace covariance needs per-frame trajectory variables "
                          "(trajectory 'per_frame')")
-    model, config = problem.model, problem.config
+    model = problem.model
     G, M, n_q = model.n_scale_groups, model.n_markers, model.n_coordinates
     m = G + 3 * M
     V = [np.asarray(q, float) for q in outcome.q]
@@ -91,7 +91,7 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     y_lo = np.r_[box["scales"][0], box["offsets"][0]]
     y_hi = np.r_[box["scales"][1], box["offsets"][1]]
     tol = 1e-9
-    held_y = ~np.r_[np.full(G, config.fit_scales) & ~problem.held_scales, np.full(3 * M, config.fit_offsets)]
+    held_y = ~problem.fitted_shared
     at_bound_y = ~held_y & ((y <= y_lo + tol) | (y >= y_hi - tol))
     free_y = ~held_y & ~at_bound_y
     free_v, at_bound_v = [], []
