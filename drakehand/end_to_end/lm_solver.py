@@ -53,7 +53,8 @@ class _Linearization:
 def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
              offsets0: np.ndarray, *, hold_coordinates: np.ndarray | None = None,
              terms: ExtraTerms | None = None, bounds: Bounds | None = None,
-             function_tolerance: float | None = None, verbose: bool = False) -> SolverOutcome:
+             function_tolerance: float | None = None, initial_damping: float = 1e-4,
+             verbose: bool = False) -> SolverOutcome:
     """Solve from q0 (per recording (F, n_coordinates)), scales0 (n_scale_groups,) and offsets0
     (n_markers, 3).
 
@@ -66,6 +67,9 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         bounds: the box of every variable instead of the problem's (limits, held coordinates and
             the config's fixed scales / offsets); equal bounds hold a variable.
         function_tolerance: instead of the config's.
+        initial_damping: the first step's damping, relative to the Hessian's diagonal (a solve
+            continuing from an earlier one's point starts from that one's final damping,
+            ``details["damping"]``).
 
     Returns:
         the outcome; ``q`` are the coordinates of every frame (for B-splines: the curve).
@@ -121,7 +125,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     cost = timed("cost_evaluation", _objective, problem, V, y, G, terms)
     initial = cost
     history = [cost]
-    damping, nu = 1e-4, 2.0
+    damping, nu = initial_damping, 2.0
     status, message, converged = "NO_CONVERGENCE", "iteration limit reached", False
     iterations = 0
     lin = timed("linearize", _linearize, problem, V, y, G, terms)
@@ -145,6 +149,11 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             steps = [vn - v for vn, v in zip(V_new, V)]
             step_y = y_new - y
             predicted = 2.0 * _predicted_decrease(lin, steps, step_y)
+            if terms is not None:  # the terms' second-order correction of the step (its model's
+                # decrease is still the one the ratio is measured against)
+                corrected = terms.correct_step(V, y, V_new, y_new, lin.H_bands, free_v)
+                if corrected is not None:
+                    V_new = [np.clip(v, lo, hi) for v, lo, hi in zip(corrected, v_lo, v_hi)]
             if first_attempt and damping <= 1e-2:  # the Newton decrement test: the (nearly undamped)
                 # Gauss-Newton model promises less than the tolerance for the step before projection
                 newton = 2.0 * _predicted_decrease(lin, dV, dy)
@@ -205,7 +214,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     q = [problem.coordinates(r, v) for r, v in enumerate(V)]
     return SolverOutcome("lm", q, y[:G].copy(), y[G:].reshape(M, 3).copy(), converged, status,
                          iterations, initial, cost, time.perf_counter() - start, message, history,
-                         timings)
+                         timings, {"damping": damping})
 
 
 @dataclass(frozen=True)
@@ -240,6 +249,18 @@ class TermModel:
     hessian: np.ndarray
 
 
+@dataclass(frozen=True)
+class FrameTermModels:
+    """One term's local quadratic models in B frames of a recording, its k variables laid out
+    alike in each: ``at`` the refs of the first frame's (its coordinates all in that frame),
+    ``frames`` (B,) the frames, gradient (B, k), positive semi-definite hessian (B, k, k)."""
+
+    at: VariableRefs
+    frames: np.ndarray
+    gradient: np.ndarray
+    hessian: np.ndarray
+
+
 class ExtraTerms:
     """Terms added to the objective: ``cost(V, y)`` and ``linearize(V, y)`` -> [TermModel] at
     per-recording trajectory variables V and shared y (see :func:`solve_lm`)."""
@@ -248,7 +269,16 @@ class ExtraTerms:
         raise NotImplementedError
 
     def linearize(self, V: list, y: np.ndarray) -> list:
+        """[TermModel or FrameTermModels] at (V, y)."""
         raise NotImplementedError
+
+    def correct_step(self, V: list, y: np.ndarray, V_new: list, y_new: np.ndarray, H_frames: list,
+                     free: list) -> list | None:
+        """A correction of the trajectory variables V_new of a step from (V, y) to (V_new,
+        y_new) (e.g. back onto what the model linearised), or None; ``H_frames`` per recording
+        the banded blocks of the Gauss-Newton Hessian at (V, y), ``free`` per recording (n, n_q)
+        the variables the step may move."""
+        return None
 
 
 # -------------------------------------------------------------------------------------------------
@@ -404,9 +434,33 @@ def _linearize(problem: EndToEndProblem, V, y, G, terms=None) -> _Linearization:
     return lin
 
 
+def _add_frame_terms(lin: _Linearization, term: FrameTermModels) -> None:
+    """Add the models of one term in many frames (as :func:`_add_term`, in one batch)."""
+    at = term.at
+    shared = at.recording < 0
+    q, s = np.flatnonzero(~shared), np.flatnonzero(shared)
+    ys = at.index[s]
+    g, H = 0.5 * term.gradient, 0.5 * term.hessian
+    frames = np.asarray(term.frames, int)
+    if len(q):
+        r, cols = int(at.recording[q[0]]), at.index[q]
+        np.add.at(lin.g_vars[r], (frames[:, None], cols[None, :]), g[:, q])
+        np.add.at(lin.H_bands[r][0], (frames[:, None, None], cols[None, :, None], cols[None, None, :]),
+                  H[:, q][:, :, q])
+        if len(ys):
+            np.add.at(lin.H_vy[r], (frames[:, None, None], cols[None, :, None], ys[None, None, :]), H[:, q][:, :, s])
+    if len(ys):
+        np.add.at(lin.g_y, ys, g[:, s].sum(axis=0))
+        np.add.at(lin.H_yy, (ys[:, None], ys[None, :]), H[:, s][:, :, s].sum(axis=0))
+        lin.coupled_y[ys] = True
+
+
 def _add_term(lin: _Linearization, term: TermModel) -> None:
     """Add a term's gradient and Hessian (of the objective; the linearisation holds half of it)
     at its variables: frames' coordinates of one recording within the bandwidth, shared ones."""
+    if isinstance(term, FrameTermModels):
+        _add_frame_terms(lin, term)
+        return
     at = term.at
     shared = at.recording < 0
     q = np.flatnonzero(~shared)

@@ -18,8 +18,15 @@ Drake's API is taken as it is:
   constraints' own curvature left out: on the benchmark's constraints that converged in fewer
   iterations than a partitioned SR1 estimate of it or its exact value by differences); then
   lambda <- lambda + mu h (inequalities: clipped at 0), and mu grows 10-fold when the violation
-  did not fall to a quarter. Inner solves are inexact (relative tolerance 1e-4, tightened 10-fold
-  per update, never looser than the violation) until the last.
+  did not fall to a quarter (and is above the tolerance). Inner solves are inexact (relative
+  tolerance 1e-4, tightened 10-fold per update, never looser than the violation) until the
+  constraints hold; each starts from the previous one's damping. Every LM step gets a
+  second-order correction (``_UserTerms.correct_step``): per frame, the least change of the
+  frame's coordinates that puts the nonlinear constraints back on their linearisation. Without
+  it, a step along the constraints' tangent leaves an O(h^2) violation that the large penalty
+  charges at fourth order, and LM crawled (76 LM iterations, 12 x the unconstrained fit's time
+  at 450 frames with a fingertip contact; 16 and 2.3 x with it). A frame constraint's frames are
+  evaluated, linearised and corrected in one batch.
 
 Terms may couple the coordinates of frames up to the trajectory's bandwidth (2) apart and the
 shared scales and offsets; new decision variables, cone and matrix constraints are refused with
@@ -40,7 +47,15 @@ from pydrake.solvers import (
     PositiveSemidefiniteConstraint,
 )
 
-from drakehand.end_to_end.lm_solver import Bounds, ExtraTerms, TermModel, VariableRefs, objective_gradient, solve_lm
+from drakehand.end_to_end.lm_solver import (
+    Bounds,
+    ExtraTerms,
+    FrameTermModels,
+    TermModel,
+    VariableRefs,
+    objective_gradient,
+    solve_lm,
+)
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
 from drakehand.end_to_end.program_lowering import EndToEndProgram, build_held_program
@@ -176,67 +191,191 @@ def _psd(H: np.ndarray) -> np.ndarray:
     return (U * np.maximum(w, 0.0)) @ U.T
 
 
+@dataclass
+class _ConstraintGroup:
+    """Constraint terms evaluated together: every frame of one frame constraint (one call of its
+    function), or one other constraint. ``terms`` (B,) their positions in the user's constraint
+    list, bounds (B, rows), multipliers of the upper / lower bound rows (B, rows) (>= 0; equality
+    rows in ``lam_upper``); ``at`` the first term's variables, ``frames`` (B,) each term's frame
+    when its coordinates lie in one frame (else None)."""
+
+    terms: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    at: VariableRefs
+    frames: np.ndarray | None
+    evaluate: object  # x -> (c (B, rows), J (B, rows, k))
+    index: np.ndarray  # (B, k) program indices of each term's variables
+    nonlinear: bool
+    lam_upper: np.ndarray = None
+    lam_lower: np.ndarray = None
+
+    def __post_init__(self):
+        self.lam_upper, self.lam_lower = np.zeros_like(self.lower), np.zeros_like(self.lower)
+
+
+def _constraint_groups(constraints: list) -> list:
+    families: dict = {}
+    groups = []
+    for i, t in enumerate(constraints):
+        if t.family is not None:
+            families.setdefault(id(t.family[0]), []).append(i)
+            continue
+        q = t.at.recording >= 0
+        frames = np.array([t.at.frame[q][0]]) if q.any() and np.ptp(t.at.frame[q]) == 0 else None
+        groups.append(_ConstraintGroup(np.array([i]), t.lower[None], t.upper[None], t.at, frames,
+                                       lambda x, t=t: tuple(a[None] for a in t.values(x)), t.index[None],
+                                       t.kind == "constraint"))
+    for members in families.values():
+        terms = [constraints[i] for i in members]
+        constraint, index, _ = terms[0].family
+        rows = np.array([t.family[2] for t in terms])
+        q = terms[0].at.recording >= 0
+        single = q.any() and all(np.ptp(t.at.frame[q]) == 0 for t in terms)
+        groups.append(_ConstraintGroup(
+            np.array(members), np.stack([t.lower for t in terms]), np.stack([t.upper for t in terms]),
+            terms[0].at, np.array([t.at.frame[q][0] for t in terms]) if single else None,
+            lambda x, constraint=constraint, index=index, rows=rows: tuple(
+                a[rows] for a in constraint.evaluate_all(x, index)), index[rows], True))
+    return groups
+
+
+def _penalty_rows(lower, upper, c, lam_u, lam_l, mu: float):
+    """Per row (any shape, all alike): the augmented Lagrangian's value, d/dc and d2/dc2."""
+    equal = lower == upper
+    h = np.where(equal, c - np.where(equal, upper, 0.0), 0.0)
+    value = np.where(equal, lam_u * h + 0.5 * mu * h**2, 0.0)
+    slope = np.where(equal, lam_u + mu * h, 0.0)
+    curvature = np.where(equal, mu, 0.0)
+    for sign, bound, lam in ((1.0, upper, lam_u), (-1.0, lower, lam_l)):
+        rows = ~equal & np.isfinite(bound)
+        h = np.where(rows, sign * (c - np.where(rows, bound, 0.0)), 0.0)
+        shifted = np.where(rows, np.maximum(0.0, lam + mu * h), 0.0)
+        value += np.where(rows, (shifted**2 - lam**2) / (2 * mu), 0.0)
+        slope += sign * shifted
+        curvature += np.where(shifted > 0, mu, 0.0)
+    return value, slope, curvature
+
+
 class _UserTerms(ExtraTerms):
     """The user's costs and the augmented Lagrangian of the user's constraints, at multipliers
-    (per constraint: upper-bound and lower-bound rows, >= 0; equality rows in ``upper``) and
-    penalty ``mu``."""
+    (per constraint group) and penalty ``mu``; the frames of a frame constraint are evaluated and
+    linearised in one batch."""
 
     def __init__(self, layout: _Layout, costs: list, constraints: list, penalty: float):
         self.layout, self.costs, self.constraints, self.penalty = layout, costs, constraints, penalty
-        self.lam_upper = [np.zeros(len(t.lower)) for t in constraints]
-        self.lam_lower = [np.zeros(len(t.lower)) for t in constraints]
-
-    def _rows(self, t: _Term, c: np.ndarray, lam_u: np.ndarray, lam_l: np.ndarray):
-        """Per row: penalty value, d/dc and d2/dc2 of the augmented Lagrangian."""
-        mu = self.penalty
-        equal = t.lower == t.upper
-        value, slope, curvature = np.zeros(len(c)), np.zeros(len(c)), np.zeros(len(c))
-        h = c - t.upper
-        value[equal] = lam_u[equal] * h[equal] + 0.5 * mu * h[equal] ** 2
-        slope[equal] = lam_u[equal] + mu * h[equal]
-        curvature[equal] = mu
-        for sign, bound, lam in ((1.0, t.upper, lam_u), (-1.0, t.lower, lam_l)):
-            rows = ~equal & np.isfinite(bound)
-            h = sign * (c[rows] - bound[rows])
-            shifted = np.maximum(0.0, lam[rows] + mu * h)
-            value[rows] += (shifted**2 - lam[rows] ** 2) / (2 * mu)
-            slope[rows] += sign * shifted
-            curvature[rows] += np.where(shifted > 0, mu, 0.0)
-        return value, slope, curvature
+        self.groups = _constraint_groups(constraints)
+        self._linearized = (None, [])
 
     def cost(self, V: list, y: np.ndarray) -> float:
         x = self.layout.gather(V, y)
         total = sum(t.values(x, jacobian=False)[0] for t in self.costs)
-        for t, lu, ll in zip(self.constraints, self.lam_upper, self.lam_lower):
-            total += float(self._rows(t, t.values(x, jacobian=False)[0], lu, ll)[0].sum())
+        for g, c in zip(self.groups, self.constraint_values(x)):
+            total += float(_penalty_rows(g.lower, g.upper, c, g.lam_upper, g.lam_lower, self.penalty)[0].sum())
         return float(total)
 
     def linearize(self, V: list, y: np.ndarray) -> list:
         x = self.layout.gather(V, y)
         out = [TermModel(t.at, t.values(x)[1], t.hessian(x)) for t in self.costs]
-        for t, lu, ll in zip(self.constraints, self.lam_upper, self.lam_lower):
-            c, J = t.values(x)
-            _, slope, curvature = self._rows(t, c, lu, ll)
-            if np.any(slope) or np.any(curvature):  # Gauss-Newton: mu J^T J of the active rows
-                out.append(TermModel(t.at, J.T @ slope, (J.T * curvature) @ J))
+        pieces = []
+        for g in self.groups:
+            c, J = g.evaluate(x)
+            _, slope, curvature = _penalty_rows(g.lower, g.upper, c, g.lam_upper, g.lam_lower, self.penalty)
+            live = np.flatnonzero(np.any(slope != 0, axis=1) | np.any(curvature != 0, axis=1))
+            if not len(live):
+                continue
+            # Gauss-Newton: mu J^T J of the active rows
+            gradient = np.einsum("brk,br->bk", J[live], slope[live])
+            hessian = np.einsum("brk,br,brl->bkl", J[live], curvature[live], J[live])
+            if g.frames is not None:
+                out.append(FrameTermModels(g.at, g.frames[live], gradient, hessian))
+            else:
+                out += [TermModel(self.constraints[g.terms[b]].at, gradient[k], hessian[k]) for k, b in enumerate(live)]
+            pieces.append((g, live, c[live], J[live], curvature[live] > 0))
+        self._linearized = (x, pieces)
         return out
 
+    def correct_step(self, V, y, V_new, y_new, H_frames, free):
+        """The second-order correction of a step: each frame's coordinates move by the least
+        change in the metric of the frame's Gauss-Newton block W that puts the active rows of
+        the nonlinear constraints within that frame back where the linearisation predicted
+        them, d = -W^-1 A^T (A W^-1 A^T)^-1 e (A the rows' Jacobian on the frame's free
+        coordinates, e = c(x_new) - c(x) - J (x_new - x)). Without it, a step along the
+        constraints' tangent leaves a second-order violation that the penalty (large near
+        convergence) charges at fourth order, and LM crawls."""
+        x0, pieces = self._linearized
+        pieces = [p for p in pieces if p[0].nonlinear and p[0].frames is not None]
+        if not pieces:
+            return None
+        x1 = self.layout.gather(V_new, y_new)
+        stacks: dict = {}  # recording -> [(frames (B,), columns (k_q,), A (B, rows, k_q), e (B, rows))]
+        for g, live, c, J, active in pieces:
+            q = np.flatnonzero(g.at.recording >= 0)
+            index = g.index[live]
+            e = g.evaluate(x1)[0][live] - c - np.einsum("brk,bk->br", J, x1[index] - x0[index])
+            A = np.where(active[:, :, None], J[:, :, q], 0.0)
+            stacks.setdefault(int(g.at.recording[q[0]]), []).append((g.frames[live], g.at.index[q], A,
+                                                                     np.where(active, e, 0.0)))
+        V_out = [v.copy() for v in V_new]
+        for r, parts in stacks.items():
+            n, n_q = V_new[r].shape
+            counts = np.zeros(n, int)
+            placed = []
+            for frames, cols, A, e in parts:  # the rows of every piece, stacked per frame
+                start = counts[frames].copy()
+                counts[frames] += A.shape[1]
+                placed.append((frames, cols, A, e, start))
+            frames_all = np.flatnonzero(counts)
+            where = np.full(n, -1)
+            where[frames_all] = np.arange(len(frames_all))
+            R = int(counts.max())
+            A_all = np.zeros((len(frames_all), R, n_q))
+            e_all = np.zeros((len(frames_all), R))
+            for frames, cols, A, e, start in placed:
+                b = where[frames]
+                rows = start[:, None] + np.arange(A.shape[1])
+                np.add.at(A_all, (b[:, None, None], rows[:, :, None], cols[None, None, :]), A)
+                e_all[b[:, None], rows] = e
+            held = ~free[r][frames_all]
+            A_all = np.where(held[:, None, :], 0.0, A_all)
+            W = H_frames[r][0][frames_all].copy()
+            diagonal = np.einsum("bii->bi", W)
+            W[:, np.arange(n_q), np.arange(n_q)] += 1e-9 * np.maximum(diagonal, 1e-12)
+            W = np.where(held[:, :, None] | held[:, None, :], 0.0, W)
+            W[:, np.arange(n_q), np.arange(n_q)] += held
+            WA = np.linalg.solve(W, A_all.transpose(0, 2, 1))  # (B, n_q, R)
+            S = A_all @ WA
+            empty = ~np.any(A_all != 0.0, axis=2)  # rows no free coordinate moves (or padding)
+            S[:, np.arange(R), np.arange(R)] += np.where(empty, 1.0, 0.0)
+            try:
+                multipliers = np.linalg.solve(S, np.where(empty, 0.0, e_all)[:, :, None])
+            except np.linalg.LinAlgError:
+                continue
+            V_out[r][frames_all] -= (WA @ multipliers)[:, :, 0]
+        return V_out
+
     def constraint_values(self, x: np.ndarray) -> list:
-        """Per constraint, its rows' values c (rows,) at the program's variables x."""
-        return [t.values(x, jacobian=False)[0] for t in self.constraints]
+        """Per constraint group, its rows' values c (B, rows) at the program's variables x."""
+        return [g.evaluate(x)[0] for g in self.groups]
 
     def row_violations(self, values: list) -> list:
-        """Per constraint, (rows,) max(c - upper, lower - c, 0) (the constraint's units)."""
-        return [np.maximum(np.maximum(c - t.upper, t.lower - c), 0.0) for t, c in zip(self.constraints, values)]
+        """Per user constraint (in the program's order), (rows,) max(c - upper, lower - c, 0)
+        (the constraints' units)."""
+        out = [None] * len(self.constraints)
+        for g, c in zip(self.groups, values):
+            v = np.maximum(np.maximum(c - g.upper, g.lower - c), 0.0)
+            for b, i in enumerate(g.terms):
+                out[i] = v[b]
+        return out
 
     def infeasibility(self, values: list) -> float:
         """max over rows of |h| (equalities) and |max(h, -lambda / mu)| (inequalities): zero
         exactly at a feasible point where every row with a multiplier is active."""
         worst = 0.0
-        for t, c, lu, ll in zip(self.constraints, values, self.lam_upper, self.lam_lower):
-            equal = t.lower == t.upper
-            rows = [np.abs(c - t.upper)[equal]]
-            for h, lam, bound in ((c - t.upper, lu, t.upper), (t.lower - c, ll, t.lower)):
+        for g, c in zip(self.groups, values):
+            equal = g.lower == g.upper
+            rows = [np.abs(c - g.upper)[equal]]
+            for h, lam, bound in ((c - g.upper, g.lam_upper, g.upper), (g.lower - c, g.lam_lower, g.lower)):
                 finite = ~equal & np.isfinite(bound)
                 rows.append(np.abs(np.maximum(h[finite], -lam[finite] / self.penalty)))
             worst = max(worst, float(np.concatenate(rows).max(initial=0.0)))
@@ -244,24 +383,31 @@ class _UserTerms(ExtraTerms):
 
     def update_multipliers(self, values: list) -> None:
         mu = self.penalty
-        for i, (t, c) in enumerate(zip(self.constraints, values)):
-            equal = t.lower == t.upper
-            up = np.where(equal, self.lam_upper[i] + mu * (c - t.upper),
-                          np.maximum(0.0, self.lam_upper[i] + mu * (c - t.upper)))
-            self.lam_upper[i] = np.where(np.isfinite(t.upper), up, 0.0)
-            low = np.maximum(0.0, self.lam_lower[i] + mu * (t.lower - c))
-            self.lam_lower[i] = np.where(~equal & np.isfinite(t.lower), low, 0.0)
+        for g, c in zip(self.groups, values):
+            equal = g.lower == g.upper
+            with np.errstate(invalid="ignore"):
+                up = g.lam_upper + mu * (c - g.upper)
+                up = np.where(equal, up, np.maximum(0.0, up))
+                low = np.maximum(0.0, g.lam_lower + mu * (g.lower - c))
+            g.lam_upper = np.where(np.isfinite(g.upper), up, 0.0)
+            g.lam_lower = np.where(~equal & np.isfinite(g.lower), low, 0.0)
 
     def multipliers(self) -> list:
-        return [u - lo for u, lo in zip(self.lam_upper, self.lam_lower)]
+        """Per user constraint (in the program's order), (rows,) lambda_upper - lambda_lower."""
+        out = [None] * len(self.constraints)
+        for g in self.groups:
+            for b, i in enumerate(g.terms):
+                out[i] = g.lam_upper[b] - g.lam_lower[b]
+        return out
 
     def complementarity(self, values: list) -> float:
         """max |lambda x distance to the bound it holds| over inequality rows."""
         worst = 0.0
-        for t, lam, c in zip(self.constraints, self.multipliers(), values):
-            gap = np.where(lam > 0, t.upper - c, c - t.lower)
-            worst = max(worst, float(np.abs(np.where((t.lower != t.upper) & (lam != 0), lam * gap, 0.0)).max(
-                initial=0.0)))
+        for g, c in zip(self.groups, values):
+            lam = g.lam_upper - g.lam_lower
+            holding = (g.lower != g.upper) & (lam != 0)
+            gap = np.where(holding, np.where(lam > 0, g.upper - c, c - g.lower), 0.0)  # finite where it holds
+            worst = max(worst, float(np.abs(lam * gap).max(initial=0.0)))
         return worst
 
 
@@ -290,8 +436,10 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
     Args:
         constraint_tolerance: the largest violation accepted (the constraints' units, e.g. m).
         max_outer_iterations: multiplier updates.
-        inner_tolerance: the structured LM's relative function tolerance in each inner solve
-            (without user constraints: the problem config's).
+        inner_tolerance: the structured LM's relative function tolerance in the inner solves
+            once the constraints hold (looser before); tighter than an unconstrained fit needs,
+            because a cost tolerance t places the variables, and with them the constraints and
+            their multipliers, only to about sqrt(t) (without user constraints: the config's).
 
     Raises:
         ValueError: for what the structured solver cannot take (new decision variables, cone or
@@ -324,9 +472,13 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
     tolerance = inner_tolerance
     for outer in range(1, max_outer_iterations + 1):
         if constraints:  # inexact inner solves while far from feasible, then the full tolerance
-            tolerance = max(inner_tolerance, min(1e-4 * 0.1 ** (outer - 1), infeasible))
+            tolerance = inner_tolerance if infeasible <= constraint_tolerance else max(
+                inner_tolerance, min(1e-4 * 0.1 ** (outer - 1), infeasible))
         inner = solve_lm(problem, V, y[:G], y[G:].reshape(-1, 3), terms=terms, bounds=bounds,
-                         function_tolerance=tolerance if constraints else None, verbose=verbose)
+                         function_tolerance=tolerance if constraints else None,
+                         initial_damping=1e-4 if inner is None else float(np.clip(inner.details["damping"], 1e-9,
+                                                                                  1e-4)),
+                         verbose=verbose)
         total_iterations += inner.iterations
         seconds += inner.seconds
         V, y = inner.q, np.r_[inner.scales, inner.offsets.ravel()]
@@ -341,7 +493,7 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
         terms.update_multipliers(values)
         if terms.infeasibility(values) <= constraint_tolerance and inner.converged and tolerance <= inner_tolerance:
             break
-        if infeasible > 0.25 * previous:
+        if infeasible > max(0.25 * previous, constraint_tolerance):
             terms.penalty *= 10.0
     x = layout.gather(V, y)
     per_constraint = [float(v.max(initial=0.0)) for v in terms.row_violations(values)]

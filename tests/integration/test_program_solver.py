@@ -191,3 +191,39 @@ def test_frame_constraints_match_per_frame_ones_and_finite_differences(right_mod
     at = right_model.marker_kinematics(a.outcome.q[0][frames], participant.scales, participant.offsets,
                                        markers=["index_tip"], with_jacobians=False).positions[:, 0]
     assert np.abs(np.linalg.norm(at - center, axis=1) - radius).max() < 1e-6
+
+
+def test_the_second_order_correction_leaves_a_third_order_constraint_error(right_model, recording):
+    """A step h along a direction moves a nonlinear constraint off its linearisation by O(h^2);
+    after the correction of the step (solver "al"), by O(h^3): halving h divides it by about 8."""
+    from drakehand.end_to_end import lm_solver, program_solver
+
+    rig, participant, rec, q0 = recording
+    problem, program = _held_program(right_model, rig, participant, rec, [q0])
+    tips = right_model.marker_kinematics(q0[[2, 3, 4]], participant.scales, participant.offsets,
+                                         markers=["index_tip"], with_jacobians=False).positions[:, 0]
+    add_marker_distance(program, "index_tip", points=tips + [0.0, 0.0, 0.05], frames=[2, 3, 4], lower=0.04,
+                        upper=0.04)
+    layout = program_solver._layout(program)
+    costs, constraints = program_solver._user_terms(program, layout)
+    terms = program_solver._UserTerms(layout, costs, constraints, 1e4)
+    V, y = layout.scatter(program.prog.GetInitialGuess(program.prog.decision_variables()))
+    lin = lm_solver._linearize(problem, V, y, right_model.n_scale_groups, terms)
+    free = [np.ones_like(V[0], bool)]
+    x0 = layout.gather(V, y)
+    c0 = np.concatenate(terms.constraint_values(x0)).ravel()
+    (g, _, _, J, _), = terms._linearized[1]
+    direction = np.random.default_rng(3).normal(size=V[0].shape)
+    errors = {"plain": [], "corrected": []}
+    for h in (1e-3, 5e-4, 2.5e-4, 1.25e-4):
+        V_new = [V[0] + h * direction]
+        x1 = layout.gather(V_new, y)
+        predicted = c0 + np.einsum("brk,bk->br", J, x1[g.index] - x0[g.index]).ravel()
+        corrected = terms.correct_step(V, y, V_new, y, lin.H_bands, free)
+        for kind, W in (("plain", V_new), ("corrected", corrected)):
+            c = np.concatenate(terms.constraint_values(layout.gather(W, y))).ravel()
+            errors[kind].append(np.abs(c - predicted).max())
+    plain, fixed = np.array(errors["plain"]), np.array(errors["corrected"])
+    np.testing.assert_allclose(plain[:-1] / plain[1:], 4.0, rtol=0.25)
+    np.testing.assert_allclose(fixed[:-1] / fixed[1:], 8.0, rtol=0.3)
+    assert fixed[-1] < 0.1 * plain[-1]
