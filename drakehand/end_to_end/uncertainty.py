@@ -7,6 +7,14 @@ H (of f / 2, robust-loss weights included, the one the structured LM factors) gi
 covariance sigma^2 / N H^{-1}, with sigma^2 estimated from the fit: the data term's
 sum w rho(|e|^2) over 2 N - p degrees of freedom (p free parameters).
 
+The priors enter with the precision they claim, not the objective's weights: those are per
+observation (the objective is a mean over keypoints), so read as information they would grow with
+the data (on 60 frames the offset prior alone would claim about 1 mm), and the intervals of what
+only the priors decide (the distal gauge, scales the keypoints barely see) missed the truth. So the
+Hessian is that of the objective with the offset prior at 1 / prior_offset_sd_m^2, the scale
+prior at 1 / prior_scale_sd^2 and each ratio prior at 1 / its sd^2 (``EndToEndConfig``), in
+the units of the posterior; the estimate stays the fit's.
+
 H is block-banded in the frames with a dense border of shared parameters (scales, offsets). The
 covariance is computed in that structure: the frames are eliminated by the block Cholesky factor
 of their banded part T = L L^T, leaving the Schur complement S of the shared parameters
@@ -15,14 +23,16 @@ inversion: Takahashi's backward recursion on L, never the dense inverse) plus W 
 W = T^{-1} H_vy. The work is that of one Gauss-Newton step plus a backward sweep over the frames.
 
 Variables held by the problem (equal bounds, fixed scales or offsets) have standard deviation 0;
-variables at a bound of their box have NaN (the Laplace approximation does not hold there).
+variables at a bound of their box have NaN (the Laplace approximation does not hold there), and
+the others' are those of the Hessian with them free (not conditioned on the bound).
 """
 
 from __future__ import annotations
 
+import copy
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.linalg import cho_solve
@@ -93,25 +103,15 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     tol = 1e-9
     held_y = ~problem.fitted_shared
     at_bound_y = ~held_y & ((y <= y_lo + tol) | (y >= y_hi - tol))
-    free_y = ~held_y & ~at_bound_y
+    free_y = ~held_y  # a variable at a bound of its box stays free in the Hessian: held there, it
+    # would close the directions it shares with others (the distal gauge, when a DIP angle
+    # reaches its limit in some frames) and shrink their intervals to what the bound decides
     free_v, at_bound_v = [], []
     for r, v in enumerate(V):
         held = np.broadcast_to(problem.held[r], v.shape)
         at = ~held & ((v <= lo_q + tol) | (v >= hi_q - tol))
-        free_v.append(~held & ~at)
+        free_v.append(~held)
         at_bound_v.append(at)
-    lin = _linearize(problem, V, y, G)
-    one_block = [(np.arange(n_q), np.zeros(0, int), np.arange(m))]
-    regularised = 0.0
-    try:
-        system = _StepSystem(lin, free_v, free_y, 0.0, one_block)
-    except np.linalg.LinAlgError:  # H singular to working precision: directions the data and the
-        # priors leave open get the variance of a tiny relative damping, huge (and flagged) not infinite
-        regularised = 1e-9
-        system = _StepSystem(lin, free_v, free_y, regularised, one_block)
-    active = system.active
-    S_inv = cho_solve(system.S, np.eye(len(active))) if system.S is not None else np.zeros((0, 0))
-
     # sigma^2 from the data term: sum w rho(|e|^2) = N * (reprojection cost)
     data = sum(problem.reprojection(r, v, outcome.scales, outcome.offsets, jacobians=False).cost()
                for r, v in enumerate(V))
@@ -122,6 +122,18 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
                          "observations: the fit has no residual degrees of freedom")
     sigma2 = problem.n_observations * data / dof
     factor = sigma2 / problem.n_observations  # cov = sigma^2 / N H^{-1}
+
+    lin = _linearize(_with_declared_priors(problem, factor), V, y, G)
+    one_block = [(np.arange(n_q), np.zeros(0, int), np.arange(m))]
+    regularised = 0.0
+    try:
+        system = _StepSystem(lin, free_v, free_y, 0.0, one_block)
+    except np.linalg.LinAlgError:  # H singular to working precision: directions the data and the
+        # priors leave open get the variance of a tiny relative damping, huge (and flagged) not infinite
+        regularised = 1e-9
+        system = _StepSystem(lin, free_v, free_y, regularised, one_block)
+    active = system.active
+    S_inv = cho_solve(system.S, np.eye(len(active))) if system.S is not None else np.zeros((0, 0))
 
     shared = np.zeros((m, m))
     shared[np.ix_(active, active)] = S_inv
@@ -156,6 +168,17 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         cross.append(vy)
     return EndToEndUncertainty(covariances, shared, cross, float(sigma2), int(dof), time.perf_counter() - start, G,
                                regularised)
+
+
+def _with_declared_priors(problem: EndToEndProblem, factor: float) -> EndToEndProblem:
+    """The problem with its prior weights set so that, in the posterior's units (H / factor,
+    factor = sigma^2 / N), the offset, scale and ratio priors have the precision they claim."""
+    c = problem.config
+    declared = copy.copy(problem)
+    declared.config = replace(c, offset_prior_weight=factor / c.prior_offset_sd_m**2 if c.offset_prior_weight else 0.0,
+                              scale_prior_weight=factor / c.prior_scale_sd**2 if c.scale_prior_weight else 0.0,
+                              ratio_prior_weight=factor if c.ratio_prior_weight else 0.0)
+    return declared
 
 
 def strong_correlations(uncertainty: EndToEndUncertainty, coordinate_names, scale_group_names, marker_names,

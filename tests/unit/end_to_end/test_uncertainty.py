@@ -1,5 +1,7 @@
 """The Laplace covariance of the end-to-end fit against the dense inverse of its Hessian."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -7,6 +9,7 @@ from drakehand import synthetic as syn
 from drakehand.end_to_end.lm_solver import _linearize, solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.uncertainty import laplace_covariance
+from drakehand.model.anthropometry import ratio_prior_rows
 
 
 def _dense_hessian(lin, n: int, n_q: int) -> np.ndarray:
@@ -35,18 +38,27 @@ def test_selected_inversion_matches_the_dense_inverse(right_model, n_frames):
 
     G, n_q = right_model.n_scale_groups, right_model.n_coordinates
     y = np.r_[out.scales, out.offsets.ravel()]
-    lin = _linearize(problem, out.q, y, G)
+    factor = uncertainty.residual_variance_px2 / problem.n_observations
+    # the Hessian without the priors, then the priors at the precision they claim (in the units
+    # of H = factor x the posterior's)
+    config = problem.config
+    bare = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, replace(
+        config, offset_prior_weight=0.0, scale_prior_weight=0.0, ratio_prior_weight=0.0))
+    lin = _linearize(bare, out.q, y, G)
+    ratio_A, _ = ratio_prior_rows(right_model, config.ratio_priors)
+    lin.H_yy[:G, :G] += factor * (np.eye(G) / config.prior_scale_sd**2 + ratio_A.T @ ratio_A)
+    lin.H_yy[np.arange(G, len(y)), np.arange(G, len(y))] += factor / config.prior_offset_sd_m**2
     H = _dense_hessian(lin, n_frames, n_q)
     box = problem.bounds()
     lo, hi = box["q"]
     q = out.q[0]
     held = np.broadcast_to(problem.held[0], q.shape)
-    free_q = ~held & (q > lo + 1e-9) & (q < hi - 1e-9)
-    free_y = (y > np.r_[box["scales"][0], box["offsets"][0]] + 1e-9) & (y < np.r_[box["scales"][1], box["offsets"][1]]
-                                                                         - 1e-9)
-    free = np.r_[free_q.ravel(), free_y]
+    at_bound = ~held & ((q <= lo + 1e-9) | (q >= hi - 1e-9))
+    y_lo, y_hi = np.r_[box["scales"][0], box["offsets"][0]], np.r_[box["scales"][1], box["offsets"][1]]
+    at_bound_y = (y <= y_lo + 1e-9) | (y >= y_hi - 1e-9)
+    free = np.r_[~held.ravel(), np.ones(len(y), bool)]  # at a bound: free in the Hessian, NaN reported
+    free_q, free_y = ~held & ~at_bound, ~at_bound_y
     assert free_q.sum() > 0.8 * q.size  # the comparison covers most coordinates
-    factor = uncertainty.residual_variance_px2 / problem.n_observations
     dense = np.zeros_like(H)
     dense[np.ix_(free, free)] = factor * np.linalg.inv(H[np.ix_(free, free)])
 
@@ -64,7 +76,6 @@ def test_selected_inversion_matches_the_dense_inverse(right_model, n_frames):
         expected = dense[f * n_q:(f + 1) * n_q, n_frames * n_q:]
         ok = free_q[f][:, None] & free_y[None, :]
         np.testing.assert_allclose(cross[f][ok], expected[ok], rtol=1e-6, atol=1e-14)
-    at_bound = ~held & ~free_q
     assert np.isnan(uncertainty.coordinate_sd[0][at_bound]).all()
     assert (uncertainty.coordinate_sd[0][held] == 0).all()
 
@@ -103,7 +114,11 @@ def test_the_distal_gauge_is_named(right_model):
     dip = [p for p in pairs if p.startswith("dip2_flex vs ")]
     assert len(dip) == 1 and "offset[index_tip][1]" in dip[0], pairs
     assert float(dip[0].rsplit("R^2", 1)[1]) >= 0.81
-    # the weakly determined angle is the uncertain one: its sd well above the PIP's
+    # the gauge leaves the DIP angle as uncertain as the fingertip marker's offset across the
+    # flexion plane (the prior's sd) over the distal phalanx's length L: sd ~ prior sd / L
     sd = uncertainty.coordinate_sd[0]
-    dip, pip = right_model.coordinate_names.index("dip2_flex"), right_model.coordinate_names.index("pip2_flex")
-    assert np.nanmedian(sd[:, dip]) > 1.5 * np.nanmedian(sd[:, pip])
+    dip = right_model.coordinate_names.index("dip2_flex")
+    ends = right_model.marker_kinematics(out.q[0][:1], out.scales, out.offsets, markers=["index_dip", "index_tip"],
+                                         with_jacobians=False).positions[0]
+    length = np.linalg.norm(ends[1] - ends[0])
+    assert np.nanmedian(sd[:, dip]) == pytest.approx(problem.config.prior_offset_sd_m / length, rel=0.25)

@@ -1,0 +1,43 @@
+"""The end-to-end standard deviations are calibrated: on synthetic recordings with Gaussian pixel
+noise only, the 95 % intervals contain the true joint angles about 95 % of the time, across
+participants, rigs and noise draws."""
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from drakehand import synthetic as syn
+from drakehand.end_to_end.lm_solver import solve_lm
+from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+from drakehand.end_to_end.uncertainty import laplace_covariance
+
+NOISE_ONLY = syn.KeypointNoise(pixel_sigma=2.0, confidence_sd=0.0, occluded_displacement_probability=0.0,
+                               finger_swap_probability=0.0, hand_swap_probability=0.0, dropout_probability=0.0)
+
+
+def test_the_95_percent_intervals_cover_the_true_angles(right_model):
+    model = right_model
+    groups = {g: model.coordinates_in(g) for g in model.coordinate_groups}
+    inside = {g: [] for g in groups}
+    scales_inside = []
+    for seed in range(100, 105):
+        rig = syn.make_rig(seed=seed)
+        participant = syn.make_participant(model, "P01", seed=seed)
+        rec = syn.simulate_recording(model, rig, participant, "asl_l", duration=2.0, repetitions=1,
+                                     noise=NOISE_ONLY, seed=seed)
+        problem = EndToEndProblem(model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+        with threadpool_limits(limits=1):
+            outcome = solve_lm(problem, [rec.coordinates], participant.scales, participant.offsets)
+            uncertainty = laplace_covariance(problem, outcome)
+        sd = uncertainty.coordinate_sd[0]
+        z = np.abs(outcome.q[0] - rec.coordinates) / sd
+        for g, columns in groups.items():
+            known = np.isfinite(z[:, columns]) & (sd[:, columns] > 0)
+            inside[g] += (z[:, columns][known] <= 1.96).tolist()
+        scales_inside += (np.abs(outcome.scales - participant.scales) <= 1.96 * uncertainty.scale_sd).tolist()
+    pooled = np.concatenate([inside[g] for g in groups])
+    assert len(pooled) > 5 * 60 * 25
+    assert 0.90 <= pooled.mean() <= 0.98, {g: np.mean(v) for g, v in inside.items()}
+    for g, values in inside.items():  # per group, fewer independent draws (the distal gauge: one per recording)
+        assert 0.80 <= np.mean(values) <= 1.0, (g, np.mean(values))
+    # the scales: measured 0.88 on 8 seeds (the priors' pull on the largest scales is not in the intervals)
+    assert np.mean(scales_inside) >= 0.75
