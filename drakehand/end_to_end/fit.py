@@ -15,7 +15,7 @@ from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import solve_with_program
 from drakehand.end_to_end.program_solver import solve_with_augmented_lagrangian
-from drakehand.end_to_end.uncertainty import laplace_covariance, strong_correlations
+from drakehand.end_to_end.uncertainty import laplace_covariance, prior_dominated_directions, strong_correlations
 from drakehand.health import HealthConfig, SolverVerdict, plausibility_warnings, recording_fit, with_warnings
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
@@ -130,6 +130,12 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                 messages.append(f"{len(traded)} parameters the keypoints barely tell apart from others "
                                 "(|correlation| or multiple correlation >= 0.9): "
                                 + ", ".join(traded[:5]) + (", ..." if len(traded) > 5 else ""))
+            left = prior_dominated_directions(uncertainty, problem)
+            if left:
+                messages.append(f"{len(left)} directions of the scales and offsets left to the priors (at least half "
+                                "the prior's variance remains): " + "; ".join(f"{text} ({fraction:.2f})"
+                                                                              for fraction, text in left[:5])
+                                + ("; ..." if len(left) > 5 else ""))
     verdict = SolverVerdict.from_history(outcome.converged, f"{config.solver}: {outcome.message}",
                                          outcome.history, health)
     fits = []

@@ -40,6 +40,7 @@ from scipy.linalg import cho_solve
 from drakehand.end_to_end.lm_solver import _block_cholesky_backward, _linearize, _StepSystem, _trsolve
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
+from drakehand.model.anthropometry import ratio_prior_rows
 
 
 @dataclass
@@ -219,6 +220,54 @@ def strong_correlations(uncertainty: EndToEndUncertainty, coordinate_names, scal
             found.append((np.sqrt(r2[i]), f"{coordinate_names[i]} vs " + ", ".join(shared_names[j] for j in top)
                           + f": R^2 {r2[i]:.2f}"))
     return [text for _, text in sorted(found, key=lambda t: -t[0])]
+
+
+def prior_dominated_directions(uncertainty: EndToEndUncertainty, problem: EndToEndProblem, *,
+                               threshold: float = 0.5, components: int = 3) -> list[tuple[float, str]]:
+    """The directions of the scales and the observed markers' offsets the keypoints leave to the
+    priors, by name, most prior-dominated first: the generalised eigenvectors v of the
+    covariance C against the priors' covariance P (C v = lambda P v) with lambda >= ``threshold``,
+    lambda the fraction of the prior's variance left after the data (1: the keypoints say
+    nothing about it). Each is named by its largest components in units of the prior's standard
+    deviation: (0.99, "offset[index_tip][1] +0.97, offset[index_dip][1] -0.21").
+
+    The priors are those the standard deviations use: offsets at ``prior_offset_sd_m``, scales
+    at ``prior_scale_sd`` with the ratio priors (``EndToEndConfig``).
+    """
+    model, c = problem.model, problem.config
+    G = model.n_scale_groups
+    names = [f"scale[{g}]" for g in model.scale_group_names] + [
+        f"offset[{m}][{i}]" for m in model.marker_names for i in range(3)]
+    precision = np.zeros((len(names), len(names)))
+    if c.scale_prior_weight:
+        precision[:G, :G] += np.eye(G) / c.prior_scale_sd**2
+    if c.ratio_prior_weight and c.ratio_priors:
+        ratio_A, _ = ratio_prior_rows(model, c.ratio_priors)
+        precision[:G, :G] += ratio_A.T @ ratio_A
+    if c.offset_prior_weight:
+        precision[np.arange(G, len(names)), np.arange(G, len(names))] = 1.0 / c.prior_offset_sd_m**2
+    C = uncertainty.shared_covariance
+    observed = np.zeros(len(names), bool)
+    observed[:G] = True
+    observed[(G + 3 * np.asarray(problem.marker_index)[:, None] + np.arange(3)).ravel()] = True
+    keep = observed & problem.fitted_shared & np.isfinite(np.diag(C)) & (np.diag(C) > 0)
+    keep &= np.diag(precision) > 0
+    keep = np.flatnonzero(keep)
+    if not len(keep):
+        return []
+    L = np.linalg.cholesky(precision[np.ix_(keep, keep)])
+    fraction, U = np.linalg.eigh(L.T @ C[np.ix_(keep, keep)] @ L)
+    prior_sd = np.sqrt(np.diag(np.linalg.inv(precision[np.ix_(keep, keep)])))
+    found = []
+    for k in np.argsort(-fraction):
+        if fraction[k] < threshold:
+            break
+        v = np.linalg.solve(L.T, U[:, k]) / prior_sd  # the direction in units of the prior's sd
+        v /= np.abs(v).max()
+        top = np.argsort(-np.abs(v))[:components]
+        found.append((float(fraction[k]), ", ".join(f"{names[keep[j]]} {v[j]:+.2f}" for j in top
+                                                    if abs(v[j]) >= 0.1)))
+    return found
 
 
 def _selected_inverse_diagonal(L: list, C: list) -> np.ndarray:

@@ -122,3 +122,25 @@ def test_the_distal_gauge_is_named(right_model):
                                          with_jacobians=False).positions[0]
     length = np.linalg.norm(ends[1] - ends[0])
     assert np.nanmedian(sd[:, dip]) == pytest.approx(problem.config.prior_offset_sd_m / length, rel=0.25)
+
+
+def test_the_directions_left_to_the_priors_are_the_gauges(right_model):
+    """Generalised eigen-directions of the shared covariance against the priors': the fingertips'
+    offsets across their flexion planes (body y) trade exactly with the DIP / IP angles, so the
+    keypoints leave all of their prior variance; a knuckle's offset, seen from every camera
+    with no joint to trade with, keeps little of it."""
+    from drakehand.end_to_end.uncertainty import prior_dominated_directions
+
+    rig = syn.make_rig(seed=5)
+    participant = syn.make_participant(right_model, "P01", seed=5)
+    rec = syn.simulate_recording(right_model, rig, participant, "asl_l", duration=2.0, repetitions=1, seed=5)
+    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+    out = solve_lm(problem, [rec.coordinates], participant.scales, participant.offsets)
+    uncertainty = laplace_covariance(problem, out)
+    directions = prior_dominated_directions(uncertainty, problem, threshold=0.0, components=1)
+    fractions = np.array([f for f, _ in directions])
+    assert np.all((fractions > 0) & (fractions <= 1 + 1e-9))
+    named = {text.split(" ")[0]: f for f, text in directions}
+    for finger in ("thumb", "index", "middle", "ring", "little"):
+        assert named.get(f"offset[{finger}_tip][1]", 0.0) > 0.95, directions[:8]
+    assert max(f for f, text in directions if text.startswith("offset[middle_mcp]")) < 0.5
