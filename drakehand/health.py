@@ -334,3 +334,18 @@ def _frame_ranges(mask: np.ndarray, most: int = 4) -> str:
         return ""
     text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:most])
     return f" (frames {text}{', ...' if len(runs) > most else ''})"
+
+
+def with_standard_deviations(model: ArmHandModel, fit: RecordingFit, sd: np.ndarray, health: HealthConfig):
+    """``fit`` with its coordinates' standard deviations (F, n_coordinates; NaN in untrusted
+    frames) and the per-frame count of rotations above ``health.max_coordinate_sd_deg``; and the
+    rotations above it in more than ``health.warn_flagged_fraction`` of the trusted frames."""
+    sd = np.where(fit.frame_ok[:, None], sd, np.nan)
+    with np.errstate(invalid="ignore"):
+        above = (np.degrees(sd) > health.max_coordinate_sd_deg) & ~model.is_translation
+    trusted = max(int(fit.frame_ok.sum()), 1)
+    uncertain = [model.coordinate_names[i] for i in np.flatnonzero(above.sum(axis=0) > health.warn_flagged_fraction
+                                                                   * trusted)]
+    fit = replace(fit, coordinate_sd=sd,
+                              diagnostics={**fit.diagnostics, "n_uncertain_coordinates": above.sum(axis=1)})
+    return fit, uncertain

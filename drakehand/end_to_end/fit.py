@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import TYPE_CHECKING, Mapping
 
@@ -16,7 +15,14 @@ from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import solve_with_program
 from drakehand.end_to_end.program_solver import solve_with_augmented_lagrangian
 from drakehand.end_to_end.uncertainty import laplace_covariance, prior_dominated_directions, strong_correlations
-from drakehand.health import HealthConfig, SolverVerdict, plausibility_warnings, recording_fit, with_warnings
+from drakehand.health import (
+    HealthConfig,
+    SolverVerdict,
+    plausibility_warnings,
+    recording_fit,
+    with_standard_deviations,
+    with_warnings,
+)
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
 from drakehand.model.chirality import hand_chirality
@@ -148,7 +154,7 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                             held=[model.coordinate_names[i] for i in np.flatnonzero(problem.held[r])],
                             diagnostics={**screening[rec.name], "frame_cost": frame_cost})
         if uncertainty is not None:
-            fit, uncertain = _with_standard_deviations(model, fit, uncertainty.coordinate_sd[r], health)
+            fit, uncertain = with_standard_deviations(model, fit, uncertainty.coordinate_sd[r], health)
             if uncertain:
                 messages.append(f"{rec.name}: standard deviation above {health.max_coordinate_sd_deg:g} deg in more "
                                 f"than {100 * health.warn_flagged_fraction:g} % of the frames: {', '.join(uncertain)}")
@@ -167,21 +173,6 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                           recordings=tuple(fits), report=report,
                           scale_sd=None if uncertainty is None else uncertainty.scale_sd,
                           offset_sd=None if uncertainty is None else uncertainty.offset_sd)
-
-
-def _with_standard_deviations(model: ArmHandModel, fit, sd: np.ndarray, health: HealthConfig):
-    """``fit`` with its coordinates' standard deviations (F, n_coordinates; NaN in untrusted
-    frames) and the per-frame count of rotations above ``health.max_coordinate_sd_deg``; and the
-    rotations above it in more than ``health.warn_flagged_fraction`` of the trusted frames."""
-    sd = np.where(fit.frame_ok[:, None], sd, np.nan)
-    with np.errstate(invalid="ignore"):
-        above = (np.degrees(sd) > health.max_coordinate_sd_deg) & ~model.is_translation
-    trusted = max(int(fit.frame_ok.sum()), 1)
-    uncertain = [model.coordinate_names[i] for i in np.flatnonzero(above.sum(axis=0) > health.warn_flagged_fraction
-                                                                   * trusted)]
-    fit = dataclasses.replace(fit, coordinate_sd=sd,
-                              diagnostics={**fit.diagnostics, "n_uncertain_coordinates": above.sum(axis=1)})
-    return fit, uncertain
 
 
 def _problem(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],

@@ -15,7 +15,14 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand.camera import CameraRig
-from drakehand.health import HealthConfig, SolverVerdict, plausibility_warnings, recording_fit, with_warnings
+from drakehand.health import (
+    HealthConfig,
+    SolverVerdict,
+    plausibility_warnings,
+    recording_fit,
+    with_standard_deviations,
+    with_warnings,
+)
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
 from drakehand.model.chirality import hand_chirality
@@ -27,19 +34,29 @@ from drakehand.two_stage.filtering import FilterConfig, filter_trajectories
 from drakehand.two_stage.inverse_kinematics import IKConfig, initial_pose, marker_weight_vector, solve_ik
 from drakehand.two_stage.scaling import ScalingConfig, fit_scales
 from drakehand.two_stage.triangulation import Triangulation, TriangulationConfig, triangulate
+from drakehand.two_stage.uncertainty import ik_coordinate_covariance, triangulation_covariance
 
 
 @dataclass(frozen=True)
 class TwoStageConfig:
     """The sections of the two-stage method, each with its own defaults; ``undo_side_swaps``: with
     two arms, undo a camera's left-right label swaps against a first triangulation
-    (``drakehand.side_assignment``) and triangulate again."""
+    (``drakehand.side_assignment``) and triangulate again; ``uncertainty``: every coordinate's
+    standard deviation per frame, from the triangulated points' covariance through the IK
+    (``drakehand.two_stage.uncertainty``), with ``marker_spread_m`` the spread of where a model
+    marker sits relative to its keypoint (m per axis)."""
 
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
     scaling: ScalingConfig = field(default_factory=ScalingConfig)
     ik: IKConfig = field(default_factory=IKConfig)
     undo_side_swaps: bool = True
+    uncertainty: bool = True
+    marker_spread_m: float = 0.003
+
+    def __post_init__(self):
+        if not self.marker_spread_m >= 0:
+            raise ValueError(f"marker_spread_m: expected >= 0, got {self.marker_spread_m}")
 
 
 @dataclass(frozen=True)
@@ -158,6 +175,15 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
                     "iterations": solution.iterations,
                     "triangulation_error_px": mean_over_keypoints(
                         triangulations[name].reprojection_error_px[None])})
+            if config.uncertainty:
+                target_cov, _ = triangulation_covariance(rig, keypoints, triangulations[name],
+                                                         weight_by_confidence=config.triangulation.weight_by_confidence)
+                cov = ik_coordinate_covariance(model, solution.q, targets[name], target_cov, marker_names, scales,
+                                               offsets, marker_weight_vector(model, marker_names,
+                                                                             config.ik.marker_weights),
+                                               held[name], marker_spread_m=config.marker_spread_m)
+                with np.errstate(invalid="ignore"):
+                    fit, _ = with_standard_deviations(model, fit, np.sqrt(np.einsum("fii->fi", cov)), health)
             fits.append(with_warnings(fit, plausibility_warnings(
                 model, fit, scales, scale_bounds, config=health,
                 chirality=[hand_chirality(model, targets[name], marker_names, side) for side in model.sides])))

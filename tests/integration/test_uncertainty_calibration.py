@@ -41,3 +41,34 @@ def test_the_95_percent_intervals_cover_the_true_angles(right_model):
         assert 0.80 <= np.mean(values) <= 1.0, (g, np.mean(values))
     # the scales: measured 0.88 on 8 seeds (the priors' pull on the largest scales is not in the intervals)
     assert np.mean(scales_inside) >= 0.75
+
+
+def test_the_two_stage_intervals_cover_the_true_angles(right_model):
+    """Triangulation covariance from the cameras' geometry and the views' spread, through the IK's
+    sandwich: with the true scales and offsets and no filtering (the parts the propagation leaves
+    out), the 95 % intervals cover the true angles about 95 % of the time."""
+    from drakehand.two_stage import fit_two_stage
+    from drakehand.two_stage.filtering import FilterConfig
+    from drakehand.two_stage.pipeline import TwoStageConfig
+
+    model = right_model
+    config = TwoStageConfig(marker_spread_m=0.0, filter=FilterConfig(median_window=1, lowpass_hz=None))
+    groups = {g: model.coordinates_in(g) for g in model.coordinate_groups}
+    inside = {g: [] for g in groups}
+    for seed in range(100, 103):
+        rig = syn.make_rig(seed=seed)
+        participant = syn.make_participant(model, "P01", seed=seed)
+        rec = syn.simulate_recording(model, rig, participant, "asl_l", duration=2.0, repetitions=1,
+                                     noise=NOISE_ONLY, seed=seed)
+        fit = fit_two_stage(model, rig, {rec.name: rec.keypoints}, config, scales=participant.scales,
+                            offsets=participant.offsets).recordings[0]
+        sd = fit.coordinate_sd
+        z = np.abs(fit.coordinates - rec.coordinates) / sd
+        for g, columns in groups.items():
+            known = np.isfinite(z[:, columns]) & (sd[:, columns] > 0)
+            inside[g] += (z[:, columns][known] <= 1.96).tolist()
+    pooled = np.concatenate([inside[g] for g in groups])
+    assert len(pooled) > 3 * 60 * 25
+    assert 0.92 <= pooled.mean() <= 0.98, {g: np.mean(v) for g, v in inside.items()}
+    for g, values in inside.items():
+        assert 0.88 <= np.mean(values) <= 0.99, (g, np.mean(values))

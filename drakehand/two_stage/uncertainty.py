@@ -1,0 +1,111 @@
+"""Uncertainty of the two-stage reconstruction, stage by stage, linearised.
+
+Triangulation: a point X seen by the cameras c it rests on, with pixel noise of variance sigma^2
+per image coordinate (confidences w_c as precision multipliers), has the covariance
+    Sigma_X = sigma^2 (sum_c w_c J_c^T J_c)^-1,   J_c = d uv_c / d X (2, 3),
+sigma^2 estimated per keypoint from its used views' reprojection errors, sum w |e|^2 / (2 n - 3 p)
+over the recording (n views, p points), so a keypoint the detector places loosely (a fingertip
+against a knuckle) gets its own spread.
+
+Inverse kinematics: q minimises sum_m v_m |p_m(q) - t_m|^2 (IK weights v_m, not inverse
+covariances), so linearised at the solution, with A_m = d p_m / d q (3, n_q),
+    cov(q) = N^-1 (sum_m v_m^2 A_m^T (Sigma_t_m + s^2 I) A_m) N^-1,   N = sum_m v_m A_m^T A_m
+(a sandwich), where s is the spread of where a model marker sits relative to its keypoint (the
+end-to-end fit's ``prior_offset_sd_m``; the two-stage fit does not estimate the offsets per
+marker) and Sigma_t the target's triangulation covariance.
+
+Left out, each an approximation named: the filter's smoothing (the covariance is the unfiltered
+points'; the median filter and low-pass only reduce the noise), gap-filled targets (they take the
+keypoint's median covariance over the recording), the scales' uncertainty and the correlation of
+the targets between frames. Coordinates held by the fit have standard deviation 0; those at a joint
+limit NaN (the linearisation does not hold there).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from drakehand.camera import CameraRig
+from drakehand.keypoints import Keypoints2D
+from drakehand.model import ArmHandModel
+from drakehand.two_stage.triangulation import Triangulation
+
+
+def triangulation_covariance(rig: CameraRig, keypoints: Keypoints2D, triangulation: Triangulation, *,
+                             weight_by_confidence: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Per point (F, K, 3, 3) covariance (m^2; NaN where not triangulated) and per keypoint
+    (K,) the pixel noise variance sigma^2 (px^2 per image coordinate, per unit weight)."""
+    points = triangulation.points  # (F, K, 3)
+    used = triangulation.cameras_used  # (C, F, K)
+    weight = keypoints.confidence if weight_by_confidence else np.ones_like(keypoints.confidence)
+    weight = np.where(used, weight, 0.0)
+    valid = np.isfinite(points).all(axis=-1)
+    safe = np.where(valid[..., None], points, 0.0)
+    _, J = rig.project_with_jacobian(safe)  # (C, F, K, 2, 3)
+    information = np.einsum("cfkai,cfkaj->fkij", J, weight[..., None, None] * J)
+    error = np.where(used, triangulation.camera_error_px, 0.0)
+    squares = (weight * error**2).sum(axis=(0, 1))
+    n_views = used.sum(axis=(0, 1))
+    n_points = valid.sum(axis=0)
+    dof = 2 * n_views - 3 * n_points
+    sigma2 = np.where(dof > 0, squares / np.maximum(dof, 1), np.nan)
+    covariance = np.full(points.shape + (3,), np.nan)
+    ok = valid & (used.sum(axis=0) >= 2) & np.isfinite(np.broadcast_to(sigma2, valid.shape))
+    inverse, rank_ok = _inverse(information[ok])
+    covariance[ok] = np.where(rank_ok[:, None, None], inverse, np.nan) * np.broadcast_to(
+        sigma2, valid.shape)[ok][:, None, None]
+    return covariance, sigma2
+
+
+def _inverse(S: np.ndarray, rcond: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+    """Inverses of symmetric positive semi-definite matrices (B, n, n) by their eigenvalues, and
+    (B,) False where one is singular (an eigenvalue below rcond x the largest)."""
+    w, U = np.linalg.eigh(S)
+    top = np.maximum(w[:, -1:], 1e-300)
+    regular = w[:, 0] > rcond * top[:, 0]
+    inverse = np.einsum("bij,bj,bkj->bik", U, np.where(w > rcond * top, 1.0 / np.where(w > 0, w, 1.0), 0.0), U)
+    return inverse, regular
+
+
+def ik_coordinate_covariance(model: ArmHandModel, q: np.ndarray, targets: np.ndarray, target_covariance: np.ndarray,
+                             marker_names, scales: np.ndarray, offsets: np.ndarray, marker_weights: np.ndarray,
+                             held: np.ndarray, *, marker_spread_m: float) -> np.ndarray:
+    """Per frame (F, n_coordinates, n_coordinates) covariance of the IK solution q (F, n_q) from
+    targets (F, K, 3) with covariances (F, K, 3, 3) (NaN: gap-filled, the keypoint's median is
+    used); ``held`` (n_q,) coordinates fixed by the fit; NaN in frames that were not solved and
+    for coordinates at a joint limit."""
+    F, n_q = q.shape
+    solved = np.isfinite(q).all(axis=1)
+    out = np.full((F, n_q, n_q), np.nan)
+    if not solved.any():
+        return out
+    observed = np.isfinite(targets).all(axis=-1) & solved[:, None]  # (F, K)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a keypoint never triangulated: all NaN
+        median = np.nanmedian(target_covariance, axis=0)  # (K, 3, 3)
+    median = np.where(np.isfinite(median), median, 0.0)
+    covariance = np.where(np.isfinite(target_covariance), target_covariance, median[None])
+    covariance = covariance + marker_spread_m**2 * np.eye(3)
+    kin = model.marker_kinematics(q[solved], scales, offsets, markers=list(marker_names))
+    A = kin.d_coordinates  # (B, K, 3, n_q)
+    v = np.where(observed[solved], marker_weights[None, :], 0.0)  # (B, K)
+    at_limit = (q[solved] <= model.lower_limits + 1e-9) | (q[solved] >= model.upper_limits - 1e-9)
+    free = ~np.broadcast_to(np.asarray(held, bool), at_limit.shape)
+    A = A * free[:, None, None, :]
+    N = np.einsum("bkai,bkaj->bij", A, v[:, :, None, None] * A)
+    meat = np.einsum("bkai,bkaj->bij", A, (v**2)[:, :, None, None] * (covariance[solved] @ A))
+    N = N + np.eye(n_q) * ~free[:, :, None]  # held coordinates: identity rows, zero variance below
+    N_inv, _ = _inverse(N)
+    cov = N_inv @ meat @ N_inv
+    cov = cov * (free[:, :, None] & free[:, None, :])
+    # coordinates no observed marker in the frame moves (or only together with others: the
+    # pseudo-inverse leaves their direction out): no estimate
+    unseen = free & (np.einsum("bii->bi", N_inv @ N) < 0.99)  # partly in N's null space
+    cov = np.where(unseen[:, :, None] | unseen[:, None, :], np.nan, cov)
+    limit = free & at_limit
+    cov = np.where(limit[:, :, None] | limit[:, None, :], np.nan, cov)
+    cov = np.where(np.asarray(held, bool)[None, :, None] & np.asarray(held, bool)[None, None, :], 0.0, cov)
+    out[solved] = cov
+    return out
