@@ -120,7 +120,9 @@ def angle_differences(model: ArmHandModel, a: Reconstruction, b: Reconstruction)
 def errors_against_truth(model: ArmHandModel, result: Reconstruction,
                          truth: Mapping[str, np.ndarray]) -> pd.DataFrame:
     """Per recording and joint: MAE and RMSE (deg; m for translations) against true coordinates
-    (name -> (F, n_coordinates) rad / m), over frames the method solved."""
+    (name -> (F, n_coordinates) rad / m), over frames the method solved; where the fit has
+    standard deviations, their median (``median_sd``, the same units) and the fraction of the
+    frames with one whose 95 % interval contains the truth (``coverage_95``; NaN without)."""
     _check_coordinates(model, result)
     rows = []
     for fit in result.recordings:
@@ -129,13 +131,36 @@ def errors_against_truth(model: ArmHandModel, result: Reconstruction,
         ok = fit.frame_ok & np.isfinite(fit.coordinates).all(1)
         error = (model.to_display_units(fit.coordinates[ok])
                  - model.to_display_units(np.asarray(truth[fit.name])[ok]))
+        sd = (np.full_like(error, np.nan) if fit.coordinate_sd is None
+              else np.abs(model.to_display_units(np.asarray(fit.coordinate_sd)[ok])))
         for i in range(model.n_coordinates):
             e = error[:, i]
+            known = np.isfinite(sd[:, i]) & (sd[:, i] > 0)
             rows.append(dict(recording=fit.name, method=result.method, participant=result.participant,
                              **_joint_columns(model, i, fit),
                              mae=float(np.abs(e).mean()) if e.size else np.nan,
-                             rmse=float(np.sqrt(np.mean(e**2))) if e.size else np.nan))
+                             rmse=float(np.sqrt(np.mean(e**2))) if e.size else np.nan,
+                             median_sd=float(np.median(sd[known, i])) if known.any() else np.nan,
+                             coverage_95=float(np.mean(np.abs(e[known]) <= 1.96 * sd[known, i]))
+                             if known.any() else np.nan,
+                             n_with_sd=int(known.sum())))
     return pd.DataFrame(rows)
+
+
+def coverage_by_group(errors: pd.DataFrame) -> pd.DataFrame:
+    """Per method and joint group (rotations the fits did not hold): the fraction of frames whose
+    95 % interval contains the true angle, over every recording of ``errors_against_truth``, and
+    the median standard deviation (deg)."""
+    if errors.empty or "coverage_95" not in errors:
+        return pd.DataFrame()
+    e = errors[(errors["unit"] == "deg") & ~errors["held"].astype(bool) & (errors["n_with_sd"] > 0)]
+    if e.empty:
+        return pd.DataFrame()
+    e = e.assign(inside=e["coverage_95"] * e["n_with_sd"])
+    out = e.groupby(["method", "group"], as_index=False).agg(inside=("inside", "sum"), n=("n_with_sd", "sum"),
+                                                             median_sd_deg=("median_sd", "median"))
+    out["coverage_95"] = out["inside"] / out["n"]
+    return out[["method", "group", "coverage_95", "median_sd_deg", "n"]]
 
 
 def marker_errors_against_truth(model: ArmHandModel, result: Reconstruction,

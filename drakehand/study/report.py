@@ -84,6 +84,7 @@ def compute_tables(manifest: StudyManifest, out: Path, status: dict | None = Non
                 model, available["end_to_end"], available["two_stage"]))
     out_tables = {k: pd.concat(v, ignore_index=True) if v else pd.DataFrame() for k, v in tables.items()}
     out_tables["convergence"] = convergence
+    out_tables["coverage"] = metrics.coverage_by_group(out_tables["errors_vs_truth"])
     for key in ("pck", "reprojection", "differences", "errors_vs_truth", "extension", "convergence"):
         table = out_tables[key]
         if not table.empty and "recording" in table:
@@ -180,7 +181,7 @@ def make_figures(model: ArmHandModel, manifest: StudyManifest, out: Path,
         return figures
     for name, draw in (("difference_map", _difference_map), ("asl_b_traces", _asl_b_traces),
                        ("object_task_traces", _object_task_traces), ("pck_by_task", _pck_by_task),
-                       ("error_vs_truth", _error_vs_truth)):
+                       ("error_vs_truth", _error_vs_truth), ("uncertainty_bands", _uncertainty_bands)):
         fig = draw(model, manifest, out, tables)
         if fig is not None:
             figures[name] = _save(fig, out / "figures" / f"{name}.png")
@@ -327,6 +328,41 @@ def _object_task_traces(model, manifest, out, tables):
     return fig
 
 
+BAND_JOINTS = ("elbow_flexion", "mcp2_flex", "pip2_flex", "dip2_flex")
+
+
+def _uncertainty_bands(model, manifest, out, tables):
+    """One recording (the first object task's, else the first) through both methods, with each
+    coordinate's 95 % interval per frame (+-1.96 standard deviations) where the fit has them."""
+    joints = [model.coordinate_name(model.sides[0], j) for j in BAND_JOINTS if j in model.coordinate_base_names]
+    results = load_results(manifest, out)
+    entries = sorted(manifest.recordings, key=lambda e: e.paradigm != "object")
+    for entry in entries:
+        fits = {m: r for m, by in results.items() if entry.participant in by
+                for r in by[entry.participant].recordings if r.name == entry.name}
+        if joints and any(f.coordinate_sd is not None for f in fits.values()):
+            break
+    else:
+        return None
+    fig = _figure((10, 2.2 * len(joints)))
+    axes = np.atleast_1d(fig.subplots(len(joints), 1, sharex=True))
+    for method, fit in fits.items():
+        for ax, joint in zip(axes, joints):
+            i = model.coordinate_names.index(joint)
+            value = np.degrees(np.where(fit.frame_ok, fit.coordinates[:, i], np.nan))
+            ax.plot(fit.times, value, color=COLORS[method], lw=1.2, label=LABELS[method])
+            if fit.coordinate_sd is not None:
+                half = 1.96 * np.degrees(fit.coordinate_sd[:, i])
+                ax.fill_between(fit.times, value - half, value + half, color=COLORS[method], alpha=0.2, lw=0)
+            ax.set_title(joint, fontsize=9)
+            ax.set_ylabel("deg")
+    axes[0].legend(fontsize=8)
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle(f"{entry.name}: joint angles with their 95 % intervals")
+    fig.tight_layout()
+    return fig
+
+
 def _pck_by_task(model, manifest, out, tables):
     if tables["pck"].empty:
         return None
@@ -420,12 +456,14 @@ def write_html(manifest, out: Path, tables, statistics, figures, problems=()) ->
         parts.append(f'<figure><img src="{path.relative_to(out).as_posix()}" alt="{name}">'
                      f"<figcaption>{name.replace('_', ' ')}</figcaption></figure>")
     for key, title in (("errors_vs_truth", "Error against ground truth"),
+                       ("coverage", "How often the 95 % intervals contain the true angle"),
                        ("reprojection", "Reprojection error"), ("extension", "ASL-B extension")):
-        if not tables[key].empty:
+        if key in tables and not tables[key].empty:
             parts.append(f"<h2>{title}</h2>")
             df = tables[key]
             if key == "errors_vs_truth":
-                df = df.groupby(["method", "joint"], as_index=False)[["mae", "rmse"]].mean()
+                df = df.groupby(["method", "joint"], as_index=False)[
+                    [c for c in ("mae", "rmse", "median_sd", "coverage_95") if c in df]].mean()
             parts.append(table_html(df))
     parts.append("<p>Tables (CSV, Parquet) in <code>tables/</code>, statistics in <code>stats/</code>.</p>")
     page = ("<!doctype html><html><head><meta charset='utf-8'><title>drakehand report</title>"

@@ -115,6 +115,33 @@ def test_errors_against_truth_mae_and_rmse(right_model):
     assert table.loc["pro_sup", "mae"] == 0.0
 
 
+def test_the_coverage_of_the_intervals_is_counted_per_frame_and_group(right_model):
+    """Errors of 1, -1, 3 deg against standard deviations of 0.6, 0.4, 2 deg: the 95 % intervals
+    (+-1.96 sd: 1.18, 0.78, 3.92 deg) hold the truth in frames 0 and 2; the group pools frames."""
+    model = right_model
+    truth = np.tile(model.neutral_coordinates(), (3, 1))
+    q = truth.copy()
+    i, j = model.coordinate_index("elbow_flexion"), model.coordinate_index("pro_sup")
+    q[:, i] += np.radians([1.0, -1.0, 3.0])
+    sd = np.zeros_like(q)
+    sd[:, i] = np.radians([0.6, 0.4, 2.0])
+    sd[:, j] = np.radians([1.0, 1.0, np.nan])  # no error: covered where known
+    f = RecordingFit("rec", np.arange(3) / 30.0, q, model.coordinate_names, np.ones(3, bool), status="converged",
+                     coordinate_sd=sd)
+    table = metrics.errors_against_truth(model, reconstruction(model, [f]), {"rec": truth})
+    by_joint = table.set_index("joint")
+    assert by_joint.loc["elbow_flexion", "coverage_95"] == pytest.approx(2 / 3)
+    assert by_joint.loc["elbow_flexion", "median_sd"] == pytest.approx(0.6)
+    assert by_joint.loc["pro_sup", "coverage_95"] == 1.0 and by_joint.loc["pro_sup", "n_with_sd"] == 2
+    assert np.isnan(by_joint.loc["mcp2_flex", "coverage_95"])  # sd 0: held, no interval
+    groups = metrics.coverage_by_group(table).set_index("group")
+    arm = model.coordinate_group_of[i]
+    assert model.coordinate_group_of[j] == arm
+    assert groups.loc[arm, "coverage_95"] == pytest.approx(4 / 5) and groups.loc[arm, "n"] == 5
+    no_sd = metrics.errors_against_truth(model, reconstruction(model, [fit(model, "rec", q)]), {"rec": truth})
+    assert no_sd["coverage_95"].isna().all() and metrics.coverage_by_group(no_sd).empty
+
+
 def test_limit_proximity_leaves_out_the_floating_base(right_model):
     model = right_model
     q = np.tile(model.neutral_coordinates(), (4, 1))
