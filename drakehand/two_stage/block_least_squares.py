@@ -87,6 +87,42 @@ def solve(residuals: FrameResiduals, x0: np.ndarray, x_lower: np.ndarray, x_uppe
                          y_upper, prior, options)
 
 
+def shared_covariance(residuals: FrameResiduals, x: np.ndarray, y: np.ndarray, x_free: np.ndarray,
+                      y_free: np.ndarray, prior: PriorResiduals | None = None) -> tuple[np.ndarray, float]:
+    """The Gauss-Newton covariance of the shared variables at a solution (x (F, n), y (m,)), the
+    per-frame variables marginalised: sigma^2 S^-1 with S = sum_f (Jy^T Jy - Jy^T Jx (Jx^T Jx)^-1
+    Jx^T Jy) + Jp^T Jp (the Schur complement of the normal equations) and sigma^2 = sum |r|^2 /
+    (rows - free variables), the residuals' variance per row (unit weight). ``x_free`` (F, n),
+    ``y_free`` (m,): the variables not held; held ones get variance 0, and a shared direction
+    the residuals and prior leave open NaN. Returns ((m, m) covariance, sigma^2)."""
+    F = len(x)
+    r, Jx, Jy = residuals(x, y, np.arange(F))
+    Jx = Jx * x_free[:, None, :]
+    Jy = Jy * y_free[None, None, :]
+    A = np.einsum("bri,brj->bij", Jx, Jx) + np.eye(x.shape[1]) * ~x_free[:, :, None]
+    C = np.einsum("bri,brj->bij", Jx, Jy)
+    # per-frame directions no residual moves (a coordinate without markers) carry nothing: pseudo-inverse
+    S = np.einsum("bri,brj->ij", Jy, Jy) - np.einsum("bki,bkj->ij", C, np.linalg.pinv(A, hermitian=True) @ C)
+    rows = int(np.count_nonzero(np.any(Jx != 0, axis=2) | np.any(Jy != 0, axis=2)))
+    squares = float(np.sum(r**2))
+    if prior is not None:
+        r_p, J_p = prior(y)
+        J_p = J_p * y_free[None, :]
+        S = S + J_p.T @ J_p
+        rows += len(r_p)
+        squares += float(np.sum(r_p**2))
+    dof = rows - int(x_free.sum() + y_free.sum())
+    sigma2 = squares / dof if dof > 0 else float("nan")
+    S = np.where(y_free[:, None] & y_free[None, :], S, 0.0) + np.diag(~y_free)
+    w, U = np.linalg.eigh(0.5 * (S + S.T))
+    open_ = w <= 1e-10 * max(w.max(), 1e-300)
+    covariance = (U * np.where(open_, 0.0, 1.0 / np.where(open_, 1.0, w))) @ U.T * sigma2
+    weak = np.abs(U[:, open_]).max(axis=1, initial=0.0) > 1e-6
+    covariance[weak, :] = covariance[:, weak] = np.nan
+    covariance[~y_free, :] = covariance[:, ~y_free] = 0.0
+    return covariance, sigma2
+
+
 # -------------------------------------------------------------------------------------------------
 def _free_mask(v, g, lower, upper, tolerance=1e-12):
     """False for variables held at a bound because the gradient pushes them outward."""

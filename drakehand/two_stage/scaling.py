@@ -92,6 +92,11 @@ class ScalingResult:
     n_frames: int
     iterations: int
     converged: bool
+    # (n_scale_groups,) the Gauss-Newton standard deviations (NaN at a bound): the noise's share
+    # only. The fit's biases (the offsets it trades against the scales, the priors) are not in
+    # them: on 8 synthetic participants with pixel noise only their 95 % intervals held the true
+    # scale 54 % of the time, so the reconstruction does not report them
+    scale_sd: np.ndarray | None = None
 
 
 def select_frames(targets_per_recording: Sequence[np.ndarray], n_frames: int, min_markers: int
@@ -228,7 +233,13 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
         robust = np.where(observed, np.minimum(1.0, delta / np.maximum(np.nan_to_num(error), 1e-12)), 1.0)
     scales, offsets = unpack(result.y)
     rms = 1e3 * float(np.sqrt(np.nanmean(error**2))) if np.isfinite(error).any() else float("nan")
-    return ScalingResult(scales.copy(), offsets.copy(), rms, len(picks), iterations, bool(result.converged[0]))
+    # the scales' covariance: Gauss-Newton at the solution (Huber weights kept), poses marginalised
+    covariance, _ = bls.shared_covariance(residuals, result.x, result.y, x_lower < x_upper, y_lower < y_upper,
+                                          prior)
+    at_bound = (result.y[:G] <= y_lower[:G] + 1e-9) | (result.y[:G] >= y_upper[:G] - 1e-9)
+    scale_sd = np.where(at_bound & (y_lower[:G] < y_upper[:G]), np.nan, np.sqrt(np.diag(covariance)[:G]))
+    return ScalingResult(scales.copy(), offsets.copy(), rms, len(picks), iterations, bool(result.converged[0]),
+                         scale_sd)
 
 
 HUBER_ROUNDS = 2  # reweightings of the Huber loss after the first least-squares fit

@@ -79,3 +79,38 @@ def test_shared_parameters_with_prior_match_scipy_on_the_stacked_problem():
     np.testing.assert_allclose(result.y, expected.x[F * n:], atol=1e-6)
     np.testing.assert_allclose(result.x.ravel(), expected.x[:F * n], atol=1e-6)
     assert result.total_cost == pytest.approx(expected.cost, rel=1e-9)
+
+
+def test_the_shared_covariance_is_the_dense_gauss_newton_inverse():
+    """r_f = A_f x_f + B_f y - b_f, prior r_p = P y - c: the covariance of y is sigma^2 times the
+    (y, y) block of the inverse of the stacked J^T J, sigma^2 the residuals' mean square per
+    degree of freedom; a held per-frame variable and a held shared one drop out."""
+    rng = np.random.default_rng(4)
+    F, n, m, R = 5, 3, 2, 6
+    A, B, b = rng.normal(size=(F, R, n)), rng.normal(size=(F, R, m)), rng.normal(size=(F, R))
+    P, c = rng.normal(size=(1, m)), rng.normal(size=1)
+
+    def residuals(x, y, frames):
+        return np.einsum("brn,bn->br", A[frames], x) + B[frames] @ y - b[frames], A[frames], B[frames]
+
+    def prior(y):
+        return P @ y - c, P
+
+    x_free = np.ones((F, n), bool)
+    x_free[2, 1] = False
+    y_free = np.array([True, True])
+    x, y = rng.normal(size=(F, n)), rng.normal(size=m)
+    covariance, sigma2 = bls.shared_covariance(residuals, x, y, x_free, y_free, prior)
+    J = np.zeros((F * R + 1, F * n + m))
+    for f in range(F):
+        J[f * R:(f + 1) * R, f * n:(f + 1) * n] = A[f]
+        J[f * R:(f + 1) * R, F * n:] = B[f]
+    J[F * R:, F * n:] = P
+    keep = np.r_[x_free.ravel(), y_free]
+    r = np.r_[(np.einsum("brn,bn->br", A, x) + B @ y - b).ravel(), P @ y - c]
+    expected_sigma2 = float(r @ r) / (len(r) - keep.sum())
+    dense = np.linalg.inv(J[:, keep].T @ J[:, keep])[-m:, -m:] * expected_sigma2
+    assert sigma2 == pytest.approx(expected_sigma2)
+    np.testing.assert_allclose(covariance, dense, rtol=1e-10)
+    held, _ = bls.shared_covariance(residuals, x, y, x_free, np.array([True, False]), prior)
+    assert held[1, 1] == 0.0 and held[0, 0] < covariance[0, 0]
