@@ -173,6 +173,15 @@ def fit_metrics(model, rig, kp, result, seconds, truth=None, triangulated=None):
                scales=dict(zip(model.scale_group_names, np.round(result.scales, 3).tolist())),
                segments=lengths, joints_at_limit=at_limit, jumps=frame_jumps(model, fit),
                warnings=list(fit.warnings), held=list(fit.held), seconds=seconds)
+    if fit.coordinate_sd is not None:  # median standard deviation per joint group (deg), trusted frames
+        sd = np.degrees(np.where(fit.frame_ok[:, None], fit.coordinate_sd, np.nan))
+        out["median_sd_deg"] = {}
+        for group in model.coordinate_groups:
+            columns = [i for i in model.coordinates_in(group) if not model.is_translation[i]
+                       and model.coordinate_names[i] not in fit.held]
+            values = sd[:, columns][np.isfinite(sd[:, columns])]
+            if values.size:
+                out["median_sd_deg"][group] = round(float(np.median(values)), 2)
     if truth is not None:
         positions = model.marker_kinematics(np.nan_to_num(fit.coordinates), result.scales, result.offsets,
                                             with_jacobians=False).positions
@@ -308,6 +317,9 @@ def main() -> int:
               f"{len(r['joints_at_limit']):8d} {sum(r['jumps'].values()):5d} {r['seconds']:6.1f}")
         print(f"{'':25}over the triangulated views: median {r['triangulated_views_median_px']:.1f} px, "
               f"p90 {r['triangulated_views_p90_px']:.1f} px; scales {r['scales']}")
+        if "median_sd_deg" in r:
+            print(f"{'':25}median standard deviation (deg): " + ", ".join(
+                f"{g} {v:.1f}" for g, v in r["median_sd_deg"].items()))
         print(f"{'':25}segments " + ", ".join(f"{k} {v['m'] * 100:.1f} cm{'' if v['inside'] else ' (outside)'}"
                                             for k, v in r["segments"].items()))
     print("\ntriangulation: reprojection over the views kept and over every observed view")
