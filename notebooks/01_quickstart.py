@@ -71,13 +71,32 @@ show_reconstructions(model, [result], recording.name, truth=recording.coordinate
 print("live scene:", meshcat.web_url(), "| offline:", OUT / "01_quickstart.html")
 
 # %% [markdown]
-# ## Joint angles
+# ## How sure is each angle
+# Every coordinate has a standard deviation per frame (the Laplace approximation at the optimum).
+# Against the truth, the 95 % intervals (+-1.96 sd) should contain it about 95 % of the time; the
+# distal joints are the uncertain ones (a DIP angle trades exactly with its fingertip marker's
+# offset), and the fit's report names what the keypoints leave to the priors.
+
+# %%
+sd = np.degrees(fit.coordinate_sd)
+inside = error <= 1.96 * sd
+for group in ("arm", "wrist", *model.digit_groups):
+    columns = [i for i in model.coordinates_in(group) if model.coordinate_names[i] not in fit.held]
+    known = np.isfinite(sd[:, columns]) & (sd[:, columns] > 0)
+    print(f"{group:7} median sd {np.median(sd[:, columns][known]):5.1f} deg, "
+          f"95 % intervals containing the truth: {inside[:, columns][known].mean():.0%}")
+print(next((m for m in result.report.message.split("; ") if "left to the priors" in m), ""))
+
+# %% [markdown]
+# ## Joint angles, with their 95 % intervals
 
 # %%
 fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
 for ax, name in zip(axes.ravel(), ["pro_sup", "elbow_flexion", "pip3_flex", "dip3_flex"]):
     i = model.coordinate_index(name)
     ax.plot(fit.times, np.degrees(fit.coordinates[:, i]), label="end-to-end")
+    ax.fill_between(fit.times, np.degrees(fit.coordinates[:, i]) - 1.96 * sd[:, i],
+                    np.degrees(fit.coordinates[:, i]) + 1.96 * sd[:, i], alpha=0.25, lw=0, label="95 % interval")
     ax.plot(fit.times, np.degrees(recording.coordinates[:, i]), "k--", lw=1, label="truth")
     ax.set_title(name)
     ax.set_ylabel("deg")
