@@ -106,6 +106,17 @@ def _print_study_summary(model, results: Path, status: dict) -> None:
             word = state.get(key, "missing")
             cells.append(f"{word:>24} " + " ".join(f"{columns[n].get(key, '-'):>6}" for n in names))
         print(" | ".join(cells))
+    coverage = table("coverage")
+    if not coverage.empty:  # with ground truth: how often each method's 95 % intervals hold it
+        pooled = []
+        for method, label in (("two_stage", "two-stage"), ("end_to_end", "end-to-end")):
+            rows = coverage[coverage["method"] == method]
+            if not rows.empty:
+                share = float((rows["coverage_95"] * rows["n"]).sum() / rows["n"].sum())
+                pooled.append(f"{label} {100 * share:.0f} % (groups {100 * rows['coverage_95'].min():.0f}-"
+                              f"{100 * rows['coverage_95'].max():.0f} %)")
+        print("\n95 % intervals of the joint angles containing the truth (tables/coverage.csv): "
+              + ", ".join(pooled))
     if "warnings" in convergence:
         warned = convergence[convergence["warnings"].fillna("").astype(str) != ""]
         if not warned.empty:

@@ -22,6 +22,9 @@ def test_demo_writes_a_study_and_its_report(tmp_path, capsys):
     assert ("plausibility warnings" in text) == ("implausible" in text)
     assert "P02_grasp_ball_1" in text and "34 coordinates" in text and "end-to-end" in text
     assert f"report: {out / 'results' / 'report.html'}" in text
+    line = next(t for t in text.splitlines() if t.startswith("95 % intervals of the joint angles"))
+    shares = [float(line.split(f"{label} ")[1].split(" %")[0]) for label in ("two-stage", "end-to-end")]
+    assert all(50 <= v <= 100 for v in shares), line  # both methods' intervals hold the truth most of the time
     rig = read_calibration(out / "study" / "calibration.toml", unit="mm")
     kp = read_mmpose({c: out / "study" / "keypoints" / "P01_asl_b_1" / f"{c}.json"
                                   for c in rig.names}, fps=30)
