@@ -346,6 +346,5 @@ def with_standard_deviations(model: ArmHandModel, fit: RecordingFit, sd: np.ndar
     trusted = max(int(fit.frame_ok.sum()), 1)
     uncertain = [model.coordinate_names[i] for i in np.flatnonzero(above.sum(axis=0) > health.warn_flagged_fraction
                                                                    * trusted)]
-    fit = replace(fit, coordinate_sd=sd,
-                              diagnostics={**fit.diagnostics, "n_uncertain_coordinates": above.sum(axis=1)})
+    fit = replace(fit, coordinate_sd=sd, diagnostics={**fit.diagnostics, "n_uncertain_coordinates": above.sum(axis=1)})
     return fit, uncertain

@@ -149,11 +149,6 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             steps = [vn - v for vn, v in zip(V_new, V)]
             step_y = y_new - y
             predicted = 2.0 * _predicted_decrease(lin, steps, step_y)
-            if terms is not None:  # the terms' second-order correction of the step (its model's
-                # decrease is still the one the ratio is measured against)
-                corrected = terms.correct_step(V, y, V_new, y_new, lin.H_bands, free_v)
-                if corrected is not None:
-                    V_new = [np.clip(v, lo, hi) for v, lo, hi in zip(corrected, v_lo, v_hi)]
             if first_attempt and damping <= 1e-2:  # the Newton decrement test: the (nearly undamped)
                 # Gauss-Newton model promises less than the tolerance for the step before projection
                 newton = 2.0 * _predicted_decrease(lin, dV, dy)
@@ -175,6 +170,11 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
                     shifted = replace(lin, g_vars=[g + h for g, h in zip(lin.g_vars, Hd_v)], g_y=lin.g_y + Hd_y)
                     refinements += 1
                     continue
+            if terms is not None:  # the terms' second-order correction of the step (its model's
+                # decrease is still the one the ratio is measured against)
+                corrected = terms.correct_step(V, y, V_new, y_new, lin.H_bands, free_v)
+                if corrected is not None:
+                    V_new = [np.clip(v, lo, hi) for v, lo, hi in zip(corrected, v_lo, v_hi)]
             new_cost = timed("cost_evaluation", _objective, problem, V_new, y_new, G, terms)
             ratio = (cost - new_cost) / predicted if predicted > 0 else -1.0
             if verbose:

@@ -361,11 +361,15 @@ class _UserTerms(ExtraTerms):
     def row_violations(self, values: list) -> list:
         """Per user constraint (in the program's order), (rows,) max(c - upper, lower - c, 0)
         (the constraints' units)."""
+        return self._per_constraint([np.maximum(np.maximum(c - g.upper, g.lower - c), 0.0)
+                                     for g, c in zip(self.groups, values)])
+
+    def _per_constraint(self, per_group: list) -> list:
+        """Per group arrays (B, rows) -> per user constraint (rows,), in the program's order."""
         out = [None] * len(self.constraints)
-        for g, c in zip(self.groups, values):
-            v = np.maximum(np.maximum(c - g.upper, g.lower - c), 0.0)
+        for g, values in zip(self.groups, per_group):
             for b, i in enumerate(g.terms):
-                out[i] = v[b]
+                out[i] = values[b]
         return out
 
     def infeasibility(self, values: list) -> float:
@@ -394,11 +398,7 @@ class _UserTerms(ExtraTerms):
 
     def multipliers(self) -> list:
         """Per user constraint (in the program's order), (rows,) lambda_upper - lambda_lower."""
-        out = [None] * len(self.constraints)
-        for g in self.groups:
-            for b, i in enumerate(g.terms):
-                out[i] = g.lam_upper[b] - g.lam_lower[b]
-        return out
+        return self._per_constraint([g.lam_upper - g.lam_lower for g in self.groups])
 
     def complementarity(self, values: list) -> float:
         """max |lambda x distance to the bound it holds| over inequality rows."""

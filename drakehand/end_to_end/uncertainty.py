@@ -29,10 +29,9 @@ the others' are those of the Hessian with them free (not conditioned on the boun
 
 from __future__ import annotations
 
-import copy
 import time
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import cho_solve
@@ -124,7 +123,14 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     sigma2 = problem.n_observations * data / dof
     factor = sigma2 / problem.n_observations  # cov = sigma^2 / N H^{-1}
 
-    lin = _linearize(_with_declared_priors(problem, factor), V, y, G)
+    lin = _linearize(problem, V, y, G)
+    # the priors at the precision they claim, in H's units (H = factor x the posterior's), in place of
+    # the objective's per-observation weights (the Gauss-Newton Hessian of its prior residuals)
+    A, _ = problem.scale_prior_rows()
+    objective_prior = np.zeros((m, m))
+    objective_prior[:G, :G] = A.T @ A
+    objective_prior[np.arange(G, m), np.arange(G, m)] = problem.config.offset_prior_weight
+    lin.H_yy += factor * declared_prior_precision(problem) - objective_prior
     one_block = [(np.arange(n_q), np.zeros(0, int), np.arange(m))]
     regularised = 0.0
     try:
@@ -171,15 +177,23 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
                                regularised)
 
 
-def _with_declared_priors(problem: EndToEndProblem, factor: float) -> EndToEndProblem:
-    """The problem with its prior weights set so that, in the posterior's units (H / factor,
-    factor = sigma^2 / N), the offset, scale and ratio priors have the precision they claim."""
-    c = problem.config
-    declared = copy.copy(problem)
-    declared.config = replace(c, offset_prior_weight=factor / c.prior_offset_sd_m**2 if c.offset_prior_weight else 0.0,
-                              scale_prior_weight=factor / c.prior_scale_sd**2 if c.scale_prior_weight else 0.0,
-                              ratio_prior_weight=factor if c.ratio_prior_weight else 0.0)
-    return declared
+def declared_prior_precision(problem: EndToEndProblem) -> np.ndarray:
+    """(n_scale_groups + 3 n_markers,)^2 the precision the problem's priors claim, for the
+    priors its objective has: the offsets 1 / ``prior_offset_sd_m``^2, the scales 1 /
+    ``prior_scale_sd``^2 plus each ratio prior's rows by its own standard deviation
+    (``EndToEndConfig``)."""
+    model, c = problem.model, problem.config
+    G = model.n_scale_groups
+    m = G + 3 * model.n_markers
+    precision = np.zeros((m, m))
+    if c.scale_prior_weight:
+        precision[:G, :G] += np.eye(G) / c.prior_scale_sd**2
+    if c.ratio_prior_weight and c.ratio_priors:
+        ratio_A, _ = ratio_prior_rows(model, c.ratio_priors)
+        precision[:G, :G] += ratio_A.T @ ratio_A
+    if c.offset_prior_weight:
+        precision[np.arange(G, m), np.arange(G, m)] = 1.0 / c.prior_offset_sd_m**2
+    return precision
 
 
 def strong_correlations(uncertainty: EndToEndUncertainty, coordinate_names, scale_group_names, marker_names,
@@ -231,21 +245,13 @@ def prior_dominated_directions(uncertainty: EndToEndUncertainty, problem: EndToE
     nothing about it). Each is named by its largest components in units of the prior's standard
     deviation: (0.99, "offset[index_tip][1] +0.97, offset[index_dip][1] -0.21").
 
-    The priors are those the standard deviations use: offsets at ``prior_offset_sd_m``, scales
-    at ``prior_scale_sd`` with the ratio priors (``EndToEndConfig``).
+    The priors are those the standard deviations use (:func:`declared_prior_precision`).
     """
-    model, c = problem.model, problem.config
+    model = problem.model
     G = model.n_scale_groups
     names = [f"scale[{g}]" for g in model.scale_group_names] + [
         f"offset[{m}][{i}]" for m in model.marker_names for i in range(3)]
-    precision = np.zeros((len(names), len(names)))
-    if c.scale_prior_weight:
-        precision[:G, :G] += np.eye(G) / c.prior_scale_sd**2
-    if c.ratio_prior_weight and c.ratio_priors:
-        ratio_A, _ = ratio_prior_rows(model, c.ratio_priors)
-        precision[:G, :G] += ratio_A.T @ ratio_A
-    if c.offset_prior_weight:
-        precision[np.arange(G, len(names)), np.arange(G, len(names))] = 1.0 / c.prior_offset_sd_m**2
+    precision = declared_prior_precision(problem)
     C = uncertainty.shared_covariance
     observed = np.zeros(len(names), bool)
     observed[:G] = True

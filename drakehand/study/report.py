@@ -458,7 +458,7 @@ def write_html(manifest, out: Path, tables, statistics, figures, problems=()) ->
     for key, title in (("errors_vs_truth", "Error against ground truth"),
                        ("coverage", "How often the 95 % intervals contain the true angle"),
                        ("reprojection", "Reprojection error"), ("extension", "ASL-B extension")):
-        if key in tables and not tables[key].empty:
+        if not tables[key].empty:
             parts.append(f"<h2>{title}</h2>")
             df = tables[key]
             if key == "errors_vs_truth":

@@ -53,20 +53,20 @@ def triangulation_covariance(rig: CameraRig, keypoints: Keypoints2D, triangulati
     sigma2 = np.where(dof > 0, squares / np.maximum(dof, 1), np.nan)
     covariance = np.full(points.shape + (3,), np.nan)
     ok = valid & (used.sum(axis=0) >= 2) & np.isfinite(np.broadcast_to(sigma2, valid.shape))
-    inverse, rank_ok = _inverse(information[ok])
+    inverse = np.linalg.pinv(information[ok], rcond=RCOND, hermitian=True)
+    rank_ok = _determined(inverse, information[ok]).all(axis=1)  # rays too close to parallel: no estimate
     covariance[ok] = np.where(rank_ok[:, None, None], inverse, np.nan) * np.broadcast_to(
         sigma2, valid.shape)[ok][:, None, None]
     return covariance, sigma2
 
 
-def _inverse(S: np.ndarray, rcond: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
-    """Inverses of symmetric positive semi-definite matrices (B, n, n) by their eigenvalues, and
-    (B,) False where one is singular (an eigenvalue below rcond x the largest)."""
-    w, U = np.linalg.eigh(S)
-    top = np.maximum(w[:, -1:], 1e-300)
-    regular = w[:, 0] > rcond * top[:, 0]
-    inverse = np.einsum("bij,bj,bkj->bik", U, np.where(w > rcond * top, 1.0 / np.where(w > 0, w, 1.0), 0.0), U)
-    return inverse, regular
+RCOND = 1e-10  # singular values below RCOND x the largest count as zero
+
+
+def _determined(inverse: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """(B, n) True for the variables outside the null space of S (B, n, n): the diagonal of the
+    projection pinv(S) S onto its range."""
+    return np.einsum("bii->bi", inverse @ S) > 0.99
 
 
 def ik_coordinate_covariance(model: ArmHandModel, q: np.ndarray, targets: np.ndarray, target_covariance: np.ndarray,
@@ -97,15 +97,12 @@ def ik_coordinate_covariance(model: ArmHandModel, q: np.ndarray, targets: np.nda
     N = np.einsum("bkai,bkaj->bij", A, v[:, :, None, None] * A)
     meat = np.einsum("bkai,bkaj->bij", A, (v**2)[:, :, None, None] * (covariance[solved] @ A))
     N = N + np.eye(n_q) * ~free[:, :, None]  # held coordinates: identity rows, zero variance below
-    N_inv, _ = _inverse(N)
+    N_inv = np.linalg.pinv(N, rcond=RCOND, hermitian=True)
     cov = N_inv @ meat @ N_inv
     cov = cov * (free[:, :, None] & free[:, None, :])
     # coordinates no observed marker in the frame moves (or only together with others: the
-    # pseudo-inverse leaves their direction out): no estimate
-    unseen = free & (np.einsum("bii->bi", N_inv @ N) < 0.99)  # partly in N's null space
+    # pseudo-inverse leaves their direction out), and those at a limit: no estimate
+    unseen = free & (~_determined(N_inv, N) | at_limit)
     cov = np.where(unseen[:, :, None] | unseen[:, None, :], np.nan, cov)
-    limit = free & at_limit
-    cov = np.where(limit[:, :, None] | limit[:, None, :], np.nan, cov)
-    cov = np.where(np.asarray(held, bool)[None, :, None] & np.asarray(held, bool)[None, None, :], 0.0, cov)
     out[solved] = cov
     return out
