@@ -1,5 +1,6 @@
 """Benchmark of the end-to-end fit: one 450-frame recording, a 20-recording session, solvers side
-by side on the same 50-frame program, and accuracy against ground truth (with the two-stage method).
+by side on the same 50-frame program, accuracy against ground truth (with the two-stage method),
+and the distal joints' accuracy in two worlds of fingertip keypoint placement.
 
 Prints tables and writes JSON.
 Usage: python tools/bench_end_to_end.py [--json out/bench_end_to_end.json] [--quick]
@@ -137,6 +138,33 @@ def trajectory_choice(model) -> list[dict]:
     return rows
 
 
+def distal_gauge(model, n_participants: int = 4, tip_across_sd=(0.003, 0.001)) -> list[dict]:
+    """Mean error of the distal joints (DIP, thumb IP) against the other arm and hand joints, per
+    participant and method, in two synthetic worlds: fingertip keypoints spread across the
+    finger's axis as much as every other keypoint (3 mm), and by the 1 mm the fits' priors declare
+    (``drakehand.model.keypoint_placement``). Two 10 s recordings per participant (asl_b,
+    grasp_ball), realistic noise, outliers and occlusion."""
+    distal = [model.coordinate_names.index(c) for c in model.table.distal_coordinates]
+    others = [i for i in range(6, model.n_coordinates) if i not in distal]
+    rows = []
+    for across in tip_across_sd:
+        for p in range(n_participants):
+            study = syn.make_study(model, n_participants=1, tasks=("asl_b", "grasp_ball"), duration=10.0,
+                                   seed=40 + p, tip_across_sd=across)
+            recordings = {r.name: r.keypoints for r in study.recordings}
+            init = fit_two_stage(model, study.rig, recordings)
+            result = fit_end_to_end(model, study.rig, recordings, initial=init)
+            for method, res in (("two_stage", init), ("end_to_end", result)):
+                errors = np.concatenate([np.degrees(np.abs(f.coordinates - r.coordinates))
+                                         for f, r in zip(res.recordings, study.recordings)])
+                mae = np.nanmean(errors, axis=0)
+                rows.append(dict(tip_across_sd_mm=1000 * across, participant=p + 1, method=method,
+                                 distal_mae_deg={model.coordinate_names[i]: float(mae[i]) for i in distal},
+                                 distal_mean_deg=float(np.mean(mae[distal])),
+                                 other_mean_deg=float(np.mean(mae[others]))))
+    return rows
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", default="out/bench_end_to_end.json")
@@ -177,11 +205,22 @@ def main() -> int:
               f"{a['converged_recordings']}, scale error % " + ", ".join(
                   f"{k} {v:+.1f}" for k, v in a["scale_error_percent"].items()))
         print("  per task: " + ", ".join(f"{k} {v:.1f}°" for k, v in a["per_task_mae_deg"].items()))
+    gauge = distal_gauge(model, 2 if args.quick else 4)
+    print("\ndistal joints (DIP, thumb IP) against the other arm + hand joints, mean error per participant")
+    print(f"{'tip across':>10} {'P':>2} {'method':11} {'distal':>7} {'others':>7}  per distal joint")
+    for r in gauge:
+        print(f"{r['tip_across_sd_mm']:>7.0f} mm {r['participant']:>2} {r['method']:11} {r['distal_mean_deg']:>6.2f}° "
+              f"{r['other_mean_deg']:>6.2f}°  " + " ".join(f"{k} {v:.1f}" for k, v in r["distal_mae_deg"].items()))
+    for across in sorted({r["tip_across_sd_mm"] for r in gauge}, reverse=True):
+        for method in ("two_stage", "end_to_end"):
+            chosen = [r for r in gauge if r["tip_across_sd_mm"] == across and r["method"] == method]
+            print(f"{across:>7.0f} mm all {method:11} {np.mean([r['distal_mean_deg'] for r in chosen]):>6.2f}° "
+                  f"{np.mean([r['other_mean_deg'] for r in chosen]):>6.2f}°")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(dict(benchmark="end_to_end", cpu_count=os.cpu_count(),
                                    machine=platform.platform(), rows=rows, solvers=side,
-                                   trajectory_choice=choice,
+                                   trajectory_choice=choice, distal_gauge=gauge,
                                    accuracy=accuracy, peak_memory_mb=peak_mb()), indent=2))
     print(f"\npeak memory {peak_mb():.0f} MB\nwrote {out}")
     return 0

@@ -83,12 +83,13 @@ class EndToEndConfig:
         uncertainty: estimate the standard deviations of every coordinate, scale and offset (the
             Laplace approximation at the optimum, ``drakehand.end_to_end.uncertainty``; per-frame
             trajectories).
-        prior_offset_sd_m, prior_scale_sd: what the offset and scale priors claim to know, read
-            by the standard deviations (the objective's prior weights are per observation, so as
-            information they would grow with the data): marker offsets spread by 3 mm per
-            component (the synthetic participants' too), scales by 8 % around 1 (adult heights
-            1.45-2.00 m around the model's 1.69 m read as +-2 sd); the ratio priors by their own
-            standard deviations.
+        prior_offset_sd_m, prior_tip_across_sd_m, prior_scale_sd: what the offset and scale priors
+            claim to know, read by the standard deviations (the objective's prior weights are per
+            observation, so as information they would grow with the data): marker offsets spread
+            by 3 mm per component, a fingertip's by 1 mm across its axis (where detectors put
+            fingertip keypoints: ``drakehand.model.keypoint_placement``; the synthetic
+            participants' spread too), scales by 8 % around 1 (adult heights 1.45-2.00 m around
+            the model's 1.69 m read as +-2 sd); the ratio priors by their own standard deviations.
     """
 
     min_confidence: float = 0.25
@@ -111,6 +112,7 @@ class EndToEndConfig:
     undo_side_swaps: bool = True
     uncertainty: bool = True
     prior_offset_sd_m: float = 0.003
+    prior_tip_across_sd_m: float = 0.001
     prior_scale_sd: float = 0.08
 
     def __post_init__(self):
@@ -129,7 +131,7 @@ class EndToEndConfig:
         low, high = self.scale_bounds
         if not 0 < low < 1 < high:
             raise ValueError(f"scale_bounds: expected (low, high) with 0 < low < 1 < high, got {self.scale_bounds}")
-        for name in ("prior_offset_sd_m", "prior_scale_sd"):
+        for name in ("prior_offset_sd_m", "prior_tip_across_sd_m", "prior_scale_sd"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
         if not self.offset_bound_m > 0:

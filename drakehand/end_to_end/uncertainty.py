@@ -11,7 +11,8 @@ The priors enter with the precision they claim, not the objective's weights: tho
 observation (the objective is a mean over keypoints), so read as information they would grow with
 the data (on 60 frames the offset prior alone would claim about 1 mm), and the intervals of what
 only the priors decide (the distal gauge, scales the keypoints barely see) missed the truth. So the
-Hessian is that of the objective with the offset prior at 1 / prior_offset_sd_m^2, the scale
+Hessian is that of the objective with the offset prior at the inverse of the offsets' spread
+(prior_offset_sd_m, prior_tip_across_sd_m across a fingertip's axis), the scale
 prior at 1 / prior_scale_sd^2 and each ratio prior at 1 / its sd^2 (``EndToEndConfig``), in
 the units of the posterior; the estimate stays the fit's.
 
@@ -34,12 +35,13 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_solve
+from scipy.linalg import block_diag, cho_solve
 
 from drakehand.end_to_end.lm_solver import _block_cholesky_backward, _linearize, _StepSystem, _trsolve
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
 from drakehand.model.anthropometry import ratio_prior_rows
+from drakehand.model.keypoint_placement import offset_covariances
 
 
 @dataclass
@@ -179,7 +181,9 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
 
 def declared_prior_precision(problem: EndToEndProblem) -> np.ndarray:
     """(n_scale_groups + 3 n_markers,)^2 the precision the problem's priors claim, for the
-    priors its objective has: the offsets 1 / ``prior_offset_sd_m``^2, the scales 1 /
+    priors its objective has: the offsets the inverse of their spread (``prior_offset_sd_m`` per
+    component, ``prior_tip_across_sd_m`` across a fingertip's axis:
+    ``drakehand.model.keypoint_placement``), the scales 1 /
     ``prior_scale_sd``^2 plus each ratio prior's rows by its own standard deviation
     (``EndToEndConfig``)."""
     model, c = problem.model, problem.config
@@ -192,7 +196,8 @@ def declared_prior_precision(problem: EndToEndProblem) -> np.ndarray:
         ratio_A, _ = ratio_prior_rows(model, c.ratio_priors)
         precision[:G, :G] += ratio_A.T @ ratio_A
     if c.offset_prior_weight:
-        precision[np.arange(G, m), np.arange(G, m)] = 1.0 / c.prior_offset_sd_m**2
+        blocks = np.linalg.inv(offset_covariances(model.table, c.prior_offset_sd_m, c.prior_tip_across_sd_m))
+        precision[G:, G:] = block_diag(*blocks)
     return precision
 
 

@@ -23,6 +23,7 @@ from drakehand.camera import CameraRig
 from drakehand.io.keypoint_maps import load_keypoint_map
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
+from drakehand.model.keypoint_placement import offset_square_roots
 from drakehand.side_assignment import hand_keypoints, twin_indices
 from drakehand.synthetic.arm_occlusion import arm_occlusion_mask
 from drakehand.synthetic.detections import KeypointNoise, mirror_through_thorax, simulate_detections
@@ -94,15 +95,20 @@ class SyntheticStudy:
 
 
 def make_participant(model: ArmHandModel, name: str, seed: int, *, scale_range: float = 0.10,
-                     proportion_range: float = 0.05, offset_sd: float = 0.003) -> Participant:
+                     proportion_range: float = 0.05, offset_sd: float = 0.003,
+                     tip_across_sd: float | None = None) -> Participant:
     """Scales: a body size uniform in 1 +- scale_range times each group's proportion, uniform in
     1 +- proportion_range (one person's segments scale together: ``drakehand.model.anthropometry``);
-    offsets Gaussian (sd m, clipped at 3 sd)."""
+    offsets Gaussian with sd ``offset_sd`` (m) per component, ``tip_across_sd`` across a fingertip's
+    axis (``drakehand.model.keypoint_placement``; default the smaller of 1 mm and ``offset_sd``),
+    clipped at 3 sd."""
+    if tip_across_sd is None:
+        tip_across_sd = min(0.001, offset_sd)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 2]))
     size = rng.uniform(1 - scale_range, 1 + scale_range)
     scales = size * rng.uniform(1 - proportion_range, 1 + proportion_range, size=len(model.scale_group_names))
-    offsets = np.clip(rng.normal(scale=offset_sd, size=(model.n_markers, 3)), -3 * offset_sd,
-                      3 * offset_sd)
+    z = np.clip(rng.normal(size=(model.n_markers, 3)), -3.0, 3.0)
+    offsets = np.einsum("mij,mj->mi", offset_square_roots(model.table, offset_sd, tip_across_sd), z)
     return Participant(name, scales, offsets)
 
 
@@ -158,8 +164,10 @@ def default_convention(model: ArmHandModel) -> str:
 def make_study(model: ArmHandModel, *, n_participants: int = 2, tasks: Sequence[str] = TASKS,
                recordings_per_task: int = 1, n_cameras: int = 8, duration: float = 15.0,
                fps: float = 30.0, noise: KeypointNoise = KeypointNoise(), seed: int = 0,
-               rig: CameraRig | None = None) -> SyntheticStudy:
-    """A whole synthetic study: participants x tasks x recordings, deterministic in ``seed``."""
+               rig: CameraRig | None = None, tip_across_sd: float | None = None) -> SyntheticStudy:
+    """A whole synthetic study: participants x tasks x recordings, deterministic in ``seed``;
+    ``tip_across_sd``: the participants' fingertip offsets across the finger's axis (m,
+    ``make_participant``)."""
     for label, value in (("n_participants", n_participants), ("recordings_per_task", recordings_per_task)):
         if value < 1:
             raise ValueError(f"{label}: expected >= 1, got {value}")
@@ -168,7 +176,7 @@ def make_study(model: ArmHandModel, *, n_participants: int = 2, tasks: Sequence[
     for task in tasks:
         paradigm_of(task)
     rig = rig or make_rig(n_cameras, seed=seed)
-    participants = tuple(make_participant(model, f"P{p + 1:02d}", seed=seed * 1000 + p)
+    participants = tuple(make_participant(model, f"P{p + 1:02d}", seed=seed * 1000 + p, tip_across_sd=tip_across_sd)
                          for p in range(n_participants))
     recordings = []
     for p, participant in enumerate(participants):

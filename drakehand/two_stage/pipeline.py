@@ -26,6 +26,7 @@ from drakehand.health import (
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
 from drakehand.model.chirality import hand_chirality
+from drakehand.model.keypoint_placement import offset_covariances
 from drakehand.model.observability import held_coordinates, held_scales
 from drakehand.model.reprojection import mean_over_keypoints
 from drakehand.result import Reconstruction, SolverReport, status_summary
@@ -44,7 +45,8 @@ class TwoStageConfig:
     (``drakehand.side_assignment``) and triangulate again; ``uncertainty``: every coordinate's
     standard deviation per frame, from the triangulated points' covariance through the IK
     (``drakehand.two_stage.uncertainty``), with ``marker_spread_m`` the spread of where a model
-    marker sits relative to its keypoint (m per axis)."""
+    marker sits relative to its keypoint (m per axis), ``tip_across_spread_m`` across a
+    fingertip's axis (``drakehand.model.keypoint_placement``)."""
 
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -53,10 +55,12 @@ class TwoStageConfig:
     undo_side_swaps: bool = True
     uncertainty: bool = True
     marker_spread_m: float = 0.003
+    tip_across_spread_m: float = 0.001
 
     def __post_init__(self):
-        if not self.marker_spread_m >= 0:
-            raise ValueError(f"marker_spread_m: expected >= 0, got {self.marker_spread_m}")
+        for name in ("marker_spread_m", "tip_across_spread_m"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -176,12 +180,14 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
                     "triangulation_error_px": mean_over_keypoints(
                         triangulations[name].reprojection_error_px[None])})
             if config.uncertainty:
+                marker_spread = offset_covariances(model.table, config.marker_spread_m, config.tip_across_spread_m)[
+                    model.marker_index(list(marker_names))]
                 target_cov, _ = triangulation_covariance(rig, keypoints, triangulations[name],
                                                          weight_by_confidence=config.triangulation.weight_by_confidence)
                 cov = ik_coordinate_covariance(model, solution.q, targets[name], target_cov, marker_names, scales,
                                                offsets, marker_weight_vector(model, marker_names,
                                                                              config.ik.marker_weights),
-                                               held[name], marker_spread_m=config.marker_spread_m)
+                                               held[name], marker_spread=marker_spread)
                 with np.errstate(invalid="ignore"):
                     fit, _ = with_standard_deviations(model, fit, np.sqrt(np.einsum("fii->fi", cov)), health)
             fits.append(with_warnings(fit, plausibility_warnings(

@@ -9,9 +9,10 @@ against a knuckle) gets its own spread.
 
 Inverse kinematics: q minimises sum_m v_m |p_m(q) - t_m|^2 (IK weights v_m, not inverse
 covariances), so linearised at the solution, with A_m = d p_m / d q (3, n_q),
-    cov(q) = N^-1 (sum_m v_m^2 A_m^T (Sigma_t_m + s^2 I) A_m) N^-1,   N = sum_m v_m A_m^T A_m
-(a sandwich), where s is the spread of where a model marker sits relative to its keypoint (the
-end-to-end fit's ``prior_offset_sd_m``; the two-stage fit does not estimate the offsets per
+    cov(q) = N^-1 (sum_m v_m^2 A_m^T (Sigma_t_m + R_m Sigma_m R_m^T) A_m) N^-1,   N = sum_m v_m A_m^T A_m
+(a sandwich), where Sigma_m is the spread of where a model marker sits relative to its keypoint,
+in its body frame R_m (the spread the end-to-end fit's offset prior declares,
+``drakehand.model.keypoint_placement``; the two-stage fit does not estimate the offsets per
 marker) and Sigma_t the target's triangulation covariance.
 
 Left out, each an approximation named: the filter's smoothing (the covariance is the unfiltered
@@ -71,11 +72,13 @@ def _determined(inverse: np.ndarray, S: np.ndarray) -> np.ndarray:
 
 def ik_coordinate_covariance(model: ArmHandModel, q: np.ndarray, targets: np.ndarray, target_covariance: np.ndarray,
                              marker_names, scales: np.ndarray, offsets: np.ndarray, marker_weights: np.ndarray,
-                             held: np.ndarray, *, marker_spread_m: float) -> np.ndarray:
+                             held: np.ndarray, *, marker_spread: np.ndarray) -> np.ndarray:
     """Per frame (F, n_coordinates, n_coordinates) covariance of the IK solution q (F, n_q) from
     targets (F, K, 3) with covariances (F, K, 3, 3) (NaN: gap-filled, the keypoint's median is
     used); ``held`` (n_q,) coordinates fixed by the fit; NaN in frames that were not solved and
-    for coordinates at a joint limit."""
+    for coordinates at a joint limit; ``marker_spread`` (K, 3, 3) the covariance of where each model
+    marker sits relative to its keypoint, m^2 in the marker's body frame
+    (``drakehand.model.keypoint_placement``)."""
     F, n_q = q.shape
     solved = np.isfinite(q).all(axis=1)
     out = np.full((F, n_q, n_q), np.nan)
@@ -87,15 +90,16 @@ def ik_coordinate_covariance(model: ArmHandModel, q: np.ndarray, targets: np.nda
         median = np.nanmedian(target_covariance, axis=0)  # (K, 3, 3)
     median = np.where(np.isfinite(median), median, 0.0)
     covariance = np.where(np.isfinite(target_covariance), target_covariance, median[None])
-    covariance = covariance + marker_spread_m**2 * np.eye(3)
     kin = model.marker_kinematics(q[solved], scales, offsets, markers=list(marker_names))
+    R = kin.d_offsets  # (B, K, 3, 3) R_WB of each marker's body
+    covariance = covariance[solved] + R @ marker_spread[None] @ np.swapaxes(R, -1, -2)
     A = kin.d_coordinates  # (B, K, 3, n_q)
     v = np.where(observed[solved], marker_weights[None, :], 0.0)  # (B, K)
     at_limit = (q[solved] <= model.lower_limits + 1e-9) | (q[solved] >= model.upper_limits - 1e-9)
     free = ~np.broadcast_to(np.asarray(held, bool), at_limit.shape)
     A = A * free[:, None, None, :]
     N = np.einsum("bkai,bkaj->bij", A, v[:, :, None, None] * A)
-    meat = np.einsum("bkai,bkaj->bij", A, (v**2)[:, :, None, None] * (covariance[solved] @ A))
+    meat = np.einsum("bkai,bkaj->bij", A, (v**2)[:, :, None, None] * (covariance @ A))
     N = N + np.eye(n_q) * ~free[:, :, None]  # held coordinates: identity rows, zero variance below
     N_inv = np.linalg.pinv(N, rcond=RCOND, hermitian=True)
     cov = N_inv @ meat @ N_inv

@@ -10,6 +10,7 @@ from drakehand.end_to_end.lm_solver import _linearize, solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.uncertainty import laplace_covariance
 from drakehand.model.anthropometry import ratio_prior_rows
+from drakehand.model.keypoint_placement import chain_end_markers
 
 
 def _dense_hessian(lin, n: int, n_q: int) -> np.ndarray:
@@ -48,6 +49,10 @@ def test_selected_inversion_matches_the_dense_inverse(right_model, n_frames):
     ratio_A, _ = ratio_prior_rows(right_model, config.ratio_priors)
     lin.H_yy[:G, :G] += factor * (np.eye(G) / config.prior_scale_sd**2 + ratio_A.T @ ratio_A)
     lin.H_yy[np.arange(G, len(y)), np.arange(G, len(y))] += factor / config.prior_offset_sd_m**2
+    for i, (along, _) in chain_end_markers(right_model.table).items():  # a fingertip: tighter across its axis
+        rows = slice(G + 3 * i, G + 3 * i + 3)
+        lin.H_yy[rows, rows] += factor * (1 / config.prior_tip_across_sd_m**2 - 1 / config.prior_offset_sd_m**2) * (
+            np.eye(3) - np.outer(along, along))
     H = _dense_hessian(lin, n_frames, n_q)
     box = problem.bounds()
     lo, hi = box["q"]
@@ -100,13 +105,14 @@ def test_the_residual_variance_recovers_the_pixel_noise(right_model):
 
 def test_the_distal_gauge_is_named(right_model):
     """A DIP flexion and the offsets across the flexion plane (body y: the axis is x, the phalanx
-    along -z) of the fingertip marker and its neighbours trade: the fit names them."""
+    along -z) of the fingertip marker and its neighbours trade: the fit names them. With the
+    fingertip's offset as free across its axis as a knuckle's (3 mm), the tip's decides."""
     from drakehand.end_to_end.uncertainty import strong_correlations
 
     rig = syn.make_rig(seed=5)
     participant = syn.make_participant(right_model, "P01", seed=5)
     rec = syn.simulate_recording(right_model, rig, participant, "asl_l", duration=12 / 30, repetitions=1, seed=5)
-    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig(prior_tip_across_sd_m=0.003))
     out = solve_lm(problem, [rec.coordinates], participant.scales, participant.offsets)
     uncertainty = laplace_covariance(problem, out)
     pairs = strong_correlations(uncertainty, right_model.coordinate_names, right_model.scale_group_names,
@@ -115,13 +121,13 @@ def test_the_distal_gauge_is_named(right_model):
     assert len(dip) == 1 and "offset[index_tip][1]" in dip[0], pairs
     assert float(dip[0].rsplit("R^2", 1)[1]) >= 0.81
     # the gauge leaves the DIP angle as uncertain as the fingertip marker's offset across the
-    # flexion plane (the prior's sd) over the distal phalanx's length L: sd ~ prior sd / L
+    # flexion plane (the prior's sd across the fingertip's axis) over the distal phalanx's length L
     sd = uncertainty.coordinate_sd[0]
     dip = right_model.coordinate_names.index("dip2_flex")
     ends = right_model.marker_kinematics(out.q[0][:1], out.scales, out.offsets, markers=["index_dip", "index_tip"],
                                          with_jacobians=False).positions[0]
     length = np.linalg.norm(ends[1] - ends[0])
-    assert np.nanmedian(sd[:, dip]) == pytest.approx(problem.config.prior_offset_sd_m / length, rel=0.25)
+    assert np.nanmedian(sd[:, dip]) == pytest.approx(problem.config.prior_tip_across_sd_m / length, rel=0.25)
 
 
 def test_the_directions_left_to_the_priors_are_the_gauges(right_model):

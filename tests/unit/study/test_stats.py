@@ -76,3 +76,55 @@ def test_one_participant_is_a_clear_error():
     table = difference_table(3.0, 0)
     with pytest.raises(ValueError, match="needs at least 2 participants, got 1"):
         stats.joint_difference_model(table[table["participant"] == "P0"])
+
+
+def heteroscedastic_table(seed: int) -> pd.DataFrame:
+    """Differences with a known per-row standard deviation (0.5-8 deg), planted joint effects."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for p in range(8):
+        offset = rng.normal(scale=2.0)
+        for rec in range(4):
+            for joint, planted in (("mcp2_flex", 0.0), ("pip2_flex", 1.0), ("dip2_flex", 3.0)):
+                sd = rng.uniform(0.5, 8.0)
+                rows.append(dict(participant=f"P{p}", recording=f"r{rec}", joint=joint, unit="deg",
+                                 abs_diff=5 + offset + planted + rng.normal(scale=sd), abs_diff_sd=sd))
+    return pd.DataFrame(rows)
+
+
+def test_equal_precisions_give_the_unweighted_model():
+    table = heteroscedastic_table(0).assign(abs_diff_sd=2.5)
+    plain = stats.joint_difference_model(table)
+    weighted = stats.joint_difference_model(table, weighted=True)
+    np.testing.assert_allclose(weighted.coefficients[["coef", "se"]], plain.coefficients[["coef", "se"]],
+                               rtol=1e-3, atol=1e-4)
+    assert "weighted by precision" in weighted.name
+
+
+def test_the_weighted_model_is_generalised_least_squares_at_its_variances():
+    """At the fitted variance components (participant tau^2, residual sigma^2 / w_i), the fixed
+    effects are the GLS estimate with V_p = tau^2 1 1^T + sigma^2 diag(1 / w) per participant, and
+    their covariance (X^T V^-1 X)^-1; the planted effects (1 and 3 deg) are closer than unweighted."""
+    table = heteroscedastic_table(1)
+    weights = 1.0 / table["abs_diff_sd"].to_numpy() ** 2
+    fit = stats.weighted_mixed_model("abs_diff ~ C(joint)", table, weights).fit(reml=True)
+    tau2, sigma2 = float(fit.cov_re.iloc[0, 0]), float(fit.scale)
+    X = np.c_[np.ones(len(table)), table["joint"].eq("mcp2_flex"), table["joint"].eq("pip2_flex")]
+    y = table["abs_diff"].to_numpy()
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for p in table["participant"].unique():
+        rows = (table["participant"] == p).to_numpy()
+        V = tau2 * np.ones((rows.sum(), rows.sum())) + sigma2 * np.diag(1.0 / weights[rows])
+        A += X[rows].T @ np.linalg.solve(V, X[rows])
+        b += X[rows].T @ np.linalg.solve(V, y[rows])
+    np.testing.assert_allclose(fit.fe_params.to_numpy(), np.linalg.solve(A, b), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(fit.cov_params())[:3, :3], np.linalg.inv(A), rtol=1e-3)
+    weighted = stats.joint_difference_model(table, weighted=True).coefficients["coef"]
+    plain = stats.joint_difference_model(table).coefficients["coef"]
+    truth = {"C(joint)[T.mcp2_flex]": -3.0, "C(joint)[T.pip2_flex]": -2.0}
+    assert sum(abs(weighted[k] - v) for k, v in truth.items()) < sum(abs(plain[k] - v) for k, v in truth.items())
+
+
+def test_weighting_without_standard_deviations_is_a_clear_error():
+    with pytest.raises(ValueError, match="needs the standard deviations \\('abs_diff_sd'\\)"):
+        stats.joint_difference_model(difference_table(3.0, 0), weighted=True)

@@ -1,0 +1,64 @@
+"""Where a participant's keypoints sit around the model's markers: the spread of the marker
+offsets, per marker, in the marker's body frame (m).
+
+Most keypoints label a joint from the outside (a knuckle, the elbow): where the skin point lies
+over the joint centre varies between people by a few millimetres in every direction, ``spread_m``
+per component (3 mm by default).
+
+A fingertip keypoint is different. Detectors learn it from labels at the tip of the finger: the
+end of the finger's outline along its axis, or a fixed fingertip vertex of a fitted hand mesh.
+The fingertip's cross-section is nearly round about the distal phalanx, so that point lies on the
+phalanx's axis, extended. What varies between people is how far along the axis (pulp, nail:
+``spread_m``), and across the axis only by the pulp's asymmetry, taken as
+``tip_across_spread_m`` = 1 mm by default. That is an assumption, not a measurement; the fits and the
+synthetic participants read the same value, and both can be given another.
+
+The across-axis spread matters because it is the one the keypoints cannot see: a fingertip offset
+across the flexion plane and the angle of the chain's last joint (DIP, thumb IP) are exactly
+interchangeable (the distal gauge). The angle's error is then that offset over the distal
+phalanx's length, about 3 deg per millimetre.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drakehand.model.table import ModelTable
+
+
+def chain_end_markers(table: ModelTable) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """The markers away from the joint of a chain's last segment (the fingertips), by marker index:
+    (along, across) unit vectors (3,) in the marker's body frame, ``along`` from the segment's last
+    joint to the marker, ``across`` the direction the marker moves when that joint turns."""
+    distal = set(table.distal_coordinates)
+    last_joint = {s.name: s.joints[-1] for s in table.segments if s.joints and s.joints[-1] in distal}
+    out = {}
+    for i, marker in enumerate(table.markers):
+        position = np.asarray(marker.position, float)
+        if marker.body not in last_joint or np.linalg.norm(position) < 1e-6:
+            continue
+        along = position / np.linalg.norm(position)
+        across = np.cross(table.joint_axis(last_joint[marker.body]), along)
+        out[i] = (along, across / np.linalg.norm(across))
+    return out
+
+
+def offset_covariances(table: ModelTable, spread_m: float, tip_across_spread_m: float) -> np.ndarray:
+    """(n_markers, 3, 3) covariance of each marker's offset in its body frame, m^2: ``spread_m``^2
+    times the identity, except across a fingertip's axis (``chain_end_markers``), where the spread is
+    ``tip_across_spread_m``."""
+    if not (spread_m >= 0 and tip_across_spread_m >= 0):
+        raise ValueError(f"spread_m, tip_across_spread_m: expected >= 0, got {spread_m}, {tip_across_spread_m}")
+    covariances = np.tile(spread_m**2 * np.eye(3), (len(table.markers), 1, 1))
+    for i, (along, _) in chain_end_markers(table).items():
+        axial = np.outer(along, along)
+        covariances[i] = spread_m**2 * axial + tip_across_spread_m**2 * (np.eye(3) - axial)
+    return covariances
+
+
+def offset_square_roots(table: ModelTable, spread_m: float, tip_across_spread_m: float) -> np.ndarray:
+    """(n_markers, 3, 3) symmetric square roots S of ``offset_covariances`` (S S = covariance): an
+    offset S z with z standard normal (3,) has that covariance."""
+    covariances = offset_covariances(table, spread_m, tip_across_spread_m)
+    values, vectors = np.linalg.eigh(covariances)
+    return np.einsum("mij,mj,mkj->mik", vectors, np.sqrt(np.clip(values, 0.0, None)), vectors)
