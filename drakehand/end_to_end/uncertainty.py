@@ -16,12 +16,22 @@ Hessian is that of the objective with the offset prior at the inverse of the off
 prior at 1 / prior_scale_sd^2 and each ratio prior at 1 / its sd^2 (``EndToEndConfig``), in
 the units of the posterior; the estimate stays the fit's.
 
+That estimate is a penalised one: the objective's priors, stronger than the declared ones, pull it
+towards the prior mean, and the pull is part of its error. So the shared parameters' covariance
+is the error's, averaged over participants drawn from the declared prior,
+    C = S_o^{-1} (S_d + P_o P_d^{-1} P_o) S_o^{-1},   S_o = S_d + P_o
+(S_d the data's Schur complement, P_o the objective's prior, P_d the declared one; C is the
+posterior (S_d + P_d)^{-1} when P_o = P_d). On 24 synthetic participants (60 frames, pixel noise
+only) the scales' 95 % intervals held the truth 83 % of the time without the pull's term (the
+largest scales missed) and 95 % with it; the angles' 89-96 % per joint group and 95-99 %.
+
 H is block-banded in the frames with a dense border of shared parameters (scales, offsets). The
 covariance is computed in that structure: the frames are eliminated by the block Cholesky factor
 of their banded part T = L L^T, leaving the Schur complement S of the shared parameters
-(cov(shared) = S^{-1}); the frames' diagonal blocks are the diagonal blocks of T^{-1} (selected
-inversion: Takahashi's backward recursion on L, never the dense inverse) plus W S^{-1} W^T with
-W = T^{-1} H_vy. The work is that of one Gauss-Newton step plus a backward sweep over the frames.
+(cov(shared) = C above); the frames' diagonal blocks are the diagonal blocks of T^{-1} (selected
+inversion: Takahashi's backward recursion on L, never the dense inverse) plus W C W^T with
+W = T^{-1} H_vy, and their covariance with the shared parameters -W C. The work is that of one
+Gauss-Newton step plus a backward sweep over the frames.
 
 Variables held by the problem (equal bounds, fixed scales or offsets) have standard deviation 0;
 variables at a bound of their box have NaN (the Laplace approximation does not hold there), and
@@ -55,6 +65,8 @@ class EndToEndUncertainty:
             offsets (row-major per marker), the order of ``np.r_[scales, offsets.ravel()]``.
         coordinate_shared_covariance: per recording (F, n_coordinates, n_scale_groups +
             3 n_markers), each frame's coordinates against the shared parameters.
+        shared_posterior_covariance: the same parameters' posterior covariance (S_d + P_d)^{-1}:
+            what the keypoints and the declared priors know, without the objective's pull.
         residual_variance_px2: sigma^2, the estimated pixel noise variance per image coordinate.
         degrees_of_freedom: 2 N - p.
         seconds: wall time of the computation.
@@ -69,6 +81,7 @@ class EndToEndUncertainty:
     degrees_of_freedom: int
     seconds: float
     n_scale_groups: int
+    shared_posterior_covariance: np.ndarray
     regularised: float = 0.0
 
     @property
@@ -132,7 +145,8 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     objective_prior = np.zeros((m, m))
     objective_prior[:G, :G] = A.T @ A
     objective_prior[np.arange(G, m), np.arange(G, m)] = problem.config.offset_prior_weight
-    lin.H_yy += factor * declared_prior_precision(problem) - objective_prior
+    declared = factor * declared_prior_precision(problem)
+    lin.H_yy += declared - objective_prior
     one_block = [(np.arange(n_q), np.zeros(0, int), np.arange(m))]
     regularised = 0.0
     try:
@@ -142,7 +156,12 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         regularised = 1e-9
         system = _StepSystem(lin, free_v, free_y, regularised, one_block)
     active = system.active
-    S_inv = cho_solve(system.S, np.eye(len(active))) if system.S is not None else np.zeros((0, 0))
+    S_inv = _shared_error_covariance(system, declared[np.ix_(active, active)], objective_prior[np.ix_(active, active)])
+    posterior = np.zeros((m, m))
+    if system.S is not None:
+        posterior[np.ix_(active, active)] = cho_solve(system.S, np.eye(len(active)))
+    posterior[system.others, system.others] = 1.0 / system.diagonal_y[system.others]
+    posterior *= factor
 
     shared = np.zeros((m, m))
     shared[np.ix_(active, active)] = S_inv
@@ -175,8 +194,29 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         vy[:, :, nan_y] = np.nan
         covariances.append(blocks)
         cross.append(vy)
+    posterior[nan_y, :] = posterior[:, nan_y] = np.nan
     return EndToEndUncertainty(covariances, shared, cross, float(sigma2), int(dof), time.perf_counter() - start, G,
-                               regularised)
+                               posterior, regularised)
+
+
+def _shared_error_covariance(system: _StepSystem, declared: np.ndarray, objective: np.ndarray) -> np.ndarray:
+    """(a, a) covariance of the active shared parameters' error, in H's units: a penalised
+    estimate's, averaged over participants drawn from the declared prior,
+        C = S_o^{-1} (S_d + P_o P_d^{-1} P_o) S_o^{-1},   S_o = S_d + P_o,
+    with S_d the data's Schur complement (frames eliminated), P_o the objective's prior and P_d the
+    declared one (``declared``, ``objective``: (a, a)). The objective's prior pulls the estimate
+    towards the prior mean harder than the declared spread allows; the pull is part of the error.
+    When P_o = P_d, C is the posterior covariance (S_d + P_d)^{-1}."""
+    if system.S is None:
+        return np.zeros((0, 0))
+    c, lower = system.S
+    L = np.tril(c) if lower else np.triu(c).T
+    S_declared = L @ L.T  # S_d + P_d (+ the damping of a singular Hessian)
+    S_objective = S_declared - declared + objective
+    middle = S_declared - declared + objective @ np.linalg.pinv(declared, hermitian=True) @ objective
+    X = np.linalg.solve(S_objective, middle)
+    C = np.linalg.solve(S_objective, X.T)
+    return 0.5 * (C + C.T)
 
 
 def declared_prior_precision(problem: EndToEndProblem) -> np.ndarray:
@@ -245,7 +285,8 @@ def prior_dominated_directions(uncertainty: EndToEndUncertainty, problem: EndToE
                                threshold: float = 0.5, components: int = 3) -> list[tuple[float, str]]:
     """The directions of the scales and the observed markers' offsets the keypoints leave to the
     priors, by name, most prior-dominated first: the generalised eigenvectors v of the
-    covariance C against the priors' covariance P (C v = lambda P v) with lambda >= ``threshold``,
+    posterior covariance C (``shared_posterior_covariance``) against the priors' covariance P
+    (C v = lambda P v) with lambda >= ``threshold``,
     lambda the fraction of the prior's variance left after the data (1: the keypoints say
     nothing about it). Each is named by its largest components in units of the prior's standard
     deviation: (0.99, "offset[index_tip][1] +0.97, offset[index_dip][1] -0.21").
@@ -257,7 +298,7 @@ def prior_dominated_directions(uncertainty: EndToEndUncertainty, problem: EndToE
     names = [f"scale[{g}]" for g in model.scale_group_names] + [
         f"offset[{m}][{i}]" for m in model.marker_names for i in range(3)]
     precision = declared_prior_precision(problem)
-    C = uncertainty.shared_covariance
+    C = uncertainty.shared_posterior_covariance
     observed = np.zeros(len(names), bool)
     observed[:G] = True
     observed[(G + 3 * np.asarray(problem.marker_index)[:, None] + np.arange(3)).ravel()] = True

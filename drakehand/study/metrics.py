@@ -11,6 +11,7 @@ reconstruct counts as a miss.
 
 from __future__ import annotations
 
+import warnings
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -96,7 +97,10 @@ def reprojection_table(model: ArmHandModel, rig: CameraRig, result: Reconstructi
 def angle_differences(model: ArmHandModel, a: Reconstruction, b: Reconstruction) -> pd.DataFrame:
     """Absolute mean difference between two reconstructions per recording and joint (deg; m for
     translations), over frames both solved: recording, participant, joint, group, unit, abs_diff,
-    n. Recordings only one of them has are left out."""
+    abs_diff_sd, n. ``abs_diff_sd``: the standard deviation of that mean, from the fits' standard
+    deviations (the two methods' errors independent, a fit's errors fully correlated between frames:
+    sqrt(mean sd_a^2 + mean sd_b^2) with each mean over the frames, an upper bound; NaN where
+    either has none). Recordings only one of them has are left out."""
     _check_coordinates(model, a)
     _check_coordinates(model, b)
     rows = []
@@ -109,12 +113,22 @@ def angle_differences(model: ArmHandModel, a: Reconstruction, b: Reconstruction)
             fit_b.coordinates).all(1)
         diff = np.abs(model.to_display_units(fit_a.coordinates[both])
                       - model.to_display_units(fit_b.coordinates[both]))
+        sd = np.hypot(_mean_sd(model, fit_a, both), _mean_sd(model, fit_b, both))
         for i in range(model.n_coordinates):
             rows.append(dict(recording=fit_a.name, participant=a.participant,
                              **_joint_columns(model, i, fit_a, fit_b),
                              abs_diff=float(diff[:, i].mean()) if both.any() else np.nan,
-                             n=int(both.sum())))
+                             abs_diff_sd=float(sd[i]), n=int(both.sum())))
     return pd.DataFrame(rows)
+
+
+def _mean_sd(model: ArmHandModel, fit, frames: np.ndarray) -> np.ndarray:
+    """(n_coordinates,) mean standard deviation over ``frames`` (display units); NaN without."""
+    if fit.coordinate_sd is None or not frames.any():
+        return np.full(model.n_coordinates, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a coordinate without sd in every frame
+        return np.nanmean(np.abs(model.to_display_units(np.asarray(fit.coordinate_sd)[frames])), axis=0)
 
 
 def errors_against_truth(model: ArmHandModel, result: Reconstruction,
@@ -197,8 +211,9 @@ def extension_table(result: Reconstruction, hold_frames: Mapping[str, np.ndarray
                     model: ArmHandModel | None = None) -> pd.DataFrame:
     """Deviation from full extension (flexion, deg) of DIP/PIP/MCP-level joints while the posture
     of ``task`` is held: recording, participant, method, joint, level, side, flexion (mean over
-    hold). ``model``: the model fitted (needed for the two-arm one: the joints of the side that
-    forms the posture, its first)."""
+    hold), flexion_sd (its standard deviation from the fit's, the frames' errors fully correlated:
+    the mean sd over the hold, an upper bound; NaN without). ``model``: the model fitted (needed for
+    the two-arm one: the joints of the side that forms the posture, its first)."""
     side = model.sides[0] if model is not None else ""
     rows = []
     for fit in result.recordings:
@@ -210,10 +225,16 @@ def extension_table(result: Reconstruction, hold_frames: Mapping[str, np.ndarray
         for level, joints in JOINT_LEVELS.items():
             for one_arm in joints:
                 joint = model.coordinate_name(side, one_arm) if model is not None else one_arm
-                value = np.degrees(fit.coordinate(joint)[hold])
+                column = fit.coordinate_names.index(joint)
+                value = np.degrees(fit.coordinates[hold, column])
+                sd = np.nan
+                if fit.coordinate_sd is not None:
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore", RuntimeWarning)  # no sd in any held frame
+                        sd = float(np.nanmean(np.degrees(np.asarray(fit.coordinate_sd)[hold, column])))
                 rows.append(dict(recording=fit.name, participant=result.participant,
                                  method=result.method, joint=joint, level=level, side=side,
-                                 flexion=float(np.nanmean(value))))
+                                 flexion=float(np.nanmean(value)), flexion_sd=sd))
     return pd.DataFrame(rows)
 
 

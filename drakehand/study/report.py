@@ -8,6 +8,7 @@ and method (Fig. 6), and, when the study has ground truth, the error of each met
 
 from __future__ import annotations
 
+import functools
 import html
 import importlib.util
 import io
@@ -115,14 +116,20 @@ def _convergence(manifest: StudyManifest, results: dict, status: dict) -> pd.Dat
 
 
 def compute_statistics(tables: dict[str, pd.DataFrame]) -> dict:
-    """The three mixed-effects models where the tables allow them; a reason string otherwise."""
+    """The three mixed-effects models where the tables allow them, the first two also with each
+    observation weighted by its precision (the fits' standard deviations); a reason string
+    otherwise."""
     out = {}
     pck = metrics.pck_per_recording(tables["pck"]) if not tables["pck"].empty else pd.DataFrame()
     if not pck.empty:
         paradigm = tables["pck"].drop_duplicates("recording").set_index("recording")["paradigm"]
         pck["paradigm"] = pck["recording"].map(paradigm)
+    weighted = functools.partial(stats.joint_difference_model, weighted=True), functools.partial(
+        stats.extension_model, weighted=True)
     for name, fun, table in (("joint_differences", stats.joint_difference_model, tables["differences"]),
+                             ("joint_differences_by_precision", weighted[0], tables["differences"]),
                              ("asl_b_extension", stats.extension_model, tables["extension"]),
+                             ("asl_b_extension_by_precision", weighted[1], tables["extension"]),
                              ("pck_paradigm", stats.pck_model, pck)):
         try:
             if table.empty:

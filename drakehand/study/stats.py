@@ -4,6 +4,9 @@ participant), each returned as a coefficient table and a plain-language summary 
 - :func:`joint_difference_model`: abs_diff ~ joint (which joints differ most between methods);
 - :func:`extension_model`: flexion ~ method * level for the held ASL-B posture;
 - :func:`pck_model`: pck ~ method * paradigm (does one method lose PCK on object tasks).
+
+The first two can weight each observation by its precision (the fits' standard deviations):
+:func:`weighted_mixed_model`.
 """
 
 from __future__ import annotations
@@ -43,12 +46,18 @@ class MixedModelResult:
                 f"{self.test_term}: p = {self.test_p:.3g}\n{self.summary}\n")
 
 
-def _fit(name: str, data: pd.DataFrame, formula: str, test_prefix: str, describe) -> MixedModelResult:
+def _fit(name: str, data: pd.DataFrame, formula: str, test_prefix: str, describe,
+         sd_column: str | None = None) -> MixedModelResult:
+    """The random-intercept model of ``formula`` on ``data``; with ``sd_column``, each observation
+    weighted by its precision 1 / sd^2 (``weighted_mixed_model``)."""
     if data["participant"].nunique() < 2:
         raise ValueError(f"{name}: a random intercept per participant needs at least 2 participants, "
                          f"got {data['participant'].nunique()}")
-    import statsmodels.formula.api as smf  # the "stats" extra
-    model = smf.mixedlm(formula, data, groups=data["participant"])
+    if sd_column is None:
+        import statsmodels.formula.api as smf  # the "stats" extra
+        model = smf.mixedlm(formula, data, groups=data["participant"])
+    else:
+        model = weighted_mixed_model(formula, data, 1.0 / data[sd_column].to_numpy(float) ** 2)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # boundary / convergence warnings are reported below
         fit = model.fit(reml=True, method=["bfgs", "powell"])
@@ -72,6 +81,26 @@ def _fit(name: str, data: pd.DataFrame, formula: str, test_prefix: str, describe
                             summary=describe(coefficients, p_value))
 
 
+def weighted_mixed_model(formula: str, data: pd.DataFrame, weights: np.ndarray):
+    """A statsmodels ``MixedLM`` (random intercept per participant) whose residual variance is
+    sigma^2 / w_i for observation i (``weights`` (n,) relative precisions, > 0): lme4's ``weights``,
+    which ``MixedLM`` does not take. Multiplying row i by sqrt(w_i) makes the residuals
+    homoscedastic and turns the participant's intercept into a random coefficient on sqrt(w_i),
+    a model ``MixedLM`` fits exactly (``exog_re``); REML differs from the weighted model's by a
+    constant, so estimates and standard errors are the weighted model's."""
+    import statsmodels.api as sm  # the "stats" extra
+    import statsmodels.formula.api as smf
+
+    weights = np.asarray(weights, float)
+    if weights.shape != (len(data),) or not (np.isfinite(weights) & (weights > 0)).all():
+        raise ValueError(f"weights: expected {len(data)} finite positive precisions")
+    unweighted = smf.mixedlm(formula, data, groups=data["participant"])  # the design, from the formula
+    root = np.sqrt(weights)
+    X = pd.DataFrame(unweighted.exog * root[:, None], columns=unweighted.exog_names, index=data.index)
+    y = pd.Series(unweighted.endog * root, index=data.index, name=unweighted.endog_names)
+    return sm.MixedLM(y, X, groups=data["participant"].to_numpy(), exog_re=root[:, None])
+
+
 def _matches(term: str, prefix: str) -> bool:
     """Whether a coefficient name belongs to a term: 'C(joint)' matches 'C(joint)[T.x]'; an
     interaction 'a:b' matches coefficients with both factors and one ':'."""
@@ -88,13 +117,24 @@ def _significance(p: float) -> str:
     return f"significant (p = {p:.2g})" if p < 0.05 else f"not significant (p = {p:.2g})"
 
 
-def joint_difference_model(differences: pd.DataFrame) -> MixedModelResult:
+def _with_precision(data: pd.DataFrame, value: str, sd: str, weighted: bool) -> pd.DataFrame:
+    """``data``'s rows with a finite ``value`` and, when ``weighted``, a finite positive ``sd``."""
+    data = data.dropna(subset=[value])
+    if not weighted:
+        return data
+    if sd not in data:
+        raise ValueError(f"weighting by precision needs the standard deviations ('{sd}'): the fits have none")
+    return data[np.isfinite(data[sd]) & (data[sd] > 0)]
+
+
+def joint_difference_model(differences: pd.DataFrame, *, weighted: bool = False) -> MixedModelResult:
     """abs_diff ~ C(joint) + (1 | participant) on :func:`drakehand.metrics.angle_differences`
-    rows (rotational joints only, held coordinates left out)."""
+    rows (rotational joints only, held coordinates left out); ``weighted``: each row by the
+    precision of its difference (``abs_diff_sd``)."""
     measured = differences["unit"] == "deg"
     if "held" in differences:
         measured &= ~differences["held"].astype(bool)
-    data = differences[measured].dropna(subset=["abs_diff"])
+    data = _with_precision(differences[measured], "abs_diff", "abs_diff_sd", weighted)
     overall = data["abs_diff"].mean()
     spread = data["abs_diff"].std()
 
@@ -104,13 +144,15 @@ def joint_difference_model(differences: pd.DataFrame) -> MixedModelResult:
                 f"{_significance(p)}; largest at {by_joint.index[-1]} ({by_joint.iloc[-1]:.1f}°), "
                 f"smallest at {by_joint.index[0]} ({by_joint.iloc[0]:.1f}°).")
 
-    return _fit("joint differences between methods", data, "abs_diff ~ C(joint)", "C(joint)", describe)
+    return _fit("joint differences between methods" + " (weighted by precision)" * weighted, data,
+                "abs_diff ~ C(joint)", "C(joint)", describe, "abs_diff_sd" if weighted else None)
 
 
-def extension_model(extension: pd.DataFrame) -> MixedModelResult:
+def extension_model(extension: pd.DataFrame, *, weighted: bool = False) -> MixedModelResult:
     """flexion ~ C(method) * C(level) + (1 | participant) on
-    :func:`drakehand.metrics.extension_table` rows (two methods)."""
-    data = extension.dropna(subset=["flexion"]).copy()
+    :func:`drakehand.metrics.extension_table` rows (two methods); ``weighted``: each row by the
+    precision of its mean flexion (``flexion_sd``)."""
+    data = _with_precision(extension, "flexion", "flexion_sd", weighted).copy()
 
     def describe(coefficients, p):
         means = data.groupby(["method", "level"])["flexion"].mean().unstack()
@@ -119,8 +161,9 @@ def extension_model(extension: pd.DataFrame) -> MixedModelResult:
         return (f"Deviation from full extension in the held posture — {'; '.join(parts)}; "
                 f"method x level interaction {_significance(p)}.")
 
-    return _fit("ASL-B extension by method and joint level", data, "flexion ~ C(method) * C(level)",
-                "C(method):C(level)", describe)
+    return _fit("ASL-B extension by method and joint level" + " (weighted by precision)" * weighted, data,
+                "flexion ~ C(method) * C(level)", "C(method):C(level)", describe,
+                "flexion_sd" if weighted else None)
 
 
 def pck_model(pck: pd.DataFrame) -> MixedModelResult:

@@ -19,7 +19,7 @@ def test_the_95_percent_intervals_cover_the_true_angles(right_model):
     groups = {g: model.coordinates_in(g) for g in model.coordinate_groups}
     inside = {g: [] for g in groups}
     scales_inside = []
-    for seed in range(100, 105):
+    for seed in range(100, 116):  # 16 participants: an angle's errors are correlated within a recording
         rig = syn.make_rig(seed=seed)
         participant = syn.make_participant(model, "P01", seed=seed)
         rec = syn.simulate_recording(model, rig, participant, "asl_l", duration=2.0, repetitions=1,
@@ -35,12 +35,12 @@ def test_the_95_percent_intervals_cover_the_true_angles(right_model):
             inside[g] += (z[:, columns][known] <= 1.96).tolist()
         scales_inside += (np.abs(outcome.scales - participant.scales) <= 1.96 * uncertainty.scale_sd).tolist()
     pooled = np.concatenate([inside[g] for g in groups])
-    assert len(pooled) > 5 * 60 * 25
-    assert 0.90 <= pooled.mean() <= 0.98, {g: np.mean(v) for g, v in inside.items()}
+    assert len(pooled) > 16 * 60 * 25
+    assert 0.90 <= pooled.mean() <= 0.98, ({g: np.mean(v) for g, v in inside.items()}, pooled.mean())
     for g, values in inside.items():  # per group, fewer independent draws (the distal gauge: one per recording)
-        assert 0.80 <= np.mean(values) <= 1.0, (g, np.mean(values))
-    # the scales: measured 0.88 on 8 seeds (the priors' pull on the largest scales is not in the intervals)
-    assert np.mean(scales_inside) >= 0.75
+        assert 0.85 <= np.mean(values) <= 1.0, (g, np.mean(values))
+    # the scales, with the objective's pull towards the prior mean in their error
+    assert 0.90 <= np.mean(scales_inside) <= 0.99, np.mean(scales_inside)
 
 
 def test_the_two_stage_intervals_cover_the_true_angles(right_model):

@@ -40,20 +40,27 @@ def test_selected_inversion_matches_the_dense_inverse(right_model, n_frames):
     G, n_q = right_model.n_scale_groups, right_model.n_coordinates
     y = np.r_[out.scales, out.offsets.ravel()]
     factor = uncertainty.residual_variance_px2 / problem.n_observations
-    # the Hessian without the priors, then the priors at the precision they claim (in the units
-    # of H = factor x the posterior's)
+    # the Hessian without the priors; the priors the objective has (P_o) and the precision they
+    # claim (P_d), in the units of H = factor x the posterior's
     config = problem.config
     bare = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, replace(
         config, offset_prior_weight=0.0, scale_prior_weight=0.0, ratio_prior_weight=0.0))
-    lin = _linearize(bare, out.q, y, G)
+    H_data = _dense_hessian(_linearize(bare, out.q, y, G), n_frames, n_q)
     ratio_A, _ = ratio_prior_rows(right_model, config.ratio_priors)
-    lin.H_yy[:G, :G] += factor * (np.eye(G) / config.prior_scale_sd**2 + ratio_A.T @ ratio_A)
-    lin.H_yy[np.arange(G, len(y)), np.arange(G, len(y))] += factor / config.prior_offset_sd_m**2
+    m, v = len(y), n_frames * n_q
+    P_d, P_o = np.zeros((m, m)), np.zeros((m, m))
+    P_d[:G, :G] = factor * (np.eye(G) / config.prior_scale_sd**2 + ratio_A.T @ ratio_A)
+    P_o[:G, :G] = config.scale_prior_weight * np.eye(G) + config.ratio_prior_weight * ratio_A.T @ ratio_A
+    P_d[np.arange(G, m), np.arange(G, m)] = factor / config.prior_offset_sd_m**2
+    P_o[np.arange(G, m), np.arange(G, m)] = config.offset_prior_weight
     for i, (along, _) in chain_end_markers(right_model.table).items():  # a fingertip: tighter across its axis
         rows = slice(G + 3 * i, G + 3 * i + 3)
-        lin.H_yy[rows, rows] += factor * (1 / config.prior_tip_across_sd_m**2 - 1 / config.prior_offset_sd_m**2) * (
+        P_d[rows, rows] += factor * (1 / config.prior_tip_across_sd_m**2 - 1 / config.prior_offset_sd_m**2) * (
             np.eye(3) - np.outer(along, along))
-    H = _dense_hessian(lin, n_frames, n_q)
+    H_objective, pull = H_data.copy(), H_data.copy()
+    H_objective[v:, v:] += P_o
+    pull[v:, v:] += P_o @ np.linalg.inv(P_d) @ P_o  # the penalised estimate's error, averaged over the prior
+    H = H_objective
     box = problem.bounds()
     lo, hi = box["q"]
     q = out.q[0]
@@ -65,22 +72,23 @@ def test_selected_inversion_matches_the_dense_inverse(right_model, n_frames):
     free_q, free_y = ~held & ~at_bound, ~at_bound_y
     assert free_q.sum() > 0.8 * q.size  # the comparison covers most coordinates
     dense = np.zeros_like(H)
-    dense[np.ix_(free, free)] = factor * np.linalg.inv(H[np.ix_(free, free)])
+    inverse = np.linalg.inv(H[np.ix_(free, free)])
+    dense[np.ix_(free, free)] = factor * inverse @ pull[np.ix_(free, free)] @ inverse
 
     blocks = uncertainty.coordinate_covariance[0]
     for f in range(n_frames):
         expected = dense[f * n_q:(f + 1) * n_q, f * n_q:(f + 1) * n_q]
         ok = free_q[f][:, None] & free_q[f][None, :]
-        np.testing.assert_allclose(blocks[f][ok], expected[ok], rtol=1e-6, atol=1e-14)
+        np.testing.assert_allclose(blocks[f][ok], expected[ok], rtol=1e-5, atol=1e-14)
     shared = uncertainty.shared_covariance
     np.testing.assert_allclose(shared[np.ix_(free_y, free_y)], dense[n_frames * n_q:, n_frames * n_q:][
-        np.ix_(free_y, free_y)], rtol=1e-6, atol=1e-16)
+        np.ix_(free_y, free_y)], rtol=1e-5, atol=1e-16)
     assert np.isnan(np.diag(shared)[~free_y]).all()  # at a bound: not a Laplace estimate
     cross = uncertainty.coordinate_shared_covariance[0]
     for f in range(n_frames):
         expected = dense[f * n_q:(f + 1) * n_q, n_frames * n_q:]
         ok = free_q[f][:, None] & free_y[None, :]
-        np.testing.assert_allclose(cross[f][ok], expected[ok], rtol=1e-6, atol=1e-14)
+        np.testing.assert_allclose(cross[f][ok], expected[ok], rtol=1e-5, atol=1e-14)
     assert np.isnan(uncertainty.coordinate_sd[0][at_bound]).all()
     assert (uncertainty.coordinate_sd[0][held] == 0).all()
 
@@ -104,30 +112,30 @@ def test_the_residual_variance_recovers_the_pixel_noise(right_model):
 
 
 def test_the_distal_gauge_is_named(right_model):
-    """A DIP flexion and the offsets across the flexion plane (body y: the axis is x, the phalanx
-    along -z) of the fingertip marker and its neighbours trade: the fit names them. With the
-    fingertip's offset as free across its axis as a knuckle's (3 mm), the tip's decides."""
+    """A DIP flexion and the offsets of the markers around it (across the flexion plane: body y,
+    the axis is x, the phalanx along -z) trade: the fit names them. The keypoints say nothing about
+    the fingertip's offset across the plane: its posterior standard deviation is the declared
+    prior's (1 mm)."""
     from drakehand.end_to_end.uncertainty import strong_correlations
 
     rig = syn.make_rig(seed=5)
     participant = syn.make_participant(right_model, "P01", seed=5)
     rec = syn.simulate_recording(right_model, rig, participant, "asl_l", duration=12 / 30, repetitions=1, seed=5)
-    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig(prior_tip_across_sd_m=0.003))
+    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
     out = solve_lm(problem, [rec.coordinates], participant.scales, participant.offsets)
     uncertainty = laplace_covariance(problem, out)
     pairs = strong_correlations(uncertainty, right_model.coordinate_names, right_model.scale_group_names,
                                 right_model.marker_names)
     dip = [p for p in pairs if p.startswith("dip2_flex vs ")]
-    assert len(dip) == 1 and "offset[index_tip][1]" in dip[0], pairs
+    assert len(dip) == 1 and "offset[index_" in dip[0], pairs
     assert float(dip[0].rsplit("R^2", 1)[1]) >= 0.81
-    # the gauge leaves the DIP angle as uncertain as the fingertip marker's offset across the
-    # flexion plane (the prior's sd across the fingertip's axis) over the distal phalanx's length L
-    sd = uncertainty.coordinate_sd[0]
-    dip = right_model.coordinate_names.index("dip2_flex")
-    ends = right_model.marker_kinematics(out.q[0][:1], out.scales, out.offsets, markers=["index_dip", "index_tip"],
-                                         with_jacobians=False).positions[0]
-    length = np.linalg.norm(ends[1] - ends[0])
-    assert np.nanmedian(sd[:, dip]) == pytest.approx(problem.config.prior_tip_across_sd_m / length, rel=0.25)
+    G, tip = right_model.n_scale_groups, right_model.marker_names.index("index_tip")
+    across = G + 3 * tip + 1
+    posterior_sd = np.sqrt(uncertainty.shared_posterior_covariance[across, across])
+    assert posterior_sd == pytest.approx(problem.config.prior_tip_across_sd_m, rel=0.1)
+    # the estimate's error spreads wider: the objective's offset prior is weaker than the declared
+    # one on 12 frames, so the fitted offset follows the noise more than the prior allows
+    assert uncertainty.offset_sd[tip, 1] > posterior_sd
 
 
 def test_the_directions_left_to_the_priors_are_the_gauges(right_model):

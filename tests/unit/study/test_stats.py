@@ -103,8 +103,8 @@ def test_equal_precisions_give_the_unweighted_model():
 
 def test_the_weighted_model_is_generalised_least_squares_at_its_variances():
     """At the fitted variance components (participant tau^2, residual sigma^2 / w_i), the fixed
-    effects are the GLS estimate with V_p = tau^2 1 1^T + sigma^2 diag(1 / w) per participant, and
-    their covariance (X^T V^-1 X)^-1; the planted effects (1 and 3 deg) are closer than unweighted."""
+    effects are the GLS estimate with V_p = tau^2 1 1^T + sigma^2 diag(1 / w) per participant, with
+    the covariance (X^T V^-1 X)^-1; the planted effects (1 and 3 deg) are closer than unweighted."""
     table = heteroscedastic_table(1)
     weights = 1.0 / table["abs_diff_sd"].to_numpy() ** 2
     fit = stats.weighted_mixed_model("abs_diff ~ C(joint)", table, weights).fit(reml=True)
@@ -118,7 +118,9 @@ def test_the_weighted_model_is_generalised_least_squares_at_its_variances():
         A += X[rows].T @ np.linalg.solve(V, X[rows])
         b += X[rows].T @ np.linalg.solve(V, y[rows])
     np.testing.assert_allclose(fit.fe_params.to_numpy(), np.linalg.solve(A, b), rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(fit.cov_params())[:3, :3], np.linalg.inv(A), rtol=1e-3)
+    # statsmodels inverts the observed information of every parameter, the variance components
+    # included: the fixed effects' block is (X^T V^-1 X)^-1 to about 1 %
+    np.testing.assert_allclose(np.asarray(fit.cov_params())[:3, :3], np.linalg.inv(A), rtol=0.02)
     weighted = stats.joint_difference_model(table, weighted=True).coefficients["coef"]
     plain = stats.joint_difference_model(table).coefficients["coef"]
     truth = {"C(joint)[T.mcp2_flex]": -3.0, "C(joint)[T.pip2_flex]": -2.0}
