@@ -348,3 +348,9 @@ def with_standard_deviations(model: ArmHandModel, fit: RecordingFit, sd: np.ndar
                                                                    * trusted)]
     fit = replace(fit, coordinate_sd=sd, diagnostics={**fit.diagnostics, "n_uncertain_coordinates": above.sum(axis=1)})
     return fit, uncertain
+
+
+def uncertain_coordinates_message(recording: str, uncertain: list[str], health: HealthConfig) -> str:
+    """The report's line naming the rotations :func:`with_standard_deviations` found uncertain."""
+    return (f"{recording}: standard deviation above {health.max_coordinate_sd_deg:g} deg in more than "
+            f"{100 * health.warn_flagged_fraction:g} % of the frames: {', '.join(uncertain)}")

@@ -20,6 +20,7 @@ from drakehand.health import (
     SolverVerdict,
     plausibility_warnings,
     recording_fit,
+    uncertain_coordinates_message,
     with_standard_deviations,
     with_warnings,
 )
@@ -156,8 +157,7 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
         if uncertainty is not None:
             fit, uncertain = with_standard_deviations(model, fit, uncertainty.coordinate_sd[r], health)
             if uncertain:
-                messages.append(f"{rec.name}: standard deviation above {health.max_coordinate_sd_deg:g} deg in more "
-                                f"than {100 * health.warn_flagged_fraction:g} % of the frames: {', '.join(uncertain)}")
+                messages.append(uncertain_coordinates_message(rec.name, uncertain, health))
         points = triangulate(rig, rec.keypoints, (two_stage_config or TwoStageConfig()).triangulation).points
         fits.append(with_warnings(fit, plausibility_warnings(
             model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,

@@ -20,6 +20,7 @@ from drakehand.health import (
     SolverVerdict,
     plausibility_warnings,
     recording_fit,
+    uncertain_coordinates_message,
     with_standard_deviations,
     with_warnings,
 )
@@ -163,7 +164,7 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
                                         "iterations")
         offsets = model.default_offsets() if offsets is None else np.asarray(offsets, float)
         seconds["scaling"] = time.perf_counter() - t0
-        fits, iterations, total_cost = [], 0, 0.0
+        fits, iterations, total_cost, uncertain_messages = [], 0, 0.0, []
         for name, keypoints in recordings.items():
             t0 = time.perf_counter()
             solution = solve_ik(model, targets[name], marker_names, scales, offsets, config.ik,
@@ -189,7 +190,9 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
                                                                              config.ik.marker_weights),
                                                held[name], marker_spread=marker_spread)
                 with np.errstate(invalid="ignore"):
-                    fit, _ = with_standard_deviations(model, fit, np.sqrt(np.einsum("fii->fi", cov)), health)
+                    fit, uncertain = with_standard_deviations(model, fit, np.sqrt(np.einsum("fii->fi", cov)), health)
+                if uncertain:
+                    uncertain_messages.append(uncertain_coordinates_message(name, uncertain, health))
             fits.append(with_warnings(fit, plausibility_warnings(
                 model, fit, scales, scale_bounds, config=health,
                 chirality=[hand_chirality(model, targets[name], marker_names, side) for side in model.sides])))
@@ -199,8 +202,8 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
         solver=f"two-stage ({config.ik.solver})", status=status_summary(fits),
         iterations=iterations, final_cost=total_cost, seconds=time.perf_counter() - start,
         converged=verdict.status == "converged",
-        message=f"scaling {scaling_message}; stage seconds " + ", ".join(
-            f"{k} {v:.2f}" for k, v in seconds.items()))
+        message="; ".join([f"scaling {scaling_message}", *uncertain_messages, "stage seconds " + ", ".join(
+            f"{k} {v:.2f}" for k, v in seconds.items())]))
     result = Reconstruction(
         method="two_stage", participant=participant, side=model.side,
         scale_group_names=model.scale_group_names, scales=scales, marker_names=model.marker_names,

@@ -66,7 +66,8 @@ def test_two_stage_and_fit_commands_read_files_and_write_outputs(tmp_path, capsy
     assert main(["compare", str(out / "end_to_end" / "reconstruction.json"),
                  str(out / "two_stage" / "reconstruction.json"), "--csv", str(tmp_path / "d.csv")]) == 0
     assert "end_to_end vs two_stage, 1 recordings" in capsys.readouterr().out
-    assert (tmp_path / "d.csv").read_text().startswith("recording,participant,joint,group,side,unit,held,abs_diff,abs_diff_sd,n\n")
+    header = "recording,participant,joint,group,side,unit,held,abs_diff,abs_diff_sd,n\n"
+    assert (tmp_path / "d.csv").read_text().startswith(header)
     mot = (out / "end_to_end" / "P01_asl_b_1.mot").read_text().splitlines()
     assert mot[4] == "inDegrees=yes" and mot[6].split("\t")[:3] == ["time", "thorax_tx", "thorax_ty"]
     assert (out / "two_stage" / "P01_asl_b_1_markers.trc").read_text().startswith("PathFileType\t4")

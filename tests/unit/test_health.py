@@ -140,3 +140,25 @@ def test_plausibility_checks_name_what_is_wrong(right_model):
     failed = with_warnings(_fit(model, q, status="not_converged"), warnings[:1])
     assert failed.status == "not_converged" and failed.warnings == warnings[:1]
     assert with_warnings(_fit(model, q), ()).status == "converged"
+
+
+def test_coordinates_uncertain_in_many_frames_are_named(right_model):
+    """dip2_flex above 10 deg in 60 of 100 trusted frames is named (more than the warn fraction);
+    pip2_flex above it in 3 frames is counted per frame, not named; untrusted frames get NaN."""
+    from drakehand.health import uncertain_coordinates_message, with_standard_deviations
+
+    model, F = right_model, 100
+    ok = np.ones(F, bool)
+    ok[:5] = False
+    sd = np.full((F, model.n_coordinates), np.radians(1.0))
+    dip, pip = model.coordinate_names.index("dip2_flex"), model.coordinate_names.index("pip2_flex")
+    sd[40:, dip] = np.radians(12.0)
+    sd[10:13, pip] = np.radians(15.0)
+    config = HealthConfig()
+    fit, uncertain = with_standard_deviations(model, _fit(model, np.zeros((F, model.n_coordinates)), ok=ok), sd, config)
+    assert uncertain == ["dip2_flex"]
+    assert np.isnan(fit.coordinate_sd[:5]).all() and fit.coordinate_sd[5, 0] == pytest.approx(np.radians(1.0))
+    np.testing.assert_array_equal(fit.diagnostics["n_uncertain_coordinates"][[5, 10, 50]], [0, 1, 1])
+    message = uncertain_coordinates_message("rec", uncertain, config)
+    assert message == ("rec: standard deviation above 10 deg in more than "
+                       f"{100 * config.warn_flagged_fraction:g} % of the frames: dip2_flex")
