@@ -132,7 +132,8 @@ def _study(args: argparse.Namespace) -> int:
     from drakehand.study.runner import run_study
 
     if args.study_command == "run":
-        status = run_study(args.manifest, args.out, jobs=args.jobs, progress=not args.no_progress)
+        status = run_study(args.manifest, args.out, jobs=args.jobs, progress=not args.no_progress,
+                           engine=args.engine, scheduler=args.scheduler)
         model = load_model(StudyManifest.from_toml(args.manifest).side)
         _print_study_summary(model, Path(args.out), status)
         print(f"report: {status.get('report')}")
@@ -331,7 +332,12 @@ def build_parser() -> argparse.ArgumentParser:
                                     epilog=EXIT_STATUS_HELP)
     run.add_argument("manifest", help="study manifest TOML (see drakehand.study)")
     run.add_argument("--out", default="out/study", help="results folder (default out/study)")
-    run.add_argument("--jobs", type=int, default=1, help="parallel processes, one participant each")
+    run.add_argument("--jobs", type=int, default=1,
+                     help="parallel processes (local) or LocalCluster workers (dask), one task each (default 1)")
+    run.add_argument("--engine", choices=("local", "dask"), default="local",
+                     help="where the tasks run: local processes, or dask.distributed (the 'cluster' extra)")
+    run.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                     help="with --engine dask: a running scheduler (e.g. tcp://host:8786) instead of a LocalCluster")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     report = study_commands.add_parser("report", help="rebuild tables, statistics, figures, HTML")
     report.add_argument("manifest")

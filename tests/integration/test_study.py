@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from drakehand import synthetic as syn
-from drakehand.study import runner as study_module
+from drakehand.study import engines
 from drakehand.study.manifest import StudyManifest
 from drakehand.study.runner import run_study
 from drakehand.synthetic.files import write_synthetic_study
@@ -75,14 +75,14 @@ def test_resume_skips_finished_participants(first_run, study_folder, monkeypatch
     out = tmp_path / "results"
     shutil.copytree(first_run[0], out)  # the shared first run stays as it is for the other tests
     calls = []
-    monkeypatch.setattr(study_module, "_run_participant",
-                        lambda *args: calls.append(args[1]) or {"failures": []})
+    monkeypatch.setattr(engines, "run_method",
+                        lambda *args: calls.append(args[1:3]) or {"state": "failed", "reason": "not run"})
     run_study(study_folder, out, jobs=1, progress=False, report=False)
     assert calls == []  # nothing re-run
     # an interrupted participant (no result on disk) runs again, alone
     shutil.rmtree(out / "P02" / "end_to_end")
     run_study(study_folder, out, jobs=1, progress=False, report=False)
-    assert calls == ["P02"]
+    assert calls == [("P02", "two_stage"), ("P02", "end_to_end")]
 
 
 def test_a_broken_recording_is_recorded_and_the_rest_run(study_folder, tmp_path):

@@ -18,7 +18,7 @@ from drakehand.end_to_end import fit_end_to_end
 from drakehand.io.calibration import read_calibration, write_calibration
 from drakehand.io.keypoint_files import read_keypoints
 from drakehand.keypoints import Keypoints2D
-from drakehand.study import runner
+from drakehand.study import engines, runner
 from drakehand.study.manifest import StudyManifest
 from drakehand.two_stage import fit_two_stage
 
@@ -270,8 +270,14 @@ def test_caches_are_checked_and_failures_never_reused(files, tmp_path, monkeypat
     out = tmp_path / "out"
     runner.run_study(plain, out, progress=False, report=False)
     calls = []
-    real = runner._run_participant
-    monkeypatch.setattr(runner, "_run_participant", lambda *a: calls.append(a[1]) or real(*a))
+    real = engines.run_method
+
+    def counted(manifest_path, participant, method, *rest):
+        if method == "two_stage":  # a participant's first task
+            calls.append(participant)
+        return real(manifest_path, participant, method, *rest)
+
+    monkeypatch.setattr(engines, "run_method", counted)
 
     def run():
         calls.clear()

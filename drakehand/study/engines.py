@@ -1,0 +1,113 @@
+"""Where a study's tasks run: "local" or "dask".
+
+The graph is the same on both: per participant, the two-stage task, then the end-to-end task that
+starts from its result (``drakehand.study.tasks``); participants are independent.
+
+- "local": in this process (``jobs`` 1) or a pool of ``jobs`` processes.
+- "dask": on ``dask.distributed``, the ``cluster`` extra. Without ``scheduler``, a ``LocalCluster``
+  of ``jobs`` single-threaded worker processes; with it, the scheduler running at that address:
+  any cluster, e.g. dask-jobqueue's ``SLURMCluster`` / ``PBSCluster`` started beside the study
+  (every worker needs drakehand installed and the study's files at the same paths).
+  A worker that dies mid-task (killed, out of memory, its node lost) has its task run again on
+  another; a task whose worker dies twice (``ALLOWED_FAILURES``) is recorded as failed with that
+  reason, and the rest continue. For a scheduler started elsewhere, that limit is the scheduler's
+  own ``distributed.scheduler.allowed-failures``.
+
+Tasks write their outputs atomically and return a record; only this process writes the study's
+status, so a task run twice leaves one result and one record.
+"""
+
+from __future__ import annotations
+
+import uuid
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from typing import Callable, Sequence
+
+from drakehand.study.tasks import run_method
+
+ENGINES = ("local", "dask")
+ALLOWED_FAILURES = 1  # worker deaths a task survives (dask): killed twice, it is recorded as failed
+
+OnDone = Callable[[str, str, dict], None]  # (participant, method, record)
+
+
+def run_tasks(manifest_path: str, out: str, participants: Sequence[str], *, engine: str = "local", jobs: int = 1,
+              scheduler: str | None = None, on_done: OnDone) -> None:
+    """Both methods on every participant in ``participants`` on ``engine``; ``on_done`` receives
+    each task's record as it finishes (in this process).
+
+    Raises:
+        ValueError: for an unknown engine, ``jobs`` < 1 or a scheduler with the local engine.
+        ImportError: for engine "dask" without dask.distributed installed (with how to install it).
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"engine: expected one of {list(ENGINES)}, got {engine!r}")
+    if jobs < 1:
+        raise ValueError(f"jobs: expected >= 1, got {jobs}")
+    if scheduler is not None and engine != "dask":
+        raise ValueError("scheduler: only the dask engine takes a scheduler address")
+    if engine == "dask":
+        _run_dask(manifest_path, out, participants, jobs, scheduler, on_done)
+    elif jobs == 1:
+        for p in participants:
+            for method in ("two_stage", "end_to_end"):
+                on_done(p, method, run_method(manifest_path, p, method, out))
+    else:
+        _run_pool(manifest_path, out, participants, jobs, on_done)
+
+
+def _failed(reason: str) -> dict:
+    return {"state": "failed", "reason": reason}
+
+
+def _run_pool(manifest_path: str, out: str, participants: Sequence[str], jobs: int, on_done: OnDone) -> None:
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        pending = {pool.submit(run_method, manifest_path, p, "two_stage", out): (p, "two_stage")
+                   for p in participants}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                p, method = pending.pop(future)
+                try:
+                    record = future.result()
+                except Exception as error:  # noqa: BLE001 - a worker process that died
+                    record = _failed(f"the worker process running it stopped: {type(error).__name__}: {error}")
+                on_done(p, method, record)
+                if method == "two_stage":
+                    pending[pool.submit(run_method, manifest_path, p, "end_to_end", out)] = (p, "end_to_end")
+
+
+def _run_dask(manifest_path: str, out: str, participants: Sequence[str], jobs: int, scheduler: str | None,
+              on_done: OnDone) -> None:
+    try:
+        import dask
+        from distributed import Client, KilledWorker, LocalCluster, as_completed
+    except ImportError as error:
+        raise ImportError("engine 'dask' needs dask.distributed: pip install 'drakehand[cluster]'") from error
+    run = uuid.uuid4().hex[:8]
+    with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
+        cluster = None if scheduler else LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
+                                                      dashboard_address=None)
+        try:
+            with Client(scheduler or cluster) as client:
+                tasks = {}
+                for p in participants:
+                    first = client.submit(run_method, manifest_path, p, "two_stage", out, key=f"two_stage-{p}-{run}",
+                                          pure=False)
+                    second = client.submit(run_method, manifest_path, p, "end_to_end", out, first,
+                                           key=f"end_to_end-{p}-{run}", pure=False)
+                    tasks[first], tasks[second] = (p, "two_stage"), (p, "end_to_end")
+                for future in as_completed(tasks):
+                    p, method = tasks[future]
+                    try:
+                        record = future.result()
+                    except KilledWorker:
+                        record = _failed(f"its worker died {ALLOWED_FAILURES + 1} times while running it"
+                                         + (" (or while running the two-stage task it starts from)"
+                                            if method == "end_to_end" else ""))
+                    except Exception as error:  # noqa: BLE001 - the rest of the study continues
+                        record = _failed(f"{type(error).__name__}: {error}")
+                    on_done(p, method, record)
+        finally:
+            if cluster is not None:
+                cluster.close()

@@ -1,0 +1,97 @@
+"""The study's tasks: one method on one participant's session, by path, in any process.
+
+A task reads the manifest and the inputs from their paths, writes its outputs under
+``<out>/<participant>/<method>/`` (atomically: a task killed mid-way leaves the previous file or
+none, never half of one) and returns a JSON-able record of what happened. It never raises: a
+failure is returned with its reason, so an engine that runs it (``drakehand.study.engines``) only
+has to deliver the record. The end-to-end task starts from the participant's two-stage result on
+disk, which the two-stage task writes first: the same graph, and the same numbers, on every engine.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import socket
+import time
+import traceback
+from pathlib import Path
+
+from drakehand.study.inputs import METHODS, load_inputs, load_result, result_path
+from drakehand.study.manifest import StudyManifest
+from drakehand.study.methods_config import load_methods_config
+
+
+def run_method(manifest_path: str, participant: str, method: str, out: str, after: object = None) -> dict:
+    """``method`` ("two_stage" or "end_to_end") on ``participant``: a record with "state" ("done"
+    or "failed"), "seconds", "peak_memory_mb" (the process's peak resident memory during the task),
+    "host", the recordings' statuses and, from the two-stage task, "failures" (recordings that could
+    not be read). ``after``: ignored; an engine passes the upstream task's record to order tasks."""
+    start = time.perf_counter()
+    _reset_peak_memory()
+    record = {"host": f"{socket.gethostname()}:{os.getpid()}"}
+    try:
+        record.update(_run(manifest_path, participant, method, out))
+    except Exception as error:  # noqa: BLE001 - a study run continues past any failure
+        record.update(state="failed", reason=f"{type(error).__name__}: {error}",
+                      traceback=traceback.format_exc(limit=5))
+        result_path(out, participant, method).unlink(missing_ok=True)
+    record["seconds"] = time.perf_counter() - start
+    record["peak_memory_mb"] = _peak_memory_mb()
+    return record
+
+
+def _run(manifest_path: str, participant: str, method: str, out: str) -> dict:
+    from drakehand.end_to_end import fit_end_to_end
+    from drakehand.io.results_files import write_reconstruction_outputs
+    from drakehand.two_stage import fit_two_stage
+
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {list(METHODS)}, got {method!r}")
+    manifest = StudyManifest.from_toml(manifest_path)
+    # a result of an earlier run is never mistaken for this one's: the two-stage task, which runs
+    # first, clears both
+    for m in (METHODS if method == "two_stage" else (method,)):
+        result_path(out, participant, m).unlink(missing_ok=True)
+    failures: list = []
+    try:
+        rig, model, recordings = load_inputs(manifest, participant, failures)
+        methods = load_methods_config(manifest.methods)
+    except (ValueError, OSError) as error:
+        return {"state": "failed", "reason": str(error), "failures": failures}
+    if not recordings:
+        return {"state": "failed", "reason": "no readable recording", "failures": failures}
+    if method == "two_stage":
+        reconstruction = fit_two_stage(model, rig, recordings, methods.two_stage, participant=participant,
+                                       health=methods.health)
+    else:
+        initial, _ = load_result(manifest, out, participant, "two_stage")  # None: the fit starts its own
+        reconstruction = fit_end_to_end(model, rig, recordings, methods.end_to_end, participant=participant,
+                                        initial=initial, two_stage_config=methods.two_stage,
+                                        health=methods.health)
+    write_reconstruction_outputs(model, reconstruction, Path(out) / participant)
+    record = {"state": "done", "severity": reconstruction.severity,
+              "recordings": {f.name: f.status for f in reconstruction.recordings}}
+    if method == "two_stage":
+        record["failures"] = failures
+    return record
+
+
+def _reset_peak_memory() -> None:
+    """Start the process's peak resident memory anew (Linux: /proc/self/clear_refs, 5), so that a
+    worker that runs many tasks reports each task's own peak."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:  # not Linux, or not allowed: the peak is the process's since it started
+        pass
+
+
+def _peak_memory_mb() -> float:
+    """The process's peak resident memory (MB): VmHWM where Linux has it, else ru_maxrss."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -1,0 +1,125 @@
+"""The study runner on dask.distributed: the same results as the local engine, a worker killed
+mid-task replaced with nothing lost or duplicated, a task whose worker dies twice recorded as failed
+while the rest continue."""
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from drakehand import synthetic as syn
+from drakehand.io.results_files import read_reconstruction_json
+from drakehand.study.engines import ALLOWED_FAILURES
+from drakehand.study.runner import run_study
+from drakehand.synthetic.files import write_synthetic_study
+
+distributed = pytest.importorskip("distributed")
+METHODS = ("two_stage", "end_to_end")
+
+
+@pytest.fixture(scope="module")
+def manifest(right_model, tmp_path_factory):
+    study = syn.make_study(right_model, n_participants=2, tasks=("asl_b",), duration=2.0, seed=8)
+    return write_synthetic_study(study, tmp_path_factory.mktemp("engines") / "inputs")
+
+
+@pytest.fixture(scope="module")
+def local_run(manifest, tmp_path_factory):
+    out = tmp_path_factory.mktemp("local")
+    return out, run_study(manifest, out, jobs=1, progress=False, report=False)
+
+
+def assert_same_results(a, b, participants=("P01", "P02"), methods=METHODS):
+    for p in participants:
+        for m in methods:
+            x = read_reconstruction_json(a / p / m / "reconstruction.json")
+            y = read_reconstruction_json(b / p / m / "reconstruction.json")
+            np.testing.assert_array_equal(x.scales, y.scales)
+            np.testing.assert_array_equal(x.offsets, y.offsets)
+            for r, s in zip(x.recordings, y.recordings, strict=True):
+                np.testing.assert_array_equal(r.coordinates, s.coordinates)
+                np.testing.assert_array_equal(r.coordinate_sd, s.coordinate_sd)
+
+
+def assert_nothing_left_over(out):
+    stray = [p for p in out.rglob("*") if p.is_file() and (".tmp" in p.name or p.name.startswith("."))]
+    assert stray == []
+
+
+def test_a_two_worker_local_cluster_gives_the_local_engines_results(manifest, local_run, tmp_path):
+    local_out, _ = local_run
+    out = tmp_path / "dask"
+    status = run_study(manifest, out, jobs=2, engine="dask", progress=False, report=False)
+    assert status["engine"] == {"name": "dask", "jobs": 2, "scheduler": None}
+    for p in ("P01", "P02"):
+        for m in METHODS:
+            record = status["participants"][p][m]
+            assert record["state"] == "done", record
+            assert record["seconds"] > 0 and 50 < record["peak_memory_mb"] < 4000 and ":" in record["host"]
+    assert_same_results(local_out, out)
+    assert_nothing_left_over(out)
+
+
+def _pid_running(client, prefix: str, not_pid: int | None = None, timeout: float = 180.0) -> int:
+    """The process id of a worker that has a task whose key starts with ``prefix``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for worker, keys in client.processing().items():
+            if any(str(k).startswith(prefix) for k in keys):
+                try:
+                    pid = client.run(os.getpid, workers=[worker])[worker]
+                except (KeyError, OSError, distributed.comm.CommClosedError):
+                    continue  # the worker went away meanwhile
+                if pid != not_pid:
+                    return pid
+        time.sleep(0.05)
+    raise AssertionError(f"no worker ran a task '{prefix}*' within {timeout} s")
+
+
+def _run_in_thread(manifest, out, address):
+    box = {}
+    thread = threading.Thread(target=lambda: box.update(status=run_study(
+        manifest, out, engine="dask", scheduler=address, progress=False, report=False)))
+    thread.start()
+    return thread, box
+
+
+def test_a_worker_killed_mid_task_is_replaced_and_nothing_is_lost_or_duplicated(manifest, local_run, tmp_path):
+    local_out, _ = local_run
+    out = tmp_path / "dask"
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        thread, box = _run_in_thread(manifest, out, cluster.scheduler_address)
+        os.kill(_pid_running(client, "two_stage-P01"), signal.SIGKILL)
+        thread.join(timeout=600)
+    status = box["status"]
+    for p in ("P01", "P02"):
+        assert [status["participants"][p][m]["state"] for m in METHODS] == ["done", "done"]
+    assert_same_results(local_out, out)
+    assert_nothing_left_over(out)
+    assert sorted(q.name for q in (out / "P01").iterdir()) == sorted(METHODS)
+
+
+def test_a_task_whose_worker_dies_twice_is_recorded_as_failed_and_the_rest_continue(manifest, local_run, tmp_path):
+    local_out, _ = local_run
+    out = tmp_path / "dask"
+    import dask
+
+    with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}), \
+            distributed.LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        thread, box = _run_in_thread(manifest, out, cluster.scheduler_address)
+        first = _pid_running(client, "two_stage-P01")
+        os.kill(first, signal.SIGKILL)
+        os.kill(_pid_running(client, "two_stage-P01", not_pid=first), signal.SIGKILL)
+        thread.join(timeout=600)
+    status = box["status"]
+    failed = status["participants"]["P01"]
+    assert failed["two_stage"]["state"] == "failed" and "worker died 2 times" in failed["two_stage"]["reason"]
+    assert failed["end_to_end"]["state"] == "failed"
+    assert [status["participants"]["P02"][m]["state"] for m in METHODS] == ["done", "done"]
+    assert status["severity"] == "failure"
+    assert_same_results(local_out, out, participants=("P02",))
