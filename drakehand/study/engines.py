@@ -19,6 +19,7 @@ status, so a task run twice leaves one result and one record.
 
 from __future__ import annotations
 
+import os
 import uuid
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Callable, Sequence
@@ -56,6 +57,16 @@ def run_tasks(manifest_path: str, out: str, participants: Sequence[str], *, engi
         _run_pool(manifest_path, out, participants, jobs, on_done)
 
 
+def worker_environment(workers: int, cores: int | None = None) -> dict:
+    """The environment of a LocalCluster's worker processes: each worker's share of the cores for
+    BLAS. dask's own default (one BLAS thread, and ``MALLOC_TRIM_THRESHOLD_`` = 64 KiB, which
+    fixes glibc's mmap threshold at 128 KiB so that numpy's temporaries are mapped and unmapped on
+    every call) made a 450-frame fit 1.7 x slower than in a plain process. Workers started
+    elsewhere take theirs from their own dask config (``distributed.nanny.pre-spawn-environ``)."""
+    share = str(max(1, (cores or os.cpu_count() or 1) // workers))
+    return {name: share for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+
+
 def _failed(reason: str) -> dict:
     return {"state": "failed", "reason": reason}
 
@@ -85,7 +96,8 @@ def _run_dask(manifest_path: str, out: str, participants: Sequence[str], jobs: i
     except ImportError as error:
         raise ImportError("engine 'dask' needs dask.distributed: pip install 'drakehand[cluster]'") from error
     run = uuid.uuid4().hex[:8]
-    with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
+    with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
+                          "distributed.nanny.pre-spawn-environ": worker_environment(jobs)}):
         cluster = None if scheduler else LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
                                                       dashboard_address=None)
         try:
