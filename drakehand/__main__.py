@@ -4,4 +4,5 @@ import sys
 
 from drakehand.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # not when a spawned worker process (dask, multiprocessing) imports it
+    sys.exit(main())

@@ -123,3 +123,19 @@ def test_a_task_whose_worker_dies_twice_is_recorded_as_failed_and_the_rest_conti
     assert [status["participants"]["P02"][m]["state"] for m in METHODS] == ["done", "done"]
     assert status["severity"] == "failure"
     assert_same_results(local_out, out, participants=("P02",))
+
+
+def test_the_command_line_runs_the_study_on_dask(manifest, local_run, tmp_path):
+    """``python -m drakehand study run --engine dask``: the spawned workers import the package's
+    ``__main__`` without running the command again."""
+    import subprocess
+    import sys
+
+    local_out, _ = local_run
+    out = tmp_path / "cli"
+    done = subprocess.run([sys.executable, "-m", "drakehand", "study", "run", str(manifest), "--out", str(out),
+                           "--engine", "dask", "--jobs", "2", "--no-progress"],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode in (0, 3), done.stdout[-2000:] + done.stderr[-2000:]
+    assert "report:" in done.stdout
+    assert_same_results(local_out, out)
