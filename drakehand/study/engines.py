@@ -41,12 +41,7 @@ def run_tasks(manifest_path: str, out: str, participants: Sequence[str], *, engi
         ValueError: for an unknown engine, ``jobs`` < 1 or a scheduler with the local engine.
         ImportError: for engine "dask" without dask.distributed installed (with how to install it).
     """
-    if engine not in ENGINES:
-        raise ValueError(f"engine: expected one of {list(ENGINES)}, got {engine!r}")
-    if jobs < 1:
-        raise ValueError(f"jobs: expected >= 1, got {jobs}")
-    if scheduler is not None and engine != "dask":
-        raise ValueError("scheduler: only the dask engine takes a scheduler address")
+    check_engine(engine, jobs, scheduler)
     if engine == "dask":
         _run_dask(manifest_path, out, participants, jobs, scheduler, on_done)
     elif jobs == 1:
@@ -55,6 +50,21 @@ def run_tasks(manifest_path: str, out: str, participants: Sequence[str], *, engi
                 on_done(p, method, run_method(manifest_path, p, method, out))
     else:
         _run_pool(manifest_path, out, participants, jobs, on_done)
+
+
+def check_engine(engine: str, jobs: int, scheduler: str | None) -> None:
+    """Refuse a choice of engine that cannot run, before any work (``run_tasks``' errors)."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine: expected one of {list(ENGINES)}, got {engine!r}")
+    if jobs < 1:
+        raise ValueError(f"jobs: expected >= 1, got {jobs}")
+    if scheduler is not None and engine != "dask":
+        raise ValueError("scheduler: only the dask engine takes a scheduler address")
+    if engine == "dask":
+        try:
+            import distributed  # noqa: F401
+        except ImportError as error:
+            raise ImportError("engine 'dask' needs dask.distributed: pip install 'drakehand[cluster]'") from error
 
 
 def worker_environment(workers: int, cores: int | None = None) -> dict:
@@ -90,11 +100,9 @@ def _run_pool(manifest_path: str, out: str, participants: Sequence[str], jobs: i
 
 def _run_dask(manifest_path: str, out: str, participants: Sequence[str], jobs: int, scheduler: str | None,
               on_done: OnDone) -> None:
-    try:
-        import dask
-        from distributed import Client, KilledWorker, LocalCluster, as_completed
-    except ImportError as error:
-        raise ImportError("engine 'dask' needs dask.distributed: pip install 'drakehand[cluster]'") from error
+    import dask
+    from distributed import Client, KilledWorker, LocalCluster, as_completed
+
     run = uuid.uuid4().hex[:8]
     with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
                           "distributed.nanny.pre-spawn-environ": worker_environment(jobs)}):

@@ -16,7 +16,7 @@ from pathlib import Path
 from drakehand.io.atomic_files import atomic_write_text, check_writable_folder
 from drakehand.io.results_files import SCHEMA
 from drakehand.result import SEVERITY_NAMES
-from drakehand.study.engines import ENGINES, run_tasks
+from drakehand.study.engines import check_engine, run_tasks
 from drakehand.study.inputs import METHODS, load_result
 from drakehand.study.manifest import StudyManifest
 from drakehand.study.methods_config import load_methods_config
@@ -48,11 +48,11 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
 
     Raises:
         ValueError: for a bad manifest, engine or output folder that cannot be written (before any fit).
+        ImportError: for engine "dask" without dask.distributed (before any fit).
     """
     manifest = StudyManifest.from_toml(manifest_path)
     load_methods_config(manifest.methods)  # a bad options file is bad input, refused before any fit
-    if engine not in ENGINES:
-        raise ValueError(f"engine: expected one of {list(ENGINES)}, got {engine!r}")
+    check_engine(engine, jobs, scheduler)
     out = check_writable_folder(out)
     status_path = out / "status.json"
     status = _read_status(status_path)

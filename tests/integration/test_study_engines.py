@@ -139,3 +139,13 @@ def test_the_command_line_runs_the_study_on_dask(manifest, local_run, tmp_path):
     assert done.returncode in (0, 3), done.stdout[-2000:] + done.stderr[-2000:]
     assert "report:" in done.stdout
     assert_same_results(local_out, out)
+
+
+@pytest.mark.parametrize("options, message", [
+    (dict(engine="slurm"), "engine: expected one of \\['local', 'dask'\\], got 'slurm'"),
+    (dict(engine="local", scheduler="tcp://127.0.0.1:8786"), "scheduler: only the dask engine"),
+    (dict(engine="dask", jobs=0), "jobs: expected >= 1, got 0")])
+def test_an_engine_that_cannot_run_is_refused_before_any_work(manifest, tmp_path, options, message):
+    with pytest.raises(ValueError, match=message):
+        run_study(manifest, tmp_path / "out", progress=False, report=False, **options)
+    assert not (tmp_path / "out").exists()
