@@ -1,7 +1,9 @@
 """Where a study's tasks run: "local" or "dask".
 
 The graph is the same on both: per participant, the two-stage task, then the end-to-end task that
-starts from its result (``drakehand.study.tasks``); participants are independent.
+starts from its result (``drakehand.study.tasks``); participants are independent. On dask, each
+recording's triangulation and filtering run as tasks of their own, beside the others', before the
+participant's two-stage task (scaling, then inverse kinematics) takes them; the numbers are the same.
 
 - "local": in this process (``jobs`` 1) or a pool of ``jobs`` processes.
 - "dask": on ``dask.distributed``, the ``cluster`` extra. Without ``scheduler``, a ``LocalCluster``
@@ -24,7 +26,8 @@ import uuid
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Callable, Sequence
 
-from drakehand.study.tasks import run_method
+from drakehand.study.manifest import StudyManifest
+from drakehand.study.tasks import prepare_recording_task, run_method
 
 ENGINES = ("local", "dask")
 ALLOWED_FAILURES = 1  # worker deaths a task survives (dask): killed twice, it is recorded as failed
@@ -111,9 +114,13 @@ def _run_dask(manifest_path: str, out: str, participants: Sequence[str], jobs: i
         try:
             with Client(scheduler or cluster) as client:
                 tasks = {}
+                manifest = StudyManifest.from_toml(manifest_path)
                 for p in participants:
-                    first = client.submit(run_method, manifest_path, p, "two_stage", out, key=f"two_stage-{p}-{run}",
-                                          pure=False)
+                    prepared = {e.name: client.submit(prepare_recording_task, manifest_path, p, e.name,
+                                                      key=f"prepare-{p}-{e.name}-{run}", pure=False)
+                                for e in manifest.recordings_of(p)}
+                    first = client.submit(run_method, manifest_path, p, "two_stage", out, None, prepared,
+                                          key=f"two_stage-{p}-{run}", pure=False)
                     second = client.submit(run_method, manifest_path, p, "end_to_end", out, first,
                                            key=f"end_to_end-{p}-{run}", pure=False)
                     tasks[first], tasks[second] = (p, "two_stage"), (p, "end_to_end")

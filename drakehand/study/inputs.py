@@ -16,9 +16,9 @@ from drakehand.study.manifest import RecordingEntry, StudyManifest
 METHODS = ("two_stage", "end_to_end")
 
 
-def load_inputs(manifest: StudyManifest, participant: str, failures: list) -> tuple:
-    """(rig, model, {recording: Keypoints2D}) of a participant; unreadable recordings are left out
-    and appended to ``failures`` with the reason."""
+def load_inputs(manifest: StudyManifest, participant: str, failures: list, only: str | None = None) -> tuple:
+    """(rig, model, {recording: Keypoints2D}) of a participant (``only``: of that recording alone);
+    unreadable recordings are left out and appended to ``failures`` with the reason."""
     model = load_model(manifest.side)
     entries = manifest.recordings_of(participant)
     calibrations = {e.calibration for e in entries}
@@ -28,6 +28,8 @@ def load_inputs(manifest: StudyManifest, participant: str, failures: list) -> tu
     rig = read_calibration(next(iter(calibrations)), unit=manifest.unit, force_unit=manifest.force_unit)
     recordings = {}
     for e in entries:
+        if only is not None and e.name != only:
+            continue
         try:
             recordings[e.name] = read_recording(model, rig, e.keypoints, fps=manifest.fps,
                                                 keypoint_map=manifest.keypoint_map, align=manifest.align,

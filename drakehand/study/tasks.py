@@ -22,16 +22,35 @@ from drakehand.study.manifest import StudyManifest
 from drakehand.study.methods_config import load_methods_config
 
 
-def run_method(manifest_path: str, participant: str, method: str, out: str, after: object = None) -> dict:
+def prepare_recording_task(manifest_path: str, participant: str, recording: str):
+    """The two-stage method's first stage for one recording (triangulation, filtering:
+    ``drakehand.two_stage.pipeline.prepare_recording``), to run beside the participant's other
+    recordings; None where it cannot (the two-stage task then prepares the recording itself and
+    reports what went wrong)."""
+    from drakehand.two_stage.pipeline import prepare_recording
+
+    try:
+        manifest = StudyManifest.from_toml(manifest_path)
+        rig, model, recordings = load_inputs(manifest, participant, [], only=recording)
+        if recording not in recordings:
+            return None
+        return prepare_recording(model, rig, recordings[recording], load_methods_config(manifest.methods).two_stage)
+    except Exception:  # noqa: BLE001 - the two-stage task does it again, and says why it fails
+        return None
+
+
+def run_method(manifest_path: str, participant: str, method: str, out: str, after: object = None,
+               prepared: dict | None = None) -> dict:
     """``method`` ("two_stage" or "end_to_end") on ``participant``: a record with "state" ("done"
     or "failed"), "seconds", "peak_memory_mb" (the process's peak resident memory during the task),
     "host", the recordings' statuses and, from the two-stage task, "failures" (recordings that could
-    not be read). ``after``: ignored; an engine passes the upstream task's record to order tasks."""
+    not be read). ``after``: ignored; an engine passes the upstream task's record to order tasks.
+    ``prepared``: recording name -> ``prepare_recording_task``'s result, for the two-stage task."""
     start = time.perf_counter()
     _reset_peak_memory()
     record = {"host": f"{socket.gethostname()}:{os.getpid()}"}
     try:
-        record.update(_run(manifest_path, participant, method, out))
+        record.update(_run(manifest_path, participant, method, out, prepared or {}))
     except Exception as error:  # noqa: BLE001 - a study run continues past any failure
         record.update(state="failed", reason=f"{type(error).__name__}: {error}",
                       traceback=traceback.format_exc(limit=5))
@@ -41,7 +60,7 @@ def run_method(manifest_path: str, participant: str, method: str, out: str, afte
     return record
 
 
-def _run(manifest_path: str, participant: str, method: str, out: str) -> dict:
+def _run(manifest_path: str, participant: str, method: str, out: str, prepared: dict) -> dict:
     from drakehand.end_to_end import fit_end_to_end
     from drakehand.io.results_files import write_reconstruction_outputs
     from drakehand.two_stage import fit_two_stage
@@ -62,8 +81,9 @@ def _run(manifest_path: str, participant: str, method: str, out: str) -> dict:
     if not recordings:
         return {"state": "failed", "reason": "no readable recording", "failures": failures}
     if method == "two_stage":
+        ready = {k: v for k, v in prepared.items() if v is not None and k in recordings}
         reconstruction = fit_two_stage(model, rig, recordings, methods.two_stage, participant=participant,
-                                       health=methods.health)
+                                       health=methods.health, prepared=ready)
     else:
         initial, _ = load_result(manifest, out, participant, "two_stage")  # None: the fit starts its own
         reconstruction = fit_end_to_end(model, rig, recordings, methods.end_to_end, participant=participant,
@@ -74,6 +94,7 @@ def _run(manifest_path: str, participant: str, method: str, out: str) -> dict:
               "recordings": {f.name: f.status for f in reconstruction.recordings}}
     if method == "two_stage":
         record["failures"] = failures
+        record["recordings_prepared_apart"] = len(ready)  # on a cluster: triangulated beside the others
     return record
 
 

@@ -73,10 +73,61 @@ class TwoStageStages:
     stage_seconds: Mapping[str, float]
 
 
+@dataclass(frozen=True)
+class PreparedRecording:
+    """One recording's first stage, before the participant's scaling: its screened keypoints (left-
+    right swaps undone), the screening counts, the triangulation, the filtered targets (F, K, 3) m,
+    the IK's starting pose (n_coordinates,) and the coordinates held (n_coordinates,) bool."""
+
+    keypoints: Keypoints2D
+    screening: dict
+    triangulation: Triangulation
+    targets: np.ndarray
+    start: np.ndarray
+    held: np.ndarray
+    seconds: Mapping[str, float]
+
+
+def prepare_recording(model: ArmHandModel, rig: CameraRig, keypoints: Keypoints2D,
+                      config: TwoStageConfig = TwoStageConfig()) -> PreparedRecording:
+    """Screen, triangulate (undoing left-right label swaps), filter, and find what the targets
+    cannot determine and where the IK starts: the part of the two-stage method each recording does
+    alone (``fit_two_stage`` does it for those it is not given)."""
+    marker_names = keypoints.keypoint_names
+    keypoints, screening = keypoints.screened(rig)
+    with threadpool_limits(limits=1):
+        t0 = time.perf_counter()
+        triangulation = triangulate(rig, keypoints, config.triangulation)
+        if config.undo_side_swaps and swap_groups(model, marker_names):  # two arms: undo label swaps
+            assignment = assign_sides(model, rig, keypoints, triangulation.points)
+            screening["n_side_swaps"] = assignment.swaps_per_frame
+            if assignment.swaps_per_frame.any():
+                keypoints = assignment.keypoints
+                triangulation = triangulate(rig, keypoints, config.triangulation)
+        t1 = time.perf_counter()
+        points = filter_trajectories(triangulation.points, keypoints.fps, config.filter)
+        t2 = time.perf_counter()
+        # What the triangulated markers cannot determine is held (drakehand.model.observability):
+        # coordinates no marker measures at their neutral value, those held for trading against
+        # others (the thorax against the shoulder) at a first estimate, a rigid fit of the model to
+        # the recording's best-observed frame.
+        seen = np.isfinite(points).all(axis=-1).mean(axis=0) >= 0.1
+        observed = [m for m, s in zip(marker_names, seen) if s]
+        held, neutral = held_coordinates(model, model.default_scales(), model.default_offsets(), observed,
+                                         at_neutral=True)
+        counts = np.isfinite(points).all(axis=-1).sum(axis=1)
+        weights = marker_weight_vector(model, marker_names, config.ik.marker_weights)
+        start = initial_pose(model, points[int(np.argmax(counts))], marker_names, model.default_scales(),
+                             model.default_offsets(), weights, neutral=neutral)
+    return PreparedRecording(keypoints, screening, triangulation, points, start, held,
+                             {"triangulation": t1 - t0, "filter": t2 - t1})
+
+
 def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
                   config: TwoStageConfig = TwoStageConfig(), *, participant: str = "participant",
                   scales: np.ndarray | None = None, offsets: np.ndarray | None = None,
-                  health: HealthConfig = HealthConfig(), return_stages: bool = False
+                  health: HealthConfig = HealthConfig(), return_stages: bool = False,
+                  prepared: Mapping[str, PreparedRecording] | None = None
                   ) -> Reconstruction | tuple[Reconstruction, TwoStageStages]:
     """Reconstruct every recording of one participant with the two-stage method.
 
@@ -88,6 +139,8 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
         scales, offsets: use these instead of fitting them (e.g. known ground truth).
         health: the checks a recording passes before it is called converged (``drakehand.health``).
         return_stages: also return the triangulations and filtered targets.
+        prepared: recordings' first stage done elsewhere (``prepare_recording``, e.g. in parallel on a
+            cluster), by name; the others are prepared here.
 
     Keypoints far outside their image are rejected first and scores above 1 count as 1
     (``Keypoints2D.screened``; the counts are per-frame diagnostics). Frames that fail (too few
@@ -104,41 +157,19 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
         raise ValueError(f"keypoints {unknown} are not model markers (map them with "
                          "Keypoints2D.to_markers first)")
     start = time.perf_counter()
-    seconds = {"triangulation": 0.0, "filter": 0.0, "scaling": 0.0, "ik": 0.0}
-    screening = {}
-    recordings = dict(recordings)
+    prepared = dict(prepared or {})
     for name, keypoints in recordings.items():
-        recordings[name], screening[name] = keypoints.screened(rig)
+        if name not in prepared:
+            prepared[name] = prepare_recording(model, rig, keypoints, config)
+    seconds = {"triangulation": sum(prepared[n].seconds["triangulation"] for n in recordings),
+               "filter": sum(prepared[n].seconds["filter"] for n in recordings), "scaling": 0.0, "ik": 0.0}
+    recordings = {n: prepared[n].keypoints for n in recordings}
+    screening = {n: prepared[n].screening for n in recordings}
+    triangulations = {n: prepared[n].triangulation for n in recordings}
+    targets = {n: prepared[n].targets for n in recordings}
+    starts = {n: prepared[n].start for n in recordings}
+    held = {n: prepared[n].held for n in recordings}
     with threadpool_limits(limits=1):
-        triangulations, targets = {}, {}
-        for name, keypoints in recordings.items():
-            t0 = time.perf_counter()
-            triangulations[name] = triangulate(rig, keypoints, config.triangulation)
-            if config.undo_side_swaps and swap_groups(model, marker_names):  # two arms: undo label swaps
-                assignment = assign_sides(model, rig, keypoints, triangulations[name].points)
-                screening[name]["n_side_swaps"] = assignment.swaps_per_frame
-                if assignment.swaps_per_frame.any():
-                    recordings[name] = keypoints = assignment.keypoints
-                    triangulations[name] = triangulate(rig, keypoints, config.triangulation)
-            t1 = time.perf_counter()
-            targets[name] = filter_trajectories(triangulations[name].points, keypoints.fps, config.filter)
-            seconds["triangulation"] += t1 - t0
-            seconds["filter"] += time.perf_counter() - t1
-        # What the triangulated markers cannot determine is held (drakehand.model.observability):
-        # coordinates no marker measures at their neutral value, those held for trading against
-        # others (the thorax against the shoulder) at a first estimate, a rigid fit of the model to
-        # the recording's best-observed frame.
-        starts, held = {}, {}
-        for name, points in targets.items():
-            seen = np.isfinite(points).all(axis=-1).mean(axis=0) >= 0.1
-            observed = [m for m, s in zip(marker_names, seen) if s]
-            held[name], neutral = held_coordinates(model, model.default_scales(), model.default_offsets(),
-                                                   observed, at_neutral=True)
-            counts = np.isfinite(points).all(axis=-1).sum(axis=1)
-            starts[name] = initial_pose(model, points[int(np.argmax(counts))], marker_names,
-                                        model.default_scales(), model.default_offsets(),
-                                        marker_weight_vector(model, marker_names, config.ik.marker_weights),
-                                        neutral=neutral)
         seen_anywhere = [m for k, m in enumerate(marker_names)
                          if any((np.isfinite(p[:, k]).all(axis=-1)).mean() >= 0.1 for p in targets.values())]
         unmeasured = held_scales(model, model.default_scales(), model.default_offsets(), seen_anywhere,

@@ -59,6 +59,9 @@ def test_a_two_worker_local_cluster_gives_the_local_engines_results(manifest, lo
             record = status["participants"][p][m]
             assert record["state"] == "done", record
             assert record["seconds"] > 0 and 50 < record["peak_memory_mb"] < 4000 and ":" in record["host"]
+        # each recording triangulated and filtered in a task of its own; locally in the two-stage task
+        assert status["participants"][p]["two_stage"]["recordings_prepared_apart"] == 1
+        assert local_run[1]["participants"][p]["two_stage"]["recordings_prepared_apart"] == 0
     assert_same_results(local_out, out)
     assert_nothing_left_over(out)
 

@@ -79,3 +79,19 @@ def test_a_recording_with_most_keypoints_missing_is_not_converged(right_model, c
     assert np.isnan(broken_fit.coordinates[30:]).all()
     assert fine_fit.converged
     assert not result.converged and "1 of 2 recordings not converged" in result.report.status
+
+
+def test_recordings_prepared_elsewhere_give_the_same_reconstruction(right_model, clean_study):
+    """The first stage of one recording done apart (as a cluster does it, beside the others) and
+    handed in: the reconstruction is bit for bit the one fitted in one go."""
+    from drakehand.two_stage.pipeline import prepare_recording
+
+    rig, recordings = clean_study.rig, {r.name: r.keypoints for r in clean_study.recordings}
+    first = next(iter(recordings))
+    whole = fit_two_stage(right_model, rig, recordings)
+    apart = fit_two_stage(right_model, rig, recordings,
+                          prepared={first: prepare_recording(right_model, rig, recordings[first])})
+    np.testing.assert_array_equal(whole.scales, apart.scales)
+    for a, b in zip(whole.recordings, apart.recordings, strict=True):
+        np.testing.assert_array_equal(a.coordinates, b.coordinates)
+        np.testing.assert_array_equal(a.coordinate_sd, b.coordinate_sd)
