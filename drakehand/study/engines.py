@@ -1,9 +1,10 @@
 """Where a study's tasks run: "local" or "dask".
 
 The graph is the same on both: per participant, the two-stage task, then the end-to-end task that
-starts from its result (``drakehand.study.tasks``); participants are independent. On dask, each
-recording's triangulation and filtering run as tasks of their own, beside the others', before the
-participant's two-stage task (scaling, then inverse kinematics) takes them; the numbers are the same.
+starts from its result (``drakehand.study.tasks``); participants are independent. On dask with
+more worker threads than participants, each recording's triangulation and filtering also run as
+tasks of their own, beside the others', before the participant's two-stage task (scaling, then
+inverse kinematics) takes them; the numbers are the same.
 
 - "local": in this process (``jobs`` 1) or a pool of ``jobs`` processes.
 - "dask": on ``dask.distributed``, the ``cluster`` extra. Without ``scheduler``, a ``LocalCluster``
@@ -115,10 +116,13 @@ def _run_dask(manifest_path: str, out: str, participants: Sequence[str], jobs: i
             with Client(scheduler or cluster) as client:
                 tasks = {}
                 manifest = StudyManifest.from_toml(manifest_path)
+                # recordings apart only for workers the participants leave idle: a task of its own
+                # reads the recording's files again (about 1 s for 450 frames x 8 cameras)
+                apart = sum(client.nthreads().values()) > len(participants)
                 for p in participants:
                     prepared = {e.name: client.submit(prepare_recording_task, manifest_path, p, e.name,
                                                       key=f"prepare-{p}-{e.name}-{run}", pure=False)
-                                for e in manifest.recordings_of(p)}
+                                for e in manifest.recordings_of(p)} if apart else None
                     first = client.submit(run_method, manifest_path, p, "two_stage", out, None, prepared,
                                           key=f"two_stage-{p}-{run}", pure=False)
                     second = client.submit(run_method, manifest_path, p, "end_to_end", out, first,

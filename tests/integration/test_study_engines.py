@@ -59,11 +59,22 @@ def test_a_two_worker_local_cluster_gives_the_local_engines_results(manifest, lo
             record = status["participants"][p][m]
             assert record["state"] == "done", record
             assert record["seconds"] > 0 and 50 < record["peak_memory_mb"] < 4000 and ":" in record["host"]
-        # each recording triangulated and filtered in a task of its own; locally in the two-stage task
-        assert status["participants"][p]["two_stage"]["recordings_prepared_apart"] == 1
-        assert local_run[1]["participants"][p]["two_stage"]["recordings_prepared_apart"] == 0
+        # as many workers as participants: each participant's recordings are triangulated in its task
+        assert status["participants"][p]["two_stage"]["recordings_prepared_apart"] == 0
     assert_same_results(local_out, out)
     assert_nothing_left_over(out)
+
+
+def test_workers_the_participants_leave_idle_triangulate_recordings_apart(manifest, local_run, tmp_path):
+    """3 workers for 2 participants: each recording's triangulation and filtering run as a task of
+    their own before its participant's two-stage task; the results are still the local engine's."""
+    local_out, local_status = local_run
+    out = tmp_path / "dask"
+    status = run_study(manifest, out, jobs=3, engine="dask", progress=False, report=False)
+    for p in ("P01", "P02"):
+        assert status["participants"][p]["two_stage"]["recordings_prepared_apart"] == 1
+        assert local_status["participants"][p]["two_stage"]["recordings_prepared_apart"] == 0
+    assert_same_results(local_out, out)
 
 
 def _pid_running(client, prefix: str, not_pid: int | None = None, timeout: float = 180.0) -> int:
