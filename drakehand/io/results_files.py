@@ -90,6 +90,18 @@ def write_reconstruction_outputs(model: ArmHandModel, result: Reconstruction, fo
 SCHEMA = "drakehand.reconstruction/5"  # changes whenever the document's fields change
 
 
+def results_salt() -> str:
+    """What every saved result depends on besides its inputs: the package version (a source tree
+    that is not installed counts as "source") and the result schema."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        package = version("drakehand")
+    except PackageNotFoundError:
+        package = "source"
+    return f"{package}:{SCHEMA}"
+
+
 def reconstruction_to_json(result: Reconstruction) -> str:
     """Everything in a Reconstruction, as JSON (angles in radians, as in the Python object)."""
     def array(a):

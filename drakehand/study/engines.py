@@ -1,7 +1,8 @@
 """Where a study's tasks run: "local" or "dask".
 
 The graph is the same on both: per participant, the two-stage task, then the end-to-end task that
-starts from its result (``drakehand.study.tasks``); participants are independent. On dask with
+starts from its result, then the tables task that computes the participant's metrics from both
+(``drakehand.study.tasks``); participants are independent. On dask with
 more worker threads than participants, each recording's triangulation and filtering also run as
 tasks of their own, beside the others', before the participant's two-stage task (scaling, then
 inverse kinematics) takes them; the numbers are the same.
@@ -28,18 +29,19 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Callable, Sequence
 
 from drakehand.study.manifest import StudyManifest
-from drakehand.study.tasks import prepare_recording_task, run_method
+from drakehand.study.tasks import prepare_recording_task, run_method, tables_task
 
 ENGINES = ("local", "dask")
+TASKS = ("two_stage", "end_to_end", "tables")  # per participant, in this order
 ALLOWED_FAILURES = 1  # worker deaths a task survives (dask): killed twice, it is recorded as failed
 
-OnDone = Callable[[str, str, dict], None]  # (participant, method, record)
+OnDone = Callable[[str, str, dict], None]  # (participant, task in TASKS, record)
 
 
 def run_tasks(manifest_path: str, out: str, participants: Sequence[str], *, engine: str = "local", jobs: int = 1,
               scheduler: str | None = None, on_done: OnDone) -> None:
-    """Both methods on every participant in ``participants`` on ``engine``; ``on_done`` receives
-    each task's record as it finishes (in this process).
+    """Every task (``TASKS``) of every participant in ``participants`` on ``engine``; ``on_done``
+    receives each task's record as it finishes (in this process).
 
     Raises:
         ValueError: for an unknown engine, ``jobs`` < 1 or a scheduler with the local engine.
@@ -52,6 +54,7 @@ def run_tasks(manifest_path: str, out: str, participants: Sequence[str], *, engi
         for p in participants:
             for method in ("two_stage", "end_to_end"):
                 on_done(p, method, run_method(manifest_path, p, method, out))
+            on_done(p, "tables", tables_task(manifest_path, p, out))
     else:
         _run_pool(manifest_path, out, participants, jobs, on_done)
 
@@ -92,14 +95,16 @@ def _run_pool(manifest_path: str, out: str, participants: Sequence[str], jobs: i
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for future in done:
-                p, method = pending.pop(future)
+                p, task = pending.pop(future)
                 try:
                     record = future.result()
                 except Exception as error:  # noqa: BLE001 - a worker process that died
                     record = _failed(f"the worker process running it stopped: {type(error).__name__}: {error}")
-                on_done(p, method, record)
-                if method == "two_stage":
+                on_done(p, task, record)
+                if task == "two_stage":
                     pending[pool.submit(run_method, manifest_path, p, "end_to_end", out)] = (p, "end_to_end")
+                elif task == "end_to_end":
+                    pending[pool.submit(tables_task, manifest_path, p, out)] = (p, "tables")
 
 
 def _run_dask(manifest_path: str, out: str, participants: Sequence[str], jobs: int, scheduler: str | None,
@@ -127,18 +132,20 @@ def _run_dask(manifest_path: str, out: str, participants: Sequence[str], jobs: i
                                           key=f"two_stage-{p}-{run}", pure=False)
                     second = client.submit(run_method, manifest_path, p, "end_to_end", out, first,
                                            key=f"end_to_end-{p}-{run}", pure=False)
-                    tasks[first], tasks[second] = (p, "two_stage"), (p, "end_to_end")
+                    third = client.submit(tables_task, manifest_path, p, out, second, key=f"tables-{p}-{run}",
+                                          pure=False)
+                    tasks[first], tasks[second], tasks[third] = (p, "two_stage"), (p, "end_to_end"), (p, "tables")
                 for future in as_completed(tasks):
-                    p, method = tasks[future]
+                    p, task = tasks[future]
                     try:
                         record = future.result()
                     except KilledWorker:
                         record = _failed(f"its worker died {ALLOWED_FAILURES + 1} times while running it"
-                                         + (" (or while running the two-stage task it starts from)"
-                                            if method == "end_to_end" else ""))
+                                         + (" (or while running a task it starts from)"
+                                            if task != "two_stage" else ""))
                     except Exception as error:  # noqa: BLE001 - the rest of the study continues
                         record = _failed(f"{type(error).__name__}: {error}")
-                    on_done(p, method, record)
+                    on_done(p, task, record)
         finally:
             if cluster is not None:
                 cluster.close()

@@ -63,20 +63,6 @@ def load_result(manifest: StudyManifest, out: str | Path, participant: str, meth
     return result, ""
 
 
-def load_results(manifest: StudyManifest, out: str | Path, problems: list | None = None) -> dict:
-    """{method: {participant: Reconstruction}} of every valid saved result; what is missing or
-    invalid is appended to ``problems`` as (participant, method, reason)."""
-    results = {m: {} for m in METHODS}
-    for participant in manifest.participants:
-        for m in METHODS:
-            result, reason = load_result(manifest, out, participant, m)
-            if result is not None:
-                results[m][participant] = result
-            elif problems is not None:
-                problems.append((participant, m, reason))
-    return results
-
-
 def load_truth(entry: RecordingEntry) -> dict | None:
     """The ground truth of a synthetic recording (None without one).
 

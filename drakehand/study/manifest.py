@@ -139,12 +139,12 @@ class StudyManifest:
                 files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
                 for f in files:
                     h.update(str(f.relative_to(p) if p.is_dir() else f.name).encode())
-                    h.update(_content_hash(f))
+                    h.update(content_hash(f))
         options = [self.methods] if self.methods is not None else []
         if self.keypoint_map is not None and self.keypoint_map.endswith(".toml"):
             options.append(Path(self.keypoint_map))
         for f in options:
-            h.update(_content_hash(f))
+            h.update(content_hash(f))
         h.update(f"{self.side}:{self.unit}:{self.fps}:{self.keypoint_map}:{self.force_unit}:{self.align}:"
                  f"{sorted(self.camera_names.items())}".encode())
         return h.hexdigest()[:16]
@@ -163,7 +163,7 @@ def _keypoints_source(base: Path, text: str) -> Path | str:
     return "+".join(resolved)
 
 
-def _content_hash(path: Path) -> bytes:
+def content_hash(path: Path) -> bytes:
     """SHA-256 of a file's bytes (a fixed marker for a file that is missing or unreadable: the
     run then records why it could not read it)."""
     h = hashlib.sha256()

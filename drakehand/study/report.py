@@ -13,7 +13,6 @@ import html
 import importlib.util
 import io
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +21,9 @@ import pandas as pd
 from drakehand.io.atomic_files import atomic_write, atomic_write_bytes, atomic_write_text
 from drakehand.model import ArmHandModel, load_model
 from drakehand.study import metrics, stats
-from drakehand.study.inputs import load_inputs, load_results, load_truth
+from drakehand.study.inputs import METHODS, load_result
 from drakehand.study.manifest import StudyManifest
+from drakehand.study.participant_tables import TABLES, participant_tables
 
 COLORS = {"end_to_end": "#1f77b4", "two_stage": "#ff7f0e"}
 LABELS = {"end_to_end": "end-to-end", "two_stage": "two-stage"}
@@ -31,60 +31,26 @@ LABELS = {"end_to_end": "end-to-end", "two_stage": "two-stage"}
 
 def compute_tables(manifest: StudyManifest, out: Path, status: dict | None = None,
                    problems: list | None = None) -> dict[str, pd.DataFrame]:
-    """Every metric table of a study run, from the saved results in ``out``: whatever subset
-    finished. What could not be used is appended to ``problems`` as (participant, what, reason);
-    the convergence table has a row for every recording and method of the manifest, "failed" with
-    the reason where no result exists."""
+    """Every metric table of a study run, from whatever subset of results finished: each
+    participant's saved tables (``drakehand.study.participant_tables``; computed now where missing
+    or stale), combined one participant at a time. What could not be used is appended to
+    ``problems`` as (participant, what, reason); the convergence table has a row for every
+    recording and method of the manifest, "failed" with the reason where no result exists."""
     problems = [] if problems is None else problems
-    results = load_results(manifest, out)
     entries = {e.name: e for e in manifest.recordings}
-    tables: dict[str, list] = {k: [] for k in (
-        "pck", "reprojection", "differences", "errors_vs_truth", "extension", "limit_proximity",
-        "smoothness", "scale_errors")}
-    convergence = _convergence(manifest, results, status or {})
+    tables: dict[str, list] = {name: [] for name in TABLES}
     for participant in manifest.participants:
-        available = {m: results[m][participant] for m in results if participant in results[m]}
-        if not available:
-            continue
-        failures: list = []
         try:
-            rig, model, keypoints = load_inputs(manifest, participant, failures)
+            saved, found = participant_tables(manifest, out, participant)
         except (ValueError, OSError) as error:
-            problems.append((participant, "inputs", str(error)))
+            problems.append((participant, "tables", str(error)))
             continue
-        problems += [(participant, f["recording"], f["reason"]) for f in failures]
-        truth = {}
-        for name in keypoints:
-            try:
-                truth[name] = load_truth(entries[name])
-            except ValueError as error:
-                problems.append((participant, name, str(error)))
-        hold = {n: t["posture_hold"] for n, t in truth.items() if t is not None and "posture_hold" in t}
-        tasks = {n: entries[n].task for n in keypoints}
-        available = {m: replace(r, recordings=tuple(f for f in r.recordings if f.name in keypoints))
-                     for m, r in available.items()}
-        for result in available.values():
-            tables["pck"].append(metrics.pck_table(model, rig, result, keypoints))
-            tables["reprojection"].append(metrics.reprojection_table(model, rig, result, keypoints))
-            tables["extension"].append(metrics.extension_table(result, hold, tasks, model=model))
-            tables["limit_proximity"].append(metrics.limit_proximity_table(model, result))
-            tables["smoothness"].append(metrics.smoothness_table(model, result))
-            coordinates = {n: t["coordinates"] for n, t in truth.items() if t is not None}
-            if coordinates:
-                tables["errors_vs_truth"].append(metrics.errors_against_truth(model, result,
-                                                                             coordinates))
-            true_params = manifest.participant_truth.get(participant)
-            if true_params is not None:
-                try:
-                    with np.load(true_params, allow_pickle=False) as f:
-                        tables["scale_errors"].append(metrics.scale_errors(result, f["scales"]))
-                except (OSError, ValueError, KeyError) as error:
-                    problems.append((participant, "truth", f"{true_params}: {error}"))
-        if len(available) == 2:
-            tables["differences"].append(metrics.angle_differences(
-                model, available["end_to_end"], available["two_stage"]))
+        problems += found
+        for name, table in saved.items():
+            if not table.empty:
+                tables[name].append(table)
     out_tables = {k: pd.concat(v, ignore_index=True) if v else pd.DataFrame() for k, v in tables.items()}
-    out_tables["convergence"] = convergence
+    out_tables["convergence"] = _convergence(manifest, out_tables["convergence"], status or {})
     out_tables["coverage"] = metrics.coverage_by_group(out_tables["errors_vs_truth"])
     for key in ("pck", "reprojection", "differences", "errors_vs_truth", "extension", "convergence"):
         table = out_tables[key]
@@ -94,16 +60,16 @@ def compute_tables(manifest: StudyManifest, out: Path, status: dict | None = Non
     return out_tables
 
 
-def _convergence(manifest: StudyManifest, results: dict, status: dict) -> pd.DataFrame:
-    """A row for every recording and method: the result's status, or "failed" and why not."""
-    table = metrics.convergence_table([r for m in results.values() for r in m.values()])
+def _convergence(manifest: StudyManifest, table: pd.DataFrame, status: dict) -> pd.DataFrame:
+    """A row for every recording and method: the result's status (``table``: the rows of the
+    results that exist), or "failed" and why not."""
     have = set(zip(table["recording"], table["method"])) if not table.empty else set()
     rows = []
     for participant in manifest.participants:
         info = status.get("participants", {}).get(participant, {})
         unread = {f["recording"]: f["reason"] for f in info.get("failures", [])}
         for entry in manifest.recordings_of(participant):
-            for method in results:
+            for method in METHODS:
                 if (entry.name, method) in have:
                     continue
                 state = info.get(method, {})
@@ -247,7 +213,6 @@ ASL_B_JOINTS = tuple(f"{level}{n}_flex" for n in (3, 4, 5) for level in ("mcp", 
 
 def _asl_b_traces(model, manifest, out, tables):
     """Middle, ring and little finger joints through the held ASL-B posture, mean ± s.d."""
-    results = load_results(manifest, out)
     trials = [e for e in manifest.recordings if e.task == "asl_b"]
     joints = [model.coordinate_name(model.sides[0], j) for j in ASL_B_JOINTS
               if j in model.coordinate_base_names]  # the side that forms the posture
@@ -255,14 +220,8 @@ def _asl_b_traces(model, manifest, out, tables):
         return None
     fig = _figure((10, 7))
     axes = fig.subplots(3, 3, sharex=True)
-    for method, by_participant in results.items():
-        series = []
-        for e in trials:
-            if e.participant in by_participant:
-                try:
-                    series.append(by_participant[e.participant].recording(e.name))
-                except ValueError:
-                    pass
+    for method, by_name in _fits(manifest, out, trials).items():
+        series = [by_name[e.name] for e in trials if e.name in by_name]
         if not series:
             continue
         n = min(s.n_frames for s in series)
@@ -305,13 +264,11 @@ def _object_task_traces(model, manifest, out, tables):
         return None
     task = "grasp_ball" if "grasp_ball" in object_tasks else object_tasks[0]
     trials = [e for e in manifest.recordings if e.task == task]
-    results = load_results(manifest, out)
     fig = _figure((8, 7))
     axes = fig.subplots(3, 1, sharex=True)
     drawn = False
-    for method, by_participant in results.items():
-        series = [r for e in trials if e.participant in by_participant
-                  for r in by_participant[e.participant].recordings if r.name == e.name]
+    for method, by_name in _fits(manifest, out, trials).items():
+        series = [by_name[e.name] for e in trials if e.name in by_name]
         if not series:
             continue
         n = min(s.n_frames for s in series)
@@ -342,14 +299,8 @@ def _uncertainty_bands(model, manifest, out, tables):
     """One recording (the first object task's, else the first) through both methods, with each
     coordinate's 95 % interval per frame (+-1.96 standard deviations) where the fit has them."""
     joints = [model.coordinate_name(model.sides[0], j) for j in BAND_JOINTS if j in model.coordinate_base_names]
-    results = load_results(manifest, out)
-    entries = sorted(manifest.recordings, key=lambda e: e.paradigm != "object")
-    for entry in entries:
-        fits = {m: r for m, by in results.items() if entry.participant in by
-                for r in by[entry.participant].recordings if r.name == entry.name}
-        if joints and any(f.coordinate_sd is not None for f in fits.values()):
-            break
-    else:
+    entry, fits = _first_with_sd(manifest, out) if joints else (None, {})
+    if entry is None:
         return None
     fig = _figure((10, 2.2 * len(joints)))
     axes = np.atleast_1d(fig.subplots(len(joints), 1, sharex=True))
@@ -368,6 +319,37 @@ def _uncertainty_bands(model, manifest, out, tables):
     fig.suptitle(f"{entry.name}: joint angles with their 95 % intervals")
     fig.tight_layout()
     return fig
+
+
+def _first_with_sd(manifest: StudyManifest, out: Path):
+    """(entry, {method: fit}) of the first object-task recording whose fits have standard
+    deviations, else of the first other one; (None, {}) without any. Reads each participant's
+    results at most once per paradigm kind."""
+    for kind in (True, False):
+        entries = [e for e in manifest.recordings if (e.paradigm == "object") == kind]
+        for participant in dict.fromkeys(e.participant for e in entries):
+            own = [e for e in entries if e.participant == participant]
+            fits = _fits(manifest, out, own)
+            for entry in own:
+                chosen = {m: by[entry.name] for m, by in fits.items() if entry.name in by}
+                if any(f.coordinate_sd is not None for f in chosen.values()):
+                    return entry, chosen
+    return None, {}
+
+
+def _fits(manifest: StudyManifest, out: Path, entries) -> dict[str, dict]:
+    """{method: {recording: RecordingFit}} of ``entries`` from the saved results, read one
+    participant at a time: only these recordings' fits are kept, not the study's results."""
+    wanted: dict[str, set] = {}
+    for e in entries:
+        wanted.setdefault(e.participant, set()).add(e.name)
+    fits: dict[str, dict] = {m: {} for m in METHODS}
+    for participant, names in wanted.items():
+        for method in METHODS:
+            result, _ = load_result(manifest, out, participant, method)
+            if result is not None:
+                fits[method].update({r.name: r for r in result.recordings if r.name in names})
+    return fits
 
 
 def _pck_by_task(model, manifest, out, tables):

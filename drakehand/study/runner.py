@@ -4,8 +4,8 @@ then metrics, statistics, figures and a report.
 
 The manifest format: :mod:`drakehand.study.manifest`. Results folder:
 ``<out>/<participant>/<method>/`` (angles .csv/.mot, markers .trc, reconstruction.json),
-``<out>/status.json`` (what ran, what failed and why), ``<out>/tables/``, ``<out>/stats/``,
-``<out>/figures/``, ``<out>/report.html``.
+``<out>/<participant>/tables.json`` (its metric tables), ``<out>/status.json`` (what ran, what
+failed and why), ``<out>/tables/``, ``<out>/stats/``, ``<out>/figures/``, ``<out>/report.html``.
 """
 
 from __future__ import annotations
@@ -14,34 +14,27 @@ import json
 from pathlib import Path
 
 from drakehand.io.atomic_files import atomic_write_text, check_writable_folder
-from drakehand.io.results_files import SCHEMA
+from drakehand.io.results_files import results_salt
 from drakehand.result import SEVERITY_NAMES
-from drakehand.study.engines import check_engine, run_tasks
+from drakehand.study.engines import TASKS, check_engine, run_tasks
 from drakehand.study.inputs import METHODS, load_result
 from drakehand.study.manifest import StudyManifest
 from drakehand.study.methods_config import load_methods_config
 
 
-def _package_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("drakehand")
-    except PackageNotFoundError:  # running from a source tree that is not installed
-        return "source"
-
-
 # -------------------------------------------------------------------------------------------------
 def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, progress: bool = True,
               report: bool = True, engine: str = "local", scheduler: str | None = None) -> dict:
-    """Run both methods on every participant (cached, resumable), then the report.
+    """Run both methods and the metric tables on every participant (cached, resumable), then the
+    report.
 
     A participant's saved results are reused when the content of every input they depend on is
     unchanged (``StudyManifest.digest``) and each result file is complete and of this manifest;
     otherwise the participant runs again. Failures are recorded with their reason and never
     reused: a failed participant runs again next time. ``engine``, ``jobs``, ``scheduler``: where
     the tasks run (``drakehand.study.engines``); each task's time, peak memory and host are in
-    the status.
+    the status. A failed tables task does not count in the severity: the report computes the
+    tables again (and lists what it cannot use).
 
     Returns the status document also written to ``<out>/status.json``; its "severity" ("ok",
     "warning", "failure") is the worst of every recording, read failure and method failure.
@@ -60,23 +53,23 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
     status["participants"] = {p: v for p, v in status["participants"].items() if p in manifest.participants}
     todo = {}
     for participant in manifest.participants:
-        digest = manifest.digest(participant, salt=_SALT)
+        digest = manifest.digest(participant, salt=results_salt())
         previous = status["participants"].get(participant, {})
         reusable = previous.get("digest") == digest and not previous.get("failures") and all(
             previous.get(m, {}).get("state") == "done" and load_result(manifest, out, participant, m)[0]
             is not None for m in METHODS)
         if not reusable:
             todo[participant] = digest
-    bar = _progress(len(todo) * len(METHODS), progress, "participants x methods")
+    bar = _progress(len(todo) * len(TASKS), progress, "participants x tasks")
     for participant, digest in todo.items():  # nothing of an earlier run's counts until it runs again
         status["participants"][participant] = {"digest": digest, "failures": []}
-        for m in METHODS:
-            status["participants"][participant][m] = {"state": "pending"}
+        for task in TASKS:
+            status["participants"][participant][task] = {"state": "pending"}
 
-    def on_done(participant: str, method: str, record: dict) -> None:
+    def on_done(participant: str, task: str, record: dict) -> None:
         info = status["participants"][participant]
         info["failures"] = record.pop("failures", info["failures"])
-        info[method] = record
+        info[task] = record
         _write_status(status_path, status)
         bar.update(1)
 
@@ -92,10 +85,6 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
         status["report"] = str(build_report(manifest, out, status=status))
     _write_status(status_path, status)
     return status
-
-
-# Results depend on the package too: a new version or result schema re-runs every participant.
-_SALT = f"{_package_version()}:{SCHEMA}"
 
 
 def _study_severity(status: dict) -> str:

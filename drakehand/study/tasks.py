@@ -1,11 +1,13 @@
-"""The study's tasks: one method on one participant's session, by path, in any process.
+"""The study's tasks: one method on one participant's session, or its metric tables, by path, in
+any process.
 
 A task reads the manifest and the inputs from their paths, writes its outputs under
 ``<out>/<participant>/<method>/`` (atomically: a task killed mid-way leaves the previous file or
 none, never half of one) and returns a JSON-able record of what happened. It never raises: a
 failure is returned with its reason, so an engine that runs it (``drakehand.study.engines``) only
 has to deliver the record. The end-to-end task starts from the participant's two-stage result on
-disk, which the two-stage task writes first: the same graph, and the same numbers, on every engine.
+disk, which the two-stage task writes first; the tables task reads both results
+(``drakehand.study.participant_tables``): the same graph, and the same numbers, on every engine.
 """
 
 from __future__ import annotations
@@ -55,6 +57,26 @@ def run_method(manifest_path: str, participant: str, method: str, out: str, afte
         record.update(state="failed", reason=f"{type(error).__name__}: {error}",
                       traceback=traceback.format_exc(limit=5))
         result_path(out, participant, method).unlink(missing_ok=True)
+    record["seconds"] = time.perf_counter() - start
+    record["peak_memory_mb"] = _peak_memory_mb()
+    return record
+
+
+def tables_task(manifest_path: str, participant: str, out: str, after: object = None) -> dict:
+    """The participant's metric tables from its saved results, saved beside them for the report: a
+    record with "state", "seconds", "peak_memory_mb", "host" and "problems" (how many of what
+    could not be used; the report lists them). ``after``: ignored, as in ``run_method``."""
+    from drakehand.study.participant_tables import participant_tables
+
+    start = time.perf_counter()
+    _reset_peak_memory()
+    record = {"host": f"{socket.gethostname()}:{os.getpid()}"}
+    try:
+        _, problems = participant_tables(StudyManifest.from_toml(manifest_path), out, participant)
+        record.update(state="done", problems=len(problems))
+    except Exception as error:  # noqa: BLE001 - the report computes them again, and says why it fails
+        record.update(state="failed", reason=f"{type(error).__name__}: {error}",
+                      traceback=traceback.format_exc(limit=5))
     record["seconds"] = time.perf_counter() - start
     record["peak_memory_mb"] = _peak_memory_mb()
     return record

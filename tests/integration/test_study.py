@@ -110,3 +110,34 @@ def test_manifest_errors_name_file_and_field(tmp_path):
                     'task = "asl_b"\nparadigm = "posture"\nkeypoints = "k"\n')
     with pytest.raises(ValueError, match=r"calibration: missing"):
         StudyManifest.from_toml(path)
+
+
+def test_each_participants_tables_are_saved_exactly_and_computed_again_only_when_stale(
+        first_run, study_folder, monkeypatch, tmp_path):
+    from drakehand.study import participant_tables as pt
+    from drakehand.study.report import compute_tables
+
+    out = tmp_path / "results"
+    shutil.copytree(first_run[0], out)
+    manifest = StudyManifest.from_toml(study_folder)
+    for participant in ("P01", "P02"):
+        assert first_run[1]["participants"][participant]["tables"]["state"] == "done"
+        saved, _ = pt.participant_tables(manifest, out, participant)
+        fresh, _ = pt.compute_participant_tables(manifest, out, participant)
+        for name in pt.TABLES:  # read back from JSON: the same values, bit for bit, and dtypes
+            pd.testing.assert_frame_equal(saved[name], fresh[name], check_exact=True)
+    combined = compute_tables(manifest, out)
+    calls = []
+    real = pt.compute_participant_tables
+    monkeypatch.setattr(pt, "compute_participant_tables", lambda *a: calls.append(a[2]) or real(*a))
+    cached = compute_tables(manifest, out)
+    assert calls == []  # the saved tables are used
+    for name in combined:
+        pd.testing.assert_frame_equal(cached[name], combined[name], check_exact=True)
+    shutil.rmtree(out / "P02" / "two_stage")  # a result changed: that participant's tables are stale
+    stale = compute_tables(manifest, out)
+    assert calls == ["P02"]
+    differences = stale["differences"]
+    assert set(differences["participant"]) == {"P01"} and set(combined["differences"]["participant"]) == {"P01", "P02"}
+    p02 = stale["convergence"][stale["convergence"]["participant"] == "P02"]
+    assert set(p02.loc[p02["method"] == "two_stage", "status"]) == {"failed"}

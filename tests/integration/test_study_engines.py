@@ -2,6 +2,7 @@
 mid-task replaced with nothing lost or duplicated, a task whose worker dies twice recorded as failed
 while the rest continue."""
 
+import json
 import os
 import signal
 import threading
@@ -44,6 +45,19 @@ def assert_same_results(a, b, participants=("P01", "P02"), methods=METHODS):
                 np.testing.assert_array_equal(r.coordinate_sd, s.coordinate_sd)
 
 
+def assert_same_tables(a, b, participants=("P01", "P02")):
+    """The saved metric tables agree except for what differs run to run (the solvers' seconds)."""
+    for p in participants:
+        x, y = (json.loads((root / p / "tables.json").read_text())["tables"] for root in (a, b))
+        for name in x:
+            columns = [c for c in x[name]["columns"] if c != "seconds"]
+            assert columns == [c for c in y[name]["columns"] if c != "seconds"], name
+            for c in columns:
+                i, j = x[name]["columns"].index(c), y[name]["columns"].index(c)
+                same = json.dumps(x[name]["values"][i]) == json.dumps(y[name]["values"][j])  # NaN too
+                assert same, (p, name, c)
+
+
 def assert_nothing_left_over(out):
     stray = [p for p in out.rglob("*") if p.is_file() and (".tmp" in p.name or p.name.startswith("."))]
     assert stray == []
@@ -61,7 +75,10 @@ def test_a_two_worker_local_cluster_gives_the_local_engines_results(manifest, lo
             assert record["seconds"] > 0 and 50 < record["peak_memory_mb"] < 4000 and ":" in record["host"]
         # as many workers as participants: each participant's recordings are triangulated in its task
         assert status["participants"][p]["two_stage"]["recordings_prepared_apart"] == 0
+        tables = status["participants"][p]["tables"]  # the metric tables: a task after both methods
+        assert tables["state"] == "done" and tables["problems"] == 0 and ":" in tables["host"]
     assert_same_results(local_out, out)
+    assert_same_tables(local_out, out)
     assert_nothing_left_over(out)
 
 
@@ -114,7 +131,7 @@ def test_a_worker_killed_mid_task_is_replaced_and_nothing_is_lost_or_duplicated(
         assert [status["participants"][p][m]["state"] for m in METHODS] == ["done", "done"]
     assert_same_results(local_out, out)
     assert_nothing_left_over(out)
-    assert sorted(q.name for q in (out / "P01").iterdir()) == sorted(METHODS)
+    assert sorted(q.name for q in (out / "P01").iterdir()) == sorted(METHODS + ("tables.json",))
 
 
 def test_a_task_whose_worker_dies_twice_is_recorded_as_failed_and_the_rest_continue(manifest, local_run, tmp_path):
