@@ -3,9 +3,10 @@
 The graph is the same on both: per participant, the two-stage task, then the end-to-end task that
 starts from its result, then the tables task that computes the participant's metrics from both
 (``drakehand.study.tasks``); participants are independent. On dask with
-more worker threads than participants, each recording's triangulation and filtering also run as
-tasks of their own, beside the others', before the participant's two-stage task (scaling, then
-inverse kinematics) takes them; the numbers are the same.
+more worker threads than participants, the two-stage method's steps also run as tasks of their
+own: each recording's triangulation and filtering beside the others', the participant's scaling
+from all of them, each recording's inverse kinematics at that scaling, and the two-stage task
+gathers them into the result; the numbers are the same.
 
 - "local": in this process (``jobs`` 1) or a pool of ``jobs`` processes.
 - "dask": on ``dask.distributed``, the ``cluster`` extra. Without ``scheduler``, a ``LocalCluster``
@@ -29,7 +30,13 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Callable, Sequence
 
 from drakehand.study.manifest import StudyManifest
-from drakehand.study.tasks import prepare_recording_task, run_method, tables_task
+from drakehand.study.tasks import (
+    prepare_recording_task,
+    run_method,
+    scale_participant_task,
+    solve_recording_task,
+    tables_task,
+)
 
 ENGINES = ("local", "dask")
 TASKS = ("two_stage", "end_to_end", "tables")  # per participant, in this order
@@ -125,11 +132,18 @@ def _run_dask(manifest_path: str, out: str, participants: Sequence[str], jobs: i
                 # reads the recording's files again (about 1 s for 450 frames x 8 cameras)
                 apart = sum(client.nthreads().values()) > len(participants)
                 for p in participants:
-                    prepared = {e.name: client.submit(prepare_recording_task, manifest_path, p, e.name,
-                                                      key=f"prepare-{p}-{e.name}-{run}", pure=False)
-                                for e in manifest.recordings_of(p)} if apart else None
-                    first = client.submit(run_method, manifest_path, p, "two_stage", out, None, prepared,
-                                          key=f"two_stage-{p}-{run}", pure=False)
+                    prepared, scaling, solved = None, None, None
+                    if apart:
+                        prepared = {e.name: client.submit(prepare_recording_task, manifest_path, p, e.name,
+                                                          key=f"prepare-{p}-{e.name}-{run}", pure=False)
+                                    for e in manifest.recordings_of(p)}
+                        scaling = client.submit(scale_participant_task, manifest_path, prepared,
+                                                key=f"scale-{p}-{run}", pure=False)
+                        solved = {name: client.submit(solve_recording_task, manifest_path, p, name, recording,
+                                                      scaling, key=f"ik-{p}-{name}-{run}", pure=False)
+                                  for name, recording in prepared.items()}
+                    first = client.submit(run_method, manifest_path, p, "two_stage", out, None, prepared, scaling,
+                                          solved, key=f"two_stage-{p}-{run}", pure=False)
                     second = client.submit(run_method, manifest_path, p, "end_to_end", out, first,
                                            key=f"end_to_end-{p}-{run}", pure=False)
                     third = client.submit(tables_task, manifest_path, p, out, second, key=f"tables-{p}-{run}",
@@ -142,7 +156,7 @@ def _run_dask(manifest_path: str, out: str, participants: Sequence[str], jobs: i
                     except KilledWorker:
                         record = _failed(f"its worker died {ALLOWED_FAILURES + 1} times while running it"
                                          + (" (or while running a task it starts from)"
-                                            if task != "two_stage" else ""))
+                                            if task != "two_stage" or apart else ""))
                     except Exception as error:  # noqa: BLE001 - the rest of the study continues
                         record = _failed(f"{type(error).__name__}: {error}")
                     on_done(p, task, record)

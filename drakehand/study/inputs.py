@@ -4,6 +4,7 @@ results of each method, and the ground truth of synthetic studies."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Container
 
 import numpy as np
 
@@ -16,9 +17,11 @@ from drakehand.study.manifest import RecordingEntry, StudyManifest
 METHODS = ("two_stage", "end_to_end")
 
 
-def load_inputs(manifest: StudyManifest, participant: str, failures: list, only: str | None = None) -> tuple:
-    """(rig, model, {recording: Keypoints2D}) of a participant (``only``: of that recording alone);
-    unreadable recordings are left out and appended to ``failures`` with the reason."""
+def load_inputs(manifest: StudyManifest, participant: str, failures: list,
+                only: Container[str] | None = None) -> tuple:
+    """(rig, model, {recording: Keypoints2D}) of a participant (``only``: of these recordings alone,
+    none for an empty tuple); unreadable recordings are left out and appended to ``failures`` with
+    the reason."""
     model = load_model(manifest.side)
     entries = manifest.recordings_of(participant)
     calibrations = {e.calibration for e in entries}
@@ -28,7 +31,7 @@ def load_inputs(manifest: StudyManifest, participant: str, failures: list, only:
     rig = read_calibration(next(iter(calibrations)), unit=manifest.unit, force_unit=manifest.force_unit)
     recordings = {}
     for e in entries:
-        if only is not None and e.name != only:
+        if only is not None and e.name not in only:
             continue
         try:
             recordings[e.name] = read_recording(model, rig, e.keypoints, fps=manifest.fps,

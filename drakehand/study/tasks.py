@@ -19,6 +19,7 @@ import time
 import traceback
 from pathlib import Path
 
+from drakehand.model import load_model
 from drakehand.study.inputs import METHODS, load_inputs, load_result, result_path
 from drakehand.study.manifest import StudyManifest
 from drakehand.study.methods_config import load_methods_config
@@ -33,7 +34,7 @@ def prepare_recording_task(manifest_path: str, participant: str, recording: str)
 
     try:
         manifest = StudyManifest.from_toml(manifest_path)
-        rig, model, recordings = load_inputs(manifest, participant, [], only=recording)
+        rig, model, recordings = load_inputs(manifest, participant, [], only=(recording,))
         if recording not in recordings:
             return None
         return prepare_recording(model, rig, recordings[recording], load_methods_config(manifest.methods).two_stage)
@@ -41,18 +42,53 @@ def prepare_recording_task(manifest_path: str, participant: str, recording: str)
         return None
 
 
+def scale_participant_task(manifest_path: str, prepared: dict):
+    """The participant's scaling (``drakehand.two_stage.pipeline.scale_participant``) from every
+    one of its recordings prepared apart (``prepared``: name -> ``prepare_recording_task``'s
+    result, in the manifest's order); None where one is missing or it fails (the two-stage task
+    then does it itself)."""
+    from drakehand.two_stage.pipeline import scale_participant
+
+    try:
+        if not prepared or any(r is None for r in prepared.values()):
+            return None
+        manifest = StudyManifest.from_toml(manifest_path)
+        return scale_participant(load_model(manifest.side), prepared, load_methods_config(manifest.methods).two_stage)
+    except Exception:  # noqa: BLE001 - the two-stage task does it again, and says why it fails
+        return None
+
+
+def solve_recording_task(manifest_path: str, participant: str, recording: str, prepared, scaling):
+    """One recording's inverse kinematics at the participant's scaling
+    (``drakehand.two_stage.pipeline.solve_recording``), beside the participant's other recordings;
+    None where its inputs are missing or it fails (the two-stage task then does it itself)."""
+    from drakehand.two_stage.pipeline import solve_recording
+
+    try:
+        if prepared is None or scaling is None:
+            return None
+        manifest = StudyManifest.from_toml(manifest_path)
+        rig, model, _ = load_inputs(manifest, participant, [], only=())
+        methods = load_methods_config(manifest.methods)
+        return solve_recording(model, rig, recording, prepared, scaling, methods.two_stage, methods.health)
+    except Exception:  # noqa: BLE001 - the two-stage task does it again, and says why it fails
+        return None
+
+
 def run_method(manifest_path: str, participant: str, method: str, out: str, after: object = None,
-               prepared: dict | None = None) -> dict:
+               prepared: dict | None = None, scaling: object = None, solved: dict | None = None) -> dict:
     """``method`` ("two_stage" or "end_to_end") on ``participant``: a record with "state" ("done"
     or "failed"), "seconds", "peak_memory_mb" (the process's peak resident memory during the task),
     "host", the recordings' statuses and, from the two-stage task, "failures" (recordings that could
     not be read). ``after``: ignored; an engine passes the upstream task's record to order tasks.
-    ``prepared``: recording name -> ``prepare_recording_task``'s result, for the two-stage task."""
+    ``prepared``, ``scaling``, ``solved``: for the two-stage task, the steps done by the tasks above
+    (recording name -> ``prepare_recording_task``'s result; ``scale_participant_task``'s; name ->
+    ``solve_recording_task``'s); what is None or missing the task does itself."""
     start = time.perf_counter()
     _reset_peak_memory()
     record = {"host": f"{socket.gethostname()}:{os.getpid()}"}
     try:
-        record.update(_run(manifest_path, participant, method, out, prepared or {}))
+        record.update(_run(manifest_path, participant, method, out, prepared or {}, scaling, solved or {}))
     except Exception as error:  # noqa: BLE001 - a study run continues past any failure
         record.update(state="failed", reason=f"{type(error).__name__}: {error}",
                       traceback=traceback.format_exc(limit=5))
@@ -82,7 +118,8 @@ def tables_task(manifest_path: str, participant: str, out: str, after: object = 
     return record
 
 
-def _run(manifest_path: str, participant: str, method: str, out: str, prepared: dict) -> dict:
+def _run(manifest_path: str, participant: str, method: str, out: str, prepared: dict, scaling,
+         solved: dict) -> dict:
     from drakehand.end_to_end import fit_end_to_end
     from drakehand.io.results_files import write_reconstruction_outputs
     from drakehand.two_stage import fit_two_stage
@@ -95,8 +132,13 @@ def _run(manifest_path: str, participant: str, method: str, out: str, prepared: 
     for m in (METHODS if method == "two_stage" else (method,)):
         result_path(out, participant, m).unlink(missing_ok=True)
     failures: list = []
+    names = [e.name for e in manifest.recordings_of(participant)]
+    # every recording prepared apart (so readable): their screened keypoints stand for the files
+    all_prepared = method == "two_stage" and all(prepared.get(n) is not None for n in names)
     try:
-        rig, model, recordings = load_inputs(manifest, participant, failures)
+        rig, model, recordings = load_inputs(manifest, participant, failures, only=() if all_prepared else None)
+        if all_prepared:
+            recordings = {n: prepared[n].keypoints for n in names}
         methods = load_methods_config(manifest.methods)
     except (ValueError, OSError) as error:
         return {"state": "failed", "reason": str(error), "failures": failures}
@@ -104,8 +146,11 @@ def _run(manifest_path: str, participant: str, method: str, out: str, prepared: 
         return {"state": "failed", "reason": "no readable recording", "failures": failures}
     if method == "two_stage":
         ready = {k: v for k, v in prepared.items() if v is not None and k in recordings}
+        # the scaling done apart is of every recording prepared apart: used only if that is all of them
+        scaling = scaling if scaling is not None and set(ready) == set(recordings) else None
+        solved = {k: v for k, v in solved.items() if v is not None and k in recordings} if scaling else {}
         reconstruction = fit_two_stage(model, rig, recordings, methods.two_stage, participant=participant,
-                                       health=methods.health, prepared=ready)
+                                       health=methods.health, prepared=ready, scaling=scaling, solved=solved)
     else:
         initial, _ = load_result(manifest, out, participant, "two_stage")  # None: the fit starts its own
         reconstruction = fit_end_to_end(model, rig, recordings, methods.end_to_end, participant=participant,
@@ -117,6 +162,8 @@ def _run(manifest_path: str, participant: str, method: str, out: str, prepared: 
     if method == "two_stage":
         record["failures"] = failures
         record["recordings_prepared_apart"] = len(ready)  # on a cluster: triangulated beside the others
+        record["scaled_apart"] = scaling is not None
+        record["recordings_solved_apart"] = len(solved)  # and their inverse kinematics
     return record
 
 

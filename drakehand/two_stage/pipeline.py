@@ -30,7 +30,7 @@ from drakehand.model.chirality import hand_chirality
 from drakehand.model.keypoint_placement import offset_covariances
 from drakehand.model.observability import held_coordinates, held_scales
 from drakehand.model.reprojection import mean_over_keypoints
-from drakehand.result import Reconstruction, SolverReport, status_summary
+from drakehand.result import Reconstruction, RecordingFit, SolverReport, status_summary
 from drakehand.side_assignment import assign_sides, swap_groups
 from drakehand.two_stage.filtering import FilterConfig, filter_trajectories
 from drakehand.two_stage.inverse_kinematics import IKConfig, initial_pose, marker_weight_vector, solve_ik
@@ -123,11 +123,119 @@ def prepare_recording(model: ArmHandModel, rig: CameraRig, keypoints: Keypoints2
                              {"triangulation": t1 - t0, "filter": t2 - t1})
 
 
+@dataclass(frozen=True)
+class ParticipantScaling:
+    """The participant's scales (n_scale_groups,) and marker offsets (n_markers, 3) m, the verdict
+    on their fit, the bounds the plausibility checks hold them to (None when they were given), a
+    one-line account and the seconds it took."""
+
+    scales: np.ndarray
+    offsets: np.ndarray
+    verdict: SolverVerdict
+    scale_bounds: tuple | None
+    message: str
+    seconds: float
+
+
+@dataclass(frozen=True)
+class SolvedRecording:
+    """One recording's inverse kinematics at the participant's scales: its fit (standard deviations
+    and warnings included), the IK's iterations and summed cost, what its uncertainty found (or
+    None), and the seconds of the IK and of the standard deviations."""
+
+    fit: RecordingFit
+    iterations: int
+    cost: float
+    uncertain_message: str | None
+    seconds: float
+    uncertainty_seconds: float
+
+
+def scale_participant(model: ArmHandModel, prepared: Mapping[str, PreparedRecording],
+                      config: TwoStageConfig = TwoStageConfig(), *, scales: np.ndarray | None = None,
+                      offsets: np.ndarray | None = None) -> ParticipantScaling:
+    """The participant's scales and offsets from its prepared recordings (``fit_scales`` on their
+    filtered targets), or ``scales`` / ``offsets`` where given: the step of the two-stage method
+    between the recordings' first stage and their inverse kinematics."""
+    marker_names = next(iter(prepared.values())).keypoints.keypoint_names
+    targets = [r.targets for r in prepared.values()]
+    held = [r.held for r in prepared.values()]
+    with threadpool_limits(limits=1):
+        t0 = time.perf_counter()
+        message, verdict, scale_bounds = "given", SolverVerdict("converged"), None
+        if scales is None:
+            seen_anywhere = [m for k, m in enumerate(marker_names)
+                             if any((np.isfinite(t[:, k]).all(axis=-1)).mean() >= 0.1 for t in targets)]
+            unmeasured = held_scales(model, model.default_scales(), model.default_offsets(), seen_anywhere,
+                                     np.logical_and.reduce(held))
+            scale_bounds = config.scaling.scale_bounds
+            scaled = fit_scales(model, targets, marker_names, config.scaling,
+                                starts=[r.start for r in prepared.values()], held=held, held_scales=unmeasured,
+                                views_per_recording=[r.triangulation.n_cameras_used for r in prepared.values()])
+            scales = scaled.scales
+            offsets = scaled.offsets if offsets is None else offsets
+            fixed = [g for g, h in zip(model.scale_group_names, unmeasured) if h]
+            message = (f"fitted on {scaled.n_frames} frames, RMS {scaled.rms_error_mm:.1f} mm"
+                       + ("" if scaled.converged else " (did not converge)")
+                       + (f"; held at 1: {', '.join(fixed)}" if fixed else ""))
+            if not scaled.converged:
+                verdict = SolverVerdict("not_converged", f"scaling did not converge in {scaled.iterations} "
+                                        "iterations")
+        offsets = model.default_offsets() if offsets is None else np.asarray(offsets, float)
+        return ParticipantScaling(np.asarray(scales, float), offsets, verdict, scale_bounds, message,
+                                  time.perf_counter() - t0)
+
+
+def solve_recording(model: ArmHandModel, rig: CameraRig, name: str, prepared: PreparedRecording,
+                    scaling: ParticipantScaling, config: TwoStageConfig = TwoStageConfig(),
+                    health: HealthConfig = HealthConfig()) -> SolvedRecording:
+    """One recording's inverse kinematics per frame at the participant's scales, its coordinates'
+    standard deviations (``config.uncertainty``) and health: the two-stage method's last step,
+    which each recording does alone."""
+    keypoints, targets, held = prepared.keypoints, prepared.targets, prepared.held
+    marker_names = keypoints.keypoint_names
+    scales, offsets = scaling.scales, scaling.offsets
+    with threadpool_limits(limits=1):
+        t0 = time.perf_counter()
+        solution = solve_ik(model, targets, marker_names, scales, offsets, config.ik, q_start=prepared.start,
+                            held=held)
+        seconds = time.perf_counter() - t0
+        fit = recording_fit(
+            model, rig, name, keypoints, solution.q, scales, offsets, scaling.verdict, solved=solution.ok,
+            config=health, held=[model.coordinate_names[i] for i in np.flatnonzero(held)],
+            diagnostics={
+                **prepared.screening,
+                "marker_error_mm": solution.rms_error_mm,
+                "n_markers": solution.n_markers,
+                "iterations": solution.iterations,
+                "triangulation_error_px": mean_over_keypoints(prepared.triangulation.reprojection_error_px[None])})
+        uncertain_message = None
+        t0 = time.perf_counter()
+        if config.uncertainty:
+            marker_spread = offset_covariances(model.table, config.marker_spread_m, config.tip_across_spread_m)[
+                model.marker_index(list(marker_names))]
+            target_cov, _ = triangulation_covariance(rig, keypoints, prepared.triangulation,
+                                                     weight_by_confidence=config.triangulation.weight_by_confidence)
+            cov = ik_coordinate_covariance(model, solution.q, targets, target_cov, marker_names, scales, offsets,
+                                           marker_weight_vector(model, marker_names, config.ik.marker_weights),
+                                           held, marker_spread=marker_spread)
+            with np.errstate(invalid="ignore"):
+                fit, uncertain = with_standard_deviations(model, fit, np.sqrt(np.einsum("fii->fi", cov)), health)
+            if uncertain:
+                uncertain_message = uncertain_coordinates_message(name, uncertain, health)
+        fit = with_warnings(fit, plausibility_warnings(
+            model, fit, scales, scaling.scale_bounds, config=health,
+            chirality=[hand_chirality(model, targets, marker_names, side) for side in model.sides]))
+    return SolvedRecording(fit, int(solution.iterations.sum()), float(np.nansum(solution.cost)), uncertain_message,
+                           seconds, time.perf_counter() - t0)
+
+
 def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
                   config: TwoStageConfig = TwoStageConfig(), *, participant: str = "participant",
                   scales: np.ndarray | None = None, offsets: np.ndarray | None = None,
                   health: HealthConfig = HealthConfig(), return_stages: bool = False,
-                  prepared: Mapping[str, PreparedRecording] | None = None
+                  prepared: Mapping[str, PreparedRecording] | None = None,
+                  scaling: ParticipantScaling | None = None, solved: Mapping[str, SolvedRecording] | None = None
                   ) -> Reconstruction | tuple[Reconstruction, TwoStageStages]:
     """Reconstruct every recording of one participant with the two-stage method.
 
@@ -139,8 +247,11 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
         scales, offsets: use these instead of fitting them (e.g. known ground truth).
         health: the checks a recording passes before it is called converged (``drakehand.health``).
         return_stages: also return the triangulations and filtered targets.
-        prepared: recordings' first stage done elsewhere (``prepare_recording``, e.g. in parallel on a
-            cluster), by name; the others are prepared here.
+        prepared, scaling, solved: steps done elsewhere (e.g. in parallel on a cluster), the rest
+            done here: recordings' first stage by name (``prepare_recording``), the participant's
+            scaling from all of them (``scale_participant``; it replaces ``scales``/``offsets``),
+            and recordings' inverse kinematics by name at that scaling (``solve_recording``; used
+            only with the ``scaling`` they were solved at).
 
     Keypoints far outside their image are rejected first and scores above 1 count as 1
     (``Keypoints2D.screened``; the counts are per-frame diagnostics). Frames that fail (too few
@@ -157,88 +268,38 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
         raise ValueError(f"keypoints {unknown} are not model markers (map them with "
                          "Keypoints2D.to_markers first)")
     start = time.perf_counter()
-    prepared = dict(prepared or {})
+    prepared, solved = dict(prepared or {}), dict(solved or {}) if scaling is not None else {}
+    # s, of the steps done elsewhere: the report's seconds are those of the whole method
+    elsewhere = (sum(sum(prepared[n].seconds.values()) for n in recordings if n in prepared)
+                 + (scaling.seconds if scaling is not None else 0.0)
+                 + sum(solved[n].seconds + solved[n].uncertainty_seconds for n in recordings if n in solved))
     for name, keypoints in recordings.items():
         if name not in prepared:
             prepared[name] = prepare_recording(model, rig, keypoints, config)
-    seconds = {"triangulation": sum(prepared[n].seconds["triangulation"] for n in recordings),
-               "filter": sum(prepared[n].seconds["filter"] for n in recordings), "scaling": 0.0, "ik": 0.0}
-    recordings = {n: prepared[n].keypoints for n in recordings}
-    screening = {n: prepared[n].screening for n in recordings}
-    triangulations = {n: prepared[n].triangulation for n in recordings}
-    targets = {n: prepared[n].targets for n in recordings}
-    starts = {n: prepared[n].start for n in recordings}
-    held = {n: prepared[n].held for n in recordings}
-    with threadpool_limits(limits=1):
-        seen_anywhere = [m for k, m in enumerate(marker_names)
-                         if any((np.isfinite(p[:, k]).all(axis=-1)).mean() >= 0.1 for p in targets.values())]
-        unmeasured = held_scales(model, model.default_scales(), model.default_offsets(), seen_anywhere,
-                                 np.logical_and.reduce(list(held.values())))
-        t0 = time.perf_counter()
-        scaling_message = "given"
-        verdict = SolverVerdict("converged")
-        scale_bounds = None
-        if scales is None:
-            scale_bounds = config.scaling.scale_bounds
-            scaled = fit_scales(model, list(targets.values()), marker_names, config.scaling,
-                                starts=list(starts.values()), held=list(held.values()),
-                                held_scales=unmeasured,
-                                views_per_recording=[t.n_cameras_used for t in triangulations.values()])
-            scales, fitted_offsets = scaled.scales, scaled.offsets
-            offsets = fitted_offsets if offsets is None else offsets
-            fixed = [g for g, h in zip(model.scale_group_names, unmeasured) if h]
-            scaling_message = (f"fitted on {scaled.n_frames} frames, RMS {scaled.rms_error_mm:.1f} mm"
-                               + ("" if scaled.converged else " (did not converge)")
-                               + (f"; held at 1: {', '.join(fixed)}" if fixed else ""))
-            if not scaled.converged:
-                verdict = SolverVerdict("not_converged", f"scaling did not converge in {scaled.iterations} "
-                                        "iterations")
-        offsets = model.default_offsets() if offsets is None else np.asarray(offsets, float)
-        seconds["scaling"] = time.perf_counter() - t0
-        fits, iterations, total_cost, uncertain_messages = [], 0, 0.0, []
-        for name, keypoints in recordings.items():
-            t0 = time.perf_counter()
-            solution = solve_ik(model, targets[name], marker_names, scales, offsets, config.ik,
-                                q_start=starts[name], held=held[name])
-            seconds["ik"] += time.perf_counter() - t0
-            fit = recording_fit(
-                model, rig, name, keypoints, solution.q, scales, offsets, verdict, solved=solution.ok,
-                config=health, held=[model.coordinate_names[i] for i in np.flatnonzero(held[name])],
-                diagnostics={
-                    **screening[name],
-                    "marker_error_mm": solution.rms_error_mm,
-                    "n_markers": solution.n_markers,
-                    "iterations": solution.iterations,
-                    "triangulation_error_px": mean_over_keypoints(
-                        triangulations[name].reprojection_error_px[None])})
-            if config.uncertainty:
-                marker_spread = offset_covariances(model.table, config.marker_spread_m, config.tip_across_spread_m)[
-                    model.marker_index(list(marker_names))]
-                target_cov, _ = triangulation_covariance(rig, keypoints, triangulations[name],
-                                                         weight_by_confidence=config.triangulation.weight_by_confidence)
-                cov = ik_coordinate_covariance(model, solution.q, targets[name], target_cov, marker_names, scales,
-                                               offsets, marker_weight_vector(model, marker_names,
-                                                                             config.ik.marker_weights),
-                                               held[name], marker_spread=marker_spread)
-                with np.errstate(invalid="ignore"):
-                    fit, uncertain = with_standard_deviations(model, fit, np.sqrt(np.einsum("fii->fi", cov)), health)
-                if uncertain:
-                    uncertain_messages.append(uncertain_coordinates_message(name, uncertain, health))
-            fits.append(with_warnings(fit, plausibility_warnings(
-                model, fit, scales, scale_bounds, config=health,
-                chirality=[hand_chirality(model, targets[name], marker_names, side) for side in model.sides])))
-            iterations += int(solution.iterations.sum())
-            total_cost += float(np.nansum(solution.cost))
+    prepared = {n: prepared[n] for n in recordings}
+    if scaling is None:
+        scaling = scale_participant(model, prepared, config, scales=scales, offsets=offsets)
+    for name in recordings:
+        if name not in solved:
+            solved[name] = solve_recording(model, rig, name, prepared[name], scaling, config, health)
+    seconds = {"triangulation": sum(r.seconds["triangulation"] for r in prepared.values()),
+               "filter": sum(r.seconds["filter"] for r in prepared.values()), "scaling": scaling.seconds,
+               "ik": sum(solved[n].seconds for n in recordings),
+               "uncertainty": sum(solved[n].uncertainty_seconds for n in recordings)}
+    fits = [solved[n].fit for n in recordings]
+    uncertain_messages = [solved[n].uncertain_message for n in recordings if solved[n].uncertain_message]
     report = SolverReport(
         solver=f"two-stage ({config.ik.solver})", status=status_summary(fits),
-        iterations=iterations, final_cost=total_cost, seconds=time.perf_counter() - start,
-        converged=verdict.status == "converged",
-        message="; ".join([f"scaling {scaling_message}", *uncertain_messages, "stage seconds " + ", ".join(
+        iterations=sum(solved[n].iterations for n in recordings),
+        final_cost=sum(solved[n].cost for n in recordings), seconds=time.perf_counter() - start + elsewhere,
+        converged=scaling.verdict.status == "converged",
+        message="; ".join([f"scaling {scaling.message}", *uncertain_messages, "stage seconds " + ", ".join(
             f"{k} {v:.2f}" for k, v in seconds.items())]))
     result = Reconstruction(
         method="two_stage", participant=participant, side=model.side,
-        scale_group_names=model.scale_group_names, scales=scales, marker_names=model.marker_names,
-        offsets=offsets, recordings=tuple(fits), report=report)
+        scale_group_names=model.scale_group_names, scales=scaling.scales, marker_names=model.marker_names,
+        offsets=scaling.offsets, recordings=tuple(fits), report=report)
     if return_stages:
-        return result, TwoStageStages(triangulations, targets, seconds)
+        return result, TwoStageStages({n: r.triangulation for n, r in prepared.items()},
+                                      {n: r.targets for n, r in prepared.items()}, seconds)
     return result

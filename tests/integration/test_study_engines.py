@@ -83,14 +83,16 @@ def test_a_two_worker_local_cluster_gives_the_local_engines_results(manifest, lo
 
 
 def test_workers_the_participants_leave_idle_triangulate_recordings_apart(manifest, local_run, tmp_path):
-    """3 workers for 2 participants: each recording's triangulation and filtering run as a task of
-    their own before its participant's two-stage task; the results are still the local engine's."""
+    """3 workers for 2 participants: each recording's triangulation and filtering, the participant's
+    scaling and each recording's inverse kinematics run as tasks of their own before its
+    participant's two-stage task gathers them; the results are still the local engine's."""
     local_out, local_status = local_run
     out = tmp_path / "dask"
     status = run_study(manifest, out, jobs=3, engine="dask", progress=False, report=False)
     for p in ("P01", "P02"):
-        assert status["participants"][p]["two_stage"]["recordings_prepared_apart"] == 1
-        assert local_status["participants"][p]["two_stage"]["recordings_prepared_apart"] == 0
+        steps = ("recordings_prepared_apart", "scaled_apart", "recordings_solved_apart")
+        assert [status["participants"][p]["two_stage"][k] for k in steps] == [1, True, 1]
+        assert [local_status["participants"][p]["two_stage"][k] for k in steps] == [0, False, 0]
     assert_same_results(local_out, out)
 
 

@@ -95,3 +95,24 @@ def test_recordings_prepared_elsewhere_give_the_same_reconstruction(right_model,
     for a, b in zip(whole.recordings, apart.recordings, strict=True):
         np.testing.assert_array_equal(a.coordinates, b.coordinates)
         np.testing.assert_array_equal(a.coordinate_sd, b.coordinate_sd)
+
+
+def test_its_steps_run_apart_give_the_same_reconstruction(right_model, clean_study):
+    """Each recording prepared, the participant scaled and each recording solved on its own (as on a
+    cluster), then gathered: bit for bit the fit of one call."""
+    from drakehand.two_stage.pipeline import prepare_recording, scale_participant, solve_recording
+
+    recordings = {r.name: r.keypoints for r in clean_study.recordings}
+    whole = fit_two_stage(right_model, clean_study.rig, recordings, participant="P01")
+    prepared = {n: prepare_recording(right_model, clean_study.rig, k) for n, k in recordings.items()}
+    scaling = scale_participant(right_model, prepared)
+    solved = {n: solve_recording(right_model, clean_study.rig, n, prepared[n], scaling) for n in recordings}
+    gathered = fit_two_stage(right_model, clean_study.rig, recordings, participant="P01", prepared=prepared,
+                             scaling=scaling, solved=solved)
+    np.testing.assert_array_equal(gathered.scales, whole.scales)
+    np.testing.assert_array_equal(gathered.offsets, whole.offsets)
+    for a, b in zip(gathered.recordings, whole.recordings, strict=True):
+        np.testing.assert_array_equal(a.coordinates, b.coordinates)
+        np.testing.assert_array_equal(a.coordinate_sd, b.coordinate_sd)
+        assert (a.status, a.warnings) == (b.status, b.warnings)
+    assert gathered.report.seconds >= sum(s.seconds for s in solved.values()) + scaling.seconds
