@@ -52,7 +52,7 @@ def _demo(args: argparse.Namespace) -> int:
     return _EXIT_OF_SEVERITY[status["severity"]]
 
 
-def _print_study_summary(model, results: Path, status: dict) -> None:
+def _print_study_summary(model, results: Path | str, status: dict) -> None:
     """Per recording and method: status, PCK @ 10 px, median reprojection error and, when the
     study has ground truth, the mean absolute joint-angle error of the arm and hand."""
     import pandas as pd
@@ -66,7 +66,7 @@ def _print_study_summary(model, results: Path, status: dict) -> None:
             print(f"{participant} {failure['recording']}: not read: {failure['reason']}")
 
     def table(name):
-        path = results / "tables" / f"{name}.csv"
+        path = f"{str(results).rstrip('/')}/tables/{name}.csv"  # a path, or a URL pandas reads through fsspec
         try:
             return pd.read_csv(path)
         except (FileNotFoundError, pd.errors.EmptyDataError):
@@ -135,11 +135,11 @@ def _study(args: argparse.Namespace) -> int:
         status = run_study(args.manifest, args.out, jobs=args.jobs, progress=not args.no_progress,
                            engine=args.engine, scheduler=args.scheduler)
         model = load_model(StudyManifest.from_toml(args.manifest).side)
-        _print_study_summary(model, Path(args.out), status)
+        _print_study_summary(model, args.out, status)
         print(f"report: {status.get('report')}")
         return _EXIT_OF_SEVERITY[status["severity"]]
     from drakehand.study.report import build_report
-    print(f"report: {build_report(StudyManifest.from_toml(args.manifest), Path(args.out))}")
+    print(f"report: {build_report(StudyManifest.from_toml(args.manifest), args.out)}")
     return EXIT_OK
 
 

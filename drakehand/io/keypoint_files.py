@@ -29,6 +29,7 @@ import pandas as pd
 from drakehand.camera import CameraRig
 from drakehand.io.atomic_files import atomic_write, atomic_write_text
 from drakehand.io.keypoint_maps import KeypointMap, load_keypoint_map
+from drakehand.io.locations import is_url, location
 from drakehand.io.natural_order import natural_key
 from drakehand.keypoints import MAX_CONFIDENCE, Keypoints2D
 from drakehand.model import ArmHandModel
@@ -548,15 +549,17 @@ def read_keypoints(path: str | Path, *, fps: float | None = None, align: str = "
 def keypoint_sources(spec: str | Path, keypoint_map: str | None = None) -> list[tuple[Path, str | None]]:
     """The parts of one recording's keypoints: ``PATH[@MAP]`` joined by ``+`` (e.g.
     ``body_json@openpose_body25b+hands.csv@hand21``), each with its keypoint map (default
-    ``keypoint_map``). A path that exists is taken whole, whatever characters it holds."""
-    if Path(spec).exists():
-        return [(Path(spec), keypoint_map)]
+    ``keypoint_map``). A path that exists is taken whole, whatever characters it holds; paths may
+    be URLs (``drakehand.io.locations``; a URL's map follows its last ``@``)."""
+    if location(spec).exists():
+        return [(location(spec), keypoint_map)]
     parts = []
     for part in str(spec).split("+"):
-        path, _, name = part.partition("@")
+        path, at, name = part.rpartition("@") if is_url(part) else part.partition("@")
+        path, name = (path, name) if at or not is_url(part) else (name, "")
         if not path:
             raise ValueError(f"{spec}: expected PATH[@MAP] parts joined by '+', got an empty part")
-        parts.append((Path(path), name or keypoint_map))
+        parts.append((location(path), name or keypoint_map))
     return parts
 
 

@@ -14,6 +14,8 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence
 
+from drakehand.io.locations import location
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - exercised on Python 3.10 only
@@ -23,10 +25,11 @@ _MISSING = object()
 
 
 def load_toml(path: str | Path) -> dict:
-    """Parse a TOML file; raises ValueError naming the file on a syntax error or a missing file."""
-    path = Path(path)
+    """Parse a TOML file (a path or URL, ``drakehand.io.locations``); raises ValueError naming the
+    file on a syntax error or a missing file."""
+    path = location(path)
     try:
-        with open(path, "rb") as f:
+        with path.open("rb") as f:
             return tomllib.load(f)
     except FileNotFoundError:
         raise ValueError(f"{path}: file not found") from None

@@ -3,13 +3,18 @@ results of each method, and the ground truth of synthetic studies."""
 
 from __future__ import annotations
 
+import hashlib
+import io
+import tempfile
+from dataclasses import replace
 from pathlib import Path
 from typing import Container
 
 import numpy as np
 
 from drakehand.io.calibration import read_calibration
-from drakehand.io.keypoint_files import read_recording
+from drakehand.io.keypoint_files import keypoint_sources, read_recording
+from drakehand.io.locations import content_key, is_url, location
 from drakehand.io.results_files import read_reconstruction_json
 from drakehand.model import load_model
 from drakehand.study.manifest import RecordingEntry, StudyManifest
@@ -21,7 +26,14 @@ def load_inputs(manifest: StudyManifest, participant: str, failures: list,
                 only: Container[str] | None = None) -> tuple:
     """(rig, model, {recording: Keypoints2D}) of a participant (``only``: of these recordings alone,
     none for an empty tuple); unreadable recordings are left out and appended to ``failures`` with
-    the reason."""
+    the reason. Inputs at URLs are copied into a temporary folder first (``staged_inputs``)."""
+    if _has_urls(manifest, participant):
+        with tempfile.TemporaryDirectory(prefix="drakehand-inputs-") as folder:
+            return _read_inputs(staged_inputs(manifest, participant, Path(folder), only), participant, failures, only)
+    return _read_inputs(manifest, participant, failures, only)
+
+
+def _read_inputs(manifest: StudyManifest, participant: str, failures: list, only: Container[str] | None) -> tuple:
     model = load_model(manifest.side)
     entries = manifest.recordings_of(participant)
     calibrations = {e.calibration for e in entries}
@@ -45,6 +57,12 @@ def load_inputs(manifest: StudyManifest, participant: str, failures: list,
 def result_path(out: str | Path, participant: str, method: str) -> Path:
     """Where a participant's result of one method is saved."""
     return Path(out) / participant / method / "reconstruction.json"
+
+
+def result_key(out: str, participant: str, method: str) -> str:
+    """What identifies the content of a saved result in a results folder at a path or URL, read
+    without downloading it (``drakehand.io.locations.content_key``), as hex."""
+    return content_key(location(f"{str(out).rstrip('/')}/{participant}/{method}/reconstruction.json")).hex()
 
 
 def load_result(manifest: StudyManifest, out: str | Path, participant: str, method: str):
@@ -75,7 +93,70 @@ def load_truth(entry: RecordingEntry) -> dict | None:
     if entry.truth is None:
         return None
     try:
-        with np.load(entry.truth, allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
+        return read_npz(entry.truth)
     except (OSError, ValueError, EOFError) as error:
         raise ValueError(f"{entry.truth}: not a readable ground-truth .npz ({error})") from None
+
+
+def read_npz(place) -> dict:
+    """Every array of an .npz file at a path or URL (pickles refused)."""
+    source = io.BytesIO(location(place).read_bytes()) if is_url(place) else place
+    with np.load(source, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
+
+
+def staged_inputs(manifest: StudyManifest, participant: str, folder: Path,
+                  only: Container[str] | None = None) -> StudyManifest:
+    """The manifest with the participant's recordings read from local copies in ``folder`` of what
+    is at URLs: their calibrations, keypoints (files, folders, parts and their map files; of the
+    recordings in ``only`` alone where given) and the study's keypoint map file. Other paths are
+    left as they are."""
+    copies: dict[str, Path] = {}
+
+    def local(place):
+        if not is_url(place):
+            return place
+        key = str(place)
+        if key not in copies:
+            copies[key] = _download(location(key), folder / hashlib.sha256(key.encode()).hexdigest()[:12])
+        return copies[key]
+
+    def keypoints(spec):
+        parts = keypoint_sources(spec)
+        if len(parts) == 1 and parts[0][1] is None and str(parts[0][0]) == str(location(str(spec))):
+            return local(spec)
+        return "+".join(f"{local(path)}@{local(name) if name and name.endswith('.toml') else name}" if name
+                        else str(local(path)) for path, name in parts)
+
+    entries = tuple(e if e.participant != participant else
+                    replace(e, keypoints=keypoints(e.keypoints) if only is None or e.name in only else e.keypoints,
+                            calibration=local(e.calibration))
+                    for e in manifest.recordings)
+    keypoint_map = manifest.keypoint_map
+    if keypoint_map is not None and keypoint_map.endswith(".toml"):
+        keypoint_map = str(local(keypoint_map))
+    return replace(manifest, recordings=entries, keypoint_map=keypoint_map)
+
+
+def _download(remote, target: Path) -> Path:
+    """A file or a folder (every file under it) at a URL copied to ``target``/its name."""
+    fs, root = remote.fs, remote.path.rstrip("/")
+    destination = target / remote.name
+    try:
+        if fs.isdir(root):
+            for name in fs.find(root):
+                path = destination / name[len(root) + 1:]
+                path.parent.mkdir(parents=True, exist_ok=True)
+                fs.get_file(name, str(path))
+        else:
+            destination.parent.mkdir(parents=True, exist_ok=True)
+            fs.get_file(root, str(destination))
+    except OSError as error:
+        raise ValueError(f"{remote}: cannot be copied from its store ({type(error).__name__}: {error})") from None
+    return destination
+
+
+def _has_urls(manifest: StudyManifest, participant: str) -> bool:
+    places = [str(e.keypoints) for e in manifest.recordings_of(participant)]
+    places += [str(e.calibration) for e in manifest.recordings_of(participant)] + [str(manifest.keypoint_map)]
+    return any(is_url(part) for p in places for part in p.split("+"))

@@ -29,6 +29,9 @@ Manifest (TOML; paths relative to the manifest)::
     calibration = "..."                # optional override
     truth = "truth/P01_asl_b_1.npz"    # optional: coordinates, markers_W, posture_hold
 
+The manifest and every path in it may be URLs (``s3://bucket/study/manifest.toml``; relative
+paths are then relative to the manifest's URL: ``drakehand.io.locations``).
+
 Participant and recording names become folder and file names: a name with a separator, a leading
 dot or ``..`` is refused when the manifest is read, before any work.
 """
@@ -41,6 +44,7 @@ from pathlib import Path
 
 from drakehand.io.file_names import check_file_name
 from drakehand.io.keypoint_files import ALIGNMENTS, keypoint_sources
+from drakehand.io.locations import content_key, joined, location
 from drakehand.io.strict_toml import TableReader, load_toml
 
 
@@ -73,7 +77,7 @@ class StudyManifest:
     @classmethod
     def from_toml(cls, path: str | Path) -> "StudyManifest":
         """Read and check a manifest; raises ValueError naming the file and field."""
-        path = Path(path)
+        path = location(path)
         root = TableReader(load_toml(path), str(path))
         study = root.table("study")
         base = path.parent
@@ -84,8 +88,8 @@ class StudyManifest:
         side = study.choice("side", ("right", "left", "both"), default="right")
         keypoint_map = study.str("keypoint_map", default=None)
         if keypoint_map is not None and keypoint_map.endswith(".toml"):  # a map file, beside the manifest
-            keypoint_map = str(base / keypoint_map)
-        methods = base / study.str("methods") if "methods" in study else None
+            keypoint_map = str(joined(base, keypoint_map))
+        methods = joined(base, study.str("methods")) if "methods" in study else None
         force_unit = study.bool("force_unit", default=False)
         align = study.choice("align", ALIGNMENTS, default="frame_id")
         pairs = study.table("camera_names", required=False)
@@ -94,18 +98,19 @@ class StudyManifest:
         study.finish()
         truths = {}
         for t in root.table_list("participants"):
-            truths[check_file_name(t.str("name"), f"{t.where}.name")] = base / t.str("truth")
+            truths[check_file_name(t.str("name"), f"{t.where}.name")] = joined(base, t.str("truth"))
             t.finish()
         entries, seen = [], set()
         for t in root.table_list("recordings"):
+            own_calibration = t.str("calibration", default=calibration or "")
             entry = RecordingEntry(
                 participant=check_file_name(t.str("participant"), f"{t.where}.participant"),
                 name=check_file_name(t.str("name"), f"{t.where}.name"), task=t.str("task"),
                 paradigm=t.choice("paradigm", ("posture", "object")),
                 keypoints=_keypoints_source(base, t.str("keypoints")),
-                calibration=base / t.str("calibration", default=calibration or ""),
-                truth=base / t.str("truth") if "truth" in t else None)
-            if entry.calibration == base:
+                calibration=joined(base, own_calibration),
+                truth=joined(base, t.str("truth")) if "truth" in t else None)
+            if not own_calibration:
                 raise ValueError(f"{t.where}.calibration: missing (no [study].calibration default)")
             t.finish()
             if entry.name in seen:
@@ -134,43 +139,30 @@ class StudyManifest:
         for e in self.recordings_of(participant):
             h.update(repr((e.name, e.task, e.paradigm, str(e.keypoints))).encode())
             parts = [path for path, _ in keypoint_sources(e.keypoints)]
-            parts += [Path(m) for _, m in keypoint_sources(e.keypoints) if m and m.endswith(".toml")]
+            parts += [location(m) for _, m in keypoint_sources(e.keypoints) if m and m.endswith(".toml")]
             for p in parts + [e.calibration]:
                 files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
                 for f in files:
                     h.update(str(f.relative_to(p) if p.is_dir() else f.name).encode())
-                    h.update(content_hash(f))
+                    h.update(content_key(f))
         options = [self.methods] if self.methods is not None else []
         if self.keypoint_map is not None and self.keypoint_map.endswith(".toml"):
-            options.append(Path(self.keypoint_map))
+            options.append(location(self.keypoint_map))
         for f in options:
-            h.update(content_hash(f))
+            h.update(content_key(f))
         h.update(f"{self.side}:{self.unit}:{self.fps}:{self.keypoint_map}:{self.force_unit}:{self.align}:"
                  f"{sorted(self.camera_names.items())}".encode())
         return h.hexdigest()[:16]
 
 
-def _keypoints_source(base: Path, text: str) -> Path | str:
+def _keypoints_source(base, text: str):
     """A recording's keypoints relative to the manifest: a path, or parts PATH@MAP joined by '+'
     whose paths (and map files) are resolved against the manifest's folder."""
-    if (base / text).exists() or ("+" not in text and "@" not in text):
-        return base / text
+    if ("+" not in text and "@" not in text) or joined(base, text).exists():
+        return joined(base, text)
     resolved = []
     for path, name in keypoint_sources(text):
         if name and name.endswith(".toml"):
-            name = str(base / name)
-        resolved.append(f"{base / path}@{name}" if name else str(base / path))
+            name = str(joined(base, name))
+        resolved.append(f"{joined(base, str(path))}@{name}" if name else str(joined(base, str(path))))
     return "+".join(resolved)
-
-
-def content_hash(path: Path) -> bytes:
-    """SHA-256 of a file's bytes (a fixed marker for a file that is missing or unreadable: the
-    run then records why it could not read it)."""
-    h = hashlib.sha256()
-    try:
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-    except OSError as error:
-        h.update(f"unreadable:{type(error).__name__}".encode())
-    return h.digest()

@@ -19,10 +19,11 @@ import numpy as np
 import pandas as pd
 
 from drakehand.io.atomic_files import atomic_write_text
+from drakehand.io.locations import content_key
 from drakehand.io.results_files import results_salt
 from drakehand.study import metrics
-from drakehand.study.inputs import METHODS, load_inputs, load_result, load_truth, result_path
-from drakehand.study.manifest import StudyManifest, content_hash
+from drakehand.study.inputs import METHODS, load_inputs, load_result, load_truth, read_npz, result_path
+from drakehand.study.manifest import StudyManifest
 
 TABLES = ("pck", "reprojection", "differences", "errors_vs_truth", "extension", "limit_proximity",
           "smoothness", "scale_errors", "convergence")
@@ -42,10 +43,10 @@ def tables_digest(manifest: StudyManifest, out: str | Path, participant: str) ->
     and the package version and schemas."""
     h = hashlib.sha256(f"{FORMAT}:{manifest.digest(participant, salt=results_salt())}".encode())
     truth = [e.truth for e in manifest.recordings_of(participant) if e.truth is not None]
-    truth += [Path(manifest.participant_truth[participant])] if participant in manifest.participant_truth else []
+    truth += [manifest.participant_truth[participant]] if participant in manifest.participant_truth else []
     for path in truth + [result_path(out, participant, m) for m in METHODS]:
         h.update(str(path.name).encode())
-        h.update(content_hash(path))
+        h.update(content_key(path))
     return h.hexdigest()[:16]
 
 
@@ -127,8 +128,7 @@ def _true_scales(manifest: StudyManifest, participant: str, problems: list) -> n
     if path is None:
         return None
     try:
-        with np.load(path, allow_pickle=False) as f:
-            return f["scales"]
+        return read_npz(path)["scales"]
     except (OSError, ValueError, KeyError) as error:
         problems.append((participant, "truth", f"{path}: {error}"))
         return None

@@ -19,6 +19,8 @@ import numpy as np
 import pandas as pd
 
 from drakehand.io.atomic_files import atomic_write, atomic_write_bytes, atomic_write_text
+from drakehand.io.locations import is_url
+from drakehand.io.remote_folders import mirror
 from drakehand.model import ArmHandModel, load_model
 from drakehand.study import metrics, stats
 from drakehand.study.inputs import METHODS, load_result
@@ -108,10 +110,16 @@ def compute_statistics(tables: dict[str, pd.DataFrame]) -> dict:
     return out
 
 
-def build_report(manifest: StudyManifest, out: str | Path, *, status: dict | None = None) -> Path:
+def build_report(manifest: StudyManifest, out: str | Path, *, status: dict | None = None) -> Path | str:
     """Tables, statistics, figures and ``report.html`` under ``out`` from whatever results exist;
     the page says what did not finish and why. ``status``: the run's status document (default:
-    ``<out>/status.json`` if present). Returns the HTML path."""
+    ``<out>/status.json`` if present). Returns the HTML path (its URL for a results folder at a
+    URL, built in a local mirror of the participants' tables and results:
+    ``drakehand.io.remote_folders``)."""
+    if is_url(str(out)):
+        with mirror(str(out), ["status.json", "*/tables.json", "*/*/reconstruction.json"]) as local:
+            page = build_report(manifest, local.path, status=status)
+            return f"{local.url}/{Path(page).relative_to(local.path).as_posix()}"
     out = Path(out)
     model = load_model(manifest.side)
     if status is None:

@@ -12,12 +12,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Callable
 
-from drakehand.io.atomic_files import atomic_write_text, check_writable_folder
+from drakehand.io.atomic_files import atomic_write_text
+from drakehand.io.locations import is_url
+from drakehand.io.remote_folders import check_writable, mirror
 from drakehand.io.results_files import results_salt
 from drakehand.result import SEVERITY_NAMES
 from drakehand.study.engines import TASKS, check_engine, run_tasks
-from drakehand.study.inputs import METHODS, load_result
+from drakehand.study.inputs import METHODS, load_result, result_key
 from drakehand.study.manifest import StudyManifest
 from drakehand.study.methods_config import load_methods_config
 
@@ -39,6 +42,10 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
     Returns the status document also written to ``<out>/status.json``; its "severity" ("ok",
     "warning", "failure") is the worst of every recording, read failure and method failure.
 
+    ``manifest_path``, ``out`` and the manifest's paths may be URLs (``drakehand.io.locations``):
+    every task copies in what it reads and writes back what it changed
+    (``drakehand.io.remote_folders``), on any engine.
+
     Raises:
         ValueError: for a bad manifest, engine or output folder that cannot be written (before any fit).
         ImportError: for engine "dask" without dask.distributed (before any fit).
@@ -46,8 +53,20 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
     manifest = StudyManifest.from_toml(manifest_path)
     load_methods_config(manifest.methods)  # a bad options file is bad input, refused before any fit
     check_engine(engine, jobs, scheduler)
-    out = check_writable_folder(out)
-    status_path = out / "status.json"
+    out = check_writable(out)
+    if is_url(str(out)):  # the study's status and results read and written through a local mirror
+        with mirror(str(out), ["status.json"]) as local:
+            return _run_study(manifest, str(out), local.path, lambda: local.push(["status.json"]), jobs=jobs,
+                              progress=progress, report=report, engine=engine, scheduler=scheduler)
+    return _run_study(manifest, str(out), Path(out), lambda: None, jobs=jobs, progress=progress, report=report,
+                      engine=engine, scheduler=scheduler)
+
+
+def _run_study(manifest: StudyManifest, out: str, local_out: Path, publish_status: Callable[[], None], *,
+               jobs: int, progress: bool, report: bool, engine: str, scheduler: str | None) -> dict:
+    """``run_study`` with the results folder ``out`` (a path or URL) read and written at
+    ``local_out`` (the same folder, or a mirror of it whose status ``publish_status`` writes back)."""
+    status_path = local_out / "status.json"
     status = _read_status(status_path)
     status["manifest"] = str(manifest.path)
     status["participants"] = {p: v for p, v in status["participants"].items() if p in manifest.participants}
@@ -56,8 +75,8 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
         digest = manifest.digest(participant, salt=results_salt())
         previous = status["participants"].get(participant, {})
         reusable = previous.get("digest") == digest and not previous.get("failures") and all(
-            previous.get(m, {}).get("state") == "done" and load_result(manifest, out, participant, m)[0]
-            is not None for m in METHODS)
+            previous.get(m, {}).get("state") == "done" and _result_intact(manifest, out, local_out, participant, m,
+                                                                           previous[m]) for m in METHODS)
         if not reusable:
             todo[participant] = digest
     bar = _progress(len(todo) * len(TASKS), progress, "participants x tasks")
@@ -66,16 +85,20 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
         for task in TASKS:
             status["participants"][participant][task] = {"state": "pending"}
 
+    def write_status() -> None:
+        _write_status(status_path, status)
+        publish_status()
+
     def on_done(participant: str, task: str, record: dict) -> None:
         info = status["participants"][participant]
         info["failures"] = record.pop("failures", info["failures"])
         info[task] = record
-        _write_status(status_path, status)
+        write_status()
         bar.update(1)
 
     if todo:
-        _write_status(status_path, status)
-        run_tasks(str(manifest.path), str(out), list(todo), engine=engine, jobs=jobs, scheduler=scheduler,
+        write_status()
+        run_tasks(str(manifest.path), out, list(todo), engine=engine, jobs=jobs, scheduler=scheduler,
                   on_done=on_done)
     bar.close()
     status["engine"] = {"name": engine, "jobs": jobs, "scheduler": scheduler}
@@ -83,8 +106,18 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
     if report:
         from drakehand.study.report import build_report
         status["report"] = str(build_report(manifest, out, status=status))
-    _write_status(status_path, status)
+    write_status()
     return status
+
+
+def _result_intact(manifest: StudyManifest, out: str, local_out: Path, participant: str, method: str,
+                   record: dict) -> bool:
+    """A saved result is what its task wrote: read whole and checked against the manifest in a
+    local folder; at a URL, the store's identifier of its content is the one the task recorded
+    (written whole and checked when it was written; nothing downloaded)."""
+    if is_url(out):
+        return record.get("result_key") == result_key(out, participant, method)
+    return load_result(manifest, local_out, participant, method)[0] is not None
 
 
 def _study_severity(status: dict) -> str:

@@ -19,8 +19,10 @@ import time
 import traceback
 from pathlib import Path
 
+from drakehand.io.locations import is_url
+from drakehand.io.remote_folders import mirrored
 from drakehand.model import load_model
-from drakehand.study.inputs import METHODS, load_inputs, load_result, result_path
+from drakehand.study.inputs import METHODS, load_inputs, load_result, result_key, result_path
 from drakehand.study.manifest import StudyManifest
 from drakehand.study.methods_config import load_methods_config
 
@@ -88,11 +90,19 @@ def run_method(manifest_path: str, participant: str, method: str, out: str, afte
     _reset_peak_memory()
     record = {"host": f"{socket.gethostname()}:{os.getpid()}"}
     try:
-        record.update(_run(manifest_path, participant, method, out, prepared or {}, scaling, solved or {}))
-    except Exception as error:  # noqa: BLE001 - a study run continues past any failure
-        record.update(state="failed", reason=f"{type(error).__name__}: {error}",
+        with mirrored(out, [participant]) as local_out:  # a results folder at a URL: worked on locally
+            try:
+                record.update(_run(manifest_path, participant, method, str(local_out), prepared or {}, scaling,
+                                   solved or {}))
+            except Exception as error:  # noqa: BLE001 - a study run continues past any failure
+                record.update(state="failed", reason=f"{type(error).__name__}: {error}",
+                              traceback=traceback.format_exc(limit=5))
+                result_path(local_out, participant, method).unlink(missing_ok=True)
+    except Exception as error:  # noqa: BLE001 - the results folder's store could not be read or written
+        record.update(state="failed", reason=f"results at {out}: {type(error).__name__}: {error}",
                       traceback=traceback.format_exc(limit=5))
-        result_path(out, participant, method).unlink(missing_ok=True)
+    if record.get("state") == "done" and is_url(out):  # what the runner checks before reusing it
+        record["result_key"] = result_key(out, participant, method)
     record["seconds"] = time.perf_counter() - start
     record["peak_memory_mb"] = _peak_memory_mb()
     return record
@@ -108,7 +118,8 @@ def tables_task(manifest_path: str, participant: str, out: str, after: object = 
     _reset_peak_memory()
     record = {"host": f"{socket.gethostname()}:{os.getpid()}"}
     try:
-        _, problems = participant_tables(StudyManifest.from_toml(manifest_path), out, participant)
+        with mirrored(out, [participant]) as local_out:
+            _, problems = participant_tables(StudyManifest.from_toml(manifest_path), local_out, participant)
         record.update(state="done", problems=len(problems))
     except Exception as error:  # noqa: BLE001 - the report computes them again, and says why it fails
         record.update(state="failed", reason=f"{type(error).__name__}: {error}",

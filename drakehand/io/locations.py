@@ -1,0 +1,87 @@
+"""Where a study's files are: a local path, or a URL of any filesystem fsspec knows (``s3://``,
+``gs://``, ``az://``, ``http(s)://``, ...) through universal-pathlib, the ``remote`` extra
+(``pip install 'drakehand[remote]'`` plus the filesystem's own package, e.g. ``s3fs``).
+
+Credentials and endpoints come from the filesystem's own configuration (for S3: the ``AWS_*``
+environment variables or ``~/.aws``), in every process that reads or writes. Readers of single
+files take a location as they take a path; folders of results are written locally and mirrored
+(``drakehand.io.remote_folders``); a study's inputs are copied locally before they are read
+(``drakehand.study.inputs``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import posixpath
+import re
+from pathlib import Path, PurePath
+
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
+
+
+def is_url(place: object) -> bool:
+    """True for a URL other than ``file://`` (or a universal-pathlib path of one)."""
+    if not isinstance(place, (str, PurePath)):
+        protocol = getattr(place, "protocol", "")
+        return bool(protocol) and protocol not in ("file", "local")
+    return isinstance(place, str) and bool(_URL.match(place)) and not place.startswith("file://")
+
+
+def location(place: object):
+    """``place`` as a path object: a ``pathlib.Path`` for a local path (or ``file://`` URL), a
+    ``upath.UPath`` for another URL, with ``.`` and ``..`` resolved.
+
+    Raises:
+        ImportError: for a URL without universal-pathlib installed (with how to install it).
+    """
+    if isinstance(place, PurePath):
+        return Path(place)
+    if not isinstance(place, str) and not is_url(place):
+        return Path(place)
+    text = str(place)
+    if text.startswith("file://"):
+        return Path(text[len("file://"):])
+    if not is_url(text):
+        return Path(text)
+    try:
+        from upath import UPath
+    except ImportError as error:
+        raise ImportError(f"{text}: reading and writing URLs needs pip install 'drakehand[remote]'") from error
+    protocol, rest = text.split("://", 1)
+    return UPath(f"{protocol}://{_normalized(rest)}")
+
+
+def joined(base, relative: str):
+    """``relative`` (a path or a URL) against the folder ``base``: the location it names."""
+    if is_url(relative) or PurePath(relative).is_absolute():
+        return location(relative)
+    if is_url(base):
+        return location(f"{str(base).rstrip('/')}/{relative}")
+    return Path(base) / relative
+
+
+def content_key(place) -> bytes:
+    """What identifies a file's content: SHA-256 of its bytes for a local file; for a URL, of the
+    store's own identifier of the content (its ETag and size where it gives one, as S3 and GCS do,
+    else fsspec's checksum of the file's metadata: a re-upload may then count as a change) read
+    from its metadata without downloading it. A fixed marker for a file that is missing or
+    unreadable (the run then records why it could not read it)."""
+    h = hashlib.sha256()
+    try:
+        if is_url(place):
+            info = place.fs.info(place.path)
+            etag = info.get("ETag") or info.get("etag") or info.get("md5Hash")
+            h.update(f"{etag}:{info.get('size')}".encode() if etag else str(place.fs.checksum(place.path)).encode())
+        else:
+            with open(place, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+    except OSError as error:
+        h.update(f"unreadable:{type(error).__name__}".encode())
+    return h.digest()
+
+
+def _normalized(rest: str) -> str:
+    """``bucket/a/../b`` -> ``bucket/b``: what a URL's path names (stores do not resolve ``..``)."""
+    head, _, path = rest.partition("/")
+    return head + ("/" + posixpath.normpath(path).lstrip("/") if path and posixpath.normpath(path) != "." else "")
