@@ -81,6 +81,21 @@ def content_key(place) -> bytes:
     return h.digest()
 
 
+def folder_content_keys(folder) -> dict[str, bytes]:
+    """``content_key`` of every file under a folder, by path relative to it (``/``-separated,
+    sorted). At a URL from one listing of the folder, not a request per file."""
+    if not is_url(folder):
+        return {f.relative_to(folder).as_posix(): content_key(f) for f in sorted(Path(folder).rglob("*"))
+                if f.is_file()}
+    root = folder.path.rstrip("/")
+    keys = {}
+    for name, info in sorted(folder.fs.find(root, detail=True).items()):
+        etag = info.get("ETag") or info.get("etag") or info.get("md5Hash")
+        identity = f"{etag}:{info.get('size')}" if etag else str(folder.fs.checksum(name))
+        keys[name[len(root) + 1:]] = hashlib.sha256(identity.encode()).digest()
+    return keys
+
+
 def _normalized(rest: str) -> str:
     """``bucket/a/../b`` -> ``bucket/b``: what a URL's path names (stores do not resolve ``..``)."""
     head, _, path = rest.partition("/")

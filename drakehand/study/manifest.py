@@ -44,7 +44,7 @@ from pathlib import Path
 
 from drakehand.io.file_names import check_file_name
 from drakehand.io.keypoint_files import ALIGNMENTS, keypoint_sources
-from drakehand.io.locations import content_key, joined, location
+from drakehand.io.locations import content_key, folder_content_keys, joined, location
 from drakehand.io.strict_toml import TableReader, load_toml
 
 
@@ -141,10 +141,10 @@ class StudyManifest:
             parts = [path for path, _ in keypoint_sources(e.keypoints)]
             parts += [location(m) for _, m in keypoint_sources(e.keypoints) if m and m.endswith(".toml")]
             for p in parts + [e.calibration]:
-                files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
-                for f in files:
-                    h.update(str(f.relative_to(p) if p.is_dir() else f.name).encode())
-                    h.update(content_key(f))
+                keys = folder_content_keys(p) if p.is_dir() else {p.name: content_key(p)}
+                for name, key in keys.items():
+                    h.update(name.encode())
+                    h.update(key)
         options = [self.methods] if self.methods is not None else []
         if self.keypoint_map is not None and self.keypoint_map.endswith(".toml"):
             options.append(location(self.keypoint_map))
