@@ -2,8 +2,9 @@
 processes) and by dask.distributed (a LocalCluster of 1 and 2 single-threaded workers), side by
 side, each into a fresh folder; the results must be identical.
 
-Prints wall time per engine, the tasks' time and peak memory (from status.json) and the bytes
-written per recording, and writes JSON.
+Prints wall time per engine, the tasks' mean time (two-stage, end-to-end, tables) and peak memory
+(from status.json) and the bytes written per recording, and writes JSON. With more dask workers
+than participants the two-stage steps run apart (drakehand.study.engines): try --participants 1.
 Usage: python tools/bench_study.py [--participants 4] [--tasks asl_b grasp_ball] [--duration 15]
        [--json out/bench/study.json]
 """
@@ -25,6 +26,7 @@ import numpy as np
 from drakehand import synthetic as syn
 from drakehand.io.results_files import read_reconstruction_json
 from drakehand.model import load_model
+from drakehand.study.engines import TASKS
 from drakehand.study.runner import run_study
 from drakehand.synthetic.files import write_synthetic_study
 
@@ -68,7 +70,7 @@ def main() -> int:
         start = time.perf_counter()
         status = run_study(manifest, out, engine=engine, jobs=jobs, progress=False, report=False)
         wall = time.perf_counter() - start
-        records = {m: [status["participants"][p][m] for p in participants] for m in ("two_stage", "end_to_end")}
+        records = {m: [status["participants"][p][m] for p in participants] for m in TASKS}
         per_recording = folder_bytes(out) / (args.participants * len(args.tasks))
         rows.append(dict(
             engine=engine, workers=jobs, wall_s=wall,
@@ -78,11 +80,12 @@ def main() -> int:
             bytes_per_recording=per_recording,
             status_json_bytes=(out / "status.json").stat().st_size,
             identical_to_local_1=identical(root / "local_1", out, participants)))
-    print(f"\n{'engine':8} {'workers':>7} {'wall s':>7} {'two-stage s':>11} {'end-to-end s':>12} {'peak MB':>8} "
-          f"{'KB/recording':>12} {'identical':>9}")
+    print(f"\n{'engine':8} {'workers':>7} {'wall s':>7} {'two-stage s':>11} {'end-to-end s':>12} {'tables s':>8} "
+          f"{'peak MB':>8} {'KB/recording':>12} {'identical':>9}")
     for r in rows:
         print(f"{r['engine']:8} {r['workers']:>7} {r['wall_s']:>7.1f} {r['task_s']['two_stage']:>11.1f} "
-              f"{r['task_s']['end_to_end']:>12.1f} {max(r['task_peak_mb'].values()):>8.0f} "
+              f"{r['task_s']['end_to_end']:>12.1f} {r['task_s']['tables']:>8.1f} "
+              f"{max(r['task_peak_mb'].values()):>8.0f} "
               f"{r['bytes_per_recording'] / 1e3:>12.0f} {str(r['identical_to_local_1'] and r['all_done']):>9}")
     out_json = Path(args.json)
     out_json.parent.mkdir(parents=True, exist_ok=True)
