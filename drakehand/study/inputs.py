@@ -29,7 +29,8 @@ def load_inputs(manifest: StudyManifest, participant: str, failures: list,
     the reason. Inputs at URLs are copied into a temporary folder first (``staged_inputs``)."""
     if _has_urls(manifest, participant):
         with tempfile.TemporaryDirectory(prefix="drakehand-inputs-") as folder:
-            return _read_inputs(staged_inputs(manifest, participant, Path(folder), only), participant, failures, only)
+            staged = staged_inputs(manifest, participant, Path(folder), only, failures)
+            return _read_inputs(staged, participant, failures, only)
     return _read_inputs(manifest, participant, failures, only)
 
 
@@ -42,8 +43,9 @@ def _read_inputs(manifest: StudyManifest, participant: str, failures: list, only
                          f"{sorted(map(str, calibrations))}; a session needs one rig")
     rig = read_calibration(next(iter(calibrations)), unit=manifest.unit, force_unit=manifest.force_unit)
     recordings = {}
+    unreadable = {f["recording"] for f in failures}  # e.g. not copied from its store
     for e in entries:
-        if only is not None and e.name not in only:
+        if (only is not None and e.name not in only) or e.name in unreadable:
             continue
         try:
             recordings[e.name] = read_recording(model, rig, e.keypoints, fps=manifest.fps,
@@ -106,11 +108,12 @@ def read_npz(place) -> dict:
 
 
 def staged_inputs(manifest: StudyManifest, participant: str, folder: Path,
-                  only: Container[str] | None = None) -> StudyManifest:
+                  only: Container[str] | None = None, failures: list | None = None) -> StudyManifest:
     """The manifest with the participant's recordings read from local copies in ``folder`` of what
     is at URLs: their calibrations, keypoints (files, folders, parts and their map files; of the
     recordings in ``only`` alone where given) and the study's keypoint map file. Other paths are
-    left as they are."""
+    left as they are. A recording whose keypoints cannot be copied is appended to ``failures``
+    with the reason, as an unreadable local one, and not read (raised without ``failures``)."""
     copies: dict[str, Path] = {}
 
     def local(place):
@@ -128,14 +131,21 @@ def staged_inputs(manifest: StudyManifest, participant: str, folder: Path,
         return "+".join(f"{local(path)}@{local(name) if name and name.endswith('.toml') else name}" if name
                         else str(local(path)) for path, name in parts)
 
-    entries = tuple(e if e.participant != participant else
-                    replace(e, keypoints=keypoints(e.keypoints) if only is None or e.name in only else e.keypoints,
-                            calibration=local(e.calibration))
-                    for e in manifest.recordings)
+    entries = []
+    for e in manifest.recordings:
+        if e.participant == participant:
+            try:
+                e = replace(e, keypoints=keypoints(e.keypoints) if only is None or e.name in only else e.keypoints)
+            except ValueError as error:
+                if failures is None:
+                    raise
+                failures.append({"recording": e.name, "stage": "read", "reason": str(error)})
+            e = replace(e, calibration=local(e.calibration))
+        entries.append(e)
     keypoint_map = manifest.keypoint_map
     if keypoint_map is not None and keypoint_map.endswith(".toml"):
         keypoint_map = str(local(keypoint_map))
-    return replace(manifest, recordings=entries, keypoint_map=keypoint_map)
+    return replace(manifest, recordings=tuple(entries), keypoint_map=keypoint_map)
 
 
 def _download(remote, target: Path) -> Path:

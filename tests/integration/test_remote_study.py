@@ -118,6 +118,7 @@ def test_a_missing_input_in_the_bucket_is_named_and_the_rest_run(bucket, inputs,
     bucket.rm("study/broken/keypoints/P01_asl_b_1", recursive=True)
     status = run_study("s3://study/broken/manifest.toml", "s3://study/broken-results", jobs=1, progress=False,
                        report=False)
-    failed = status["participants"]["P01"]["two_stage"]
-    assert failed["state"] == "failed" and "s3://study/broken/keypoints/P01_asl_b_1" in failed["reason"]
+    failure, = status["participants"]["P01"]["failures"]  # as an unreadable recording of a local folder
+    assert failure["recording"] == "P01_asl_b_1" and "s3://study/broken/keypoints/P01_asl_b_1" in failure["reason"]
+    assert status["participants"]["P01"]["two_stage"]["reason"] == "no readable recording"
     assert status["participants"]["P02"]["end_to_end"]["state"] == "done"
