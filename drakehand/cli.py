@@ -143,6 +143,33 @@ def _study(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _detect(args: argparse.Namespace) -> int:
+    """MediaPipe Holistic on each camera's synchronised video (frames matched by index, --offset
+    per camera), offline, in the detector's own environment (created from the package registry on
+    first use, or with --setup): writes OUT/keypoints.npz for fit, two-stage and study run
+    (--keypoint-map mediapipe_holistic75) and each camera's whole output OUT/<camera>.holistic.npz."""
+    from drakehand.detect.environment import detector_python
+    from drakehand.detect.videos import detect_videos
+
+    if args.setup:
+        print(f"detector environment: {detector_python(args.detector_env).parent.parent}")
+        if not args.videos:
+            return EXIT_OK
+    if not args.videos:
+        raise ValueError("videos: expected at least one video (or --setup alone)")
+    offsets = {}
+    for pair in args.offset or []:
+        camera, _, frames = pair.partition("=")
+        try:
+            offsets[camera] = int(frames)
+        except ValueError:
+            raise ValueError(f"--offset {pair}: expected CAMERA=FRAMES (an integer)") from None
+    path = detect_videos(args.videos, args.out, offsets=offsets, environment=args.detector_env,
+                         progress=not args.no_progress)
+    print(f"keypoints: {path} (--keypoint-map mediapipe_holistic75)")
+    return EXIT_OK
+
+
 def _compare(args: argparse.Namespace) -> int:
     """Mean absolute joint-angle difference between two saved reconstructions, per joint."""
     from drakehand.io.results_files import read_reconstruction_json
@@ -343,6 +370,19 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("manifest")
     report.add_argument("--out", default="out/study")
     study.set_defaults(run=_study)
+
+    detect = commands.add_parser("detect", help="keypoints from videos (MediaPipe Holistic, offline)",
+                                 description=_detect.__doc__)
+    detect.add_argument("videos", nargs="*", help="one video per camera, named after its camera (cam01.mp4)")
+    detect.add_argument("--out", default="out/keypoints", help="output folder (default out/keypoints)")
+    detect.add_argument("--offset", action="append", metavar="CAMERA=FRAMES",
+                        help="recording frame f is frame f + FRAMES of this camera's video (repeat per camera)")
+    detect.add_argument("--detector-env", metavar="PATH",
+                        help="the detector's environment (default $DRAKEHAND_DETECTOR_ENV or "
+                             "~/.cache/drakehand/detector-mediapipe-0.10.21)")
+    detect.add_argument("--setup", action="store_true", help="create the detector's environment now")
+    detect.add_argument("--no-progress", action="store_true", help="no progress bar")
+    detect.set_defaults(run=_detect)
 
     compare = commands.add_parser("compare", help="joint-angle differences of two reconstructions",
                                   description=_compare.__doc__)

@@ -16,7 +16,7 @@ PACKAGE_DIR = Path(drakehand.__file__).resolve().parent
 LAYERS = (
     ("drakehand.camera", "drakehand.keypoints", "drakehand.result", "drakehand.health", "drakehand.io",
      "drakehand.model", "drakehand.side_assignment"),
-    ("drakehand.two_stage", "drakehand.synthetic"),
+    ("drakehand.detect", "drakehand.two_stage", "drakehand.synthetic"),  # detect: videos -> keypoint files
     ("drakehand.end_to_end",),  # initialised from the two-stage result
     ("drakehand.study", "drakehand.viz"),
     ("drakehand.cli",),

@@ -1,0 +1,144 @@
+"""Each camera's video through MediaPipe Holistic (in the detector's own environment), then one
+recording's keypoints in the package's format.
+
+Synchronisation: frames are matched by index. Recording frame ``f`` is frame ``f + offset`` of a
+camera's video (``offsets``: a positive offset skips that camera's first frames, a negative one
+starts it later). The recording is as long as the longest camera's. Frames a camera does not have
+are missing there (NaN), never filled.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from drakehand.detect.environment import detector_python
+from drakehand.io.keypoint_files import DEFAULT_CONFIDENCE, write_npz
+from drakehand.io.keypoint_maps import load_keypoint_map
+from drakehand.keypoints import Keypoints2D
+
+CONVENTION = "mediapipe_holistic75"  # the keypoint map of what is written
+WORKER = Path(__file__).with_name("mediapipe_worker.py")
+N_POSE = 33
+
+
+@dataclass(frozen=True)
+class CameraDetections:
+    """One camera's detector output (F frames): ``keypoints2d`` (F, 75, 2) px (NaN: not found),
+    ``pose_visibility`` (F, 33), ``found`` (F, 3) pose / right hand / left hand, ``fps``, and the
+    raw file it was read from."""
+
+    camera: str
+    keypoints2d: np.ndarray
+    pose_visibility: np.ndarray
+    found: np.ndarray
+    fps: float
+    raw: Path
+
+
+def detect_videos(videos: Sequence[str | Path], out: str | Path, *, camera_names: Sequence[str] | None = None,
+                  offsets: Mapping[str, int] | None = None, environment: str | Path | None = None,
+                  progress: bool = True) -> Path:
+    """MediaPipe Holistic on each camera's video; writes ``<out>/keypoints.npz`` (the package's
+    .npz, keypoints named as in the ``mediapipe_holistic75`` map: read it with that keypoint map)
+    and each camera's whole output as ``<out>/<camera>.holistic.npz``. Returns the keypoints path.
+
+    Confidence: a pose landmark's visibility score; a hand landmark's is ``DEFAULT_CONFIDENCE``
+    where the hand was found (MediaPipe scores neither hand landmarks nor Holistic's hands).
+    ``camera_names``: default the videos' file names without extension. ``environment``: the
+    detector's environment (``drakehand.detect.environment``; created when missing).
+
+    Raises:
+        ValueError: naming the video for one that cannot be read, or whose frame rate differs.
+    """
+    videos = [Path(v) for v in videos]
+    names = list(camera_names) if camera_names is not None else [v.stem for v in videos]
+    if len(names) != len(videos) or len(set(names)) != len(names):
+        raise ValueError(f"camera_names: expected {len(videos)} distinct names, got {names}")
+    unknown = sorted(set(offsets or {}) - set(names))
+    if unknown:
+        raise ValueError(f"offsets: cameras {unknown} are not among {names}")
+    for video in videos:
+        if not video.is_file():
+            raise ValueError(f"{video}: no such video file")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    python = detector_python(environment)
+    detections = [detect_video(python, video, name, out / f"{name}.holistic.npz", progress)
+                  for video, name in zip(videos, names)]
+    keypoints = combine_cameras(detections, offsets or {})
+    return write_npz(keypoints, out / "keypoints.npz")
+
+
+def combine_cameras(detections: Sequence[CameraDetections], offsets: Mapping[str, int]) -> Keypoints2D:
+    """The cameras' detections as one recording, frames matched by index with ``offsets`` (see the
+    module's docstring): (n_cameras, n_frames, 75, 3) u, v px and confidence, NaN where missing."""
+    rates = {round(d.fps, 3) for d in detections}
+    if len(rates) != 1:
+        raise ValueError("videos: frame rates differ (" + ", ".join(f"{d.raw}: {d.fps:g}" for d in detections)
+                         + "); the cameras must be synchronised at one rate")
+    shifted = []
+    for d in detections:
+        offset = int(offsets.get(d.camera, 0))
+        uv, confidence = d.keypoints2d, np.full(d.keypoints2d.shape[:2], np.nan)
+        confidence[:, :N_POSE] = d.pose_visibility
+        confidence[:, N_POSE:] = DEFAULT_CONFIDENCE
+        frame = np.concatenate([uv, confidence[..., None]], axis=-1)
+        frame[~np.isfinite(uv).all(axis=-1)] = np.nan
+        shifted.append(frame[offset:] if offset >= 0 else
+                       np.concatenate([np.full((-offset, *frame.shape[1:]), np.nan), frame]))
+    n_frames = max(len(s) for s in shifted)
+    if n_frames == 0:
+        raise ValueError("offsets: leave no frame of any camera")
+    data = np.full((len(shifted), n_frames, *shifted[0].shape[1:]), np.nan)
+    for c, s in enumerate(shifted):
+        data[c, :len(s)] = s
+    names = load_keypoint_map(CONVENTION).keypoints
+    return Keypoints2D(data, tuple(d.camera for d in detections), tuple(names), float(detections[0].fps))
+
+
+def read_camera_detections(path: str | Path, camera: str) -> CameraDetections:
+    """A camera's detector output as the worker wrote it (``mediapipe_worker.py``)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return CameraDetections(camera, f["keypoints2d"], f["pose_visibility"], f["found"], float(f["fps"]), path)
+    except (OSError, ValueError, KeyError) as error:
+        raise ValueError(f"{path}: not a detector output file ({error})") from None
+
+
+def detect_video(python: Path, video: Path, camera: str, raw: Path, progress: bool = True) -> CameraDetections:
+    """MediaPipe Holistic on one video by the detector environment's ``python``
+    (``mediapipe_worker.py``), its progress shown as a bar, its whole output written to ``raw``
+    (atomically)."""
+    from tqdm import tqdm
+
+    environment = {**os.environ, "GLOG_minloglevel": "2", "TF_CPP_MIN_LOG_LEVEL": "2"}
+    with tempfile.TemporaryDirectory(dir=raw.parent) as folder:
+        partial = Path(folder) / raw.name
+        worker = subprocess.Popen([str(python), str(WORKER), str(video), str(partial)], stderr=subprocess.PIPE,
+                                  stdout=subprocess.DEVNULL, text=True, env=environment)
+        bar, errors = None, []
+        for line in worker.stderr:
+            words = line.split()
+            if words[:1] == ["progress"] and len(words) == 3:
+                if bar is None:
+                    bar = tqdm(total=max(int(words[2]), 1), desc=camera, unit="frame", disable=not progress)
+                bar.update(int(words[1]) - bar.n)
+            elif words[:1] == ["error"]:
+                errors.append(line.strip()[len("error "):])
+            elif line.strip():
+                errors.append(line.strip())
+        if bar is not None:
+            bar.close()
+        if worker.wait() != 0 or not partial.exists():
+            reason = next((e for e in errors if e.startswith(str(video))), errors[-1] if errors else "no output")
+            raise ValueError(f"{video}: the detector failed: {reason}")
+        os.replace(partial, raw)
+    return read_camera_detections(raw, camera)

@@ -1,0 +1,71 @@
+"""Videos to keypoints to joint angles, offline: MediaPipe Holistic (in the detector's own
+environment) on the Pose2Sim demo's four synchronised videos gives, bit for bit, the landmarks the
+shared data's README documents for MediaPipe 0.10.21 (``derived/mediapipe_holistic_balancing.npz``),
+and the chain videos -> keypoints -> both methods -> report runs through ``drakehand study run``.
+Skipped without the shared recordings."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from drakehand.detect.videos import detect_videos
+from drakehand.io.keypoint_files import read_npz
+from drakehand.study.runner import run_study
+
+CAMERAS = ("cam01", "cam02", "cam03", "cam04")
+SHARED = Path(os.environ.get("DRAKEHAND_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
+
+
+@pytest.fixture(scope="module")
+def detected(tmp_path_factory):
+    trial = SHARED / "pose2sim_demo" / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial" / "videos"
+    if not trial.is_dir():
+        pytest.skip(f"the Pose2Sim demo's videos are not at {trial}")
+    out = tmp_path_factory.mktemp("detect")
+    return SHARED, out, detect_videos([trial / f"{c}.mp4" for c in CAMERAS], out, progress=False)
+
+
+def test_the_detector_gives_mediapipes_documented_landmarks_on_the_real_videos(detected):
+    shared, out, path = detected
+    reference = np.load(shared / "pose2sim_demo" / "derived" / "mediapipe_holistic_balancing.npz")
+    keypoints = read_npz(path)
+    assert keypoints.camera_names == CAMERAS and keypoints.data.shape == (4, 100, 75, 3)
+    np.testing.assert_array_equal(keypoints.data[..., :2], reference["keypoints2d"])  # NaN where not found
+    np.testing.assert_array_equal(keypoints.data[..., :33, 2], reference["pose_visibility"])
+    found = np.stack([np.load(out / f"{c}.holistic.npz")["found"] for c in CAMERAS])  # (4, 100, 3)
+    assert found[..., 0].all()  # the body in every frame of every camera
+    assert (found[..., 1:].mean(axis=1) >= 0.5).all()  # each hand in at least half of each camera's frames
+
+
+def test_videos_to_joint_angles_and_report_through_a_study(detected, tmp_path):
+    shared, out, path = detected
+    calibration = shared / "pose2sim_demo" / "S00_Calibration" / "Calib_qualisys.toml"
+    manifest = tmp_path / "study.toml"
+    manifest.write_text(f'[study]\nname = "videos"\ncalibration = "{calibration}"\nunit = "m"\n'
+                        'keypoint_map = "mediapipe_holistic75"\n'
+                        '[[recordings]]\nparticipant = "S00"\nname = "balancing"\ntask = "balancing"\n'
+                        f'paradigm = "posture"\nkeypoints = "{path}"\n')
+    status = run_study(manifest, tmp_path / "results", progress=False)
+    for method in ("two_stage", "end_to_end"):
+        assert status["participants"]["S00"][method]["state"] == "done"
+    reprojection = pd.read_csv(tmp_path / "results" / "tables" / "reprojection.csv")
+    median = reprojection.set_index("method")["median_px"]
+    # the views agree through the calibration about as well as MediaPipe's hands do (README: 12-17 px)
+    assert median["end_to_end"] < 20 and median["two_stage"] < 20, median
+    page = (tmp_path / "results" / "report.html").read_text()
+    assert "figures/difference_map.png" in page  # the two methods compared, joint by joint
+    assert (tmp_path / "results" / "figures" / "difference_map.png").stat().st_size > 10_000
+
+
+def test_the_command_names_a_video_it_cannot_read(tmp_path):
+    broken = tmp_path / "cam01.mp4"
+    broken.write_bytes(b"not a video")
+    done = subprocess.run([sys.executable, "-m", "drakehand", "detect", str(broken), "--out", str(tmp_path / "o"),
+                           "--no-progress"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip().splitlines()[-1].startswith(f"drakehand detect: error: {broken}: ")
