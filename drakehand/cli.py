@@ -144,10 +144,10 @@ def _study(args: argparse.Namespace) -> int:
 
 
 def _detect(args: argparse.Namespace) -> int:
-    """MediaPipe Holistic on each camera's synchronised video (frames matched by index, --offset
+    """MediaPipe Holistic (or Hands) on each camera's synchronised video (frames matched by index, --offset
     per camera), offline, in the detector's own environment (created from the package registry on
     first use, or with --setup): writes OUT/keypoints.npz for fit, two-stage and study run
-    (--keypoint-map mediapipe_holistic75) and each camera's whole output OUT/<camera>.holistic.npz."""
+    (--keypoint-map mediapipe_holistic75) and each camera's whole output OUT/<camera>.<solution>.npz."""
     from drakehand.detect.environment import detector_python
     from drakehand.detect.videos import detect_videos
 
@@ -165,6 +165,7 @@ def _detect(args: argparse.Namespace) -> int:
         except ValueError:
             raise ValueError(f"--offset {pair}: expected CAMERA=FRAMES (an integer)") from None
     path = detect_videos(args.videos, args.out, offsets=offsets, environment=args.detector_env,
+                         solution=args.solution, max_hands=args.max_hands, mirrored=args.mirrored,
                          progress=not args.no_progress)
     print(f"keypoints: {path} (--keypoint-map mediapipe_holistic75)")
     return EXIT_OK
@@ -380,6 +381,12 @@ def build_parser() -> argparse.ArgumentParser:
     detect.add_argument("--detector-env", metavar="PATH",
                         help="the detector's environment (default $DRAKEHAND_DETECTOR_ENV or "
                              "~/.cache/drakehand/detector-mediapipe-0.10.21)")
+    detect.add_argument("--solution", choices=("holistic", "hands"), default="holistic",
+                        help="MediaPipe Holistic (body and hands, default) or Hands alone (videos of hands "
+                             "without a body)")
+    detect.add_argument("--max-hands", type=int, default=2, help="with --solution hands: at most this many (2)")
+    detect.add_argument("--mirrored", action="store_true",
+                        help="with --solution hands: the videos are mirror images (selfie view)")
     detect.add_argument("--setup", action="store_true", help="create the detector's environment now")
     detect.add_argument("--no-progress", action="store_true", help="no progress bar")
     detect.set_defaults(run=_detect)

@@ -1,5 +1,5 @@
-"""Benchmark of the video detector: MediaPipe Holistic (drakehand.detect) on the shared real videos,
-one camera after the other, each in its own detector process.
+"""Benchmark of the video detector: MediaPipe Holistic and Hands (drakehand.detect) on the shared
+real videos, one camera after the other, each in its own detector process.
 
 Prints per camera: frames, seconds (process start and model load included), frames/s, and in how
 many frames the body and each hand were found; writes JSON.
@@ -21,8 +21,10 @@ from drakehand.detect.environment import detector_python
 from drakehand.detect.videos import detect_video
 
 BALANCING = "pose2sim_demo/S00_P00_SingleParticipant/S00_P00_T01_BalancingTrial/videos"
-VIDEOS = {"pose2sim balancing (1080x1920, 60 fps)": [f"{BALANCING}/cam0{i}.mp4" for i in range(1, 5)],
-          "handpose3d (720x720, 30 fps)": [f"handpose3d_2cam/media/cam{i}_test.mp4" for i in range(2)]}
+HANDS = [f"handpose3d_2cam/media/cam{i}_test.mp4" for i in range(2)]
+RUNS = (("pose2sim balancing (1080x1920, 60 fps)", "holistic", [f"{BALANCING}/cam0{i}.mp4" for i in range(1, 5)]),
+        ("handpose3d (720x720, 30 fps)", "holistic", HANDS),
+        ("handpose3d (720x720, 30 fps)", "hands", HANDS))
 
 
 def main() -> int:
@@ -33,25 +35,28 @@ def main() -> int:
     python = detector_python()
     rows = []
     with tempfile.TemporaryDirectory() as folder:
-        for label, videos in VIDEOS.items():
+        for label, solution, videos in RUNS:
             for relative in videos:
                 video = Path(args.shared) / relative
                 if not video.exists():
                     print(f"skipped (absent): {video}")
                     continue
                 start = time.perf_counter()
-                found = detect_video(python, video, video.stem, Path(folder) / f"{video.stem}.npz", progress=False)
+                found = detect_video(python, video, video.stem, Path(folder) / f"{video.stem}.npz", progress=False,
+                                     solution=solution)
                 seconds = time.perf_counter() - start
                 n = len(found.found)
-                rows.append(dict(videos=label, camera=video.stem, frames=n, seconds=seconds, fps=n / seconds,
+                rows.append(dict(videos=label, solution=solution, camera=video.stem, frames=n, seconds=seconds,
+                                 fps=n / seconds,
                                  body=float(found.found[:, 0].mean()), right_hand=float(found.found[:, 1].mean()),
                                  left_hand=float(found.found[:, 2].mean())))
-    print(f"video detector benchmark (MediaPipe Holistic 0.10.21, model complexity 1), {os.cpu_count()} cores, "
+    print(f"video detector benchmark (MediaPipe 0.10.21, model complexity 1), {os.cpu_count()} cores, "
           f"{platform.platform()}\n")
-    print(f"{'videos':40} {'camera':10} {'frames':>6} {'s':>6} {'frames/s':>8} {'body':>5} {'right':>5} {'left':>5}")
+    print(f"{'videos':40} {'solution':8} {'camera':10} {'frames':>6} {'s':>6} {'frames/s':>8} {'body':>5} "
+          f"{'right':>5} {'left':>5}")
     for r in rows:
-        print(f"{r['videos']:40} {r['camera']:10} {r['frames']:>6} {r['seconds']:>6.1f} {r['fps']:>8.1f} "
-              f"{r['body']:>5.2f} {r['right_hand']:>5.2f} {r['left_hand']:>5.2f}")
+        print(f"{r['videos']:40} {r['solution']:8} {r['camera']:10} {r['frames']:>6} {r['seconds']:>6.1f} "
+              f"{r['fps']:>8.1f} {r['body']:>5.2f} {r['right_hand']:>5.2f} {r['left_hand']:>5.2f}")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(dict(benchmark="detect", cpu_count=os.cpu_count(), machine=platform.platform(),

@@ -26,31 +26,38 @@ from drakehand.keypoints import Keypoints2D
 CONVENTION = "mediapipe_holistic75"  # the keypoint map of what is written
 WORKER = Path(__file__).with_name("mediapipe_worker.py")
 N_POSE = 33
+SOLUTIONS = ("holistic", "hands")
 
 
 @dataclass(frozen=True)
 class CameraDetections:
     """One camera's detector output (F frames): ``keypoints2d`` (F, 75, 2) px (NaN: not found),
-    ``pose_visibility`` (F, 33), ``found`` (F, 3) pose / right hand / left hand, ``fps``, and the
-    raw file it was read from."""
+    ``pose_visibility`` (F, 33), ``found`` (F, 3) pose / right hand / left hand, ``fps``, the raw
+    file it was read from, and ``hand_score`` (F, 2) the right and left hands' scores (NaN where
+    the detector gives none)."""
 
     camera: str
     keypoints2d: np.ndarray
     pose_visibility: np.ndarray
     found: np.ndarray
     fps: float
-    raw: Path
+    raw: Path | None
+    hand_score: np.ndarray | None = None
 
 
 def detect_videos(videos: Sequence[str | Path], out: str | Path, *, camera_names: Sequence[str] | None = None,
                   offsets: Mapping[str, int] | None = None, environment: str | Path | None = None,
+                  solution: str = "holistic", max_hands: int = 2, mirrored: bool = False,
                   progress: bool = True) -> Path:
-    """MediaPipe Holistic on each camera's video; writes ``<out>/keypoints.npz`` (the package's
+    """MediaPipe Holistic (``solution`` "hands": MediaPipe Hands alone, for videos of hands without
+    a body, at most ``max_hands``, each put on the person's side from its handedness; ``mirrored``:
+    the videos are mirror images) on each camera's video; writes ``<out>/keypoints.npz`` (the package's
     .npz, keypoints named as in the ``mediapipe_holistic75`` map: read it with that keypoint map)
     and each camera's whole output as ``<out>/<camera>.holistic.npz``. Returns the keypoints path.
 
-    Confidence: a pose landmark's visibility score; a hand landmark's is ``DEFAULT_CONFIDENCE``
-    where the hand was found (MediaPipe scores neither hand landmarks nor Holistic's hands).
+    Confidence: a pose landmark's visibility score; a hand landmark's is its hand's handedness
+    score with Hands, ``DEFAULT_CONFIDENCE`` with Holistic (which scores neither hand landmarks nor
+    hands) where the hand was found.
     ``camera_names``: default the videos' file names without extension. ``environment``: the
     detector's environment (``drakehand.detect.environment``; created when missing).
 
@@ -70,7 +77,10 @@ def detect_videos(videos: Sequence[str | Path], out: str | Path, *, camera_names
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     python = detector_python(environment)
-    detections = [detect_video(python, video, name, out / f"{name}.holistic.npz", progress)
+    if solution not in SOLUTIONS:
+        raise ValueError(f"solution: expected one of {list(SOLUTIONS)}, got {solution!r}")
+    detections = [detect_video(python, video, name, out / f"{name}.{solution}.npz", progress,
+                               solution=solution, max_hands=max_hands, mirrored=mirrored)
                   for video, name in zip(videos, names)]
     keypoints = combine_cameras(detections, offsets or {})
     return write_npz(keypoints, out / "keypoints.npz")
@@ -88,7 +98,10 @@ def combine_cameras(detections: Sequence[CameraDetections], offsets: Mapping[str
         offset = int(offsets.get(d.camera, 0))
         uv, confidence = d.keypoints2d, np.full(d.keypoints2d.shape[:2], np.nan)
         confidence[:, :N_POSE] = d.pose_visibility
-        confidence[:, N_POSE:] = DEFAULT_CONFIDENCE
+        scores = d.hand_score if d.hand_score is not None else np.full((len(uv), 2), np.nan)
+        scores = np.where(np.isfinite(scores), scores, DEFAULT_CONFIDENCE)
+        confidence[:, N_POSE:N_POSE + 21] = scores[:, :1]
+        confidence[:, N_POSE + 21:] = scores[:, 1:]
         frame = np.concatenate([uv, confidence[..., None]], axis=-1)
         frame[~np.isfinite(uv).all(axis=-1)] = np.nan
         shifted.append(frame[offset:] if offset >= 0 else
@@ -108,22 +121,26 @@ def read_camera_detections(path: str | Path, camera: str) -> CameraDetections:
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as f:
-            return CameraDetections(camera, f["keypoints2d"], f["pose_visibility"], f["found"], float(f["fps"]), path)
+            return CameraDetections(camera, f["keypoints2d"], f["pose_visibility"], f["found"], float(f["fps"]), path,
+                                    f["hand_score"] if "hand_score" in f.files else None)
     except (OSError, ValueError, KeyError) as error:
         raise ValueError(f"{path}: not a detector output file ({error})") from None
 
 
-def detect_video(python: Path, video: Path, camera: str, raw: Path, progress: bool = True) -> CameraDetections:
-    """MediaPipe Holistic on one video by the detector environment's ``python``
-    (``mediapipe_worker.py``), its progress shown as a bar, its whole output written to ``raw``
-    (atomically)."""
+def detect_video(python: Path, video: Path, camera: str, raw: Path, progress: bool = True, *,
+                 solution: str = "holistic", max_hands: int = 2, mirrored: bool = False) -> CameraDetections:
+    """MediaPipe Holistic or Hands (see ``detect_videos``) on one video by the detector
+    environment's ``python`` (``mediapipe_worker.py``), its progress shown as a bar, its whole
+    output written to ``raw`` (atomically)."""
     from tqdm import tqdm
 
     environment = {**os.environ, "GLOG_minloglevel": "2", "TF_CPP_MIN_LOG_LEVEL": "2"}
     with tempfile.TemporaryDirectory(dir=raw.parent) as folder:
         partial = Path(folder) / raw.name
-        worker = subprocess.Popen([str(python), str(WORKER), str(video), str(partial)], stderr=subprocess.PIPE,
-                                  stdout=subprocess.DEVNULL, text=True, env=environment)
+        command = [str(python), str(WORKER), str(video), str(partial), "--solution", solution,
+                   "--max-hands", str(max_hands)] + (["--mirrored"] if mirrored else [])
+        worker = subprocess.Popen(command, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+                                  env=environment)
         bar, errors = None, []
         for line in worker.stderr:
             words = line.split()

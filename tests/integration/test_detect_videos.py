@@ -69,3 +69,47 @@ def test_the_command_names_a_video_it_cannot_read(tmp_path):
                            "--no-progress"], capture_output=True, text=True, timeout=600)
     assert done.returncode == 2, done.stderr
     assert done.stderr.strip().splitlines()[-1].startswith(f"drakehand detect: error: {broken}: ")
+
+
+@pytest.fixture(scope="module")
+def hands_detected(tmp_path_factory):
+    media = SHARED / "handpose3d_2cam" / "media"
+    if not media.is_dir():
+        pytest.skip(f"the handpose3d videos are not at {media}")
+    out = tmp_path_factory.mktemp("hands")
+    videos = [media / f"cam{i}_test.mp4" for i in range(2)]
+    return out, detect_videos(videos, out, camera_names=("c0", "c1"), solution="hands", max_hands=1, progress=False)
+
+
+def test_hands_alone_are_mediapipe_hands_documented_landmarks_on_the_persons_side(hands_detected):
+    """The shared data's Hands detections (max_num_hands 1): the same landmarks, put on the right
+    hand wherever MediaPipe's mirror-image label says "Left" (anatomically right), on the left in
+    the few frames its label flips; the right hand found in nearly every frame."""
+    _, path = hands_detected
+    reference = np.load(SHARED / "handpose3d_2cam" / "derived" / "mediapipe_hands_2d.npz")
+    keypoints = read_npz(path)
+    right, left = keypoints.data[:, :, 33:54], keypoints.data[:, :, 54:75]
+    labelled_right = reference["handedness_label"] == "Left"
+    np.testing.assert_array_equal(right[labelled_right][..., :2], reference["keypoints2d"][labelled_right])
+    np.testing.assert_array_equal(left[reference["handedness_label"] == "Right"][..., :2],
+                                  reference["keypoints2d"][reference["handedness_label"] == "Right"])
+    np.testing.assert_array_equal(right[labelled_right][:, 0, 2], reference["handedness_score"][labelled_right])
+    assert (np.isfinite(right[..., 0, 0]).mean(axis=1) > 0.9).all()
+    assert np.isnan(keypoints.data[:, :, :33, :2]).all()  # Hands finds no body
+
+
+def test_the_two_views_of_the_detected_hand_agree_through_the_calibration(hands_detected):
+    """Triangulated through the shared stereo calibration, the detected hand reprojects within a few
+    pixels in both views (the README: about 1.5 px)."""
+    from drakehand.camera import Camera, CameraRig
+    from drakehand.two_stage.triangulation import triangulate
+
+    _, path = hands_detected
+    calibration = np.load(SHARED / "handpose3d_2cam" / "derived" / "mediapipe_hands_2d.npz")
+    rig = CameraRig(tuple(Camera(f"c{i}", calibration["K"][i], calibration["dist"][i], calibration["R"][i],
+                                 calibration["t"][i] * 0.042, tuple(calibration["image_size_wh"][i]))
+                          for i in range(2)))
+    keypoints = read_npz(path)
+    triangulation = triangulate(rig, keypoints.select(keypoints=list(keypoints.keypoint_names[33:54])))
+    median = float(np.nanmedian(triangulation.reprojection_error_px))
+    assert median < 3.0, median
