@@ -164,10 +164,23 @@ def _detect(args: argparse.Namespace) -> int:
             offsets[camera] = int(frames)
         except ValueError:
             raise ValueError(f"--offset {pair}: expected CAMERA=FRAMES (an integer)") from None
+    if args.calibration is not None and args.unit is None:
+        raise ValueError("--unit: expected m or mm with --calibration (the calibration's translations)")
     path = detect_videos(args.videos, args.out, offsets=offsets, environment=args.detector_env,
                          solution=args.solution, max_hands=args.max_hands, mirrored=args.mirrored,
                          progress=not args.no_progress)
     print(f"keypoints: {path} (--keypoint-map mediapipe_holistic75)")
+    if args.calibration is not None:
+        from drakehand.io.calibration import read_calibration
+        from drakehand.io.keypoint_files import read_recording
+        from drakehand.model import load_model
+        from drakehand.two_stage.triangulation import triangulate
+
+        rig = read_calibration(args.calibration, unit=args.unit)
+        markers = read_recording(load_model("both"), rig, path, keypoint_map="mediapipe_holistic75")
+        medians = triangulate(rig, markers).median_error_by_camera()
+        print("the views through the calibration, median reprojection after triangulation: "
+              + ", ".join(f"{name} {error:.1f} px" for name, error in medians.items()))
     return EXIT_OK
 
 
@@ -387,6 +400,9 @@ def build_parser() -> argparse.ArgumentParser:
     detect.add_argument("--max-hands", type=int, default=2, help="with --solution hands: at most this many (2)")
     detect.add_argument("--mirrored", action="store_true",
                         help="with --solution hands: the videos are mirror images (selfie view)")
+    detect.add_argument("--calibration", help="also say how well the views agree through this calibration "
+                                              "(median reprojection per camera after triangulation)")
+    detect.add_argument("--unit", choices=("m", "mm"), help="of the calibration's translations")
     detect.add_argument("--setup", action="store_true", help="create the detector's environment now")
     detect.add_argument("--no-progress", action="store_true", help="no progress bar")
     detect.set_defaults(run=_detect)

@@ -97,6 +97,15 @@ class Triangulation:
         """(F, K) number of cameras each point rests on."""
         return self.cameras_used.sum(axis=0)
 
+    def median_error_by_camera(self) -> dict[str, float]:
+        """Each camera's median reprojection error (px) over the points it was used for (NaN for a
+        camera used for none): how well the views agree through the calibration."""
+        out = {}
+        for c, name in enumerate(self.camera_names):
+            errors = self.camera_error_px[c][self.cameras_used[c] & np.isfinite(self.camera_error_px[c])]
+            out[name] = float(np.median(errors)) if errors.size else float("nan")
+        return out
+
     @property
     def fraction_of_views_kept(self) -> float:
         """Of the views whose keypoint was seen (finite error at the final point), those used."""

@@ -57,9 +57,27 @@ def test_videos_to_joint_angles_and_report_through_a_study(detected, tmp_path):
     median = reprojection.set_index("method")["median_px"]
     # the views agree through the calibration about as well as MediaPipe's hands do (README: 12-17 px)
     assert median["end_to_end"] < 20 and median["two_stage"] < 20, median
+    # and straight from detection: each view agrees with the others through the calibration
+    from drakehand.io.calibration import read_calibration
+    from drakehand.io.keypoint_files import read_recording
+    from drakehand.model import load_model
+    from drakehand.two_stage.triangulation import triangulate
+
+    rig = read_calibration(calibration, unit="m")
+    by_camera = triangulate(rig, read_recording(load_model("both"), rig, path, keypoint_map="mediapipe_holistic75")
+                            ).median_error_by_camera()
+    assert all(0 < e < 20 for e in by_camera.values()), by_camera
     page = (tmp_path / "results" / "report.html").read_text()
     assert "figures/difference_map.png" in page  # the two methods compared, joint by joint
     assert (tmp_path / "results" / "figures" / "difference_map.png").stat().st_size > 10_000
+
+
+def test_a_calibration_without_its_unit_is_refused_before_any_detection(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "drakehand", "detect", str(tmp_path / "cam01.mp4"), "--calibration",
+                           str(tmp_path / "calib.toml"), "--out", str(tmp_path / "o")],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and done.stderr.strip().endswith("--unit: expected m or mm with --calibration "
+                                                                 "(the calibration's translations)")
 
 
 def test_the_command_names_a_video_it_cannot_read(tmp_path):

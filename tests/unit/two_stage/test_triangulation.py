@@ -106,3 +106,14 @@ def test_threshold_follows_the_detections_spread(right_model):
     sigma_threshold = np.median(adaptive.threshold_px) / 3
     assert 8.5 < sigma_threshold < 11.5
     assert np.all(fixed.threshold_px == 15.0)
+
+
+def test_each_cameras_median_error_counts_only_the_points_it_was_used_for():
+    from drakehand.two_stage.triangulation import Triangulation
+
+    error = np.array([[[1.0, 2.0, 9.0]], [[4.0, np.nan, 5.0]]])  # (C=2, F=1, K=3) px
+    used = np.array([[[True, True, False]], [[False, False, False]]])
+    t = Triangulation(np.zeros((1, 3, 3)), used, error, np.zeros((1, 3)), np.ones(3), ("a", "b", "c"),
+                      ("cam_1", "cam_2"), 30.0)
+    medians = t.median_error_by_camera()
+    assert medians["cam_1"] == 1.5 and np.isnan(medians["cam_2"])  # 9 px not used; cam_2 used for none
