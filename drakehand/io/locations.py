@@ -69,9 +69,7 @@ def content_key(place) -> bytes:
     h = hashlib.sha256()
     try:
         if is_url(place):
-            info = place.fs.info(place.path)
-            etag = info.get("ETag") or info.get("etag") or info.get("md5Hash")
-            h.update(f"{etag}:{info.get('size')}".encode() if etag else str(place.fs.checksum(place.path)).encode())
+            h.update(_store_identity(place.fs, place.path, place.fs.info(place.path)))
         else:
             with open(place, "rb") as f:
                 for block in iter(lambda: f.read(1 << 20), b""):
@@ -90,10 +88,15 @@ def folder_content_keys(folder) -> dict[str, bytes]:
     root = folder.path.rstrip("/")
     keys = {}
     for name, info in sorted(folder.fs.find(root, detail=True).items()):
-        etag = info.get("ETag") or info.get("etag") or info.get("md5Hash")
-        identity = f"{etag}:{info.get('size')}" if etag else str(folder.fs.checksum(name))
-        keys[name[len(root) + 1:]] = hashlib.sha256(identity.encode()).digest()
+        keys[name[len(root) + 1:]] = hashlib.sha256(_store_identity(folder.fs, name, info)).digest()
     return keys
+
+
+def _store_identity(fs, name: str, info: dict) -> bytes:
+    """A stored file's identifier of its content from its metadata ``info``: ETag (S3) or MD5
+    (GCS) and size, else fsspec's checksum of the metadata."""
+    etag = info.get("ETag") or info.get("etag") or info.get("md5Hash")
+    return (f"{etag}:{info.get('size')}" if etag else str(fs.checksum(name))).encode()
 
 
 def _normalized(rest: str) -> str:

@@ -11,7 +11,6 @@ the same part at once (the study's tasks never do: a participant's tasks run one
 
 from __future__ import annotations
 
-import hashlib
 import secrets
 import shutil
 import tempfile
@@ -20,7 +19,7 @@ from pathlib import Path
 from typing import Iterator, Sequence
 
 from drakehand.io.atomic_files import check_writable_folder
-from drakehand.io.locations import is_url, location
+from drakehand.io.locations import content_key, is_url, location
 
 LAST = "reconstruction.json"  # uploaded after everything else of its folder
 
@@ -44,14 +43,10 @@ class LocalMirror:
             found = self._fs.glob(pattern) if any(c in part for c in "*?[") else [pattern]
             files = set()
             for name in found:
-                files.update(self._fs.find(name) if self._fs.isdir(name) else
-                             [name] if self._fs.isfile(name) else [])
-            for name in sorted(files):
-                relative = name[len(self._root) + 1:]
-                target = self.path / relative
-                target.parent.mkdir(parents=True, exist_ok=True)
-                self._fs.get_file(name, str(target))
-                self._pulled[relative] = _digest(target)
+                if self._fs.exists(name):
+                    files.update(copy_from_store(self._fs, name, self.path / name[len(self._root) + 1:]))
+            for name in files:
+                self._pulled[name[len(self._root) + 1:]] = content_key(self.path / name[len(self._root) + 1:])
             if not any(c in part for c in "*?[") and part:
                 local = self.path / part
                 stale = [p for p in (local.rglob("*") if local.is_dir() else [local]) if p.is_file()]
@@ -72,10 +67,21 @@ class LocalMirror:
             if relative not in local:
                 self._fs.rm_file(f"{self._root}/{relative}")
                 del self._pulled[relative]
-        changed = [r for r, p in local.items() if self._pulled.get(r) != _digest(p)]
+        changed = [r for r, p in local.items() if self._pulled.get(r) != content_key(p)]
         for relative in sorted(changed, key=lambda r: (r.endswith(LAST), r)):
             self._fs.put_file(str(local[relative]), f"{self._root}/{relative}")
-            self._pulled[relative] = _digest(local[relative])
+            self._pulled[relative] = content_key(local[relative])
+
+
+def copy_from_store(fs, name: str, destination: Path) -> list[str]:
+    """The file ``name`` on the filesystem ``fs``, or every file under the folder ``name``, copied
+    to ``destination`` (a folder's files at their relative paths); returns the names copied."""
+    files = fs.find(name) if fs.isdir(name) else [name]
+    for file in files:
+        target = destination / file[len(name) + 1:] if file != name else destination
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fs.get_file(file, str(target))
+    return files
 
 
 @contextmanager
@@ -126,11 +132,3 @@ def check_writable(out: str | Path) -> str | Path:
 
 def _under(relative: str, part: str) -> bool:
     return not part or relative == part or relative.startswith(part.rstrip("/") + "/")
-
-
-def _digest(path: Path) -> bytes:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.digest()

@@ -15,6 +15,7 @@ import numpy as np
 from drakehand.io.calibration import read_calibration
 from drakehand.io.keypoint_files import keypoint_sources, read_recording
 from drakehand.io.locations import content_key, is_url, location
+from drakehand.io.remote_folders import copy_from_store
 from drakehand.io.results_files import read_reconstruction_json
 from drakehand.model import load_model
 from drakehand.study.manifest import RecordingEntry, StudyManifest
@@ -95,12 +96,12 @@ def load_truth(entry: RecordingEntry) -> dict | None:
     if entry.truth is None:
         return None
     try:
-        return read_npz(entry.truth)
+        return read_arrays(entry.truth)
     except (OSError, ValueError, EOFError) as error:
         raise ValueError(f"{entry.truth}: not a readable ground-truth .npz ({error})") from None
 
 
-def read_npz(place) -> dict:
+def read_arrays(place) -> dict:
     """Every array of an .npz file at a path or URL (pickles refused)."""
     source = io.BytesIO(location(place).read_bytes()) if is_url(place) else place
     with np.load(source, allow_pickle=False) as f:
@@ -150,17 +151,9 @@ def staged_inputs(manifest: StudyManifest, participant: str, folder: Path,
 
 def _download(remote, target: Path) -> Path:
     """A file or a folder (every file under it) at a URL copied to ``target``/its name."""
-    fs, root = remote.fs, remote.path.rstrip("/")
     destination = target / remote.name
     try:
-        if fs.isdir(root):
-            for name in fs.find(root):
-                path = destination / name[len(root) + 1:]
-                path.parent.mkdir(parents=True, exist_ok=True)
-                fs.get_file(name, str(path))
-        else:
-            destination.parent.mkdir(parents=True, exist_ok=True)
-            fs.get_file(root, str(destination))
+        copy_from_store(remote.fs, remote.path.rstrip("/"), destination)
     except OSError as error:
         raise ValueError(f"{remote}: cannot be copied from its store ({type(error).__name__}: {error})") from None
     return destination

@@ -22,7 +22,7 @@ from drakehand.io.atomic_files import atomic_write_text
 from drakehand.io.locations import content_key
 from drakehand.io.results_files import results_salt
 from drakehand.study import metrics
-from drakehand.study.inputs import METHODS, load_inputs, load_result, load_truth, read_npz, result_path
+from drakehand.study.inputs import METHODS, load_inputs, load_result, load_truth, read_arrays, result_path
 from drakehand.study.manifest import StudyManifest
 
 TABLES = ("pck", "reprojection", "differences", "errors_vs_truth", "extension", "limit_proximity",
@@ -86,13 +86,13 @@ def compute_participant_tables(manifest: StudyManifest, out: str | Path, partici
     problems: list[Problem] = []
     available = {m: r for m in METHODS if (r := load_result(manifest, out, participant, m)[0]) is not None}
     if not available:
-        return _finish(tables), problems
+        return combined(tables), problems
     tables["convergence"].append(metrics.convergence_table(list(available.values())))
     failures: list = []
     try:
         rig, model, keypoints = load_inputs(manifest, participant, failures)
     except (ValueError, OSError) as error:
-        return _finish(tables), [(participant, "inputs", str(error))]
+        return combined(tables), [(participant, "inputs", str(error))]
     problems += [(participant, f["recording"], f["reason"]) for f in failures]
     entries = {e.name: e for e in manifest.recordings_of(participant)}
     truth = {}
@@ -120,7 +120,7 @@ def compute_participant_tables(manifest: StudyManifest, out: str | Path, partici
     if len(available) == 2:
         tables["differences"].append(metrics.angle_differences(model, available["end_to_end"],
                                                                available["two_stage"]))
-    return _finish(tables), problems
+    return combined(tables), problems
 
 
 def _true_scales(manifest: StudyManifest, participant: str, problems: list) -> np.ndarray | None:
@@ -128,13 +128,14 @@ def _true_scales(manifest: StudyManifest, participant: str, problems: list) -> n
     if path is None:
         return None
     try:
-        return read_npz(path)["scales"]
+        return read_arrays(path)["scales"]
     except (OSError, ValueError, KeyError) as error:
         problems.append((participant, "truth", f"{path}: {error}"))
         return None
 
 
-def _finish(tables: dict[str, list]) -> dict[str, pd.DataFrame]:
+def combined(tables: dict[str, list]) -> dict[str, pd.DataFrame]:
+    """Each table's parts concatenated (an empty table for none)."""
     return {k: pd.concat(v, ignore_index=True) if v else pd.DataFrame() for k, v in tables.items()}
 
 

@@ -25,7 +25,7 @@ from drakehand.model import ArmHandModel, load_model
 from drakehand.study import metrics, stats
 from drakehand.study.inputs import METHODS, load_result
 from drakehand.study.manifest import StudyManifest
-from drakehand.study.participant_tables import TABLES, participant_tables
+from drakehand.study.participant_tables import TABLES, combined, participant_tables
 
 COLORS = {"end_to_end": "#1f77b4", "two_stage": "#ff7f0e"}
 LABELS = {"end_to_end": "end-to-end", "two_stage": "two-stage"}
@@ -51,7 +51,7 @@ def compute_tables(manifest: StudyManifest, out: Path, status: dict | None = Non
         for name, table in saved.items():
             if not table.empty:
                 tables[name].append(table)
-    out_tables = {k: pd.concat(v, ignore_index=True) if v else pd.DataFrame() for k, v in tables.items()}
+    out_tables = combined(tables)
     out_tables["convergence"] = _convergence(manifest, out_tables["convergence"], status or {})
     out_tables["coverage"] = metrics.coverage_by_group(out_tables["errors_vs_truth"])
     for key in ("pck", "reprojection", "differences", "errors_vs_truth", "extension", "convergence"):
