@@ -166,7 +166,12 @@ def _detect(args: argparse.Namespace) -> int:
             raise ValueError(f"--offset {pair}: expected CAMERA=FRAMES (an integer)") from None
     if args.calibration is not None and args.unit is None:
         raise ValueError("--unit: expected m or mm with --calibration (the calibration's translations)")
-    path = detect_videos(args.videos, args.out, offsets=offsets, environment=args.detector_env,
+    cameras = None
+    if args.cameras is not None:
+        cameras = [name.strip() for name in args.cameras.split(",")]
+        if len(cameras) != len(args.videos) or len(set(cameras)) != len(cameras) or not all(cameras):
+            raise ValueError(f"--cameras {args.cameras}: expected {len(args.videos)} distinct names, one per video")
+    path = detect_videos(args.videos, args.out, camera_names=cameras, offsets=offsets, environment=args.detector_env,
                          solution=args.solution, max_hands=args.max_hands, mirrored=args.mirrored,
                          progress=not args.no_progress)
     print(f"keypoints: {path} (--keypoint-map mediapipe_holistic75)")
@@ -181,6 +186,35 @@ def _detect(args: argparse.Namespace) -> int:
         medians = triangulate(rig, markers).median_error_by_camera()
         print("the views through the calibration, median reprojection after triangulation: "
               + ", ".join(f"{name} {error:.1f} px" for name, error in medians.items()))
+    return EXIT_OK
+
+
+def _calibration(args: argparse.Namespace) -> int:
+    """Convert a calibration into the anipose TOML, in metres, that every command reads: from the
+    plain text of OpenCV stereo-calibration scripts (a folder of c<i>.dat and rot_trans_c<i>.dat,
+    e.g. handpose3d's camera_parameters), which states neither the image size nor the length unit,
+    or from an anipose / Pose2Sim TOML in another unit."""
+    from drakehand.io.calibration import read_calibration, read_text_calibration, rig_spread_m, write_calibration
+
+    source = Path(args.source)
+    if source.is_dir():
+        if args.metres_per_unit is None or args.image_size is None:
+            raise ValueError(f"{source}: a plain-text calibration states neither its unit nor its image size: "
+                             "expected --metres-per-unit and --image-size WxH")
+        width, _, height = args.image_size.partition("x")
+        try:
+            size = (int(width), int(height))
+        except ValueError:
+            raise ValueError(f"--image-size {args.image_size}: expected WIDTHxHEIGHT in pixels (720x720)") from None
+        rig = read_text_calibration(source, metres_per_unit=args.metres_per_unit, image_size=size,
+                                    force_unit=args.force_unit)
+    else:
+        if args.unit is None:
+            raise ValueError("--unit: expected m or mm for a TOML calibration (its translations)")
+        rig = read_calibration(source, unit=args.unit, force_unit=args.force_unit)
+    write_calibration(rig, args.out, unit="m")
+    print(f"calibration: {args.out} ({len(rig)} cameras {', '.join(rig.names)}, a median "
+          f"{rig_spread_m(rig):.3f} m apart; --unit m)")
     return EXIT_OK
 
 
@@ -389,6 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
                                  description=_detect.__doc__)
     detect.add_argument("videos", nargs="*", help="one video per camera, named after its camera (cam01.mp4)")
     detect.add_argument("--out", default="out/keypoints", help="output folder (default out/keypoints)")
+    detect.add_argument("--cameras", metavar="NAME,...",
+                        help="the cameras' names, in the order of the videos (default the videos' file names)")
     detect.add_argument("--offset", action="append", metavar="CAMERA=FRAMES",
                         help="recording frame f is frame f + FRAMES of this camera's video (repeat per camera)")
     detect.add_argument("--detector-env", metavar="PATH",
@@ -406,6 +442,19 @@ def build_parser() -> argparse.ArgumentParser:
     detect.add_argument("--setup", action="store_true", help="create the detector's environment now")
     detect.add_argument("--no-progress", action="store_true", help="no progress bar")
     detect.set_defaults(run=_detect)
+
+    calibration = commands.add_parser("calibration", help="camera calibrations", description=_calibration.__doc__)
+    calibration_commands = calibration.add_subparsers(dest="calibration_command", required=True, metavar="ACTION")
+    convert = calibration_commands.add_parser("convert", help="to the anipose TOML in metres",
+                                              description=_calibration.__doc__, epilog=EXIT_STATUS_HELP)
+    convert.add_argument("source", help="a folder of c<i>.dat + rot_trans_c<i>.dat, or a calibration TOML")
+    convert.add_argument("--out", required=True, help="the TOML to write")
+    convert.add_argument("--metres-per-unit", type=float, metavar="M",
+                         help="plain text: the length of one unit of its translations (e.g. the board's square) in m")
+    convert.add_argument("--image-size", metavar="WxH", help="plain text: every camera's image size in pixels")
+    convert.add_argument("--unit", choices=("m", "mm"), help="TOML: the unit of its translations")
+    convert.add_argument("--force-unit", action="store_true", help="accept a rig of an implausible size")
+    calibration.set_defaults(run=_calibration)
 
     compare = commands.add_parser("compare", help="joint-angle differences of two reconstructions",
                                   description=_compare.__doc__)

@@ -40,10 +40,9 @@ from pathlib import Path
 import numpy as np
 
 from drakehand import synthetic
-from drakehand.camera import Camera, CameraRig
 from drakehand.end_to_end import fit_end_to_end
 from drakehand.health import HealthConfig, frame_jumps, limit_fractions
-from drakehand.io.calibration import read_calibration
+from drakehand.io.calibration import read_calibration, read_text_calibration
 from drakehand.io.keypoint_files import read_openpose
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import load_model
@@ -87,9 +86,8 @@ def pose2sim(shared: Path, model, frames: int):
 
 def handpose3d(shared: Path, model, frames: int):
     data = np.load(shared / "handpose3d_2cam" / "derived" / "mediapipe_hands_2d.npz")
-    rig = CameraRig(tuple(Camera(f"c{i}", data["K"][i], data["dist"][i], data["R"][i],
-                                 data["t"][i] * HANDPOSE3D_UNIT_M, tuple(data["image_size_wh"][i]))
-                          for i in range(2)))
+    rig = read_text_calibration(shared / "handpose3d_2cam" / "camera_parameters", metres_per_unit=HANDPOSE3D_UNIT_M,
+                                image_size=tuple(int(v) for v in data["image_size_wh"][0]))
     xy = data["keypoints2d"][:, :frames]
     kp = Keypoints2D(np.concatenate([xy, np.isfinite(xy[..., :1]).astype(float)], -1), rig.names, HAND21,
                      float(data["fps"]))

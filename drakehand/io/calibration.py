@@ -1,4 +1,5 @@
-"""Read and write camera calibrations: the anipose TOML and its Pose2Sim flavour.
+"""Read and write camera calibrations: the anipose TOML and its Pose2Sim flavour; read the plain
+text of OpenCV stereo-calibration scripts (:func:`read_text_calibration`).
 
 anipose: ``[cam_0] … [cam_N]`` tables with ``name``, ``size = [w, h]``, ``matrix`` (3x3),
 ``distortions`` (5 values), ``rotation`` (Rodrigues vector, world->camera) and ``translation``
@@ -16,6 +17,7 @@ size for the image, the principal point near the image.
 
 from __future__ import annotations
 
+import re
 import warnings
 from pathlib import Path
 from typing import Sequence
@@ -129,14 +131,7 @@ def _read_camera(t: TableReader, key: str, to_metres: float) -> tuple[Camera, li
     width, height = (float(v) for v in size)
     if not (width >= 1 and height >= 1 and width == round(width) and height == round(height)):
         raise ValueError(f"{t.where}.size: expected [width, height] in whole pixels >= 1, got {size!r}")
-    diagonal = float(np.hypot(width, height))
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    if not (0.05 * diagonal <= fx <= 50 * diagonal and 0.05 * diagonal <= fy <= 50 * diagonal):
-        raise ValueError(f"{t.where}.matrix: focal lengths fx = {fx:.6g}, fy = {fy:.6g} px are implausible "
-                         f"for a {width:g}x{height:g} image (expected {0.05 * diagonal:.0f}-{50 * diagonal:.0f} px)")
-    if not (-0.5 * width <= cx <= 1.5 * width and -0.5 * height <= cy <= 1.5 * height):
-        raise ValueError(f"{t.where}.matrix: principal point ({cx:.6g}, {cy:.6g}) px lies far outside the "
-                         f"{width:g}x{height:g} image")
+    _check_intrinsics(K, width, height, f"{t.where}.matrix")
     if t.bool("fisheye", default=False):
         raise ValueError(f"{t.where}.fisheye: fisheye cameras are not supported")
     extras = sorted(set(t.keys()) - set(_CAMERA_FIELDS))
@@ -150,6 +145,18 @@ def _read_camera(t: TableReader, key: str, to_metres: float) -> tuple[Camera, li
     except ValueError as error:
         raise ValueError(f"{t.where}: {error}") from None
     return camera, extras
+
+
+def _check_intrinsics(K: np.ndarray, width: float, height: float, where: str) -> None:
+    """Focal lengths of a plausible size for the image, the principal point near it."""
+    diagonal = float(np.hypot(width, height))
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (0.05 * diagonal <= fx <= 50 * diagonal and 0.05 * diagonal <= fy <= 50 * diagonal):
+        raise ValueError(f"{where}: focal lengths fx = {fx:.6g}, fy = {fy:.6g} px are implausible "
+                         f"for a {width:g}x{height:g} image (expected {0.05 * diagonal:.0f}-{50 * diagonal:.0f} px)")
+    if not (-0.5 * width <= cx <= 1.5 * width and -0.5 * height <= cy <= 1.5 * height):
+        raise ValueError(f"{where}: principal point ({cx:.6g}, {cy:.6g}) px lies far outside the "
+                         f"{width:g}x{height:g} image")
 
 
 def _matrix(t: TableReader, key: str, shape) -> np.ndarray:
@@ -173,18 +180,119 @@ def rig_spread_m(rig: CameraRig) -> float:
     return float(np.median(np.linalg.norm(centers[i] - centers[j], axis=1)))
 
 
-def _check_unit_plausible(rig: CameraRig, unit: str, path, force: bool) -> None:
+def _check_unit_plausible(rig: CameraRig, unit: str, path, force: bool, question: str | None = None) -> None:
     spread = rig_spread_m(rig)
     if len(rig) < 2:
         return
     low, high = _PLAUSIBLE_SPREAD_M
     if not low <= spread <= high:
-        other = "mm" if unit == "m" else "m"
+        if question is None:
+            question = f"is the unit '{'mm' if unit == 'm' else 'm'}'?"
         message = (f"{path}: unit: with unit='{unit}' the cameras are a median {spread:.4g} m apart, "
-                   f"implausible for a motion-capture rig ({low}-{high} m); is the unit '{other}'?")
+                   f"implausible for a motion-capture rig ({low}-{high} m); {question}")
         if not force:
             raise ValueError(message + " (force_unit / --force-unit accepts it)")
         warnings.warn(message, CalibrationUnitWarning, stacklevel=3)
+
+
+def read_text_calibration(folder: str | Path, *, metres_per_unit: float, image_size: tuple[int, int],
+                          force_unit: bool = False) -> CameraRig:
+    """Read a plain-text stereo calibration, as OpenCV stereo-calibration scripts write it (e.g.
+    handpose3d's ``camera_parameters``): per camera ``c<i>.dat`` with ``intrinsic:`` and 3 rows of
+    K, ``distortion:`` and one row of 5 coefficients, and ``rot_trans_c<i>.dat`` with ``R:`` and 3
+    rows, ``T:`` and 3 rows of one value (world->camera). From a line starting with ``#`` on, a file
+    is a comment (where such scripts append the camera-to-camera transform). Cameras are named
+    ``c<i>``, in the order of ``i``.
+
+    The files hold neither the image size nor the length unit (translations are in the calibration
+    board's unit, e.g. its square size): the caller states both.
+
+    Args:
+        folder: the folder holding the files.
+        metres_per_unit: the length of one unit of ``T`` in metres (> 0).
+        image_size: (width, height) in pixels of every camera's images.
+        force_unit: accept a rig whose size is implausible for ``metres_per_unit`` (with a warning).
+
+    Raises:
+        ValueError: naming the file, the block (``intrinsic``, ``distortion``, ``R``, ``T``) and
+            what was expected; or the unit, as :func:`read_calibration` does.
+    """
+    folder = Path(folder)
+    if not (isinstance(metres_per_unit, (int, float)) and np.isfinite(metres_per_unit) and metres_per_unit > 0):
+        raise ValueError(f"metres_per_unit: expected a length in metres > 0, got {metres_per_unit!r}")
+    width, height = (int(v) for v in image_size)
+    if width < 1 or height < 1:
+        raise ValueError(f"image_size: expected (width, height) in pixels >= 1, got {image_size!r}")
+    if not folder.is_dir():
+        raise ValueError(f"{folder}: not a folder (expected c<i>.dat and rot_trans_c<i>.dat files)")
+    indices = sorted(int(m.group(1)) for f in folder.iterdir() if (m := re.fullmatch(r"c(\d+)\.dat", f.name)))
+    if not indices:
+        raise ValueError(f"{folder}: no camera files c<i>.dat (e.g. c0.dat) found")
+    cameras = []
+    for i in indices:
+        intrinsics, extrinsics = folder / f"c{i}.dat", folder / f"rot_trans_c{i}.dat"
+        if not extrinsics.is_file():
+            raise ValueError(f"{extrinsics}: file not found (the pose of the camera of {intrinsics.name})")
+        blocks = _text_blocks(intrinsics)
+        K = _text_block(blocks, intrinsics, "intrinsic", (3, 3))
+        distortion = _text_block(blocks, intrinsics, "distortion", (1, 5))[0]
+        _check_intrinsics(K, width, height, f"{intrinsics}: intrinsic")
+        blocks = _text_blocks(extrinsics)
+        R = _text_block(blocks, extrinsics, "R", (3, 3))
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise ValueError(f"{extrinsics}: R: the 3x3 matrix is not a rotation")
+        T = _text_block(blocks, extrinsics, "T", (3, 1))[:, 0]
+        cameras.append(Camera(name=f"c{i}", K=K, distortion=distortion, R_CW=R, p_CW=T * metres_per_unit,
+                              image_size=(width, height)))
+    rig = CameraRig(tuple(cameras))
+    _check_unit_plausible(rig, f"{metres_per_unit:g} m", folder, force_unit,
+                          question="what is the length of one calibration unit (e.g. the board's square) in metres?")
+    return rig
+
+
+def _text_blocks(path: Path) -> dict[str, tuple[int, list[list[float]]]]:
+    """The labelled blocks of a plain-text calibration file: label -> (line number, rows of numbers)."""
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path}: cannot be read ({getattr(error, 'strerror', None) or error})") from None
+    blocks: dict[str, tuple[int, list[list[float]]]] = {}
+    label = None
+    for number, line in enumerate(lines, 1):
+        text = line.strip()
+        if text.startswith("#"):
+            break
+        if not text:
+            continue
+        if match := re.fullmatch(r"(\w+):", text):
+            label = match.group(1)
+            if label in blocks:
+                raise ValueError(f"{path}: line {number}: a second '{label}:' block")
+            blocks[label] = (number, [])
+            continue
+        try:
+            row = [float(v) for v in text.split()]
+        except ValueError:
+            raise ValueError(f"{path}: line {number}: expected numbers or a label such as 'R:', "
+                             f"got {text!r}") from None
+        if label is None:
+            raise ValueError(f"{path}: line {number}: numbers before any label such as 'intrinsic:'")
+        blocks[label][1].append(row)
+    return blocks
+
+
+def _text_block(blocks, path: Path, label: str, shape: tuple[int, int]) -> np.ndarray:
+    if label not in blocks:
+        raise ValueError(f"{path}: {label}: missing (expected a line '{label}:' and {shape[0]} rows "
+                         f"of {shape[1]} numbers; has {sorted(blocks) or 'no blocks'})")
+    line, rows = blocks[label]
+    if len(rows) != shape[0] or any(len(r) != shape[1] for r in rows):
+        raise ValueError(f"{path}: {label} (line {line}): expected {shape[0]} rows of {shape[1]} numbers, "
+                         f"got rows of {[len(r) for r in rows]} numbers")
+    array = np.array(rows, dtype=float)
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{path}: {label} (line {line}): expected finite numbers, got {rows}")
+    return array
 
 
 def write_calibration(rig: CameraRig, path: str | Path, *, unit: str = "m",

@@ -72,12 +72,54 @@ def test_videos_to_joint_angles_and_report_through_a_study(detected, tmp_path):
     assert (tmp_path / "results" / "figures" / "difference_map.png").stat().st_size > 10_000
 
 
+def test_hand_videos_to_joint_angles_through_the_plain_text_calibration(hands_detected, tmp_path):
+    """The handpose3d chain as a user runs it: its plain-text stereo calibration converted to the
+    TOML in metres (``drakehand calibration convert``; one board unit 4.2 cm, the README's 4-4.5 cm),
+    the detected hand through both methods and the report. The converted rig is the one the shared
+    data's README documents (its arrays in ``derived/``), and both methods reproject the real hand
+    within a few pixels (the README: two-view reprojection about 1.5 px after triangulation)."""
+    from drakehand.io.calibration import read_calibration
+
+    out, path = hands_detected
+    calibration = tmp_path / "calibration.toml"
+    done = subprocess.run([sys.executable, "-m", "drakehand", "calibration", "convert",
+                           str(SHARED / "handpose3d_2cam" / "camera_parameters"), "--out", str(calibration),
+                           "--metres-per-unit", "0.042", "--image-size", "720x720"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    rig = read_calibration(calibration, unit="m")
+    documented = np.load(SHARED / "handpose3d_2cam" / "derived" / "mediapipe_hands_2d.npz")
+    for i, camera in enumerate(rig):
+        np.testing.assert_allclose(camera.K, documented["K"][i], rtol=1e-12)
+        np.testing.assert_allclose(camera.R_CW, documented["R"][i], atol=1e-12)
+        np.testing.assert_allclose(camera.p_CW, documented["t"][i] * 0.042, atol=1e-12)
+    manifest = tmp_path / "study.toml"
+    manifest.write_text(f'[study]\nname = "hand"\ncalibration = "{calibration}"\nunit = "m"\n'
+                        'keypoint_map = "mediapipe_holistic75"\nside = "right"\n'
+                        '[[recordings]]\nparticipant = "H0"\nname = "mouse"\ntask = "mouse"\n'
+                        f'paradigm = "posture"\nkeypoints = "{path}"\n')
+    status = run_study(manifest, tmp_path / "results", progress=False)
+    for method in ("two_stage", "end_to_end"):
+        assert status["participants"]["H0"][method]["state"] == "done"
+    median = pd.read_csv(tmp_path / "results" / "tables" / "reprojection.csv").set_index("method")["median_px"]
+    assert median["end_to_end"] < 5 and median["two_stage"] < 5, median
+    assert "figures/difference_map.png" in (tmp_path / "results" / "report.html").read_text()
+
+
 def test_a_calibration_without_its_unit_is_refused_before_any_detection(tmp_path):
     done = subprocess.run([sys.executable, "-m", "drakehand", "detect", str(tmp_path / "cam01.mp4"), "--calibration",
                            str(tmp_path / "calib.toml"), "--out", str(tmp_path / "o")],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and done.stderr.strip().endswith("--unit: expected m or mm with --calibration "
                                                                  "(the calibration's translations)")
+
+
+def test_camera_names_one_per_video_or_refused_before_any_detection(tmp_path):
+    videos = [str(tmp_path / "a.mp4"), str(tmp_path / "b.mp4")]
+    done = subprocess.run([sys.executable, "-m", "drakehand", "detect", *videos, "--cameras", "c0",
+                           "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2
+    assert done.stderr.strip().endswith("--cameras c0: expected 2 distinct names, one per video")
 
 
 def test_the_command_names_a_video_it_cannot_read(tmp_path):

@@ -9,7 +9,7 @@ import tomli_w
 import tomllib
 
 from drakehand.camera import Camera, CameraRig
-from drakehand.io.calibration import CalibrationUnitWarning, read_calibration, write_calibration
+from drakehand.io.calibration import CalibrationUnitWarning, read_calibration, read_text_calibration, write_calibration
 from drakehand.io.natural_order import natural_key
 
 
@@ -211,3 +211,66 @@ def test_calibration_error_branches(tmp_path):
     with pytest.raises(ValueError, match=r"camera_order: \['middle'\] not in"):
         path.write_text(HAND_WRITTEN)
         read_calibration(path, unit="mm", camera_order=["middle"])
+
+
+# ------------------------------------------------------------------------------------------------
+# The plain text of OpenCV stereo-calibration scripts (handpose3d's camera_parameters)
+def write_text_calibration(folder, rig, metres_per_unit, comment_block=True):
+    """The files such a script writes: c<i>.dat, rot_trans_c<i>.dat (translations in board units)."""
+    folder.mkdir(exist_ok=True)
+    for i, camera in enumerate(rig):
+        rows = lambda m: "\n".join(" ".join(repr(float(v)) for v in row) + " " for row in np.atleast_2d(m))  # noqa: E731
+        (folder / f"c{i}.dat").write_text(f"intrinsic:\n{rows(camera.K)}\ndistortion:\n{rows(camera.distortion)}\n")
+        text = f"R:\n{rows(camera.R_CW)}\nT:\n{rows((camera.p_CW / metres_per_unit)[:, None])}\n"
+        if comment_block and i == 1:  # such scripts append the camera-to-camera pose after a comment
+            text += ("\n#below is rotation and translation to go from cam0 to cam1.\n"
+                     "R:\n1 0 0\n0 1 0\n0 0 1\nT:\n9\n9\n9\n")
+        (folder / f"rot_trans_c{i}.dat").write_text(text)
+
+
+def test_plain_text_calibration_reads_back_the_rig_it_was_written_from(tmp_path):
+    rig = CameraRig(tuple(Camera(f"c{i}", c.K, c.distortion, c.R_CW, c.p_CW, c.image_size)
+                          for i, c in enumerate(make_rig(3))))
+    write_text_calibration(tmp_path / "params", rig, metres_per_unit=0.025)
+    read = read_text_calibration(tmp_path / "params", metres_per_unit=0.025, image_size=(2048, 1536))
+    assert_same_rig(read, rig)  # the comment block after '#' is not a second R/T
+
+
+def test_plain_text_calibration_errors_name_the_file_and_block(tmp_path):
+    rig = CameraRig(tuple(Camera(f"c{i}", c.K, c.distortion, c.R_CW, c.p_CW, c.image_size)
+                          for i, c in enumerate(make_rig(2))))
+    folder = tmp_path / "params"
+
+    def error(**kwargs):
+        args = {"metres_per_unit": 0.025, "image_size": (2048, 1536)} | kwargs
+        with pytest.raises(ValueError) as caught:
+            read_text_calibration(folder, **args)
+        return str(caught.value)
+
+    assert error().endswith("params: not a folder (expected c<i>.dat and rot_trans_c<i>.dat files)")
+    write_text_calibration(folder, rig, 0.025)
+    assert error(metres_per_unit=-1.0) == "metres_per_unit: expected a length in metres > 0, got -1.0"
+    assert error(metres_per_unit=25.0).startswith(f"{folder}: unit: with unit='25 m' the cameras are a median")
+    assert "focal lengths" in error(image_size=(20, 15)) and "c0.dat: intrinsic" in error(image_size=(20, 15))
+    (folder / "rot_trans_c1.dat").unlink()
+    assert error() == f"{folder / 'rot_trans_c1.dat'}: file not found (the pose of the camera of c1.dat)"
+    write_text_calibration(folder, rig, 0.025)
+    text = (folder / "c1.dat").read_text()
+    (folder / "c1.dat").write_text(text.replace("distortion:", "distortions:"))
+    assert error() == (f"{folder / 'c1.dat'}: distortion: missing (expected a line 'distortion:' and 1 rows "
+                       "of 5 numbers; has ['distortions', 'intrinsic'])")
+    lines = text.splitlines()
+    (folder / "c1.dat").write_text("\n".join(lines[:2] + lines[3:]))
+    assert error() == (f"{folder / 'c1.dat'}: intrinsic (line 1): expected 3 rows of 3 numbers, "
+                       "got rows of [3, 3] numbers")
+    (folder / "c1.dat").write_text(text.replace("0.0", "zero", 1))
+    assert error() == f"{folder / 'c1.dat'}: line 2: expected numbers or a label such as 'R:', got " + repr(
+        text.splitlines()[1].replace("0.0", "zero", 1).strip())
+    (folder / "c1.dat").write_text("1 2 3\n" + text)
+    assert error() == f"{folder / 'c1.dat'}: line 1: numbers before any label such as 'intrinsic:'"
+    (folder / "c1.dat").write_text(text)
+    pose = (folder / "rot_trans_c0.dat").read_text()
+    (folder / "rot_trans_c0.dat").write_text(pose.replace("R:\n", "R:\n2 0 0\n0 2 0\n0 0 2\nX:\n", 1))
+    assert error() == f"{folder / 'rot_trans_c0.dat'}: R: the 3x3 matrix is not a rotation"
+    (folder / "rot_trans_c0.dat").write_text(pose.replace("T:\n", "T:\nnan\n", 1).replace("\n\n", "\n"))
+    assert "rot_trans_c0.dat: T (line 5): expected 3 rows of 1 numbers" in error()
