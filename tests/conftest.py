@@ -25,6 +25,19 @@ def both_model():
     return load_model("both")
 
 
+@pytest.fixture(scope="session")
+def opensim():
+    """The ``opensim`` package (the ``opensim`` extra); skipped without it, except where
+    DRAKEHAND_REQUIRE_OPENSIM=1 (CI installs it: there these tests must run)."""
+    import os
+
+    if os.environ.get("DRAKEHAND_REQUIRE_OPENSIM") == "1":
+        import opensim
+
+        return opensim
+    return pytest.importorskip("opensim", reason="the opensim extra is not installed")
+
+
 @pytest.fixture
 def shared_data():
     """The public recordings in ../shared/data (skipped with the reason when absent)."""

@@ -1,4 +1,4 @@
-"""Render the model's parameter table into arm_hand_{right,left,both}.sdf (drakehand/model/data/).
+"""Render the model's parameter table into arm_hand_{right,left,both}.sdf and .osim (drakehand/model/data/).
 
 Usage: python tools/generate_model.py [--check]
   --check  exit 1 (and write nothing) if the committed files differ from the table.
@@ -10,16 +10,16 @@ import argparse
 import sys
 
 from drakehand.model.data_files import data_dir, parameter_table_path
+from drakehand.model.opensim_model import to_osim
 from drakehand.model.table import ModelTable
 
 
 def rendered_models() -> dict[str, str]:
     right = ModelTable.from_toml(parameter_table_path())
-    return {
-        "arm_hand_right.sdf": right.to_sdformat(),
-        "arm_hand_left.sdf": right.mirrored().to_sdformat(),
-        "arm_hand_both.sdf": right.bilateral_table().to_sdformat(),
-    }
+    tables = {"right": right, "left": right.mirrored(), "both": right.bilateral_table()}
+    rendered = {f"arm_hand_{variant}.sdf": table.to_sdformat() for variant, table in tables.items()}
+    rendered.update({f"arm_hand_{variant}.osim": to_osim(table) for variant, table in tables.items()})
+    return rendered
 
 
 def main() -> int:

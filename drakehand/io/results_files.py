@@ -2,8 +2,11 @@
 
 - joint angles as CSV (time, then one column per coordinate: degrees, translations in m; then, where
   the method estimates them, each coordinate's standard deviation ``<coordinate>_sd`` in the same
-  units) and as OpenSim ``.mot`` (inDegrees=yes, the angles only);
+  units) and as OpenSim ``.mot`` (inDegrees=yes, the angles only, with the coupled joints' angles
+  that OpenSim's model has as coordinates of their own);
 - model markers as OpenSim ``.trc`` (mm);
+- the participant's scaled model, as OpenSim ``.osim`` and SDFormat ``.sdf``, with the fitted marker
+  offsets: OpenSim loads the model, the ``.trc`` markers and the ``.mot`` motion together;
 - scales, offsets, solver report and per-frame diagnostics as JSON;
 - and a reader for the JSON, so a saved reconstruction can be loaded back.
 """
@@ -19,6 +22,7 @@ import pandas as pd
 
 from drakehand.io.atomic_files import atomic_write_text
 from drakehand.model import ArmHandModel
+from drakehand.model.opensim_model import to_osim
 from drakehand.result import Reconstruction, RecordingFit, SolverReport
 
 
@@ -40,8 +44,11 @@ def write_angles_csv(model: ArmHandModel, fit: RecordingFit, path: str | Path) -
 
 
 def write_mot(model: ArmHandModel, fit: RecordingFit, path: str | Path) -> Path:
-    """OpenSim motion file; failed frames are written as NaN (OpenSim reads them as missing)."""
+    """OpenSim motion file; failed frames are written as NaN (OpenSim reads them as missing). The
+    coupled joints' angles follow the coordinates (deg), named as the ``.osim`` model's coordinates."""
     table = angles_table(model, fit, with_sd=False).drop(columns=["frame_ok"])
+    for coupled in model.table.coupled_joints:
+        table[coupled.name] = coupled.coefficient * table[coupled.coordinate] + coupled.offset
     header = (f"{Path(path).stem}\nversion=1\nnRows={len(table)}\nnColumns={table.shape[1]}\n"
               "inDegrees=yes\nendheader\n")
     body = io.StringIO()
@@ -77,8 +84,15 @@ def write_trc(model: ArmHandModel, fit: RecordingFit, scales: np.ndarray, offset
 def write_reconstruction_outputs(model: ArmHandModel, result: Reconstruction, folder: str | Path
                                  ) -> Path:
     """Every output of a reconstruction under ``folder/<method>/``: per recording angles (.csv,
-    .mot) and model markers (.trc), and reconstruction.json. Returns that folder."""
+    .mot) and model markers (.trc), the scaled model (``scaled_model.osim``, ``scaled_model.sdf``)
+    and reconstruction.json. Returns that folder."""
     folder = Path(folder) / result.method
+    name = f"{model.table.name}_{result.participant}_{result.method}"
+    atomic_write_text(folder / "scaled_model.osim", to_osim(model.table, scales=result.scales,
+                                                            marker_offsets=result.offsets, model_name=name))
+    atomic_write_text(folder / "scaled_model.sdf", model.table.to_sdformat(scales=result.scales,
+                                                                           marker_offsets=result.offsets,
+                                                                           model_name=name))
     for fit in result.recordings:
         write_angles_csv(model, fit, folder / f"{fit.name}_angles.csv")
         write_mot(model, fit, folder / f"{fit.name}.mot")

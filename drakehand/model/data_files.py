@@ -1,5 +1,5 @@
 """Where the data files shipped inside the package are: the model's parameter table, its
-SDFormat renderings and the keypoint maps, all under ``drakehand/model/data/``.
+SDFormat and OpenSim renderings and the keypoint maps, all under ``drakehand/model/data/``.
 
 This module is the one place that knows it. The files are found with ``importlib.resources``, so
 they resolve the same way in a checkout, an editable install and an installed wheel.
@@ -38,6 +38,11 @@ def sdf_path(variant: str) -> Path:
     if variant not in MODEL_VARIANTS:
         raise ValueError(f"variant: expected one of {list(MODEL_VARIANTS)}, got {variant!r}")
     return data_dir() / f"arm_hand_{variant}.sdf"
+
+
+def osim_path(variant: str) -> Path:
+    """The generated OpenSim model (``.osim``) of a model variant ("right", "left" or "both")."""
+    return sdf_path(variant).with_suffix(".osim")
 
 
 def keypoint_maps_dir() -> Path:

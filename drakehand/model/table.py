@@ -434,7 +434,7 @@ class ModelTable:
             model_name: the SDF model name (default ``<name>_<side>``).
             color: RGBA for every visual (default: a colour per scale group).
         """
-        scale_of = _scale_map(self.scale_groups, scales)
+        scale_of = scale_map(self.scale_groups, scales)
         offsets = np.zeros((len(self.markers), 3))
         if marker_offsets is not None:
             offsets = np.asarray(marker_offsets, float)
@@ -558,7 +558,8 @@ _COLORS = {
 }
 
 
-def _scale_map(groups: Sequence[str], scales) -> dict[str, float]:
+def scale_map(groups: Sequence[str], scales) -> dict[str, float]:
+    """Scale per group name from a mapping (missing groups 1) or a sequence in ``groups`` order."""
     if scales is None:
         return {g: 1.0 for g in groups}
     if isinstance(scales, Mapping):

@@ -83,14 +83,20 @@ def test_mot_is_in_degrees_and_trc_is_the_models_markers_in_mm(result, right_mod
     model = right_model
     fit = result.recordings[0]
     lines = write_mot(model, fit, tmp_path / "a.mot").read_text().splitlines()
-    assert lines[:6] == ["a", "version=1", "nRows=5", f"nColumns={model.n_coordinates + 1}", "inDegrees=yes",
-                         "endheader"]
+    coupled = model.table.coupled_joints
+    columns = model.n_coordinates + len(coupled)
+    assert lines[:6] == ["a", "version=1", "nRows=5", f"nColumns={columns + 1}", "inDegrees=yes", "endheader"]
     header = lines[6].split("\t")
+    assert header == ["time", *model.coordinate_names, *(c.name for c in coupled)]  # the .osim's coordinates
     row = np.array(lines[8].split("\t"), float)  # frame 1
     i, t = header.index("pro_sup"), header.index("thorax_tx")
     assert row[i] == pytest.approx(np.degrees(fit.coordinates[1, model.coordinate_index("pro_sup")]), abs=1e-6)
     assert row[t] == pytest.approx(fit.coordinates[1, model.coordinate_index("thorax_tx")], abs=1e-6)
-    assert lines[9].split("\t")[1:] == ["NaN"] * model.n_coordinates  # the failed frame
+    for c in coupled:  # the plant's coupled joint positions, in degrees
+        plant_q = model.plant_positions_from_coordinates(fit.coordinates[1])
+        joint = model.plant.GetJointByName(c.name)
+        assert row[header.index(c.name)] == pytest.approx(np.degrees(plant_q[joint.position_start()]), abs=1e-5)
+    assert lines[9].split("\t")[1:] == ["NaN"] * columns  # the failed frame
     table = angles_table(model, fit)
     assert list(table.columns) == ["time", *model.coordinate_names, "frame_ok"]
     trc = write_trc(model, fit, result.scales, result.offsets, tmp_path / "a.trc").read_text().splitlines()

@@ -17,10 +17,12 @@ def table():
     return ModelTable.from_toml(parameter_table_path())
 
 
-def test_committed_sdf_files_are_the_rendered_table(table):
-    assert (data_dir() / "arm_hand_right.sdf").read_text() == table.to_sdformat()
-    assert (data_dir() / "arm_hand_left.sdf").read_text() == table.mirrored().to_sdformat()
-    assert (data_dir() / "arm_hand_both.sdf").read_text() == table.bilateral_table().to_sdformat()
+def test_committed_sdf_and_osim_files_are_the_rendered_table(table):
+    from drakehand.model.opensim_model import to_osim
+
+    for variant, rendered in (("right", table), ("left", table.mirrored()), ("both", table.bilateral_table())):
+        assert (data_dir() / f"arm_hand_{variant}.sdf").read_text() == rendered.to_sdformat()
+        assert (data_dir() / f"arm_hand_{variant}.osim").read_text() == to_osim(rendered)
 
 
 def test_the_two_arm_table_is_both_one_arm_tables_on_one_thorax(table):
