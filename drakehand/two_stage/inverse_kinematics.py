@@ -9,7 +9,9 @@ one frame at a time:
   every frame), ``with_joint_limits=True``, linear equalities for the coupled joints, warm-started
   from the previous frame;
 - ``"least_squares"``: the same residuals solved by bounded Levenberg-Marquardt on all frames of a
-  chunk at once (vectorised kinematics), each chunk warm-started from the previous one.
+  chunk at once (vectorised kinematics), each chunk warm-started from the previous one;
+- ``"opensim"``: OpenSim's ``InverseKinematicsTool`` on the same model rendered as ``.osim``
+  (:mod:`drakehand.two_stage.opensim_ik`, the ``opensim`` extra).
 
 A frame fails when too few markers are observed, the solver reports failure, or the RMS marker
 error exceeds a limit; failures are marked, never filled.
@@ -27,14 +29,15 @@ from drakehand.model import ArmHandModel
 from drakehand.model.observability import required_markers
 from drakehand.two_stage import block_least_squares as bls
 
-SOLVERS = ("least_squares", "snopt", "ipopt")
+SOLVERS = ("least_squares", "snopt", "ipopt", "opensim")
 _COST_SCALE = 1e6  # Drake costs in mm^2 (m^2 * 1e6) keep SNOPT's tolerances meaningful
 
 
 @dataclass(frozen=True)
 class IKConfig:
     """Attributes:
-        solver: "least_squares" (fast default), "snopt" or "ipopt" (Drake InverseKinematics).
+        solver: "least_squares" (fast default), "snopt" or "ipopt" (Drake InverseKinematics), or
+            "opensim" (OpenSim's InverseKinematicsTool, the ``opensim`` extra).
         marker_weights: weight per marker name (default 1).
         lock_thorax_after_frames: hold the thorax pose (the model's floating base) fixed after this
             many frames (the reference study locked it to make OpenSim IK converge); None = never.
@@ -130,6 +133,12 @@ def solve_ik(model: ArmHandModel, targets_W: np.ndarray, marker_names: Sequence[
     if config.solver == "least_squares":
         q, cost, iterations, success = _solve_least_squares(
             model, targets_W, marker_names, weights, scales, offsets, config, q_start, first, held)
+    elif config.solver == "opensim":
+        from drakehand.two_stage.opensim_ik import solve_opensim
+
+        q, cost, iterations, success = solve_opensim(
+            model, targets_W, marker_names, weights, scales, offsets, q_start=q_start, held=held,
+            lock_after=config.lock_thorax_after_frames, first=first, tolerance=config.tolerance)
     else:
         q, cost, iterations, success = _solve_drake(
             model, targets_W, marker_names, weights, scales, offsets, config, q_start, first, held)
