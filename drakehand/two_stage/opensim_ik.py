@@ -53,35 +53,38 @@ def solve_opensim(model: ArmHandModel, targets: np.ndarray, marker_names: Sequen
     where OpenSim gave nothing), cost (F,) = sum w |p - t|^2 (m^2), iterations (F,) zeros, success (F,)."""
     opensim = import_opensim()
     F = targets.shape[0]
-    used = [m for m, w in enumerate(weights) if w > 0 and np.isfinite(targets[:, m]).all(axis=-1).any()]
+    observed = np.isfinite(targets).all(axis=-1) & (weights > 0)
+    used = np.flatnonzero(observed.any(axis=0))
+    used_names = [marker_names[m] for m in used]
+    # OpenSim's marker goal is not defined on a frame without markers: such frames are left out
+    frames = np.flatnonzero(observed.any(axis=1))
+    split = F if lock_after is None else first + lock_after
+    runs = [("free", frames[frames < split]), ("thorax_locked", frames[frames >= split])]
     q = np.full((F, model.n_coordinates), np.nan)
+    thorax = np.r_[model.base_translation_index, model.base_rotation_index]
     with tempfile.TemporaryDirectory(prefix="drakehand-opensim-") as scratch:
         folder = Path(work_dir) if work_dir is not None else Path(scratch)
         folder.mkdir(parents=True, exist_ok=True)
-        trc = _write_trc(folder / "targets.trc", [marker_names[m] for m in used], targets[:, used])
-        split = F if lock_after is None else min(F, first + lock_after)
-        runs = [("free", 0, split, q_start, held)]
-        if split < F:
-            runs.append(("thorax_locked", split, F, None, held.copy()))
-        thorax = np.r_[model.base_translation_index, model.base_rotation_index]
         with _opensim_output_to(folder / "opensim.log", opensim):
-            for label, start, end, guess, hold in runs:
-                if guess is None:  # the locked run: from the last free frame, thorax held there
-                    solved = np.flatnonzero(np.isfinite(q[:start]).all(axis=1))
+            for label, run in runs:
+                if not run.size:
+                    continue
+                guess, hold = q_start, held.copy()
+                if label == "thorax_locked":  # from the last free frame, the thorax held there
+                    solved = np.flatnonzero(np.isfinite(q).all(axis=1))
                     guess = q[solved[-1]] if solved.size else q_start
                     hold[thorax] = True
-                names = [model.coordinate_names[i] for i in np.flatnonzero(hold)]
                 osim = folder / f"model_{label}.osim"
                 osim.write_text(to_osim(model.table, scales=scales, marker_offsets=offsets,
                                         default_values=dict(zip(model.coordinate_names, map(float, guess))),
-                                        locked=names))
-                motion = _run_tool(opensim, folder, label, osim, trc, [marker_names[m] for m in used],
-                                   weights[used], start, end, tolerance)
-                q[start:end] = _read_motion(model, motion, end - start)
+                                        locked=[model.coordinate_names[i] for i in np.flatnonzero(hold)]))
+                trc = _write_trc(folder / f"targets_{label}.trc", used_names, targets[run][:, used], run)
+                motion = _run_tool(opensim, folder, label, osim, trc, used_names, weights[used],
+                                   run[0], run[-1], tolerance)
+                q[run] = _read_motion(model, motion, len(run))
     success = np.isfinite(q).all(axis=1)
     positions = model.marker_kinematics(np.nan_to_num(q), scales, offsets, markers=list(marker_names),
                                         with_jacobians=False).positions
-    observed = np.isfinite(targets).all(axis=-1)
     squared = np.where(observed, np.sum((positions - np.nan_to_num(targets)) ** 2, axis=-1), 0.0)
     cost = np.where(success, (squared * weights).sum(axis=1), np.nan)
     return q, cost, np.zeros(F, int), success
@@ -114,13 +117,13 @@ def opensim_accuracy(tolerance: float) -> float:
 
 
 def _run_tool(opensim, folder: Path, label: str, osim: Path, trc: Path, names: Sequence[str],
-              weights: np.ndarray, start: int, end: int, tolerance: float) -> Path:
+              weights: np.ndarray, first: int, last: int, tolerance: float) -> Path:
     tool = opensim.InverseKinematicsTool()
     tool.setName(label)
     tool.set_model_file(str(osim))
     tool.setMarkerDataFileName(str(trc))
-    tool.setStartTime(start * _DT)
-    tool.setEndTime((end - 1) * _DT)
+    tool.setStartTime(first * _DT)
+    tool.setEndTime(last * _DT)
     tool.setResultsDir(str(folder))
     tool.setOutputMotionFileName(str(folder / f"{label}.mot"))
     tool.set_report_errors(True)
@@ -134,12 +137,13 @@ def _run_tool(opensim, folder: Path, label: str, osim: Path, trc: Path, names: S
         tasks.cloneAndAppend(task)
     tool.printToXML(str(folder / f"{label}_setup.xml"))  # the same run, for OpenSim's own tools
     if not tool.run():
-        raise RuntimeError(f"OpenSim's InverseKinematicsTool failed on frames {start}-{end - 1}")
+        raise RuntimeError(f"OpenSim's InverseKinematicsTool failed on frames {first}-{last}")
     return folder / f"{label}.mot"
 
 
-def _write_trc(path: Path, names: Sequence[str], points_m: np.ndarray) -> Path:
-    """(F, M, 3) m as an OpenSim .trc in mm at 1/_DT Hz, NaN where missing."""
+def _write_trc(path: Path, names: Sequence[str], points_m: np.ndarray, frames: np.ndarray) -> Path:
+    """(F, M, 3) m of the recording's ``frames`` (F,) as an OpenSim .trc in mm, frame f at time
+    f * _DT, NaN where missing."""
     F, M = points_m.shape[:2]
     rate = 1.0 / _DT
     lines = [f"PathFileType\t4\t(X/Y/Z)\t{path.name}",
@@ -147,9 +151,9 @@ def _write_trc(path: Path, names: Sequence[str], points_m: np.ndarray) -> Path:
              f"{rate:g}\t{rate:g}\t{F}\t{M}\tmm\t{rate:g}\t1\t{F}",
              "Frame#\tTime\t" + "\t\t\t".join(names) + "\t\t",
              "\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(M)), ""]
-    for f in range(F):
-        values = "\t".join("NaN" if not math.isfinite(v) else repr(float(v)) for v in 1e3 * points_m[f].ravel())
-        lines.append(f"{f + 1}\t{f * _DT:.6f}\t{values}")
+    for k, f in enumerate(frames):
+        values = "\t".join("NaN" if not math.isfinite(v) else repr(float(v)) for v in 1e3 * points_m[k].ravel())
+        lines.append(f"{k + 1}\t{f * _DT:.6f}\t{values}")
     path.write_text("\n".join(lines) + "\n")
     return path
 
