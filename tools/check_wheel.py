@@ -22,7 +22,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "drakehand"
-DATA_SUFFIXES = (".toml", ".sdf")
+DATA_SUFFIXES = (".toml", ".sdf", ".osim")
 
 
 def expected_files() -> set[str]:
