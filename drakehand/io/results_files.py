@@ -16,6 +16,7 @@ from __future__ import annotations
 import io
 import json
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -66,18 +67,25 @@ def write_trc(model: ArmHandModel, fit: RecordingFit, scales: np.ndarray, offset
     if valid.any():
         positions[valid] = model.marker_kinematics(q[valid], scales, offsets, markers=names,
                                                    with_jacobians=False).positions
-    rate = 1.0 / np.median(np.diff(fit.times)) if len(fit.times) > 1 else 1.0
+    return write_points_trc(names, fit.times, positions, path)
+
+
+def write_points_trc(names: Sequence[str], times: np.ndarray, points_m: np.ndarray, path: str | Path, *,
+                     decimals: int = 4) -> Path:
+    """An OpenSim marker file (mm) of (F, M, 3) points in metres at (F,) times (s), NaN where missing."""
+    F = len(times)
+    rate = 1.0 / np.median(np.diff(times)) if F > 1 else 1.0
     lines = [
         f"PathFileType\t4\t(X/Y/Z)\t{Path(path).name}",
         "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames",
-        f"{rate:.6g}\t{rate:.6g}\t{len(q)}\t{len(names)}\tmm\t{rate:.6g}\t1\t{len(q)}",
+        f"{rate:.6g}\t{rate:.6g}\t{F}\t{len(names)}\tmm\t{rate:.6g}\t1\t{F}",
         "Frame#\tTime\t" + "\t\t\t".join(names) + "\t\t",
         "\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(len(names))),
         "",
     ]
-    for f in range(len(q)):
-        values = "\t".join("NaN" if not np.isfinite(v) else f"{v:.4f}" for v in 1e3 * positions[f].ravel())
-        lines.append(f"{f + 1}\t{fit.times[f]:.6f}\t{values}")
+    for f in range(F):
+        values = "\t".join("NaN" if not np.isfinite(v) else f"{v:.{decimals}f}" for v in 1e3 * points_m[f].ravel())
+        lines.append(f"{f + 1}\t{times[f]:.6f}\t{values}")
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
 

@@ -21,7 +21,6 @@ a user can rerun the exact same IK in OpenSim.
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import sys
 import tempfile
@@ -30,6 +29,7 @@ from typing import Sequence
 
 import numpy as np
 
+from drakehand.io.results_files import write_points_trc
 from drakehand.model import ArmHandModel
 from drakehand.model.opensim_model import to_osim
 
@@ -78,7 +78,8 @@ def solve_opensim(model: ArmHandModel, targets: np.ndarray, marker_names: Sequen
                 osim.write_text(to_osim(model.table, scales=scales, marker_offsets=offsets,
                                         default_values=dict(zip(model.coordinate_names, map(float, guess))),
                                         locked=[model.coordinate_names[i] for i in np.flatnonzero(hold)]))
-                trc = _write_trc(folder / f"targets_{label}.trc", used_names, targets[run][:, used], run)
+                trc = write_points_trc(used_names, run * _DT, targets[run][:, used], folder / f"targets_{label}.trc",
+                                       decimals=6)
                 motion = _run_tool(opensim, folder, label, osim, trc, used_names, weights[used],
                                    run[0], run[-1], tolerance)
                 q[run] = _read_motion(model, motion, len(run))
@@ -139,23 +140,6 @@ def _run_tool(opensim, folder: Path, label: str, osim: Path, trc: Path, names: S
     if not tool.run():
         raise RuntimeError(f"OpenSim's InverseKinematicsTool failed on frames {first}-{last}")
     return folder / f"{label}.mot"
-
-
-def _write_trc(path: Path, names: Sequence[str], points_m: np.ndarray, frames: np.ndarray) -> Path:
-    """(F, M, 3) m of the recording's ``frames`` (F,) as an OpenSim .trc in mm, frame f at time
-    f * _DT, NaN where missing."""
-    F, M = points_m.shape[:2]
-    rate = 1.0 / _DT
-    lines = [f"PathFileType\t4\t(X/Y/Z)\t{path.name}",
-             "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames",
-             f"{rate:g}\t{rate:g}\t{F}\t{M}\tmm\t{rate:g}\t1\t{F}",
-             "Frame#\tTime\t" + "\t\t\t".join(names) + "\t\t",
-             "\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(M)), ""]
-    for k, f in enumerate(frames):
-        values = "\t".join("NaN" if not math.isfinite(v) else repr(float(v)) for v in 1e3 * points_m[k].ravel())
-        lines.append(f"{k + 1}\t{f * _DT:.6f}\t{values}")
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 def _read_motion(model: ArmHandModel, path: Path, frames: int) -> np.ndarray:
