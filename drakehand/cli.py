@@ -173,7 +173,7 @@ def _detect(args: argparse.Namespace) -> int:
             raise ValueError(f"--cameras {args.cameras}: expected {len(args.videos)} distinct names, one per video")
     path = detect_videos(args.videos, args.out, camera_names=cameras, offsets=offsets, environment=args.detector_env,
                          solution=args.solution, max_hands=args.max_hands, mirrored=args.mirrored,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, jobs=args.jobs)
     print(f"keypoints: {path} (--keypoint-map mediapipe_holistic75)")
     if args.calibration is not None:
         from drakehand.io.calibration import read_calibration
@@ -439,6 +439,7 @@ def build_parser() -> argparse.ArgumentParser:
     detect.add_argument("--calibration", help="also say how well the views agree through this calibration "
                                               "(median reprojection per camera after triangulation)")
     detect.add_argument("--unit", choices=("m", "mm"), help="of the calibration's translations")
+    detect.add_argument("--jobs", type=int, help="cameras detected at once (default one per core)")
     detect.add_argument("--setup", action="store_true", help="create the detector's environment now")
     detect.add_argument("--no-progress", action="store_true", help="no progress bar")
     detect.set_defaults(run=_detect)

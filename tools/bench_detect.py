@@ -1,8 +1,10 @@
 """Benchmark of the video detector: MediaPipe Holistic and Hands (drakehand.detect) on the shared
-real videos, one camera after the other, each in its own detector process.
+real videos, one camera after the other, each in its own detector process; then all cameras of a
+recording through ``detect_videos`` with one detector process per core at once.
 
 Prints per camera: frames, seconds (process start and model load included), frames/s, and in how
-many frames the body and each hand were found; writes JSON.
+many frames the body and each hand were found; per recording, the time of all its cameras one after
+the other and at once; writes JSON.
 Usage: python tools/bench_detect.py [--shared ../shared/data] [--json out/bench/detect.json]
 """
 
@@ -18,7 +20,7 @@ import time
 from pathlib import Path
 
 from drakehand.detect.environment import detector_python
-from drakehand.detect.videos import detect_video
+from drakehand.detect.videos import detect_video, detect_videos
 
 BALANCING = "pose2sim_demo/S00_P00_SingleParticipant/S00_P00_T01_BalancingTrial/videos"
 HANDS = [f"handpose3d_2cam/media/cam{i}_test.mp4" for i in range(2)]
@@ -33,9 +35,15 @@ def main() -> int:
     parser.add_argument("--json", default="out/bench/detect.json")
     args = parser.parse_args()
     python = detector_python()
-    rows = []
+    rows, together = [], []
     with tempfile.TemporaryDirectory() as folder:
         for label, solution, videos in RUNS:
+            paths = [Path(args.shared) / relative for relative in videos]
+            if all(p.exists() for p in paths):
+                start = time.perf_counter()
+                detect_videos(paths, Path(folder) / "together", solution=solution, progress=False)
+                together.append(dict(videos=label, solution=solution, cameras=len(paths), jobs=min(len(paths),
+                                     os.cpu_count() or 1), seconds=time.perf_counter() - start))
             for relative in videos:
                 video = Path(args.shared) / relative
                 if not video.exists():
@@ -57,10 +65,16 @@ def main() -> int:
     for r in rows:
         print(f"{r['videos']:40} {r['solution']:8} {r['camera']:10} {r['frames']:>6} {r['seconds']:>6.1f} "
               f"{r['fps']:>8.1f} {r['body']:>5.2f} {r['right_hand']:>5.2f} {r['left_hand']:>5.2f}")
+    print(f"\n{'videos':40} {'solution':8} {'cameras':>7} {'one by one s':>12} {'at once s':>9} {'jobs':>4}")
+    for t in together:
+        alone = sum(r["seconds"] for r in rows if r["videos"] == t["videos"] and r["solution"] == t["solution"])
+        t["one_after_the_other_seconds"] = alone
+        print(f"{t['videos']:40} {t['solution']:8} {t['cameras']:>7} {alone:>12.1f} {t['seconds']:>9.1f} "
+              f"{t['jobs']:>4}")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(dict(benchmark="detect", cpu_count=os.cpu_count(), machine=platform.platform(),
-                                   rows=rows), indent=2))
+                                   rows=rows, together=together), indent=2))
     print(f"wrote {out}")
     return 0 if rows else 1
 
