@@ -44,9 +44,13 @@ def single_recording(model) -> dict:
     problem = EndToEndProblem(model, study.rig, recordings, EndToEndConfig())
     with threadpool_limits(limits=1):
         out = solve_lm(problem, [r.coordinates for r in init.recordings], init.scales, init.offsets)
+        # the same fit again in this process: its first one also pays for first touches of memory
+        again = solve_lm(problem, [r.coordinates for r in init.recordings], init.scales, init.offsets)
     return dict(case="1 recording x 450 frames", solver="lm", frames=450,
                 init_seconds=t_init, seconds=out.seconds, iterations=out.iterations,
                 final_cost=out.final_cost, converged=out.converged, timings=out.timings,
+                per_iteration=out.details["per_iteration"], repeat_seconds=again.seconds,
+                repeat_timings=again.timings, repeat_per_iteration=again.details["per_iteration"],
                 peak_memory_mb=peak_mb())
 
 
@@ -181,6 +185,11 @@ def main() -> int:
               f"{r['final_cost']:>10.4f} {str(r['converged']):>5} {r['peak_memory_mb']:>8.0f}")
     t = rows[0]["timings"]
     print("time in the 450-frame fit: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
+    print("\nper iteration of the 450-frame fit (0: the start; seconds, and calls)")
+    print(f"{'it':>3} {'linearize':>10} {'solve':>8} {'solves':>6} {'cost':>8} {'evals':>6}")
+    for k, it in enumerate(rows[0]["per_iteration"]):
+        print(f"{k:>3} {it['linearize']:>10.3f} {it['linear_solve']:>8.3f} {it['linear_solve_calls']:>6} "
+              f"{it['cost_evaluation']:>8.3f} {it['cost_evaluation_calls']:>6}")
     side = solvers_side_by_side(model)
     print("\nsame 50-frame program (scales and offsets free), from the two-stage start")
     print(f"{'solver':38} {'s':>8} {'its':>5} {'final cost':>12} {'x best':>8} {'status':>16}")

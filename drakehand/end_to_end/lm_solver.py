@@ -71,6 +71,9 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             continuing from an earlier one's point starts from that one's final damping,
             ``details["damping"]``).
 
+    ``details["per_iteration"]``: the profile, per iteration (the first entry: the start), of the
+    seconds spent linearising, solving for steps and evaluating the cost, and how many times each ran.
+
     Returns:
         the outcome; ``q`` are the coordinates of every frame (for B-splines: the curve).
     """
@@ -115,11 +118,17 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         y = np.clip(np.r_[scales0, np.ravel(offsets0)], y_lo, y_hi)
 
     timings = {"linearize": 0.0, "linear_solve": 0.0, "cost_evaluation": 0.0}
+    # per iteration (0: the start) the seconds of each phase and how often it ran; an iteration's
+    # linearisation is the one at its accepted point, for the next step
+    profile = [{**dict.fromkeys(timings, 0.0), **{f"{k}_calls": 0 for k in timings}}]
 
     def timed(key, fun, *args):
         t0 = time.perf_counter()
         out = fun(*args)
-        timings[key] += time.perf_counter() - t0
+        seconds = time.perf_counter() - t0
+        timings[key] += seconds
+        profile[-1][key] += seconds
+        profile[-1][f"{key}_calls"] += 1
         return out
 
     cost = timed("cost_evaluation", _objective, problem, V, y, G, terms)
@@ -130,6 +139,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     iterations = 0
     lin = timed("linearize", _linearize, problem, V, y, G, terms)
     for iterations in range(1, config.max_iterations + 1):
+        profile.append({**dict.fromkeys(timings, 0.0), **{f"{k}_calls": 0 for k in timings}})
         free_v = [_free(v, g, lo, hi) for v, g, lo, hi in zip(V, lin.g_vars, v_lo, v_hi)]
         free_y = y_free_base & _free(y, lin.g_y, y_lo, y_hi)
         gradient_norm = max(max(np.abs(np.where(f, g, 0)).max(initial=0) for f, g in zip(free_v, lin.g_vars)),
@@ -214,7 +224,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     q = [problem.coordinates(r, v) for r, v in enumerate(V)]
     return SolverOutcome("lm", q, y[:G].copy(), y[G:].reshape(M, 3).copy(), converged, status,
                          iterations, initial, cost, time.perf_counter() - start, message, history,
-                         timings, {"damping": damping})
+                         timings, {"damping": damping, "per_iteration": profile})
 
 
 @dataclass(frozen=True)
