@@ -28,7 +28,9 @@ from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import build_program, solve_program
 from drakehand.model import load_model
-from drakehand.two_stage import fit_two_stage
+from drakehand.two_stage import TwoStageConfig, fit_two_stage
+
+INIT = TwoStageConfig(uncertainty=False)  # the two-stage initialisation as fit_end_to_end makes it
 
 
 def peak_mb() -> float:
@@ -39,7 +41,7 @@ def single_recording(model) -> dict:
     study = syn.make_study(model, n_participants=1, tasks=("grasp_ball",), seed=11)
     recordings = {r.name: r.keypoints for r in study.recordings}
     start = time.perf_counter()
-    init = fit_two_stage(model, study.rig, recordings)
+    init = fit_two_stage(model, study.rig, recordings, INIT)
     t_init = time.perf_counter() - start
     problem = EndToEndProblem(model, study.rig, recordings, EndToEndConfig())
     with threadpool_limits(limits=1):
@@ -61,7 +63,7 @@ def session(model, n_recordings: int) -> tuple[dict, dict]:
     recs = study.recordings[:n_recordings]
     recordings = {r.name: r.keypoints for r in recs}
     start = time.perf_counter()
-    init = fit_two_stage(model, study.rig, recordings)
+    init = fit_two_stage(model, study.rig, recordings, INIT)
     t_init = time.perf_counter() - start
     start = time.perf_counter()
     result = fit_end_to_end(model, study.rig, recordings, initial=init)

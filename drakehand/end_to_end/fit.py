@@ -55,7 +55,8 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
         config: options (solver, loss, priors, ...).
         initial: a reconstruction to start from (required when config.initialization == "given");
             by default the two-stage method provides it.
-        two_stage_config: options of the two-stage initialisation.
+        two_stage_config: options of the two-stage initialisation (default ``TwoStageConfig``
+            without its standard deviations).
         health: the checks a recording passes before it is called converged (``drakehand.health``).
 
     Returns:
@@ -79,7 +80,8 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
         if initial is None:
             if config.initialization == "given":
                 raise ValueError("initialization 'given' needs an initial reconstruction")
-            initial = fit_two_stage(model, rig, recordings, two_stage_config or TwoStageConfig(),
+            # (its standard deviations are not needed here: the fit computes its own)
+            initial = fit_two_stage(model, rig, recordings, two_stage_config or TwoStageConfig(uncertainty=False),
                                     participant=participant, health=health)
         init_seconds = time.perf_counter() - start
         two_arms = config.undo_side_swaps and bool(swap_groups(model, next(iter(recordings.values())).keypoint_names))

@@ -210,7 +210,7 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
                 previous[r][held[r]])
         single = bls.solve(lambda x, y, fr, b=b: residuals(x, np.r_[scales0, np.zeros(n_offsets)], fr + b)[:2]
                            + (None,), np.clip(previous[r], x_lower[b], x_upper[b])[None], x_lower[b:b + 1],
-                           x_upper[b:b + 1])
+                           x_upper[b:b + 1], options=START_OPTIONS)
         x0[b] = previous[r] = single.x[0]
     y0 = np.r_[scales0, np.zeros(n_offsets)]
     y_lower = np.r_[np.full(G, low), np.full(n_offsets, -config.offset_bound_m)]
@@ -243,6 +243,10 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
 
 
 HUBER_ROUNDS = 2  # reweightings of the Huber loss after the first least-squares fit
+# The frames' poses before the joint fit, each warm-started from the one before: starts for the
+# joint fit (which solves them again with the scales), at its tolerance; to 1e-10 they ran to 100
+# iterations at the default scales and offsets, most of the scaling's time.
+START_OPTIONS = bls.LMOptions(max_iterations=100, function_tolerance=1e-6)
 
 
 def _consistent_targets(targets_per_recording: Sequence[np.ndarray], views_per_recording, config: ScalingConfig
