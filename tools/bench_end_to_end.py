@@ -185,13 +185,17 @@ def main() -> int:
     for r in rows:
         print(f"{r['case']:36} {r['init_seconds']:>7.1f} {r['seconds']:>7.1f} {r['iterations']:>4} "
               f"{r['final_cost']:>10.4f} {str(r['converged']):>5} {r['peak_memory_mb']:>8.0f}")
-    t = rows[0]["timings"]
-    print("time in the 450-frame fit: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
-    print("\nper iteration of the 450-frame fit (0: the start; seconds, and calls)")
-    print(f"{'it':>3} {'linearize':>10} {'solve':>8} {'solves':>6} {'cost':>8} {'evals':>6}")
-    for k, it in enumerate(rows[0]["per_iteration"]):
+    first = rows[0]
+    for label, key in (("", ""), (" again (the same fit, in the same process)", "repeat_")):
+        print(f"time in the 450-frame fit{label}: {first[key + 'seconds']:.2f} s; "
+              + ", ".join(f"{k} {v:.2f} s" for k, v in first[key + "timings"].items()))
+    print("\nper iteration of the 450-frame fit, first and again (0: the start; seconds, and calls)")
+    print(f"{'it':>3} {'linearize':>10} {'solve':>8} {'solves':>6} {'cost':>8} {'evals':>6}   "
+          f"{'linearize':>10} {'solve':>8} {'cost':>8}")
+    for k, (it, re) in enumerate(zip(first["per_iteration"], first["repeat_per_iteration"])):
         print(f"{k:>3} {it['linearize']:>10.3f} {it['linear_solve']:>8.3f} {it['linear_solve_calls']:>6} "
-              f"{it['cost_evaluation']:>8.3f} {it['cost_evaluation_calls']:>6}")
+              f"{it['cost_evaluation']:>8.3f} {it['cost_evaluation_calls']:>6}   {re['linearize']:>10.3f} "
+              f"{re['linear_solve']:>8.3f} {re['cost_evaluation']:>8.3f}")
     side = solvers_side_by_side(model)
     print("\nsame 50-frame program (scales and offsets free), from the two-stage start")
     print(f"{'solver':38} {'s':>8} {'its':>5} {'final cost':>12} {'x best':>8} {'status':>16}")
