@@ -26,6 +26,20 @@ def both_model():
 
 
 @pytest.fixture(scope="session")
+def clean_grasp(right_model):
+    """A 4-s synthetic grasp without keypoint noise: (rig, participant, recording, keypoint names,
+    (F, K, 3) true marker positions in keypoint order), for per-frame IK against the truth."""
+    from drakehand import synthetic as syn
+
+    rig = syn.make_rig(seed=0)
+    participant = syn.make_participant(right_model, "P01", seed=4)
+    rec = syn.simulate_recording(right_model, rig, participant, "grasp_ball", duration=4.0,
+                                 noise=syn.KeypointNoise.none(), seed=5)
+    names = rec.keypoints.keypoint_names
+    return rig, participant, rec, names, rec.markers_W[:, right_model.marker_index(names)]
+
+
+@pytest.fixture(scope="session")
 def opensim():
     """The ``opensim`` package (the ``opensim`` extra); skipped without it, except where
     DRAKEHAND_REQUIRE_OPENSIM=1 (CI installs it: there these tests must run)."""

@@ -21,6 +21,19 @@ CAMERAS = ("cam01", "cam02", "cam03", "cam04")
 SHARED = Path(os.environ.get("DRAKEHAND_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
 
 
+def one_recording_study(folder, calibration, keypoints, *, participant, name, side="right"):
+    """``drakehand study run`` of one detected recording (whole-body map) into folder/results;
+    both methods finish it."""
+    manifest = folder / "study.toml"
+    manifest.write_text(f'[study]\nname = "videos"\ncalibration = "{calibration}"\nunit = "m"\n'
+                        f'keypoint_map = "mediapipe_holistic75"\nside = "{side}"\n'
+                        f'[[recordings]]\nparticipant = "{participant}"\nname = "{name}"\ntask = "{name}"\n'
+                        f'paradigm = "posture"\nkeypoints = "{keypoints}"\n')
+    status = run_study(manifest, folder / "results", progress=False)
+    for method in ("two_stage", "end_to_end"):
+        assert status["participants"][participant][method]["state"] == "done"
+
+
 @pytest.fixture(scope="module")
 def detected(tmp_path_factory):
     trial = SHARED / "pose2sim_demo" / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial" / "videos"
@@ -45,14 +58,7 @@ def test_the_detector_gives_mediapipes_documented_landmarks_on_the_real_videos(d
 def test_videos_to_joint_angles_and_report_through_a_study(detected, tmp_path):
     shared, out, path = detected
     calibration = shared / "pose2sim_demo" / "S00_Calibration" / "Calib_qualisys.toml"
-    manifest = tmp_path / "study.toml"
-    manifest.write_text(f'[study]\nname = "videos"\ncalibration = "{calibration}"\nunit = "m"\n'
-                        'keypoint_map = "mediapipe_holistic75"\n'
-                        '[[recordings]]\nparticipant = "S00"\nname = "balancing"\ntask = "balancing"\n'
-                        f'paradigm = "posture"\nkeypoints = "{path}"\n')
-    status = run_study(manifest, tmp_path / "results", progress=False)
-    for method in ("two_stage", "end_to_end"):
-        assert status["participants"]["S00"][method]["state"] == "done"
+    one_recording_study(tmp_path, calibration, path, participant="S00", name="balancing")
     reprojection = pd.read_csv(tmp_path / "results" / "tables" / "reprojection.csv")
     median = reprojection.set_index("method")["median_px"]
     # the views agree through the calibration about as well as MediaPipe's hands do (README: 12-17 px)
@@ -93,14 +99,7 @@ def test_hand_videos_to_joint_angles_through_the_plain_text_calibration(hands_de
         np.testing.assert_allclose(camera.K, documented["K"][i], rtol=1e-12)
         np.testing.assert_allclose(camera.R_CW, documented["R"][i], atol=1e-12)
         np.testing.assert_allclose(camera.p_CW, documented["t"][i] * 0.042, atol=1e-12)
-    manifest = tmp_path / "study.toml"
-    manifest.write_text(f'[study]\nname = "hand"\ncalibration = "{calibration}"\nunit = "m"\n'
-                        'keypoint_map = "mediapipe_holistic75"\nside = "right"\n'
-                        '[[recordings]]\nparticipant = "H0"\nname = "mouse"\ntask = "mouse"\n'
-                        f'paradigm = "posture"\nkeypoints = "{path}"\n')
-    status = run_study(manifest, tmp_path / "results", progress=False)
-    for method in ("two_stage", "end_to_end"):
-        assert status["participants"]["H0"][method]["state"] == "done"
+    one_recording_study(tmp_path, calibration, path, participant="H0", name="mouse", side="right")
     median = pd.read_csv(tmp_path / "results" / "tables" / "reprojection.csv").set_index("method")["median_px"]
     assert median["end_to_end"] < 5 and median["two_stage"] < 5, median
     assert "figures/difference_map.png" in (tmp_path / "results" / "report.html").read_text()

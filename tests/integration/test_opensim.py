@@ -8,20 +8,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from drakehand import synthetic as syn
 from drakehand.io.results_files import write_reconstruction_outputs
 from drakehand.two_stage import TwoStageConfig, fit_two_stage
 from drakehand.two_stage.inverse_kinematics import IKConfig, solve_ik
 
 
 @pytest.fixture(scope="module")
-def recording(right_model):
-    rig = syn.make_rig(seed=0)
-    participant = syn.make_participant(right_model, "P01", seed=4)
-    rec = syn.simulate_recording(right_model, rig, participant, "grasp_ball", duration=4.0,
-                                 noise=syn.KeypointNoise.none(), seed=5)
-    names = rec.keypoints.keypoint_names
-    return rig, participant, rec, names, rec.markers_W[:, right_model.marker_index(names)]
+def recording(clean_grasp):
+    return clean_grasp
 
 
 def read_mot(path):

@@ -3,18 +3,12 @@
 import numpy as np
 import pytest
 
-from drakehand import synthetic as syn
 from drakehand.two_stage.inverse_kinematics import IKConfig, solve_ik
 
 
 @pytest.fixture(scope="module")
-def clean(right_model):
-    rig = syn.make_rig(seed=0)
-    participant = syn.make_participant(right_model, "P01", seed=4)
-    rec = syn.simulate_recording(right_model, rig, participant, "grasp_ball", duration=4.0,
-                                 noise=syn.KeypointNoise.none(), seed=5)
-    names = rec.keypoints.keypoint_names
-    return participant, rec, names, rec.markers_W[:, right_model.marker_index(names)]
+def clean(clean_grasp):
+    return clean_grasp[1:]
 
 
 def test_least_squares_recovers_the_coordinates(right_model, clean):
