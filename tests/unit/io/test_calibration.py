@@ -274,3 +274,27 @@ def test_plain_text_calibration_errors_name_the_file_and_block(tmp_path):
     assert error() == f"{folder / 'rot_trans_c0.dat'}: R: the 3x3 matrix is not a rotation"
     (folder / "rot_trans_c0.dat").write_text(pose.replace("T:\n", "T:\nnan\n", 1).replace("\n\n", "\n"))
     assert "rot_trans_c0.dat: T (line 5): expected 3 rows of 1 numbers" in error()
+
+
+def test_calibration_convert_writes_the_toml_in_metres(tmp_path, capsys):
+    from drakehand.cli import main
+
+    rig = make_rig(3)
+    write_calibration(rig, tmp_path / "mm.toml", unit="mm")
+    assert main(["calibration", "convert", str(tmp_path / "mm.toml"), "--out", str(tmp_path / "m.toml")]) == 2
+    expected = "--unit: expected m or mm for a TOML calibration (its translations)"
+    assert capsys.readouterr().err.strip().endswith(expected)
+    assert main(["calibration", "convert", str(tmp_path / "mm.toml"), "--unit", "mm", "--out",
+                 str(tmp_path / "m.toml")]) == 0
+    assert_same_rig(read_calibration(tmp_path / "m.toml", unit="m"), rig)
+    text_rig = CameraRig(tuple(Camera(f"c{i}", c.K, c.distortion, c.R_CW, c.p_CW, c.image_size)
+                               for i, c in enumerate(rig)))
+    write_text_calibration(tmp_path / "params", text_rig, metres_per_unit=0.025)
+    assert main(["calibration", "convert", str(tmp_path / "params"), "--out", str(tmp_path / "t.toml")]) == 2
+    assert "expected --metres-per-unit and --image-size WxH" in capsys.readouterr().err
+    assert main(["calibration", "convert", str(tmp_path / "params"), "--metres-per-unit", "0.025",
+                 "--image-size", "2048x1536", "--out", str(tmp_path / "t.toml")]) == 0
+    assert_same_rig(read_calibration(tmp_path / "t.toml", unit="m"), text_rig)
+    assert main(["calibration", "convert", str(tmp_path / "params"), "--metres-per-unit", "0.025",
+                 "--image-size", "2048 by 1536", "--out", str(tmp_path / "t.toml")]) == 2
+    assert "--image-size 2048 by 1536: expected WIDTHxHEIGHT in pixels (720x720)" in capsys.readouterr().err
