@@ -47,9 +47,10 @@ def opensim():
 
     if os.environ.get("DRAKEHAND_REQUIRE_OPENSIM") == "1":
         import opensim
-
-        return opensim
-    return pytest.importorskip("opensim", reason="the opensim extra is not installed")
+    else:
+        opensim = pytest.importorskip("opensim", reason="the opensim extra is not installed")
+    opensim.Logger.removeFileSink()  # no opensim.log in the working folder
+    return opensim
 
 
 @pytest.fixture

@@ -93,18 +93,22 @@ def solve_opensim(model: ArmHandModel, targets: np.ndarray, marker_names: Sequen
 
 @contextlib.contextmanager
 def _opensim_output_to(log: Path, opensim):
-    """OpenSim's messages (its log, one line per frame, and the model summary it prints on the C++
-    standard output) go to ``log`` for the duration; the log level and the output are restored."""
+    """OpenSim's messages go to ``log`` for the duration: its log (one line per frame; OpenSim
+    would otherwise write ``opensim.log`` into the working folder) and the model summary it prints
+    on the C++ standard output. The log level and the standard output are restored; OpenSim's file
+    log stays off afterwards (``opensim.Logger.addFileSink`` turns it on again)."""
     level = opensim.Logger.getLevelString()
     sys.stdout.flush()
     saved = os.dup(1)
     try:
-        with open(log, "ab") as sink:
+        opensim.Logger.addFileSink(str(log))
+        with open(log.with_name(log.stem + "_stdout.log"), "ab") as sink:
             os.dup2(sink.fileno(), 1)
             opensim.Logger.setLevelString("warn")
             yield
     finally:
         opensim.Logger.setLevelString(level)
+        opensim.Logger.removeFileSink()
         os.dup2(saved, 1)
         os.close(saved)
 
