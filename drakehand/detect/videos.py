@@ -54,7 +54,7 @@ def detect_videos(videos: Sequence[str | Path], out: str | Path, *, camera_names
     a body, at most ``max_hands``, each put on the person's side from its handedness; ``mirrored``:
     the videos are mirror images) on each camera's video; writes ``<out>/keypoints.npz`` (the package's
     .npz, keypoints named as in the ``mediapipe_holistic75`` map: read it with that keypoint map)
-    and each camera's whole output as ``<out>/<camera>.holistic.npz``. Returns the keypoints path.
+    and each camera's whole output as ``<out>/<camera>.<solution>.npz``. Returns the keypoints path.
 
     Confidence: a pose landmark's visibility score; a hand landmark's is its hand's handedness
     score with Hands, ``DEFAULT_CONFIDENCE`` with Holistic (which scores neither hand landmarks nor
@@ -79,12 +79,12 @@ def detect_videos(videos: Sequence[str | Path], out: str | Path, *, camera_names
             raise ValueError(f"{video}: no such video file")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    python = detector_python(environment)
     if solution not in SOLUTIONS:
         raise ValueError(f"solution: expected one of {list(SOLUTIONS)}, got {solution!r}")
     jobs = min(len(videos), os.cpu_count() or 1) if jobs is None else jobs
     if jobs < 1:
         raise ValueError(f"jobs: expected >= 1, got {jobs}")
+    python = detector_python(environment)
 
     def one(k: int) -> CameraDetections:
         return detect_video(python, videos[k], names[k], out / f"{names[k]}.{solution}.npz", progress,

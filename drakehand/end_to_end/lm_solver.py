@@ -120,7 +120,10 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     timings = {"linearize": 0.0, "linear_solve": 0.0, "cost_evaluation": 0.0}
     # per iteration (0: the start) the seconds of each phase and how often it ran; an iteration's
     # linearisation is the one at its accepted point, for the next step
-    profile = [{**dict.fromkeys(timings, 0.0), **{f"{k}_calls": 0 for k in timings}}]
+    def profile_entry() -> dict:
+        return {**dict.fromkeys(timings, 0.0), **{f"{k}_calls": 0 for k in timings}}
+
+    profile = [profile_entry()]
 
     def timed(key, fun, *args):
         t0 = time.perf_counter()
@@ -139,7 +142,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     iterations = 0
     lin = timed("linearize", _linearize, problem, V, y, G, terms)
     for iterations in range(1, config.max_iterations + 1):
-        profile.append({**dict.fromkeys(timings, 0.0), **{f"{k}_calls": 0 for k in timings}})
+        profile.append(profile_entry())
         free_v = [_free(v, g, lo, hi) for v, g, lo, hi in zip(V, lin.g_vars, v_lo, v_hi)]
         free_y = y_free_base & _free(y, lin.g_y, y_lo, y_hi)
         gradient_norm = max(max(np.abs(np.where(f, g, 0)).max(initial=0) for f, g in zip(free_v, lin.g_vars)),

@@ -118,7 +118,7 @@ def _read_camera(t: TableReader, key: str, to_metres: float) -> tuple[Camera, li
         R, _ = cv2.Rodrigues(rotation.astype(float))
     elif rotation.shape == (3, 3) and all(_is_number(v) for v in rotation.ravel()):
         R = rotation.astype(float)
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        if not _is_rotation(R):
             raise ValueError(f"{t.where}.rotation: the 3x3 matrix is not a rotation")
     else:
         raise ValueError(f"{t.where}.rotation: expected a Rodrigues vector (3 numbers) or a 3x3 "
@@ -157,6 +157,10 @@ def _check_intrinsics(K: np.ndarray, width: float, height: float, where: str) ->
     if not (-0.5 * width <= cx <= 1.5 * width and -0.5 * height <= cy <= 1.5 * height):
         raise ValueError(f"{where}: principal point ({cx:.6g}, {cy:.6g}) px lies far outside the "
                          f"{width:g}x{height:g} image")
+
+
+def _is_rotation(R: np.ndarray) -> bool:
+    return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0)
 
 
 def _matrix(t: TableReader, key: str, shape) -> np.ndarray:
@@ -239,7 +243,7 @@ def read_text_calibration(folder: str | Path, *, metres_per_unit: float, image_s
         _check_intrinsics(K, width, height, f"{intrinsics}: intrinsic")
         blocks = _text_blocks(extrinsics)
         R = _text_block(blocks, extrinsics, "R", (3, 3))
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        if not _is_rotation(R):
             raise ValueError(f"{extrinsics}: R: the 3x3 matrix is not a rotation")
         T = _text_block(blocks, extrinsics, "T", (3, 1))[:, 0]
         cameras.append(Camera(name=f"c{i}", K=K, distortion=distortion, R_CW=R, p_CW=T * metres_per_unit,

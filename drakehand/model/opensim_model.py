@@ -31,7 +31,7 @@ from typing import Mapping, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from drakehand.model.table import ModelTable, SegmentSpec, scale_map
+from drakehand.model.table import INTERMEDIATE_LINK_INERTIA, ModelTable, SegmentSpec, scale_map, segment_inertia
 
 OPENSIM_DOCUMENT_VERSION = "40600"  # the file format of OpenSim 4.6
 _GRAVITY = (0.0, 0.0, -9.80665)
@@ -136,8 +136,7 @@ def _body(segment: SegmentSpec, s: float) -> ET.Element:
                   radii=s * np.asarray(radii))
     for k, (center, radius) in enumerate(segment.spheres):
         _geometry(components, f"sphere_{k}", s * np.asarray(center), np.zeros(3), "Sphere", radius=s * radius)
-    mass = segment.mass * s**3
-    inertia = 0.4 * mass * (0.02 * s) ** 2  # as in the SDFormat file: a small sphere, not anthropometry
+    mass, inertia = segment_inertia(segment, s)  # as in the SDFormat file
     _text(body, "mass", mass)
     _text(body, "mass_center", (0.0, 0.0, 0.0))
     _text(body, "inertia", (inertia, inertia, inertia, 0.0, 0.0, 0.0))
@@ -173,9 +172,10 @@ def _independent_runs(table: ModelTable, segment: SegmentSpec) -> list[tuple[str
 
 def _massless_body(name: str) -> ET.Element:
     body = ET.Element("Body", name=name)
-    _text(body, "mass", 1e-6)  # as the SDFormat file's intermediate links
+    mass, inertia = INTERMEDIATE_LINK_INERTIA  # as the SDFormat file's intermediate links
+    _text(body, "mass", mass)
     _text(body, "mass_center", (0.0, 0.0, 0.0))
-    _text(body, "inertia", (1e-12, 1e-12, 1e-12, 0.0, 0.0, 0.0))
+    _text(body, "inertia", (inertia, inertia, inertia, 0.0, 0.0, 0.0))
     return body
 
 

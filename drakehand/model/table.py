@@ -558,6 +558,17 @@ _COLORS = {
 }
 
 
+# (mass kg, principal moment kg m^2) of the massless links between a segment's joints
+INTERMEDIATE_LINK_INERTIA = (1e-6, 1e-12)
+
+
+def segment_inertia(segment: SegmentSpec, s: float) -> tuple[float, float]:
+    """The mass (kg: the table's, scaled by s^3) and principal moment of inertia (kg m^2) every
+    rendering gives a segment at scale ``s``: a small sphere's, a placeholder, not anthropometry."""
+    mass = segment.mass * s**3
+    return mass, 0.4 * mass * (0.02 * s) ** 2
+
+
 def scale_map(groups: Sequence[str], scales) -> dict[str, float]:
     """Scale per group name from a mapping (missing groups 1) or a sequence in ``groups`` order."""
     if scales is None:
@@ -589,8 +600,7 @@ def _segment_sdf(table: ModelTable, segment: SegmentSpec, scale_of, group_of, rg
             relative_to, pose = link_names[k - 1], "0 0 0 0 0 0"
         out.append(f'    <link name="{link}">')
         out.append(f'      <pose relative_to="{relative_to}">{pose}</pose>')
-        mass = segment.mass * s**3 if is_segment else 1e-6
-        inertia = 0.4 * mass * (0.02 * s) ** 2 if is_segment else 1e-12
+        mass, inertia = segment_inertia(segment, s) if is_segment else INTERMEDIATE_LINK_INERTIA
         out.append(
             f"      <inertial><mass>{_fmt([mass])}</mass><inertia><ixx>{_fmt([inertia])}</ixx>"
             f"<iyy>{_fmt([inertia])}</iyy><izz>{_fmt([inertia])}</izz>"

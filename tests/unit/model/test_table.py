@@ -7,7 +7,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from drakehand.model.data_files import data_dir, parameter_table_path
+from drakehand.model.data_files import osim_path, parameter_table_path, sdf_path
 from drakehand.model.table import ModelTable
 from tests.conftest import PROJECT_ROOT
 
@@ -21,8 +21,8 @@ def test_committed_sdf_and_osim_files_are_the_rendered_table(table):
     from drakehand.model.opensim_model import to_osim
 
     for variant, rendered in (("right", table), ("left", table.mirrored()), ("both", table.bilateral_table())):
-        assert (data_dir() / f"arm_hand_{variant}.sdf").read_text() == rendered.to_sdformat()
-        assert (data_dir() / f"arm_hand_{variant}.osim").read_text() == to_osim(rendered)
+        assert sdf_path(variant).read_text() == rendered.to_sdformat()
+        assert osim_path(variant).read_text() == to_osim(rendered)
 
 
 def test_the_two_arm_table_is_both_one_arm_tables_on_one_thorax(table):
@@ -115,7 +115,7 @@ def test_floating_base_and_digit_groups_are_checked(tmp_path):
 def test_sdf_values_match_the_table(table, side):
     """Read the .sdf as XML, independently of the renderer, and compare every joint and marker."""
     t = {"right": table, "left": table.mirrored(), "both": table.bilateral_table()}[side]
-    root = ET.parse(data_dir() / f"arm_hand_{side}.sdf").getroot()
+    root = ET.parse(sdf_path(side)).getroot()
     joints = {j.get("name"): j for j in root.iter("joint")}
     expected_joints = [c.name for c in t.coordinates if c.axis is not None] + [
         c.name for c in t.coupled_joints]
