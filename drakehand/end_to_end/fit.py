@@ -26,7 +26,7 @@ from drakehand.health import (
 )
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
-from drakehand.model.chirality import hand_chirality
+from drakehand.model.chirality import chirality_markers, hand_chirality
 from drakehand.model.observability import held_coordinates, held_scales, observed_markers
 from drakehand.result import Reconstruction, SolverReport, status_summary
 from drakehand.side_assignment import assign_sides, swap_groups
@@ -160,11 +160,15 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
             fit, uncertain = with_standard_deviations(model, fit, uncertainty.coordinate_sd[r], health)
             if uncertain:
                 messages.append(uncertain_coordinates_message(rec.name, uncertain, health))
-        points = triangulate(rig, rec.keypoints, (two_stage_config or TwoStageConfig()).triangulation).points
+        # (triangulated: the keypoints' own hand, whatever the fit made of it; each keypoint
+        # triangulates alone, so only those the check reads)
+        wanted = {n for side in model.sides for n in chirality_markers(model, side)}
+        names = [n for n in rec.keypoints.keypoint_names if n in wanted]
+        points = np.zeros((rec.keypoints.n_frames, 0, 3)) if not names else triangulate(
+            rig, rec.keypoints.select(keypoints=names), (two_stage_config or TwoStageConfig()).triangulation).points
         fits.append(with_warnings(fit, plausibility_warnings(
             model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,
-            chirality=[hand_chirality(model, points, rec.keypoints.keypoint_names, side)
-                       for side in model.sides], config=health)))
+            chirality=[hand_chirality(model, points, names, side) for side in model.sides], config=health)))
     report = SolverReport(solver=config.solver, status=f"{outcome.status}; {status_summary(fits)}",
                           iterations=outcome.iterations, final_cost=outcome.final_cost,
                           seconds=time.perf_counter() - start, converged=outcome.converged,

@@ -223,6 +223,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         if step_size < 1e-12:
             status, message, converged = "CONVERGENCE", "parameter tolerance reached", True
             break
+        lin = shifted = None  # (freed before the next is made: the largest arrays of the fit)
         lin = timed("linearize", _linearize, problem, V, y, G, terms)
     q = [problem.coordinates(r, v) for r, v in enumerate(V)]
     return SolverOutcome("lm", q, y[:G].copy(), y[G:].reshape(M, 3).copy(), converged, status,
@@ -617,16 +618,19 @@ def _solve_step(lin: _Linearization, free_v, free_y, damping, blocks):
 class _Chain:
     """One coordinate block's (transformed) trajectory in one recording, factored: T = L L^T
     (block lower bi-diagonal L_i, C_i), Y1 = L^{-1} H_vy on the shared parameters it couples to
-    (``ys``, indices into the active ones), Yb = L^{-1} b_v."""
+    (``ys``, indices into the active ones), Yb = L^{-1} b_v. Without the decoupling (one chain per
+    recording) Y1 is not kept (it is as large as H_vy): the solve forward-substitutes H_vy w instead."""
 
     L: list
     C: list
-    Y1: np.ndarray  # (npad * len(cols), len(ys))
+    Y1: np.ndarray | None  # (npad * len(cols), len(ys)), or None when not kept (see H_vy)
     Yb: np.ndarray  # (N, b, 1)
     cols: np.ndarray
     ys: np.ndarray
     n: int
     npad: int
+    H_vy: np.ndarray | None = None  # without Y1: the recording's H_vy (n, n_q, m) and the chain's free
+    free: np.ndarray | None = None  # variables (n, len(cols)), to forward-substitute H_vy w instead
 
 
 class _StepSystem:
@@ -641,6 +645,7 @@ class _StepSystem:
         if not all(lin.per_frame):  # (B-spline variables couple across frames: one block)
             blocks = [(np.arange(n_q), np.zeros(0, int), np.arange(self.m))]
         self.decoupled = any(len(seen) for _, seen, _ in blocks)
+        keep = self.decoupled  # (preconditioned conjugate gradients use Y1; without them it is not kept)
         self.diagonal_y = np.diag(lin.H_yy) + damping * np.clip(np.diag(lin.H_yy), 1e-6, 1e32)
         self.active = active = np.flatnonzero(lin.coupled_y & free_y)
         self.others = np.flatnonzero(free_y & ~lin.coupled_y)
@@ -687,10 +692,23 @@ class _StepSystem:
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
                 S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
                 self.b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
-                chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad))
+                if keep:
+                    chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad))
+                else:
+                    chains.append(_Chain(L, C, None, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad,
+                                         Hvy, free[:, cols]))
+                del B, Y, Y1
             self.factors.append(chains)
         self.S = cho_factor(S) if len(active) else None
         self.b = self.pack(b_v, -lin.g_y[active])
+
+    def shared_forward(self, c: _Chain) -> np.ndarray:
+        """Y1 = L^{-1} H_vy (npad * len(cols), len(ys)) of a chain that did not keep it."""
+        if c.Y1 is not None:
+            return c.Y1
+        B = np.zeros((c.npad, len(c.cols), len(c.ys)))
+        B[:c.n] = _take2(c.H_vy, c.cols, self.active[c.ys]) * c.free[:, :, None]
+        return _block_forward(c.L, c.C, B.reshape(len(c.L), -1, len(c.ys))).reshape(B.shape[0] * B.shape[1], -1)
 
     @staticmethod
     def transform(v: np.ndarray, transforms, transpose: bool = False) -> np.ndarray:
@@ -729,7 +747,14 @@ class _StepSystem:
         for chains, fw, g in zip(self.factors, forward, self.lin.g_vars):
             out = np.zeros(g.shape)
             for c, Yr in zip(chains, fw):
-                Z = Yr - (c.Y1 @ w[c.ys]).reshape(Yr.shape)
+                if c.Y1 is not None:
+                    Z = Yr - (c.Y1 @ w[c.ys]).reshape(Yr.shape)
+                else:  # L^{-1} (b - H_vy w), H_vy w forward-substituted now
+                    w_full = np.zeros(self.m)
+                    w_full[self.active[c.ys]] = w[c.ys]
+                    Hw = np.zeros((c.npad, len(c.cols)))
+                    Hw[:c.n] = (c.H_vy @ w_full)[:, c.cols] * c.free
+                    Z = Yr - _block_forward(c.L, c.C, Hw.reshape(len(c.L), -1, 1))
                 out[:, c.cols] = _block_cholesky_backward(c.L, c.C, Z).reshape(c.npad, len(c.cols))[:c.n]
             v.append(out)
         return self.pack(v, w)

@@ -155,6 +155,7 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         # priors leave open get the variance of a tiny relative damping, huge (and flagged) not infinite
         regularised = 1e-9
         system = _StepSystem(lin, free_v, free_y, regularised, one_block)
+    lin.H_bands.clear()  # (factored: freed before the covariances are made)
     active = system.active
     S_inv = _shared_error_covariance(system, declared[np.ix_(active, active)], objective_prior[np.ix_(active, active)])
     posterior = np.zeros((m, m))
@@ -172,7 +173,7 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     shared[nan_y, :] = shared[:, nan_y] = np.nan
 
     covariances, cross = [], []
-    for chains, free, at in zip(system.factors, free_v, at_bound_v):
+    for r, (chains, free, at) in enumerate(zip(system.factors, free_v, at_bound_v)):
         c = chains[0]
         N, b = len(c.L), c.L[0].shape[0]
         Z = _selected_inverse_diagonal(c.L, c.C)  # (N, b, b) diagonal blocks of T^{-1}
@@ -181,7 +182,7 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         blocks = blocks.reshape(N * per_frame, n_q, n_q)[:c.n]
         vy = np.zeros((c.n, n_q, m))
         if len(active):
-            W = _block_cholesky_backward(c.L, c.C, c.Y1.reshape(N, b, -1))  # T^{-1} H_vy
+            W = _block_cholesky_backward(c.L, c.C, system.shared_forward(c).reshape(N, b, -1))  # T^{-1} H_vy
             W = W.reshape(N * per_frame, n_q, -1)[:c.n]
             WS = W @ S_inv
             blocks = blocks + WS @ W.transpose(0, 2, 1)
@@ -194,6 +195,8 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         vy[:, :, nan_y] = np.nan
         covariances.append(blocks)
         cross.append(vy)
+        chains.clear()  # (this recording's factors and H_vy freed: memory stays that of one fit)
+        lin.H_vy[r] = None
     posterior[nan_y, :] = posterior[:, nan_y] = np.nan
     return EndToEndUncertainty(covariances, shared, cross, float(sigma2), int(dof), time.perf_counter() - start, G,
                                posterior, regularised)
@@ -272,13 +275,24 @@ def strong_correlations(uncertainty: EndToEndUncertainty, coordinate_names, scal
         var = np.einsum("fii->fi", blocks)
         with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)  # held coordinates: 0 / 0 in every frame
-            r2 = np.nanmedian(np.where(var > 0, part.sum(axis=2) / var, np.nan), axis=0)  # (n_q,)
-            share = np.nanmedian(np.where((var > 0)[..., None], part, np.nan), axis=0)  # (n_q, k)
+            r2 = nanmedian_first_axis(np.where(var > 0, part.sum(axis=2) / var, np.nan))  # (n_q,)
+            share = nanmedian_first_axis(np.where((var > 0)[..., None], part, np.nan))  # (n_q, k)
         for i in np.flatnonzero(np.nan_to_num(r2) >= threshold**2):
             top = np.argsort(-share[i])[:3]
             found.append((np.sqrt(r2[i]), f"{coordinate_names[i]} vs " + ", ".join(shared_names[j] for j in top)
                           + f": R^2 {r2[i]:.2f}"))
     return [text for _, text in sorted(found, key=lambda t: -t[0])]
+
+
+def nanmedian_first_axis(a: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(a, axis=0)`` (NaN where a column has no number, without its warning) by one
+    sort: NumPy's takes a masked-array path for axes shorter than 600 that is 30x slower on
+    (frames, coordinates, parameters) arrays."""
+    s = np.sort(a, axis=0)  # NaN last
+    n = np.count_nonzero(~np.isnan(a), axis=0)
+    low = np.take_along_axis(s, np.maximum((n - 1) // 2, 0)[None], axis=0)[0]
+    high = np.take_along_axis(s, np.maximum(n // 2, 0)[None], axis=0)[0]
+    return np.where(n > 0, (low + high) / 2, np.nan)
 
 
 def prior_dominated_directions(uncertainty: EndToEndUncertainty, problem: EndToEndProblem, *,

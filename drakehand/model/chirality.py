@@ -44,6 +44,11 @@ class Chirality:
     expected: str = "right"
 
 
+def chirality_markers(model: ArmHandModel, side: str) -> tuple[str, ...]:
+    """The names of the markers :func:`hand_chirality` reads for the hand on ``side``."""
+    return tuple(m for m in (model.find_marker(side, n) for n in PALM + FINGER_POINTS) if m is not None)
+
+
 def hand_chirality(model: ArmHandModel, points: np.ndarray, marker_names: Sequence[str],
                    side: str | None = None) -> Chirality:
     """The hand (F, M, 3) marker positions (m, NaN = missing) of the model's ``side`` show (default:

@@ -60,6 +60,23 @@ def test_noisy_keypoints_with_outliers_stay_accurate(right_model, scene):
     assert np.nanmedian(error_mm) < 2.5
 
 
+def test_each_keypoint_triangulates_alone(right_model, scene):
+    """A subset of the keypoints triangulates to exactly the points of the whole set (thresholds
+    are per keypoint), with noise and outliers that make the robust passes exclude views."""
+    rig, _, _ = scene
+    participant = syn.make_participant(right_model, "P01", seed=1)
+    noise = syn.KeypointNoise(hand_swap_probability=0.05, finger_swap_probability=0.05)
+    keypoints = syn.simulate_recording(right_model, rig, participant, "asl_a", duration=2.0, noise=noise,
+                                       seed=3).keypoints
+    full = triangulate(rig, keypoints)
+    names = list(keypoints.keypoint_names[::3])
+    part = triangulate(rig, keypoints.select(keypoints=names))
+    index = [keypoints.keypoint_names.index(n) for n in names]
+    assert (~full.cameras_used[:, :, index] & keypoints.observed()[:, :, index]).any()  # views excluded
+    np.testing.assert_array_equal(part.points, full.points[:, index])
+    np.testing.assert_array_equal(part.cameras_used, full.cameras_used[:, :, index])
+
+
 def test_minimum_cameras_and_confidence_threshold(scene):
     rig, rec, truth = scene
     data = rec.keypoints.data.copy()
