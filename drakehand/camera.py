@@ -76,7 +76,8 @@ class Camera:
 
     def points_in_camera(self, p_W: np.ndarray) -> np.ndarray:
         """(..., 3) world points -> (..., 3) camera-frame points (m)."""
-        return np.asarray(p_W, float) @ self.R_CW.T + self.p_CW
+        p_W = np.asarray(p_W, float)
+        return (p_W.reshape(-1, 3) @ self.R_CW.T).reshape(p_W.shape) + self.p_CW
 
     def project(self, p_W: np.ndarray) -> np.ndarray:
         """(..., 3) world points (m) -> (..., 2) pixels, equal to ``cv2.projectPoints``.
@@ -101,7 +102,8 @@ class Camera:
         return p_W
 
     def _project(self, p_W: np.ndarray, jacobian: bool):
-        p_C = p_W @ self.R_CW.T + self.p_CW
+        # (products with the 3x3 rotation as one (N, 3) @ (3, 3) product: far faster than a batch)
+        p_C = (p_W.reshape(-1, 3) @ self.R_CW.T).reshape(p_W.shape) + self.p_CW
         inv_z = 1.0 / p_C[..., 2]
         xy = p_C[..., :2] * inv_z[..., None]
         distorted, J_d = _distort(xy, self.distortion)
@@ -118,7 +120,7 @@ class Camera:
         J_C[..., :, 1] = J_xy[..., :, 1] * inv_z[..., None]
         J_C[..., :, 2] = -(J_xy[..., :, 0] * xy[..., 0:1] + J_xy[..., :, 1] * xy[..., 1:2]) * inv_z[
             ..., None]
-        return uv, J_C @ self.R_CW
+        return uv, (J_C.reshape(-1, 3) @ self.R_CW).reshape(J_C.shape)
 
     # ------------------------------------------------------------------------------------------
     def undistort(self, uv: np.ndarray, *, tolerance: float = 1e-12, max_iterations: int = 30

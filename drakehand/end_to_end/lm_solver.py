@@ -359,22 +359,24 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
         Kg, ng = dq_g.shape[1], dq_g.shape[3]
         T = AtA[:, keys] @ dq_g
         flat_dq, flat_T = dq_g.reshape(F, 3 * Kg, ng), T.reshape(F, 3 * Kg, ng)
-        block = flat_dq.transpose(0, 2, 1) @ flat_T
+        dq_t = flat_dq.transpose(0, 2, 1)
         if cols is None:
             rows = slice(None)
-            H_f += block
+            H_f += dq_t @ flat_T
         else:
             rows = cols
-            H_f[:, cols[:, None], cols] += block
-        g_f[:, rows] += (flat_dq.transpose(0, 2, 1) @ b[:, keys].reshape(F, 3 * Kg, 1))[..., 0]
+            H_f[:, cols[:, None], cols] += dq_t @ flat_T
+        g_f[:, rows] += (dq_t @ b[:, keys].reshape(F, 3 * Kg, 1))[..., 0]
         Hqy[:, rows, :G] += flat_T.transpose(0, 2, 1) @ ds[:, keys].reshape(F, 3 * Kg, G)
         TR = T.transpose(0, 1, 3, 2) @ R[:, keys]  # (F, Kg, ng, 3): dq^T AtA R per keypoint
-        offset_columns = (G + 3 * marker[keys][:, None] + np.arange(3)).ravel()  # distinct markers
-        TR = TR.transpose(0, 2, 1, 3).reshape(F, ng, 3 * Kg)
-        if cols is None:
-            Hqy[:, :, offset_columns] += TR
+        TR = TR.transpose(0, 2, 1, 3)  # (F, ng, Kg, 3)
+        markers = marker[keys]  # distinct across the groups: each offset column is written once
+        first = G + 3 * markers[0]
+        if cols is None and np.array_equal(markers, np.arange(markers[0], markers[0] + Kg)):
+            Hqy[:, :, first:first + 3 * Kg].reshape(F, ng, Kg, 3)[...] = TR  # (a view: one copy)
         else:
-            Hqy[:, cols[:, None], offset_columns] += TR
+            offset_columns = (G + 3 * markers[:, None] + np.arange(3)).ravel()
+            Hqy[:, rows if cols is None else cols[:, None], offset_columns] = TR.reshape(F, ng, 3 * Kg)
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
     Ts = AtA @ ds  # (F, K, 3, G)
@@ -536,10 +538,12 @@ def _grouped_blocks(Hb: list, free: np.ndarray, damping: float):
     fr[:n] = free
     free2 = fr.reshape(N, b)
     fixed = ~free2
-    D = np.where(fixed[:, :, None] | fixed[:, None, :], 0.0, D)
+    # held variables' rows and columns zeroed (only those: usually few), a unit diagonal
+    D[fixed] = 0.0
+    D.transpose(0, 2, 1)[fixed] = 0.0
     D[:, np.arange(b), np.arange(b)] += fixed
-    E = np.where(fixed[:, :, None], 0.0, E)
-    E[1:] = np.where(fixed[:-1][:, None, :], 0.0, E[1:])
+    E[fixed] = 0.0
+    E[1:].transpose(0, 2, 1)[fixed[:-1]] = 0.0
     return D, E, npad
 
 
