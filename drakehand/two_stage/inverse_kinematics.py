@@ -116,33 +116,63 @@ def solve_ik(model: ArmHandModel, targets_W: np.ndarray, marker_names: Sequence[
     A frame fails with fewer than ``config.min_markers`` observed markers, or 80 % of the markers
     observed at all when that is fewer (``required_markers``).
     """
-    targets_W = np.asarray(targets_W, float)
+    return solve_ik_together(model, [targets_W], marker_names, scales, offsets, config, q_starts=[q_start],
+                             held=[held])[0]
+
+
+def solve_ik_together(model: ArmHandModel, targets_W: Sequence[np.ndarray], marker_names: Sequence[str],
+                      scales: np.ndarray, offsets: np.ndarray, config: IKConfig = IKConfig(), *,
+                      q_starts: Sequence[np.ndarray | None], held: Sequence[np.ndarray | None]) -> list[IKSolution]:
+    """:func:`solve_ik` of several recordings of one participant (the same scales, offsets and
+    markers): per recording its (F_r, M, 3) targets, starting pose (or None) and held coordinates
+    (or None). The results are those of one recording at a time; "least_squares" solves the
+    recordings' chunks together, each LM iteration's kinematics in one batch (its seconds are
+    shared among the recordings by frames)."""
     marker_names = tuple(marker_names)
-    if targets_W.ndim != 3 or targets_W.shape[1:] != (len(marker_names), 3):
-        raise ValueError(f"targets_W: expected shape (n_frames, {len(marker_names)}, 3), got "
-                         f"{targets_W.shape}")
     weights = marker_weight_vector(model, marker_names, config.marker_weights)
-    observed = np.isfinite(targets_W).all(axis=-1) & (weights > 0)
-    min_markers = required_markers(int(observed.any(axis=0).sum()), config.min_markers)
-    first = int(np.argmax(observed.sum(axis=1) >= min_markers)) if np.any(
-        observed.sum(axis=1) >= min_markers) else 0
-    if q_start is None:
-        q_start = initial_pose(model, targets_W[first], marker_names, scales, offsets, weights)
-    held = np.zeros(model.n_coordinates, bool) if held is None else np.asarray(held, bool)
+    frames = [_ik_frames(model, np.asarray(t, float), marker_names, weights, config) for t in targets_W]
+    starts = list(q_starts)
+    missing = [r for r, q in enumerate(starts) if q is None]
+    for r, q in zip(missing, initial_poses(model, [frames[r][0][frames[r][3]] for r in missing], marker_names,
+                                           scales, offsets, weights)):
+        starts[r] = q
+    held = [np.zeros(model.n_coordinates, bool) if h is None else np.asarray(h, bool) for h in held]
     start = time.perf_counter()
     if config.solver == "least_squares":
-        q, cost, iterations, success = _solve_least_squares(
-            model, targets_W, marker_names, weights, scales, offsets, config, q_start, first, held)
+        solved = _solve_least_squares(model, [f[0] for f in frames], marker_names, weights, scales, offsets, config,
+                                      starts, [f[3] for f in frames], held)
     elif config.solver == "opensim":
         from drakehand.two_stage.opensim_ik import solve_opensim
 
-        q, cost, iterations, success = solve_opensim(
-            model, targets_W, marker_names, weights, scales, offsets, q_start=q_start, held=held,
-            lock_after=config.lock_thorax_after_frames, first=first, tolerance=config.tolerance)
+        solved = [solve_opensim(model, t, marker_names, weights, scales, offsets, q_start=q, held=h,
+                                lock_after=config.lock_thorax_after_frames, first=first, tolerance=config.tolerance)
+                  for (t, _, _, first), q, h in zip(frames, starts, held)]
     else:
-        q, cost, iterations, success = _solve_drake(
-            model, targets_W, marker_names, weights, scales, offsets, config, q_start, first, held)
+        solved = [_solve_drake(model, t, marker_names, weights, scales, offsets, config, q, first, h)
+                  for (t, _, _, first), q, h in zip(frames, starts, held)]
     seconds = time.perf_counter() - start
+    total = max(sum(len(f[0]) for f in frames), 1)
+    return [_solution(model, t, observed, min_markers, marker_names, scales, offsets, config, *out,
+                      seconds * len(t) / total)
+            for (t, observed, min_markers, _), out in zip(frames, solved)]
+
+
+def _ik_frames(model: ArmHandModel, targets_W: np.ndarray, marker_names: tuple, weights: np.ndarray,
+               config: IKConfig) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """The checked targets, (F, M) observed markers, the markers a frame needs and the first frame
+    that has them."""
+    if targets_W.ndim != 3 or targets_W.shape[1:] != (len(marker_names), 3):
+        raise ValueError(f"targets_W: expected shape (n_frames, {len(marker_names)}, 3), got "
+                         f"{targets_W.shape}")
+    observed = np.isfinite(targets_W).all(axis=-1) & (weights > 0)
+    min_markers = required_markers(int(observed.any(axis=0).sum()), config.min_markers)
+    enough = observed.sum(axis=1) >= min_markers
+    return targets_W, observed, min_markers, int(np.argmax(enough)) if enough.any() else 0
+
+
+def _solution(model, targets_W, observed, min_markers, marker_names, scales, offsets, config, q, cost, iterations,
+              success, seconds) -> IKSolution:
+    """The IKSolution of solved frames: the marker errors, and failures marked (NaN)."""
     positions = model.marker_kinematics(np.nan_to_num(q), scales, offsets, markers=marker_names,
                                         with_jacobians=False).positions
     squared = np.where(observed, np.sum((positions - np.nan_to_num(targets_W)) ** 2, axis=-1), 0.0)
@@ -175,31 +205,52 @@ def initial_pose(model: ArmHandModel, targets_W: np.ndarray, marker_names: Seque
     ``neutral``: (n_coordinates,) True for coordinates kept at their neutral value (0, or the nearest
     limit), e.g. those the targets do not determine.
     """
-    targets_W = np.asarray(targets_W, float)
-    observed = np.isfinite(targets_W).all(axis=1)
-    if observed.sum() < 3:
-        return model.neutral_coordinates()
+    return initial_poses(model, [targets_W], marker_names, scales, offsets, weights, neutral=[neutral])[0]
+
+
+def initial_poses(model: ArmHandModel, targets_W: Sequence[np.ndarray], marker_names: Sequence[str],
+                  scales: np.ndarray, offsets: np.ndarray, weights: np.ndarray | None = None, *,
+                  neutral: Sequence[np.ndarray | None] | None = None) -> list[np.ndarray]:
+    """:func:`initial_pose` of several frames' (M, 3) targets (e.g. one per recording), each with its
+    ``neutral`` mask (or None); every start of every frame refined in one batch (the starts are
+    independent: the same poses as one frame at a time)."""
     weights = np.ones(len(marker_names)) if weights is None else weights
-    starts = []
-    for posture in _START_POSTURES_DEG:
-        q = model.neutral_coordinates()
-        for side in model.sides:  # one-arm names: the same posture on every arm
-            for name, value in posture.items():
-                q[model.coordinate_index(model.coordinate_name(side, name))] = np.radians(value)
-        q = np.clip(q, model.lower_limits, model.upper_limits)
-        model_points = model.marker_kinematics(q, scales, offsets, markers=marker_names,
-                                               with_jacobians=False).positions[0]
-        R, t = _kabsch(model_points[observed], targets_W[observed])
-        q[_base_index(model)] = np.r_[t, _rpy_from_matrix(R)]
-        starts.append(np.clip(q, model.lower_limits, model.upper_limits))
-    lower, upper = model.lower_limits.copy(), model.upper_limits.copy()
-    if neutral is not None:
-        lower[neutral] = upper[neutral] = model.neutral_coordinates()[neutral]
-    starts = np.clip(np.array(starts), lower, upper)
-    targets = np.broadcast_to(targets_W, (len(starts),) + targets_W.shape)
-    residuals = _marker_residuals(model, targets, marker_names, weights, scales, offsets)
-    result = bls.solve(residuals, starts, lower, upper, options=bls.LMOptions(max_iterations=200))
-    return result.x[int(np.argmin(result.cost))]
+    neutral = [None] * len(targets_W) if neutral is None else list(neutral)
+    out = [model.neutral_coordinates() for _ in targets_W]
+    starts, lower, upper, targets, owner = [], [], [], [], []
+    for i, (target, keep) in enumerate(zip(targets_W, neutral)):
+        target = np.asarray(target, float)
+        observed = np.isfinite(target).all(axis=1)
+        if observed.sum() < 3:
+            continue
+        lo, hi = model.lower_limits.copy(), model.upper_limits.copy()
+        if keep is not None:
+            lo[keep] = hi[keep] = model.neutral_coordinates()[keep]
+        for posture in _START_POSTURES_DEG:
+            q = model.neutral_coordinates()
+            for side in model.sides:  # one-arm names: the same posture on every arm
+                for name, value in posture.items():
+                    q[model.coordinate_index(model.coordinate_name(side, name))] = np.radians(value)
+            q = np.clip(q, model.lower_limits, model.upper_limits)
+            model_points = model.marker_kinematics(q, scales, offsets, markers=marker_names,
+                                                   with_jacobians=False).positions[0]
+            R, t = _kabsch(model_points[observed], target[observed])
+            q[_base_index(model)] = np.r_[t, _rpy_from_matrix(R)]
+            starts.append(np.clip(np.clip(q, model.lower_limits, model.upper_limits), lo, hi))
+            lower.append(lo)
+            upper.append(hi)
+            targets.append(target)
+            owner.append(i)
+    if not starts:
+        return out
+    residuals = _marker_residuals(model, np.array(targets), marker_names, weights, scales, offsets)
+    result = bls.solve(residuals, np.array(starts), np.array(lower), np.array(upper),
+                       options=bls.LMOptions(max_iterations=200))
+    owner = np.array(owner)
+    for i in np.unique(owner):
+        rows = np.flatnonzero(owner == i)
+        out[i] = result.x[rows[int(np.argmin(result.cost[rows]))]]
+    return out
 
 
 def _base_index(model: ArmHandModel) -> np.ndarray:
@@ -264,31 +315,49 @@ def _locked(chunk: np.ndarray, first: int, lock: int | None) -> bool:
     return lock is not None and (chunk[0] < first or chunk[0] - first >= lock)
 
 
-def _solve_least_squares(model, targets, marker_names, weights, scales, offsets, config, q_start,
-                         first, held):
-    F = targets.shape[0]
-    q = np.full((F, model.n_coordinates), np.nan)
-    cost = np.full(F, np.nan)
-    iterations = np.zeros(F, int)
-    success = np.zeros(F, bool)
+def _solve_least_squares(model, targets, marker_names, weights, scales, offsets, config, q_starts, firsts,
+                         held) -> list:
+    """Per recording (its (F_r, M, 3) targets, start, first frame and held coordinates) the
+    (q, cost, iterations, success) of its chunks (``_chunks``), each warm-started from the one
+    before; the recordings' k-th chunks are solved together in one batch (rows independent)."""
     options = bls.LMOptions(max_iterations=config.max_iterations,
                             function_tolerance=config.tolerance, step_tolerance=config.tolerance)
     thorax = _base_index(model)
-    guess, locked = q_start, None  # locked: thorax coordinates once the lock starts
-    for chunk, restart in _chunks(F, first, config.lock_thorax_after_frames, config.chunk_frames):
-        guess = q[first] if restart else guess
-        lower = np.tile(model.lower_limits, (len(chunk), 1))
-        upper = np.tile(model.upper_limits, (len(chunk), 1))
-        lower[:, held] = upper[:, held] = q_start[held]
-        if _locked(chunk, first, config.lock_thorax_after_frames):
-            locked = guess[thorax].copy() if locked is None else locked
-            lower[:, thorax] = upper[:, thorax] = locked
-        residuals = _marker_residuals(model, targets[chunk], marker_names, weights, scales, offsets)
-        result = bls.solve(residuals, np.tile(guess, (len(chunk), 1)), lower, upper, options=options)
-        q[chunk], cost[chunk] = result.x, result.cost
-        iterations[chunk], success[chunk] = result.iterations, True
-        guess = result.x[-1]
-    return q, 2.0 * cost, iterations, success
+    lock = config.lock_thorax_after_frames
+    plans = [_chunks(t.shape[0], first, lock, config.chunk_frames) for t, first in zip(targets, firsts)]
+    out = [(np.full((t.shape[0], model.n_coordinates), np.nan), np.full(t.shape[0], np.nan),
+            np.zeros(t.shape[0], int), np.zeros(t.shape[0], bool)) for t in targets]
+    guess = list(q_starts)
+    locked = [None] * len(targets)  # per recording: the thorax coordinates once its lock starts
+    for k in range(max(map(len, plans), default=0)):
+        rows = [r for r, plan in enumerate(plans) if k < len(plan)]
+        x0, lower, upper = [], [], []
+        for r in rows:
+            chunk, restart = plans[r][k]
+            guess[r] = out[r][0][firsts[r]] if restart else guess[r]
+            lo = np.tile(model.lower_limits, (len(chunk), 1))
+            hi = np.tile(model.upper_limits, (len(chunk), 1))
+            lo[:, held[r]] = hi[:, held[r]] = q_starts[r][held[r]]
+            if _locked(chunk, firsts[r], lock):
+                locked[r] = guess[r][thorax].copy() if locked[r] is None else locked[r]
+                lo[:, thorax] = hi[:, thorax] = locked[r]
+            x0.append(np.tile(guess[r], (len(chunk), 1)))
+            lower.append(lo)
+            upper.append(hi)
+        residuals = _marker_residuals(model, np.concatenate([targets[r][plans[r][k][0]] for r in rows]),
+                                      marker_names, weights, scales, offsets)
+        result = bls.solve(residuals, np.concatenate(x0), np.concatenate(lower), np.concatenate(upper),
+                           options=options)
+        at = 0
+        for r in rows:
+            chunk = plans[r][k][0]
+            q, cost, iterations, success = out[r]
+            part = slice(at, at + len(chunk))
+            q[chunk], cost[chunk] = result.x[part], result.cost[part]
+            iterations[chunk], success[chunk] = result.iterations[part], True
+            guess[r] = result.x[part][-1]
+            at += len(chunk)
+    return [(q, 2.0 * cost, iterations, success) for q, cost, iterations, success in out]
 
 
 # -------------------------------------------------------------------------------------------------

@@ -33,7 +33,13 @@ from drakehand.model.reprojection import mean_over_keypoints
 from drakehand.result import Reconstruction, RecordingFit, SolverReport, status_summary
 from drakehand.side_assignment import assign_sides, swap_groups
 from drakehand.two_stage.filtering import FilterConfig, filter_trajectories
-from drakehand.two_stage.inverse_kinematics import IKConfig, initial_pose, marker_weight_vector, solve_ik
+from drakehand.two_stage.inverse_kinematics import (
+    IKConfig,
+    IKSolution,
+    initial_poses,
+    marker_weight_vector,
+    solve_ik_together,
+)
 from drakehand.two_stage.scaling import ScalingConfig, fit_scales
 from drakehand.two_stage.triangulation import Triangulation, TriangulationConfig, triangulate
 from drakehand.two_stage.uncertainty import ik_coordinate_covariance, triangulation_covariance
@@ -93,34 +99,50 @@ def prepare_recording(model: ArmHandModel, rig: CameraRig, keypoints: Keypoints2
     """Screen, triangulate (undoing left-right label swaps), filter, and find what the targets
     cannot determine and where the IK starts: the part of the two-stage method each recording does
     alone (``fit_two_stage`` does it for those it is not given)."""
-    marker_names = keypoints.keypoint_names
-    keypoints, screening = keypoints.screened(rig)
+    return prepare_recordings(model, rig, {"": keypoints}, config)[""]
+
+
+def prepare_recordings(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
+                       config: TwoStageConfig = TwoStageConfig()) -> dict[str, PreparedRecording]:
+    """:func:`prepare_recording` of several recordings (name -> keypoints), their IK starts found
+    in one batch (the same as one by one)."""
+    stages = {}
     with threadpool_limits(limits=1):
-        t0 = time.perf_counter()
-        triangulation = triangulate(rig, keypoints, config.triangulation)
-        if config.undo_side_swaps and swap_groups(model, marker_names):  # two arms: undo label swaps
-            assignment = assign_sides(model, rig, keypoints, triangulation.points)
-            screening["n_side_swaps"] = assignment.swaps_per_frame
-            if assignment.swaps_per_frame.any():
-                keypoints = assignment.keypoints
-                triangulation = triangulate(rig, keypoints, config.triangulation)
-        t1 = time.perf_counter()
-        points = filter_trajectories(triangulation.points, keypoints.fps, config.filter)
-        t2 = time.perf_counter()
-        # What the triangulated markers cannot determine is held (drakehand.model.observability):
-        # coordinates no marker measures at their neutral value, those held for trading against
-        # others (the thorax against the shoulder) at a first estimate, a rigid fit of the model to
-        # the recording's best-observed frame.
-        seen = np.isfinite(points).all(axis=-1).mean(axis=0) >= 0.1
-        observed = [m for m, s in zip(marker_names, seen) if s]
-        held, neutral = held_coordinates(model, model.default_scales(), model.default_offsets(), observed,
-                                         at_neutral=True)
-        counts = np.isfinite(points).all(axis=-1).sum(axis=1)
+        for name, keypoints in recordings.items():
+            marker_names = keypoints.keypoint_names
+            keypoints, screening = keypoints.screened(rig)
+            t0 = time.perf_counter()
+            triangulation = triangulate(rig, keypoints, config.triangulation)
+            if config.undo_side_swaps and swap_groups(model, marker_names):  # two arms: undo label swaps
+                assignment = assign_sides(model, rig, keypoints, triangulation.points)
+                screening["n_side_swaps"] = assignment.swaps_per_frame
+                if assignment.swaps_per_frame.any():
+                    keypoints = assignment.keypoints
+                    triangulation = triangulate(rig, keypoints, config.triangulation)
+            t1 = time.perf_counter()
+            points = filter_trajectories(triangulation.points, keypoints.fps, config.filter)
+            t2 = time.perf_counter()
+            # What the triangulated markers cannot determine is held (drakehand.model.observability):
+            # coordinates no marker measures at their neutral value, those held for trading against
+            # others (the thorax against the shoulder) at a first estimate, a rigid fit of the model to
+            # the recording's best-observed frame.
+            seen = np.isfinite(points).all(axis=-1).mean(axis=0) >= 0.1
+            observed = [m for m, s in zip(marker_names, seen) if s]
+            held, neutral = held_coordinates(model, model.default_scales(), model.default_offsets(), observed,
+                                             at_neutral=True)
+            stages[name] = (keypoints, screening, triangulation, points, held, neutral,
+                            {"triangulation": t1 - t0, "filter": t2 - t1})
+        if not stages:
+            return {}
+        marker_names = next(iter(recordings.values())).keypoint_names
         weights = marker_weight_vector(model, marker_names, config.ik.marker_weights)
-        start = initial_pose(model, points[int(np.argmax(counts))], marker_names, model.default_scales(),
-                             model.default_offsets(), weights, neutral=neutral)
-    return PreparedRecording(keypoints, screening, triangulation, points, start, held,
-                             {"triangulation": t1 - t0, "filter": t2 - t1})
+        best = [points[int(np.argmax(np.isfinite(points).all(axis=-1).sum(axis=1)))]
+                for _, _, _, points, *_ in stages.values()]
+        starts = initial_poses(model, best, marker_names, model.default_scales(), model.default_offsets(), weights,
+                               neutral=[stage[5] for stage in stages.values()])
+    return {name: PreparedRecording(keypoints, screening, triangulation, points, start, held, seconds)
+            for (name, (keypoints, screening, triangulation, points, held, _, seconds)), start
+            in zip(stages.items(), starts)}
 
 
 @dataclass(frozen=True)
@@ -192,42 +214,61 @@ def solve_recording(model: ArmHandModel, rig: CameraRig, name: str, prepared: Pr
     """One recording's inverse kinematics per frame at the participant's scales, its coordinates'
     standard deviations (``config.uncertainty``) and health: the two-stage method's last step,
     which each recording does alone."""
+    return solve_recordings(model, rig, {name: prepared}, scaling, config, health)[name]
+
+
+def solve_recordings(model: ArmHandModel, rig: CameraRig, prepared: Mapping[str, PreparedRecording],
+                     scaling: ParticipantScaling, config: TwoStageConfig = TwoStageConfig(),
+                     health: HealthConfig = HealthConfig()) -> dict[str, SolvedRecording]:
+    """:func:`solve_recording` of several prepared recordings (by name), their inverse kinematics
+    solved together (``solve_ik_together``: the same as one by one)."""
+    if not prepared:
+        return {}
+    scales, offsets = scaling.scales, scaling.offsets
+    marker_names = next(iter(prepared.values())).keypoints.keypoint_names
+    with threadpool_limits(limits=1):
+        solutions = solve_ik_together(model, [r.targets for r in prepared.values()], marker_names, scales, offsets,
+                                      config.ik, q_starts=[r.start for r in prepared.values()],
+                                      held=[r.held for r in prepared.values()])
+        return {name: _finish_recording(model, rig, name, recording, scaling, config, health, solution)
+                for (name, recording), solution in zip(prepared.items(), solutions)}
+
+
+def _finish_recording(model: ArmHandModel, rig: CameraRig, name: str, prepared: PreparedRecording,
+                      scaling: ParticipantScaling, config: TwoStageConfig, health: HealthConfig,
+                      solution: IKSolution) -> SolvedRecording:
+    """A recording's fit from its IK solution: health, standard deviations, warnings."""
     keypoints, targets, held = prepared.keypoints, prepared.targets, prepared.held
     marker_names = keypoints.keypoint_names
     scales, offsets = scaling.scales, scaling.offsets
-    with threadpool_limits(limits=1):
-        t0 = time.perf_counter()
-        solution = solve_ik(model, targets, marker_names, scales, offsets, config.ik, q_start=prepared.start,
-                            held=held)
-        seconds = time.perf_counter() - t0
-        fit = recording_fit(
-            model, rig, name, keypoints, solution.q, scales, offsets, scaling.verdict, solved=solution.ok,
-            config=health, held=[model.coordinate_names[i] for i in np.flatnonzero(held)],
-            diagnostics={
-                **prepared.screening,
-                "marker_error_mm": solution.rms_error_mm,
-                "n_markers": solution.n_markers,
-                "iterations": solution.iterations,
-                "triangulation_error_px": mean_over_keypoints(prepared.triangulation.reprojection_error_px[None])})
-        uncertain_message = None
-        t0 = time.perf_counter()
-        if config.uncertainty:
-            marker_spread = offset_covariances(model.table, config.marker_spread_m, config.tip_across_spread_m)[
-                model.marker_index(list(marker_names))]
-            target_cov, _ = triangulation_covariance(rig, keypoints, prepared.triangulation,
-                                                     weight_by_confidence=config.triangulation.weight_by_confidence)
-            cov = ik_coordinate_covariance(model, solution.q, targets, target_cov, marker_names, scales, offsets,
-                                           marker_weight_vector(model, marker_names, config.ik.marker_weights),
-                                           held, marker_spread=marker_spread)
-            with np.errstate(invalid="ignore"):
-                fit, uncertain = with_standard_deviations(model, fit, np.sqrt(np.einsum("fii->fi", cov)), health)
-            if uncertain:
-                uncertain_message = uncertain_coordinates_message(name, uncertain, health)
-        fit = with_warnings(fit, plausibility_warnings(
-            model, fit, scales, scaling.scale_bounds, config=health,
-            chirality=[hand_chirality(model, targets, marker_names, side) for side in model.sides]))
+    fit = recording_fit(
+        model, rig, name, keypoints, solution.q, scales, offsets, scaling.verdict, solved=solution.ok,
+        config=health, held=[model.coordinate_names[i] for i in np.flatnonzero(held)],
+        diagnostics={
+            **prepared.screening,
+            "marker_error_mm": solution.rms_error_mm,
+            "n_markers": solution.n_markers,
+            "iterations": solution.iterations,
+            "triangulation_error_px": mean_over_keypoints(prepared.triangulation.reprojection_error_px[None])})
+    uncertain_message = None
+    t0 = time.perf_counter()
+    if config.uncertainty:
+        marker_spread = offset_covariances(model.table, config.marker_spread_m, config.tip_across_spread_m)[
+            model.marker_index(list(marker_names))]
+        target_cov, _ = triangulation_covariance(rig, keypoints, prepared.triangulation,
+                                                 weight_by_confidence=config.triangulation.weight_by_confidence)
+        cov = ik_coordinate_covariance(model, solution.q, targets, target_cov, marker_names, scales, offsets,
+                                       marker_weight_vector(model, marker_names, config.ik.marker_weights),
+                                       held, marker_spread=marker_spread)
+        with np.errstate(invalid="ignore"):
+            fit, uncertain = with_standard_deviations(model, fit, np.sqrt(np.einsum("fii->fi", cov)), health)
+        if uncertain:
+            uncertain_message = uncertain_coordinates_message(name, uncertain, health)
+    fit = with_warnings(fit, plausibility_warnings(
+        model, fit, scales, scaling.scale_bounds, config=health,
+        chirality=[hand_chirality(model, targets, marker_names, side) for side in model.sides]))
     return SolvedRecording(fit, int(solution.iterations.sum()), float(np.nansum(solution.cost)), uncertain_message,
-                           seconds, time.perf_counter() - t0)
+                           solution.seconds, time.perf_counter() - t0)
 
 
 def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
@@ -273,15 +314,13 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
     elsewhere = (sum(sum(prepared[n].seconds.values()) for n in recordings if n in prepared)
                  + (scaling.seconds if scaling is not None else 0.0)
                  + sum(solved[n].seconds + solved[n].uncertainty_seconds for n in recordings if n in solved))
-    for name, keypoints in recordings.items():
-        if name not in prepared:
-            prepared[name] = prepare_recording(model, rig, keypoints, config)
+    prepared.update(prepare_recordings(model, rig, {n: kp for n, kp in recordings.items() if n not in prepared},
+                                       config))
     prepared = {n: prepared[n] for n in recordings}
     if scaling is None:
         scaling = scale_participant(model, prepared, config, scales=scales, offsets=offsets)
-    for name in recordings:
-        if name not in solved:
-            solved[name] = solve_recording(model, rig, name, prepared[name], scaling, config, health)
+    solved.update(solve_recordings(model, rig, {n: prepared[n] for n in recordings if n not in solved}, scaling,
+                                   config, health))
     seconds = {"triangulation": sum(r.seconds["triangulation"] for r in prepared.values()),
                "filter": sum(r.seconds["filter"] for r in prepared.values()), "scaling": scaling.seconds,
                "ik": sum(solved[n].seconds for n in recordings),
