@@ -85,6 +85,12 @@ class _JointRecord:
     q_start: int  # first plant position index
     frame_on_parent: object  # the Drake frame (for setting Context parameters)
 
+    @property
+    def products(self) -> np.ndarray:
+        """(3, 11) [R_PF, R_PF K, R_PF K^2, R_PF axis_F, p_PF]: what a revolute joint multiplies its
+        parent's orientation by, as one product."""
+        return np.c_[self.R_PF, self.R_PF @ self.K, self.R_PF @ self.K2, self.R_PF @ self.axis_F, self.p_PF]
+
 
 class ArmHandModel:
     """The plant, its coordinates, limits, coupling, scale groups and markers.
@@ -497,22 +503,26 @@ class ArmHandModel:
         axes = np.zeros((F, J, 3))
         origins = np.empty((F, J, 3))
         lever = np.zeros((F, J, 3))
+        # every revolute joint's sin and 1 - cos at once, one row per row of the (3F, 3) orientations
+        sin = np.repeat(np.sin(qp[:, self._revolute_positions]), 3, axis=0)
+        one_minus_cos = np.repeat(1.0 - np.cos(qp[:, self._revolute_positions]), 3, axis=0)
         for j, joint in enumerate(self._joints):
             R_P, p_P = R_W[joint.parent], p_W[joint.parent]
             R_P2 = R_P.reshape(3 * F, 3)
-            R_F2 = R_P2 @ joint.R_PF if joint.has_rotation else R_P2
-            lever[:, j] = (R_P2 @ joint.p_PF).reshape(F, 3)
             scale = scales[joint.group] if joint.group >= 0 else 1.0
-            origins[:, j] = p_P + scale * lever[:, j]
-            if joint.kind == "revolute":
-                theta = qp[:, joint.q_start]
-                s = np.repeat(np.sin(theta), 3)[:, None]
-                c = np.repeat(1.0 - np.cos(theta), 3)[:, None]
-                R_W[joint.child] = (R_F2 + s * (R_F2 @ joint.K) + c * (R_F2 @ joint.K2)).reshape(
-                    F, 3, 3)
-                axes[:, j] = (R_F2 @ joint.axis_F).reshape(F, 3)
+            if joint.kind == "revolute":  # Rodrigues, R_F (I + sin K + (1 - cos) K^2), from one product
+                k = self._revolute_order[j]
+                Y = R_P2 @ self._joint_products[j]  # (3F, 11)
+                lever[:, j] = Y[:, 10].reshape(F, 3)
+                origins[:, j] = p_P + scale * lever[:, j]
+                R_W[joint.child] = (Y[:, 0:3] + sin[:, k, None] * Y[:, 3:6]
+                                    + one_minus_cos[:, k, None] * Y[:, 6:9]).reshape(F, 3, 3)
+                axes[:, j] = Y[:, 9].reshape(F, 3)
                 p_W[joint.child] = origins[:, j]
             else:  # rpy_floating
+                R_F2 = R_P2 @ joint.R_PF if joint.has_rotation else R_P2
+                lever[:, j] = (R_P2 @ joint.p_PF).reshape(F, 3)
+                origins[:, j] = p_P + scale * lever[:, j]
                 R_F = R_F2.reshape(F, 3, 3)
                 rpy = qp[:, joint.q_start:joint.q_start + 3]
                 xyz = qp[:, joint.q_start + 3:joint.q_start + 6]
@@ -590,6 +600,10 @@ class ArmHandModel:
             else:
                 revolute_coordinate.append(-1)
         self._joints = records
+        self._joint_products = [r.products if r.kind == "revolute" else None for r in records]
+        revolute = [k for k, r in enumerate(records) if r.kind == "revolute"]
+        self._revolute_positions = np.array([records[k].q_start for k in revolute], int)
+        self._revolute_order = {k: i for i, k in enumerate(revolute)}
         self._n_bodies = len(body_index)
         self._compiled_body = {plant.get_body(i).name(): k for i, k in body_index.items()}
         self._revolute_coordinate = np.array(revolute_coordinate)
