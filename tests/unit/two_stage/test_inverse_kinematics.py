@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from drakehand.two_stage.inverse_kinematics import IKConfig, solve_ik
+from drakehand.two_stage.inverse_kinematics import IKConfig, initial_pose, initial_poses, solve_ik, solve_ik_together
 
 
 @pytest.fixture(scope="module")
@@ -68,3 +68,43 @@ def test_failed_frames_are_marked_not_filled(right_model, clean):
     assert sol.ok[:10].all() and not sol.ok[10:].any()
     assert np.isnan(sol.q[10:]).all()
     assert sol.failed_fraction == pytest.approx(0.5)
+
+
+def test_recordings_solved_together_equal_one_by_one(right_model, clean):
+    """Recordings of different lengths (so their chunks run out in different rounds), starting
+    frames, held coordinates and thorax locks: the batched solve gives each the result of its own."""
+    participant, rec, names, targets = clean
+    rng = np.random.default_rng(1)
+    first = targets[:75] + rng.normal(scale=0.002, size=targets[:75].shape)
+    first[:6, 3:] = np.nan  # too few markers: the solve starts at frame 6 and goes back
+    second = targets[80:120] + rng.normal(scale=0.002, size=targets[80:120].shape)
+    held = np.zeros(right_model.n_coordinates, bool)
+    held[right_model.coordinate_index("dip2_flex")] = True
+    config = IKConfig(lock_thorax_after_frames=20, chunk_frames=16)
+    together = solve_ik_together(right_model, [first, second], names, participant.scales, participant.offsets, config,
+                                 q_starts=[rec.coordinates[6], None], held=[held, None])
+    alone = [solve_ik(right_model, first, names, participant.scales, participant.offsets, config,
+                      q_start=rec.coordinates[6], held=held),
+             solve_ik(right_model, second, names, participant.scales, participant.offsets, config)]
+    assert not together[0].ok[:6].any() and together[0].ok[6:].all() and together[1].ok.all()
+    for a, b in zip(together, alone):
+        np.testing.assert_array_equal(a.q, b.q)
+        np.testing.assert_array_equal(a.iterations, b.iterations)
+        np.testing.assert_array_equal(a.cost, b.cost)
+    thorax = np.r_[right_model.base_translation_index, right_model.base_rotation_index]
+    assert np.ptp(together[0].q[6 + 20:, thorax], axis=0).max() < 1e-12  # its thorax locked after 20 frames
+    assert np.ptp(together[0].q[6:, held]) == 0.0
+
+
+def test_starting_poses_found_together_equal_one_by_one(right_model, clean):
+    participant, rec, names, targets = clean
+    frames = [targets[0], targets[60].copy(), targets[119]]
+    frames[1][:-2] = np.nan  # two markers: the neutral pose
+    neutral = np.zeros(right_model.n_coordinates, bool)
+    neutral[right_model.coordinate_index("pro_sup")] = True
+    masks = [None, None, neutral]
+    together = initial_poses(right_model, frames, names, participant.scales, participant.offsets, neutral=masks)
+    for pose, frame, mask in zip(together, frames, masks):
+        np.testing.assert_array_equal(pose, initial_pose(right_model, frame, names, participant.scales,
+                                                         participant.offsets, neutral=mask))
+    np.testing.assert_array_equal(together[1], right_model.neutral_coordinates())
