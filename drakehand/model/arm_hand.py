@@ -355,6 +355,7 @@ class ArmHandModel:
         markers: Sequence[str] | None = None,
         with_jacobians: bool = True,
         jacobian_groups: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+        parameter_jacobians: bool = True,
     ) -> MarkerKinematics:
         """Marker positions (and Jacobians) for a batch of frames.
 
@@ -368,6 +369,7 @@ class ArmHandModel:
             jacobian_groups: d/dq only of these (rows into the selected markers, sorted coordinate
                 columns) pairs, as a tuple of (F, rows, 3, columns) arrays (e.g. each side's
                 markers on the coordinates that move them) instead of the dense array.
+            parameter_jacobians: with the Jacobians, also d/ds and d/d offsets (else only d/dq).
 
         Returns:
             MarkerKinematics with (F, M, ...) arrays; a 1-D input gives F = 1.
@@ -401,6 +403,8 @@ class ArmHandModel:
             d_q = tuple(self._coordinate_jacobian(w_thorax, axes, origins, positions[:, rows], selected[rows], columns)
                         for rows, columns in jacobian_groups)
 
+        if not parameter_jacobians:
+            return MarkerKinematics(names, positions, d_q)
         # d p / d s: each joint location scaled by its parent's group, plus the marker's own term.
         G = len(self.scale_group_names)
         S = self._scale_indicator_for(selected)  # (J, M*G)

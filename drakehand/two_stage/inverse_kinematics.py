@@ -287,7 +287,7 @@ def _marker_residuals(model, targets, marker_names, weights, scales, offsets):
     clean_targets = np.nan_to_num(targets)
 
     def residuals(x, y, frames):
-        kin = model.marker_kinematics(x, scales, offsets, markers=marker_names)
+        kin = model.marker_kinematics(x, scales, offsets, markers=marker_names, parameter_jacobians=False)
         w = sqrt_w[frames]
         r = (kin.positions - clean_targets[frames]) * w[..., None]
         J = kin.d_coordinates * w[..., None, None]
