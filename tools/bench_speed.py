@@ -13,7 +13,8 @@ alternating repeat by repeat so that both see the machine in the same state. Cas
 
 The relative difference of the final costs tells whether the two reach the same optimum.
 Prints a table and writes JSON.
-Usage: python tools/bench_speed.py --before REV [--recordings 20] [--repeats 2] [--json out/bench/speed.json]
+Each row is the fastest of the repeats (each phase on its own).
+Usage: python tools/bench_speed.py --before REV [--recordings 20] [--repeats 3] [--json out/bench/speed.json]
 """
 
 from __future__ import annotations
@@ -164,7 +165,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--before", help="the git revision to compare against (e.g. a release tag)")
     parser.add_argument("--recordings", type=int, default=20)
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--json", default="out/bench/speed.json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--data", help=argparse.SUPPRESS)
@@ -199,7 +200,7 @@ def main() -> int:
 def report(runs: dict, args) -> None:
     machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     (before, after) = runs
-    print(f"\n{machine}; mean of {args.repeats} alternating runs per version, each in its own process\n")
+    print(f"\n{machine}; the fastest of {args.repeats} alternating runs per version, each in its own process\n")
     lines = [("one recording x 450 frames: LM solve", "one", [("seconds",)]),
              ("  linearise", "one", [("phases", "linearize")]),
              ("  step solves", "one", [("phases", "linear_solve")]),
@@ -221,8 +222,9 @@ def report(runs: dict, args) -> None:
     table = []
     print(f"{'':42} {'before':>9} {'after':>9} {'after/before':>12}")
     for label, case, paths in lines:
-        # per version the mean over its runs of the row's value (the sum of its paths present)
-        values = [float(np.mean([sum(_get(row, path) for path in paths) for row in runs[version][case]]))
+        # per version the least over its runs of the row's value (the sum of its paths present): on a
+        # shared machine other work only ever adds time
+        values = [float(np.min([sum(_get(row, path) for path in paths) for row in runs[version][case]]))
                   for version in (before, after)]
         table.append(dict(row=label, before=values[0], after=values[1]))
         ratio = values[1] / values[0] if values[0] else float("nan")
