@@ -48,6 +48,8 @@ class _Linearization:
     # observed markers' offsets); the others only have their diagonal prior
     smoothness_diagonal: list  # per recording (n, n_q): the smoothness term's part of diag(H_bands[0])
     per_frame: list  # per recording: True when the variables are the frames' coordinates
+    dense_off_bands: bool = False  # the bands d >= 1 have more than their diagonal (B-splines, terms
+    # across frames); per-frame coordinates alone couple frames only by the smoothness: diagonal blocks
 
 
 def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
@@ -443,7 +445,7 @@ def _linearize(problem: EndToEndProblem, V, y, G, terms=None) -> _Linearization:
     coupled_y[:G] = True
     for mk in problem.marker_index:
         coupled_y[G + 3 * mk:G + 3 * mk + 3] = True
-    lin = _Linearization(bands, g_vars, H_vy, H_yy, g_y, coupled_y, smooth, per_frame)
+    lin = _Linearization(bands, g_vars, H_vy, H_yy, g_y, coupled_y, smooth, per_frame, not all(per_frame))
     if terms is not None:
         for term in terms.linearize(V, y):
             _add_term(lin, term)
@@ -493,6 +495,7 @@ def _add_term(lin: _Linearization, term: TermModel) -> None:
         for d in range(len(Hb)):
             pick = f2 - f1 == d  # block (f, f + d) of the band; d = 0 takes both orders
             np.add.at(Hb[d], (f1[pick], c1[pick], c2[pick]), Hqq[pick])
+            lin.dense_off_bands |= d > 0 and bool(pick.any())
         if len(ys):
             np.add.at(Hvy, (frames[:, None], cols[:, None], ys[None, :]), H[np.ix_(q, np.flatnonzero(shared))])
     if len(ys):
@@ -849,8 +852,13 @@ def _hessian_product(lin: _Linearization, steps, step_y):
     for Hb, Hvy, d in zip(lin.H_bands, lin.H_vy, steps):
         out = (Hb[0] @ d[..., None])[..., 0] + Hvy @ step_y
         for k in range(1, len(Hb)):
-            out[:-k] += (Hb[k] @ d[k:, :, None])[..., 0]
-            out[k:] += (Hb[k].transpose(0, 2, 1) @ d[:-k, :, None])[..., 0]
+            if lin.dense_off_bands:
+                out[:-k] += (Hb[k] @ d[k:, :, None])[..., 0]
+                out[k:] += (Hb[k].transpose(0, 2, 1) @ d[:-k, :, None])[..., 0]
+            else:  # (diagonal blocks: the same products, element by element)
+                diagonal = np.einsum("nii->ni", Hb[k])
+                out[:-k] += diagonal * d[k:]
+                out[k:] += diagonal * d[:-k]
         out_v.append(out)
         out_y = out_y + d.ravel() @ Hvy.reshape(-1, Hvy.shape[-1])
     return out_v, out_y

@@ -156,7 +156,6 @@ class ReprojectionBatch:
     Attributes:
         e: (B, C, K, 2) pixel errors (0 where unobserved).
         weight: (B, C, K) w / N, 0 where unobserved or behind the camera.
-        error_px: (B, C, K) |e|, NaN where unobserved.
         J_pi: (B, C, K, 2, 3) d e / d p (or None without Jacobians).
         dp_dq: (B, K, 3, n_coordinates), or grouped (``reprojection(grouped=True)``) a tuple with
             one (B, K_g, 3, n_g) per ``EndToEndProblem.column_groups`` entry.
@@ -166,11 +165,15 @@ class ReprojectionBatch:
     loss: RobustLoss
     e: np.ndarray
     weight: np.ndarray
-    error_px: np.ndarray
     J_pi: np.ndarray | None = None
     dp_dq: np.ndarray | tuple | None = None
     dp_ds: np.ndarray | None = None
     R_WB: np.ndarray | None = None
+
+    @property
+    def error_px(self) -> np.ndarray:
+        """(B, C, K) |e|, NaN where unobserved."""
+        return np.where(self.weight > 0, np.linalg.norm(self.e, axis=-1), np.nan)
 
     @property
     def squared(self) -> np.ndarray:
@@ -338,13 +341,12 @@ class EndToEndProblem:
             uv, J_pi = self.rig.project(kin.positions), None
         used = (w > 0) & self.rig.in_front(kin.positions)  # a marker behind a camera is not used
         e = np.where(used[..., None], uv - np.nan_to_num(y), 0.0)
-        error = np.where(used, np.linalg.norm(e, axis=-1), np.nan)
-        weight = np.where(used, w / self.n_observations, 0.0)
+        weight = np.where(used, w / self.n_observations, 0.0)  # (> 0 exactly where used)
         to_batch = lambda a: None if a is None else np.moveaxis(a, 0, 1)  # noqa: E731 (C,B,..)->(B,C,..)
         if not jacobians:
-            return ReprojectionBatch(self.config.loss, to_batch(e), to_batch(weight), to_batch(error))
-        return ReprojectionBatch(self.config.loss, to_batch(e), to_batch(weight), to_batch(error),
-                                 to_batch(J_pi), kin.d_coordinates, kin.d_scales, kin.d_offsets)
+            return ReprojectionBatch(self.config.loss, to_batch(e), to_batch(weight))
+        return ReprojectionBatch(self.config.loss, to_batch(e), to_batch(weight), to_batch(J_pi),
+                                 kin.d_coordinates, kin.d_scales, kin.d_offsets)
 
     def smoothness_weight_vector(self, r: int = 0) -> np.ndarray:
         """(n_coordinates,) the factor multiplying each coordinate's second difference of recording r's
