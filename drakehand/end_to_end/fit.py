@@ -148,6 +148,10 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
     verdict = SolverVerdict.from_history(outcome.converged, f"{config.solver}: {outcome.message}",
                                          outcome.history, health)
     fits = []
+    # the chirality check's keypoints, triangulated: the keypoints' own hand, whatever the fit made of
+    # it (each keypoint triangulates alone, so only those the check reads)
+    wanted = {n for side in model.sides for n in chirality_markers(model, side)}
+    chirality_names = [n for n in problem.keypoint_names if n in wanted]
     for r, rec in enumerate(problem.recordings):
         q = outcome.q[r]
         frame_cost = problem.reprojection(r, q, outcome.scales, outcome.offsets,
@@ -160,15 +164,12 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
             fit, uncertain = with_standard_deviations(model, fit, uncertainty.coordinate_sd[r], health)
             if uncertain:
                 messages.append(uncertain_coordinates_message(rec.name, uncertain, health))
-        # (triangulated: the keypoints' own hand, whatever the fit made of it; each keypoint
-        # triangulates alone, so only those the check reads)
-        wanted = {n for side in model.sides for n in chirality_markers(model, side)}
-        names = [n for n in rec.keypoints.keypoint_names if n in wanted]
-        points = np.zeros((rec.keypoints.n_frames, 0, 3)) if not names else triangulate(
-            rig, rec.keypoints.select(keypoints=names), (two_stage_config or TwoStageConfig()).triangulation).points
+        points = np.zeros((rec.keypoints.n_frames, 0, 3)) if not chirality_names else triangulate(
+            rig, rec.keypoints.select(keypoints=chirality_names),
+            (two_stage_config or TwoStageConfig()).triangulation).points
         fits.append(with_warnings(fit, plausibility_warnings(
             model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,
-            chirality=[hand_chirality(model, points, names, side) for side in model.sides], config=health)))
+            chirality=[hand_chirality(model, points, chirality_names, side) for side in model.sides], config=health)))
     report = SolverReport(solver=config.solver, status=f"{outcome.status}; {status_summary(fits)}",
                           iterations=outcome.iterations, final_cost=outcome.final_cost,
                           seconds=time.perf_counter() - start, converged=outcome.converged,

@@ -652,7 +652,6 @@ class _StepSystem:
         if not all(lin.per_frame):  # (B-spline variables couple across frames: one block)
             blocks = [(np.arange(n_q), np.zeros(0, int), np.arange(self.m))]
         self.decoupled = any(len(seen) for _, seen, _ in blocks)
-        keep = self.decoupled  # (preconditioned conjugate gradients use Y1; without them it is not kept)
         self.diagonal_y = np.diag(lin.H_yy) + damping * np.clip(np.diag(lin.H_yy), 1e-6, 1e32)
         self.active = active = np.flatnonzero(lin.coupled_y & free_y)
         self.others = np.flatnonzero(free_y & ~lin.coupled_y)
@@ -699,7 +698,7 @@ class _StepSystem:
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
                 S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
                 self.b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
-                if keep:
+                if self.decoupled:  # (preconditioned conjugate gradients use Y1)
                     chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad))
                 else:
                     chains.append(_Chain(L, C, None, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad,

@@ -286,7 +286,7 @@ def strong_correlations(uncertainty: EndToEndUncertainty, coordinate_names, scal
 
 def nanmedian_first_axis(a: np.ndarray) -> np.ndarray:
     """``np.nanmedian(a, axis=0)`` (NaN where a column has no number, without its warning) by one
-    sort: NumPy's takes a masked-array path for axes shorter than 600 that is 30x slower on
+    sort: NumPy's takes a masked-array path for axes shorter than 600 that is 8x slower on
     (frames, coordinates, parameters) arrays."""
     s = np.sort(a, axis=0)  # NaN last
     n = np.count_nonzero(~np.isnan(a), axis=0)

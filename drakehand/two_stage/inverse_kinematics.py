@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -133,46 +133,54 @@ def solve_ik_together(model: ArmHandModel, targets_W: Sequence[np.ndarray], mark
     frames = [_ik_frames(model, np.asarray(t, float), marker_names, weights, config) for t in targets_W]
     starts = list(q_starts)
     missing = [r for r, q in enumerate(starts) if q is None]
-    for r, q in zip(missing, initial_poses(model, [frames[r][0][frames[r][3]] for r in missing], marker_names,
-                                           scales, offsets, weights)):
+    for r, q in zip(missing, initial_poses(model, [frames[r].targets[frames[r].first] for r in missing],
+                                           marker_names, scales, offsets, weights)):
         starts[r] = q
     held = [np.zeros(model.n_coordinates, bool) if h is None else np.asarray(h, bool) for h in held]
     start = time.perf_counter()
     if config.solver == "least_squares":
-        solved = _solve_least_squares(model, [f[0] for f in frames], marker_names, weights, scales, offsets, config,
-                                      starts, [f[3] for f in frames], held)
+        solved = _solve_least_squares(model, [f.targets for f in frames], marker_names, weights, scales, offsets,
+                                      config, starts, [f.first for f in frames], held)
     elif config.solver == "opensim":
         from drakehand.two_stage.opensim_ik import solve_opensim
 
-        solved = [solve_opensim(model, t, marker_names, weights, scales, offsets, q_start=q, held=h,
-                                lock_after=config.lock_thorax_after_frames, first=first, tolerance=config.tolerance)
-                  for (t, _, _, first), q, h in zip(frames, starts, held)]
+        solved = [solve_opensim(model, f.targets, marker_names, weights, scales, offsets, q_start=q, held=h,
+                                lock_after=config.lock_thorax_after_frames, first=f.first, tolerance=config.tolerance)
+                  for f, q, h in zip(frames, starts, held)]
     else:
-        solved = [_solve_drake(model, t, marker_names, weights, scales, offsets, config, q, first, h)
-                  for (t, _, _, first), q, h in zip(frames, starts, held)]
+        solved = [_solve_drake(model, f.targets, marker_names, weights, scales, offsets, config, q, f.first, h)
+                  for f, q, h in zip(frames, starts, held)]
     seconds = time.perf_counter() - start
-    total = max(sum(len(f[0]) for f in frames), 1)
-    return [_solution(model, t, observed, min_markers, marker_names, scales, offsets, config, *out,
-                      seconds * len(t) / total)
-            for (t, observed, min_markers, _), out in zip(frames, solved)]
+    total = max(sum(len(f.targets) for f in frames), 1)
+    return [_solution(model, f, marker_names, scales, offsets, config, *out, seconds * len(f.targets) / total)
+            for f, out in zip(frames, solved)]
+
+
+class _IKFrames(NamedTuple):
+    """A recording's checked (F, M, 3) targets, (F, M) observed markers, the markers a frame needs
+    and the first frame that has them."""
+
+    targets: np.ndarray
+    observed: np.ndarray
+    min_markers: int
+    first: int
 
 
 def _ik_frames(model: ArmHandModel, targets_W: np.ndarray, marker_names: tuple, weights: np.ndarray,
-               config: IKConfig) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """The checked targets, (F, M) observed markers, the markers a frame needs and the first frame
-    that has them."""
+               config: IKConfig) -> _IKFrames:
     if targets_W.ndim != 3 or targets_W.shape[1:] != (len(marker_names), 3):
         raise ValueError(f"targets_W: expected shape (n_frames, {len(marker_names)}, 3), got "
                          f"{targets_W.shape}")
     observed = np.isfinite(targets_W).all(axis=-1) & (weights > 0)
     min_markers = required_markers(int(observed.any(axis=0).sum()), config.min_markers)
     enough = observed.sum(axis=1) >= min_markers
-    return targets_W, observed, min_markers, int(np.argmax(enough)) if enough.any() else 0
+    return _IKFrames(targets_W, observed, min_markers, int(np.argmax(enough)) if enough.any() else 0)
 
 
-def _solution(model, targets_W, observed, min_markers, marker_names, scales, offsets, config, q, cost, iterations,
-              success, seconds) -> IKSolution:
+def _solution(model, frames: _IKFrames, marker_names, scales, offsets, config, q, cost, iterations, success,
+              seconds) -> IKSolution:
     """The IKSolution of solved frames: the marker errors, and failures marked (NaN)."""
+    targets_W, observed, min_markers = frames.targets, frames.observed, frames.min_markers
     positions = model.marker_kinematics(np.nan_to_num(q), scales, offsets, markers=marker_names,
                                         with_jacobians=False).positions
     squared = np.where(observed, np.sum((positions - np.nan_to_num(targets_W)) ** 2, axis=-1), 0.0)
@@ -217,6 +225,15 @@ def initial_poses(model: ArmHandModel, targets_W: Sequence[np.ndarray], marker_n
     weights = np.ones(len(marker_names)) if weights is None else weights
     neutral = [None] * len(targets_W) if neutral is None else list(neutral)
     out = [model.neutral_coordinates() for _ in targets_W]
+    postures = []  # (P, n_coordinates) the arm postures, the thorax at the origin
+    for posture in _START_POSTURES_DEG:
+        q = model.neutral_coordinates()
+        for side in model.sides:  # one-arm names: the same posture on every arm
+            for name, value in posture.items():
+                q[model.coordinate_index(model.coordinate_name(side, name))] = np.radians(value)
+        postures.append(np.clip(q, model.lower_limits, model.upper_limits))
+    posture_points = model.marker_kinematics(np.array(postures), scales, offsets, markers=marker_names,
+                                             with_jacobians=False).positions  # (P, M, 3)
     starts, lower, upper, targets, owner = [], [], [], [], []
     for i, (target, keep) in enumerate(zip(targets_W, neutral)):
         target = np.asarray(target, float)
@@ -226,17 +243,11 @@ def initial_poses(model: ArmHandModel, targets_W: Sequence[np.ndarray], marker_n
         lo, hi = model.lower_limits.copy(), model.upper_limits.copy()
         if keep is not None:
             lo[keep] = hi[keep] = model.neutral_coordinates()[keep]
-        for posture in _START_POSTURES_DEG:
-            q = model.neutral_coordinates()
-            for side in model.sides:  # one-arm names: the same posture on every arm
-                for name, value in posture.items():
-                    q[model.coordinate_index(model.coordinate_name(side, name))] = np.radians(value)
-            q = np.clip(q, model.lower_limits, model.upper_limits)
-            model_points = model.marker_kinematics(q, scales, offsets, markers=marker_names,
-                                                   with_jacobians=False).positions[0]
+        for posture, model_points in zip(postures, posture_points):
             R, t = _kabsch(model_points[observed], target[observed])
+            q = posture.copy()
             q[_base_index(model)] = np.r_[t, _rpy_from_matrix(R)]
-            starts.append(np.clip(np.clip(q, model.lower_limits, model.upper_limits), lo, hi))
+            starts.append(np.clip(q, lo, hi))  # (lo, hi: inside the limits)
             lower.append(lo)
             upper.append(hi)
             targets.append(target)

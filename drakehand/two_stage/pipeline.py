@@ -8,7 +8,7 @@ after model markers, see ``Keypoints2D.to_markers``) and returns a
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Mapping
 
 import numpy as np
@@ -104,12 +104,14 @@ def prepare_recording(model: ArmHandModel, rig: CameraRig, keypoints: Keypoints2
 
 def prepare_recordings(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
                        config: TwoStageConfig = TwoStageConfig()) -> dict[str, PreparedRecording]:
-    """:func:`prepare_recording` of several recordings (name -> keypoints), their IK starts found
-    in one batch (the same as one by one)."""
-    stages = {}
+    """:func:`prepare_recording` of several recordings (name -> keypoints, the same keypoints in
+    each), their IK starts found in one batch (the same as one by one)."""
+    if not recordings:
+        return {}
+    marker_names = _common_keypoints(kp.keypoint_names for kp in recordings.values())
+    prepared, neutral = {}, []
     with threadpool_limits(limits=1):
         for name, keypoints in recordings.items():
-            marker_names = keypoints.keypoint_names
             keypoints, screening = keypoints.screened(rig)
             t0 = time.perf_counter()
             triangulation = triangulate(rig, keypoints, config.triangulation)
@@ -125,24 +127,27 @@ def prepare_recordings(model: ArmHandModel, rig: CameraRig, recordings: Mapping[
             # What the triangulated markers cannot determine is held (drakehand.model.observability):
             # coordinates no marker measures at their neutral value, those held for trading against
             # others (the thorax against the shoulder) at a first estimate, a rigid fit of the model to
-            # the recording's best-observed frame.
+            # the recording's best-observed frame (its start, below).
             seen = np.isfinite(points).all(axis=-1).mean(axis=0) >= 0.1
             observed = [m for m, s in zip(marker_names, seen) if s]
-            held, neutral = held_coordinates(model, model.default_scales(), model.default_offsets(), observed,
-                                             at_neutral=True)
-            stages[name] = (keypoints, screening, triangulation, points, held, neutral,
-                            {"triangulation": t1 - t0, "filter": t2 - t1})
-        if not stages:
-            return {}
-        marker_names = next(iter(recordings.values())).keypoint_names
+            held, at_neutral = held_coordinates(model, model.default_scales(), model.default_offsets(), observed,
+                                                at_neutral=True)
+            prepared[name] = PreparedRecording(keypoints, screening, triangulation, points, None, held,
+                                               {"triangulation": t1 - t0, "filter": t2 - t1})
+            neutral.append(at_neutral)
         weights = marker_weight_vector(model, marker_names, config.ik.marker_weights)
-        best = [points[int(np.argmax(np.isfinite(points).all(axis=-1).sum(axis=1)))]
-                for _, _, _, points, *_ in stages.values()]
+        best = [r.targets[int(np.argmax(np.isfinite(r.targets).all(axis=-1).sum(axis=1)))] for r in prepared.values()]
         starts = initial_poses(model, best, marker_names, model.default_scales(), model.default_offsets(), weights,
-                               neutral=[stage[5] for stage in stages.values()])
-    return {name: PreparedRecording(keypoints, screening, triangulation, points, start, held, seconds)
-            for (name, (keypoints, screening, triangulation, points, held, _, seconds)), start
-            in zip(stages.items(), starts)}
+                               neutral=neutral)
+    return {name: replace(r, start=start) for (name, r), start in zip(prepared.items(), starts)}
+
+
+def _common_keypoints(names) -> tuple[str, ...]:
+    """The keypoint names every recording has (in order), or a ValueError."""
+    names = set(names)
+    if len(names) != 1:
+        raise ValueError("recordings: every recording must have the same keypoints (in order)")
+    return next(iter(names))
 
 
 @dataclass(frozen=True)
@@ -225,7 +230,7 @@ def solve_recordings(model: ArmHandModel, rig: CameraRig, prepared: Mapping[str,
     if not prepared:
         return {}
     scales, offsets = scaling.scales, scaling.offsets
-    marker_names = next(iter(prepared.values())).keypoints.keypoint_names
+    marker_names = _common_keypoints(r.keypoints.keypoint_names for r in prepared.values())
     with threadpool_limits(limits=1):
         solutions = solve_ik_together(model, [r.targets for r in prepared.values()], marker_names, scales, offsets,
                                       config.ik, q_starts=[r.start for r in prepared.values()],
@@ -300,10 +305,7 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
     """
     if not recordings:
         raise ValueError("recordings: expected at least one recording")
-    names = {kp.keypoint_names for kp in recordings.values()}
-    if len(names) != 1:
-        raise ValueError("recordings: every recording must have the same keypoints (in order)")
-    marker_names = next(iter(names))
+    marker_names = _common_keypoints(kp.keypoint_names for kp in recordings.values())
     unknown = [k for k in marker_names if k not in model.marker_names]
     if unknown:
         raise ValueError(f"keypoints {unknown} are not model markers (map them with "

@@ -116,3 +116,13 @@ def test_its_steps_run_apart_give_the_same_reconstruction(right_model, clean_stu
         np.testing.assert_array_equal(a.coordinate_sd, b.coordinate_sd)
         assert (a.status, a.warnings) == (b.status, b.warnings)
     assert gathered.report.seconds >= sum(s.seconds for s in solved.values()) + scaling.seconds
+
+
+def test_recordings_prepared_together_need_the_same_keypoints(right_model, clean_study):
+    """Their IK starts are found in one batch of one marker set: other keypoints are refused."""
+    from drakehand.two_stage.pipeline import prepare_recordings
+
+    first, second = (r.keypoints for r in clean_study.recordings[:2])
+    fewer = second.select(keypoints=list(second.keypoint_names[:-1]))
+    with pytest.raises(ValueError, match="every recording must have the same keypoints"):
+        prepare_recordings(right_model, clean_study.rig, {"a": first, "b": fewer})
