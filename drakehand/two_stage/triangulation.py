@@ -235,8 +235,13 @@ def _gauss_newton_step(rig: CameraRig, points: np.ndarray, uv: np.ndarray, weigh
     projected, J = rig.project_with_jacobian(X)  # (C, N, 2), (C, N, 2, 3)
     w = np.where(np.isfinite(uv[:, ok]).all(-1), weights[:, ok], 0.0)
     r = np.nan_to_num(projected - uv[:, ok])
-    JtJ = np.einsum("cn,cnai,cnaj->nij", w, J, J)
-    Jtr = np.einsum("cn,cnai,cna->ni", w, J, r)
+    # normal equations per point over its 2C residual rows, as batched (3, 2C) @ (2C, 3) products
+    # (a generic contraction over the tiny axes is several times slower)
+    N, C = X.shape[0], J.shape[0]
+    J_rows = J.transpose(1, 0, 2, 3).reshape(N, 2 * C, 3)
+    Jw_t = (J_rows * np.repeat(w.T, 2, axis=1)[..., None]).transpose(0, 2, 1)  # (N, 3, 2C)
+    JtJ = Jw_t @ J_rows
+    Jtr = (Jw_t @ r.transpose(1, 0, 2).reshape(N, 2 * C, 1))[..., 0]
     enough = (w > 0).sum(axis=0) >= 2
     step = np.zeros_like(X)
     if np.any(enough):
