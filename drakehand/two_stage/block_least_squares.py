@@ -139,12 +139,14 @@ def _damped_solve(H, g, free, damping):
     """Solve (H + damping * diag) step = -g on the free variables (batched over leading axes)."""
     n = H.shape[-1]
     diag = np.maximum(np.diagonal(H, axis1=-2, axis2=-1), 1e-12)
-    A = H + (damping[..., None, None] if np.ndim(damping) else damping) * (
-        diag[..., :, None] * np.eye(n))
+    A = H.copy()
+    on_diagonal = (..., np.arange(n), np.arange(n))
+    A[on_diagonal] += (damping[..., None] if np.ndim(damping) else damping) * diag
     # Hold fixed variables: zero their rows and columns, unit diagonal, zero right-hand side.
     fixed = ~free
-    A = np.where(fixed[..., :, None] | fixed[..., None, :], 0.0, A)
-    A = A + fixed[..., :, None] * np.eye(n)
+    if fixed.any():
+        A = np.where(fixed[..., :, None] | fixed[..., None, :], 0.0, A)
+        A[on_diagonal] += fixed
     rhs = np.where(free, -g, 0.0)
     return np.linalg.solve(A, rhs[..., None])[..., 0]
 
