@@ -14,7 +14,11 @@ alternating repeat by repeat so that both see the machine in the same state. Cas
 The relative difference of the final costs tells whether the two reach the same optimum.
 Prints a table and writes JSON.
 Each row is the fastest of the repeats (each phase on its own).
-Usage: python tools/bench_speed.py --before REV [--recordings 20] [--repeats 3] [--json out/bench/speed.json]
+With ``--workers N`` the session's per-recording steps (two-stage initialisation, the checks after
+the fit) run in N processes in the versions that have the option (``TwoStageConfig.workers``,
+``EndToEndConfig.workers``), one process in the others; peak memory is the largest process's.
+Usage: python tools/bench_speed.py --before REV [--recordings 20] [--repeats 3] [--workers 1]
+       [--json out/bench/speed.json]
 """
 
 from __future__ import annotations
@@ -78,19 +82,27 @@ def _timed(module, names: list, seconds: dict) -> None:
         setattr(module, name, wrapper)
 
 
-def worker(case: str, data: Path, n_recordings: int) -> dict:
+def _with_workers(config_type, workers: int, **options):
+    """The config with ``workers`` if this version has the option (else it runs in one process)."""
+    if workers > 1 and "workers" in getattr(config_type, "__dataclass_fields__", {}):
+        options["workers"] = workers
+    return config_type(**options)
+
+
+def worker(case: str, data: Path, n_recordings: int, workers: int = 1) -> dict:
     from threadpoolctl import threadpool_limits
 
+    from drakehand.end_to_end.problem import EndToEndConfig
     from drakehand.model import load_model
     from drakehand.two_stage import TwoStageConfig, fit_two_stage
 
     rig, recordings = _load(data)
     recordings = dict(list(recordings.items())[:n_recordings])
     model = load_model()
-    init_config = TwoStageConfig(uncertainty=False)  # the initialisation fit_end_to_end makes
+    init_config = _with_workers(TwoStageConfig, workers, uncertainty=False)  # what fit_end_to_end makes
     if case == "one":
         from drakehand.end_to_end.lm_solver import solve_lm
-        from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+        from drakehand.end_to_end.problem import EndToEndProblem
 
         init = fit_two_stage(model, rig, recordings, init_config)
         problem = EndToEndProblem(model, rig, recordings, EndToEndConfig())
@@ -119,7 +131,7 @@ def worker(case: str, data: Path, n_recordings: int) -> dict:
     fit._SOLVE["lm"] = recorded
     _timed(fit, ["laplace_covariance", "strong_correlations", "triangulate", "recording_fit"], fit_phases)
     t0 = time.perf_counter()
-    result = fit.fit_end_to_end(model, rig, recordings, initial=init)
+    result = fit.fit_end_to_end(model, rig, recordings, _with_workers(EndToEndConfig, workers), initial=init)
     fit_seconds = time.perf_counter() - t0
     lm = outcomes[-1]
     fit_phases = {"lm": lm.seconds, **{f"lm {k}": v for k, v in lm.timings.items()}, **fit_phases}
@@ -130,7 +142,8 @@ def worker(case: str, data: Path, n_recordings: int) -> dict:
 
 
 def _peak_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    """The largest resident size of this process or of any worker process it started."""
+    return max(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024
 
 
 # ------------------------------------------------------------------------------------------------
@@ -152,12 +165,12 @@ def make_data(path: Path, n_recordings: int) -> None:
              **{f"data_{i}": r.keypoints.data for i, r in enumerate(recs)})
 
 
-def run_worker(source: Path, case: str, data: Path, n_recordings: int) -> dict:
+def run_worker(source: Path, case: str, data: Path, n_recordings: int, workers: int = 1) -> dict:
     env = {**os.environ, "PYTHONPATH": str(source)}
     with tempfile.NamedTemporaryFile(suffix=".json") as out:
         subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", case, "--data", str(data),
-                        "--recordings", str(n_recordings), "--worker-out", out.name], env=env, check=True,
-                       cwd=source)
+                        "--recordings", str(n_recordings), "--workers", str(workers), "--worker-out", out.name],
+                       env=env, check=True, cwd=source)
         return json.loads(Path(out.name).read_text())
 
 
@@ -166,13 +179,16 @@ def main() -> int:
     parser.add_argument("--before", help="the git revision to compare against (e.g. a release tag)")
     parser.add_argument("--recordings", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=1,
+                        help="worker processes of the session's per-recording steps (versions that have the option)")
     parser.add_argument("--json", default="out/bench/speed.json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--data", help=argparse.SUPPRESS)
     parser.add_argument("--worker-out", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        Path(args.worker_out).write_text(json.dumps(worker(args.worker, Path(args.data), args.recordings)))
+        Path(args.worker_out).write_text(json.dumps(worker(args.worker, Path(args.data), args.recordings,
+                                                           args.workers)))
         return 0
     if not args.before:
         parser.error("--before REV is required")
@@ -189,7 +205,7 @@ def main() -> int:
                 for case, n in (("one", 1), ("session", args.recordings)):
                     for label, source in versions.items():
                         print(f"repeat {repeat + 1}/{args.repeats}: {case}, {label} ...", flush=True)
-                        runs[label][case].append(run_worker(source, case, data, n))
+                        runs[label][case].append(run_worker(source, case, data, n, args.workers))
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(before_dir)],
                            check=False, capture_output=True)
@@ -200,7 +216,8 @@ def main() -> int:
 def report(runs: dict, args) -> None:
     machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     (before, after) = runs
-    print(f"\n{machine}; the fastest of {args.repeats} alternating runs per version, each in its own process\n")
+    print(f"\n{machine}; the fastest of {args.repeats} alternating runs per version, each in its own process; "
+          f"--workers {args.workers}\n")
     lines = [("one recording x 450 frames: LM solve", "one", [("seconds",)]),
              ("  linearise", "one", [("phases", "linearize")]),
              ("  step solves", "one", [("phases", "linear_solve")]),
@@ -237,8 +254,12 @@ def report(runs: dict, args) -> None:
         iterations = (runs[before][case][0]["iterations"], runs[after][case][0]["iterations"])
         print(f"{case}: LM iterations before / after {iterations[0]} / {iterations[1]}, relative final-cost "
               f"difference {costs[case]:.1e}")
+    if args.workers > 1:
+        print("(with worker processes, a per-recording phase counts only the share this process ran: the "
+              "totals are wall time)")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(dict(machine=machine, before=args.before, repeats=args.repeats,
+                                               workers=args.workers,
                                                recordings=args.recordings, table=table, cost_difference=costs,
                                                runs=runs), indent=2, default=float))
     print(f"wrote {args.json}")

@@ -31,6 +31,7 @@ from drakehand.model.observability import held_coordinates, held_scales, observe
 from drakehand.result import Reconstruction, SolverReport, status_summary
 from drakehand.side_assignment import assign_sides, swap_groups
 from drakehand.two_stage import TwoStageConfig, fit_two_stage
+from drakehand.two_stage.forked_map import forked_map, split_evenly
 from drakehand.two_stage.triangulation import triangulate
 
 if TYPE_CHECKING:
@@ -81,7 +82,8 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
             if config.initialization == "given":
                 raise ValueError("initialization 'given' needs an initial reconstruction")
             # (its standard deviations are not needed here: the fit computes its own)
-            initial = fit_two_stage(model, rig, recordings, two_stage_config or TwoStageConfig(uncertainty=False),
+            initial = fit_two_stage(model, rig, recordings,
+                                    two_stage_config or TwoStageConfig(uncertainty=False, workers=config.workers),
                                     participant=participant, health=health)
         init_seconds = time.perf_counter() - start
         two_arms = config.undo_side_swaps and bool(swap_groups(model, next(iter(recordings.values())).keypoint_names))
@@ -147,29 +149,45 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                                 + ("; ..." if len(left) > 5 else ""))
     verdict = SolverVerdict.from_history(outcome.converged, f"{config.solver}: {outcome.message}",
                                          outcome.history, health)
-    fits = []
     # the chirality check's keypoints, triangulated: the keypoints' own hand, whatever the fit made of
     # it (each keypoint triangulates alone, so only those the check reads)
     wanted = {n for side in model.sides for n in chirality_markers(model, side)}
     chirality_names = [n for n in problem.keypoint_names if n in wanted]
-    for r, rec in enumerate(problem.recordings):
-        q = outcome.q[r]
-        frame_cost = problem.reprojection(r, q, outcome.scales, outcome.offsets,
-                                          jacobians=False).frame_cost()
-        fit = recording_fit(model, rig, rec.name, rec.keypoints, q, outcome.scales, outcome.offsets,
-                            verdict, solved=(rec.weights > 0).any(axis=(0, 2)), config=health,
-                            held=[model.coordinate_names[i] for i in np.flatnonzero(problem.held[r])],
-                            diagnostics={**screening[rec.name], "frame_cost": frame_cost})
-        if uncertainty is not None:
-            fit, uncertain = with_standard_deviations(model, fit, uncertainty.coordinate_sd[r], health)
-            if uncertain:
-                messages.append(uncertain_coordinates_message(rec.name, uncertain, health))
-        points = np.zeros((rec.keypoints.n_frames, 0, 3)) if not chirality_names else triangulate(
-            rig, rec.keypoints.select(keypoints=chirality_names),
-            (two_stage_config or TwoStageConfig()).triangulation).points
-        fits.append(with_warnings(fit, plausibility_warnings(
-            model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,
-            chirality=[hand_chirality(model, points, chirality_names, side) for side in model.sides], config=health)))
+
+    def checked(indices) -> list:
+        """(fit, message on uncertain coordinates or None) of these recordings."""
+        out = []
+        for r in indices:
+            rec, q = problem.recordings[r], outcome.q[r]
+            frame_cost = problem.reprojection(r, q, outcome.scales, outcome.offsets,
+                                              jacobians=False).frame_cost()
+            fit = recording_fit(model, rig, rec.name, rec.keypoints, q, outcome.scales, outcome.offsets,
+                                verdict, solved=(rec.weights > 0).any(axis=(0, 2)), config=health,
+                                held=[model.coordinate_names[i] for i in np.flatnonzero(problem.held[r])],
+                                diagnostics={**screening[rec.name], "frame_cost": frame_cost})
+            message = None
+            if uncertainty is not None:
+                fit, uncertain = with_standard_deviations(model, fit, uncertainty.coordinate_sd[r], health)
+                if uncertain:
+                    message = uncertain_coordinates_message(rec.name, uncertain, health)
+            points = np.zeros((rec.keypoints.n_frames, 0, 3)) if not chirality_names else triangulate(
+                rig, rec.keypoints.select(keypoints=chirality_names),
+                (two_stage_config or TwoStageConfig()).triangulation).points
+            out.append((with_warnings(fit, plausibility_warnings(
+                model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,
+                chirality=[hand_chirality(model, points, chirality_names, side) for side in model.sides],
+                config=health)), message))
+        return out
+
+    indices = range(len(problem.recordings))
+    with threadpool_limits(limits=1):
+        if config.workers > 1 and len(indices) > 1:
+            groups = split_evenly(indices, config.workers, [r.keypoints.n_frames for r in problem.recordings])
+            checks = [c for part in forked_map(checked, groups) for c in part]
+        else:
+            checks = checked(indices)
+    fits = [fit for fit, _ in checks]
+    messages.extend(message for _, message in checks if message)
     report = SolverReport(solver=config.solver, status=f"{outcome.status}; {status_summary(fits)}",
                           iterations=outcome.iterations, final_cost=outcome.final_cost,
                           seconds=time.perf_counter() - start, converged=outcome.converged,

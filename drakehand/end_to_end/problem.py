@@ -90,6 +90,9 @@ class EndToEndConfig:
             fingertip keypoints: ``drakehand.model.keypoint_placement``; the synthetic
             participants' spread too), scales by 8 % around 1 (adult heights 1.45-2.00 m around
             the model's 1.69 m read as +-2 sd); the ratio priors by their own standard deviations.
+        workers: processes that share the recordings' own steps: the two-stage initialisation's
+            (when no ``two_stage_config`` is given) and the checks after the fit
+            (``drakehand.two_stage.forked_map``); the same results as in one.
     """
 
     min_confidence: float = 0.25
@@ -114,6 +117,7 @@ class EndToEndConfig:
     prior_offset_sd_m: float = 0.003
     prior_tip_across_sd_m: float = 0.001
     prior_scale_sd: float = 0.08
+    workers: int = 1
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
@@ -143,6 +147,8 @@ class EndToEndConfig:
                              f"{self.function_tolerance}")
         if self.knot_spacing_frames < 1:
             raise ValueError(f"knot_spacing_frames: expected >= 1, got {self.knot_spacing_frames}")
+        if not (isinstance(self.workers, int) and self.workers >= 1):
+            raise ValueError(f"workers: expected an integer >= 1, got {self.workers!r}")
 
 
 @dataclass(frozen=True)

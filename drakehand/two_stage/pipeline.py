@@ -33,6 +33,7 @@ from drakehand.model.reprojection import mean_over_keypoints
 from drakehand.result import Reconstruction, RecordingFit, SolverReport, status_summary
 from drakehand.side_assignment import assign_sides, swap_groups
 from drakehand.two_stage.filtering import FilterConfig, filter_trajectories
+from drakehand.two_stage.forked_map import forked_map, split_evenly
 from drakehand.two_stage.inverse_kinematics import (
     IKConfig,
     IKSolution,
@@ -53,7 +54,10 @@ class TwoStageConfig:
     standard deviation per frame, from the triangulated points' covariance through the IK
     (``drakehand.two_stage.uncertainty``), with ``marker_spread_m`` the spread of where a model
     marker sits relative to its keypoint (m per axis), ``tip_across_spread_m`` across a
-    fingertip's axis (``drakehand.model.keypoint_placement``)."""
+    fingertip's axis (``drakehand.model.keypoint_placement``); ``workers``: processes that share the
+    recordings' own steps (triangulation, filtering, IK starts, IK, standard deviations;
+    ``drakehand.two_stage.forked_map``), the same results as in one; the scaling, which needs all
+    recordings at once, stays in this process."""
 
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -63,11 +67,14 @@ class TwoStageConfig:
     uncertainty: bool = True
     marker_spread_m: float = 0.003
     tip_across_spread_m: float = 0.001
+    workers: int = 1
 
     def __post_init__(self):
         for name in ("marker_spread_m", "tip_across_spread_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
+        if not (isinstance(self.workers, int) and self.workers >= 1):
+            raise ValueError(f"workers: expected an integer >= 1, got {self.workers!r}")
 
 
 @dataclass(frozen=True)
@@ -109,6 +116,11 @@ def prepare_recordings(model: ArmHandModel, rig: CameraRig, recordings: Mapping[
     if not recordings:
         return {}
     marker_names = _common_keypoints(kp.keypoint_names for kp in recordings.values())
+    if config.workers > 1 and len(recordings) > 1:
+        one = replace(config, workers=1)
+        groups = split_evenly(list(recordings.items()), config.workers, [kp.n_frames for kp in recordings.values()])
+        parts = forked_map(lambda group: prepare_recordings(model, rig, dict(group), one), groups)
+        return {name: part[name] for part in parts for name in part}
     prepared, neutral = {}, []
     with threadpool_limits(limits=1):
         for name, keypoints in recordings.items():
@@ -231,6 +243,11 @@ def solve_recordings(model: ArmHandModel, rig: CameraRig, prepared: Mapping[str,
         return {}
     scales, offsets = scaling.scales, scaling.offsets
     marker_names = _common_keypoints(r.keypoints.keypoint_names for r in prepared.values())
+    if config.workers > 1 and len(prepared) > 1:
+        one = replace(config, workers=1)
+        groups = split_evenly(list(prepared.items()), config.workers, [len(r.targets) for r in prepared.values()])
+        parts = forked_map(lambda group: solve_recordings(model, rig, dict(group), scaling, one, health), groups)
+        return {name: part[name] for part in parts for name in part}
     with threadpool_limits(limits=1):
         solutions = solve_ik_together(model, [r.targets for r in prepared.values()], marker_names, scales, offsets,
                                       config.ik, q_starts=[r.start for r in prepared.values()],

@@ -84,6 +84,22 @@ def test_converges_where_the_two_stage_method_failed(right_model, realistic_stud
     assert fit.frame_ok[:70].mean() > 0.95
 
 
+def test_worker_processes_give_the_same_fit(right_model):
+    """workers = 2 (the initialisation's and the checks' per-recording steps in two processes): bit
+    for bit the fit of one process."""
+    study = syn.make_study(right_model, n_participants=1, tasks=("asl_b",), recordings_per_task=2,
+                           duration=2.0, seed=8)
+    recordings = {r.name: r.keypoints for r in study.recordings}
+    one = fit_end_to_end(right_model, study.rig, recordings)
+    two = fit_end_to_end(right_model, study.rig, recordings, EndToEndConfig(workers=2))
+    np.testing.assert_array_equal(two.scales, one.scales)
+    np.testing.assert_array_equal(two.offsets, one.offsets)
+    assert two.report.iterations == one.report.iterations and two.converged == one.converged
+    for a, b in zip(two.recordings, one.recordings, strict=True):
+        np.testing.assert_array_equal(a.coordinates, b.coordinates)
+        assert (a.status, a.warnings) == (b.status, b.warnings)
+
+
 @pytest.fixture(scope="module")
 def small_problem(right_model):
     """20 frames, every parameter free: LM from a perturbed start."""

@@ -118,6 +118,23 @@ def test_its_steps_run_apart_give_the_same_reconstruction(right_model, clean_stu
     assert gathered.report.seconds >= sum(s.seconds for s in solved.values()) + scaling.seconds
 
 
+def test_worker_processes_give_the_same_reconstruction(right_model, clean_study):
+    """workers = 2: the recordings' own steps shared by two processes; bit for bit the fit of one."""
+    rig, recordings = clean_study.rig, {r.name: r.keypoints for r in clean_study.recordings}
+    assert len(recordings) >= 2
+    one = fit_two_stage(right_model, rig, recordings, participant="P01")
+    two = fit_two_stage(right_model, rig, recordings, TwoStageConfig(workers=2), participant="P01")
+    np.testing.assert_array_equal(two.scales, one.scales)
+    np.testing.assert_array_equal(two.offsets, one.offsets)
+    for a, b in zip(two.recordings, one.recordings, strict=True):
+        assert a.name == b.name
+        np.testing.assert_array_equal(a.coordinates, b.coordinates)
+        np.testing.assert_array_equal(a.coordinate_sd, b.coordinate_sd)
+        assert (a.status, a.warnings) == (b.status, b.warnings)
+    with pytest.raises(ValueError, match="workers: expected an integer >= 1, got 0"):
+        TwoStageConfig(workers=0)
+
+
 def test_recordings_prepared_together_need_the_same_keypoints(right_model, clean_study):
     """Their IK starts are found in one batch of one marker set: other keypoints are refused."""
     from drakehand.two_stage.pipeline import prepare_recordings
