@@ -195,8 +195,21 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
             J.append(np.c_[np.zeros((n_offsets, G)), np.sqrt(config.offset_prior_weight) * np.eye(n_offsets)])
         return np.concatenate(r), np.concatenate(J)
 
-    # Initial poses: a multi-start pose for the first frame of each recording, then warm starts;
-    # held coordinates keep their start's value in every frame.
+    def pose_residuals(rows):
+        """The residuals of the picks ``rows`` at the initial scales, without offsets, on the poses
+        alone (no parameter Jacobians)."""
+        def residuals_at(x, y, frames):
+            at = rows[frames]
+            kin = model.marker_kinematics(x, scales0, None, markers=marker_names, parameter_jacobians=False)
+            w = (sqrt_w * np.sqrt(robust))[at][..., None]
+            B = len(x)
+            return ((kin.positions - clean[at]) * w).reshape(B, -1), (kin.d_coordinates * w[..., None]).reshape(
+                B, -1, model.n_coordinates), None
+        return residuals_at
+
+    # Initial poses: a multi-start pose for the first frame of each recording, then warm starts
+    # (the recordings' k-th picks solved together: rows are independent); held coordinates keep
+    # their start's value in every frame.
     x0 = np.empty((len(picks), model.n_coordinates))
     x_lower = np.tile(model.lower_limits, (len(picks), 1))
     x_upper = np.tile(model.upper_limits, (len(picks), 1))
@@ -208,10 +221,17 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
         if held is not None:
             x_lower[b, held[r]] = x_upper[b, held[r]] = starts[r][held[r]] if starts is not None else (
                 previous[r][held[r]])
-        single = bls.solve(lambda x, y, fr, b=b: residuals(x, np.r_[scales0, np.zeros(n_offsets)], fr + b)[:2]
-                           + (None,), np.clip(previous[r], x_lower[b], x_upper[b])[None], x_lower[b:b + 1],
-                           x_upper[b:b + 1], options=START_OPTIONS)
-        x0[b] = previous[r] = single.x[0]
+    order = {}
+    for b, (r, _) in enumerate(picks):
+        order.setdefault(r, []).append(b)
+    for k in range(max(map(len, order.values()))):
+        rows = np.array([bs[k] for bs in order.values() if k < len(bs)])
+        recordings = [picks[b][0] for b in rows]
+        start = np.stack([np.clip(previous[r], x_lower[b], x_upper[b]) for r, b in zip(recordings, rows)])
+        solved = bls.solve(pose_residuals(rows), start, x_lower[rows], x_upper[rows], options=START_OPTIONS)
+        x0[rows] = solved.x
+        for r, x in zip(recordings, solved.x):
+            previous[r] = x
     y0 = np.r_[scales0, np.zeros(n_offsets)]
     y_lower = np.r_[np.full(G, low), np.full(n_offsets, -config.offset_bound_m)]
     y_upper = np.r_[np.full(G, high), np.full(n_offsets, config.offset_bound_m)]
