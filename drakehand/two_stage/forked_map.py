@@ -6,7 +6,9 @@ they are (a Drake plant cannot be pickled) and sends its result back, pickled, t
 child's exception is raised here. Where fork is not available, or this process may not start
 children (a daemonic worker process, such as dask's), the groups run here one after another, with
 a warning. The functions must not depend on the order the groups run in: the results are those of
-running them one after another.
+running them one after another. A child is a copy of this process as it is, so fork where only
+this thread runs work (not beside a Meshcat server or a dask client busy in other threads of the
+same process: set ``workers = 1`` there).
 """
 
 from __future__ import annotations
