@@ -21,15 +21,7 @@ import platform
 from pathlib import Path
 
 import numpy as np
-
-
-def _filled(q: np.ndarray) -> np.ndarray:
-    q = np.array(q, float)
-    ok = np.isfinite(q).all(axis=1)
-    frames = np.arange(len(q))
-    for i in range(q.shape[1]):
-        q[~ok, i] = np.interp(frames[~ok], frames[ok], q[ok, i])
-    return q
+from bench_speed import filled_coordinates  # (this folder: the same start as that benchmark's)
 
 
 def main() -> int:
@@ -52,7 +44,7 @@ def main() -> int:
     recordings = {recording.name: recording.keypoints}
     init = fit_two_stage(model, study.rig, recordings, TwoStageConfig(uncertainty=False))
     problem = EndToEndProblem(model, study.rig, recordings, EndToEndConfig())
-    q0 = [_filled(r.coordinates) for r in init.recordings]
+    q0 = [filled_coordinates(r.coordinates) for r in init.recordings]
     G = model.n_scale_groups
     rows = []
     with threadpool_limits(limits=1):

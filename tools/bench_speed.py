@@ -56,7 +56,8 @@ def _load(data: Path):
     return rig, recordings
 
 
-def _filled(q: np.ndarray) -> np.ndarray:
+def filled_coordinates(q: np.ndarray) -> np.ndarray:
+    """(F, n) coordinates with the failed (NaN) frames interpolated from the valid ones."""
     q = np.array(q, float)
     ok = np.isfinite(q).all(axis=1)
     frames = np.arange(len(q))
@@ -107,7 +108,8 @@ def worker(case: str, data: Path, n_recordings: int, workers: int = 1) -> dict:
         init = fit_two_stage(model, rig, recordings, init_config)
         problem = EndToEndProblem(model, rig, recordings, EndToEndConfig())
         with threadpool_limits(limits=1):
-            out = solve_lm(problem, [_filled(r.coordinates) for r in init.recordings], init.scales, init.offsets)
+            q0 = [filled_coordinates(r.coordinates) for r in init.recordings]
+            out = solve_lm(problem, q0, init.scales, init.offsets)
         return dict(seconds=out.seconds, iterations=out.iterations, final_cost=out.final_cost,
                     converged=bool(out.converged), phases=dict(out.timings), peak_mb=_peak_mb())
     import drakehand.end_to_end.fit as fit
