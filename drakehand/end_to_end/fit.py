@@ -31,7 +31,7 @@ from drakehand.model.observability import held_coordinates, held_scales, observe
 from drakehand.result import Reconstruction, SolverReport, status_summary
 from drakehand.side_assignment import assign_sides, swap_groups
 from drakehand.two_stage import TwoStageConfig, fit_two_stage
-from drakehand.two_stage.forked_map import forked_map, split_evenly
+from drakehand.two_stage.forked_map import map_in_groups
 from drakehand.two_stage.triangulation import triangulate
 
 if TYPE_CHECKING:
@@ -179,13 +179,9 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                 config=health)), message))
         return out
 
-    indices = range(len(problem.recordings))
-    with threadpool_limits(limits=1):
-        if config.workers > 1 and len(indices) > 1:
-            groups = split_evenly(indices, config.workers, [r.keypoints.n_frames for r in problem.recordings])
-            checks = [c for part in forked_map(checked, groups) for c in part]
-        else:
-            checks = checked(indices)
+    with threadpool_limits(limits=1):  # (in worker processes with config.workers > 1)
+        checks = map_in_groups(checked, range(len(problem.recordings)), config.workers,
+                               [r.keypoints.n_frames for r in problem.recordings])
     fits = [fit for fit, _ in checks]
     messages.extend(message for _, message in checks if message)
     report = SolverReport(solver=config.solver, status=f"{outcome.status}; {status_summary(fits)}",

@@ -59,6 +59,13 @@ def forked_map(function: Callable, groups: Sequence) -> list:
                 child.join()
 
 
+def map_in_groups(function: Callable, items: Sequence, workers: int, sizes: Sequence[float] | None = None) -> list:
+    """The items' results in order, ``function(group)`` giving those of a group: the items split
+    into ``workers`` contiguous groups of about equal total size (:func:`split_evenly`), run by
+    :func:`forked_map`."""
+    return [result for part in forked_map(function, split_evenly(items, workers, sizes)) for result in part]
+
+
 def _why_not_fork() -> str | None:
     if "fork" not in multiprocessing.get_all_start_methods():
         return "this platform cannot fork"

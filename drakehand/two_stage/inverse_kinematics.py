@@ -254,7 +254,7 @@ def initial_poses(model: ArmHandModel, targets_W: Sequence[np.ndarray], marker_n
             owner.append(i)
     if not starts:
         return out
-    residuals = _marker_residuals(model, np.array(targets), marker_names, weights, scales, offsets)
+    residuals = marker_residuals(model, np.array(targets), marker_names, weights, scales, offsets)
     result = bls.solve(residuals, np.array(starts), np.array(lower), np.array(upper),
                        options=bls.LMOptions(max_iterations=200))
     owner = np.array(owner)
@@ -291,7 +291,7 @@ def _rpy_from_matrix(R: np.ndarray) -> np.ndarray:
 # -------------------------------------------------------------------------------------------------
 # Least squares (batched bounded LM)
 # -------------------------------------------------------------------------------------------------
-def _marker_residuals(model, targets, marker_names, weights, scales, offsets):
+def marker_residuals(model, targets, marker_names, weights, scales, offsets):
     """Residual function for block_least_squares: sqrt(w) (p(q) - t), zero for missing markers."""
     observed = np.isfinite(targets).all(axis=-1)
     sqrt_w = np.sqrt(weights)[None, :] * observed  # (F, M)
@@ -355,7 +355,7 @@ def _solve_least_squares(model, targets, marker_names, weights, scales, offsets,
             x0.append(np.tile(guess[r], (len(chunk), 1)))
             lower.append(lo)
             upper.append(hi)
-        residuals = _marker_residuals(model, np.concatenate([targets[r][plans[r][k][0]] for r in rows]),
+        residuals = marker_residuals(model, np.concatenate([targets[r][plans[r][k][0]] for r in rows]),
                                       marker_names, weights, scales, offsets)
         result = bls.solve(residuals, np.concatenate(x0), np.concatenate(lower), np.concatenate(upper),
                            options=options)

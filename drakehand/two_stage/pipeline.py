@@ -33,7 +33,7 @@ from drakehand.model.reprojection import mean_over_keypoints
 from drakehand.result import Reconstruction, RecordingFit, SolverReport, status_summary
 from drakehand.side_assignment import assign_sides, swap_groups
 from drakehand.two_stage.filtering import FilterConfig, filter_trajectories
-from drakehand.two_stage.forked_map import forked_map, split_evenly
+from drakehand.two_stage.forked_map import map_in_groups
 from drakehand.two_stage.inverse_kinematics import (
     IKConfig,
     IKSolution,
@@ -118,9 +118,9 @@ def prepare_recordings(model: ArmHandModel, rig: CameraRig, recordings: Mapping[
     marker_names = _common_keypoints(kp.keypoint_names for kp in recordings.values())
     if config.workers > 1 and len(recordings) > 1:
         one = replace(config, workers=1)
-        groups = split_evenly(list(recordings.items()), config.workers, [kp.n_frames for kp in recordings.values()])
-        parts = forked_map(lambda group: prepare_recordings(model, rig, dict(group), one), groups)
-        return {name: part[name] for part in parts for name in part}
+        frames = [kp.n_frames for kp in recordings.values()]
+        return dict(map_in_groups(lambda group: list(prepare_recordings(model, rig, dict(group), one).items()),
+                                  list(recordings.items()), config.workers, frames))
     prepared, neutral = {}, []
     with threadpool_limits(limits=1):
         for name, keypoints in recordings.items():
@@ -245,9 +245,10 @@ def solve_recordings(model: ArmHandModel, rig: CameraRig, prepared: Mapping[str,
     marker_names = _common_keypoints(r.keypoints.keypoint_names for r in prepared.values())
     if config.workers > 1 and len(prepared) > 1:
         one = replace(config, workers=1)
-        groups = split_evenly(list(prepared.items()), config.workers, [len(r.targets) for r in prepared.values()])
-        parts = forked_map(lambda group: solve_recordings(model, rig, dict(group), scaling, one, health), groups)
-        return {name: part[name] for part in parts for name in part}
+        frames = [len(r.targets) for r in prepared.values()]
+        return dict(map_in_groups(lambda group: list(solve_recordings(model, rig, dict(group), scaling, one,
+                                                                      health).items()),
+                                  list(prepared.items()), config.workers, frames))
     with threadpool_limits(limits=1):
         solutions = solve_ik_together(model, [r.targets for r in prepared.values()], marker_names, scales, offsets,
                                       config.ik, q_starts=[r.start for r in prepared.values()],

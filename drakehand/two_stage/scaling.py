@@ -22,7 +22,7 @@ from drakehand.model.anthropometry import RATIO_PRIORS, ratio_prior_rows
 from drakehand.model.bones import scales_from_bone_lengths
 from drakehand.model.observability import required_markers
 from drakehand.two_stage import block_least_squares as bls
-from drakehand.two_stage.inverse_kinematics import initial_pose, marker_weight_vector
+from drakehand.two_stage.inverse_kinematics import initial_pose, marker_residuals, marker_weight_vector
 
 
 @dataclass(frozen=True)
@@ -195,40 +195,27 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
             J.append(np.c_[np.zeros((n_offsets, G)), np.sqrt(config.offset_prior_weight) * np.eye(n_offsets)])
         return np.concatenate(r), np.concatenate(J)
 
-    def pose_residuals(rows):
-        """The residuals of the picks ``rows`` at the initial scales, without offsets, on the poses
-        alone (no parameter Jacobians)."""
-        def residuals_at(x, y, frames):
-            at = rows[frames]
-            kin = model.marker_kinematics(x, scales0, None, markers=marker_names, parameter_jacobians=False)
-            w = (sqrt_w * np.sqrt(robust))[at][..., None]
-            B = len(x)
-            return ((kin.positions - clean[at]) * w).reshape(B, -1), (kin.d_coordinates * w[..., None]).reshape(
-                B, -1, model.n_coordinates), None
-        return residuals_at
-
     # Initial poses: a multi-start pose for the first frame of each recording, then warm starts
     # (the recordings' k-th picks solved together: rows are independent); held coordinates keep
     # their start's value in every frame.
     x0 = np.empty((len(picks), model.n_coordinates))
     x_lower = np.tile(model.lower_limits, (len(picks), 1))
     x_upper = np.tile(model.upper_limits, (len(picks), 1))
-    previous = {}
+    previous, order = {}, {}  # per recording: its latest pose, its picks
     for b, (r, _) in enumerate(picks):
+        order.setdefault(r, []).append(b)
         if r not in previous:
             previous[r] = starts[r] if starts is not None else initial_pose(
                 model, targets[b], marker_names, scales0, model.default_offsets(), weights)
         if held is not None:
             x_lower[b, held[r]] = x_upper[b, held[r]] = starts[r][held[r]] if starts is not None else (
                 previous[r][held[r]])
-    order = {}
-    for b, (r, _) in enumerate(picks):
-        order.setdefault(r, []).append(b)
     for k in range(max(map(len, order.values()))):
         rows = np.array([bs[k] for bs in order.values() if k < len(bs)])
         recordings = [picks[b][0] for b in rows]
         start = np.stack([np.clip(previous[r], x_lower[b], x_upper[b]) for r, b in zip(recordings, rows)])
-        solved = bls.solve(pose_residuals(rows), start, x_lower[rows], x_upper[rows], options=START_OPTIONS)
+        at_scales0 = marker_residuals(model, targets[rows], marker_names, weights, scales0, model.default_offsets())
+        solved = bls.solve(at_scales0, start, x_lower[rows], x_upper[rows], options=START_OPTIONS)
         x0[rows] = solved.x
         for r, x in zip(recordings, solved.x):
             previous[r] = x
