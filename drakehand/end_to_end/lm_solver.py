@@ -28,6 +28,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.blas import dgemm, dsyrk, dtrsm
 from scipy.linalg.lapack import dpotrf, dtrtrs
 
 from drakehand.end_to_end.outcome import SolverOutcome
@@ -505,82 +506,92 @@ def _add_term(lin: _Linearization, term: TermModel) -> None:
         lin.coupled_y[ys] = True
 
 
-def _grouped_blocks(Hb: list, free: np.ndarray, damping: float):
+def _grouped_blocks(Hb: list, free: np.ndarray, diagonal: np.ndarray):
     """Block tri-diagonal form of the banded variable Hessian with groups of ``bandwidth``
-    variables: D (N, b, b), E (N, b, b) (E[k] couples group k with k - 1), the padded free mask
-    (N, b) and the padded length; padding variables are held (identity)."""
+    variables, ``diagonal`` (n, n_q) added to its diagonal (the damping): D (N, b, b), E (N, b, b)
+    (E[k] couples group k with k - 1; each E[k] Fortran-ordered, as the factorisation reads it)
+    and the padded length; padding variables are held (identity)."""
     bw = len(Hb) - 1
     n, n_q = Hb[0].shape[:2]
     size = bw
     N = -(-n // size)
     npad = N * size
     b = size * n_q
-
-    def padded(a):
-        out = np.zeros((npad,) + a.shape[1:])
-        out[:len(a)] = a
-        return out
-
-    bands = [padded(h) for h in Hb]
-    diag = np.einsum("nii->ni", bands[0])
-    bands[0][:, np.arange(n_q), np.arange(n_q)] += damping * np.clip(diag, 1e-6, 1e32)
     D = np.zeros((N, b, b))
-    E = np.zeros((N, b, b))
+    E_t = np.zeros((N, b, b))  # E_t[k] = E[k]^T
+    D_blocks = D.reshape(N, size, n_q, size, n_q)  # [k, a, :, c, :]: variables k*size + a, k*size + c
+    E_t_blocks = E_t.reshape(N, size, n_q, size, n_q)
     for a in range(size):
         for c in range(size):
-            rows, cols = slice(a * n_q, (a + 1) * n_q), slice(c * n_q, (c + 1) * n_q)
             d = c - a
-            if d >= 0:
-                D[:, rows, cols] = bands[d][np.arange(N) * size + a]
+            if d >= 0:  # rows k*size + a of band d (fewer than N at the end: padding stays zero)
+                rows = Hb[d][a::size]
+                D_blocks[:len(rows), a, :, c, :] = rows
             else:
-                D[:, rows, cols] = bands[-d][np.arange(N) * size + c].transpose(0, 2, 1)
-            d = size + a - c  # row i = k*size + a, column j = (k-1)*size + c
+                rows = Hb[-d][c::size]
+                D_blocks[:len(rows), a, :, c, :] = rows.transpose(0, 2, 1)
+            d = size + a - c  # E[k] row k*size + a, column (k-1)*size + c: band d at row (k-1)*size + c
             if d <= bw:
-                E[1:, rows, cols] = bands[d][np.arange(N - 1) * size + c].transpose(0, 2, 1)
+                rows = Hb[d][c::size][:N - 1]
+                E_t_blocks[1:1 + len(rows), c, :, a, :] = rows
+    padded = np.zeros((npad, n_q))
+    padded[:n] = diagonal
+    D[:, np.arange(b), np.arange(b)] += padded.reshape(N, b)
+    E = E_t.transpose(0, 2, 1)
     fr = np.zeros((npad, n_q), bool)
     fr[:n] = free
-    free2 = fr.reshape(N, b)
-    fixed = ~free2
-    # held variables' rows and columns zeroed (only those: usually few), a unit diagonal
-    D[fixed] = 0.0
-    D.transpose(0, 2, 1)[fixed] = 0.0
-    D[:, np.arange(b), np.arange(b)] += fixed
-    E[fixed] = 0.0
-    E[1:].transpose(0, 2, 1)[fixed[:-1]] = 0.0
+    fixed = ~fr.reshape(N, b)
+    if fixed.any():  # held variables' rows and columns zeroed (usually few), a unit diagonal
+        D[fixed] = 0.0
+        D.transpose(0, 2, 1)[fixed] = 0.0
+        D[:, np.arange(b), np.arange(b)] += fixed
+        E[fixed] = 0.0
+        E[1:].transpose(0, 2, 1)[fixed[:-1]] = 0.0
     return D, E, npad
 
 
-def _block_cholesky_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray):
+def _block_cholesky_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray, overwrite: bool = False):
     """Factor the SPD block tri-diagonal T = L L^T (L block lower bi-diagonal: diagonal blocks
-    L_i, sub-diagonal C_i) and forward-substitute Y = L^{-1} B (N, b, k). Returns (L, C, Y)."""
+    L_i, sub-diagonal C_i) and forward-substitute Y = L^{-1} B (N, b, k). Returns (L, C, Y).
+
+    D (N, b, b) is overwritten (each symmetric D[i] factored in place, as its Fortran view), and
+    B too with ``overwrite``. Every block product is one BLAS call on the arrays in place: the
+    recursion is level-3 throughout (C_i by trsm, D_i - C_i C_i^T by syrk, L_i by potrf)."""
     N = D.shape[0]
     L = [None] * N
     C = [None] * N
     for i in range(N):
-        A = D[i]
-        if i > 0:
-            C[i] = _trsolve(L[i - 1], E[i].T).T  # C_i = E_i L_{i-1}^{-T}
-            A = A - C[i] @ C[i].T
-        L[i], info = dpotrf(A, lower=1, clean=1)
+        A = D[i].T  # (the same symmetric matrix, Fortran-contiguous)
+        if i > 0:  # C_i = E_i L_{i-1}^{-T}, then the lower triangle of D_i - C_i C_i^T
+            C[i] = dtrsm(1.0, L[i - 1], np.asfortranarray(E[i]), side=1, lower=1, trans_a=1, overwrite_b=1)
+            A = dsyrk(-1.0, C[i], beta=1.0, c=A, lower=1, overwrite_c=1)
+        L[i], info = dpotrf(A, lower=1, clean=1, overwrite_a=1)
         if info != 0:
             raise np.linalg.LinAlgError(f"block {i}: matrix not positive definite (potrf info {info})")
-    return L, C, _block_forward(L, C, B)
+    return L, C, _block_forward(L, C, B, overwrite)
 
 
-def _block_forward(L: list, C: list, B: np.ndarray) -> np.ndarray:
-    """Y = L^{-1} B (N, b, k) for the factor of :func:`_block_cholesky_forward`."""
-    Y = np.empty_like(B)
+def _block_forward(L: list, C: list, B: np.ndarray, overwrite: bool = False) -> np.ndarray:
+    """Y = L^{-1} B (N, b, k) for the factor of :func:`_block_cholesky_forward` (in B's place
+    with ``overwrite`` when B is C-contiguous)."""
+    Y = B if overwrite and B.flags.c_contiguous else np.array(B, order="C")
     for i in range(len(L)):
-        Y[i] = _trsolve(L[i], B[i] if i == 0 else B[i] - C[i] @ Y[i - 1])
+        Y_t = Y[i].T  # (k, b) Fortran-contiguous, Y_i^T: Y_i^T <- (Y_i - C_i Y_{i-1})^T L_i^{-T}
+        if i > 0:
+            dgemm(-1.0, Y[i - 1].T, C[i], beta=1.0, c=Y_t, trans_b=1, overwrite_c=1)
+        dtrsm(1.0, L[i], Y_t, side=1, lower=1, trans_a=1, overwrite_b=1)
     return Y
 
 
 def _block_cholesky_backward(L: list, C: list, Y: np.ndarray) -> np.ndarray:
     """X = L^{-T} Y (N, b, k) for the factor of :func:`_block_cholesky_forward`."""
     N = len(L)
-    X = np.empty_like(Y)
+    X = np.array(Y, order="C")
     for i in range(N - 1, -1, -1):
-        X[i] = _trsolve(L[i], Y[i] if i == N - 1 else Y[i] - C[i + 1].T @ X[i + 1], trans=1)
+        X_t = X[i].T  # X_i^T <- (Y_i - C_{i+1}^T X_{i+1})^T L_i^{-1}
+        if i < N - 1:
+            dgemm(-1.0, X[i + 1].T, C[i + 1], beta=1.0, c=X_t, overwrite_c=1)
+        dtrsm(1.0, L[i], X_t, side=1, lower=1, trans_a=0, overwrite_b=1)
     return X
 
 
@@ -676,8 +687,7 @@ class _StepSystem:
             for index, (cols, _, y_seen) in enumerate(blocks):
                 whole = len(cols) == n_q
                 ys = np.arange(len(active)) if index == 0 else np.flatnonzero(np.isin(active, y_seen))
-                bands = [h if whole else _take2(h, cols, cols) for h in Hb]
-                bands[0] = bands[0] + _diagonal_matrices(lam[:, cols])
+                bands = [h if whole else _take2(h, cols, cols) for h in Hb]  # (copies where changed below)
                 H_vy_c = Hva_rows[index] if index == 0 else np.take(Hva_rows[index], ys, axis=2)  # (a copy)
                 if index == 0:
                     for b, (cols_b, seen, M_b) in zip(decoupled, transforms):
@@ -689,12 +699,12 @@ class _StepSystem:
                             s_d = smooth[:, cols_b] if d == 0 else np.einsum("nii->ni", _take2(Hb[d], cols_b, cols_b))
                             h[:, at[:, None], at] += (Mt[:n - d] * s_d[:, None, :]) @ M_b[d:]
                         H_vy_c[:, at] -= Mt @ Hva_rows[b]
-                D, E, npad = _grouped_blocks(bands, free[:, cols], 0.0)
+                D, E, npad = _grouped_blocks(bands, free[:, cols], lam[:, cols])
                 N, k = D.shape[0], 1 + len(ys)
                 B = np.zeros((npad, len(cols), k))
                 B[:n, :, 0] = b_v[-1][:, cols]
-                B[:n, :, 1:] = H_vy_c * free[:, cols, None]
-                L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k))
+                np.multiply(H_vy_c, free[:, cols, None], out=B[:n, :, 1:])
+                L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k), overwrite=True)
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
                 S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
                 self.b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
@@ -714,7 +724,7 @@ class _StepSystem:
             return c.Y1
         B = np.zeros((c.npad, len(c.cols), len(c.ys)))
         B[:c.n] = _take2(c.H_vy, c.cols, self.active[c.ys]) * c.free[:, :, None]
-        return _block_forward(c.L, c.C, B.reshape(len(c.L), -1, len(c.ys))).reshape(B.shape[0] * B.shape[1], -1)
+        return _block_forward(c.L, c.C, B.reshape(len(c.L), -1, len(c.ys)), True).reshape(B.shape[0] * B.shape[1], -1)
 
     @staticmethod
     def transform(v: np.ndarray, transforms, transpose: bool = False) -> np.ndarray:
@@ -760,7 +770,7 @@ class _StepSystem:
                     w_full[self.active[c.ys]] = w[c.ys]
                     Hw = np.zeros((c.npad, len(c.cols)))
                     Hw[:c.n] = (c.H_vy @ w_full)[:, c.cols] * c.free
-                    Z = Yr - _block_forward(c.L, c.C, Hw.reshape(len(c.L), -1, 1))
+                    Z = Yr - _block_forward(c.L, c.C, Hw.reshape(len(c.L), -1, 1), True)
                 out[:, c.cols] = _block_cholesky_backward(c.L, c.C, Z).reshape(c.npad, len(c.cols))[:c.n]
             v.append(out)
         return self.pack(v, w)
@@ -779,7 +789,7 @@ class _StepSystem:
             for c in chains:
                 padded = np.zeros((c.npad, len(c.cols)))
                 padded[:c.n] = rv[:, c.cols]
-                Yr = _block_forward(c.L, c.C, padded.reshape(len(c.L), -1, 1))
+                Yr = _block_forward(c.L, c.C, padded.reshape(len(c.L), -1, 1), True)
                 b_y[c.ys] -= c.Y1.T @ Yr.ravel()
                 fw.append(Yr)
             forward.append(fw)
