@@ -226,8 +226,9 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         if step_size < 1e-12:
             status, message, converged = "CONVERGENCE", "parameter tolerance reached", True
             break
-        lin = shifted = None  # (freed before the next is made: the largest arrays of the fit)
-        lin = timed("linearize", _linearize, problem, V, y, G, terms)
+        previous, lin, shifted = lin, None, None  # (its arrays are the next one's: the largest of the fit)
+        lin = timed("linearize", _linearize, problem, V, y, G, terms, previous)
+        previous = None
     q = [problem.coordinates(r, v) for r, v in enumerate(V)]
     return SolverOutcome("lm", q, y[:G].copy(), y[G:].reshape(M, 3).copy(), converged, status,
                          iterations, initial, cost, time.perf_counter() - start, message, history,
@@ -338,9 +339,10 @@ def _second_difference_gram(n: int) -> np.ndarray:
     return out
 
 
-def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray, G: int):
+def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray, G: int, out=None):
     """Per-frame Gauss-Newton pieces of the reprojection term: H_f (F, n_q, n_q), g_f (F, n_q),
-    H_qy (F, n_q, m), and the recording's contributions to H_yy (m, m) and g_y (m,)."""
+    H_qy (F, n_q, m), and the recording's contributions to H_yy (m, m) and g_y (m,); ``out``:
+    (H_f, H_qy) of an earlier linearisation to write them into (their storage reused)."""
     M, n_q = problem.model.n_markers, problem.model.n_coordinates
     m = G + 3 * M
     scales, offsets = y[:G], y[G:].reshape(M, 3)
@@ -353,9 +355,13 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     AtA = A_k.transpose(0, 1, 3, 2) @ A_k
     b = (A_k.transpose(0, 1, 3, 2) @ res.transpose(0, 2, 1, 3).reshape(F, K, -1, 1))[..., 0]
     dq, ds, R = batch.dp_dq, batch.dp_ds, batch.R_WB
-    H_f = np.zeros((F, n_q, n_q))
+    if out is None:
+        H_f, Hqy = np.zeros((F, n_q, n_q)), np.zeros((F, n_q, m))
+    else:  # (memory of the process's own already: no fresh pages to fault in and clear)
+        H_f, Hqy = out
+        H_f.fill(0.0)
+        Hqy.fill(0.0)
     g_f = np.zeros((F, n_q))
-    Hqy = np.zeros((F, n_q, m))
     for (keys, cols), dq_g in zip(problem.column_groups, dq):  # each side's keypoints on the
         # columns that move them, dq_g (F, Kg, 3, ng) (None: all keypoints / all columns)
         keys = slice(None) if keys is None else keys
@@ -363,23 +369,25 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
         T = AtA[:, keys] @ dq_g
         flat_dq, flat_T = dq_g.reshape(F, 3 * Kg, ng), T.reshape(F, 3 * Kg, ng)
         dq_t = flat_dq.transpose(0, 2, 1)
-        if cols is None:
-            rows = slice(None)
-            H_f += dq_t @ flat_T
-        else:
-            rows = cols
-            H_f[:, cols[:, None], cols] += dq_t @ flat_T
-        g_f[:, rows] += (dq_t @ b[:, keys].reshape(F, 3 * Kg, 1))[..., 0]
-        Hqy[:, rows, :G] += flat_T.transpose(0, 2, 1) @ ds[:, keys].reshape(F, 3 * Kg, G)
+        runs = [(slice(None), slice(None))] if cols is None else _runs(cols)  # (slices, not a fancy index)
+        H_g = dq_t @ flat_T
+        g_g = (dq_t @ b[:, keys].reshape(F, 3 * Kg, 1))[..., 0]
+        H_gs = flat_T.transpose(0, 2, 1) @ ds[:, keys].reshape(F, 3 * Kg, G)
         TR = T.transpose(0, 1, 3, 2) @ R[:, keys]  # (F, Kg, ng, 3): dq^T AtA R per keypoint
         TR = TR.transpose(0, 2, 1, 3)  # (F, ng, Kg, 3)
         markers = marker[keys]  # distinct across the groups: each offset column is written once
         first = G + 3 * markers[0]
-        if cols is None and np.array_equal(markers, np.arange(markers[0], markers[0] + Kg)):
-            Hqy[:, :, first:first + 3 * Kg].reshape(F, ng, Kg, 3)[...] = TR  # (a view: one copy)
-        else:
+        contiguous = np.array_equal(markers, np.arange(markers[0], markers[0] + Kg))
+        for to_i, from_i in runs:
+            g_f[:, to_i] += g_g[:, from_i]
+            Hqy[:, to_i, :G] += H_gs[:, from_i]
+            for to_j, from_j in runs:
+                H_f[:, to_i, to_j] += H_g[:, from_i, from_j]
+            if contiguous:  # (a view: one copy)
+                Hqy[:, to_i, first:first + 3 * Kg].reshape(F, -1, Kg, 3)[...] = TR[:, from_i]
+        if not contiguous:
             offset_columns = (G + 3 * markers[:, None] + np.arange(3)).ravel()
-            Hqy[:, rows if cols is None else cols[:, None], offset_columns] = TR.reshape(F, ng, 3 * Kg)
+            Hqy[:, slice(None) if cols is None else cols[:, None], offset_columns] = TR.reshape(F, ng, 3 * Kg)
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
     Ts = AtA @ ds  # (F, K, 3, G)
@@ -397,7 +405,17 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     return H_f, g_f, Hqy, H_yy, g_y
 
 
-def _linearize(problem: EndToEndProblem, V, y, G, terms=None) -> _Linearization:
+def _runs(index: np.ndarray) -> list:
+    """[(target slice, source slice)]: the maximal runs of consecutive values of the sorted
+    ``index`` (k,), as slices of the array it indexes and of the (k,) axis."""
+    breaks = np.flatnonzero(np.diff(index) != 1) + 1
+    starts, ends = np.r_[0, breaks], np.r_[breaks, len(index)]
+    return [(slice(int(index[a]), int(index[a]) + int(e - a)), slice(int(a), int(e))) for a, e in zip(starts, ends)]
+
+
+def _linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: _Linearization | None = None) -> _Linearization:
+    """The linearisation at (V, y); ``reuse``: an earlier one, no longer needed, whose large
+    per-frame arrays (per-frame variables) are overwritten instead of allocated anew."""
     M, n_q = problem.model.n_markers, problem.model.n_coordinates
     m = G + 3 * M
     bands, g_vars, H_vy, smooth, per_frame = [], [], [], [], []
@@ -405,11 +423,17 @@ def _linearize(problem: EndToEndProblem, V, y, G, terms=None) -> _Linearization:
     g_y = np.zeros(m)
     for r, v in enumerate(V):
         basis = problem.bases[r]
-        H_f, g_f, Hqy, Hyy_r, gy_r = _frame_terms(problem, r, basis.evaluate(v), y, G)
+        n, bw = basis.n_variables, basis.bandwidth
+        old = None
+        if reuse is not None and basis.is_per_frame and reuse.H_vy[r] is not None:
+            old = reuse.H_bands[r]
+            for h in old[1:]:
+                h.fill(0.0)
+        H_f, g_f, Hqy, Hyy_r, gy_r = _frame_terms(problem, r, basis.evaluate(v), y, G,
+                                                  None if old is None else (old[0], reuse.H_vy[r]))
         H_yy += Hyy_r
         g_y += gy_r
-        n, bw = basis.n_variables, basis.bandwidth
-        Hb = [np.zeros((max(n - d, 0), n_q, n_q)) for d in range(bw + 1)]
+        Hb = [np.zeros((max(n - d, 0), n_q, n_q)) for d in range(bw + 1)] if old is None else old
         idx, wts = basis.index, basis.weight
         per_frame.append(basis.is_per_frame)
         if per_frame[-1]:  # per frame: the identity
@@ -672,6 +696,8 @@ class _StepSystem:
         self.b_y = -lin.g_y[active]  # the Schur right-hand side, b_y - sum Y1^T Yb
         self.factors, self.diagonal_v, self.transforms, b_v = [], [], [], []
         decoupled = [i for i, (_, seen, _) in enumerate(blocks) if i > 0 and len(seen)]
+        seen_y = [np.arange(len(active)) if i == 0 else np.flatnonzero(np.isin(active, y_seen))
+                  for i, (_, _, y_seen) in enumerate(blocks)]  # (into the active ones)
         first = blocks[0][0]
         for Hb, g, Hvy, free, smooth in zip(lin.H_bands, lin.g_vars, lin.H_vy, free_v, lin.smoothness_diagonal):
             n = g.shape[0]
@@ -681,14 +707,15 @@ class _StepSystem:
                           for i in decoupled]
             self.transforms.append(transforms)
             b_v.append(self.transform(np.where(free, -g, 0.0), transforms, transpose=True))
-            Hva = np.take(Hvy, active, axis=2)  # (n, n_q, active); the blocks' rows taken once
-            Hva_rows = [Hva if len(cols) == n_q else np.take(Hva, cols, axis=1) for cols, _, _ in blocks]
+            # each block's rows of H_vy on the active shared parameters it sees (copies; the
+            # others are zero: a block's keypoints see only those)
+            H_vy_blocks = [np.take(Hvy, active[ys], axis=2) if len(cols) == n_q else _take2(Hvy, cols, active[ys])
+                           for (cols, _, _), ys in zip(blocks, seen_y)]
             chains = []
-            for index, (cols, _, y_seen) in enumerate(blocks):
+            for index, ((cols, _, _), ys) in enumerate(zip(blocks, seen_y)):
                 whole = len(cols) == n_q
-                ys = np.arange(len(active)) if index == 0 else np.flatnonzero(np.isin(active, y_seen))
                 bands = [h if whole else _take2(h, cols, cols) for h in Hb]  # (copies where changed below)
-                H_vy_c = Hva_rows[index] if index == 0 else np.take(Hva_rows[index], ys, axis=2)  # (a copy)
+                H_vy_c = H_vy_blocks[index]
                 if index == 0:
                     for b, (cols_b, seen, M_b) in zip(decoupled, transforms):
                         at = np.searchsorted(first, seen)
@@ -698,7 +725,7 @@ class _StepSystem:
                         for d, h in enumerate(bands):  # M^T (the left arm's smoothness) M
                             s_d = smooth[:, cols_b] if d == 0 else np.einsum("nii->ni", _take2(Hb[d], cols_b, cols_b))
                             h[:, at[:, None], at] += (Mt[:n - d] * s_d[:, None, :]) @ M_b[d:]
-                        H_vy_c[:, at] -= Mt @ Hva_rows[b]
+                        H_vy_c[:, at[:, None], seen_y[b]] -= Mt @ H_vy_blocks[b]
                 D, E, npad = _grouped_blocks(bands, free[:, cols], lam[:, cols])
                 N, k = D.shape[0], 1 + len(ys)
                 B = np.zeros((npad, len(cols), k))
