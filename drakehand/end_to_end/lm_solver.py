@@ -144,6 +144,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     status, message, converged = "NO_CONVERGENCE", "iteration limit reached", False
     iterations = 0
     lin = timed("linearize", _linearize, problem, V, y, G, terms)
+    workspace = {}  # the step factorisation's arrays, reused from step to step
     for iterations in range(1, config.max_iterations + 1):
         profile.append(profile_entry())
         free_v = [_free(v, g, lo, hi) for v, g, lo, hi in zip(V, lin.g_vars, v_lo, v_hi)]
@@ -157,7 +158,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         shifted, to_bound_v, to_bound_y = lin, [np.zeros_like(v) for v in V], np.zeros_like(y)
         free_v0, free_y0 = free_v, free_y
         while True:
-            dV, dy = timed("linear_solve", _solve_step, shifted, free_v, free_y, damping, blocks)
+            dV, dy = timed("linear_solve", _solve_step, shifted, free_v, free_y, damping, blocks, workspace)
             dV = [d + b for d, b in zip(dV, to_bound_v)]
             dy = dy + to_bound_y
             V_new = [np.clip(v + d, lo, hi) for v, d, lo, hi in zip(V, dV, v_lo, v_hi)]
@@ -530,19 +531,22 @@ def _add_term(lin: _Linearization, term: TermModel) -> None:
         lin.coupled_y[ys] = True
 
 
-def _grouped_blocks(Hb: list, free: np.ndarray, diagonal: np.ndarray):
+def _grouped_blocks(Hb: list, free: np.ndarray, diagonal: np.ndarray, workspace: tuple | None = None):
     """Block tri-diagonal form of the banded variable Hessian with groups of ``bandwidth``
     variables, ``diagonal`` (n, n_q) added to its diagonal (the damping): D (N, b, b), E (N, b, b)
     (E[k] couples group k with k - 1; each E[k] Fortran-ordered, as the factorisation reads it)
-    and the padded length; padding variables are held (identity)."""
+    and the padded length; padding variables are held (identity). ``workspace``: (dict, key) of
+    :func:`_scratch` for D and E."""
     bw = len(Hb) - 1
     n, n_q = Hb[0].shape[:2]
     size = bw
     N = -(-n // size)
     npad = N * size
     b = size * n_q
-    D = np.zeros((N, b, b))
-    E_t = np.zeros((N, b, b))  # E_t[k] = E[k]^T
+    store, key = (None, None) if workspace is None else workspace
+    # (the factor's blocks L_i and C_i are made in D's and E's places)
+    D = _scratch(store, (key, "D"), (N, b, b), zero=True)
+    E_t = _scratch(store, (key, "E"), (N, b, b), zero=True)  # E_t[k] = E[k]^T
     D_blocks = D.reshape(N, size, n_q, size, n_q)  # [k, a, :, c, :]: variables k*size + a, k*size + c
     E_t_blocks = E_t.reshape(N, size, n_q, size, n_q)
     for a in range(size):
@@ -578,9 +582,10 @@ def _block_cholesky_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray, overwri
     """Factor the SPD block tri-diagonal T = L L^T (L block lower bi-diagonal: diagonal blocks
     L_i, sub-diagonal C_i) and forward-substitute Y = L^{-1} B (N, b, k). Returns (L, C, Y).
 
-    D (N, b, b) is overwritten (each symmetric D[i] factored in place, as its Fortran view), and
-    B too with ``overwrite``. Every block product is one BLAS call on the arrays in place: the
-    recursion is level-3 throughout (C_i by trsm, D_i - C_i C_i^T by syrk, L_i by potrf)."""
+    D and E (N, b, b) are overwritten (each symmetric D[i] factored in place, as its Fortran view;
+    C_i made in E_i's place when E_i is Fortran-ordered), and B too with ``overwrite``. Every
+    block product is one BLAS call on the arrays in place: the recursion is level-3 throughout
+    (C_i by trsm, D_i - C_i C_i^T by syrk, L_i by potrf)."""
     N = D.shape[0]
     L = [None] * N
     C = [None] * N
@@ -626,7 +631,7 @@ def _trsolve(L: np.ndarray, B: np.ndarray, trans: int = 0) -> np.ndarray:
     return x
 
 
-def _solve_step(lin: _Linearization, free_v, free_y, damping, blocks):
+def _solve_step(lin: _Linearization, free_v, free_y, damping, blocks, workspace: dict | None = None):
     """The damped Gauss-Newton step on the free variables, dV (per recording (n, n_q)), dy (m,).
 
     Each recording's variables are eliminated by the block Cholesky factor T = L L^T of their
@@ -648,8 +653,10 @@ def _solve_step(lin: _Linearization, free_v, free_y, damping, blocks):
     Args:
         blocks: [(columns, first-block columns its keypoints see, shared parameters (indices into
             y) its keypoints see)]; the first block sees every shared parameter.
+        workspace: arrays of an earlier step of the same problem (a dict kept by the caller), whose
+            storage the factorisation reuses instead of fresh memory.
     """
-    system = _StepSystem(lin, free_v, free_y, damping, blocks)
+    system = _StepSystem(lin, free_v, free_y, damping, blocks, workspace)
     x = system.preconditioned_rhs()
     if system.decoupled:
         x = system.conjugate_gradients(first=x)
@@ -681,7 +688,7 @@ class _StepSystem:
     x' = W^{-1} x of :func:`_solve_step` (x' packed flat), with the preconditioner P (W^T A W
     without the smoothness couplings between blocks) factored block by block."""
 
-    def __init__(self, lin: _Linearization, free_v, free_y, damping: float, blocks):
+    def __init__(self, lin: _Linearization, free_v, free_y, damping: float, blocks, workspace: dict | None = None):
         self.lin, self.free_v, self.m = lin, free_v, lin.H_yy.shape[0]
         n_q = lin.g_vars[0].shape[1] if lin.g_vars else 0
         if not all(lin.per_frame):  # (B-spline variables couple across frames: one block)
@@ -699,7 +706,8 @@ class _StepSystem:
         seen_y = [np.arange(len(active)) if i == 0 else np.flatnonzero(np.isin(active, y_seen))
                   for i, (_, _, y_seen) in enumerate(blocks)]  # (into the active ones)
         first = blocks[0][0]
-        for Hb, g, Hvy, free, smooth in zip(lin.H_bands, lin.g_vars, lin.H_vy, free_v, lin.smoothness_diagonal):
+        for r_index, (Hb, g, Hvy, free, smooth) in enumerate(zip(lin.H_bands, lin.g_vars, lin.H_vy, free_v,
+                                                                 lin.smoothness_diagonal)):
             n = g.shape[0]
             lam = damping * np.clip(np.einsum("nii->ni", Hb[0]), 1e-6, 1e32)
             self.diagonal_v.append(lam)
@@ -707,16 +715,24 @@ class _StepSystem:
                           for i in decoupled]
             self.transforms.append(transforms)
             b_v.append(self.transform(np.where(free, -g, 0.0), transforms, transpose=True))
-            # each block's rows of H_vy on the active shared parameters it sees (copies; the
-            # others are zero: a block's keypoints see only those)
-            H_vy_blocks = [np.take(Hvy, active[ys], axis=2) if len(cols) == n_q else _take2(Hvy, cols, active[ys])
-                           for (cols, _, _), ys in zip(blocks, seen_y)]
+            # each block's right-hand sides: -g and its rows of H_vy on the active shared
+            # parameters it sees (the others are zero: a block's keypoints see only those)
+            B_blocks = []
+            for index, ((cols, _, _), ys) in enumerate(zip(blocks, seen_y)):
+                npad = -(-n // (len(Hb) - 1)) * (len(Hb) - 1)  # (as _grouped_blocks pads)
+                # (decoupled chains keep L^{-1} B in B's place: one per recording; else one for all)
+                B = _scratch(workspace, (r_index if self.decoupled else -1, index, "B"),
+                             (npad, len(cols), 1 + len(ys)))
+                B[n:] = 0.0
+                B[:n, :, 0] = b_v[-1][:, cols]
+                np.take(_columns(Hvy, cols), active[ys], axis=2, out=B[:n, :, 1:], mode="clip")
+                B_blocks.append(B)
             chains = []
             for index, ((cols, _, _), ys) in enumerate(zip(blocks, seen_y)):
-                whole = len(cols) == n_q
-                bands = [h if whole else _take2(h, cols, cols) for h in Hb]  # (copies where changed below)
-                H_vy_c = H_vy_blocks[index]
-                if index == 0:
+                B = B_blocks[index]
+                H_vy_c = B[:n, :, 1:]
+                if index == 0 and decoupled:  # (this block's bands are changed: copies)
+                    bands = [_take2(h, cols, cols) for h in Hb]
                     for b, (cols_b, seen, M_b) in zip(decoupled, transforms):
                         at = np.searchsorted(first, seen)
                         Mt = M_b.transpose(0, 2, 1)
@@ -725,12 +741,14 @@ class _StepSystem:
                         for d, h in enumerate(bands):  # M^T (the left arm's smoothness) M
                             s_d = smooth[:, cols_b] if d == 0 else np.einsum("nii->ni", _take2(Hb[d], cols_b, cols_b))
                             h[:, at[:, None], at] += (Mt[:n - d] * s_d[:, None, :]) @ M_b[d:]
-                        H_vy_c[:, at[:, None], seen_y[b]] -= Mt @ H_vy_blocks[b]
-                D, E, npad = _grouped_blocks(bands, free[:, cols], lam[:, cols])
+                        H_vy_c[:, at[:, None], seen_y[b]] -= Mt @ B_blocks[b][:n, :, 1:]
+                else:
+                    bands = [_columns(_columns(h, cols), cols, axis=2) for h in Hb]
+                if not free[:, cols].all():
+                    H_vy_c *= free[:, cols, None]
+                D, E, npad = _grouped_blocks(bands, free[:, cols], lam[:, cols],
+                                             None if workspace is None else (workspace, (r_index, index)))
                 N, k = D.shape[0], 1 + len(ys)
-                B = np.zeros((npad, len(cols), k))
-                B[:n, :, 0] = b_v[-1][:, cols]
-                np.multiply(H_vy_c, free[:, cols, None], out=B[:n, :, 1:])
                 L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k), overwrite=True)
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
                 S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
@@ -856,6 +874,27 @@ class _StepSystem:
             p = z + (rz_new / rz) * p
             rz = rz_new
         return x
+
+
+def _scratch(workspace: dict | None, key, shape: tuple, zero: bool = False) -> np.ndarray:
+    """An array of ``shape`` for temporary use: the workspace's under ``key`` when it has that
+    shape (memory the process holds already: no fresh pages to fault in), else a new one kept
+    there; zeroed with ``zero`` (new ones always are)."""
+    if workspace is None:
+        return np.zeros(shape)
+    a = workspace.get(key)
+    if a is None or a.shape != shape:
+        a = workspace[key] = np.zeros(shape)
+    elif zero:
+        a.fill(0.0)
+    return a
+
+
+def _columns(a: np.ndarray, index: np.ndarray, axis: int = 1) -> np.ndarray:
+    """a's entries ``index`` (sorted) along ``axis``: a view when they are consecutive, else a copy."""
+    if len(index) and index[-1] - index[0] == len(index) - 1:
+        return a[(slice(None),) * axis + (slice(int(index[0]), int(index[-1]) + 1),)]
+    return np.take(a, index, axis=axis)
 
 
 def _take2(a: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
