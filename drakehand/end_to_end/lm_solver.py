@@ -409,6 +409,8 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
 def _runs(index: np.ndarray) -> list:
     """[(target slice, source slice)]: the maximal runs of consecutive values of the sorted
     ``index`` (k,), as slices of the array it indexes and of the (k,) axis."""
+    if len(index) == 0:
+        return []
     breaks = np.flatnonzero(np.diff(index) != 1) + 1
     starts, ends = np.r_[0, breaks], np.r_[breaks, len(index)]
     return [(slice(int(index[a]), int(index[a]) + int(e - a)), slice(int(a), int(e))) for a, e in zip(starts, ends)]
@@ -725,7 +727,9 @@ class _StepSystem:
                              (npad, len(cols), 1 + len(ys)))
                 B[n:] = 0.0
                 B[:n, :, 0] = b_v[-1][:, cols]
-                np.take(_columns(Hvy, cols), active[ys], axis=2, out=B[:n, :, 1:], mode="clip")
+                rows = _columns(Hvy, cols)
+                for to, source in _runs(active[ys]):  # (slice copies: far faster than a take into place)
+                    B[:n, :, 1 + source.start:1 + source.stop] = rows[:, :, to]
                 B_blocks.append(B)
             chains = []
             for index, ((cols, _, _), ys) in enumerate(zip(blocks, seen_y)):

@@ -110,3 +110,42 @@ def test_two_arm_fit_reaches_the_exact_steps_optimum(both_model):
     # the same optimum; fingers differ most along the DIP / fingertip-offset trade (only the offset
     # prior decides it, so the cost is flat there)
     assert difference[:, arms].max() < 0.5 and difference.mean() < 0.2
+
+
+@pytest.mark.parametrize("arms", ["one", "two"])
+def test_a_reused_workspace_gives_the_steps_of_fresh_memory(right_model, two_arms, arms):
+    """The step's arrays kept from step to step (the LM's workspace, overwritten in place) change
+    nothing: steps with other damping and other held variables one after another are bit for bit
+    those made in fresh memory."""
+    problem, lin = linearization(right_model, "grasp_ball", seed=7, frames_s=0.8) if arms == "one" else two_arms
+    blocks = lm_solver._step_blocks(problem)
+    rng = np.random.default_rng(3)
+    workspace = {}
+    for damping in (1e-3, 1e-1, 1e-6):
+        free_v = [rng.random(lin.g_vars[0].shape) > 0.1]
+        free_y = rng.random(lin.g_y.size) > 0.1
+        dV, dy = lm_solver._solve_step(lin, free_v, free_y, damping, blocks, workspace)
+        dV_fresh, dy_fresh = lm_solver._solve_step(lin, free_v, free_y, damping, blocks)
+        np.testing.assert_array_equal(dV[0], dV_fresh[0])
+        np.testing.assert_array_equal(dy, dy_fresh)
+    assert {key[-1] for key in workspace} == {"B", "D", "E"}
+
+
+def test_a_linearisation_in_an_earlier_ones_arrays_equals_a_fresh_one(right_model):
+    problem, rec, participant = scene(right_model, "grasp_ball", seed=5, frames_s=0.5)
+    rng = np.random.default_rng(5)
+    G = right_model.n_scale_groups
+
+    def point():
+        q = rec.coordinates + np.radians(3) * rng.normal(size=rec.coordinates.shape)
+        y = np.r_[participant.scales, participant.offsets.ravel()]
+        return [q], y + 0.002 * rng.normal(size=y.size)
+
+    earlier = lm_solver._linearize(problem, *point(), G)
+    V, y = point()
+    fresh = lm_solver._linearize(problem, V, y, G)
+    reused = lm_solver._linearize(problem, V, y, G, None, earlier)
+    assert reused.H_vy[0] is earlier.H_vy[0] and reused.H_bands[0][0] is earlier.H_bands[0][0]
+    for a, b in [(reused.H_vy[0], fresh.H_vy[0]), (reused.g_vars[0], fresh.g_vars[0]), (reused.H_yy, fresh.H_yy)] + \
+            list(zip(reused.H_bands[0], fresh.H_bands[0])):
+        np.testing.assert_array_equal(a, b)
