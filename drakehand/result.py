@@ -60,7 +60,7 @@ class RecordingFit:
         coordinate_names: (n_coordinates,) labels, the model's.
         frame_ok: (F,) True where the frame is solved and trusted (see ``drakehand.health``).
         diagnostics: per-frame (F,) arrays, e.g. "reprojection_error_px", "n_observations",
-            "frame_flags", "marker_error_mm", "iterations".
+            "frame_flags", "marker_error_mm", "iterations", "ik_converged".
         status: "converged" or what happened instead (``drakehand.health``: a warning such as
             "iteration_limit_small_change" or "frames_flagged", or a failure).
         message: why, when the status is not "converged".

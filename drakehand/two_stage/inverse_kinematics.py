@@ -78,7 +78,10 @@ class IKConfig:
 
 @dataclass(frozen=True)
 class IKSolution:
-    """Per-frame IK results. q: (F, n_coordinates) (NaN where failed); the rest (F,)."""
+    """Per-frame IK results. q: (F, n_coordinates) (NaN where failed); the rest (F,).
+    ``solver_success``: the solver returned a pose; ``converged``: it met its tolerance within
+    ``max_iterations`` (the poses of frames that reached the limit are kept when their marker
+    error passes, ``ok``)."""
 
     q: np.ndarray
     ok: np.ndarray
@@ -89,6 +92,7 @@ class IKSolution:
     solver_success: np.ndarray
     seconds: float
     solver: str
+    converged: np.ndarray
 
     @property
     def failed_fraction(self) -> float:
@@ -147,9 +151,11 @@ def solve_ik_together(model: ArmHandModel, targets_W: Sequence[np.ndarray], mark
         solved = [solve_opensim(model, f.targets, marker_names, weights, scales, offsets, q_start=q, held=h,
                                 lock_after=config.lock_thorax_after_frames, first=f.first, tolerance=config.tolerance)
                   for f, q, h in zip(frames, starts, held)]
+        solved = [(*out, out[3]) for out in solved]  # (its success: its own convergence test)
     else:
         solved = [_solve_drake(model, f.targets, marker_names, weights, scales, offsets, config, q, f.first, h)
                   for f, q, h in zip(frames, starts, held)]
+        solved = [(*out, out[3]) for out in solved]  # (SNOPT's / IPOPT's success: its optimality test)
     seconds = time.perf_counter() - start
     total = max(sum(len(f.targets) for f in frames), 1)
     return [_solution(model, f, marker_names, scales, offsets, config, *out, seconds * len(f.targets) / total)
@@ -178,7 +184,7 @@ def _ik_frames(model: ArmHandModel, targets_W: np.ndarray, marker_names: tuple, 
 
 
 def _solution(model, frames: _IKFrames, marker_names, scales, offsets, config, q, cost, iterations, success,
-              seconds) -> IKSolution:
+              converged, seconds) -> IKSolution:
     """The IKSolution of solved frames: the marker errors, and failures marked (NaN)."""
     targets_W, observed, min_markers = frames.targets, frames.observed, frames.min_markers
     positions = model.marker_kinematics(np.nan_to_num(q), scales, offsets, markers=marker_names,
@@ -188,7 +194,7 @@ def _solution(model, frames: _IKFrames, marker_names, scales, offsets, config, q
     rms = 1e3 * np.sqrt(squared.sum(axis=1) / np.maximum(n, 1))
     ok = success & (n >= min_markers) & (rms <= config.max_rms_error_mm)
     q = np.where(ok[:, None], q, np.nan)
-    return IKSolution(q, ok, cost, rms, n, iterations, success, seconds, config.solver)
+    return IKSolution(q, ok, cost, rms, n, iterations, success, seconds, config.solver, converged & success)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -330,14 +336,15 @@ def _solve_least_squares(model, targets, marker_names, weights, scales, offsets,
                          held) -> list:
     """Per recording (its (F_r, M, 3) targets, start, first frame and held coordinates) the
     (q, cost, iterations, success) of its chunks (``_chunks``), each warm-started from the one
-    before; the recordings' k-th chunks are solved together in one batch (rows independent)."""
+    before; the recordings' k-th chunks are solved together in one batch (rows independent); and
+    per frame whether it met the tolerance within the iterations."""
     options = bls.LMOptions(max_iterations=config.max_iterations,
                             function_tolerance=config.tolerance, step_tolerance=config.tolerance)
     thorax = _base_index(model)
     lock = config.lock_thorax_after_frames
     plans = [_chunks(t.shape[0], first, lock, config.chunk_frames) for t, first in zip(targets, firsts)]
     out = [(np.full((t.shape[0], model.n_coordinates), np.nan), np.full(t.shape[0], np.nan),
-            np.zeros(t.shape[0], int), np.zeros(t.shape[0], bool)) for t in targets]
+            np.zeros(t.shape[0], int), np.zeros(t.shape[0], bool), np.zeros(t.shape[0], bool)) for t in targets]
     guess = list(q_starts)
     locked = [None] * len(targets)  # per recording: the thorax coordinates once its lock starts
     for k in range(max(map(len, plans), default=0)):
@@ -362,13 +369,13 @@ def _solve_least_squares(model, targets, marker_names, weights, scales, offsets,
         at = 0
         for r in rows:
             chunk = plans[r][k][0]
-            q, cost, iterations, success = out[r]
+            q, cost, iterations, success, converged = out[r]
             part = slice(at, at + len(chunk))
             q[chunk], cost[chunk] = result.x[part], result.cost[part]
-            iterations[chunk], success[chunk] = result.iterations[part], True
+            iterations[chunk], success[chunk], converged[chunk] = result.iterations[part], True, result.converged[part]
             guess[r] = result.x[part][-1]
             at += len(chunk)
-    return [(q, 2.0 * cost, iterations, success) for q, cost, iterations, success in out]
+    return [(q, 2.0 * cost, iterations, success, converged) for q, cost, iterations, success, converged in out]
 
 
 # -------------------------------------------------------------------------------------------------

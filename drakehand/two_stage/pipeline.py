@@ -272,6 +272,7 @@ def _finish_recording(model: ArmHandModel, rig: CameraRig, name: str, prepared: 
             "marker_error_mm": solution.rms_error_mm,
             "n_markers": solution.n_markers,
             "iterations": solution.iterations,
+            "ik_converged": solution.converged.astype(float),  # (1: the IK met its tolerance in the frame)
             "triangulation_error_px": mean_over_keypoints(prepared.triangulation.reprojection_error_px[None])})
     uncertain_message = None
     t0 = time.perf_counter()

@@ -36,6 +36,23 @@ def test_snopt_and_least_squares_reach_the_same_per_frame_optimum(right_model, c
     assert np.degrees(np.abs(snopt.q - ls.q)).max() < 0.05
 
 
+def test_frames_at_the_iteration_limit_are_reported_not_converged(right_model, clean):
+    """A frame that stops at max_iterations has not met the tolerance: ``converged`` says so (and
+    the pipeline's "ik_converged" diagnostic), while a frame that met it says converged."""
+    participant, rec, names, targets = clean
+    rng = np.random.default_rng(2)
+    start = rec.coordinates[0] + np.radians(20) * rng.normal(size=rec.coordinates.shape[1])
+    for limit in (2, 100):
+        sol = solve_ik(right_model, targets[::20], names, participant.scales, participant.offsets,
+                       IKConfig(max_iterations=limit, chunk_frames=1), q_start=start)
+        assert np.all(sol.iterations <= limit)
+        assert np.all(sol.converged[sol.iterations < limit])  # (stopped by the tolerance)
+        if limit == 2:
+            assert not sol.converged[sol.iterations == limit].all()
+        else:
+            assert sol.converged.all() and sol.ok.all()
+
+
 def test_joint_limits_hold_when_targets_ask_for_more(right_model, clean):
     participant, rec, names, targets = clean
     q = rec.coordinates[:1].copy()
