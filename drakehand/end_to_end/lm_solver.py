@@ -227,9 +227,8 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         if step_size < 1e-12:
             status, message, converged = "CONVERGENCE", "parameter tolerance reached", True
             break
-        previous, lin, shifted = lin, None, None  # (its arrays are the next one's: the largest of the fit)
-        lin = timed("linearize", _linearize, problem, V, y, G, terms, previous)
-        previous = None
+        shifted = None  # (lin's arrays become the next one's: the largest of the fit)
+        lin = timed("linearize", _linearize, problem, V, y, G, terms, lin)
     q = [problem.coordinates(r, v) for r, v in enumerate(V)]
     return SolverOutcome("lm", q, y[:G].copy(), y[G:].reshape(M, 3).copy(), converged, status,
                          iterations, initial, cost, time.perf_counter() - start, message, history,
@@ -428,7 +427,7 @@ def _linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: _Linearizat
         basis = problem.bases[r]
         n, bw = basis.n_variables, basis.bandwidth
         old = None
-        if reuse is not None and basis.is_per_frame and reuse.H_vy[r] is not None:
+        if reuse is not None and basis.is_per_frame:
             old = reuse.H_bands[r]
             for h in old[1:]:
                 h.fill(0.0)
@@ -542,8 +541,8 @@ def _grouped_blocks(Hb: list, free: np.ndarray, diagonal: np.ndarray, workspace:
     bw = len(Hb) - 1
     n, n_q = Hb[0].shape[:2]
     size = bw
-    N = -(-n // size)
-    npad = N * size
+    npad = _padded_length(n, size)
+    N = npad // size
     b = size * n_q
     store, key = (None, None) if workspace is None else workspace
     # (the factor's blocks L_i and C_i are made in D's and E's places)
@@ -578,6 +577,11 @@ def _grouped_blocks(Hb: list, free: np.ndarray, diagonal: np.ndarray, workspace:
         E[fixed] = 0.0
         E[1:].transpose(0, 2, 1)[fixed[:-1]] = 0.0
     return D, E, npad
+
+
+def _padded_length(n: int, group: int) -> int:
+    """n variables padded to whole groups of ``group`` (the grouped blocks' length)."""
+    return -(-n // group) * group
 
 
 def _block_cholesky_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray, overwrite: bool = False):
@@ -720,8 +724,8 @@ class _StepSystem:
             # each block's right-hand sides: -g and its rows of H_vy on the active shared
             # parameters it sees (the others are zero: a block's keypoints see only those)
             B_blocks = []
+            npad = _padded_length(n, len(Hb) - 1)
             for index, ((cols, _, _), ys) in enumerate(zip(blocks, seen_y)):
-                npad = -(-n // (len(Hb) - 1)) * (len(Hb) - 1)  # (as _grouped_blocks pads)
                 # (decoupled chains keep L^{-1} B in B's place: one per recording; else one for all)
                 B = _scratch(workspace, (r_index if self.decoupled else -1, index, "B"),
                              (npad, len(cols), 1 + len(ys)))

@@ -145,17 +145,18 @@ def solve_ik_together(model: ArmHandModel, targets_W: Sequence[np.ndarray], mark
     if config.solver == "least_squares":
         solved = _solve_least_squares(model, [f.targets for f in frames], marker_names, weights, scales, offsets,
                                       config, starts, [f.first for f in frames], held)
-    elif config.solver == "opensim":
-        from drakehand.two_stage.opensim_ik import solve_opensim
-
-        solved = [solve_opensim(model, f.targets, marker_names, weights, scales, offsets, q_start=q, held=h,
-                                lock_after=config.lock_thorax_after_frames, first=f.first, tolerance=config.tolerance)
-                  for f, q, h in zip(frames, starts, held)]
-        solved = [(*out, out[3]) for out in solved]  # (its success: its own convergence test)
     else:
-        solved = [_solve_drake(model, f.targets, marker_names, weights, scales, offsets, config, q, f.first, h)
-                  for f, q, h in zip(frames, starts, held)]
-        solved = [(*out, out[3]) for out in solved]  # (SNOPT's / IPOPT's success: its optimality test)
+        if config.solver == "opensim":
+            from drakehand.two_stage.opensim_ik import solve_opensim
+
+            solved = [solve_opensim(model, f.targets, marker_names, weights, scales, offsets, q_start=q, held=h,
+                                    lock_after=config.lock_thorax_after_frames, first=f.first,
+                                    tolerance=config.tolerance)
+                      for f, q, h in zip(frames, starts, held)]
+        else:
+            solved = [_solve_drake(model, f.targets, marker_names, weights, scales, offsets, config, q, f.first, h)
+                      for f, q, h in zip(frames, starts, held)]
+        solved = [(*out, out[3]) for out in solved]  # (converged: their success, their own convergence test)
     seconds = time.perf_counter() - start
     total = max(sum(len(f.targets) for f in frames), 1)
     return [_solution(model, f, marker_names, scales, offsets, config, *out, seconds * len(f.targets) / total)
@@ -194,7 +195,7 @@ def _solution(model, frames: _IKFrames, marker_names, scales, offsets, config, q
     rms = 1e3 * np.sqrt(squared.sum(axis=1) / np.maximum(n, 1))
     ok = success & (n >= min_markers) & (rms <= config.max_rms_error_mm)
     q = np.where(ok[:, None], q, np.nan)
-    return IKSolution(q, ok, cost, rms, n, iterations, success, seconds, config.solver, converged & success)
+    return IKSolution(q, ok, cost, rms, n, iterations, success, seconds, config.solver, converged)
 
 
 # -------------------------------------------------------------------------------------------------
