@@ -347,14 +347,10 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     m = G + 3 * M
     scales, offsets = y[:G], y[G:].reshape(M, 3)
     marker = problem.marker_index
-    batch = problem.reprojection(r, q, scales, offsets, grouped=True)
-    res, A = batch.irls_form()  # (F, C, K, 2), (F, C, K, 2, 3)
     F, K = q.shape[0], len(marker)
-    # per keypoint, summed over cameras and u/v: A^T A (F, K, 3, 3) and A^T r (F, K, 3)
-    A_k = A.transpose(0, 2, 1, 3, 4).reshape(F, K, -1, 3)  # (F, K, 2C, 3)
-    AtA = A_k.transpose(0, 1, 3, 2) @ A_k
-    b = (A_k.transpose(0, 1, 3, 2) @ res.transpose(0, 2, 1, 3).reshape(F, K, -1, 1))[..., 0]
-    dq, ds, R = batch.dp_dq, batch.dp_ds, batch.R_WB
+    # per keypoint, summed over cameras: w rho' J^T J (F, K, 3, 3) and w rho' J^T e (F, K, 3)
+    _, AtA, b, kin = problem.normal_terms(r, q, scales, offsets)
+    dq, ds, R = kin.d_coordinates, kin.d_scales, kin.d_offsets
     if out is None:
         H_f, Hqy = np.zeros((F, n_q, n_q)), np.zeros((F, n_q, m))
     else:  # (memory of the process's own already: no fresh pages to fault in and clear)

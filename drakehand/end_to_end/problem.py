@@ -29,6 +29,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from drakehand.camera import CameraRig
+from drakehand.end_to_end import reprojection_kernels
 from drakehand.end_to_end.losses import RobustLoss
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
@@ -310,6 +311,7 @@ class EndToEndProblem:
         if self.n_observations == 0:
             raise ValueError(f"no keypoint has confidence >= {config.min_confidence}")
         self.n_frames_total = sum(r.keypoints.n_frames for r in self.recordings)
+        self._rig_arrays = reprojection_kernels.RigArrays.of(rig)
         from drakehand.end_to_end import trajectory
 
         self.bases = tuple(
@@ -354,6 +356,31 @@ class EndToEndProblem:
         return ReprojectionBatch(self.config.loss, to_batch(e), to_batch(weight), to_batch(J_pi),
                                  kin.d_coordinates, kin.d_scales, kin.d_offsets)
 
+    def normal_terms(self, r: int, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray):
+        """The reprojection term of recording r at all its frames' coordinates q (F, n_coordinates)
+        in Gauss-Newton form: its value, then per keypoint sum_c w rho' J^T J (F, K, 3, 3) and
+        sum_c w rho' J^T e (F, K, 3) (J = d uv / d p, ``reprojection_kernels``), and the marker
+        kinematics with Jacobians grouped as ``reprojection(grouped=True)``'s."""
+        K, n_q = len(self.keypoint_names), self.model.n_coordinates
+        groups = [(np.arange(K) if keys is None else keys, np.arange(n_q) if cols is None else cols)
+                  for keys, cols in self.column_groups]
+        kin = self.model.marker_kinematics(q, scales, offsets, markers=self.keypoint_names,
+                                           with_jacobians=True, jacobian_groups=groups)
+        rec = self.recordings[r]
+        cost, JtJ, Jte = reprojection_kernels.normal_terms(self._rig_arrays, kin.positions, rec.keypoints.uv,
+                                                           self._weights(r), self.config.loss)
+        return cost, JtJ, Jte, kin
+
+    def reprojection_cost(self, r: int, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray) -> float:
+        """sum (w / N) rho(|e|^2) over recording r's used observations at all its frames' q (F, n_coordinates)."""
+        kin = self.model.marker_kinematics(q, scales, offsets, markers=self.keypoint_names, with_jacobians=False)
+        return reprojection_kernels.reprojection_cost(self._rig_arrays, kin.positions, self.recordings[r].keypoints.uv,
+                                                      self._weights(r), self.config.loss)
+
+    def _weights(self, r: int) -> np.ndarray:
+        """(C, F, K) w / N of recording r (0 where not used)."""
+        return self.recordings[r].weights / self.n_observations
+
     def smoothness_weight_vector(self, r: int = 0) -> np.ndarray:
         """(n_coordinates,) the factor multiplying each coordinate's second difference of recording r's
         trajectory variables: per frame sqrt(lambda / F_total); for control points k frames apart
@@ -387,8 +414,7 @@ class EndToEndProblem:
         (F, n_coordinates) coordinates themselves for per-frame trajectories)."""
         total = 0.0
         for r, V_r in enumerate(V):
-            total += self.reprojection(r, self.coordinates(r, V_r), scales, offsets,
-                                       jacobians=False).cost()
+            total += self.reprojection_cost(r, self.coordinates(r, V_r), scales, offsets)
             if len(V_r) > 2:
                 total += float(np.sum(self.smoothness_residuals(V_r, r) ** 2))
         return total + float(np.sum(self.prior_residuals(scales, offsets) ** 2))
