@@ -347,7 +347,7 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     m = G + 3 * M
     scales, offsets = y[:G], y[G:].reshape(M, 3)
     marker = problem.marker_index
-    F, K = q.shape[0], len(marker)
+    F = q.shape[0]
     # per keypoint, summed over cameras: w rho' J^T J (F, K, 3, 3) and w rho' J^T e (F, K, 3)
     _, AtA, b, kin = problem.normal_terms(r, q, scales, offsets)
     dq, ds, R = kin.d_coordinates, kin.d_scales, kin.d_offsets
