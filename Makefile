@@ -1,12 +1,12 @@
 # Two entry points for a fresh machine: `make demo` and `make test`.
-# Both create .venv once (re-created only when pyproject.toml changes).
+# Both create .venv once (re-created only when pyproject.toml or the compiled extension's source changes).
 PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
 .PHONY: demo test test-fast lint wheel-check bench clean-venv
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py drakehand/end_to_end/_reprojection_kernel.pyx
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(VENV)/bin/python -m pip install --quiet -e '.[dev]'

@@ -1,7 +1,7 @@
-"""What a user installs is the wheel: build it, check that it holds every subpackage and every data
-file of the source tree, install it (without extras) into a fresh virtual environment outside the
-checkout, and run the command line from there: ``--help`` of every (sub)command, ``python -m
-drakehand``, and a short demo.
+"""What a user installs is the wheel: build it, check that it holds every subpackage, every data
+file and every compiled extension of the source tree, install it (without extras) into a fresh
+virtual environment outside the checkout, and run the command line from there: ``--help`` of every
+(sub)command, ``python -m drakehand``, and a short demo.
 
 Usage: python tools/check_wheel.py [--keep DIR]
 Prints the wheel's contents and the time of each step; exits 1 on the first failure.
@@ -77,6 +77,10 @@ def main() -> int:
         (wheel,) = dist.glob("drakehand-*.whl")
         names = set(zipfile.ZipFile(wheel).namelist())
         missing = sorted(expected_files() - names)
+        for source in PACKAGE.rglob("*.pyx"):  # each compiled extension, built for this Python
+            stem = source.relative_to(ROOT).with_suffix("").as_posix()
+            if not any(n.startswith(stem + ".") and n.endswith(".so") for n in names):
+                missing.append(f"{stem}.*.so (compiled from {source.name})")
         packages = sorted(n for n in names if n.endswith("/__init__.py"))
         data = sorted(n for n in names if n.endswith(DATA_SUFFIXES))
         print(f"  {wheel.name}: {len(names)} files, {len(packages)} packages, {len(data)} data files")

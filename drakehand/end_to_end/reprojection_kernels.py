@@ -12,18 +12,19 @@ observation is used where its weight is > 0 and the point is more than ``MIN_DEP
 the camera (:meth:`drakehand.camera.Camera.in_front`).
 
 The arithmetic is a few hundred operations per observation on numbers that stay in registers;
-written with NumPy it is dozens of passes over (cameras, frames, keypoints) arrays, so it is
-compiled with Numba instead (the compiled code is cached on disk).
+written with NumPy it is dozens of passes over (cameras, frames, keypoints) arrays (six times
+slower), so the pass is a small Cython extension, ``_reprojection_kernel``, compiled when the
+package is built.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from drakehand.camera import CameraRig
+from drakehand.end_to_end._reprojection_kernel import reprojection_pass
 from drakehand.end_to_end.losses import LOSSES, RobustLoss
 
 MIN_DEPTH_M = 1e-6
@@ -80,82 +81,7 @@ def _run(rig, p_W, uv, weight, loss, JtJ, Jte) -> float:
     with_terms = JtJ is not None
     if not with_terms:
         JtJ, Jte = np.zeros((0, 0, 3, 3)), np.zeros((0, 0, 3))
-    return _kernel(np.ascontiguousarray(p_W, float), np.ascontiguousarray(uv, float),
-                   np.ascontiguousarray(weight, float), rig.R_CW, rig.p_CW, rig.intrinsics, rig.distortion,
-                   LOSSES.index(loss.kind), float(loss.scale_px), with_terms, JtJ, Jte)
-
-
-@numba.njit(cache=True, nogil=True)
-def _kernel(p_W, uv, weight, R, t, intrinsics, distortion, loss, delta, with_terms, JtJ, Jte):
-    C, F, K = weight.shape
-    d2 = delta * delta
-    total = 0.0
-    for f in range(F):
-        for k in range(K):
-            px, py, pz = p_W[f, k, 0], p_W[f, k, 1], p_W[f, k, 2]
-            a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-            b0 = b1 = b2 = 0.0
-            for c in range(C):
-                w = weight[c, f, k]
-                if not w > 0.0:
-                    continue
-                zc = R[c, 2, 0] * px + R[c, 2, 1] * py + R[c, 2, 2] * pz + t[c, 2]
-                if not zc > MIN_DEPTH_M:
-                    continue
-                xc = R[c, 0, 0] * px + R[c, 0, 1] * py + R[c, 0, 2] * pz + t[c, 0]
-                yc = R[c, 1, 0] * px + R[c, 1, 1] * py + R[c, 1, 2] * pz + t[c, 1]
-                inv_z = 1.0 / zc
-                x, y = xc * inv_z, yc * inv_z
-                k1, k2, p1, p2, k3 = (distortion[c, 0], distortion[c, 1], distortion[c, 2], distortion[c, 3],
-                                      distortion[c, 4])
-                r2 = x * x + y * y
-                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-                xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-                yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-                fx, fy = intrinsics[c, 0], intrinsics[c, 1]
-                ex = fx * xd + intrinsics[c, 2] - uv[c, f, k, 0]
-                ey = fy * yd + intrinsics[c, 3] - uv[c, f, k, 1]
-                s = ex * ex + ey * ey
-                if loss == 0:  # huber
-                    if s <= d2:
-                        rho, drho = s, 1.0
-                    else:
-                        root = np.sqrt(s)
-                        rho, drho = 2.0 * delta * root - d2, delta / root
-                elif loss == 1:  # cauchy
-                    rho, drho = d2 * np.log1p(s / d2), 1.0 / (1.0 + s / d2)
-                else:
-                    rho, drho = s, 1.0
-                total += w * rho
-                if not with_terms:
-                    continue
-                # J = diag(fx, fy) J_d [[1/z, 0, -x/z], [0, 1/z, -y/z]] R
-                d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-                j00 = fx * (radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x)
-                j01 = fx * (2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y)
-                j10 = fy * (2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y)
-                j11 = fy * (radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x)
-                c00, c01, c02 = j00 * inv_z, j01 * inv_z, -(j00 * x + j01 * y) * inv_z
-                c10, c11, c12 = j10 * inv_z, j11 * inv_z, -(j10 * x + j11 * y) * inv_z
-                u0 = c00 * R[c, 0, 0] + c01 * R[c, 1, 0] + c02 * R[c, 2, 0]
-                u1 = c00 * R[c, 0, 1] + c01 * R[c, 1, 1] + c02 * R[c, 2, 1]
-                u2 = c00 * R[c, 0, 2] + c01 * R[c, 1, 2] + c02 * R[c, 2, 2]
-                v0 = c10 * R[c, 0, 0] + c11 * R[c, 1, 0] + c12 * R[c, 2, 0]
-                v1 = c10 * R[c, 0, 1] + c11 * R[c, 1, 1] + c12 * R[c, 2, 1]
-                v2 = c10 * R[c, 0, 2] + c11 * R[c, 1, 2] + c12 * R[c, 2, 2]
-                g = w * drho
-                a00 += g * (u0 * u0 + v0 * v0)
-                a01 += g * (u0 * u1 + v0 * v1)
-                a02 += g * (u0 * u2 + v0 * v2)
-                a11 += g * (u1 * u1 + v1 * v1)
-                a12 += g * (u1 * u2 + v1 * v2)
-                a22 += g * (u2 * u2 + v2 * v2)
-                b0 += g * (u0 * ex + v0 * ey)
-                b1 += g * (u1 * ex + v1 * ey)
-                b2 += g * (u2 * ex + v2 * ey)
-            if with_terms:
-                JtJ[f, k, 0, 0], JtJ[f, k, 0, 1], JtJ[f, k, 0, 2] = a00, a01, a02
-                JtJ[f, k, 1, 0], JtJ[f, k, 1, 1], JtJ[f, k, 1, 2] = a01, a11, a12
-                JtJ[f, k, 2, 0], JtJ[f, k, 2, 1], JtJ[f, k, 2, 2] = a02, a12, a22
-                Jte[f, k, 0], Jte[f, k, 1], Jte[f, k, 2] = b0, b1, b2
-    return total
+    return reprojection_pass(np.ascontiguousarray(p_W, float), np.ascontiguousarray(uv, float),
+                             np.ascontiguousarray(weight, float), rig.R_CW, rig.p_CW, rig.intrinsics,
+                             rig.distortion, LOSSES.index(loss.kind), float(loss.scale_px), MIN_DEPTH_M,
+                             with_terms, JtJ, Jte)

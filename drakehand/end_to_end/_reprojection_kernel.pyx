@@ -1,0 +1,98 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False, cdivision=True
+"""The compiled pass of ``drakehand.end_to_end.reprojection_kernels`` (see there)."""
+
+from libc.math cimport log1p, sqrt
+
+
+def reprojection_pass(const double[:, :, ::1] p_W, const double[:, :, :, ::1] uv,
+                      const double[:, :, ::1] weight, const double[:, :, ::1] R, const double[:, ::1] t,
+                      const double[:, ::1] intrinsics, const double[:, ::1] distortion, int loss, double delta,
+                      double min_depth, bint with_terms, double[:, :, :, ::1] JtJ, double[:, :, ::1] Jte) -> float:
+    """sum w rho over the used observations; with_terms: per keypoint sum_c w rho' J^T J into JtJ
+    (F, K, 3, 3) and sum_c w rho' J^T e into Jte (F, K, 3). loss: 0 huber, 1 cauchy, 2 none."""
+    cdef Py_ssize_t C = weight.shape[0], F = weight.shape[1], K = weight.shape[2]
+    cdef Py_ssize_t f, k, c
+    cdef double d2 = delta * delta, total = 0.0
+    cdef double px, py, pz, w, xc, yc, zc, inv_z, x, y, r2, radial, xd, yd, ex, ey, s, rho, drho, root
+    cdef double k1, k2, p1, p2, k3, fx, fy, d_radial, j00, j01, j10, j11
+    cdef double c00, c01, c02, c10, c11, c12, u0, u1, u2, v0, v1, v2, g
+    cdef double a00, a01, a02, a11, a12, a22, b0, b1, b2
+    with nogil:
+        for f in range(F):
+            for k in range(K):
+                px, py, pz = p_W[f, k, 0], p_W[f, k, 1], p_W[f, k, 2]
+                a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+                b0 = b1 = b2 = 0.0
+                for c in range(C):
+                    w = weight[c, f, k]
+                    if not w > 0.0:
+                        continue
+                    zc = R[c, 2, 0] * px + R[c, 2, 1] * py + R[c, 2, 2] * pz + t[c, 2]
+                    if not zc > min_depth:
+                        continue
+                    xc = R[c, 0, 0] * px + R[c, 0, 1] * py + R[c, 0, 2] * pz + t[c, 0]
+                    yc = R[c, 1, 0] * px + R[c, 1, 1] * py + R[c, 1, 2] * pz + t[c, 1]
+                    inv_z = 1.0 / zc
+                    x = xc * inv_z
+                    y = yc * inv_z
+                    k1, k2, p1, p2, k3 = (distortion[c, 0], distortion[c, 1], distortion[c, 2], distortion[c, 3],
+                                          distortion[c, 4])
+                    r2 = x * x + y * y
+                    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+                    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+                    fx, fy = intrinsics[c, 0], intrinsics[c, 1]
+                    ex = fx * xd + intrinsics[c, 2] - uv[c, f, k, 0]
+                    ey = fy * yd + intrinsics[c, 3] - uv[c, f, k, 1]
+                    s = ex * ex + ey * ey
+                    if loss == 0:  # huber
+                        if s <= d2:
+                            rho, drho = s, 1.0
+                        else:
+                            root = sqrt(s)
+                            rho, drho = 2.0 * delta * root - d2, delta / root
+                    elif loss == 1:  # cauchy
+                        rho, drho = d2 * log1p(s / d2), 1.0 / (1.0 + s / d2)
+                    else:
+                        rho, drho = s, 1.0
+                    total += w * rho
+                    if not with_terms:
+                        continue
+                    # J = diag(fx, fy) J_distortion [[1/z, 0, -x/z], [0, 1/z, -y/z]] R_CW
+                    d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+                    j00 = fx * (radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x)
+                    j01 = fx * (2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y)
+                    j10 = fy * (2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y)
+                    j11 = fy * (radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x)
+                    c00, c01, c02 = j00 * inv_z, j01 * inv_z, -(j00 * x + j01 * y) * inv_z
+                    c10, c11, c12 = j10 * inv_z, j11 * inv_z, -(j10 * x + j11 * y) * inv_z
+                    u0 = c00 * R[c, 0, 0] + c01 * R[c, 1, 0] + c02 * R[c, 2, 0]
+                    u1 = c00 * R[c, 0, 1] + c01 * R[c, 1, 1] + c02 * R[c, 2, 1]
+                    u2 = c00 * R[c, 0, 2] + c01 * R[c, 1, 2] + c02 * R[c, 2, 2]
+                    v0 = c10 * R[c, 0, 0] + c11 * R[c, 1, 0] + c12 * R[c, 2, 0]
+                    v1 = c10 * R[c, 0, 1] + c11 * R[c, 1, 1] + c12 * R[c, 2, 1]
+                    v2 = c10 * R[c, 0, 2] + c11 * R[c, 1, 2] + c12 * R[c, 2, 2]
+                    g = w * drho
+                    a00 += g * (u0 * u0 + v0 * v0)
+                    a01 += g * (u0 * u1 + v0 * v1)
+                    a02 += g * (u0 * u2 + v0 * v2)
+                    a11 += g * (u1 * u1 + v1 * v1)
+                    a12 += g * (u1 * u2 + v1 * v2)
+                    a22 += g * (u2 * u2 + v2 * v2)
+                    b0 += g * (u0 * ex + v0 * ey)
+                    b1 += g * (u1 * ex + v1 * ey)
+                    b2 += g * (u2 * ex + v2 * ey)
+                if with_terms:
+                    JtJ[f, k, 0, 0] = a00
+                    JtJ[f, k, 0, 1] = a01
+                    JtJ[f, k, 0, 2] = a02
+                    JtJ[f, k, 1, 0] = a01
+                    JtJ[f, k, 1, 1] = a11
+                    JtJ[f, k, 1, 2] = a12
+                    JtJ[f, k, 2, 0] = a02
+                    JtJ[f, k, 2, 1] = a12
+                    JtJ[f, k, 2, 2] = a22
+                    Jte[f, k, 0] = b0
+                    Jte[f, k, 1] = b1
+                    Jte[f, k, 2] = b2
+    return total
