@@ -31,6 +31,7 @@ from scipy.linalg import cho_factor, cho_solve
 from scipy.linalg.blas import dgemm, dsyrk, dtrsm
 from scipy.linalg.lapack import dpotrf, dtrtrs
 
+from drakehand.end_to_end import reprojection_kernels
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
 
@@ -369,21 +370,14 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
         H_g = dq_t @ flat_T
         g_g = (dq_t @ b[:, keys].reshape(F, 3 * Kg, 1))[..., 0]
         H_gs = flat_T.transpose(0, 2, 1) @ ds[:, keys].reshape(F, 3 * Kg, G)
-        TR = T.transpose(0, 1, 3, 2) @ R[:, keys]  # (F, Kg, ng, 3): dq^T AtA R per keypoint
-        TR = TR.transpose(0, 2, 1, 3)  # (F, ng, Kg, 3)
-        markers = marker[keys]  # distinct across the groups: each offset column is written once
-        first = G + 3 * markers[0]
-        contiguous = np.array_equal(markers, np.arange(markers[0], markers[0] + Kg))
         for to_i, from_i in runs:
             g_f[:, to_i] += g_g[:, from_i]
             Hqy[:, to_i, :G] += H_gs[:, from_i]
             for to_j, from_j in runs:
                 H_f[:, to_i, to_j] += H_g[:, from_i, from_j]
-            if contiguous:  # (a view: one copy)
-                Hqy[:, to_i, first:first + 3 * Kg].reshape(F, -1, Kg, 3)[...] = TR[:, from_i]
-        if not contiguous:
-            offset_columns = (G + 3 * markers[:, None] + np.arange(3)).ravel()
-            Hqy[:, slice(None) if cols is None else cols[:, None], offset_columns] = TR.reshape(F, ng, 3 * Kg)
+        # dq^T AtA R per keypoint into its offset columns (the groups' keypoints are distinct)
+        reprojection_kernels.add_offset_columns(T, R[:, keys], np.arange(n_q) if cols is None else cols,
+                                                G + 3 * marker[keys], Hqy)
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
     Ts = AtA @ ds  # (F, K, 3, G)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drakehand.camera import CameraRig
-from drakehand.end_to_end._reprojection_kernel import reprojection_pass
+from drakehand.end_to_end import _reprojection_kernel
 from drakehand.end_to_end.losses import LOSSES, RobustLoss
 
 MIN_DEPTH_M = 1e-6
@@ -81,7 +81,26 @@ def _run(rig, p_W, uv, weight, loss, JtJ, Jte) -> float:
     with_terms = JtJ is not None
     if not with_terms:
         JtJ, Jte = np.zeros((0, 0, 3, 3)), np.zeros((0, 0, 3))
-    return reprojection_pass(np.ascontiguousarray(p_W, float), np.ascontiguousarray(uv, float),
+    return _reprojection_kernel.reprojection_pass(np.ascontiguousarray(p_W, float), np.ascontiguousarray(uv, float),
                              np.ascontiguousarray(weight, float), rig.R_CW, rig.p_CW, rig.intrinsics,
                              rig.distortion, LOSSES.index(loss.kind), float(loss.scale_px), MIN_DEPTH_M,
                              with_terms, JtJ, Jte)
+
+
+def add_offset_columns(T: np.ndarray, R_WB: np.ndarray, rows: np.ndarray, columns: np.ndarray, H: np.ndarray) -> None:
+    """H[f, rows[i], columns[k] + b] += (T[f, k]^T R_WB[f, k])[i, b], in place: a keypoint's block
+    of the coordinate-offset Hessian dq^T (w rho' J^T J) R_WB from T = (w rho' J^T J) dq.
+
+    Args:
+        T: (F, K, 3, n).   R_WB: (F, K, 3, 3) d p / d offset.   rows: (n,) rows of H.
+        columns: (K,) each keypoint's first offset column.   H: (F, n_rows, n_columns), C-ordered.
+    """
+    F, K, _, n = T.shape
+    rows, columns = np.asarray(rows, np.intp), np.asarray(columns, np.intp)
+    if (R_WB.shape != (F, K, 3, 3) or rows.shape != (n,) or columns.shape != (K,) or H.shape[0] != F
+            or not H.flags.c_contiguous or (n and not 0 <= rows.min() <= rows.max() < H.shape[1])
+            or (K and not 0 <= columns.min() <= columns.max() + 2 < H.shape[2])):
+        raise ValueError(f"add_offset_columns: T {T.shape}, R_WB {R_WB.shape}, rows {rows.shape}, columns "
+                         f"{columns.shape} and H {H.shape} do not match")
+    _reprojection_kernel.add_offset_columns(np.ascontiguousarray(T, float), np.ascontiguousarray(R_WB, float),
+                                            np.ascontiguousarray(rows), np.ascontiguousarray(columns), H)

@@ -33,6 +33,7 @@ def module_name(path: Path) -> str:
 def is_module(name: str) -> bool:
     relative = Path(*name.split(".")[1:]) if "." in name else Path()
     return (PACKAGE_DIR / relative).with_suffix(".py").is_file() or (
+        PACKAGE_DIR / relative).with_suffix(".pyx").is_file() or (  # (a compiled extension's source)
         PACKAGE_DIR / relative / "__init__.py").is_file()
 
 

@@ -83,3 +83,18 @@ def test_shapes_that_do_not_match_are_an_error():
     rig, p_W, uv, weight = scene(0)
     with pytest.raises(ValueError, match="do not match"):
         RK.normal_terms(RK.RigArrays.of(rig), p_W[:, :-1], uv, weight, RobustLoss())
+
+
+def test_offset_columns_add_each_keypoints_block_where_it_belongs():
+    rng = np.random.default_rng(7)
+    F, K, n = 4, 3, 5
+    T, R = rng.normal(size=(F, K, 3, n)), rng.normal(size=(F, K, 3, 3))
+    rows, columns = np.array([0, 2, 3, 6, 7]), np.array([1, 10, 4])  # scattered rows, unordered columns
+    H = rng.normal(size=(F, 9, 14))
+    expected = H.copy()
+    for k in range(K):
+        expected[:, rows[:, None], columns[k] + np.arange(3)] += np.einsum("fai,fab->fib", T[:, k], R[:, k])
+    RK.add_offset_columns(T, R, rows, columns, H)
+    np.testing.assert_allclose(H, expected, rtol=1e-14, atol=1e-14)
+    with pytest.raises(ValueError, match="do not match"):
+        RK.add_offset_columns(T, R, rows, np.array([1, 10, 12]), H)  # a block past the last column
