@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test test-fast lint wheel-check bench clean-venv
 
-$(STAMP): pyproject.toml setup.py drakehand/end_to_end/_reprojection_kernel.pyx
+$(STAMP): pyproject.toml setup.py $(wildcard drakehand/*/*.pyx)
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(VENV)/bin/python -m pip install --quiet -e '.[dev]'

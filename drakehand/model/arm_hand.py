@@ -30,6 +30,7 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import FixedOffsetFrame, RpyFloatingJoint
 
+from drakehand.model import _kinematics_kernel
 from drakehand.model.data_files import sdf_path as shipped_sdf_path
 from drakehand.model.table import SIDE_SUFFIX, ModelTable
 
@@ -425,20 +426,12 @@ class ArmHandModel:
         local[columns] = np.arange(len(columns))
         direct_columns = np.arange(self.n_coordinates)[self._direct_columns]
         joints = np.flatnonzero(local[direct_columns] >= 0)  # (a group's columns are those that move it)
-        at = local[direct_columns[joints]]
-        if 0 < len(joints) == len(direct_columns) and np.array_equal(at, np.arange(at[0], at[0] + len(at))):
-            at = slice(at[0], at[0] + len(at))  # contiguous: a view (one arm, or the dense form)
-        # Revolute coordinates: d p_m / d theta_j = a_j x (p_m - o_j) = a_j x p_m - a_j x o_j for
-        # markers distal to joint j, written component by component as (F, M, J) outer products.
-        mask = self._direct_mask[markers][:, joints][None]  # (1, M, J)
-        a = axes[:, self._direct_joint[joints]]  # (F, J, 3)
-        c = _cross(a, origins[:, self._direct_joint[joints]])  # (F, J, 3)
-        for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1)) if len(joints) else ()):
-            block = a[:, None, :, y] * positions[:, :, None, z]
-            block -= a[:, None, :, z] * positions[:, :, None, y]
-            block -= c[:, None, :, x]
-            block *= mask
-            d_q[:, :, x, at] = block
+        # Revolute coordinates: d p_m / d theta_j = a_j x (p_m - o_j) for markers distal to joint j
+        # (one compiled pass over frames, joints and markers)
+        _kinematics_kernel.revolute_columns(
+            axes, origins, np.ascontiguousarray(positions), self._direct_joint[joints].astype(np.intp),
+            local[direct_columns[joints]].astype(np.intp), np.ascontiguousarray(self._direct_mask[markers][:, joints]),
+            d_q)
         for j, column, coefficient, coupled_mask in self._coupled_terms:
             if local[column] < 0 or not coupled_mask[markers].any():
                 continue
