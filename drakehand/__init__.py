@@ -19,8 +19,22 @@ truth.
 from __future__ import annotations
 
 import importlib
+import importlib.machinery
+from pathlib import Path
 
 __version__ = "0.1.0"
+
+
+def _check_compiled_extensions() -> None:
+    """A source checkout whose compiled extensions (``*.pyx``) are not built fails here, saying
+    what to do, rather than with an import error deep inside the model."""
+    for source in Path(__file__).parent.glob("*/*.pyx"):
+        if not any(source.with_suffix(s).is_file() for s in importlib.machinery.EXTENSION_SUFFIXES):
+            raise ImportError(f"drakehand: the compiled extension {source.parent.name}.{source.stem} is not built "
+                              f"in this source checkout ({source.parent}): run `pip install -e .` in the checkout")
+
+
+_check_compiled_extensions()
 
 # Public name -> the module that defines it.
 _PUBLIC = {

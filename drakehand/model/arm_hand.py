@@ -408,9 +408,8 @@ class ArmHandModel:
             return MarkerKinematics(names, positions, d_q)
         # d p / d s: each joint location scaled by its parent's group, plus the marker's own term.
         G = len(self.scale_group_names)
-        S = self._scale_indicator_for(selected)  # (J, M*G)
-        d_s = (lever.transpose(0, 2, 1).reshape(F * 3, -1) @ S).reshape(F, 3, M, G)
-        d_s = d_s.transpose(0, 2, 1, 3).copy()
+        d_s = np.zeros((F, M, 3, G))
+        _kinematics_kernel.add_scale_columns(lever, *self._scaled_ancestors(selected), d_s)
         own = np.einsum("fmij,mj->fmi", R_m, p0)
         d_s[:, np.arange(M), :, self._marker_group[selected]] += own.transpose(1, 0, 2)
         return MarkerKinematics(names, positions, d_q, d_s, R_m)
@@ -426,18 +425,16 @@ class ArmHandModel:
         local[columns] = np.arange(len(columns))
         direct_columns = np.arange(self.n_coordinates)[self._direct_columns]
         joints = np.flatnonzero(local[direct_columns] >= 0)  # (a group's columns are those that move it)
-        # Revolute coordinates: d p_m / d theta_j = a_j x (p_m - o_j) for markers distal to joint j
-        # (one compiled pass over frames, joints and markers)
-        _kinematics_kernel.revolute_columns(
-            axes, origins, np.ascontiguousarray(positions), self._direct_joint[joints].astype(np.intp),
-            local[direct_columns[joints]].astype(np.intp), np.ascontiguousarray(self._direct_mask[markers][:, joints]),
-            d_q)
-        for j, column, coefficient, coupled_mask in self._coupled_terms:
-            if local[column] < 0 or not coupled_mask[markers].any():
-                continue
-            r = positions - origins[:, j][:, None, :]
-            term = _cross(axes[:, j][:, None, :], r) * (coefficient * coupled_mask[markers])[None, :, None]
-            d_q[:, :, :, local[column]] += term
+        # Revolute coordinates: d p_m / d theta_j = a_j x (p_m - o_j) for markers distal to joint j;
+        # a coupled joint adds coefficient * a_j x (p_m - o_j) to its coordinate's column (one
+        # compiled pass over frames, markers and joints)
+        terms = [(self._direct_joint[joints], local[direct_columns[joints]], self._direct_mask[markers][:, joints])]
+        terms += [(np.array([j]), np.array([local[column]]), (coefficient * coupled_mask[markers])[:, None])
+                  for j, column, coefficient, coupled_mask in self._coupled_terms if local[column] >= 0]
+        _kinematics_kernel.add_joint_columns(
+            axes, origins, np.ascontiguousarray(positions), np.concatenate([t[0] for t in terms]).astype(np.intp),
+            np.concatenate([t[1] for t in terms]).astype(np.intp),
+            np.ascontiguousarray(np.concatenate([t[2] for t in terms], axis=1), dtype=float), d_q)
         thorax = self._thorax
         r_thorax = positions - origins[:, thorax.index][:, None, :]  # (F, M, 3)
         for k, column in enumerate(thorax.rotation_columns):
@@ -662,17 +659,16 @@ class ArmHandModel:
         self._thorax_angular_basis = [basis(k) for k in range(3)]
         self._indicator_cache: dict = {}
 
-    def _scale_indicator_for(self, selected: np.ndarray) -> np.ndarray:
-        """(J, M*G): 1 where joint j's location (group g of its parent) moves selected marker m."""
-        key = ("scale",) + tuple(int(i) for i in selected)
+    def _scaled_ancestors(self, selected: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The selected markers' scaled ancestor joints as (M + 1,) starts into (E,) joints and
+        their (E,) scale groups (the parent's group; world-attached joints are never scaled)."""
+        key = tuple(int(i) for i in selected)
         if key not in self._indicator_cache:
-            G = len(self.scale_group_names)
-            S = np.zeros((len(self._joints), len(selected), G))
-            for local, m in enumerate(selected):
-                for k in self._marker_ancestor_joints[m]:
-                    if self._joints[k].group >= 0:
-                        S[k, local, self._joints[k].group] = 1.0
-            self._indicator_cache[key] = S.reshape(len(self._joints), -1)
+            pairs = [[(k, self._joints[k].group) for k in self._marker_ancestor_joints[m] if self._joints[k].group >= 0]
+                     for m in selected]
+            start = np.r_[0, np.cumsum([len(p) for p in pairs])].astype(np.intp)
+            flat = np.array([e for p in pairs for e in p], np.intp).reshape(-1, 2)
+            self._indicator_cache[key] = (start, np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1]))
         return self._indicator_cache[key]
 
     # ------------------------------------------------------------------------------------------
