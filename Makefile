@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test test-fast lint wheel-check bench clean-venv
 
-$(STAMP): pyproject.toml setup.py $(wildcard drakehand/*/*.pyx)
+$(STAMP): pyproject.toml setup.py $(wildcard drakehand/*.pyx drakehand/*/*.pyx)
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(VENV)/bin/python -m pip install --quiet -e '.[dev]'

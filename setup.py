@@ -1,10 +1,10 @@
-"""The package's compiled extensions (everything else is in pyproject.toml): the kinematic
-Jacobian's revolute columns (drakehand.model.arm_hand) and the reprojection term's pass
-(drakehand.end_to_end.reprojection_kernels)."""
+"""The package's compiled extensions (everything else is in pyproject.toml): the passes over a rig's
+observations (drakehand.camera_kernels), the marker Jacobians' loops (drakehand.model.arm_hand)
+and a piece of the end-to-end linearisation (drakehand.end_to_end.lm_solver)."""
 
 from setuptools import Extension, setup
 
-EXTENSIONS = ("drakehand.model._kinematics_kernel", "drakehand.end_to_end._reprojection_kernel")
+EXTENSIONS = ("drakehand._camera_kernel", "drakehand.model._kinematics_kernel", "drakehand.end_to_end._hessian_kernel")
 
 setup(ext_modules=[Extension(name, [name.replace(".", "/") + ".pyx"], extra_compile_args=["-O3"])
                    for name in EXTENSIONS])

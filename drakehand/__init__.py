@@ -28,9 +28,9 @@ __version__ = "0.1.0"
 def _check_compiled_extensions() -> None:
     """A source checkout whose compiled extensions (``*.pyx``) are not built fails here, saying
     what to do, rather than with an import error deep inside the model."""
-    for source in Path(__file__).parent.glob("*/*.pyx"):
+    for source in Path(__file__).parent.rglob("*.pyx"):
         if not any(source.with_suffix(s).is_file() for s in importlib.machinery.EXTENSION_SUFFIXES):
-            raise ImportError(f"drakehand: the compiled extension {source.parent.name}.{source.stem} is not built "
+            raise ImportError(f"drakehand: the compiled extension {source.stem} is not built "
                               f"in this source checkout ({source.parent}): run `pip install -e .` in the checkout")
 
 

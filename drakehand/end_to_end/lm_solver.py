@@ -31,7 +31,7 @@ from scipy.linalg import cho_factor, cho_solve
 from scipy.linalg.blas import dgemm, dsyrk, dtrsm
 from scipy.linalg.lapack import dpotrf, dtrtrs
 
-from drakehand.end_to_end import reprojection_kernels
+from drakehand.end_to_end import _hessian_kernel
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
 
@@ -376,8 +376,7 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
             for to_j, from_j in runs:
                 H_f[:, to_i, to_j] += H_g[:, from_i, from_j]
         # dq^T AtA R per keypoint into its offset columns (the groups' keypoints are distinct)
-        reprojection_kernels.add_offset_columns(T, R[:, keys], np.arange(n_q) if cols is None else cols,
-                                                G + 3 * marker[keys], Hqy)
+        _add_offset_columns(T, R[:, keys], np.arange(n_q) if cols is None else cols, G + 3 * marker[keys], Hqy)
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
     Ts = AtA @ ds  # (F, K, 3, G)
@@ -394,6 +393,24 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
         g_y[cols] += gd_y[k]
     return H_f, g_f, Hqy, H_yy, g_y
 
+
+def _add_offset_columns(T: np.ndarray, R_WB: np.ndarray, rows: np.ndarray, columns: np.ndarray, H: np.ndarray) -> None:
+    """H[f, rows[i], columns[k] + b] += (T[f, k]^T R_WB[f, k])[i, b], in place: a keypoint's block
+    of the coordinate-offset Hessian dq^T (w rho' J^T J) R_WB from T = (w rho' J^T J) dq.
+
+    Args:
+        T: (F, K, 3, n).   R_WB: (F, K, 3, 3) d p / d offset.   rows: (n,) rows of H.
+        columns: (K,) each keypoint's first offset column.   H: (F, n_rows, n_columns), C-ordered.
+    """
+    F, K, _, n = T.shape
+    rows, columns = np.asarray(rows, np.intp), np.asarray(columns, np.intp)
+    if (R_WB.shape != (F, K, 3, 3) or rows.shape != (n,) or columns.shape != (K,) or H.shape[0] != F
+            or not H.flags.c_contiguous or (n and not 0 <= rows.min() <= rows.max() < H.shape[1])
+            or (K and not 0 <= columns.min() <= columns.max() + 2 < H.shape[2])):
+        raise ValueError(f"add_offset_columns: T {T.shape}, R_WB {R_WB.shape}, rows {rows.shape}, columns "
+                         f"{columns.shape} and H {H.shape} do not match")
+    _hessian_kernel.add_offset_columns(np.ascontiguousarray(T, float), np.ascontiguousarray(R_WB, float),
+                                       np.ascontiguousarray(rows), np.ascontiguousarray(columns), H)
 
 def _runs(index: np.ndarray) -> list:
     """[(target slice, source slice)]: the maximal runs of consecutive values of the sorted

@@ -28,8 +28,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from drakehand import camera_kernels
 from drakehand.camera import CameraRig
-from drakehand.end_to_end import reprojection_kernels
 from drakehand.end_to_end.losses import RobustLoss
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
@@ -311,7 +311,7 @@ class EndToEndProblem:
         if self.n_observations == 0:
             raise ValueError(f"no keypoint has confidence >= {config.min_confidence}")
         self.n_frames_total = sum(r.keypoints.n_frames for r in self.recordings)
-        self._rig_arrays = reprojection_kernels.RigArrays.of(rig)
+        self._rig_arrays = camera_kernels.RigArrays.of(rig)
         from drakehand.end_to_end import trajectory
 
         self.bases = tuple(
@@ -359,7 +359,7 @@ class EndToEndProblem:
     def normal_terms(self, r: int, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray):
         """The reprojection term of recording r at all its frames' coordinates q (F, n_coordinates)
         in Gauss-Newton form: its value, then per keypoint sum_c w rho' J^T J (F, K, 3, 3) and
-        sum_c w rho' J^T e (F, K, 3) (J = d uv / d p, ``reprojection_kernels``), and the marker
+        sum_c w rho' J^T e (F, K, 3) (J = d uv / d p, :mod:`drakehand.camera_kernels`), and the marker
         kinematics with Jacobians grouped as ``reprojection(grouped=True)``'s."""
         K, n_q = len(self.keypoint_names), self.model.n_coordinates
         groups = [(np.arange(K) if keys is None else keys, np.arange(n_q) if cols is None else cols)
@@ -367,15 +367,16 @@ class EndToEndProblem:
         kin = self.model.marker_kinematics(q, scales, offsets, markers=self.keypoint_names,
                                            with_jacobians=True, jacobian_groups=groups)
         rec = self.recordings[r]
-        cost, JtJ, Jte = reprojection_kernels.normal_terms(self._rig_arrays, kin.positions, rec.keypoints.uv,
-                                                           self._weights(r), self.config.loss)
+        loss = self.config.loss
+        cost, JtJ, Jte = camera_kernels.normal_terms(self._rig_arrays, kin.positions, rec.keypoints.uv,
+                                                     self._weights(r), loss.kind, loss.scale_px)
         return cost, JtJ, Jte, kin
 
     def reprojection_cost(self, r: int, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray) -> float:
         """sum (w / N) rho(|e|^2) over recording r's used observations at all its frames' q (F, n_coordinates)."""
         kin = self.model.marker_kinematics(q, scales, offsets, markers=self.keypoint_names, with_jacobians=False)
-        return reprojection_kernels.reprojection_cost(self._rig_arrays, kin.positions, self.recordings[r].keypoints.uv,
-                                                      self._weights(r), self.config.loss)
+        return camera_kernels.reprojection_cost(self._rig_arrays, kin.positions, self.recordings[r].keypoints.uv,
+                                                self._weights(r), self.config.loss.kind, self.config.loss.scale_px)
 
     def _weights(self, r: int) -> np.ndarray:
         """(C, F, K) w / N of recording r (0 where not used)."""

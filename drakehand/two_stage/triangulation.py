@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drakehand import camera_kernels
 from drakehand.camera import CameraRig
 from drakehand.keypoints import Keypoints2D
 
@@ -217,35 +218,31 @@ def _dlt(rig: CameraRig, uv: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 def _camera_errors(rig: CameraRig, points: np.ndarray, uv: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(C, N) reprojection error (px) of each camera's keypoint; NaN where not masked or no point."""
-    with np.errstate(invalid="ignore"):
-        projected = rig.project(np.nan_to_num(points))
-        error = np.linalg.norm(projected - uv, axis=-1)
-        behind = ~rig.in_front(np.nan_to_num(points))
-    error[~mask | behind | ~np.isfinite(points).all(axis=1)[None]] = np.nan
+    error = camera_kernels.view_errors(_arrays(rig), points[:, None], uv[:, :, None])[:, :, 0]  # (NaN where
+    error[~mask] = np.nan  # the point is not finite or behind the camera)
     return error
 
 
 def _gauss_newton_step(rig: CameraRig, points: np.ndarray, uv: np.ndarray, weights: np.ndarray
                        ) -> np.ndarray:
-    """One weighted Gauss-Newton step on sum_c w_c |project_c(X) - uv_c|^2 for every point."""
+    """One weighted Gauss-Newton step on sum_c w_c |project_c(X) - uv_c|^2 for every point (views
+    behind their camera left out)."""
     ok = np.isfinite(points).all(axis=1)
     if not np.any(ok):
         return points
     X = points[ok]
-    projected, J = rig.project_with_jacobian(X)  # (C, N, 2), (C, N, 2, 3)
-    w = np.where(np.isfinite(uv[:, ok]).all(-1), weights[:, ok], 0.0)
-    r = np.nan_to_num(projected - uv[:, ok])
-    # normal equations per point over its 2C residual rows, as batched (3, 2C) @ (2C, 3) products
-    # (a generic contraction over the tiny axes is several times slower)
-    N, C = X.shape[0], J.shape[0]
-    J_rows = J.transpose(1, 0, 2, 3).reshape(N, 2 * C, 3)
-    Jw_t = (J_rows * np.repeat(w.T, 2, axis=1)[..., None]).transpose(0, 2, 1)  # (N, 3, 2C)
-    JtJ = Jw_t @ J_rows
-    Jtr = (Jw_t @ r.transpose(1, 0, 2).reshape(N, 2 * C, 1))[..., 0]
+    arrays = _arrays(rig)
+    depth = X @ arrays.R_CW[:, 2].T + arrays.p_CW[:, 2]  # (N, C)
+    w = np.where(np.isfinite(uv[:, ok]).all(-1) & (depth.T > camera_kernels.MIN_DEPTH_M), weights[:, ok], 0.0)
+    _, JtJ, Jtr = camera_kernels.normal_terms(arrays, X[:, None], np.nan_to_num(uv[:, ok])[:, :, None], w[:, :, None])
     enough = (w > 0).sum(axis=0) >= 2
     step = np.zeros_like(X)
     if np.any(enough):
-        step[enough] = np.linalg.solve(JtJ[enough] + 1e-9 * np.eye(3), Jtr[enough][..., None])[..., 0]
+        step[enough] = np.linalg.solve(JtJ[enough, 0] + 1e-9 * np.eye(3), Jtr[enough, 0][..., None])[..., 0]
     out = points.copy()
     out[ok] = X - step
     return out
+
+
+def _arrays(rig: CameraRig) -> camera_kernels.RigArrays:
+    return camera_kernels.RigArrays.of(rig)

@@ -21,7 +21,7 @@ def test_a_checkout_without_its_built_extensions_says_what_to_do(tmp_path, monke
     (tmp_path / "model").mkdir()
     (tmp_path / "model" / "_kernel.pyx").write_text("")
     monkeypatch.setattr(drakehand, "__file__", str(tmp_path / "__init__.py"))
-    with pytest.raises(ImportError, match=r"model\._kernel is not built .* run `pip install -e \.`"):
+    with pytest.raises(ImportError, match=r"_kernel is not built .* run `pip install -e \.`"):
         drakehand._check_compiled_extensions()
     (tmp_path / "model" / "_kernel.cpython-311-x86_64-linux-gnu.so").write_text("")
     (tmp_path / "model" / "_kernel.abi3.so").write_text("")

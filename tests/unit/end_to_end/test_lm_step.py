@@ -149,3 +149,18 @@ def test_a_linearisation_in_an_earlier_ones_arrays_equals_a_fresh_one(right_mode
     for a, b in [(reused.H_vy[0], fresh.H_vy[0]), (reused.g_vars[0], fresh.g_vars[0]), (reused.H_yy, fresh.H_yy)] + \
             list(zip(reused.H_bands[0], fresh.H_bands[0])):
         np.testing.assert_array_equal(a, b)
+
+
+def test_offset_columns_add_each_keypoints_block_where_it_belongs():
+    rng = np.random.default_rng(7)
+    F, K, n = 4, 3, 5
+    T, R = rng.normal(size=(F, K, 3, n)), rng.normal(size=(F, K, 3, 3))
+    rows, columns = np.array([0, 2, 3, 6, 7]), np.array([1, 10, 4])  # scattered rows, unordered columns
+    H = rng.normal(size=(F, 9, 14))
+    expected = H.copy()
+    for k in range(K):
+        expected[:, rows[:, None], columns[k] + np.arange(3)] += np.einsum("fai,fab->fib", T[:, k], R[:, k])
+    lm_solver._add_offset_columns(T, R, rows, columns, H)
+    np.testing.assert_allclose(H, expected, rtol=1e-14, atol=1e-14)
+    with pytest.raises(ValueError, match="do not match"):
+        lm_solver._add_offset_columns(T, R, rows, np.array([1, 10, 12]), H)  # a block past the last column

@@ -1,5 +1,5 @@
 # cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False, cdivision=True
-"""The compiled pass of ``drakehand.end_to_end.reprojection_kernels`` (see there)."""
+"""The compiled passes of ``drakehand.camera_kernels`` (see there)."""
 
 from libc.math cimport log1p, sqrt
 
@@ -98,21 +98,36 @@ def reprojection_pass(const double[:, :, ::1] p_W, const double[:, :, :, ::1] uv
     return total
 
 
-def add_offset_columns(const double[:, :, :, ::1] T, const double[:, :, :, ::1] R, const long[::1] rows,
-                       const long[::1] columns, double[:, :, ::1] H):
-    """H[f, rows[i], columns[k] + b] += sum_a T[f, k, a, i] R[f, k, a, b]: the coordinate-offset
-    block dq^T (w rho' J^T J) R_WB of keypoint k, from T (F, K, 3, n) = (w rho' J^T J) dq and
-    R (F, K, 3, 3) = d p / d offset, into H (F, n_rows, n_columns)."""
-    cdef Py_ssize_t F = T.shape[0], K = T.shape[1], n = T.shape[3]
-    cdef Py_ssize_t f, k, i, row, col
-    cdef double t0, t1, t2
+
+def view_errors(const double[:, :, ::1] p_W, const double[:, :, :, ::1] uv, const double[:, :, ::1] R,
+                const double[:, ::1] t, const double[:, ::1] intrinsics, const double[:, ::1] distortion,
+                double min_depth, double[:, :, ::1] out) -> None:
+    """out[c, f, k] = |project_c(p_W[f, k]) - uv[c, f, k]| (px), NaN where not finite or behind."""
+    cdef Py_ssize_t C = out.shape[0], F = out.shape[1], K = out.shape[2]
+    cdef Py_ssize_t f, k, c
+    cdef double px, py, pz, xc, yc, zc, inv_z, x, y, r2, radial, xd, yd, ex, ey
+    cdef double k1, k2, p1, p2, k3
+    cdef double nan = float("nan")
     with nogil:
-        for f in range(F):
-            for k in range(K):
-                col = columns[k]
-                for i in range(n):
-                    row = rows[i]
-                    t0, t1, t2 = T[f, k, 0, i], T[f, k, 1, i], T[f, k, 2, i]
-                    H[f, row, col] += t0 * R[f, k, 0, 0] + t1 * R[f, k, 1, 0] + t2 * R[f, k, 2, 0]
-                    H[f, row, col + 1] += t0 * R[f, k, 0, 1] + t1 * R[f, k, 1, 1] + t2 * R[f, k, 2, 1]
-                    H[f, row, col + 2] += t0 * R[f, k, 0, 2] + t1 * R[f, k, 1, 2] + t2 * R[f, k, 2, 2]
+        for c in range(C):
+            k1, k2, p1, p2, k3 = (distortion[c, 0], distortion[c, 1], distortion[c, 2], distortion[c, 3],
+                                  distortion[c, 4])
+            for f in range(F):
+                for k in range(K):
+                    px, py, pz = p_W[f, k, 0], p_W[f, k, 1], p_W[f, k, 2]
+                    zc = R[c, 2, 0] * px + R[c, 2, 1] * py + R[c, 2, 2] * pz + t[c, 2]
+                    if not zc > min_depth:  # (also NaN)
+                        out[c, f, k] = nan
+                        continue
+                    xc = R[c, 0, 0] * px + R[c, 0, 1] * py + R[c, 0, 2] * pz + t[c, 0]
+                    yc = R[c, 1, 0] * px + R[c, 1, 1] * py + R[c, 1, 2] * pz + t[c, 1]
+                    inv_z = 1.0 / zc
+                    x = xc * inv_z
+                    y = yc * inv_z
+                    r2 = x * x + y * y
+                    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+                    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+                    ex = intrinsics[c, 0] * xd + intrinsics[c, 2] - uv[c, f, k, 0]
+                    ey = intrinsics[c, 1] * yd + intrinsics[c, 3] - uv[c, f, k, 1]
+                    out[c, f, k] = sqrt(ex * ex + ey * ey)

@@ -1,12 +1,12 @@
-"""The compiled reprojection kernels against the camera's projection and Jacobian (themselves
+"""The compiled passes over a rig's observations against the camera's projection and Jacobian (themselves
 tested against ``cv2.projectPoints`` and central differences) and central differences of their own
 cost."""
 
 import numpy as np
 import pytest
 
+from drakehand import camera_kernels as CK
 from drakehand.camera import CameraRig
-from drakehand.end_to_end import reprojection_kernels as RK
 from drakehand.end_to_end.losses import RobustLoss
 from tests.unit.test_camera import random_camera
 
@@ -53,12 +53,12 @@ def reference(rig, p_W, uv, weight, loss):
 def test_cost_and_normal_terms_equal_the_cameras_projection(kind, seed):
     rig, p_W, uv, weight = scene(seed)
     loss = RobustLoss(kind, 10.0)
-    arrays = RK.RigArrays.of(rig)
-    cost, JtJ, Jte = RK.normal_terms(arrays, p_W, uv, weight, loss)
+    arrays = CK.RigArrays.of(rig)
+    cost, JtJ, Jte = CK.normal_terms(arrays, p_W, uv, weight, kind, 10.0)
     expected_cost, expected_JtJ, expected_Jte = reference(rig, p_W, uv, weight, loss)
     assert not rig.cameras[0].in_front(p_W[0, 0])  # the point behind camera 0 is left out
     assert cost == pytest.approx(expected_cost, rel=1e-12)
-    assert RK.reprojection_cost(arrays, p_W, uv, weight, loss) == cost
+    assert CK.reprojection_cost(arrays, p_W, uv, weight, kind, 10.0) == cost
     np.testing.assert_allclose(JtJ, expected_JtJ, rtol=1e-11, atol=1e-12 * np.abs(expected_JtJ).max())
     np.testing.assert_allclose(Jte, expected_Jte, rtol=1e-9, atol=1e-12 * np.abs(expected_Jte).max())
 
@@ -66,35 +66,38 @@ def test_cost_and_normal_terms_equal_the_cameras_projection(kind, seed):
 def test_normal_vector_is_half_the_cost_gradient():
     """sum_c w rho' J^T e = (1/2) d cost / d p, by central differences of the kernel's own cost."""
     rig, p_W, uv, weight = scene(3)
-    arrays, loss = RK.RigArrays.of(rig), RobustLoss("huber", 10.0)
-    _, _, Jte = RK.normal_terms(arrays, p_W, uv, weight, loss)
+    arrays = CK.RigArrays.of(rig)
+    _, _, Jte = CK.normal_terms(arrays, p_W, uv, weight, "huber", 10.0)
     h = 1e-7
     for f, k in [(1, 2), (2, 0), (4, 4)]:
         numeric = []
         for axis in range(3):
             step = np.zeros_like(p_W)
             step[f, k, axis] = h
-            numeric.append((RK.reprojection_cost(arrays, p_W + step, uv, weight, loss)
-                            - RK.reprojection_cost(arrays, p_W - step, uv, weight, loss)) / (2 * h))
+            numeric.append((CK.reprojection_cost(arrays, p_W + step, uv, weight, "huber", 10.0)
+                            - CK.reprojection_cost(arrays, p_W - step, uv, weight, "huber", 10.0)) / (2 * h))
         np.testing.assert_allclose(Jte[f, k], 0.5 * np.array(numeric), rtol=1e-5)
 
 
 def test_shapes_that_do_not_match_are_an_error():
     rig, p_W, uv, weight = scene(0)
     with pytest.raises(ValueError, match="do not match"):
-        RK.normal_terms(RK.RigArrays.of(rig), p_W[:, :-1], uv, weight, RobustLoss())
+        CK.normal_terms(CK.RigArrays.of(rig), p_W[:, :-1], uv, weight)
 
 
-def test_offset_columns_add_each_keypoints_block_where_it_belongs():
-    rng = np.random.default_rng(7)
-    F, K, n = 4, 3, 5
-    T, R = rng.normal(size=(F, K, 3, n)), rng.normal(size=(F, K, 3, 3))
-    rows, columns = np.array([0, 2, 3, 6, 7]), np.array([1, 10, 4])  # scattered rows, unordered columns
-    H = rng.normal(size=(F, 9, 14))
-    expected = H.copy()
-    for k in range(K):
-        expected[:, rows[:, None], columns[k] + np.arange(3)] += np.einsum("fai,fab->fib", T[:, k], R[:, k])
-    RK.add_offset_columns(T, R, rows, columns, H)
-    np.testing.assert_allclose(H, expected, rtol=1e-14, atol=1e-14)
-    with pytest.raises(ValueError, match="do not match"):
-        RK.add_offset_columns(T, R, rows, np.array([1, 10, 12]), H)  # a block past the last column
+def test_view_errors_are_the_cameras_pixel_errors_and_nan_where_undefined():
+    rig, p_W, uv, _ = scene(5)
+    p_W[3, 1] = np.nan
+    errors = CK.view_errors(CK.RigArrays.of(rig), p_W, uv)
+    for c, cam in enumerate(rig.cameras):
+        expected = np.linalg.norm(cam.project(np.nan_to_num(p_W)) - uv[c], axis=-1)
+        expected[~cam.in_front(np.nan_to_num(p_W)) | ~np.isfinite(p_W).all(-1)] = np.nan
+        np.testing.assert_allclose(errors[c], expected, rtol=1e-12, atol=1e-9)
+    assert np.isnan(errors[0, 0, 0]) and np.isnan(errors[:, 3, 1]).all()  # behind camera 0; no point
+    assert np.isnan(errors[np.isnan(uv[..., 0])]).all()  # unobserved views
+
+
+def test_an_unknown_loss_is_an_error():
+    rig, p_W, uv, weight = scene(0)
+    with pytest.raises(ValueError, match="robust loss: expected one of"):
+        CK.reprojection_cost(CK.RigArrays.of(rig), p_W, uv, weight, "tukey")
