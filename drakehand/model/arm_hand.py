@@ -81,16 +81,8 @@ class _JointRecord:
     p_PF: np.ndarray  # (3,) unscaled parent-frame location in the parent body
     has_rotation: bool
     axis_F: np.ndarray  # (3,) revolute axis in F (unused for floating)
-    K: np.ndarray  # (3, 3) skew(axis_F)
-    K2: np.ndarray  # (3, 3) K @ K
     q_start: int  # first plant position index
     frame_on_parent: object  # the Drake frame (for setting Context parameters)
-
-    @property
-    def products(self) -> np.ndarray:
-        """(3, 11) [R_PF, R_PF K, R_PF K^2, R_PF axis_F, p_PF]: what a revolute joint multiplies its
-        parent's orientation by, as one product."""
-        return np.c_[self.R_PF, self.R_PF @ self.K, self.R_PF @ self.K2, self.R_PF @ self.axis_F, self.p_PF]
 
 
 class ArmHandModel:
@@ -484,47 +476,17 @@ class ArmHandModel:
 
     # ------------------------------------------------------------------------------------------
     def _forward(self, qp: np.ndarray, scales: np.ndarray):
-        """Batched forward kinematics over the compiled tree.
+        """Batched forward kinematics over the compiled tree (one compiled pass over frames and joints).
 
-        Returns per compiled body R_W (F,3,3) and p_W (F,3), and per joint (F, J, 3) arrays of
-        world axes, joint origins and unscaled levers R_WP @ p_PF (the scale derivatives).
-        Products with constant 3x3 matrices are single (3F, 3) @ (3, 3) products.
+        Returns R_W (n_bodies, F, 3, 3) and p_W (n_bodies, F, 3) (indexed by compiled body), and per
+        joint (F, J, 3) arrays of world axes, joint origins and unscaled levers R_WP @ p_PF (the
+        scale derivatives; zero for world-attached frames, which are never scaled).
         """
-        F = qp.shape[0]
-        R_W = [np.tile(np.eye(3), (F, 1, 1))] + [None] * (self._n_bodies - 1)
-        p_W = [np.zeros((F, 3))] + [None] * (self._n_bodies - 1)
-        J = len(self._joints)
-        axes = np.zeros((F, J, 3))
-        origins = np.empty((F, J, 3))
-        lever = np.zeros((F, J, 3))
-        # every revolute joint's sin and 1 - cos at once, one row per row of the (3F, 3) orientations
-        sin = np.repeat(np.sin(qp[:, self._revolute_positions]), 3, axis=0)
-        one_minus_cos = np.repeat(1.0 - np.cos(qp[:, self._revolute_positions]), 3, axis=0)
-        for j, joint in enumerate(self._joints):
-            R_P, p_P = R_W[joint.parent], p_W[joint.parent]
-            R_P2 = R_P.reshape(3 * F, 3)
-            scale = scales[joint.group] if joint.group >= 0 else 1.0
-            if joint.kind == "revolute":  # Rodrigues, R_F (I + sin K + (1 - cos) K^2), from one product
-                k = self._revolute_order[j]
-                Y = R_P2 @ self._joint_products[j]  # (3F, 11)
-                lever[:, j] = Y[:, 10].reshape(F, 3)
-                origins[:, j] = p_P + scale * lever[:, j]
-                R_W[joint.child] = (Y[:, 0:3] + sin[:, k, None] * Y[:, 3:6]
-                                    + one_minus_cos[:, k, None] * Y[:, 6:9]).reshape(F, 3, 3)
-                axes[:, j] = Y[:, 9].reshape(F, 3)
-                p_W[joint.child] = origins[:, j]
-            else:  # rpy_floating
-                R_F2 = R_P2 @ joint.R_PF if joint.has_rotation else R_P2
-                lever[:, j] = (R_P2 @ joint.p_PF).reshape(F, 3)
-                origins[:, j] = p_P + scale * lever[:, j]
-                R_F = R_F2.reshape(F, 3, 3)
-                rpy = qp[:, joint.q_start:joint.q_start + 3]
-                xyz = qp[:, joint.q_start + 3:joint.q_start + 6]
-                R_W[joint.child] = R_F @ _rpy_matrices(rpy)
-                p_W[joint.child] = origins[:, j] + np.einsum("fij,fj->fi", R_F, xyz)
-                origins[:, j] = p_W[joint.child]
-            if joint.group < 0:
-                lever[:, j] = 0.0  # world-attached frames are never scaled
+        F, J = qp.shape[0], len(self._joints)
+        R_W, p_W = np.empty((self._n_bodies, F, 3, 3)), np.empty((self._n_bodies, F, 3))
+        axes, origins, lever = np.empty((F, J, 3)), np.empty((F, J, 3)), np.empty((F, J, 3))
+        _kinematics_kernel.forward(np.ascontiguousarray(qp, float), np.ascontiguousarray(scales, float),
+                                   *self._joint_arrays, R_W, p_W, axes, origins, lever)
         return R_W, p_W, axes, origins, lever
 
     def _compile_tree(self) -> None:
@@ -574,14 +536,13 @@ class ArmHandModel:
             if kind not in ("revolute", "rpy_floating"):
                 raise ValueError(f"{self.sdf_path}: joint '{j.name()}': unsupported type {kind}")
             axis = np.asarray(j.revolute_axis(), float) if kind == "revolute" else np.zeros(3)
-            K = _skew(axis)
             R_PF = X_PF.rotation().matrix()
             records.append(_JointRecord(
                 name=j.name(), kind=kind, parent=body_index[j.parent_body().index()],
                 child=body_index[j.child_body().index()], group=group_of_body(j.parent_body()),
                 R_PF=R_PF, p_PF=np.asarray(X_PF.translation(), float),
                 has_rotation=not np.allclose(R_PF, np.eye(3), atol=1e-15),
-                axis_F=axis, K=K, K2=K @ K, q_start=j.position_start(), frame_on_parent=frame,
+                axis_F=axis, q_start=j.position_start(), frame_on_parent=frame,
             ))
             if kind == "revolute":
                 local = len(records) - 1
@@ -594,10 +555,13 @@ class ArmHandModel:
             else:
                 revolute_coordinate.append(-1)
         self._joints = records
-        self._joint_products = [r.products if r.kind == "revolute" else None for r in records]
-        revolute = [k for k, r in enumerate(records) if r.kind == "revolute"]
-        self._revolute_positions = np.array([records[k].q_start for k in revolute], int)
-        self._revolute_order = {k: i for i, k in enumerate(revolute)}
+        as_index = lambda values: np.array(values, np.intp)  # noqa: E731
+        self._joint_arrays = (  # the tree as the compiled forward kinematics reads it
+            as_index([0 if r.kind == "revolute" else 1 for r in records]), as_index([r.parent for r in records]),
+            as_index([r.child for r in records]), as_index([r.group for r in records]),
+            np.ascontiguousarray([r.R_PF for r in records], float),
+            np.ascontiguousarray([r.p_PF for r in records], float),
+            np.ascontiguousarray([r.axis_F for r in records], float), as_index([r.q_start for r in records]))
         self._n_bodies = len(body_index)
         self._compiled_body = {plant.get_body(i).name(): k for i, k in body_index.items()}
         self._revolute_coordinate = np.array(revolute_coordinate)
@@ -789,28 +753,6 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _rpy_matrices(rpy: np.ndarray) -> np.ndarray:
-    """(F, 3) roll-pitch-yaw -> (F, 3, 3) R = Rz(yaw) Ry(pitch) Rx(roll) (Drake RollPitchYaw)."""
-    cr, sr = np.cos(rpy[:, 0]), np.sin(rpy[:, 0])
-    cp, sp = np.cos(rpy[:, 1]), np.sin(rpy[:, 1])
-    cy, sy = np.cos(rpy[:, 2]), np.sin(rpy[:, 2])
-    R = np.empty((rpy.shape[0], 3, 3))
-    R[:, 0, 0] = cy * cp
-    R[:, 0, 1] = cy * sp * sr - sy * cr
-    R[:, 0, 2] = cy * sp * cr + sy * sr
-    R[:, 1, 0] = sy * cp
-    R[:, 1, 1] = sy * sp * sr + cy * cr
-    R[:, 1, 2] = sy * sp * cr - cy * sr
-    R[:, 2, 0] = -sp
-    R[:, 2, 1] = cp * sr
-    R[:, 2, 2] = cp * cr
-    return R
 
 
 def _rpy_angular_basis(rpy: np.ndarray, k: int) -> np.ndarray:
