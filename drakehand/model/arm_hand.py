@@ -379,8 +379,8 @@ class ArmHandModel:
         R_W, p_W, axes, origins, lever = self._forward(qp, scales)
 
         bodies = self._marker_body[selected]
-        R_m = np.stack([R_W[b] for b in bodies], axis=1)  # (F, M, 3, 3)
-        p_body = np.stack([p_W[b] for b in bodies], axis=1)  # (F, M, 3)
+        R_m = np.ascontiguousarray(R_W[bodies].swapaxes(0, 1))  # (F, M, 3, 3)
+        p_body = p_W[bodies].swapaxes(0, 1)  # (F, M, 3)
         p0 = self._marker_p0[selected]
         p_BM = scales[self._marker_group[selected]][:, None] * p0 + offsets[selected]
         positions = p_body + np.einsum("fmij,mj->fmi", R_m, p_BM)
@@ -389,11 +389,15 @@ class ArmHandModel:
             return MarkerKinematics(names, positions)
 
         M = len(selected)
-        w_thorax = [basis(qp, R_W) for basis in self._thorax_angular_basis]  # (F, 3) each
+        # the thorax rotation coordinates turn every marker about the thorax origin, each about its
+        # own (frame-varying) axis: three more "joints" after the tree's
+        w_thorax = np.stack([basis(qp, R_W) for basis in self._thorax_angular_basis], axis=1)  # (F, 3, 3)
+        axes = np.concatenate([axes, w_thorax], axis=1)
+        origins = np.concatenate([origins, np.repeat(origins[:, self._thorax.index, None], 3, axis=1)], axis=1)
         if jacobian_groups is None:
-            d_q = self._coordinate_jacobian(w_thorax, axes, origins, positions, selected, np.arange(self.n_coordinates))
+            d_q = self._coordinate_jacobian(axes, origins, positions, selected, np.arange(self.n_coordinates))
         else:
-            d_q = tuple(self._coordinate_jacobian(w_thorax, axes, origins, positions[:, rows], selected[rows], columns)
+            d_q = tuple(self._coordinate_jacobian(axes, origins, positions[:, rows], selected[rows], columns)
                         for rows, columns in jacobian_groups)
 
         if not parameter_jacobians:
@@ -406,11 +410,11 @@ class ArmHandModel:
         d_s[:, np.arange(M), :, self._marker_group[selected]] += own.transpose(1, 0, 2)
         return MarkerKinematics(names, positions, d_q, d_s, R_m)
 
-    def _coordinate_jacobian(self, w_thorax: list, axes, origins, positions: np.ndarray, markers: np.ndarray,
+    def _coordinate_jacobian(self, axes, origins, positions: np.ndarray, markers: np.ndarray,
                              columns: np.ndarray) -> np.ndarray:
         """d p / d q (F, len(markers), 3, len(columns)) of the markers (model indices) at
-        ``positions`` (F, len(markers), 3) on the coordinates ``columns`` (sorted); w_thorax: the
-        thorax rotation coordinates' angular velocity bases (F, 3) each."""
+        ``positions`` (F, len(markers), 3) on the coordinates ``columns`` (sorted); axes and origins
+        (F, J + 3, 3): the joints', then the thorax rotation coordinates' axes and the thorax origin."""
         F, M = positions.shape[:2]
         d_q = np.zeros((F, M, 3, len(columns)))
         local = np.full(self.n_coordinates, -1)
@@ -418,20 +422,19 @@ class ArmHandModel:
         direct_columns = np.arange(self.n_coordinates)[self._direct_columns]
         joints = np.flatnonzero(local[direct_columns] >= 0)  # (a group's columns are those that move it)
         # Revolute coordinates: d p_m / d theta_j = a_j x (p_m - o_j) for markers distal to joint j;
-        # a coupled joint adds coefficient * a_j x (p_m - o_j) to its coordinate's column (one
-        # compiled pass over frames, markers and joints)
+        # a coupled joint adds coefficient * a_j x (p_m - o_j) to its coordinate's column, a thorax
+        # rotation w_k x (p_m - o_thorax) for every marker (one compiled pass over frames, markers and
+        # joints)
+        thorax, J = self._thorax, len(self._joints)
         terms = [(self._direct_joint[joints], local[direct_columns[joints]], self._direct_mask[markers][:, joints])]
         terms += [(np.array([j]), np.array([local[column]]), (coefficient * coupled_mask[markers])[:, None])
                   for j, column, coefficient, coupled_mask in self._coupled_terms if local[column] >= 0]
+        terms += [(np.array([J + k]), np.array([local[column]]), np.ones((M, 1)))
+                  for k, column in enumerate(thorax.rotation_columns) if local[column] >= 0]
         _kinematics_kernel.add_joint_columns(
             axes, origins, np.ascontiguousarray(positions), np.concatenate([t[0] for t in terms]).astype(np.intp),
             np.concatenate([t[1] for t in terms]).astype(np.intp),
             np.ascontiguousarray(np.concatenate([t[2] for t in terms], axis=1), dtype=float), d_q)
-        thorax = self._thorax
-        r_thorax = positions - origins[:, thorax.index][:, None, :]  # (F, M, 3)
-        for k, column in enumerate(thorax.rotation_columns):
-            if local[column] >= 0:
-                d_q[:, :, :, local[column]] = _cross(w_thorax[k][:, None, :], r_thorax)
         for k, column in enumerate(thorax.translation_columns):
             if local[column] >= 0:
                 d_q[:, :, k, local[column]] = 1.0
@@ -746,13 +749,6 @@ def _indices(names: Sequence[str], wanted, kind: str):
     if isinstance(wanted, str):
         return one(wanted)
     return np.array([one(n) for n in wanted], int)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product over the last axis with broadcasting (much faster than np.cross here)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def _rpy_angular_basis(rpy: np.ndarray, k: int) -> np.ndarray:
