@@ -4,6 +4,28 @@
 from libc.math cimport log1p, sqrt
 
 
+cdef inline bint _image_point(const double[:, :, ::1] R, const double[:, ::1] t, const double[:, ::1] distortion,
+                              Py_ssize_t c, double px, double py, double pz, double min_depth,
+                              double* out) noexcept nogil:
+    """Camera c's view of the world point p: out = [x, y, 1 / z, r^2, radial factor, x_d, y_d]
+    (normalised, then distorted coordinates); False (out untouched) when p is not more than
+    min_depth in front of it (or not finite)."""
+    cdef double zc = R[c, 2, 0] * px + R[c, 2, 1] * py + R[c, 2, 2] * pz + t[c, 2]
+    if not zc > min_depth:
+        return False
+    cdef double inv_z = 1.0 / zc
+    cdef double x = (R[c, 0, 0] * px + R[c, 0, 1] * py + R[c, 0, 2] * pz + t[c, 0]) * inv_z
+    cdef double y = (R[c, 1, 0] * px + R[c, 1, 1] * py + R[c, 1, 2] * pz + t[c, 1]) * inv_z
+    cdef double k1 = distortion[c, 0], k2 = distortion[c, 1], p1 = distortion[c, 2], p2 = distortion[c, 3]
+    cdef double k3 = distortion[c, 4]
+    cdef double r2 = x * x + y * y
+    cdef double radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    out[0], out[1], out[2], out[3], out[4] = x, y, inv_z, r2, radial
+    out[5] = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    out[6] = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return True
+
+
 def reprojection_pass(const double[:, :, ::1] p_W, const double[:, :, :, ::1] uv,
                       const double[:, :, ::1] weight, const double[:, :, ::1] R, const double[:, ::1] t,
                       const double[:, ::1] intrinsics, const double[:, ::1] distortion, int loss, double delta,
@@ -13,10 +35,11 @@ def reprojection_pass(const double[:, :, ::1] p_W, const double[:, :, :, ::1] uv
     cdef Py_ssize_t C = weight.shape[0], F = weight.shape[1], K = weight.shape[2]
     cdef Py_ssize_t f, k, c
     cdef double d2 = delta * delta, total = 0.0
-    cdef double px, py, pz, w, xc, yc, zc, inv_z, x, y, r2, radial, xd, yd, ex, ey, s, rho, drho, root
+    cdef double px, py, pz, w, inv_z, x, y, r2, radial, xd, yd, ex, ey, s, rho, drho, root
     cdef double k1, k2, p1, p2, k3, fx, fy, d_radial, j00, j01, j10, j11
     cdef double c00, c01, c02, c10, c11, c12, u0, u1, u2, v0, v1, v2, g
     cdef double a00, a01, a02, a11, a12, a22, b0, b1, b2
+    cdef double view[7]
     with nogil:
         for f in range(F):
             for k in range(K):
@@ -27,20 +50,11 @@ def reprojection_pass(const double[:, :, ::1] p_W, const double[:, :, :, ::1] uv
                     w = weight[c, f, k]
                     if not w > 0.0:
                         continue
-                    zc = R[c, 2, 0] * px + R[c, 2, 1] * py + R[c, 2, 2] * pz + t[c, 2]
-                    if not zc > min_depth:
+                    if not _image_point(R, t, distortion, c, px, py, pz, min_depth, view):
                         continue
-                    xc = R[c, 0, 0] * px + R[c, 0, 1] * py + R[c, 0, 2] * pz + t[c, 0]
-                    yc = R[c, 1, 0] * px + R[c, 1, 1] * py + R[c, 1, 2] * pz + t[c, 1]
-                    inv_z = 1.0 / zc
-                    x = xc * inv_z
-                    y = yc * inv_z
+                    x, y, inv_z, r2, radial, xd, yd = view[0], view[1], view[2], view[3], view[4], view[5], view[6]
                     k1, k2, p1, p2, k3 = (distortion[c, 0], distortion[c, 1], distortion[c, 2], distortion[c, 3],
                                           distortion[c, 4])
-                    r2 = x * x + y * y
-                    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-                    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-                    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
                     fx, fy = intrinsics[c, 0], intrinsics[c, 1]
                     ex = fx * xd + intrinsics[c, 2] - uv[c, f, k, 0]
                     ey = fy * yd + intrinsics[c, 3] - uv[c, f, k, 1]
@@ -105,29 +119,16 @@ def view_errors(const double[:, :, ::1] p_W, const double[:, :, :, ::1] uv, cons
     """out[c, f, k] = |project_c(p_W[f, k]) - uv[c, f, k]| (px), NaN where not finite or behind."""
     cdef Py_ssize_t C = out.shape[0], F = out.shape[1], K = out.shape[2]
     cdef Py_ssize_t f, k, c
-    cdef double px, py, pz, xc, yc, zc, inv_z, x, y, r2, radial, xd, yd, ex, ey
-    cdef double k1, k2, p1, p2, k3
+    cdef double ex, ey
+    cdef double view[7]
     cdef double nan = float("nan")
     with nogil:
         for c in range(C):
-            k1, k2, p1, p2, k3 = (distortion[c, 0], distortion[c, 1], distortion[c, 2], distortion[c, 3],
-                                  distortion[c, 4])
             for f in range(F):
                 for k in range(K):
-                    px, py, pz = p_W[f, k, 0], p_W[f, k, 1], p_W[f, k, 2]
-                    zc = R[c, 2, 0] * px + R[c, 2, 1] * py + R[c, 2, 2] * pz + t[c, 2]
-                    if not zc > min_depth:  # (also NaN)
+                    if not _image_point(R, t, distortion, c, p_W[f, k, 0], p_W[f, k, 1], p_W[f, k, 2], min_depth, view):
                         out[c, f, k] = nan
                         continue
-                    xc = R[c, 0, 0] * px + R[c, 0, 1] * py + R[c, 0, 2] * pz + t[c, 0]
-                    yc = R[c, 1, 0] * px + R[c, 1, 1] * py + R[c, 1, 2] * pz + t[c, 1]
-                    inv_z = 1.0 / zc
-                    x = xc * inv_z
-                    y = yc * inv_z
-                    r2 = x * x + y * y
-                    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-                    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-                    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-                    ex = intrinsics[c, 0] * xd + intrinsics[c, 2] - uv[c, f, k, 0]
-                    ey = intrinsics[c, 1] * yd + intrinsics[c, 3] - uv[c, f, k, 1]
+                    ex = intrinsics[c, 0] * view[5] + intrinsics[c, 2] - uv[c, f, k, 0]
+                    ey = intrinsics[c, 1] * view[6] + intrinsics[c, 3] - uv[c, f, k, 1]
                     out[c, f, k] = sqrt(ex * ex + ey * ey)
