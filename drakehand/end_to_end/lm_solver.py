@@ -412,6 +412,7 @@ def _add_offset_columns(T: np.ndarray, R_WB: np.ndarray, rows: np.ndarray, colum
     _hessian_kernel.add_offset_columns(np.ascontiguousarray(T, float), np.ascontiguousarray(R_WB, float),
                                        np.ascontiguousarray(rows), np.ascontiguousarray(columns), H)
 
+
 def _runs(index: np.ndarray) -> list:
     """[(target slice, source slice)]: the maximal runs of consecutive values of the sorted
     ``index`` (k,), as slices of the array it indexes and of the (k,) axis."""

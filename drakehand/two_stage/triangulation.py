@@ -218,8 +218,9 @@ def _dlt(rig: CameraRig, uv: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 def _camera_errors(rig: CameraRig, points: np.ndarray, uv: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(C, N) reprojection error (px) of each camera's keypoint; NaN where not masked or no point."""
-    error = camera_kernels.view_errors(_arrays(rig), points[:, None], uv[:, :, None])[:, :, 0]  # (NaN where
-    error[~mask] = np.nan  # the point is not finite or behind the camera)
+    # (NaN already where the point is not finite or is behind the camera)
+    error = camera_kernels.view_errors(camera_kernels.RigArrays.of(rig), points[:, None], uv[:, :, None])[:, :, 0]
+    error[~mask] = np.nan
     return error
 
 
@@ -231,7 +232,7 @@ def _gauss_newton_step(rig: CameraRig, points: np.ndarray, uv: np.ndarray, weigh
     if not np.any(ok):
         return points
     X = points[ok]
-    arrays = _arrays(rig)
+    arrays = camera_kernels.RigArrays.of(rig)
     depth = X @ arrays.R_CW[:, 2].T + arrays.p_CW[:, 2]  # (N, C)
     w = np.where(np.isfinite(uv[:, ok]).all(-1) & (depth.T > camera_kernels.MIN_DEPTH_M), weights[:, ok], 0.0)
     _, JtJ, Jtr = camera_kernels.normal_terms(arrays, X[:, None], np.nan_to_num(uv[:, ok])[:, :, None], w[:, :, None])
@@ -242,7 +243,3 @@ def _gauss_newton_step(rig: CameraRig, points: np.ndarray, uv: np.ndarray, weigh
     out = points.copy()
     out[ok] = X - step
     return out
-
-
-def _arrays(rig: CameraRig) -> camera_kernels.RigArrays:
-    return camera_kernels.RigArrays.of(rig)

@@ -130,3 +130,16 @@ def test_lm_gradient_in_bspline_control_points(right_model):
         numeric = np.array([(half_cost(V + h * _unit(V.shape, i, j)) - half_cost(V - h * _unit(V.shape, i, j)))
                             / (2 * h) for j in range(34)])
         assert relative_error(lin.g_vars[0][i], numeric) < 1e-6
+
+
+def test_compiled_normal_terms_equal_the_reprojection_batch(setup):
+    """The problem's compiled reprojection pass gives the cost and Gauss-Newton terms of its
+    NumPy ReprojectionBatch (Ceres' robust-loss model, irls_form)."""
+    problem, q, scales, offsets = setup
+    cost, JtJ, Jte, _ = problem.normal_terms(0, q, scales, offsets)
+    batch = problem.reprojection(0, q, scales, offsets)
+    res, A = batch.irls_form()  # (F, C, K, 2), (F, C, K, 2, 3)
+    assert cost == pytest.approx(batch.cost(), rel=1e-13)
+    assert problem.reprojection_cost(0, q, scales, offsets) == pytest.approx(batch.cost(), rel=1e-13)
+    assert relative_error(JtJ, np.einsum("fckai,fckaj->fkij", A, A)) < 1e-13
+    assert relative_error(Jte, np.einsum("fckai,fcka->fki", A, res)) < 1e-12
