@@ -127,3 +127,17 @@ def forward(const double[:, ::1] qp, const double[::1] scales, const long[::1] k
                 for a in range(3):
                     for b in range(3):
                         R_W[Ch, f, a, b] = A[a][0] * Rj[0][b] + A[a][1] * Rj[1][b] + A[a][2] * Rj[2][b]
+
+
+def marker_positions(const double[:, :, :, ::1] R_W, const double[:, :, ::1] p_W, const long[::1] bodies,
+                     const double[:, ::1] p_BM, double[:, :, ::1] out) -> None:
+    """out[f, m] = p_W[bodies[m], f] + R_W[bodies[m], f] @ p_BM[m]: markers (F, M, 3) on their bodies."""
+    cdef Py_ssize_t F = out.shape[0], M = out.shape[1]
+    cdef Py_ssize_t f, m, b, a
+    with nogil:
+        for f in range(F):
+            for m in range(M):
+                b = bodies[m]
+                for a in range(3):
+                    out[f, m, a] = (p_W[b, f, a] + R_W[b, f, a, 0] * p_BM[m, 0] + R_W[b, f, a, 1] * p_BM[m, 1]
+                                    + R_W[b, f, a, 2] * p_BM[m, 2])

@@ -378,12 +378,11 @@ class ArmHandModel:
         F = q.shape[0]
         R_W, p_W, axes, origins, lever = self._forward(qp, scales)
 
-        bodies = self._marker_body[selected]
-        R_m = np.ascontiguousarray(R_W[bodies].swapaxes(0, 1))  # (F, M, 3, 3)
-        p_body = p_W[bodies].swapaxes(0, 1)  # (F, M, 3)
+        bodies = self._marker_body[selected].astype(np.intp)
         p0 = self._marker_p0[selected]
         p_BM = scales[self._marker_group[selected]][:, None] * p0 + offsets[selected]
-        positions = p_body + np.einsum("fmij,mj->fmi", R_m, p_BM)
+        positions = np.empty((F, len(selected), 3))
+        _kinematics_kernel.marker_positions(R_W, p_W, bodies, np.ascontiguousarray(p_BM, float), positions)
         names = tuple(self.marker_names[i] for i in selected)
         if not with_jacobians:
             return MarkerKinematics(names, positions)
@@ -404,6 +403,7 @@ class ArmHandModel:
             return MarkerKinematics(names, positions, d_q)
         # d p / d s: each joint location scaled by its parent's group, plus the marker's own term.
         G = len(self.scale_group_names)
+        R_m = np.ascontiguousarray(R_W[bodies].swapaxes(0, 1))  # (F, M, 3, 3) the markers' bodies' R_WB
         d_s = np.zeros((F, M, 3, G))
         _kinematics_kernel.add_scale_columns(lever, *self._scaled_ancestors(selected), d_s)
         own = np.einsum("fmij,mj->fmi", R_m, p0)
