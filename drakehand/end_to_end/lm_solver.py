@@ -769,8 +769,7 @@ class _StepSystem:
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
                 S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
                 self.b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
-                if self.decoupled or r_index == len(lin.H_bands) - 1:  # (preconditioned conjugate
-                    # gradients use Y1; the last recording's is not overwritten by another's)
+                if self.decoupled:  # (preconditioned conjugate gradients use Y1)
                     chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad))
                 else:
                     chains.append(_Chain(L, C, None, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad,

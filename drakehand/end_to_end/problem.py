@@ -312,6 +312,7 @@ class EndToEndProblem:
             raise ValueError(f"no keypoint has confidence >= {config.min_confidence}")
         self.n_frames_total = sum(r.keypoints.n_frames for r in self.recordings)
         self._rig_arrays = camera_kernels.RigArrays.of(rig)
+        self._scaled_weights = tuple(r.weights / self.n_observations for r in self.recordings)  # (C, F, K) w / N
         from drakehand.end_to_end import trajectory
 
         self.bases = tuple(
@@ -369,18 +370,15 @@ class EndToEndProblem:
         rec = self.recordings[r]
         loss = self.config.loss
         cost, JtJ, Jte = camera_kernels.normal_terms(self._rig_arrays, kin.positions, rec.keypoints.uv,
-                                                     self._weights(r), loss.kind, loss.scale_px)
+                                                     self._scaled_weights[r], loss.kind, loss.scale_px)
         return cost, JtJ, Jte, kin
 
     def reprojection_cost(self, r: int, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray) -> float:
         """sum (w / N) rho(|e|^2) over recording r's used observations at all its frames' q (F, n_coordinates)."""
         kin = self.model.marker_kinematics(q, scales, offsets, markers=self.keypoint_names, with_jacobians=False)
+        loss = self.config.loss
         return camera_kernels.reprojection_cost(self._rig_arrays, kin.positions, self.recordings[r].keypoints.uv,
-                                                self._weights(r), self.config.loss.kind, self.config.loss.scale_px)
-
-    def _weights(self, r: int) -> np.ndarray:
-        """(C, F, K) w / N of recording r (0 where not used)."""
-        return self.recordings[r].weights / self.n_observations
+                                                self._scaled_weights[r], loss.kind, loss.scale_px)
 
     def smoothness_weight_vector(self, r: int = 0) -> np.ndarray:
         """(n_coordinates,) the factor multiplying each coordinate's second difference of recording r's

@@ -378,7 +378,7 @@ class ArmHandModel:
         F = q.shape[0]
         R_W, p_W, axes, origins, lever = self._forward(qp, scales)
 
-        bodies = self._marker_body[selected].astype(np.intp)
+        bodies = self._marker_body[selected]
         p0 = self._marker_p0[selected]
         p_BM = scales[self._marker_group[selected]][:, None] * p0 + offsets[selected]
         positions = np.empty((F, len(selected), 3))
@@ -417,28 +417,38 @@ class ArmHandModel:
         (F, J + 3, 3): the joints', then the thorax rotation coordinates' axes and the thorax origin."""
         F, M = positions.shape[:2]
         d_q = np.zeros((F, M, 3, len(columns)))
-        local = np.full(self.n_coordinates, -1)
-        local[columns] = np.arange(len(columns))
-        direct_columns = np.arange(self.n_coordinates)[self._direct_columns]
-        joints = np.flatnonzero(local[direct_columns] >= 0)  # (a group's columns are those that move it)
-        # Revolute coordinates: d p_m / d theta_j = a_j x (p_m - o_j) for markers distal to joint j;
-        # a coupled joint adds coefficient * a_j x (p_m - o_j) to its coordinate's column, a thorax
-        # rotation w_k x (p_m - o_thorax) for every marker (one compiled pass over frames, markers and
-        # joints)
-        thorax, J = self._thorax, len(self._joints)
-        terms = [(self._direct_joint[joints], local[direct_columns[joints]], self._direct_mask[markers][:, joints])]
-        terms += [(np.array([j]), np.array([local[column]]), (coefficient * coupled_mask[markers])[:, None])
-                  for j, column, coefficient, coupled_mask in self._coupled_terms if local[column] >= 0]
-        terms += [(np.array([J + k]), np.array([local[column]]), np.ones((M, 1)))
-                  for k, column in enumerate(thorax.rotation_columns) if local[column] >= 0]
-        _kinematics_kernel.add_joint_columns(
-            axes, origins, np.ascontiguousarray(positions), np.concatenate([t[0] for t in terms]).astype(np.intp),
-            np.concatenate([t[1] for t in terms]).astype(np.intp),
-            np.ascontiguousarray(np.concatenate([t[2] for t in terms], axis=1), dtype=float), d_q)
-        for k, column in enumerate(thorax.translation_columns):
-            if local[column] >= 0:
-                d_q[:, :, k, local[column]] = 1.0
+        joints, at, weight, translations = self._jacobian_terms(markers, columns)
+        _kinematics_kernel.add_joint_columns(axes, origins, np.ascontiguousarray(positions), joints, at, weight, d_q)
+        for k, column in translations:
+            d_q[:, :, k, column] = 1.0
         return d_q
+
+    def _jacobian_terms(self, markers: np.ndarray, columns: np.ndarray) -> tuple:
+        """What :meth:`_coordinate_jacobian` adds for the markers (model indices) on ``columns``:
+        (n,) joints (the tree's, then J + k for thorax rotation k), (n,) their local columns, (M, n)
+        weights, and the thorax translations' (axis, local column) pairs; cached per selection.
+
+        Revolute coordinates: d p_m / d theta_j = a_j x (p_m - o_j) for markers distal to joint j
+        (weight 1); a coupled joint adds coefficient * a_j x (p_m - o_j) to its coordinate's column;
+        a thorax rotation w_k x (p_m - o_thorax) for every marker."""
+        key = ("jacobian", tuple(int(i) for i in markers), tuple(int(i) for i in columns))
+        if key not in self._structure_cache:
+            local = np.full(self.n_coordinates, -1)
+            local[columns] = np.arange(len(columns))
+            direct_columns = np.arange(self.n_coordinates)[self._direct_columns]
+            joints = np.flatnonzero(local[direct_columns] >= 0)  # (a group's columns are those that move it)
+            thorax, J, M = self._thorax, len(self._joints), len(markers)
+            terms = [(self._direct_joint[joints], local[direct_columns[joints]], self._direct_mask[markers][:, joints])]
+            terms += [(np.array([j]), np.array([local[column]]), (coefficient * coupled_mask[markers])[:, None])
+                      for j, column, coefficient, coupled_mask in self._coupled_terms if local[column] >= 0]
+            terms += [(np.array([J + k]), np.array([local[column]]), np.ones((M, 1)))
+                      for k, column in enumerate(thorax.rotation_columns) if local[column] >= 0]
+            self._structure_cache[key] = (
+                np.concatenate([t[0] for t in terms]).astype(np.intp),
+                np.concatenate([t[1] for t in terms]).astype(np.intp),
+                np.ascontiguousarray(np.concatenate([t[2] for t in terms], axis=1), dtype=float),
+                [(k, int(local[column])) for k, column in enumerate(thorax.translation_columns) if local[column] >= 0])
+        return self._structure_cache[key]
 
     def coordinate_support(self, markers: Sequence[str] | None = None) -> np.ndarray:
         """(M, n_coordinates) True where a coordinate can move a marker (its joint, or a joint it
@@ -584,7 +594,7 @@ class ArmHandModel:
                 chain.append(k)
                 b = records[k].parent
             ancestors.append(chain)
-        self._marker_body = np.array(marker_body)
+        self._marker_body = np.array(marker_body, np.intp)
         self._marker_ancestor_joints = ancestors
         moves = np.zeros((len(table.markers), len(records)))  # moves[m, j]: joint j moves marker m
         for m, chain in enumerate(ancestors):
@@ -624,19 +634,19 @@ class ArmHandModel:
             return w
 
         self._thorax_angular_basis = [basis(k) for k in range(3)]
-        self._indicator_cache: dict = {}
+        self._structure_cache: dict = {}  # per marker (and column) selection: what the Jacobians add
 
     def _scaled_ancestors(self, selected: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The selected markers' scaled ancestor joints as (M + 1,) starts into (E,) joints and
         their (E,) scale groups (the parent's group; world-attached joints are never scaled)."""
-        key = tuple(int(i) for i in selected)
-        if key not in self._indicator_cache:
+        key = ("scaled", tuple(int(i) for i in selected))
+        if key not in self._structure_cache:
             pairs = [[(k, self._joints[k].group) for k in self._marker_ancestor_joints[m] if self._joints[k].group >= 0]
                      for m in selected]
             start = np.r_[0, np.cumsum([len(p) for p in pairs])].astype(np.intp)
             flat = np.array([e for p in pairs for e in p], np.intp).reshape(-1, 2)
-            self._indicator_cache[key] = (start, np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1]))
-        return self._indicator_cache[key]
+            self._structure_cache[key] = (start, np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1]))
+        return self._structure_cache[key]
 
     # ------------------------------------------------------------------------------------------
     def _check_coordinates(self, q) -> np.ndarray:

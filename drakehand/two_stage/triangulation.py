@@ -130,14 +130,15 @@ def triangulate(rig: CameraRig, keypoints: Keypoints2D,
     candidate = keypoints.observed(config.min_confidence).reshape(C, F * K)
     weight = confidence if config.weight_by_confidence else np.ones_like(confidence)
     threshold = np.full(K, config.reprojection_threshold_px)
-    points, used, error = _robust_pass(rig, uv, weight, candidate, np.tile(threshold, F), config)
+    arrays = camera_kernels.RigArrays.of(rig)
+    points, used, error = _robust_pass(rig, arrays, uv, weight, candidate, np.tile(threshold, F), config)
     n_views = candidate.sum(axis=0).reshape(F, K)
     for _ in range(ADAPTIVE_PASSES if config.adaptive_threshold else 0):
         new = _spread_thresholds(error.reshape(C, F, K), n_views, config)
         if np.all(np.abs(new - threshold) <= 0.05 * threshold):
             break
         threshold = new
-        points, used, error = _robust_pass(rig, uv, weight, candidate, np.tile(threshold, F), config)
+        points, used, error = _robust_pass(rig, arrays, uv, weight, candidate, np.tile(threshold, F), config)
     valid = used.any(axis=0)
     with np.errstate(invalid="ignore"):
         mean_error = np.where(valid, np.nansum(np.where(used, error, 0.0), axis=0) /
@@ -172,8 +173,8 @@ def _spread_thresholds(error: np.ndarray, n_views: np.ndarray, config: Triangula
     return np.clip(threshold, config.reprojection_threshold_px, config.max_threshold_px)
 
 
-def _robust_pass(rig: CameraRig, uv: np.ndarray, weight: np.ndarray, candidate: np.ndarray,
-                 threshold: np.ndarray, config: TriangulationConfig):
+def _robust_pass(rig: CameraRig, arrays: camera_kernels.RigArrays, uv: np.ndarray, weight: np.ndarray,
+                 candidate: np.ndarray, threshold: np.ndarray, config: TriangulationConfig):
     """One pass of exclusion, re-admission and refinement over (C, N) observations with (N,)
     thresholds -> points (N, 3) (NaN where rejected), used (C, N), error (C, N) px of every candidate
     view at the final point."""
@@ -184,7 +185,7 @@ def _robust_pass(rig: CameraRig, uv: np.ndarray, weight: np.ndarray, candidate: 
     for _ in range(C):
         if active.size == 0:
             break
-        error = _camera_errors(rig, points[active], uv[:, active], used[:, active])
+        error = _camera_errors(arrays, points[active], uv[:, active], used[:, active])
         worst = np.argmax(np.where(used[:, active], error, -np.inf), axis=0)
         worst_error = error[worst, np.arange(active.size)]
         drop = worst_error > threshold[active]
@@ -195,15 +196,15 @@ def _robust_pass(rig: CameraRig, uv: np.ndarray, weight: np.ndarray, candidate: 
         points[changed] = _dlt(rig, uv[:, changed], (weight * used)[:, changed])
         active = changed[used[:, changed].sum(axis=0) > config.min_cameras]
     # Re-admit cameras that agree with the cleaned point, then refine on the final set.
-    error = _camera_errors(rig, points, uv, candidate)
+    error = _camera_errors(arrays, points, uv, candidate)
     readmit = candidate & ~used & (error <= threshold)
     if np.any(readmit):
         changed = np.nonzero(readmit.any(axis=0))[0]
         used |= readmit
         points[changed] = _dlt(rig, uv[:, changed], (weight * used)[:, changed])
     for _ in range(config.refine_iterations):
-        points = _gauss_newton_step(rig, points, uv, weight * used)
-    error = _camera_errors(rig, points, uv, candidate)
+        points = _gauss_newton_step(arrays, points, uv, weight * used)
+    error = _camera_errors(arrays, points, uv, candidate)
     # A point whose remaining cameras still disagree (e.g. two inconsistent views) is rejected.
     used &= error <= threshold
     valid = (used.sum(axis=0) >= config.min_cameras) & np.isfinite(points).all(axis=1)
@@ -216,23 +217,23 @@ def _dlt(rig: CameraRig, uv: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return rig.triangulate_dlt(uv, weights)
 
 
-def _camera_errors(rig: CameraRig, points: np.ndarray, uv: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def _camera_errors(arrays: camera_kernels.RigArrays, points: np.ndarray, uv: np.ndarray, mask: np.ndarray
+                   ) -> np.ndarray:
     """(C, N) reprojection error (px) of each camera's keypoint; NaN where not masked or no point."""
     # (NaN already where the point is not finite or is behind the camera)
-    error = camera_kernels.view_errors(camera_kernels.RigArrays.of(rig), points[:, None], uv[:, :, None])[:, :, 0]
+    error = camera_kernels.view_errors(arrays, points[:, None], uv[:, :, None])[:, :, 0]
     error[~mask] = np.nan
     return error
 
 
-def _gauss_newton_step(rig: CameraRig, points: np.ndarray, uv: np.ndarray, weights: np.ndarray
-                       ) -> np.ndarray:
+def _gauss_newton_step(arrays: camera_kernels.RigArrays, points: np.ndarray, uv: np.ndarray,
+                       weights: np.ndarray) -> np.ndarray:
     """One weighted Gauss-Newton step on sum_c w_c |project_c(X) - uv_c|^2 for every point (views
     behind their camera left out)."""
     ok = np.isfinite(points).all(axis=1)
     if not np.any(ok):
         return points
     X = points[ok]
-    arrays = camera_kernels.RigArrays.of(rig)
     depth = X @ arrays.R_CW[:, 2].T + arrays.p_CW[:, 2]  # (N, C)
     w = np.where(np.isfinite(uv[:, ok]).all(-1) & (depth.T > camera_kernels.MIN_DEPTH_M), weights[:, ok], 0.0)
     _, JtJ, Jtr = camera_kernels.normal_terms(arrays, X[:, None], np.nan_to_num(uv[:, ok])[:, :, None], w[:, :, None])
