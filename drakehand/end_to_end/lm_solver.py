@@ -653,16 +653,16 @@ def _solve_step(lin: _Linearization, free_v, free_y, damping, blocks, workspace:
     S = H_yy - sum (L^{-1} H_vy)^T (L^{-1} H_vy) (a symmetric rank-k update); the others
     (unobserved markers' offsets) only have their diagonal prior.
 
-    With one coordinate block (one arm) that is the step. With several (two arms: thorax and right
-    arm, left arm; ``blocks`` from :attr:`EndToEndProblem.coordinate_blocks`), the left arm's
+    With one coordinate block (one arm) that is the step. With several (two arms: the thorax, the
+    right arm, the left arm; ``blocks`` from :attr:`EndToEndProblem.coordinate_blocks`), each arm's
     keypoints couple its coordinates l to the thorax's t in every frame, so one chain of all the
-    coordinates would be factored (five times the work of one arm). Instead, per frame,
+    coordinates would be factored (five times the work of one arm). Instead, per frame and arm,
     l = l' - M t with M = (G_ll + damping)^{-1} G_lt from the keypoints' Gram G, which removes that
-    coupling exactly; what is left between t and l' is the left arm's smoothness term, whose
-    cross blocks are dropped (its diagonal blocks kept: positive semi-definite). That system
-    factors as two chains (about half the work) and preconditions conjugate gradients on the
-    exact one, stopped by the Nash-Sofer test on the quadratic model (Ceres' truncated Newton
-    rule).
+    coupling exactly; what is left between t and l' is the arm's smoothness term, whose cross
+    blocks are dropped (its diagonal blocks kept: positive semi-definite). That system factors as
+    one chain per block: the thorax's is small and carries every shared parameter, each arm's only
+    its own side's. It preconditions conjugate gradients on the exact system, stopped by the
+    Nash-Sofer test on the quadratic model (Ceres' truncated Newton rule).
 
     Args:
         blocks: [(columns, first-block columns its keypoints see, shared parameters (indices into

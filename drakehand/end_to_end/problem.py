@@ -274,28 +274,30 @@ class EndToEndProblem:
             columns = np.flatnonzero(support[keys].any(axis=0))
             self.column_groups.append((None if len(keys) == len(sides) else keys,
                                        None if len(columns) == model.n_coordinates else columns))
-        # The coordinates in blocks for the Gauss-Newton step (``lm_solver``): the first group's
-        # columns (the thorax and the first side), then each further group's own columns, whose
-        # keypoints may also see the first block's (e.g. the second arm's on the thorax). With
-        # any other overlap all coordinates form one block.
+        # The coordinates in blocks for the Gauss-Newton step (``lm_solver``). With several groups:
+        # first the columns more than one group's keypoints see (the thorax), whose keypoints are
+        # all; then each group's own columns, with the first block's columns its keypoints also see
+        # and the keypoints that see its own. With one group, or a group with no columns of its own,
+        # the moved columns form one block. Columns no keypoint moves come last, a block of their own.
         n_q = model.n_coordinates
-        claimed = [np.arange(n_q) if columns is None else columns for _, columns in self.column_groups]
-        first = np.isin(np.arange(n_q), claimed[0])
         none = np.zeros(0, int)
         all_keys = np.arange(len(sides))
+        claimed = [np.arange(n_q) if columns is None else columns for _, columns in self.column_groups]
+        claims = np.zeros(n_q, int)
+        for columns in claimed:
+            claims[columns] += 1
+        first = claims > 1
         self.coordinate_blocks = [(np.flatnonzero(first), none, all_keys)]  # (columns, columns of the
         # first block its keypoints see, the keypoints that see it)
-        separable = True
-        for index, ((keys, _), columns) in enumerate(zip(self.column_groups[1:], claimed[1:]), start=1):
+        for (keys, _), columns in zip(self.column_groups, claimed):
             own = columns[~first[columns]]
-            seen_elsewhere = any(np.isin(own, c).any() for j, c in enumerate(claimed) if j != index)
-            separable &= len(own) > 0 and not seen_elsewhere
-            self.coordinate_blocks.append((own, columns[first[columns]], keys))
-        moved = np.isin(np.arange(n_q), np.concatenate(claimed))
-        if not moved.all():  # coordinates no keypoint moves: a block of their own
-            self.coordinate_blocks.append((np.flatnonzero(~moved), none, none))
-        if not separable:
-            self.coordinate_blocks = [(np.arange(n_q), none, all_keys)]
+            keys = all_keys if keys is None else keys
+            self.coordinate_blocks.append((own, columns[first[columns]], keys[support[np.ix_(keys, own)].any(axis=1)]))
+        if len(claimed) < 2 or not first.any() or any(len(own) == 0 for own, _, _ in self.coordinate_blocks[1:]):
+            moved = claims > 0 if claims.any() else np.ones(n_q, bool)
+            self.coordinate_blocks = [(np.flatnonzero(moved), none, all_keys)]
+        if 0 < (claims == 0).sum() < n_q:
+            self.coordinate_blocks.append((np.flatnonzero(claims == 0), none, none))
         self.recordings = tuple(
             RecordingData(name, kp, np.where(kp.observed(config.min_confidence), kp.confidence, 0.0))
             for name, kp in recordings.items())
