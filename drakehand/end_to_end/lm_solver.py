@@ -28,10 +28,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
-from scipy.linalg.blas import dgemm, dsyrk, dtrsm
-from scipy.linalg.lapack import dpotrf, dtrtrs
+from scipy.linalg.lapack import dtrtrs
 
-from drakehand.end_to_end import _hessian_kernel
+from drakehand.end_to_end import _block_cholesky, _hessian_kernel
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
 
@@ -594,47 +593,39 @@ def _padded_length(n: int, group: int) -> int:
 
 def _block_cholesky_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray, overwrite: bool = False):
     """Factor the SPD block tri-diagonal T = L L^T (L block lower bi-diagonal: diagonal blocks
-    L_i, sub-diagonal C_i) and forward-substitute Y = L^{-1} B (N, b, k). Returns (L, C, Y).
+    L_i, sub-diagonal C_i) and forward-substitute Y = L^{-1} B (N, b, k). Returns (L, C, Y), L and C
+    (N, b, b) (C_0 unused).
 
-    D and E (N, b, b) are overwritten (each symmetric D[i] factored in place, as its Fortran view;
-    C_i made in E_i's place when E_i is Fortran-ordered), and B too with ``overwrite``. Every
-    block product is one BLAS call on the arrays in place: the recursion is level-3 throughout
-    (C_i by trsm, D_i - C_i C_i^T by syrk, L_i by potrf)."""
-    N = D.shape[0]
-    L = [None] * N
-    C = [None] * N
-    for i in range(N):
-        A = D[i].T  # (the same symmetric matrix, Fortran-contiguous)
-        if i > 0:  # C_i = E_i L_{i-1}^{-T}, then the lower triangle of D_i - C_i C_i^T
-            C[i] = dtrsm(1.0, L[i - 1], np.asfortranarray(E[i]), side=1, lower=1, trans_a=1, overwrite_b=1)
-            A = dsyrk(-1.0, C[i], beta=1.0, c=A, lower=1, overwrite_c=1)
-        L[i], info = dpotrf(A, lower=1, clean=1, overwrite_a=1)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"block {i}: matrix not positive definite (potrf info {info})")
+    D (N, b, b) C-ordered and E (N, b, b), each E[i] Fortran-ordered (``E.transpose(0, 2, 1)``
+    C-ordered, as :func:`_grouped_blocks` makes it), are overwritten: L_i made in D_i's place, C_i
+    in E_i's; B too with ``overwrite``. The recursion is level-3 BLAS throughout (C_i by trsm,
+    D_i - C_i C_i^T by syrk, L_i by potrf), looped in compiled code (``_block_cholesky``)."""
+    D_memory, E_memory = _column_major_blocks(D.transpose(0, 2, 1)), _column_major_blocks(E)
+    failed, info = _block_cholesky.factor(D_memory, E_memory)
+    if failed >= 0:
+        raise np.linalg.LinAlgError(f"block {failed}: matrix not positive definite (potrf info {info})")
+    L, C = D_memory.transpose(0, 2, 1), E_memory.transpose(0, 2, 1)
     return L, C, _block_forward(L, C, B, overwrite)
 
 
-def _block_forward(L: list, C: list, B: np.ndarray, overwrite: bool = False) -> np.ndarray:
+def _column_major_blocks(M: np.ndarray) -> np.ndarray:
+    """The C-ordered (N, b, b) array whose slices, read column-major, are the blocks M[i]: M's
+    own memory when each M[i] is Fortran-ordered (no copy), else a copy."""
+    return np.ascontiguousarray(M.transpose(0, 2, 1))
+
+
+def _block_forward(L: np.ndarray, C: np.ndarray, B: np.ndarray, overwrite: bool = False) -> np.ndarray:
     """Y = L^{-1} B (N, b, k) for the factor of :func:`_block_cholesky_forward` (in B's place
     with ``overwrite`` when B is C-contiguous)."""
-    Y = B if overwrite and B.flags.c_contiguous else np.array(B, order="C")
-    for i in range(len(L)):
-        Y_t = Y[i].T  # (k, b) Fortran-contiguous, Y_i^T: Y_i^T <- (Y_i - C_i Y_{i-1})^T L_i^{-T}
-        if i > 0:
-            dgemm(-1.0, Y[i - 1].T, C[i], beta=1.0, c=Y_t, trans_b=1, overwrite_c=1)
-        dtrsm(1.0, L[i], Y_t, side=1, lower=1, trans_a=1, overwrite_b=1)
+    Y = B if overwrite and B.flags.c_contiguous else np.array(B, order="C", dtype=float)
+    _block_cholesky.forward(_column_major_blocks(L), _column_major_blocks(C), Y)
     return Y
 
 
-def _block_cholesky_backward(L: list, C: list, Y: np.ndarray) -> np.ndarray:
+def _block_cholesky_backward(L: np.ndarray, C: np.ndarray, Y: np.ndarray) -> np.ndarray:
     """X = L^{-T} Y (N, b, k) for the factor of :func:`_block_cholesky_forward`."""
-    N = len(L)
-    X = np.array(Y, order="C")
-    for i in range(N - 1, -1, -1):
-        X_t = X[i].T  # X_i^T <- (Y_i - C_{i+1}^T X_{i+1})^T L_i^{-1}
-        if i < N - 1:
-            dgemm(-1.0, X[i + 1].T, C[i + 1], beta=1.0, c=X_t, overwrite_c=1)
-        dtrsm(1.0, L[i], X_t, side=1, lower=1, trans_a=0, overwrite_b=1)
+    X = np.array(Y, order="C", dtype=float)
+    _block_cholesky.backward(_column_major_blocks(L), _column_major_blocks(C), X)
     return X
 
 

@@ -1,0 +1,65 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False, cdivision=True
+"""The block tri-diagonal Cholesky recursion of the structured LM's step (``drakehand.end_to_end.
+block_cholesky``): the same BLAS / LAPACK calls as a loop in Python (SciPy's, through
+``scipy.linalg.cython_blas`` / ``cython_lapack``), made from C. Every (b, b) block is stored as a
+C-ordered (N, b, b) array's slice read column-major, i.e. each block's transpose in memory."""
+
+from scipy.linalg.cython_blas cimport dgemm, dsyrk, dtrsm
+from scipy.linalg.cython_lapack cimport dpotrf
+
+
+def factor(double[:, :, ::1] D, double[:, :, ::1] E):
+    """In place: D[i] (column-major) <- L_i, E[i] (column-major, E_i) <- C_i = E_i L_{i-1}^{-T},
+    with L_i L_i^T = D_i - C_i C_i^T (its strict upper triangle zeroed). Returns (-1, 0), or the
+    first block that is not positive definite and potrf's info."""
+    cdef int N = D.shape[0], b = D.shape[1], info = 0, i = 0, r, c
+    cdef double one = 1.0, minus_one = -1.0
+    cdef char lower = b'L', right = b'R', transpose = b'T', plain = b'N'
+    if N == 0 or b == 0:
+        return -1, 0
+    with nogil:
+        for i in range(N):
+            if i > 0:
+                dtrsm(&right, &lower, &transpose, &plain, &b, &b, &one, &D[i - 1, 0, 0], &b, &E[i, 0, 0], &b)
+                dsyrk(&lower, &plain, &b, &b, &minus_one, &E[i, 0, 0], &b, &one, &D[i, 0, 0], &b)
+            dpotrf(&lower, &b, &D[i, 0, 0], &b, &info)
+            if info != 0:
+                break
+            for c in range(b):  # (element (r, c) of the column-major block is D[i, c, r])
+                for r in range(c):
+                    D[i, c, r] = 0.0
+    if info == 0:
+        return -1, 0
+    return i, info
+
+
+def forward(double[:, :, ::1] D, double[:, :, ::1] E, double[:, :, ::1] Y):
+    """In place: Y (N, b, k) <- L^{-1} Y for the factor of :func:`factor`; each Y[i] (C-ordered
+    (b, k)) is Y_i^T column-major: Y_i^T <- (Y_i^T - Y_{i-1}^T C_i^T) L_i^{-T}."""
+    cdef int N = Y.shape[0], b = Y.shape[1], k = Y.shape[2], i
+    cdef double one = 1.0, minus_one = -1.0
+    cdef char lower = b'L', right = b'R', transpose = b'T', plain = b'N'
+    if N == 0 or b == 0 or k == 0:
+        return
+    with nogil:
+        for i in range(N):
+            if i > 0:
+                dgemm(&plain, &transpose, &k, &b, &b, &minus_one, &Y[i - 1, 0, 0], &k, &E[i, 0, 0], &b, &one,
+                      &Y[i, 0, 0], &k)
+            dtrsm(&right, &lower, &transpose, &plain, &k, &b, &one, &D[i, 0, 0], &b, &Y[i, 0, 0], &k)
+
+
+def backward(double[:, :, ::1] D, double[:, :, ::1] E, double[:, :, ::1] X):
+    """In place: X (N, b, k) <- L^{-T} X for the factor of :func:`factor`:
+    X_i^T <- (X_i^T - X_{i+1}^T C_{i+1}) L_i^{-1}, from the last block."""
+    cdef int N = X.shape[0], b = X.shape[1], k = X.shape[2], i
+    cdef double one = 1.0, minus_one = -1.0
+    cdef char lower = b'L', right = b'R', plain = b'N'
+    if N == 0 or b == 0 or k == 0:
+        return
+    with nogil:
+        for i in range(N - 1, -1, -1):
+            if i < N - 1:
+                dgemm(&plain, &plain, &k, &b, &b, &minus_one, &X[i + 1, 0, 0], &k, &E[i + 1, 0, 0], &b, &one,
+                      &X[i, 0, 0], &k)
+            dtrsm(&right, &lower, &plain, &plain, &k, &b, &one, &D[i, 0, 0], &b, &X[i, 0, 0], &k)

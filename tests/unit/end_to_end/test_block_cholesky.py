@@ -1,0 +1,49 @@
+"""The compiled block tri-diagonal Cholesky of the LM step against numpy on the dense matrix."""
+
+import numpy as np
+import pytest
+
+from drakehand.end_to_end import lm_solver
+
+
+def block_tridiagonal(rng, N, b):
+    """A random SPD block tri-diagonal matrix: its dense form and its blocks D (N, b, b), E (N, b, b)
+    (E[i] couples block i with i - 1, Fortran-ordered as the factorisation takes it)."""
+    n = N * b
+    A = np.zeros((n, n))
+    for i in range(N):
+        A[i * b:(i + 1) * b, i * b:(i + 1) * b] = rng.normal(size=(b, b))
+        if i:
+            A[i * b:(i + 1) * b, (i - 1) * b:i * b] = rng.normal(size=(b, b))
+    K = A @ A.T + 0.1 * np.eye(n)  # (A block lower bi-diagonal: K block tri-diagonal, SPD)
+    D = np.stack([K[i * b:(i + 1) * b, i * b:(i + 1) * b] for i in range(N)])
+    E_t = np.zeros((N, b, b))
+    for i in range(1, N):
+        E_t[i] = K[i * b:(i + 1) * b, (i - 1) * b:i * b].T
+    return K, D, E_t.transpose(0, 2, 1)
+
+
+@pytest.mark.parametrize("N, b, k", [(1, 3, 1), (6, 4, 3), (9, 7, 1), (5, 5, 0)])
+def test_the_factor_and_both_substitutions_match_the_dense_ones(N, b, k):
+    rng = np.random.default_rng(N * b + k)
+    K, D, E = block_tridiagonal(rng, N, b)
+    B = rng.normal(size=(N, b, k))
+    L, C, Y = lm_solver._block_cholesky_forward(D, E, B.copy())
+    L_dense = np.linalg.cholesky(K)
+    for i in range(N):
+        np.testing.assert_allclose(L[i], L_dense[i * b:(i + 1) * b, i * b:(i + 1) * b], atol=1e-10)
+        if i:
+            np.testing.assert_allclose(C[i], L_dense[i * b:(i + 1) * b, (i - 1) * b:i * b], atol=1e-10)
+    assert np.all(np.triu(L[0], 1) == 0)
+    np.testing.assert_allclose(Y.reshape(N * b, k), np.linalg.solve(L_dense, B.reshape(N * b, k)), atol=1e-9)
+    X = lm_solver._block_cholesky_backward(L, C, Y)
+    np.testing.assert_allclose(X.reshape(N * b, k), np.linalg.solve(K, B.reshape(N * b, k)), atol=1e-8)
+    np.testing.assert_allclose(lm_solver._block_forward(L, C, B), Y, atol=1e-12)
+
+
+def test_a_block_that_is_not_positive_definite_is_named():
+    rng = np.random.default_rng(0)
+    _, D, E = block_tridiagonal(rng, 4, 3)
+    D[2] -= 100.0 * np.eye(3)
+    with pytest.raises(np.linalg.LinAlgError, match="block 2: matrix not positive definite"):
+        lm_solver._block_cholesky_forward(D, E, np.zeros((4, 3, 1)))
