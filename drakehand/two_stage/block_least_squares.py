@@ -20,6 +20,8 @@ from typing import Callable
 
 import numpy as np
 
+from drakehand.two_stage import _schur_kernel
+
 FrameResiduals = Callable[[np.ndarray, np.ndarray, np.ndarray],
                           tuple[np.ndarray, np.ndarray, np.ndarray | None]]
 """(x (B, n), y (m,), frames (B,)) -> r (B, R), d r/d x (B, R, n), d r/d y (B, R, m) or None."""
@@ -217,7 +219,7 @@ def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, op
 
     r, Jx, Jy, rp, Jp = evaluate(x, y)
     cost = total(r, rp)
-    damping = options.initial_damping
+    damping, growth = options.initial_damping, 2.0
     iterations = 0
     converged = False
     while iterations < options.max_iterations:
@@ -243,11 +245,16 @@ def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, op
             cost_t = total(r_t, rp_t)
             if cost_t < cost:
                 decrease = (cost - cost_t) / max(cost, 1e-300)
+                predicted = _predicted_decrease(Hxx, Hxy, Hyy, gx, gy, x_t - x, y_t - y)
+                ratio = (cost - cost_t) / predicted if predicted > 0 else 1.0
                 step = max(np.abs(x_t - x).max(initial=0), np.abs(y_t - y).max(initial=0))
                 x, y, r, Jx, Jy, rp, Jp, cost = x_t, y_t, r_t, Jx_t, Jy_t, rp_t, Jp_t, cost_t
-                damping = max(damping / 3.0, 1e-12)
+                # (Nielsen's update: the damping follows how well the model predicted the decrease)
+                damping = max(damping * max(1.0 / 3.0, 1.0 - (2.0 * min(ratio, 1.0) - 1.0) ** 3), 1e-12)
+                growth = 2.0
                 break
-            damping *= 4.0
+            damping *= growth
+            growth *= 2.0
             if damping > 1e12:
                 decrease, step = 0.0, 0.0
                 break
@@ -256,6 +263,13 @@ def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, op
             break
     frame_cost = 0.5 * np.einsum("fr,fr->f", r, r)
     return LMResult(x, y, frame_cost, np.full(F, iterations), np.full(F, converged), float(cost))
+
+
+def _predicted_decrease(Hxx, Hxy, Hyy, gx, gy, dx, dy) -> float:
+    """-(g^T d + d^T H d / 2) of the undamped Gauss-Newton model for the step (dx (F, n), dy (m,))."""
+    Hd_x = (Hxx @ dx[..., None])[..., 0] + Hxy @ dy
+    Hd_y = np.einsum("fij,fi->j", Hxy, dx) + Hyy @ dy
+    return -float(np.sum(gx * dx) + gy @ dy + 0.5 * (np.sum(dx * Hd_x) + dy @ Hd_y))
 
 
 def _schur_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping):
@@ -271,7 +285,15 @@ def _schur_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping):
     fixed_y = ~free_y
     Ayy = np.where(fixed_y[:, None] | fixed_y[None, :], 0.0, Ayy) + np.diag(fixed_y.astype(float))
     ry = np.where(free_y, -gy, 0.0)
-    # Eliminate x: S dy = ry - sum_f Byx_f Axx_f^-1 rx_f,  S = Ayy - sum_f Byx_f Axx_f^-1 Bxy_f
+    # Eliminate x: S dy = ry - sum_f Byx_f Axx_f^-1 rx_f,  S = Ayy - sum_f Byx_f Axx_f^-1 Bxy_f,
+    # by a Cholesky factor per frame (compiled): S = Ayy - sum W_f^T W_f with W_f = L_f^-1 Bxy_f
+    L, W, z = (np.array(a, dtype=float, order="C") for a in (Axx, Bxy, rx))
+    S, rhs = np.array(Ayy, dtype=float, order="C"), np.array(ry, dtype=float)
+    if _schur_kernel.eliminate(L, W, z, S, rhs) < 0:
+        dy = np.linalg.solve(S, rhs)
+        _schur_kernel.back_substitute(L, W, z, dy)
+        return z, np.where(free_y, dy, 0.0)
+    # (a frame's damped block not numerically positive definite: the same elimination by LU)
     inv_B = np.linalg.solve(Axx, Bxy)  # (F, n, m)
     inv_r = np.linalg.solve(Axx, rx[..., None])[..., 0]  # (F, n)
     B_flat = Bxy.reshape(-1, m)  # the frames' sums as single matrix products (BLAS)

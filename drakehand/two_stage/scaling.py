@@ -219,6 +219,11 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
         x0[rows] = solved.x
         for r, x in zip(recordings, solved.x):
             previous[r] = x
+    # A coordinate none of a frame's observed markers can move (e.g. a finger's last joint with
+    # its fingertip hidden) is held there at its start: else the joint fit wanders along that flat
+    # direction of the cost, one small decrease after another.
+    moved = ((sqrt_w > 0)[:, :, None] & model.coordinate_support(marker_names)[None]).any(axis=1)  # (B, n_q)
+    x_lower, x_upper = np.where(moved, x_lower, x0), np.where(moved, x_upper, x0)
     y0 = np.r_[scales0, np.zeros(n_offsets)]
     y_lower = np.r_[np.full(G, low), np.full(n_offsets, -config.offset_bound_m)]
     y_upper = np.r_[np.full(G, high), np.full(n_offsets, config.offset_bound_m)]

@@ -98,8 +98,10 @@ def ik_coordinate_covariance(model: ArmHandModel, q: np.ndarray, targets: np.nda
     at_limit = (q[solved] <= model.lower_limits + 1e-9) | (q[solved] >= model.upper_limits - 1e-9)
     free = ~np.broadcast_to(np.asarray(held, bool), at_limit.shape)
     A = A * free[:, None, None, :]
-    N = np.einsum("bkai,bkaj->bij", A, v[:, :, None, None] * A)
-    meat = np.einsum("bkai,bkaj->bij", A, (v**2)[:, :, None, None] * (covariance @ A))
+    B, K = v.shape
+    A_t = A.reshape(B, 3 * K, n_q).transpose(0, 2, 1)  # (the sums over keypoints as batched BLAS products)
+    N = A_t @ (v[:, :, None, None] * A).reshape(B, 3 * K, n_q)
+    meat = A_t @ ((v**2)[:, :, None, None] * (covariance @ A)).reshape(B, 3 * K, n_q)
     N = N + np.eye(n_q) * ~free[:, :, None]  # held coordinates: identity rows, zero variance below
     N_inv = np.linalg.pinv(N, rcond=RCOND, hermitian=True)
     cov = N_inv @ meat @ N_inv

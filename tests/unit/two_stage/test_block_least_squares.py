@@ -114,3 +114,40 @@ def test_the_shared_covariance_is_the_dense_gauss_newton_inverse():
     np.testing.assert_allclose(covariance, dense, rtol=1e-10)
     held, _ = bls.shared_covariance(residuals, x, y, x_free, np.array([True, False]), prior)
     assert held[1, 1] == 0.0 and held[0, 0] < covariance[0, 0]
+
+
+def dense_damped_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping):
+    """The damped normal equations assembled densely on the free variables and solved by numpy."""
+    F, n = gx.shape
+    m = gy.size
+    H = np.zeros((F * n + m, F * n + m))
+    for f in range(F):
+        H[f * n:(f + 1) * n, f * n:(f + 1) * n] = Hxx[f]
+        H[f * n:(f + 1) * n, F * n:] = Hxy[f]
+        H[F * n:, f * n:(f + 1) * n] = Hxy[f].T
+    H[F * n:, F * n:] = Hyy
+    A = H + damping * np.diag(np.maximum(np.diag(H), 1e-12))
+    keep = np.r_[free_x.ravel(), free_y]
+    x = np.zeros(F * n + m)
+    x[keep] = np.linalg.solve(A[np.ix_(keep, keep)], -np.r_[gx.ravel(), gy][keep])
+    return x[:F * n].reshape(F, n), x[F * n:]
+
+
+@pytest.mark.parametrize("indefinite_frame", [False, True])
+def test_the_schur_step_is_the_dense_damped_solution(indefinite_frame):
+    """The per-frame Cholesky elimination (and its LU fallback when a frame's block is not positive
+    definite) give the dense solve's step, held variables staying put."""
+    rng = np.random.default_rng(4)
+    F, n, m, rows = 7, 5, 4, 9
+    Jx, Jy = rng.normal(size=(F, rows, n)), rng.normal(size=(F, rows, m))
+    Hxx, Hxy = Jx.transpose(0, 2, 1) @ Jx, Jx.transpose(0, 2, 1) @ Jy
+    Hyy = np.einsum("fri,frj->ij", Jy, Jy) + np.eye(m)
+    if indefinite_frame:  # (not a Gauss-Newton block: only the LU path solves it)
+        Hxx[3] = -Hxx[3] - 10.0 * np.eye(n)
+    gx, gy = rng.normal(size=(F, n)), rng.normal(size=m)
+    free_x, free_y = rng.random((F, n)) > 0.2, np.array([True, False, True, True])
+    dx, dy = bls._schur_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, 1e-2)
+    dx_ref, dy_ref = dense_damped_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, 1e-2)
+    np.testing.assert_allclose(dx, dx_ref, atol=1e-10)
+    np.testing.assert_allclose(dy, dy_ref, atol=1e-10)
+    assert np.all(dx[~free_x] == 0) and dy[1] == 0
