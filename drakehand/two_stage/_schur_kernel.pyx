@@ -1,11 +1,11 @@
 # cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False, cdivision=True
-"""The per-frame elimination of the block least-squares step (``drakehand.two_stage.
+"""The per-frame solves and elimination of the block least-squares step (``drakehand.two_stage.
 block_least_squares``): a Cholesky factor per frame and its triangular solves, SciPy's BLAS / LAPACK
 (``scipy.linalg.cython_blas`` / ``cython_lapack``) called from C instead of batched NumPy solves.
 A C-ordered (n, k) slice is read column-major as its (k, n) transpose."""
 
 from scipy.linalg.cython_blas cimport dgemv, dsyrk, dtrsm, dtrsv
-from scipy.linalg.cython_lapack cimport dpotrf
+from scipy.linalg.cython_lapack cimport dpotrf, dpotrs
 
 
 def eliminate(double[:, :, ::1] A, double[:, :, ::1] B, double[:, ::1] r, double[:, ::1] S, double[::1] s):
@@ -48,3 +48,19 @@ def back_substitute(double[:, :, ::1] L, double[:, :, ::1] W, double[:, ::1] z, 
             if m > 0:
                 dgemv(&transpose, &m, &n, &minus_one, &W[f, 0, 0], &m, &dy[0], &one_step, &one, &z[f, 0], &one_step)
             dtrsv(&lower, &transpose, &plain, &n, &L[f, 0, 0], &n, &z[f, 0], &one_step)
+
+
+def solve_positive_definite(double[:, :, ::1] A, double[:, ::1] b, unsigned char[::1] failed):
+    """In place, per frame f of A (F, n, n) symmetric, b (F, n): A[f] <- its Cholesky factor and
+    b[f] <- A_f^{-1} b_f; failed[f] <- 1 (b[f] unchanged) where A_f is not positive definite."""
+    cdef int F = A.shape[0], n = A.shape[1], f, info = 0, one_column = 1
+    cdef char lower = b'L'
+    if n == 0:
+        return
+    with nogil:
+        for f in range(F):
+            dpotrf(&lower, &n, &A[f, 0, 0], &n, &info)
+            if info != 0:
+                failed[f] = 1
+                continue
+            dpotrs(&lower, &n, &one_column, &A[f, 0, 0], &n, &b[f, 0], &n, &info)

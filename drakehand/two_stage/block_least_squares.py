@@ -150,7 +150,17 @@ def _damped_solve(H, g, free, damping):
         A = np.where(fixed[..., :, None] | fixed[..., None, :], 0.0, A)
         A[on_diagonal] += fixed
     rhs = np.where(free, -g, 0.0)
-    return np.linalg.solve(A, rhs[..., None])[..., 0]
+    if A.ndim != 3:
+        return np.linalg.solve(A, rhs[..., None])[..., 0]
+    # a Cholesky solve per frame (compiled); a frame whose damped block is not numerically positive
+    # definite is solved by LU
+    factors, step = np.array(A, dtype=float, order="C"), np.array(rhs, dtype=float, order="C")
+    failed = np.zeros(len(A), np.uint8)
+    _schur_kernel.solve_positive_definite(factors, step, failed)
+    if failed.any():
+        lu = failed.astype(bool)
+        step[lu] = np.linalg.solve(A[lu], rhs[lu][..., None])[..., 0]
+    return step
 
 
 def _solve_independent(residuals, x, lower, upper, options) -> LMResult:
