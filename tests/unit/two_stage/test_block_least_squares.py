@@ -151,3 +151,16 @@ def test_the_schur_step_is_the_dense_damped_solution(indefinite_frame):
     np.testing.assert_allclose(dx, dx_ref, atol=1e-10)
     np.testing.assert_allclose(dy, dy_ref, atol=1e-10)
     assert np.all(dx[~free_x] == 0) and dy[1] == 0
+
+
+def test_the_per_frame_damped_solve_is_numpys_including_a_block_that_is_not_positive_definite():
+    rng = np.random.default_rng(8)
+    J = rng.normal(size=(6, 8, 4))
+    H, g = J.transpose(0, 2, 1) @ J, rng.normal(size=(6, 4))
+    H[2] = -H[2]  # (Cholesky fails there: LU)
+    free = rng.random((6, 4)) > 0.2
+    damping = np.full(6, 1e-2)
+    A = H + damping[:, None, None] * np.einsum("fii->fi", np.maximum(H, 1e-12))[:, :, None] * np.eye(4)
+    A = np.where(~free[:, :, None] | ~free[:, None, :], 0.0, A) + np.eye(4) * ~free[:, :, None]
+    expected = np.linalg.solve(A, np.where(free, -g, 0.0)[..., None])[..., 0]
+    np.testing.assert_allclose(bls._damped_solve(H, g, free, damping), expected, atol=1e-12)
