@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import cho_factor, cho_solve, solve_triangular
 from scipy.linalg.lapack import dtrtrs
 
 from drakehand.end_to_end import _block_cholesky, _hessian_kernel
@@ -662,10 +662,7 @@ def _solve_step(lin: _Linearization, free_v, free_y, damping, blocks, workspace:
             storage the factorisation reuses instead of fresh memory.
     """
     system = _StepSystem(lin, free_v, free_y, damping, blocks, workspace)
-    x = system.preconditioned_rhs()
-    if system.decoupled:
-        x = system.conjugate_gradients(first=x)
-    return system.unpack(x)
+    return system.unpack(system.conjugate_gradients() if system.decoupled else system.preconditioned_rhs())
 
 
 @dataclass
@@ -706,7 +703,7 @@ class _StepSystem:
         S[np.diag_indices(len(active))] = self.diagonal_y[active]
         self.damping_y = self.diagonal_y[active] - np.diag(lin.H_yy)[active]
         self.b_y = -lin.g_y[active]  # the Schur right-hand side, b_y - sum Y1^T Yb
-        self.factors, self.diagonal_v, self.transforms, b_v = [], [], [], []
+        self.factors, self.diagonal_v, self.transforms, self.couplings, b_v = [], [], [], [], []
         decoupled = [i for i, (_, seen, _) in enumerate(blocks) if i > 0 and len(seen)]
         seen_y = [np.arange(len(active)) if i == 0 else np.flatnonzero(np.isin(active, y_seen))
                   for i, (_, _, y_seen) in enumerate(blocks)]  # (into the active ones)
@@ -719,6 +716,7 @@ class _StepSystem:
             transforms = [(blocks[i][0], blocks[i][1], _decoupling(Hb[0], smooth, lam, free, *blocks[i][:2]))
                           for i in decoupled]
             self.transforms.append(transforms)
+            self.couplings.append([])  # per decoupled block: (columns, seen, M, smoothness bands)
             b_v.append(self.transform(np.where(free, -g, 0.0), transforms, transpose=True))
             # each block's right-hand sides: -g and its rows of H_vy on the active shared
             # parameters it sees (the others are zero: a block's keypoints see only those)
@@ -745,9 +743,12 @@ class _StepSystem:
                         Mt = M_b.transpose(0, 2, 1)
                         G_lt = _take2(Hb[0], cols_b, seen) * free[:, cols_b, None]
                         bands[0][:, at[:, None], at] -= G_lt.transpose(0, 2, 1) @ M_b
-                        for d, h in enumerate(bands):  # M^T (the left arm's smoothness) M
+                        smoothness = []
+                        for d, h in enumerate(bands):  # M^T (the arm's smoothness) M
                             s_d = smooth[:, cols_b] if d == 0 else np.einsum("nii->ni", _take2(Hb[d], cols_b, cols_b))
                             h[:, at[:, None], at] += (Mt[:n - d] * s_d[:, None, :]) @ M_b[d:]
+                            smoothness.append(s_d * free[:n - d, cols_b] * free[d:, cols_b])
+                        self.couplings[r_index].append((cols_b, seen, M_b, smoothness))
                         H_vy_c[:, at[:, None], seen_y[b]] -= Mt @ B_blocks[b][:n, :, 1:]
                 else:
                     bands = [_columns(_columns(h, cols), cols, axis=2) for h in Hb]
@@ -810,7 +811,10 @@ class _StepSystem:
     def _solve_reduced(self, forward: list, b_y: np.ndarray) -> np.ndarray:
         """P^{-1} r given each chain's forward substitution L^{-1} r_v (N, b, 1) and the Schur
         right-hand side b_y = r_y - sum Y1^T L^{-1} r_v."""
-        w = cho_solve(self.S, b_y) if self.S is not None else b_y
+        return self._back_substitute(forward, cho_solve(self.S, b_y) if self.S is not None else b_y)
+
+    def _back_substitute(self, forward: list, w: np.ndarray) -> np.ndarray:
+        """x' packed: the shared step w and each chain's L^{-T} (L^{-1} r_v - Y1 w)."""
         v = []
         for chains, fw, g in zip(self.factors, forward, self.lin.g_vars):
             out = np.zeros(g.shape)
@@ -831,8 +835,8 @@ class _StepSystem:
         """P^{-1} b, from the right-hand side carried through the factorisation."""
         return self._solve_reduced([[c.Yb for c in chains] for chains in self.factors], self.b_y)
 
-    def apply_preconditioner(self, r: np.ndarray) -> np.ndarray:
-        """P^{-1} r."""
+    def _forward_chains(self, r: np.ndarray):
+        """Each chain's L^{-1} r_v (N, b, 1) and the Schur right-hand side r_y - sum Y1^T L^{-1} r_v."""
         r_v, b_y = self.split(r)
         b_y = b_y.copy()
         forward = []
@@ -845,7 +849,56 @@ class _StepSystem:
                 b_y[c.ys] -= c.Y1.T @ Yr.ravel()
                 fw.append(Yr)
             forward.append(fw)
-        return self._solve_reduced(forward, b_y)
+        return forward, b_y
+
+    def apply_preconditioner(self, r: np.ndarray) -> np.ndarray:
+        """P^{-1} r."""
+        return self._solve_reduced(*self._forward_chains(r))
+
+    def _schur_triangular(self, v: np.ndarray, transpose: bool) -> np.ndarray:
+        """L_S^{-1} v, or L_S^{-T} v with ``transpose``, for S = L_S L_S^T."""
+        if self.S is None:
+            return v
+        c, lower = self.S
+        return solve_triangular(c, v, lower=lower, trans=int(transpose == lower), check_finite=False)
+
+    def half_forward(self, r: np.ndarray) -> np.ndarray:
+        """L_P^{-1} r (P = L_P L_P^T, L_P = [[L, 0], [Y1^T, L_S]]), packed chain by chain."""
+        forward, b_y = self._forward_chains(r)
+        return np.concatenate([Yr.ravel() for fw in forward for Yr in fw] + [self._schur_triangular(b_y, False)])
+
+    def half_backward(self, u: np.ndarray) -> np.ndarray:
+        """L_P^{-T} u (x' packed) for u packed as :meth:`half_forward` makes it."""
+        forward, at = [], 0
+        for chains in self.factors:
+            fw = []
+            for c in chains:
+                size = c.npad * len(c.cols)
+                fw.append(u[at:at + size].reshape(len(c.L), -1, 1))
+                at += size
+            forward.append(fw)
+        return self._back_substitute(forward, self._schur_triangular(u[at:], True))
+
+    def couple(self, x: np.ndarray) -> np.ndarray:
+        """(W^T A W - P) x': the smoothness cross blocks between the thorax t and each decoupled
+        arm l' that P leaves out, Delta(t_f, l'_g) = -M_f^T S_fg (S_fg the arm's diagonal smoothness
+        block between frames f and g, |f - g| <= bandwidth)."""
+        x_v, x_y = self.split(x)
+        out_v = []
+        for xv, couplings in zip(x_v, self.couplings):
+            out = np.zeros_like(xv)
+            for cols, seen, M, smoothness in couplings:
+                x_l, m = xv[:, cols], np.einsum("nlt,nt->nl", M, xv[:, seen])
+                z, dl = smoothness[0] * x_l, smoothness[0] * m
+                for d, s_d in enumerate(smoothness[1:], start=1):
+                    z[:-d] += s_d * x_l[d:]
+                    z[d:] += s_d * x_l[:-d]
+                    dl[:-d] += s_d * m[d:]
+                    dl[d:] += s_d * m[:-d]
+                out[:, seen] -= np.einsum("nlt,nl->nt", M, z)
+                out[:, cols] -= dl
+            out_v.append(out)
+        return self.pack(out_v, np.zeros_like(x_y))
 
     def multiply(self, x: np.ndarray) -> np.ndarray:
         """W^T A W x' (A the damped Hessian on the free variables)."""
@@ -858,29 +911,47 @@ class _StepSystem:
                  for free, h, lam, xv, t in zip(self.free_v, Hx_v, self.diagonal_v, xs, self.transforms)]
         return self.pack(out_v, Hx_y[self.active] + self.damping_y * x_y)
 
-    def conjugate_gradients(self, first: np.ndarray, eta: float = 1e-1, max_iterations: int = 50) -> np.ndarray:
-        """Preconditioned conjugate gradients from x = 0 (its first direction ``first`` = P^{-1} b),
-        stopped when i (Q_i - Q_{i-1}) / Q_i < eta for the model decrease Q = b^T x - x^T A x / 2."""
-        b = self.b
-        x, r, z = np.zeros_like(b), b.copy(), first
-        p, rz, Q_previous = z.copy(), float(b @ z), 0.0
-        for i in range(1, max_iterations + 1):
-            Ap = self.multiply(p)
-            curvature = float(p @ Ap)
-            if curvature <= 0 or rz <= 0:
-                break
-            alpha = rz / curvature
-            x += alpha * p
-            r -= alpha * Ap
-            Q = 0.5 * float(b @ x + r @ x)
-            if Q <= 0 or i * (Q - Q_previous) / Q < eta:
-                break
-            Q_previous = Q
-            z = self.apply_preconditioner(r)
-            rz_new = float(r @ z)
-            p = z + (rz_new / rz) * p
-            rz = rz_new
-        return x
+    def conjugate_gradients(self, eta: float = 1e-1, max_iterations: int = 50) -> np.ndarray:
+        """x' from conjugate gradients preconditioned by P, from x' = 0, stopped when
+        i (Q_i - Q_{i-1}) / Q_i < eta for the model decrease Q = b^T x - x^T A x / 2.
+
+        Without cross-frame terms beyond the smoothness they run split-preconditioned, on
+        L_P^{-1} (W^T A W) L_P^{-T} = I + L_P^{-1} (W^T A W - P) L_P^{-T}: each iteration two
+        triangular half-solves and :meth:`couple`, no product with the Hessian (the same iterates
+        as the preconditioned form, which runs otherwise)."""
+        if self.lin.dense_off_bands:
+            return _conjugate_gradients(self.multiply, self.b, self.apply_preconditioner, eta, max_iterations)
+        b = np.concatenate([c.Yb.ravel() for chains in self.factors for c in chains]
+                           + [self._schur_triangular(self.b_y, False)])  # L_P^{-1} b
+        u = _conjugate_gradients(lambda p: p + self.half_forward(self.couple(self.half_backward(p))), b, None,
+                                 eta, max_iterations)
+        return self.half_backward(u)
+
+
+def _conjugate_gradients(multiply, b: np.ndarray, precondition, eta: float, max_iterations: int) -> np.ndarray:
+    """(Preconditioned) conjugate gradients for A x = b from x = 0 (``multiply``: x -> A x;
+    ``precondition``: r -> M^{-1} r, or None), stopped by the Nash-Sofer test on the quadratic
+    model Q = b^T x - x^T A x / 2 (Ceres' truncated Newton rule): i (Q_i - Q_{i-1}) / Q_i < eta."""
+    x, r = np.zeros_like(b), b.copy()
+    z = r if precondition is None else precondition(r)
+    p, rz, Q_previous = z.copy(), float(r @ z), 0.0
+    for i in range(1, max_iterations + 1):
+        Ap = multiply(p)
+        curvature = float(p @ Ap)
+        if curvature <= 0 or rz <= 0:
+            break
+        alpha = rz / curvature
+        x += alpha * p
+        r -= alpha * Ap
+        Q = 0.5 * float(b @ x + r @ x)
+        if Q <= 0 or i * (Q - Q_previous) / Q < eta:
+            break
+        Q_previous = Q
+        z = r if precondition is None else precondition(r)
+        rz_new = float(r @ z)
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x
 
 
 def _scratch(workspace: dict | None, key, shape: tuple, zero: bool = False) -> np.ndarray:

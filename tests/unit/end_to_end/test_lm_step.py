@@ -81,7 +81,7 @@ def test_two_arm_step_converges_to_the_exact_solution(two_arms, damping):
 
     system = lm_solver._StepSystem(lin, free_v, free_y, damping, blocks)
     first = system.preconditioned_rhs()
-    x_cg = system.conjugate_gradients(first, eta=1e-12, max_iterations=400)
+    x_cg = system.conjugate_gradients(eta=1e-12, max_iterations=400)
     for x_prime, tolerance in ((x_cg, 1e-6), (first, None)):
         dV, dy = system.unpack(x_prime)
         x = np.r_[dV[0].ravel(), dy]
@@ -169,3 +169,39 @@ def test_offset_columns_add_each_keypoints_block_where_it_belongs():
     np.testing.assert_allclose(H, expected, rtol=1e-14, atol=1e-14)
     with pytest.raises(ValueError, match="do not match"):
         lm_solver._add_offset_columns(T, R, rows, np.array([1, 10, 12]), H)  # a block past the last column
+
+
+def dense_operator(apply, size):
+    return np.column_stack([apply(e) for e in np.eye(size)])
+
+
+def test_the_coupling_left_out_of_the_preconditioner_is_exactly_what_couple_adds(both_model):
+    """W^T A W = P + Delta: the step system's product minus the preconditioner's matrix (dense,
+    column by column) is the smoothness coupling :meth:`couple` applies."""
+    problem, lin = linearization(both_model, "ball_pass", seed=6, frames_s=0.25)
+    rng = np.random.default_rng(2)
+    free_v = [rng.random(lin.g_vars[0].shape) > 0.05]
+    system = lm_solver._StepSystem(lin, free_v, np.ones(lin.g_y.size, bool), 1e-3, lm_solver._step_blocks(problem))
+    size = len(system.b)
+    keep = np.r_[free_v[0].ravel(), np.ones(len(system.active), bool)]  # (the system is on the free ones)
+    on_free = np.ix_(keep, keep)
+    A = dense_operator(system.multiply, size)[on_free]
+    P = np.linalg.inv(dense_operator(system.apply_preconditioner, size))[on_free]
+    Delta = dense_operator(system.couple, size)[on_free]
+    scale = np.abs(A).max()
+    assert np.abs(Delta).max() > 1e-6 * scale  # (a coupling there is)
+    np.testing.assert_allclose(A - P, Delta, atol=1e-9 * scale)
+    # and the split half-solves are the preconditioner's factor
+    u = rng.normal(size=size)
+    np.testing.assert_allclose(system.half_backward(system.half_forward(u)), system.apply_preconditioner(u),
+                               rtol=1e-9, atol=1e-12 * np.abs(u).max())
+
+
+def test_split_preconditioned_iterates_are_the_preconditioned_ones(two_arms):
+    problem, lin = two_arms
+    free_v = [np.random.default_rng(5).random(lin.g_vars[0].shape) > 0.05]
+    system = lm_solver._StepSystem(lin, free_v, np.ones(lin.g_y.size, bool), 1e-3, lm_solver._step_blocks(problem))
+    for iterations in (1, 3):
+        split = system.conjugate_gradients(eta=0.0, max_iterations=iterations)
+        plain = lm_solver._conjugate_gradients(system.multiply, system.b, system.apply_preconditioner, 0.0, iterations)
+        np.testing.assert_allclose(split, plain, rtol=1e-7, atol=1e-9 * np.abs(plain).max())
