@@ -1,11 +1,13 @@
 # cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False, cdivision=True
-"""The block tri-diagonal Cholesky recursion of the structured LM's step (``drakehand.end_to_end.
+"""The block tri-diagonal Cholesky recursion of the structured LM's step, and its per-frame decoupling solves (``drakehand.end_to_end.
 block_cholesky``): the same BLAS / LAPACK calls as a loop in Python (SciPy's, through
 ``scipy.linalg.cython_blas`` / ``cython_lapack``), made from C. Every (b, b) block is stored as a
 C-ordered (N, b, b) array's slice read column-major, i.e. each block's transpose in memory."""
 
 from scipy.linalg.cython_blas cimport dgemm, dsyrk, dtrsm
-from scipy.linalg.cython_lapack cimport dpotrf
+import numpy as np
+
+from scipy.linalg.cython_lapack cimport dpotrf, dpotrs
 
 
 def factor(double[:, :, ::1] D, double[:, :, ::1] E):
@@ -63,3 +65,34 @@ def backward(double[:, :, ::1] D, double[:, :, ::1] E, double[:, :, ::1] X):
                 dgemm(&plain, &plain, &k, &b, &b, &minus_one, &X[i + 1, 0, 0], &k, &E[i + 1, 0, 0], &b, &one,
                       &X[i, 0, 0], &k)
             dtrsm(&right, &lower, &plain, &plain, &k, &b, &one, &D[i, 0, 0], &b, &X[i, 0, 0], &k)
+
+
+def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] seen, const double[:, ::1] diagonal,
+               const unsigned char[:, ::1] free, double[:, :, ::1] M, unsigned char[::1] failed):
+    """Per frame f: M[f] (|cols|, |seen|) = G_ll^{-1} G_lt with G_ll = H[f][cols, cols] (rows and
+    columns of held ``cols`` zeroed) + diag(diagonal[f]) and G_lt = H[f][cols, seen] (held rows and
+    columns zeroed; ``free`` (F, n_q)), by Cholesky; failed[f] <- 1 where G_ll is not positive
+    definite (M[f] then unset)."""
+    cdef int F = H.shape[0], nl = cols.shape[0], nt = seen.shape[0], f, i, j, info = 0
+    cdef char lower = b'L'
+    cdef double[::1] G = np.empty(max(nl * nl, 1))
+    cdef double[::1] B = np.empty(max(nl * nt, 1))
+    if nl == 0 or nt == 0:
+        return
+    with nogil:
+        for f in range(F):
+            for j in range(nl):  # (column-major: element (i, j) at i + j nl)
+                for i in range(nl):
+                    G[i + j * nl] = H[f, cols[i], cols[j]] if free[f, cols[i]] and free[f, cols[j]] else 0.0
+                G[j + j * nl] += diagonal[f, j]
+            for j in range(nt):
+                for i in range(nl):
+                    B[i + j * nl] = H[f, cols[i], seen[j]] if free[f, cols[i]] and free[f, seen[j]] else 0.0
+            dpotrf(&lower, &nl, &G[0], &nl, &info)
+            if info != 0:
+                failed[f] = 1
+                continue
+            dpotrs(&lower, &nl, &nt, &G[0], &nl, &B[0], &nl, &info)
+            for i in range(nl):
+                for j in range(nt):
+                    M[f, i, j] = B[i + j * nl]

@@ -991,12 +991,21 @@ def _decoupling(H0: np.ndarray, smooth: np.ndarray, lam: np.ndarray, free: np.nd
                 seen: np.ndarray) -> np.ndarray:
     """M (n, |cols|, |seen|) = (G_ll + damping)^{-1} G_lt per frame, G the keypoints' Gram (the
     diagonal band H0 (n, n_q, n_q) without the smoothness diagonal), l the block's free
-    coordinates, t the first-block coordinates ``seen`` (held ones: rows / columns of zeros)."""
-    fl, ft = free[:, cols], free[:, seen]
-    G_ll = _take2(H0, cols, cols) * fl[:, :, None] * fl[:, None, :]
-    G_ll += _diagonal_matrices((lam[:, cols] - smooth[:, cols]) * fl + ~fl)
-    G_lt = _take2(H0, cols, seen) * fl[:, :, None] * ft[:, None, :]
-    return np.linalg.solve(G_ll, G_lt)
+    coordinates, t the first-block coordinates ``seen`` (held ones: rows / columns of zeros); a
+    Cholesky solve per frame (compiled), LU where G_ll + damping is not numerically positive definite."""
+    fl = free[:, cols]
+    diagonal = np.ascontiguousarray((lam[:, cols] - smooth[:, cols]) * fl + ~fl, dtype=float)
+    cols, seen = np.ascontiguousarray(cols, np.intp), np.ascontiguousarray(seen, np.intp)
+    M = np.zeros((len(H0), len(cols), len(seen)))
+    failed = np.zeros(len(H0), np.uint8)
+    _block_cholesky.decoupling(np.ascontiguousarray(H0, float), cols, seen, diagonal,
+                               np.ascontiguousarray(free, np.uint8), M, failed)
+    if failed.any():
+        lu = failed.astype(bool)
+        ft = free[lu][:, seen]
+        G_ll = _take2(H0[lu], cols, cols) * fl[lu][:, :, None] * fl[lu][:, None, :] + _diagonal_matrices(diagonal[lu])
+        M[lu] = np.linalg.solve(G_ll, _take2(H0[lu], cols, seen) * fl[lu][:, :, None] * ft[:, None, :])
+    return M
 
 
 def _hessian_product(lin: _Linearization, steps, step_y):

@@ -47,3 +47,20 @@ def test_a_block_that_is_not_positive_definite_is_named():
     D[2] -= 100.0 * np.eye(3)
     with pytest.raises(np.linalg.LinAlgError, match="block 2: matrix not positive definite"):
         lm_solver._block_cholesky_forward(D, E, np.zeros((4, 3, 1)))
+
+
+def test_the_decoupling_solves_match_numpy_including_a_frame_that_is_not_positive_definite():
+    rng = np.random.default_rng(3)
+    n, n_q = 5, 7
+    J = rng.normal(size=(n, 9, n_q))
+    H0 = J.transpose(0, 2, 1) @ J
+    smooth, lam = rng.random((n, n_q)), 0.1 + rng.random((n, n_q))
+    free = rng.random((n, n_q)) > 0.2
+    cols, seen = np.array([1, 3, 4, 6]), np.array([0, 2])
+    lam[3] -= 50.0  # (frame 3: not positive definite, solved by LU)
+    fl, ft = free[:, cols], free[:, seen]
+    G_ll = lm_solver._take2(H0, cols, cols) * fl[:, :, None] * fl[:, None, :]
+    G_ll += lm_solver._diagonal_matrices((lam[:, cols] - smooth[:, cols]) * fl + ~fl)
+    G_lt = lm_solver._take2(H0, cols, seen) * fl[:, :, None] * ft[:, None, :]
+    np.testing.assert_allclose(lm_solver._decoupling(H0, smooth, lam, free, cols, seen), np.linalg.solve(G_ll, G_lt),
+                               rtol=1e-10, atol=1e-12)
