@@ -741,19 +741,20 @@ class _StepSystem:
                     for b, (cols_b, seen, M_b) in zip(decoupled, transforms):
                         at = np.searchsorted(first, seen)
                         Mt = M_b.transpose(0, 2, 1)
-                        G_lt = _take2(Hb[0], cols_b, seen) * free[:, cols_b, None]
+                        G_lt = _columns(_columns(Hb[0], cols_b), seen, axis=2) * free[:, cols_b, None]
                         bands[0][:, at[:, None], at] -= G_lt.transpose(0, 2, 1) @ M_b
                         smoothness = []
                         for d, h in enumerate(bands):  # M^T (the arm's smoothness) M
-                            s_d = smooth[:, cols_b] if d == 0 else np.einsum("nii->ni", _take2(Hb[d], cols_b, cols_b))
+                            s_d = smooth[:, cols_b] if d == 0 else np.einsum("nii->ni", Hb[d])[:, cols_b]
                             h[:, at[:, None], at] += (Mt[:n - d] * s_d[:, None, :]) @ M_b[d:]
                             smoothness.append(s_d * free[:n - d, cols_b] * free[d:, cols_b])
                         self.couplings[r_index].append((cols_b, seen, M_b, smoothness))
                         H_vy_c[:, at[:, None], seen_y[b]] -= Mt @ B_blocks[b][:n, :, 1:]
                 else:
                     bands = [_columns(_columns(h, cols), cols, axis=2) for h in Hb]
-                if not free[:, cols].all():
-                    H_vy_c *= free[:, cols, None]
+                held = ~free[:, cols]
+                if held.any():  # (usually few: their rows zeroed in place)
+                    H_vy_c[held] = 0.0
                 D, E, npad = _grouped_blocks(bands, free[:, cols], lam[:, cols],
                                              None if workspace is None else (workspace, (r_index, index)))
                 N, k = D.shape[0], 1 + len(ys)
