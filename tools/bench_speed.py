@@ -167,6 +167,18 @@ def make_data(path: Path, n_recordings: int) -> None:
              **{f"data_{i}": r.keypoints.data for i, r in enumerate(recs)})
 
 
+def build_extensions(source: Path) -> None:
+    """Build a checkout's compiled extensions in place, when it has any: the package built by pip
+    (in its isolated build environment, as an installation builds it) and its extensions copied back."""
+    if not any((source / "drakehand").rglob("*.pyx")):
+        return
+    with tempfile.TemporaryDirectory() as target:
+        subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", target, str(source)],
+                       check=True, capture_output=True)
+        for built in Path(target, "drakehand").rglob("*.so"):
+            (source / built.relative_to(target)).write_bytes(built.read_bytes())
+
+
 def run_worker(source: Path, case: str, data: Path, n_recordings: int, workers: int = 1) -> dict:
     env = {**os.environ, "PYTHONPATH": str(source)}
     with tempfile.NamedTemporaryFile(suffix=".json") as out:
@@ -199,6 +211,7 @@ def main() -> int:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(before_dir), args.before],
                        check=True, capture_output=True)
         try:
+            build_extensions(before_dir)
             data = Path(scratch) / "recordings.npz"
             make_data(data, args.recordings)
             versions = {f"before ({args.before})": before_dir, "after (this checkout)": ROOT}
