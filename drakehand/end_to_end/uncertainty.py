@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import block_diag, cho_solve
 
-from drakehand.end_to_end.lm_solver import _block_cholesky_backward, _linearize, _StepSystem, _trsolve
+from drakehand.end_to_end.lm_solver import _block_cholesky_backward, _linearize, _runs, _StepSystem, _trsolve
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
 from drakehand.model.anthropometry import ratio_prior_rows
@@ -186,7 +186,10 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
             W = W.reshape(N * per_frame, n_q, -1)[:c.n]
             WS = W @ S_inv
             blocks = blocks + WS @ W.transpose(0, 2, 1)
-            vy[:, :, active] = -WS * free[:, :, None] * factor
+            WS *= -factor
+            WS *= free[:, :, None]
+            for to, source in _runs(active):  # (slice copies: far faster than a fancy index on the last axis)
+                vy[:, :, to] = WS[:, :, source]
         blocks = blocks * (free[:, :, None] & free[:, None, :]) * factor
         rows, cols = np.nonzero(at)
         blocks[rows, cols, :] = np.nan
