@@ -132,3 +132,39 @@ def view_errors(const double[:, :, ::1] p_W, const double[:, :, :, ::1] uv, cons
                     ex = intrinsics[c, 0] * view[5] + intrinsics[c, 2] - uv[c, f, k, 0]
                     ey = intrinsics[c, 1] * view[6] + intrinsics[c, 3] - uv[c, f, k, 1]
                     out[c, f, k] = sqrt(ex * ex + ey * ey)
+
+
+def undistort_points(const double[:, ::1] target, const double[::1] distortion, double tolerance,
+                     int max_iterations, double[:, ::1] xy):
+    """Per point, Newton's method on OpenCV's distortion (k1, k2, p1, p2, k3) from xy (N, 2), in
+    place, to the distorted normalised ``target`` (N, 2): until both coordinates' errors are below
+    ``tolerance`` or ``max_iterations`` steps. NaN where the point is not inverted: its distortion
+    more than 1e-9 from the target or the distortion's Jacobian not positive there (beyond its
+    fold), and for NaN input."""
+    cdef Py_ssize_t N = target.shape[0], i
+    cdef int iteration
+    cdef double k1 = distortion[0], k2 = distortion[1], p1 = distortion[2], p2 = distortion[3], k3 = distortion[4]
+    cdef double x, y, r2, radial, d_radial, ex, ey, j00, j01, j11, det
+    cdef double nan = float("nan")
+    with nogil:
+        for i in range(N):
+            x, y = xy[i, 0], xy[i, 1]
+            iteration = 0
+            while True:
+                r2 = x * x + y * y
+                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                ex = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - target[i, 0]
+                ey = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - target[i, 1]
+                d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+                j00 = radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
+                j01 = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
+                j11 = radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
+                det = j00 * j11 - j01 * j01
+                if iteration == max_iterations or not (ex >= tolerance or ex <= -tolerance or ey >= tolerance
+                                                        or ey <= -tolerance):
+                    break  # (converged, out of iterations, or NaN)
+                x, y = x - (j11 * ex - j01 * ey) / det, y - (-j01 * ex + j00 * ey) / det
+                iteration += 1
+            if not (-1e-9 <= ex <= 1e-9 and -1e-9 <= ey <= 1e-9 and det > 0):
+                x, y = nan, nan
+            xy[i, 0], xy[i, 1] = x, y

@@ -13,6 +13,8 @@ from typing import Sequence
 
 import numpy as np
 
+from drakehand import _camera_kernel
+
 
 @dataclass(frozen=True)
 class Camera:
@@ -135,28 +137,11 @@ class Camera:
         if uv.shape[-1:] != (2,):
             raise ValueError(f"uv: expected shape (..., 2), got {uv.shape}")
         K = self.K
-        target = np.stack([(uv[..., 0] - K[0, 2]) / K[0, 0], (uv[..., 1] - K[1, 2]) / K[1, 1]], -1)
-        xy = target.copy()
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xy = self._newton_undistort(xy, target, tolerance, max_iterations)
-        distorted, J = _distort(xy, self.distortion)
-        det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-        with np.errstate(invalid="ignore"):
-            failed = ~(np.abs(distorted - target).max(axis=-1) <= 1e-9) | ~(det > 0)
-        xy[failed] = np.nan
-        return xy
-
-    def _newton_undistort(self, xy, target, tolerance, max_iterations):
-        for _ in range(max_iterations):
-            distorted, J = _distort(xy, self.distortion)
-            error = distorted - target
-            if not np.any(np.abs(error) >= tolerance):  # also true when all remaining are NaN
-                break
-            det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-            step_x = (J[..., 1, 1] * error[..., 0] - J[..., 0, 1] * error[..., 1]) / det
-            step_y = (-J[..., 1, 0] * error[..., 0] + J[..., 0, 0] * error[..., 1]) / det
-            xy = xy - np.stack([step_x, step_y], axis=-1)
-        return xy
+        target = np.stack([(uv[..., 0] - K[0, 2]) / K[0, 0], (uv[..., 1] - K[1, 2]) / K[1, 1]], -1).reshape(-1, 2)
+        xy = target.copy()  # (Newton per point, compiled)
+        _camera_kernel.undistort_points(target, np.ascontiguousarray(self.distortion, float), tolerance,
+                                        max_iterations, xy)
+        return xy.reshape(uv.shape)
 
     def rays(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World rays through pixels (..., 2): origin (3,), the camera centre, and unit directions (..., 3)."""

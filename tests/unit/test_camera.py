@@ -61,6 +61,16 @@ def test_undistort_inverts_projection_and_rays_hit_the_point():
     assert np.all(np.isnan(cam.undistort(np.array([[np.nan, 3.0]]))))
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_undistort_equals_cv2_undistortpoints_to_convergence(seed):
+    rng = np.random.default_rng(seed)
+    cam = random_camera(rng)
+    uv = cam.project(points_in_view(rng))
+    expected = cv2.undistortPoints(uv.reshape(-1, 1, 2), cam.K, cam.distortion,
+                                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-15))[:, 0]
+    np.testing.assert_allclose(cam.undistort(uv), expected, atol=1e-9)
+
+
 def test_dlt_recovers_exact_points_and_ignores_zero_weight_views():
     rng = np.random.default_rng(3)
     rig = CameraRig(tuple(random_camera(rng, f"cam_{i}") for i in range(6)))
@@ -90,3 +100,18 @@ def test_invalid_camera_parameters_are_clear_errors():
     with pytest.raises(ValueError, match="camera names must be unique"):
         CameraRig((Camera(**good), Camera(**good)))
     assert Camera(**{**good, "distortion": np.ones(4)}).distortion.tolist() == [1, 1, 1, 1, 0]
+
+
+def test_undistort_is_nan_beyond_the_distortions_fold():
+    """With k1 < 0 the radial distortion r (1 + k1 r^2) peaks at r = 1 / sqrt(-3 k1) (its fold):
+    a distorted radius beyond that peak has no inverse; one inside it inverts exactly."""
+    k1 = -0.3
+    cam = Camera("c", np.diag([1000.0, 1000.0, 1.0]) + np.array([[0, 0, 500.0], [0, 0, 400.0], [0, 0, 0]]),
+                 np.array([k1, 0.0, 0.0, 0.0, 0.0]), np.eye(3), np.zeros(3), (1000, 800))
+    r_fold = 1.0 / np.sqrt(-3.0 * k1)
+    peak = r_fold * (1.0 + k1 * r_fold**2)  # the largest distorted radius
+    inside, beyond = 0.9 * peak, 1.05 * peak
+    xy = cam.undistort(np.array([[500.0 + 1000.0 * inside, 400.0], [500.0 + 1000.0 * beyond, 400.0]]))
+    r = xy[0, 0]
+    assert abs(r * (1.0 + k1 * r**2) - inside) < 1e-12 and r < r_fold
+    assert np.all(np.isnan(xy[1]))
