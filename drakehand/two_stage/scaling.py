@@ -228,7 +228,9 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
     y_lower = np.r_[np.full(G, low), np.full(n_offsets, -config.offset_bound_m)]
     y_upper = np.r_[np.full(G, high), np.full(n_offsets, config.offset_bound_m)]
     y_lower[:G][held_scales] = y_upper[:G][held_scales] = scales0[held_scales]
-    options = bls.LMOptions(max_iterations=100, function_tolerance=1e-6)
+    # (a finger's last joint and its tip marker's offset trade along a flat direction: a short
+    # recording's joint fit can take close to 100 iterations to settle along it)
+    options = bls.LMOptions(max_iterations=200, function_tolerance=1e-6)
     iterations = 0
     for _ in range(1 + HUBER_ROUNDS):
         result = bls.solve(residuals, x0, x_lower, x_upper, y0=y0, y_lower=y_lower, y_upper=y_upper,
