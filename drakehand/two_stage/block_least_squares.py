@@ -138,7 +138,7 @@ def _projected_gradient(v, g, lower, upper):
 
 
 def _damped_solve(H, g, free, damping):
-    """Solve (H + damping * diag) step = -g on the free variables (batched over leading axes)."""
+    """Solve (H + damping * diag) step = -g on the free variables, per frame: H (F, n, n), g (F, n)."""
     n = H.shape[-1]
     diag = np.maximum(np.diagonal(H, axis1=-2, axis2=-1), 1e-12)
     A = H.copy()
@@ -150,8 +150,6 @@ def _damped_solve(H, g, free, damping):
         A = np.where(fixed[..., :, None] | fixed[..., None, :], 0.0, A)
         A[on_diagonal] += fixed
     rhs = np.where(free, -g, 0.0)
-    if A.ndim != 3:
-        return np.linalg.solve(A, rhs[..., None])[..., 0]
     # a Cholesky solve per frame (compiled); a frame whose damped block is not numerically positive
     # definite is solved by LU
     factors, step = np.array(A, dtype=float, order="C"), np.array(rhs, dtype=float, order="C")
