@@ -165,13 +165,17 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             y_new = np.where(y_free_base, np.clip(y + dy, y_lo, y_hi), y)
             steps = [vn - v for vn, v in zip(V_new, V)]
             step_y = y_new - y
-            predicted = 2.0 * _predicted_decrease(lin, steps, step_y)
+            projected = not (all(np.array_equal(vn, v + d) for vn, v, d in zip(V_new, V, dV))
+                             and np.array_equal(y_new, np.where(y_free_base, y + dy, y)))
+            newton = None
             if first_attempt and damping <= 1e-2:  # the Newton decrement test: the (nearly undamped)
                 # Gauss-Newton model promises less than the tolerance for the step before projection
                 newton = 2.0 * _predicted_decrease(lin, dV, dy)
                 if 0.0 <= newton < tolerance * cost:
                     decrement = newton / max(cost, 1e-300)
                     break
+            # (a step the box did not clip is the one the decrement was computed for)
+            predicted = 2.0 * _predicted_decrease(lin, steps, step_y) if projected or newton is None else newton
             first_attempt = False
             if predicted <= 0 and refinements < 3:  # the projection spoiled the step: the variables
                 # it clipped go to their bounds and are held, the others solved again for the model
@@ -1028,9 +1032,17 @@ def _hessian_product(lin: _Linearization, steps, step_y):
 
 
 def _predicted_decrease(lin: _Linearization, steps, step_y) -> float:
-    """-(g^T d + 0.5 d^T H d) of the undamped model for the (projected) step."""
-    Hd_v, Hd_y = _hessian_product(lin, steps, step_y)
-    total = float(step_y @ (lin.g_y + 0.5 * Hd_y))
-    for g, d, h in zip(lin.g_vars, steps, Hd_v):
-        total += float(np.sum(d * (g + 0.5 * h)))
+    """-(g^T d + 0.5 d^T H d) of the undamped model for the (projected) step: per recording
+    g_v.d_v + d_v^T H_vv d_v / 2 + d_v^T H_vy d_y, one pass over each H_vy, and g_y.d_y + d_y^T H_yy d_y / 2."""
+    total = float(step_y @ (lin.g_y + 0.5 * (lin.H_yy @ step_y)))
+    for Hb, Hvy, g, d in zip(lin.H_bands, lin.H_vy, lin.g_vars, steps):
+        quadratic = (Hb[0] @ d[..., None])[..., 0]  # (the diagonal blocks' half, and H_vy d_y whole)
+        quadratic *= 0.5
+        quadratic += Hvy @ step_y
+        total += float(np.sum(d * (g + quadratic)))
+        for k in range(1, len(Hb)):  # block (f, f + k) and its transpose: d_f^T H_k d_{f+k} once
+            if lin.dense_off_bands:
+                total += float(np.sum(d[:-k] * (Hb[k] @ d[k:, :, None])[..., 0]))
+            else:
+                total += float(np.sum(np.einsum("nii->ni", Hb[k]) * d[:-k] * d[k:]))
     return -total

@@ -22,9 +22,52 @@ import numpy as np
 
 from drakehand.two_stage import _schur_kernel
 
+
+@dataclass(frozen=True)
+class GroupedJacobian:
+    """d r / d y (B, R, m) with the structure of keypoint residuals: every row on the first m_d
+    shared variables (e.g. scales), and each group of p consecutive rows (a marker's axes) on q
+    consecutive shared variables of its own (its offset), the groups' own columns disjoint and
+    after the first m_d. Never stored densely: the normal equations' products skip the zeros.
+
+    Attributes:
+        dense: (B, R, m_d) the rows' derivatives by the first m_d shared variables.
+        own: (B, K, p, q) group k's rows k p ... k p + p - 1 by its own columns; R = K p.
+        own_columns: (K,) the first of group k's q columns (>= m_d).
+    """
+
+    dense: np.ndarray
+    own: np.ndarray
+    own_columns: np.ndarray
+
+    def columns(self) -> np.ndarray:
+        """(K, q) every group's own columns."""
+        return np.asarray(self.own_columns, np.intp)[:, None] + np.arange(self.own.shape[-1])
+
+    def masked(self, free: np.ndarray) -> GroupedJacobian:
+        """The derivatives by the shared variables ``free`` (m,) only (the others' set to zero)."""
+        m_d = self.dense.shape[-1]
+        return GroupedJacobian(self.dense * free[:m_d], self.own * free[self.columns()][None, :, None, :],
+                               self.own_columns)
+
+    def row_nonzero(self) -> np.ndarray:
+        """(B, R) True for rows with a nonzero derivative."""
+        B, K, p, _ = self.own.shape
+        return np.any(self.dense != 0, axis=2) | np.any(self.own != 0, axis=3).reshape(B, K * p)
+
+    def to_dense(self, m: int) -> np.ndarray:
+        """(B, R, m) the dense Jacobian."""
+        B, K, p, q = self.own.shape
+        out = np.zeros((B, K, p, m))
+        out[..., :self.dense.shape[-1]] = self.dense.reshape(B, K, p, -1)
+        out[:, np.arange(K)[:, None], :, self.columns()] = self.own.transpose(1, 3, 0, 2)
+        return out.reshape(B, K * p, m)
+
+
 FrameResiduals = Callable[[np.ndarray, np.ndarray, np.ndarray],
-                          tuple[np.ndarray, np.ndarray, np.ndarray | None]]
-"""(x (B, n), y (m,), frames (B,)) -> r (B, R), d r/d x (B, R, n), d r/d y (B, R, m) or None."""
+                          tuple[np.ndarray, np.ndarray, np.ndarray | GroupedJacobian | None]]
+"""(x (B, n), y (m,), frames (B,)) -> r (B, R), d r/d x (B, R, n), d r/d y (B, R, m) (dense, or a
+:class:`GroupedJacobian`) or None."""
 PriorResiduals = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """y (m,) -> r (P,), d r / d y (P, m)."""
 
@@ -100,12 +143,13 @@ def shared_covariance(residuals: FrameResiduals, x: np.ndarray, y: np.ndarray, x
     F = len(x)
     r, Jx, Jy = residuals(x, y, np.arange(F))
     Jx = Jx * x_free[:, None, :]
-    Jy = Jy * y_free[None, None, :]
-    A = np.einsum("bri,brj->bij", Jx, Jx) + np.eye(x.shape[1]) * ~x_free[:, :, None]
-    C = np.einsum("bri,brj->bij", Jx, Jy)
+    Jy = Jy.masked(y_free) if isinstance(Jy, GroupedJacobian) else Jy * y_free[None, None, :]
+    A, C, Hyy, _, _ = _normal_products(r, Jx, Jy, len(y))
+    A = A + np.eye(x.shape[1]) * ~x_free[:, :, None]
     # per-frame directions no residual moves (a coordinate without markers) carry nothing: pseudo-inverse
-    S = np.einsum("bri,brj->ij", Jy, Jy) - np.einsum("bki,bkj->ij", C, np.linalg.pinv(A, hermitian=True) @ C)
-    rows = int(np.count_nonzero(np.any(Jx != 0, axis=2) | np.any(Jy != 0, axis=2)))
+    S = Hyy - np.einsum("bki,bkj->ij", C, np.linalg.pinv(A, hermitian=True) @ C)
+    moving = Jy.row_nonzero() if isinstance(Jy, GroupedJacobian) else np.any(Jy != 0, axis=2)
+    rows = int(np.count_nonzero(np.any(Jx != 0, axis=2) | moving))
     squares = float(np.sum(r**2))
     if prior is not None:
         r_p, J_p = prior(y)
@@ -232,13 +276,9 @@ def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, op
     converged = False
     while iterations < options.max_iterations:
         iterations += 1
-        Jxt = Jx.transpose(0, 2, 1)
-        Hxx = Jxt @ Jx
-        Hxy = Jxt @ Jy
-        Jy2 = Jy.reshape(-1, Jy.shape[-1])
-        Hyy = Jy2.T @ Jy2 + Jp.T @ Jp
-        gx = (Jxt @ r[..., None])[..., 0]
-        gy = Jy2.T @ r.reshape(-1) + Jp.T @ rp
+        Hxx, Hxy, Hyy, gx, gy = _normal_products(r, Jx, Jy, m)
+        Hyy += Jp.T @ Jp
+        gy += Jp.T @ rp
         free_x = _free_mask(x, gx, x_lower, x_upper)
         free_y = _free_mask(y, gy, y_lower, y_upper)
         pg = max(np.abs(np.where(free_x, gx, 0)).max(initial=0), np.abs(np.where(free_y, gy, 0)).max(initial=0))
@@ -271,6 +311,40 @@ def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, op
             break
     frame_cost = 0.5 * np.einsum("fr,fr->f", r, r)
     return LMResult(x, y, frame_cost, np.full(F, iterations), np.full(F, converged), float(cost))
+
+
+def _normal_products(r: np.ndarray, Jx: np.ndarray, Jy, m: int):
+    """J^T J and J^T r of the frames' residuals r (F, R) with Jx (F, R, n) and Jy (dense (F, R, m)
+    or a :class:`GroupedJacobian`): Hxx (F, n, n), Hxy (F, n, m), Hyy (m, m), gx (F, n), gy (m,)."""
+    Jxt = Jx.transpose(0, 2, 1)
+    Hxx = Jxt @ Jx
+    gx = (Jxt @ r[..., None])[..., 0]
+    if not isinstance(Jy, GroupedJacobian):
+        Jy2 = Jy.reshape(-1, m)
+        return Hxx, Jxt @ Jy, Jy2.T @ Jy2, gx, Jy2.T @ r.reshape(-1)
+    F, K, p, q = Jy.own.shape
+    m_d, n = Jy.dense.shape[-1], Jx.shape[-1]
+    columns = Jy.columns()
+    if m_d and columns.size and columns.min() < m_d or len(np.unique(columns)) != columns.size or (
+            columns.size and columns.max() >= m):
+        raise ValueError(f"GroupedJacobian: own columns {Jy.own_columns} of width {q} overlap, reach "
+                         f"into the first {m_d} or beyond {m}")
+    own_r = Jy.own.transpose(0, 1, 3, 2)  # (F, K, q, p)
+    dense_g = Jy.dense.reshape(F, K, p, m_d)
+    Hxy = np.zeros((F, n, m))
+    Hxy[:, :, :m_d] = Jxt @ Jy.dense
+    Hxy[:, :, columns] = (Jx.reshape(F, K, p, n).transpose(0, 1, 3, 2) @ Jy.own).transpose(0, 2, 1, 3)
+    D2 = Jy.dense.reshape(-1, m_d)
+    Hyy = np.zeros((m, m))
+    Hyy[:m_d, :m_d] = D2.T @ D2
+    cross = (dense_g.transpose(0, 1, 3, 2) @ Jy.own).sum(axis=0)  # (K, m_d, q)
+    Hyy[:m_d, columns] = cross.transpose(1, 0, 2)
+    Hyy[columns, :m_d] = cross.transpose(0, 2, 1)
+    Hyy[columns[:, :, None], columns[:, None, :]] = (own_r @ Jy.own).sum(axis=0)
+    gy = np.zeros(m)
+    gy[:m_d] = D2.T @ r.reshape(-1)
+    gy[columns] = (own_r @ r.reshape(F, K, p, 1))[..., 0].sum(axis=0)
+    return Hxx, Hxy, Hyy, gx, gy
 
 
 def _predicted_decrease(Hxx, Hxy, Hyy, gx, gy, dx, dy) -> float:

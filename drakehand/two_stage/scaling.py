@@ -175,15 +175,12 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
         w = (sqrt_w * np.sqrt(robust))[frames][..., None]
         r = (kin.positions - clean[frames]) * w
         Jx = kin.d_coordinates * w[..., None]
-        Jy = [kin.d_scales * w[..., None]]
-        if config.fit_offsets:
-            d_offsets = np.zeros(kin.positions.shape + (M, 3))
-            d_offsets[:, np.arange(len(selected)), :, selected, :] = (
-                kin.d_offsets * w[..., None]).transpose(1, 0, 2, 3)
-            Jy.append(d_offsets.reshape(kin.positions.shape + (3 * M,)))
         B = len(x)
-        return (r.reshape(B, -1), Jx.reshape(B, -1, model.n_coordinates),
-                np.concatenate(Jy, axis=-1).reshape(B, -1, G + n_offsets))
+        d_scales = (kin.d_scales * w[..., None]).reshape(B, -1, G)
+        # (each marker's rows see the scales and its own offset only)
+        Jy = bls.GroupedJacobian(d_scales, kin.d_offsets * w[..., None], G + 3 * selected) if config.fit_offsets \
+            else d_scales
+        return r.reshape(B, -1), Jx.reshape(B, -1, model.n_coordinates), Jy
 
     def prior(y):
         scales, offsets = unpack(y)

@@ -2,6 +2,8 @@
 normal equations: exact for one arm (block Cholesky + Schur complement), and for two arms the
 decoupled-preconditioned conjugate gradients converging to it."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -154,6 +156,21 @@ def test_a_linearisation_in_an_earlier_ones_arrays_equals_a_fresh_one(right_mode
     for a, b in [(reused.H_vy[0], fresh.H_vy[0]), (reused.g_vars[0], fresh.g_vars[0]), (reused.H_yy, fresh.H_yy)] + \
             list(zip(reused.H_bands[0], fresh.H_bands[0])):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("dense_off_bands", [False, True])
+def test_predicted_decrease_is_the_dense_quadratic_models(two_arms, dense_off_bands):
+    _, lin = two_arms
+    rng = np.random.default_rng(3)
+    lin = replace(lin, H_bands=[[h.copy() for h in lin.H_bands[0]]], dense_off_bands=dense_off_bands)
+    if dense_off_bands:  # full blocks off the diagonal (cross-frame terms of a program)
+        for h in lin.H_bands[0][1:]:
+            h += 0.1 * rng.normal(size=h.shape)
+    d_v, d_y = 1e-2 * rng.normal(size=lin.g_vars[0].shape), 1e-3 * rng.normal(size=lin.g_y.shape)
+    *_, A, b = dense_step(lin, [np.ones_like(lin.g_vars[0], bool)], np.ones(lin.g_y.size, bool), 0.0)
+    d = np.r_[d_v.ravel(), d_y]
+    expected = float(b @ d - 0.5 * d @ A @ d)  # b = -g
+    assert lm_solver._predicted_decrease(lin, [d_v], d_y) == pytest.approx(expected, rel=1e-10)
 
 
 def test_offset_columns_add_each_keypoints_block_where_it_belongs():

@@ -164,3 +164,74 @@ def test_the_per_frame_damped_solve_is_numpys_including_a_block_that_is_not_posi
     A = np.where(~free[:, :, None] | ~free[:, None, :], 0.0, A) + np.eye(4) * ~free[:, :, None]
     expected = np.linalg.solve(A, np.where(free, -g, 0.0)[..., None])[..., 0]
     np.testing.assert_allclose(bls._damped_solve(H, g, free, damping), expected, atol=1e-12)
+
+
+def grouped_jacobian(rng, F=4, K=5, p=3, q=3, m_d=2, unseen=2):
+    """A GroupedJacobian of random values (K groups' own columns after m_d, with ``unseen`` groups
+    of columns no row sees) and its dense array, built entry by entry."""
+    dense_part, own = rng.normal(size=(F, K * p, m_d)), rng.normal(size=(F, K, p, q))
+    order = rng.permutation(K + unseen)[:K]  # the groups' column blocks, in any order
+    jacobian = bls.GroupedJacobian(dense_part, own, m_d + q * order)
+    m = m_d + q * (K + unseen)
+    dense = np.zeros((F, K * p, m))
+    dense[:, :, :m_d] = dense_part
+    for k in range(K):
+        for i in range(p):
+            dense[:, k * p + i, m_d + q * order[k]:m_d + q * order[k] + q] = own[:, k, i]
+    return jacobian, dense, m
+
+
+def test_a_grouped_jacobian_gives_the_dense_ones_normal_equations():
+    rng = np.random.default_rng(8)
+    jacobian, dense, m = grouped_jacobian(rng)
+    F, R, _ = dense.shape
+    Jx, r = rng.normal(size=(F, R, 4)), rng.normal(size=(F, R))
+    np.testing.assert_array_equal(jacobian.to_dense(m), dense)
+    for got, expected in zip(bls._normal_products(r, Jx, jacobian, m), bls._normal_products(r, Jx, dense, m)):
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+    free = rng.random(m) < 0.6
+    np.testing.assert_array_equal(jacobian.masked(free).to_dense(m), dense * free)
+    jacobian.own[1, 2] = 0.0
+    jacobian.dense[1, 6:9] = 0.0
+    np.testing.assert_array_equal(jacobian.row_nonzero(), np.any(jacobian.to_dense(m) != 0, axis=2))
+    overlapping = bls.GroupedJacobian(jacobian.dense, jacobian.own, np.r_[jacobian.own_columns[:-1], 1])
+    with pytest.raises(ValueError, match="own columns"):
+        bls._normal_products(r, Jx, overlapping, m)
+
+
+def test_a_grouped_jacobians_solve_and_covariance_are_the_dense_ones():
+    """The same problem with d r / d y given grouped and dense: the same solution and covariance."""
+    rng = np.random.default_rng(9)
+    jacobian, dense, m = grouped_jacobian(rng, F=6)
+    F, R, _ = dense.shape
+    n = 3
+    A, b = rng.normal(size=(F, R, n)), rng.normal(size=(F, R))
+
+    def residuals(grouped):
+        def evaluate(x, y, frames):
+            scale = 1.0 + 0.1 * np.sin(y)  # (a nonlinear dependence on y, elementwise in its columns)
+            d_scale = 0.1 * np.cos(y)
+            r = np.einsum("brn,bn->br", A[frames], np.sin(x)) + dense[frames] @ scale - b[frames]
+            Jx = A[frames] * np.cos(x)[:, None, :]
+            if not grouped:
+                return r, Jx, dense[frames] * d_scale
+            g = bls.GroupedJacobian(jacobian.dense[frames], jacobian.own[frames], jacobian.own_columns)
+            return r, Jx, bls.GroupedJacobian(g.dense * d_scale[:g.dense.shape[-1]],
+                                              g.own * d_scale[g.columns()][None, :, None, :], g.own_columns)
+        return evaluate
+
+    def prior(y):
+        return 0.3 * y, 0.3 * np.eye(m)
+
+    runs = [bls.solve(residuals(grouped), np.zeros((F, n)), -1.0, 1.0, y0=np.zeros(m), y_lower=-2.0, y_upper=2.0,
+                      prior=prior, options=bls.LMOptions(max_iterations=100, function_tolerance=1e-14))
+            for grouped in (True, False)]
+    np.testing.assert_allclose(runs[0].y, runs[1].y, atol=1e-9)
+    np.testing.assert_allclose(runs[0].x, runs[1].x, atol=1e-9)
+    assert runs[0].total_cost == pytest.approx(runs[1].total_cost, rel=1e-12)
+    x_free, y_free = np.ones((F, n), bool), rng.random(m) < 0.8
+    covariances = [bls.shared_covariance(residuals(grouped), runs[1].x, runs[1].y, x_free, y_free, prior)
+                   for grouped in (True, False)]
+    scale = np.abs(covariances[1][0]).max()
+    np.testing.assert_allclose(covariances[0][0], covariances[1][0], rtol=1e-9, atol=1e-11 * scale)
+    assert covariances[0][1] == pytest.approx(covariances[1][1], rel=1e-12)
