@@ -694,7 +694,10 @@ class _StepSystem:
     x' = W^{-1} x of :func:`_solve_step` (x' packed flat), with the preconditioner P (W^T A W
     without the smoothness couplings between blocks) factored block by block."""
 
-    def __init__(self, lin: _Linearization, free_v, free_y, damping: float, blocks, workspace: dict | None = None):
+    def __init__(self, lin: _Linearization, free_v, free_y, damping: float, blocks, workspace: dict | None = None,
+                 keep_forward: bool = False):
+        """``keep_forward``: every chain keeps Y1 = L^{-1} H_vy, and each recording's H_vy is
+        released (``lin.H_vy[r] = None``) once its chains have it (memory stays that of H_vy)."""
         self.lin, self.free_v, self.m = lin, free_v, lin.H_yy.shape[0]
         n_q = lin.g_vars[0].shape[1] if lin.g_vars else 0
         if not all(lin.per_frame):  # (B-spline variables couple across frames: one block)
@@ -766,13 +769,16 @@ class _StepSystem:
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
                 S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
                 self.b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
-                if self.decoupled:  # (preconditioned conjugate gradients use Y1)
+                if self.decoupled or keep_forward:  # (preconditioned conjugate gradients use Y1)
                     chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad))
                 else:
                     chains.append(_Chain(L, C, None, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad,
                                          Hvy, free[:, cols]))
                 del B, Y, Y1
             self.factors.append(chains)
+            if keep_forward:
+                del rows, Hvy
+                lin.H_vy[r_index] = None
         self.S = cho_factor(S) if len(active) else None
         self.b = self.pack(b_v, -lin.g_y[active])
 

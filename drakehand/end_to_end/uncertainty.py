@@ -138,7 +138,6 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     sigma2 = problem.n_observations * data / dof
     factor = sigma2 / problem.n_observations  # cov = sigma^2 / N H^{-1}
 
-    lin = _linearize(problem, V, y, G)
     # the priors at the precision they claim, in H's units (H = factor x the posterior's), in place of
     # the objective's per-observation weights (the Gauss-Newton Hessian of its prior residuals)
     A, _ = problem.scale_prior_rows()
@@ -146,16 +145,23 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     objective_prior[:G, :G] = A.T @ A
     objective_prior[np.arange(G, m), np.arange(G, m)] = problem.config.offset_prior_weight
     declared = factor * declared_prior_precision(problem)
-    lin.H_yy += declared - objective_prior
     one_block = [(np.arange(n_q), np.zeros(0, int), np.arange(m))]
+
+    def factored(damping: float) -> _StepSystem:
+        # (the factorisation keeps L^{-1} H_vy in place of H_vy: the linearisation is used up)
+        lin = _linearize(problem, V, y, G)
+        lin.H_yy += declared - objective_prior
+        system = _StepSystem(lin, free_v, free_y, damping, one_block, keep_forward=True)
+        lin.H_bands.clear()  # (factored: freed before the covariances are made)
+        return system
+
     regularised = 0.0
     try:
-        system = _StepSystem(lin, free_v, free_y, 0.0, one_block)
+        system = factored(0.0)
     except np.linalg.LinAlgError:  # H singular to working precision: directions the data and the
         # priors leave open get the variance of a tiny relative damping, huge (and flagged) not infinite
         regularised = 1e-9
-        system = _StepSystem(lin, free_v, free_y, regularised, one_block)
-    lin.H_bands.clear()  # (factored: freed before the covariances are made)
+        system = factored(regularised)
     active = system.active
     S_inv = _shared_error_covariance(system, declared[np.ix_(active, active)], objective_prior[np.ix_(active, active)])
     posterior = np.zeros((m, m))
@@ -173,7 +179,7 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     shared[nan_y, :] = shared[:, nan_y] = np.nan
 
     covariances, cross = [], []
-    for r, (chains, free, at) in enumerate(zip(system.factors, free_v, at_bound_v)):
+    for chains, free, at in zip(system.factors, free_v, at_bound_v):
         c = chains[0]
         N, b = len(c.L), c.L[0].shape[0]
         Z = _selected_inverse_diagonal(c.L, c.C)  # (N, b, b) diagonal blocks of T^{-1}
@@ -198,8 +204,7 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         vy[:, :, nan_y] = np.nan
         covariances.append(blocks)
         cross.append(vy)
-        chains.clear()  # (this recording's factors and H_vy freed: memory stays that of one fit)
-        lin.H_vy[r] = None
+        chains.clear()  # (this recording's factors and L^{-1} H_vy freed: memory stays that of one fit)
     posterior[nan_y, :] = posterior[:, nan_y] = np.nan
     return EndToEndUncertainty(covariances, shared, cross, float(sigma2), int(dof), time.perf_counter() - start, G,
                                posterior, regularised)
