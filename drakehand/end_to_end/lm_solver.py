@@ -24,7 +24,7 @@ The kinematics of all frames is evaluated in one batch per linearisation.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
@@ -33,6 +33,7 @@ from scipy.linalg.lapack import dtrtrs
 from drakehand.end_to_end import _block_cholesky, _hessian_kernel
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
+from drakehand.workspace import scratch
 
 
 @dataclass
@@ -51,6 +52,8 @@ class _Linearization:
     per_frame: list  # per recording: True when the variables are the frames' coordinates
     dense_off_bands: bool = False  # the bands d >= 1 have more than their diagonal (B-splines, terms
     # across frames); per-frame coordinates alone couple frames only by the smoothness: diagonal blocks
+    workspace: dict = field(default_factory=dict)  # the temporaries of making it, reused by the
+    # next linearisation made in its arrays (``drakehand.workspace``)
 
 
 def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
@@ -343,17 +346,19 @@ def _second_difference_gram(n: int) -> np.ndarray:
     return out
 
 
-def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray, G: int, out=None):
+def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray, G: int, out=None,
+                 workspace: dict | None = None):
     """Per-frame Gauss-Newton pieces of the reprojection term: H_f (F, n_q, n_q), g_f (F, n_q),
     H_qy (F, n_q, m), and the recording's contributions to H_yy (m, m) and g_y (m,); ``out``:
-    (H_f, H_qy) of an earlier linearisation to write them into (their storage reused)."""
+    (H_f, H_qy) of an earlier linearisation to write them into (their storage reused);
+    ``workspace``: where the temporaries are made (``drakehand.workspace``)."""
     M, n_q = problem.model.n_markers, problem.model.n_coordinates
     m = G + 3 * M
     scales, offsets = y[:G], y[G:].reshape(M, 3)
     marker = problem.marker_index
     F = q.shape[0]
     # per keypoint, summed over cameras: w rho' J^T J (F, K, 3, 3) and w rho' J^T e (F, K, 3)
-    _, AtA, b, kin = problem.normal_terms(r, q, scales, offsets)
+    _, AtA, b, kin = problem.normal_terms(r, q, scales, offsets, workspace)
     dq, ds, R = kin.d_coordinates, kin.d_scales, kin.d_offsets
     if out is None:
         H_f, Hqy = np.zeros((F, n_q, n_q)), np.zeros((F, n_q, m))
@@ -362,30 +367,34 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
         H_f.fill(0.0)
         Hqy.fill(0.0)
     g_f = np.zeros((F, n_q))
-    for (keys, cols), dq_g in zip(problem.column_groups, dq):  # each side's keypoints on the
-        # columns that move them, dq_g (F, Kg, 3, ng) (None: all keypoints / all columns)
-        keys = slice(None) if keys is None else keys
+    for group, ((keys, cols), dq_g) in enumerate(zip(problem.column_groups, dq)):  # each side's
+        # keypoints on the columns that move them, dq_g (F, Kg, 3, ng) (None: all keypoints / all columns)
+        keys = np.arange(AtA.shape[1]) if keys is None else keys
         Kg, ng = dq_g.shape[1], dq_g.shape[3]
-        T = AtA[:, keys] @ dq_g
+        T = np.matmul(_columns(AtA, keys), dq_g, out=scratch(workspace, ("T", group), dq_g.shape))  # (the
+        # group's keypoints: views when consecutive)
         flat_dq, flat_T = dq_g.reshape(F, 3 * Kg, ng), T.reshape(F, 3 * Kg, ng)
         dq_t = flat_dq.transpose(0, 2, 1)
         runs = [(slice(None), slice(None))] if cols is None else _runs(cols)  # (slices, not a fancy index)
-        H_g = dq_t @ flat_T
-        g_g = (dq_t @ b[:, keys].reshape(F, 3 * Kg, 1))[..., 0]
-        H_gs = flat_T.transpose(0, 2, 1) @ ds[:, keys].reshape(F, 3 * Kg, G)
+        H_g = np.matmul(dq_t, flat_T, out=scratch(workspace, ("H_g", group), (F, ng, ng)))
+        g_g = (dq_t @ _columns(b, keys).reshape(F, 3 * Kg, 1))[..., 0]
+        H_gs = np.matmul(flat_T.transpose(0, 2, 1), _columns(ds, keys).reshape(F, 3 * Kg, G),
+                         out=scratch(workspace, ("H_gs", group), (F, ng, G)))
         for to_i, from_i in runs:
             g_f[:, to_i] += g_g[:, from_i]
             Hqy[:, to_i, :G] += H_gs[:, from_i]
             for to_j, from_j in runs:
                 H_f[:, to_i, to_j] += H_g[:, from_i, from_j]
         # dq^T AtA R per keypoint into its offset columns (the groups' keypoints are distinct)
-        _add_offset_columns(T, R[:, keys], np.arange(n_q) if cols is None else cols, G + 3 * marker[keys], Hqy)
+        _add_offset_columns(T, _columns(R, keys), np.arange(n_q) if cols is None else cols, G + 3 * marker[keys], Hqy)
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
-    Ts = AtA @ ds  # (F, K, 3, G)
+    K = AtA.shape[1]
+    Ts = np.matmul(AtA, ds, out=scratch(workspace, "Ts", ds.shape))  # (F, K, 3, G)
     H_yy[:G, :G] = ds.reshape(-1, G).T @ Ts.reshape(-1, G)
-    SR = (Ts.transpose(0, 1, 3, 2) @ R).sum(axis=0)  # (K, G, 3) summed over frames
-    RAR = (R.transpose(0, 1, 3, 2) @ AtA @ R).sum(axis=0)  # (K, 3, 3)
+    SR = np.matmul(Ts.transpose(0, 1, 3, 2), R, out=scratch(workspace, "SR", (F, K, G, 3))).sum(axis=0)  # (K, G, 3)
+    AR = np.matmul(AtA, R, out=scratch(workspace, "AR", R.shape))
+    RAR = np.matmul(R.transpose(0, 1, 3, 2), AR, out=scratch(workspace, "RAR", R.shape)).sum(axis=0)  # (K, 3, 3)
     g_y[:G] = np.einsum("fkis,fki->s", ds, b, optimize=True)
     gd_y = (R.transpose(0, 1, 3, 2) @ b[..., None])[..., 0].sum(axis=0)  # (K, 3)
     for k, mk in enumerate(marker):
@@ -434,6 +443,7 @@ def _linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: _Linearizat
     bands, g_vars, H_vy, smooth, per_frame = [], [], [], [], []
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
+    workspace = {} if reuse is None else reuse.workspace  # (one for all recordings: one's temporaries)
     for r, v in enumerate(V):
         basis = problem.bases[r]
         n, bw = basis.n_variables, basis.bandwidth
@@ -443,7 +453,7 @@ def _linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: _Linearizat
             for h in old[1:]:
                 h.fill(0.0)
         H_f, g_f, Hqy, Hyy_r, gy_r = _frame_terms(problem, r, basis.evaluate(v), y, G,
-                                                  None if old is None else (old[0], reuse.H_vy[r]))
+                                                  None if old is None else (old[0], reuse.H_vy[r]), workspace)
         H_yy += Hyy_r
         g_y += gy_r
         Hb = [np.zeros((max(n - d, 0), n_q, n_q)) for d in range(bw + 1)] if old is None else old
@@ -483,7 +493,8 @@ def _linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: _Linearizat
     coupled_y[:G] = True
     for mk in problem.marker_index:
         coupled_y[G + 3 * mk:G + 3 * mk + 3] = True
-    lin = _Linearization(bands, g_vars, H_vy, H_yy, g_y, coupled_y, smooth, per_frame, not all(per_frame))
+    lin = _Linearization(bands, g_vars, H_vy, H_yy, g_y, coupled_y, smooth, per_frame, not all(per_frame),
+                         workspace)
     if terms is not None:
         for term in terms.linearize(V, y):
             _add_term(lin, term)
@@ -548,7 +559,7 @@ def _grouped_blocks(Hb: list, free: np.ndarray, diagonal: np.ndarray, workspace:
     variables, ``diagonal`` (n, n_q) added to its diagonal (the damping): D (N, b, b), E (N, b, b)
     (E[k] couples group k with k - 1; each E[k] Fortran-ordered, as the factorisation reads it)
     and the padded length; padding variables are held (identity). ``workspace``: (dict, key) of
-    :func:`_scratch` for D and E."""
+    :func:`drakehand.workspace.scratch` for D and E."""
     bw = len(Hb) - 1
     n, n_q = Hb[0].shape[:2]
     size = bw
@@ -557,8 +568,8 @@ def _grouped_blocks(Hb: list, free: np.ndarray, diagonal: np.ndarray, workspace:
     b = size * n_q
     store, key = (None, None) if workspace is None else workspace
     # (the factor's blocks L_i and C_i are made in D's and E's places)
-    D = _scratch(store, (key, "D"), (N, b, b), zero=True)
-    E_t = _scratch(store, (key, "E"), (N, b, b), zero=True)  # E_t[k] = E[k]^T
+    D = scratch(store, (key, "D"), (N, b, b), zero=True)
+    E_t = scratch(store, (key, "E"), (N, b, b), zero=True)  # E_t[k] = E[k]^T
     D_blocks = D.reshape(N, size, n_q, size, n_q)  # [k, a, :, c, :]: variables k*size + a, k*size + c
     E_t_blocks = E_t.reshape(N, size, n_q, size, n_q)
     for a in range(size):
@@ -731,7 +742,7 @@ class _StepSystem:
             npad = _padded_length(n, len(Hb) - 1)
             for index, ((cols, _, _), ys) in enumerate(zip(blocks, seen_y)):
                 # (decoupled chains keep L^{-1} B in B's place: one per recording; else one for all)
-                B = _scratch(workspace, (r_index if self.decoupled else -1, index, "B"),
+                B = scratch(workspace, (r_index if self.decoupled else -1, index, "B"),
                              (npad, len(cols), 1 + len(ys)))
                 B[n:] = 0.0
                 B[:n, :, 0] = b_v[-1][:, cols]
@@ -963,20 +974,6 @@ def _conjugate_gradients(multiply, b: np.ndarray, precondition, eta: float, max_
         p = z + (rz_new / rz) * p
         rz = rz_new
     return x
-
-
-def _scratch(workspace: dict | None, key, shape: tuple, zero: bool = False) -> np.ndarray:
-    """An array of ``shape`` for temporary use: the workspace's under ``key`` when it has that
-    shape (memory the process holds already: no fresh pages to fault in), else a new one kept
-    there; zeroed with ``zero`` (new ones always are)."""
-    if workspace is None:
-        return np.zeros(shape)
-    a = workspace.get(key)
-    if a is None or a.shape != shape:
-        a = workspace[key] = np.zeros(shape)
-    elif zero:
-        a.fill(0.0)
-    return a
 
 
 def _columns(a: np.ndarray, index: np.ndarray, axis: int = 1) -> np.ndarray:

@@ -359,16 +359,18 @@ class EndToEndProblem:
         return ReprojectionBatch(self.config.loss, to_batch(e), to_batch(weight), to_batch(J_pi),
                                  kin.d_coordinates, kin.d_scales, kin.d_offsets)
 
-    def normal_terms(self, r: int, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray):
+    def normal_terms(self, r: int, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray,
+                     workspace: dict | None = None):
         """The reprojection term of recording r at all its frames' coordinates q (F, n_coordinates)
         in Gauss-Newton form: its value, then per keypoint sum_c w rho' J^T J (F, K, 3, 3) and
         sum_c w rho' J^T e (F, K, 3) (J = d uv / d p, :mod:`drakehand.camera_kernels`), and the marker
-        kinematics with Jacobians grouped as ``reprojection(grouped=True)``'s."""
+        kinematics with Jacobians grouped as ``reprojection(grouped=True)``'s (made in ``workspace``'s
+        arrays, ``drakehand.workspace``: valid until its next use)."""
         K, n_q = len(self.keypoint_names), self.model.n_coordinates
         groups = [(np.arange(K) if keys is None else keys, np.arange(n_q) if cols is None else cols)
                   for keys, cols in self.column_groups]
         kin = self.model.marker_kinematics(q, scales, offsets, markers=self.keypoint_names,
-                                           with_jacobians=True, jacobian_groups=groups)
+                                           with_jacobians=True, jacobian_groups=groups, workspace=workspace)
         rec = self.recordings[r]
         loss = self.config.loss
         cost, JtJ, Jte = camera_kernels.normal_terms(self._rig_arrays, kin.positions, rec.keypoints.uv,

@@ -33,6 +33,7 @@ from pydrake.multibody.tree import FixedOffsetFrame, RpyFloatingJoint
 from drakehand.model import _kinematics_kernel
 from drakehand.model.data_files import sdf_path as shipped_sdf_path
 from drakehand.model.table import SIDE_SUFFIX, ModelTable
+from drakehand.workspace import scratch
 
 MARKER_FRAME_PREFIX = "marker_"
 _IDENTITY_TOLERANCE = 1e-9
@@ -349,6 +350,7 @@ class ArmHandModel:
         with_jacobians: bool = True,
         jacobian_groups: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
         parameter_jacobians: bool = True,
+        workspace: dict | None = None,
     ) -> MarkerKinematics:
         """Marker positions (and Jacobians) for a batch of frames.
 
@@ -363,6 +365,8 @@ class ArmHandModel:
                 columns) pairs, as a tuple of (F, rows, 3, columns) arrays (e.g. each side's
                 markers on the coordinates that move them) instead of the dense array.
             parameter_jacobians: with the Jacobians, also d/ds and d/d offsets (else only d/dq).
+            workspace: the Jacobians are made in this dict's arrays of an earlier call
+                (``drakehand.workspace``): the result's arrays are valid until its next use.
 
         Returns:
             MarkerKinematics with (F, M, ...) arrays; a 1-D input gives F = 1.
@@ -394,29 +398,33 @@ class ArmHandModel:
         axes = np.concatenate([axes, w_thorax], axis=1)
         origins = np.concatenate([origins, np.repeat(origins[:, self._thorax.index, None], 3, axis=1)], axis=1)
         if jacobian_groups is None:
-            d_q = self._coordinate_jacobian(axes, origins, positions, selected, np.arange(self.n_coordinates))
+            d_q = self._coordinate_jacobian(axes, origins, positions, selected, np.arange(self.n_coordinates),
+                                            scratch(workspace, "d_q", (F, M, 3, self.n_coordinates), zero=True))
         else:
-            d_q = tuple(self._coordinate_jacobian(axes, origins, positions[:, rows], selected[rows], columns)
-                        for rows, columns in jacobian_groups)
+            d_q = tuple(self._coordinate_jacobian(axes, origins, positions[:, rows], selected[rows], columns,
+                                                  scratch(workspace, ("d_q", g), (F, len(rows), 3, len(columns)),
+                                                          zero=True))
+                        for g, (rows, columns) in enumerate(jacobian_groups))
 
         if not parameter_jacobians:
             return MarkerKinematics(names, positions, d_q)
         # d p / d s: each joint location scaled by its parent's group, plus the marker's own term.
         G = len(self.scale_group_names)
-        R_m = np.ascontiguousarray(R_W[bodies].swapaxes(0, 1))  # (F, M, 3, 3) the markers' bodies' R_WB
-        d_s = np.zeros((F, M, 3, G))
+        R_m = scratch(workspace, "R_m", (F, M, 3, 3))  # the markers' bodies' R_WB
+        for i, body in enumerate(bodies):
+            R_m[:, i] = R_W[body]
+        d_s = scratch(workspace, "d_s", (F, M, 3, G), zero=True)
         _kinematics_kernel.add_scale_columns(lever, *self._scaled_ancestors(selected), d_s)
         own = np.einsum("fmij,mj->fmi", R_m, p0)
         d_s[:, np.arange(M), :, self._marker_group[selected]] += own.transpose(1, 0, 2)
         return MarkerKinematics(names, positions, d_q, d_s, R_m)
 
     def _coordinate_jacobian(self, axes, origins, positions: np.ndarray, markers: np.ndarray,
-                             columns: np.ndarray) -> np.ndarray:
+                             columns: np.ndarray, d_q: np.ndarray) -> np.ndarray:
         """d p / d q (F, len(markers), 3, len(columns)) of the markers (model indices) at
-        ``positions`` (F, len(markers), 3) on the coordinates ``columns`` (sorted); axes and origins
-        (F, J + 3, 3): the joints', then the thorax rotation coordinates' axes and the thorax origin."""
-        F, M = positions.shape[:2]
-        d_q = np.zeros((F, M, 3, len(columns)))
+        ``positions`` (F, len(markers), 3) on the coordinates ``columns`` (sorted), made in the
+        zeroed array ``d_q`` of that shape; axes and origins (F, J + 3, 3): the joints', then the
+        thorax rotation coordinates' axes and the thorax origin."""
         joints, at, weight, translations = self._jacobian_terms(markers, columns)
         _kinematics_kernel.add_joint_columns(axes, origins, np.ascontiguousarray(positions), joints, at, weight, d_q)
         for k, column in translations:

@@ -118,6 +118,22 @@ def test_marker_subset_matches_full_evaluation(model):
     np.testing.assert_allclose(part.d_offsets, full.d_offsets[:, idx], atol=1e-15)
 
 
+def test_jacobians_made_in_a_workspace_equal_fresh_ones(model):
+    """Grouped Jacobians made in an earlier call's arrays (zeroed, overwritten) equal fresh ones."""
+    support = model.coordinate_support()
+    rows = np.arange(model.n_markers)
+    groups = [(rows[k::2], np.flatnonzero(support[k::2].any(axis=0))) for k in (0, 1)]
+    workspace = {}
+    for seed in (4, 5):  # (the second call overwrites the first's arrays)
+        q, scales, offsets = random_state(model, seed)
+        fresh = model.marker_kinematics(q, scales, offsets, jacobian_groups=groups)
+        kept = model.marker_kinematics(q, scales, offsets, jacobian_groups=groups, workspace=workspace)
+        for a, b in zip(kept.d_coordinates + (kept.d_scales, kept.d_offsets),
+                        fresh.d_coordinates + (fresh.d_scales, fresh.d_offsets)):
+            np.testing.assert_array_equal(a, b)
+    assert kept.d_scales is workspace["d_s"] and kept.d_coordinates[1] is workspace[("d_q", 1)]
+
+
 def test_coupling_round_trip_and_values(right_model):
     model = right_model
     q, _, _ = random_state(model, 4)
