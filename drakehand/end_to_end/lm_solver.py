@@ -767,7 +767,10 @@ class _StepSystem:
                             h[:, at[:, None], at] += (Mt[:n - d] * s_d[:, None, :]) @ M_b[d:]
                             smoothness.append(s_d * free[:n - d, cols_b] * free[d:, cols_b])
                         self.couplings[r_index].append((cols_b, seen, M_b, smoothness))
-                        H_vy_c[:, at[:, None], seen_y[b]] -= Mt @ B_blocks[b][:n, :, 1:]
+                        product = Mt @ B_blocks[b][:n, :, 1:]  # (slices of H_vy_c: no fancy index)
+                        for to_c, from_c in _runs(seen_y[b]):
+                            for to_r, from_r in _runs(at):
+                                H_vy_c[:, to_r, to_c] -= product[:, from_r, from_c]
                 else:
                     bands = [_columns(_columns(h, cols), cols, axis=2) for h in Hb]
                 held = ~free[:, cols]
