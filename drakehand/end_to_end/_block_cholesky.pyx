@@ -4,7 +4,7 @@ block_cholesky``): the same BLAS / LAPACK calls as a loop in Python (SciPy's, th
 ``scipy.linalg.cython_blas`` / ``cython_lapack``), made from C. Every (b, b) block is stored as a
 C-ordered (N, b, b) array's slice read column-major, i.e. each block's transpose in memory."""
 
-from scipy.linalg.cython_blas cimport dgemm, dsyrk, dtrsm
+from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk, dtrsm, dtrsv
 import numpy as np
 
 from scipy.linalg.cython_lapack cimport dpotrf, dpotrs
@@ -43,12 +43,21 @@ def forward(double[:, :, ::1] D, double[:, :, ::1] E, double[:, :, ::1] Y):
     cdef char lower = b'L', right = b'R', transpose = b'T', plain = b'N'
     if N == 0 or b == 0 or k == 0:
         return
+    cdef int step = 1
     with nogil:
-        for i in range(N):
-            if i > 0:
-                dgemm(&plain, &transpose, &k, &b, &b, &minus_one, &Y[i - 1, 0, 0], &k, &E[i, 0, 0], &b, &one,
-                      &Y[i, 0, 0], &k)
-            dtrsm(&right, &lower, &transpose, &plain, &k, &b, &one, &D[i, 0, 0], &b, &Y[i, 0, 0], &k)
+        if k == 1:  # one right-hand side: y_i <- L_i^{-1} (y_i - C_i y_{i-1}) by level-2 BLAS (gemv, trsv:
+            # far less call overhead than level 3 on one column)
+            for i in range(N):
+                if i > 0:
+                    dgemv(&plain, &b, &b, &minus_one, &E[i, 0, 0], &b, &Y[i - 1, 0, 0], &step, &one,
+                          &Y[i, 0, 0], &step)
+                dtrsv(&lower, &plain, &plain, &b, &D[i, 0, 0], &b, &Y[i, 0, 0], &step)
+        else:
+            for i in range(N):
+                if i > 0:
+                    dgemm(&plain, &transpose, &k, &b, &b, &minus_one, &Y[i - 1, 0, 0], &k, &E[i, 0, 0], &b, &one,
+                          &Y[i, 0, 0], &k)
+                dtrsm(&right, &lower, &transpose, &plain, &k, &b, &one, &D[i, 0, 0], &b, &Y[i, 0, 0], &k)
 
 
 def backward(double[:, :, ::1] D, double[:, :, ::1] E, double[:, :, ::1] X):
@@ -59,12 +68,21 @@ def backward(double[:, :, ::1] D, double[:, :, ::1] E, double[:, :, ::1] X):
     cdef char lower = b'L', right = b'R', plain = b'N'
     if N == 0 or b == 0 or k == 0:
         return
+    cdef char transpose = b'T'
+    cdef int step = 1
     with nogil:
-        for i in range(N - 1, -1, -1):
-            if i < N - 1:
-                dgemm(&plain, &plain, &k, &b, &b, &minus_one, &X[i + 1, 0, 0], &k, &E[i + 1, 0, 0], &b, &one,
-                      &X[i, 0, 0], &k)
-            dtrsm(&right, &lower, &plain, &plain, &k, &b, &one, &D[i, 0, 0], &b, &X[i, 0, 0], &k)
+        if k == 1:  # one right-hand side: x_i <- L_i^{-T} (x_i - C_{i+1}^T x_{i+1}) (gemv, trsv)
+            for i in range(N - 1, -1, -1):
+                if i < N - 1:
+                    dgemv(&transpose, &b, &b, &minus_one, &E[i + 1, 0, 0], &b, &X[i + 1, 0, 0], &step, &one,
+                          &X[i, 0, 0], &step)
+                dtrsv(&lower, &transpose, &plain, &b, &D[i, 0, 0], &b, &X[i, 0, 0], &step)
+        else:
+            for i in range(N - 1, -1, -1):
+                if i < N - 1:
+                    dgemm(&plain, &plain, &k, &b, &b, &minus_one, &X[i + 1, 0, 0], &k, &E[i + 1, 0, 0], &b, &one,
+                          &X[i, 0, 0], &k)
+                dtrsm(&right, &lower, &plain, &plain, &k, &b, &one, &D[i, 0, 0], &b, &X[i, 0, 0], &k)
 
 
 def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] seen, const double[:, ::1] diagonal,
