@@ -168,3 +168,71 @@ def undistort_points(const double[:, ::1] target, const double[::1] distortion, 
             if not (-1e-9 <= ex <= 1e-9 and -1e-9 <= ey <= 1e-9 and det > 0):
                 x, y = nan, nan
             xy[i, 0], xy[i, 1] = x, y
+
+
+def dlt_nullvectors(const double[:, :, ::1] P, const double[:, :, ::1] xy, const double[:, ::1] w,
+                    double[:, ::1] X):
+    """Per point n, X[n] (4,): the unit eigenvector of the smallest eigenvalue of A^T A, A the
+    weighted DLT rows w (x P_3 - P_1), w (y P_3 - P_2) of every camera c (P (C, 3, 4) normalised
+    projections, xy (C, N, 2) undistorted, w (C, N)); by cyclic Jacobi rotations on the 4 x 4
+    matrix (exact to rounding; a LAPACK call per 4 x 4 matrix costs more than the whole rotation)."""
+    cdef Py_ssize_t C = P.shape[0], N = xy.shape[1], n, c, i, j, p, q, sweep, smallest
+    cdef double a[4][4]
+    cdef double v[4][4]
+    cdef double rx[4]
+    cdef double ry[4]
+    cdef double off, scale, theta, t, cs, sn, tau, apq, app, aqq, h, g
+    with nogil:
+        for n in range(N):
+            for i in range(4):
+                for j in range(4):
+                    a[i][j] = 0.0
+                    v[i][j] = 1.0 if i == j else 0.0
+            for c in range(C):
+                if not w[c, n] > 0:
+                    continue
+                for j in range(4):
+                    rx[j] = w[c, n] * (xy[c, n, 0] * P[c, 2, j] - P[c, 0, j])
+                    ry[j] = w[c, n] * (xy[c, n, 1] * P[c, 2, j] - P[c, 1, j])
+                for i in range(4):
+                    for j in range(4):
+                        a[i][j] += rx[i] * rx[j] + ry[i] * ry[j]
+            scale = a[0][0] + a[1][1] + a[2][2] + a[3][3]
+            for sweep in range(50):
+                off = 0.0
+                for p in range(3):
+                    for q in range(p + 1, 4):
+                        off += a[p][q] * a[p][q]
+                if not off > 1e-36 * scale * scale:  # (diagonal to rounding; also when all zero)
+                    break
+                for p in range(3):
+                    for q in range(p + 1, 4):
+                        apq = a[p][q]
+                        if apq == 0.0:
+                            continue
+                        app, aqq = a[p][p], a[q][q]
+                        theta = (aqq - app) / (2.0 * apq)
+                        t = 1.0 / (abs(theta) + sqrt(theta * theta + 1.0))
+                        if theta < 0:
+                            t = -t
+                        cs = 1.0 / sqrt(t * t + 1.0)
+                        sn = t * cs
+                        tau = sn / (1.0 + cs)
+                        a[p][p] = app - t * apq
+                        a[q][q] = aqq + t * apq
+                        a[p][q] = a[q][p] = 0.0
+                        for i in range(4):
+                            if i != p and i != q:
+                                g, h = a[i][p], a[i][q]
+                                a[i][p] = a[p][i] = g - sn * (h + tau * g)
+                                a[i][q] = a[q][i] = h + sn * (g - tau * h)
+                        for i in range(4):
+                            g, h = v[i][p], v[i][q]
+                            v[i][p] = g - sn * (h + tau * g)
+                            v[i][q] = h + sn * (g - tau * h)
+            smallest = 0
+            for i in range(1, 4):
+                if a[i][i] < a[smallest][smallest]:
+                    smallest = i
+            for i in range(4):
+                X[n, i] = v[i][smallest]

@@ -253,14 +253,11 @@ class CameraRig:
         w = np.clip(w, 0.0, None)
         xy = np.nan_to_num(xy)
         P = np.stack([np.c_[c.R_CW, c.p_CW] for c in self.cameras])  # (C, 3, 4) normalised
-        # Rows x * P3 - P1 and y * P3 - P2 for every camera, weighted: (N, 2C, 4).
-        rows_x = xy[..., 0:1] * P[:, None, 2, :] - P[:, None, 0, :]
-        rows_y = xy[..., 1:2] * P[:, None, 2, :] - P[:, None, 1, :]
-        A = np.concatenate([rows_x * w[..., None], rows_y * w[..., None]], axis=0)
-        A = A.transpose(1, 0, 2)  # (N, 2C, 4)
-        # Smallest eigenvector of A^T A (same as the last right singular vector of A).
-        _, vectors = np.linalg.eigh(A.transpose(0, 2, 1) @ A)
-        X = vectors[..., 0]
+        # The smallest eigenvector of A^T A (the last right singular vector of A), A the rows
+        # w (x P3 - P1) and w (y P3 - P2) of every camera (compiled, per point)
+        X = np.empty((xy.shape[1], 4))
+        _camera_kernel.dlt_nullvectors(np.ascontiguousarray(P, float), np.ascontiguousarray(xy, float),
+                                       np.ascontiguousarray(w, float), X)
         enough = ((w > 0).sum(axis=0) >= 2) & (np.abs(X[:, 3]) > 1e-15)
         points = np.full((X.shape[0], 3), np.nan)
         points[enough] = X[enough, :3] / X[enough, 3:4]

@@ -86,6 +86,23 @@ def test_dlt_recovers_exact_points_and_ignores_zero_weight_views():
     assert np.all(np.isnan(rig.triangulate_dlt(corrupted, weights)[0, 0]))
 
 
+def test_dlt_of_noisy_views_is_the_last_right_singular_vector_of_its_rows():
+    """With noise the DLT is a least-squares null vector: numpy's SVD of the same weighted rows."""
+    rng = np.random.default_rng(4)
+    rig = CameraRig(tuple(random_camera(rng, f"cam_{i}") for i in range(5)))
+    p_W = points_in_view(rng, 40)
+    uv = rig.project(p_W) + rng.normal(scale=2.0, size=(5, 40, 2))
+    weights = rng.uniform(0.2, 1.0, size=(5, 40))
+    xy = rig.undistort(uv)
+    P = np.stack([np.c_[c.R_CW, c.p_CW] for c in rig])
+    expected = []
+    for n in range(40):
+        rows = [w * (xy[c, n, a] * P[c, 2] - P[c, a]) for c, w in enumerate(weights[:, n]) for a in (0, 1)]
+        X = np.linalg.svd(np.array(rows))[2][-1]
+        expected.append(X[:3] / X[3])
+    np.testing.assert_allclose(rig.triangulate_dlt(uv, weights), np.array(expected), rtol=1e-9, atol=1e-12)
+
+
 def test_invalid_camera_parameters_are_clear_errors():
     good = dict(name="c", K=np.eye(3), distortion=np.zeros(5), R_CW=np.eye(3), p_CW=np.zeros(3),
                 image_size=(10, 10))
