@@ -16,10 +16,12 @@ from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
+from scipy.linalg import block_diag
 
 from drakehand.model import ArmHandModel
 from drakehand.model.anthropometry import RATIO_PRIORS, ratio_prior_rows
 from drakehand.model.bones import scales_from_bone_lengths
+from drakehand.model.keypoint_placement import chain_end_markers
 from drakehand.model.observability import required_markers
 from drakehand.two_stage import block_least_squares as bls
 from drakehand.two_stage.inverse_kinematics import initial_pose, marker_residuals, marker_weight_vector
@@ -35,6 +37,12 @@ class ScalingConfig:
             squared ratio of marker noise to offset spread, (5 mm / 10 mm)^2. Offsets of a segment's
             markers can mimic its scale; the prior keeps the scale, not the offsets, explaining
             the segment's length.
+        tip_across_prior_weight: the offset prior's lambda across a fingertip's axis
+            (``drakehand.model.keypoint_placement``), nine times the others': there the offsets
+            spread a third as much (1 mm against 3 mm), and only the prior decides them, since a
+            fingertip offset across the flexion plane and the finger's last joint angle trade
+            exactly (the distal gauge). With the others' lambda the joint fit crawls along that
+            trade for tens of iterations.
         scale_prior_weight: weak lambda * (s - 1)^2 keeping unobservable scales at 1.
         ratio_priors: "group/group" -> standard deviation of the ratio of the two scales around 1
             (``drakehand.model.anthropometry``); {} for none.
@@ -52,6 +60,7 @@ class ScalingConfig:
     n_frames: int = 40
     fit_offsets: bool = True
     offset_prior_weight: float = 0.25
+    tip_across_prior_weight: float = 2.25
     scale_prior_weight: float = 1e-4
     ratio_priors: Mapping[str, float] = field(default_factory=lambda: dict(RATIO_PRIORS))
     marker_noise_m: float = 0.005
@@ -65,7 +74,7 @@ class ScalingConfig:
     def __post_init__(self):
         if self.n_frames < 1:
             raise ValueError(f"n_frames: expected >= 1, got {self.n_frames}")
-        for name in ("offset_prior_weight", "scale_prior_weight"):
+        for name in ("offset_prior_weight", "tip_across_prior_weight", "scale_prior_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
         low, high = self.scale_bounds
@@ -162,6 +171,7 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
     n_offsets = 3 * M if config.fit_offsets else 0
     ratio_A, _ = ratio_prior_rows(model, config.ratio_priors)
     ratio_A = config.marker_noise_m * ratio_A
+    offset_rows = _offset_prior_rows(model, config) if config.fit_offsets else np.zeros((0, 0))  # (3 M, 3 M)
 
     def unpack(y):
         offsets = np.zeros((M, 3))
@@ -188,8 +198,8 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
         J = [np.c_[np.sqrt(config.scale_prior_weight) * np.eye(G), np.zeros((G, n_offsets))],
              np.c_[ratio_A, np.zeros((len(ratio_A), n_offsets))]]
         if config.fit_offsets:
-            r.append(np.sqrt(config.offset_prior_weight) * offsets.ravel())
-            J.append(np.c_[np.zeros((n_offsets, G)), np.sqrt(config.offset_prior_weight) * np.eye(n_offsets)])
+            r.append(offset_rows @ offsets.ravel())
+            J.append(np.c_[np.zeros((n_offsets, G)), offset_rows])
         return np.concatenate(r), np.concatenate(J)
 
     # Initial poses: a multi-start pose for the first frame of each recording, then warm starts
@@ -251,6 +261,19 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
     scale_sd = np.where(at_bound & (y_lower[:G] < y_upper[:G]), np.nan, np.sqrt(np.diag(covariance)[:G]))
     return ScalingResult(scales.copy(), offsets.copy(), rms, len(picks), iterations, bool(result.converged[0]),
                          scale_sd)
+
+
+def _offset_prior_rows(model: ArmHandModel, config: ScalingConfig) -> np.ndarray:
+    """(3 M, 3 M) W of the offset prior's residuals W d (d the offsets, row-major per marker):
+    sqrt(offset_prior_weight) per component, sqrt(tip_across_prior_weight) across a fingertip's
+    axis (its block sqrt(w) a a^T + sqrt(w_across) (I - a a^T), a the axis in its body frame)."""
+    M = model.n_markers
+    blocks = np.tile(np.sqrt(config.offset_prior_weight) * np.eye(3), (M, 1, 1))
+    for i, (along, _) in chain_end_markers(model.table).items():
+        axial = np.outer(along, along)
+        blocks[i] = np.sqrt(config.offset_prior_weight) * axial + np.sqrt(config.tip_across_prior_weight) * (
+            np.eye(3) - axial)
+    return block_diag(*blocks) if M else np.zeros((0, 0))
 
 
 HUBER_ROUNDS = 2  # reweightings of the Huber loss after the first least-squares fit

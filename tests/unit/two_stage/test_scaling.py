@@ -75,3 +75,26 @@ def test_a_ratio_prior_decides_only_what_the_markers_leave_open(right_model, ses
     measured = fit_scales(right_model, [points], right_model.marker_names, ScalingConfig(fit_offsets=False))
     # measured, the fingers' scale is the markers' (a ratio 12 % from 1 moves it by 0.26 %)
     np.testing.assert_allclose(measured.scales[[hand, fingers]], scales[[hand, fingers]], rtol=5e-3)
+
+
+def test_the_offset_prior_is_the_keypoint_placements_precision(both_model):
+    """W^T W of the offset prior's rows is the inverse of the placement covariance with spreads
+    1 / sqrt(lambda): the fingertips' across their axis (the distal gauge) nine times tighter."""
+    from drakehand.model.keypoint_placement import chain_end_markers, offset_covariances
+    from drakehand.two_stage.scaling import _offset_prior_rows
+
+    config = ScalingConfig()
+    W = _offset_prior_rows(both_model, config)
+    covariances = offset_covariances(both_model.table, 1 / np.sqrt(config.offset_prior_weight),
+                                     1 / np.sqrt(config.tip_across_prior_weight))
+    M = both_model.n_markers
+    for m in range(M):
+        block = W[3 * m:3 * m + 3, 3 * m:3 * m + 3]
+        np.testing.assert_allclose(block.T @ block, np.linalg.inv(covariances[m]), rtol=1e-12)
+    tips = chain_end_markers(both_model.table)
+    assert tips
+    for m, (along, across) in tips.items():
+        block = W[3 * m:3 * m + 3, 3 * m:3 * m + 3]
+        assert np.linalg.norm(block @ across) == pytest.approx(np.sqrt(config.tip_across_prior_weight))
+        assert np.linalg.norm(block @ along) == pytest.approx(np.sqrt(config.offset_prior_weight))
+    assert config.tip_across_prior_weight == pytest.approx(9 * config.offset_prior_weight)
