@@ -284,9 +284,11 @@ def strong_correlations(uncertainty: EndToEndUncertainty, coordinate_names, scal
         with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)  # held coordinates: 0 / 0 in every frame
             r2 = nanmedian_first_axis(np.where(var > 0, part.sum(axis=2) / var, np.nan))  # (n_q,)
-            share = nanmedian_first_axis(np.where((var > 0)[..., None], part, np.nan))  # (n_q, k)
-        for i in np.flatnonzero(np.nan_to_num(r2) >= threshold**2):
-            top = np.argsort(-share[i])[:3]
+            strong = np.flatnonzero(np.nan_to_num(r2) >= threshold**2)
+            # (the shares' medians only of the coordinates named: a sort of (F, n_strong, k), not (F, n_q, k))
+            share = nanmedian_first_axis(np.where((var[:, strong] > 0)[..., None], part[:, strong], np.nan))
+        for i, share_i in zip(strong, share):
+            top = np.argsort(-share_i)[:3]
             found.append((np.sqrt(r2[i]), f"{coordinate_names[i]} vs " + ", ".join(shared_names[j] for j in top)
                           + f": R^2 {r2[i]:.2f}"))
     return [text for _, text in sorted(found, key=lambda t: -t[0])]
