@@ -411,7 +411,7 @@ class ArmHandModel:
         # d p / d s: each joint location scaled by its parent's group, plus the marker's own term.
         G = len(self.scale_group_names)
         R_m = scratch(workspace, "R_m", (F, M, 3, 3))  # the markers' bodies' R_WB
-        for i, body in enumerate(bodies):
+        for i, body in enumerate(bodies):  # (a copy per marker: faster than a fancy index or a take)
             R_m[:, i] = R_W[body]
         d_s = scratch(workspace, "d_s", (F, M, 3, G), zero=True)
         _kinematics_kernel.add_scale_columns(lever, *self._scaled_ancestors(selected), d_s)

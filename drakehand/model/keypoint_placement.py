@@ -43,22 +43,30 @@ def chain_end_markers(table: ModelTable) -> dict[int, tuple[np.ndarray, np.ndarr
     return out
 
 
+def tip_axis_blocks(table: ModelTable, value: float, across_value: float) -> np.ndarray:
+    """(n_markers, 3, 3) in each marker's body frame: ``value`` times the identity, except for a
+    fingertip (``chain_end_markers``), value a a^T + across_value (I - a a^T) with a its axis. The
+    blocks square to the blocks of the squared values: with spreads they are the offsets'
+    covariances' symmetric square roots, with the square roots of a prior's weights its rows."""
+    blocks = np.tile(value * np.eye(3), (len(table.markers), 1, 1))
+    for i, (along, _) in chain_end_markers(table).items():
+        axial = np.outer(along, along)
+        blocks[i] = value * axial + across_value * (np.eye(3) - axial)
+    return blocks
+
+
 def offset_covariances(table: ModelTable, spread_m: float, tip_across_spread_m: float) -> np.ndarray:
     """(n_markers, 3, 3) covariance of each marker's offset in its body frame, m^2: ``spread_m``^2
     times the identity, except across a fingertip's axis (``chain_end_markers``), where the spread is
     ``tip_across_spread_m``."""
     if not (spread_m >= 0 and tip_across_spread_m >= 0):
         raise ValueError(f"spread_m, tip_across_spread_m: expected >= 0, got {spread_m}, {tip_across_spread_m}")
-    covariances = np.tile(spread_m**2 * np.eye(3), (len(table.markers), 1, 1))
-    for i, (along, _) in chain_end_markers(table).items():
-        axial = np.outer(along, along)
-        covariances[i] = spread_m**2 * axial + tip_across_spread_m**2 * (np.eye(3) - axial)
-    return covariances
+    return tip_axis_blocks(table, spread_m**2, tip_across_spread_m**2)
 
 
 def offset_square_roots(table: ModelTable, spread_m: float, tip_across_spread_m: float) -> np.ndarray:
     """(n_markers, 3, 3) symmetric square roots S of ``offset_covariances`` (S S = covariance): an
     offset S z with z standard normal (3,) has that covariance."""
-    covariances = offset_covariances(table, spread_m, tip_across_spread_m)
-    values, vectors = np.linalg.eigh(covariances)
-    return np.einsum("mij,mj,mkj->mik", vectors, np.sqrt(np.clip(values, 0.0, None)), vectors)
+    if not (spread_m >= 0 and tip_across_spread_m >= 0):
+        raise ValueError(f"spread_m, tip_across_spread_m: expected >= 0, got {spread_m}, {tip_across_spread_m}")
+    return tip_axis_blocks(table, spread_m, tip_across_spread_m)

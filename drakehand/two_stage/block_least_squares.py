@@ -40,6 +40,12 @@ class GroupedJacobian:
     own: np.ndarray
     own_columns: np.ndarray
 
+    def __post_init__(self):
+        columns, m_d = self.columns(), self.dense.shape[-1]
+        if columns.size and (columns.min() < m_d or len(np.unique(columns)) != columns.size):
+            raise ValueError(f"GroupedJacobian: own columns {list(self.own_columns)} of width {self.own.shape[-1]} "
+                             f"overlap or reach into the first {m_d}")
+
     def columns(self) -> np.ndarray:
         """(K, q) every group's own columns."""
         return np.asarray(self.own_columns, np.intp)[:, None] + np.arange(self.own.shape[-1])
@@ -54,14 +60,6 @@ class GroupedJacobian:
         """(B, R) True for rows with a nonzero derivative."""
         B, K, p, _ = self.own.shape
         return np.any(self.dense != 0, axis=2) | np.any(self.own != 0, axis=3).reshape(B, K * p)
-
-    def to_dense(self, m: int) -> np.ndarray:
-        """(B, R, m) the dense Jacobian."""
-        B, K, p, q = self.own.shape
-        out = np.zeros((B, K, p, m))
-        out[..., :self.dense.shape[-1]] = self.dense.reshape(B, K, p, -1)
-        out[:, np.arange(K)[:, None], :, self.columns()] = self.own.transpose(1, 3, 0, 2)
-        return out.reshape(B, K * p, m)
 
 
 FrameResiduals = Callable[[np.ndarray, np.ndarray, np.ndarray],
@@ -325,10 +323,8 @@ def _normal_products(r: np.ndarray, Jx: np.ndarray, Jy, m: int):
     F, K, p, q = Jy.own.shape
     m_d, n = Jy.dense.shape[-1], Jx.shape[-1]
     columns = Jy.columns()
-    if m_d and columns.size and columns.min() < m_d or len(np.unique(columns)) != columns.size or (
-            columns.size and columns.max() >= m):
-        raise ValueError(f"GroupedJacobian: own columns {Jy.own_columns} of width {q} overlap, reach "
-                         f"into the first {m_d} or beyond {m}")
+    if columns.size and columns.max() >= m:
+        raise ValueError(f"GroupedJacobian: own columns {list(Jy.own_columns)} of width {q} reach beyond {m}")
     own_r = Jy.own.transpose(0, 1, 3, 2)  # (F, K, q, p)
     dense_g = Jy.dense.reshape(F, K, p, m_d)
     Hxy = np.zeros((F, n, m))

@@ -21,7 +21,7 @@ from scipy.linalg import block_diag
 from drakehand.model import ArmHandModel
 from drakehand.model.anthropometry import RATIO_PRIORS, ratio_prior_rows
 from drakehand.model.bones import scales_from_bone_lengths
-from drakehand.model.keypoint_placement import chain_end_markers
+from drakehand.model.keypoint_placement import tip_axis_blocks
 from drakehand.model.observability import required_markers
 from drakehand.two_stage import block_least_squares as bls
 from drakehand.two_stage.inverse_kinematics import initial_pose, marker_residuals, marker_weight_vector
@@ -265,15 +265,9 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
 
 def _offset_prior_rows(model: ArmHandModel, config: ScalingConfig) -> np.ndarray:
     """(3 M, 3 M) W of the offset prior's residuals W d (d the offsets, row-major per marker):
-    sqrt(offset_prior_weight) per component, sqrt(tip_across_prior_weight) across a fingertip's
-    axis (its block sqrt(w) a a^T + sqrt(w_across) (I - a a^T), a the axis in its body frame)."""
-    M = model.n_markers
-    blocks = np.tile(np.sqrt(config.offset_prior_weight) * np.eye(3), (M, 1, 1))
-    for i, (along, _) in chain_end_markers(model.table).items():
-        axial = np.outer(along, along)
-        blocks[i] = np.sqrt(config.offset_prior_weight) * axial + np.sqrt(config.tip_across_prior_weight) * (
-            np.eye(3) - axial)
-    return block_diag(*blocks) if M else np.zeros((0, 0))
+    sqrt(offset_prior_weight) per component, sqrt(tip_across_prior_weight) across a fingertip's axis."""
+    blocks = tip_axis_blocks(model.table, np.sqrt(config.offset_prior_weight), np.sqrt(config.tip_across_prior_weight))
+    return block_diag(*blocks) if len(blocks) else np.zeros((0, 0))
 
 
 HUBER_ROUNDS = 2  # reweightings of the Huber loss after the first least-squares fit

@@ -166,19 +166,26 @@ def test_the_per_frame_damped_solve_is_numpys_including_a_block_that_is_not_posi
     np.testing.assert_allclose(bls._damped_solve(H, g, free, damping), expected, atol=1e-12)
 
 
+def densified(jacobian, m):
+    """The GroupedJacobian's dense (B, R, m) array, built entry by entry."""
+    F, K, p, q = jacobian.own.shape
+    m_d = jacobian.dense.shape[-1]
+    dense = np.zeros((F, K * p, m))
+    dense[:, :, :m_d] = jacobian.dense
+    for k, start in enumerate(jacobian.own_columns):
+        for i in range(p):
+            dense[:, k * p + i, start:start + q] = jacobian.own[:, k, i]
+    return dense
+
+
 def grouped_jacobian(rng, F=4, K=5, p=3, q=3, m_d=2, unseen=2):
     """A GroupedJacobian of random values (K groups' own columns after m_d, with ``unseen`` groups
-    of columns no row sees) and its dense array, built entry by entry."""
+    of columns no row sees) and its dense array."""
     dense_part, own = rng.normal(size=(F, K * p, m_d)), rng.normal(size=(F, K, p, q))
     order = rng.permutation(K + unseen)[:K]  # the groups' column blocks, in any order
     jacobian = bls.GroupedJacobian(dense_part, own, m_d + q * order)
     m = m_d + q * (K + unseen)
-    dense = np.zeros((F, K * p, m))
-    dense[:, :, :m_d] = dense_part
-    for k in range(K):
-        for i in range(p):
-            dense[:, k * p + i, m_d + q * order[k]:m_d + q * order[k] + q] = own[:, k, i]
-    return jacobian, dense, m
+    return jacobian, densified(jacobian, m), m
 
 
 def test_a_grouped_jacobian_gives_the_dense_ones_normal_equations():
@@ -186,17 +193,19 @@ def test_a_grouped_jacobian_gives_the_dense_ones_normal_equations():
     jacobian, dense, m = grouped_jacobian(rng)
     F, R, _ = dense.shape
     Jx, r = rng.normal(size=(F, R, 4)), rng.normal(size=(F, R))
-    np.testing.assert_array_equal(jacobian.to_dense(m), dense)
     for got, expected in zip(bls._normal_products(r, Jx, jacobian, m), bls._normal_products(r, Jx, dense, m)):
         np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
     free = rng.random(m) < 0.6
-    np.testing.assert_array_equal(jacobian.masked(free).to_dense(m), dense * free)
+    np.testing.assert_array_equal(densified(jacobian.masked(free), m), dense * free)
     jacobian.own[1, 2] = 0.0
     jacobian.dense[1, 6:9] = 0.0
-    np.testing.assert_array_equal(jacobian.row_nonzero(), np.any(jacobian.to_dense(m) != 0, axis=2))
-    overlapping = bls.GroupedJacobian(jacobian.dense, jacobian.own, np.r_[jacobian.own_columns[:-1], 1])
-    with pytest.raises(ValueError, match="own columns"):
-        bls._normal_products(r, Jx, overlapping, m)
+    np.testing.assert_array_equal(jacobian.row_nonzero(), np.any(densified(jacobian, m) != 0, axis=2))
+    with pytest.raises(ValueError, match="own columns"):  # (two groups on the same columns)
+        bls.GroupedJacobian(jacobian.dense, jacobian.own, np.r_[jacobian.own_columns[:-1], jacobian.own_columns[0]])
+    with pytest.raises(ValueError, match="own columns"):  # (on a scale's column)
+        bls.GroupedJacobian(jacobian.dense, jacobian.own, np.r_[jacobian.own_columns[:-1], 1])
+    with pytest.raises(ValueError, match="beyond"):
+        bls._normal_products(r, Jx, jacobian, int(jacobian.columns().max()))
 
 
 def test_a_grouped_jacobians_solve_and_covariance_are_the_dense_ones():
