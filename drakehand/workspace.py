@@ -7,15 +7,15 @@ from __future__ import annotations
 import numpy as np
 
 
-def scratch(workspace: dict | None, key, shape: tuple, zero: bool = False) -> np.ndarray:
-    """An array of ``shape`` for temporary use: the workspace's under ``key`` when it has that
-    shape, else a new one kept there (without a workspace: a new one); zeroed with ``zero`` (new
-    ones always are)."""
+def scratch(workspace: dict | None, key, shape: tuple, zero: bool = False, dtype=np.float64) -> np.ndarray:
+    """An array of ``shape`` and ``dtype`` for temporary use: the workspace's under ``key`` when it
+    has that shape and type, else a new one kept there (without a workspace: a new one); zeroed with
+    ``zero`` (new ones always are)."""
     if workspace is None:
-        return np.zeros(shape)
+        return np.zeros(shape, dtype)
     a = workspace.get(key)
-    if a is None or a.shape != shape:
-        a = workspace[key] = np.zeros(shape)
+    if a is None or a.shape != shape or a.dtype != dtype:
+        a = workspace[key] = np.zeros(shape, dtype)
     elif zero:
         a.fill(0.0)
     return a

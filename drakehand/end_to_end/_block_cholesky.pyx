@@ -4,17 +4,20 @@ block_cholesky``): the same BLAS / LAPACK calls as a loop in Python (SciPy's, th
 ``scipy.linalg.cython_blas`` / ``cython_lapack``), made from C. Every (b, b) block is stored as a
 C-ordered (N, b, b) array's slice read column-major, i.e. each block's transpose in memory."""
 
-from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk, dtrsm, dtrsv
+from cython cimport floating
+from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk, dtrsm, dtrsv, sgemm, sgemv, strsm, strsv
 import numpy as np
 
 from scipy.linalg.cython_lapack cimport dpotrf, dpotrs
 
 
-def factor(double[:, :, ::1] D, double[:, :, ::1] E):
+def factor(double[:, :, ::1] D, double[:, :, ::1] E, float[:, :, ::1] D_single=None, float[:, :, ::1] E_single=None):
     """In place: D[i] (column-major) <- L_i, E[i] (column-major, E_i) <- C_i = E_i L_{i-1}^{-T},
-    with L_i L_i^T = D_i - C_i C_i^T (its strict upper triangle zeroed). Returns (-1, 0), or the
-    first block that is not positive definite and potrf's info."""
+    with L_i L_i^T = D_i - C_i C_i^T (its strict upper triangle zeroed); with ``D_single`` and
+    ``E_single`` (N, b, b), their float32 copies too (each block rounded while it is in cache).
+    Returns (-1, 0), or the first block that is not positive definite and potrf's info."""
     cdef int N = D.shape[0], b = D.shape[1], info = 0, i = 0, r, c
+    cdef bint single = D_single is not None and E_single is not None
     cdef double one = 1.0, minus_one = -1.0
     cdef char lower = b'L', right = b'R', transpose = b'T', plain = b'N'
     if N == 0 or b == 0:
@@ -30,16 +33,56 @@ def factor(double[:, :, ::1] D, double[:, :, ::1] E):
             for c in range(b):  # (element (r, c) of the column-major block is D[i, c, r])
                 for r in range(c):
                     D[i, c, r] = 0.0
+            if single:
+                for c in range(b):
+                    for r in range(b):
+                        D_single[i, c, r] = <float>D[i, c, r]
+                        E_single[i, c, r] = <float>E[i, c, r]
     if info == 0:
         return -1, 0
     return i, info
 
 
-def forward(double[:, :, ::1] D, double[:, :, ::1] E, double[:, :, ::1] Y):
-    """In place: Y (N, b, k) <- L^{-1} Y for the factor of :func:`factor`; each Y[i] (C-ordered
-    (b, k)) is Y_i^T column-major: Y_i^T <- (Y_i^T - Y_{i-1}^T C_i^T) L_i^{-T}."""
-    cdef int N = Y.shape[0], b = Y.shape[1], k = Y.shape[2], i
-    cdef double one = 1.0, minus_one = -1.0
+cdef inline void _gemv(char *trans, int *m, int *n, floating *alpha, floating *a, int *lda, floating *x,
+                       int *incx, floating *beta, floating *y, int *incy) noexcept nogil:
+    if floating is double:
+        dgemv(trans, m, n, alpha, a, lda, x, incx, beta, y, incy)
+    else:
+        sgemv(trans, m, n, alpha, a, lda, x, incx, beta, y, incy)
+
+
+cdef inline void _trsv(char *uplo, char *trans, char *diag, int *n, floating *a, int *lda, floating *x,
+                       int *incx) noexcept nogil:
+    if floating is double:
+        dtrsv(uplo, trans, diag, n, a, lda, x, incx)
+    else:
+        strsv(uplo, trans, diag, n, a, lda, x, incx)
+
+
+cdef inline void _gemm(char *transa, char *transb, int *m, int *n, int *k, floating *alpha, floating *a, int *lda,
+                       floating *b, int *ldb, floating *beta, floating *c, int *ldc) noexcept nogil:
+    if floating is double:
+        dgemm(transa, transb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc)
+    else:
+        sgemm(transa, transb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc)
+
+
+cdef inline void _trsm(char *side, char *uplo, char *transa, char *diag, int *m, int *n, floating *alpha,
+                       floating *a, int *lda, floating *b, int *ldb) noexcept nogil:
+    if floating is double:
+        dtrsm(side, uplo, transa, diag, m, n, alpha, a, lda, b, ldb)
+    else:
+        strsm(side, uplo, transa, diag, m, n, alpha, a, lda, b, ldb)
+
+
+def forward(floating[:, :, ::1] D, floating[:, :, ::1] E, floating[:, :, ::1] Y, float[:, :, ::1] Y_single=None):
+    """In place: Y (N, b, k) <- L^{-1} Y for the factor of :func:`factor` (double, or a single-precision
+    copy of it with Y single too); each Y[i] (C-ordered (b, k)) is Y_i^T column-major:
+    Y_i^T <- (Y_i^T - Y_{i-1}^T C_i^T) L_i^{-T}. With ``Y_single`` (N, b, k - 1): the float32 copy
+    of Y's columns 1.. (k > 1; each block rounded while it is in cache)."""
+    cdef int N = Y.shape[0], b = Y.shape[1], k = Y.shape[2], i, r, c
+    cdef bint single = Y_single is not None
+    cdef floating one = 1.0, minus_one = -1.0
     cdef char lower = b'L', right = b'R', transpose = b'T', plain = b'N'
     if N == 0 or b == 0 or k == 0:
         return
@@ -49,22 +92,26 @@ def forward(double[:, :, ::1] D, double[:, :, ::1] E, double[:, :, ::1] Y):
             # far less call overhead than level 3 on one column)
             for i in range(N):
                 if i > 0:
-                    dgemv(&plain, &b, &b, &minus_one, &E[i, 0, 0], &b, &Y[i - 1, 0, 0], &step, &one,
+                    _gemv(&plain, &b, &b, &minus_one, &E[i, 0, 0], &b, &Y[i - 1, 0, 0], &step, &one,
                           &Y[i, 0, 0], &step)
-                dtrsv(&lower, &plain, &plain, &b, &D[i, 0, 0], &b, &Y[i, 0, 0], &step)
+                _trsv(&lower, &plain, &plain, &b, &D[i, 0, 0], &b, &Y[i, 0, 0], &step)
         else:
             for i in range(N):
                 if i > 0:
-                    dgemm(&plain, &transpose, &k, &b, &b, &minus_one, &Y[i - 1, 0, 0], &k, &E[i, 0, 0], &b, &one,
+                    _gemm(&plain, &transpose, &k, &b, &b, &minus_one, &Y[i - 1, 0, 0], &k, &E[i, 0, 0], &b, &one,
                           &Y[i, 0, 0], &k)
-                dtrsm(&right, &lower, &transpose, &plain, &k, &b, &one, &D[i, 0, 0], &b, &Y[i, 0, 0], &k)
+                _trsm(&right, &lower, &transpose, &plain, &k, &b, &one, &D[i, 0, 0], &b, &Y[i, 0, 0], &k)
+                if single:
+                    for r in range(b):
+                        for c in range(1, k):
+                            Y_single[i, r, c - 1] = <float>Y[i, r, c]
 
 
-def backward(double[:, :, ::1] D, double[:, :, ::1] E, double[:, :, ::1] X):
-    """In place: X (N, b, k) <- L^{-T} X for the factor of :func:`factor`:
-    X_i^T <- (X_i^T - X_{i+1}^T C_{i+1}) L_i^{-1}, from the last block."""
+def backward(floating[:, :, ::1] D, floating[:, :, ::1] E, floating[:, :, ::1] X):
+    """In place: X (N, b, k) <- L^{-T} X for the factor of :func:`factor` (double, or a single-precision
+    copy with X single): X_i^T <- (X_i^T - X_{i+1}^T C_{i+1}) L_i^{-1}, from the last block."""
     cdef int N = X.shape[0], b = X.shape[1], k = X.shape[2], i
-    cdef double one = 1.0, minus_one = -1.0
+    cdef floating one = 1.0, minus_one = -1.0
     cdef char lower = b'L', right = b'R', plain = b'N'
     if N == 0 or b == 0 or k == 0:
         return
@@ -74,15 +121,15 @@ def backward(double[:, :, ::1] D, double[:, :, ::1] E, double[:, :, ::1] X):
         if k == 1:  # one right-hand side: x_i <- L_i^{-T} (x_i - C_{i+1}^T x_{i+1}) (gemv, trsv)
             for i in range(N - 1, -1, -1):
                 if i < N - 1:
-                    dgemv(&transpose, &b, &b, &minus_one, &E[i + 1, 0, 0], &b, &X[i + 1, 0, 0], &step, &one,
+                    _gemv(&transpose, &b, &b, &minus_one, &E[i + 1, 0, 0], &b, &X[i + 1, 0, 0], &step, &one,
                           &X[i, 0, 0], &step)
-                dtrsv(&lower, &transpose, &plain, &b, &D[i, 0, 0], &b, &X[i, 0, 0], &step)
+                _trsv(&lower, &transpose, &plain, &b, &D[i, 0, 0], &b, &X[i, 0, 0], &step)
         else:
             for i in range(N - 1, -1, -1):
                 if i < N - 1:
-                    dgemm(&plain, &plain, &k, &b, &b, &minus_one, &X[i + 1, 0, 0], &k, &E[i + 1, 0, 0], &b, &one,
+                    _gemm(&plain, &plain, &k, &b, &b, &minus_one, &X[i + 1, 0, 0], &k, &E[i + 1, 0, 0], &b, &one,
                           &X[i, 0, 0], &k)
-                dtrsm(&right, &lower, &plain, &plain, &k, &b, &one, &D[i, 0, 0], &b, &X[i, 0, 0], &k)
+                _trsm(&right, &lower, &plain, &plain, &k, &b, &one, &D[i, 0, 0], &b, &X[i, 0, 0], &k)
 
 
 def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] seen, const double[:, ::1] diagonal,

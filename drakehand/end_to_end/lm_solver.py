@@ -606,21 +606,24 @@ def _padded_length(n: int, group: int) -> int:
     return -(-n // group) * group
 
 
-def _block_cholesky_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray, overwrite: bool = False):
+def _block_cholesky_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray, overwrite: bool = False,
+                            single: tuple | None = None):
     """Factor the SPD block tri-diagonal T = L L^T (L block lower bi-diagonal: diagonal blocks
     L_i, sub-diagonal C_i) and forward-substitute Y = L^{-1} B (N, b, k). Returns (L, C, Y), L and C
-    (N, b, b) (C_0 unused).
+    (N, b, b) (C_0 unused). ``single``: float32 arrays (N, b, b), (N, b, b), (N, b, k - 1) filled with
+    L and C as :func:`_block_cholesky.forward` reads them and Y[..., 1:] (rounded block by block).
 
     D (N, b, b) C-ordered and E (N, b, b), each E[i] Fortran-ordered (``E.transpose(0, 2, 1)``
     C-ordered, as :func:`_grouped_blocks` makes it), are overwritten: L_i made in D_i's place, C_i
     in E_i's; B too with ``overwrite``. The recursion is level-3 BLAS throughout (C_i by trsm,
     D_i - C_i C_i^T by syrk, L_i by potrf), looped in compiled code (``_block_cholesky``)."""
     D_memory, E_memory = _column_major_blocks(D.transpose(0, 2, 1)), _column_major_blocks(E)
-    failed, info = _block_cholesky.factor(D_memory, E_memory)
+    L_single, C_single, Y_single = (None, None, None) if single is None else single
+    failed, info = _block_cholesky.factor(D_memory, E_memory, L_single, C_single)
     if failed >= 0:
         raise np.linalg.LinAlgError(f"block {failed}: matrix not positive definite (potrf info {info})")
     L, C = D_memory.transpose(0, 2, 1), E_memory.transpose(0, 2, 1)
-    return L, C, _block_forward(L, C, B, overwrite)
+    return L, C, _block_forward(L, C, B, overwrite, Y_single)
 
 
 def _column_major_blocks(M: np.ndarray) -> np.ndarray:
@@ -629,11 +632,12 @@ def _column_major_blocks(M: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(M.transpose(0, 2, 1))
 
 
-def _block_forward(L: np.ndarray, C: np.ndarray, B: np.ndarray, overwrite: bool = False) -> np.ndarray:
+def _block_forward(L: np.ndarray, C: np.ndarray, B: np.ndarray, overwrite: bool = False,
+                   single: np.ndarray | None = None) -> np.ndarray:
     """Y = L^{-1} B (N, b, k) for the factor of :func:`_block_cholesky_forward` (in B's place
-    with ``overwrite`` when B is C-contiguous)."""
+    with ``overwrite`` when B is C-contiguous; ``single`` (N, b, k - 1) float32 <- Y[..., 1:])."""
     Y = B if overwrite and B.flags.c_contiguous else np.array(B, order="C", dtype=float)
-    _block_cholesky.forward(_column_major_blocks(L), _column_major_blocks(C), Y)
+    _block_cholesky.forward(_column_major_blocks(L), _column_major_blocks(C), Y, single)
     return Y
 
 
@@ -668,7 +672,8 @@ def _solve_step(lin: _Linearization, free_v, free_y, damping, blocks, workspace:
     blocks are dropped (its diagonal blocks kept: positive semi-definite). That system factors as
     one chain per block: the thorax's is small and carries every shared parameter, each arm's only
     its own side's. It preconditions conjugate gradients on the exact system, stopped by the
-    Nash-Sofer test on the quadratic model (Ceres' truncated Newton rule).
+    Nash-Sofer test on the quadratic model (Ceres' truncated Newton rule); their half-solves read
+    float32 copies of the factors (:meth:`_StepSystem.conjugate_gradients`).
 
     Args:
         blocks: [(columns, first-block columns its keypoints see, shared parameters (indices into
@@ -697,6 +702,14 @@ class _Chain:
     npad: int
     H_vy: np.ndarray | None = None  # without Y1: the recording's H_vy (n, n_q, m) and the chain's free
     free: np.ndarray | None = None  # variables (n, len(cols)), to forward-substitute H_vy w instead
+    single: tuple | None = None  # float32 copies of (L, C) as the kernel reads them, and of Y1
+
+    def single_precision(self) -> tuple:
+        """(L, C, Y1) in float32 (made once): the conjugate gradients' half-solves read these."""
+        if self.single is None:
+            self.single = (_column_major_blocks(self.L).astype(np.float32),
+                           _column_major_blocks(self.C).astype(np.float32), self.Y1.astype(np.float32))
+        return self.single
 
 
 class _StepSystem:
@@ -779,12 +792,18 @@ class _StepSystem:
                 D, E, npad = _grouped_blocks(bands, free[:, cols], lam[:, cols],
                                              None if workspace is None else (workspace, (r_index, index)))
                 N, k = D.shape[0], 1 + len(ys)
-                L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k), overwrite=True)
+                single = None
+                if self.decoupled and not lin.dense_off_bands:  # (the split iterations' float32 copies)
+                    single = tuple(scratch(workspace, (r_index, index, name), shape, dtype=np.float32)
+                                   for name, shape in (("L", D.shape), ("C", D.shape), ("Y1", (N, D.shape[1], k - 1))))
+                L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k), overwrite=True, single=single)
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
                 S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
                 self.b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
                 if self.decoupled or keep_forward:  # (preconditioned conjugate gradients use Y1)
-                    chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad))
+                    chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad,
+                                         single=None if single is None else single[:2] + (
+                                             single[2].reshape(Y1.shape),)))
                 else:
                     chains.append(_Chain(L, C, None, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad,
                                          Hvy, free[:, cols]))
@@ -838,12 +857,19 @@ class _StepSystem:
         right-hand side b_y = r_y - sum Y1^T L^{-1} r_v."""
         return self._back_substitute(forward, cho_solve(self.S, b_y) if self.S is not None else b_y)
 
-    def _back_substitute(self, forward: list, w: np.ndarray) -> np.ndarray:
-        """x' packed: the shared step w and each chain's L^{-T} (L^{-1} r_v - Y1 w)."""
+    def _back_substitute(self, forward: list, w: np.ndarray, single: bool = False) -> np.ndarray:
+        """x' packed: the shared step w and each chain's L^{-T} (L^{-1} r_v - Y1 w) (with ``single``,
+        by the float32 copies of L, C and Y1)."""
         v = []
         for chains, fw, g in zip(self.factors, forward, self.lin.g_vars):
             out = np.zeros(g.shape)
             for c, Yr in zip(chains, fw):
+                if single:
+                    L, C, Y1 = c.single_precision()
+                    Z = Yr.astype(np.float32) - (Y1 @ w[c.ys].astype(np.float32)).reshape(Yr.shape)
+                    _block_cholesky.backward(L, C, Z)
+                    out[:, c.cols] = Z.reshape(c.npad, len(c.cols))[:c.n]
+                    continue
                 if c.Y1 is not None:
                     Z = Yr - (c.Y1 @ w[c.ys]).reshape(Yr.shape)
                 else:  # L^{-1} (b - H_vy w), H_vy w forward-substituted now
@@ -860,18 +886,24 @@ class _StepSystem:
         """P^{-1} b, from the right-hand side carried through the factorisation."""
         return self._solve_reduced([[c.Yb for c in chains] for chains in self.factors], self.b_y)
 
-    def _forward_chains(self, r: np.ndarray):
-        """Each chain's L^{-1} r_v (N, b, 1) and the Schur right-hand side r_y - sum Y1^T L^{-1} r_v."""
+    def _forward_chains(self, r: np.ndarray, single: bool = False):
+        """Each chain's L^{-1} r_v (N, b, 1) and the Schur right-hand side r_y - sum Y1^T L^{-1} r_v
+        (with ``single``, by the float32 copies of L, C and Y1: L^{-1} r_v in float32)."""
         r_v, b_y = self.split(r)
         b_y = b_y.copy()
         forward = []
         for chains, rv in zip(self.factors, r_v):
             fw = []
             for c in chains:
-                padded = np.zeros((c.npad, len(c.cols)))
+                padded = np.zeros((c.npad, len(c.cols)), np.float32 if single else float)
                 padded[:c.n] = rv[:, c.cols]
-                Yr = _block_forward(c.L, c.C, padded.reshape(len(c.L), -1, 1), True)
-                b_y[c.ys] -= c.Y1.T @ Yr.ravel()
+                if single:
+                    L, C, Y1 = c.single_precision()
+                    Yr = padded.reshape(len(c.L), -1, 1)
+                    _block_cholesky.forward(L, C, Yr)
+                else:
+                    Yr, Y1 = _block_forward(c.L, c.C, padded.reshape(len(c.L), -1, 1), True), c.Y1
+                b_y[c.ys] -= Y1.T @ Yr.ravel()
                 fw.append(Yr)
             forward.append(fw)
         return forward, b_y
@@ -887,13 +919,14 @@ class _StepSystem:
         c, lower = self.S
         return solve_triangular(c, v, lower=lower, trans=int(transpose == lower), check_finite=False)
 
-    def half_forward(self, r: np.ndarray) -> np.ndarray:
-        """L_P^{-1} r (P = L_P L_P^T, L_P = [[L, 0], [Y1^T, L_S]]), packed chain by chain."""
-        forward, b_y = self._forward_chains(r)
+    def half_forward(self, r: np.ndarray, single: bool = False) -> np.ndarray:
+        """L_P^{-1} r (P = L_P L_P^T, L_P = [[L, 0], [Y1^T, L_S]]), packed chain by chain; with
+        ``single``, the chains' L^{-1} and Y1 in float32 (L_S in double)."""
+        forward, b_y = self._forward_chains(r, single)
         return np.concatenate([Yr.ravel() for fw in forward for Yr in fw] + [self._schur_triangular(b_y, False)])
 
-    def half_backward(self, u: np.ndarray) -> np.ndarray:
-        """L_P^{-T} u (x' packed) for u packed as :meth:`half_forward` makes it."""
+    def half_backward(self, u: np.ndarray, single: bool = False) -> np.ndarray:
+        """L_P^{-T} u (x' packed) for u packed as :meth:`half_forward` makes it (``single``: as there)."""
         forward, at = [], 0
         for chains in self.factors:
             fw = []
@@ -902,7 +935,7 @@ class _StepSystem:
                 fw.append(u[at:at + size].reshape(len(c.L), -1, 1))
                 at += size
             forward.append(fw)
-        return self._back_substitute(forward, self._schur_triangular(u[at:], True))
+        return self._back_substitute(forward, self._schur_triangular(u[at:], True), single)
 
     def couple(self, x: np.ndarray) -> np.ndarray:
         """(W^T A W - P) x': the smoothness cross blocks between the thorax t and each decoupled
@@ -936,21 +969,31 @@ class _StepSystem:
                  for free, h, lam, xv, t in zip(self.free_v, Hx_v, self.diagonal_v, xs, self.transforms)]
         return self.pack(out_v, Hx_y[self.active] + self.damping_y * x_y)
 
-    def conjugate_gradients(self, eta: float = 1e-1, max_iterations: int = 50) -> np.ndarray:
+    def conjugate_gradients(self, eta: float = 1e-1, max_iterations: int = 50, single: bool = True) -> np.ndarray:
         """x' from conjugate gradients preconditioned by P, from x' = 0, stopped when
         i (Q_i - Q_{i-1}) / Q_i < eta for the model decrease Q = b^T x - x^T A x / 2.
 
         Without cross-frame terms beyond the smoothness they run split-preconditioned, on
         L_P^{-1} (W^T A W) L_P^{-T} = I + L_P^{-1} (W^T A W - P) L_P^{-T}: each iteration two
         triangular half-solves and :meth:`couple`, no product with the Hessian (the same iterates
-        as the preconditioned form, which runs otherwise)."""
+        as the preconditioned form, which runs otherwise).
+
+        ``single``: the half-solves read float32 copies of the chains' factors and Y1. They are
+        bound by memory traffic, which this halves. The system solved is then W^T A W + (L~ L~^T - P),
+        L~ the rounded factor: a perturbation of the order of float32's rounding in P, far below the
+        truncation eta allows (each step is accepted by the exact cost, its decrease predicted by the
+        exact Hessian)."""
         if self.lin.dense_off_bands:
             return _conjugate_gradients(self.multiply, self.b, self.apply_preconditioner, eta, max_iterations)
-        b = np.concatenate([c.Yb.ravel() for chains in self.factors for c in chains]
-                           + [self._schur_triangular(self.b_y, False)])  # L_P^{-1} b
-        u = _conjugate_gradients(lambda p: p + self.half_forward(self.couple(self.half_backward(p))), b, None,
-                                 eta, max_iterations)
-        return self.half_backward(u)
+        if single:  # L~_P^{-1} b, by the same rounded factor as the iterations
+            b = self.half_forward(self.b, single=True)
+        else:
+            b = np.concatenate([c.Yb.ravel() for chains in self.factors for c in chains]
+                               + [self._schur_triangular(self.b_y, False)])  # L_P^{-1} b
+        u = _conjugate_gradients(
+            lambda p: p + self.half_forward(self.couple(self.half_backward(p, single)), single), b, None,
+            eta, max_iterations)
+        return self.half_backward(u, single)
 
 
 def _conjugate_gradients(multiply, b: np.ndarray, precondition, eta: float, max_iterations: int) -> np.ndarray:

@@ -83,8 +83,10 @@ def test_two_arm_step_converges_to_the_exact_solution(two_arms, damping):
 
     system = lm_solver._StepSystem(lin, free_v, free_y, damping, blocks)
     first = system.preconditioned_rhs()
-    x_cg = system.conjugate_gradients(eta=1e-12, max_iterations=400)
-    for x_prime, tolerance in ((x_cg, 1e-6), (first, None)):
+    x_cg = system.conjugate_gradients(eta=1e-12, max_iterations=400, single=False)
+    # in float32 the half-solves' factor is rounded: the system solved is perturbed by it
+    x_single = system.conjugate_gradients(eta=1e-12, max_iterations=400)
+    for x_prime, tolerance in ((x_cg, 1e-6), (x_single, 1e-3), (first, None)):
         dV, dy = system.unpack(x_prime)
         x = np.r_[dV[0].ravel(), dy]
         assert np.all(dV[0][~free_v[0]] == 0)
@@ -135,7 +137,7 @@ def test_a_reused_workspace_gives_the_steps_of_fresh_memory(right_model, two_arm
         dV_fresh, dy_fresh = lm_solver._solve_step(lin, free_v, free_y, damping, blocks)
         np.testing.assert_array_equal(dV[0], dV_fresh[0])
         np.testing.assert_array_equal(dy, dy_fresh)
-    assert {key[-1] for key in workspace} == {"B", "D", "E"}
+    assert {key[-1] for key in workspace} == {"B", "D", "E"} | ({"L", "C", "Y1"} if arms == "two" else set())
 
 
 def test_a_linearisation_in_an_earlier_ones_arrays_equals_a_fresh_one(right_model):
@@ -219,6 +221,6 @@ def test_split_preconditioned_iterates_are_the_preconditioned_ones(two_arms):
     free_v = [np.random.default_rng(5).random(lin.g_vars[0].shape) > 0.05]
     system = lm_solver._StepSystem(lin, free_v, np.ones(lin.g_y.size, bool), 1e-3, lm_solver._step_blocks(problem))
     for iterations in (1, 3):
-        split = system.conjugate_gradients(eta=0.0, max_iterations=iterations)
+        split = system.conjugate_gradients(eta=0.0, max_iterations=iterations, single=False)
         plain = lm_solver._conjugate_gradients(system.multiply, system.b, system.apply_preconditioner, 0.0, iterations)
         np.testing.assert_allclose(split, plain, rtol=1e-7, atol=1e-9 * np.abs(plain).max())
