@@ -129,6 +129,7 @@ def main() -> int:
     ratio = rows["two arms"]["seconds"] / rows["one arm (right)"]["seconds"]
     ratio_per_iteration = rows["two arms"]["seconds_per_iteration"] / rows["one arm (right)"]["seconds_per_iteration"]
     ratios = [b / a for a, b in zip(seconds["one arm (right)"], seconds["two arms"])]
+    fastest = min(seconds["two arms"]) / min(seconds["one arm (right)"])  # (the fits the machine disturbed least)
     whole_ratio = rows["two arms"]["whole_fit_seconds"] / rows["one arm (right)"]["whole_fit_seconds"]
 
     memory = []
@@ -150,6 +151,8 @@ def main() -> int:
               f"{r['iterations']:4d} {r['seconds_per_iteration']:6.2f}  " + " ".join(cells))
     print(f"\ntwo arms / one arm: fit time {ratio:.2f} x (median of {args.repeats} alternating fits each; "
           f"pairs {min(ratios):.2f}-{max(ratios):.2f} x), per iteration {ratio_per_iteration:.2f} x (target <= 2.2 x)")
+    print(f"  fastest fit of each: {min(seconds['two arms']):.2f} s / {min(seconds['one arm (right)']):.2f} s = "
+          f"{fastest:.2f} x")
     print(f"whole fit_end_to_end (two-stage start, swap undo, LM, checks): {whole_ratio:.2f} x, " + ", ".join(
         f"{label} {r['whole_fit_seconds']:.1f} s" for label, r in rows.items()))
     for label, r in rows.items():
@@ -162,6 +165,7 @@ def main() -> int:
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(dict(machine=machine, task=args.task, runs=rows, ratio=ratio,
                                                ratio_per_iteration=ratio_per_iteration, ratios=ratios,
+                                               ratio_of_fastest=fastest,
                                                whole_fit_ratio=whole_ratio,
                                                memory=memory),
                                           indent=2, default=float))
