@@ -36,6 +36,8 @@ short bones) or outside an adult's (segments of a person 1.45-2.00 m tall,
 right model, a wrong map; limits the resting pose lies at, such as the elbow's full extension, are
 not suspect); a jump of more than ``max_jump_deg`` between consecutive trusted frames (a flipped
 solution); and a hand whose 3D keypoints show the other hand (``drakehand.model.chirality``).
+A per-frame solver (the two-stage IK) that reached its iteration limit in more than
+``warn_flagged_fraction`` of the trusted frames is a warning too (:func:`iteration_limit_warning`).
 """
 
 from __future__ import annotations
@@ -272,6 +274,22 @@ def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.nda
                             f"{100 * hand.dorsal_share:.0f}% of {hand.frames} frames); {fix}, or check "
                             "the keypoint map's sides")
     return tuple(warnings)
+
+
+def iteration_limit_warning(fit: RecordingFit, converged: np.ndarray, max_iterations: int, solver: str,
+                            setting: str, config: HealthConfig = HealthConfig()) -> str | None:
+    """The warning for a per-frame ``solver`` that met its tolerance only where ``converged`` (F,):
+    None unless more than ``warn_flagged_fraction`` of the trusted frames reached the limit of
+    ``max_iterations`` (``setting``: where a user raises it). Their poses are kept: they passed the
+    reprojection checks, but the directions the keypoints leave open may not have settled."""
+    trusted = fit.frame_ok
+    stopped = trusted & ~np.asarray(converged, bool)
+    if not trusted.any() or stopped.sum() <= config.warn_flagged_fraction * trusted.sum():
+        return None
+    return (f"iteration_limit: the {solver} reached its limit of {max_iterations} iterations before its "
+            f"tolerance in {stopped.sum()} of {trusted.sum()} trusted frames{_frame_ranges(stopped)}; their poses "
+            "pass the reprojection checks, but coordinates the keypoints leave open may not have settled "
+            f"(raise {setting}, or hold the coordinates no keypoint sees)")
 
 
 def limit_fractions(model: ArmHandModel, fit: RecordingFit, config: HealthConfig = HealthConfig()

@@ -18,6 +18,7 @@ from drakehand.camera import CameraRig
 from drakehand.health import (
     HealthConfig,
     SolverVerdict,
+    iteration_limit_warning,
     plausibility_warnings,
     recording_fit,
     uncertain_coordinates_message,
@@ -288,9 +289,12 @@ def _finish_recording(model: ArmHandModel, rig: CameraRig, name: str, prepared: 
             fit, uncertain = with_standard_deviations(model, fit, np.sqrt(np.einsum("fii->fi", cov)), health)
         if uncertain:
             uncertain_message = uncertain_coordinates_message(name, uncertain, health)
+    stopped = iteration_limit_warning(fit, solution.converged, config.ik.max_iterations, "inverse kinematics",
+                                      "[two_stage.ik] max_iterations", health)
     fit = with_warnings(fit, plausibility_warnings(
         model, fit, scales, scaling.scale_bounds, config=health,
-        chirality=[hand_chirality(model, targets, marker_names, side) for side in model.sides]))
+        chirality=[hand_chirality(model, targets, marker_names, side) for side in model.sides]) + (
+        (stopped,) if stopped else ()))
     return SolvedRecording(fit, int(solution.iterations.sum()), float(np.nansum(solution.cost)), uncertain_message,
                            solution.seconds, time.perf_counter() - t0)
 

@@ -162,3 +162,23 @@ def test_coordinates_uncertain_in_many_frames_are_named(right_model):
     message = uncertain_coordinates_message("rec", uncertain, config)
     assert message == ("rec: standard deviation above 10 deg in more than "
                        f"{100 * config.warn_flagged_fraction:g} % of the frames: dip2_flex")
+
+
+def test_a_per_frame_solver_at_its_iteration_limit_in_many_trusted_frames_is_named(right_model):
+    """8 of 95 trusted frames at the limit (more than the 5 % warn fraction) make the warning, with
+    their frames; 4 of 95 do not; untrusted frames are not counted."""
+    from drakehand.health import iteration_limit_warning
+
+    model, F = right_model, 100
+    ok = np.ones(F, bool)
+    ok[:5] = False
+    fit = _fit(model, np.zeros((F, model.n_coordinates)), ok=ok)
+    converged = np.ones(F, bool)
+    converged[:5] = False  # (untrusted: not counted)
+    converged[[10, 11, 12, 40, 41, 70, 80, 90]] = False
+    text = iteration_limit_warning(fit, converged, 100, "inverse kinematics", "[two_stage.ik] max_iterations")
+    assert text.startswith("iteration_limit: the inverse kinematics reached its limit of 100 iterations before its "
+                           "tolerance in 8 of 95 trusted frames (frames 10-12, 40-41, 70, 80, ...)")
+    assert "raise [two_stage.ik] max_iterations" in text
+    converged[[40, 41, 70, 80]] = True
+    assert iteration_limit_warning(fit, converged, 100, "inverse kinematics", "[two_stage.ik] max_iterations") is None
