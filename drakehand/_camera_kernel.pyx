@@ -26,7 +26,7 @@ cdef inline bint _image_point(const double[:, :, ::1] R, const double[:, ::1] t,
     return True
 
 
-def reprojection_pass(const double[:, :, ::1] p_W, const double[:, :, :, ::1] uv,
+def reprojection_pass(const double[:, :, ::1] p_W, const double[:, :, :, :] uv,
                       const double[:, :, ::1] weight, const double[:, :, ::1] R, const double[:, ::1] t,
                       const double[:, ::1] intrinsics, const double[:, ::1] distortion, int loss, double delta,
                       double min_depth, bint with_terms, double[:, :, :, ::1] JtJ, double[:, :, ::1] Jte) -> float:
@@ -113,7 +113,7 @@ def reprojection_pass(const double[:, :, ::1] p_W, const double[:, :, :, ::1] uv
 
 
 
-def view_errors(const double[:, :, ::1] p_W, const double[:, :, :, ::1] uv, const double[:, :, ::1] R,
+def view_errors(const double[:, :, ::1] p_W, const double[:, :, :, :] uv, const double[:, :, ::1] R,
                 const double[:, ::1] t, const double[:, ::1] intrinsics, const double[:, ::1] distortion,
                 double min_depth, double[:, :, ::1] out) -> None:
     """out[c, f, k] = |project_c(p_W[f, k]) - uv[c, f, k]| (px), NaN where not finite or behind."""

@@ -83,7 +83,7 @@ def view_errors(rig: RigArrays, p_W: np.ndarray, uv: np.ndarray) -> np.ndarray:
     F, K = p_W.shape[:2]
     _check(rig, p_W, uv, (C, F, K))
     out = np.empty((C, F, K))
-    _camera_kernel.view_errors(np.ascontiguousarray(p_W, float), np.ascontiguousarray(uv, float), rig.R_CW, rig.p_CW,
+    _camera_kernel.view_errors(np.ascontiguousarray(p_W, float), np.asarray(uv, float), rig.R_CW, rig.p_CW,
                                rig.intrinsics, rig.distortion, MIN_DEPTH_M, out)
     return out
 
@@ -102,7 +102,7 @@ def _run(rig, p_W, uv, weight, loss, scale_px, JtJ, Jte) -> float:
     with_terms = JtJ is not None
     if not with_terms:
         JtJ, Jte = np.zeros((0, 0, 3, 3)), np.zeros((0, 0, 3))
-    return _camera_kernel.reprojection_pass(np.ascontiguousarray(p_W, float), np.ascontiguousarray(uv, float),
+    return _camera_kernel.reprojection_pass(np.ascontiguousarray(p_W, float), np.asarray(uv, float),
                                             np.ascontiguousarray(weight, float), rig.R_CW, rig.p_CW, rig.intrinsics,
                                             rig.distortion, LOSS_CODES[loss], float(scale_px), MIN_DEPTH_M,
                                             with_terms, JtJ, Jte)

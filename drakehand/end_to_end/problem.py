@@ -315,9 +315,6 @@ class EndToEndProblem:
         self.n_frames_total = sum(r.keypoints.n_frames for r in self.recordings)
         self._rig_arrays = camera_kernels.RigArrays.of(rig)
         self._scaled_weights = tuple(r.weights / self.n_observations for r in self.recordings)  # (C, F, K) w / N
-        # (C, F, K, 2) each recording's pixels contiguous, as the camera kernels read them (else
-        # copied at every evaluation; no copy where they already are)
-        self._pixels = tuple(np.ascontiguousarray(r.keypoints.uv, float) for r in self.recordings)
         from drakehand.end_to_end import trajectory
 
         self.bases = tuple(
@@ -374,8 +371,9 @@ class EndToEndProblem:
                   for keys, cols in self.column_groups]
         kin = self.model.marker_kinematics(q, scales, offsets, markers=self.keypoint_names,
                                            with_jacobians=True, jacobian_groups=groups, workspace=workspace)
+        rec = self.recordings[r]
         loss = self.config.loss
-        cost, JtJ, Jte = camera_kernels.normal_terms(self._rig_arrays, kin.positions, self._pixels[r],
+        cost, JtJ, Jte = camera_kernels.normal_terms(self._rig_arrays, kin.positions, rec.keypoints.uv,
                                                      self._scaled_weights[r], loss.kind, loss.scale_px)
         return cost, JtJ, Jte, kin
 
@@ -383,7 +381,7 @@ class EndToEndProblem:
         """sum (w / N) rho(|e|^2) over recording r's used observations at all its frames' q (F, n_coordinates)."""
         kin = self.model.marker_kinematics(q, scales, offsets, markers=self.keypoint_names, with_jacobians=False)
         loss = self.config.loss
-        return camera_kernels.reprojection_cost(self._rig_arrays, kin.positions, self._pixels[r],
+        return camera_kernels.reprojection_cost(self._rig_arrays, kin.positions, self.recordings[r].keypoints.uv,
                                                 self._scaled_weights[r], loss.kind, loss.scale_px)
 
     def smoothness_weight_vector(self, r: int = 0) -> np.ndarray:
