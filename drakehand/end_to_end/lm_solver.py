@@ -450,8 +450,11 @@ def _linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: _Linearizat
         old = None
         if reuse is not None and basis.is_per_frame:
             old = reuse.H_bands[r]
-            for h in old[1:]:
-                h.fill(0.0)
+            for h in old[1:]:  # (without terms across frames only their diagonals were written)
+                if reuse.dense_off_bands:
+                    h.fill(0.0)
+                else:
+                    np.einsum("nii->ni", h)[...] = 0.0
         H_f, g_f, Hqy, Hyy_r, gy_r = _frame_terms(problem, r, basis.evaluate(v), y, G,
                                                   None if old is None else (old[0], reuse.H_vy[r]), workspace)
         H_yy += Hyy_r
@@ -554,12 +557,15 @@ def _add_term(lin: _Linearization, term: TermModel) -> None:
         lin.coupled_y[ys] = True
 
 
-def _grouped_blocks(Hb: list, free: np.ndarray, diagonal: np.ndarray, workspace: tuple | None = None):
+def _grouped_blocks(Hb: list, free: np.ndarray, diagonal: np.ndarray, workspace: tuple | None = None,
+                    diagonal_off_bands: bool = False):
     """Block tri-diagonal form of the banded variable Hessian with groups of ``bandwidth``
     variables, ``diagonal`` (n, n_q) added to its diagonal (the damping): D (N, b, b), E (N, b, b)
     (E[k] couples group k with k - 1; each E[k] Fortran-ordered, as the factorisation reads it)
     and the padded length; padding variables are held (identity). ``workspace``: (dict, key) of
-    :func:`drakehand.workspace.scratch` for D and E."""
+    :func:`drakehand.workspace.scratch` for D and E. ``diagonal_off_bands``: the bands d >= 1 are
+    diagonal blocks (per-frame coordinates coupled only by the smoothness): only their diagonals
+    are read."""
     bw = len(Hb) - 1
     n, n_q = Hb[0].shape[:2]
     size = bw
@@ -572,19 +578,27 @@ def _grouped_blocks(Hb: list, free: np.ndarray, diagonal: np.ndarray, workspace:
     E_t = scratch(store, (key, "E"), (N, b, b), zero=True)  # E_t[k] = E[k]^T
     D_blocks = D.reshape(N, size, n_q, size, n_q)  # [k, a, :, c, :]: variables k*size + a, k*size + c
     E_t_blocks = E_t.reshape(N, size, n_q, size, n_q)
+    at = np.arange(n_q)
+
+    def place(blocks, k, a, c, rows, d):  # blocks[k, a, :, c, :] = rows (only the diagonal of d >= 1 ones)
+        if d and diagonal_off_bands:
+            blocks[k, a, at, c, at] = np.einsum("nii->ni", rows)
+        else:
+            blocks[k, a, :, c, :] = rows
+
     for a in range(size):
         for c in range(size):
             d = c - a
             if d >= 0:  # rows k*size + a of band d (fewer than N at the end: padding stays zero)
                 rows = Hb[d][a::size]
-                D_blocks[:len(rows), a, :, c, :] = rows
+                place(D_blocks, slice(0, len(rows)), a, c, rows, d)
             else:
                 rows = Hb[-d][c::size]
-                D_blocks[:len(rows), a, :, c, :] = rows.transpose(0, 2, 1)
+                place(D_blocks, slice(0, len(rows)), a, c, rows.transpose(0, 2, 1), -d)
             d = size + a - c  # E[k] row k*size + a, column (k-1)*size + c: band d at row (k-1)*size + c
             if d <= bw:
                 rows = Hb[d][c::size][:N - 1]
-                E_t_blocks[1:1 + len(rows), c, :, a, :] = rows
+                place(E_t_blocks, slice(1, 1 + len(rows)), c, a, rows, d)
     padded = np.zeros((npad, n_q))
     padded[:n] = diagonal
     D[:, np.arange(b), np.arange(b)] += padded.reshape(N, b)
@@ -789,8 +803,10 @@ class _StepSystem:
                 held = ~free[:, cols]
                 if held.any():  # (usually few: their rows zeroed in place)
                     H_vy_c[held] = 0.0
+                own_bands = not lin.dense_off_bands and not (index == 0 and decoupled)  # (theirs: diagonal)
                 D, E, npad = _grouped_blocks(bands, free[:, cols], lam[:, cols],
-                                             None if workspace is None else (workspace, (r_index, index)))
+                                             None if workspace is None else (workspace, (r_index, index)),
+                                             diagonal_off_bands=own_bands)
                 N, k = D.shape[0], 1 + len(ys)
                 single = None
                 if self.decoupled and not lin.dense_off_bands:  # (the split iterations' float32 copies)
