@@ -31,7 +31,14 @@ from typing import Mapping, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from drakehand.model.table import INTERMEDIATE_LINK_INERTIA, ModelTable, SegmentSpec, scale_map, segment_inertia
+from drakehand.model.table import (
+    INTERMEDIATE_LINK_INERTIA,
+    ModelTable,
+    SegmentSpec,
+    format_numbers,
+    scale_map,
+    segment_inertia,
+)
 
 OPENSIM_DOCUMENT_VERSION = "40600"  # the file format of OpenSim 4.6
 _GRAVITY = (0.0, 0.0, -9.80665)
@@ -264,5 +271,5 @@ def _text(parent: ET.Element, tag: str, value) -> ET.Element:
     if isinstance(value, str):
         element.text = value
     else:
-        element.text = " ".join(repr(float(v)) for v in np.atleast_1d(np.asarray(value, float)))
+        element.text = format_numbers(np.atleast_1d(np.asarray(value, float)), significant=12)
     return element

@@ -449,7 +449,7 @@ class ModelTable:
             '<sdf version="1.9">',
             f'  <model name="{model_name or f"{self.name}_{self.side}"}">',
         ]
-        rgba = None if color is None else _fmt(color)
+        rgba = None if color is None else format_numbers(color)
         for segment in self.segments:
             lines += _segment_sdf(self, segment, scale_of, group_of,
                                   rgba or _COLORS[self.scale_group_base(segment.group)])
@@ -458,7 +458,7 @@ class ModelTable:
             p = s * np.asarray(marker.position) + offset
             lines.append(
                 f'    <frame name="marker_{marker.name}" attached_to="{marker.body}">'
-                f'<pose relative_to="{marker.body}">{_fmt(p)} 0 0 0</pose></frame>'
+                f'<pose relative_to="{marker.body}">{format_numbers(p)} 0 0 0</pose></frame>'
             )
         lines += ["  </model>", "</sdf>", ""]
         return "\n".join(lines)
@@ -595,15 +595,15 @@ def _segment_sdf(table: ModelTable, segment: SegmentSpec, scale_of, group_of, rg
         is_segment = link == segment.name
         if k == 0:
             relative_to = "__model__" if segment.parent == "world" else segment.parent
-            pose = f"{_fmt(location)} {_fmt(np.radians(segment.orientation))}"
+            pose = f"{format_numbers(location)} {format_numbers(np.radians(segment.orientation))}"
         else:
             relative_to, pose = link_names[k - 1], "0 0 0 0 0 0"
         out.append(f'    <link name="{link}">')
         out.append(f'      <pose relative_to="{relative_to}">{pose}</pose>')
         mass, inertia = segment_inertia(segment, s) if is_segment else INTERMEDIATE_LINK_INERTIA
         out.append(
-            f"      <inertial><mass>{_fmt([mass])}</mass><inertia><ixx>{_fmt([inertia])}</ixx>"
-            f"<iyy>{_fmt([inertia])}</iyy><izz>{_fmt([inertia])}</izz>"
+            f"      <inertial><mass>{format_numbers([mass])}</mass><inertia><ixx>{format_numbers([inertia])}</ixx>"
+            f"<iyy>{format_numbers([inertia])}</iyy><izz>{format_numbers([inertia])}</izz>"
             "<ixy>0</ixy><ixz>0</ixz><iyz>0</iyz></inertia></inertial>"
         )
         if is_segment:
@@ -615,8 +615,8 @@ def _segment_sdf(table: ModelTable, segment: SegmentSpec, scale_of, group_of, rg
         out.append(f'    <joint name="{joint}" type="revolute">')
         out.append(f"      <parent>{parent}</parent><child>{link_names[k]}</child>")
         out.append(
-            f"      <axis><xyz>{_fmt(table.joint_axis(joint))}</xyz>"
-            f"<limit><lower>{_fmt([lower])}</lower><upper>{_fmt([upper])}</upper></limit></axis>"
+            f"      <axis><xyz>{format_numbers(table.joint_axis(joint))}</xyz>"
+            f"<limit><lower>{format_numbers([lower])}</lower><upper>{format_numbers([upper])}</upper></limit></axis>"
         )
         out.append("    </joint>")
     return out
@@ -629,20 +629,20 @@ def _visuals_sdf(segment: SegmentSpec, s: float, color: str) -> list[str]:
         a, b = s * np.asarray(a), s * np.asarray(b)
         center, rpy, length = _capsule_pose(a, b)
         out.append(
-            f'      <visual name="capsule_{i}"><pose>{_fmt(center)} {_fmt(rpy)}</pose><geometry>'
-            f"<capsule><radius>{_fmt([s * r])}</radius><length>{_fmt([length])}</length></capsule>"
+            f'      <visual name="capsule_{i}"><pose>{format_numbers(center)} {format_numbers(rpy)}</pose><geometry>'
+            f"<capsule><radius>{format_numbers([s * r])}</radius><length>{format_numbers([length])}</length></capsule>"
             f"</geometry>{material}</visual>"
         )
     for i, (c, radii) in enumerate(segment.ellipsoids):
         out.append(
-            f'      <visual name="ellipsoid_{i}"><pose>{_fmt(s * np.asarray(c))} 0 0 0</pose>'
-            f"<geometry><ellipsoid><radii>{_fmt(s * np.asarray(radii))}</radii></ellipsoid>"
+            f'      <visual name="ellipsoid_{i}"><pose>{format_numbers(s * np.asarray(c))} 0 0 0</pose>'
+            f"<geometry><ellipsoid><radii>{format_numbers(s * np.asarray(radii))}</radii></ellipsoid>"
             f"</geometry>{material}</visual>"
         )
     for i, (c, r) in enumerate(segment.spheres):
         out.append(
-            f'      <visual name="sphere_{i}"><pose>{_fmt(s * np.asarray(c))} 0 0 0</pose>'
-            f"<geometry><sphere><radius>{_fmt([s * r])}</radius></sphere></geometry>"
+            f'      <visual name="sphere_{i}"><pose>{format_numbers(s * np.asarray(c))} 0 0 0</pose>'
+            f"<geometry><sphere><radius>{format_numbers([s * r])}</radius></sphere></geometry>"
             f"{material}</visual>"
         )
     return out
@@ -664,10 +664,11 @@ def _unit(v) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def _fmt(values) -> str:
-    """Deterministic number formatting for the generated file (no '-0')."""
+def format_numbers(values, significant: int = 9) -> str:
+    """Deterministic number formatting for the generated files: ``significant`` digits (so the
+    last bits of a computed value, which differ from machine to machine, do not show), no '-0'."""
     out = []
     for v in np.asarray(values, float).ravel():
-        text = f"{v:.9g}"
+        text = f"{v:.{significant}g}"
         out.append("0" if text in ("-0", "0", "-0.0") else text)
     return " ".join(out)

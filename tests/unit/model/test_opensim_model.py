@@ -59,8 +59,8 @@ def test_coordinates_ranges_and_couplings_are_the_models(opensim, right_model, t
     assert names == set(model.coordinate_names) | set(coupled)
     for i, name in enumerate(model.coordinate_names):
         c = coordinates.get(name)
-        assert (c.getRangeMin(), c.getRangeMax()) == pytest.approx((model.lower_limits[i], model.upper_limits[i]),
-                                                                    abs=1e-12)
+        assert (c.getRangeMin(), c.getRangeMax()) == pytest.approx(  # (the file's 12 significant digits)
+            (model.lower_limits[i], model.upper_limits[i]), rel=1e-11, abs=1e-12)
         assert c.getClamped(state) and not c.getLocked(state)
     for name, spec in coupled.items():  # set the source, OpenSim's constraint moves the dependent one
         source = coordinates.get(spec.coordinate)
