@@ -57,7 +57,7 @@ def main() -> int:
             lin = lm._linearize(short, V, y, G)
             free_v = [np.ones(V[0].shape, bool)]
             free_y = short.fitted_shared.copy()
-            dV, dy = lm._solve_step(lin, free_v, free_y, out.details["damping"], lm._step_blocks(short))
+            dV, dy, _ = lm._solve_step(lin, free_v, free_y, out.details["damping"], lm._step_blocks(short))
             d = np.r_[dV[0].ravel(), dy]
             Hv, Hy = lm._hessian_product(lin, dV, dy)
             model_curvature = float(d @ np.r_[Hv[0].ravel(), Hy])

@@ -161,7 +161,9 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
         shifted, to_bound_v, to_bound_y = lin, [np.zeros_like(v) for v in V], np.zeros_like(y)
         free_v0, free_y0 = free_v, free_y
         while True:
-            dV, dy = timed("linear_solve", _solve_step, shifted, free_v, free_y, damping, blocks, workspace)
+            dV, dy, decrease = timed("linear_solve", _solve_step, shifted, free_v, free_y, damping, blocks,
+                                     workspace)
+            own_model = shifted is lin  # (the solve's model decrease is then this step's, before projection)
             dV = [d + b for d, b in zip(dV, to_bound_v)]
             dy = dy + to_bound_y
             V_new = [np.clip(v + d, lo, hi) for v, d, lo, hi in zip(V, dV, v_lo, v_hi)]
@@ -173,12 +175,12 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             newton = None
             if first_attempt and damping <= 1e-2:  # the Newton decrement test: the (nearly undamped)
                 # Gauss-Newton model promises less than the tolerance for the step before projection
-                newton = 2.0 * _predicted_decrease(lin, dV, dy)
+                newton = 2.0 * (decrease if own_model else _predicted_decrease(lin, dV, dy))
                 if 0.0 <= newton < tolerance * cost:
                     decrement = newton / max(cost, 1e-300)
                     break
             # (a step the box did not clip is the one the decrement was computed for)
-            predicted = 2.0 * _predicted_decrease(lin, steps, step_y) if projected or newton is None else newton
+            predicted = 2.0 * _predicted_decrease(lin, steps, step_y) if projected or not own_model else 2.0 * decrease
             first_attempt = False
             if predicted <= 0 and refinements < 3:  # the projection spoiled the step: the variables
                 # it clipped go to their bounds and are held, the others solved again for the model
@@ -337,12 +339,11 @@ def _second_difference_gram(n: int) -> np.ndarray:
     """The three diagonals (3, n) of D2^T D2 for the (n-2, n) second-difference matrix D2:
     row 0 the diagonal, row k the k-th off-diagonal (entry i couples i and i + k)."""
     out = np.zeros((3, n))
-    c = (1.0, -2.0, 1.0)
-    for i in range(n - 2):  # residual v_i - 2 v_{i+1} + v_{i+2}
-        for a in range(3):
-            out[0, i + a] += c[a] ** 2
-            for b in range(a + 1, 3):
-                out[b - a, i + a] += c[a] * c[b]
+    c = np.array([1.0, -2.0, 1.0])
+    for a in range(3):  # residual i (v_i - 2 v_{i+1} + v_{i+2}) adds c_a c_b at (i + a, i + b)
+        out[0, a:n - 2 + a] += c[a] ** 2
+        for b in range(a + 1, 3):
+            out[b - a, a:n - 2 + a] += c[a] * c[b]
     return out
 
 
@@ -670,7 +671,9 @@ def _trsolve(L: np.ndarray, B: np.ndarray, trans: int = 0) -> np.ndarray:
 
 
 def _solve_step(lin: _Linearization, free_v, free_y, damping, blocks, workspace: dict | None = None):
-    """The damped Gauss-Newton step on the free variables, dV (per recording (n, n_q)), dy (m,).
+    """The damped Gauss-Newton step on the free variables, dV (per recording (n, n_q)), dy (m,),
+    and the decrease -(g^T d + d^T H d / 2) the undamped model promises for it (from the solve's own
+    quantities, :meth:`_StepSystem.model_decrease`: no pass over the Hessian).
 
     Each recording's variables are eliminated by the block Cholesky factor T = L L^T of their
     banded block, leaving the Schur complement of the shared parameters the keypoints see,
@@ -696,7 +699,13 @@ def _solve_step(lin: _Linearization, free_v, free_y, damping, blocks, workspace:
             storage the factorisation reuses instead of fresh memory.
     """
     system = _StepSystem(lin, free_v, free_y, damping, blocks, workspace)
-    return system.unpack(system.conjugate_gradients() if system.decoupled else system.preconditioned_rhs())
+    if system.decoupled:
+        x, damped = system.conjugate_gradients(with_decrease=True)
+    else:  # P = A: the damped model's decrease at its minimiser is b^T x / 2
+        x = system.preconditioned_rhs()
+        damped = 0.5 * float(system.b @ x)
+    dV, dy = system.unpack(x)
+    return dV, dy, system.model_decrease(damped, dV, dy)
 
 
 @dataclass
@@ -898,6 +907,18 @@ class _StepSystem:
             v.append(out)
         return self.pack(v, w)
 
+    def model_decrease(self, damped: float, dV: list, dy: np.ndarray) -> float:
+        """The undamped model's decrease -(g^T d + d^T H d / 2) for the step (dV, dy) (:meth:`unpack`'s)
+        given the damped system's b^T x - x^T A x / 2 at it, ``damped``: that plus the damping's
+        d^T D d / 2, plus the uncoupled shared parameters' own (their diagonal, exactly)."""
+        total = damped + 0.5 * float(np.dot(self.damping_y, np.square(dy[self.active])))
+        for lam, d in zip(self.diagonal_v, dV):
+            total += 0.5 * float(np.vdot(lam, d * d))
+        o = self.others
+        if len(o):
+            total -= float(self.lin.g_y[o] @ dy[o] + 0.5 * np.diag(self.lin.H_yy)[o] @ np.square(dy[o]))
+        return total
+
     def preconditioned_rhs(self) -> np.ndarray:
         """P^{-1} b, from the right-hand side carried through the factorisation."""
         return self._solve_reduced([[c.Yb for c in chains] for chains in self.factors], self.b_y)
@@ -985,9 +1006,11 @@ class _StepSystem:
                  for free, h, lam, xv, t in zip(self.free_v, Hx_v, self.diagonal_v, xs, self.transforms)]
         return self.pack(out_v, Hx_y[self.active] + self.damping_y * x_y)
 
-    def conjugate_gradients(self, eta: float = 1e-1, max_iterations: int = 50, single: bool = True) -> np.ndarray:
+    def conjugate_gradients(self, eta: float = 1e-1, max_iterations: int = 50, single: bool = True,
+                            with_decrease: bool = False):
         """x' from conjugate gradients preconditioned by P, from x' = 0, stopped when
-        i (Q_i - Q_{i-1}) / Q_i < eta for the model decrease Q = b^T x - x^T A x / 2.
+        i (Q_i - Q_{i-1}) / Q_i < eta for the model decrease Q = b^T x - x^T A x / 2
+        (``with_decrease``: (x', Q at x')).
 
         Without cross-frame terms beyond the smoothness they run split-preconditioned, on
         L_P^{-1} (W^T A W) L_P^{-T} = I + L_P^{-1} (W^T A W - P) L_P^{-T}: each iteration two
@@ -997,45 +1020,65 @@ class _StepSystem:
         ``single``: the half-solves read float32 copies of the chains' factors and Y1. They are
         bound by memory traffic, which this halves. The system solved is then W^T A W + (L~ L~^T - P),
         L~ the rounded factor: a perturbation of the order of float32's rounding in P, far below the
-        truncation eta allows (each step is accepted by the exact cost, its decrease predicted by the
-        exact Hessian)."""
+        truncation eta allows (each step is accepted by the exact cost). And x' = L~_P^{-T} u is
+        gathered from the iterations' own half-solves of their search directions (no further one)."""
         if self.lin.dense_off_bands:
-            return _conjugate_gradients(self.multiply, self.b, self.apply_preconditioner, eta, max_iterations)
+            x, Q = _conjugate_gradients(self.multiply, self.b, self.apply_preconditioner, eta, max_iterations)
+            return (x, Q) if with_decrease else x
         if single:  # L~_P^{-1} b, by the same rounded factor as the iterations
             b = self.half_forward(self.b, single=True)
         else:
             b = np.concatenate([c.Yb.ravel() for chains in self.factors for c in chains]
                                + [self._schur_triangular(self.b_y, False)])  # L_P^{-1} b
-        u = _conjugate_gradients(
-            lambda p: p + self.half_forward(self.couple(self.half_backward(p, single)), single), b, None,
-            eta, max_iterations)
-        return self.half_backward(u, single)
+
+        def multiply(p):  # (I + L_P^{-1} Delta L_P^{-T}) p, and L_P^{-T} p
+            back = self.half_backward(p, single)
+            return p + self.half_forward(self.couple(back), single), back
+
+        if single:  # x' = L_P^{-T} u gathered from the directions' half-solves (float32's rounding either way)
+            x, Q = _conjugate_gradients(multiply, b, None, eta, max_iterations, mapped=True)
+        else:
+            u, Q = _conjugate_gradients(lambda p: multiply(p)[0], b, None, eta, max_iterations)
+            x = self.half_backward(u)
+        return (x, Q) if with_decrease else x
 
 
-def _conjugate_gradients(multiply, b: np.ndarray, precondition, eta: float, max_iterations: int) -> np.ndarray:
+def _conjugate_gradients(multiply, b: np.ndarray, precondition, eta: float, max_iterations: int,
+                         mapped: bool = False) -> tuple:
     """(Preconditioned) conjugate gradients for A x = b from x = 0 (``multiply``: x -> A x;
     ``precondition``: r -> M^{-1} r, or None), stopped by the Nash-Sofer test on the quadratic
-    model Q = b^T x - x^T A x / 2 (Ceres' truncated Newton rule): i (Q_i - Q_{i-1}) / Q_i < eta."""
+    model Q = b^T x - x^T A x / 2 (Ceres' truncated Newton rule): i (Q_i - Q_{i-1}) / Q_i < eta.
+
+    Returns (x, Q at x); with ``mapped``, ``multiply`` gives (A p, T p) for a linear map T and
+    T x is returned instead of x (gathered from the directions' images: no further T x)."""
     x, r = np.zeros_like(b), b.copy()
+    image = None
     z = r if precondition is None else precondition(r)
-    p, rz, Q_previous = z.copy(), float(r @ z), 0.0
+    p, rz, Q = z.copy(), float(r @ z), 0.0
     for i in range(1, max_iterations + 1):
         Ap = multiply(p)
+        if mapped:
+            Ap, Tp = Ap
         curvature = float(p @ Ap)
         if curvature <= 0 or rz <= 0:
             break
         alpha = rz / curvature
         x += alpha * p
+        if mapped:
+            image = alpha * Tp if image is None else image + alpha * Tp
         r -= alpha * Ap
-        Q = 0.5 * float(b @ x + r @ x)
-        if Q <= 0 or i * (Q - Q_previous) / Q < eta:
+        Q_new = 0.5 * float(b @ x + r @ x)
+        stop = Q_new <= 0 or i * (Q_new - Q) / Q_new < eta
+        Q = Q_new
+        if stop:
             break
-        Q_previous = Q
         z = r if precondition is None else precondition(r)
         rz_new = float(r @ z)
         p = z + (rz_new / rz) * p
         rz = rz_new
-    return x
+    if mapped and image is None:  # (no step taken: x = 0)
+        image = np.zeros_like(multiply(np.zeros_like(b))[1])
+    return (image if mapped else x), Q
 
 
 def _columns(a: np.ndarray, index: np.ndarray, axis: int = 1) -> np.ndarray:

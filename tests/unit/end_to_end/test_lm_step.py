@@ -60,10 +60,12 @@ def test_one_arm_step_is_the_exact_solution(right_model, damping):
     free_v = [np.ones_like(lin.g_vars[0], bool)]
     free_y = np.ones(lin.g_y.size, bool)
     assert len(problem.coordinate_blocks) == 1
-    dV, dy = lm_solver._solve_step(lin, free_v, free_y, damping, lm_solver._step_blocks(problem))
+    dV, dy, decrease = lm_solver._solve_step(lin, free_v, free_y, damping, lm_solver._step_blocks(problem))
     dV_ref, dy_ref, _, _ = dense_step(lin, free_v, free_y, damping)
     np.testing.assert_allclose(dV[0], dV_ref, atol=1e-8 * np.abs(dV_ref).max())
     np.testing.assert_allclose(dy, dy_ref, atol=1e-8 * np.abs(dy_ref).max())
+    # the undamped model's decrease from the solve's own quantities is the one the Hessian gives
+    assert decrease == pytest.approx(lm_solver._predicted_decrease(lin, dV, dy), rel=1e-8)
 
 
 @pytest.mark.parametrize("damping", [1e-6, 1e-3, 1e-1])
@@ -83,9 +85,10 @@ def test_two_arm_step_converges_to_the_exact_solution(two_arms, damping):
 
     system = lm_solver._StepSystem(lin, free_v, free_y, damping, blocks)
     first = system.preconditioned_rhs()
-    x_cg = system.conjugate_gradients(eta=1e-12, max_iterations=400, single=False)
+    # (eta = 0: on until the model decrease stops growing, at rounding)
+    x_cg = system.conjugate_gradients(eta=0.0, max_iterations=400, single=False)
     # in float32 the half-solves' factor is rounded: the system solved is perturbed by it
-    x_single = system.conjugate_gradients(eta=1e-12, max_iterations=400)
+    x_single = system.conjugate_gradients(eta=0.0, max_iterations=400)
     for x_prime, tolerance in ((x_cg, 1e-6), (x_single, 1e-3), (first, None)):
         dV, dy = system.unpack(x_prime)
         x = np.r_[dV[0].ravel(), dy]
@@ -97,9 +100,16 @@ def test_two_arm_step_converges_to_the_exact_solution(two_arms, damping):
             assert np.linalg.norm(x - x_ref) < tolerance * np.linalg.norm(x_ref)
 
     # the default rule (eta = 0.1) stops within a few percent of the exact step's model decrease
-    dV, dy = lm_solver._solve_step(lin, free_v, free_y, damping, blocks)
+    dV, dy, decrease = lm_solver._solve_step(lin, free_v, free_y, damping, blocks)
     x = np.r_[dV[0].ravel(), dy]
     assert b @ x - 0.5 * x @ A @ x > 0.9 * (b @ x_ref - 0.5 * x_ref @ A @ x_ref)
+    # its undamped model decrease, from the iterations' own Q (float32 half-solves: their rounding)
+    assert decrease == pytest.approx(lm_solver._predicted_decrease(lin, dV, dy), rel=1e-3)
+    for single, tolerance in ((False, 1e-8), (True, 1e-3)):
+        x_prime, damped = system.conjugate_gradients(single=single, with_decrease=True)
+        dV, dy = system.unpack(x_prime)
+        assert system.model_decrease(damped, dV, dy) == pytest.approx(
+            lm_solver._predicted_decrease(lin, dV, dy), rel=tolerance)
 
 
 def test_two_arm_fit_reaches_the_exact_steps_optimum(both_model):
@@ -133,10 +143,11 @@ def test_a_reused_workspace_gives_the_steps_of_fresh_memory(right_model, two_arm
     for damping in (1e-3, 1e-1, 1e-6):
         free_v = [rng.random(lin.g_vars[0].shape) > 0.1]
         free_y = rng.random(lin.g_y.size) > 0.1
-        dV, dy = lm_solver._solve_step(lin, free_v, free_y, damping, blocks, workspace)
-        dV_fresh, dy_fresh = lm_solver._solve_step(lin, free_v, free_y, damping, blocks)
+        dV, dy, decrease = lm_solver._solve_step(lin, free_v, free_y, damping, blocks, workspace)
+        dV_fresh, dy_fresh, decrease_fresh = lm_solver._solve_step(lin, free_v, free_y, damping, blocks)
         np.testing.assert_array_equal(dV[0], dV_fresh[0])
         np.testing.assert_array_equal(dy, dy_fresh)
+        assert decrease == decrease_fresh
     assert {key[-1] for key in workspace} == {"B", "D", "E"} | ({"L", "C", "Y1"} if arms == "two" else set())
 
 
@@ -222,5 +233,6 @@ def test_split_preconditioned_iterates_are_the_preconditioned_ones(two_arms):
     system = lm_solver._StepSystem(lin, free_v, np.ones(lin.g_y.size, bool), 1e-3, lm_solver._step_blocks(problem))
     for iterations in (1, 3):
         split = system.conjugate_gradients(eta=0.0, max_iterations=iterations, single=False)
-        plain = lm_solver._conjugate_gradients(system.multiply, system.b, system.apply_preconditioner, 0.0, iterations)
+        plain, _ = lm_solver._conjugate_gradients(system.multiply, system.b, system.apply_preconditioner, 0.0,
+                                                  iterations)
         np.testing.assert_allclose(split, plain, rtol=1e-7, atol=1e-9 * np.abs(plain).max())
