@@ -152,7 +152,9 @@ def test_hands_alone_are_mediapipe_hands_documented_landmarks_on_the_persons_sid
     np.testing.assert_array_equal(right[labelled_right][..., :2], reference["keypoints2d"][labelled_right])
     np.testing.assert_array_equal(left[reference["handedness_label"] == "Right"][..., :2],
                                   reference["keypoints2d"][reference["handedness_label"] == "Right"])
-    np.testing.assert_array_equal(right[labelled_right][:, 0, 2], reference["handedness_score"][labelled_right])
+    # (the scores as MediaPipe's float32 inference gives them: its last bit differs from CPU to CPU)
+    np.testing.assert_allclose(right[labelled_right][:, 0, 2], reference["handedness_score"][labelled_right],
+                               rtol=1e-6, atol=0)
     assert (np.isfinite(right[..., 0, 0]).mean(axis=1) > 0.9).all()
     assert np.isnan(keypoints.data[:, :, :33, :2]).all()  # Hands finds no body
 
