@@ -1,7 +1,9 @@
 """Benchmark of the two-arm model against one arm, on the same keypoints: end-to-end fit time of a
 450-frame recording (target: two arms in at most 2.2 x one arm's time), the LM solve from the same
 two-stage start and the whole ``fit_end_to_end`` (median of alternating repeats), memory against frames
-(150, 300, 450: linear), and accuracy per side against ground truth, both methods.
+(150, 300, 450: linear), accuracy per side against ground truth, both methods, and one iteration's
+phases (linearisation, step, cost) each timed alone at the fit's final point (the fastest of
+alternating repeats: the arithmetic's ratio, with the machine's interference between phases left out).
 
 The two-arm recording is one synthetic recording of the two-arm model; the one-arm fits take its
 right side's keypoints (with the shared thorax keypoints), renamed to the right-arm model's markers,
@@ -26,7 +28,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand import synthetic as syn
-from drakehand.end_to_end import fit_end_to_end
+from drakehand.end_to_end import fit_end_to_end, lm_solver
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.keypoints import Keypoints2D
@@ -74,6 +76,35 @@ def timed_fit(model, rig, start: dict):
     problem = EndToEndProblem(model, rig, start["recordings"], EndToEndConfig())
     with threadpool_limits(limits=1):
         return solve_lm(problem, start["q0"], start["init"].scales, start["init"].offsets)
+
+
+def iteration_phases(runs: dict, rig, starts: dict, outcomes: dict, repeats: int = 7) -> dict:
+    """Per model, the fastest of ``repeats`` alternating timings (s) of one LM iteration's phases at
+    its fit's final point: the linearisation (into the earlier one's arrays, as the fit does), a step
+    (with a kept workspace) and a cost evaluation."""
+    cases = {}
+    for label, (model, _, _) in runs.items():
+        problem = EndToEndProblem(model, rig, starts[label]["recordings"], EndToEndConfig())
+        out = outcomes[label]
+        V, y, G = [np.asarray(q) for q in out.q], np.r_[out.scales, out.offsets.ravel()], model.n_scale_groups
+        lin = lm_solver._linearize(problem, V, y, G)
+        free_v = [np.ones(g.shape, bool) for g in lin.g_vars]
+        cases[label] = dict(problem=problem, V=V, y=y, G=G, lin=lin, free_v=free_v, workspace={},
+                            blocks=lm_solver._step_blocks(problem), free_y=np.ones(lin.g_y.size, bool))
+    best = {label: dict.fromkeys(("linearize", "step", "cost"), np.inf) for label in runs}
+    with threadpool_limits(limits=1):
+        for _ in range(repeats):
+            for label, c in cases.items():
+                t0 = time.perf_counter()
+                c["lin"] = lm_solver._linearize(c["problem"], c["V"], c["y"], c["G"], None, c["lin"])
+                t1 = time.perf_counter()
+                lm_solver._solve_step(c["lin"], c["free_v"], c["free_y"], 1e-4, c["blocks"], c["workspace"])
+                t2 = time.perf_counter()
+                lm_solver._objective(c["problem"], c["V"], c["y"], c["G"])
+                t3 = time.perf_counter()
+                for key, seconds in (("linearize", t1 - t0), ("step", t2 - t1), ("cost", t3 - t2)):
+                    best[label][key] = min(best[label][key], seconds)
+    return best
 
 
 def memory_of_fit(model, rig, keypoints: Keypoints2D, q0, scales, offsets, iterations: int = 3) -> float:
@@ -132,6 +163,7 @@ def main() -> int:
     fastest = min(seconds["two arms"]) / min(seconds["one arm (right)"])  # (the fits the machine disturbed least)
     whole_ratio = rows["two arms"]["whole_fit_seconds"] / rows["one arm (right)"]["whole_fit_seconds"]
 
+    phases = iteration_phases(runs, rig, starts, outcomes)
     memory = []
     q_full, scales, offsets = rows["two arms"].pop("_start")
     rows["one arm (right)"].pop("_start")
@@ -158,6 +190,11 @@ def main() -> int:
     for label, r in rows.items():
         print(f"  {label}: {', '.join(f'{t:.2f}' for t in r['seconds_all'])} s; " + ", ".join(
             f"{k} {v:.2f} s" for k, v in r["timings"].items()) + f" (last fit); {r['message']}")
+    one_it, two_it = (sum(phases[label].values()) for label in ("one arm (right)", "two arms"))
+    print("one iteration's phases alone at the fit's end (fastest of 7 alternating): " + ", ".join(
+        f"{k} {phases['two arms'][k] * 1e3:.0f} / {phases['one arm (right)'][k] * 1e3:.0f} ms = "
+        f"{phases['two arms'][k] / phases['one arm (right)'][k]:.2f} x" for k in phases["two arms"])
+          + f"; the iteration {two_it / one_it:.2f} x")
     print("memory of the two-arm fit (tracemalloc peak): " + ", ".join(
         f"{m['frames']} frames {m['peak_mb']:.0f} MB" for m in memory))
     per_frame = [m["peak_mb"] / m["frames"] for m in memory]
@@ -167,6 +204,8 @@ def main() -> int:
                                                ratio_per_iteration=ratio_per_iteration, ratios=ratios,
                                                ratio_of_fastest=fastest,
                                                whole_fit_ratio=whole_ratio,
+                                               iteration_phases_alone=phases,
+                                               iteration_ratio_alone=two_it / one_it,
                                                memory=memory),
                                           indent=2, default=float))
     print(f"wrote {args.json}")
