@@ -352,26 +352,23 @@ def _predicted_decrease(Hxx, Hxy, Hyy, gx, gy, dx, dy) -> float:
 
 def _schur_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping):
     """LM step for [Hxx Hxy; Hyx Hyy] with block-diagonal Hxx, eliminating the x blocks."""
-    n, m = Hxx.shape[-1], Hyy.shape[0]
-    diag_x = np.maximum(np.diagonal(Hxx, axis1=1, axis2=2), 1e-12)
-    Axx = Hxx + damping * diag_x[:, :, None] * np.eye(n)
-    fixed_x = ~free_x
-    Axx = np.where(fixed_x[:, :, None] | fixed_x[:, None, :], 0.0, Axx) + fixed_x[:, :, None] * np.eye(n)
-    Bxy = np.where(fixed_x[:, :, None] | ~free_y[None, None, :], 0.0, Hxy)
-    rx = np.where(free_x, -gx, 0.0)
+    m = Hyy.shape[0]
     Ayy = Hyy + damping * np.maximum(np.diag(Hyy), 1e-12) * np.eye(m)
     fixed_y = ~free_y
     Ayy = np.where(fixed_y[:, None] | fixed_y[None, :], 0.0, Ayy) + np.diag(fixed_y.astype(float))
     ry = np.where(free_y, -gy, 0.0)
     # Eliminate x: S dy = ry - sum_f Byx_f Axx_f^-1 rx_f,  S = Ayy - sum_f Byx_f Axx_f^-1 Bxy_f,
-    # by a Cholesky factor per frame (compiled): S = Ayy - sum W_f^T W_f with W_f = L_f^-1 Bxy_f
-    L, W, z = (np.array(a, dtype=float, order="C") for a in (Axx, Bxy, rx))
+    # by a Cholesky factor per frame (compiled, in the arrays' place): S = Ayy - sum W_f^T W_f with
+    # W_f = L_f^-1 Bxy_f
+    L, W, z = _damped_frame_blocks(Hxx, Hxy, gx, free_x, free_y, damping)
     S, rhs = np.array(Ayy, dtype=float, order="C"), np.array(ry, dtype=float)
     if _schur_kernel.eliminate(L, W, z, S, rhs) < 0:
         dy = np.linalg.solve(S, rhs)
         _schur_kernel.back_substitute(L, W, z, dy)
         return z, np.where(free_y, dy, 0.0)
-    # (a frame's damped block not numerically positive definite: the same elimination by LU)
+    # (a frame's damped block not numerically positive definite: the same elimination by LU, on
+    # the blocks made again, the factorisation having overwritten the first ones)
+    Axx, Bxy, rx = _damped_frame_blocks(Hxx, Hxy, gx, free_x, free_y, damping)
     inv_B = np.linalg.solve(Axx, Bxy)  # (F, n, m)
     inv_r = np.linalg.solve(Axx, rx[..., None])[..., 0]  # (F, n)
     B_flat = Bxy.reshape(-1, m)  # the frames' sums as single matrix products (BLAS)
@@ -380,3 +377,20 @@ def _schur_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping):
     dy = np.linalg.solve(S, rhs)
     dx = inv_r - inv_B @ dy
     return dx, np.where(free_y, dy, 0.0)
+
+
+def _damped_frame_blocks(Hxx, Hxy, gx, free_x, free_y, damping):
+    """New C-ordered arrays of the step's frame blocks on the free variables: Axx (F, n, n) the
+    damped Hxx with the held variables' rows and columns the identity's, Bxy (F, n, m) Hxy with
+    the held rows and columns zero, rx (F, n) = -gx on the free variables (zero elsewhere)."""
+    n = Hxx.shape[-1]
+    diagonal = np.arange(n)
+    Axx = np.array(Hxx, dtype=float, order="C")
+    Axx[:, diagonal, diagonal] += damping * np.maximum(Axx[:, diagonal, diagonal], 1e-12)
+    kept = free_x.astype(float)
+    Axx *= kept[:, :, None]
+    Axx *= kept[:, None, :]
+    Axx[:, diagonal, diagonal] += 1.0 - kept
+    Bxy = np.multiply(Hxy, kept[:, :, None], dtype=float)
+    Bxy *= free_y
+    return Axx, Bxy, np.where(free_x, -gx, 0.0)
