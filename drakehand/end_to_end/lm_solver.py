@@ -725,14 +725,8 @@ class _Chain:
     npad: int
     H_vy: np.ndarray | None = None  # without Y1: the recording's H_vy (n, n_q, m) and the chain's free
     free: np.ndarray | None = None  # variables (n, len(cols)), to forward-substitute H_vy w instead
-    single: tuple | None = None  # float32 copies of (L, C) as the kernel reads them, and of Y1
-
-    def single_precision(self) -> tuple:
-        """(L, C, Y1) in float32 (made once): the conjugate gradients' half-solves read these."""
-        if self.single is None:
-            self.single = (_column_major_blocks(self.L).astype(np.float32),
-                           _column_major_blocks(self.C).astype(np.float32), self.Y1.astype(np.float32))
-        return self.single
+    single: tuple | None = None  # float32 copies of (L, C) as the kernel reads them, and of Y1 (the
+    # decoupled chains': the conjugate gradients' half-solves read these)
 
 
 class _StepSystem:
@@ -890,7 +884,7 @@ class _StepSystem:
             out = np.zeros(g.shape)
             for c, Yr in zip(chains, fw):
                 if single:
-                    L, C, Y1 = c.single_precision()
+                    L, C, Y1 = c.single
                     Z = Yr.astype(np.float32) - (Y1 @ w[c.ys].astype(np.float32)).reshape(Yr.shape)
                     _block_cholesky.backward(L, C, Z)
                     out[:, c.cols] = Z.reshape(c.npad, len(c.cols))[:c.n]
@@ -935,7 +929,7 @@ class _StepSystem:
                 padded = np.zeros((c.npad, len(c.cols)), np.float32 if single else float)
                 padded[:c.n] = rv[:, c.cols]
                 if single:
-                    L, C, Y1 = c.single_precision()
+                    L, C, Y1 = c.single
                     Yr = padded.reshape(len(c.L), -1, 1)
                     _block_cholesky.forward(L, C, Yr)
                 else:

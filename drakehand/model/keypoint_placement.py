@@ -59,14 +59,17 @@ def offset_covariances(table: ModelTable, spread_m: float, tip_across_spread_m: 
     """(n_markers, 3, 3) covariance of each marker's offset in its body frame, m^2: ``spread_m``^2
     times the identity, except across a fingertip's axis (``chain_end_markers``), where the spread is
     ``tip_across_spread_m``."""
-    if not (spread_m >= 0 and tip_across_spread_m >= 0):
-        raise ValueError(f"spread_m, tip_across_spread_m: expected >= 0, got {spread_m}, {tip_across_spread_m}")
+    _check_spreads(spread_m, tip_across_spread_m)
     return tip_axis_blocks(table, spread_m**2, tip_across_spread_m**2)
 
 
 def offset_square_roots(table: ModelTable, spread_m: float, tip_across_spread_m: float) -> np.ndarray:
     """(n_markers, 3, 3) symmetric square roots S of ``offset_covariances`` (S S = covariance): an
     offset S z with z standard normal (3,) has that covariance."""
+    _check_spreads(spread_m, tip_across_spread_m)
+    return tip_axis_blocks(table, spread_m, tip_across_spread_m)
+
+
+def _check_spreads(spread_m: float, tip_across_spread_m: float) -> None:
     if not (spread_m >= 0 and tip_across_spread_m >= 0):
         raise ValueError(f"spread_m, tip_across_spread_m: expected >= 0, got {spread_m}, {tip_across_spread_m}")
-    return tip_axis_blocks(table, spread_m, tip_across_spread_m)

@@ -271,5 +271,5 @@ def _text(parent: ET.Element, tag: str, value) -> ET.Element:
     if isinstance(value, str):
         element.text = value
     else:
-        element.text = format_numbers(np.atleast_1d(np.asarray(value, float)), significant=12)
+        element.text = format_numbers(value, significant=12)
     return element
