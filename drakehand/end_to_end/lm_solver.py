@@ -33,6 +33,7 @@ from scipy.linalg.lapack import dtrtrs
 from drakehand.end_to_end import _block_cholesky, _hessian_kernel
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
+from drakehand.end_to_end.shared_blocks import SharedBlocks, layout_of, local_index, paired_runs
 from drakehand.workspace import scratch
 
 
@@ -43,7 +44,8 @@ class _Linearization:
 
     H_bands: list  # per recording: list of (n - d, n_q, n_q), n_q coordinates per variable
     g_vars: list  # per recording (n, n_q), reprojection + smoothness
-    H_vy: list  # per recording (n, n_q, m)
+    H_vy: list  # per recording H(v, y): SharedBlocks of n variables (a block per coordinate block for
+    # per-frame variables without extra terms, else one block of (n, n_q, m))
     H_yy: np.ndarray  # (m, m)
     g_y: np.ndarray  # (m,)
     coupled_y: np.ndarray  # (m,) True for the shared parameters the keypoints see (scales, the
@@ -317,6 +319,16 @@ def _step_blocks(problem: EndToEndProblem) -> list:
             for cols, seen, keys in problem.coordinate_blocks]
 
 
+def shared_layout(problem: EndToEndProblem, r: int, terms=None) -> list:
+    """The blocks [(coordinates, shared parameters)] recording r's H_vy is stored in
+    (:class:`SharedBlocks`): the step's coordinate blocks with the shared parameters their keypoints
+    see; one block of everything for B-spline variables or with extra terms (which may couple any)."""
+    model = problem.model
+    m = model.n_scale_groups + 3 * model.n_markers
+    whole = terms is not None or not problem.bases[r].is_per_frame
+    return layout_of(None if whole else _step_blocks(problem), model.n_coordinates, m)
+
+
 def objective_gradient(problem: EndToEndProblem, V: list, y: np.ndarray, terms: ExtraTerms | None = None):
     """The objective's gradient (the problem's plus ``terms``'): per recording (n, n_coordinates)
     on the trajectory variables V, and (n_scale_groups + 3 n_markers,) on the shared y; then the
@@ -347,12 +359,12 @@ def _second_difference_gram(n: int) -> np.ndarray:
     return out
 
 
-def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray, G: int, out=None,
+def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray, G: int, layout: list, out=None,
                  workspace: dict | None = None):
     """Per-frame Gauss-Newton pieces of the reprojection term: H_f (F, n_q, n_q), g_f (F, n_q),
-    H_qy (F, n_q, m), and the recording's contributions to H_yy (m, m) and g_y (m,); ``out``:
-    (H_f, H_qy) of an earlier linearisation to write them into (their storage reused);
-    ``workspace``: where the temporaries are made (``drakehand.workspace``)."""
+    H_qy (:class:`SharedBlocks` of F frames in ``layout``), and the recording's contributions to
+    H_yy (m, m) and g_y (m,); ``out``: (H_f, H_qy) of an earlier linearisation to write them into
+    (their storage reused); ``workspace``: where the temporaries are made (``drakehand.workspace``)."""
     M, n_q = problem.model.n_markers, problem.model.n_coordinates
     m = G + 3 * M
     scales, offsets = y[:G], y[G:].reshape(M, 3)
@@ -360,9 +372,9 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     F = q.shape[0]
     # per keypoint, summed over cameras: w rho' J^T J (F, K, 3, 3) and w rho' J^T e (F, K, 3)
     _, AtA, b, kin = problem.normal_terms(r, q, scales, offsets, workspace)
-    dq, ds, R = kin.d_coordinates, kin.d_scales, kin.d_offsets
+    dq, ds, R = kin.d_coordinates, np.ascontiguousarray(kin.d_scales), np.ascontiguousarray(kin.d_offsets)
     if out is None:
-        H_f, Hqy = np.zeros((F, n_q, n_q)), np.zeros((F, n_q, m))
+        H_f, Hqy = np.zeros((F, n_q, n_q)), SharedBlocks.zeros(F, layout, m)
     else:  # (memory of the process's own already: no fresh pages to fault in and clear)
         H_f, Hqy = out
         H_f.fill(0.0)
@@ -371,33 +383,29 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     for group, ((keys, cols), dq_g) in enumerate(zip(problem.column_groups, dq)):  # each side's
         # keypoints on the columns that move them, dq_g (F, Kg, 3, ng) (None: all keypoints / all columns)
         keys = np.arange(AtA.shape[1]) if keys is None else keys
-        Kg, ng = dq_g.shape[1], dq_g.shape[3]
-        T = np.matmul(_columns(AtA, keys), dq_g, out=scratch(workspace, ("T", group), dq_g.shape))  # (the
-        # group's keypoints: views when consecutive)
-        flat_dq, flat_T = dq_g.reshape(F, 3 * Kg, ng), T.reshape(F, 3 * Kg, ng)
-        dq_t = flat_dq.transpose(0, 2, 1)
-        runs = [(slice(None), slice(None))] if cols is None else _runs(cols)  # (slices, not a fancy index)
-        H_g = np.matmul(dq_t, flat_T, out=scratch(workspace, ("H_g", group), (F, ng, ng)))
-        g_g = (dq_t @ _columns(b, keys).reshape(F, 3 * Kg, 1))[..., 0]
-        H_gs = np.matmul(flat_T.transpose(0, 2, 1), _columns(ds, keys).reshape(F, 3 * Kg, G),
-                         out=scratch(workspace, ("H_gs", group), (F, ng, G)))
-        for to_i, from_i in runs:
-            g_f[:, to_i] += g_g[:, from_i]
-            Hqy[:, to_i, :G] += H_gs[:, from_i]
-            for to_j, from_j in runs:
-                H_f[:, to_i, to_j] += H_g[:, from_i, from_j]
-        # dq^T AtA R per keypoint into its offset columns (the groups' keypoints are distinct)
-        _add_offset_columns(T, _columns(R, keys), np.arange(n_q) if cols is None else cols, G + 3 * marker[keys], Hqy)
+        cols = np.arange(n_q) if cols is None else cols
+        dq_g = np.ascontiguousarray(dq_g)
+        H_gs = scratch(workspace, ("H_gs", group), (F, dq_g.shape[3], G))
+        _add_group_normal_terms(AtA, b, keys, dq_g, ds, cols, H_f, g_f, H_gs)
+        for block_cols, shared, rows in zip(Hqy.columns, Hqy.shared, Hqy.rows):
+            # the group's columns in this block: its scales (the first G shared parameters of every
+            # block) and each keypoint's offset block dq^T AtA R (keypoints whose offsets the block
+            # does not hold do not move its columns)
+            at = local_index(block_cols, cols)
+            inside = np.flatnonzero(at >= 0)
+            if len(inside) == 0:
+                continue
+            for to_i, from_i in paired_runs(at[inside], inside):
+                rows[:, to_i, :G] += H_gs[:, from_i]
+            _add_offset_blocks(AtA, keys, dq_g, R, at, local_index(shared, G + 3 * marker[keys]), rows)
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
     K = AtA.shape[1]
-    Ts = np.matmul(AtA, ds, out=scratch(workspace, "Ts", ds.shape))  # (F, K, 3, G)
-    H_yy[:G, :G] = ds.reshape(-1, G).T @ Ts.reshape(-1, G)
-    SR = np.matmul(Ts.transpose(0, 1, 3, 2), R, out=scratch(workspace, "SR", (F, K, G, 3))).sum(axis=0)  # (K, G, 3)
-    AR = np.matmul(AtA, R, out=scratch(workspace, "AR", R.shape))
-    RAR = np.matmul(R.transpose(0, 1, 3, 2), AR, out=scratch(workspace, "RAR", R.shape)).sum(axis=0)  # (K, 3, 3)
-    g_y[:G] = np.einsum("fkis,fki->s", ds, b, optimize=True)
-    gd_y = (R.transpose(0, 1, 3, 2) @ b[..., None])[..., 0].sum(axis=0)  # (K, 3)
+    H_ss, SR, RAR = np.zeros((G, G)), np.zeros((K, G, 3)), np.zeros((K, 3, 3))  # (K, G, 3): S^T A R per keypoint
+    gs_y, gd_y = np.zeros(G), np.zeros((K, 3))
+    _hessian_kernel.shared_normal_terms(AtA, b, ds, R, H_ss, SR, RAR, gs_y, gd_y)
+    H_yy[:G, :G] = H_ss
+    g_y[:G] = gs_y
     for k, mk in enumerate(marker):
         cols = slice(G + 3 * mk, G + 3 * mk + 3)
         H_yy[:G, cols] += SR[k]
@@ -407,23 +415,57 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     return H_f, g_f, Hqy, H_yy, g_y
 
 
-def _add_offset_columns(T: np.ndarray, R_WB: np.ndarray, rows: np.ndarray, columns: np.ndarray, H: np.ndarray) -> None:
-    """H[f, rows[i], columns[k] + b] += (T[f, k]^T R_WB[f, k])[i, b], in place: a keypoint's block
-    of the coordinate-offset Hessian dq^T (w rho' J^T J) R_WB from T = (w rho' J^T J) dq.
+def _add_group_normal_terms(AtA: np.ndarray, b: np.ndarray, keys: np.ndarray, J: np.ndarray, S: np.ndarray,
+                            cols: np.ndarray, H: np.ndarray, g: np.ndarray, HS: np.ndarray) -> None:
+    """One column group's Gauss-Newton blocks per frame (compiled, no (F, Kg, 3, n) temporary):
+    H[f][cols, cols] += J^T AtA J and g[f][cols] += J^T b summed over the group's keypoints, and
+    HS[f] = (AtA J)^T S (n, G) (its coordinates with the scales).
 
     Args:
-        T: (F, K, 3, n).   R_WB: (F, K, 3, 3) d p / d offset.   rows: (n,) rows of H.
-        columns: (K,) each keypoint's first offset column.   H: (F, n_rows, n_columns), C-ordered.
+        AtA: (F, K, 3, 3).   b: (F, K, 3) w rho' J^T e.   keys: (Kg,) the group's keypoints.
+        J: (F, Kg, 3, n) their d p / d coordinates.   S: (F, K, 3, G) d p / d scales.
+        cols: (n,) the group's coordinates.   H: (F, n_q, n_q).   g: (F, n_q).   HS: (F, n, G).
     """
-    F, K, _, n = T.shape
+    F, Kg, _, n = J.shape
+    K, G, n_q = AtA.shape[1], S.shape[3], H.shape[1]
+    keys, cols = np.asarray(keys, np.intp), np.asarray(cols, np.intp)
+    if (AtA.shape != (F, K, 3, 3) or b.shape != (F, K, 3) or S.shape != (F, K, 3, G) or keys.shape != (Kg,)
+            or cols.shape != (n,) or H.shape != (F, n_q, n_q) or g.shape != (F, n_q) or HS.shape != (F, n, G)
+            or (Kg and not 0 <= keys.min() <= keys.max() < K) or (n and not 0 <= cols.min() <= cols.max() < n_q)):
+        raise ValueError(f"group_normal_terms: AtA {AtA.shape}, b {b.shape}, keys {keys.shape}, J {J.shape}, "
+                         f"S {S.shape}, cols {cols.shape}, H {H.shape}, g {g.shape} and HS {HS.shape} do not match")
+    _hessian_kernel.group_normal_terms(np.ascontiguousarray(AtA, float), np.ascontiguousarray(b, float),
+                                       np.ascontiguousarray(keys), np.ascontiguousarray(J, float),
+                                       np.ascontiguousarray(S, float), np.ascontiguousarray(cols), H, g, HS)
+
+
+def _add_offset_blocks(AtA: np.ndarray, keys: np.ndarray, J: np.ndarray, R_WB: np.ndarray, rows: np.ndarray,
+                       columns: np.ndarray, H: np.ndarray) -> None:
+    """H[f, rows[i], columns[k] + b] += (J[f, k]^T AtA[f, keys[k]] R_WB[f, keys[k]])[i, b], in place: a
+    keypoint's block of the coordinate-offset Hessian dq^T (w rho' J^T J) R_WB (compiled; only the
+    columns of J that H holds are visited).
+
+    Args:
+        AtA: (F, K, 3, 3) w rho' J^T J per keypoint.   keys: (Kg,) the group's keypoints.
+        J: (F, Kg, 3, n) their d p / d coordinates.   R_WB: (F, K, 3, 3) d p / d offset.
+        rows: (n,) rows of H (-1: a column of J that H does not hold).   columns: (Kg,) each
+        keypoint's first offset column (-1: not held).   H: (F, n_rows, n_columns), C-ordered.
+    """
+    F, Kg, _, n = J.shape
+    K = AtA.shape[1]
+    keys = np.asarray(keys, np.intp)
     rows, columns = np.asarray(rows, np.intp), np.asarray(columns, np.intp)
-    if (R_WB.shape != (F, K, 3, 3) or rows.shape != (n,) or columns.shape != (K,) or H.shape[0] != F
-            or not H.flags.c_contiguous or (n and not 0 <= rows.min() <= rows.max() < H.shape[1])
-            or (K and not 0 <= columns.min() <= columns.max() + 2 < H.shape[2])):
-        raise ValueError(f"add_offset_columns: T {T.shape}, R_WB {R_WB.shape}, rows {rows.shape}, columns "
-                         f"{columns.shape} and H {H.shape} do not match")
-    _hessian_kernel.add_offset_columns(np.ascontiguousarray(T, float), np.ascontiguousarray(R_WB, float),
-                                       np.ascontiguousarray(rows), np.ascontiguousarray(columns), H)
+    if (AtA.shape != (F, K, 3, 3) or R_WB.shape != (F, K, 3, 3) or keys.shape != (Kg,) or rows.shape != (n,)
+            or columns.shape != (Kg,) or H.shape[0] != F or not H.flags.c_contiguous
+            or (Kg and not 0 <= keys.min() <= keys.max() < K)
+            or (n and not -1 <= rows.min() <= rows.max() < H.shape[1])
+            or (Kg and not -1 <= columns.min() <= columns.max() + 2 < H.shape[2])):
+        raise ValueError(f"add_offset_blocks: AtA {AtA.shape}, keys {keys.shape}, J {J.shape}, R_WB {R_WB.shape}, "
+                         f"rows {rows.shape}, columns {columns.shape} and H {H.shape} do not match")
+    sources = np.flatnonzero(rows >= 0)
+    _hessian_kernel.add_offset_blocks(np.ascontiguousarray(AtA, float), np.ascontiguousarray(keys),
+                                      np.ascontiguousarray(J, float), np.ascontiguousarray(R_WB, float), sources,
+                                      np.ascontiguousarray(rows[sources]), np.ascontiguousarray(columns), H)
 
 
 def _runs(index: np.ndarray) -> list:
@@ -448,6 +490,7 @@ def _linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: _Linearizat
     for r, v in enumerate(V):
         basis = problem.bases[r]
         n, bw = basis.n_variables, basis.bandwidth
+        layout = shared_layout(problem, r, terms)
         old = None
         if reuse is not None and basis.is_per_frame:
             old = reuse.H_bands[r]
@@ -456,7 +499,7 @@ def _linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: _Linearizat
                     h.fill(0.0)
                 else:
                     np.einsum("nii->ni", h)[...] = 0.0
-        H_f, g_f, Hqy, Hyy_r, gy_r = _frame_terms(problem, r, basis.evaluate(v), y, G,
+        H_f, g_f, Hqy, Hyy_r, gy_r = _frame_terms(problem, r, basis.evaluate(v), y, G, layout,
                                                   None if old is None else (old[0], reuse.H_vy[r]), workspace)
         H_yy += Hyy_r
         g_y += gy_r
@@ -467,10 +510,10 @@ def _linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: _Linearizat
             Hb[0], g, Hvy = H_f, g_f, Hqy
         else:
             g = np.zeros((n, n_q))
-            Hvy = np.zeros((n, n_q, m))
+            Hvy = SharedBlocks.zeros(n, layout, m)
             for j1 in range(idx.shape[1]):
                 np.add.at(g, idx[:, j1], wts[:, j1, None] * g_f)
-                np.add.at(Hvy, idx[:, j1], wts[:, j1, None, None] * Hqy)
+                np.add.at(Hvy.whole(), idx[:, j1], wts[:, j1, None, None] * Hqy.whole())
                 for j2 in range(j1, idx.shape[1]):  # consecutive support: block (a, a + j2 - j1)
                     np.add.at(Hb[j2 - j1], idx[:, j1], (wts[:, j1] * wts[:, j2])[:, None, None] * H_f)
         smooth.append(np.zeros((n, n_q)))
@@ -519,7 +562,8 @@ def _add_frame_terms(lin: _Linearization, term: FrameTermModels) -> None:
         np.add.at(lin.H_bands[r][0], (frames[:, None, None], cols[None, :, None], cols[None, None, :]),
                   H[:, q][:, :, q])
         if len(ys):
-            np.add.at(lin.H_vy[r], (frames[:, None, None], cols[None, :, None], ys[None, None, :]), H[:, q][:, :, s])
+            np.add.at(lin.H_vy[r].whole(), (frames[:, None, None], cols[None, :, None], ys[None, None, :]),
+                      H[:, q][:, :, s])
     if len(ys):
         np.add.at(lin.g_y, ys, g[:, s].sum(axis=0))
         np.add.at(lin.H_yy, (ys[:, None], ys[None, :]), H[:, s][:, :, s].sum(axis=0))
@@ -550,7 +594,7 @@ def _add_term(lin: _Linearization, term: TermModel) -> None:
             np.add.at(Hb[d], (f1[pick], c1[pick], c2[pick]), Hqq[pick])
             lin.dense_off_bands |= d > 0 and bool(pick.any())
         if len(ys):
-            np.add.at(Hvy, (frames[:, None], cols[:, None], ys[None, :]), H[np.ix_(q, np.flatnonzero(shared))])
+            np.add.at(Hvy.whole(), (frames[:, None], cols[:, None], ys[None, :]), H[np.ix_(q, np.flatnonzero(shared))])
     if len(ys):
         s = np.flatnonzero(shared)
         np.add.at(lin.g_y, ys, g[s])
@@ -723,7 +767,7 @@ class _Chain:
     ys: np.ndarray
     n: int
     npad: int
-    H_vy: np.ndarray | None = None  # without Y1: the recording's H_vy (n, n_q, m) and the chain's free
+    H_vy: SharedBlocks | None = None  # without Y1: the recording's H_vy and the chain's free
     free: np.ndarray | None = None  # variables (n, len(cols)), to forward-substitute H_vy w instead
     single: tuple | None = None  # float32 copies of (L, C) as the kernel reads them, and of Y1 (the
     # decoupled chains': the conjugate gradients' half-solves read these)
@@ -776,9 +820,7 @@ class _StepSystem:
                              (npad, len(cols), 1 + len(ys)))
                 B[n:] = 0.0
                 B[:n, :, 0] = b_v[-1][:, cols]
-                rows = _columns(Hvy, cols)
-                for to, source in _runs(active[ys]):  # (slice copies: far faster than a take into place)
-                    B[:n, :, 1 + source.start:1 + source.stop] = rows[:, :, to]
+                Hvy.copy_into(B[:n, :, 1:], cols, active[ys])  # (slice copies of its blocks)
                 B_blocks.append(B)
             chains = []
             for index, ((cols, _, _), ys) in enumerate(zip(blocks, seen_y)):
@@ -829,7 +871,7 @@ class _StepSystem:
                 del B, Y, Y1
             self.factors.append(chains)
             if keep_forward:
-                del rows, Hvy
+                del Hvy
                 lin.H_vy[r_index] = None
         self.S = cho_factor(S) if len(active) else None
         self.b = self.pack(b_v, -lin.g_y[active])
@@ -839,7 +881,7 @@ class _StepSystem:
         if c.Y1 is not None:
             return c.Y1
         B = np.zeros((c.npad, len(c.cols), len(c.ys)))
-        B[:c.n] = _take2(c.H_vy, c.cols, self.active[c.ys]) * c.free[:, :, None]
+        B[:c.n] = c.H_vy.take(c.cols, self.active[c.ys]) * c.free[:, :, None]
         return _block_forward(c.L, c.C, B.reshape(len(c.L), -1, len(c.ys)), True).reshape(B.shape[0] * B.shape[1], -1)
 
     @staticmethod
@@ -895,7 +937,7 @@ class _StepSystem:
                     w_full = np.zeros(self.m)
                     w_full[self.active[c.ys]] = w[c.ys]
                     Hw = np.zeros((c.npad, len(c.cols)))
-                    Hw[:c.n] = (c.H_vy @ w_full)[:, c.cols] * c.free
+                    Hw[:c.n] = c.H_vy.matvec(w_full)[:, c.cols] * c.free
                     Z = Yr - _block_forward(c.L, c.C, Hw.reshape(len(c.L), -1, 1), True)
                 out[:, c.cols] = _block_cholesky_backward(c.L, c.C, Z).reshape(c.npad, len(c.cols))[:c.n]
             v.append(out)
@@ -1119,7 +1161,7 @@ def _hessian_product(lin: _Linearization, steps, step_y):
     """H d (undamped) for trajectory steps (per recording (n, n_q)) and shared step_y (m,)."""
     out_v, out_y = [], lin.H_yy @ step_y
     for Hb, Hvy, d in zip(lin.H_bands, lin.H_vy, steps):
-        out = (Hb[0] @ d[..., None])[..., 0] + Hvy @ step_y
+        out = (Hb[0] @ d[..., None])[..., 0] + Hvy.matvec(step_y)
         for k in range(1, len(Hb)):
             if lin.dense_off_bands:
                 out[:-k] += (Hb[k] @ d[k:, :, None])[..., 0]
@@ -1129,7 +1171,7 @@ def _hessian_product(lin: _Linearization, steps, step_y):
                 out[:-k] += diagonal * d[k:]
                 out[k:] += diagonal * d[:-k]
         out_v.append(out)
-        out_y = out_y + d.ravel() @ Hvy.reshape(-1, Hvy.shape[-1])
+        out_y = out_y + Hvy.rmatvec(d)
     return out_v, out_y
 
 
@@ -1140,7 +1182,7 @@ def _predicted_decrease(lin: _Linearization, steps, step_y) -> float:
     for Hb, Hvy, g, d in zip(lin.H_bands, lin.H_vy, lin.g_vars, steps):
         quadratic = (Hb[0] @ d[..., None])[..., 0]  # (the diagonal blocks' half, and H_vy d_y whole)
         quadratic *= 0.5
-        quadratic += Hvy @ step_y
+        quadratic += Hvy.matvec(step_y)
         total += float(np.sum(d * (g + quadratic)))
         for k in range(1, len(Hb)):  # block (f, f + k) and its transpose: d_f^T H_k d_{f+k} once
             if lin.dense_off_bands:

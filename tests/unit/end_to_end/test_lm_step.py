@@ -9,7 +9,9 @@ import pytest
 
 from drakehand import synthetic as syn
 from drakehand.end_to_end import lm_solver
+from drakehand.end_to_end.losses import RobustLoss
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+from drakehand.end_to_end.shared_blocks import layout_of
 
 
 def scene(model, task, seed, frames_s=1.0):
@@ -30,7 +32,7 @@ def linearization(model, task, seed, frames_s=1.0):
 
 def dense_step(lin, free_v, free_y, damping):
     """The damped system assembled densely on the free variables and solved by numpy."""
-    Hb, g, Hvy, free = lin.H_bands[0], lin.g_vars[0], lin.H_vy[0], free_v[0]
+    Hb, g, Hvy, free = lin.H_bands[0], lin.g_vars[0], lin.H_vy[0].dense(), free_v[0]
     n, n_q = g.shape
     K = np.zeros((n * n_q, n * n_q))
     for d, block in enumerate(Hb):
@@ -166,7 +168,8 @@ def test_a_linearisation_in_an_earlier_ones_arrays_equals_a_fresh_one(right_mode
     fresh = lm_solver._linearize(problem, V, y, G)
     reused = lm_solver._linearize(problem, V, y, G, None, earlier)
     assert reused.H_vy[0] is earlier.H_vy[0] and reused.H_bands[0][0] is earlier.H_bands[0][0]
-    for a, b in [(reused.H_vy[0], fresh.H_vy[0]), (reused.g_vars[0], fresh.g_vars[0]), (reused.H_yy, fresh.H_yy)] + \
+    for a, b in [(reused.H_vy[0].dense(), fresh.H_vy[0].dense()), (reused.g_vars[0], fresh.g_vars[0]),
+                 (reused.H_yy, fresh.H_yy)] + \
             list(zip(reused.H_bands[0], fresh.H_bands[0])):
         np.testing.assert_array_equal(a, b)
 
@@ -186,19 +189,86 @@ def test_predicted_decrease_is_the_dense_quadratic_models(two_arms, dense_off_ba
     assert lm_solver._predicted_decrease(lin, [d_v], d_y) == pytest.approx(expected, rel=1e-10)
 
 
-def test_offset_columns_add_each_keypoints_block_where_it_belongs():
+def test_offset_blocks_add_each_keypoints_block_where_it_belongs():
     rng = np.random.default_rng(7)
-    F, K, n = 4, 3, 5
-    T, R = rng.normal(size=(F, K, 3, n)), rng.normal(size=(F, K, 3, 3))
+    F, K, n = 4, 5, 5
+    A = rng.normal(size=(F, K, 3, 3))
+    AtA, R = A @ A.transpose(0, 1, 3, 2), rng.normal(size=(F, K, 3, 3))
+    keys = np.array([1, 2, 4])  # the group's keypoints among all
+    J = rng.normal(size=(F, len(keys), 3, n))
     rows, columns = np.array([0, 2, 3, 6, 7]), np.array([1, 10, 4])  # scattered rows, unordered columns
     H = rng.normal(size=(F, 9, 14))
     expected = H.copy()
-    for k in range(K):
-        expected[:, rows[:, None], columns[k] + np.arange(3)] += np.einsum("fai,fab->fib", T[:, k], R[:, k])
-    lm_solver._add_offset_columns(T, R, rows, columns, H)
-    np.testing.assert_allclose(H, expected, rtol=1e-14, atol=1e-14)
+    block = np.einsum("fkai,fkab,fkbc->fkic", J, AtA[:, keys], R[:, keys])  # J^T AtA R (F, Kg, n, 3)
+    for k in range(len(keys)):
+        expected[:, rows[:, None], columns[k] + np.arange(3)] += block[:, k]
+    lm_solver._add_offset_blocks(AtA, keys, J, R, rows, columns, H)
+    np.testing.assert_allclose(H, expected, rtol=1e-13, atol=1e-13)
     with pytest.raises(ValueError, match="do not match"):
-        lm_solver._add_offset_columns(T, R, rows, np.array([1, 10, 12]), H)  # a block past the last column
+        lm_solver._add_offset_blocks(AtA, keys, J, R, rows, np.array([1, 10, 12]), H)  # past the last column
+    skipped = H.copy()  # a row and a keypoint H does not hold (-1) are left out
+    lm_solver._add_offset_blocks(AtA, keys, J, R, np.array([0, -1, 3, 6, 7]), np.array([1, -1, 4]), skipped)
+    for k in (0, 2):
+        expected[:, np.array([0, 3, 6, 7])[:, None], columns[k] + np.arange(3)] += block[:, k][:, [0, 2, 3, 4]]
+    np.testing.assert_allclose(skipped, expected, rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.parametrize("arms", ["one", "two"])
+def test_linearisation_is_the_gauss_newton_hessian_of_the_residual_jacobians(right_model, both_model, arms):
+    """H_f, H_vy and the reprojection part of H_yy against J^T J assembled from the residuals'
+    own Jacobian factors (``ReprojectionBatch.irls_form``: Ceres' robust-loss model) at a point
+    off the optimum, with a robust loss."""
+    model = right_model if arms == "one" else both_model
+    rig = syn.make_rig(seed=3)
+    participant = syn.make_participant(model, "P01", seed=4)
+    rec = syn.simulate_recording(model, rig, participant, "bottle_cap" if arms == "two" else "grasp_ball",
+                                 duration=0.25, seed=5)
+    problem = EndToEndProblem(model, rig, {rec.name: rec.keypoints},
+                              EndToEndConfig(loss=RobustLoss("cauchy", 4.0)))
+    rng = np.random.default_rng(6)
+    q = rec.coordinates + np.radians(3) * rng.normal(size=rec.coordinates.shape)
+    G, M = model.n_scale_groups, model.n_markers
+    y = np.r_[participant.scales + 0.02 * rng.normal(size=G), (participant.offsets + 0.003 * rng.normal(
+        size=participant.offsets.shape)).ravel()]
+    H_f, _, H_qy, H_yy, _ = lm_solver._frame_terms(problem, 0, q, y, G, lm_solver.shared_layout(problem, 0))
+    batch = problem.reprojection(0, q, y[:G], y[G:].reshape(M, 3))
+    _, A = batch.irls_form()  # (F, C, K, 2, 3): sqrt(w rho') d e / d p
+    F, K = q.shape[0], len(problem.keypoint_names)
+    J_y = np.zeros((F, K, 3, G + 3 * M))  # d p / d y
+    J_y[..., :G] = batch.dp_ds
+    for k, mk in enumerate(problem.marker_index):
+        J_y[:, k, :, G + 3 * mk:G + 3 * mk + 3] = batch.R_WB[:, k]
+    Jq = np.einsum("fckap,fkpi->fckai", A, batch.dp_dq)
+    Jy = np.einsum("fckap,fkpi->fckai", A, J_y)
+    expected_f = np.einsum("fckai,fckaj->fij", Jq, Jq)
+    expected_vy = np.einsum("fckai,fckaj->fij", Jq, Jy)
+    assert np.abs(expected_vy).max() > 0
+    np.testing.assert_allclose(H_f, expected_f, rtol=1e-10, atol=1e-10 * np.abs(expected_f).max())
+    np.testing.assert_allclose(H_qy.dense(), expected_vy, rtol=1e-10, atol=1e-10 * np.abs(expected_vy).max())
+    expected_yy = np.einsum("fckai,fckaj->ij", Jy, Jy)
+    np.testing.assert_allclose(H_yy, expected_yy, rtol=1e-10, atol=1e-10 * np.abs(expected_yy).max())
+
+
+def test_two_arm_shared_blocks_hold_every_entry_of_the_whole_hessian(two_arms, both_model):
+    """H_vy by coordinate blocks (each arm's rows only on the scales and its own markers' offsets)
+    equals the whole (n, n_q, m) array made by the same linearisation in one block, with about 40 %
+    fewer entries stored."""
+    problem, lin = two_arms
+    assert len(lin.H_vy[0].rows) == 3  # thorax, right arm, left arm
+    G, m = both_model.n_scale_groups, lin.H_yy.shape[0]
+    rng = np.random.default_rng(2)
+    q = np.clip(rng.normal(scale=0.2, size=(problem.recordings[0].keypoints.n_frames, both_model.n_coordinates)),
+                both_model.lower_limits, both_model.upper_limits)
+    y = np.r_[np.ones(G), 0.002 * rng.normal(size=m - G)]
+    whole = layout_of(None, both_model.n_coordinates, m)
+    grouped = lm_solver.shared_layout(problem, 0)
+    _, _, H_whole, _, _ = lm_solver._frame_terms(problem, 0, q, y, G, whole)
+    _, _, H_grouped, _, _ = lm_solver._frame_terms(problem, 0, q, y, G, grouped)
+    dense = H_whole.whole()
+    assert np.abs(dense).max() > 0
+    np.testing.assert_array_equal(H_grouped.dense(), dense)
+    stored = sum(r.size for r in H_grouped.rows)
+    assert stored < 0.65 * dense.size
 
 
 def dense_operator(apply, size):

@@ -21,7 +21,7 @@ def _dense_hessian(lin, n: int, n_q: int) -> np.ndarray:
             a, b = slice(i * n_q, (i + 1) * n_q), slice((i + d) * n_q, (i + d + 1) * n_q)
             H[a, b] = band[i]
             H[b, a] = band[i].T
-    H[:n * n_q, n * n_q:] = lin.H_vy[0].reshape(n * n_q, m)
+    H[:n * n_q, n * n_q:] = lin.H_vy[0].dense().reshape(n * n_q, m)
     H[n * n_q:, :n * n_q] = H[:n * n_q, n * n_q:].T
     H[n * n_q:, n * n_q:] = lin.H_yy
     return H
