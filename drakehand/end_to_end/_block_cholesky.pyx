@@ -133,15 +133,17 @@ def backward(floating[:, :, ::1] D, floating[:, :, ::1] E, floating[:, :, ::1] X
 
 
 def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] seen, const double[:, ::1] diagonal,
-               const unsigned char[:, ::1] free, double[:, :, ::1] M, unsigned char[::1] failed):
+               const unsigned char[:, ::1] free, double[:, :, ::1] M, double[:, :, ::1] GtM, unsigned char[::1] failed):
     """Per frame f: M[f] (|cols|, |seen|) = G_ll^{-1} G_lt with G_ll = H[f][cols, cols] (rows and
     columns of held ``cols`` zeroed) + diag(diagonal[f]) and G_lt = H[f][cols, seen] (held rows and
-    columns zeroed; ``free`` (F, n_q)), by Cholesky; failed[f] <- 1 where G_ll is not positive
-    definite (M[f] then unset)."""
-    cdef int F = H.shape[0], nl = cols.shape[0], nt = seen.shape[0], f, i, j, info = 0
+    columns zeroed; ``free`` (F, n_q)), by Cholesky, and GtM[f] (|seen|, |seen|) = G_lt^T M[f];
+    failed[f] <- 1 where G_ll is not positive definite (M[f] and GtM[f] then unset)."""
+    cdef int F = H.shape[0], nl = cols.shape[0], nt = seen.shape[0], f, i, j, l, info = 0
     cdef char lower = b'L'
+    cdef double v
     cdef double[::1] G = np.empty(max(nl * nl, 1))
     cdef double[::1] B = np.empty(max(nl * nt, 1))
+    cdef double[::1] Glt = np.empty(max(nl * nt, 1))
     if nl == 0 or nt == 0:
         return
     with nogil:
@@ -153,6 +155,7 @@ def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] 
             for j in range(nt):
                 for i in range(nl):
                     B[i + j * nl] = H[f, cols[i], seen[j]] if free[f, cols[i]] and free[f, seen[j]] else 0.0
+                    Glt[i + j * nl] = B[i + j * nl]
             dpotrf(&lower, &nl, &G[0], &nl, &info)
             if info != 0:
                 failed[f] = 1
@@ -161,3 +164,29 @@ def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] 
             for i in range(nl):
                 for j in range(nt):
                     M[f, i, j] = B[i + j * nl]
+            for i in range(nt):
+                for j in range(nt):
+                    v = 0.0
+                    for l in range(nl):
+                        v = v + Glt[l + i * nl] * B[l + j * nl]
+                    GtM[f, i, j] = v
+
+
+def subtract_transformed_rows(const double[:, :, ::1] M, const double[:, :, ::1] B_block,
+                              double[:, :, ::1] B_first, const long[::1] at, const long[::1] columns):
+    """The thorax rows of the shared right-hand sides after a block's change of variables l = l' - M t:
+    B_first[f, at[i], columns[c]] -= (M[f]^T B_block[f][:, 1:])[i, c] for the frames f of M (n, nl, nt);
+    B_block (npad, nl, 1 + C), B_first (npad, n_first, k); one dgemm per frame."""
+    cdef int n = M.shape[0], nl = M.shape[1], nt = M.shape[2], k = B_block.shape[2], C = B_block.shape[2] - 1
+    cdef int f, i, c
+    cdef double one = 1.0, zero = 0.0
+    cdef char plain = b'N', transpose = b'T'
+    cdef double[::1] P = np.empty(max(nt * C, 1))
+    if n == 0 or nl == 0 or nt == 0 or C == 0:
+        return
+    with nogil:
+        for f in range(n):  # P (column-major (C, nt)) = B_block[f][:, 1:]^T M[f]: row-major (nt, C) M^T B
+            dgemm(&plain, &transpose, &C, &nt, &nl, &one, &B_block[f, 0, 1], &k, &M[f, 0, 0], &nt, &zero, &P[0], &C)
+            for i in range(nt):
+                for c in range(C):
+                    B_first[f, at[i], columns[c]] -= P[c + i * C]

@@ -805,8 +805,8 @@ class _StepSystem:
             n = g.shape[0]
             lam = damping * np.clip(np.einsum("nii->ni", Hb[0]), 1e-6, 1e32)
             self.diagonal_v.append(lam)
-            transforms = [(blocks[i][0], blocks[i][1], _decoupling(Hb[0], smooth, lam, free, *blocks[i][:2]))
-                          for i in decoupled]
+            decouplings = [_decoupling(Hb[0], smooth, lam, free, *blocks[i][:2]) for i in decoupled]
+            transforms = [(blocks[i][0], blocks[i][1], M) for i, (M, _) in zip(decoupled, decouplings)]
             self.transforms.append(transforms)
             self.couplings.append([])  # per decoupled block: (columns, seen, M, smoothness bands)
             b_v.append(self.transform(np.where(free, -g, 0.0), transforms, transpose=True))
@@ -828,21 +828,19 @@ class _StepSystem:
                 H_vy_c = B[:n, :, 1:]
                 if index == 0 and decoupled:  # (this block's bands are changed: copies)
                     bands = [_take2(h, cols, cols) for h in Hb]
-                    for b, (cols_b, seen, M_b) in zip(decoupled, transforms):
+                    for b, (cols_b, seen, M_b), (_, GtM) in zip(decoupled, transforms, decouplings):
                         at = np.searchsorted(first, seen)
                         Mt = M_b.transpose(0, 2, 1)
-                        G_lt = _columns(_columns(Hb[0], cols_b), seen, axis=2) * free[:, cols_b, None]
-                        bands[0][:, at[:, None], at] -= G_lt.transpose(0, 2, 1) @ M_b
+                        bands[0][:, at[:, None], at] -= GtM
                         smoothness = []
                         for d, h in enumerate(bands):  # M^T (the arm's smoothness) M
                             s_d = smooth[:, cols_b] if d == 0 else np.einsum("nii->ni", Hb[d])[:, cols_b]
                             h[:, at[:, None], at] += (Mt[:n - d] * s_d[:, None, :]) @ M_b[d:]
                             smoothness.append(s_d * free[:n - d, cols_b] * free[d:, cols_b])
                         self.couplings[r_index].append((cols_b, seen, M_b, smoothness))
-                        product = Mt @ B_blocks[b][:n, :, 1:]  # (slices of H_vy_c: no fancy index)
-                        for to_c, from_c in _runs(seen_y[b]):
-                            for to_r, from_r in _runs(at):
-                                H_vy_c[:, to_r, to_c] -= product[:, from_r, from_c]
+                        # the thorax rows of H_vy: t - M^T l (compiled: a dgemm per frame)
+                        _block_cholesky.subtract_transformed_rows(M_b, B_blocks[b], B, np.asarray(at, np.intp),
+                                                                  np.asarray(1 + seen_y[b], np.intp))
                 else:
                     bands = [_columns(_columns(h, cols), cols, axis=2) for h in Hb]
                 held = ~free[:, cols]
@@ -1137,24 +1135,28 @@ def _diagonal_matrices(d: np.ndarray) -> np.ndarray:
 
 
 def _decoupling(H0: np.ndarray, smooth: np.ndarray, lam: np.ndarray, free: np.ndarray, cols: np.ndarray,
-                seen: np.ndarray) -> np.ndarray:
+                seen: np.ndarray) -> tuple:
     """M (n, |cols|, |seen|) = (G_ll + damping)^{-1} G_lt per frame, G the keypoints' Gram (the
     diagonal band H0 (n, n_q, n_q) without the smoothness diagonal), l the block's free
-    coordinates, t the first-block coordinates ``seen`` (held ones: rows / columns of zeros); a
-    Cholesky solve per frame (compiled), LU where G_ll + damping is not numerically positive definite."""
+    coordinates, t the first-block coordinates ``seen`` (held ones: rows / columns of zeros); and
+    G_lt^T M (n, |seen|, |seen|). A Cholesky solve per frame (compiled), LU where G_ll + damping is
+    not numerically positive definite."""
     fl = free[:, cols]
     diagonal = np.ascontiguousarray((lam[:, cols] - smooth[:, cols]) * fl + ~fl, dtype=float)
     cols, seen = np.ascontiguousarray(cols, np.intp), np.ascontiguousarray(seen, np.intp)
     M = np.zeros((len(H0), len(cols), len(seen)))
+    GtM = np.zeros((len(H0), len(seen), len(seen)))
     failed = np.zeros(len(H0), np.uint8)
     _block_cholesky.decoupling(np.ascontiguousarray(H0, float), cols, seen, diagonal,
-                               np.ascontiguousarray(free, np.uint8), M, failed)
+                               np.ascontiguousarray(free, np.uint8), M, GtM, failed)
     if failed.any():
         lu = failed.astype(bool)
         ft = free[lu][:, seen]
         G_ll = _take2(H0[lu], cols, cols) * fl[lu][:, :, None] * fl[lu][:, None, :] + _diagonal_matrices(diagonal[lu])
-        M[lu] = np.linalg.solve(G_ll, _take2(H0[lu], cols, seen) * fl[lu][:, :, None] * ft[:, None, :])
-    return M
+        G_lt = _take2(H0[lu], cols, seen) * fl[lu][:, :, None] * ft[:, None, :]
+        M[lu] = np.linalg.solve(G_ll, G_lt)
+        GtM[lu] = G_lt.transpose(0, 2, 1) @ M[lu]
+    return M, GtM
 
 
 def _hessian_product(lin: _Linearization, steps, step_y):
