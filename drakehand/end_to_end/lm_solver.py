@@ -794,7 +794,7 @@ class _StepSystem:
         S = lin.H_yy[np.ix_(active, active)].copy()
         S[np.diag_indices(len(active))] = self.diagonal_y[active]
         self.damping_y = self.diagonal_y[active] - np.diag(lin.H_yy)[active]
-        self.b_y = -lin.g_y[active]  # the Schur right-hand side, b_y - sum Y1^T Yb
+        self._b_y = -lin.g_y[active]  # the Schur right-hand side, -g_y - sum Y1^T Yb (:attr:`b_y`)
         self.factors, self.diagonal_v, self.transforms, self.couplings, b_v = [], [], [], [], []
         decoupled = [i for i, (_, seen, _) in enumerate(blocks) if i > 0 and len(seen)]
         seen_y = [np.arange(len(active)) if i == 0 else np.flatnonzero(np.isin(active, y_seen))
@@ -858,7 +858,8 @@ class _StepSystem:
                 L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k), overwrite=True, single=single)
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
                 S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
-                self.b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
+                if not self.decoupled:  # (the decoupled chains keep Y1 and Yb: made when asked for, b_y)
+                    self._b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
                 if self.decoupled or keep_forward:  # (preconditioned conjugate gradients use Y1)
                     chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad,
                                          single=None if single is None else single[:2] + (
@@ -872,7 +873,19 @@ class _StepSystem:
                 del Hvy
                 lin.H_vy[r_index] = None
         self.S = cho_factor(S) if len(active) else None
+        self._b_y_complete = False
         self.b = self.pack(b_v, -lin.g_y[active])
+
+    @property
+    def b_y(self) -> np.ndarray:
+        """The Schur right-hand side -g_y - sum Y1^T L^{-1} b_v on the active shared parameters (the
+        split conjugate gradients do not need it: made on first use for decoupled chains)."""
+        if self.decoupled and not self._b_y_complete:
+            for chains in self.factors:
+                for c in chains:
+                    self._b_y[c.ys] -= c.Y1.T @ c.Yb.ravel()
+            self._b_y_complete = True
+        return self._b_y
 
     def shared_forward(self, c: _Chain) -> np.ndarray:
         """Y1 = L^{-1} H_vy (npad * len(cols), len(ys)) of a chain that did not keep it."""
