@@ -190,3 +190,38 @@ def subtract_transformed_rows(const double[:, :, ::1] M, const double[:, :, ::1]
             for i in range(nt):
                 for c in range(C):
                     B_first[f, at[i], columns[c]] -= P[c + i * C]
+
+
+def couple(const double[:, ::1] x, const long[::1] cols, const long[::1] seen, const double[:, :, ::1] M,
+           const double[:, :, ::1] smoothness, double[:, ::1] out):
+    """out (n, n_q) -= the smoothness cross blocks between the thorax t and a decoupled block l'
+    (``lm_solver._StepSystem.couple``) applied to x (n, n_q): with S the block's smoothness bands
+    (``smoothness[d, f]`` (bw + 1, n, |cols|): the pair of frames f, f + d; rows past n - d zero),
+    z = S x_l and dl = S (M t): out_t -= M^T z, out_l -= dl per frame."""
+    cdef Py_ssize_t n = x.shape[0], nl = cols.shape[0], nt = seen.shape[0], bands = smoothness.shape[0]
+    cdef Py_ssize_t f, l, t, d
+    cdef double z, dl, v
+    cdef double[:, ::1] m = np.zeros((max(n, 1), max(nl, 1)))
+    if n == 0 or nl == 0:
+        return
+    with nogil:
+        for f in range(n):  # m = M t per frame
+            for l in range(nl):
+                v = 0.0
+                for t in range(nt):
+                    v = v + M[f, l, t] * x[f, seen[t]]
+                m[f, l] = v
+        for f in range(n):
+            for l in range(nl):
+                z = smoothness[0, f, l] * x[f, cols[l]]
+                dl = smoothness[0, f, l] * m[f, l]
+                for d in range(1, bands):
+                    if f + d < n:
+                        z = z + smoothness[d, f, l] * x[f + d, cols[l]]
+                        dl = dl + smoothness[d, f, l] * m[f + d, l]
+                    if f >= d:
+                        z = z + smoothness[d, f - d, l] * x[f - d, cols[l]]
+                        dl = dl + smoothness[d, f - d, l] * m[f - d, l]
+                out[f, cols[l]] -= dl
+                for t in range(nt):
+                    out[f, seen[t]] -= M[f, l, t] * z

@@ -832,12 +832,13 @@ class _StepSystem:
                         at = np.searchsorted(first, seen)
                         Mt = M_b.transpose(0, 2, 1)
                         bands[0][:, at[:, None], at] -= GtM
-                        smoothness = []
+                        smoothness = np.zeros((len(bands), n, len(cols_b)))  # [d, f]: frames f, f + d
                         for d, h in enumerate(bands):  # M^T (the arm's smoothness) M
                             s_d = smooth[:, cols_b] if d == 0 else np.einsum("nii->ni", Hb[d])[:, cols_b]
                             h[:, at[:, None], at] += (Mt[:n - d] * s_d[:, None, :]) @ M_b[d:]
-                            smoothness.append(s_d * free[:n - d, cols_b] * free[d:, cols_b])
-                        self.couplings[r_index].append((cols_b, seen, M_b, smoothness))
+                            smoothness[d, :n - d] = s_d * free[:n - d, cols_b] * free[d:, cols_b]
+                        self.couplings[r_index].append((np.asarray(cols_b, np.intp), np.asarray(seen, np.intp),
+                                                        M_b, smoothness))
                         # the thorax rows of H_vy: t - M^T l (compiled: a dgemm per frame)
                         _block_cholesky.subtract_transformed_rows(M_b, B_blocks[b], B, np.asarray(at, np.intp),
                                                                   np.asarray(1 + seen_y[b], np.intp))
@@ -1029,16 +1030,8 @@ class _StepSystem:
         out_v = []
         for xv, couplings in zip(x_v, self.couplings):
             out = np.zeros_like(xv)
-            for cols, seen, M, smoothness in couplings:
-                x_l, m = xv[:, cols], np.einsum("nlt,nt->nl", M, xv[:, seen])
-                z, dl = smoothness[0] * x_l, smoothness[0] * m
-                for d, s_d in enumerate(smoothness[1:], start=1):
-                    z[:-d] += s_d * x_l[d:]
-                    z[d:] += s_d * x_l[:-d]
-                    dl[:-d] += s_d * m[d:]
-                    dl[d:] += s_d * m[:-d]
-                out[:, seen] -= np.einsum("nlt,nl->nt", M, z)
-                out[:, cols] -= dl
+            for cols, seen, M, smoothness in couplings:  # (compiled: one pass over the frames)
+                _block_cholesky.couple(np.ascontiguousarray(xv), cols, seen, M, smoothness, out)
             out_v.append(out)
         return self.pack(out_v, np.zeros_like(x_y))
 
