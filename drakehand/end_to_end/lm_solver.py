@@ -858,7 +858,11 @@ class _StepSystem:
                                    for name, shape in (("L", D.shape), ("C", D.shape), ("Y1", (N, D.shape[1], k - 1))))
                 L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k), overwrite=True, single=single)
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
-                S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
+                if single is None:
+                    S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
+                else:  # (the split iterations' S from the float32 copy: half the memory traffic)
+                    Y1_single = single[2].reshape(Y1.shape)
+                    S[np.ix_(ys, ys)] -= Y1_single.T @ Y1_single
                 if not self.decoupled:  # (the decoupled chains keep Y1 and Yb: made when asked for, b_y)
                     self._b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
                 if self.decoupled or keep_forward:  # (preconditioned conjugate gradients use Y1)
@@ -873,9 +877,31 @@ class _StepSystem:
             if keep_forward:
                 del Hvy
                 lin.H_vy[r_index] = None
-        self.S = cho_factor(S) if len(active) else None
+        self._S, self.S_single = None, None  # the Schur complement's factor (:attr:`S`), and the one of
+        # the split iterations' float32 half-solves (from the rounded Y1)
+        if len(active):
+            if any(c.single is not None for chains in self.factors for c in chains):
+                try:
+                    self.S_single = cho_factor(S)
+                except np.linalg.LinAlgError:  # (float32's rounding where S is nearly singular)
+                    self.S_single = self.S
+            else:
+                self._S = cho_factor(S)
         self._b_y_complete = False
         self.b = self.pack(b_v, -lin.g_y[active])
+
+    @property
+    def S(self):
+        """cho_factor of the Schur complement S = H_yy - sum Y1^T Y1 on the active shared parameters
+        (None without any), in double precision (made on first use when the chains are float32's)."""
+        if self._S is None and len(self.active):
+            S = self.lin.H_yy[np.ix_(self.active, self.active)].copy()
+            S[np.diag_indices(len(self.active))] = self.diagonal_y[self.active]
+            for chains in self.factors:
+                for c in chains:
+                    S[np.ix_(c.ys, c.ys)] -= c.Y1.T @ c.Y1
+            self._S = cho_factor(S)
+        return self._S
 
     @property
     def b_y(self) -> np.ndarray:
@@ -997,18 +1023,21 @@ class _StepSystem:
         """P^{-1} r."""
         return self._solve_reduced(*self._forward_chains(r))
 
-    def _schur_triangular(self, v: np.ndarray, transpose: bool) -> np.ndarray:
-        """L_S^{-1} v, or L_S^{-T} v with ``transpose``, for S = L_S L_S^T."""
-        if self.S is None:
+    def _schur_triangular(self, v: np.ndarray, transpose: bool, single: bool = False) -> np.ndarray:
+        """L_S^{-1} v, or L_S^{-T} v with ``transpose``, for S = L_S L_S^T (``single``: the factor of
+        the float32 half-solves' S, where there is one)."""
+        factor = self.S_single if single and self.S_single is not None else self.S
+        if factor is None:
             return v
-        c, lower = self.S
+        c, lower = factor
         return solve_triangular(c, v, lower=lower, trans=int(transpose == lower), check_finite=False)
 
     def half_forward(self, r: np.ndarray, single: bool = False) -> np.ndarray:
         """L_P^{-1} r (P = L_P L_P^T, L_P = [[L, 0], [Y1^T, L_S]]), packed chain by chain; with
-        ``single``, the chains' L^{-1} and Y1 in float32 (L_S in double)."""
+        ``single``, the chains' L^{-1} and Y1 in float32 (L_S, in double, of their S)."""
         forward, b_y = self._forward_chains(r, single)
-        return np.concatenate([Yr.ravel() for fw in forward for Yr in fw] + [self._schur_triangular(b_y, False)])
+        return np.concatenate([Yr.ravel() for fw in forward for Yr in fw]
+                              + [self._schur_triangular(b_y, False, single)])
 
     def half_backward(self, u: np.ndarray, single: bool = False) -> np.ndarray:
         """L_P^{-T} u (x' packed) for u packed as :meth:`half_forward` makes it (``single``: as there)."""
@@ -1020,7 +1049,7 @@ class _StepSystem:
                 fw.append(u[at:at + size].reshape(len(c.L), -1, 1))
                 at += size
             forward.append(fw)
-        return self._back_substitute(forward, self._schur_triangular(u[at:], True), single)
+        return self._back_substitute(forward, self._schur_triangular(u[at:], True, single), single)
 
     def couple(self, x: np.ndarray) -> np.ndarray:
         """(W^T A W - P) x': the smoothness cross blocks between the thorax t and each decoupled
@@ -1058,8 +1087,9 @@ class _StepSystem:
         as the preconditioned form, which runs otherwise).
 
         ``single``: the half-solves read float32 copies of the chains' factors and Y1. They are
-        bound by memory traffic, which this halves. The system solved is then W^T A W + (L~ L~^T - P),
-        L~ the rounded factor: a perturbation of the order of float32's rounding in P, far below the
+        bound by memory traffic, which this halves (the Schur complement S of P is made from the float32
+        Y1 too). The system solved is then W^T A W + (L~ L~^T - P), L~ the rounded factor (and S's):
+        a perturbation of the order of float32's rounding in P, far below the
         truncation eta allows (each step is accepted by the exact cost). And x' = L~_P^{-T} u is
         gathered from the iterations' own half-solves of their search directions (no further one)."""
         if self.lin.dense_off_bands:

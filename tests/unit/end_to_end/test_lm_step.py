@@ -306,3 +306,30 @@ def test_split_preconditioned_iterates_are_the_preconditioned_ones(two_arms):
         plain, _ = lm_solver._conjugate_gradients(system.multiply, system.b, system.apply_preconditioner, 0.0,
                                                   iterations)
         np.testing.assert_allclose(split, plain, rtol=1e-7, atol=1e-9 * np.abs(plain).max())
+
+
+def test_the_split_iterations_schur_factor_from_float32_and_its_fallback_to_double(two_arms, monkeypatch):
+    """The two-arm step's float32 half-solves use S made from the rounded Y1 (within float32's
+    rounding of the double S); where that S is not numerically positive definite the double one
+    takes its place, and the step still converges to the exact solution."""
+    problem, lin = two_arms
+    blocks = lm_solver._step_blocks(problem)
+    free_v, free_y = [np.ones(lin.g_vars[0].shape, bool)], np.ones(lin.g_y.size, bool)
+    system = lm_solver._StepSystem(lin, free_v, free_y, 1e-3, blocks)
+    single, double = (lu @ lu.T for lu in (np.tril(system.S_single[0]), np.tril(system.S[0])))
+    assert 0 < np.abs(single - double).max() < 1e-5 * np.abs(double).max()
+    dV_ref, dy_ref, _, _ = dense_step(lin, free_v, free_y, 1e-3)
+    x_ref = np.r_[dV_ref.ravel(), dy_ref]
+    real, calls = lm_solver.cho_factor, []
+
+    def failing_once(a, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise np.linalg.LinAlgError("2-th leading minor of the array is not positive definite")
+        return real(a, *args, **kwargs)
+
+    monkeypatch.setattr(lm_solver, "cho_factor", failing_once)
+    system = lm_solver._StepSystem(lin, free_v, free_y, 1e-3, blocks)
+    assert len(calls) == 2 and system.S_single is system.S
+    dV, dy = system.unpack(system.conjugate_gradients(eta=0.0, max_iterations=400))
+    assert np.linalg.norm(np.r_[dV[0].ravel(), dy] - x_ref) < 1e-3 * np.linalg.norm(x_ref)
