@@ -471,11 +471,7 @@ def _add_offset_blocks(AtA: np.ndarray, keys: np.ndarray, J: np.ndarray, R_WB: n
 def _runs(index: np.ndarray) -> list:
     """[(target slice, source slice)]: the maximal runs of consecutive values of the sorted
     ``index`` (k,), as slices of the array it indexes and of the (k,) axis."""
-    if len(index) == 0:
-        return []
-    breaks = np.flatnonzero(np.diff(index) != 1) + 1
-    starts, ends = np.r_[0, breaks], np.r_[breaks, len(index)]
-    return [(slice(int(index[a]), int(index[a]) + int(e - a)), slice(int(a), int(e))) for a, e in zip(starts, ends)]
+    return paired_runs(index, np.arange(len(index)))
 
 
 def _linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: _Linearization | None = None) -> _Linearization:
@@ -791,10 +787,9 @@ class _StepSystem:
         self.diagonal_y = np.diag(lin.H_yy) + damping * np.clip(np.diag(lin.H_yy), 1e-6, 1e32)
         self.active = active = np.flatnonzero(lin.coupled_y & free_y)
         self.others = np.flatnonzero(free_y & ~lin.coupled_y)
-        S = lin.H_yy[np.ix_(active, active)].copy()
-        S[np.diag_indices(len(active))] = self.diagonal_y[active]
+        S = self._damped_shared_block()
         self.damping_y = self.diagonal_y[active] - np.diag(lin.H_yy)[active]
-        self._b_y = -lin.g_y[active]  # the Schur right-hand side, -g_y - sum Y1^T Yb (:attr:`b_y`)
+        b_y = -lin.g_y[active]  # the Schur right-hand side, -g_y - sum Y1^T Yb (:attr:`b_y`)
         self.factors, self.diagonal_v, self.transforms, self.couplings, b_v = [], [], [], [], []
         decoupled = [i for i, (_, seen, _) in enumerate(blocks) if i > 0 and len(seen)]
         seen_y = [np.arange(len(active)) if i == 0 else np.flatnonzero(np.isin(active, y_seen))
@@ -864,7 +859,7 @@ class _StepSystem:
                     Y1_single = single[2].reshape(Y1.shape)
                     S[np.ix_(ys, ys)] -= Y1_single.T @ Y1_single
                 if not self.decoupled:  # (the decoupled chains keep Y1 and Yb: made when asked for, b_y)
-                    self._b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
+                    b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
                 if self.decoupled or keep_forward:  # (preconditioned conjugate gradients use Y1)
                     chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad,
                                          single=None if single is None else single[:2] + (
@@ -887,16 +882,21 @@ class _StepSystem:
                     self.S_single = self.S
             else:
                 self._S = cho_factor(S)
-        self._b_y_complete = False
+        self._b_y = None if self.decoupled else b_y
         self.b = self.pack(b_v, -lin.g_y[active])
+
+    def _damped_shared_block(self) -> np.ndarray:
+        """H_yy on the active shared parameters with the damped diagonal (a new array)."""
+        S = self.lin.H_yy[np.ix_(self.active, self.active)].copy()
+        S[np.diag_indices(len(self.active))] = self.diagonal_y[self.active]
+        return S
 
     @property
     def S(self):
         """cho_factor of the Schur complement S = H_yy - sum Y1^T Y1 on the active shared parameters
         (None without any), in double precision (made on first use when the chains are float32's)."""
         if self._S is None and len(self.active):
-            S = self.lin.H_yy[np.ix_(self.active, self.active)].copy()
-            S[np.diag_indices(len(self.active))] = self.diagonal_y[self.active]
+            S = self._damped_shared_block()
             for chains in self.factors:
                 for c in chains:
                     S[np.ix_(c.ys, c.ys)] -= c.Y1.T @ c.Y1
@@ -907,11 +907,11 @@ class _StepSystem:
     def b_y(self) -> np.ndarray:
         """The Schur right-hand side -g_y - sum Y1^T L^{-1} b_v on the active shared parameters (the
         split conjugate gradients do not need it: made on first use for decoupled chains)."""
-        if self.decoupled and not self._b_y_complete:
+        if self._b_y is None:
+            self._b_y = -self.lin.g_y[self.active]
             for chains in self.factors:
                 for c in chains:
                     self._b_y[c.ys] -= c.Y1.T @ c.Yb.ravel()
-            self._b_y_complete = True
         return self._b_y
 
     def shared_forward(self, c: _Chain) -> np.ndarray:
@@ -1087,11 +1087,11 @@ class _StepSystem:
         as the preconditioned form, which runs otherwise).
 
         ``single``: the half-solves read float32 copies of the chains' factors and Y1. They are
-        bound by memory traffic, which this halves (the Schur complement S of P is made from the float32
-        Y1 too). The system solved is then W^T A W + (L~ L~^T - P), L~ the rounded factor (and S's):
-        a perturbation of the order of float32's rounding in P, far below the
-        truncation eta allows (each step is accepted by the exact cost). And x' = L~_P^{-T} u is
-        gathered from the iterations' own half-solves of their search directions (no further one)."""
+        bound by memory traffic, which this halves (the Schur complement S of P is made from the
+        float32 Y1 too). The system solved is then W^T A W + (L~ L~^T - P), L~ the rounded factor
+        (and S's): a perturbation of the order of float32's rounding in P, far below the truncation
+        eta allows (each step is accepted by the exact cost). And x' = L~_P^{-T} u is gathered from
+        the iterations' own half-solves of their search directions (no further one)."""
         if self.lin.dense_off_bands:
             x, Q = _conjugate_gradients(self.multiply, self.b, self.apply_preconditioner, eta, max_iterations)
             return (x, Q) if with_decrease else x

@@ -94,18 +94,17 @@ class SharedBlocks:
     def copy_into(self, out: np.ndarray, columns: np.ndarray, shared: np.ndarray) -> None:
         """out (n, len(columns), len(shared)) <- H(columns, shared) for sorted index arrays (slice
         copies of the blocks; zeros where no block holds an entry)."""
-        covered = 0
+        pieces = []  # per block: (its rows' and shared columns' positions in out and in the block)
         for c, s, r in zip(self.columns, self.shared, self.rows):
             _, to_c, from_c = np.intersect1d(columns, c, assume_unique=True, return_indices=True)
             _, to_s, from_s = np.intersect1d(shared, s, assume_unique=True, return_indices=True)
-            if len(to_c) and len(to_s) and covered == 0 and len(to_c) * len(to_s) < len(columns) * len(shared):
-                out[...] = 0.0  # (the request spans blocks: what none holds is zero)
-            covered += len(to_c) * len(to_s)
+            pieces.append((r, to_c, from_c, to_s, from_s))
+        if sum(len(p[1]) * len(p[3]) for p in pieces) < len(columns) * len(shared):
+            out[...] = 0.0  # (the request spans blocks, or entries none holds)
+        for r, to_c, from_c, to_s, from_s in pieces:
             for rows_out, rows_in in paired_runs(to_c, from_c):
                 for cols_out, cols_in in paired_runs(to_s, from_s):
                     out[:, rows_out, cols_out] = r[:, rows_in, cols_in]
-        if covered == 0:
-            out[...] = 0.0
 
     def take(self, columns: np.ndarray, shared: np.ndarray) -> np.ndarray:
         """H(columns, shared) (n, len(columns), len(shared)), a new array."""
