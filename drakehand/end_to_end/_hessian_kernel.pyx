@@ -6,23 +6,32 @@ import numpy as np
 
 
 def group_normal_terms(const double[:, :, :, ::1] AtA, const double[:, :, ::1] b, const long[::1] keys,
-                       const double[:, :, :, ::1] J, const double[:, :, :, ::1] S, const long[::1] cols,
-                       double[:, :, ::1] H, double[:, ::1] g, double[:, :, ::1] HS):
-    """Per frame f, over a group's keypoints k (keys[k]: its index in AtA, b and S), with
-    T_k = AtA[f, keys[k]] J[f, k] (3, n) made in cache and never stored: adds
-    sum_k J_k^T T_k (n, n) into H[f][cols, cols] and sum_k J_k^T b[f, keys[k]] (n,) into g[f][cols],
-    and sets HS[f] = sum_k T_k^T S[f, keys[k]] (n, G); J (F, Kg, 3, n), S (F, K, 3, G), cols (n,)
-    the group's columns of H (F, n_q, n_q) and g (F, n_q). The products are dgemm / dgemv on the
-    frame's stacked (3 Kg, n) rows."""
+                       const double[:, :, :, ::1] J, const double[:, :, :, ::1] S, const double[:, :, :, ::1] R,
+                       const long[::1] cols, double[:, :, ::1] H, double[:, ::1] g, double[::1] Hvy,
+                       const long[::1] row_start, const long[::1] frame_stride, const long[::1] row_block,
+                       const long[:, ::1] scale_at, const long[:, ::1] key_at):
+    """Per frame f, over a group's keypoints k (keys[k]: its index in AtA, b, S and R), with
+    T_k = AtA[f, keys[k]] J[f, k] (3, n) made in cache and never stored, adds in place:
+    sum_k J_k^T T_k (n, n) into H[f][cols, cols] and sum_k J_k^T b[f, keys[k]] (n,) into g[f][cols];
+    and into the coordinate-shared Hessian (the flat buffer ``Hvy`` of :class:`SharedBlocks`),
+    for each of the group's coordinates i, held in block row_block[i] at row_start[i] +
+    f frame_stride[i]: sum_k (T_k^T S[f, keys[k]])[i, s] at column scale_at[block, s] and
+    (T_k^T R[f, keys[k]])[i, c] (= J^T AtA R: the offset block) at column key_at[block, k] + c
+    (columns < 0: not held, skipped). J (F, Kg, 3, n), S (F, K, 3, G), R (F, K, 3, 3), cols (n,) the
+    group's columns of H (F, n_q, n_q) and g (F, n_q). The products with J are dgemm / dgemv on
+    the frame's stacked (3 Kg, n) rows; J is read once."""
     cdef int F = J.shape[0], Kg = J.shape[1], n = J.shape[3], G = S.shape[3], rows = 3 * J.shape[1]
     cdef int f, k, a, i, j, s, key, step = 1
-    cdef double one = 1.0, zero = 0.0, a0, a1, a2
+    cdef long base, block, column
+    cdef double one = 1.0, zero = 0.0, a0, a1, a2, t0, t1, t2
+    cdef double r00, r01, r02, r10, r11, r12, r20, r21, r22
     cdef char plain = b'N', transpose = b'T'
     cdef double[:, ::1] T = np.empty((max(rows, 1), max(n, 1)))
     cdef double[:, ::1] Sg = np.empty((max(rows, 1), max(G, 1)))
     cdef double[::1] e = np.empty(max(rows, 1))
     cdef double[:, ::1] Hf = np.empty((max(n, 1), max(n, 1)))
     cdef double[::1] gf = np.empty(max(n, 1))
+    cdef double[:, ::1] HS = np.empty((max(n, 1), max(G, 1)))
     if F == 0 or n == 0 or Kg == 0:
         return
     with nogil:
@@ -43,41 +52,32 @@ def group_normal_terms(const double[:, :, :, ::1] AtA, const double[:, :, ::1] b
                 g[f, cols[i]] += gf[i]
                 for j in range(n):
                     H[f, cols[i], cols[j]] += Hf[i, j]
-            if G > 0:  # HS[f] row-major (n, G) = column-major (G, n) = Sg^T T
-                dgemm(&plain, &transpose, &G, &n, &rows, &one, &Sg[0, 0], &G, &T[0, 0], &n, &zero, &HS[f, 0, 0], &G)
-
-
-def add_offset_blocks(const double[:, :, :, ::1] AtA, const long[::1] keys, const double[:, :, :, ::1] J,
-                      const double[:, :, :, ::1] R, const long[::1] sources, const long[::1] rows,
-                      const long[::1] columns, double[:, :, ::1] H):
-    """H[f, rows[i], columns[k] + b] += (J[f, k]^T AtA[f, keys[k]] R[f, keys[k]])[sources[i], b]:
-    keypoint k's coordinate-offset block on J's columns ``sources`` (i < len(sources)), with AtA R
-    (3 x 3) formed first (no AtA J stored); J (F, Kg, 3, n), AtA and R (F, K, 3, 3); keypoints with
-    a negative ``columns`` entry skipped."""
-    cdef Py_ssize_t F = J.shape[0], Kg = J.shape[1], n = sources.shape[0]
-    cdef Py_ssize_t f, k, i, a, c, row, col, key, source
-    cdef double m00, m01, m02, m10, m11, m12, m20, m21, m22, j0, j1, j2
-    cdef double M[3][3]
-    with nogil:
-        for f in range(F):
-            for k in range(Kg):
-                col = columns[k]
-                if col < 0:
+            if G > 0:  # HS row-major (n, G) = column-major (G, n) = Sg^T T
+                dgemm(&plain, &transpose, &G, &n, &rows, &one, &Sg[0, 0], &G, &T[0, 0], &n, &zero, &HS[0, 0], &G)
+            for i in range(n):
+                if row_start[i] < 0:
                     continue
+                base, block = row_start[i] + f * frame_stride[i], row_block[i]
+                for s in range(G):
+                    column = scale_at[block, s]
+                    if column >= 0:
+                        Hvy[base + column] += HS[i, s]
+            for k in range(Kg):
                 key = keys[k]
-                for a in range(3):
-                    for c in range(3):
-                        M[a][c] = (AtA[f, key, a, 0] * R[f, key, 0, c] + AtA[f, key, a, 1] * R[f, key, 1, c]
-                                   + AtA[f, key, a, 2] * R[f, key, 2, c])
-                m00, m01, m02 = M[0][0], M[0][1], M[0][2]
-                m10, m11, m12 = M[1][0], M[1][1], M[1][2]
-                m20, m21, m22 = M[2][0], M[2][1], M[2][2]
+                r00, r01, r02 = R[f, key, 0, 0], R[f, key, 0, 1], R[f, key, 0, 2]
+                r10, r11, r12 = R[f, key, 1, 0], R[f, key, 1, 1], R[f, key, 1, 2]
+                r20, r21, r22 = R[f, key, 2, 0], R[f, key, 2, 1], R[f, key, 2, 2]
                 for i in range(n):
-                    row, source = rows[i], sources[i]
-                    j0, j1, j2 = J[f, k, 0, source], J[f, k, 1, source], J[f, k, 2, source]
-                    H[f, row, col] += j0 * m00 + j1 * m10 + j2 * m20
-                    H[f, row, col + 1] += j0 * m01 + j1 * m11 + j2 * m21
-                    H[f, row, col + 2] += j0 * m02 + j1 * m12 + j2 * m22
+                    if row_start[i] < 0:
+                        continue
+                    column = key_at[row_block[i], k]
+                    if column < 0:
+                        continue
+                    base = row_start[i] + f * frame_stride[i] + column
+                    t0, t1, t2 = T[3 * k, i], T[3 * k + 1, i], T[3 * k + 2, i]
+                    Hvy[base] += t0 * r00 + t1 * r10 + t2 * r20
+                    Hvy[base + 1] += t0 * r01 + t1 * r11 + t2 * r21
+                    Hvy[base + 2] += t0 * r02 + t1 * r12 + t2 * r22
 
 
 def shared_normal_terms(const double[:, :, :, ::1] AtA, const double[:, :, ::1] b, const double[:, :, :, ::1] S,

@@ -33,7 +33,7 @@ from scipy.linalg.lapack import dtrtrs
 from drakehand.end_to_end import _block_cholesky, _hessian_kernel
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
-from drakehand.end_to_end.shared_blocks import SharedBlocks, layout_of, local_index, paired_runs
+from drakehand.end_to_end.shared_blocks import SharedBlocks, layout_of, paired_runs
 from drakehand.workspace import scratch
 
 
@@ -380,24 +380,14 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
         H_f.fill(0.0)
         Hqy.fill(0.0)
     g_f = np.zeros((F, n_q))
-    for group, ((keys, cols), dq_g) in enumerate(zip(problem.column_groups, dq)):  # each side's
-        # keypoints on the columns that move them, dq_g (F, Kg, 3, ng) (None: all keypoints / all columns)
+    scale_at = Hqy.shared_columns(np.arange(G))
+    for (keys, cols), dq_g in zip(problem.column_groups, dq):  # each side's keypoints on the columns
+        # that move them, dq_g (F, Kg, 3, ng) (None: all keypoints / all columns); into H_qy: their
+        # scales and each keypoint's offset block dq^T AtA R (where the coordinate's block holds them)
         keys = np.arange(AtA.shape[1]) if keys is None else keys
         cols = np.arange(n_q) if cols is None else cols
-        dq_g = np.ascontiguousarray(dq_g)
-        H_gs = scratch(workspace, ("H_gs", group), (F, dq_g.shape[3], G))
-        _add_group_normal_terms(AtA, b, keys, dq_g, ds, cols, H_f, g_f, H_gs)
-        for block_cols, shared, rows in zip(Hqy.columns, Hqy.shared, Hqy.rows):
-            # the group's columns in this block: its scales (the first G shared parameters of every
-            # block) and each keypoint's offset block dq^T AtA R (keypoints whose offsets the block
-            # does not hold do not move its columns)
-            at = local_index(block_cols, cols)
-            inside = np.flatnonzero(at >= 0)
-            if len(inside) == 0:
-                continue
-            for to_i, from_i in paired_runs(at[inside], inside):
-                rows[:, to_i, :G] += H_gs[:, from_i]
-            _add_offset_blocks(AtA, keys, dq_g, R, at, local_index(shared, G + 3 * marker[keys]), rows)
+        _add_group_normal_terms(AtA, b, keys, np.ascontiguousarray(dq_g), ds, R, cols, H_f, g_f, Hqy,
+                                scale_at, Hqy.shared_columns(G + 3 * marker[keys]))
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
     K = AtA.shape[1]
@@ -416,56 +406,42 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
 
 
 def _add_group_normal_terms(AtA: np.ndarray, b: np.ndarray, keys: np.ndarray, J: np.ndarray, S: np.ndarray,
-                            cols: np.ndarray, H: np.ndarray, g: np.ndarray, HS: np.ndarray) -> None:
-    """One column group's Gauss-Newton blocks per frame (compiled, no (F, Kg, 3, n) temporary):
-    H[f][cols, cols] += J^T AtA J and g[f][cols] += J^T b summed over the group's keypoints, and
-    HS[f] = (AtA J)^T S (n, G) (its coordinates with the scales).
+                            R_WB: np.ndarray, cols: np.ndarray, H: np.ndarray, g: np.ndarray, H_vy: SharedBlocks,
+                            scale_at: np.ndarray, key_at: np.ndarray) -> None:
+    """One column group's Gauss-Newton blocks per frame, added in place (compiled, J read once, no
+    (F, Kg, 3, n) temporary): H[f][cols, cols] += J^T AtA J and g[f][cols] += J^T b summed over the
+    group's keypoints; into H_vy the coordinates' rows with the scales, J^T AtA S, and with each
+    keypoint's offsets, J^T AtA R_WB (where the coordinate's block holds them).
 
     Args:
-        AtA: (F, K, 3, 3).   b: (F, K, 3) w rho' J^T e.   keys: (Kg,) the group's keypoints.
-        J: (F, Kg, 3, n) their d p / d coordinates.   S: (F, K, 3, G) d p / d scales.
-        cols: (n,) the group's coordinates.   H: (F, n_q, n_q).   g: (F, n_q).   HS: (F, n, G).
+        AtA: (F, K, 3, 3) w rho' J_p^T J_p per keypoint.   b: (F, K, 3) w rho' J_p^T e.
+        keys: (Kg,) the group's keypoints.   J: (F, Kg, 3, n) their d p / d coordinates.
+        S: (F, K, 3, G) d p / d scales.   R_WB: (F, K, 3, 3) d p / d offset.
+        cols: (n,) the group's coordinates.   H: (F, n_q, n_q).   g: (F, n_q).
+        H_vy: (F variables).   scale_at: (n_blocks, G) each scale's column in each block (-1: not
+        held).   key_at: (n_blocks, Kg) each keypoint's first offset column in each block (-1).
     """
     F, Kg, _, n = J.shape
     K, G, n_q = AtA.shape[1], S.shape[3], H.shape[1]
     keys, cols = np.asarray(keys, np.intp), np.asarray(cols, np.intp)
-    if (AtA.shape != (F, K, 3, 3) or b.shape != (F, K, 3) or S.shape != (F, K, 3, G) or keys.shape != (Kg,)
-            or cols.shape != (n,) or H.shape != (F, n_q, n_q) or g.shape != (F, n_q) or HS.shape != (F, n, G)
-            or (Kg and not 0 <= keys.min() <= keys.max() < K) or (n and not 0 <= cols.min() <= cols.max() < n_q)):
+    row_start, frame_stride, block = H_vy.row_starts(cols)
+    B = len(H_vy.rows)
+    if (AtA.shape != (F, K, 3, 3) or b.shape != (F, K, 3) or S.shape != (F, K, 3, G) or R_WB.shape != (F, K, 3, 3)
+            or keys.shape != (Kg,) or cols.shape != (n,) or H.shape != (F, n_q, n_q) or g.shape != (F, n_q)
+            or (B and H_vy.rows[0].shape[0] != F) or scale_at.shape != (B, G) or key_at.shape != (B, Kg)
+            or (Kg and not 0 <= keys.min() <= keys.max() < K) or (n and not 0 <= cols.min() <= cols.max() < n_q)
+            or any(not (-1 <= a.min() and a.max() + width <= r.shape[2]) for a, width, r in
+                   [(scale_at[i], 1, H_vy.rows[i]) for i in range(B) if G]
+                   + [(key_at[i], 3, H_vy.rows[i]) for i in range(B) if Kg])):
         raise ValueError(f"group_normal_terms: AtA {AtA.shape}, b {b.shape}, keys {keys.shape}, J {J.shape}, "
-                         f"S {S.shape}, cols {cols.shape}, H {H.shape}, g {g.shape} and HS {HS.shape} do not match")
+                         f"S {S.shape}, R_WB {R_WB.shape}, cols {cols.shape}, H {H.shape}, g {g.shape}, "
+                         f"scale_at {scale_at.shape} and key_at {key_at.shape} do not match")
     _hessian_kernel.group_normal_terms(np.ascontiguousarray(AtA, float), np.ascontiguousarray(b, float),
                                        np.ascontiguousarray(keys), np.ascontiguousarray(J, float),
-                                       np.ascontiguousarray(S, float), np.ascontiguousarray(cols), H, g, HS)
-
-
-def _add_offset_blocks(AtA: np.ndarray, keys: np.ndarray, J: np.ndarray, R_WB: np.ndarray, rows: np.ndarray,
-                       columns: np.ndarray, H: np.ndarray) -> None:
-    """H[f, rows[i], columns[k] + b] += (J[f, k]^T AtA[f, keys[k]] R_WB[f, keys[k]])[i, b], in place: a
-    keypoint's block of the coordinate-offset Hessian dq^T (w rho' J^T J) R_WB (compiled; only the
-    columns of J that H holds are visited).
-
-    Args:
-        AtA: (F, K, 3, 3) w rho' J^T J per keypoint.   keys: (Kg,) the group's keypoints.
-        J: (F, Kg, 3, n) their d p / d coordinates.   R_WB: (F, K, 3, 3) d p / d offset.
-        rows: (n,) rows of H (-1: a column of J that H does not hold).   columns: (Kg,) each
-        keypoint's first offset column (-1: not held).   H: (F, n_rows, n_columns), C-ordered.
-    """
-    F, Kg, _, n = J.shape
-    K = AtA.shape[1]
-    keys = np.asarray(keys, np.intp)
-    rows, columns = np.asarray(rows, np.intp), np.asarray(columns, np.intp)
-    if (AtA.shape != (F, K, 3, 3) or R_WB.shape != (F, K, 3, 3) or keys.shape != (Kg,) or rows.shape != (n,)
-            or columns.shape != (Kg,) or H.shape[0] != F or not H.flags.c_contiguous
-            or (Kg and not 0 <= keys.min() <= keys.max() < K)
-            or (n and not -1 <= rows.min() <= rows.max() < H.shape[1])
-            or (Kg and not -1 <= columns.min() <= columns.max() + 2 < H.shape[2])):
-        raise ValueError(f"add_offset_blocks: AtA {AtA.shape}, keys {keys.shape}, J {J.shape}, R_WB {R_WB.shape}, "
-                         f"rows {rows.shape}, columns {columns.shape} and H {H.shape} do not match")
-    sources = np.flatnonzero(rows >= 0)
-    _hessian_kernel.add_offset_blocks(np.ascontiguousarray(AtA, float), np.ascontiguousarray(keys),
-                                      np.ascontiguousarray(J, float), np.ascontiguousarray(R_WB, float), sources,
-                                      np.ascontiguousarray(rows[sources]), np.ascontiguousarray(columns), H)
+                                       np.ascontiguousarray(S, float), np.ascontiguousarray(R_WB, float),
+                                       np.ascontiguousarray(cols), H, g, H_vy.buffer, row_start, frame_stride,
+                                       block, np.ascontiguousarray(scale_at, np.intp),
+                                       np.ascontiguousarray(key_at, np.intp))
 
 
 def _runs(index: np.ndarray) -> list:

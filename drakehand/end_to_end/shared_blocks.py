@@ -41,26 +41,51 @@ class SharedBlocks:
     """H(v, y) of n trajectory variables (each a vector of n_coordinates) with m shared parameters:
     block i is ``rows[i]`` (n, len(columns[i]), len(shared[i])), the entries of the coordinates
     ``columns[i]`` with the shared parameters ``shared[i]`` (sorted indices); the columns partition
-    the coordinates, and every entry outside the blocks is zero."""
+    the coordinates, and every entry outside the blocks is zero. The blocks are C-ordered views of
+    one flat ``buffer``, in order (where compiled code writes them: :meth:`row_starts`)."""
 
     columns: list
     shared: list
     rows: list
     n_shared: int
+    buffer: np.ndarray
 
     @classmethod
     def zeros(cls, n: int, layout: list, n_shared: int) -> SharedBlocks:
         """Zero blocks of n variables for ``layout`` [(columns, shared)] (see :func:`layout_of`)."""
-        return cls([c for c, _ in layout], [s for _, s in layout],
-                   [np.zeros((n, len(c), len(s))) for c, s in layout], n_shared)
+        sizes = [n * len(c) * len(s) for c, s in layout]
+        buffer = np.zeros(sum(sizes))
+        ends = np.cumsum(sizes)
+        rows = [buffer[end - size:end].reshape(n, len(c), len(s)) for size, end, (c, s) in zip(sizes, ends, layout)]
+        return cls([c for c, _ in layout], [s for _, s in layout], rows, n_shared, buffer)
+
+    def row_starts(self, coordinates: np.ndarray):
+        """Where each of ``coordinates`` (k,) is held in :attr:`buffer`: (row_start (k,), the index of
+        its row of variable 0; frame_stride (k,), the step to the next variable's row; block (k,),
+        the block that holds it); -1 for coordinates no block holds."""
+        coordinates = np.asarray(coordinates, np.intp)
+        row_start, frame_stride, block = (np.full(len(coordinates), -1, np.intp) for _ in range(3))
+        offset = 0
+        for i, (c, s, r) in enumerate(zip(self.columns, self.shared, self.rows)):
+            at = local_index(c, coordinates)
+            held = at >= 0
+            row_start[held] = offset + at[held] * len(s)
+            frame_stride[held] = len(c) * len(s)
+            block[held] = i
+            offset += r.size
+        return row_start, frame_stride, block
+
+    def shared_columns(self, shared: np.ndarray) -> np.ndarray:
+        """(n_blocks, k): the position of each of the shared parameters ``shared`` (k,) in each
+        block's columns, -1 where the block does not hold it."""
+        return np.array([local_index(s, shared) for s in self.shared], np.intp).reshape(len(self.shared), -1)
 
     @property
     def n_coordinates(self) -> int:
         return sum(len(c) for c in self.columns)
 
     def fill(self, value: float) -> None:
-        for r in self.rows:
-            r.fill(value)
+        self.buffer.fill(value)
 
     def whole(self) -> np.ndarray:
         """The (n, n_coordinates, n_shared) array of a layout of one block over everything."""

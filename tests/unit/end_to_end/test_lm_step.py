@@ -11,7 +11,7 @@ from drakehand import synthetic as syn
 from drakehand.end_to_end import lm_solver
 from drakehand.end_to_end.losses import RobustLoss
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
-from drakehand.end_to_end.shared_blocks import layout_of
+from drakehand.end_to_end.shared_blocks import SharedBlocks, layout_of
 
 
 def scene(model, task, seed, frames_s=1.0):
@@ -189,28 +189,45 @@ def test_predicted_decrease_is_the_dense_quadratic_models(two_arms, dense_off_ba
     assert lm_solver._predicted_decrease(lin, [d_v], d_y) == pytest.approx(expected, rel=1e-10)
 
 
-def test_offset_blocks_add_each_keypoints_block_where_it_belongs():
+def test_group_normal_terms_add_each_block_where_it_belongs():
+    """The compiled per-group pass against einsum: H, g, and H_vy in three blocks of which only
+    some hold a keypoint's offsets; entries already there are added to."""
     rng = np.random.default_rng(7)
-    F, K, n = 4, 5, 5
+    F, K, G, n_q = 4, 5, 2, 7
     A = rng.normal(size=(F, K, 3, 3))
-    AtA, R = A @ A.transpose(0, 1, 3, 2), rng.normal(size=(F, K, 3, 3))
-    keys = np.array([1, 2, 4])  # the group's keypoints among all
-    J = rng.normal(size=(F, len(keys), 3, n))
-    rows, columns = np.array([0, 2, 3, 6, 7]), np.array([1, 10, 4])  # scattered rows, unordered columns
-    H = rng.normal(size=(F, 9, 14))
-    expected = H.copy()
-    block = np.einsum("fkai,fkab,fkbc->fkic", J, AtA[:, keys], R[:, keys])  # J^T AtA R (F, Kg, n, 3)
-    for k in range(len(keys)):
-        expected[:, rows[:, None], columns[k] + np.arange(3)] += block[:, k]
-    lm_solver._add_offset_blocks(AtA, keys, J, R, rows, columns, H)
-    np.testing.assert_allclose(H, expected, rtol=1e-13, atol=1e-13)
+    AtA, R, S, b = A @ A.transpose(0, 1, 3, 2), rng.normal(size=(F, K, 3, 3)), rng.normal(size=(F, K, 3, G)), \
+        rng.normal(size=(F, K, 3))
+    keys, cols = np.array([1, 2, 4]), np.array([0, 2, 3, 5, 6])  # the group's keypoints and coordinates
+    J = rng.normal(size=(F, len(keys), 3, len(cols)))
+    marker = np.array([0, 1, 2, 3, 4])  # keypoint k shows marker k: offsets at G + 3 k
+    m = G + 3 * K
+    layout = [(np.array([0, 1]), np.arange(m)),  # everything
+              (np.array([2, 3, 5]), np.r_[0, 1, G + 3 * 2 + np.arange(3), G + 3 * 4 + np.arange(3)]),
+              (np.array([4, 6]), np.r_[0, 1, G + 3 * 1 + np.arange(3)])]
+    H_vy = SharedBlocks.zeros(F, layout, m)
+    H_vy.buffer[...] = rng.normal(size=H_vy.buffer.shape)
+    H, g = rng.normal(size=(F, n_q, n_q)), rng.normal(size=(F, n_q))
+    expected_H, expected_g, expected_vy = H.copy(), g.copy(), H_vy.dense()
+    T = np.einsum("fkab,fkbi->fkai", AtA[:, keys], J)  # AtA J (F, Kg, 3, n)
+    expected_H[:, cols[:, None], cols] += np.einsum("fkai,fkaj->fij", J, T)
+    expected_g[:, cols] += np.einsum("fkai,fka->fi", J, b[:, keys])
+    dense = np.zeros((F, n_q, m))
+    dense[:, cols, :G] = np.einsum("fkai,fkas->fis", T, S[:, keys])
+    for k, key in enumerate(keys):
+        dense[:, cols, G + 3 * marker[key] + np.arange(3)[:, None]] = np.einsum("fai,fac->fci", T[:, k], R[:, key])
+    held = np.zeros((n_q, m), bool)
+    for c, shared in layout:
+        held[c[:, None], shared] = True
+    expected_vy += np.where(held, dense, 0.0)  # (what no block holds is left out)
+    lm_solver._add_group_normal_terms(AtA, b, keys, J, S, R, cols, H, g, H_vy, H_vy.shared_columns(np.arange(G)),
+                                      H_vy.shared_columns(G + 3 * marker[keys]))
+    np.testing.assert_allclose(H, expected_H, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(g, expected_g, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(H_vy.dense(), expected_vy, rtol=1e-13, atol=1e-13)
+    assert held.sum() < held.size and not held[4, G + 3 * 2]  # (the test has entries not held)
     with pytest.raises(ValueError, match="do not match"):
-        lm_solver._add_offset_blocks(AtA, keys, J, R, rows, np.array([1, 10, 12]), H)  # past the last column
-    skipped = H.copy()  # a row and a keypoint H does not hold (-1) are left out
-    lm_solver._add_offset_blocks(AtA, keys, J, R, np.array([0, -1, 3, 6, 7]), np.array([1, -1, 4]), skipped)
-    for k in (0, 2):
-        expected[:, np.array([0, 3, 6, 7])[:, None], columns[k] + np.arange(3)] += block[:, k][:, [0, 2, 3, 4]]
-    np.testing.assert_allclose(skipped, expected, rtol=1e-13, atol=1e-13)
+        lm_solver._add_group_normal_terms(AtA, b, keys, J, S, R, cols, H, g, H_vy, H_vy.shared_columns(np.arange(G)),
+                                          H_vy.shared_columns(G + 3 * marker[keys])[:, :2])
 
 
 @pytest.mark.parametrize("arms", ["one", "two"])

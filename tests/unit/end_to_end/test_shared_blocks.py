@@ -37,3 +37,19 @@ def test_index_helpers():
     assert local_index(np.array([2, 5, 6, 9]), np.array([5, 9, 3, 2, 10])).tolist() == [1, 3, -1, 0, -1]
     runs = paired_runs(np.array([0, 1, 2, 4, 5]), np.array([3, 4, 6, 7, 8]))
     assert runs == [(slice(0, 2), slice(3, 5)), (slice(2, 3), slice(6, 7)), (slice(4, 6), slice(7, 9))]
+
+
+def test_the_blocks_are_views_of_one_buffer_where_row_starts_says():
+    blocks = random_blocks(np.random.default_rng(2))
+    coordinates = np.array([6, 0, 3, 5])
+    row_start, frame_stride, block = blocks.row_starts(coordinates)
+    assert block.tolist() == [2, 0, 1, 1]
+    for f in range(5):
+        for c, start, stride, i in zip(coordinates, row_start, frame_stride, block):
+            row = list(blocks.columns[i]).index(c)
+            width = len(blocks.shared[i])
+            np.testing.assert_array_equal(blocks.buffer[start + f * stride:start + f * stride + width],
+                                          blocks.rows[i][f, row])
+    assert blocks.shared_columns(np.array([0, 4, 8])).tolist() == [[0, 4, 8], [0, 2, -1], [0, -1, 3]]
+    blocks.fill(0.0)
+    assert not any(r.any() for r in blocks.rows)
