@@ -81,30 +81,35 @@ def group_normal_terms(const double[:, :, :, ::1] AtA, const double[:, :, ::1] b
 
 
 def shared_normal_terms(const double[:, :, :, ::1] AtA, const double[:, :, ::1] b, const double[:, :, :, ::1] S,
-                        const double[:, :, :, ::1] R, double[:, ::1] H_ss, double[:, :, ::1] H_sd,
-                        double[:, :, ::1] H_dd, double[::1] g_s, double[:, ::1] g_d):
+                        const double[:, :, :, ::1] R, const long[::1] start, const long[::1] groups,
+                        double[:, ::1] H_ss, double[:, :, ::1] H_sd, double[:, :, ::1] H_dd, double[::1] g_s,
+                        double[:, ::1] g_d):
     """The shared parameters' Gauss-Newton terms summed over frames f, per keypoint k (A = AtA[f, k]
     (3, 3), S = S[f, k] (3, G) d p / d scales, R = R[f, k] (3, 3) d p / d offset, e = b[f, k]), added
     in place: H_ss (G, G) += S^T A S, H_sd[k] (G, 3) += S^T A R, H_dd[k] (3, 3) += R^T A R,
-    g_s (G,) += S^T e, g_d[k] (3,) += R^T e."""
+    g_s (G,) += S^T e, g_d[k] (3,) += R^T e; S's columns visited only at keypoint k's scale groups
+    groups[start[k]:start[k + 1]] (sorted: those that move it, S is zero on the others)."""
     cdef Py_ssize_t F = S.shape[0], K = S.shape[1], G = S.shape[3]
-    cdef Py_ssize_t f, k, a, c, s, t
+    cdef Py_ssize_t f, k, a, c, i, j, s, t, n_k
     cdef double[:, ::1] AS = np.empty((3, max(G, 1)))
     cdef double AR[3][3]
-    cdef double v
     with nogil:
         for f in range(F):
             for k in range(K):
+                n_k = start[k + 1] - start[k]
                 for a in range(3):
-                    for s in range(G):
-                        AS[a, s] = AtA[f, k, a, 0] * S[f, k, 0, s] + AtA[f, k, a, 1] * S[f, k, 1, s] + \
+                    for i in range(n_k):
+                        s = groups[start[k] + i]
+                        AS[a, i] = AtA[f, k, a, 0] * S[f, k, 0, s] + AtA[f, k, a, 1] * S[f, k, 1, s] + \
                             AtA[f, k, a, 2] * S[f, k, 2, s]
                     for c in range(3):
                         AR[a][c] = AtA[f, k, a, 0] * R[f, k, 0, c] + AtA[f, k, a, 1] * R[f, k, 1, c] + \
                             AtA[f, k, a, 2] * R[f, k, 2, c]
-                for s in range(G):
-                    for t in range(s, G):
-                        H_ss[s, t] += S[f, k, 0, s] * AS[0, t] + S[f, k, 1, s] * AS[1, t] + S[f, k, 2, s] * AS[2, t]
+                for i in range(n_k):
+                    s = groups[start[k] + i]
+                    for j in range(i, n_k):
+                        t = groups[start[k] + j]
+                        H_ss[s, t] += S[f, k, 0, s] * AS[0, j] + S[f, k, 1, s] * AS[1, j] + S[f, k, 2, s] * AS[2, j]
                     for c in range(3):
                         H_sd[k, s, c] += S[f, k, 0, s] * AR[0][c] + S[f, k, 1, s] * AR[1][c] + S[f, k, 2, s] * AR[2][c]
                     g_s[s] += S[f, k, 0, s] * b[f, k, 0] + S[f, k, 1, s] * b[f, k, 1] + S[f, k, 2, s] * b[f, k, 2]

@@ -393,7 +393,7 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     K = AtA.shape[1]
     H_ss, SR, RAR = np.zeros((G, G)), np.zeros((K, G, 3)), np.zeros((K, 3, 3))  # (K, G, 3): S^T A R per keypoint
     gs_y, gd_y = np.zeros(G), np.zeros((K, 3))
-    _hessian_kernel.shared_normal_terms(AtA, b, ds, R, H_ss, SR, RAR, gs_y, gd_y)
+    _hessian_kernel.shared_normal_terms(AtA, b, ds, R, *problem.keypoint_scale_groups, H_ss, SR, RAR, gs_y, gd_y)
     H_yy[:G, :G] = H_ss
     g_y[:G] = gs_y
     for k, mk in enumerate(marker):

@@ -264,6 +264,11 @@ class EndToEndProblem:
         # Keypoints grouped by side with the coordinates that can move them: a side's keypoints
         # never depend on the other arm's coordinates (the Gauss-Newton blocks skip those zeros).
         # (Shared thorax keypoints join the first side; a group on every column is kept whole.)
+        # Each keypoint's scale groups (those that move it: d p / d s is zero on the others), as
+        # (K + 1,) starts into the (E,) sorted groups
+        scale_support = model.scale_support(list(self.keypoint_names))
+        self.keypoint_scale_groups = (np.r_[0, np.cumsum(scale_support.sum(axis=1))].astype(np.intp),
+                                      np.flatnonzero(scale_support.ravel()) % model.n_scale_groups)
         support = model.coordinate_support(list(self.keypoint_names))
         sides = [model.marker_sides[i] for i in self.marker_index]
         lateral = [s for s in dict.fromkeys(sides) if s]

@@ -471,6 +471,20 @@ class ArmHandModel:
         support[:, self._thorax.rotation_columns + self._thorax.translation_columns] = True
         return support
 
+    def scale_support(self, markers: Sequence[str] | None = None) -> np.ndarray:
+        """(M, n_scale_groups) True where a scale group moves a marker: the group of the parent of a
+        scaled ancestor joint off its parent's origin, or of the marker's own body when the marker
+        is off the body's origin; the sparsity of ``marker_kinematics(...).d_scales``."""
+        selected = np.arange(self.n_markers) if markers is None else np.atleast_1d(self.marker_index(markers))
+        start, joints, groups = self._scaled_ancestors(selected)
+        lever = np.array([np.any(self._joints[j].p_PF != 0.0) for j in joints], bool)
+        support = np.zeros((len(selected), self.n_scale_groups), bool)
+        marker_of = np.repeat(np.arange(len(selected)), np.diff(start))
+        support[marker_of[lever], groups[lever]] = True
+        own = np.any(self._marker_p0[selected] != 0.0, axis=1)
+        support[np.flatnonzero(own), self._marker_group[selected][own]] = True
+        return support
+
     def body_poses(self, q: np.ndarray, scales: np.ndarray | None = None,
                    bodies: Sequence[str] = ()) -> tuple[np.ndarray, np.ndarray]:
         """World poses of segments (plant bodies) for a batch of frames.

@@ -105,6 +105,15 @@ def test_coordinate_support_is_the_jacobians_sparsity(model):
         assert not support[[i for i, s in enumerate(model.coordinate_sides) if s == "right"]].any()
 
 
+def test_scale_support_is_the_scale_jacobians_sparsity(model):
+    q, scales, offsets = random_state(model, 6)
+    moves = (np.abs(model.marker_kinematics(q, scales, offsets).d_scales) > 0).any(axis=(0, 2))
+    np.testing.assert_array_equal(model.scale_support(), moves)
+    assert 0 < moves.sum() < moves.size  # (markers see some scale groups, not all)
+    subset = [model.marker_name(model.sides[-1], n) for n in ("index_tip", "sternum")]
+    np.testing.assert_array_equal(model.scale_support(subset), moves[model.marker_index(subset)])
+
+
 def test_marker_subset_matches_full_evaluation(model):
     q, scales, offsets = random_state(model, 3)
     full = model.marker_kinematics(q, scales, offsets)
