@@ -1,6 +1,7 @@
 """Benchmark of the two-arm model against one arm, on the same keypoints: end-to-end fit time of a
 450-frame recording (target: two arms in at most 2.2 x one arm's time), the LM solve from the same
-two-stage start and the whole ``fit_end_to_end`` (median of alternating repeats), memory against frames
+two-stage start (the median ratio over blocks of four fits one, two, two, one, in which a drift of the
+machine's speed cancels) and the whole ``fit_end_to_end`` (median of alternating repeats), memory against frames
 (150, 300, 450: linear), accuracy per side against ground truth, both methods, and one iteration's
 phases (linearisation, step, cost) each timed alone at the fit's final point (the fastest of
 alternating repeats: the arithmetic's ratio, with the machine's interference between phases left out).
@@ -136,11 +137,18 @@ def main() -> int:
     seconds = {label: [] for label in runs}
     whole = {label: [] for label in runs}
     outcomes = {}
-    for _ in range(args.repeats):  # alternating, so both see the machine in the same state
-        for label, (model, _, _) in runs.items():
-            outcomes[label] = timed_fit(model, rig, starts[label])
+    labels = list(runs)
+    block_ratios = []  # per block of four fits one, two, two, one: a drift of the machine's speed cancels
+    for _ in range(args.repeats):
+        block = {label: 0.0 for label in labels}
+        for label in labels + labels[::-1]:
+            outcomes[label] = timed_fit(runs[label][0], rig, starts[label])
             seconds[label].append(outcomes[label].seconds)
-            t0 = time.perf_counter()  # what a user calls: two-stage start, swap undo, LM, checks
+            block[label] += outcomes[label].seconds
+        block_ratios.append(block["two arms"] / block["one arm (right)"])
+    for _ in range(args.repeats):  # what a user calls: two-stage start, swap undo, LM, checks (alternating)
+        for label, (model, _, _) in runs.items():
+            t0 = time.perf_counter()
             fit_end_to_end(model, rig, starts[label]["recordings"])
             whole[label].append(time.perf_counter() - t0)
     rows = {}
@@ -157,9 +165,10 @@ def main() -> int:
             accuracy={"end_to_end": errors_per_side(model, q_e2e, truth),
                       "two_stage": errors_per_side(model, q_two, truth)},
             _start=(q_e2e, out.scales, out.offsets))
-    ratio = rows["two arms"]["seconds"] / rows["one arm (right)"]["seconds"]
-    ratio_per_iteration = rows["two arms"]["seconds_per_iteration"] / rows["one arm (right)"]["seconds_per_iteration"]
-    ratios = [b / a for a, b in zip(seconds["one arm (right)"], seconds["two arms"])]
+    ratio = float(np.median(block_ratios))
+    ratio_of_medians = rows["two arms"]["seconds"] / rows["one arm (right)"]["seconds"]
+    ratio_per_iteration = ratio * rows["one arm (right)"]["iterations"] / rows["two arms"]["iterations"]
+    ratios = block_ratios
     fastest = min(seconds["two arms"]) / min(seconds["one arm (right)"])  # (the fits the machine disturbed least)
     whole_ratio = rows["two arms"]["whole_fit_seconds"] / rows["one arm (right)"]["whole_fit_seconds"]
 
@@ -181,8 +190,10 @@ def main() -> int:
                  for s in ("right", "left")]
         print(f"{label:16} {r['coordinates']:6d} {r['keypoints']:4d} {r['init_seconds']:7.1f} {r['seconds']:7.1f} "
               f"{r['iterations']:4d} {r['seconds_per_iteration']:6.2f}  " + " ".join(cells))
-    print(f"\ntwo arms / one arm: fit time {ratio:.2f} x (median of {args.repeats} alternating fits each; "
-          f"pairs {min(ratios):.2f}-{max(ratios):.2f} x), per iteration {ratio_per_iteration:.2f} x (target <= 2.2 x)")
+    print(f"\ntwo arms / one arm: fit time {ratio:.2f} x (median over {args.repeats} blocks of four fits one, two, "
+          f"two, one: {', '.join(f'{x:.2f}' for x in ratios)}), per iteration {ratio_per_iteration:.2f} x "
+          f"(target <= 2.2 x)")
+    print(f"  ratio of the median fits: {ratio_of_medians:.2f} x ({2 * args.repeats} fits each)")
     print(f"  fastest fit of each: {min(seconds['two arms']):.2f} s / {min(seconds['one arm (right)']):.2f} s = "
           f"{fastest:.2f} x")
     print(f"whole fit_end_to_end (two-stage start, swap undo, LM, checks): {whole_ratio:.2f} x, " + ", ".join(
@@ -201,7 +212,8 @@ def main() -> int:
     print(f"  per frame {', '.join(f'{v:.2f}' for v in per_frame)} MB")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(dict(machine=machine, task=args.task, runs=rows, ratio=ratio,
-                                               ratio_per_iteration=ratio_per_iteration, ratios=ratios,
+                                               ratio_per_iteration=ratio_per_iteration, block_ratios=ratios,
+                                               ratio_of_medians=ratio_of_medians,
                                                ratio_of_fastest=fastest,
                                                whole_fit_ratio=whole_ratio,
                                                iteration_phases_alone=phases,
