@@ -216,7 +216,7 @@ def _solve_independent(residuals, x, lower, upper, options) -> LMResult:
         idx = np.nonzero(active)[0]
         if idx.size == 0:
             break
-        Ja, ra = J[idx], r[idx]
+        Ja, ra = (J, r) if idx.size == F else (J[idx], r[idx])  # (no copy while every frame is active)
         Jt = Ja.transpose(0, 2, 1)
         H = Jt @ Ja
         g = (Jt @ ra[..., None])[..., 0]
@@ -238,7 +238,10 @@ def _solve_independent(residuals, x, lower, upper, options) -> LMResult:
         accepted = idx[better]
         decrease = (cost[accepted] - cost_t[better]) / np.maximum(cost[accepted], 1e-300)
         step_size = np.abs(trial[better] - x[accepted]).max(axis=1)
-        x[accepted], r[accepted], J[accepted], cost[accepted] = trial[better], r_t[better], J_t[better], cost_t[better]
+        if accepted.size == F:  # (every frame's trial taken: its arrays replace the old ones)
+            x, r, J, cost = trial, r_t, J_t, cost_t
+        else:
+            x[accepted], r[accepted], J[accepted], cost[accepted] = trial[better], r_t[better], J_t[better], cost_t[better]
         damping[accepted] = np.maximum(damping[accepted] / 3.0, 1e-12)
         damping[idx[~better]] *= 4.0
         small = (decrease < options.function_tolerance) | (step_size < options.step_tolerance)

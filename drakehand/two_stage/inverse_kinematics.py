@@ -308,7 +308,8 @@ def marker_residuals(model, targets, marker_names, weights, scales, offsets):
         kin = model.marker_kinematics(x, scales, offsets, markers=marker_names, parameter_jacobians=False)
         w = sqrt_w[frames]
         r = (kin.positions - clean_targets[frames]) * w[..., None]
-        J = kin.d_coordinates * w[..., None, None]
+        J = kin.d_coordinates  # (this call's own array: weighted in place)
+        J *= w[..., None, None]
         B = x.shape[0]
         return r.reshape(B, -1), J.reshape(B, -1, model.n_coordinates), None
 
