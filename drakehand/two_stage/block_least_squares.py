@@ -241,7 +241,8 @@ def _solve_independent(residuals, x, lower, upper, options) -> LMResult:
         if accepted.size == F:  # (every frame's trial taken: its arrays replace the old ones)
             x, r, J, cost = trial, r_t, J_t, cost_t
         else:
-            x[accepted], r[accepted], J[accepted], cost[accepted] = trial[better], r_t[better], J_t[better], cost_t[better]
+            x[accepted], r[accepted] = trial[better], r_t[better]
+            J[accepted], cost[accepted] = J_t[better], cost_t[better]
         damping[accepted] = np.maximum(damping[accepted] / 3.0, 1e-12)
         damping[idx[~better]] *= 4.0
         small = (decrease < options.function_tolerance) | (step_size < options.step_tolerance)
