@@ -179,27 +179,33 @@ def _projected_gradient(v, g, lower, upper):
     return np.where(_free_mask(v, g, lower, upper), g, 0.0)
 
 
-def _damped_solve(H, g, free, damping):
-    """Solve (H + damping * diag) step = -g on the free variables, per frame: H (F, n, n), g (F, n)."""
-    n = H.shape[-1]
-    diag = np.maximum(np.diagonal(H, axis1=-2, axis2=-1), 1e-12)
-    A = H.copy()
-    on_diagonal = (..., np.arange(n), np.arange(n))
-    A[on_diagonal] += (damping[..., None] if np.ndim(damping) else damping) * diag
-    # Hold fixed variables: zero their rows and columns, unit diagonal, zero right-hand side.
+def _damped_matrices(H, free, damping) -> np.ndarray:
+    """(F, n, n) a new C-ordered H + damping * diag(H) per frame, with the fixed variables' (not
+    ``free``) rows and columns zeroed and a unit diagonal."""
+    A = np.array(H, dtype=float, order="C")
+    n = A.shape[-1]
+    diagonal = (..., np.arange(n), np.arange(n))
+    A[diagonal] += (damping[..., None] if np.ndim(damping) else damping) * np.maximum(A[diagonal], 1e-12)
     fixed = ~free
     if fixed.any():
-        A = np.where(fixed[..., :, None] | fixed[..., None, :], 0.0, A)
-        A[on_diagonal] += fixed
+        np.copyto(A, 0.0, where=fixed[..., :, None] | fixed[..., None, :])
+        A[diagonal] += fixed
+    return A
+
+
+def _damped_solve(H, g, free, damping):
+    """Solve (H + damping * diag) step = -g on the free variables, per frame: H (F, n, n), g (F, n)."""
+    factors = _damped_matrices(H, free, damping)  # (factored in place)
     rhs = np.where(free, -g, 0.0)
     # a Cholesky solve per frame (compiled); a frame whose damped block is not numerically positive
     # definite is solved by LU
-    factors, step = np.array(A, dtype=float, order="C"), np.array(rhs, dtype=float, order="C")
-    failed = np.zeros(len(A), np.uint8)
+    step = np.array(rhs, dtype=float, order="C")
+    failed = np.zeros(len(factors), np.uint8)
     _schur_kernel.solve_positive_definite(factors, step, failed)
     if failed.any():
         lu = failed.astype(bool)
-        step[lu] = np.linalg.solve(A[lu], rhs[lu][..., None])[..., 0]
+        A = _damped_matrices(H[lu], free[lu], damping[lu] if np.ndim(damping) else damping)
+        step[lu] = np.linalg.solve(A, rhs[lu][..., None])[..., 0]
     return step
 
 
