@@ -393,7 +393,12 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
     K = AtA.shape[1]
     H_ss, SR, RAR = np.zeros((G, G)), np.zeros((K, G, 3)), np.zeros((K, 3, 3))  # (K, G, 3): S^T A R per keypoint
     gs_y, gd_y = np.zeros(G), np.zeros((K, 3))
-    _hessian_kernel.shared_normal_terms(AtA, b, ds, R, *problem.keypoint_scale_groups, H_ss, SR, RAR, gs_y, gd_y)
+    start, groups = problem.keypoint_scale_groups  # (each keypoint's scale groups: the kernel visits only those)
+    if (start.shape != (K + 1,) or start[-1] != len(groups)
+            or (len(groups) and not 0 <= groups.min() <= groups.max() < G)):
+        raise ValueError(f"keypoint_scale_groups: {start.shape} starts and {groups.shape} groups for {K} keypoints "
+                         f"and {G} scale groups")
+    _hessian_kernel.shared_normal_terms(AtA, b, ds, R, start, groups, H_ss, SR, RAR, gs_y, gd_y)
     H_yy[:G, :G] = H_ss
     g_y[:G] = gs_y
     for k, mk in enumerate(marker):
