@@ -168,7 +168,6 @@ def main() -> int:
     ratio = float(np.median(block_ratios))
     ratio_of_medians = rows["two arms"]["seconds"] / rows["one arm (right)"]["seconds"]
     ratio_per_iteration = ratio * rows["one arm (right)"]["iterations"] / rows["two arms"]["iterations"]
-    ratios = block_ratios
     fastest = min(seconds["two arms"]) / min(seconds["one arm (right)"])  # (the fits the machine disturbed least)
     whole_ratio = rows["two arms"]["whole_fit_seconds"] / rows["one arm (right)"]["whole_fit_seconds"]
 
@@ -191,7 +190,7 @@ def main() -> int:
         print(f"{label:16} {r['coordinates']:6d} {r['keypoints']:4d} {r['init_seconds']:7.1f} {r['seconds']:7.1f} "
               f"{r['iterations']:4d} {r['seconds_per_iteration']:6.2f}  " + " ".join(cells))
     print(f"\ntwo arms / one arm: fit time {ratio:.2f} x (median over {args.repeats} blocks of four fits one, two, "
-          f"two, one: {', '.join(f'{x:.2f}' for x in ratios)}), per iteration {ratio_per_iteration:.2f} x "
+          f"two, one: {', '.join(f'{x:.2f}' for x in block_ratios)}), per iteration {ratio_per_iteration:.2f} x "
           f"(target <= 2.2 x)")
     print(f"  ratio of the median fits: {ratio_of_medians:.2f} x ({2 * args.repeats} fits each)")
     print(f"  fastest fit of each: {min(seconds['two arms']):.2f} s / {min(seconds['one arm (right)']):.2f} s = "
@@ -212,7 +211,7 @@ def main() -> int:
     print(f"  per frame {', '.join(f'{v:.2f}' for v in per_frame)} MB")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(dict(machine=machine, task=args.task, runs=rows, ratio=ratio,
-                                               ratio_per_iteration=ratio_per_iteration, block_ratios=ratios,
+                                               ratio_per_iteration=ratio_per_iteration, block_ratios=block_ratios,
                                                ratio_of_medians=ratio_of_medians,
                                                ratio_of_fastest=fastest,
                                                whole_fit_ratio=whole_ratio,

@@ -86,7 +86,7 @@ def shared_normal_terms(const double[:, :, :, ::1] AtA, const double[:, :, ::1] 
                         double[:, ::1] g_d):
     """The shared parameters' Gauss-Newton terms summed over frames f, per keypoint k (A = AtA[f, k]
     (3, 3), S = S[f, k] (3, G) d p / d scales, R = R[f, k] (3, 3) d p / d offset, e = b[f, k]), added
-    in place: H_ss (G, G) += S^T A S, H_sd[k] (G, 3) += S^T A R, H_dd[k] (3, 3) += R^T A R,
+    in place: H_ss (G, G, symmetric) += S^T A S, H_sd[k] (G, 3) += S^T A R, H_dd[k] (3, 3) += R^T A R,
     g_s (G,) += S^T e, g_d[k] (3,) += R^T e; S's columns visited only at keypoint k's scale groups
     groups[start[k]:start[k + 1]] (sorted: those that move it, S is zero on the others)."""
     cdef Py_ssize_t F = S.shape[0], K = S.shape[1], G = S.shape[3]

@@ -33,7 +33,7 @@ from scipy.linalg.lapack import dtrtrs
 from drakehand.end_to_end import _block_cholesky, _hessian_kernel
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
-from drakehand.end_to_end.shared_blocks import SharedBlocks, layout_of, paired_runs
+from drakehand.end_to_end.shared_blocks import SharedBlocks, layout_of
 from drakehand.workspace import scratch
 
 
@@ -447,12 +447,6 @@ def _add_group_normal_terms(AtA: np.ndarray, b: np.ndarray, keys: np.ndarray, J:
                                        np.ascontiguousarray(cols), H, g, H_vy.buffer, row_start, frame_stride,
                                        block, np.ascontiguousarray(scale_at, np.intp),
                                        np.ascontiguousarray(key_at, np.intp))
-
-
-def _runs(index: np.ndarray) -> list:
-    """[(target slice, source slice)]: the maximal runs of consecutive values of the sorted
-    ``index`` (k,), as slices of the array it indexes and of the (k,) axis."""
-    return paired_runs(index, np.arange(len(index)))
 
 
 def _linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: _Linearization | None = None) -> _Linearization:

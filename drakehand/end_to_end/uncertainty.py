@@ -47,9 +47,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import block_diag, cho_solve
 
-from drakehand.end_to_end.lm_solver import _block_cholesky_backward, _linearize, _runs, _StepSystem, _trsolve
+from drakehand.end_to_end.lm_solver import _block_cholesky_backward, _linearize, _StepSystem, _trsolve
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
+from drakehand.end_to_end.shared_blocks import paired_runs
 from drakehand.model.anthropometry import ratio_prior_rows
 from drakehand.model.keypoint_placement import offset_covariances
 
@@ -194,7 +195,8 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
             blocks = blocks + WS @ W.transpose(0, 2, 1)
             WS *= -factor
             WS *= free[:, :, None]
-            for to, source in _runs(active):  # (slice copies: far faster than a fancy index on the last axis)
+            # (slice copies: far faster than a fancy index on the last axis)
+            for to, source in paired_runs(active, np.arange(len(active))):
                 vy[:, :, to] = WS[:, :, source]
         blocks = blocks * (free[:, :, None] & free[:, None, :]) * factor
         rows, cols = np.nonzero(at)
