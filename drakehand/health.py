@@ -53,6 +53,7 @@ from drakehand.model import ArmHandModel
 from drakehand.model.anthropometry import ADULT_HEIGHT_M, MODEL_HEIGHT_M, adult_scale_range
 from drakehand.model.chirality import Chirality
 from drakehand.model.reprojection import REPORTED_MIN_CONFIDENCE, mean_over_keypoints, reprojection_errors
+from drakehand.nan_median import nanmedian
 from drakehand.result import SEVERITY, RecordingFit
 
 # Why a frame is not trusted (bits of the "frame_flags" diagnostic).
@@ -340,7 +341,7 @@ def _frame_medians(errors_px: np.ndarray) -> np.ndarray:
     per_frame = np.moveaxis(errors_px, 1, 0).reshape(errors_px.shape[1], -1)
     out = np.full(per_frame.shape[0], np.nan)
     has = np.isfinite(per_frame).any(axis=1)
-    out[has] = np.nanmedian(per_frame[has], axis=1)
+    out[has] = nanmedian(per_frame[has], axis=1)
     return out
 
 

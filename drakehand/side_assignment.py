@@ -17,7 +17,6 @@ Groups: the arm (every lateral keypoint, decided on those off the hand) first, t
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -27,6 +26,7 @@ from drakehand.camera import CameraRig
 from drakehand.io.keypoint_maps import load_keypoint_map
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
+from drakehand.nan_median import nanmedian
 
 SWAP_RATIO = 0.5
 MIN_PAIRS = 3  # keypoints a camera must see on both sides to decide
@@ -136,6 +136,4 @@ def _median_error(uv_a, uv_b, predicted_a, predicted_b, seen) -> np.ndarray:
     errors = np.concatenate([np.linalg.norm(uv_a - predicted_a, axis=-1),
                              np.linalg.norm(uv_b - predicted_b, axis=-1)], axis=-1)
     mask = np.concatenate([seen, seen], axis=-1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: NaN, as documented
-        return np.nanmedian(np.where(mask, errors, np.nan), axis=-1)
+    return nanmedian(np.where(mask, errors, np.nan), axis=-1)

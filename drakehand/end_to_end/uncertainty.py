@@ -53,6 +53,7 @@ from drakehand.end_to_end.problem import EndToEndProblem
 from drakehand.end_to_end.shared_blocks import paired_runs
 from drakehand.model.anthropometry import ratio_prior_rows
 from drakehand.model.keypoint_placement import offset_covariances
+from drakehand.nan_median import nanmedian
 
 
 @dataclass
@@ -285,26 +286,16 @@ def strong_correlations(uncertainty: EndToEndUncertainty, coordinate_names, scal
         var = np.einsum("fii->fi", blocks)
         with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)  # held coordinates: 0 / 0 in every frame
-            r2 = nanmedian_first_axis(np.where(var > 0, part.sum(axis=2) / var, np.nan))  # (n_q,)
+            r2 = nanmedian(np.where(var > 0, part.sum(axis=2) / var, np.nan), axis=0)  # (n_q,)
             strong = np.flatnonzero(np.nan_to_num(r2) >= threshold**2)
             # (the shares' medians only of the coordinates named: a sort of (F, n_strong, k), not (F, n_q, k))
-            share = nanmedian_first_axis(np.where((var[:, strong] > 0)[..., None], part[:, strong], np.nan))
+            share = nanmedian(np.where((var[:, strong] > 0)[..., None], part[:, strong], np.nan),
+                              axis=0)
         for i, share_i in zip(strong, share):
             top = np.argsort(-share_i)[:3]
             found.append((np.sqrt(r2[i]), f"{coordinate_names[i]} vs " + ", ".join(shared_names[j] for j in top)
                           + f": R^2 {r2[i]:.2f}"))
     return [text for _, text in sorted(found, key=lambda t: -t[0])]
-
-
-def nanmedian_first_axis(a: np.ndarray) -> np.ndarray:
-    """``np.nanmedian(a, axis=0)`` (NaN where a column has no number, without its warning) by one
-    sort: NumPy's takes a masked-array path for axes shorter than 600 that is 8x slower on
-    (frames, coordinates, parameters) arrays."""
-    s = np.sort(a, axis=0)  # NaN last
-    n = np.count_nonzero(~np.isnan(a), axis=0)
-    low = np.take_along_axis(s, np.maximum((n - 1) // 2, 0)[None], axis=0)[0]
-    high = np.take_along_axis(s, np.maximum(n // 2, 0)[None], axis=0)[0]
-    return np.where(n > 0, (low + high) / 2, np.nan)
 
 
 def prior_dominated_directions(uncertainty: EndToEndUncertainty, problem: EndToEndProblem, *,

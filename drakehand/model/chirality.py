@@ -17,6 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from drakehand.model.arm_hand import ArmHandModel
+from drakehand.nan_median import nanmedian
 
 PALM = ("wrist", "index_mcp", "little_mcp")
 FINGER_POINTS = tuple(f"{finger}_{joint}" for finger in ("index", "middle", "ring", "little")
@@ -92,7 +93,7 @@ def _finger_depth(palm: np.ndarray, fingers: np.ndarray) -> np.ndarray:
     enough = np.isfinite(signed).sum(axis=1) >= 4
     out = np.full(len(palm), np.nan)
     if np.any(enough):
-        out[enough] = np.nanmedian(signed[enough], axis=1)
+        out[enough] = nanmedian(signed[enough], axis=1)
     return out
 
 

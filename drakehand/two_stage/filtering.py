@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
+
+from drakehand.nan_median import nanmedian
 
 
 @dataclass(frozen=True)
@@ -54,9 +55,7 @@ def median_filter_nan(x: np.ndarray, window: int) -> np.ndarray:
     padded = np.concatenate([np.full((half,) + x.shape[1:], np.nan), x,
                              np.full((half,) + x.shape[1:], np.nan)])
     stack = np.stack([padded[i:i + F] for i in range(window)])
-    with warnings.catch_warnings():  # all-missing windows are expected
-        warnings.filterwarnings("ignore", message="All-NaN slice", category=RuntimeWarning)
-        out = np.nanmedian(stack, axis=0)
+    out = nanmedian(stack, axis=0)  # (NaN where a window has no number)
     out[np.isnan(x)] = np.nan
     return out
 

@@ -26,6 +26,7 @@ import numpy as np
 from drakehand import camera_kernels
 from drakehand.camera import CameraRig
 from drakehand.keypoints import Keypoints2D
+from drakehand.nan_median import nanmedian
 
 
 @dataclass(frozen=True)
@@ -168,7 +169,7 @@ def _spread_thresholds(error: np.ndarray, n_views: np.ndarray, config: Triangula
     threshold = np.full(error.shape[2], config.reprojection_threshold_px)
     has = np.isfinite(per_keypoint).sum(axis=1) >= 10
     if np.any(has):
-        sigma = np.nanmedian(per_keypoint[has], axis=1) / RAYLEIGH_MEDIAN
+        sigma = nanmedian(per_keypoint[has], axis=1) / RAYLEIGH_MEDIAN
         threshold[has] = config.spread_factor * sigma
     return np.clip(threshold, config.reprojection_threshold_px, config.max_threshold_px)
 

@@ -15,8 +15,8 @@ PACKAGE_DIR = Path(drakehand.__file__).resolve().parent
 # below its own; never a layer above, nor a peer subpackage of its own layer.
 LAYERS = (
     ("drakehand.camera", "drakehand.camera_kernels", "drakehand._camera_kernel", "drakehand.keypoints",
-     "drakehand.result", "drakehand.health", "drakehand.io", "drakehand.model", "drakehand.side_assignment",
-     "drakehand.workspace"),
+     "drakehand.nan_median", "drakehand.result", "drakehand.health", "drakehand.io", "drakehand.model",
+     "drakehand.side_assignment", "drakehand.workspace"),
     ("drakehand.detect", "drakehand.two_stage", "drakehand.synthetic"),  # detect: videos -> keypoint files
     ("drakehand.end_to_end",),  # initialised from the two-stage result
     ("drakehand.study", "drakehand.viz"),

@@ -8,7 +8,7 @@ import pytest
 from drakehand import synthetic as syn
 from drakehand.end_to_end.lm_solver import _linearize, solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
-from drakehand.end_to_end.uncertainty import laplace_covariance, nanmedian_first_axis
+from drakehand.end_to_end.uncertainty import laplace_covariance
 from drakehand.model.anthropometry import ratio_prior_rows
 from drakehand.model.keypoint_placement import chain_end_markers
 
@@ -158,16 +158,3 @@ def test_the_directions_left_to_the_priors_are_the_gauges(right_model):
     for finger in ("thumb", "index", "middle", "ring", "little"):
         assert named.get(f"offset[{finger}_tip][1]", 0.0) > 0.95, directions[:8]
     assert max(f for f, text in directions if text.startswith("offset[middle_mcp]")) < 0.5
-
-
-@pytest.mark.parametrize("frames", [9, 10])  # odd and even counts of numbers per column
-def test_nanmedian_first_axis_equals_numpys(frames):
-    rng = np.random.default_rng(frames)
-    a = rng.normal(size=(frames, 5, 4))
-    a[rng.random(a.shape) < 0.3] = np.nan
-    a[:, 1] = np.nan  # a column without numbers
-    a[1:, 2, 3] = np.nan  # one number
-    a[:, 3, 0] = 7.0  # ties
-    with np.errstate(invalid="ignore"), pytest.warns(RuntimeWarning):  # numpy warns on the empty column
-        expected = np.nanmedian(a, axis=0)
-    np.testing.assert_array_equal(nanmedian_first_axis(a), expected)
