@@ -192,13 +192,16 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         if len(active):
             W = _block_cholesky_backward(c.L, c.C, system.shared_forward(c).reshape(N, b, -1))  # T^{-1} H_vy
             W = W.reshape(N * per_frame, n_q, -1)[:c.n]
-            WS = W @ S_inv
-            blocks = blocks + WS @ W.transpose(0, 2, 1)
-            WS *= -factor
-            WS *= free[:, :, None]
-            # (slice copies: far faster than a fancy index on the last axis)
-            for to, source in paired_runs(active, np.arange(len(active))):
-                vy[:, :, to] = WS[:, :, source]
+            # vy = W S^{-1} on the active parameters' columns: a matrix product into each run of them
+            # (no copy of W S^{-1}: a fresh array of that size costs as much as the product here)
+            runs = paired_runs(active, np.arange(len(active)))
+            W_rows, vy_rows = W.reshape(-1, len(active)), vy.reshape(-1, m)
+            for to, source in runs:
+                np.matmul(W_rows, S_inv[:, source], out=vy_rows[:, to])
+            for to, source in runs:  # the shared parameters' share of each frame's block: W S^{-1} W^T
+                blocks = blocks + vy[:, :, to] @ W[:, :, source].transpose(0, 2, 1)
+            vy *= -factor
+            vy *= free[:, :, None]
         blocks = blocks * (free[:, :, None] & free[:, None, :]) * factor
         rows, cols = np.nonzero(at)
         blocks[rows, cols, :] = np.nan
