@@ -144,17 +144,24 @@ def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] 
     cdef double[::1] G = np.empty(max(nl * nl, 1))
     cdef double[::1] B = np.empty(max(nl * nt, 1))
     cdef double[::1] Glt = np.empty(max(nl * nt, 1))
+    cdef unsigned char[::1] kept_l = np.empty(max(nl, 1), np.uint8)  # the frame's free coordinates
+    cdef unsigned char[::1] kept_t = np.empty(max(nt, 1), np.uint8)
     if nl == 0 or nt == 0:
         return
     with nogil:
         for f in range(F):
-            for j in range(nl):  # (column-major: element (i, j) at i + j nl)
-                for i in range(nl):
-                    G[i + j * nl] = H[f, cols[i], cols[j]] if free[f, cols[i]] and free[f, cols[j]] else 0.0
-                G[j + j * nl] += diagonal[f, j]
+            for i in range(nl):
+                kept_l[i] = free[f, cols[i]]
             for j in range(nt):
-                for i in range(nl):
-                    B[i + j * nl] = H[f, cols[i], seen[j]] if free[f, cols[i]] and free[f, seen[j]] else 0.0
+                kept_t[j] = free[f, seen[j]]
+            # (column-major: element (i, j) at i + j nl; potrf and potrs read the lower triangle only,
+            # here read along H's rows)
+            for i in range(nl):
+                for j in range(i + 1):
+                    G[i + j * nl] = H[f, cols[i], cols[j]] if kept_l[i] and kept_l[j] else 0.0
+                G[i + i * nl] += diagonal[f, i]
+                for j in range(nt):
+                    B[i + j * nl] = H[f, cols[i], seen[j]] if kept_l[i] and kept_t[j] else 0.0
                     Glt[i + j * nl] = B[i + j * nl]
             dpotrf(&lower, &nl, &G[0], &nl, &info)
             if info != 0:
