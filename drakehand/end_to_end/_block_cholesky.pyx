@@ -183,20 +183,27 @@ def subtract_transformed_rows(const double[:, :, ::1] M, const double[:, :, ::1]
                               double[:, :, ::1] B_first, const long[::1] at, const long[::1] columns):
     """The thorax rows of the shared right-hand sides after a block's change of variables l = l' - M t:
     B_first[f, at[i], columns[c]] -= (M[f]^T B_block[f][:, 1:])[i, c] for the frames f of M (n, nl, nt);
-    B_block (npad, nl, 1 + C), B_first (npad, n_first, k); one dgemm per frame."""
-    cdef int n = M.shape[0], nl = M.shape[1], nt = M.shape[2], k = B_block.shape[2], C = B_block.shape[2] - 1
-    cdef int f, i, c
-    cdef double one = 1.0, zero = 0.0
-    cdef char plain = b'N', transpose = b'T'
-    cdef double[::1] P = np.empty(max(nt * C, 1))
+    B_block (npad, nl, 1 + C), B_first (npad, n_first, k). The product (nt x C, e.g. 6 x 90, over nl
+    rows) by plain loops along B_block's rows: a BLAS call per frame costs more than its arithmetic."""
+    cdef Py_ssize_t n = M.shape[0], nl = M.shape[1], nt = M.shape[2], C = B_block.shape[2] - 1
+    cdef Py_ssize_t f, i, c, l
+    cdef double v
+    cdef double[:, ::1] P = np.empty((max(nt, 1), max(C, 1)))
     if n == 0 or nl == 0 or nt == 0 or C == 0:
         return
     with nogil:
-        for f in range(n):  # P (column-major (C, nt)) = B_block[f][:, 1:]^T M[f]: row-major (nt, C) M^T B
-            dgemm(&plain, &transpose, &C, &nt, &nl, &one, &B_block[f, 0, 1], &k, &M[f, 0, 0], &nt, &zero, &P[0], &C)
+        for f in range(n):
             for i in range(nt):
                 for c in range(C):
-                    B_first[f, at[i], columns[c]] -= P[c + i * C]
+                    P[i, c] = 0.0
+            for l in range(nl):
+                for i in range(nt):
+                    v = M[f, l, i]
+                    for c in range(C):
+                        P[i, c] = P[i, c] + v * B_block[f, l, 1 + c]
+            for i in range(nt):
+                for c in range(C):
+                    B_first[f, at[i], columns[c]] -= P[i, c]
 
 
 def couple(const double[:, ::1] x, const long[::1] cols, const long[::1] seen, const double[:, :, ::1] M,
