@@ -278,14 +278,17 @@ def strong_correlations(uncertainty: EndToEndUncertainty, coordinate_names, scal
     known = np.isfinite(sd) & (sd > 0)
     with np.errstate(invalid="ignore", divide="ignore"):
         R = C / np.outer(sd, sd)
-    for i, j in zip(*np.triu_indices(len(names), 1)):
-        if known[i] and known[j] and abs(R[i, j]) >= threshold:
-            found.append((abs(R[i, j]), f"{names[i]} vs {names[j]}: {R[i, j]:+.2f}"))
+    rows, cols = np.triu_indices(len(names), 1)
+    with np.errstate(invalid="ignore"):
+        pairs = np.flatnonzero(known[rows] & known[cols] & (np.abs(R[rows, cols]) >= threshold))
+    for i, j in zip(rows[pairs], cols[pairs]):
+        found.append((abs(R[i, j]), f"{names[i]} vs {names[j]}: {R[i, j]:+.2f}"))
     P = np.linalg.pinv(C[np.ix_(known, known)], hermitian=True)
     shared_names = [n for n, k in zip(names, known) if k]
     for blocks, vy in zip(uncertainty.coordinate_covariance, uncertainty.coordinate_shared_covariance):
-        c = np.nan_to_num(vy[:, :, known])  # (F, n_q, k)
-        part = (c @ P) * c  # each shared parameter's share of the explained variance
+        c = np.nan_to_num(vy[:, :, known], copy=False)  # (F, n_q, k) (the gather's own copy)
+        part = (c.reshape(-1, len(P)) @ P).reshape(c.shape)  # (one matrix product)
+        part *= c  # each shared parameter's share of the explained variance
         var = np.einsum("fii->fi", blocks)
         with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)  # held coordinates: 0 / 0 in every frame
