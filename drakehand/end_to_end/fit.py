@@ -77,20 +77,23 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
     for name, keypoints in recordings.items():
         recordings[name], screening[name] = keypoints.screened(rig)
     start = time.perf_counter()
+    triangulated = {}  # name -> (F, K, 3) the two-stage start's triangulated keypoints (its swaps undone)
     with threadpool_limits(limits=1):
         if initial is None:
             if config.initialization == "given":
                 raise ValueError("initialization 'given' needs an initial reconstruction")
             # (its standard deviations are not needed here: the fit computes its own)
-            initial = fit_two_stage(model, rig, recordings,
-                                    two_stage_config or TwoStageConfig(uncertainty=False, workers=config.workers),
-                                    participant=participant, health=health)
+            initial, stages = fit_two_stage(model, rig, recordings,
+                                            two_stage_config or TwoStageConfig(uncertainty=False,
+                                                                               workers=config.workers),
+                                            participant=participant, health=health, return_stages=True)
+            triangulated = {name: t.points for name, t in stages.triangulations.items()}
         init_seconds = time.perf_counter() - start
         two_arms = config.undo_side_swaps and bool(swap_groups(model, next(iter(recordings.values())).keypoint_names))
         if two_arms:  # left-right label swaps undone against the initialisation's markers
             solved = {f.name: np.where(f.frame_ok[:, None], f.coordinates, np.nan) for f in initial.recordings}
             recordings, swaps = _undo_side_swaps(model, rig, recordings, solved, initial.scales,
-                                                 initial.offsets, two_stage_config)
+                                                 initial.offsets, two_stage_config, triangulated)
         problem, holds, unmeasured = _problem(model, rig, recordings, config)
         q0, weak = _initial_trajectories(model, problem, initial)
         neutral = model.neutral_coordinates()
@@ -213,11 +216,12 @@ def _problem(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypo
 
 def _undo_side_swaps(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
                      trajectories: Mapping[str, np.ndarray], scales: np.ndarray, offsets: np.ndarray,
-                     two_stage_config: TwoStageConfig | None):
+                     two_stage_config: TwoStageConfig | None, triangulated: Mapping[str, np.ndarray] | None = None):
     """Keypoints relabelled where a camera's sides are swapped against the model markers of
     ``trajectories`` (name -> (F, n_coordinates), NaN rows unsolved: there, and for recordings
-    without a trajectory, the keypoints' own triangulation predicts), and per recording the (F,)
-    count of swaps undone per frame."""
+    without a trajectory, the keypoints' triangulation predicts: ``triangulated``'s (name -> (F, K, 3)
+    m, e.g. the two-stage start's, made after its own swap undo), else one made here), and per
+    recording the (F,) count of swaps undone per frame."""
     out, swaps = {}, {}
     for name, keypoints in recordings.items():
         names = list(keypoints.keypoint_names)
@@ -228,7 +232,9 @@ def _undo_side_swaps(model: ArmHandModel, rig: CameraRig, recordings: Mapping[st
             predicted[solved] = model.marker_kinematics(q[solved], scales, offsets, markers=names,
                                                         with_jacobians=False).positions
         if not solved.all():
-            points = triangulate(rig, keypoints, (two_stage_config or TwoStageConfig()).triangulation).points
+            points = (triangulated or {}).get(name)
+            if points is None:
+                points = triangulate(rig, keypoints, (two_stage_config or TwoStageConfig()).triangulation).points
             predicted[~solved] = points[~solved]
         assignment = assign_sides(model, rig, keypoints, predicted)
         out[name] = assignment.keypoints

@@ -105,6 +105,28 @@ def test_whole_hand_swaps_are_undone_and_cost_nothing(both_model, scene):
     assert np.isfinite(not_undone.recordings[0].coordinates).all()
 
 
+def test_frames_the_start_did_not_solve_are_predicted_by_its_triangulation(both_model, scene, monkeypatch):
+    """Where the two-stage start has no pose, the swaps are judged against the triangulation it made
+    (given, not made again): here the true markers, so every swap is found and undone."""
+    import drakehand.end_to_end.fit as fit_module
+
+    rig, rec, two_stage, _ = scene
+    kp = rec.keypoints
+    hand = {g.name: g for g in swap_groups(both_model, kp.keypoint_names)}["hand"]
+    swap = np.random.default_rng(8).random((kp.n_cameras, kp.n_frames)) < 0.05
+    c, f = (i[:, None] for i in np.nonzero(swap))
+    data = kp.data.copy()
+    data[c, f, hand.right], data[c, f, hand.left] = kp.data[c, f, hand.left], kp.data[c, f, hand.right]
+    swapped = Keypoints2D(data, kp.camera_names, kp.keypoint_names, kp.fps)
+    truth_W = rec.markers_W[:, both_model.marker_index(kp.keypoint_names)]
+    monkeypatch.setattr(fit_module, "triangulate", lambda *args, **kwargs: pytest.fail("triangulated again"))
+    unsolved = {rec.name: np.full((kp.n_frames, both_model.n_coordinates), np.nan)}
+    out, swaps = fit_module._undo_side_swaps(both_model, rig, {rec.name: swapped}, unsolved, two_stage.scales,
+                                             two_stage.offsets, None, {rec.name: truth_W})
+    assert swaps[rec.name].sum() == swap.sum()
+    np.testing.assert_array_equal(out[rec.name].data, kp.data)
+
+
 def test_arm_label_swaps_are_undone(both_model, scene):
     rig, rec, _, _ = scene
     kp = rec.keypoints
