@@ -35,6 +35,17 @@ def right_side_of(both, keypoints):
     return Keypoints2D(keypoints.data[:, :, keep], keypoints.camera_names, names, keypoints.fps)
 
 
+def hands_swapped(model, keypoints, seed):
+    """The keypoints with the two hands' labels exchanged in 5 % of the camera-frames, and (C, F)
+    where."""
+    hand = {g.name: g for g in swap_groups(model, keypoints.keypoint_names)}["hand"]
+    swap = np.random.default_rng(seed).random((keypoints.n_cameras, keypoints.n_frames)) < 0.05
+    c, f = (i[:, None] for i in np.nonzero(swap))
+    data = keypoints.data.copy()
+    data[c, f, hand.right], data[c, f, hand.left] = keypoints.data[c, f, hand.left], keypoints.data[c, f, hand.right]
+    return Keypoints2D(data, keypoints.camera_names, keypoints.keypoint_names, keypoints.fps), swap
+
+
 @pytest.fixture(scope="module")
 def scene(both_model):
     rig = syn.make_rig(seed=0)
@@ -81,12 +92,7 @@ def test_whole_hand_swaps_are_undone_and_cost_nothing(both_model, scene):
     pays for them."""
     rig, rec, two_stage, end_to_end = scene
     kp = rec.keypoints
-    hand = {g.name: g for g in swap_groups(both_model, kp.keypoint_names)}["hand"]
-    swap = np.random.default_rng(7).random((kp.n_cameras, kp.n_frames)) < 0.05
-    c, f = (i[:, None] for i in np.nonzero(swap))
-    data = kp.data.copy()
-    data[c, f, hand.right], data[c, f, hand.left] = kp.data[c, f, hand.left], kp.data[c, f, hand.right]
-    swapped = Keypoints2D(data, kp.camera_names, kp.keypoint_names, kp.fps)
+    swapped, swap = hands_swapped(both_model, kp, seed=7)
     truth_W = rec.markers_W[:, both_model.marker_index(kp.keypoint_names)]
     found = assign_sides(both_model, rig, swapped, truth_W).swapped["hand"]
     assert (found == swap).all()
@@ -112,12 +118,7 @@ def test_frames_the_start_did_not_solve_are_predicted_by_its_triangulation(both_
 
     rig, rec, two_stage, _ = scene
     kp = rec.keypoints
-    hand = {g.name: g for g in swap_groups(both_model, kp.keypoint_names)}["hand"]
-    swap = np.random.default_rng(8).random((kp.n_cameras, kp.n_frames)) < 0.05
-    c, f = (i[:, None] for i in np.nonzero(swap))
-    data = kp.data.copy()
-    data[c, f, hand.right], data[c, f, hand.left] = kp.data[c, f, hand.left], kp.data[c, f, hand.right]
-    swapped = Keypoints2D(data, kp.camera_names, kp.keypoint_names, kp.fps)
+    swapped, swap = hands_swapped(both_model, kp, seed=8)
     truth_W = rec.markers_W[:, both_model.marker_index(kp.keypoint_names)]
     monkeypatch.setattr(fit_module, "triangulate", lambda *args, **kwargs: pytest.fail("triangulated again"))
     unsolved = {rec.name: np.full((kp.n_frames, both_model.n_coordinates), np.nan)}
