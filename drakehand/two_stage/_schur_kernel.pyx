@@ -50,6 +50,21 @@ def back_substitute(double[:, :, ::1] L, double[:, :, ::1] W, double[:, ::1] z, 
             dtrsv(&lower, &transpose, &plain, &n, &L[f, 0, 0], &n, &z[f, 0], &one_step)
 
 
+def forward_substitute(double[:, :, ::1] L, double[:, :, ::1] W, double[:, ::1] r, double[::1] s):
+    """In place, another right-hand side of the step :func:`eliminate` factored: per frame f,
+    r[f] <- z_f = L_f^{-1} r_f; then s (m,) -= sum_f W_f^T z_f."""
+    cdef int F = L.shape[0], n = L.shape[1], m = W.shape[2], f, total = F * n, one_step = 1
+    cdef double one = 1.0, minus_one = -1.0
+    cdef char lower = b'L', plain = b'N'
+    if F == 0 or n == 0:
+        return
+    with nogil:
+        for f in range(F):
+            dtrsv(&lower, &plain, &plain, &n, &L[f, 0, 0], &n, &r[f, 0], &one_step)
+        if m > 0:
+            dgemv(&plain, &m, &total, &minus_one, &W[0, 0, 0], &m, &r[0, 0], &one_step, &one, &s[0], &one_step)
+
+
 def solve_positive_definite(double[:, :, ::1] A, double[:, ::1] b, unsigned char[::1] failed):
     """In place, per frame f of A (F, n, n) symmetric, b (F, n): A[f] <- its Cholesky factor and
     b[f] <- A_f^{-1} b_f; failed[f] <- 1 (b[f] unchanged) where A_f is not positive definite."""

@@ -68,6 +68,8 @@ FrameResiduals = Callable[[np.ndarray, np.ndarray, np.ndarray],
 :class:`GroupedJacobian`) or None."""
 PriorResiduals = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """y (m,) -> r (P,), d r / d y (P, m)."""
+FrameValues = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""(x (B, n), y (m,), frames (B,)) -> r (B, R): a :data:`FrameResiduals`' residuals alone."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +80,12 @@ class LMOptions:
         gradient_tolerance: stop when the projected gradient's max-norm is below it.
         step_tolerance: stop when the step's max-norm is below it (variables' units).
         initial_damping: LM lambda (relative to the diagonal of J^T J).
+        acceleration: with shared variables, the geodesic acceleration's limit alpha (0: none):
+            each step v is corrected by a / 2, a = -(J^T J + damping)^{-1} J^T r'' with r'' the
+            residuals' second directional derivative along v (a finite difference), and refused
+            (more damping) when 2 |a| / |v| > alpha (Transtrum & Sethna, 2012). Along a curved
+            valley (a finger's last joint against its markers' offsets) plain steps shrink to a
+            crawl; the corrected ones follow its bend.
     """
 
     max_iterations: int = 100
@@ -85,6 +93,7 @@ class LMOptions:
     gradient_tolerance: float = 1e-10
     step_tolerance: float = 1e-10
     initial_damping: float = 1e-3
+    acceleration: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -108,10 +117,12 @@ class LMResult:
 def solve(residuals: FrameResiduals, x0: np.ndarray, x_lower: np.ndarray, x_upper: np.ndarray, *,
           y0: np.ndarray | None = None, y_lower: np.ndarray | None = None,
           y_upper: np.ndarray | None = None, prior: PriorResiduals | None = None,
-          options: LMOptions = LMOptions()) -> LMResult:
+          options: LMOptions = LMOptions(), values: FrameValues | None = None) -> LMResult:
     """Solve the bounded block least-squares problem from (x0 (F, n), y0 (m,)).
 
     Bounds broadcast against x0 / y0 (pass (n,) or (F, n)); x0, y0 are clipped into them.
+    ``values``: the residuals alone, without their Jacobians, for the extra evaluation of
+    ``options.acceleration`` (default: ``residuals``' first output).
     """
     x0 = np.asarray(x0, float)
     if x0.ndim != 2:
@@ -127,7 +138,7 @@ def solve(residuals: FrameResiduals, x0: np.ndarray, x_lower: np.ndarray, x_uppe
     y_lower = np.broadcast_to(-np.inf if y_lower is None else np.asarray(y_lower, float), y0.shape)
     y_upper = np.broadcast_to(np.inf if y_upper is None else np.asarray(y_upper, float), y0.shape)
     return _solve_shared(residuals, x, x_lower, x_upper, np.clip(y0, y_lower, y_upper), y_lower,
-                         y_upper, prior, options)
+                         y_upper, prior, options, values)
 
 
 def shared_covariance(residuals: FrameResiduals, x: np.ndarray, y: np.ndarray, x_free: np.ndarray,
@@ -261,7 +272,7 @@ def _solve_independent(residuals, x, lower, upper, options) -> LMResult:
     return LMResult(x, np.zeros(0), cost, iterations, converged, float(cost.sum()))
 
 
-def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, options) -> LMResult:
+def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, options, values=None) -> LMResult:
     F, n = x.shape
     m = y.size
     frames = np.arange(F)
@@ -276,6 +287,10 @@ def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, op
 
     def total(r, rp):
         return 0.5 * (np.einsum("fr,fr->", r, r) + rp @ rp)
+
+    def value(x_, y_):  # (r, r_prior) without the Jacobians
+        r_ = values(x_, y_, frames) if values is not None else residuals(x_, y_, frames)[0]
+        return r_, (prior(y_)[0] if prior is not None else np.zeros(0))
 
     r, Jx, Jy, rp, Jp = evaluate(x, y)
     cost = total(r, rp)
@@ -294,7 +309,19 @@ def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, op
             converged = True
             break
         while True:
-            dx, dy = _schur_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping)
+            system = _SchurStep(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping)
+            dx, dy = system.dx, system.dy
+            if options.acceleration > 0:
+                a = _geodesic_acceleration(system, value, x, y, r, Jx, Jy, rp, Jp, x_lower, x_upper, y_lower,
+                                           y_upper)
+                if _too_curved(a, (dx, dy), Hxx, Hyy, options.acceleration):
+                    damping *= growth
+                    growth *= 2.0
+                    if damping > 1e12:
+                        decrease, step = 0.0, 0.0
+                        break
+                    continue
+                dx, dy = dx + 0.5 * a[0], dy + 0.5 * a[1]
             x_t = np.clip(x + dx, x_lower, x_upper)
             y_t = np.clip(y + dy, y_lower, y_upper)
             r_t, Jx_t, Jy_t, rp_t, Jp_t = evaluate(x_t, y_t)
@@ -326,15 +353,13 @@ def _normal_products(r: np.ndarray, Jx: np.ndarray, Jy, m: int):
     or a :class:`GroupedJacobian`): Hxx (F, n, n), Hxy (F, n, m), Hyy (m, m), gx (F, n), gy (m,)."""
     Jxt = Jx.transpose(0, 2, 1)
     Hxx = Jxt @ Jx
-    gx = (Jxt @ r[..., None])[..., 0]
+    gx, gy = _gradient(r, Jx, Jy, m)
     if not isinstance(Jy, GroupedJacobian):
         Jy2 = Jy.reshape(-1, m)
-        return Hxx, Jxt @ Jy, Jy2.T @ Jy2, gx, Jy2.T @ r.reshape(-1)
+        return Hxx, Jxt @ Jy, Jy2.T @ Jy2, gx, gy
     F, K, p, q = Jy.own.shape
     m_d, n = Jy.dense.shape[-1], Jx.shape[-1]
     columns = Jy.columns()
-    if columns.size and columns.max() >= m:
-        raise ValueError(f"GroupedJacobian: own columns {list(Jy.own_columns)} of width {q} reach beyond {m}")
     own_r = Jy.own.transpose(0, 1, 3, 2)  # (F, K, q, p)
     dense_g = Jy.dense.reshape(F, K, p, m_d)
     Hxy = np.zeros((F, n, m))
@@ -347,10 +372,57 @@ def _normal_products(r: np.ndarray, Jx: np.ndarray, Jy, m: int):
     Hyy[:m_d, columns] = cross.transpose(1, 0, 2)
     Hyy[columns, :m_d] = cross.transpose(0, 2, 1)
     Hyy[columns[:, :, None], columns[:, None, :]] = (own_r @ Jy.own).sum(axis=0)
-    gy = np.zeros(m)
-    gy[:m_d] = D2.T @ r.reshape(-1)
-    gy[columns] = (own_r @ r.reshape(F, K, p, 1))[..., 0].sum(axis=0)
     return Hxx, Hxy, Hyy, gx, gy
+
+
+def _gradient(r: np.ndarray, Jx: np.ndarray, Jy, m: int):
+    """J^T r of the frames' residuals r (F, R): gx (F, n), gy (m,) (Jy dense or grouped)."""
+    gx = (Jx.transpose(0, 2, 1) @ r[..., None])[..., 0]
+    if not isinstance(Jy, GroupedJacobian):
+        return gx, Jy.reshape(-1, m).T @ r.reshape(-1)
+    F, K, p, q = Jy.own.shape
+    m_d = Jy.dense.shape[-1]
+    columns = Jy.columns()
+    if columns.size and columns.max() >= m:
+        raise ValueError(f"GroupedJacobian: own columns {list(Jy.own_columns)} of width {q} reach beyond {m}")
+    gy = np.zeros(m)
+    gy[:m_d] = Jy.dense.reshape(-1, m_d).T @ r.reshape(-1)
+    gy[columns] = (Jy.own.transpose(0, 1, 3, 2) @ r.reshape(F, K, p, 1))[..., 0].sum(axis=0)
+    return gx, gy
+
+
+def _jacobian_product(Jx: np.ndarray, Jy, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    """(F, R) J (dx (F, n), dy (m,)) of the frames' residuals (Jy dense or grouped)."""
+    out = (Jx @ dx[..., None])[..., 0]
+    if not isinstance(Jy, GroupedJacobian):
+        return out + Jy @ dy
+    F, K, p, q = Jy.own.shape
+    out += Jy.dense @ dy[:Jy.dense.shape[-1]]
+    out += (Jy.own @ dy[Jy.columns()][None, :, :, None])[..., 0].reshape(F, K * p)
+    return out
+
+
+def _geodesic_acceleration(system, value, x, y, r, Jx, Jy, rp, Jp, x_lower, x_upper, y_lower, y_upper):
+    """(ax (F, n), ay (m,)) = -(J^T J + damping)^{-1} J^T r'' for the step (system.dx, system.dy), r''
+    the residuals' second derivative along it by a finite difference over a tenth of it (the prior's
+    included), solved by the step's own factors."""
+    h = 0.1
+    x_h = np.clip(x + h * system.dx, x_lower, x_upper)
+    y_h = np.clip(y + h * system.dy, y_lower, y_upper)
+    vx, vy = (x_h - x) / h, (y_h - y) / h
+    r_h, rp_h = value(x_h, y_h)
+    second = (2.0 / h) * ((r_h - r) / h - _jacobian_product(Jx, Jy, vx, vy))
+    second_p = (2.0 / h) * ((rp_h - rp) / h - Jp @ vy)
+    gx, gy = _gradient(second, Jx, Jy, y.size)
+    return system.solve(gx, gy + Jp.T @ second_p)
+
+
+def _too_curved(a, v, Hxx, Hyy, alpha: float) -> bool:
+    """2 |a| / |v| > alpha, the norms scaled by the diagonal of J^T J (the damping's)."""
+    d_x, d_y = np.einsum("fii->fi", Hxx), np.diag(Hyy)
+    norm_a = np.sqrt(np.sum(d_x * a[0] ** 2) + np.sum(d_y * a[1] ** 2))
+    norm_v = np.sqrt(np.sum(d_x * v[0] ** 2) + np.sum(d_y * v[1] ** 2))
+    return not 2.0 * norm_a <= alpha * norm_v
 
 
 def _predicted_decrease(Hxx, Hxy, Hyy, gx, gy, dx, dy) -> float:
@@ -360,33 +432,57 @@ def _predicted_decrease(Hxx, Hxy, Hyy, gx, gy, dx, dy) -> float:
     return -float(np.sum(gx * dx) + gy @ dy + 0.5 * (np.sum(dx * Hd_x) + dy @ Hd_y))
 
 
-def _schur_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping):
-    """LM step for [Hxx Hxy; Hyx Hyy] with block-diagonal Hxx, eliminating the x blocks."""
-    m = Hyy.shape[0]
-    Ayy = Hyy + damping * np.maximum(np.diag(Hyy), 1e-12) * np.eye(m)
-    fixed_y = ~free_y
-    Ayy = np.where(fixed_y[:, None] | fixed_y[None, :], 0.0, Ayy) + np.diag(fixed_y.astype(float))
-    ry = np.where(free_y, -gy, 0.0)
-    # Eliminate x: S dy = ry - sum_f Byx_f Axx_f^-1 rx_f,  S = Ayy - sum_f Byx_f Axx_f^-1 Bxy_f,
-    # by a Cholesky factor per frame (compiled, in the arrays' place): S = Ayy - sum W_f^T W_f with
-    # W_f = L_f^-1 Bxy_f
-    L, W, z = _damped_frame_blocks(Hxx, Hxy, gx, free_x, free_y, damping)
-    S, rhs = np.array(Ayy, dtype=float, order="C"), np.array(ry, dtype=float)
-    if _schur_kernel.eliminate(L, W, z, S, rhs) < 0:
+class _SchurStep:
+    """The LM step for [Hxx Hxy; Hyx Hyy] + damping with block-diagonal Hxx, the x blocks
+    eliminated: (dx (F, n), dy (m,)) for the gradient (gx, gy) it is made with, and :meth:`solve`
+    for others by the same factors (the free variables only; the held ones' steps are zero)."""
+
+    def __init__(self, Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping):
+        m = Hyy.shape[0]
+        Ayy = Hyy + damping * np.maximum(np.diag(Hyy), 1e-12) * np.eye(m)
+        fixed_y = ~free_y
+        Ayy = np.where(fixed_y[:, None] | fixed_y[None, :], 0.0, Ayy) + np.diag(fixed_y.astype(float))
+        self.free_x, self.free_y = free_x, free_y
+        ry = np.where(free_y, -gy, 0.0)
+        # Eliminate x: S dy = ry - sum_f Byx_f Axx_f^-1 rx_f,  S = Ayy - sum_f Byx_f Axx_f^-1 Bxy_f,
+        # by a Cholesky factor per frame (compiled, in the arrays' place): S = Ayy - sum W_f^T W_f
+        # with W_f = L_f^-1 Bxy_f
+        L, W, z = _damped_frame_blocks(Hxx, Hxy, gx, free_x, free_y, damping)
+        S, rhs = np.array(Ayy, dtype=float, order="C"), np.array(ry, dtype=float)
+        if _schur_kernel.eliminate(L, W, z, S, rhs) < 0:
+            self._factors = (L, W, S)
+            dy = np.linalg.solve(S, rhs)
+            _schur_kernel.back_substitute(L, W, z, dy)
+            self.dx, self.dy = z, np.where(free_y, dy, 0.0)
+            return
+        # (a frame's damped block not numerically positive definite: the same elimination by LU, on
+        # the blocks made again, the factorisation having overwritten the first ones)
+        Axx, Bxy, rx = _damped_frame_blocks(Hxx, Hxy, gx, free_x, free_y, damping)
+        inv_B = np.linalg.solve(Axx, Bxy)  # (F, n, m)
+        B_flat = Bxy.reshape(-1, m)  # the frames' sums as single matrix products (BLAS)
+        S = Ayy - B_flat.T @ inv_B.reshape(-1, m)
+        self._lu = (Axx, B_flat, inv_B, S)
+        self._factors = None
+        self.dx, self.dy = self._solve_lu(rx, ry)
+
+    def _solve_lu(self, rx, ry):
+        Axx, B_flat, inv_B, S = self._lu
+        inv_r = np.linalg.solve(Axx, rx[..., None])[..., 0]  # (F, n)
+        dy = np.linalg.solve(S, ry - B_flat.T @ inv_r.ravel())
+        return inv_r - inv_B @ dy, np.where(self.free_y, dy, 0.0)
+
+    def solve(self, gx: np.ndarray, gy: np.ndarray):
+        """(dx, dy) = -(the damped system)^{-1} (gx (F, n), gy (m,)) on the free variables."""
+        rx = np.array(np.where(self.free_x, -gx, 0.0), dtype=float, order="C")
+        ry = np.where(self.free_y, -gy, 0.0)
+        if self._factors is None:
+            return self._solve_lu(rx, ry)
+        L, W, S = self._factors
+        rhs = np.array(ry, dtype=float)
+        _schur_kernel.forward_substitute(L, W, rx, rhs)
         dy = np.linalg.solve(S, rhs)
-        _schur_kernel.back_substitute(L, W, z, dy)
-        return z, np.where(free_y, dy, 0.0)
-    # (a frame's damped block not numerically positive definite: the same elimination by LU, on
-    # the blocks made again, the factorisation having overwritten the first ones)
-    Axx, Bxy, rx = _damped_frame_blocks(Hxx, Hxy, gx, free_x, free_y, damping)
-    inv_B = np.linalg.solve(Axx, Bxy)  # (F, n, m)
-    inv_r = np.linalg.solve(Axx, rx[..., None])[..., 0]  # (F, n)
-    B_flat = Bxy.reshape(-1, m)  # the frames' sums as single matrix products (BLAS)
-    S = Ayy - B_flat.T @ inv_B.reshape(-1, m)
-    rhs = ry - B_flat.T @ inv_r.ravel()
-    dy = np.linalg.solve(S, rhs)
-    dx = inv_r - inv_B @ dy
-    return dx, np.where(free_y, dy, 0.0)
+        _schur_kernel.back_substitute(L, W, rx, dy)
+        return rx, np.where(self.free_y, dy, 0.0)
 
 
 def _damped_frame_blocks(Hxx, Hxy, gx, free_x, free_y, damping):

@@ -136,7 +136,8 @@ def dense_damped_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping):
 @pytest.mark.parametrize("indefinite_frame", [False, True])
 def test_the_schur_step_is_the_dense_damped_solution(indefinite_frame):
     """The per-frame Cholesky elimination (and its LU fallback when a frame's block is not positive
-    definite) give the dense solve's step, held variables staying put."""
+    definite) give the dense solve's step, held variables staying put; and the same factors solve
+    another right-hand side."""
     rng = np.random.default_rng(4)
     F, n, m, rows = 7, 5, 4, 9
     Jx, Jy = rng.normal(size=(F, rows, n)), rng.normal(size=(F, rows, m))
@@ -146,11 +147,46 @@ def test_the_schur_step_is_the_dense_damped_solution(indefinite_frame):
         Hxx[3] = -Hxx[3] - 10.0 * np.eye(n)
     gx, gy = rng.normal(size=(F, n)), rng.normal(size=m)
     free_x, free_y = rng.random((F, n)) > 0.2, np.array([True, False, True, True])
-    dx, dy = bls._schur_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, 1e-2)
+    step = bls._SchurStep(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, 1e-2)
     dx_ref, dy_ref = dense_damped_step(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, 1e-2)
-    np.testing.assert_allclose(dx, dx_ref, atol=1e-10)
-    np.testing.assert_allclose(dy, dy_ref, atol=1e-10)
-    assert np.all(dx[~free_x] == 0) and dy[1] == 0
+    np.testing.assert_allclose(step.dx, dx_ref, atol=1e-10)
+    np.testing.assert_allclose(step.dy, dy_ref, atol=1e-10)
+    assert np.all(step.dx[~free_x] == 0) and step.dy[1] == 0
+    gx2, gy2 = rng.normal(size=(F, n)), rng.normal(size=m)
+    dx2, dy2 = step.solve(gx2, gy2)
+    dx2_ref, dy2_ref = dense_damped_step(Hxx, Hxy, Hyy, gx2, gy2, free_x, free_y, 1e-2)
+    np.testing.assert_allclose(dx2, dx2_ref, atol=1e-10)
+    np.testing.assert_allclose(dy2, dy2_ref, atol=1e-10)
+
+
+def rosenbrock_frames(F: int):
+    """Rosenbrock's curved valley with a shared variable: per frame r_f = (10 (x_f - y^2),
+    (1 - y) / sqrt(F)), minimum x = y = 1 (cost 0)."""
+    def residuals(x, y, frames):
+        r = np.stack([10.0 * (x[:, 0] - y[0] ** 2), np.full(len(x), (1.0 - y[0]) / np.sqrt(F))], axis=1)
+        Jx = np.zeros((len(x), 2, 1))
+        Jx[:, 0, 0] = 10.0
+        Jy = np.zeros((len(x), 2, 1))
+        Jy[:, 0, 0] = -20.0 * y[0]
+        Jy[:, 1, 0] = -1.0 / np.sqrt(F)
+        return r, Jx, Jy
+    return residuals
+
+
+def test_geodesic_acceleration_follows_a_curved_valley_in_fewer_iterations():
+    """From Rosenbrock's start (y = -1.2, x = 1) both reach the minimum; the accelerated steps,
+    bending with the valley, take fewer iterations."""
+    F = 3
+    x0, lower, upper = np.ones((F, 1)), np.full(1, -10.0), np.full(1, 10.0)
+    runs = {}
+    for alpha in (0.0, 0.75):
+        options = bls.LMOptions(max_iterations=500, function_tolerance=1e-14, acceleration=alpha)
+        runs[alpha] = bls.solve(rosenbrock_frames(F), x0, lower, upper, y0=np.array([-1.2]), options=options)
+    for result in runs.values():
+        np.testing.assert_allclose(result.y, [1.0], atol=1e-5)
+        np.testing.assert_allclose(result.x, 1.0, atol=1e-5)
+        assert result.total_cost < 1e-10
+    assert runs[0.75].iterations[0] < runs[0.0].iterations[0], (runs[0.75].iterations[0], runs[0.0].iterations[0])
 
 
 def test_the_per_frame_damped_solve_is_numpys_including_a_block_that_is_not_positive_definite():
