@@ -88,6 +88,7 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                                                                                workers=config.workers),
                                             participant=participant, health=health, return_stages=True)
             triangulated = {name: t.points for name, t in stages.triangulations.items()}
+            del stages  # (its other arrays are not needed: freed before the fit)
         init_seconds = time.perf_counter() - start
         two_arms = config.undo_side_swaps and bool(swap_groups(model, next(iter(recordings.values())).keypoint_names))
         if two_arms:  # left-right label swaps undone against the initialisation's markers

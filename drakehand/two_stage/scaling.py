@@ -179,10 +179,13 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
             offsets = y[G:].reshape(M, 3)
         return y[:G], offsets
 
+    def row_weights(frames):  # (B, M, 1): the markers' weights with the current Huber weights
+        return (sqrt_w * np.sqrt(robust))[frames][..., None]
+
     def residuals(x, y, frames):
         scales, offsets = unpack(y)
         kin = model.marker_kinematics(x, scales, offsets, markers=marker_names)
-        w = (sqrt_w * np.sqrt(robust))[frames][..., None]
+        w = row_weights(frames)
         r = (kin.positions - clean[frames]) * w
         Jx = kin.d_coordinates * w[..., None]
         B = len(x)
@@ -195,7 +198,7 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
     def values(x, y, frames):  # (the residuals alone)
         scales, offsets = unpack(y)
         positions = model.marker_kinematics(x, scales, offsets, markers=marker_names, with_jacobians=False).positions
-        return ((positions - clean[frames]) * (sqrt_w * np.sqrt(robust))[frames][..., None]).reshape(len(x), -1)
+        return ((positions - clean[frames]) * row_weights(frames)).reshape(len(x), -1)
 
     def prior(y):
         scales, offsets = unpack(y)
