@@ -78,8 +78,8 @@ cdef inline void _trsm(char *side, char *uplo, char *transa, char *diag, int *m,
 def forward(floating[:, :, ::1] D, floating[:, :, ::1] E, floating[:, :, ::1] Y, float[:, :, ::1] Y_single=None):
     """In place: Y (N, b, k) <- L^{-1} Y for the factor of :func:`factor` (double, or a single-precision
     copy of it with Y single too); each Y[i] (C-ordered (b, k)) is Y_i^T column-major:
-    Y_i^T <- (Y_i^T - Y_{i-1}^T C_i^T) L_i^{-T}. With ``Y_single`` (N, b, k - 1): the float32 copy
-    of Y's columns 1.. (k > 1; each block rounded while it is in cache)."""
+    Y_i^T <- (Y_i^T - Y_{i-1}^T C_i^T) L_i^{-T}. With ``Y_single`` (N, b, k): its float32 copy
+    (k > 1; each block rounded while it is in cache)."""
     cdef int N = Y.shape[0], b = Y.shape[1], k = Y.shape[2], i, r, c
     cdef bint single = Y_single is not None
     cdef floating one = 1.0, minus_one = -1.0
@@ -103,8 +103,8 @@ def forward(floating[:, :, ::1] D, floating[:, :, ::1] E, floating[:, :, ::1] Y,
                 _trsm(&right, &lower, &transpose, &plain, &k, &b, &one, &D[i, 0, 0], &b, &Y[i, 0, 0], &k)
                 if single:
                     for r in range(b):
-                        for c in range(1, k):
-                            Y_single[i, r, c - 1] = <float>Y[i, r, c]
+                        for c in range(k):
+                            Y_single[i, r, c] = <float>Y[i, r, c]
 
 
 def backward(floating[:, :, ::1] D, floating[:, :, ::1] E, floating[:, :, ::1] X):

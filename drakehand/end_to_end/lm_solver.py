@@ -640,8 +640,8 @@ def _block_cholesky_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray, overwri
                             single: tuple | None = None):
     """Factor the SPD block tri-diagonal T = L L^T (L block lower bi-diagonal: diagonal blocks
     L_i, sub-diagonal C_i) and forward-substitute Y = L^{-1} B (N, b, k). Returns (L, C, Y), L and C
-    (N, b, b) (C_0 unused). ``single``: float32 arrays (N, b, b), (N, b, b), (N, b, k - 1) filled with
-    L and C as :func:`_block_cholesky.forward` reads them and Y[..., 1:] (rounded block by block).
+    (N, b, b) (C_0 unused). ``single``: float32 arrays (N, b, b), (N, b, b), (N, b, k) filled with
+    L and C as :func:`_block_cholesky.forward` reads them and Y (rounded block by block).
 
     D (N, b, b) C-ordered and E (N, b, b), each E[i] Fortran-ordered (``E.transpose(0, 2, 1)``
     C-ordered, as :func:`_grouped_blocks` makes it), are overwritten: L_i made in D_i's place, C_i
@@ -665,7 +665,7 @@ def _column_major_blocks(M: np.ndarray) -> np.ndarray:
 def _block_forward(L: np.ndarray, C: np.ndarray, B: np.ndarray, overwrite: bool = False,
                    single: np.ndarray | None = None) -> np.ndarray:
     """Y = L^{-1} B (N, b, k) for the factor of :func:`_block_cholesky_forward` (in B's place
-    with ``overwrite`` when B is C-contiguous; ``single`` (N, b, k - 1) float32 <- Y[..., 1:])."""
+    with ``overwrite`` when B is C-contiguous; ``single`` (N, b, k) float32 <- Y)."""
     Y = B if overwrite and B.flags.c_contiguous else np.array(B, order="C", dtype=float)
     _block_cholesky.forward(_column_major_blocks(L), _column_major_blocks(C), Y, single)
     return Y
@@ -765,6 +765,7 @@ class _StepSystem:
         S = self._damped_shared_block()
         self.damping_y = self.diagonal_y[active] - np.diag(lin.H_yy)[active]
         b_y = -lin.g_y[active]  # the Schur right-hand side, -g_y - sum Y1^T Yb (:attr:`b_y`)
+        b_y_single, forward_b = b_y.copy(), []  # (the float32 half-solves' L~_P^{-1} b: see below)
         self.factors, self.diagonal_v, self.transforms, self.couplings, b_v = [], [], [], [], []
         decoupled = [i for i, (_, seen, _) in enumerate(blocks) if i > 0 and len(seen)]
         seen_y = [np.arange(len(active)) if i == 0 else np.flatnonzero(np.isin(active, y_seen))
@@ -825,20 +826,23 @@ class _StepSystem:
                 single = None
                 if self.decoupled and not lin.dense_off_bands:  # (the split iterations' float32 copies)
                     single = tuple(scratch(workspace, (r_index, index, name), shape, dtype=np.float32)
-                                   for name, shape in (("L", D.shape), ("C", D.shape), ("Y1", (N, D.shape[1], k - 1))))
+                                   for name, shape in (("L", D.shape), ("C", D.shape), ("Y", (N, D.shape[1], k))))
                 L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k), overwrite=True, single=single)
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
                 if single is None:
                     S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
-                else:  # (the split iterations' S from the float32 copy: half the memory traffic)
-                    Y1_single = single[2].reshape(Y1.shape)
-                    S[np.ix_(ys, ys)] -= Y1_single.T @ Y1_single
+                else:  # (the split iterations' S from the float32 copy: half the memory traffic; with
+                    # its column L^{-1} b_v, the same product gives the Schur right-hand side's Y1^T Yb)
+                    Y_single = single[2].reshape(npad * len(cols), k)
+                    product = Y_single.T @ Y_single
+                    S[np.ix_(ys, ys)] -= product[1:, 1:]
+                    b_y_single[ys] -= product[1:, 0]
+                    forward_b.append(Y_single[:, 0])
                 if not self.decoupled:  # (the decoupled chains keep Y1 and Yb: made when asked for, b_y)
                     b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
                 if self.decoupled or keep_forward:  # (preconditioned conjugate gradients use Y1)
                     chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad,
-                                         single=None if single is None else single[:2] + (
-                                             single[2].reshape(Y1.shape),)))
+                                         single=None if single is None else single[:2] + (Y_single[:, 1:],)))
                 else:
                     chains.append(_Chain(L, C, None, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad,
                                          Hvy, free[:, cols]))
@@ -858,6 +862,9 @@ class _StepSystem:
             else:
                 self._S = cho_factor(S)
         self._b_y = None if self.decoupled else b_y
+        # L~_P^{-1} b of the float32 half-solves, from the factorisation's own forward substitution
+        # of b_v (rounded to float32 with Y1) and its product with Y1: no further half-solve
+        self.forward_b_single = None if not forward_b else (forward_b, b_y_single)
         self.b = self.pack(b_v, -lin.g_y[active])
 
     def _damped_shared_block(self) -> np.ndarray:
@@ -1014,6 +1021,14 @@ class _StepSystem:
         return np.concatenate([Yr.ravel() for fw in forward for Yr in fw]
                               + [self._schur_triangular(b_y, False, single)])
 
+    def forward_rhs_single(self) -> np.ndarray:
+        """L_P^{-1} b for the float32 half-solves: the factorisation's own L^{-1} b_v and Y1^T L^{-1} b_v
+        from its float32 copies where it kept them (no half-solve), else :meth:`half_forward` of b."""
+        if self.forward_b_single is None:
+            return self.half_forward(self.b, single=True)
+        forward_b, b_y = self.forward_b_single
+        return np.concatenate([np.asarray(v, float) for v in forward_b] + [self._schur_triangular(b_y, False, True)])
+
     def half_backward(self, u: np.ndarray, single: bool = False) -> np.ndarray:
         """L_P^{-T} u (x' packed) for u packed as :meth:`half_forward` makes it (``single``: as there)."""
         forward, at = [], 0
@@ -1065,13 +1080,15 @@ class _StepSystem:
         bound by memory traffic, which this halves (the Schur complement S of P is made from the
         float32 Y1 too). The system solved is then W^T A W + (L~ L~^T - P), L~ the rounded factor
         (and S's): a perturbation of the order of float32's rounding in P, far below the truncation
-        eta allows (each step is accepted by the exact cost). And x' = L~_P^{-T} u is gathered from
-        the iterations' own half-solves of their search directions (no further one)."""
+        eta allows (each step is accepted by the exact cost). Their right-hand side L_P^{-1} b is the
+        factorisation's own forward substitution of b, rounded as Y1 is (:meth:`forward_rhs_single`),
+        and x' = L~_P^{-T} u is gathered from the iterations' own half-solves of their search
+        directions: no half-solve beyond the iterations'."""
         if self.lin.dense_off_bands:
             x, Q = _conjugate_gradients(self.multiply, self.b, self.apply_preconditioner, eta, max_iterations)
             return (x, Q) if with_decrease else x
-        if single:  # L~_P^{-1} b, by the same rounded factor as the iterations
-            b = self.half_forward(self.b, single=True)
+        if single:
+            b = self.forward_rhs_single()
         else:
             b = np.concatenate([c.Yb.ravel() for chains in self.factors for c in chains]
                                + [self._schur_triangular(self.b_y, False)])  # L_P^{-1} b

@@ -87,6 +87,12 @@ def test_two_arm_step_converges_to_the_exact_solution(two_arms, damping):
 
     system = lm_solver._StepSystem(lin, free_v, free_y, damping, blocks)
     first = system.preconditioned_rhs()
+    # the float32 iterations' L_P^{-1} b from the factorisation's own forward substitution is the
+    # half-solve of b by the rounded factors, to float32's rounding
+    from_factorisation, half_solved = system.forward_rhs_single(), system.half_forward(system.b, single=True)
+    assert system.forward_b_single is not None
+    np.testing.assert_allclose(from_factorisation, half_solved, rtol=0, atol=1e-4 * np.abs(half_solved).max())
+    assert not np.array_equal(from_factorisation, half_solved)  # (not the same half-solve again)
     # (eta = 0: on until the model decrease stops growing, at rounding)
     x_cg = system.conjugate_gradients(eta=0.0, max_iterations=400, single=False)
     # in float32 the half-solves' factor is rounded: the system solved is perturbed by it
@@ -150,7 +156,7 @@ def test_a_reused_workspace_gives_the_steps_of_fresh_memory(right_model, two_arm
         np.testing.assert_array_equal(dV[0], dV_fresh[0])
         np.testing.assert_array_equal(dy, dy_fresh)
         assert decrease == decrease_fresh
-    assert {key[-1] for key in workspace} == {"B", "D", "E"} | ({"L", "C", "Y1"} if arms == "two" else set())
+    assert {key[-1] for key in workspace} == {"B", "D", "E"} | ({"L", "C", "Y"} if arms == "two" else set())
 
 
 def test_a_linearisation_in_an_earlier_ones_arrays_equals_a_fresh_one(right_model):
