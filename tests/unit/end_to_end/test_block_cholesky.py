@@ -49,9 +49,10 @@ def test_a_block_that_is_not_positive_definite_is_named():
         lm_solver._block_cholesky_forward(D, E, np.zeros((4, 3, 1)))
 
 
-def test_the_decoupling_solves_match_numpy_including_a_frame_that_is_not_positive_definite():
+@pytest.mark.parametrize("n", [5, 19])  # (the kernel factors frames in batches of eight: partial and whole ones)
+def test_the_decoupling_solves_match_numpy_including_a_frame_that_is_not_positive_definite(n):
     rng = np.random.default_rng(3)
-    n, n_q = 5, 7
+    n_q = 7
     J = rng.normal(size=(n, 9, n_q))
     H0 = J.transpose(0, 2, 1) @ J
     smooth, lam = rng.random((n, n_q)), 0.1 + rng.random((n, n_q))
