@@ -9,18 +9,19 @@ def group_normal_terms(const double[:, :, :, ::1] AtA, const double[:, :, ::1] b
                        const double[:, :, :, ::1] J, const double[:, :, :, ::1] S, const double[:, :, :, ::1] R,
                        const long[::1] cols, double[:, :, ::1] H, double[:, ::1] g, double[::1] Hvy,
                        const long[::1] row_start, const long[::1] frame_stride, const long[::1] row_block,
-                       const long[:, ::1] scale_at, const long[:, ::1] key_at):
+                       const long[::1] scales, const long[:, ::1] scale_at, const long[:, ::1] key_at):
     """Per frame f, over a group's keypoints k (keys[k]: its index in AtA, b, S and R), with
     T_k = AtA[f, keys[k]] J[f, k] (3, n) made in cache and never stored, adds in place:
     sum_k J_k^T T_k (n, n) into H[f][cols, cols] and sum_k J_k^T b[f, keys[k]] (n,) into g[f][cols];
     and into the coordinate-shared Hessian (the flat buffer ``Hvy`` of :class:`SharedBlocks`),
     for each of the group's coordinates i, held in block row_block[i] at row_start[i] +
-    f frame_stride[i]: sum_k (T_k^T S[f, keys[k]])[i, s] at column scale_at[block, s] and
+    f frame_stride[i]: sum_k (T_k^T S[f, keys[k]])[i, s] at column scale_at[block, s] for the scale
+    groups s in ``scales`` (those that move the group's keypoints: S is zero on the others), and
     (T_k^T R[f, keys[k]])[i, c] (= J^T AtA R: the offset block) at column key_at[block, k] + c
     (columns < 0: not held, skipped). J (F, Kg, 3, n), S (F, K, 3, G), R (F, K, 3, 3), cols (n,) the
     group's columns of H (F, n_q, n_q) and g (F, n_q). The products with J are dgemm / dgemv on
     the frame's stacked (3 Kg, n) rows; J is read once."""
-    cdef int F = J.shape[0], Kg = J.shape[1], n = J.shape[3], G = S.shape[3], rows = 3 * J.shape[1]
+    cdef int F = J.shape[0], Kg = J.shape[1], n = J.shape[3], G = scales.shape[0], rows = 3 * J.shape[1]
     cdef int f, k, a, i, j, s, key, step = 1
     cdef long base, block, column
     cdef double one = 1.0, zero = 0.0, a0, a1, a2, t0, t1, t2
@@ -43,7 +44,7 @@ def group_normal_terms(const double[:, :, :, ::1] AtA, const double[:, :, ::1] b
                     for i in range(n):
                         T[3 * k + a, i] = a0 * J[f, k, 0, i] + a1 * J[f, k, 1, i] + a2 * J[f, k, 2, i]
                     for s in range(G):
-                        Sg[3 * k + a, s] = S[f, key, a, s]
+                        Sg[3 * k + a, s] = S[f, key, a, scales[s]]
                     e[3 * k + a] = b[f, key, a]
             # (row-major (r, c) arrays are column-major (c, r) ones: J^T T is Jc Tc^T, Jc = J's memory)
             dgemm(&plain, &transpose, &n, &n, &rows, &one, &J[f, 0, 0, 0], &n, &T[0, 0], &n, &zero, &Hf[0, 0], &n)
@@ -59,7 +60,7 @@ def group_normal_terms(const double[:, :, :, ::1] AtA, const double[:, :, ::1] b
                     continue
                 base, block = row_start[i] + f * frame_stride[i], row_block[i]
                 for s in range(G):
-                    column = scale_at[block, s]
+                    column = scale_at[block, scales[s]]
                     if column >= 0:
                         Hvy[base + column] += HS[i, s]
             for k in range(Kg):

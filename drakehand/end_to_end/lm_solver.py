@@ -381,23 +381,24 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
         Hqy.fill(0.0)
     g_f = np.zeros((F, n_q))
     scale_at = Hqy.shared_columns(np.arange(G))
+    start, groups = problem.keypoint_scale_groups  # (each keypoint's scale groups: the kernels visit only those)
+    K = AtA.shape[1]
+    if (start.shape != (K + 1,) or start[-1] != len(groups)
+            or (len(groups) and not 0 <= groups.min() <= groups.max() < G)):
+        raise ValueError(f"keypoint_scale_groups: {start.shape} starts and {groups.shape} groups for {K} keypoints "
+                         f"and {G} scale groups")
     for (keys, cols), dq_g in zip(problem.column_groups, dq):  # each side's keypoints on the columns
         # that move them, dq_g (F, Kg, 3, ng) (None: all keypoints / all columns); into H_qy: their
         # scales and each keypoint's offset block dq^T AtA R (where the coordinate's block holds them)
         keys = np.arange(AtA.shape[1]) if keys is None else keys
         cols = np.arange(n_q) if cols is None else cols
+        scales = np.unique(np.concatenate([groups[start[k]:start[k + 1]] for k in keys] + [np.zeros(0, np.intp)]))
         _add_group_normal_terms(AtA, b, keys, np.ascontiguousarray(dq_g), ds, R, cols, H_f, g_f, Hqy,
-                                scale_at, Hqy.shared_columns(G + 3 * marker[keys]))
+                                scale_at, Hqy.shared_columns(G + 3 * marker[keys]), scales)
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
-    K = AtA.shape[1]
     H_ss, SR, RAR = np.zeros((G, G)), np.zeros((K, G, 3)), np.zeros((K, 3, 3))  # (K, G, 3): S^T A R per keypoint
     gs_y, gd_y = np.zeros(G), np.zeros((K, 3))
-    start, groups = problem.keypoint_scale_groups  # (each keypoint's scale groups: the kernel visits only those)
-    if (start.shape != (K + 1,) or start[-1] != len(groups)
-            or (len(groups) and not 0 <= groups.min() <= groups.max() < G)):
-        raise ValueError(f"keypoint_scale_groups: {start.shape} starts and {groups.shape} groups for {K} keypoints "
-                         f"and {G} scale groups")
     _hessian_kernel.shared_normal_terms(AtA, b, ds, R, start, groups, H_ss, SR, RAR, gs_y, gd_y)
     H_yy[:G, :G] = H_ss
     g_y[:G] = gs_y
@@ -412,11 +413,13 @@ def _frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray,
 
 def _add_group_normal_terms(AtA: np.ndarray, b: np.ndarray, keys: np.ndarray, J: np.ndarray, S: np.ndarray,
                             R_WB: np.ndarray, cols: np.ndarray, H: np.ndarray, g: np.ndarray, H_vy: SharedBlocks,
-                            scale_at: np.ndarray, key_at: np.ndarray) -> None:
+                            scale_at: np.ndarray, key_at: np.ndarray, scales: np.ndarray | None = None) -> None:
     """One column group's Gauss-Newton blocks per frame, added in place (compiled, J read once, no
     (F, Kg, 3, n) temporary): H[f][cols, cols] += J^T AtA J and g[f][cols] += J^T b summed over the
     group's keypoints; into H_vy the coordinates' rows with the scales, J^T AtA S, and with each
-    keypoint's offsets, J^T AtA R_WB (where the coordinate's block holds them).
+    keypoint's offsets, J^T AtA R_WB (where the coordinate's block holds them). ``scales``: the
+    scale groups that move the group's keypoints, the only ones visited (default all; S must be zero
+    on the others).
 
     Args:
         AtA: (F, K, 3, 3) w rho' J_p^T J_p per keypoint.   b: (F, K, 3) w rho' J_p^T e.
@@ -429,23 +432,25 @@ def _add_group_normal_terms(AtA: np.ndarray, b: np.ndarray, keys: np.ndarray, J:
     F, Kg, _, n = J.shape
     K, G, n_q = AtA.shape[1], S.shape[3], H.shape[1]
     keys, cols = np.asarray(keys, np.intp), np.asarray(cols, np.intp)
+    scales = np.arange(G) if scales is None else np.ascontiguousarray(scales, np.intp)
     row_start, frame_stride, block = H_vy.row_starts(cols)
     B = len(H_vy.rows)
     if (AtA.shape != (F, K, 3, 3) or b.shape != (F, K, 3) or S.shape != (F, K, 3, G) or R_WB.shape != (F, K, 3, 3)
             or keys.shape != (Kg,) or cols.shape != (n,) or H.shape != (F, n_q, n_q) or g.shape != (F, n_q)
             or (B and H_vy.rows[0].shape[0] != F) or scale_at.shape != (B, G) or key_at.shape != (B, Kg)
             or (Kg and not 0 <= keys.min() <= keys.max() < K) or (n and not 0 <= cols.min() <= cols.max() < n_q)
+            or scales.ndim != 1 or (len(scales) and not 0 <= scales.min() <= scales.max() < G)
             or any(not (-1 <= a.min() and a.max() + width <= r.shape[2]) for a, width, r in
                    [(scale_at[i], 1, H_vy.rows[i]) for i in range(B) if G]
                    + [(key_at[i], 3, H_vy.rows[i]) for i in range(B) if Kg])):
         raise ValueError(f"group_normal_terms: AtA {AtA.shape}, b {b.shape}, keys {keys.shape}, J {J.shape}, "
                          f"S {S.shape}, R_WB {R_WB.shape}, cols {cols.shape}, H {H.shape}, g {g.shape}, "
-                         f"scale_at {scale_at.shape} and key_at {key_at.shape} do not match")
+                         f"scales {scales.shape}, scale_at {scale_at.shape} and key_at {key_at.shape} do not match")
     _hessian_kernel.group_normal_terms(np.ascontiguousarray(AtA, float), np.ascontiguousarray(b, float),
                                        np.ascontiguousarray(keys), np.ascontiguousarray(J, float),
                                        np.ascontiguousarray(S, float), np.ascontiguousarray(R_WB, float),
                                        np.ascontiguousarray(cols), H, g, H_vy.buffer, row_start, frame_stride,
-                                       block, np.ascontiguousarray(scale_at, np.intp),
+                                       block, scales, np.ascontiguousarray(scale_at, np.intp),
                                        np.ascontiguousarray(key_at, np.intp))
 
 

@@ -236,6 +236,34 @@ def test_group_normal_terms_add_each_block_where_it_belongs():
                                           H_vy.shared_columns(G + 3 * marker[keys])[:, :2])
 
 
+def test_group_normal_terms_visit_only_the_scale_groups_that_move_the_group():
+    """Given the scale groups that move its keypoints, the per-group pass skips the others and adds the
+    same terms as when it visits every group (S zero there)."""
+    rng = np.random.default_rng(8)
+    F, K, G, n_q = 3, 4, 5, 6
+    A = rng.normal(size=(F, K, 3, 3))
+    AtA, R, S, b = A @ A.transpose(0, 1, 3, 2), rng.normal(size=(F, K, 3, 3)), rng.normal(size=(F, K, 3, G)), \
+        rng.normal(size=(F, K, 3))
+    keys, cols, moving = np.array([0, 2, 3]), np.array([0, 1, 3, 4]), np.array([1, 3, 4])
+    S[:, keys[:, None], :, np.setdiff1d(np.arange(G), moving)[None, :]] = 0.0  # (the group's keypoints)
+    J = rng.normal(size=(F, len(keys), 3, len(cols)))
+    m = G + 3 * K
+    layout = [(np.arange(n_q), np.arange(m))]
+    results = []
+    for scales in (None, moving):
+        H_vy = SharedBlocks.zeros(F, layout, m)
+        H, g = np.zeros((F, n_q, n_q)), np.zeros((F, n_q))
+        lm_solver._add_group_normal_terms(AtA, b, keys, J, S, R, cols, H, g, H_vy, H_vy.shared_columns(np.arange(G)),
+                                          H_vy.shared_columns(G + 3 * keys), scales)
+        results.append((H, g, H_vy.dense()))
+    for everything, visited in zip(*results):
+        np.testing.assert_allclose(visited, everything, rtol=1e-13, atol=1e-14)
+    assert np.abs(results[0][2][:, cols][:, :, moving]).min() > 0  # (the visited groups' terms are there)
+    with pytest.raises(ValueError, match="do not match"):
+        lm_solver._add_group_normal_terms(AtA, b, keys, J, S, R, cols, H, g, H_vy, H_vy.shared_columns(np.arange(G)),
+                                          H_vy.shared_columns(G + 3 * keys), np.array([G]))
+
+
 @pytest.mark.parametrize("arms", ["one", "two"])
 def test_linearisation_is_the_gauss_newton_hessian_of_the_residual_jacobians(right_model, both_model, arms):
     """H_f, H_vy and the reprojection part of H_yy against J^T J assembled from the residuals'
