@@ -7,29 +7,31 @@ array's slice read column-major, i.e. each block's transpose in memory."""
 
 from cython cimport floating
 from libc.math cimport sqrt
-from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk, dtrsm, dtrsv, sgemm, sgemv, strsm, strsv
+from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk, dtrsm, dtrsv, sgemm, sgemv, ssyrk, strsm, strsv
 import numpy as np
 
-from scipy.linalg.cython_lapack cimport dpotrf
+from scipy.linalg.cython_lapack cimport dpotrf, spotrf
 
 
-def factor(double[:, :, ::1] D, double[:, :, ::1] E, float[:, :, ::1] D_single=None, float[:, :, ::1] E_single=None):
+def factor(floating[:, :, ::1] D, floating[:, :, ::1] E, float[:, :, ::1] D_single=None,
+           float[:, :, ::1] E_single=None):
     """In place: D[i] (column-major) <- L_i, E[i] (column-major, E_i) <- C_i = E_i L_{i-1}^{-T},
-    with L_i L_i^T = D_i - C_i C_i^T (its strict upper triangle zeroed); with ``D_single`` and
-    ``E_single`` (N, b, b), their float32 copies too (each block rounded while it is in cache).
-    Returns (-1, 0), or the first block that is not positive definite and potrf's info."""
+    with L_i L_i^T = D_i - C_i C_i^T (its strict upper triangle zeroed), in D's precision (double or
+    float32); with ``D_single`` and ``E_single`` (N, b, b) (for a double D), their float32 copies too
+    (each block rounded while it is in cache). Returns (-1, 0), or the first block that is not
+    positive definite and potrf's info."""
     cdef int N = D.shape[0], b = D.shape[1], info = 0, i = 0, r, c
     cdef bint single = D_single is not None and E_single is not None
-    cdef double one = 1.0, minus_one = -1.0
+    cdef floating one = 1.0, minus_one = -1.0
     cdef char lower = b'L', right = b'R', transpose = b'T', plain = b'N'
     if N == 0 or b == 0:
         return -1, 0
     with nogil:
         for i in range(N):
             if i > 0:
-                dtrsm(&right, &lower, &transpose, &plain, &b, &b, &one, &D[i - 1, 0, 0], &b, &E[i, 0, 0], &b)
-                dsyrk(&lower, &plain, &b, &b, &minus_one, &E[i, 0, 0], &b, &one, &D[i, 0, 0], &b)
-            dpotrf(&lower, &b, &D[i, 0, 0], &b, &info)
+                _trsm(&right, &lower, &transpose, &plain, &b, &b, &one, &D[i - 1, 0, 0], &b, &E[i, 0, 0], &b)
+                _syrk(&lower, &plain, &b, &b, &minus_one, &E[i, 0, 0], &b, &one, &D[i, 0, 0], &b)
+            _potrf(&lower, &b, &D[i, 0, 0], &b, &info)
             if info != 0:
                 break
             for c in range(b):  # (element (r, c) of the column-major block is D[i, c, r])
@@ -43,6 +45,21 @@ def factor(double[:, :, ::1] D, double[:, :, ::1] E, float[:, :, ::1] D_single=N
     if info == 0:
         return -1, 0
     return i, info
+
+
+cdef inline void _potrf(char *uplo, int *n, floating *a, int *lda, int *info) noexcept nogil:
+    if floating is double:
+        dpotrf(uplo, n, a, lda, info)
+    else:
+        spotrf(uplo, n, a, lda, info)
+
+
+cdef inline void _syrk(char *uplo, char *trans, int *n, int *k, floating *alpha, floating *a, int *lda,
+                       floating *beta, floating *c, int *ldc) noexcept nogil:
+    if floating is double:
+        dsyrk(uplo, trans, n, k, alpha, a, lda, beta, c, ldc)
+    else:
+        ssyrk(uplo, trans, n, k, alpha, a, lda, beta, c, ldc)
 
 
 cdef inline void _gemv(char *trans, int *m, int *n, floating *alpha, floating *a, int *lda, floating *x,
@@ -134,11 +151,12 @@ def backward(floating[:, :, ::1] D, floating[:, :, ::1] E, floating[:, :, ::1] X
                 _trsm(&right, &lower, &plain, &plain, &k, &b, &one, &D[i, 0, 0], &b, &X[i, 0, 0], &k)
 
 
-def subtract_transformed_rows(const double[:, :, ::1] M, const double[:, :, ::1] B_block,
-                              double[:, :, ::1] B_first, const long[::1] at, const long[::1] columns):
+def subtract_transformed_rows(const double[:, :, ::1] M, const floating[:, :, ::1] B_block,
+                              floating[:, :, ::1] B_first, const long[::1] at, const long[::1] columns):
     """The thorax rows of the shared right-hand sides after a block's change of variables l = l' - M t:
     B_first[f, at[i], columns[c]] -= (M[f]^T B_block[f][:, 1:])[i, c] for the frames f of M (n, nl, nt);
-    B_block (npad, nl, 1 + C), B_first (npad, n_first, k). The product (nt x C, e.g. 6 x 90, over nl
+    B_block (npad, nl, 1 + C), B_first (npad, n_first, k), both double or both float32 (the products
+    summed in double). The product (nt x C, e.g. 6 x 90, over nl
     rows) by plain loops along B_block's rows: a BLAS call per frame costs more than its arithmetic."""
     cdef Py_ssize_t n = M.shape[0], nl = M.shape[1], nt = M.shape[2], C = B_block.shape[2] - 1
     cdef Py_ssize_t f, i, c, l

@@ -11,9 +11,9 @@ the problem in mind:
   grouping the variables makes it block tri-diagonal, factorised by a block Cholesky recursion with
   dense LAPACK calls;
 - the shared scales and offsets are solved by a Schur complement over all recordings;
-- with two arms, the thorax-arm coupling of the second arm is removed per frame by a change of
-  variables, so the step factors two chains (thorax and first arm, second arm) instead of one, and
-  preconditions conjugate gradients on the exact system (:func:`_solve_step`);
+- with two arms, each arm's coupling to the thorax is removed per frame by a change of variables,
+  so the step factors one chain per block (the thorax, each arm), in float32, instead of one of all
+  the coordinates, and preconditions conjugate gradients on the exact system (:func:`_solve_step`);
 - bounds are exact: variables at a bound whose gradient points outward are held for the step, and
   steps are projected onto the box; when the projection leaves no predicted decrease, the
   variables it clipped are moved to their bounds and held, and the others solved again.
@@ -579,14 +579,14 @@ def _add_term(lin: _Linearization, term: TermModel) -> None:
 
 
 def _grouped_blocks(Hb: list, free: np.ndarray, diagonal: np.ndarray, workspace: tuple | None = None,
-                    diagonal_off_bands: bool = False):
+                    diagonal_off_bands: bool = False, dtype=np.float64):
     """Block tri-diagonal form of the banded variable Hessian with groups of ``bandwidth``
     variables, ``diagonal`` (n, n_q) added to its diagonal (the damping): D (N, b, b), E (N, b, b)
     (E[k] couples group k with k - 1; each E[k] Fortran-ordered, as the factorisation reads it)
     and the padded length; padding variables are held (identity). ``workspace``: (dict, key) of
     :func:`drakehand.workspace.scratch` for D and E. ``diagonal_off_bands``: the bands d >= 1 are
     diagonal blocks (per-frame coordinates coupled only by the smoothness): only their diagonals
-    are read."""
+    are read. ``dtype``: D's and E's (float32 for a factorisation in single precision)."""
     bw = len(Hb) - 1
     n, n_q = Hb[0].shape[:2]
     size = bw
@@ -595,8 +595,8 @@ def _grouped_blocks(Hb: list, free: np.ndarray, diagonal: np.ndarray, workspace:
     b = size * n_q
     store, key = (None, None) if workspace is None else workspace
     # (the factor's blocks L_i and C_i are made in D's and E's places)
-    D = scratch(store, (key, "D"), (N, b, b), zero=True)
-    E_t = scratch(store, (key, "E"), (N, b, b), zero=True)  # E_t[k] = E[k]^T
+    D = scratch(store, (key, "D"), (N, b, b), zero=True, dtype=dtype)
+    E_t = scratch(store, (key, "E"), (N, b, b), zero=True, dtype=dtype)  # E_t[k] = E[k]^T
     D_blocks = D.reshape(N, size, n_q, size, n_q)  # [k, a, :, c, :]: variables k*size + a, k*size + c
     E_t_blocks = E_t.reshape(N, size, n_q, size, n_q)
     at = np.arange(n_q)
@@ -645,8 +645,9 @@ def _block_cholesky_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray, overwri
                             single: tuple | None = None):
     """Factor the SPD block tri-diagonal T = L L^T (L block lower bi-diagonal: diagonal blocks
     L_i, sub-diagonal C_i) and forward-substitute Y = L^{-1} B (N, b, k). Returns (L, C, Y), L and C
-    (N, b, b) (C_0 unused). ``single``: float32 arrays (N, b, b), (N, b, b), (N, b, k) filled with
-    L and C as :func:`_block_cholesky.forward` reads them and Y (rounded block by block).
+    (N, b, b) (C_0 unused), in D's precision (double; or float32, with E and B float32 too).
+    ``single``: float32 arrays (N, b, b), (N, b, b), (N, b, k) filled with a double factor's L and C
+    as :func:`_block_cholesky.forward` reads them and Y (rounded block by block).
 
     D (N, b, b) C-ordered and E (N, b, b), each E[i] Fortran-ordered (``E.transpose(0, 2, 1)``
     C-ordered, as :func:`_grouped_blocks` makes it), are overwritten: L_i made in D_i's place, C_i
@@ -671,7 +672,7 @@ def _block_forward(L: np.ndarray, C: np.ndarray, B: np.ndarray, overwrite: bool 
                    single: np.ndarray | None = None) -> np.ndarray:
     """Y = L^{-1} B (N, b, k) for the factor of :func:`_block_cholesky_forward` (in B's place
     with ``overwrite`` when B is C-contiguous; ``single`` (N, b, k) float32 <- Y)."""
-    Y = B if overwrite and B.flags.c_contiguous else np.array(B, order="C", dtype=float)
+    Y = B if overwrite and B.flags.c_contiguous else np.array(B, order="C", dtype=L.dtype)
     _block_cholesky.forward(_column_major_blocks(L), _column_major_blocks(C), Y, single)
     return Y
 
@@ -709,8 +710,10 @@ def _solve_step(lin: _Linearization, free_v, free_y, damping, blocks, workspace:
     blocks are dropped (its diagonal blocks kept: positive semi-definite). That system factors as
     one chain per block: the thorax's is small and carries every shared parameter, each arm's only
     its own side's. It preconditions conjugate gradients on the exact system, stopped by the
-    Nash-Sofer test on the quadratic model (Ceres' truncated Newton rule); their half-solves read
-    float32 copies of the factors (:meth:`_StepSystem.conjugate_gradients`).
+    Nash-Sofer test on the quadratic model (Ceres' truncated Newton rule). The chains are assembled
+    and factored in float32, the precision their half-solves read (:meth:`_StepSystem.conjugate_gradients`):
+    half the memory traffic of double and its copies; where float32 does not factor a block or S,
+    in double with float32 copies.
 
     Args:
         blocks: [(columns, first-block columns its keypoints see, shared parameters (indices into
@@ -718,7 +721,10 @@ def _solve_step(lin: _Linearization, free_v, free_y, damping, blocks, workspace:
         workspace: arrays of an earlier step of the same problem (a dict kept by the caller), whose
             storage the factorisation reuses instead of fresh memory.
     """
-    system = _StepSystem(lin, free_v, free_y, damping, blocks, workspace)
+    try:  # (decoupled chains factored in float32, the precision the conjugate gradients read)
+        system = _StepSystem(lin, free_v, free_y, damping, blocks, workspace, single_factors=True)
+    except np.linalg.LinAlgError:  # (float32's rounding where a block or S is nearly singular: double)
+        system = _StepSystem(lin, free_v, free_y, damping, blocks, workspace)
     if system.decoupled:
         x, damped = system.conjugate_gradients(with_decrease=True)
     else:  # P = A: the damped model's decrease at its minimiser is b^T x / 2
@@ -745,8 +751,8 @@ class _Chain:
     npad: int
     H_vy: SharedBlocks | None = None  # without Y1: the recording's H_vy and the chain's free
     free: np.ndarray | None = None  # variables (n, len(cols)), to forward-substitute H_vy w instead
-    single: tuple | None = None  # float32 copies of (L, C) as the kernel reads them, and of Y1 (the
-    # decoupled chains': the conjugate gradients' half-solves read these)
+    single: tuple | None = None  # (L, C) in float32 as the kernel reads them, and Y1 (the decoupled
+    # chains': the conjugate gradients' half-solves read these; copies, or the float32 factor itself)
 
 
 class _StepSystem:
@@ -756,14 +762,20 @@ class _StepSystem:
     without the smoothness couplings between blocks) factored block by block."""
 
     def __init__(self, lin: _Linearization, free_v, free_y, damping: float, blocks, workspace: dict | None = None,
-                 keep_forward: bool = False):
+                 keep_forward: bool = False, single_factors: bool = False):
         """``keep_forward``: every chain keeps Y1 = L^{-1} H_vy, and each recording's H_vy is
-        released (``lin.H_vy[r] = None``) once its chains have it (memory stays that of H_vy)."""
+        released (``lin.H_vy[r] = None``) once its chains have it (memory stays that of H_vy).
+        ``single_factors``: decoupled chains (split conjugate gradients) are assembled and factored
+        in float32 only, the precision their half-solves read (no double factor: the conjugate
+        gradients then run ``single`` only); np.linalg.LinAlgError where float32 does not factor
+        a block or S."""
         self.lin, self.free_v, self.m = lin, free_v, lin.H_yy.shape[0]
         n_q = lin.g_vars[0].shape[1] if lin.g_vars else 0
         if not all(lin.per_frame):  # (B-spline variables couple across frames: one block)
             blocks = [(np.arange(n_q), np.zeros(0, int), np.arange(self.m))]
         self.decoupled = any(len(seen) for _, seen, _ in blocks)
+        self.single_factors = single_factors and self.decoupled and not lin.dense_off_bands
+        precision = np.float32 if self.single_factors else np.float64
         self.diagonal_y = np.diag(lin.H_yy) + damping * np.clip(np.diag(lin.H_yy), 1e-6, 1e32)
         self.active = active = np.flatnonzero(lin.coupled_y & free_y)
         self.others = np.flatnonzero(free_y & ~lin.coupled_y)
@@ -793,7 +805,7 @@ class _StepSystem:
             for index, ((cols, _, _), ys) in enumerate(zip(blocks, seen_y)):
                 # (decoupled chains keep L^{-1} B in B's place: one per recording; else one for all)
                 B = scratch(workspace, (r_index if self.decoupled else -1, index, "B"),
-                             (npad, len(cols), 1 + len(ys)))
+                             (npad, len(cols), 1 + len(ys)), dtype=precision)
                 B[n:] = 0.0
                 B[:n, :, 0] = b_v[-1][:, cols]
                 Hvy.copy_into(B[:n, :, 1:], cols, active[ys])  # (slice copies of its blocks)
@@ -826,19 +838,20 @@ class _StepSystem:
                 own_bands = not lin.dense_off_bands and not (index == 0 and decoupled)  # (theirs: diagonal)
                 D, E, npad = _grouped_blocks(bands, free[:, cols], lam[:, cols],
                                              None if workspace is None else (workspace, (r_index, index)),
-                                             diagonal_off_bands=own_bands)
+                                             diagonal_off_bands=own_bands, dtype=precision)
                 N, k = D.shape[0], 1 + len(ys)
                 single = None
-                if self.decoupled and not lin.dense_off_bands:  # (the split iterations' float32 copies)
+                if self.decoupled and not lin.dense_off_bands and not self.single_factors:  # (the split
+                    # iterations' float32 copies of the double factor)
                     single = tuple(scratch(workspace, (r_index, index, name), shape, dtype=np.float32)
                                    for name, shape in (("L", D.shape), ("C", D.shape), ("Y", (N, D.shape[1], k))))
                 L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k), overwrite=True, single=single)
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
-                if single is None:
+                if single is None and not self.single_factors:
                     S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
                 else:  # (the split iterations' S from the float32 copy: half the memory traffic; with
                     # its column L^{-1} b_v, the same product gives the Schur right-hand side's Y1^T Yb)
-                    Y_single = single[2].reshape(npad * len(cols), k)
+                    Y_single = (Y if single is None else single[2]).reshape(npad * len(cols), k)
                     product = Y_single.T @ Y_single
                     S[np.ix_(ys, ys)] -= product[1:, 1:]
                     b_y_single[ys] -= product[1:, 0]
@@ -846,6 +859,8 @@ class _StepSystem:
                 if not self.decoupled:  # (the decoupled chains keep Y1 and Yb: made when asked for, b_y)
                     b_y[ys] -= Y1.T @ Y.reshape(npad * len(cols), k)[:, 0]
                 if self.decoupled or keep_forward:  # (preconditioned conjugate gradients use Y1)
+                    if self.single_factors:  # (the factor is float32 itself: read as the kernel reads it)
+                        single = (L.transpose(0, 2, 1), C.transpose(0, 2, 1))
                     chains.append(_Chain(L, C, Y1, np.ascontiguousarray(Y[..., :1]), cols, ys, n, npad,
                                          single=None if single is None else single[:2] + (Y_single[:, 1:],)))
                 else:
@@ -868,7 +883,7 @@ class _StepSystem:
                 self._S = cho_factor(S)
         self._b_y = None if self.decoupled else b_y
         # L~_P^{-1} b of the float32 half-solves, from the factorisation's own forward substitution
-        # of b_v (rounded to float32 with Y1) and its product with Y1: no further half-solve
+        # of b_v (in float32 with Y1) and its product with Y1: no further half-solve
         self.forward_b_single = None if not forward_b else (forward_b, b_y_single)
         self.b = self.pack(b_v, -lin.g_y[active])
 
@@ -1081,17 +1096,22 @@ class _StepSystem:
         triangular half-solves and :meth:`couple`, no product with the Hessian (the same iterates
         as the preconditioned form, which runs otherwise).
 
-        ``single``: the half-solves read float32 copies of the chains' factors and Y1. They are
-        bound by memory traffic, which this halves (the Schur complement S of P is made from the
-        float32 Y1 too). The system solved is then W^T A W + (L~ L~^T - P), L~ the rounded factor
-        (and S's): a perturbation of the order of float32's rounding in P, far below the truncation
-        eta allows (each step is accepted by the exact cost). Their right-hand side L_P^{-1} b is the
-        factorisation's own forward substitution of b, rounded as Y1 is (:meth:`forward_rhs_single`),
+        ``single``: the half-solves read the chains' factors and Y1 in float32: the factorisation's own
+        (``single_factors``) or float32 copies of the double one. They are bound by memory traffic,
+        which this halves (the Schur complement S of P is made from the float32 Y1 too). The system
+        solved is then W^T A W + (L~ L~^T - P), L~ the float32 factor (and S's): a perturbation of
+        P of the order of float32's rounding (times the blocks' size for a float32 factorisation, its
+        backward error), far below the truncation eta allows (each step is accepted by the exact cost).
+        Their right-hand side L_P^{-1} b is the factorisation's own forward substitution of b, in
+        Y1's precision (:meth:`forward_rhs_single`),
         and x' = L~_P^{-T} u is gathered from the iterations' own half-solves of their search
         directions: no half-solve beyond the iterations'."""
         if self.lin.dense_off_bands:
             x, Q = _conjugate_gradients(self.multiply, self.b, self.apply_preconditioner, eta, max_iterations)
             return (x, Q) if with_decrease else x
+        if self.single_factors and not single:
+            raise ValueError("conjugate_gradients: the step system was factored in float32 (single_factors): "
+                             "its half-solves are single only")
         if single:
             b = self.forward_rhs_single()
         else:

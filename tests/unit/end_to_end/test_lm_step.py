@@ -107,6 +107,20 @@ def test_two_arm_step_converges_to_the_exact_solution(two_arms, damping):
         else:
             assert np.linalg.norm(x - x_ref) < tolerance * np.linalg.norm(x_ref)
 
+    # factored in float32 itself (the LM's default for decoupled chains), the same iterations reach
+    # the exact step to the factorisation's backward error (n eps of float32 in P, against one rounding
+    # of the double factor above: 2e-3 against 8e-5 at damping 1e-6, far below the truncation of the
+    # LM's eta = 0.1, 3-55 %) and its model decrease, and double half-solves are refused (there is no
+    # double factor)
+    system32 = lm_solver._StepSystem(lin, free_v, free_y, damping, blocks, single_factors=True)
+    assert system32.single_factors and all(c.L.dtype == np.float32 for chains in system32.factors for c in chains)
+    dV, dy = system32.unpack(system32.conjugate_gradients(eta=0.0, max_iterations=400))
+    x = np.r_[dV[0].ravel(), dy]
+    assert np.linalg.norm(x - x_ref) < 5e-3 * np.linalg.norm(x_ref)
+    assert b @ x - 0.5 * x @ A @ x > (1 - 1e-6) * (b @ x_ref - 0.5 * x_ref @ A @ x_ref)
+    with pytest.raises(ValueError, match="float32"):
+        system32.conjugate_gradients(single=False)
+
     # the default rule (eta = 0.1) stops within a few percent of the exact step's model decrease
     dV, dy, decrease = lm_solver._solve_step(lin, free_v, free_y, damping, blocks)
     x = np.r_[dV[0].ravel(), dy]
@@ -118,6 +132,27 @@ def test_two_arm_step_converges_to_the_exact_solution(two_arms, damping):
         dV, dy = system.unpack(x_prime)
         assert system.model_decrease(damped, dV, dy) == pytest.approx(
             lm_solver._predicted_decrease(lin, dV, dy), rel=tolerance)
+
+
+def test_a_step_float32_cannot_factor_is_made_in_double(two_arms, monkeypatch):
+    """Where the float32 factorisation fails (a block or S not positive definite at its rounding),
+    the step is the one of the double factorisation with float32 copies."""
+    problem, lin = two_arms
+    blocks = lm_solver._step_blocks(problem)
+    free_v, free_y = [np.ones(lin.g_vars[0].shape, bool)], np.ones(lin.g_y.size, bool)
+    expected = lm_solver._StepSystem(lin, free_v, free_y, 1e-3, blocks)
+    expected = expected.unpack(expected.conjugate_gradients())
+    original = lm_solver._StepSystem.__init__
+
+    def float32_fails(self, *args, single_factors=False, **kwargs):
+        if single_factors:
+            raise np.linalg.LinAlgError("block 3: matrix not positive definite (potrf info 7)")
+        original(self, *args, **kwargs)
+
+    monkeypatch.setattr(lm_solver._StepSystem, "__init__", float32_fails)
+    dV, dy, _ = lm_solver._solve_step(lin, free_v, free_y, 1e-3, blocks)
+    np.testing.assert_array_equal(dV[0], expected[0][0])
+    np.testing.assert_array_equal(dy, expected[1])
 
 
 def test_two_arm_fit_reaches_the_exact_steps_optimum(both_model):
@@ -156,7 +191,9 @@ def test_a_reused_workspace_gives_the_steps_of_fresh_memory(right_model, two_arm
         np.testing.assert_array_equal(dV[0], dV_fresh[0])
         np.testing.assert_array_equal(dy, dy_fresh)
         assert decrease == decrease_fresh
-    assert {key[-1] for key in workspace} == {"B", "D", "E"} | ({"L", "C", "Y"} if arms == "two" else set())
+    assert {key[-1] for key in workspace} == {"B", "D", "E"}
+    # (the decoupled chains are assembled and factored in float32, the precision of their conjugate gradients)
+    assert {a.dtype for a in workspace.values()} == {np.dtype(np.float32 if arms == "two" else np.float64)}
 
 
 def test_a_linearisation_in_an_earlier_ones_arrays_equals_a_fresh_one(right_model):
