@@ -218,6 +218,48 @@ cdef enum:
     BATCH = 8  # frames factored side by side: the innermost loops run over them (no reduction chains)
 
 
+cdef inline void _gather(const double[:, :, ::1] H, const unsigned char[:, ::1] free, Py_ssize_t f0,
+                         Py_ssize_t count, long row, long column, double *out) noexcept nogil:
+    """out[q] = H[f0 + q, row, column] where both coordinates are free in that frame, else 0 (q < BATCH)."""
+    cdef Py_ssize_t q
+    for q in range(BATCH):
+        out[q] = 0.0
+    for q in range(count):
+        if free[f0 + q, row] and free[f0 + q, column]:
+            out[q] = H[f0 + q, row, column]
+
+
+cdef inline void _subtract_products(double *a, const double *u, Py_ssize_t u_step, const double *v, Py_ssize_t v_step,
+                                    Py_ssize_t count) noexcept nogil:
+    """a[q] -= sum over k < count of u[k u_step + q] v[k v_step + q], for the q < BATCH frames side by side."""
+    cdef Py_ssize_t k, q
+    for k in range(count):
+        for q in range(BATCH):
+            a[q] -= u[k * u_step + q] * v[k * v_step + q]
+
+
+cdef inline void _triangular_solve(const double *g, double *x, Py_ssize_t nl, Py_ssize_t nt, bint transpose) noexcept nogil:
+    """In place, for the BATCH frames side by side: x ([i, t, q], nt right-hand sides) <- L^{-1} x, or
+    L^{-T} x with ``transpose``, L ([i, j, q], nl x nl) lower triangular."""
+    cdef Py_ssize_t step, i, t, q
+    cdef double a[BATCH]
+    cdef double piv[BATCH]
+    for step in range(nl):
+        i = nl - 1 - step if transpose else step
+        for q in range(BATCH):
+            piv[q] = 1.0 / g[(i * nl + i) * BATCH + q]
+        for t in range(nt):
+            for q in range(BATCH):
+                a[q] = x[(i * nt + t) * BATCH + q]
+            if transpose:  # (column i of L below the diagonal, the solved rows below i)
+                _subtract_products(a, g + ((i + 1) * nl + i) * BATCH, nl * BATCH, x + ((i + 1) * nt + t) * BATCH,
+                                   nt * BATCH, nl - i - 1)
+            else:  # (row i of L left of the diagonal, the solved rows above i)
+                _subtract_products(a, g + i * nl * BATCH, BATCH, x + t * BATCH, nt * BATCH, i)
+            for q in range(BATCH):
+                x[(i * nt + t) * BATCH + q] = a[q] * piv[q]
+
+
 def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] seen, const double[:, ::1] diagonal,
                const unsigned char[:, ::1] free, double[:, :, ::1] M, double[:, :, ::1] GtM, unsigned char[::1] failed):
     """Per frame f: M[f] (|cols|, |seen|) = G_ll^{-1} G_lt with G_ll = H[f][cols, cols] (rows and
@@ -228,10 +270,10 @@ def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] 
     Written out rather than LAPACK's potrf / potrs per frame: on these small blocks (28 x 28, six
     right-hand sides) the calls cost more than their arithmetic, and a hand-written factorisation of
     one frame runs its sums as serial chains. Here BATCH frames are factored and solved side by
-    side, each sum's innermost loop running over the frames: 1.7 ms against LAPACK's 2.7 ms for 450
+    side, each sum's innermost loop running over the frames: 1.5-1.7 ms against LAPACK's 2.7 ms for 450
     frames of one arm, equal to rounding (1e-14 relative)."""
     cdef Py_ssize_t F = H.shape[0], nl = cols.shape[0], nt = seen.shape[0]
-    cdef Py_ssize_t f0, f, i, j, k, t, u, q, count
+    cdef Py_ssize_t f0, f, i, j, t, u, q, count
     cdef double s
     cdef double[:, :, ::1] G = np.zeros((max(nl, 1), max(nl, 1), BATCH))  # [i, j, b]: lower triangle
     cdef double[:, :, ::1] X = np.zeros((max(nl, 1), max(nt, 1), BATCH))  # G_lt, then M
@@ -253,30 +295,18 @@ def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] 
                 bad[q] = 0
             for i in range(nl):  # gather (padding frames: the identity, no right-hand side)
                 for j in range(i + 1):
-                    for q in range(BATCH):
-                        G[i, j, q] = 0.0
-                    for q in range(count):
-                        f = f0 + q
-                        if free[f, cols[i]] and free[f, cols[j]]:
-                            G[i, j, q] = H[f, cols[i], cols[j]]
+                    _gather(H, free, f0, count, cols[i], cols[j], g + (i * nl + j) * BATCH)
                 for q in range(BATCH):
                     G[i, i, q] += diagonal[f0 + q, i] if q < count else 1.0
                 for t in range(nt):
-                    for q in range(BATCH):
-                        X[i, t, q] = 0.0
-                    for q in range(count):
-                        f = f0 + q
-                        if free[f, cols[i]] and free[f, seen[t]]:
-                            X[i, t, q] = H[f, cols[i], seen[t]]
+                    _gather(H, free, f0, count, cols[i], seen[t], x + (i * nt + t) * BATCH)
                     for q in range(BATCH):
                         Glt[i, t, q] = X[i, t, q]
             for j in range(nl):  # Cholesky, column by column (left-looking)
                 gj = g + j * nl * BATCH
                 for q in range(BATCH):
                     a[q] = gj[j * BATCH + q]
-                for k in range(j):
-                    for q in range(BATCH):
-                        a[q] -= gj[k * BATCH + q] * gj[k * BATCH + q]
+                _subtract_products(a, gj, BATCH, gj, BATCH, j)
                 for q in range(BATCH):
                     if not a[q] > 0.0:
                         bad[q] = 1
@@ -288,35 +318,11 @@ def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] 
                     gi = g + i * nl * BATCH
                     for q in range(BATCH):
                         a[q] = gi[j * BATCH + q]
-                    for k in range(j):
-                        for q in range(BATCH):
-                            a[q] -= gi[k * BATCH + q] * gj[k * BATCH + q]
+                    _subtract_products(a, gi, BATCH, gj, BATCH, j)
                     for q in range(BATCH):
                         gi[j * BATCH + q] = a[q] * piv[q]
-            for i in range(nl):  # L y = G_lt, then L^T m = y, in x ([i, t, b]), all t at once
-                gi = g + i * nl * BATCH
-                for q in range(BATCH):
-                    piv[q] = 1.0 / gi[i * BATCH + q]
-                for t in range(nt):
-                    for q in range(BATCH):
-                        a[q] = x[(i * nt + t) * BATCH + q]
-                    for k in range(i):
-                        for q in range(BATCH):
-                            a[q] -= gi[k * BATCH + q] * x[(k * nt + t) * BATCH + q]
-                    for q in range(BATCH):
-                        x[(i * nt + t) * BATCH + q] = a[q] * piv[q]
-            for i in range(nl - 1, -1, -1):
-                gi = g + i * nl * BATCH
-                for q in range(BATCH):
-                    piv[q] = 1.0 / gi[i * BATCH + q]
-                for t in range(nt):
-                    for q in range(BATCH):
-                        a[q] = x[(i * nt + t) * BATCH + q]
-                    for k in range(i + 1, nl):
-                        for q in range(BATCH):
-                            a[q] -= g[(k * nl + i) * BATCH + q] * x[(k * nt + t) * BATCH + q]
-                    for q in range(BATCH):
-                        x[(i * nt + t) * BATCH + q] = a[q] * piv[q]
+            _triangular_solve(g, x, nl, nt, False)  # L y = G_lt, then L^T m = y, in x
+            _triangular_solve(g, x, nl, nt, True)
             for q in range(count):
                 f = f0 + q
                 if bad[q]:
