@@ -156,8 +156,8 @@ def subtract_transformed_rows(const double[:, :, ::1] M, const floating[:, :, ::
     """The thorax rows of the shared right-hand sides after a block's change of variables l = l' - M t:
     B_first[f, at[i], columns[c]] -= (M[f]^T B_block[f][:, 1:])[i, c] for the frames f of M (n, nl, nt);
     B_block (npad, nl, 1 + C), B_first (npad, n_first, k), both double or both float32 (the products
-    summed in double). The product (nt x C, e.g. 6 x 90, over nl
-    rows) by plain loops along B_block's rows: a BLAS call per frame costs more than its arithmetic."""
+    summed in double). The product (nt x C, e.g. 6 x 90, over nl rows) by plain loops along
+    B_block's rows: a BLAS call per frame costs more than its arithmetic."""
     cdef Py_ssize_t n = M.shape[0], nl = M.shape[1], nt = M.shape[2], C = B_block.shape[2] - 1
     cdef Py_ssize_t f, i, c, l
     cdef double v
@@ -276,8 +276,7 @@ def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] 
     cdef Py_ssize_t f0, f, i, j, t, u, q, count
     cdef double s
     cdef double[:, :, ::1] G = np.zeros((max(nl, 1), max(nl, 1), BATCH))  # [i, j, b]: lower triangle
-    cdef double[:, :, ::1] X = np.zeros((max(nl, 1), max(nt, 1), BATCH))  # G_lt, then M
-    cdef double[:, :, ::1] Glt = np.zeros((max(nl, 1), max(nt, 1), BATCH))
+    cdef double[:, :, ::1] X = np.zeros((max(nl, 1), max(nt, 1), BATCH))  # G_lt, then L^{-1} G_lt, then M
     cdef double a[BATCH]
     cdef double piv[BATCH]
     cdef unsigned char bad[BATCH]
@@ -300,8 +299,6 @@ def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] 
                     G[i, i, q] += diagonal[f0 + q, i] if q < count else 1.0
                 for t in range(nt):
                     _gather(H, free, f0, count, cols[i], seen[t], x + (i * nt + t) * BATCH)
-                    for q in range(BATCH):
-                        Glt[i, t, q] = X[i, t, q]
             for j in range(nl):  # Cholesky, column by column (left-looking)
                 gj = g + j * nl * BATCH
                 for q in range(BATCH):
@@ -321,8 +318,16 @@ def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] 
                     _subtract_products(a, gi, BATCH, gj, BATCH, j)
                     for q in range(BATCH):
                         gi[j * BATCH + q] = a[q] * piv[q]
-            _triangular_solve(g, x, nl, nt, False)  # L y = G_lt, then L^T m = y, in x
-            _triangular_solve(g, x, nl, nt, True)
+            _triangular_solve(g, x, nl, nt, False)  # Y = L^{-1} G_lt: G_lt^T M = Y^T Y
+            for q in range(count):
+                if not bad[q]:
+                    for t in range(nt):
+                        for u in range(nt):
+                            s = 0.0
+                            for i in range(nl):
+                                s = s + X[i, t, q] * X[i, u, q]
+                            GtM[f0 + q, t, u] = s
+            _triangular_solve(g, x, nl, nt, True)  # M = L^{-T} Y
             for q in range(count):
                 f = f0 + q
                 if bad[q]:
@@ -331,11 +336,5 @@ def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] 
                 for i in range(nl):
                     for t in range(nt):
                         M[f, i, t] = X[i, t, q]
-                for t in range(nt):
-                    for u in range(nt):
-                        s = 0.0
-                        for i in range(nl):
-                            s = s + Glt[i, t, q] * X[i, u, q]
-                        GtM[f, t, u] = s
             f0 += BATCH
 

@@ -847,11 +847,13 @@ class _StepSystem:
                                    for name, shape in (("L", D.shape), ("C", D.shape), ("Y", (N, D.shape[1], k))))
                 L, C, Y = _block_cholesky_forward(D, E, B.reshape(N, -1, k), overwrite=True, single=single)
                 Y1 = Y.reshape(npad * len(cols), k)[:, 1:]
-                if single is None and not self.single_factors:
+                # (the split iterations' Y in float32: the factorisation's own, or its copy)
+                Y_single = Y if self.single_factors else None if single is None else single[2]
+                if Y_single is None:
                     S[np.ix_(ys, ys)] -= Y1.T @ Y1  # (numpy's syrk for a product with its transpose)
-                else:  # (the split iterations' S from the float32 copy: half the memory traffic; with
-                    # its column L^{-1} b_v, the same product gives the Schur right-hand side's Y1^T Yb)
-                    Y_single = (Y if single is None else single[2]).reshape(npad * len(cols), k)
+                else:  # (the split iterations' S from the float32 Y: half the memory traffic; with its
+                    # column L^{-1} b_v, the same product gives the Schur right-hand side's Y1^T Yb)
+                    Y_single = Y_single.reshape(npad * len(cols), k)
                     product = Y_single.T @ Y_single
                     S[np.ix_(ys, ys)] -= product[1:, 1:]
                     b_y_single[ys] -= product[1:, 0]
@@ -1042,12 +1044,10 @@ class _StepSystem:
                               + [self._schur_triangular(b_y, False, single)])
 
     def forward_rhs_single(self) -> np.ndarray:
-        """L_P^{-1} b for the float32 half-solves: the factorisation's own L^{-1} b_v and Y1^T L^{-1} b_v
-        from its float32 copies where it kept them (no half-solve), else :meth:`half_forward` of b."""
-        if self.forward_b_single is None:
-            return self.half_forward(self.b, single=True)
+        """L_P^{-1} b for the float32 half-solves (decoupled chains): the factorisation's own L^{-1} b_v
+        and Y1^T L^{-1} b_v in float32, no half-solve."""
         forward_b, b_y = self.forward_b_single
-        return np.concatenate([np.asarray(v, float) for v in forward_b] + [self._schur_triangular(b_y, False, True)])
+        return np.concatenate(forward_b + [self._schur_triangular(b_y, False, True)])
 
     def half_backward(self, u: np.ndarray, single: bool = False) -> np.ndarray:
         """L_P^{-T} u (x' packed) for u packed as :meth:`half_forward` makes it (``single``: as there)."""
