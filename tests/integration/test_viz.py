@@ -47,20 +47,28 @@ def model_pixels(image):
     return orange.sum(), green.sum()
 
 
+def missing(message):
+    """A part of the real-browser test is not installed: a failure where .ci/run requires the test
+    (it sets DRAKEHAND_REQUIRE_BROWSER=1 and installs chromium and chromedriver; make test installs
+    selenium with the test extra), else a skip."""
+    if os.environ.get("DRAKEHAND_REQUIRE_BROWSER") == "1":
+        pytest.fail(f"{message}; DRAKEHAND_REQUIRE_BROWSER=1 requires the real-browser test")
+    pytest.skip(message)
+
+
 def screenshot(html, png, wait_s=30.0):
     """Open the page in headless Chromium through ChromeDriver, wait until the scene is drawn
     (a WebGL canvas showing the model's colours), and save a screenshot."""
-    selenium = pytest.importorskip("selenium", reason="selenium is in the test extra")
-    from selenium.webdriver.chrome.options import Options
-    from selenium.webdriver.chrome.service import Service
-
+    try:
+        import selenium.webdriver
+        from selenium.webdriver.chrome.options import Options
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        missing("selenium is not installed (it is in the test extra)")
     browser = shutil.which("chromium") or shutil.which("chromium-browser")
     driver_path = shutil.which("chromedriver")
     if browser is None or driver_path is None:
-        message = "chromium / chromedriver are not installed (.ci/run installs the Debian packages)"
-        if os.environ.get("DRAKEHAND_REQUIRE_BROWSER") == "1":  # set by .ci/run: CI must run this test
-            pytest.fail(message)
-        pytest.skip(message)
+        missing("chromium / chromedriver are not installed (.ci/run installs the Debian packages)")
     options = Options()
     options.binary_location = browser
     for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
