@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from drakehand import synthetic as syn
+from drakehand.model.reprojection import project_markers
 from drakehand.two_stage import fit_two_stage
 from drakehand.viz.meshcat_scene import show_reconstructions, start_meshcat
 
@@ -122,5 +123,20 @@ def test_both_arms_are_drawn_in_meshcat_and_on_video(both_model, tmp_path):
                                   keypoints=rec.keypoints, png_frames=[0])
     image = cv2.imread(str(out["png"][0]))
     orange = (image[..., 2] > 200) & (image[..., 1] > 80) & (image[..., 1] < 190) & (image[..., 0] < 90)
-    u = np.nonzero(orange)[1]
-    assert orange.sum() > 200 and np.ptp(u) > 200  # both arms drawn, apart in the image
+    near = cv2.dilate(orange.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    # every bone of each arm is drawn: the middle of each segment at least 16 px long (away from the
+    # marker dots at its ends) between the fit's markers projected here is in the two-stage colour
+    fit = result.recording(rec.name)
+    uv = project_markers(both_model, study.rig.subset(["cam_1"]), fit.coordinates[:1], result.scales,
+                         result.offsets, both_model.marker_names)[0][0]
+    index = {n: i for i, n in enumerate(both_model.marker_names)}
+    height, width = orange.shape
+    for side in both_model.sides:
+        pairs = [(both_model.marker_name(side, a), both_model.marker_name(side, b)) for a, b in SKELETON
+                 if a != "sternum"]
+        middles = [(uv[index[a]] + uv[index[b]]) / 2 for a, b in pairs
+                   if np.linalg.norm(uv[index[a]] - uv[index[b]]) >= 16]
+        assert len(middles) >= 15, side  # measured 18 (right) and 27 (left) in this view
+        drawn = [0 <= x < width and 0 <= y < height and near[y, x]
+                 for x, y in np.round(middles).astype(int)]
+        assert all(drawn), (side, f"{sum(drawn)} of {len(drawn)} bones drawn")
