@@ -2,18 +2,21 @@
 
 The public API, importable from here (loaded on first use, so ``import drakehand`` stays light)::
 
-    from drakehand import load_model, read_calibration, read_keypoints, fit_two_stage, fit_end_to_end
+    from drakehand import (load_model, read_calibration, read_keypoints, load_keypoint_map,
+                           fit_two_stage, fit_end_to_end)
 
     model = load_model("right")
     rig = read_calibration("calibration.toml", unit="mm")
-    keypoints = read_keypoints("trial_1/", fps=30).to_markers(model, "coco_wholebody133")
+    keypoints = read_keypoints("trial_1/", fps=30).to_markers(model, load_keypoint_map("coco_wholebody133"))
     two_stage = fit_two_stage(model, rig, {"trial_1": keypoints})
     end_to_end = fit_end_to_end(model, rig, {"trial_1": keypoints}, initial=two_stage)
 
-The folders are the pipeline: ``io`` and ``model`` (with the shared types ``camera``,
-``keypoints``, ``result``) at the bottom, the methods ``two_stage`` and ``end_to_end`` above them,
-``study`` and ``viz`` above the methods, the CLI on top; ``synthetic`` makes studies with ground
-truth.
+The folders are the pipeline, in layers (bottom up; a layer imports only the ones below it):
+``base`` (the shared mechanics: strict TOML, atomic files, locations, natural order, the
+keypoint-map type, the fork pool); ``model`` with the shared types ``camera``, ``keypoints``,
+``result`` (and ``health`` above the model); ``io`` (files in and out of those types); the
+methods ``two_stage`` and ``end_to_end`` (with ``side_assignment``, which both use, ``synthetic``,
+which makes studies with ground truth, and ``detect``); ``study`` and ``viz``; the CLI on top.
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ def _demo(args: argparse.Namespace) -> int:
     (anipose calibration, MMPose predictions, manifest), run the study runner on it (both methods,
     metrics, statistics, figures, HTML report) and print a summary."""
     from drakehand import synthetic
-    from drakehand.io.atomic_files import check_writable_folder
+    from drakehand.base.atomic_files import check_writable_folder
     from drakehand.model import load_model
     from drakehand.study.runner import run_study
 
@@ -236,7 +236,7 @@ def _compare(args: argparse.Namespace) -> int:
     for joint, value in by_joint.items():
         print(f"{joint:16} {value:8.3f}")
     if args.csv:
-        from drakehand.io.atomic_files import atomic_write_text
+        from drakehand.base.atomic_files import atomic_write_text
         atomic_write_text(args.csv, table.to_csv(index=False))
         print(f"table: {args.csv}")
     return 0
@@ -301,7 +301,7 @@ def _two_stage(args: argparse.Namespace) -> int:
     """Triangulate, filter, scale and solve inverse kinematics per frame."""
     from dataclasses import replace
 
-    from drakehand.io.atomic_files import check_writable_folder
+    from drakehand.base.atomic_files import check_writable_folder
     from drakehand.study.methods_config import load_methods_config
     from drakehand.two_stage import fit_two_stage
 
@@ -323,8 +323,8 @@ def _fit(args: argparse.Namespace) -> int:
     """Fit trajectories, scales and marker offsets end to end to the 2D keypoints."""
     from dataclasses import replace
 
+    from drakehand.base.atomic_files import check_writable_folder
     from drakehand.end_to_end import fit_end_to_end
-    from drakehand.io.atomic_files import check_writable_folder
     from drakehand.study.methods_config import load_methods_config
 
     out = check_writable_folder(args.out)

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 import pandas as pd
 
-from drakehand.io.keypoint_maps import KeypointMap, load_keypoint_map
+from drakehand.base.keypoint_maps import KeypointMap
 
 if TYPE_CHECKING:  # only read (marker names, side; image sizes), never imported at run time
     from drakehand.camera import CameraRig
@@ -155,17 +155,23 @@ class Keypoints2D:
         return Keypoints2D(data, tuple(self.camera_names[i] for i in ci),
                            tuple(self.keypoint_names[i] for i in ki), self.fps)
 
-    def to_markers(self, model: "ArmHandModel", keypoint_map: KeypointMap | str) -> "Keypoints2D":
+    def to_markers(self, model: "ArmHandModel", keypoint_map: KeypointMap) -> "Keypoints2D":
         """Rename and reorder into the model's markers: (C, F, model.n_markers, 3).
 
         The map's correspondence for the model's side is used (:meth:`KeypointMap.for_model`), so
         a left-arm model takes the left arm's keypoints and the two-arm model both sides'. Markers
-        without an input keypoint in the map (or absent from these keypoints) are missing.
+        without an input keypoint in the map (or absent from these keypoints) are missing. A shipped
+        map by name: ``to_markers(model, load_keypoint_map("coco_wholebody133"))``
+        (:func:`drakehand.io.keypoint_maps.load_keypoint_map`).
 
         Raises:
+            TypeError: if ``keypoint_map`` is not a :class:`KeypointMap` (e.g. a convention's name).
             ValueError: if none of the map's input keypoints for that side are present.
         """
-        kmap = load_keypoint_map(keypoint_map) if isinstance(keypoint_map, str) else keypoint_map
+        if not isinstance(keypoint_map, KeypointMap):
+            raise TypeError(f"to_markers: expected a KeypointMap, got {type(keypoint_map).__name__} "
+                            f"{keypoint_map!r} (a shipped map by name: load_keypoint_map({keypoint_map!r}))")
+        kmap = keypoint_map
         mapping = kmap.for_model(model)
         index = {n: i for i, n in enumerate(self.keypoint_names)}
         marker_names = model.marker_names

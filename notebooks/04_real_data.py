@@ -31,6 +31,7 @@ from drakehand.camera import Camera, CameraRig
 from drakehand.end_to_end import fit_end_to_end
 from drakehand.io.calibration import read_calibration
 from drakehand.io.keypoint_files import read_openpose
+from drakehand.io.keypoint_maps import load_keypoint_map
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import load_model
 from drakehand.two_stage import fit_two_stage
@@ -64,8 +65,8 @@ hand = Keypoints2D(np.concatenate([xy, np.where(np.isfinite(xy[..., :1]), 0.8, 0
                    HAND21, body.fps)
 frames = slice(0, 30 if QUICK else 100)
 markers = Keypoints2D.merge_observations(
-    body.to_markers(model, "openpose_body25b").select(frames=frames),
-    hand.to_markers(model, "hand21").select(frames=frames))
+    body.to_markers(model, load_keypoint_map("openpose_body25b")).select(frames=frames),
+    hand.to_markers(model, load_keypoint_map("hand21")).select(frames=frames))
 print("observed markers:", [n for n, o in zip(markers.keypoint_names, markers.observed().any(axis=(0, 1))) if o])
 
 # %%
@@ -100,7 +101,7 @@ rig2 = CameraRig(tuple(Camera(f"c{i}", data["K"][i], data["dist"][i], data["R"][
                               tuple(data["image_size_wh"][i])) for i in range(2)))
 xy = data["keypoints2d"][:, : 60 if QUICK else 378]
 hand2 = Keypoints2D(np.concatenate([xy, np.where(np.isfinite(xy[..., :1]), 0.8, 0.0)], -1), rig2.names,
-                    HAND21, float(data["fps"])).to_markers(model, "hand21")
+                    HAND21, float(data["fps"])).to_markers(model, load_keypoint_map("hand21"))
 result2 = fit_end_to_end(model, rig2, {"mouse": hand2}, participant="handpose3d")
 fit2 = result2.recording("mouse")
 median2 = np.nanmedian(fit2.diagnostics["reprojection_error_px"])

@@ -44,6 +44,7 @@ from drakehand.end_to_end import fit_end_to_end
 from drakehand.health import HealthConfig, frame_jumps, limit_fractions
 from drakehand.io.calibration import read_calibration, read_text_calibration
 from drakehand.io.keypoint_files import read_openpose
+from drakehand.io.keypoint_maps import load_keypoint_map
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import load_model
 from drakehand.model.anthropometry import adult_length_range
@@ -79,8 +80,8 @@ def pose2sim(shared: Path, model, frames: int):
     xy = holistic["keypoints2d"][:, :, 33:54]  # the right hand, hand21 order; NaN = missing
     hand = Keypoints2D(np.concatenate([xy, np.isfinite(xy[..., :1]).astype(float)], -1), rig.names, HAND21,
                        float(holistic["fps"]))
-    markers = Keypoints2D.merge_observations(body.to_markers(model, "openpose_body25b"),
-                                             hand.to_markers(model, "hand21"))
+    markers = Keypoints2D.merge_observations(body.to_markers(model, load_keypoint_map("openpose_body25b")),
+                                             hand.to_markers(model, load_keypoint_map("hand21")))
     return rig, markers.select(frames=slice(0, frames))
 
 
@@ -91,7 +92,7 @@ def handpose3d(shared: Path, model, frames: int):
     xy = data["keypoints2d"][:, :frames]
     kp = Keypoints2D(np.concatenate([xy, np.isfinite(xy[..., :1]).astype(float)], -1), rig.names, HAND21,
                      float(data["fps"]))
-    return rig, kp.to_markers(model, "hand21")
+    return rig, kp.to_markers(model, load_keypoint_map("hand21"))
 
 
 def glove_mocap(shared: Path, model, frames: int, seed: int = 0):

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Mapping
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from drakehand.base.forked_map import map_in_groups
 from drakehand.camera import CameraRig
 from drakehand.end_to_end.ceres_lowering import solve_with_ceres
 from drakehand.end_to_end.lm_solver import solve_lm
@@ -31,7 +32,6 @@ from drakehand.model.observability import held_coordinates, held_scales, observe
 from drakehand.result import Reconstruction, SolverReport, status_summary
 from drakehand.side_assignment import assign_sides, swap_groups
 from drakehand.two_stage import TwoStageConfig, fit_two_stage
-from drakehand.two_stage.forked_map import map_in_groups
 from drakehand.two_stage.triangulation import triangulate
 
 if TYPE_CHECKING:

@@ -93,7 +93,7 @@ class EndToEndConfig:
             the model's 1.69 m read as +-2 sd); the ratio priors by their own standard deviations.
         workers: processes that share the recordings' own steps: the two-stage initialisation's
             (when no ``two_stage_config`` is given) and the checks after the fit
-            (``drakehand.two_stage.forked_map``); the same results as in one.
+            (``drakehand.base.forked_map``); the same results as in one.
     """
 
     min_confidence: float = 0.25

@@ -1,10 +1,11 @@
-"""Files in and out: calibrations, keypoint files and keypoint maps, reconstruction outputs, and
-the strict TOML reading and atomic writing every reader and writer uses.
+"""Files in and out: calibrations, keypoint files, the shipped keypoint maps, reconstruction
+outputs. ``io`` sits above ``model`` (it reads into and writes from the model's types) and below
+the methods; the mechanics it uses (strict TOML, atomic files, locations, natural order, the
+keypoint-map type) are in :mod:`drakehand.base`.
 
 - :mod:`drakehand.io.calibration`: anipose / Pose2Sim calibration TOML;
 - :mod:`drakehand.io.keypoint_files`: OpenPose, MMPose, ``.npz`` and CSV keypoint files;
-- :mod:`drakehand.io.keypoint_maps`: input conventions onto model markers;
+- :mod:`drakehand.io.keypoint_maps`: the shipped input conventions onto model markers, by name;
 - :mod:`drakehand.io.results_files`: angles (CSV, ``.mot``), markers (``.trc``), JSON;
-- :mod:`drakehand.io.strict_toml`, :mod:`drakehand.io.atomic_files`,
-  :mod:`drakehand.io.natural_order`: the shared mechanics.
+- :mod:`drakehand.io.remote_folders`: a results folder at a URL, worked on through a local mirror.
 """

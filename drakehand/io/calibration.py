@@ -26,10 +26,10 @@ import cv2
 import numpy as np
 import tomli_w
 
+from drakehand.base.atomic_files import atomic_write_text
+from drakehand.base.natural_order import natural_key
+from drakehand.base.strict_toml import TableReader, load_toml
 from drakehand.camera import Camera, CameraRig
-from drakehand.io.atomic_files import atomic_write_text
-from drakehand.io.natural_order import natural_key
-from drakehand.io.strict_toml import TableReader, load_toml
 
 UNITS = {"m": 1.0, "mm": 1e-3}
 _CAMERA_FIELDS = ("name", "size", "matrix", "distortions", "rotation", "translation", "fisheye")

@@ -26,11 +26,12 @@ from typing import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from drakehand.base.atomic_files import atomic_write, atomic_write_text
+from drakehand.base.keypoint_maps import KeypointMap
+from drakehand.base.locations import is_url, location
+from drakehand.base.natural_order import natural_key
 from drakehand.camera import CameraRig
-from drakehand.io.atomic_files import atomic_write, atomic_write_text
-from drakehand.io.keypoint_maps import KeypointMap, load_keypoint_map
-from drakehand.io.locations import is_url, location
-from drakehand.io.natural_order import natural_key
+from drakehand.io.keypoint_maps import load_keypoint_map
 from drakehand.keypoints import MAX_CONFIDENCE, Keypoints2D
 from drakehand.model import ArmHandModel
 
@@ -550,7 +551,7 @@ def keypoint_sources(spec: str | Path, keypoint_map: str | None = None) -> list[
     """The parts of one recording's keypoints: ``PATH[@MAP]`` joined by ``+`` (e.g.
     ``body_json@openpose_body25b+hands.csv@hand21``), each with its keypoint map (default
     ``keypoint_map``). A path that exists is taken whole, whatever characters it holds; paths may
-    be URLs (``drakehand.io.locations``; a URL's map follows its last ``@``)."""
+    be URLs (``drakehand.base.locations``; a URL's map follows its last ``@``)."""
     if location(spec).exists():
         return [(location(spec), keypoint_map)]
     parts = []
@@ -633,7 +634,8 @@ def read_recording(model: ArmHandModel, rig: CameraRig, source: str | Path, *, f
                 raise ValueError(f"{path}: keypoints are not model markers; name a keypoint map (e.g. "
                                  "coco_wholebody133, mediapipe_holistic75, openpose_body25b, hand21, or a map "
                                  "file)")
-            keypoints = keypoints.to_markers(model, part_map)
+            keypoints = keypoints.to_markers(
+                model, part_map if isinstance(part_map, KeypointMap) else load_keypoint_map(part_map))
         mapped.append((path, keypoints))
     if len(mapped) == 1:
         return mapped[0][1]

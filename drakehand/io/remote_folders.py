@@ -18,8 +18,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator, Sequence
 
-from drakehand.io.atomic_files import check_writable_folder
-from drakehand.io.locations import content_key, is_url, location
+from drakehand.base.atomic_files import check_writable_folder
+from drakehand.base.locations import content_key, is_url, location
 
 LAST = "reconstruction.json"  # uploaded after everything else of its folder
 

@@ -21,7 +21,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from drakehand.io.atomic_files import atomic_write_text
+from drakehand.base.atomic_files import atomic_write_text
 from drakehand.model import ArmHandModel
 from drakehand.model.opensim_model import to_osim
 from drakehand.result import Reconstruction, RecordingFit, SolverReport

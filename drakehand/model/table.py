@@ -15,7 +15,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from drakehand.io.strict_toml import TableReader, load_toml
+from drakehand.base.strict_toml import TableReader, load_toml
 from drakehand.model.data_files import parameter_table_path
 
 # Reflection through the sagittal plane (y -> -y) in every body frame.

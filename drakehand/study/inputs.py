@@ -12,9 +12,9 @@ from typing import Container
 
 import numpy as np
 
+from drakehand.base.locations import content_key, is_url, location
 from drakehand.io.calibration import read_calibration
 from drakehand.io.keypoint_files import keypoint_sources, read_recording
-from drakehand.io.locations import content_key, is_url, location
 from drakehand.io.remote_folders import copy_from_store
 from drakehand.io.results_files import read_reconstruction_json
 from drakehand.model import load_model
@@ -64,7 +64,7 @@ def result_path(out: str | Path, participant: str, method: str) -> Path:
 
 def result_key(out: str, participant: str, method: str) -> str:
     """What identifies the content of a saved result in a results folder at a path or URL, read
-    without downloading it (``drakehand.io.locations.content_key``), as hex."""
+    without downloading it (``drakehand.base.locations.content_key``), as hex."""
     return content_key(location(f"{str(out).rstrip('/')}/{participant}/{method}/reconstruction.json")).hex()
 
 

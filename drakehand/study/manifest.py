@@ -30,7 +30,7 @@ Manifest (TOML; paths relative to the manifest)::
     truth = "truth/P01_asl_b_1.npz"    # optional: coordinates, markers_W, posture_hold
 
 The manifest and every path in it may be URLs (``s3://bucket/study/manifest.toml``; relative
-paths are then relative to the manifest's URL: ``drakehand.io.locations``).
+paths are then relative to the manifest's URL: ``drakehand.base.locations``).
 
 Participant and recording names become folder and file names: a name with a separator, a leading
 dot or ``..`` is refused when the manifest is read, before any work.
@@ -42,10 +42,10 @@ import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from drakehand.base.locations import content_key, folder_content_keys, joined, location
+from drakehand.base.strict_toml import TableReader, load_toml
 from drakehand.io.file_names import check_file_name
 from drakehand.io.keypoint_files import ALIGNMENTS, keypoint_sources
-from drakehand.io.locations import content_key, folder_content_keys, joined, location
-from drakehand.io.strict_toml import TableReader, load_toml
 
 
 @dataclass(frozen=True)

@@ -25,9 +25,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from drakehand.base.strict_toml import TableReader, dataclass_from_table, load_toml
 from drakehand.end_to_end import EndToEndConfig
 from drakehand.health import HealthConfig
-from drakehand.io.strict_toml import TableReader, dataclass_from_table, load_toml
 from drakehand.two_stage import TwoStageConfig
 
 

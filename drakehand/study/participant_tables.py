@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from drakehand.io.atomic_files import atomic_write_text
-from drakehand.io.locations import content_key
+from drakehand.base.atomic_files import atomic_write_text
+from drakehand.base.locations import content_key
 from drakehand.io.results_files import results_salt
 from drakehand.study import metrics
 from drakehand.study.inputs import METHODS, load_inputs, load_result, load_truth, read_arrays, result_path

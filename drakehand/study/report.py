@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from drakehand.io.atomic_files import atomic_write, atomic_write_bytes, atomic_write_text
-from drakehand.io.locations import is_url
+from drakehand.base.atomic_files import atomic_write, atomic_write_bytes, atomic_write_text
+from drakehand.base.locations import is_url
 from drakehand.io.remote_folders import mirror
 from drakehand.model import ArmHandModel, load_model
 from drakehand.study import metrics, stats

@@ -14,8 +14,8 @@ import json
 from pathlib import Path
 from typing import Callable
 
-from drakehand.io.atomic_files import atomic_write_text
-from drakehand.io.locations import is_url
+from drakehand.base.atomic_files import atomic_write_text
+from drakehand.base.locations import is_url
 from drakehand.io.remote_folders import check_writable, mirror
 from drakehand.io.results_files import results_salt
 from drakehand.result import SEVERITY_NAMES
@@ -42,7 +42,7 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
     Returns the status document also written to ``<out>/status.json``; its "severity" ("ok",
     "warning", "failure") is the worst of every recording, read failure and method failure.
 
-    ``manifest_path``, ``out`` and the manifest's paths may be URLs (``drakehand.io.locations``):
+    ``manifest_path``, ``out`` and the manifest's paths may be URLs (``drakehand.base.locations``):
     every task copies in what it reads and writes back what it changed
     (``drakehand.io.remote_folders``), on any engine.
 

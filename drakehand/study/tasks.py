@@ -19,7 +19,7 @@ import time
 import traceback
 from pathlib import Path
 
-from drakehand.io.locations import is_url
+from drakehand.base.locations import is_url
 from drakehand.io.remote_folders import mirrored
 from drakehand.model import load_model
 from drakehand.study.inputs import METHODS, load_inputs, load_result, result_key, result_path

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 
-from drakehand.io.atomic_files import atomic_write, atomic_write_text
+from drakehand.base.atomic_files import atomic_write, atomic_write_text
 from drakehand.io.calibration import write_calibration
 from drakehand.io.keypoint_files import write_mmpose_predictions
 from drakehand.synthetic.study import SyntheticStudy

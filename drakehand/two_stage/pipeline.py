@@ -14,6 +14,7 @@ from typing import Mapping
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from drakehand.base.forked_map import map_in_groups
 from drakehand.camera import CameraRig
 from drakehand.health import (
     HealthConfig,
@@ -34,7 +35,6 @@ from drakehand.model.reprojection import mean_over_keypoints
 from drakehand.result import Reconstruction, RecordingFit, SolverReport, status_summary
 from drakehand.side_assignment import assign_sides, swap_groups
 from drakehand.two_stage.filtering import FilterConfig, filter_trajectories
-from drakehand.two_stage.forked_map import map_in_groups
 from drakehand.two_stage.inverse_kinematics import (
     IKConfig,
     IKSolution,
@@ -57,7 +57,7 @@ class TwoStageConfig:
     marker sits relative to its keypoint (m per axis), ``tip_across_spread_m`` across a
     fingertip's axis (``drakehand.model.keypoint_placement``); ``workers``: processes that share the
     recordings' own steps (triangulation, filtering, IK starts, IK, standard deviations;
-    ``drakehand.two_stage.forked_map``), the same results as in one; the scaling, which needs all
+    ``drakehand.base.forked_map``), the same results as in one; the scaling, which needs all
     recordings at once, stays in this process."""
 
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)

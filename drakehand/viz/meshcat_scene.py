@@ -15,8 +15,8 @@ from typing import Sequence
 
 import numpy as np
 
+from drakehand.base.atomic_files import atomic_write_text
 from drakehand.camera import CameraRig
-from drakehand.io.atomic_files import atomic_write_text
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
 from drakehand.result import Reconstruction

@@ -11,8 +11,8 @@ from typing import Mapping, Sequence
 import cv2
 import numpy as np
 
+from drakehand.base.atomic_files import atomic_write, atomic_write_bytes
 from drakehand.camera import CameraRig
-from drakehand.io.atomic_files import atomic_write, atomic_write_bytes
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
 from drakehand.model.reprojection import project_markers

@@ -214,7 +214,7 @@ def test_output_piped_into_a_closed_pipe_is_no_traceback(files):
 
 
 def test_files_follow_the_umask(tmp_path):
-    from drakehand.io.atomic_files import atomic_write_text
+    from drakehand.base.atomic_files import atomic_write_text
 
     previous = os.umask(0o027)
     try:

@@ -4,6 +4,7 @@
 import numpy as np
 import pytest
 
+from drakehand.io.keypoint_maps import load_keypoint_map
 from drakehand.keypoints import Keypoints2D
 
 rng = np.random.default_rng(0)
@@ -52,15 +53,18 @@ def test_to_markers_takes_the_side_from_the_model(right_model, left_model):
     for k in range(4):
         data[:, :, k, 0] = k
     kp = Keypoints2D(data, ("a", "b"), names, 30)
-    markers = kp.to_markers(right_model, "openpose_body25b")
+    markers = kp.to_markers(right_model, load_keypoint_map("openpose_body25b"))
     assert markers.keypoint_names == right_model.marker_names
     observed = [n for n, o in zip(markers.keypoint_names, markers.observed()[0, 0]) if o]
     assert sorted(observed) == ["elbow", "shoulder", "wrist_center"]
     assert markers.uv[0, 0, right_model.marker_index("wrist_center"), 0] == 2
-    left = kp.to_markers(left_model, "openpose_body25b")
+    left = kp.to_markers(left_model, load_keypoint_map("openpose_body25b"))
     assert left.keypoint_names == left_model.marker_names
     assert left.uv[0, 0, left_model.marker_index("wrist_center"), 0] == 3  # LWrist
     with pytest.raises(ValueError, match="none of its input keypoints"):
+        kp.to_markers(right_model, load_keypoint_map("hand21"))
+    with pytest.raises(TypeError, match=r"expected a KeypointMap, got str 'hand21' \(a shipped map by name: "
+                                        r"load_keypoint_map\('hand21'\)\)"):
         kp.to_markers(right_model, "hand21")
 
 

@@ -8,9 +8,9 @@ import pytest
 import tomli_w
 import tomllib
 
+from drakehand.base.natural_order import natural_key
 from drakehand.camera import Camera, CameraRig
 from drakehand.io.calibration import CalibrationUnitWarning, read_calibration, read_text_calibration, write_calibration
-from drakehand.io.natural_order import natural_key
 
 
 def make_rig(n=3, k3=0.01):

@@ -6,7 +6,7 @@ import warnings
 import numpy as np
 import pytest
 
-from drakehand.two_stage import forked_map as fm
+from drakehand.base import forked_map as fm
 
 
 def test_groups_after_the_first_run_in_child_processes_and_return_in_order():

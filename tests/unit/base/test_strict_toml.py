@@ -6,7 +6,7 @@ from typing import Mapping
 
 import pytest
 
-from drakehand.io.strict_toml import TableReader, dataclass_from_table, load_toml
+from drakehand.base.strict_toml import TableReader, dataclass_from_table, load_toml
 
 
 def reader(text: str, tmp_path, name="c.toml") -> TableReader:

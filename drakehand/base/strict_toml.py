@@ -14,7 +14,7 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence
 
-from drakehand.io.locations import location
+from drakehand.base.locations import location
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -25,7 +25,7 @@ _MISSING = object()
 
 
 def load_toml(path: str | Path) -> dict:
-    """Parse a TOML file (a path or URL, ``drakehand.io.locations``); raises ValueError naming the
+    """Parse a TOML file (a path or URL, ``drakehand.base.locations``); raises ValueError naming the
     file on a syntax error or a missing file."""
     path = location(path)
     try:
