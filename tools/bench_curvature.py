@@ -33,8 +33,10 @@ def main() -> int:
     from threadpoolctl import threadpool_limits
 
     from drakehand import synthetic as syn
+    from drakehand.end_to_end import linearization as lin_
     from drakehand.end_to_end import lm_solver as lm
     from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+    from drakehand.end_to_end.step_system import solve_step
     from drakehand.model import load_model
     from drakehand.two_stage import TwoStageConfig, fit_two_stage
 
@@ -54,16 +56,16 @@ def main() -> int:
             short = EndToEndProblem(model, study.rig, recordings, EndToEndConfig(max_iterations=k))
             out = lm.solve_lm(short, q0, init.scales, init.offsets)
             V, y = [np.asarray(out.q[0], float)], np.r_[out.scales, np.ravel(out.offsets)]
-            lin = lm._linearize(short, V, y, G)
+            lin = lin_.linearize(short, V, y, G)
             free_v = [np.ones(V[0].shape, bool)]
             free_y = short.fitted_shared.copy()
-            dV, dy, _ = lm._solve_step(lin, free_v, free_y, out.details["damping"], lm._step_blocks(short))
+            dV, dy, _ = solve_step(lin, free_v, free_y, out.details["damping"], lin_.step_blocks(short))
             d = np.r_[dV[0].ravel(), dy]
-            Hv, Hy = lm._hessian_product(lin, dV, dy)
+            Hv, Hy = lin_.hessian_product(lin, dV, dy)
             model_curvature = float(d @ np.r_[Hv[0].ravel(), Hy])
             h = 1e-3
-            plus = lm._linearize(short, [V[0] + h * dV[0]], y + h * dy, G)
-            minus = lm._linearize(short, [V[0] - h * dV[0]], y - h * dy, G)
+            plus = lin_.linearize(short, [V[0] + h * dV[0]], y + h * dy, G)
+            minus = lin_.linearize(short, [V[0] - h * dV[0]], y - h * dy, G)
             difference = (np.r_[plus.g_vars[0].ravel(), plus.g_y] - np.r_[minus.g_vars[0].ravel(), minus.g_y]) / (2 * h)
             curvature = float(d @ difference)
             per_coordinate = np.sqrt((dV[0] ** 2).sum(axis=0))

@@ -29,9 +29,11 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand import synthetic as syn
-from drakehand.end_to_end import fit_end_to_end, lm_solver
+from drakehand.end_to_end import fit_end_to_end
+from drakehand.end_to_end.linearization import linearize, objective, step_blocks
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
+from drakehand.end_to_end.step_system import solve_step
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import load_model
 from drakehand.two_stage import fit_two_stage
@@ -88,20 +90,20 @@ def iteration_phases(runs: dict, rig, starts: dict, outcomes: dict, repeats: int
         problem = EndToEndProblem(model, rig, starts[label]["recordings"], EndToEndConfig())
         out = outcomes[label]
         V, y, G = [np.asarray(q) for q in out.q], np.r_[out.scales, out.offsets.ravel()], model.n_scale_groups
-        lin = lm_solver._linearize(problem, V, y, G)
+        lin = linearize(problem, V, y, G)
         free_v = [np.ones(g.shape, bool) for g in lin.g_vars]
         cases[label] = dict(problem=problem, V=V, y=y, G=G, lin=lin, free_v=free_v, workspace={},
-                            blocks=lm_solver._step_blocks(problem), free_y=np.ones(lin.g_y.size, bool))
+                            blocks=step_blocks(problem), free_y=np.ones(lin.g_y.size, bool))
     best = {label: dict.fromkeys(("linearize", "step", "cost"), np.inf) for label in runs}
     with threadpool_limits(limits=1):
         for _ in range(repeats):
             for label, c in cases.items():
                 t0 = time.perf_counter()
-                c["lin"] = lm_solver._linearize(c["problem"], c["V"], c["y"], c["G"], None, c["lin"])
+                c["lin"] = linearize(c["problem"], c["V"], c["y"], c["G"], None, c["lin"])
                 t1 = time.perf_counter()
-                lm_solver._solve_step(c["lin"], c["free_v"], c["free_y"], 1e-4, c["blocks"], c["workspace"])
+                solve_step(c["lin"], c["free_v"], c["free_y"], 1e-4, c["blocks"], c["workspace"])
                 t2 = time.perf_counter()
-                lm_solver._objective(c["problem"], c["V"], c["y"], c["G"])
+                objective(c["problem"], c["V"], c["y"], c["G"])
                 t3 = time.perf_counter()
                 for key, seconds in (("linearize", t1 - t0), ("step", t2 - t1), ("cost", t3 - t2)):
                     best[label][key] = min(best[label][key], seconds)

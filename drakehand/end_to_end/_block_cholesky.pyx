@@ -1,27 +1,23 @@
 # cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False, cdivision=True
-"""The block tri-diagonal Cholesky recursion of the structured LM's step (``drakehand.end_to_end.
-lm_solver``): the same BLAS / LAPACK calls as a loop in Python (SciPy's, through
-``scipy.linalg.cython_blas`` / ``cython_lapack``), made from C; and its per-frame decoupling solves,
-batched over frames (:func:`decoupling`). Every (b, b) block is stored as a C-ordered (N, b, b)
-array's slice read column-major, i.e. each block's transpose in memory."""
+"""The compiled loops of the structured LM's step (``drakehand.end_to_end.block_tridiagonal``,
+``drakehand.end_to_end.step_system``): the block tri-diagonal Cholesky recursion and its
+substitutions (SciPy's BLAS / LAPACK through ``scipy.linalg.cython_blas`` / ``cython_lapack``, called
+from C in double or float32), the per-frame decoupling solves (LAPACK per frame), and two plain
+passes over the frames. Every (b, b) block is stored as a C-ordered (N, b, b) array's slice read
+column-major, i.e. each block's transpose in memory."""
 
 from cython cimport floating
-from libc.math cimport sqrt
 from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk, dtrsm, dtrsv, sgemm, sgemv, ssyrk, strsm, strsv
 import numpy as np
 
-from scipy.linalg.cython_lapack cimport dpotrf, spotrf
+from scipy.linalg.cython_lapack cimport dpotrf, dpotrs, spotrf
 
 
-def factor(floating[:, :, ::1] D, floating[:, :, ::1] E, float[:, :, ::1] D_single=None,
-           float[:, :, ::1] E_single=None):
+def factor(floating[:, :, ::1] D, floating[:, :, ::1] E):
     """In place: D[i] (column-major) <- L_i, E[i] (column-major, E_i) <- C_i = E_i L_{i-1}^{-T},
     with L_i L_i^T = D_i - C_i C_i^T (its strict upper triangle zeroed), in D's precision (double or
-    float32); with ``D_single`` and ``E_single`` (N, b, b) (for a double D), their float32 copies too
-    (each block rounded while it is in cache). Returns (-1, 0), or the first block that is not
-    positive definite and potrf's info."""
+    float32). Returns (-1, 0), or the first block that is not positive definite and potrf's info."""
     cdef int N = D.shape[0], b = D.shape[1], info = 0, i = 0, r, c
-    cdef bint single = D_single is not None and E_single is not None
     cdef floating one = 1.0, minus_one = -1.0
     cdef char lower = b'L', right = b'R', transpose = b'T', plain = b'N'
     if N == 0 or b == 0:
@@ -37,11 +33,6 @@ def factor(floating[:, :, ::1] D, floating[:, :, ::1] E, float[:, :, ::1] D_sing
             for c in range(b):  # (element (r, c) of the column-major block is D[i, c, r])
                 for r in range(c):
                     D[i, c, r] = 0.0
-            if single:
-                for c in range(b):
-                    for r in range(b):
-                        D_single[i, c, r] = <float>D[i, c, r]
-                        E_single[i, c, r] = <float>E[i, c, r]
     if info == 0:
         return -1, 0
     return i, info
@@ -94,13 +85,10 @@ cdef inline void _trsm(char *side, char *uplo, char *transa, char *diag, int *m,
         strsm(side, uplo, transa, diag, m, n, alpha, a, lda, b, ldb)
 
 
-def forward(floating[:, :, ::1] D, floating[:, :, ::1] E, floating[:, :, ::1] Y, float[:, :, ::1] Y_single=None):
-    """In place: Y (N, b, k) <- L^{-1} Y for the factor of :func:`factor` (double, or a single-precision
-    copy of it with Y single too); each Y[i] (C-ordered (b, k)) is Y_i^T column-major:
-    Y_i^T <- (Y_i^T - Y_{i-1}^T C_i^T) L_i^{-T}. With ``Y_single`` (N, b, k): its float32 copy
-    (k > 1; each block rounded while it is in cache)."""
-    cdef int N = Y.shape[0], b = Y.shape[1], k = Y.shape[2], i, r, c
-    cdef bint single = Y_single is not None
+def forward(floating[:, :, ::1] D, floating[:, :, ::1] E, floating[:, :, ::1] Y):
+    """In place: Y (N, b, k) <- L^{-1} Y for the factor of :func:`factor` (Y in its precision); each Y[i]
+    (C-ordered (b, k)) is Y_i^T column-major: Y_i^T <- (Y_i^T - Y_{i-1}^T C_i^T) L_i^{-T}."""
+    cdef int N = Y.shape[0], b = Y.shape[1], k = Y.shape[2], i
     cdef floating one = 1.0, minus_one = -1.0
     cdef char lower = b'L', right = b'R', transpose = b'T', plain = b'N'
     if N == 0 or b == 0 or k == 0:
@@ -120,15 +108,10 @@ def forward(floating[:, :, ::1] D, floating[:, :, ::1] E, floating[:, :, ::1] Y,
                     _gemm(&plain, &transpose, &k, &b, &b, &minus_one, &Y[i - 1, 0, 0], &k, &E[i, 0, 0], &b, &one,
                           &Y[i, 0, 0], &k)
                 _trsm(&right, &lower, &transpose, &plain, &k, &b, &one, &D[i, 0, 0], &b, &Y[i, 0, 0], &k)
-                if single:
-                    for r in range(b):
-                        for c in range(k):
-                            Y_single[i, r, c] = <float>Y[i, r, c]
 
 
 def backward(floating[:, :, ::1] D, floating[:, :, ::1] E, floating[:, :, ::1] X):
-    """In place: X (N, b, k) <- L^{-T} X for the factor of :func:`factor` (double, or a single-precision
-    copy with X single): X_i^T <- (X_i^T - X_{i+1}^T C_{i+1}) L_i^{-1}, from the last block."""
+    """In place: X (N, b, k) <- L^{-T} X for the factor of :func:`factor` (X in its precision): X_i^T <- (X_i^T - X_{i+1}^T C_{i+1}) L_i^{-1}, from the last block."""
     cdef int N = X.shape[0], b = X.shape[1], k = X.shape[2], i
     cdef floating one = 1.0, minus_one = -1.0
     cdef char lower = b'L', right = b'R', plain = b'N'
@@ -182,7 +165,7 @@ def subtract_transformed_rows(const double[:, :, ::1] M, const floating[:, :, ::
 def couple(const double[:, ::1] x, const long[::1] cols, const long[::1] seen, const double[:, :, ::1] M,
            const double[:, :, ::1] smoothness, double[:, ::1] out):
     """out (n, n_q) -= the smoothness cross blocks between the thorax t and a decoupled block l'
-    (``lm_solver._StepSystem.couple``) applied to x (n, n_q): with S the block's smoothness bands
+    (``step_system.StepSystem.couple``) applied to x (n, n_q): with S the block's smoothness bands
     (``smoothness[d, f]`` (bw + 1, n, |cols|): the pair of frames f, f + d; rows past n - d zero),
     z = S x_l and dl = S (M t): out_t -= M^T z, out_l -= dl per frame."""
     cdef Py_ssize_t n = x.shape[0], nl = cols.shape[0], nt = seen.shape[0], bands = smoothness.shape[0]
@@ -214,127 +197,48 @@ def couple(const double[:, ::1] x, const long[::1] cols, const long[::1] seen, c
                     out[f, seen[t]] -= M[f, l, t] * z
 
 
-cdef enum:
-    BATCH = 8  # frames factored side by side: the innermost loops run over them (no reduction chains)
-
-
-cdef inline void _gather(const double[:, :, ::1] H, const unsigned char[:, ::1] free, Py_ssize_t f0,
-                         Py_ssize_t count, long row, long column, double *out) noexcept nogil:
-    """out[q] = H[f0 + q, row, column] where both coordinates are free in that frame, else 0 (q < BATCH)."""
-    cdef Py_ssize_t q
-    for q in range(BATCH):
-        out[q] = 0.0
-    for q in range(count):
-        if free[f0 + q, row] and free[f0 + q, column]:
-            out[q] = H[f0 + q, row, column]
-
-
-cdef inline void _subtract_products(double *a, const double *u, Py_ssize_t u_step, const double *v, Py_ssize_t v_step,
-                                    Py_ssize_t count) noexcept nogil:
-    """a[q] -= sum over k < count of u[k u_step + q] v[k v_step + q], for the q < BATCH frames side by side."""
-    cdef Py_ssize_t k, q
-    for k in range(count):
-        for q in range(BATCH):
-            a[q] -= u[k * u_step + q] * v[k * v_step + q]
-
-
-cdef inline void _triangular_solve(const double *g, double *x, Py_ssize_t nl, Py_ssize_t nt, bint transpose) noexcept nogil:
-    """In place, for the BATCH frames side by side: x ([i, t, q], nt right-hand sides) <- L^{-1} x, or
-    L^{-T} x with ``transpose``, L ([i, j, q], nl x nl) lower triangular."""
-    cdef Py_ssize_t step, i, t, q
-    cdef double a[BATCH]
-    cdef double piv[BATCH]
-    for step in range(nl):
-        i = nl - 1 - step if transpose else step
-        for q in range(BATCH):
-            piv[q] = 1.0 / g[(i * nl + i) * BATCH + q]
-        for t in range(nt):
-            for q in range(BATCH):
-                a[q] = x[(i * nt + t) * BATCH + q]
-            if transpose:  # (column i of L below the diagonal, the solved rows below i)
-                _subtract_products(a, g + ((i + 1) * nl + i) * BATCH, nl * BATCH, x + ((i + 1) * nt + t) * BATCH,
-                                   nt * BATCH, nl - i - 1)
-            else:  # (row i of L left of the diagonal, the solved rows above i)
-                _subtract_products(a, g + i * nl * BATCH, BATCH, x + t * BATCH, nt * BATCH, i)
-            for q in range(BATCH):
-                x[(i * nt + t) * BATCH + q] = a[q] * piv[q]
-
-
 def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] seen, const double[:, ::1] diagonal,
                const unsigned char[:, ::1] free, double[:, :, ::1] M, double[:, :, ::1] GtM, unsigned char[::1] failed):
     """Per frame f: M[f] (|cols|, |seen|) = G_ll^{-1} G_lt with G_ll = H[f][cols, cols] (rows and
     columns of held ``cols`` zeroed) + diag(diagonal[f]) and G_lt = H[f][cols, seen] (held rows and
-    columns zeroed; ``free`` (F, n_q)), by Cholesky, and GtM[f] (|seen|, |seen|) = G_lt^T M[f];
-    failed[f] <- 1 where G_ll is not positive definite (a pivot <= 0 or NaN: M[f] and GtM[f] then unset).
-
-    Written out rather than LAPACK's potrf / potrs per frame: on these small blocks (28 x 28, six
-    right-hand sides) the calls cost more than their arithmetic, and a hand-written factorisation of
-    one frame runs its sums as serial chains. Here BATCH frames are factored and solved side by
-    side, each sum's innermost loop running over the frames: 1.5-1.7 ms against LAPACK's 2.7 ms for 450
-    frames of one arm, equal to rounding (1e-14 relative)."""
-    cdef Py_ssize_t F = H.shape[0], nl = cols.shape[0], nt = seen.shape[0]
-    cdef Py_ssize_t f0, f, i, j, t, u, q, count
-    cdef double s
-    cdef double[:, :, ::1] G = np.zeros((max(nl, 1), max(nl, 1), BATCH))  # [i, j, b]: lower triangle
-    cdef double[:, :, ::1] X = np.zeros((max(nl, 1), max(nt, 1), BATCH))  # G_lt, then L^{-1} G_lt, then M
-    cdef double a[BATCH]
-    cdef double piv[BATCH]
-    cdef unsigned char bad[BATCH]
-    cdef double *gi
-    cdef double *gj
+    columns zeroed; ``free`` (F, n_q)), by LAPACK's potrf / potrs, and GtM[f] (|seen|, |seen|) =
+    G_lt^T M[f]; failed[f] <- 1 where G_ll is not positive definite (M[f] and GtM[f] then unset)."""
+    cdef int F = H.shape[0], nl = cols.shape[0], nt = seen.shape[0], f, i, j, l, info = 0
+    cdef char lower = b'L'
+    cdef double v
+    cdef double[::1] G = np.empty(max(nl * nl, 1))
+    cdef double[::1] B = np.empty(max(nl * nt, 1))
+    cdef double[::1] Glt = np.empty(max(nl * nt, 1))
+    cdef unsigned char[::1] kept_l = np.empty(max(nl, 1), np.uint8)  # the frame's free coordinates
+    cdef unsigned char[::1] kept_t = np.empty(max(nt, 1), np.uint8)
     if nl == 0 or nt == 0:
         return
-    cdef double *g = &G[0, 0, 0]
-    cdef double *x = &X[0, 0, 0]
     with nogil:
-        f0 = 0
-        while f0 < F:
-            count = min(<Py_ssize_t>BATCH, F - f0)
-            for q in range(BATCH):
-                bad[q] = 0
-            for i in range(nl):  # gather (padding frames: the identity, no right-hand side)
+        for f in range(F):
+            for i in range(nl):
+                kept_l[i] = free[f, cols[i]]
+            for j in range(nt):
+                kept_t[j] = free[f, seen[j]]
+            # (column-major: element (i, j) at i + j nl; potrf and potrs read the lower triangle only,
+            # here read along H's rows)
+            for i in range(nl):
                 for j in range(i + 1):
-                    _gather(H, free, f0, count, cols[i], cols[j], g + (i * nl + j) * BATCH)
-                for q in range(BATCH):
-                    G[i, i, q] += diagonal[f0 + q, i] if q < count else 1.0
-                for t in range(nt):
-                    _gather(H, free, f0, count, cols[i], seen[t], x + (i * nt + t) * BATCH)
-            for j in range(nl):  # Cholesky, column by column (left-looking)
-                gj = g + j * nl * BATCH
-                for q in range(BATCH):
-                    a[q] = gj[j * BATCH + q]
-                _subtract_products(a, gj, BATCH, gj, BATCH, j)
-                for q in range(BATCH):
-                    if not a[q] > 0.0:
-                        bad[q] = 1
-                        a[q] = 1.0
-                    a[q] = sqrt(a[q])
-                    gj[j * BATCH + q] = a[q]
-                    piv[q] = 1.0 / a[q]
-                for i in range(j + 1, nl):
-                    gi = g + i * nl * BATCH
-                    for q in range(BATCH):
-                        a[q] = gi[j * BATCH + q]
-                    _subtract_products(a, gi, BATCH, gj, BATCH, j)
-                    for q in range(BATCH):
-                        gi[j * BATCH + q] = a[q] * piv[q]
-            _triangular_solve(g, x, nl, nt, False)  # Y = L^{-1} G_lt: G_lt^T M = Y^T Y
-            for q in range(count):
-                if not bad[q]:
-                    for t in range(nt):
-                        for u in range(nt):
-                            s = 0.0
-                            for i in range(nl):
-                                s = s + X[i, t, q] * X[i, u, q]
-                            GtM[f0 + q, t, u] = s
-            _triangular_solve(g, x, nl, nt, True)  # M = L^{-T} Y
-            for q in range(count):
-                f = f0 + q
-                if bad[q]:
-                    failed[f] = 1
-                    continue
-                for i in range(nl):
-                    for t in range(nt):
-                        M[f, i, t] = X[i, t, q]
-            f0 += BATCH
-
+                    G[i + j * nl] = H[f, cols[i], cols[j]] if kept_l[i] and kept_l[j] else 0.0
+                G[i + i * nl] += diagonal[f, i]
+                for j in range(nt):
+                    B[i + j * nl] = H[f, cols[i], seen[j]] if kept_l[i] and kept_t[j] else 0.0
+                    Glt[i + j * nl] = B[i + j * nl]
+            dpotrf(&lower, &nl, &G[0], &nl, &info)
+            if info != 0:
+                failed[f] = 1
+                continue
+            dpotrs(&lower, &nl, &nt, &G[0], &nl, &B[0], &nl, &info)
+            for i in range(nl):
+                for j in range(nt):
+                    M[f, i, j] = B[i + j * nl]
+            for i in range(nt):
+                for j in range(nt):
+                    v = 0.0
+                    for l in range(nl):
+                        v = v + Glt[l + i * nl] * B[l + j * nl]
+                    GtM[f, i, j] = v

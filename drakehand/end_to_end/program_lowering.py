@@ -23,7 +23,7 @@ from pydrake.solvers import (
     SolverOptions,
 )
 
-from drakehand.end_to_end.lm_solver import objective_gradient
+from drakehand.end_to_end.linearization import objective_gradient
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
 

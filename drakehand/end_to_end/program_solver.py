@@ -47,15 +47,8 @@ from pydrake.solvers import (
     PositiveSemidefiniteConstraint,
 )
 
-from drakehand.end_to_end.lm_solver import (
-    Bounds,
-    ExtraTerms,
-    FrameTermModels,
-    TermModel,
-    VariableRefs,
-    objective_gradient,
-    solve_lm,
-)
+from drakehand.end_to_end.linearization import ExtraTerms, FrameTermModels, TermModel, VariableRefs, objective_gradient
+from drakehand.end_to_end.lm_solver import Bounds, solve_lm
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
 from drakehand.end_to_end.program_lowering import EndToEndProgram, build_held_program

@@ -47,10 +47,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import block_diag, cho_solve
 
-from drakehand.end_to_end.lm_solver import _block_cholesky_backward, _linearize, _StepSystem, _trsolve
+from drakehand.end_to_end.block_tridiagonal import backward, selected_inverse_diagonal
+from drakehand.end_to_end.linearization import linearize
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
 from drakehand.end_to_end.shared_blocks import paired_runs
+from drakehand.end_to_end.step_system import StepSystem
 from drakehand.model.anthropometry import ratio_prior_rows
 from drakehand.model.keypoint_placement import offset_covariances
 from drakehand.nan_median import nanmedian
@@ -149,11 +151,11 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     declared = factor * declared_prior_precision(problem)
     one_block = [(np.arange(n_q), np.zeros(0, int), np.arange(m))]
 
-    def factored(damping: float) -> _StepSystem:
+    def factored(damping: float) -> StepSystem:
         # (the factorisation keeps L^{-1} H_vy in place of H_vy: the linearisation is used up)
-        lin = _linearize(problem, V, y, G)
+        lin = linearize(problem, V, y, G)
         lin.H_yy += declared - objective_prior
-        system = _StepSystem(lin, free_v, free_y, damping, one_block, keep_forward=True)
+        system = StepSystem(lin, free_v, free_y, damping, one_block, keep_forward=True)
         lin.H_bands.clear()  # (factored: freed before the covariances are made)
         return system
 
@@ -184,13 +186,13 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     for chains, free, at in zip(system.factors, free_v, at_bound_v):
         c = chains[0]
         N, b = len(c.L), c.L[0].shape[0]
-        Z = _selected_inverse_diagonal(c.L, c.C)  # (N, b, b) diagonal blocks of T^{-1}
+        Z = selected_inverse_diagonal(c.L, c.C)  # (N, b, b) diagonal blocks of T^{-1}
         per_frame = b // n_q
         blocks = np.stack([Z[:, a * n_q:(a + 1) * n_q, a * n_q:(a + 1) * n_q] for a in range(per_frame)], axis=1)
         blocks = blocks.reshape(N * per_frame, n_q, n_q)[:c.n]
         vy = np.zeros((c.n, n_q, m))
         if len(active):
-            W = _block_cholesky_backward(c.L, c.C, system.shared_forward(c).reshape(N, b, -1))  # T^{-1} H_vy
+            W = backward(c.L, c.C, system.shared_forward(c).reshape(N, b, -1))  # T^{-1} H_vy
             W = W.reshape(N * per_frame, n_q, -1)[:c.n]
             # vy = W S^{-1} on the active parameters' columns: a matrix product into each run of them
             # (no copy of W S^{-1}: a fresh array of that size costs as much as the product here)
@@ -216,7 +218,7 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
                                posterior, regularised)
 
 
-def _shared_error_covariance(system: _StepSystem, declared: np.ndarray, objective: np.ndarray) -> np.ndarray:
+def _shared_error_covariance(system: StepSystem, declared: np.ndarray, objective: np.ndarray) -> np.ndarray:
     """(a, a) covariance of the active shared parameters' error, in H's units: a penalised
     estimate's, averaged over participants drawn from the declared prior,
         C = S_o^{-1} (S_d + P_o P_d^{-1} P_o) S_o^{-1},   S_o = S_d + P_o,
@@ -343,20 +345,3 @@ def prior_dominated_directions(uncertainty: EndToEndUncertainty, problem: EndToE
         found.append((float(fraction[k]), ", ".join(f"{names[keep[j]]} {v[j]:+.2f}" for j in top
                                                     if abs(v[j]) >= 0.1)))
     return found
-
-
-def _selected_inverse_diagonal(L: list, C: list) -> np.ndarray:
-    """Diagonal blocks (N, b, b) of T^{-1} for T = L L^T, L block lower bi-diagonal (diagonal
-    blocks L_i, sub-diagonal C_i, C_0 unused): from the last block, Z_NN = L_N^{-T} L_N^{-1} and
-    Z_{i+1,i} = -Z_{i+1,i+1} C_{i+1} L_i^{-1},  Z_ii = L_i^{-T} (L_i^{-1} - C_{i+1}^T Z_{i+1,i})."""
-    N, b = len(L), L[0].shape[0]
-    Z = np.empty((N, b, b))
-    eye = np.eye(b)
-    L_inv = _trsolve(L[N - 1], eye)
-    Z[N - 1] = L_inv.T @ L_inv
-    for i in range(N - 2, -1, -1):
-        L_inv = _trsolve(L[i], eye)
-        lower = -Z[i + 1] @ C[i + 1] @ L_inv  # Z_{i+1, i}
-        Z[i] = L_inv.T @ (L_inv - C[i + 1].T @ lower)
-        Z[i] = 0.5 * (Z[i] + Z[i].T)
-    return Z

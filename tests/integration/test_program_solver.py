@@ -196,7 +196,7 @@ def test_frame_constraints_match_per_frame_ones_and_finite_differences(right_mod
 def test_the_second_order_correction_leaves_a_third_order_constraint_error(right_model, recording):
     """A step h along a direction moves a nonlinear constraint off its linearisation by O(h^2);
     after the correction of the step (solver "al"), by O(h^3): halving h divides it by about 8."""
-    from drakehand.end_to_end import lm_solver, program_solver
+    from drakehand.end_to_end import linearization, program_solver
 
     rig, participant, rec, q0 = recording
     problem, program = _held_program(right_model, rig, participant, rec, [q0])
@@ -208,7 +208,7 @@ def test_the_second_order_correction_leaves_a_third_order_constraint_error(right
     costs, constraints = program_solver._user_terms(program, layout)
     terms = program_solver._UserTerms(layout, costs, constraints, 1e4)
     V, y = layout.scatter(program.prog.GetInitialGuess(program.prog.decision_variables()))
-    lin = lm_solver._linearize(problem, V, y, right_model.n_scale_groups, terms)
+    lin = linearization.linearize(problem, V, y, right_model.n_scale_groups, terms)
     free = [np.ones_like(V[0], bool)]
     x0 = layout.gather(V, y)
     c0 = np.concatenate(terms.constraint_values(x0)).ravel()

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from drakehand import synthetic as syn
-from drakehand.end_to_end import ceres_lowering, lm_solver
+from drakehand.end_to_end import ceres_lowering, linearization
 from drakehand.end_to_end.losses import RobustLoss
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import _ReprojectionCost, build_program
@@ -34,7 +34,7 @@ def test_lm_gradient_matches_the_objective(setup):
     problem, q, scales, offsets = setup
     G = 6
     y = np.r_[scales, offsets.ravel()]
-    lin = lm_solver._linearize(problem, [q], y, G)
+    lin = linearization.linearize(problem, [q], y, G)
 
     def half_cost(q_, y_):
         return 0.5 * problem.cost([q_], y_[:G], y_[G:].reshape(-1, 3))
@@ -120,7 +120,7 @@ def test_lm_gradient_in_bspline_control_points(right_model):
     V = problem.bases[0].fit(rec.coordinates) + np.radians(1) * np.random.default_rng(0).normal(
         size=(problem.bases[0].n_variables, 34))
     y = np.r_[participant.scales, participant.offsets.ravel()]
-    lin = lm_solver._linearize(problem, [V], y, 6)
+    lin = linearization.linearize(problem, [V], y, 6)
     h = 1e-6
 
     def half_cost(V_):

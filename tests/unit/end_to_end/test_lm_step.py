@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 
 from drakehand import synthetic as syn
-from drakehand.end_to_end import lm_solver
+from drakehand.end_to_end import linearization as lz
+from drakehand.end_to_end import lm_solver, step_system
 from drakehand.end_to_end.losses import RobustLoss
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.shared_blocks import SharedBlocks, layout_of
+from drakehand.end_to_end.step_system import StepSystem, solve_step
 
 
 def scene(model, task, seed, frames_s=1.0):
@@ -27,7 +29,7 @@ def linearization(model, task, seed, frames_s=1.0):
     q = rec.coordinates + np.radians(3) * rng.normal(size=rec.coordinates.shape)
     y = np.r_[participant.scales + 0.02 * rng.normal(size=model.n_scale_groups),
               (participant.offsets + 0.003 * rng.normal(size=participant.offsets.shape)).ravel()]
-    return problem, lm_solver._linearize(problem, [q], y, model.n_scale_groups)
+    return problem, lz.linearize(problem, [q], y, model.n_scale_groups)
 
 
 def dense_step(lin, free_v, free_y, damping):
@@ -62,18 +64,18 @@ def test_one_arm_step_is_the_exact_solution(right_model, damping):
     free_v = [np.ones_like(lin.g_vars[0], bool)]
     free_y = np.ones(lin.g_y.size, bool)
     assert len(problem.coordinate_blocks) == 1
-    dV, dy, decrease = lm_solver._solve_step(lin, free_v, free_y, damping, lm_solver._step_blocks(problem))
+    dV, dy, decrease = solve_step(lin, free_v, free_y, damping, lz.step_blocks(problem))
     dV_ref, dy_ref, _, _ = dense_step(lin, free_v, free_y, damping)
     np.testing.assert_allclose(dV[0], dV_ref, atol=1e-8 * np.abs(dV_ref).max())
     np.testing.assert_allclose(dy, dy_ref, atol=1e-8 * np.abs(dy_ref).max())
     # the undamped model's decrease from the solve's own quantities is the one the Hessian gives
-    assert decrease == pytest.approx(lm_solver._predicted_decrease(lin, dV, dy), rel=1e-8)
+    assert decrease == pytest.approx(lz.predicted_decrease(lin, dV, dy), rel=1e-8)
 
 
 @pytest.mark.parametrize("damping", [1e-6, 1e-3, 1e-1])
 def test_two_arm_step_converges_to_the_exact_solution(two_arms, damping):
     problem, lin = two_arms
-    blocks = lm_solver._step_blocks(problem)
+    blocks = lz.step_blocks(problem)
     model = problem.model
     sides = np.array(model.coordinate_sides)
     thorax = np.flatnonzero(sides == "")
@@ -85,72 +87,89 @@ def test_two_arm_step_converges_to_the_exact_solution(two_arms, damping):
     dV_ref, dy_ref, A, b = dense_step(lin, free_v, free_y, damping)
     x_ref = np.r_[dV_ref.ravel(), dy_ref]
 
-    system = lm_solver._StepSystem(lin, free_v, free_y, damping, blocks)
-    first = system.preconditioned_rhs()
-    # the float32 iterations' L_P^{-1} b from the factorisation's own forward substitution is the
-    # half-solve of b by the rounded factors, to float32's rounding
-    from_factorisation, half_solved = system.forward_rhs_single(), system.half_forward(system.b, single=True)
-    assert system.forward_b_single is not None
-    np.testing.assert_allclose(from_factorisation, half_solved, rtol=0, atol=1e-4 * np.abs(half_solved).max())
-    assert not np.array_equal(from_factorisation, half_solved)  # (not the same half-solve again)
-    # (eta = 0: on until the model decrease stops growing, at rounding)
-    x_cg = system.conjugate_gradients(eta=0.0, max_iterations=400, single=False)
-    # in float32 the half-solves' factor is rounded: the system solved is perturbed by it
-    x_single = system.conjugate_gradients(eta=0.0, max_iterations=400)
-    for x_prime, tolerance in ((x_cg, 1e-6), (x_single, 1e-3), (first, None)):
-        dV, dy = system.unpack(x_prime)
-        x = np.r_[dV[0].ravel(), dy]
-        assert np.all(dV[0][~free_v[0]] == 0)
-        decrease, best = b @ x - 0.5 * x @ A @ x, b @ x_ref - 0.5 * x_ref @ A @ x_ref
-        if tolerance is None:  # the preconditioner alone is already a good step
-            assert 0.7 * best < decrease <= best * (1 + 1e-9)
-        else:
-            assert np.linalg.norm(x - x_ref) < tolerance * np.linalg.norm(x_ref)
-
-    # factored in float32 itself (the LM's default for decoupled chains), the same iterations reach
-    # the exact step to the factorisation's backward error (n eps of float32 in P, against one rounding
-    # of the double factor above: 2e-3 against 8e-5 at damping 1e-6, far below the truncation of the
-    # LM's eta = 0.1, 3-55 %) and its model decrease, and double half-solves are refused (there is no
-    # double factor)
-    system32 = lm_solver._StepSystem(lin, free_v, free_y, damping, blocks, single_factors=True)
-    assert system32.single_factors and all(c.L.dtype == np.float32 for chains in system32.factors for c in chains)
-    dV, dy = system32.unpack(system32.conjugate_gradients(eta=0.0, max_iterations=400))
-    x = np.r_[dV[0].ravel(), dy]
-    assert np.linalg.norm(x - x_ref) < 5e-3 * np.linalg.norm(x_ref)
-    assert b @ x - 0.5 * x @ A @ x > (1 - 1e-6) * (b @ x_ref - 0.5 * x_ref @ A @ x_ref)
-    with pytest.raises(ValueError, match="float32"):
-        system32.conjugate_gradients(single=False)
-
-    # the default rule (eta = 0.1) stops within a few percent of the exact step's model decrease
-    dV, dy, decrease = lm_solver._solve_step(lin, free_v, free_y, damping, blocks)
-    x = np.r_[dV[0].ravel(), dy]
-    assert b @ x - 0.5 * x @ A @ x > 0.9 * (b @ x_ref - 0.5 * x_ref @ A @ x_ref)
-    # its undamped model decrease, from the iterations' own Q (float32 half-solves: their rounding)
-    assert decrease == pytest.approx(lm_solver._predicted_decrease(lin, dV, dy), rel=1e-3)
-    for single, tolerance in ((False, 1e-8), (True, 1e-3)):
-        x_prime, damped = system.conjugate_gradients(single=single, with_decrease=True)
+    # (eta = 0: on until the model decrease stops growing, at rounding); the double factorisation
+    # (the fallback) to rounding, the float32 one (the default) to its backward error: n eps of float32
+    # in P (2e-3 at damping 1e-6), far below the truncation of the LM's eta = 0.1 (3-55 %)
+    for precision, tolerance in (("float64", 1e-6), ("float32", 5e-3)):
+        system = StepSystem(lin, free_v, free_y, damping, blocks, precision=precision)
+        assert system.decoupled and all(c.L.dtype == np.dtype(precision) for chains in system.factors for c in chains)
+        # the iterations' right-hand side L_P^{-1} b, from the factorisation's own forward substitution of b,
+        # is the half-solve of b by the factors (to their rounding), and not that half-solve made again
+        from_factorisation = np.concatenate([c.Yb.ravel() for chains in system.factors for c in chains]
+                                            + [system._schur_triangular(system.b_y, False)])
+        half_solved = system.half_forward(system.b)
+        np.testing.assert_allclose(from_factorisation, half_solved, rtol=0,
+                                   atol=(1e-4 if precision == "float32" else 1e-10) * np.abs(half_solved).max())
+        x_cg, Q = system.conjugate_gradients(eta=0.0, max_iterations=400)
+        first = system.preconditioned_rhs()
+        for x_prime, tol in ((x_cg, tolerance), (first, None)):
+            dV, dy = system.unpack(x_prime)
+            x = np.r_[dV[0].ravel(), dy]
+            assert np.all(dV[0][~free_v[0]] == 0)
+            decrease, best = b @ x - 0.5 * x @ A @ x, b @ x_ref - 0.5 * x_ref @ A @ x_ref
+            if tol is None:  # the preconditioner alone is already a good step
+                assert 0.7 * best < decrease <= best * (1 + 1e-9)
+            else:
+                assert np.linalg.norm(x - x_ref) < tol * np.linalg.norm(x_ref)
+                assert decrease > (1 - 1e-6) * best
+        # the undamped model decrease from the iterations' own Q is the Hessian's for their step
+        x_prime, damped = system.conjugate_gradients()
         dV, dy = system.unpack(x_prime)
         assert system.model_decrease(damped, dV, dy) == pytest.approx(
-            lm_solver._predicted_decrease(lin, dV, dy), rel=tolerance)
+            lz.predicted_decrease(lin, dV, dy), rel=1e-3 if precision == "float32" else 1e-8)
+
+    # the default rule (eta = 0.1) stops within a few percent of the exact step's model decrease
+    dV, dy, decrease = solve_step(lin, free_v, free_y, damping, blocks)
+    x = np.r_[dV[0].ravel(), dy]
+    assert b @ x - 0.5 * x @ A @ x > 0.9 * (b @ x_ref - 0.5 * x_ref @ A @ x_ref)
+    assert decrease == pytest.approx(lz.predicted_decrease(lin, dV, dy), rel=1e-3)
 
 
 def test_a_step_float32_cannot_factor_is_made_in_double(two_arms, monkeypatch):
     """Where the float32 factorisation fails (a block or S not positive definite at its rounding),
-    the step is the one of the double factorisation with float32 copies."""
+    the whole step is the double system's."""
     problem, lin = two_arms
-    blocks = lm_solver._step_blocks(problem)
+    blocks = lz.step_blocks(problem)
     free_v, free_y = [np.ones(lin.g_vars[0].shape, bool)], np.ones(lin.g_y.size, bool)
-    expected = lm_solver._StepSystem(lin, free_v, free_y, 1e-3, blocks)
-    expected = expected.unpack(expected.conjugate_gradients())
-    original = lm_solver._StepSystem.__init__
+    expected = StepSystem(lin, free_v, free_y, 1e-3, blocks, precision="float64")
+    expected = expected.unpack(expected.conjugate_gradients()[0])
+    original, made = StepSystem.__init__, []
 
-    def float32_fails(self, *args, single_factors=False, **kwargs):
-        if single_factors:
+    def float32_fails(self, *args, precision="float32", **kwargs):
+        made.append(precision)
+        if precision == "float32":
             raise np.linalg.LinAlgError("block 3: matrix not positive definite (potrf info 7)")
-        original(self, *args, **kwargs)
+        original(self, *args, precision=precision, **kwargs)
 
-    monkeypatch.setattr(lm_solver._StepSystem, "__init__", float32_fails)
-    dV, dy, _ = lm_solver._solve_step(lin, free_v, free_y, 1e-3, blocks)
+    monkeypatch.setattr(StepSystem, "__init__", float32_fails)
+    dV, dy, _ = solve_step(lin, free_v, free_y, 1e-3, blocks)
+    assert made == ["float32", "float64"]
+    np.testing.assert_array_equal(dV[0], expected[0][0])
+    np.testing.assert_array_equal(dy, expected[1])
+
+
+def test_a_schur_complement_float32_cannot_factor_makes_the_step_in_double(two_arms, monkeypatch):
+    """S made from the float32 chains is within float32's rounding of the double one; where it is not
+    numerically positive definite the whole step is the double system's."""
+    problem, lin = two_arms
+    blocks = lz.step_blocks(problem)
+    free_v, free_y = [np.ones(lin.g_vars[0].shape, bool)], np.ones(lin.g_y.size, bool)
+    single, double = (StepSystem(lin, free_v, free_y, 1e-3, blocks, precision=p).S[0] for p in ("float32", "float64"))
+    single, double = (np.tril(c) @ np.tril(c).T for c in (single, double))
+    assert 0 < np.abs(single - double).max() < 1e-5 * np.abs(double).max()
+    expected = StepSystem(lin, free_v, free_y, 1e-3, blocks, precision="float64")
+    expected = expected.unpack(expected.conjugate_gradients()[0])
+    real, calls = step_system.cho_factor, []
+
+    def failing_once(a, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise np.linalg.LinAlgError("2-th leading minor of the array is not positive definite")
+        return real(a, *args, **kwargs)
+
+    monkeypatch.setattr(step_system, "cho_factor", failing_once)
+    dV, dy, _ = solve_step(lin, free_v, free_y, 1e-3, blocks)
+    assert len(calls) == 2
     np.testing.assert_array_equal(dV[0], expected[0][0])
     np.testing.assert_array_equal(dy, expected[1])
 
@@ -180,14 +199,14 @@ def test_a_reused_workspace_gives_the_steps_of_fresh_memory(right_model, two_arm
     nothing: steps with other damping and other held variables one after another are bit for bit
     those made in fresh memory."""
     problem, lin = linearization(right_model, "grasp_ball", seed=7, frames_s=0.8) if arms == "one" else two_arms
-    blocks = lm_solver._step_blocks(problem)
+    blocks = lz.step_blocks(problem)
     rng = np.random.default_rng(3)
     workspace = {}
     for damping in (1e-3, 1e-1, 1e-6):
         free_v = [rng.random(lin.g_vars[0].shape) > 0.1]
         free_y = rng.random(lin.g_y.size) > 0.1
-        dV, dy, decrease = lm_solver._solve_step(lin, free_v, free_y, damping, blocks, workspace)
-        dV_fresh, dy_fresh, decrease_fresh = lm_solver._solve_step(lin, free_v, free_y, damping, blocks)
+        dV, dy, decrease = solve_step(lin, free_v, free_y, damping, blocks, workspace)
+        dV_fresh, dy_fresh, decrease_fresh = solve_step(lin, free_v, free_y, damping, blocks)
         np.testing.assert_array_equal(dV[0], dV_fresh[0])
         np.testing.assert_array_equal(dy, dy_fresh)
         assert decrease == decrease_fresh
@@ -206,10 +225,10 @@ def test_a_linearisation_in_an_earlier_ones_arrays_equals_a_fresh_one(right_mode
         y = np.r_[participant.scales, participant.offsets.ravel()]
         return [q], y + 0.002 * rng.normal(size=y.size)
 
-    earlier = lm_solver._linearize(problem, *point(), G)
+    earlier = lz.linearize(problem, *point(), G)
     V, y = point()
-    fresh = lm_solver._linearize(problem, V, y, G)
-    reused = lm_solver._linearize(problem, V, y, G, None, earlier)
+    fresh = lz.linearize(problem, V, y, G)
+    reused = lz.linearize(problem, V, y, G, None, earlier)
     assert reused.H_vy[0] is earlier.H_vy[0] and reused.H_bands[0][0] is earlier.H_bands[0][0]
     for a, b in [(reused.H_vy[0].dense(), fresh.H_vy[0].dense()), (reused.g_vars[0], fresh.g_vars[0]),
                  (reused.H_yy, fresh.H_yy)] + \
@@ -229,7 +248,7 @@ def test_predicted_decrease_is_the_dense_quadratic_models(two_arms, dense_off_ba
     *_, A, b = dense_step(lin, [np.ones_like(lin.g_vars[0], bool)], np.ones(lin.g_y.size, bool), 0.0)
     d = np.r_[d_v.ravel(), d_y]
     expected = float(b @ d - 0.5 * d @ A @ d)  # b = -g
-    assert lm_solver._predicted_decrease(lin, [d_v], d_y) == pytest.approx(expected, rel=1e-10)
+    assert lz.predicted_decrease(lin, [d_v], d_y) == pytest.approx(expected, rel=1e-10)
 
 
 def test_group_normal_terms_add_each_block_where_it_belongs():
@@ -262,14 +281,14 @@ def test_group_normal_terms_add_each_block_where_it_belongs():
     for c, shared in layout:
         held[c[:, None], shared] = True
     expected_vy += np.where(held, dense, 0.0)  # (what no block holds is left out)
-    lm_solver._add_group_normal_terms(AtA, b, keys, J, S, R, cols, H, g, H_vy, H_vy.shared_columns(np.arange(G)),
+    lz.add_group_normal_terms(AtA, b, keys, J, S, R, cols, H, g, H_vy, H_vy.shared_columns(np.arange(G)),
                                       H_vy.shared_columns(G + 3 * marker[keys]))
     np.testing.assert_allclose(H, expected_H, rtol=1e-13, atol=1e-13)
     np.testing.assert_allclose(g, expected_g, rtol=1e-13, atol=1e-13)
     np.testing.assert_allclose(H_vy.dense(), expected_vy, rtol=1e-13, atol=1e-13)
     assert held.sum() < held.size and not held[4, G + 3 * 2]  # (the test has entries not held)
     with pytest.raises(ValueError, match="do not match"):
-        lm_solver._add_group_normal_terms(AtA, b, keys, J, S, R, cols, H, g, H_vy, H_vy.shared_columns(np.arange(G)),
+        lz.add_group_normal_terms(AtA, b, keys, J, S, R, cols, H, g, H_vy, H_vy.shared_columns(np.arange(G)),
                                           H_vy.shared_columns(G + 3 * marker[keys])[:, :2])
 
 
@@ -290,14 +309,14 @@ def test_group_normal_terms_visit_only_the_scale_groups_that_move_the_group():
     for scales in (None, moving):
         H_vy = SharedBlocks.zeros(F, layout, m)
         H, g = np.zeros((F, n_q, n_q)), np.zeros((F, n_q))
-        lm_solver._add_group_normal_terms(AtA, b, keys, J, S, R, cols, H, g, H_vy, H_vy.shared_columns(np.arange(G)),
+        lz.add_group_normal_terms(AtA, b, keys, J, S, R, cols, H, g, H_vy, H_vy.shared_columns(np.arange(G)),
                                           H_vy.shared_columns(G + 3 * keys), scales)
         results.append((H, g, H_vy.dense()))
     for everything, visited in zip(*results):
         np.testing.assert_allclose(visited, everything, rtol=1e-13, atol=1e-14)
     assert np.abs(results[0][2][:, cols][:, :, moving]).min() > 0  # (the visited groups' terms are there)
     with pytest.raises(ValueError, match="do not match"):
-        lm_solver._add_group_normal_terms(AtA, b, keys, J, S, R, cols, H, g, H_vy, H_vy.shared_columns(np.arange(G)),
+        lz.add_group_normal_terms(AtA, b, keys, J, S, R, cols, H, g, H_vy, H_vy.shared_columns(np.arange(G)),
                                           H_vy.shared_columns(G + 3 * keys), np.array([G]))
 
 
@@ -318,7 +337,7 @@ def test_linearisation_is_the_gauss_newton_hessian_of_the_residual_jacobians(rig
     G, M = model.n_scale_groups, model.n_markers
     y = np.r_[participant.scales + 0.02 * rng.normal(size=G), (participant.offsets + 0.003 * rng.normal(
         size=participant.offsets.shape)).ravel()]
-    H_f, _, H_qy, H_yy, _ = lm_solver._frame_terms(problem, 0, q, y, G, lm_solver.shared_layout(problem, 0))
+    H_f, _, H_qy, H_yy, _ = lz.frame_terms(problem, 0, q, y, G, lz.shared_layout(problem, 0))
     batch = problem.reprojection(0, q, y[:G], y[G:].reshape(M, 3))
     _, A = batch.irls_form()  # (F, C, K, 2, 3): sqrt(w rho') d e / d p
     F, K = q.shape[0], len(problem.keypoint_names)
@@ -349,9 +368,9 @@ def test_two_arm_shared_blocks_hold_every_entry_of_the_whole_hessian(two_arms, b
                 both_model.lower_limits, both_model.upper_limits)
     y = np.r_[np.ones(G), 0.002 * rng.normal(size=m - G)]
     whole = layout_of(None, both_model.n_coordinates, m)
-    grouped = lm_solver.shared_layout(problem, 0)
-    _, _, H_whole, _, _ = lm_solver._frame_terms(problem, 0, q, y, G, whole)
-    _, _, H_grouped, _, _ = lm_solver._frame_terms(problem, 0, q, y, G, grouped)
+    grouped = lz.shared_layout(problem, 0)
+    _, _, H_whole, _, _ = lz.frame_terms(problem, 0, q, y, G, whole)
+    _, _, H_grouped, _, _ = lz.frame_terms(problem, 0, q, y, G, grouped)
     dense = H_whole.whole()
     assert np.abs(dense).max() > 0
     np.testing.assert_array_equal(H_grouped.dense(), dense)
@@ -363,61 +382,51 @@ def dense_operator(apply, size):
     return np.column_stack([apply(e) for e in np.eye(size)])
 
 
+def apply_preconditioner(system, r):
+    """P^{-1} r = L_P^{-T} L_P^{-1} r by the system's two half-solves."""
+    return system.half_backward(system.half_forward(r))
+
+
+def preconditioned_conjugate_gradients(multiply, b, precondition, iterations):
+    """Textbook preconditioned conjugate gradients from x = 0, a fixed number of iterations (the oracle
+    of the split-preconditioned iterations the step makes)."""
+    x, r = np.zeros_like(b), b.copy()
+    z = precondition(r)
+    p, rz = z.copy(), r @ z
+    for _ in range(iterations):
+        Ap = multiply(p)
+        alpha = rz / (p @ Ap)
+        x, r = x + alpha * p, r - alpha * Ap
+        z = precondition(r)
+        rz, rz_old = r @ z, rz
+        p = z + (rz / rz_old) * p
+    return x
+
+
 def test_the_coupling_left_out_of_the_preconditioner_is_exactly_what_couple_adds(both_model):
     """W^T A W = P + Delta: the step system's product minus the preconditioner's matrix (dense,
     column by column) is the smoothness coupling :meth:`couple` applies."""
     problem, lin = linearization(both_model, "ball_pass", seed=6, frames_s=0.25)
     rng = np.random.default_rng(2)
     free_v = [rng.random(lin.g_vars[0].shape) > 0.05]
-    system = lm_solver._StepSystem(lin, free_v, np.ones(lin.g_y.size, bool), 1e-3, lm_solver._step_blocks(problem))
+    system = StepSystem(lin, free_v, np.ones(lin.g_y.size, bool), 1e-3, lz.step_blocks(problem), precision="float64")
     size = len(system.b)
     keep = np.r_[free_v[0].ravel(), np.ones(len(system.active), bool)]  # (the system is on the free ones)
     on_free = np.ix_(keep, keep)
-    A = dense_operator(system.multiply, size)[on_free]
-    P = np.linalg.inv(dense_operator(system.apply_preconditioner, size))[on_free]
+    A = dense_operator(system.exact_product, size)[on_free]
+    P = np.linalg.inv(dense_operator(lambda r: apply_preconditioner(system, r), size))[on_free]
     Delta = dense_operator(system.couple, size)[on_free]
     scale = np.abs(A).max()
     assert np.abs(Delta).max() > 1e-6 * scale  # (a coupling there is)
     np.testing.assert_allclose(A - P, Delta, atol=1e-9 * scale)
-    # and the split half-solves are the preconditioner's factor
-    u = rng.normal(size=size)
-    np.testing.assert_allclose(system.half_backward(system.half_forward(u)), system.apply_preconditioner(u),
-                               rtol=1e-9, atol=1e-12 * np.abs(u).max())
 
 
 def test_split_preconditioned_iterates_are_the_preconditioned_ones(two_arms):
     problem, lin = two_arms
     free_v = [np.random.default_rng(5).random(lin.g_vars[0].shape) > 0.05]
-    system = lm_solver._StepSystem(lin, free_v, np.ones(lin.g_y.size, bool), 1e-3, lm_solver._step_blocks(problem))
+    system = StepSystem(lin, free_v, np.ones(lin.g_y.size, bool), 1e-3, lz.step_blocks(problem), precision="float64")
     for iterations in (1, 3):
-        split = system.conjugate_gradients(eta=0.0, max_iterations=iterations, single=False)
-        plain, _ = lm_solver._conjugate_gradients(system.multiply, system.b, system.apply_preconditioner, 0.0,
-                                                  iterations)
+        split, _ = system.conjugate_gradients(eta=0.0, max_iterations=iterations)
+        plain = preconditioned_conjugate_gradients(system.exact_product, system.b,
+                                                   lambda r: apply_preconditioner(system, r), iterations)
         np.testing.assert_allclose(split, plain, rtol=1e-7, atol=1e-9 * np.abs(plain).max())
-
-
-def test_the_split_iterations_schur_factor_from_float32_and_its_fallback_to_double(two_arms, monkeypatch):
-    """The two-arm step's float32 half-solves use S made from the rounded Y1 (within float32's
-    rounding of the double S); where that S is not numerically positive definite the double one
-    takes its place, and the step still converges to the exact solution."""
-    problem, lin = two_arms
-    blocks = lm_solver._step_blocks(problem)
-    free_v, free_y = [np.ones(lin.g_vars[0].shape, bool)], np.ones(lin.g_y.size, bool)
-    system = lm_solver._StepSystem(lin, free_v, free_y, 1e-3, blocks)
-    single, double = (lu @ lu.T for lu in (np.tril(system.S_single[0]), np.tril(system.S[0])))
-    assert 0 < np.abs(single - double).max() < 1e-5 * np.abs(double).max()
-    dV_ref, dy_ref, _, _ = dense_step(lin, free_v, free_y, 1e-3)
-    x_ref = np.r_[dV_ref.ravel(), dy_ref]
-    real, calls = lm_solver.cho_factor, []
-
-    def failing_once(a, *args, **kwargs):
-        calls.append(1)
-        if len(calls) == 1:
-            raise np.linalg.LinAlgError("2-th leading minor of the array is not positive definite")
-        return real(a, *args, **kwargs)
-
-    monkeypatch.setattr(lm_solver, "cho_factor", failing_once)
-    system = lm_solver._StepSystem(lin, free_v, free_y, 1e-3, blocks)
-    assert len(calls) == 2 and system.S_single is system.S
-    dV, dy = system.unpack(system.conjugate_gradients(eta=0.0, max_iterations=400))
-    assert np.linalg.norm(np.r_[dV[0].ravel(), dy] - x_ref) < 1e-3 * np.linalg.norm(x_ref)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from drakehand import synthetic as syn
-from drakehand.end_to_end.lm_solver import _linearize, solve_lm
+from drakehand.end_to_end.linearization import linearize
+from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.uncertainty import laplace_covariance
 from drakehand.model.anthropometry import ratio_prior_rows
@@ -45,7 +46,7 @@ def test_selected_inversion_matches_the_dense_inverse(right_model, n_frames):
     config = problem.config
     bare = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, replace(
         config, offset_prior_weight=0.0, scale_prior_weight=0.0, ratio_prior_weight=0.0))
-    H_data = _dense_hessian(_linearize(bare, out.q, y, G), n_frames, n_q)
+    H_data = _dense_hessian(linearize(bare, out.q, y, G), n_frames, n_q)
     ratio_A, _ = ratio_prior_rows(right_model, config.ratio_priors)
     m, v = len(y), n_frames * n_q
     P_d, P_o = np.zeros((m, m)), np.zeros((m, m))
