@@ -11,7 +11,7 @@ from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import build_program, hold_shared_parameters, solve_program
 from drakehand.keypoints import Keypoints2D
-from drakehand.two_stage import fit_two_stage
+from drakehand.two_stage import TwoStageConfig, fit_two_stage
 
 NOISE_ONLY = syn.KeypointNoise(pixel_sigma=1.0, finger_swap_probability=0, hand_swap_probability=0,
                                dropout_probability=0, occluded_displacement_probability=0)
@@ -50,13 +50,20 @@ def realistic_study(right_model):
 
 
 def test_every_task_converges_with_noise_outliers_and_occlusion(right_model, realistic_study):
+    """Every task well below the error of its two-stage start (the default initialisation, given
+    here to measure it): measured 0.39-0.53 of the start's mean error (start 3.5-6.3 deg, fit
+    1.4-2.7 deg)."""
     recordings = {r.name: r.keypoints for r in realistic_study.recordings}
-    result = fit_end_to_end(right_model, realistic_study.rig, recordings)
+    start = fit_two_stage(right_model, realistic_study.rig, recordings, TwoStageConfig(uncertainty=False))
+    result = fit_end_to_end(right_model, realistic_study.rig, recordings, initial=start)
     assert result.converged
-    for fit, rec in zip(result.recordings, realistic_study.recordings):
+    for fit, initial, rec in zip(result.recordings, start.recordings, realistic_study.recordings, strict=True):
         assert fit.converged and np.isfinite(fit.coordinates).all()
-        error = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, 6:]
-        assert error.mean() < 5.0, rec.name
+        solved = np.isfinite(initial.coordinates).all(axis=1)
+        assert solved.mean() > 0.9, rec.name
+        start_error = np.degrees(np.abs(initial.coordinates - rec.coordinates))[solved][:, 6:].mean()
+        error = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, 6:].mean()
+        assert error < 0.65 * start_error and error < 3.0, (rec.name, error, start_error)
         assert np.nanmedian(fit.diagnostics["reprojection_error_px"]) < 6.0
 
 
@@ -76,7 +83,12 @@ def test_converges_where_the_two_stage_method_failed(right_model, realistic_stud
     fit = result.recording("sparse")
     arm = right_model.coordinates_in("arm")
     error = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, arm]
-    assert np.isfinite(fit.coordinates).all() and error.mean() < 5.0
+    # below the two-stage start's error on the frames it solved (measured 1.51 vs 3.90 deg: 0.39)
+    start = two_stage.recording("sparse").coordinates
+    solved = np.isfinite(start).all(axis=1)
+    start_error = np.degrees(np.abs(start - rec.coordinates))[solved][:, arm].mean()
+    assert np.isfinite(fit.coordinates).all() and error.mean() < 0.6 * start_error
+    assert error[~solved].mean() < 0.6 * start_error  # and where it solved nothing (frames 75-149)
     assert "coarse start" in result.report.message
     # The solver converged, but a hand seen by one camera is not trusted: said, not hidden.
     assert fit.status == "too_many_frames_flagged" and not fit.converged
