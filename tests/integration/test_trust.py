@@ -116,11 +116,28 @@ def test_a_hand_seen_by_one_camera_is_flagged(right_model, recording):
 
 
 def test_one_frame_recordings_fit(right_model, recording):
+    """Frame 20 alone, against its truth: measured mean errors two-stage / end-to-end 6.6 / 6.5 deg
+    over the arm and hand (the neutral pose is 15.6 deg off), 4.2 / 3.5 deg over the arm, model
+    markers 6.5 / 4.4 mm from the true ones (one frame pins the scales and offsets only loosely)."""
     rig, rec = recording
+    participant = syn.make_participant(right_model, "P01", seed=1)  # the recording's participant
+    truth = rec.coordinates[20]
+    true_markers = right_model.marker_kinematics(truth, participant.scales, participant.offsets,
+                                                 with_jacobians=False).positions[0]
     two_stage, end_to_end = fit_both(right_model, rig, rec.keypoints.select(frames=[20]))
+    arm = right_model.coordinates_in("arm")
+    marker_error_mm = []
     for result in (two_stage, end_to_end):
-        assert result.recordings[0].coordinates.shape == (1, right_model.n_coordinates)
-        assert np.isfinite(result.recordings[0].coordinates).all() and result.report.converged
+        q = result.recordings[0].coordinates
+        assert q.shape == (1, right_model.n_coordinates)
+        assert np.isfinite(q).all() and result.report.converged
+        error = np.degrees(np.abs(q[0] - truth))
+        assert error[6:].mean() < 9.0 and error[arm].mean() < 6.0, (result.method, error[6:].mean())
+        markers = right_model.marker_kinematics(q[0], result.scales, result.offsets,
+                                                with_jacobians=False).positions[0]
+        marker_error_mm.append(1e3 * np.linalg.norm(markers - true_markers, axis=1).mean())
+    assert marker_error_mm[0] < 9.0
+    assert marker_error_mm[1] < 0.85 * marker_error_mm[0]  # the end-to-end fit moved toward the truth
 
 
 # -------------------------------------------------------------------------------------------------
