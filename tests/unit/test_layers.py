@@ -49,16 +49,6 @@ LAYERS = (
     )),
 )
 
-# Private names of another module imported today, each to be given a public name (issue 38, item 1:
-# the step system's interface). Nothing may be added here.
-KNOWN_PRIVATE_IMPORTS = {
-    ("drakehand.end_to_end.uncertainty", "drakehand.end_to_end.lm_solver._StepSystem"),
-    ("drakehand.end_to_end.uncertainty", "drakehand.end_to_end.lm_solver._linearize"),
-    ("drakehand.end_to_end.uncertainty", "drakehand.end_to_end.lm_solver._trsolve"),
-    ("drakehand.end_to_end.uncertainty", "drakehand.end_to_end.lm_solver._block_cholesky_backward"),
-}
-
-
 def module_name(path: Path) -> str:
     parts = ("drakehand",) + path.relative_to(PACKAGE_DIR).with_suffix("").parts
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
@@ -262,9 +252,8 @@ def private_imports(paths: dict[str, Path]) -> set[tuple[str, str]]:
 
 
 def test_no_module_uses_another_modules_private_names():
-    found = private_imports(PATHS)
-    new = sorted(found - KNOWN_PRIVATE_IMPORTS)
-    assert not new, "\n".join(f"{m} uses {n}" for m, n in new)
+    found = sorted(private_imports(PATHS))
+    assert not found, "\n".join(f"{m} uses {n}" for m, n in found)
 
 
 def test_private_name_check_finds_planted_uses(tmp_path):
