@@ -329,8 +329,10 @@ def _fit(args: argparse.Namespace) -> int:
 
     out = check_writable_folder(args.out)
     methods = load_methods_config(args.config)
-    rig, model, recordings = _load_inputs(args)
     config = methods.end_to_end if not args.solver else replace(methods.end_to_end, solver=args.solver)
+    if config.solver == "ceres":  # an optional extra: without it, say how to install it before reading inputs
+        import drakehand.end_to_end.ceres_lowering  # noqa: F401
+    rig, model, recordings = _load_inputs(args)
     result = fit_end_to_end(model, rig, recordings, config, participant=args.participant,
                             two_stage_config=methods.two_stage, health=methods.health)
     _write_outputs(model, result, out)
@@ -475,7 +477,8 @@ def build_parser() -> argparse.ArgumentParser:
                               description=_fit.__doc__, epilog=EXIT_STATUS_HELP)
     _add_input_arguments(fit)
     fit.add_argument("--solver", choices=END_TO_END_SOLVERS,
-                     help=f"solver (default from the config: {END_TO_END_SOLVERS[0]})")
+                     help=f"solver (default from the config: {END_TO_END_SOLVERS[0]}; ceres needs "
+                          "pip install 'drakehand[ceres]')")
     fit.set_defaults(run=_fit)
     return parser
 

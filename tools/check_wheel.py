@@ -1,7 +1,8 @@
 """What a user installs is the wheel: build it, check that it holds every subpackage, every data
 file and every compiled extension of the source tree, install it (without extras) into a fresh
 virtual environment outside the checkout, and run the command line from there: ``--help`` of every
-(sub)command, ``python -m drakehand``, and a short demo.
+(sub)command, ``python -m drakehand``, a short demo (both methods, without the optional extras: no
+pyceres), and ``fit --solver ceres``, which without the ``ceres`` extra says how to install it.
 
 Usage: python tools/check_wheel.py [--keep DIR]
 Prints the wheel's contents and the time of each step; exits 1 on the first failure.
@@ -99,6 +100,8 @@ def main() -> int:
                        "import drakehand")
         if not Path(location.strip()).is_relative_to(environment):
             raise SystemExit(f"check_wheel: imported drakehand from {location.strip()}, not the venv")
+        no_pyceres = "import importlib.util, sys; sys.exit(importlib.util.find_spec('pyceres') is not None)"
+        run([str(python), "-c", no_pyceres], work, env, "no pyceres without the ceres extra")
         cli = environment / "bin" / "drakehand"
         run([str(cli), "--help"], work, env, "drakehand --help")
         run([str(cli), "--version"], work, env, "drakehand --version")
@@ -110,6 +113,15 @@ def main() -> int:
                      ok=(0, 3))  # 3: finished, with plausibility warnings in the summary
         if "report:" not in output or not (work / "demo" / "results" / "report.html").is_file():
             raise SystemExit(f"check_wheel: the demo wrote no report:\n{output}")
+        ceres = [str(cli), "fit", "--solver", "ceres", "--calibration", "none.toml", "--unit", "m",
+                 "--keypoints", "none.npz", "--out", str(work / "fit")]
+        start = time.perf_counter()
+        done = subprocess.run(ceres, cwd=work, env=env, capture_output=True, text=True)
+        print(f"  {'drakehand fit --solver ceres (no extra): one line':58} {time.perf_counter() - start:6.1f} s  "
+              f"exit {done.returncode}")
+        one_line = done.stderr.strip() and "\n" not in done.stderr.strip()
+        if done.returncode != 2 or not one_line or "pip install 'drakehand[ceres]'" not in done.stderr:
+            raise SystemExit(f"check_wheel: fit --solver ceres without pyceres: exit {done.returncode}\n{done.stderr}")
         print("wheel check passed")
         return 0
     finally:

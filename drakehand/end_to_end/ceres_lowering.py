@@ -9,6 +9,11 @@ the linear algebra because the Jacobian's sparsity is taken from its values, ``d
 computes and caches the batch; each frame block then assembles its residuals and Jacobian from the
 cache. A frame block checks that the cache was computed at its own parameter values and recomputes
 its frame otherwise, so the result never depends on the evaluation order.
+
+Ceres is an optional extra (``pip install 'drakehand[ceres]'``), a cross-check of the default
+solver: this module is the only one that imports pyceres, and nothing of the package imports this
+module until solver "ceres" is asked for (``fit_end_to_end``, ``drakehand fit --solver ceres``);
+without pyceres, importing it raises the ValueError :data:`CERES_NOT_INSTALLED`.
 """
 
 from __future__ import annotations
@@ -16,10 +21,18 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pyceres
 
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem, ReprojectionBatch
+
+CERES_NOT_INSTALLED = "solver 'ceres': the pyceres package is not installed (pip install 'drakehand[ceres]')"
+
+try:
+    import pyceres
+except ModuleNotFoundError as error:
+    if error.name != "pyceres":  # pyceres is there but something it needs is not: not this message
+        raise
+    raise ValueError(CERES_NOT_INSTALLED) from None
 
 
 class _Cache:

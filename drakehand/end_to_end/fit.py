@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING, Mapping
+from typing import TYPE_CHECKING, Callable, Mapping
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand.base.forked_map import map_in_groups
 from drakehand.camera import CameraRig
-from drakehand.end_to_end.ceres_lowering import solve_with_ceres
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import solve_with_program
@@ -37,9 +36,24 @@ from drakehand.two_stage.triangulation import triangulate
 if TYPE_CHECKING:
     from drakehand.end_to_end.outcome import SolverOutcome
 
-# Every solver takes (problem, q0, scales0, offsets0) and returns a SolverOutcome.
-_SOLVE = {"lm": solve_lm, "ceres": solve_with_ceres, "snopt": solve_with_program,
-          "ipopt": solve_with_program, "al": solve_with_augmented_lagrangian}
+# Every solver takes (problem, q0, scales0, offsets0) and returns a SolverOutcome; "ceres" is
+# imported when asked for (:func:`_solver`).
+_SOLVE = {"lm": solve_lm, "snopt": solve_with_program, "ipopt": solve_with_program,
+          "al": solve_with_augmented_lagrangian}
+
+
+def _solver(name: str) -> Callable[..., SolverOutcome]:
+    """The solve function of solver ``name``. The Ceres lowering (pyceres, the optional ``ceres``
+    extra) is imported only here, when "ceres" is asked for.
+
+    Raises:
+        ValueError: for "ceres" without pyceres installed, saying how to install it.
+    """
+    if name == "ceres":
+        from drakehand.end_to_end.ceres_lowering import solve_with_ceres
+
+        return solve_with_ceres
+    return _SOLVE[name]
 
 
 def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
@@ -65,6 +79,9 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
         reached its tolerance; each recording's ``status`` says whether it also passed the health
         checks, and names what happened otherwise.
 
+    Raises:
+        ValueError: for solver "ceres" without pyceres (the ``ceres`` extra), before any fit.
+
     Keypoints far outside their image are rejected first and scores above 1 count as 1
     (``Keypoints2D.screened``; the counts are per-frame diagnostics).
 
@@ -72,6 +89,7 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
     from their valid neighbours. Recordings where the two-stage method did not converge first get a
     coarse fit with the digits held (thorax, arm and wrist placed), then the full fit.
     """
+    solve = _solver(config.solver)  # (a solver that is not installed fails here, before any fit)
     screening = {}
     recordings = dict(recordings)
     for name, keypoints in recordings.items():
@@ -111,8 +129,7 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
             q0 = coarse.q
             messages.append(f"coarse start (digits held) for {len(weak)} recording(s) the "
                             f"initialisation did not solve: {', '.join(weak)}")
-        outcome: SolverOutcome = _SOLVE[config.solver](problem, q0, scales0, offsets0,
-                                                       verbose=verbose)
+        outcome: SolverOutcome = solve(problem, q0, scales0, offsets0, verbose=verbose)
         if two_arms:  # and once more against the fit's own markers: refit where labels changed
             fitted = {rec.name: q for rec, q in zip(problem.recordings, outcome.q)}
             relabelled, more = _undo_side_swaps(model, rig, recordings, fitted, outcome.scales,
@@ -121,8 +138,7 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                 recordings = relabelled
                 swaps = {name: swaps[name] + more[name] for name in swaps}
                 problem, holds, unmeasured = _problem(model, rig, recordings, config)
-                outcome = _SOLVE[config.solver](problem, outcome.q, outcome.scales, outcome.offsets,
-                                                verbose=verbose)
+                outcome = solve(problem, outcome.q, outcome.scales, outcome.offsets, verbose=verbose)
                 messages.append(f"refitted after {sum(int(n.sum()) for n in more.values())} more "
                                 "left-right label swaps were undone")
             for name in recordings:

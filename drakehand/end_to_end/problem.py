@@ -71,8 +71,9 @@ class EndToEndConfig:
         fit_scales, fit_offsets: free the shared parameters (else held at their initial values).
         scale_bounds: (low, high) for every scale.   offset_bound_m: |offset component| bound.
         solver: "lm" (default: structured Levenberg-Marquardt, fit.lm_solver), "ceres" (the same
-            residuals in pyceres), "snopt" or "ipopt" (the MathematicalProgram lowering), "al"
-            (that program by an augmented Lagrangian around the structured LM, program_solver).
+            residuals in pyceres, the optional ``ceres`` extra), "snopt" or "ipopt" (the
+            MathematicalProgram lowering), "al" (that program by an augmented Lagrangian around
+            the structured LM, program_solver).
         trajectory: "per_frame" (a coordinate vector per frame, with the second-difference term) or
             "bspline" (cubic B-spline control points every ``knot_spacing_frames`` frames, the
             second differences taken on the control points); "bspline" needs solver "lm".
