@@ -1,14 +1,17 @@
 """The study runner through files: both methods, outputs, report, resume, failures."""
 
+import io
 import json
 import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from drakehand import synthetic as syn
+from drakehand.io.results_files import read_reconstruction_json
 from drakehand.study import engines
 from drakehand.study.manifest import StudyManifest
 from drakehand.study.runner import run_study
@@ -55,6 +58,71 @@ def test_runs_both_methods_and_writes_every_output(first_run):
     assert ("Plausibility warnings" in page) == (convergence["warnings"] != "").any()
     assert set(convergence.loc[convergence["warnings"] != "", "status"]) <= {"implausible", "frames_flagged",
                                                                              "iteration_limit_small_change"}
+
+
+def read_mot(path):
+    """(header fields, table) of an OpenSim motion file."""
+    text = path.read_text()
+    assert "endheader\n" in text, f"{path.name}: no header"
+    head, body = text.split("endheader\n", 1)
+    fields = dict(line.split("=", 1) for line in head.splitlines()[1:] if "=" in line)
+    return fields, pd.read_csv(io.StringIO(body), sep="\t")
+
+
+def read_trc(path):
+    """(header fields, marker names, (F,) times, (F, M, 3) mm) of an OpenSim marker file."""
+    lines = path.read_text().splitlines()
+    fields = dict(zip(lines[1].split("\t"), lines[2].split("\t")))
+    names = [n for n in lines[3].split("\t")[2:] if n]
+    rows = np.array([[float(v) for v in line.split("\t")] for line in lines[6:]])
+    assert (rows[:, 0] == np.arange(1, len(rows) + 1)).all()  # Frame# 1, 2, ...
+    return fields, names, rows[:, 1], rows[:, 2:].reshape(len(rows), len(names), 3)
+
+
+def test_the_outputs_hold_the_reconstruction_and_are_near_the_truth(first_run, study_folder, right_model):
+    """The angles CSV, .mot and .trc of every recording hold the reconstruction's values (to their
+    printed digits), and these are near the synthetic truth: mean errors measured (2-s recordings
+    with outliers) two-stage 8.4-12.6 deg and 10-15 mm, end-to-end 4.6-5.5 deg and 4.5-5.8 mm."""
+    out, _ = first_run
+    model = right_model
+    rotation = ~model.is_translation
+    bounds = {"two_stage": (16.0, 20.0), "end_to_end": (7.5, 8.0)}  # (deg, mm)
+    for participant in ("P01", "P02"):
+        for method in ("two_stage", "end_to_end"):
+            folder = out / participant / method
+            result = read_reconstruction_json(folder / "reconstruction.json")
+            assert [f.name for f in result.recordings] == [f"{participant}_asl_b_1", f"{participant}_grasp_ball_1"]
+            for fit in result.recordings:
+                truth = np.load(study_folder.parent / "truth" / f"{fit.name}.npz")
+                expected = fit.coordinates.copy()
+                expected[:, rotation] = np.degrees(expected[:, rotation])
+                F = len(fit.times)
+                angles = pd.read_csv(folder / f"{fit.name}_angles.csv")
+                assert list(angles.columns[:model.n_coordinates + 2]) == ["time", *model.coordinate_names, "frame_ok"]
+                np.testing.assert_allclose(angles["time"], fit.times, rtol=1e-5, atol=1e-9)
+                np.testing.assert_allclose(angles[list(model.coordinate_names)], expected, rtol=1e-5, atol=1e-9)
+                assert (angles["frame_ok"].to_numpy() == fit.frame_ok).all()
+                fields, motion = read_mot(folder / f"{fit.name}.mot")
+                assert (fields["inDegrees"], int(fields["nRows"]), int(fields["nColumns"])) == (
+                    "yes", F, motion.shape[1])
+                coupled = model.table.coupled_joints
+                assert list(motion.columns) == ["time", *model.coordinate_names, *(c.name for c in coupled)]
+                np.testing.assert_allclose(motion[list(model.coordinate_names)], expected, atol=1e-6)
+                for c in coupled:
+                    np.testing.assert_allclose(motion[c.name], c.coefficient * expected[:, model.coordinate_names.index(
+                        c.coordinate)] + c.offset, atol=1e-5)
+                fields, names, times, markers_mm = read_trc(folder / f"{fit.name}_markers.trc")
+                assert (fields["Units"], int(fields["NumFrames"]), int(fields["NumMarkers"])) == (
+                    "mm", F, len(model.marker_names))
+                assert names == list(model.marker_names)
+                np.testing.assert_allclose(times, fit.times, atol=1e-6)
+                kinematics = model.marker_kinematics(fit.coordinates, result.scales, result.offsets,
+                                                     with_jacobians=False).positions
+                np.testing.assert_allclose(markers_mm, 1e3 * kinematics, atol=1e-3)
+                error_deg = np.abs(expected - model.to_display_units(truth["coordinates"]))[:, 6:].mean()
+                error_mm = np.linalg.norm(markers_mm - 1e3 * truth["markers_W"], axis=2).mean()
+                assert error_deg < bounds[method][0] and error_mm < bounds[method][1], (fit.name, method, error_deg,
+                                                                                        error_mm)
 
 
 def test_the_report_leaves_the_plotting_state_alone(first_run, study_folder):
