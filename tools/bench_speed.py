@@ -7,6 +7,8 @@ alternating repeat by repeat so that both see the machine in the same state. Cas
 
 - one 450-frame recording: the LM solve from the two-stage start, the first in its process, with
   its phases (linearisation, step solves, cost evaluations) and iterations;
+- one 450-frame recording of both arms (the two-arm model): the same LM solve, and the whole
+  ``fit_end_to_end`` from the same start;
 - a session of N x 450-frame recordings: the two-stage initialisation with its phases
   (triangulation, IK starting poses, scaling, IK) and the whole ``fit_end_to_end`` from it with its
   phases (LM, Laplace standard deviations, the recordings' checks), and the process's peak memory.
@@ -17,7 +19,7 @@ Each row is the fastest of the repeats (each phase on its own).
 With ``--workers N`` the session's per-recording steps (two-stage initialisation, the checks after
 the fit) run in N processes in the versions that have the option (``TwoStageConfig.workers``,
 ``EndToEndConfig.workers``), one process in the others; peak memory is the largest process's.
-Usage: python tools/bench_speed.py --before REV [--recordings 20] [--repeats 3] [--workers 1]
+Usage: python tools/bench_speed.py --before REV [--recordings 20 (0: no session)] [--repeats 3] [--workers 1]
        [--json out/bench/speed.json]
 """
 
@@ -99,9 +101,9 @@ def worker(case: str, data: Path, n_recordings: int, workers: int = 1) -> dict:
 
     rig, recordings = _load(data)
     recordings = dict(list(recordings.items())[:n_recordings])
-    model = load_model()
+    model = load_model("both" if case == "two" else "right")
     init_config = _with_workers(TwoStageConfig, workers, uncertainty=False)  # what fit_end_to_end makes
-    if case == "one":
+    if case in ("one", "two"):
         from drakehand.end_to_end.lm_solver import solve_lm
         from drakehand.end_to_end.problem import EndToEndProblem
 
@@ -110,8 +112,15 @@ def worker(case: str, data: Path, n_recordings: int, workers: int = 1) -> dict:
         with threadpool_limits(limits=1):
             q0 = [filled_coordinates(r.coordinates) for r in init.recordings]
             out = solve_lm(problem, q0, init.scales, init.offsets)
-        return dict(seconds=out.seconds, iterations=out.iterations, final_cost=out.final_cost,
-                    converged=bool(out.converged), phases=dict(out.timings), peak_mb=_peak_mb())
+        row = dict(seconds=out.seconds, iterations=out.iterations, final_cost=out.final_cost,
+                   converged=bool(out.converged), phases=dict(out.timings), peak_mb=_peak_mb())
+        if case == "two":  # what a user calls, from the same start
+            from drakehand.end_to_end import fit_end_to_end
+
+            t0 = time.perf_counter()
+            fit_end_to_end(model, rig, recordings, EndToEndConfig(), initial=init)
+            row["fit_seconds"] = time.perf_counter() - t0
+        return row
     import drakehand.end_to_end.fit as fit
     import drakehand.two_stage.pipeline as pipeline
 
@@ -167,6 +176,22 @@ def make_data(path: Path, n_recordings: int) -> None:
              **{f"data_{i}": r.keypoints.data for i, r in enumerate(recs)})
 
 
+def make_two_arm_data(path: Path) -> None:
+    """One 450-frame recording of both arms (the two-arm model's keypoints), as :func:`make_data` saves."""
+    from drakehand import synthetic as syn
+    from drakehand.model import load_model
+
+    both = load_model("both")
+    rig = syn.make_rig(seed=11)
+    participant = syn.make_participant(both, "P01", seed=11)
+    rec = syn.simulate_recording(both, rig, participant, "grasp_ball", duration=FRAMES / 30.0, seed=11)
+    cams = rig.cameras
+    np.savez(path, camera_names=[c.name for c in cams], K=[c.K for c in cams],
+             distortion=[c.distortion for c in cams], R_CW=[c.R_CW for c in cams], p_CW=[c.p_CW for c in cams],
+             image_size=[c.image_size for c in cams], keypoint_names=list(rec.keypoints.keypoint_names),
+             fps=rec.keypoints.fps, recording_names=[rec.name], data_0=rec.keypoints.data)
+
+
 def build_extensions(source: Path) -> None:
     """Build a checkout's compiled extensions in place, when it has any: the package built by pip
     (in its isolated build environment, as an installation builds it) and its extensions copied back."""
@@ -212,15 +237,19 @@ def main() -> int:
                        check=True, capture_output=True)
         try:
             build_extensions(before_dir)
-            data = Path(scratch) / "recordings.npz"
-            make_data(data, args.recordings)
+            data, two_arm_data = Path(scratch) / "recordings.npz", Path(scratch) / "two_arms.npz"
+            make_data(data, max(args.recordings, 1))
+            make_two_arm_data(two_arm_data)
             versions = {f"before ({args.before})": before_dir, "after (this checkout)": ROOT}
-            runs = {label: {"one": [], "session": []} for label in versions}
+            cases = [("one", 1, data), ("two", 1, two_arm_data)]
+            if args.recordings:
+                cases.append(("session", args.recordings, data))
+            runs = {label: {case: [] for case, _, _ in cases} for label in versions}
             for repeat in range(args.repeats):
-                for case, n in (("one", 1), ("session", args.recordings)):
+                for case, n, case_data in cases:
                     for label, source in versions.items():
                         print(f"repeat {repeat + 1}/{args.repeats}: {case}, {label} ...", flush=True)
-                        runs[label][case].append(run_worker(source, case, data, n, args.workers))
+                        runs[label][case].append(run_worker(source, case, case_data, n, args.workers))
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(before_dir)],
                            check=False, capture_output=True)
@@ -237,6 +266,11 @@ def report(runs: dict, args) -> None:
              ("  linearise", "one", [("phases", "linearize")]),
              ("  step solves", "one", [("phases", "linear_solve")]),
              ("  cost evaluations", "one", [("phases", "cost_evaluation")]),
+             ("two arms x 450 frames: LM solve", "two", [("seconds",)]),
+             ("  linearise", "two", [("phases", "linearize")]),
+             ("  step solves", "two", [("phases", "linear_solve")]),
+             ("  cost evaluations", "two", [("phases", "cost_evaluation")]),
+             ("two arms x 450 frames: fit_end_to_end", "two", [("fit_seconds",)]),
              (f"session {args.recordings} x 450: initialisation", "session", [("init_seconds",)]),
              ("  triangulation", "session", [("init_phases", "triangulate")]),
              ("  IK starting poses", "session", [("init_phases", "initial_pose"), ("init_phases", "initial_poses")]),
@@ -254,6 +288,8 @@ def report(runs: dict, args) -> None:
     table = []
     print(f"{'':42} {'before':>9} {'after':>9} {'after/before':>12}")
     for label, case, paths in lines:
+        if case not in runs[before]:
+            continue
         # per version the least over its runs of the row's value (the sum of its paths present): on a
         # shared machine other work only ever adds time
         values = [float(np.min([sum(_get(row, path) for path in paths) for row in runs[version][case]]))
@@ -262,7 +298,7 @@ def report(runs: dict, args) -> None:
         ratio = values[1] / values[0] if values[0] else float("nan")
         print(f"{label:42} {values[0]:9.2f} {values[1]:9.2f} {ratio:12.2f}")
     costs = {}
-    for case in ("one", "session"):
+    for case in runs[before]:
         b = runs[before][case][0]["final_cost"]
         a = runs[after][case][0]["final_cost"]
         costs[case] = abs(a - b) / b
