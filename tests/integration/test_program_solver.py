@@ -12,8 +12,14 @@ from drakehand.end_to_end import fit_end_to_end
 from drakehand.end_to_end.frame_constraints import add_marker_distance
 from drakehand.end_to_end.lm_solver import Bounds, solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
-from drakehand.end_to_end.program_lowering import build_held_program, build_program, hold_shared_parameters
-from drakehand.end_to_end.program_solver import solve_augmented_lagrangian
+from drakehand.end_to_end.program_lowering import (
+    build_held_program,
+    build_program,
+    hold_shared_parameters,
+    solve_program,
+    solve_with_program,
+)
+from drakehand.end_to_end.program_solver import solve_augmented_lagrangian, solve_with_augmented_lagrangian
 
 
 @pytest.fixture(scope="module")
@@ -227,3 +233,53 @@ def test_the_second_order_correction_leaves_a_third_order_constraint_error(right
     np.testing.assert_allclose(plain[:-1] / plain[1:], 4.0, rtol=0.25)
     np.testing.assert_allclose(fixed[:-1] / fixed[1:], 8.0, rtol=0.3)
     assert fixed[-1] < 0.1 * plain[-1]
+
+
+# -------------------------------------------------------------------------------------------------
+# Failure said, not hidden: an infeasible constraint and the iteration limit
+# -------------------------------------------------------------------------------------------------
+def _contradiction(program, right_model, f=4):
+    """elbow flexion + forearm rotation at frame f equal to two values 0.2 rad apart."""
+    i, j = right_model.coordinate_index("elbow_flexion"), right_model.coordinate_index("pro_sup")
+    x = [program.q[0][f, i], program.q[0][f, j]]
+    program.prog.AddLinearEqualityConstraint(np.ones((1, 2)), [1.0], x)
+    program.prog.AddLinearEqualityConstraint(np.ones((1, 2)), [1.2], x)
+
+
+def test_al_reports_an_infeasible_constraint(right_model, recording):
+    rig, participant, rec, q0 = recording
+    _, program = _held_program(right_model, rig, participant, rec, [q0])
+    _contradiction(program, right_model)
+    result = solve_augmented_lagrangian(program, max_outer_iterations=6)
+    assert not result.is_success() and result.get_solution_result() == "INFEASIBLE_OR_NOT_CONVERGED"
+    assert not result.outcome.converged and result.outcome.status == "INFEASIBLE_OR_NOT_CONVERGED"
+    assert result.kkt["primal"] > 0.05  # the two rows cannot both be within 0.1 of their values
+    assert "constraint violation" in result.outcome.message and "after 6 multiplier updates" in result.outcome.message
+
+
+@pytest.mark.parametrize("solver", ["al", "snopt"])
+def test_the_iteration_limit_is_not_convergence(right_model, recording, solver):
+    """Two iterations from 2 deg off: the solver says it stopped short, and the fit's recordings
+    are "not_converged" (a failure), not converged."""
+    rig, participant, rec, q0 = recording
+    config = EndToEndConfig(solver=solver, max_iterations=2, fit_scales=False, fit_offsets=False)
+    problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, config)
+    solve = solve_with_augmented_lagrangian if solver == "al" else solve_with_program
+    outcome = solve(problem, [q0], participant.scales, participant.offsets)
+    assert not outcome.converged and outcome.status != "CONVERGENCE"
+    assert outcome.final_cost < outcome.initial_cost  # it did move
+    if solver == "snopt":
+        assert outcome.status == "kIterationLimit"
+    fitted = fit_end_to_end(right_model, rig, {rec.name: rec.keypoints},
+                            EndToEndConfig(solver=solver, max_iterations=2, uncertainty=False))
+    assert not fitted.report.converged
+    assert fitted.recordings[0].status == "not_converged" and fitted.recordings[0].severity == "failure"
+
+
+def test_snopt_reports_an_infeasible_constraint(right_model, recording):
+    rig, participant, rec, q0 = recording
+    _, program = _held_program(right_model, rig, participant, rec, [q0])
+    _contradiction(program, right_model)
+    result, _ = solve_program(program, solver="snopt", max_iterations=200)
+    assert not result.is_success()
+    assert str(result.get_solution_result()).endswith("kInfeasibleConstraints"), result.get_solution_result()
