@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drakehand import _camera_kernel
+from drakehand.base.options import check_choice
 from drakehand.camera import CameraRig
 
 MIN_DEPTH_M = 1e-6
@@ -97,8 +98,7 @@ def _check(rig: RigArrays, p_W: np.ndarray, uv: np.ndarray, weight_shape: tuple)
 
 def _run(rig, p_W, uv, weight, loss, scale_px, JtJ, Jte) -> float:
     _check(rig, p_W, uv, weight.shape)
-    if loss not in LOSS_CODES:
-        raise ValueError(f"robust loss: expected one of {list(LOSS_CODES)}, got {loss!r}")
+    check_choice("robust loss kind", loss, LOSS_CODES)
     with_terms = JtJ is not None
     if not with_terms:
         JtJ, Jte = np.zeros((0, 0, 3, 3)), np.zeros((0, 0, 3))

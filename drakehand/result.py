@@ -12,6 +12,8 @@ from typing import Mapping
 
 import numpy as np
 
+from drakehand.base.options import check_choice
+
 # A recording's status and its severity (the meaning of each: drakehand.health).
 SEVERITY = {"converged": 0, "iteration_limit_small_change": 1, "frames_flagged": 1, "implausible": 1,
             "not_converged": 2, "too_many_frames_flagged": 2, "reprojection_too_large": 2, "failed": 2}
@@ -93,9 +95,7 @@ class RecordingFit:
         unknown = [n for n in self.held if n not in tuple(self.coordinate_names)]
         if unknown:
             raise ValueError(f"RecordingFit '{self.name}': held: {unknown} are not coordinates")
-        if self.status not in SEVERITY:
-            raise ValueError(f"RecordingFit '{self.name}': status: expected one of {list(SEVERITY)}, "
-                             f"got {self.status!r}")
+        check_choice(f"RecordingFit '{self.name}': status", self.status, SEVERITY)
         q = _frozen(self.coordinates)
         F = len(self.times)
         if q.shape != (F, len(self.coordinate_names)):

@@ -10,9 +10,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping
+from typing import Literal, Mapping
 
+from drakehand.base.options import check_choice
 from drakehand.base.strict_toml import TableReader, load_toml
+
+Side = Literal["right", "left"]
 
 
 @dataclass(frozen=True)
@@ -32,10 +35,9 @@ class KeypointMap:
     right: Mapping[str, str]
     left: Mapping[str, str]
 
-    def for_side(self, side: str) -> Mapping[str, str]:
+    def for_side(self, side: Side) -> Mapping[str, str]:
         """model marker -> input keypoint for ``side`` ("right" or "left")."""
-        if side not in ("right", "left"):
-            raise ValueError(f"side: expected 'right' or 'left', got {side!r}")
+        check_choice("side", side, Side)
         return self.right if side == "right" else self.left
 
     def for_model(self, model) -> dict[str, str]:

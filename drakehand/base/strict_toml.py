@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from drakehand.base.locations import location
+from drakehand.base.options import check_choice
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -92,8 +93,7 @@ class TableReader:
         if self._absent(key, default):
             return default
         value = self.str(key)
-        if value not in options:
-            raise ValueError(f"{self._field(key)}: expected one of {list(options)}, got {value!r}")
+        check_choice(self._field(key), value, options)
         return value
 
     def float(self, key: str, default: Any = _MISSING) -> float:
@@ -203,8 +203,8 @@ def _convert(table: TableReader, key: str, kind):
         return table.int(key)
     if kind is float:
         return table.float(key)
-    if kind is str:
-        return table.str(key)
+    if kind is str or (typing.get_origin(kind) is typing.Literal and all(isinstance(a, str) for a in args)):
+        return table.str(key)  # (a Literal's values are checked by the dataclass: check_choices)
     if origin in (typing.Union, types.UnionType) and type(None) in args:  # X | None: TOML has no null
         inner = next(a for a in args if a is not type(None))
         return _convert(table, key, inner)

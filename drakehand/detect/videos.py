@@ -15,10 +15,11 @@ import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Literal, Mapping, Sequence, get_args
 
 import numpy as np
 
+from drakehand.base.options import check_choice
 from drakehand.detect.environment import detector_python
 from drakehand.io.keypoint_files import DEFAULT_CONFIDENCE, write_npz
 from drakehand.io.keypoint_maps import load_keypoint_map
@@ -27,7 +28,8 @@ from drakehand.keypoints import Keypoints2D
 CONVENTION = "mediapipe_holistic75"  # the keypoint map of what is written
 WORKER = Path(__file__).with_name("mediapipe_worker.py")
 N_POSE = 33
-SOLUTIONS = ("holistic", "hands")
+Solution = Literal["holistic", "hands"]
+SOLUTIONS = get_args(Solution)
 
 
 @dataclass(frozen=True)
@@ -48,7 +50,7 @@ class CameraDetections:
 
 def detect_videos(videos: Sequence[str | Path], out: str | Path, *, camera_names: Sequence[str] | None = None,
                   offsets: Mapping[str, int] | None = None, environment: str | Path | None = None,
-                  solution: str = "holistic", max_hands: int = 2, mirrored: bool = False,
+                  solution: Solution = "holistic", max_hands: int = 2, mirrored: bool = False,
                   progress: bool = True, jobs: int | None = None) -> Path:
     """MediaPipe Holistic (``solution`` "hands": MediaPipe Hands alone, for videos of hands without
     a body, at most ``max_hands``, each put on the person's side from its handedness; ``mirrored``:
@@ -79,8 +81,7 @@ def detect_videos(videos: Sequence[str | Path], out: str | Path, *, camera_names
             raise ValueError(f"{video}: no such video file")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    if solution not in SOLUTIONS:
-        raise ValueError(f"solution: expected one of {list(SOLUTIONS)}, got {solution!r}")
+    check_choice("solution", solution, Solution)
     jobs = min(len(videos), os.cpu_count() or 1) if jobs is None else jobs
     if jobs < 1:
         raise ValueError(f"jobs: expected >= 1, got {jobs}")
@@ -138,7 +139,7 @@ def read_camera_detections(path: str | Path, camera: str) -> CameraDetections:
 
 
 def detect_video(python: Path, video: Path, camera: str, raw: Path, progress: bool = True, *,
-                 solution: str = "holistic", max_hands: int = 2, mirrored: bool = False,
+                 solution: Solution = "holistic", max_hands: int = 2, mirrored: bool = False,
                  position: int = 0) -> CameraDetections:
     """MediaPipe Holistic or Hands (see ``detect_videos``) on one video by the detector
     environment's ``python`` (``mediapipe_worker.py``), its progress shown as a bar (on line

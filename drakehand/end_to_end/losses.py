@@ -8,10 +8,14 @@ that see r~ minimise exactly sum rho, one robust term per keypoint observation.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 
-LOSSES = ("huber", "cauchy", "none")
+from drakehand.base.options import check_choice
+
+LossKind = Literal["huber", "cauchy", "none"]
+LOSSES = get_args(LossKind)
 
 
 @dataclass(frozen=True)
@@ -21,12 +25,11 @@ class RobustLoss:
         scale_px: delta, in pixels.
     """
 
-    kind: str = "huber"
+    kind: LossKind = "huber"
     scale_px: float = 10.0
 
     def __post_init__(self):
-        if self.kind not in LOSSES:
-            raise ValueError(f"robust loss: expected one of {list(LOSSES)}, got {self.kind!r}")
+        check_choice("robust loss kind", self.kind, LossKind)
         if not self.scale_px > 0:
             raise ValueError(f"robust loss scale_px: expected > 0, got {self.scale_px}")
 

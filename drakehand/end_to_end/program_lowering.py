@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue
@@ -23,6 +24,7 @@ from pydrake.solvers import (
     SolverOptions,
 )
 
+from drakehand.base.options import check_choice
 from drakehand.end_to_end.linearization import objective_gradient
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
@@ -103,9 +105,9 @@ def build_program(problem: EndToEndProblem, *, frames_per_cost: int = 16) -> End
     if np.any(A):
         prog.AddQuadraticCost(2 * A.T @ A, -2 * A.T @ b, float(b @ b), scales).evaluator().set_description(
             "scale and ratio priors")
-    if config.offset_prior_weight > 0:
+    if config.offset_prior_weight_px2_per_m2 > 0:
         n = offsets.size
-        prog.AddQuadraticCost(2 * config.offset_prior_weight * np.eye(n), np.zeros(n), 0.0,
+        prog.AddQuadraticCost(2 * config.offset_prior_weight_px2_per_m2 * np.eye(n), np.zeros(n), 0.0,
                               offsets.ravel()).evaluator().set_description("offset prior")
     return EndToEndProgram(prog, q_vars, scales, offsets, problem,
                            (len(prog.generic_costs()), len(prog.quadratic_costs())))
@@ -200,8 +202,10 @@ def scale_variables(program: EndToEndProgram) -> tuple[list, np.ndarray]:
 #: (8 bytes x n^2: 200 MB at 5000), a limited-memory one above.
 FULL_MEMORY_HESSIAN_UP_TO = 5000
 
+ProgramSolver = Literal["snopt", "ipopt"]
 
-def solve_program(program: EndToEndProgram, *, solver: str = "snopt", max_iterations: int = 1000,
+
+def solve_program(program: EndToEndProgram, *, solver: ProgramSolver = "snopt", max_iterations: int = 1000,
                   tolerance: float = 1e-6, warm_start: bool = False, scaling: bool = True,
                   dense_hessian: bool | None = None, options: dict | None = None
                   ) -> tuple[MathematicalProgramResult, float]:
@@ -216,9 +220,7 @@ def solve_program(program: EndToEndProgram, *, solver: str = "snopt", max_iterat
     a solution stays where it is; without it IPOPT first moves every variable away from its bounds.
     ``options`` (solver option name -> value) are set last, over these.
     """
-    if solver not in ("snopt", "ipopt"):
-        raise ValueError(f"solver: expected 'snopt' or 'ipopt', got {solver!r} (solver 'al': "
-                         "program_solver.solve_augmented_lagrangian)")
+    check_choice("solver", solver, ProgramSolver, note="solver 'al': program_solver.solve_augmented_lagrangian")
     engine = SnoptSolver() if solver == "snopt" else IpoptSolver()
     solver_options = SolverOptions()
     sid = engine.solver_id()

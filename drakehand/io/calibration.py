@@ -20,7 +20,7 @@ from __future__ import annotations
 import re
 import warnings
 from pathlib import Path
-from typing import Sequence
+from typing import Literal, Sequence
 
 import cv2
 import numpy as np
@@ -28,10 +28,13 @@ import tomli_w
 
 from drakehand.base.atomic_files import atomic_write_text
 from drakehand.base.natural_order import natural_key
+from drakehand.base.options import check_choice
 from drakehand.base.strict_toml import TableReader, load_toml
 from drakehand.camera import Camera, CameraRig
 
-UNITS = {"m": 1.0, "mm": 1e-3}
+Unit = Literal["m", "mm"]
+UNITS = {"m": 1.0, "mm": 1e-3}  # metres per unit
+Flavour = Literal["anipose", "pose2sim"]
 _CAMERA_FIELDS = ("name", "size", "matrix", "distortions", "rotation", "translation", "fisheye")
 # Plausible distance between camera centres for a motion-capture rig, in metres.
 _PLAUSIBLE_SPREAD_M = (0.05, 50.0)
@@ -41,7 +44,7 @@ class CalibrationUnitWarning(UserWarning):
     """The rig's size looks implausible for the declared length unit (with ``force_unit``)."""
 
 
-def read_calibration(path: str | Path, *, unit: str, camera_order: Sequence[str] | None = None,
+def read_calibration(path: str | Path, *, unit: Unit, camera_order: Sequence[str] | None = None,
                      force_unit: bool = False) -> CameraRig:
     """Read an anipose / Pose2Sim calibration TOML.
 
@@ -60,8 +63,7 @@ def read_calibration(path: str | Path, *, unit: str, camera_order: Sequence[str]
         CalibrationUnitWarning: with ``force_unit``, where the rig's size is implausible.
     """
     path = Path(path)
-    if unit not in UNITS:
-        raise ValueError(f"unit: expected one of {list(UNITS)}, got {unit!r}")
+    check_choice("unit", unit, Unit)
     data = load_toml(path)
     root = TableReader(data, str(path))
     sections = [k for k, v in data.items() if isinstance(v, dict) and (
@@ -299,18 +301,16 @@ def _text_block(blocks, path: Path, label: str, shape: tuple[int, int]) -> np.nd
     return array
 
 
-def write_calibration(rig: CameraRig, path: str | Path, *, unit: str = "m",
-                      flavour: str = "anipose") -> None:
+def write_calibration(rig: CameraRig, path: str | Path, *, unit: Unit = "m",
+                      flavour: Flavour = "anipose") -> None:
     """Write a rig as an anipose (``[cam_0]``…, 5 distortions) or Pose2Sim (tables named after the
     cameras, 4 distortions, ``fisheye = false``) TOML, atomically. Translations in ``unit``.
 
     Raises:
         ValueError: for an unknown unit or flavour, or Pose2Sim output of a camera with k3 != 0.
     """
-    if unit not in UNITS:
-        raise ValueError(f"unit: expected one of {list(UNITS)}, got {unit!r}")
-    if flavour not in ("anipose", "pose2sim"):
-        raise ValueError(f"flavour: expected 'anipose' or 'pose2sim', got {flavour!r}")
+    check_choice("unit", unit, Unit)
+    check_choice("flavour", flavour, Flavour)
     document: dict = {}
     for i, camera in enumerate(rig):
         rvec, _ = cv2.Rodrigues(camera.R_CW)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Literal, Mapping, Sequence, get_args
 
 import numpy as np
 import pandas as pd
@@ -30,6 +30,7 @@ from drakehand.base.atomic_files import atomic_write, atomic_write_text
 from drakehand.base.keypoint_maps import KeypointMap
 from drakehand.base.locations import is_url, location
 from drakehand.base.natural_order import natural_key
+from drakehand.base.options import check_choice
 from drakehand.camera import CameraRig
 from drakehand.io.keypoint_maps import load_keypoint_map
 from drakehand.keypoints import MAX_CONFIDENCE, Keypoints2D
@@ -40,7 +41,8 @@ _CSV_ALIASES = {"camera": ("camera",), "frame": ("frame",),
                 "keypoint": ("keypoint", "landmark", "name", "id", "landmark_id"),
                 "u": ("u", "x"), "v": ("v", "y"), "confidence": ("confidence", "visibility", "score", "likelihood")}
 DEFAULT_CONFIDENCE = 1.0  # the score of a present keypoint where a detector gives none
-ALIGNMENTS = ("frame_id", "first_frame")
+Alignment = Literal["frame_id", "first_frame"]
+ALIGNMENTS = get_args(Alignment)
 _OPENPOSE_SET_SIZES = {"hand_right_keypoints_2d": 21, "hand_left_keypoints_2d": 21, "face_keypoints_2d": 70}
 _OPENPOSE_SETS = ("pose_keypoints_2d", "hand_right_keypoints_2d", "hand_left_keypoints_2d",
                   "face_keypoints_2d")
@@ -194,7 +196,7 @@ def write_mmpose_predictions(keypoints: Keypoints2D, folder: str | Path) -> list
 def read_openpose(folders: Mapping[str, str | Path] | Sequence[str | Path], *, fps: float,
                   convention: str | KeypointMap | None = None,
                   keypoint_set: str | Sequence[str] | None = None, person: int | str = "best",
-                  align: str = "frame_id", min_camera_coverage: float = 0.5) -> Keypoints2D:
+                  align: Alignment = "frame_id", min_camera_coverage: float = 0.5) -> Keypoints2D:
     """Read OpenPose JSON folders, one per camera, one file per frame.
 
     Args:
@@ -264,7 +266,7 @@ def read_openpose(folders: Mapping[str, str | Path] | Sequence[str | Path], *, f
 
 def read_mmpose(files: Mapping[str, str | Path] | Sequence[str | Path], *, fps: float,
                 convention: str | KeypointMap | None = None, person: int | str = "best",
-                align: str = "frame_id", min_camera_coverage: float = 0.5) -> Keypoints2D:
+                align: Alignment = "frame_id", min_camera_coverage: float = 0.5) -> Keypoints2D:
     """Read MMPose / RTMPose JSON predictions, one file (or folder) per camera.
 
     Accepted layouts: a video prediction file (a list of ``{"frame_id", "instances"}``), the
@@ -397,10 +399,9 @@ def _keypoint_names(convention, n_points: int, keypoint_set: str | None) -> tupl
 
 
 def _stack_frames(per_camera: dict[str, dict[int, np.ndarray | None]], n_points: int,
-                  sources: Mapping[str, Path], align: str, min_coverage: float) -> np.ndarray:
+                  sources: Mapping[str, Path], align: Alignment, min_coverage: float) -> np.ndarray:
     """(C, F, n_points, 3) from each camera's {frame number: points}, synchronised by ``align``."""
-    if align not in ALIGNMENTS:
-        raise ValueError(f"align: expected one of {list(ALIGNMENTS)}, got {align!r}")
+    check_choice("align", align, Alignment)
     for camera, frames in per_camera.items():
         if not frames:
             raise ValueError(f"{sources[camera]}: no frames (camera '{camera}')")
@@ -503,7 +504,7 @@ def _choose_instance(instances, person, where) -> np.ndarray | None:
     return _choose_person(people, person, where)
 
 
-def read_keypoints(path: str | Path, *, fps: float | None = None, align: str = "frame_id",
+def read_keypoints(path: str | Path, *, fps: float | None = None, align: Alignment = "frame_id",
                    convention: str | KeypointMap | None = None) -> Keypoints2D:
     """Read keypoints of one recording, choosing the reader from what ``path`` is.
 
@@ -602,7 +603,7 @@ def _camera_key(name: str) -> str:
 
 
 def read_recording(model: ArmHandModel, rig: CameraRig, source: str | Path, *, fps: float | None = None,
-                   keypoint_map: str | KeypointMap | None = None, align: str = "frame_id",
+                   keypoint_map: str | KeypointMap | None = None, align: Alignment = "frame_id",
                    camera_names: Mapping[str, str] | None = None) -> Keypoints2D:
     """One recording's keypoints ready for either method: read (:func:`read_keypoints`) from every
     part of ``source`` (:func:`keypoint_sources`), each part's cameras matched to the rig

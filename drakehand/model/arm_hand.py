@@ -30,7 +30,9 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import FixedOffsetFrame, RpyFloatingJoint
 
+from drakehand.base.options import check_choice
 from drakehand.model import _kinematics_kernel
+from drakehand.model.data_files import ModelVariant
 from drakehand.model.data_files import sdf_path as shipped_sdf_path
 from drakehand.model.table import SIDE_SUFFIX, ModelTable
 from drakehand.workspace import scratch
@@ -698,7 +700,7 @@ class _ThoraxColumns:
     translation_columns: list
 
 
-def load_model(side: str = "right", *, table_path: str | Path | None = None,
+def load_model(side: ModelVariant = "right", *, table_path: str | Path | None = None,
                sdf_path: str | Path | None = None,
                shared_scale_groups: Sequence[str] | None = None) -> ArmHandModel:
     """Load the arm + hand model.
@@ -712,8 +714,7 @@ def load_model(side: str = "right", *, table_path: str | Path | None = None,
         shared_scale_groups: "both" only: scale groups with one scale for both sides (default the
             table's ``[bilateral].shared_scale_groups``, hand and fingers); ``()`` for one per side.
     """
-    if side not in ("right", "left", "both"):
-        raise ValueError(f"side: expected 'right', 'left' or 'both', got {side!r}")
+    check_choice("side", side, ModelVariant)
     if shared_scale_groups is not None and side != "both":
         raise ValueError("shared_scale_groups: only the two-arm model (side='both') shares scales")
     table = ModelTable.from_toml(table_path)

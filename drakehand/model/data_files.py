@@ -9,9 +9,13 @@ from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
+from typing import Literal, get_args
+
+from drakehand.base.options import check_choice
 
 PARAMETER_TABLE = "arm_hand_parameters.toml"
-MODEL_VARIANTS = ("right", "left", "both")
+ModelVariant = Literal["right", "left", "both"]
+MODEL_VARIANTS = get_args(ModelVariant)
 
 
 def data_dir() -> Path:
@@ -33,14 +37,13 @@ def parameter_table_path() -> Path:
     return data_dir() / PARAMETER_TABLE
 
 
-def sdf_path(variant: str) -> Path:
+def sdf_path(variant: ModelVariant) -> Path:
     """The generated SDFormat file of a model variant ("right", "left" or "both" arms)."""
-    if variant not in MODEL_VARIANTS:
-        raise ValueError(f"variant: expected one of {list(MODEL_VARIANTS)}, got {variant!r}")
+    check_choice("variant", variant, ModelVariant)
     return data_dir() / f"arm_hand_{variant}.sdf"
 
 
-def osim_path(variant: str) -> Path:
+def osim_path(variant: ModelVariant) -> Path:
     """The generated OpenSim model (``.osim``) of a model variant ("right", "left" or "both")."""
     return sdf_path(variant).with_suffix(".osim")
 

@@ -27,8 +27,9 @@ from __future__ import annotations
 import os
 import uuid
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from typing import Callable, Sequence
+from typing import Callable, Literal, Sequence, get_args
 
+from drakehand.base.options import check_choice
 from drakehand.study.manifest import StudyManifest
 from drakehand.study.tasks import (
     prepare_recording_task,
@@ -38,14 +39,15 @@ from drakehand.study.tasks import (
     tables_task,
 )
 
-ENGINES = ("local", "dask")
+Engine = Literal["local", "dask"]
+ENGINES = get_args(Engine)
 TASKS = ("two_stage", "end_to_end", "tables")  # per participant, in this order
 ALLOWED_FAILURES = 1  # worker deaths a task survives (dask): killed twice, it is recorded as failed
 
 OnDone = Callable[[str, str, dict], None]  # (participant, task in TASKS, record)
 
 
-def run_tasks(manifest_path: str, out: str, participants: Sequence[str], *, engine: str = "local", jobs: int = 1,
+def run_tasks(manifest_path: str, out: str, participants: Sequence[str], *, engine: Engine = "local", jobs: int = 1,
               scheduler: str | None = None, on_done: OnDone) -> None:
     """Every task (``TASKS``) of every participant in ``participants`` on ``engine``; ``on_done``
     receives each task's record as it finishes (in this process).
@@ -66,10 +68,9 @@ def run_tasks(manifest_path: str, out: str, participants: Sequence[str], *, engi
         _run_pool(manifest_path, out, participants, jobs, on_done)
 
 
-def check_engine(engine: str, jobs: int, scheduler: str | None) -> None:
+def check_engine(engine: Engine, jobs: int, scheduler: str | None) -> None:
     """Refuse a choice of engine that cannot run, before any work (``run_tasks``' errors)."""
-    if engine not in ENGINES:
-        raise ValueError(f"engine: expected one of {list(ENGINES)}, got {engine!r}")
+    check_choice("engine", engine, Engine)
     if jobs < 1:
         raise ValueError(f"jobs: expected >= 1, got {jobs}")
     if scheduler is not None and engine != "dask":

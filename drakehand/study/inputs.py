@@ -8,7 +8,7 @@ import io
 import tempfile
 from dataclasses import replace
 from pathlib import Path
-from typing import Container
+from typing import Container, Literal, get_args
 
 import numpy as np
 
@@ -20,7 +20,8 @@ from drakehand.io.results_files import read_reconstruction_json
 from drakehand.model import load_model
 from drakehand.study.manifest import RecordingEntry, StudyManifest
 
-METHODS = ("two_stage", "end_to_end")
+Method = Literal["two_stage", "end_to_end"]
+METHODS = get_args(Method)
 
 
 def load_inputs(manifest: StudyManifest, participant: str, failures: list,

@@ -20,9 +20,10 @@ import traceback
 from pathlib import Path
 
 from drakehand.base.locations import is_url
+from drakehand.base.options import check_choice
 from drakehand.io.remote_folders import mirrored
 from drakehand.model import load_model
-from drakehand.study.inputs import METHODS, load_inputs, load_result, result_key, result_path
+from drakehand.study.inputs import METHODS, Method, load_inputs, load_result, result_key, result_path
 from drakehand.study.manifest import StudyManifest
 from drakehand.study.methods_config import load_methods_config
 
@@ -135,8 +136,7 @@ def _run(manifest_path: str, participant: str, method: str, out: str, prepared: 
     from drakehand.io.results_files import write_reconstruction_outputs
     from drakehand.two_stage import fit_two_stage
 
-    if method not in METHODS:
-        raise ValueError(f"method: expected one of {list(METHODS)}, got {method!r}")
+    check_choice("method", method, Method)
     manifest = StudyManifest.from_toml(manifest_path)
     # a result of an earlier run is never mistaken for this one's: the two-stage task, which runs
     # first, clears both

@@ -21,15 +21,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Mapping, NamedTuple, Sequence
+from typing import Literal, Mapping, NamedTuple, Sequence, get_args
 
 import numpy as np
 
+from drakehand.base.options import check_choices
 from drakehand.model import ArmHandModel
 from drakehand.model.observability import required_markers
 from drakehand.two_stage import block_least_squares as bls
 
-SOLVERS = ("least_squares", "snopt", "ipopt", "opensim")
+IKSolver = Literal["least_squares", "snopt", "ipopt", "opensim"]
+SOLVERS = get_args(IKSolver)
 _COST_SCALE = 1e6  # Drake costs in mm^2 (m^2 * 1e6) keep SNOPT's tolerances meaningful
 
 
@@ -48,7 +50,7 @@ class IKConfig:
         tolerance: LM function/step tolerance; SNOPT major optimality tolerance.
     """
 
-    solver: str = "least_squares"
+    solver: IKSolver = "least_squares"
     marker_weights: Mapping[str, float] = field(default_factory=dict)
     lock_thorax_after_frames: int | None = None
     min_markers: int = 8
@@ -58,8 +60,7 @@ class IKConfig:
     tolerance: float = 1e-8
 
     def __post_init__(self):
-        if self.solver not in SOLVERS:
-            raise ValueError(f"solver: expected one of {list(SOLVERS)}, got {self.solver!r}")
+        check_choices(self)
         if any(w < 0 for w in self.marker_weights.values()):
             raise ValueError("marker_weights: expected weights >= 0")
         if self.chunk_frames < 1:

@@ -99,5 +99,5 @@ def test_view_errors_are_the_cameras_pixel_errors_and_nan_where_undefined():
 
 def test_an_unknown_loss_is_an_error():
     rig, p_W, uv, weight = scene(0)
-    with pytest.raises(ValueError, match="robust loss: expected one of"):
+    with pytest.raises(ValueError, match="robust loss kind: expected one of"):
         CK.reprojection_cost(CK.RigArrays.of(rig), p_W, uv, weight, "tukey")

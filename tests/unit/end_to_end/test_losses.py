@@ -26,5 +26,5 @@ def test_huber_is_linear_beyond_its_scale():
     loss = RobustLoss("huber", 10.0)
     rho, _ = loss.rho(np.array([100.0, 400.0, 1600.0]))  # |r| = 10, 20, 40 px
     np.testing.assert_allclose(rho, [100.0, 300.0, 700.0])
-    with pytest.raises(ValueError, match="robust loss: expected one of"):
+    with pytest.raises(ValueError, match="robust loss kind: expected one of"):
         RobustLoss("tukey", 1.0)
