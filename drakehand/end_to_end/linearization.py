@@ -293,8 +293,8 @@ def linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: Linearizatio
     A, b = problem.scale_prior_rows()  # scales: A s - b; offsets: sqrt(w) d
     H_yy[:G, :G] += A.T @ A
     g_y[:G] += A.T @ (A @ y[:G] - b)
-    H_yy[np.arange(G, m), np.arange(G, m)] += c.offset_prior_weight
-    g_y[G:] += c.offset_prior_weight * y[G:]
+    H_yy[np.arange(G, m), np.arange(G, m)] += c.offset_prior_weight_px2_per_m2
+    g_y[G:] += c.offset_prior_weight_px2_per_m2 * y[G:]
     coupled_y = np.zeros(m, bool)
     coupled_y[:G] = True
     for mk in problem.marker_index:

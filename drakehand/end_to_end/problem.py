@@ -14,9 +14,10 @@ Objective (the sum of squares of every residual below):
   translations (``model.is_translation``) divided by ``TRANSLATION_SCALE_M`` (0.3 m counts like
   1 rad);
 - offset prior: lambda_offset * sum |d_m|^2 (d in m, lambda in px^2 per m^2; paper: 1e3);
-- scale prior: lambda_scale * sum (s_g - 1)^2 (weak; keeps unobservable scales at 1);
+- scale prior: lambda_scale * sum (s_g - 1)^2 (px^2; weak; keeps unobservable scales at 1);
 - ratio priors: lambda_ratio * ((s_a - s_b) / sd)^2 for each anthropometric ratio "a/b" with
-  standard deviation sd (``drakehand.model.anthropometry``: one person's segments scale together);
+  standard deviation sd (``ParticipantPriors.ratio_sd``, ``drakehand.model.anthropometry``: one
+  person's segments scale together);
 
 with joint limits as hard bounds on q and box bounds on scales and offsets.
 """
@@ -24,19 +25,24 @@ with joint limits as hard bounds on q and box bounds on scales and offsets.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Literal, Sequence, get_args
 
 import numpy as np
 
 from drakehand import camera_kernels
+from drakehand.base.options import check_choices
 from drakehand.camera import CameraRig
 from drakehand.end_to_end.losses import RobustLoss
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
-from drakehand.model.anthropometry import RATIO_PRIORS, ratio_prior_rows
+from drakehand.model.anthropometry import ratio_prior_rows
+from drakehand.model.priors import PARTICIPANT_PRIORS, ParticipantPriors
 
 TRANSLATION_SCALE_M = 0.3
-SOLVERS = ("lm", "ceres", "snopt", "ipopt", "al")
+Solver = Literal["lm", "ceres", "snopt", "ipopt", "al"]
+SOLVERS = get_args(Solver)
+Trajectory = Literal["per_frame", "bspline"]
+Initialization = Literal["two_stage", "given"]
 
 
 @dataclass(frozen=True)
@@ -58,9 +64,11 @@ class EndToEndConfig:
     Attributes:
         min_confidence: keypoints below are excluded (the reference study: 0.25).
         loss: robust loss per keypoint observation (kind, scale in px).
-        offset_prior_weight: lambda of the L2 offset prior, px^2 per m^2 (paper: 1e3).
-        scale_prior_weight: lambda of (s - 1)^2, px^2.
-        ratio_priors: "group/group" -> standard deviation of the scales' ratio around 1; {} for none.
+        offset_prior_weight_px2_per_m2: lambda of the L2 offset prior, px^2 per m^2 (paper: 1e3).
+        scale_prior_weight_px2: lambda of (s - 1)^2, px^2.
+        priors: the participant priors both methods share (``drakehand.model.priors``): the ratio
+            priors' standard deviations (``ratio_sd``, {} for none) in the objective; the offset
+            spreads and the scale and ratio standard deviations in the standard deviations.
         ratio_prior_weight: lambda of each ratio prior, px^2 per squared standard deviation (0.01:
             a ratio 10 % off, two standard deviations, costs 0.04 px^2 of the mean squared
             reprojection error, so it decides little more than what the keypoints barely see. 0.1
@@ -84,14 +92,9 @@ class EndToEndConfig:
             changed (``drakehand.side_assignment``).
         uncertainty: estimate the standard deviations of every coordinate, scale and offset (the
             Laplace approximation at the optimum, ``drakehand.end_to_end.uncertainty``; per-frame
-            trajectories).
-        prior_offset_sd_m, prior_tip_across_sd_m, prior_scale_sd: what the offset and scale priors
-            claim to know, read by the standard deviations (the objective's prior weights are per
-            observation, so as information they would grow with the data): marker offsets spread
-            by 3 mm per component, a fingertip's by 1 mm across its axis (where detectors put
-            fingertip keypoints: ``drakehand.model.keypoint_placement``; the synthetic
-            participants' spread too), scales by 8 % around 1 (adult heights 1.45-2.00 m around
-            the model's 1.69 m read as +-2 sd); the ratio priors by their own standard deviations.
+            trajectories). They read what the priors claim to know (``priors``: offset spreads,
+            scale and ratio standard deviations), not the objective's prior weights, which are per
+            observation (as information they would grow with the data).
         workers: processes that share the recordings' own steps: the two-stage initialisation's
             (when no ``two_stage_config`` is given) and the checks after the fit
             (``drakehand.base.forked_map``); the same results as in one.
@@ -99,47 +102,39 @@ class EndToEndConfig:
 
     min_confidence: float = 0.25
     loss: RobustLoss = field(default_factory=lambda: RobustLoss("huber", 10.0))
-    offset_prior_weight: float = 100.0
-    scale_prior_weight: float = 1.0
-    ratio_priors: Mapping[str, float] = field(default_factory=lambda: dict(RATIO_PRIORS))
+    offset_prior_weight_px2_per_m2: float = 100.0
+    scale_prior_weight_px2: float = 1.0
+    priors: ParticipantPriors = field(default_factory=lambda: PARTICIPANT_PRIORS)
     ratio_prior_weight: float = 1e-2
     smoothness_weight: float = 100.0
     fit_scales: bool = True
     fit_offsets: bool = True
     scale_bounds: tuple[float, float] = (0.7, 1.4)
     offset_bound_m: float = 0.03
-    solver: str = "lm"
-    trajectory: str = "per_frame"
+    solver: Solver = "lm"
+    trajectory: Trajectory = "per_frame"
     knot_spacing_frames: int = 3
     max_iterations: int = 100
     function_tolerance: float = 1e-7
-    initialization: str = "two_stage"
+    initialization: Initialization = "two_stage"
     undo_side_swaps: bool = True
     uncertainty: bool = True
-    prior_offset_sd_m: float = 0.003
-    prior_tip_across_sd_m: float = 0.001
-    prior_scale_sd: float = 0.08
     workers: int = 1
 
     def __post_init__(self):
-        if self.solver not in SOLVERS:
-            raise ValueError(f"solver: expected one of {list(SOLVERS)}, got {self.solver!r}")
-        if self.trajectory not in ("per_frame", "bspline"):
-            raise ValueError(f"trajectory: expected 'per_frame' or 'bspline', got {self.trajectory!r}")
+        check_choices(self)
         if self.trajectory == "bspline" and self.solver != "lm":
             raise ValueError("trajectory 'bspline' is solved by solver 'lm' only")
-        if self.initialization not in ("two_stage", "given"):
-            raise ValueError(f"initialization: expected 'two_stage' or 'given', got {self.initialization!r}")
-        for name in ("offset_prior_weight", "scale_prior_weight", "ratio_prior_weight", "smoothness_weight",
-                     "min_confidence"):
+        for name in ("offset_prior_weight_px2_per_m2", "scale_prior_weight_px2", "ratio_prior_weight",
+                     "smoothness_weight", "min_confidence"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
         low, high = self.scale_bounds
         if not 0 < low < 1 < high:
             raise ValueError(f"scale_bounds: expected (low, high) with 0 < low < 1 < high, got {self.scale_bounds}")
-        for name in ("prior_offset_sd_m", "prior_tip_across_sd_m", "prior_scale_sd"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        for name in ("offset_sd_m", "tip_across_sd_m"):  # (the standard deviations divide by them)
+            if not getattr(self.priors, name) > 0:
+                raise ValueError(f"priors.{name}: expected > 0, got {getattr(self.priors, name)}")
         if not self.offset_bound_m > 0:
             raise ValueError(f"offset_bound_m: expected > 0, got {self.offset_bound_m}")
         if self.max_iterations < 1:
@@ -405,14 +400,14 @@ class EndToEndProblem:
     def scale_prior_rows(self) -> tuple[np.ndarray, np.ndarray]:
         """The scale and ratio priors as linear residuals A s - b: A (P, n_scale_groups), b (P,)."""
         G = self.model.n_scale_groups
-        ratio_A, ratio_b = ratio_prior_rows(self.model, self.config.ratio_priors)
-        w_s, w_r = np.sqrt(self.config.scale_prior_weight), np.sqrt(self.config.ratio_prior_weight)
+        ratio_A, ratio_b = ratio_prior_rows(self.model, self.config.priors.ratio_sd)
+        w_s, w_r = np.sqrt(self.config.scale_prior_weight_px2), np.sqrt(self.config.ratio_prior_weight)
         return np.r_[w_s * np.eye(G), w_r * ratio_A], np.r_[w_s * np.ones(G), w_r * ratio_b]
 
     def prior_residuals(self, scales: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         """(P + 3 n_markers,) the scale and ratio priors (``scale_prior_rows``), then the offset prior."""
         A, b = self._scale_prior
-        return np.r_[A @ scales - b, np.sqrt(self.config.offset_prior_weight) * np.ravel(offsets)]
+        return np.r_[A @ scales - b, np.sqrt(self.config.offset_prior_weight_px2_per_m2) * np.ravel(offsets)]
 
     def coordinates(self, r: int, V: np.ndarray) -> np.ndarray:
         """(F, n_coordinates) coordinates of recording r from its trajectory variables."""

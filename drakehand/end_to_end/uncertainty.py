@@ -12,8 +12,8 @@ observation (the objective is a mean over keypoints), so read as information the
 the data (on 60 frames the offset prior alone would claim about 1 mm), and the intervals of what
 only the priors decide (the distal gauge, scales the keypoints barely see) missed the truth. So the
 Hessian is that of the objective with the offset prior at the inverse of the offsets' spread
-(prior_offset_sd_m, prior_tip_across_sd_m across a fingertip's axis), the scale
-prior at 1 / prior_scale_sd^2 and each ratio prior at 1 / its sd^2 (``EndToEndConfig``), in
+(``ParticipantPriors.offset_sd_m``, ``tip_across_sd_m`` across a fingertip's axis), the scale
+prior at 1 / ``scale_sd``^2 and each ratio prior at 1 / its sd^2 (``EndToEndConfig.priors``), in
 the units of the posterior; the estimate stays the fit's.
 
 That estimate is a penalised one: the objective's priors, stronger than the declared ones, pull it
@@ -147,7 +147,7 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     A, _ = problem.scale_prior_rows()
     objective_prior = np.zeros((m, m))
     objective_prior[:G, :G] = A.T @ A
-    objective_prior[np.arange(G, m), np.arange(G, m)] = problem.config.offset_prior_weight
+    objective_prior[np.arange(G, m), np.arange(G, m)] = problem.config.offset_prior_weight_px2_per_m2
     declared = factor * declared_prior_precision(problem)
     one_block = [(np.arange(n_q), np.zeros(0, int), np.arange(m))]
 
@@ -240,22 +240,21 @@ def _shared_error_covariance(system: StepSystem, declared: np.ndarray, objective
 
 def declared_prior_precision(problem: EndToEndProblem) -> np.ndarray:
     """(n_scale_groups + 3 n_markers,)^2 the precision the problem's priors claim, for the
-    priors its objective has: the offsets the inverse of their spread (``prior_offset_sd_m`` per
-    component, ``prior_tip_across_sd_m`` across a fingertip's axis:
-    ``drakehand.model.keypoint_placement``), the scales 1 /
-    ``prior_scale_sd``^2 plus each ratio prior's rows by its own standard deviation
-    (``EndToEndConfig``)."""
+    priors its objective has: the offsets the inverse of their spread (``offset_sd_m`` per
+    component, ``tip_across_sd_m`` across a fingertip's axis:
+    ``drakehand.model.keypoint_placement``), the scales 1 / ``scale_sd``^2 plus each ratio
+    prior's rows by its own standard deviation (``EndToEndConfig.priors``)."""
     model, c = problem.model, problem.config
     G = model.n_scale_groups
     m = G + 3 * model.n_markers
     precision = np.zeros((m, m))
-    if c.scale_prior_weight:
-        precision[:G, :G] += np.eye(G) / c.prior_scale_sd**2
-    if c.ratio_prior_weight and c.ratio_priors:
-        ratio_A, _ = ratio_prior_rows(model, c.ratio_priors)
+    if c.scale_prior_weight_px2:
+        precision[:G, :G] += np.eye(G) / c.priors.scale_sd**2
+    if c.ratio_prior_weight and c.priors.ratio_sd:
+        ratio_A, _ = ratio_prior_rows(model, c.priors.ratio_sd)
         precision[:G, :G] += ratio_A.T @ ratio_A
-    if c.offset_prior_weight:
-        blocks = np.linalg.inv(offset_covariances(model.table, c.prior_offset_sd_m, c.prior_tip_across_sd_m))
+    if c.offset_prior_weight_px2_per_m2:
+        blocks = np.linalg.inv(offset_covariances(model.table, c.priors.offset_sd_m, c.priors.tip_across_sd_m))
         precision[G:, G:] = block_diag(*blocks)
     return precision
 

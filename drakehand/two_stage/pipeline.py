@@ -31,6 +31,7 @@ from drakehand.model import ArmHandModel
 from drakehand.model.chirality import hand_chirality
 from drakehand.model.keypoint_placement import offset_covariances
 from drakehand.model.observability import held_coordinates, held_scales
+from drakehand.model.priors import PARTICIPANT_PRIORS, ParticipantPriors
 from drakehand.model.reprojection import mean_over_keypoints
 from drakehand.result import Reconstruction, RecordingFit, SolverReport, status_summary
 from drakehand.side_assignment import assign_sides, swap_groups
@@ -53,12 +54,13 @@ class TwoStageConfig:
     two arms, undo a camera's left-right label swaps against a first triangulation
     (``drakehand.side_assignment``) and triangulate again; ``uncertainty``: every coordinate's
     standard deviation per frame, from the triangulated points' covariance through the IK
-    (``drakehand.two_stage.uncertainty``), with ``marker_spread_m`` the spread of where a model
-    marker sits relative to its keypoint (m per axis), ``tip_across_spread_m`` across a
-    fingertip's axis (``drakehand.model.keypoint_placement``); ``workers``: processes that share the
-    recordings' own steps (triangulation, filtering, IK starts, IK, standard deviations;
-    ``drakehand.base.forked_map``), the same results as in one; the scaling, which needs all
-    recordings at once, stays in this process."""
+    (``drakehand.two_stage.uncertainty``), with ``priors.offset_sd_m`` the spread of where a model
+    marker sits relative to its keypoint (m per axis), ``priors.tip_across_sd_m`` across a
+    fingertip's axis (``drakehand.model.keypoint_placement``); ``priors``: the participant priors
+    both methods share (``drakehand.model.priors``; the scaling reads their ratio priors);
+    ``workers``: processes that share the recordings' own steps (triangulation, filtering, IK
+    starts, IK, standard deviations; ``drakehand.base.forked_map``), the same results as in one;
+    the scaling, which needs all recordings at once, stays in this process."""
 
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -66,14 +68,10 @@ class TwoStageConfig:
     ik: IKConfig = field(default_factory=IKConfig)
     undo_side_swaps: bool = True
     uncertainty: bool = True
-    marker_spread_m: float = 0.003
-    tip_across_spread_m: float = 0.001
+    priors: ParticipantPriors = field(default_factory=lambda: PARTICIPANT_PRIORS)
     workers: int = 1
 
     def __post_init__(self):
-        for name in ("marker_spread_m", "tip_across_spread_m"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
         if not (isinstance(self.workers, int) and self.workers >= 1):
             raise ValueError(f"workers: expected an integer >= 1, got {self.workers!r}")
 
@@ -209,7 +207,7 @@ def scale_participant(model: ArmHandModel, prepared: Mapping[str, PreparedRecord
             unmeasured = held_scales(model, model.default_scales(), model.default_offsets(), seen_anywhere,
                                      np.logical_and.reduce(held))
             scale_bounds = config.scaling.scale_bounds
-            scaled = fit_scales(model, targets, marker_names, config.scaling,
+            scaled = fit_scales(model, targets, marker_names, config.scaling, priors=config.priors,
                                 starts=[r.start for r in prepared.values()], held=held, held_scales=unmeasured,
                                 views_per_recording=[r.triangulation.n_cameras_used for r in prepared.values()])
             scales = scaled.scales
@@ -278,7 +276,7 @@ def _finish_recording(model: ArmHandModel, rig: CameraRig, name: str, prepared: 
     uncertain_message = None
     t0 = time.perf_counter()
     if config.uncertainty:
-        marker_spread = offset_covariances(model.table, config.marker_spread_m, config.tip_across_spread_m)[
+        marker_spread = offset_covariances(model.table, config.priors.offset_sd_m, config.priors.tip_across_sd_m)[
             model.marker_index(list(marker_names))]
         target_cov, _ = triangulation_covariance(rig, keypoints, prepared.triangulation,
                                                  weight_by_confidence=config.triangulation.weight_by_confidence)

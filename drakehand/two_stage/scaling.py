@@ -7,7 +7,8 @@ Made to survive real detectors: only markers triangulated from ``min_views`` con
 (``drakehand.model.bones``); a Huber loss on each marker's 3D error (iteratively reweighted) keeps
 wrong triangulations from stretching segments; and anthropometric priors on scale ratios
 (``drakehand.model.anthropometry``) decide what the markers leave open. The priors are in the
-data's units: each is worth one marker observation of ``marker_noise_m``.
+data's units: each is worth one marker observation of ``marker_noise_m``. The objective is in m^2
+(the markers' 3D errors squared), so are its prior weights' units.
 """
 
 from __future__ import annotations
@@ -19,10 +20,11 @@ import numpy as np
 from scipy.linalg import block_diag
 
 from drakehand.model import ArmHandModel
-from drakehand.model.anthropometry import RATIO_PRIORS, ratio_prior_rows
+from drakehand.model.anthropometry import ratio_prior_rows
 from drakehand.model.bones import scales_from_bone_lengths
 from drakehand.model.keypoint_placement import tip_axis_blocks
 from drakehand.model.observability import required_markers
+from drakehand.model.priors import PARTICIPANT_PRIORS, ParticipantPriors
 from drakehand.two_stage import block_least_squares as bls
 from drakehand.two_stage.inverse_kinematics import initial_pose, marker_residuals, marker_weight_vector
 
@@ -33,20 +35,20 @@ class ScalingConfig:
         n_frames: frames used, spread over all recordings among the best-observed ones.
         fit_offsets: also fit marker offsets (with the L2 prior below); on synthetic data this
             halves the two-stage joint-angle error (tools/bench_two_stage.py).
-        offset_prior_weight: lambda of lambda * |offset|^2 (offsets and marker errors in m): the
-            squared ratio of marker noise to offset spread, (5 mm / 10 mm)^2. Offsets of a segment's
-            markers can mimic its scale; the prior keeps the scale, not the offsets, explaining
-            the segment's length.
-        tip_across_prior_weight: the offset prior's lambda across a fingertip's axis
+        offset_prior_weight_m2_per_m2: lambda of lambda * |offset|^2, m^2 of the objective per m^2
+            of offset (offsets and marker errors in m): the squared ratio of marker noise to offset
+            spread, (5 mm / 10 mm)^2. Offsets of a segment's markers can mimic its scale; the prior
+            keeps the scale, not the offsets, explaining the segment's length.
+        tip_across_prior_weight_m2_per_m2: the offset prior's lambda across a fingertip's axis
             (``drakehand.model.keypoint_placement``), nine times the others': there the offsets
             spread a third as much (1 mm against 3 mm), and only the prior decides them, since a
             fingertip offset across the flexion plane and the finger's last joint angle trade
             exactly (the distal gauge). With the others' lambda the joint fit crawls along that
             trade for tens of iterations.
-        scale_prior_weight: weak lambda * (s - 1)^2 keeping unobservable scales at 1.
-        ratio_priors: "group/group" -> standard deviation of the ratio of the two scales around 1
-            (``drakehand.model.anthropometry``); {} for none.
-        marker_noise_m: the triangulated markers' noise (m) in which the ratio priors are stated.
+        scale_prior_weight_m2: weak lambda * (s - 1)^2 keeping unobservable scales at 1, m^2 (1 cm
+            squared).
+        marker_noise_m: the triangulated markers' noise (m) in which the ratio priors
+            (``ParticipantPriors.ratio_sd``, given to :func:`fit_scales`) are stated.
         huber_m: a marker's 3D error above max(huber_m, 3 x the median error) counts linearly
             (Huber loss, reweighted twice).
         min_views: markers triangulated from fewer cameras are not used when the rig has this
@@ -59,10 +61,9 @@ class ScalingConfig:
 
     n_frames: int = 40
     fit_offsets: bool = True
-    offset_prior_weight: float = 0.25
-    tip_across_prior_weight: float = 2.25
-    scale_prior_weight: float = 1e-4
-    ratio_priors: Mapping[str, float] = field(default_factory=lambda: dict(RATIO_PRIORS))
+    offset_prior_weight_m2_per_m2: float = 0.25
+    tip_across_prior_weight_m2_per_m2: float = 2.25
+    scale_prior_weight_m2: float = 1e-4
     marker_noise_m: float = 0.005
     huber_m: float = 0.01
     min_views: int = 3
@@ -74,7 +75,7 @@ class ScalingConfig:
     def __post_init__(self):
         if self.n_frames < 1:
             raise ValueError(f"n_frames: expected >= 1, got {self.n_frames}")
-        for name in ("offset_prior_weight", "tip_across_prior_weight", "scale_prior_weight"):
+        for name in ("offset_prior_weight_m2_per_m2", "tip_across_prior_weight_m2_per_m2", "scale_prior_weight_m2"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
         low, high = self.scale_bounds
@@ -126,7 +127,8 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
                marker_names: Sequence[str], config: ScalingConfig = ScalingConfig(), *,
                initial_scales: np.ndarray | None = None, starts: Sequence[np.ndarray] | None = None,
                held: Sequence[np.ndarray] | None = None, held_scales: np.ndarray | None = None,
-               views_per_recording: Sequence[np.ndarray] | None = None) -> ScalingResult:
+               views_per_recording: Sequence[np.ndarray] | None = None,
+               priors: ParticipantPriors = PARTICIPANT_PRIORS) -> ScalingResult:
     """Fit scales (and offsets) to (F, M, 3) targets (m, NaN = missing) of one participant.
 
     Args:
@@ -138,6 +140,7 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
             (undetermined by the recording's markers, ``drakehand.model.observability``).
         held_scales: (n_scale_groups,) True for groups held at their initial scale (unmeasurable).
         views_per_recording: per recording, (F, M) cameras each target was triangulated from.
+        priors: the participant priors; the scaling reads their ratio priors (``ratio_sd``).
 
     A frame is used when it has ``config.min_markers`` markers, or 80 % of the markers triangulated
     at all when that is fewer (``required_markers``).
@@ -169,7 +172,7 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
     M = model.n_markers
     selected = model.marker_index(list(marker_names))
     n_offsets = 3 * M if config.fit_offsets else 0
-    ratio_A, _ = ratio_prior_rows(model, config.ratio_priors)
+    ratio_A, _ = ratio_prior_rows(model, priors.ratio_sd)
     ratio_A = config.marker_noise_m * ratio_A
     offset_rows = _offset_prior_rows(model, config) if config.fit_offsets else np.zeros((0, 0))  # (3 M, 3 M)
 
@@ -202,8 +205,8 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
 
     def prior(y):
         scales, offsets = unpack(y)
-        r = [np.sqrt(config.scale_prior_weight) * (scales - 1.0), ratio_A @ scales]
-        J = [np.c_[np.sqrt(config.scale_prior_weight) * np.eye(G), np.zeros((G, n_offsets))],
+        r = [np.sqrt(config.scale_prior_weight_m2) * (scales - 1.0), ratio_A @ scales]
+        J = [np.c_[np.sqrt(config.scale_prior_weight_m2) * np.eye(G), np.zeros((G, n_offsets))],
              np.c_[ratio_A, np.zeros((len(ratio_A), n_offsets))]]
         if config.fit_offsets:
             r.append(offset_rows @ offsets.ravel())
@@ -274,8 +277,10 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
 
 def _offset_prior_rows(model: ArmHandModel, config: ScalingConfig) -> np.ndarray:
     """(3 M, 3 M) W of the offset prior's residuals W d (d the offsets, row-major per marker):
-    sqrt(offset_prior_weight) per component, sqrt(tip_across_prior_weight) across a fingertip's axis."""
-    blocks = tip_axis_blocks(model.table, np.sqrt(config.offset_prior_weight), np.sqrt(config.tip_across_prior_weight))
+    sqrt(offset_prior_weight_m2_per_m2) per component, sqrt(tip_across_prior_weight_m2_per_m2) across
+    a fingertip's axis."""
+    blocks = tip_axis_blocks(model.table, np.sqrt(config.offset_prior_weight_m2_per_m2),
+                             np.sqrt(config.tip_across_prior_weight_m2_per_m2))
     return block_diag(*blocks) if len(blocks) else np.zeros((0, 0))
 
 

@@ -47,12 +47,14 @@ def test_the_two_stage_intervals_cover_the_true_angles(right_model):
     """Triangulation covariance from the cameras' geometry and the views' spread, through the IK's
     sandwich: with the true scales and offsets and no filtering (the parts the propagation leaves
     out), the 95 % intervals cover the true angles about 95 % of the time."""
+    from drakehand.model.priors import ParticipantPriors
     from drakehand.two_stage import fit_two_stage
     from drakehand.two_stage.filtering import FilterConfig
     from drakehand.two_stage.pipeline import TwoStageConfig
 
     model = right_model
-    config = TwoStageConfig(marker_spread_m=0.0, filter=FilterConfig(median_window=1, lowpass_hz=None))
+    config = TwoStageConfig(priors=ParticipantPriors(offset_sd_m=0.0),
+                            filter=FilterConfig(median_window=1, lowpass_hz=None))
     groups = {g: model.coordinates_in(g) for g in model.coordinate_groups}
     inside = {g: [] for g in groups}
     for seed in range(100, 103):

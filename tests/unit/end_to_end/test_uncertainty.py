@@ -45,18 +45,18 @@ def test_selected_inversion_matches_the_dense_inverse(right_model, n_frames):
     # claim (P_d), in the units of H = factor x the posterior's
     config = problem.config
     bare = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, replace(
-        config, offset_prior_weight=0.0, scale_prior_weight=0.0, ratio_prior_weight=0.0))
+        config, offset_prior_weight_px2_per_m2=0.0, scale_prior_weight_px2=0.0, ratio_prior_weight=0.0))
     H_data = _dense_hessian(linearize(bare, out.q, y, G), n_frames, n_q)
-    ratio_A, _ = ratio_prior_rows(right_model, config.ratio_priors)
+    ratio_A, _ = ratio_prior_rows(right_model, config.priors.ratio_sd)
     m, v = len(y), n_frames * n_q
     P_d, P_o = np.zeros((m, m)), np.zeros((m, m))
-    P_d[:G, :G] = factor * (np.eye(G) / config.prior_scale_sd**2 + ratio_A.T @ ratio_A)
-    P_o[:G, :G] = config.scale_prior_weight * np.eye(G) + config.ratio_prior_weight * ratio_A.T @ ratio_A
-    P_d[np.arange(G, m), np.arange(G, m)] = factor / config.prior_offset_sd_m**2
-    P_o[np.arange(G, m), np.arange(G, m)] = config.offset_prior_weight
+    P_d[:G, :G] = factor * (np.eye(G) / config.priors.scale_sd**2 + ratio_A.T @ ratio_A)
+    P_o[:G, :G] = config.scale_prior_weight_px2 * np.eye(G) + config.ratio_prior_weight * ratio_A.T @ ratio_A
+    P_d[np.arange(G, m), np.arange(G, m)] = factor / config.priors.offset_sd_m**2
+    P_o[np.arange(G, m), np.arange(G, m)] = config.offset_prior_weight_px2_per_m2
     for i, (along, _) in chain_end_markers(right_model.table).items():  # a fingertip: tighter across its axis
         rows = slice(G + 3 * i, G + 3 * i + 3)
-        P_d[rows, rows] += factor * (1 / config.prior_tip_across_sd_m**2 - 1 / config.prior_offset_sd_m**2) * (
+        P_d[rows, rows] += factor * (1 / config.priors.tip_across_sd_m**2 - 1 / config.priors.offset_sd_m**2) * (
             np.eye(3) - np.outer(along, along))
     H_objective, pull = H_data.copy(), H_data.copy()
     H_objective[v:, v:] += P_o
@@ -133,7 +133,7 @@ def test_the_distal_gauge_is_named(right_model):
     G, tip = right_model.n_scale_groups, right_model.marker_names.index("index_tip")
     across = G + 3 * tip + 1
     posterior_sd = np.sqrt(uncertainty.shared_posterior_covariance[across, across])
-    assert posterior_sd == pytest.approx(problem.config.prior_tip_across_sd_m, rel=0.1)
+    assert posterior_sd == pytest.approx(problem.config.priors.tip_across_sd_m, rel=0.1)
     # the estimate's error spreads wider: the objective's offset prior is weaker than the declared
     # one on 12 frames, so the fitted offset follows the noise more than the prior allows
     assert uncertainty.offset_sd[tip, 1] > posterior_sd

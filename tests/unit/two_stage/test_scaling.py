@@ -4,7 +4,10 @@ triangulations, keeps inconsistent markers out, and lets ratio priors decide wha
 import numpy as np
 import pytest
 
+from drakehand.model.priors import ParticipantPriors
 from drakehand.two_stage.scaling import ScalingConfig, fit_scales
+
+NO_RATIO_PRIORS = ParticipantPriors(ratio_sd={})
 
 
 @pytest.fixture(scope="module")
@@ -22,8 +25,8 @@ def session(right_model):
 
 def test_exact_markers_give_the_scales(right_model, session):
     scales, points = session
-    config = ScalingConfig(fit_offsets=False, ratio_priors={})
-    result = fit_scales(right_model, [points], right_model.marker_names, config)
+    config = ScalingConfig(fit_offsets=False)
+    result = fit_scales(right_model, [points], right_model.marker_names, config, priors=NO_RATIO_PRIORS)
     measured = [right_model.scale_group_names.index(g) for g in ("upper_arm", "forearm", "hand", "fingers")]
     np.testing.assert_allclose(result.scales[measured], scales[measured], rtol=2e-3)
     assert result.converged and result.rms_error_mm < 0.5
@@ -35,10 +38,10 @@ def test_wrong_triangulations_do_not_stretch_segments(right_model, session):
     noisy = points + rng.normal(scale=0.002, size=points.shape)
     wrong = rng.random(points.shape[:2]) < 0.08  # 8 % of the markers 3-8 cm off
     noisy[wrong] += rng.uniform(0.03, 0.08, (wrong.sum(), 1)) * rng.normal(size=(wrong.sum(), 3))
-    config = ScalingConfig(fit_offsets=False, ratio_priors={})
-    robust = fit_scales(right_model, [noisy], right_model.marker_names, config)
+    config = ScalingConfig(fit_offsets=False)
+    robust = fit_scales(right_model, [noisy], right_model.marker_names, config, priors=NO_RATIO_PRIORS)
     plain = fit_scales(right_model, [noisy], right_model.marker_names, ScalingConfig(
-        fit_offsets=False, ratio_priors={}, huber_m=10.0))  # a threshold no error reaches: least squares
+        fit_offsets=False, huber_m=10.0), priors=NO_RATIO_PRIORS)  # a threshold no error reaches: least squares
     measured = [right_model.scale_group_names.index(g) for g in ("upper_arm", "forearm", "hand", "fingers")]
     robust_error = np.abs(robust.scales / scales - 1)[measured]
     plain_error = np.abs(plain.scales / scales - 1)[measured]
@@ -53,9 +56,10 @@ def test_markers_from_too_few_views_are_left_out(right_model, session):
     shifted[:, fingers, 2] -= 0.02  # fingertips 2 cm off, as two disagreeing views would put them
     views = np.full(points.shape[:2], 4)
     views[:, fingers] = 2
-    config = ScalingConfig(fit_offsets=False, ratio_priors={})
-    kept = fit_scales(right_model, [shifted], right_model.marker_names, config, views_per_recording=[views])
-    used_all = fit_scales(right_model, [shifted], right_model.marker_names, config)
+    config = ScalingConfig(fit_offsets=False)
+    kept = fit_scales(right_model, [shifted], right_model.marker_names, config, views_per_recording=[views],
+                      priors=NO_RATIO_PRIORS)
+    used_all = fit_scales(right_model, [shifted], right_model.marker_names, config, priors=NO_RATIO_PRIORS)
     fingers_group = right_model.scale_group_names.index("fingers")
     assert abs(kept.scales[fingers_group] / scales[fingers_group] - 1) < 5e-3
     assert abs(used_all.scales[fingers_group] / scales[fingers_group] - 1) > 0.02
@@ -85,8 +89,8 @@ def test_the_offset_prior_is_the_keypoint_placements_precision(both_model):
 
     config = ScalingConfig()
     W = _offset_prior_rows(both_model, config)
-    covariances = offset_covariances(both_model.table, 1 / np.sqrt(config.offset_prior_weight),
-                                     1 / np.sqrt(config.tip_across_prior_weight))
+    covariances = offset_covariances(both_model.table, 1 / np.sqrt(config.offset_prior_weight_m2_per_m2),
+                                     1 / np.sqrt(config.tip_across_prior_weight_m2_per_m2))
     M = both_model.n_markers
     for m in range(M):
         block = W[3 * m:3 * m + 3, 3 * m:3 * m + 3]
@@ -95,6 +99,6 @@ def test_the_offset_prior_is_the_keypoint_placements_precision(both_model):
     assert tips
     for m, (along, across) in tips.items():
         block = W[3 * m:3 * m + 3, 3 * m:3 * m + 3]
-        assert np.linalg.norm(block @ across) == pytest.approx(np.sqrt(config.tip_across_prior_weight))
-        assert np.linalg.norm(block @ along) == pytest.approx(np.sqrt(config.offset_prior_weight))
-    assert config.tip_across_prior_weight == pytest.approx(9 * config.offset_prior_weight)
+        assert np.linalg.norm(block @ across) == pytest.approx(np.sqrt(config.tip_across_prior_weight_m2_per_m2))
+        assert np.linalg.norm(block @ along) == pytest.approx(np.sqrt(config.offset_prior_weight_m2_per_m2))
+    assert config.tip_across_prior_weight_m2_per_m2 == pytest.approx(9 * config.offset_prior_weight_m2_per_m2)
