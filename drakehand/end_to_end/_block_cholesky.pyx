@@ -2,9 +2,9 @@
 """The compiled loops of the structured LM's step (``drakehand.end_to_end.block_tridiagonal``,
 ``drakehand.end_to_end.step_system``): the block tri-diagonal Cholesky recursion and its
 substitutions (SciPy's BLAS / LAPACK through ``scipy.linalg.cython_blas`` / ``cython_lapack``, called
-from C in double or float32), the per-frame decoupling solves (LAPACK per frame), and two plain
-passes over the frames. Every (b, b) block is stored as a C-ordered (N, b, b) array's slice read
-column-major, i.e. each block's transpose in memory."""
+from C in double or float32), and the per-frame decoupling solves (LAPACK per frame). Every (b, b)
+block is stored as a C-ordered (N, b, b) array's slice read column-major, i.e. each block's
+transpose in memory."""
 
 from cython cimport floating
 from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk, dtrsm, dtrsv, sgemm, sgemv, ssyrk, strsm, strsv
@@ -132,69 +132,6 @@ def backward(floating[:, :, ::1] D, floating[:, :, ::1] E, floating[:, :, ::1] X
                     _gemm(&plain, &plain, &k, &b, &b, &minus_one, &X[i + 1, 0, 0], &k, &E[i + 1, 0, 0], &b, &one,
                           &X[i, 0, 0], &k)
                 _trsm(&right, &lower, &plain, &plain, &k, &b, &one, &D[i, 0, 0], &b, &X[i, 0, 0], &k)
-
-
-def subtract_transformed_rows(const double[:, :, ::1] M, const floating[:, :, ::1] B_block,
-                              floating[:, :, ::1] B_first, const long[::1] at, const long[::1] columns):
-    """The thorax rows of the shared right-hand sides after a block's change of variables l = l' - M t:
-    B_first[f, at[i], columns[c]] -= (M[f]^T B_block[f][:, 1:])[i, c] for the frames f of M (n, nl, nt);
-    B_block (npad, nl, 1 + C), B_first (npad, n_first, k), both double or both float32 (the products
-    summed in double). The product (nt x C, e.g. 6 x 90, over nl rows) by plain loops along
-    B_block's rows: a BLAS call per frame costs more than its arithmetic."""
-    cdef Py_ssize_t n = M.shape[0], nl = M.shape[1], nt = M.shape[2], C = B_block.shape[2] - 1
-    cdef Py_ssize_t f, i, c, l
-    cdef double v
-    cdef double[:, ::1] P = np.empty((max(nt, 1), max(C, 1)))
-    if n == 0 or nl == 0 or nt == 0 or C == 0:
-        return
-    with nogil:
-        for f in range(n):
-            for i in range(nt):
-                for c in range(C):
-                    P[i, c] = 0.0
-            for l in range(nl):
-                for i in range(nt):
-                    v = M[f, l, i]
-                    for c in range(C):
-                        P[i, c] = P[i, c] + v * B_block[f, l, 1 + c]
-            for i in range(nt):
-                for c in range(C):
-                    B_first[f, at[i], columns[c]] -= P[i, c]
-
-
-def couple(const double[:, ::1] x, const long[::1] cols, const long[::1] seen, const double[:, :, ::1] M,
-           const double[:, :, ::1] smoothness, double[:, ::1] out):
-    """out (n, n_q) -= the smoothness cross blocks between the thorax t and a decoupled block l'
-    (``step_system.StepSystem.couple``) applied to x (n, n_q): with S the block's smoothness bands
-    (``smoothness[d, f]`` (bw + 1, n, |cols|): the pair of frames f, f + d; rows past n - d zero),
-    z = S x_l and dl = S (M t): out_t -= M^T z, out_l -= dl per frame."""
-    cdef Py_ssize_t n = x.shape[0], nl = cols.shape[0], nt = seen.shape[0], bands = smoothness.shape[0]
-    cdef Py_ssize_t f, l, t, d
-    cdef double z, dl, v
-    cdef double[:, ::1] m = np.zeros((max(n, 1), max(nl, 1)))
-    if n == 0 or nl == 0:
-        return
-    with nogil:
-        for f in range(n):  # m = M t per frame
-            for l in range(nl):
-                v = 0.0
-                for t in range(nt):
-                    v = v + M[f, l, t] * x[f, seen[t]]
-                m[f, l] = v
-        for f in range(n):
-            for l in range(nl):
-                z = smoothness[0, f, l] * x[f, cols[l]]
-                dl = smoothness[0, f, l] * m[f, l]
-                for d in range(1, bands):
-                    if f + d < n:
-                        z = z + smoothness[d, f, l] * x[f + d, cols[l]]
-                        dl = dl + smoothness[d, f, l] * m[f + d, l]
-                    if f >= d:
-                        z = z + smoothness[d, f - d, l] * x[f - d, cols[l]]
-                        dl = dl + smoothness[d, f - d, l] * m[f - d, l]
-                out[f, cols[l]] -= dl
-                for t in range(nt):
-                    out[f, seen[t]] -= M[f, l, t] * z
 
 
 def decoupling(const double[:, :, ::1] H, const long[::1] cols, const long[::1] seen, const double[:, ::1] diagonal,

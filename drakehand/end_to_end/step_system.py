@@ -231,8 +231,9 @@ class StepSystem:
                 h[:, at[:, None], at] += (Mt[:n - d] * s_d[:, None, :]) @ M_b[d:]
                 smoothness[d, :n - d] = s_d * free[:n - d, cols_b] * free[d:, cols_b]
             self.couplings[r].append((np.asarray(cols_b, np.intp), np.asarray(seen, np.intp), M_b, smoothness))
-            _block_cholesky.subtract_transformed_rows(M_b, B_blocks[b], B_blocks[0], np.asarray(at, np.intp),
-                                                      np.asarray(1 + seen_y[b], np.intp))
+            # the thorax rows of the shared right-hand sides: t - M^T l (a batched product per frame, in
+            # the right-hand sides' precision)
+            B_blocks[0][:n, at[:, None], 1 + seen_y[b]] -= Mt.astype(B_blocks[b].dtype) @ B_blocks[b][:n, :, 1:]
         return bands
 
     def shared_forward(self, c: Chain) -> np.ndarray:
@@ -352,8 +353,18 @@ class StepSystem:
         out_v = []
         for xv, couplings in zip(x_v, self.couplings):
             out = np.zeros_like(xv)
-            for cols, seen, M, smoothness in couplings:  # (compiled: one pass over the frames)
-                _block_cholesky.couple(np.ascontiguousarray(xv), cols, seen, M, smoothness, out)
+            n = len(xv)
+            for cols, seen, M, smoothness in couplings:  # smoothness[d, f]: frames f and f + d
+                x_l, m = xv[:, cols], np.einsum("flt,ft->fl", M, xv[:, seen])  # l' and M t per frame
+                z, dl = smoothness[0] * x_l, smoothness[0] * m  # S l' and S (M t), band by band
+                for d in range(1, len(smoothness)):
+                    s_d = smoothness[d, :n - d]
+                    z[:n - d] += s_d * x_l[d:]
+                    z[d:] += s_d * x_l[:n - d]
+                    dl[:n - d] += s_d * m[d:]
+                    dl[d:] += s_d * m[:n - d]
+                out[:, cols] -= dl
+                out[:, seen] -= np.einsum("flt,fl->ft", M, z)
             out_v.append(out)
         return self.pack(out_v, np.zeros_like(x_y))
 

@@ -4,7 +4,6 @@ on the dense matrix."""
 import numpy as np
 import pytest
 
-from drakehand.end_to_end import _block_cholesky
 from drakehand.end_to_end import block_tridiagonal as bt
 from drakehand.end_to_end.step_system import decoupling
 
@@ -84,15 +83,3 @@ def test_the_decoupling_solves_match_numpy_including_a_frame_that_is_not_positiv
     expected = np.linalg.solve(G_ll, G_lt)
     np.testing.assert_allclose(M, expected, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(GtM, G_lt.transpose(0, 2, 1) @ expected, rtol=1e-10, atol=1e-12)
-
-
-def test_the_transformed_thorax_rows_subtract_m_transpose_times_the_blocks_rows():
-    rng = np.random.default_rng(4)
-    n, npad, nl, nt, C = 5, 6, 4, 3, 5
-    M, B_block = rng.normal(size=(n, nl, nt)), rng.normal(size=(npad, nl, 1 + C))
-    B_first = rng.normal(size=(npad, 7, 9))
-    at, columns = np.array([0, 2, 5]), np.array([1, 2, 4, 7, 8])  # scattered rows and columns
-    expected = B_first.copy()
-    expected[:n, at[:, None], columns] -= M.transpose(0, 2, 1) @ B_block[:n, :, 1:]
-    _block_cholesky.subtract_transformed_rows(M, B_block, B_first, at, columns)
-    np.testing.assert_allclose(B_first, expected, rtol=1e-13, atol=1e-13)
