@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Mapping
 
 import numpy as np
@@ -71,7 +72,7 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
         initial: a reconstruction to start from (required when config.initialization == "given");
             by default the two-stage method provides it.
         two_stage_config: options of the two-stage initialisation (default ``TwoStageConfig``
-            without its standard deviations).
+            without its standard deviations, with ``config``'s participant priors).
         health: the checks a recording passes before it is called converged (``drakehand.health``).
 
     Returns:
@@ -82,93 +83,156 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
     Raises:
         ValueError: for solver "ceres" without pyceres (the ``ceres`` extra), before any fit.
 
-    Keypoints far outside their image are rejected first and scores above 1 count as 1
-    (``Keypoints2D.screened``; the counts are per-frame diagnostics).
+    The phases:
 
-    Initialisation: the two-stage result (triangulation, scaling, IK), its failed frames filled
-    from their valid neighbours. Recordings where the two-stage method did not converge first get a
-    coarse fit with the digits held (thorax, arm and wrist placed), then the full fit.
+    1. screening: keypoints far outside their image are rejected and scores above 1 count as 1
+       (``Keypoints2D.screened``; the counts are per-frame diagnostics);
+    2. the start (:func:`_start`): the two-stage result (triangulation, scaling, IK), its failed
+       frames filled from their valid neighbours; with two arms, left-right label swaps undone
+       against its markers (its triangulation where it has none);
+    3. the fit (:func:`_fit`): recordings the two-stage method did not converge first get a coarse fit
+       with the digits held (thorax, arm and wrist placed), then the full fit; with two arms, swaps
+       undone once more against the fit's own markers, and a refit where labels changed;
+    4. standard deviations (:func:`_standard_deviations`, the Laplace approximation);
+    5. the checks of each recording (:func:`_checked_recordings`): health, plausibility and the hand's
+       chirality, from the start's triangulation where it read the same keypoints.
     """
     solve = _solver(config.solver)  # (a solver that is not installed fails here, before any fit)
     screening = {}
     recordings = dict(recordings)
     for name, keypoints in recordings.items():
         recordings[name], screening[name] = keypoints.screened(rig)
-    start = time.perf_counter()
-    triangulated = {}  # name -> (F, K, 3) the two-stage start's triangulated keypoints (its swaps undone)
+    began = time.perf_counter()
+    two_stage_config = two_stage_config or TwoStageConfig(uncertainty=False, workers=config.workers,
+                                                          priors=config.priors)
     with threadpool_limits(limits=1):
-        if initial is None:
-            if config.initialization == "given":
-                raise ValueError("initialization 'given' needs an initial reconstruction")
-            # (its standard deviations are not needed here: the fit computes its own)
-            initial, stages = fit_two_stage(model, rig, recordings,
-                                            two_stage_config or TwoStageConfig(uncertainty=False,
-                                                                               workers=config.workers),
-                                            participant=participant, health=health, return_stages=True)
-            triangulated = {name: t.points for name, t in stages.triangulations.items()}
-            del stages  # (its other arrays are not needed: freed before the fit)
-        init_seconds = time.perf_counter() - start
+        start = _start(model, rig, recordings, config, initial, two_stage_config, participant, health)
+        messages = [f"initialised from {start.initial.method} in {time.perf_counter() - began:.1f} s"]
         two_arms = config.undo_side_swaps and bool(swap_groups(model, next(iter(recordings.values())).keypoint_names))
-        if two_arms:  # left-right label swaps undone against the initialisation's markers
-            solved = {f.name: np.where(f.frame_ok[:, None], f.coordinates, np.nan) for f in initial.recordings}
-            recordings, swaps = _undo_side_swaps(model, rig, recordings, solved, initial.scales,
-                                                 initial.offsets, two_stage_config, triangulated)
-        problem, holds, unmeasured = _problem(model, rig, recordings, config)
-        q0, weak = _initial_trajectories(model, problem, initial)
-        neutral = model.neutral_coordinates()
-        for q, (mask, at_neutral) in zip(q0, holds):
-            q[:, at_neutral] = neutral[at_neutral]
-            estimated = mask & ~at_neutral
-            q[:, estimated] = np.median(q[:, estimated], axis=0)  # one estimate per recording
-        scales0, offsets0 = np.asarray(initial.scales).copy(), np.asarray(initial.offsets)
-        scales0[unmeasured] = 1.0
-        messages = [f"initialised from {initial.method} in {init_seconds:.1f} s"]
-        if weak:
-            digits = model.coordinates_in(*model.digit_groups)
-            coarse = solve_lm(problem, q0, scales0, offsets0, hold_coordinates=digits)
-            q0 = coarse.q
-            messages.append(f"coarse start (digits held) for {len(weak)} recording(s) the "
-                            f"initialisation did not solve: {', '.join(weak)}")
-        outcome: SolverOutcome = solve(problem, q0, scales0, offsets0, verbose=verbose)
-        if two_arms:  # and once more against the fit's own markers: refit where labels changed
-            fitted = {rec.name: q for rec, q in zip(problem.recordings, outcome.q)}
-            relabelled, more = _undo_side_swaps(model, rig, recordings, fitted, outcome.scales,
-                                                outcome.offsets, two_stage_config)
-            if sum(int(n.sum()) for n in more.values()):
-                recordings = relabelled
-                swaps = {name: swaps[name] + more[name] for name in swaps}
-                problem, holds, unmeasured = _problem(model, rig, recordings, config)
-                outcome = solve(problem, outcome.q, outcome.scales, outcome.offsets, verbose=verbose)
-                messages.append(f"refitted after {sum(int(n.sum()) for n in more.values())} more "
-                                "left-right label swaps were undone")
+        swaps = None
+        if two_arms:  # left-right label swaps undone against the start's markers
+            solved = {f.name: np.where(f.frame_ok[:, None], f.coordinates, np.nan) for f in start.initial.recordings}
+            recordings, swaps = _undo_side_swaps(model, rig, recordings, solved, start.initial.scales,
+                                                 start.initial.offsets, two_stage_config, start.triangulated)
+        problem, outcome, recordings = _fit(model, rig, recordings, config, start.initial, solve, two_stage_config,
+                                            swaps, messages, verbose)
+        if two_arms:
             for name in recordings:
                 screening[name]["n_side_swaps"] = swaps[name]
     messages.append(outcome.message)
-    uncertainty = None
-    if config.uncertainty and config.trajectory == "per_frame":
-        try:
-            with threadpool_limits(limits=1):
-                uncertainty = laplace_covariance(problem, outcome)
-        except (np.linalg.LinAlgError, ValueError) as error:
-            messages.append(f"standard deviations not estimated: {error}")
-        if uncertainty is not None:
-            messages.append(f"standard deviations (Laplace approximation) in {uncertainty.seconds:.2f} s"
-                            + (f", the Hessian singular: damped by {uncertainty.regularised:g}"
-                               if uncertainty.regularised else ""))
-            traded = strong_correlations(uncertainty, model.coordinate_names, model.scale_group_names,
-                                         model.marker_names)
-            if traded:
-                messages.append(f"{len(traded)} parameters the keypoints barely tell apart from others "
-                                "(|correlation| or multiple correlation >= 0.9): "
-                                + ", ".join(traded[:5]) + (", ..." if len(traded) > 5 else ""))
-            left = prior_dominated_directions(uncertainty, problem)
-            if left:
-                messages.append(f"{len(left)} directions of the scales and offsets left to the priors (at least half "
-                                "the prior's variance remains): " + "; ".join(f"{text} ({fraction:.2f})"
-                                                                              for fraction, text in left[:5])
-                                + ("; ..." if len(left) > 5 else ""))
+    uncertainty = _standard_deviations(model, problem, outcome, config, messages)
     verdict = SolverVerdict.from_history(outcome.converged, f"{config.solver}: {outcome.message}",
                                          outcome.history, health)
+    fits = _checked_recordings(model, rig, problem, outcome, uncertainty, verdict, screening, start, config,
+                               two_stage_config, health, messages)
+    report = SolverReport(solver=config.solver, status=f"{outcome.status}; {status_summary(fits)}",
+                          iterations=outcome.iterations, final_cost=outcome.final_cost,
+                          seconds=time.perf_counter() - began, converged=outcome.converged,
+                          message="; ".join(messages))
+    return Reconstruction(method="end_to_end", participant=participant, side=model.side,
+                          scale_group_names=model.scale_group_names, scales=outcome.scales,
+                          marker_names=model.marker_names, offsets=outcome.offsets,
+                          recordings=tuple(fits), report=report,
+                          scale_sd=None if uncertainty is None else uncertainty.scale_sd,
+                          offset_sd=None if uncertainty is None else uncertainty.offset_sd)
+
+
+@dataclass(frozen=True)
+class _Start:
+    """Where the fit starts: the initial reconstruction and, when it was made here, the keypoints its
+    triangulation read (name -> Keypoints2D: screened, its swaps undone) and that triangulation
+    (name -> (F, K, 3) m)."""
+
+    initial: Reconstruction
+    keypoints: Mapping[str, Keypoints2D]
+    triangulated: Mapping[str, np.ndarray]
+
+
+def _start(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D], config: EndToEndConfig,
+           initial: Reconstruction | None, two_stage_config: TwoStageConfig, participant: str,
+           health: HealthConfig) -> _Start:
+    """The given initial reconstruction, or the two-stage method's with its keypoints and triangulation."""
+    if initial is not None:
+        return _Start(initial, {}, {})
+    if config.initialization == "given":
+        raise ValueError("initialization 'given' needs an initial reconstruction")
+    initial, stages = fit_two_stage(model, rig, recordings, two_stage_config, participant=participant,
+                                    health=health, return_stages=True)
+    return _Start(initial, dict(stages.keypoints),
+                  {name: t.points for name, t in stages.triangulations.items()})
+
+
+def _fit(model: ArmHandModel, rig: CameraRig, recordings: dict, config: EndToEndConfig, initial: Reconstruction,
+         solve: Callable[..., SolverOutcome], two_stage_config: TwoStageConfig, swaps: dict | None, messages: list,
+         verbose: bool) -> tuple:
+    """The problem, the solver's outcome and the recordings (relabelled where the fit's own markers
+    undid more left-right swaps; ``swaps`` (name -> (F,) counts, two arms) then grows in place)."""
+    problem, holds, unmeasured = _problem(model, rig, recordings, config)
+    q0, weak = _initial_trajectories(model, problem, initial)
+    neutral = model.neutral_coordinates()
+    for q, (mask, at_neutral) in zip(q0, holds):
+        q[:, at_neutral] = neutral[at_neutral]
+        estimated = mask & ~at_neutral
+        q[:, estimated] = np.median(q[:, estimated], axis=0)  # one estimate per recording
+    scales0, offsets0 = np.asarray(initial.scales).copy(), np.asarray(initial.offsets)
+    scales0[unmeasured] = 1.0
+    if weak:
+        digits = model.coordinates_in(*model.digit_groups)
+        q0 = solve_lm(problem, q0, scales0, offsets0, hold_coordinates=digits).q
+        messages.append(f"coarse start (digits held) for {len(weak)} recording(s) the "
+                        f"initialisation did not solve: {', '.join(weak)}")
+    outcome: SolverOutcome = solve(problem, q0, scales0, offsets0, verbose=verbose)
+    if swaps is None:
+        return problem, outcome, recordings
+    # once more against the fit's own markers: refit where labels changed
+    fitted = {rec.name: q for rec, q in zip(problem.recordings, outcome.q)}
+    relabelled, more = _undo_side_swaps(model, rig, recordings, fitted, outcome.scales, outcome.offsets,
+                                        two_stage_config)
+    n_more = sum(int(n.sum()) for n in more.values())
+    if n_more:
+        recordings = relabelled
+        for name in swaps:
+            swaps[name] = swaps[name] + more[name]
+        problem, _, _ = _problem(model, rig, recordings, config)
+        outcome = solve(problem, outcome.q, outcome.scales, outcome.offsets, verbose=verbose)
+        messages.append(f"refitted after {n_more} more left-right label swaps were undone")
+    return problem, outcome, recordings
+
+
+def _standard_deviations(model: ArmHandModel, problem: EndToEndProblem, outcome: SolverOutcome,
+                         config: EndToEndConfig, messages: list):
+    """The Laplace covariance of the fit (None when not asked for, or not estimated: the message says
+    why), and the messages on what the keypoints barely tell apart and what the priors decide."""
+    if not (config.uncertainty and config.trajectory == "per_frame"):
+        return None
+    try:
+        with threadpool_limits(limits=1):
+            uncertainty = laplace_covariance(problem, outcome)
+    except (np.linalg.LinAlgError, ValueError) as error:
+        messages.append(f"standard deviations not estimated: {error}")
+        return None
+    messages.append(f"standard deviations (Laplace approximation) in {uncertainty.seconds:.2f} s"
+                    + (f", the Hessian singular: damped by {uncertainty.regularised:g}"
+                       if uncertainty.regularised else ""))
+    traded = strong_correlations(uncertainty, model.coordinate_names, model.scale_group_names, model.marker_names)
+    if traded:
+        messages.append(f"{len(traded)} parameters the keypoints barely tell apart from others "
+                        "(|correlation| or multiple correlation >= 0.9): "
+                        + ", ".join(traded[:5]) + (", ..." if len(traded) > 5 else ""))
+    left = prior_dominated_directions(uncertainty, problem)
+    if left:
+        messages.append(f"{len(left)} directions of the scales and offsets left to the priors (at least half "
+                        "the prior's variance remains): " + "; ".join(f"{text} ({fraction:.2f})"
+                                                                      for fraction, text in left[:5])
+                        + ("; ..." if len(left) > 5 else ""))
+    return uncertainty
+
+
+def _checked_recordings(model: ArmHandModel, rig: CameraRig, problem: EndToEndProblem, outcome: SolverOutcome,
+                        uncertainty, verdict: SolverVerdict, screening: dict, start: _Start, config: EndToEndConfig,
+                        two_stage_config: TwoStageConfig, health: HealthConfig, messages: list) -> list:
+    """Each recording's fit with its health checks, standard deviations and plausibility warnings
+    (in ``config.workers`` processes); messages on uncertain coordinates are appended to ``messages``."""
     # the chirality check's keypoints, triangulated: the keypoints' own hand, whatever the fit made of
     # it (each keypoint triangulates alone, so only those the check reads)
     wanted = {n for side in model.sides for n in chirality_markers(model, side)}
@@ -190,9 +254,7 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                 fit, uncertain = with_standard_deviations(model, fit, uncertainty.coordinate_sd[r], health)
                 if uncertain:
                     message = uncertain_coordinates_message(rec.name, uncertain, health)
-            points = np.zeros((rec.keypoints.n_frames, 0, 3)) if not chirality_names else triangulate(
-                rig, rec.keypoints.select(keypoints=chirality_names),
-                (two_stage_config or TwoStageConfig()).triangulation).points
+            points = _chirality_points(rig, rec.name, rec.keypoints, chirality_names, start, two_stage_config)
             out.append((with_warnings(fit, plausibility_warnings(
                 model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,
                 chirality=[hand_chirality(model, points, chirality_names, side) for side in model.sides],
@@ -202,18 +264,23 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
     with threadpool_limits(limits=1):  # (in worker processes with config.workers > 1)
         checks = map_in_groups(checked, range(len(problem.recordings)), config.workers,
                                [r.keypoints.n_frames for r in problem.recordings])
-    fits = [fit for fit, _ in checks]
     messages.extend(message for _, message in checks if message)
-    report = SolverReport(solver=config.solver, status=f"{outcome.status}; {status_summary(fits)}",
-                          iterations=outcome.iterations, final_cost=outcome.final_cost,
-                          seconds=time.perf_counter() - start, converged=outcome.converged,
-                          message="; ".join(messages))
-    return Reconstruction(method="end_to_end", participant=participant, side=model.side,
-                          scale_group_names=model.scale_group_names, scales=outcome.scales,
-                          marker_names=model.marker_names, offsets=outcome.offsets,
-                          recordings=tuple(fits), report=report,
-                          scale_sd=None if uncertainty is None else uncertainty.scale_sd,
-                          offset_sd=None if uncertainty is None else uncertainty.offset_sd)
+    return [fit for fit, _ in checks]
+
+
+def _chirality_points(rig: CameraRig, name: str, keypoints: Keypoints2D, names: list, start: _Start,
+                      two_stage_config: TwoStageConfig) -> np.ndarray:
+    """(F, len(names), 3) m: the keypoints ``names`` triangulated; the start's triangulation of them
+    where it read these same observations (each keypoint triangulates alone), else made here."""
+    if not names:
+        return np.zeros((keypoints.n_frames, 0, 3))
+    read = start.keypoints.get(name)
+    if read is not None and name in start.triangulated:
+        columns = [read.keypoint_names.index(n) for n in names]
+        own = [keypoints.keypoint_names.index(n) for n in names]
+        if np.array_equal(read.data[:, :, columns], keypoints.data[:, :, own], equal_nan=True):
+            return start.triangulated[name][:, columns]
+    return triangulate(rig, keypoints.select(keypoints=names), two_stage_config.triangulation).points
 
 
 def _problem(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
@@ -233,7 +300,7 @@ def _problem(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypo
 
 def _undo_side_swaps(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],
                      trajectories: Mapping[str, np.ndarray], scales: np.ndarray, offsets: np.ndarray,
-                     two_stage_config: TwoStageConfig | None, triangulated: Mapping[str, np.ndarray] | None = None):
+                     two_stage_config: TwoStageConfig, triangulated: Mapping[str, np.ndarray] | None = None):
     """Keypoints relabelled where a camera's sides are swapped against the model markers of
     ``trajectories`` (name -> (F, n_coordinates), NaN rows unsolved: there, and for recordings
     without a trajectory, the keypoints' triangulation predicts: ``triangulated``'s (name -> (F, K, 3)
@@ -251,7 +318,7 @@ def _undo_side_swaps(model: ArmHandModel, rig: CameraRig, recordings: Mapping[st
         if not solved.all():
             points = (triangulated or {}).get(name)
             if points is None:
-                points = triangulate(rig, keypoints, (two_stage_config or TwoStageConfig()).triangulation).points
+                points = triangulate(rig, keypoints, two_stage_config.triangulation).points
             predicted[~solved] = points[~solved]
         assignment = assign_sides(model, rig, keypoints, predicted)
         out[name] = assignment.keypoints

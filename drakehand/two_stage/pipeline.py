@@ -78,11 +78,13 @@ class TwoStageConfig:
 
 @dataclass(frozen=True)
 class TwoStageStages:
-    """Intermediate products per recording, for inspection: triangulation and filtered targets."""
+    """Intermediate products per recording, for inspection and reuse: the keypoints the stages read
+    (screened, left-right swaps undone), their triangulation and the filtered targets."""
 
     triangulations: Mapping[str, Triangulation]
     targets: Mapping[str, np.ndarray]  # (F, K, 3) filtered, m
     stage_seconds: Mapping[str, float]
+    keypoints: Mapping[str, Keypoints2D]
 
 
 @dataclass(frozen=True)
@@ -313,7 +315,7 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
         config: options of every stage.
         scales, offsets: use these instead of fitting them (e.g. known ground truth).
         health: the checks a recording passes before it is called converged (``drakehand.health``).
-        return_stages: also return the triangulations and filtered targets.
+        return_stages: also return the stages' keypoints, triangulations and filtered targets.
         prepared, scaling, solved: steps done elsewhere (e.g. in parallel on a cluster), the rest
             done here: recordings' first stage by name (``prepare_recording``), the participant's
             scaling from all of them (``scale_participant``; it replaces ``scales``/``offsets``),
@@ -363,5 +365,6 @@ def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, 
         offsets=scaling.offsets, recordings=tuple(fits), report=report)
     if return_stages:
         return result, TwoStageStages({n: r.triangulation for n, r in prepared.items()},
-                                      {n: r.targets for n, r in prepared.items()}, seconds)
+                                      {n: r.targets for n, r in prepared.items()}, seconds,
+                                      {n: r.keypoints for n, r in prepared.items()})
     return result
