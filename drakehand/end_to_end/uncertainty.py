@@ -284,6 +284,8 @@ def strong_correlations(uncertainty: EndToEndUncertainty, coordinate_names, scal
         pairs = np.flatnonzero(known[rows] & known[cols] & (np.abs(R[rows, cols]) >= threshold))
     for i, j in zip(rows[pairs], cols[pairs]):
         found.append((abs(R[i, j]), f"{names[i]} vs {names[j]}: {R[i, j]:+.2f}"))
+    if not known.any():  # (every shared parameter held: none explains a coordinate)
+        return [text for _, text in sorted(found, key=lambda t: -t[0])]
     P = np.linalg.pinv(C[np.ix_(known, known)], hermitian=True)
     shared_names = [n for n, k in zip(names, known) if k]
     for blocks, vy in zip(uncertainty.coordinate_covariance, uncertainty.coordinate_shared_covariance):

@@ -61,3 +61,15 @@ def test_the_chirality_points_are_the_ones_a_triangulation_there_makes(both_mode
     own = fit_module._chirality_points(rig, name, moved, names, start, config)
     np.testing.assert_array_equal(own, fit_module._chirality_points(rig, name, moved, names, nothing, config))
     assert not np.allclose(own[:20, 0], reused[:20, 0], equal_nan=True)
+
+
+def test_standard_deviations_with_every_shared_parameter_held(right_model):
+    """Scales and offsets held (given): the coordinates' standard deviations are still estimated, and no
+    shared parameter is named as explaining them."""
+    rig, rec = recording(right_model, seed=7, duration=1.0)
+    result = fit_end_to_end(right_model, rig, {rec.name: rec.keypoints},
+                            EndToEndConfig(fit_scales=False, fit_offsets=False))
+    fit = result.recordings[0]
+    assert "standard deviations (Laplace approximation)" in result.report.message
+    assert "barely tell apart" not in result.report.message
+    assert fit.coordinate_sd is not None and np.isfinite(fit.coordinate_sd).any()
