@@ -2,7 +2,10 @@
 environment) on the Pose2Sim demo's four synchronised videos gives, bit for bit, the landmarks the
 shared data's README documents for MediaPipe 0.10.21 (``derived/mediapipe_holistic_balancing.npz``),
 and the chain videos -> keypoints -> both methods -> report runs through ``drakehand study run``.
-Skipped without the shared recordings."""
+Skipped without the shared recordings. The detector's environment (``drakehand.detect.environment``)
+is never created here (it is about 100 MB from the package registry): where it is absent the tests
+that run the detector skip, or fail where DRAKEHAND_REQUIRE_DETECTOR=1 asks for them; create it
+with ``drakehand detect --setup``."""
 
 import os
 import subprocess
@@ -13,12 +16,25 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from drakehand.detect.environment import detector_python
 from drakehand.detect.videos import detect_videos
 from drakehand.io.keypoint_files import read_npz
 from drakehand.study.runner import run_study
 
 CAMERAS = ("cam01", "cam02", "cam03", "cam04")
 SHARED = Path(os.environ.get("DRAKEHAND_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
+
+
+def detector_environment() -> Path:
+    """The detector's environment, as found (never created or downloaded): a skip with the reason
+    where it is absent, a failure where DRAKEHAND_REQUIRE_DETECTOR=1 requires the detector tests."""
+    try:
+        return detector_python(create=False).parent.parent
+    except RuntimeError as error:
+        message = f"{error}; the tests never download the detector environment"
+    if os.environ.get("DRAKEHAND_REQUIRE_DETECTOR") == "1":
+        pytest.fail(f"{message}; DRAKEHAND_REQUIRE_DETECTOR=1 requires the detector tests")
+    pytest.skip(message)
 
 
 def one_recording_study(folder, calibration, keypoints, *, participant, name, side="right"):
@@ -39,8 +55,10 @@ def detected(tmp_path_factory):
     trial = SHARED / "pose2sim_demo" / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial" / "videos"
     if not trial.is_dir():
         pytest.skip(f"the Pose2Sim demo's videos are not at {trial}")
+    environment = detector_environment()
     out = tmp_path_factory.mktemp("detect")
-    return SHARED, out, detect_videos([trial / f"{c}.mp4" for c in CAMERAS], out, progress=False)
+    return SHARED, out, detect_videos([trial / f"{c}.mp4" for c in CAMERAS], out, environment=environment,
+                                      progress=False)
 
 
 def test_the_detector_gives_mediapipes_documented_landmarks_on_the_real_videos(detected):
@@ -122,10 +140,12 @@ def test_camera_names_one_per_video_or_refused_before_any_detection(tmp_path):
 
 
 def test_the_command_names_a_video_it_cannot_read(tmp_path):
+    environment = detector_environment()  # the detector's own process finds the video unreadable
     broken = tmp_path / "cam01.mp4"
     broken.write_bytes(b"not a video")
     done = subprocess.run([sys.executable, "-m", "drakehand", "detect", str(broken), "--out", str(tmp_path / "o"),
-                           "--no-progress"], capture_output=True, text=True, timeout=600)
+                           "--detector-env", str(environment), "--no-progress"],
+                          capture_output=True, text=True, timeout=600)
     assert done.returncode == 2, done.stderr
     assert done.stderr.strip().splitlines()[-1].startswith(f"drakehand detect: error: {broken}: ")
 
@@ -135,9 +155,11 @@ def hands_detected(tmp_path_factory):
     media = SHARED / "handpose3d_2cam" / "media"
     if not media.is_dir():
         pytest.skip(f"the handpose3d videos are not at {media}")
+    environment = detector_environment()
     out = tmp_path_factory.mktemp("hands")
     videos = [media / f"cam{i}_test.mp4" for i in range(2)]
-    return out, detect_videos(videos, out, camera_names=("c0", "c1"), solution="hands", max_hands=1, progress=False)
+    return out, detect_videos(videos, out, camera_names=("c0", "c1"), environment=environment, solution="hands",
+                              max_hands=1, progress=False)
 
 
 def test_hands_alone_are_mediapipe_hands_documented_landmarks_on_the_persons_side(hands_detected):
