@@ -14,7 +14,8 @@ the problem in mind:
   steps are projected onto the box; when the projection leaves no predicted decrease, the
   variables it clipped are moved to their bounds and held, and the others solved again (at most
   three times per step);
-- the damping follows Nielsen's update; a step is accepted when its gain ratio exceeds 1e-3.
+- the free set, the gain ratio's acceptance and Nielsen's damping update are those of every least
+  squares of the package (``drakehand.base.bounded_lm``).
 
 One iteration: the free sets at the current linearisation, :func:`_damped_step` (steps at growing
 damping until one is accepted, or the Newton decrement says the point is optimal), the stop test
@@ -28,6 +29,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from drakehand.base.bounded_lm import ACCEPTED_RATIO, NielsenDamping, free_mask, gain_ratio
 from drakehand.end_to_end.linearization import (
     ExtraTerms,
     Linearization,
@@ -41,8 +43,6 @@ from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
 from drakehand.end_to_end.step_system import solve_step
 
-DAMPING_LIMIT = 1e16  # relative to the Hessian's diagonal: no decrease possible past it
-ACCEPTED_RATIO = 1e-3  # a step is accepted when its actual / predicted decrease exceeds this
 REFINEMENTS = 3  # active-set refinements of a step the projection spoiled
 
 
@@ -115,14 +115,14 @@ class _StepOutcome:
     """What one iteration's damped steps ended with: ``accepted`` (the box moved to the new point),
     ``decrement`` (the Newton decrement / cost when it stopped the fit, else None), the cost at the
     box's point, the accepted step's relative decrease and largest component (0 when none was
-    accepted), and the damping."""
+    accepted), and whether the damping passed its limit."""
 
     accepted: bool
     decrement: float | None
     cost: float
     relative: float
     step_size: float
-    damping: float
+    exhausted: bool = False
 
 
 def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
@@ -166,7 +166,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     profile = _Profile()
     cost = profile.timed("cost_evaluation", objective, problem, box.V, box.y, G, terms)
     initial, history = cost, [cost]
-    damping = initial_damping
+    damping = NielsenDamping(initial_damping)
     status, message, converged = "NO_CONVERGENCE", "iteration limit reached", False
     iterations = 0
     lin = profile.timed("linearize", linearize, problem, box.V, box.y, G, terms)
@@ -179,7 +179,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             break
         step = _damped_step(problem, lin, box, free_v, free_y, cost, damping, tolerance, blocks, terms, workspace,
                             profile, iterations, verbose)
-        damping, cost = step.damping, step.cost
+        cost = step.cost
         if step.accepted:
             history.append(cost)
         reason = _stop_reason(step, tolerance)
@@ -190,7 +190,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     q = [problem.coordinates(r, v) for r, v in enumerate(box.V)]
     return SolverOutcome("lm", q, box.y[:G].copy(), box.y[G:].reshape(M, 3).copy(), converged, status,
                          iterations, initial, cost, time.perf_counter() - start, message, history,
-                         profile.totals, {"damping": damping, "per_iteration": profile.per_iteration})
+                         profile.totals, {"damping": damping.value(), "per_iteration": profile.per_iteration})
 
 
 def _start_box(problem: EndToEndProblem, q0: list, scales0: np.ndarray, offsets0: np.ndarray,
@@ -224,12 +224,6 @@ def _start_box(problem: EndToEndProblem, q0: list, scales0: np.ndarray, offsets0
     return _Box(V, v_lo, v_hi, np.clip(np.r_[scales0, np.ravel(offsets0)], y_lo, y_hi), y_lo, y_hi, y_lo < y_hi)
 
 
-def free_mask(v: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, tolerance: float = 1e-12) -> np.ndarray:
-    """The variables a step may move: not held (lo < hi), and not at a bound their gradient g
-    pushes them through (a descent step would leave the box there)."""
-    return ~(((v <= lo + tolerance) & (g > 0)) | ((v >= hi - tolerance) & (g < 0)) | (lo >= hi))
-
-
 def _projected_gradient_norm(lin: Linearization, free_v: list, free_y: np.ndarray) -> float:
     """max |g| over the free variables."""
     return max(max(np.abs(np.where(f, g, 0)).max(initial=0) for f, g in zip(free_v, lin.g_vars)),
@@ -237,30 +231,30 @@ def _projected_gradient_norm(lin: Linearization, free_v: list, free_y: np.ndarra
 
 
 def _damped_step(problem: EndToEndProblem, lin: Linearization, box: _Box, free_v: list, free_y: np.ndarray,
-                 cost: float, damping: float, tolerance: float, blocks: list, terms: ExtraTerms | None,
+                 cost: float, damping: NielsenDamping, tolerance: float, blocks: list, terms: ExtraTerms | None,
                  workspace: dict, profile: _Profile, iteration: int, verbose: bool) -> _StepOutcome:
     """Steps from the box's point at growing damping until one is accepted (the box moves there),
-    the (nearly undamped) Newton decrement is below the tolerance, or the damping limit is passed.
+    the (nearly undamped) Newton decrement is below the tolerance, or the damping limit is passed
+    (``damping`` is updated in place).
 
     A step the projection onto the box spoils (no predicted decrease) is refined: the variables it
     clipped go to their bounds and are held, the others are solved again for the model there
     (g + H d_bound), at the same damping."""
     G = problem.model.n_scale_groups
-    nu = 2.0
     refinement = _ActiveSet(lin, box, free_v, free_y)
     first_attempt = True
     while True:
         dV, dy, decrease = profile.timed("linear_solve", solve_step, refinement.lin, refinement.free_v,
-                                         refinement.free_y, damping, blocks, workspace)
+                                         refinement.free_y, damping.value(), blocks, workspace)
         own_model = refinement.lin is lin  # (the solve's model decrease is then this step's, before projection)
         dV, dy = refinement.with_bound_moves(dV, dy)
         V_new, y_new, clipped = box.project(dV, dy)
         steps, step_y = [vn - v for vn, v in zip(V_new, box.V)], y_new - box.y
-        if first_attempt and damping <= 1e-2:  # the Newton decrement test: the Gauss-Newton model
+        if first_attempt and damping.value() <= 1e-2:  # the Newton decrement test: the Gauss-Newton model
             # promises less than the tolerance for the step before projection
             newton = 2.0 * (decrease if own_model else predicted_decrease(lin, dV, dy))
             if 0.0 <= newton < tolerance * cost:
-                return _StepOutcome(False, newton / max(cost, 1e-300), cost, 0.0, 0.0, damping)
+                return _StepOutcome(False, newton / max(cost, 1e-300), cost, 0.0, 0.0)
         first_attempt = False
         # (a step the box did not clip is the one the solve's decrease was computed for)
         predicted = 2.0 * (predicted_decrease(lin, steps, step_y) if clipped or not own_model else decrease)
@@ -272,21 +266,20 @@ def _damped_step(problem: EndToEndProblem, lin: Linearization, box: _Box, free_v
             if corrected is not None:
                 V_new = [np.clip(v, lo, hi) for v, lo, hi in zip(corrected, box.v_lo, box.v_hi)]
         new_cost = profile.timed("cost_evaluation", objective, problem, V_new, y_new, G, terms)
-        ratio = (cost - new_cost) / predicted if predicted > 0 else -1.0
+        ratio = gain_ratio(cost, new_cost, predicted)
         if verbose:
-            print(f"{iteration:4d} cost {cost:.8e} -> {new_cost:.8e} ratio {ratio:+.3f} damping {damping:.2e}")
+            print(f"{iteration:4d} cost {cost:.8e} -> {new_cost:.8e} ratio {ratio:+.3f} damping {damping.value():.2e}")
         if ratio > ACCEPTED_RATIO:
             relative = (cost - new_cost) / max(cost, 1e-300)
             step_size = max(max(np.abs(s).max(initial=0) for s in steps), np.abs(step_y).max(initial=0))
             box.V, box.y = V_new, y_new
-            damping *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)  # (Nielsen's update)
-            return _StepOutcome(True, None, new_cost, relative, step_size, damping)
-        damping *= nu
-        nu *= 2.0
+            damping.accept(ratio)
+            return _StepOutcome(True, None, new_cost, relative, step_size)
+        damping.refuse()
         if refinement.count:  # a larger damping shortens the step: start again from the free set
             refinement.restart()
-        if damping > DAMPING_LIMIT:
-            return _StepOutcome(False, None, cost, 0.0, 0.0, damping)
+        if damping.exhausted():
+            return _StepOutcome(False, None, cost, 0.0, 0.0, exhausted=True)
 
 
 class _ActiveSet:
@@ -332,7 +325,7 @@ def _stop_reason(step: _StepOutcome, tolerance: float) -> str | None:
     """Why the fit has converged after an iteration's step, or None to go on."""
     if step.decrement is not None:
         return f"function tolerance reached (predicted decrease / cost = {step.decrement:.2e})"
-    if step.damping > DAMPING_LIMIT:
+    if step.exhausted:
         return "no further decrease possible (damping limit)"
     if step.relative < tolerance:
         return f"function tolerance reached (|cost change| / cost = {step.relative:.2e})"

@@ -10,7 +10,9 @@ per-frame inverse kinematics reaches thousands of frames per second.
 
 Bounds are exact: variables at a bound whose gradient points outward are held fixed for the step
 (an active set), and steps are projected onto the box, so the solution satisfies the bounds and the
-first-order optimality conditions of the bounded problem.
+first-order optimality conditions of the bounded problem. The free set, the acceptance of a step by
+its gain ratio and Nielsen's damping update are those of every least squares of the package
+(``drakehand.base.bounded_lm``).
 """
 
 from __future__ import annotations
@@ -20,6 +22,14 @@ from typing import Callable
 
 import numpy as np
 
+from drakehand.base.bounded_lm import (
+    ACCEPTED_RATIO,
+    NielsenDamping,
+    free_mask,
+    gain_ratio,
+    model_decrease,
+    projected_gradient,
+)
 from drakehand.two_stage import _schur_kernel
 
 
@@ -179,17 +189,6 @@ def shared_covariance(residuals: FrameResiduals, x: np.ndarray, y: np.ndarray, x
 
 
 # -------------------------------------------------------------------------------------------------
-def _free_mask(v, g, lower, upper, tolerance=1e-12):
-    """False for variables held at a bound because the gradient pushes them outward."""
-    at_lower = (v <= lower + tolerance) & (g > 0)
-    at_upper = (v >= upper - tolerance) & (g < 0)
-    return ~(at_lower | at_upper)
-
-
-def _projected_gradient(v, g, lower, upper):
-    return np.where(_free_mask(v, g, lower, upper), g, 0.0)
-
-
 def _damped_matrices(H, free, damping) -> np.ndarray:
     """(F, n, n) a new C-ordered H + damping * diag(H) per frame, with the fixed variables' (not
     ``free``) rows and columns zeroed and a unit diagonal."""
@@ -225,7 +224,7 @@ def _solve_independent(residuals, x, lower, upper, options) -> LMResult:
     all_frames = np.arange(F)
     r, J, _ = residuals(x, np.zeros(0), all_frames)
     cost = 0.5 * np.einsum("fr,fr->f", r, r)
-    damping = np.full(F, options.initial_damping)
+    damping = NielsenDamping(np.full(F, options.initial_damping))
     iterations = np.zeros(F, int)
     converged = np.zeros(F, bool)
     active = np.ones(F, bool)
@@ -237,7 +236,7 @@ def _solve_independent(residuals, x, lower, upper, options) -> LMResult:
         Jt = Ja.transpose(0, 2, 1)
         H = Jt @ Ja
         g = (Jt @ ra[..., None])[..., 0]
-        pg = _projected_gradient(x[idx], g, lower[idx], upper[idx])
+        pg = projected_gradient(x[idx], g, lower[idx], upper[idx])
         done = np.abs(pg).max(axis=1) <= options.gradient_tolerance
         converged[idx[done]] = True
         active[idx[done]] = False
@@ -245,13 +244,16 @@ def _solve_independent(residuals, x, lower, upper, options) -> LMResult:
         idx, H, g = idx[keep], H[keep], g[keep]
         if idx.size == 0:
             break
-        free = _free_mask(x[idx], g, lower[idx], upper[idx])
-        step = _damped_solve(H, g, free, damping[idx])
+        free = free_mask(x[idx], g, lower[idx], upper[idx])
+        step = _damped_solve(H, g, free, damping.damping[idx])
         trial = np.clip(x[idx] + step, lower[idx], upper[idx])
         r_t, J_t, _ = residuals(trial, np.zeros(0), idx)
         cost_t = 0.5 * np.sum(r_t * r_t, axis=1)
         iterations[idx] += 1
-        better = cost_t < cost[idx]
+        d = trial - x[idx]  # (the projected step the model's decrease is measured for)
+        predicted = model_decrease(np.sum(g * d, axis=1), np.einsum("fi,fij,fj->f", d, H, d))
+        ratio = gain_ratio(cost[idx], cost_t, predicted)
+        better = ratio > ACCEPTED_RATIO
         accepted = idx[better]
         decrease = (cost[accepted] - cost_t[better]) / np.maximum(cost[accepted], 1e-300)
         step_size = np.abs(trial[better] - x[accepted]).max(axis=1)
@@ -260,12 +262,12 @@ def _solve_independent(residuals, x, lower, upper, options) -> LMResult:
         else:
             x[accepted], r[accepted] = trial[better], r_t[better]
             J[accepted], cost[accepted] = J_t[better], cost_t[better]
-        damping[accepted] = np.maximum(damping[accepted] / 3.0, 1e-12)
-        damping[idx[~better]] *= 4.0
+        damping.accept(ratio[better], where=accepted)
+        damping.refuse(where=idx[~better])
         small = (decrease < options.function_tolerance) | (step_size < options.step_tolerance)
         converged[accepted[small]] = True
         active[accepted[small]] = False
-        stuck = idx[~better][damping[idx[~better]] > 1e12]  # no descent possible: at a minimum
+        stuck = idx[~better][damping.exhausted()[idx[~better]]]  # no descent possible: at a minimum
         converged[stuck] = True
         active[stuck] = False
         active &= iterations < options.max_iterations
@@ -294,7 +296,7 @@ def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, op
 
     r, Jx, Jy, rp, Jp = evaluate(x, y)
     cost = total(r, rp)
-    damping, growth = options.initial_damping, 2.0
+    damping = NielsenDamping(options.initial_damping)
     iterations = 0
     converged = False
     while iterations < options.max_iterations:
@@ -302,22 +304,21 @@ def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, op
         Hxx, Hxy, Hyy, gx, gy = _normal_products(r, Jx, Jy, m)
         Hyy += Jp.T @ Jp
         gy += Jp.T @ rp
-        free_x = _free_mask(x, gx, x_lower, x_upper)
-        free_y = _free_mask(y, gy, y_lower, y_upper)
+        free_x = free_mask(x, gx, x_lower, x_upper)
+        free_y = free_mask(y, gy, y_lower, y_upper)
         pg = max(np.abs(np.where(free_x, gx, 0)).max(initial=0), np.abs(np.where(free_y, gy, 0)).max(initial=0))
         if pg <= options.gradient_tolerance:
             converged = True
             break
         while True:
-            system = _SchurStep(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping)
+            system = _SchurStep(Hxx, Hxy, Hyy, gx, gy, free_x, free_y, damping.value())
             dx, dy = system.dx, system.dy
             if options.acceleration > 0:
                 a = _geodesic_acceleration(system, value, x, y, r, Jx, Jy, rp, Jp, x_lower, x_upper, y_lower,
                                            y_upper)
                 if _too_curved(a, (dx, dy), Hxx, Hyy, options.acceleration):
-                    damping *= growth
-                    growth *= 2.0
-                    if damping > 1e12:
+                    damping.refuse()
+                    if damping.exhausted():
                         decrease, step = 0.0, 0.0
                         break
                     continue
@@ -326,22 +327,18 @@ def _solve_shared(residuals, x, x_lower, x_upper, y, y_lower, y_upper, prior, op
             y_t = np.clip(y + dy, y_lower, y_upper)
             r_t, Jx_t, Jy_t, rp_t, Jp_t = evaluate(x_t, y_t)
             cost_t = total(r_t, rp_t)
-            if cost_t < cost:
+            ratio = gain_ratio(cost, cost_t, _predicted_decrease(Hxx, Hxy, Hyy, gx, gy, x_t - x, y_t - y))
+            if ratio > ACCEPTED_RATIO:
                 decrease = (cost - cost_t) / max(cost, 1e-300)
-                predicted = _predicted_decrease(Hxx, Hxy, Hyy, gx, gy, x_t - x, y_t - y)
-                ratio = (cost - cost_t) / predicted if predicted > 0 else 1.0
                 step = max(np.abs(x_t - x).max(initial=0), np.abs(y_t - y).max(initial=0))
                 x, y, r, Jx, Jy, rp, Jp, cost = x_t, y_t, r_t, Jx_t, Jy_t, rp_t, Jp_t, cost_t
-                # (Nielsen's update: the damping follows how well the model predicted the decrease)
-                damping = max(damping * max(1.0 / 3.0, 1.0 - (2.0 * min(ratio, 1.0) - 1.0) ** 3), 1e-12)
-                growth = 2.0
+                damping.accept(ratio)
                 break
-            damping *= growth
-            growth *= 2.0
-            if damping > 1e12:
+            damping.refuse()
+            if damping.exhausted():
                 decrease, step = 0.0, 0.0
                 break
-        if damping > 1e12 or decrease < options.function_tolerance or step < options.step_tolerance:
+        if damping.exhausted() or decrease < options.function_tolerance or step < options.step_tolerance:
             converged = True
             break
     frame_cost = 0.5 * np.einsum("fr,fr->f", r, r)
@@ -429,7 +426,7 @@ def _predicted_decrease(Hxx, Hxy, Hyy, gx, gy, dx, dy) -> float:
     """-(g^T d + d^T H d / 2) of the undamped Gauss-Newton model for the step (dx (F, n), dy (m,))."""
     Hd_x = (Hxx @ dx[..., None])[..., 0] + Hxy @ dy
     Hd_y = np.einsum("fij,fi->j", Hxy, dx) + Hyy @ dy
-    return -float(np.sum(gx * dx) + gy @ dy + 0.5 * (np.sum(dx * Hd_x) + dy @ Hd_y))
+    return float(model_decrease(np.sum(gx * dx) + gy @ dy, np.sum(dx * Hd_x) + dy @ Hd_y))
 
 
 class _SchurStep:
