@@ -32,13 +32,14 @@ from pydrake.multibody.tree import FixedOffsetFrame, RpyFloatingJoint
 
 from drakehand.base.options import check_choice
 from drakehand.model import _kinematics_kernel
+from drakehand.model.coupling import coordinate_limits, own_position, plant_coupling, rpy_angular_basis
 from drakehand.model.data_files import ModelVariant
 from drakehand.model.data_files import sdf_path as shipped_sdf_path
+from drakehand.model.joint_tree import read_joint_tree
 from drakehand.model.table import SIDE_SUFFIX, ModelTable
 from drakehand.workspace import scratch
 
 MARKER_FRAME_PREFIX = "marker_"
-_IDENTITY_TOLERANCE = 1e-9
 
 
 @dataclass(frozen=True)
@@ -69,23 +70,6 @@ class MarkerKinematics:
         dense = np.zeros((F, M, 3, M, 3))
         dense[:, np.arange(M), :, np.arange(M), :] = self.d_offsets.transpose(1, 0, 2, 3)
         return dense.reshape(F, M, 3, M * 3)
-
-
-@dataclass(frozen=True)
-class _JointRecord:
-    """One joint of the compiled tree (everything needed for batched evaluation)."""
-
-    name: str
-    kind: str  # "revolute" | "rpy_floating"
-    parent: int  # compiled body index (0 = world)
-    child: int
-    group: int  # scale group of the parent body, -1 for world
-    R_PF: np.ndarray  # (3, 3) parent-frame orientation in the parent body
-    p_PF: np.ndarray  # (3,) unscaled parent-frame location in the parent body
-    has_rotation: bool
-    axis_F: np.ndarray  # (3,) revolute axis in F (unused for floating)
-    q_start: int  # first plant position index
-    frame_on_parent: object  # the Drake frame (for setting Context parameters)
 
 
 class ArmHandModel:
@@ -124,12 +108,12 @@ class ArmHandModel:
         self.coordinate_names: tuple[str, ...] = table.coordinate_names
         self.scale_group_names: tuple[str, ...] = table.scale_groups
         self.marker_names: tuple[str, ...] = table.marker_names
-        self.lower_limits, self.upper_limits = _coordinate_limits(table)
-        self.coupling_matrix, self.coupling_offset = _coupling(table, plant, self.model_instance,
+        self.lower_limits, self.upper_limits = coordinate_limits(table)
+        self.coupling_matrix, self.coupling_offset = plant_coupling(table, plant, self.model_instance,
                                                                self.floating_joint_name)
         # For each coordinate, the plant position that equals it (its own joint), (n_coordinates,).
         self.coordinate_position_index = np.array(
-            [_own_position(plant, self.model_instance, table, self.floating_joint_name, n)
+            [own_position(plant, self.model_instance, table, self.floating_joint_name, n)
              for n in self.coordinate_names])
         self.is_translation = np.array([c.kind == "translation" for c in table.coordinates])
         self.is_translation.setflags(write=False)
@@ -529,68 +513,8 @@ class ArmHandModel:
     def _compile_tree(self) -> None:
         plant, table = self.plant, self.table
         group_of_segment = {s.name: table.scale_groups.index(s.group) for s in table.segments}
-
-        def group_of_body(body) -> int:
-            if body.index() == plant.world_body().index():
-                return -1
-            return group_of_segment[body.name().split("__")[0]]
-
-        joints = [plant.get_joint(i) for i in plant.GetJointIndices()]
-        order: list = []
-        body_index = {plant.world_body().index(): 0}
-        frontier = [plant.world_body().index()]
-        while frontier:
-            parent = frontier.pop(0)
-            for j in joints:
-                if j.parent_body().index() == parent:
-                    body_index[j.child_body().index()] = len(body_index)
-                    order.append(j)
-                    frontier.append(j.child_body().index())
-        if len(body_index) != plant.num_bodies():
-            raise ValueError(f"{self.sdf_path}: the model is not one tree rooted at the world")
-        default_context = plant.CreateDefaultContext()
-        records = []
-        revolute_coordinate = []
-        coordinate_of_position = {int(p): i for i, p in enumerate(self.coordinate_position_index)}
-        coupled_terms = []
-        for j in order:
-            X_PF = j.frame_on_parent().GetFixedPoseInBodyFrame()
-            X_CM = j.frame_on_child().GetFixedPoseInBodyFrame()
-            if not np.allclose(X_CM.GetAsMatrix4(), np.eye(4), atol=_IDENTITY_TOLERANCE):
-                raise ValueError(
-                    f"{self.sdf_path}: joint '{j.name()}': the joint frame must coincide with the "
-                    "child body frame (generate the model with tools/generate_model.py)"
-                )
-            frame = j.frame_on_parent()
-            if isinstance(frame, FixedOffsetFrame):
-                in_parent = frame.GetPoseInParentFrame(default_context).GetAsMatrix4()
-                if not np.allclose(in_parent, X_PF.GetAsMatrix4(), atol=1e-12):
-                    raise ValueError(
-                        f"{self.sdf_path}: joint '{j.name()}': its parent frame must be attached "
-                        "directly to the parent body"
-                    )
-            kind = j.type_name()
-            if kind not in ("revolute", "rpy_floating"):
-                raise ValueError(f"{self.sdf_path}: joint '{j.name()}': unsupported type {kind}")
-            axis = np.asarray(j.revolute_axis(), float) if kind == "revolute" else np.zeros(3)
-            R_PF = X_PF.rotation().matrix()
-            records.append(_JointRecord(
-                name=j.name(), kind=kind, parent=body_index[j.parent_body().index()],
-                child=body_index[j.child_body().index()], group=group_of_body(j.parent_body()),
-                R_PF=R_PF, p_PF=np.asarray(X_PF.translation(), float),
-                has_rotation=not np.allclose(R_PF, np.eye(3), atol=1e-15),
-                axis_F=axis, q_start=j.position_start(), frame_on_parent=frame,
-            ))
-            if kind == "revolute":
-                local = len(records) - 1
-                direct = coordinate_of_position.get(j.position_start(), -1)
-                revolute_coordinate.append(direct)
-                if direct < 0:  # coupled joint: contributes coefficient * column of its coordinate
-                    for i in np.nonzero(self.coupling_matrix[j.position_start()])[0]:
-                        coupled_terms.append(
-                            [local, int(i), float(self.coupling_matrix[j.position_start(), i])])
-            else:
-                revolute_coordinate.append(-1)
+        records, body_index, revolute_coordinate, coupled_terms = read_joint_tree(
+            plant, group_of_segment, self.coordinate_position_index, self.coupling_matrix, self.sdf_path)
         self._joints = records
         as_index = lambda values: np.array(values, np.intp)  # noqa: E731
         self._joint_arrays = (  # the tree as the compiled forward kinematics reads it
@@ -654,7 +578,7 @@ class ArmHandModel:
 
         def basis(k):
             def w(qp, R_W):
-                return _rpy_angular_basis(qp[:, start:start + 3], k) @ R_F_of_thorax.T
+                return rpy_angular_basis(qp[:, start:start + 3], k) @ R_F_of_thorax.T
             return w
 
         self._thorax_angular_basis = [basis(k) for k in range(3)]
@@ -732,45 +656,6 @@ def _one_arm_group(table: ModelTable, i: int) -> str:
     return c.group[: -len(SIDE_SUFFIX[c.side])] if c.side else c.group
 
 
-def _coordinate_limits(table: ModelTable) -> tuple[np.ndarray, np.ndarray]:
-    lower, upper = [], []
-    for c in table.coordinates:
-        k = np.pi / 180 if c.kind == "rotation" else 1.0
-        lower.append(c.lower * k)
-        upper.append(c.upper * k)
-    return np.array(lower), np.array(upper)
-
-
-def _coupling(table: ModelTable, plant: MultibodyPlant, instance, floating_joint: str
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """A (n_plant_positions, n_coordinates) and b (n_plant_positions,): positions = A q + b."""
-    n = plant.num_positions()
-    names = table.coordinate_names
-    A = np.zeros((n, len(names)))
-    b = np.zeros(n)
-    thorax = plant.GetJointByName(floating_joint)
-    for k, name in enumerate(table.floating_base):
-        A[thorax.position_start() + k, names.index(name)] = 1.0
-    for c in table.coordinates:
-        if c.axis is not None:
-            A[plant.GetJointByName(c.name, instance).position_start(), names.index(c.name)] = 1.0
-    for c in table.coupled_joints:
-        row = plant.GetJointByName(c.name, instance).position_start()
-        A[row, names.index(c.coordinate)] = c.coefficient
-        b[row] = np.radians(c.offset)
-    if np.any(np.all(A == 0, axis=1)):
-        raise ValueError("model: a plant position is driven by no coordinate")
-    return A, b
-
-
-def _own_position(plant: MultibodyPlant, instance, table: ModelTable, floating_joint: str,
-                  coordinate: str) -> int:
-    if coordinate in table.floating_base:
-        return (plant.GetJointByName(floating_joint).position_start()
-                + table.floating_base.index(coordinate))
-    return plant.GetJointByName(coordinate, instance).position_start()
-
-
 def _indices(names: Sequence[str], wanted, kind: str):
     lookup = {n: i for i, n in enumerate(names)}
 
@@ -782,18 +667,3 @@ def _indices(names: Sequence[str], wanted, kind: str):
     if isinstance(wanted, str):
         return one(wanted)
     return np.array([one(n) for n in wanted], int)
-
-
-def _rpy_angular_basis(rpy: np.ndarray, k: int) -> np.ndarray:
-    """(F, 3): angular velocity (in the joint's parent frame F) per unit rate of angle k.
-
-    With R = Rz(y) Ry(p) Rx(r): w = rdot Rz Ry ex + pdot Rz ey + ydot ez.
-    """
-    F = rpy.shape[0]
-    cp, sp = np.cos(rpy[:, 1]), np.sin(rpy[:, 1])
-    cy, sy = np.cos(rpy[:, 2]), np.sin(rpy[:, 2])
-    if k == 0:
-        return np.stack([cy * cp, sy * cp, -sp], axis=1)
-    if k == 1:
-        return np.stack([-sy, cy, np.zeros(F)], axis=1)
-    return np.tile([0.0, 0.0, 1.0], (F, 1))
