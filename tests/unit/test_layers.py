@@ -310,3 +310,22 @@ def test_no_model_size_literals_outside_the_model_table():
             if _SIZE_LITERAL.search(line):
                 hits.append(f"{path.relative_to(PACKAGE_DIR.parent)}:{number}: {line.strip()}")
     assert not hits, "\n".join(hits)
+
+
+MAX_MODULE_LINES = 700  # DESIGN.md section 8
+
+
+def modules_over(limit: int, root: Path = PACKAGE_DIR) -> dict:
+    """{path: lines} of the package's modules (and compiled extensions' sources) longer than ``limit``."""
+    sources = sorted(list(root.rglob("*.py")) + list(root.rglob("*.pyx")))
+    return {str(p.relative_to(root)): n for p in sources if (n := len(p.read_text().splitlines())) > limit}
+
+
+def test_no_module_is_over_700_lines():
+    assert modules_over(MAX_MODULE_LINES) == {}
+
+
+def test_the_module_length_check_finds_a_long_module(tmp_path):
+    (tmp_path / "short.py").write_text("x = 1\n" * 700)
+    (tmp_path / "long.pyx").write_text("x = 1\n" * 701)
+    assert modules_over(MAX_MODULE_LINES, tmp_path) == {"long.pyx": 701}
