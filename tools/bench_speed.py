@@ -44,7 +44,7 @@ FRAMES = 450
 
 # ------------------------------------------------------------------------------------------------
 # the worker: one case, in the version on PYTHONPATH
-def _load(data: Path):
+def load_recordings(data: Path):
     from drakehand.camera import Camera, CameraRig
     from drakehand.keypoints import Keypoints2D
 
@@ -99,7 +99,7 @@ def worker(case: str, data: Path, n_recordings: int, workers: int = 1) -> dict:
     from drakehand.model import load_model
     from drakehand.two_stage import TwoStageConfig, fit_two_stage
 
-    rig, recordings = _load(data)
+    rig, recordings = load_recordings(data)
     recordings = dict(list(recordings.items())[:n_recordings])
     model = load_model("both" if case == "two" else "right")
     init_config = _with_workers(TwoStageConfig, workers, uncertainty=False)  # what fit_end_to_end makes

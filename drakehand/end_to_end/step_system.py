@@ -40,7 +40,7 @@ from drakehand.end_to_end.block_tridiagonal import (
     take_columns,
     take_rows_columns,
 )
-from drakehand.end_to_end.linearization import Linearization, hessian_product
+from drakehand.end_to_end.linearization import Linearization
 from drakehand.end_to_end.shared_blocks import SharedBlocks
 from drakehand.workspace import scratch
 
@@ -367,18 +367,6 @@ class StepSystem:
                 out[:, seen] -= np.einsum("flt,fl->ft", M, z)
             out_v.append(out)
         return self.pack(out_v, np.zeros_like(x_y))
-
-    def exact_product(self, x: np.ndarray) -> np.ndarray:
-        """W^T A W x' (A the damped Hessian on the free variables): the system the conjugate
-        gradients solve, from the linearisation itself."""
-        x_v, x_y = self.split(x)
-        y_full = np.zeros(self.m)
-        y_full[self.active] = x_y
-        xs = [np.where(free, self.transform(xv, t), 0.0) for free, xv, t in zip(self.free_v, x_v, self.transforms)]
-        Hx_v, Hx_y = hessian_product(self.lin, xs, y_full)
-        out_v = [self.transform(np.where(free, h + lam * xv, 0.0), t, transpose=True)
-                 for free, h, lam, xv, t in zip(self.free_v, Hx_v, self.diagonal_v, xs, self.transforms)]
-        return self.pack(out_v, Hx_y[self.active] + self.damping_y * x_y)
 
     def conjugate_gradients(self, eta: float = 1e-1, max_iterations: int = 50) -> tuple:
         """(x', Q at x') from conjugate gradients split-preconditioned by P, from x' = 0, on

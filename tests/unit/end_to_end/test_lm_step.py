@@ -382,6 +382,19 @@ def dense_operator(apply, size):
     return np.column_stack([apply(e) for e in np.eye(size)])
 
 
+def exact_product(system, x):
+    """W^T A W x' (A the damped Hessian on the free variables) from the linearisation itself: the system
+    the step's conjugate gradients solve."""
+    x_v, x_y = system.split(x)
+    y_full = np.zeros(system.m)
+    y_full[system.active] = x_y
+    xs = [np.where(free, system.transform(xv, t), 0.0) for free, xv, t in zip(system.free_v, x_v, system.transforms)]
+    Hx_v, Hx_y = lz.hessian_product(system.lin, xs, y_full)
+    out_v = [system.transform(np.where(free, h + lam * xv, 0.0), t, transpose=True)
+             for free, h, lam, xv, t in zip(system.free_v, Hx_v, system.diagonal_v, xs, system.transforms)]
+    return system.pack(out_v, Hx_y[system.active] + system.damping_y * x_y)
+
+
 def apply_preconditioner(system, r):
     """P^{-1} r = L_P^{-T} L_P^{-1} r by the system's two half-solves."""
     return system.half_backward(system.half_forward(r))
@@ -413,7 +426,7 @@ def test_the_coupling_left_out_of_the_preconditioner_is_exactly_what_couple_adds
     size = len(system.b)
     keep = np.r_[free_v[0].ravel(), np.ones(len(system.active), bool)]  # (the system is on the free ones)
     on_free = np.ix_(keep, keep)
-    A = dense_operator(system.exact_product, size)[on_free]
+    A = dense_operator(lambda x: exact_product(system, x), size)[on_free]
     P = np.linalg.inv(dense_operator(lambda r: apply_preconditioner(system, r), size))[on_free]
     Delta = dense_operator(system.couple, size)[on_free]
     scale = np.abs(A).max()
@@ -427,6 +440,6 @@ def test_split_preconditioned_iterates_are_the_preconditioned_ones(two_arms):
     system = StepSystem(lin, free_v, np.ones(lin.g_y.size, bool), 1e-3, lz.step_blocks(problem), precision="float64")
     for iterations in (1, 3):
         split, _ = system.conjugate_gradients(eta=0.0, max_iterations=iterations)
-        plain = preconditioned_conjugate_gradients(system.exact_product, system.b,
+        plain = preconditioned_conjugate_gradients(lambda x: exact_product(system, x), system.b,
                                                    lambda r: apply_preconditioner(system, r), iterations)
         np.testing.assert_allclose(split, plain, rtol=1e-7, atol=1e-9 * np.abs(plain).max())
