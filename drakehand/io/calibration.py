@@ -131,7 +131,8 @@ def _read_camera(t: TableReader, key: str, to_metres: float) -> tuple[Camera, li
         if not np.all(np.isfinite(value)):
             raise ValueError(f"{t.where}.{field_name}: expected finite numbers, got {np.asarray(value).tolist()}")
     width, height = (float(v) for v in size)
-    if not (width >= 1 and height >= 1 and width == round(width) and height == round(height)):
+    if not (np.isfinite(width) and np.isfinite(height) and width >= 1 and height >= 1
+            and width == round(width) and height == round(height)):
         raise ValueError(f"{t.where}.size: expected [width, height] in whole pixels >= 1, got {size!r}")
     _check_intrinsics(K, width, height, f"{t.where}.matrix")
     if t.bool("fisheye", default=False):

@@ -494,8 +494,8 @@ def _choose_instance(instances, person, where) -> np.ndarray | None:
         xy = _numbers(instance["keypoints"], f"{where}: instances[{i}].keypoints")
         if xy.ndim == 3:  # some versions nest one more level: [[[x, y], ...]]
             xy = xy[0]
-        scores = _numbers(instance.get("keypoint_scores", np.ones(len(xy))),
-                          f"{where}: instances[{i}].keypoint_scores").ravel()
+        scores = (_numbers(instance["keypoint_scores"], f"{where}: instances[{i}].keypoint_scores").ravel()
+                  if "keypoint_scores" in instance else np.ones(len(xy) if xy.ndim else 0))  # (a number: refused below)
         if xy.ndim != 2 or xy.shape[1] != 2 or len(scores) != len(xy):
             raise ValueError(f"{where}: instances[{i}]: expected keypoints [[x, y], ...] and as many "
                              f"keypoint_scores, got {xy.shape} and {scores.shape}")

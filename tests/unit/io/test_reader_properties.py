@@ -289,12 +289,6 @@ def _paths(tree, path=()):
         yield from _paths(child, (*path, key))
 
 
-def _crashes_read_mmpose(key, value) -> bool:
-    """Left out of the corruptions: read_mmpose raises TypeError (not ValueError) on an instance whose
-    keypoints are a number, null or a numeric string (its default scores take len() of them)."""
-    return key == "keypoints" and not isinstance(value, (list, dict)) and value != "x"
-
-
 @st.composite
 def corrupted(draw, tree, depth=1):
     """``tree`` with up to two changes (a value replaced by a wrong one, a key or item removed, a value
@@ -311,9 +305,7 @@ def corrupted(draw, tree, depth=1):
             parent = parent[key]
         kind = draw(st.sampled_from(["replace", "remove", "nest"]))
         if kind == "replace":
-            value = draw(BAD_VALUES | json_values)
-            if not _crashes_read_mmpose(path[-1], value):
-                parent[path[-1]] = value
+            parent[path[-1]] = draw(BAD_VALUES | json_values)
         elif kind == "remove":
             del parent[path[-1]]
         else:
@@ -581,8 +573,7 @@ def well_formed_values(unit):
     }
 
 
-# Sizes are finite here: an infinite size makes read_calibration raise OverflowError (round(inf)).
-field_corruptions = st.sampled_from(["x", True, 0, -1, 1000.5, NAN, [], [1.0], {"a": 1}, [[1.0, 2.0]]])
+field_corruptions = st.sampled_from(["x", True, 0, -1, 1000.5, NAN, INF, -INF, [], [1.0], {"a": 1}, [[1.0, 2.0]]])
 
 
 @st.composite
@@ -678,3 +669,26 @@ def test_calibrations_round_trip_with_any_sensible_values(tmp_path_factory, scal
     back = read_calibration(path, unit="m")
     assert math.isclose(back[0].K[0, 0], rig[0].K[0, 0] * scale, rel_tol=1e-12)
     assert math.isclose(back[1].p_CW[0], rig[1].p_CW[0] + offset, rel_tol=1e-12, abs_tol=1e-12)
+
+
+@pytest.mark.parametrize("keypoints", [None, 3, "12", 2.5])
+def test_an_instance_whose_keypoints_are_not_a_list_is_one_line_refused(tmp_path, keypoints):
+    """(Without keypoint_scores: their default once took len() of the keypoints, a TypeError.)"""
+    path = tmp_path / "cam.json"
+    path.write_text(json.dumps({"meta_info": {}, "instance_info": [
+        {"frame_id": 0, "instances": [{"keypoints": keypoints}]}]}))
+    with pytest.raises(ValueError, match=r"instances\[0\]") as refused:
+        read_mmpose({"cam": path}, fps=30)
+    assert "\n" not in str(refused.value)
+
+
+@pytest.mark.parametrize("size", [[math.inf, 1080], [1920, -math.inf], [math.nan, 1080]])
+def test_a_calibration_size_that_is_not_finite_is_one_line_refused(tmp_path, size):
+    """(An infinite size once raised OverflowError from round(inf).)"""
+    write_calibration(make_rig(2), tmp_path / "c.toml")
+    document = tomllib.loads((tmp_path / "c.toml").read_text())
+    document["cam_0"]["size"] = size
+    (tmp_path / "c.toml").write_text(tomli_w.dumps(document))
+    with pytest.raises(ValueError, match="size") as refused:
+        read_calibration(tmp_path / "c.toml", unit="m")
+    assert "\n" not in str(refused.value)
