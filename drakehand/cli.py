@@ -15,8 +15,6 @@ import warnings
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
-
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_WARNINGS = 0, 1, 2, 3
 EXIT_STATUS_HELP = ("exit status: 0 every recording converged; 3 finished with warnings (see each "
                     "recording's status); 1 a recording did not converge or a fit failed; 2 bad input "
@@ -262,6 +260,15 @@ def _load_inputs(args: argparse.Namespace):
     return rig, model, recordings
 
 
+def _check_out_apart(args: argparse.Namespace, method: str) -> None:
+    """Refuse an ``--out`` inside a keypoint folder, or whose ``method`` folder holds an input."""
+    from drakehand.base.locations import check_output_apart
+    from drakehand.io.keypoint_files import keypoint_sources
+
+    inputs = {f"--keypoints {spec}": path for spec in args.keypoints for path, _ in keypoint_sources(spec)}
+    check_output_apart(args.out, {**inputs, "--calibration": args.calibration}, (method,))
+
+
 def _pairs(text: str | None, option: str) -> dict[str, str]:
     """'a=b,c=d' -> {'a': 'b', 'c': 'd'}."""
     if not text:
@@ -283,6 +290,8 @@ def _write_outputs(model, result, out: Path) -> None:
 
 def _print_result(result) -> int:
     """Print what the method did; returns the exit status of its worst recording."""
+    import numpy as np
+
     print(f"{result.method} ({result.report.solver}): {result.report.status} in "
           f"{result.report.seconds:.1f} s, {result.report.iterations} iterations")
     print("scales: " + ", ".join(f"{g} {s:.3f}" for g, s in zip(result.scale_group_names, result.scales)))
@@ -305,6 +314,7 @@ def _two_stage(args: argparse.Namespace) -> int:
     from drakehand.study.methods_config import load_methods_config
     from drakehand.two_stage import fit_two_stage
 
+    _check_out_apart(args, "two_stage")
     out = check_writable_folder(args.out)
     methods = load_methods_config(args.config)
     rig, model, recordings = _load_inputs(args)
@@ -327,6 +337,7 @@ def _fit(args: argparse.Namespace) -> int:
     from drakehand.end_to_end import fit_end_to_end
     from drakehand.study.methods_config import load_methods_config
 
+    _check_out_apart(args, "end_to_end")
     out = check_writable_folder(args.out)
     methods = load_methods_config(args.config)
     config = methods.end_to_end if not args.solver else replace(methods.end_to_end, solver=args.solver)
@@ -484,8 +495,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    try:  # the parser imports the options' choices (numpy, Drake): Ctrl-C may come here too
+        args = build_parser().parse_args(argv)
+    except KeyboardInterrupt:
+        print("drakehand: interrupted", file=sys.stderr)
+        return 130
     with warnings.catch_warnings():  # warnings as one line each, restored on return
         warnings.showwarning = lambda message, *_, **__: print(
             f"drakehand {args.command}: warning: {message}", file=sys.stderr)

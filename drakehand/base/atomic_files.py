@@ -12,7 +12,8 @@ from typing import Callable
 
 def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
     """Call ``write(temporary_path)``, flush the file to disk and rename it onto ``path`` (folders
-    created). On any error the temporary file is removed and the target is left as it was."""
+    created). On any error the temporary file is removed and the target is left as it was; an
+    ``OSError`` that names no file (a full disk: ``ENOSPC``) is raised again naming ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     while True:
@@ -27,6 +28,11 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
         with open(tmp_path, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp_path, path)
+    except OSError as error:
+        tmp_path.unlink(missing_ok=True)
+        if error.filename is None:  # e.g. a full disk in write() or fsync: name the file it was for
+            raise OSError(error.errno, error.strerror or str(error), str(path)) from error
+        raise
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise

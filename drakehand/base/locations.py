@@ -32,7 +32,7 @@ def location(place: object):
     ``upath.UPath`` for another URL, with ``.`` and ``..`` resolved.
 
     Raises:
-        ImportError: for a URL without universal-pathlib installed (with how to install it).
+        ValueError: for a URL without universal-pathlib installed (with how to install it).
     """
     if isinstance(place, PurePath):
         return Path(place)
@@ -45,8 +45,8 @@ def location(place: object):
         return Path(text)
     try:
         from upath import UPath
-    except ImportError as error:
-        raise ImportError(f"{text}: reading and writing URLs needs pip install 'drakehand[remote]'") from error
+    except ImportError:  # a missing extra: a bad input for this installation, refused like one
+        raise ValueError(f"{text}: reading and writing URLs needs pip install 'drakehand[remote]'") from None
     protocol, rest = text.split("://", 1)
     return UPath(f"{protocol}://{_normalized(rest)}")
 
@@ -103,3 +103,32 @@ def _normalized(rest: str) -> str:
     """``bucket/a/../b`` -> ``bucket/b``: what a URL's path names (stores do not resolve ``..``)."""
     head, _, path = rest.partition("/")
     return head + ("/" + posixpath.normpath(path).lstrip("/") if path and posixpath.normpath(path) != "." else "")
+
+
+def check_output_apart(out: object, inputs: dict[str, object], written: tuple[str, ...] = ("",), *,
+                       option: str = "--out") -> None:
+    """Refuse an output folder that would mix with the inputs, before it is created: ``out`` equal
+    to or inside an input folder (its results would be read as input by the next run), or an
+    input inside one of the folders ``written`` below ``out`` (which runs write and clear; ``""``
+    is ``out`` itself). ``inputs``: {what, e.g. "keypoints of recording 'P01_a'": path}. URLs are
+    not compared.
+
+    Raises:
+        ValueError: ``"<option> <out>: ..."`` naming the input.
+    """
+    if is_url(out):
+        return
+    here = Path(out).resolve()
+    for what, place in inputs.items():
+        if is_url(place):
+            continue
+        path = Path(place).resolve()
+        if path.is_dir() and (here == path or path in here.parents):
+            raise ValueError(f"{option} {out}: is {'the' if here == path else 'inside the'} folder of the "
+                             f"{what} ({place}); results written there would be read as input next time: "
+                             "choose a folder outside the inputs")
+        for sub in written:
+            folder = here / sub if sub else here
+            if path == folder or folder in path.parents:
+                raise ValueError(f"{option} {out}: the {what} ({place}) is inside {folder}, where results "
+                                 "are written and replaced: choose a folder that holds no inputs")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import collections.abc
 import dataclasses
+import math
 import sys
 import types
 import typing
@@ -42,6 +43,8 @@ def load_toml(path: str | Path) -> dict:
         raise ValueError(f"{path}: not valid TOML: not UTF-8 text") from None
     except tomllib.TOMLDecodeError as error:
         raise ValueError(f"{path}: not valid TOML: {error}") from None
+    except RecursionError:  # arrays nested deeper than the parser follows
+        raise ValueError(f"{path}: not valid TOML here: nested deeper than {sys.getrecursionlimit()} levels") from None
 
 
 class TableReader:
@@ -102,6 +105,8 @@ class TableReader:
         value = self.raw(key)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"{self._field(key)}: expected a number, got {value!r}")
+        if not math.isfinite(value):  # TOML's inf and nan: no option means "unbounded" by them
+            raise ValueError(f"{self._field(key)}: expected a finite number, got {value!r}")
         return float(value)
 
     def int(self, key: str, default: Any = _MISSING) -> int:
@@ -135,9 +140,11 @@ class TableReader:
         if (
             not isinstance(value, list)
             or len(value) != n
-            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+            or not all(_is_number(v) for v in value)
         ):
             raise ValueError(f"{self._field(key)}: expected {n} numbers, got {value!r}")
+        if not all(math.isfinite(v) for v in value):
+            raise ValueError(f"{self._field(key)}: expected finite numbers, got {value!r}")
         return tuple(float(v) for v in value)
 
     def table(self, key: str, *, required: bool = True) -> "TableReader":
@@ -214,6 +221,8 @@ def _convert(table: TableReader, key: str, kind):
         value = table.raw(key)
         if not isinstance(value, dict) or not all(_is_number(v) for v in value.values()):
             raise ValueError(f"{table._field(key)}: expected a table of numbers, got {value!r}")
+        if not all(math.isfinite(v) for v in value.values()):
+            raise ValueError(f"{table._field(key)}: expected finite numbers, got {value!r}")
         return {str(k): float(v) for k, v in value.items()}
     raise ValueError(f"{table._field(key)}: unsupported option type {kind}")
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import re
+import sys
 from pathlib import Path
 from typing import Literal, Mapping, Sequence, get_args
 
@@ -335,6 +336,8 @@ def _load_json(path: Path):
             return json.load(f)
     except json.JSONDecodeError as error:
         raise ValueError(f"{path}: not valid JSON ({error})") from None
+    except RecursionError:  # nesting deeper than Python's parser follows: no detector writes that
+        raise ValueError(f"{path}: not keypoint JSON (nested deeper than {sys.getrecursionlimit()} levels)") from None
     except OSError as error:
         raise ValueError(f"{path}: cannot be read ({error})") from None
 

@@ -54,7 +54,7 @@ def run_tasks(manifest_path: str, out: str, participants: Sequence[str], *, engi
 
     Raises:
         ValueError: for an unknown engine, ``jobs`` < 1 or a scheduler with the local engine.
-        ImportError: for engine "dask" without dask.distributed installed (with how to install it).
+        ValueError: for engine "dask" without dask.distributed installed (with how to install it).
     """
     check_engine(engine, jobs, scheduler)
     if engine == "dask":
@@ -78,8 +78,8 @@ def check_engine(engine: Engine, jobs: int, scheduler: str | None) -> None:
     if engine == "dask":
         try:
             import distributed  # noqa: F401
-        except ImportError as error:
-            raise ImportError("engine 'dask' needs dask.distributed: pip install 'drakehand[cluster]'") from error
+        except ImportError:  # a missing extra is a bad choice for this machine, refused like one
+            raise ValueError("engine 'dask' needs dask.distributed: pip install 'drakehand[cluster]'") from None
 
 
 def worker_environment(workers: int, cores: int | None = None) -> dict:

@@ -12,7 +12,7 @@ from typing import Container, Literal, get_args
 
 import numpy as np
 
-from drakehand.base.locations import content_key, is_url, location
+from drakehand.base.locations import content_key, folder_content_keys, is_url, location
 from drakehand.io.calibration import read_calibration
 from drakehand.io.keypoint_files import keypoint_sources, read_recording
 from drakehand.io.remote_folders import copy_from_store
@@ -67,6 +67,16 @@ def result_key(out: str, participant: str, method: str) -> str:
     """What identifies the content of a saved result in a results folder at a path or URL, read
     without downloading it (``drakehand.base.locations.content_key``), as hex."""
     return content_key(location(f"{str(out).rstrip('/')}/{participant}/{method}/reconstruction.json")).hex()
+
+
+def output_keys(out: str, participant: str, method: str) -> dict[str, str]:
+    """The content key (hex) of every file in a participant's folder of one method's outputs
+    (angles, markers, models, reconstruction.json), at a path or URL, by name relative to it
+    (``drakehand.base.locations.folder_content_keys``): what a run that reuses them compares."""
+    folder = location(f"{str(out).rstrip('/')}/{participant}/{method}")
+    if not folder.is_dir():
+        return {}
+    return {name: key.hex() for name, key in folder_content_keys(folder).items()}
 
 
 def load_result(manifest: StudyManifest, out: str | Path, participant: str, method: str):

@@ -33,7 +33,10 @@ The manifest and every path in it may be URLs (``s3://bucket/study/manifest.toml
 paths are then relative to the manifest's URL: ``drakehand.base.locations``).
 
 Participant and recording names become folder and file names: a name with a separator, a leading
-dot or ``..`` is refused when the manifest is read, before any work.
+dot or ``..`` is refused when the manifest is read, before any work, and so is a participant named
+like one of the study's own outputs (:data:`STUDY_OUTPUTS`, in any letter case). Two recordings
+reading the same keypoint file or folder are refused too (they would count the same detections
+twice in every table).
 """
 
 from __future__ import annotations
@@ -42,10 +45,13 @@ import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from drakehand.base.locations import content_key, folder_content_keys, joined, location
+from drakehand.base.locations import content_key, folder_content_keys, is_url, joined, location
 from drakehand.base.strict_toml import TableReader, load_toml
 from drakehand.io.file_names import check_file_name
 from drakehand.io.keypoint_files import ALIGNMENTS, keypoint_sources
+
+#: What a study writes beside its participants' folders (``drakehand.study.runner``, ``.report``).
+STUDY_OUTPUTS = ("status.json", "report.html", "tables", "stats", "figures")
 
 
 @dataclass(frozen=True)
@@ -100,7 +106,7 @@ class StudyManifest:
         for t in root.table_list("participants"):
             truths[check_file_name(t.str("name"), f"{t.where}.name")] = joined(base, t.str("truth"))
             t.finish()
-        entries, seen = [], set()
+        entries, seen, sources = [], set(), {}
         for t in root.table_list("recordings"):
             own_calibration = t.str("calibration", default=calibration or "")
             entry = RecordingEntry(
@@ -115,6 +121,14 @@ class StudyManifest:
             t.finish()
             if entry.name in seen:
                 raise ValueError(f"{t.where}.name: duplicate recording name '{entry.name}'")
+            if entry.participant.lower() in STUDY_OUTPUTS:
+                raise ValueError(f"{t.where}.participant: '{entry.participant}' is the name of one of the "
+                                 f"study's own outputs {list(STUDY_OUTPUTS)}; choose another name")
+            for part in _source_parts(entry.keypoints):
+                if part in sources:
+                    raise ValueError(f"{t.where}.keypoints: {part} is also the keypoints of recording "
+                                     f"'{sources[part]}' (each recording needs its own detections)")
+                sources[part] = entry.name
             seen.add(entry.name)
             entries.append(entry)
         root.finish()
@@ -129,6 +143,18 @@ class StudyManifest:
 
     def recordings_of(self, participant: str) -> tuple[RecordingEntry, ...]:
         return tuple(e for e in self.recordings if e.participant == participant)
+
+    def inputs(self) -> dict[str, Path | str]:
+        """Every file and folder the study reads: {what, e.g. "keypoints of recording 'P01_a'": path}."""
+        found = {"methods options": self.methods} if self.methods is not None else {}
+        for e in self.recordings:
+            for i, (path, _) in enumerate(keypoint_sources(e.keypoints)):
+                found[f"keypoints of recording '{e.name}'" + (f" (part {i + 1})" if i else "")] = path
+            found[f"calibration of recording '{e.name}'"] = e.calibration
+            if e.truth is not None:
+                found[f"ground truth of recording '{e.name}'"] = e.truth
+        found.update({f"ground truth of participant '{p}'": path for p, path in self.participant_truth.items()})
+        return found
 
     def digest(self, participant: str, *, salt: str = "") -> str:
         """Identifies everything a participant's results depend on: the entries, the content of
@@ -153,6 +179,16 @@ class StudyManifest:
         h.update(f"{self.side}:{self.unit}:{self.fps}:{self.keypoint_map}:{self.force_unit}:{self.align}:"
                  f"{sorted(self.camera_names.items())}".encode())
         return h.hexdigest()[:16]
+
+
+def _source_parts(keypoints) -> list[str]:
+    """The files or folders a recording's keypoints are read from, each in one spelling (a local
+    path resolved, symbolic links followed; a URL as written)."""
+    parts = []
+    for path, _ in keypoint_sources(keypoints):
+        text = str(path)
+        parts.append(text if is_url(text) else str(Path(text).resolve()))
+    return parts
 
 
 def _keypoints_source(base, text: str):

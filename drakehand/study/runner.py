@@ -15,13 +15,14 @@ from pathlib import Path
 from typing import Callable
 
 from drakehand.base.atomic_files import atomic_write_text
-from drakehand.base.locations import is_url
+from drakehand.base.folder_lock import FolderLock
+from drakehand.base.locations import check_output_apart, is_url
 from drakehand.io.remote_folders import check_writable, mirror
 from drakehand.io.results_files import results_salt
 from drakehand.result import SEVERITY_NAMES
 from drakehand.study.engines import TASKS, check_engine, run_tasks
-from drakehand.study.inputs import METHODS, load_result, result_key
-from drakehand.study.manifest import StudyManifest
+from drakehand.study.inputs import METHODS, load_result, output_keys, result_key
+from drakehand.study.manifest import STUDY_OUTPUTS, StudyManifest
 from drakehand.study.methods_config import load_methods_config
 
 
@@ -47,19 +48,22 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
     (``drakehand.io.remote_folders``), on any engine.
 
     Raises:
-        ValueError: for a bad manifest, engine or output folder that cannot be written (before any fit).
-        ImportError: for engine "dask" without dask.distributed (before any fit).
+        ValueError: for a bad manifest, engine or output folder that cannot be written, or a local
+            output folder another live run holds (``drakehand.base.folder_lock``; before any fit).
+        ValueError: for engine "dask" without dask.distributed (before any fit), naming the extra.
     """
     manifest = StudyManifest.from_toml(manifest_path)
     load_methods_config(manifest.methods)  # a bad options file is bad input, refused before any fit
     check_engine(engine, jobs, scheduler)
+    check_output_apart(out, manifest.inputs(), (*manifest.participants, *STUDY_OUTPUTS), option="out")
     out = check_writable(out)
     if is_url(str(out)):  # the study's status and results read and written through a local mirror
         with mirror(str(out), ["status.json"]) as local:
             return _run_study(manifest, str(out), local.path, lambda: local.push(["status.json"]), jobs=jobs,
                               progress=progress, report=report, engine=engine, scheduler=scheduler)
-    return _run_study(manifest, str(out), Path(out), lambda: None, jobs=jobs, progress=progress, report=report,
-                      engine=engine, scheduler=scheduler)
+    with FolderLock(out, purpose="drakehand study run"):  # one run per results folder at a time
+        return _run_study(manifest, str(out), Path(out), lambda: None, jobs=jobs, progress=progress, report=report,
+                          engine=engine, scheduler=scheduler)
 
 
 def _run_study(manifest: StudyManifest, out: str, local_out: Path, publish_status: Callable[[], None], *,
@@ -112,9 +116,13 @@ def _run_study(manifest: StudyManifest, out: str, local_out: Path, publish_statu
 
 def _result_intact(manifest: StudyManifest, out: str, local_out: Path, participant: str, method: str,
                    record: dict) -> bool:
-    """A saved result is what its task wrote: read whole and checked against the manifest in a
-    local folder; at a URL, the store's identifier of its content is the one the task recorded
-    (written whole and checked when it was written; nothing downloaded)."""
+    """A saved result is what its task wrote: every file of the method's folder (the angles,
+    markers and models derived from the result, and the result) has the content its task recorded,
+    and the result is read whole and checked against the manifest in a local folder; at a URL, the
+    store's identifiers of the contents are compared (written whole and checked when they were
+    written; nothing downloaded)."""
+    if record.get("outputs") != output_keys(out, participant, method):
+        return False
     if is_url(out):
         return record.get("result_key") == result_key(out, participant, method)
     return load_result(manifest, local_out, participant, method)[0] is not None

@@ -23,7 +23,7 @@ from drakehand.base.locations import is_url
 from drakehand.base.options import check_choice
 from drakehand.io.remote_folders import mirrored
 from drakehand.model import load_model
-from drakehand.study.inputs import METHODS, Method, load_inputs, load_result, result_key, result_path
+from drakehand.study.inputs import METHODS, Method, load_inputs, load_result, output_keys, result_key, result_path
 from drakehand.study.manifest import StudyManifest
 from drakehand.study.methods_config import load_methods_config
 
@@ -86,7 +86,9 @@ def run_method(manifest_path: str, participant: str, method: str, out: str, afte
     not be read). ``after``: ignored; an engine passes the upstream task's record to order tasks.
     ``prepared``, ``scaling``, ``solved``: for the two-stage task, the steps done by the tasks above
     (recording name -> ``prepare_recording_task``'s result; ``scale_participant_task``'s; name ->
-    ``solve_recording_task``'s); what is None or missing the task does itself."""
+    ``solve_recording_task``'s); what is None or missing the task does itself. A done record has
+    "outputs": the content key of every file the method's folder holds (``output_keys``), which
+    the runner compares before it reuses them."""
     start = time.perf_counter()
     _reset_peak_memory()
     record = {"host": f"{socket.gethostname()}:{os.getpid()}"}
@@ -102,8 +104,10 @@ def run_method(manifest_path: str, participant: str, method: str, out: str, afte
     except Exception as error:  # noqa: BLE001 - the results folder's store could not be read or written
         record.update(state="failed", reason=f"results at {out}: {type(error).__name__}: {error}",
                       traceback=traceback.format_exc(limit=5))
-    if record.get("state") == "done" and is_url(out):  # what the runner checks before reusing it
-        record["result_key"] = result_key(out, participant, method)
+    if record.get("state") == "done":  # what the runner checks before reusing it
+        record["outputs"] = output_keys(out, participant, method)
+        if is_url(out):
+            record["result_key"] = result_key(out, participant, method)
     record["seconds"] = time.perf_counter() - start
     record["peak_memory_mb"] = _peak_memory_mb()
     return record

@@ -5,6 +5,9 @@ on broken data."""
 import json
 import re
 import shutil
+import socket
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -88,6 +91,8 @@ CALIBRATION = [  # (id, change of calibration.toml, expected message)
      r"calibration\.toml: no camera tables"),
     ("a-folder", lambda p: (p.unlink(), p.mkdir()), r"calibration\.toml: is a folder, expected a TOML file"),
     ("missing", lambda p: p.unlink(), r"calibration\.toml: file not found"),
+    ("toml-deep", lambda p: p.write_text("a = " + "[" * 100_000 + "]" * 100_000 + "\n"),
+     r"calibration\.toml: not valid TOML here: nested deeper than \d+ levels"),
     ("metres-as-mm", lambda p: toml_edit(p, lambda d: [d[k].update(translation=[v / 1000 for v in d[k]["translation"]])
                                                        for k in d if k.startswith("cam_")]),
      r"calibration\.toml: unit: with unit='mm' the cameras are a median .* is the unit 'm'\?"),
@@ -95,6 +100,8 @@ CALIBRATION = [  # (id, change of calibration.toml, expected message)
 
 KEYPOINTS = [  # (id, change of the recording's keypoint folder, expected message)
     ("json-broken", lambda f: (f / "cam_2.json").write_text("{ not json"), r"cam_2\.json: not valid JSON"),
+    ("json-deep", lambda f: (f / "cam_2.json").write_text("[" * 100_000 + "]" * 100_000),
+     r"cam_2\.json: not keypoint JSON \(nested deeper than \d+ levels\)"),
     ("json-list-top", lambda f: (f / "cam_2.json").write_text("3"),
      r"cam_2\.json: expected a list of frames or instances"),
     ("keypoints-strings", lambda f: json_edit(f / "cam_2.json", lambda d: frames(d)[3]["instances"][0].update(
@@ -237,6 +244,17 @@ MANIFESTS = [  # (id, change of manifest.toml or the study folder, expected mess
      r"manifest\.toml: \[study\]\.align: expected one of \['frame_id', 'first_frame'\]"),
     ("fps-string", manifest_edit(lambda d: d["study"].update(fps="thirty")),
      r"manifest\.toml: \[study\]\.fps: expected a number, got 'thirty'"),
+    ("fps-inf", manifest_edit(lambda d: d["study"].update(fps=float("inf"))),
+     r"manifest\.toml: \[study\]\.fps: expected a finite number, got inf"),
+    ("keypoints-twice", manifest_edit(lambda d: d["recordings"].append({**d["recordings"][0], "name": "P01_copy"})),
+     r"manifest\.toml: \[\[recordings\]\] #2 \('P01_copy'\)\.keypoints: .*keypoints/P01_asl_b_1 is also the "
+     r"keypoints of recording 'P01_asl_b_1'"),
+    ("keypoints-twice-spelled-apart", manifest_edit(lambda d: d["recordings"].append(
+        {**d["recordings"][0], "name": "P01_copy", "keypoints": "keypoints/../keypoints/P01_asl_b_1/"})),
+     r"#2 \('P01_copy'\)\.keypoints: .* is also the keypoints of recording 'P01_asl_b_1'"),
+    *[(f"participant-{name}", manifest_edit(lambda d, name=name: d["recordings"][0].update(participant=name)),
+       rf"manifest\.toml: \[\[recordings\]\] #1 \('P01_asl_b_1'\)\.participant: '{re.escape(name)}' is the name of "
+       r"one of the study's own outputs") for name in ("report.html", "status.json", "tables", "Figures", "stats")],
 ]
 
 CONFIGS = [  # (id, methods TOML text, expected message)
@@ -259,6 +277,14 @@ CONFIGS = [  # (id, methods TOML text, expected message)
      r"m\.toml: \[end_to_end\]: unknown field\(s\) \['lossy'\]"),
     ("loss-scale", "[end_to_end.loss]\nscale_px = -1.0\n",
      r"m\.toml: \[end_to_end\.loss\]: robust loss scale_px: expected > 0, got -1\.0"),
+    ("loss-scale-inf", "[end_to_end.loss]\nscale_px = inf\n",
+     r"m\.toml: \[end_to_end\.loss\]\.scale_px: expected a finite number, got inf"),
+    ("weight-nan", "[end_to_end]\nsmoothness_weight = nan\n",
+     r"m\.toml: \[end_to_end\]\.smoothness_weight: expected a finite number, got nan"),
+    ("bounds-inf", "[two_stage.scaling]\nscale_bounds = [0.5, inf]\n",
+     r"m\.toml: \[two_stage\.scaling\]\.scale_bounds: expected finite numbers, got \[0\.5, inf\]"),
+    ("ratio-sd-inf", "[end_to_end.priors]\nratio_sd = { \"fingers/hand\" = inf }\n",
+     r"m\.toml: \[end_to_end\.priors\]\.ratio_sd: expected finite numbers"),
 ]
 
 
@@ -283,6 +309,69 @@ def test_methods_options(base, tmp_path, capsys, case):
                                  str(tmp_path / "m.toml"), "--out", str(tmp_path / "out")], capsys)
     assert code == 2 and len(errors) == 1 and re.search(message, errors[0]), err
     assert not (tmp_path / "out" / "end_to_end").exists()
+
+
+def fit_arguments(folder, keypoints, out):
+    return ["fit", "--calibration", str(folder / "calibration.toml"), "--unit", "mm", "--keypoints", str(keypoints),
+            "--fps", "30", "--out", str(out)]
+
+
+def test_an_output_folder_among_the_inputs_is_refused_before_any_work(base, tmp_path, capsys):
+    """Results written into a keypoint folder are read as a camera by the next run: refused, and so
+    is an input inside a folder the study writes and replaces (a participant's results)."""
+    folder = tmp_path / "in"
+    shutil.copytree(base, folder)
+    keypoints = folder / "keypoints" / REC
+    before = sorted(keypoints.rglob("*"))
+    for out, where in ((keypoints, "the"), (keypoints / "results", "inside the")):
+        code, errors, err = run_cli(fit_arguments(folder, keypoints, out), capsys)
+        assert code == 2 and len(errors) == 1, err
+        assert re.search(rf"--out .*: is {where} folder of the --keypoints .*{REC} .*read as input next time",
+                         errors[0]), errors[0]
+        assert sorted(keypoints.rglob("*")) == before  # nothing written there
+    code, errors, err = run_cli(["study", "run", str(folder / "manifest.toml"), "--out", str(keypoints / "out"),
+                                 "--no-progress"], capsys)
+    assert code == 2 and len(errors) == 1, err
+    assert re.search(rf"out .*: is inside the folder of the keypoints of recording '{REC}'", errors[0]), errors[0]
+    assert sorted(keypoints.rglob("*")) == before
+    results = tmp_path / "results"
+    (results / "P01").mkdir(parents=True)
+    shutil.move(keypoints, results / "P01" / REC)
+    toml_edit(folder / "manifest.toml", lambda d: d["recordings"][0].update(keypoints=str(results / "P01" / REC)))
+    code, errors, err = run_cli(["study", "run", str(folder / "manifest.toml"), "--out", str(results),
+                                 "--no-progress"], capsys)
+    assert code == 2 and len(errors) == 1, err
+    assert re.search(rf"the keypoints of recording '{REC}' .* is inside .*results/P01, where results are written",
+                     errors[0]), errors[0]
+    assert sorted(p.name for p in results.iterdir()) == ["P01"]  # no status, no lock left behind
+
+
+def test_a_missing_extra_is_bad_input_named_with_its_install_line(base, tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # as if not installed: importing it fails
+    code, errors, err = run_cli(["study", "run", str(base / "manifest.toml"), "--out", str(tmp_path / "out"),
+                                 "--engine", "dask", "--no-progress"], capsys)
+    assert code == 2 and len(errors) == 1, err
+    assert errors[0] == ("drakehand study: error: engine 'dask' needs dask.distributed: "
+                         "pip install 'drakehand[cluster]'")
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_second_study_run_on_one_folder_is_refused_naming_the_first(base, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    running = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (out / ".drakehand.lock").write_text(json.dumps({"pid": running.pid, "host": socket.gethostname(),
+                                                          "purpose": "drakehand study run", "started": "now"}))
+        code, errors, err = run_cli(["study", "run", str(base / "manifest.toml"), "--out", str(out),
+                                     "--no-progress"], capsys)
+    finally:
+        running.kill()
+        running.wait()
+    assert code == 2 and len(errors) == 1, err
+    assert re.search(rf"{out}: in use by drakehand study run \(pid {running.pid} on {re.escape(socket.gethostname())}"
+                     r", started now\); wait for it to finish, or delete .*\.drakehand\.lock", errors[0]), errors[0]
+    assert sorted(p.name for p in out.iterdir()) == [".drakehand.lock"]  # nothing of the refused run
 
 
 def test_the_suite_is_as_large_as_promised():

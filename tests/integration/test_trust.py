@@ -304,6 +304,19 @@ def test_caches_are_checked_and_failures_never_reused(files, tmp_path, monkeypat
     os.utime(keypoints, (1, 1))  # a new time, the same content: reused
     run()
     assert calls == []
+    name = study.recordings[0].name
+    for method, derived in (("two_stage", f"{name}_angles.csv"), ("end_to_end", f"{name}.mot"),
+                            ("end_to_end", f"{name}_markers.trc"), ("two_stage", "scaled_model.osim")):
+        path = out / "P01" / method / derived
+        written = path.read_text()
+        path.write_text(written[: len(written) // 2])  # a derived file truncated: run again, rewritten
+        run()
+        assert calls == ["P01"] and path.read_text().count("\n") == written.count("\n"), derived
+    (out / "P01" / "end_to_end" / f"{name}.mot").unlink()  # or deleted
+    run()
+    assert calls == ["P01"] and (out / "P01" / "end_to_end" / f"{name}.mot").is_file()
+    run()
+    assert calls == []  # and reused once whole again
     saved = out / "P01" / "end_to_end" / "reconstruction.json"
     saved.write_text(saved.read_text()[:1000])  # truncated: run again
     status = run()

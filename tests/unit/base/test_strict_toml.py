@@ -104,3 +104,29 @@ def test_dataclass_from_table_keeps_defaults_and_checks_everything(tmp_path):
         dataclass_from_table(Outer, reader('weights = {wrist = "heavy"}\n', tmp_path))
     with pytest.raises(ValueError, match=r"^c\.toml: \[loss\]: scale_px: expected > 0, got -1\.0$"):
         dataclass_from_table(Outer, reader("[loss]\nscale_px = -1.0\n", tmp_path))
+
+
+def test_inf_and_nan_are_refused_wherever_a_number_is_read(tmp_path):
+    """TOML spells inf and nan; no option means "unbounded" or "missing" by them (a loss scale of
+    inf made a robust fit silently quadratic)."""
+    root = reader("s = inf\nn = -inf\nv = [1.0, nan, 2.0]\nw = { a = 1.0, b = nan }\nok = 1e300\n", tmp_path)
+    for key in ("s", "n"):
+        with pytest.raises(ValueError, match=rf"^c\.toml: {key}: expected a finite number, got -?inf$"):
+            root.float(key)
+    with pytest.raises(ValueError, match=r"^c\.toml: v: expected finite numbers, got \[1\.0, nan, 2\.0\]$"):
+        root.vector("v", 3)
+    assert root.float("ok") == 1e300
+
+    @dataclass(frozen=True)
+    class Weights:
+        w: Mapping[str, float] = field(default_factory=dict)
+
+    with pytest.raises(ValueError, match=r"^c\.toml: w: expected finite numbers, got \{'a': 1\.0, 'b': nan\}$"):
+        dataclass_from_table(Weights, reader("w = { a = 1.0, b = nan }\n", tmp_path))
+
+
+def test_nesting_deeper_than_the_parser_follows_is_a_one_line_error(tmp_path):
+    path = tmp_path / "deep.toml"
+    path.write_text("a = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    with pytest.raises(ValueError, match=r"deep\.toml: not valid TOML here: nested deeper than \d+ levels"):
+        load_toml(path)
