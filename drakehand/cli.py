@@ -12,6 +12,7 @@ import sys
 import time
 import traceback
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Sequence
 
@@ -240,8 +241,9 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_inputs(args: argparse.Namespace):
-    """Calibration, model and keypoints (mapped onto model markers) from the command line."""
+def _load_inputs(args: argparse.Namespace, min_confidences: Sequence[float] = ()):
+    """Calibration, model and keypoints (mapped onto model markers) from the command line, each
+    recording usable at every one of ``min_confidences`` (``Keypoints2D.check_usable``)."""
     from drakehand.io.calibration import read_calibration
     from drakehand.io.keypoint_files import keypoint_sources, read_recording
     from drakehand.model import load_model
@@ -257,7 +259,24 @@ def _load_inputs(args: argparse.Namespace):
             raise ValueError(f"--keypoints: two recordings are named '{name}' (from {spec})")
         recordings[name] = read_recording(model, rig, spec, fps=args.fps, keypoint_map=args.keypoint_map,
                                           align=args.align, camera_names=camera_names)
+        for threshold in sorted(set(min_confidences), reverse=True):
+            recordings[name].check_usable(rig, threshold, name)
     return rig, model, recordings
+
+
+class _FailedAfterWork(Exception):
+    """An error once the fit began: exit 1 (work was done and lost), whatever its type."""
+
+
+@contextmanager
+def _work():
+    """Inside, every error but Ctrl-C and a closed pipe is a failure after work (``_FailedAfterWork``)."""
+    try:
+        yield
+    except (KeyboardInterrupt, BrokenPipeError):
+        raise
+    except Exception as error:  # noqa: BLE001 - told apart from bad input by where it happened, not its type
+        raise _FailedAfterWork(error) from error
 
 
 def _check_out_apart(args: argparse.Namespace, method: str) -> None:
@@ -317,13 +336,14 @@ def _two_stage(args: argparse.Namespace) -> int:
     _check_out_apart(args, "two_stage")
     out = check_writable_folder(args.out)
     methods = load_methods_config(args.config)
-    rig, model, recordings = _load_inputs(args)
     config = methods.two_stage
     if args.solver:
         config = replace(config, ik=replace(config.ik, solver=args.solver))
-    result = fit_two_stage(model, rig, recordings, config, participant=args.participant,
-                           health=methods.health)
-    _write_outputs(model, result, out)
+    rig, model, recordings = _load_inputs(args, (config.triangulation.min_confidence,))
+    with _work():
+        result = fit_two_stage(model, rig, recordings, config, participant=args.participant,
+                               health=methods.health)
+        _write_outputs(model, result, out)
     code = _print_result(result)
     print(f"outputs: {out / result.method}")
     return code
@@ -343,10 +363,11 @@ def _fit(args: argparse.Namespace) -> int:
     config = methods.end_to_end if not args.solver else replace(methods.end_to_end, solver=args.solver)
     if config.solver == "ceres":  # an optional extra: without it, say how to install it before reading inputs
         import drakehand.end_to_end.ceres_lowering  # noqa: F401
-    rig, model, recordings = _load_inputs(args)
-    result = fit_end_to_end(model, rig, recordings, config, participant=args.participant,
-                            two_stage_config=methods.two_stage, health=methods.health)
-    _write_outputs(model, result, out)
+    rig, model, recordings = _load_inputs(args, (config.min_confidence, methods.two_stage.triangulation.min_confidence))
+    with _work():
+        result = fit_end_to_end(model, rig, recordings, config, participant=args.participant,
+                                two_stage_config=methods.two_stage, health=methods.health)
+        _write_outputs(model, result, out)
     code = _print_result(result)
     print(f"outputs: {out / result.method}")
     return code
@@ -511,6 +532,13 @@ def _run(args: argparse.Namespace) -> int:
         code = args.run(args)
         sys.stdout.flush()  # a closed pipe shows here, inside the handler below
         return code
+    except _FailedAfterWork as failed:
+        error = failed.__cause__
+        if args.traceback:
+            traceback.print_exception(error)
+        print(f"drakehand {args.command}: failed: {type(error).__name__}: {error} (rerun with --traceback for "
+              "the details)", file=sys.stderr)
+        return EXIT_FAILURE
     except (ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as error:
         print(f"drakehand {args.command}: error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT

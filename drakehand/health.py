@@ -38,6 +38,12 @@ not suspect); a jump of more than ``max_jump_deg`` between consecutive trusted f
 solution); and a hand whose 3D keypoints show the other hand (``drakehand.model.chirality``).
 A per-frame solver (the two-stage IK) that reached its iteration limit in more than
 ``warn_flagged_fraction`` of the trusted frames is a warning too (:func:`iteration_limit_warning`).
+
+Camera checks (:func:`camera_warnings`, on the keypoints as read, before screening), each naming the
+camera: more than ``max_outside_image_fraction`` of its keypoints outside its calibrated image (an
+image size for another resolution), a camera that saw no keypoint at all, and a camera whose
+detections span ``frame_span_ratio`` times more or fewer frames than the other cameras' (a camera
+recorded at another frame rate: every camera is read at one fps).
 """
 
 from __future__ import annotations
@@ -81,6 +87,10 @@ class HealthConfig:
             the margin in cm) in more than this fraction of the trusted frames is a warning.
         max_jump_deg: a larger change of a rotation between consecutive trusted frames is a warning.
         check_chirality: warn when the hand's 3D keypoints show the other hand than the model's.
+        max_outside_image_fraction: a camera with more of its keypoints outside its calibrated
+            image (beyond one pixel) is named in a warning.
+        frame_span_ratio: a camera whose detections span this many times more (or fewer) frames
+            than the median of the other cameras' is named in a warning.
         max_coordinate_sd_deg: where a method estimates standard deviations, a rotation whose
             standard deviation exceeds this in a frame counts in that frame's
             ``n_uncertain_coordinates``, and is named in the report when it does in more than
@@ -100,6 +110,8 @@ class HealthConfig:
     max_jump_deg: float = 60.0
     check_chirality: bool = True
     max_coordinate_sd_deg: float = 10.0
+    max_outside_image_fraction: float = 0.05
+    frame_span_ratio: float = 1.5
 
     def __post_init__(self):
         for name in ("max_median_reprojection", "outlier_ratio", "small_change"):
@@ -117,6 +129,10 @@ class HealthConfig:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
         if self.small_change_window < 1:
             raise ValueError(f"small_change_window: expected >= 1, got {self.small_change_window}")
+        if not 0 <= self.max_outside_image_fraction <= 1:
+            raise ValueError(f"max_outside_image_fraction: expected a fraction, got {self.max_outside_image_fraction}")
+        if not self.frame_span_ratio > 1:
+            raise ValueError(f"frame_span_ratio: expected > 1, got {self.frame_span_ratio}")
 
 
 @dataclass(frozen=True)
@@ -324,6 +340,66 @@ def frame_jumps(model: ArmHandModel, fit: RecordingFit, config: HealthConfig = H
     step = np.abs(np.diff(fit.coordinates[:, rotations], axis=0))[consecutive]
     jumps = (step > np.radians(config.max_jump_deg)).sum(axis=0)
     return {model.coordinate_names[i]: int(n) for i, n in zip(rotations, jumps) if n}
+
+
+@dataclass(frozen=True)
+class CameraCoverage:
+    """What each camera's keypoints cover, as read (before screening): per camera (C,) the
+    keypoints observed, those of them outside the calibrated image (beyond one pixel), the largest
+    u and v (C, 2) px, and the frames from its first to its last detection (0: none)."""
+
+    names: tuple[str, ...]
+    image_sizes: tuple[tuple[int, int], ...]
+    observed: np.ndarray
+    outside: np.ndarray
+    reach: np.ndarray
+    span: np.ndarray
+
+    @classmethod
+    def of(cls, rig: CameraRig, keypoints: Keypoints2D) -> "CameraCoverage":
+        """Of ``keypoints`` (C, F, K) in the rig's camera order."""
+        if tuple(rig.names) != tuple(keypoints.camera_names):
+            raise ValueError(f"keypoints cameras {list(keypoints.camera_names)} differ from the rig's "
+                             f"{list(rig.names)}")
+        uv = keypoints.uv
+        seen = keypoints.observed() & np.isfinite(uv).all(axis=-1)  # (C, F, K)
+        size = np.array([camera.image_size for camera in rig], float)[:, None, None, :]
+        with np.errstate(invalid="ignore"):
+            outside = ((uv < -1.0) | (uv > size + 1.0)).any(axis=-1) & seen
+        reach = np.array([np.nanmax(uv[c][seen[c]], axis=0) if seen[c].any() else [np.nan, np.nan]
+                          for c in range(len(rig))])
+        any_frame = seen.any(axis=-1)  # (C, F)
+        span = np.array([np.ptp(np.flatnonzero(f)) + 1 if f.any() else 0 for f in any_frame])
+        return cls(tuple(rig.names), tuple(tuple(c.image_size) for c in rig), seen.sum(axis=(1, 2)),
+                   outside.sum(axis=(1, 2)), reach, span)
+
+
+def camera_warnings(coverage: CameraCoverage, config: HealthConfig = HealthConfig()) -> tuple[str, ...]:
+    """One line per camera check a recording's keypoints fail, naming the camera (module docstring)."""
+    warnings = []
+    for c, name in enumerate(coverage.names):
+        if coverage.observed[c] == 0:
+            warnings.append(f"camera_empty: camera '{name}' saw no keypoint in any frame (a file without "
+                            "detections, a covered camera, or another recording's camera?)")
+            continue
+        share = coverage.outside[c] / coverage.observed[c]
+        if share > config.max_outside_image_fraction:
+            (width, height), (u, v) = coverage.image_sizes[c], coverage.reach[c]
+            warnings.append(f"camera_outside_image: camera '{name}': {share:.0%} of its keypoints lie outside its "
+                            f"calibrated {width}x{height} image (they reach u {u:.0f}, v {v:.0f} px): is the "
+                            "calibration's image size the video's?")
+    seen = np.flatnonzero(coverage.span > 0)
+    for c in seen:  # against the median camera (of two: the other one)
+        spans = coverage.span[seen] if len(seen) > 2 else coverage.span[[o for o in seen if o != c]]
+        if not len(spans):
+            continue
+        typical = float(np.median(spans))
+        ratio = coverage.span[c] / typical
+        if ratio >= config.frame_span_ratio or ratio <= 1 / config.frame_span_ratio:
+            warnings.append(f"frame_rate: camera '{coverage.names[c]}' has detections over {coverage.span[c]} "
+                            f"frames where the cameras' span a median {typical:.0f} ({ratio:.2f}x): "
+                            "recorded at another frame rate, or cut? (every camera is read at one fps)")
+    return tuple(warnings)
 
 
 def with_warnings(fit: RecordingFit, warnings: Sequence[str]) -> RecordingFit:

@@ -134,6 +134,34 @@ class Keypoints2D:
                   "n_confidence_clipped": (clipped & ~outside).sum(axis=(0, 2)).astype(float)}
         return Keypoints2D(data, self.camera_names, self.keypoint_names, self.fps), counts
 
+    def check_usable(self, rig: "CameraRig", min_confidence: float, name: str) -> None:
+        """Refuse keypoints no method can use, naming the likely cause: none observed, every one in
+        [0, 1] (normalised coordinates, as MediaPipe writes them), none with confidence
+        >= ``min_confidence``, or such keypoints in fewer than two cameras.
+
+        Raises:
+            ValueError: ``"recording '<name>': ..."``.
+        """
+        uv = self.uv
+        seen = self.observed() & np.isfinite(uv).all(axis=-1)  # (C, F, K)
+        if not seen.any():
+            raise ValueError(f"recording '{name}': no keypoint observed in any camera or frame")
+        points = uv[seen]
+        if points.min() >= -0.01 and points.max() <= 1.01 and min(min(c.image_size) for c in rig) > 2:
+            width, height = rig.cameras[0].image_size
+            raise ValueError(f"recording '{name}': every keypoint lies in [0, 1]: normalised coordinates (as "
+                             f"MediaPipe writes them)? Keypoints are read in pixels of the calibrated images "
+                             f"({width}x{height} for '{rig.names[0]}'): multiply u by the width and v by the height")
+        usable = self.observed(min_confidence) & seen
+        if not usable.any():
+            raise ValueError(f"recording '{name}': no keypoint has confidence >= {min_confidence:g} (the highest is "
+                             f"{self.confidence[seen].max():.3g}): the detector's scores on another scale? "
+                             "(min_confidence of [two_stage.triangulation] and [end_to_end])")
+        cameras = [rig.names[c] for c in range(len(rig)) if usable[c].any()]
+        if len(cameras) < 2:
+            raise ValueError(f"recording '{name}': only camera '{cameras[0]}' has keypoints with confidence >= "
+                             f"{min_confidence:g}: triangulating a point, or fixing its depth, needs two cameras")
+
     def observed(self, min_confidence: float = 0.0) -> np.ndarray:
         """(C, F, K) True where a keypoint is present with confidence >= min_confidence."""
         return (self.confidence > 0) & (self.confidence >= min_confidence)

@@ -17,8 +17,10 @@ from drakehand.end_to_end.program_lowering import solve_with_program
 from drakehand.end_to_end.program_solver import solve_with_augmented_lagrangian
 from drakehand.end_to_end.uncertainty import laplace_covariance, prior_dominated_directions, strong_correlations
 from drakehand.health import (
+    CameraCoverage,
     HealthConfig,
     SolverVerdict,
+    camera_warnings,
     plausibility_warnings,
     recording_fit,
     uncertain_coordinates_message,
@@ -98,9 +100,11 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
        chirality, from the start's triangulation where it read the same keypoints.
     """
     solve = _solver(config.solver)  # (a solver that is not installed fails here, before any fit)
-    screening = {}
+    screening, coverage = {}, {}
     recordings = dict(recordings)
     for name, keypoints in recordings.items():
+        keypoints.check_usable(rig, config.min_confidence, name)
+        coverage[name] = CameraCoverage.of(rig, keypoints)
         recordings[name], screening[name] = keypoints.screened(rig)
     began = time.perf_counter()
     two_stage_config = two_stage_config or TwoStageConfig(uncertainty=False, workers=config.workers,
@@ -123,7 +127,7 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
     uncertainty = _standard_deviations(model, problem, outcome, config, messages)
     verdict = SolverVerdict.from_history(outcome.converged, f"{config.solver}: {outcome.message}",
                                          outcome.history, health)
-    fits = _checked_recordings(model, rig, problem, outcome, uncertainty, verdict, screening, start, config,
+    fits = _checked_recordings(model, rig, problem, outcome, uncertainty, verdict, screening, coverage, start, config,
                                two_stage_config, health, messages)
     report = SolverReport(solver=config.solver, status=f"{outcome.status}; {status_summary(fits)}",
                           iterations=outcome.iterations, final_cost=outcome.final_cost,
@@ -229,10 +233,12 @@ def _standard_deviations(model: ArmHandModel, problem: EndToEndProblem, outcome:
 
 
 def _checked_recordings(model: ArmHandModel, rig: CameraRig, problem: EndToEndProblem, outcome: SolverOutcome,
-                        uncertainty, verdict: SolverVerdict, screening: dict, start: _Start, config: EndToEndConfig,
-                        two_stage_config: TwoStageConfig, health: HealthConfig, messages: list) -> list:
-    """Each recording's fit with its health checks, standard deviations and plausibility warnings
-    (in ``config.workers`` processes); messages on uncertain coordinates are appended to ``messages``."""
+                        uncertainty, verdict: SolverVerdict, screening: dict, coverage: dict, start: _Start,
+                        config: EndToEndConfig, two_stage_config: TwoStageConfig, health: HealthConfig,
+                        messages: list) -> list:
+    """Each recording's fit with its health checks, standard deviations, plausibility and camera
+    warnings (``coverage``: name -> ``CameraCoverage`` of the keypoints as read; in
+    ``config.workers`` processes); messages on uncertain coordinates are appended to ``messages``."""
     # the chirality check's keypoints, triangulated: the keypoints' own hand, whatever the fit made of
     # it (each keypoint triangulates alone, so only those the check reads)
     wanted = {n for side in model.sides for n in chirality_markers(model, side)}
@@ -258,7 +264,7 @@ def _checked_recordings(model: ArmHandModel, rig: CameraRig, problem: EndToEndPr
             out.append((with_warnings(fit, plausibility_warnings(
                 model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,
                 chirality=[hand_chirality(model, points, chirality_names, side) for side in model.sides],
-                config=health)), message))
+                config=health) + camera_warnings(coverage[rec.name], health)), message))
         return out
 
     with threadpool_limits(limits=1):  # (in worker processes with config.workers > 1)

@@ -191,6 +191,13 @@ def _check_unit_plausible(rig: CameraRig, unit: str, path, force: bool, question
     spread = rig_spread_m(rig)
     if len(rig) < 2:
         return
+    centers = rig.centers_W
+    for i, first in enumerate(rig):  # no unit makes two cameras one: a block copied, not a unit
+        for j in range(i + 1, len(rig)):
+            second = rig.cameras[j]
+            if np.linalg.norm(centers[i] - centers[j]) <= 1e-9 and np.allclose(first.R_CW, second.R_CW, atol=1e-9):
+                raise ValueError(f"{path}: cameras '{first.name}' and '{second.name}' have the same pose (rotation "
+                                 "and translation): one camera's calibration copied for another?")
     low, high = _PLAUSIBLE_SPREAD_M
     if not low <= spread <= high:
         if question is None:

@@ -17,8 +17,10 @@ from threadpoolctl import threadpool_limits
 from drakehand.base.forked_map import map_in_groups
 from drakehand.camera import CameraRig
 from drakehand.health import (
+    CameraCoverage,
     HealthConfig,
     SolverVerdict,
+    camera_warnings,
     iteration_limit_warning,
     plausibility_warnings,
     recording_fit,
@@ -91,7 +93,8 @@ class TwoStageStages:
 class PreparedRecording:
     """One recording's first stage, before the participant's scaling: its screened keypoints (left-
     right swaps undone), the screening counts, the triangulation, the filtered targets (F, K, 3) m,
-    the IK's starting pose (n_coordinates,) and the coordinates held (n_coordinates,) bool."""
+    the IK's starting pose (n_coordinates,), the coordinates held (n_coordinates,) bool, and what
+    each camera's keypoints covered as read (for the camera checks, ``drakehand.health``)."""
 
     keypoints: Keypoints2D
     screening: dict
@@ -100,6 +103,7 @@ class PreparedRecording:
     start: np.ndarray
     held: np.ndarray
     seconds: Mapping[str, float]
+    coverage: CameraCoverage | None = None
 
 
 def prepare_recording(model: ArmHandModel, rig: CameraRig, keypoints: Keypoints2D,
@@ -125,6 +129,8 @@ def prepare_recordings(model: ArmHandModel, rig: CameraRig, recordings: Mapping[
     prepared, neutral = {}, []
     with threadpool_limits(limits=1):
         for name, keypoints in recordings.items():
+            keypoints.check_usable(rig, config.triangulation.min_confidence, name)
+            coverage = CameraCoverage.of(rig, keypoints)
             keypoints, screening = keypoints.screened(rig)
             t0 = time.perf_counter()
             triangulation = triangulate(rig, keypoints, config.triangulation)
@@ -146,7 +152,7 @@ def prepare_recordings(model: ArmHandModel, rig: CameraRig, recordings: Mapping[
             held, at_neutral = held_coordinates(model, model.default_scales(), model.default_offsets(), observed,
                                                 at_neutral=True)
             prepared[name] = PreparedRecording(keypoints, screening, triangulation, points, None, held,
-                                               {"triangulation": t1 - t0, "filter": t2 - t1})
+                                               {"triangulation": t1 - t0, "filter": t2 - t1}, coverage)
             neutral.append(at_neutral)
         weights = marker_weight_vector(model, marker_names, config.ik.marker_weights)
         best = [r.targets[int(np.argmax(np.isfinite(r.targets).all(axis=-1).sum(axis=1)))] for r in prepared.values()]
@@ -294,7 +300,7 @@ def _finish_recording(model: ArmHandModel, rig: CameraRig, name: str, prepared: 
     fit = with_warnings(fit, plausibility_warnings(
         model, fit, scales, scaling.scale_bounds, config=health,
         chirality=[hand_chirality(model, targets, marker_names, side) for side in model.sides]) + (
-        (stopped,) if stopped else ()))
+        (stopped,) if stopped else ()) + (camera_warnings(prepared.coverage, health) if prepared.coverage else ()))
     return SolvedRecording(fit, int(solution.iterations.sum()), float(np.nansum(solution.cost)), uncertain_message,
                            solution.seconds, time.perf_counter() - t0)
 

@@ -48,6 +48,20 @@ def frames(document):
 
 
 REC = "P01_asl_b_1"
+
+
+def normalised(document):  # pixels divided by the image size (2048 x 1536), as MediaPipe writes them
+    for frame in frames(document):
+        for instance in frame["instances"]:
+            instance["keypoints"] = [[x / 2048, y / 1536] for x, y in instance["keypoints"]]
+
+
+def scaled_scores(factor):
+    def change(document):
+        for frame in frames(document):
+            for instance in frame["instances"]:
+                instance["keypoint_scores"] = [factor * s for s in instance["keypoint_scores"]]
+    return change
 CALIBRATION = [  # (id, change of calibration.toml, expected message)
     ("matrix-shape", lambda p: toml_edit(p, lambda d: cam(1)(d).update(matrix=[[1.0, 0.0], [0.0, 1.0]])),
      r"calibration\.toml: \[cam_0\]\.matrix: expected a 3x3 array of numbers"),
@@ -93,6 +107,14 @@ CALIBRATION = [  # (id, change of calibration.toml, expected message)
     ("missing", lambda p: p.unlink(), r"calibration\.toml: file not found"),
     ("toml-deep", lambda p: p.write_text("a = " + "[" * 100_000 + "]" * 100_000 + "\n"),
      r"calibration\.toml: not valid TOML here: nested deeper than \d+ levels"),
+    ("one-pose-for-all", lambda p: toml_edit(p, lambda d: [d[k].update(rotation=d["cam_0"]["rotation"],
+                                                                      translation=d["cam_0"]["translation"])
+                                                           for k in d if k.startswith("cam_")]),
+     r"calibration\.toml: cameras 'cam_1' and 'cam_2' have the same pose \(rotation and translation\): one "
+     r"camera's calibration copied for another\?"),
+    ("one-pose-for-two", lambda p: toml_edit(p, lambda d: d["cam_3"].update(rotation=d["cam_2"]["rotation"],
+                                                                            translation=d["cam_2"]["translation"])),
+     r"calibration\.toml: cameras 'cam_3' and 'cam_4' have the same pose"),
     ("metres-as-mm", lambda p: toml_edit(p, lambda d: [d[k].update(translation=[v / 1000 for v in d[k]["translation"]])
                                                        for k in d if k.startswith("cam_")]),
      r"calibration\.toml: unit: with unit='mm' the cameras are a median .* is the unit 'm'\?"),
@@ -133,6 +155,15 @@ KEYPOINTS = [  # (id, change of the recording's keypoint folder, expected messag
      r"P01_asl_b_1: cameras .* not calibrated \['cam_9'\]"),
     ("id2name-keys", lambda f: json_edit(f / "cam_1.json", lambda d: d["meta_info"].update(
         keypoint_id2name={"a": "wrist"})), r"cam_1\.json: meta_info\.keypoint_id2name: expected keys 0, 1, 2"),
+    ("normalised-coordinates", lambda f: [json_edit(p, normalised) for p in f.glob("cam_*.json")],
+     r"recording 'P01_asl_b_1': every keypoint lies in \[0, 1\]: normalised coordinates \(as MediaPipe writes "
+     r"them\)\? .*2048x1536 for 'cam_1'\): multiply u by the width and v by the height"),
+    ("confidences-below-threshold", lambda f: [json_edit(p, scaled_scores(0.2)) for p in f.glob("cam_*.json")],
+     r"recording 'P01_asl_b_1': no keypoint has confidence >= 0\.25 \(the highest is 0\.[12]\d*\): the detector's "
+     r"scores on another scale\?"),
+    ("one-usable-camera", lambda f: [json_edit(p, scaled_scores(0.2)) for p in f.glob("cam_*.json")
+                                     if p.name != "cam_5.json"],
+     r"recording 'P01_asl_b_1': only camera 'cam_5' has keypoints with confidence >= 0\.25: .*needs two cameras"),
     ("folder-empty", lambda f: [p.unlink() for p in f.glob("*.json")],
      r"P01_asl_b_1: expected a \.npz or \.csv file, or a folder of per-camera"),
     ("folder-missing", lambda f: shutil.rmtree(f), r"P01_asl_b_1: no such file or folder"),
@@ -372,6 +403,56 @@ def test_a_second_study_run_on_one_folder_is_refused_naming_the_first(base, tmp_
     assert re.search(rf"{out}: in use by drakehand study run \(pid {running.pid} on {re.escape(socket.gethostname())}"
                      r", started now\); wait for it to finish, or delete .*\.drakehand\.lock", errors[0]), errors[0]
     assert sorted(p.name for p in out.iterdir()) == [".drakehand.lock"]  # nothing of the refused run
+
+
+def doubled_rate(document):  # every frame twice: a camera recorded at 60 fps beside 30 fps ones
+    frames = []
+    for frame in document["instance_info"]:
+        frames += [{**frame, "frame_id": 2 * frame["frame_id"]}, {**frame, "frame_id": 2 * frame["frame_id"] + 1}]
+    document["instance_info"] = frames
+
+
+CAMERA_FAULTS = [  # (id, change of the study folder, the warning expected)
+    ("image-size-halved", lambda f: toml_edit(f / "calibration.toml", lambda d: cam(2)(d).update(
+        size=[s // 2 for s in cam(2)(d)["size"]])),
+     r"camera_outside_image: camera 'cam_2': \d+% of its keypoints lie outside its calibrated 1024x768 image"),
+    ("camera-saw-nothing", lambda f: json_edit(f / "keypoints" / REC / "cam_3.json", lambda d: [
+        x.update(instances=[]) for x in frames(d)]), r"camera_empty: camera 'cam_3' saw no keypoint in any frame"),
+    ("camera-at-60-fps", lambda f: json_edit(f / "keypoints" / REC / "cam_4.json", doubled_rate),
+     r"frame_rate: camera 'cam_4' has detections over 120 frames where the cameras' span a median 60 \(2\.00x\)"),
+]
+
+
+@pytest.mark.parametrize("case", CAMERA_FAULTS, ids=[c[0] for c in CAMERA_FAULTS])
+def test_a_faulty_camera_is_named_in_a_warning(base, tmp_path, capsys, case):
+    """Both methods finish (exit 3, or 1 where half the frames rest on one camera) and say which camera
+    is wrong and how, not only a generic flag."""
+    label, change, message = case
+    folder = tmp_path / "in"
+    shutil.copytree(base, folder)
+    change(folder)
+    for arguments in (two_stage_arguments(folder, tmp_path / "out"),
+                      fit_arguments(folder, folder / "keypoints" / REC, tmp_path / "out")):
+        code = main(arguments)
+        printed = capsys.readouterr()
+        assert code in (1, 3) and re.search(message, printed.out), (code, printed.out, printed.err)
+
+
+def test_an_error_after_the_fit_began_is_a_failure_not_bad_input(base, tmp_path, capsys, monkeypatch):
+    """Exit 2 says nothing was fitted: an error while fitting or writing the results is exit 1."""
+    import drakehand.io.results_files as results_files
+
+    def unwritable(model, result, folder):
+        raise PermissionError(13, "Permission denied", str(folder))
+
+    monkeypatch.setattr(results_files, "write_reconstruction_outputs", unwritable)
+    for arguments in (two_stage_arguments(base, tmp_path / "out"), fit_arguments(base, base / "keypoints" / REC,
+                                                                                  tmp_path / "out")):
+        code = main(arguments)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 1 and len(err) == 1, err
+        assert re.search(r"^drakehand (two-stage|fit): failed: PermissionError: \[Errno 13\] Permission denied: "
+                         r"'.*out' \(rerun with --traceback", err[0]), err
 
 
 def test_the_suite_is_as_large_as_promised():

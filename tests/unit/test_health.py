@@ -182,3 +182,57 @@ def test_a_per_frame_solver_at_its_iteration_limit_in_many_trusted_frames_is_nam
     assert "raise [two_stage.ik] max_iterations" in text
     converged[[40, 41, 70, 80]] = True
     assert iteration_limit_warning(fit, converged, 100, "inverse kinematics", "[two_stage.ik] max_iterations") is None
+
+
+def hand_made(n_frames=40, cameras=3, size=(640, 480)):
+    """Keypoints on a 3-camera rig: each camera sees 5 keypoints at hand-chosen pixels every frame."""
+    from drakehand.camera import Camera, CameraRig
+    from drakehand.keypoints import Keypoints2D
+
+    K = np.array([[500.0, 0, size[0] / 2], [0, 500.0, size[1] / 2], [0, 0, 1]])
+    rig = CameraRig(tuple(Camera(f"cam_{c}", K, np.zeros(5), np.eye(3), np.array([0.1 * c, 0, 0]), size)
+                          for c in range(cameras)))
+    data = np.zeros((cameras, n_frames, 5, 3))
+    data[..., 0] = np.linspace(10, size[0] - 10, 5)
+    data[..., 1] = size[1] / 2
+    data[..., 2] = 0.9
+    return rig, Keypoints2D(data, rig.names, tuple(f"k{i}" for i in range(5)), 30.0)
+
+
+def test_camera_checks_name_the_camera_and_stay_silent_on_sound_keypoints():
+    from drakehand.health import CameraCoverage, camera_warnings
+
+    rig, kp = hand_made()
+    assert camera_warnings(CameraCoverage.of(rig, kp)) == ()
+    data = kp.data.copy()
+    data[1, :, 4, 0] = 700.0  # one keypoint of five right of cam_1's 640 px: 20 % outside
+    data[1, :3, 3, 0] = 641.0  # within a pixel of the edge: inside
+    data[2] = [np.nan, np.nan, 0.0]  # cam_2 saw nothing
+    lines = camera_warnings(CameraCoverage.of(rig, type(kp)(data, kp.camera_names, kp.keypoint_names, kp.fps)))
+    assert lines == ("camera_outside_image: camera 'cam_1': 20% of its keypoints lie outside its calibrated "
+                     "640x480 image (they reach u 700, v 240 px): is the calibration's image size the video's?",
+                     "camera_empty: camera 'cam_2' saw no keypoint in any frame (a file without detections, a "
+                     "covered camera, or another recording's camera?)")
+    data[1, :, 4, 0] = 630.0
+    data[1, :2, 4, 0] = 700.0  # 2 of 200 keypoints outside: 1 %, under the 5 % a warning needs
+    lines = camera_warnings(CameraCoverage.of(rig, type(kp)(data, kp.camera_names, kp.keypoint_names, kp.fps)))
+    assert [line.split(":")[0] for line in lines] == ["camera_empty"]
+
+
+def test_a_camera_at_another_frame_rate_is_named_by_its_span():
+    from drakehand.health import CameraCoverage, camera_warnings
+    from drakehand.keypoints import Keypoints2D
+
+    rig, kp = hand_made(n_frames=80)
+    data = kp.data.copy()
+    data[1:, 40:] = [np.nan, np.nan, 0.0]  # cam_1, cam_2 at 30 fps over 40 frames; cam_0 at 60 fps over 80
+    lines = camera_warnings(CameraCoverage.of(rig, Keypoints2D(data, kp.camera_names, kp.keypoint_names, 30.0)))
+    assert lines == ("frame_rate: camera 'cam_0' has detections over 80 frames where the cameras' span a "
+                     "median 40 (2.00x): recorded at another frame rate, or cut? (every camera is read at one fps)",)
+    data[1, 30:40] = [np.nan, np.nan, 0.0]  # the person leaves cam_1 a little early: 30 of 40, not a warning
+    data[0, 44:] = [np.nan, np.nan, 0.0]
+    assert camera_warnings(CameraCoverage.of(rig, Keypoints2D(data, kp.camera_names, kp.keypoint_names, 30.0))) == ()
+    with pytest.raises(ValueError, match="frame_span_ratio: expected > 1"):
+        HealthConfig(frame_span_ratio=1.0)
+    with pytest.raises(ValueError, match="max_outside_image_fraction: expected a fraction"):
+        HealthConfig(max_outside_image_fraction=2.0)
