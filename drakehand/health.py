@@ -43,7 +43,10 @@ Camera checks (:func:`camera_warnings`, on the keypoints as read, before screeni
 camera: more than ``max_outside_image_fraction`` of its keypoints outside its calibrated image (an
 image size for another resolution), a camera that saw no keypoint at all, and a camera whose
 detections span ``frame_span_ratio`` times more or fewer frames than the other cameras' (a camera
-recorded at another frame rate: every camera is read at one fps).
+recorded at another frame rate: every camera is read at one fps). After the fit
+(:func:`camera_reprojection_warnings`): a camera the reconstruction reprojects ``camera_error_ratio``
+times worse than the median camera (a drifted, misplaced or misnamed camera), with the cause where
+a cheap test finds one (its rotation transposed, or two cameras' names swapped).
 """
 
 from __future__ import annotations
@@ -58,7 +61,13 @@ from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
 from drakehand.model.anthropometry import ADULT_HEIGHT_M, MODEL_HEIGHT_M, adult_scale_range
 from drakehand.model.chirality import Chirality
-from drakehand.model.reprojection import REPORTED_MIN_CONFIDENCE, mean_over_keypoints, reprojection_errors
+from drakehand.model.reprojection import (
+    REPORTED_MIN_CONFIDENCE,
+    marker_positions,
+    mean_over_keypoints,
+    project_positions,
+    reprojection_errors,
+)
 from drakehand.nan_median import nanmedian
 from drakehand.result import SEVERITY, RecordingFit
 
@@ -90,7 +99,9 @@ class HealthConfig:
         max_outside_image_fraction: a camera with more of its keypoints outside its calibrated
             image (beyond one pixel) is named in a warning.
         frame_span_ratio: a camera whose detections span this many times more (or fewer) frames
-            than the median of the other cameras' is named in a warning.
+            than the median camera's is named in a warning.
+        camera_error_ratio: a camera whose median reprojection error exceeds this times the median
+            camera's (and that + ``outlier_margin_px``) is named in a warning.
         max_coordinate_sd_deg: where a method estimates standard deviations, a rotation whose
             standard deviation exceeds this in a frame counts in that frame's
             ``n_uncertain_coordinates``, and is named in the report when it does in more than
@@ -112,6 +123,7 @@ class HealthConfig:
     max_coordinate_sd_deg: float = 10.0
     max_outside_image_fraction: float = 0.05
     frame_span_ratio: float = 1.5
+    camera_error_ratio: float = 3.0
 
     def __post_init__(self):
         for name in ("max_median_reprojection", "outlier_ratio", "small_change"):
@@ -131,6 +143,8 @@ class HealthConfig:
             raise ValueError(f"small_change_window: expected >= 1, got {self.small_change_window}")
         if not 0 <= self.max_outside_image_fraction <= 1:
             raise ValueError(f"max_outside_image_fraction: expected a fraction, got {self.max_outside_image_fraction}")
+        if not self.camera_error_ratio > 1:
+            raise ValueError(f"camera_error_ratio: expected > 1, got {self.camera_error_ratio}")
         if not self.frame_span_ratio > 1:
             raise ValueError(f"frame_span_ratio: expected > 1, got {self.frame_span_ratio}")
 
@@ -240,14 +254,15 @@ def recording_fit(model: ArmHandModel, rig: CameraRig, name: str, keypoints: Key
     multiview = np.where(seen > 0, (views >= 2).sum(axis=1) / np.maximum(seen, 1), 0.0)
     diagonal = float(np.median([np.hypot(*camera.image_size) for camera in rig]))
     assessment = assess(verdict, solved, errors, multiview, diagonal, config)
-    return RecordingFit(
+    cameras = camera_reprojection_warnings(model, rig, q, scales, offsets, keypoints, errors, config)
+    return with_warnings(RecordingFit(
         name=name, times=keypoints.times, coordinates=q, coordinate_names=model.coordinate_names,
         frame_ok=assessment.frame_ok,
         diagnostics={"reprojection_error_px": mean_over_keypoints(errors),
                      "n_observations": observed.sum(axis=(0, 2)).astype(float),
                      "multiview_fraction": multiview, "frame_flags": assessment.frame_flags.astype(float),
                      **diagnostics},
-        status=assessment.status, message=assessment.message, held=tuple(held))
+        status=assessment.status, message=assessment.message, held=tuple(held)), cameras)
 
 
 def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.ndarray,
@@ -399,6 +414,63 @@ def camera_warnings(coverage: CameraCoverage, config: HealthConfig = HealthConfi
             warnings.append(f"frame_rate: camera '{coverage.names[c]}' has detections over {coverage.span[c]} "
                             f"frames where the cameras' span a median {typical:.0f} ({ratio:.2f}x): "
                             "recorded at another frame rate, or cut? (every camera is read at one fps)")
+    return tuple(warnings)
+
+
+def camera_reprojection_warnings(model: ArmHandModel, rig: CameraRig, q: np.ndarray, scales: np.ndarray,
+                                 offsets: np.ndarray, keypoints: Keypoints2D, errors: np.ndarray,
+                                 config: HealthConfig = HealthConfig()) -> tuple[str, ...]:
+    """A camera whose keypoints the reconstruction reprojects far worse than the other cameras' (its
+    median error over ``camera_error_ratio`` x the median camera's and over it + ``outlier_margin_px``),
+    named, with a likely cause where one reprojects far better: its rotation transposed (written
+    camera-to-world), or its name swapped with another camera's.
+
+    Args:
+        q, scales, offsets: the reconstruction; errors: (C, F, K) its reprojection errors px.
+    """
+    counts = np.isfinite(errors).sum(axis=(1, 2))
+    medians = np.array([np.median(e[np.isfinite(e)]) if n >= 20 else np.nan for e, n in zip(errors, counts)])
+    reconstructed = keypoints.observed(REPORTED_MIN_CONFIDENCE) & np.isfinite(q).all(axis=1)[None, :, None]
+    behind = (reconstructed & ~np.isfinite(errors)).sum(axis=(1, 2)) / np.maximum(reconstructed.sum(axis=(1, 2)), 1)
+    warnings = [f"camera_reprojection: camera '{rig.names[c]}' sees {behind[c]:.0%} of its keypoints on points "
+                "the reconstruction puts behind it: its pose (a camera at the origin, a translation's sign)?"
+                for c in np.flatnonzero(behind > 0.5)]
+    if np.isfinite(medians).sum() < 3:  # with two cameras, which one is wrong cannot be told
+        return tuple(warnings)
+    typical = float(np.nanmedian(medians))
+    bad = [c for c in range(len(rig)) if medians[c] > max(config.camera_error_ratio * typical,
+                                                          typical + config.outlier_margin_px)]
+    if not bad:
+        return tuple(warnings)
+    positions = marker_positions(model, q, scales, offsets, keypoints.keypoint_names)
+    observed = keypoints.observed(REPORTED_MIN_CONFIDENCE)
+
+    def median_error(camera, c: int) -> float:
+        uv = project_positions(CameraRig((camera,)), positions)[0]
+        error = np.linalg.norm(uv - keypoints.uv[c], axis=-1)[observed[c]]
+        error = error[np.isfinite(error)]
+        return float(np.median(error)) if error.size >= 20 else np.inf
+
+    explained = set()
+    for c in bad:
+        camera = rig.cameras[c]
+        line = (f"camera_reprojection: camera '{camera.name}' reprojects a median {medians[c]:.1f} px where the "
+                f"median camera's is {typical:.1f} px: its calibration (pose, intrinsics) or its keypoints?")
+        if c in explained:
+            continue
+        transposed = median_error(replace(camera, R_CW=camera.R_CW.T), c)
+        swaps = {d: max(median_error(rig.cameras[d], c), median_error(camera, d)) for d in range(len(rig)) if d != c}
+        d = min(swaps, key=swaps.get)
+        if swaps[d] < 0.5 * medians[c] and swaps[d] < config.camera_error_ratio * typical and swaps[d] < transposed:
+            other = rig.cameras[d].name
+            line = (f"camera_reprojection: cameras '{camera.name}' and '{other}' reproject a median "
+                    f"{medians[c]:.1f} and {medians[d]:.1f} px where the median camera's is {typical:.1f} px; "
+                    f"with their calibrations swapped {swaps[d]:.1f} px: their names swapped in the calibration?")
+            explained.add(d)
+        elif transposed < 0.5 * medians[c] and transposed < config.camera_error_ratio * typical:
+            line += (f" With its rotation transposed it reprojects a median {transposed:.1f} px: written "
+                     "camera-to-world?")
+        warnings.append(line)
     return tuple(warnings)
 
 

@@ -8,8 +8,14 @@ Faults planted in each synthetic recording, on one camera: its calibrated image 
 calibration of another resolution), no detections at all, and recorded at twice the others' frame
 rate (its detections over twice the frames).
 
-Prints a table and writes JSON.
-Usage: python tools/bench_camera_checks.py [--seeds 4] [--json out/bench/camera_checks.json]
+After the fits (both methods; ``--fits N`` recordings of one seed, 0: none): the check of a camera
+reprojected far worse than the others (``camera_reprojection_warnings``) on the same sound recordings
+and on one camera's calibration made wrong: turned by 3 degrees, its rotation transposed, moved to
+the world origin, and its name swapped with the next camera's (hit: the camera, or the pair, named
+with the cause where the check gives one).
+
+Prints tables and writes JSON.
+Usage: python tools/bench_camera_checks.py [--seeds 4] [--fits 11] [--json out/bench/camera_checks.json]
 """
 
 from __future__ import annotations
@@ -67,6 +73,57 @@ def double_rate(rig: CameraRig, keypoints: Keypoints2D):
 FAULTS = {"camera_outside_image": half_size, "camera_empty": empty, "frame_rate": double_rate}
 
 
+def with_camera(rig: CameraRig, c: int, camera) -> CameraRig:
+    cameras = list(rig.cameras)
+    cameras[c] = camera
+    return CameraRig(tuple(cameras))
+
+
+def calibration_faults(rig: CameraRig) -> dict:
+    """Camera 2's calibration made wrong: {name: (rig, what a hit names)}."""
+    from scipy.spatial.transform import Rotation
+
+    c, camera, other = 2, rig.cameras[2], rig.cameras[3]
+    turned = Rotation.from_euler("y", 3, degrees=True).as_matrix() @ camera.R_CW
+    swapped = with_camera(with_camera(rig, c, replace(other, name=camera.name)), 3, replace(camera, name=other.name))
+    return {"turned 3 deg": (with_camera(rig, c, replace(camera, R_CW=turned)), f"camera '{camera.name}'"),
+            "rotation transposed": (with_camera(rig, c, replace(camera, R_CW=camera.R_CW.T)), "transposed"),
+            "at the origin": (with_camera(rig, c, replace(camera, p_CW=np.zeros(3))), "behind it"),
+            "names swapped": (swapped, f"cameras '{camera.name}' and '{other.name}'")}
+
+
+def reprojection_lines(model, rig, keypoints) -> dict[str, list[str]]:
+    """Both methods' camera_reprojection warnings of one recording: {method: lines}."""
+    from drakehand.end_to_end import fit_end_to_end
+    from drakehand.two_stage import TwoStageConfig, fit_two_stage
+
+    start = fit_two_stage(model, rig, {"r": keypoints}, TwoStageConfig(uncertainty=False))
+    fit = fit_end_to_end(model, rig, {"r": keypoints}, initial=start)
+    return {result.method: [w for w in result.recordings[0].warnings if w.startswith("camera_reprojection")]
+            for result in (start, fit)}
+
+
+def fit_rows(model, sound: dict, real: dict, n: int) -> list[dict]:
+    rows = []
+    chosen = dict(list(sound.items())[:n])
+    for world, recordings in (("synthetic", chosen), ("real", real)):
+        fired = {"two_stage": 0, "end_to_end": 0}
+        examples = []
+        for name, (rig, kp) in recordings.items():
+            for method, lines in reprojection_lines(model, rig, kp).items():
+                fired[method] += bool(lines)
+                examples += [f"{name} {method}: {line}" for line in lines]
+        rows.append({"world": world, "case": "sound", "recordings": len(recordings), **fired, "examples": examples[:4]})
+    for fault in calibration_faults(next(iter(chosen.values()))[0]):
+        hits = {"two_stage": 0, "end_to_end": 0}
+        for rig, kp in chosen.values():
+            faulty, named = calibration_faults(rig)[fault]
+            for method, lines in reprojection_lines(model, faulty, kp).items():
+                hits[method] += any(named in line for line in lines)
+        rows.append({"world": "synthetic", "case": f"fault: {fault}", "recordings": len(chosen), **hits})
+    return rows
+
+
 def real_recordings(model):
     if not SHARED.is_dir():
         return {}
@@ -83,6 +140,7 @@ def real_recordings(model):
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, default=4)
+    parser.add_argument("--fits", type=int, default=11)
     parser.add_argument("--json", default="out/bench/camera_checks.json")
     args = parser.parse_args()
     model = load_model("right")
@@ -114,8 +172,17 @@ def main() -> int:
         print(f"{r['world']:10} {r['case']:32} {r['recordings']:>10} {r['fired']:>28} {other:>15}")
         for example in r.get("examples", []):
             print(f"    {example}")
+    after = fit_rows(model, sound, real, args.fits) if args.fits else []
+    if after:
+        print("\nafter the fits: recordings with a camera_reprojection warning (sound) / naming the fault (fault)")
+        print(f"{'world':10} {'case':32} {'recordings':>10} {'two-stage':>10} {'end-to-end':>11}")
+        for r in after:
+            print(f"{r['world']:10} {r['case']:32} {r['recordings']:>10} {r['two_stage']:>10} {r['end_to_end']:>11}")
+            for example in r.get("examples", []):
+                print(f"    {example}")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps({"machine": platform.machine(), "rows": rows}, indent=1))
+    Path(args.json).write_text(json.dumps({"machine": platform.machine(), "rows": rows, "after_fits": after},
+                                          indent=1))
     print(f"wrote {args.json}")
     return 0
 

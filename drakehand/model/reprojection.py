@@ -21,14 +21,28 @@ def project_markers(model: ArmHandModel, rig: CameraRig, q: np.ndarray, scales: 
                     offsets: np.ndarray, marker_names) -> np.ndarray:
     """(C, F, M, 2) pixels of the named markers at coordinates q (F, n_coordinates); NaN for
     frames whose q is NaN and for markers behind a camera."""
+    return project_positions(rig, marker_positions(model, q, scales, offsets, marker_names))
+
+
+def marker_positions(model: ArmHandModel, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray,
+                     marker_names) -> np.ndarray:
+    """(F, M, 3) world positions (m) of the named markers at coordinates q (F, n_coordinates); NaN
+    in frames whose q is NaN."""
     q = np.asarray(q, float)
     valid = np.isfinite(q).all(axis=1)
     positions = np.full((q.shape[0], len(marker_names), 3), np.nan)
     if np.any(valid):
         positions[valid] = model.marker_kinematics(q[valid], scales, offsets, markers=marker_names,
                                                    with_jacobians=False).positions
-    uv = rig.project(np.nan_to_num(positions))
-    uv[~rig.in_front(np.nan_to_num(positions)) | ~valid[None, :, None]] = np.nan
+    return positions
+
+
+def project_positions(rig: CameraRig, positions: np.ndarray) -> np.ndarray:
+    """(F, M, 3) world positions (NaN: none) -> (C, F, M, 2) pixels, NaN where none or behind a camera."""
+    valid = np.isfinite(positions).all(axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a point at a camera's centre: set NaN below
+        uv = rig.project(np.nan_to_num(positions))
+    uv[~rig.in_front(np.nan_to_num(positions)) | ~valid[None]] = np.nan
     return uv
 
 

@@ -1,5 +1,7 @@
 """What "converged" means: the solver's verdict and the health checks, on hand-made cases."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -236,3 +238,54 @@ def test_a_camera_at_another_frame_rate_is_named_by_its_span():
         HealthConfig(frame_span_ratio=1.0)
     with pytest.raises(ValueError, match="max_outside_image_fraction: expected a fraction"):
         HealthConfig(max_outside_image_fraction=2.0)
+
+
+@pytest.fixture(scope="module")
+def truth(right_model):
+    """A synthetic recording and its true reconstruction (the participant's scales and offsets)."""
+    from drakehand import synthetic as syn
+
+    study = syn.make_study(right_model, n_participants=1, tasks=("asl_b",), duration=2.0, seed=11)
+    return study.rig, study.recordings[0], study.participants[0]
+
+
+def camera_lines(model, rig, recording, participant):
+    from drakehand.health import SolverVerdict, recording_fit
+
+    fit = recording_fit(model, rig, recording.name, recording.keypoints, recording.coordinates, participant.scales,
+                        participant.offsets, SolverVerdict("converged"), solved=np.ones(len(recording.coordinates), bool))
+    return [w for w in fit.warnings if w.startswith("camera_reprojection")]
+
+
+def test_a_camera_reprojected_far_worse_is_named_with_the_cause(right_model, truth):
+    """At the true pose: a camera turned by 3 deg, its rotation transposed, two names swapped, a camera
+    at the origin; the sound rig names none."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    from drakehand.camera import CameraRig
+
+    rig, recording, participant = truth
+    assert camera_lines(right_model, rig, recording, participant) == []
+
+    def changed(**cameras):
+        return CameraRig(tuple(cameras.get(c.name, c) for c in rig.cameras))
+
+    cam = {c.name: c for c in rig.cameras}
+    turned = changed(cam_3=replace(cam["cam_3"], R_CW=Rotation.from_euler("y", 3, degrees=True).as_matrix()
+                                   @ cam["cam_3"].R_CW))
+    [line] = camera_lines(right_model, turned, recording, participant)
+    assert re.match(r"camera_reprojection: camera 'cam_3' reprojects a median \d+\.\d px where the median camera's "
+                    r"is \d\.\d px: its calibration \(pose, intrinsics\) or its keypoints\?$", line), line
+    [line] = camera_lines(right_model, changed(cam_3=replace(cam["cam_3"], R_CW=cam["cam_3"].R_CW.T)), recording,
+                          participant)
+    assert re.search(r"camera 'cam_3' .* With its rotation transposed it reprojects a median \d\.\d px: written "
+                     r"camera-to-world\?$", line), line
+    swapped = changed(cam_3=replace(cam["cam_4"], name="cam_3"), cam_4=replace(cam["cam_3"], name="cam_4"))
+    [line] = camera_lines(right_model, swapped, recording, participant)
+    assert re.search(r"cameras 'cam_3' and 'cam_4' reproject .* with their calibrations swapped \d\.\d px: their "
+                     r"names swapped in the calibration\?$", line), line
+    [line] = camera_lines(right_model, changed(cam_5=replace(cam["cam_5"], p_CW=np.zeros(3))), recording, participant)
+    assert line.startswith("camera_reprojection: camera 'cam_5' sees 100% of its keypoints on points the "
+                           "reconstruction puts behind it"), line
