@@ -252,8 +252,9 @@ def truth(right_model):
 def camera_lines(model, rig, recording, participant):
     from drakehand.health import SolverVerdict, recording_fit
 
+    solved = np.ones(len(recording.coordinates), bool)
     fit = recording_fit(model, rig, recording.name, recording.keypoints, recording.coordinates, participant.scales,
-                        participant.offsets, SolverVerdict("converged"), solved=np.ones(len(recording.coordinates), bool))
+                        participant.offsets, SolverVerdict("converged"), solved=solved)
     return [w for w in fit.warnings if w.startswith("camera_reprojection")]
 
 
