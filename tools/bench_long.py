@@ -79,7 +79,8 @@ def main() -> int:
         r = rows[-1]
         print(f"{r['frames']} frames: two-stage {r['two_stage_s']:.1f} s {r['two_stage_status']}, end-to-end "
               f"{r['end_to_end_s']:.1f} s {r['end_to_end_status']}, peak {r['peak_mb']:.0f} MB", flush=True)
-    print(f"\n{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; one process per length\n")
+    print(f"\n{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
+          "one process per length\n")
     print(f"{'frames':>7} {'two-stage s':>11} {'ms/frame':>8} {'status':>24} {'end-to-end s':>12} {'ms/frame':>8} "
           f"{'its':>4} {'status':>24} {'peak MB':>8} {'MB/frame':>8}")
     for r in rows:
