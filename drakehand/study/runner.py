@@ -11,6 +11,7 @@ failed and why), ``<out>/tables/``, ``<out>/stats/``, ``<out>/figures/``, ``<out
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -51,6 +52,7 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
         ValueError: for a bad manifest, engine or output folder that cannot be written, or a local
             output folder another live run holds (``drakehand.base.folder_lock``; before any fit).
         ValueError: for engine "dask" without dask.distributed (before any fit), naming the extra.
+        StudyFailed: for an error once the tasks began (the report could not be written, ...).
     """
     manifest = StudyManifest.from_toml(manifest_path)
     load_methods_config(manifest.methods)  # a bad options file is bad input, refused before any fit
@@ -58,12 +60,25 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
     check_output_apart(out, manifest.inputs(), (*manifest.participants, *STUDY_OUTPUTS), option="out")
     out = check_writable(out)
     if is_url(str(out)):  # the study's status and results read and written through a local mirror
-        with mirror(str(out), ["status.json"]) as local:
+        with mirror(str(out), ["status.json"]) as local, _failures_after_work():
             return _run_study(manifest, str(out), local.path, lambda: local.push(["status.json"]), jobs=jobs,
                               progress=progress, report=report, engine=engine, scheduler=scheduler)
-    with FolderLock(out, purpose="drakehand study run"):  # one run per results folder at a time
+    with FolderLock(out, purpose="drakehand study run"), _failures_after_work():  # one run per folder at a time
         return _run_study(manifest, str(out), Path(out), lambda: None, jobs=jobs, progress=progress, report=report,
                           engine=engine, scheduler=scheduler)
+
+
+class StudyFailed(RuntimeError):
+    """An error once the study's tasks began (not a bad input: work was done)."""
+
+
+@contextmanager
+def _failures_after_work():
+    """A ValueError or OSError once the checks passed is a ``StudyFailed`` naming it."""
+    try:
+        yield
+    except (ValueError, OSError) as error:
+        raise StudyFailed(f"{type(error).__name__}: {error}") from error
 
 
 def _run_study(manifest: StudyManifest, out: str, local_out: Path, publish_status: Callable[[], None], *,

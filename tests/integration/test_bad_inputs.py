@@ -455,5 +455,21 @@ def test_an_error_after_the_fit_began_is_a_failure_not_bad_input(base, tmp_path,
                          r"'.*out' \(rerun with --traceback", err[0]), err
 
 
+def test_a_study_that_fails_after_its_fits_is_exit_1_not_bad_input(base, tmp_path, capsys, monkeypatch):
+    import drakehand.study.report as report
+
+    def broken(*args, **kwargs):
+        raise ValueError("the report's figure could not be drawn")
+
+    monkeypatch.setattr(report, "build_report", broken)
+    code, errors, err = run_cli(["study", "run", str(base / "manifest.toml"), "--out", str(tmp_path / "out"),
+                                 "--no-progress"], capsys)
+    assert code == 1 and not errors, err
+    assert err[-1].startswith("drakehand study: failed: StudyFailed: ValueError: the report's figure could not "
+                              "be drawn"), err
+    assert (tmp_path / "out" / "P01" / "end_to_end" / "reconstruction.json").is_file()  # the fits are kept
+    assert not (tmp_path / "out" / ".drakehand.lock").exists()
+
+
 def test_the_suite_is_as_large_as_promised():
     assert len(CALIBRATION) + len(KEYPOINTS) + len(FILES) + len(MANIFESTS) + len(CONFIGS) >= 40
