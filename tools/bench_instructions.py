@@ -7,7 +7,8 @@ Both versions solve the same problems from the same start (made once, by this ch
 the difference of two runs under callgrind: the imports, the problem and its start with the solve,
 minus the same without the solve.
 
-Needs valgrind (Debian's package). Prints a table and writes JSON. Takes about 10 minutes.
+Needs valgrind (Debian's package). Prints a table and writes JSON. Takes about 45 minutes on this
+2-core machine (four runs under callgrind per version).
 Usage: python tools/bench_instructions.py --before REV [--json out/bench/instructions.json]
 """
 
