@@ -25,6 +25,8 @@ from drakehand.end_to_end import _hessian_kernel
 from drakehand.end_to_end.problem import EndToEndProblem
 from drakehand.end_to_end.shared_blocks import SharedBlocks, layout_of
 
+FRAME_CHUNK = 256  # frames linearised at a time: bounded temporaries; each frame's sums as in one batch
+
 
 @dataclass
 class Linearization:
@@ -153,9 +155,6 @@ def frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray, 
     scales, offsets = y[:G], y[G:].reshape(M, 3)
     marker = problem.marker_index
     F = q.shape[0]
-    # per keypoint, summed over cameras: w rho' J^T J (F, K, 3, 3) and w rho' J^T e (F, K, 3)
-    _, AtA, b, kin = problem.normal_terms(r, q, scales, offsets, workspace)
-    dq, ds, R = kin.d_coordinates, np.ascontiguousarray(kin.d_scales), np.ascontiguousarray(kin.d_offsets)
     if out is None:
         H_f, Hqy = np.zeros((F, n_q, n_q)), SharedBlocks.zeros(F, layout, m)
     else:  # (memory of the process's own already: no fresh pages to fault in and clear)
@@ -165,24 +164,31 @@ def frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray, 
     g_f = np.zeros((F, n_q))
     scale_at = Hqy.shared_columns(np.arange(G))
     start, groups = problem.keypoint_scale_groups  # (each keypoint's scale groups: the kernels visit only those)
-    K = AtA.shape[1]
+    K = len(problem.keypoint_names)
     if (start.shape != (K + 1,) or start[-1] != len(groups)
             or (len(groups) and not 0 <= groups.min() <= groups.max() < G)):
         raise ValueError(f"keypoint_scale_groups: {start.shape} starts and {groups.shape} groups for {K} keypoints "
                          f"and {G} scale groups")
-    for (keys, cols), dq_g in zip(problem.column_groups, dq):  # each side's keypoints on the columns
-        # that move them, dq_g (F, Kg, 3, ng) (None: all keypoints / all columns); into H_qy: their
-        # scales and each keypoint's offset block dq^T AtA R (where the coordinate's block holds them)
-        keys = np.arange(AtA.shape[1]) if keys is None else keys
-        cols = np.arange(n_q) if cols is None else cols
-        scales = np.unique(np.concatenate([groups[start[k]:start[k + 1]] for k in keys] + [np.zeros(0, np.intp)]))
-        add_group_normal_terms(AtA, b, keys, np.ascontiguousarray(dq_g), ds, R, cols, H_f, g_f, Hqy,
-                                scale_at, Hqy.shared_columns(G + 3 * marker[keys]), scales)
     H_yy = np.zeros((m, m))
     g_y = np.zeros(m)
     H_ss, SR, RAR = np.zeros((G, G)), np.zeros((K, G, 3)), np.zeros((K, 3, 3))  # (K, G, 3): S^T A R per keypoint
     gs_y, gd_y = np.zeros(G), np.zeros((K, 3))
-    _hessian_kernel.shared_normal_terms(AtA, b, ds, R, start, groups, H_ss, SR, RAR, gs_y, gd_y)
+    for lo in range(0, F, FRAME_CHUNK):  # the kinematics' temporaries (~90 kB a frame), a chunk at a time
+        chunk = slice(lo, min(F, lo + FRAME_CHUNK))
+        # per keypoint, summed over cameras: w rho' J^T J (B, K, 3, 3) and w rho' J^T e (B, K, 3)
+        _, AtA, b, kin = problem.normal_terms(r, q[chunk], scales, offsets, workspace, frames=chunk)
+        dq, ds, R = kin.d_coordinates, np.ascontiguousarray(kin.d_scales), np.ascontiguousarray(kin.d_offsets)
+        for (keys, cols), dq_g in zip(problem.column_groups, dq):  # each side's keypoints on the columns
+            # that move them, dq_g (B, Kg, 3, ng) (None: all keypoints / all columns); into H_qy: their
+            # scales and each keypoint's offset block dq^T AtA R (where the coordinate's block holds them)
+            keys = np.arange(K) if keys is None else keys
+            cols = np.arange(n_q) if cols is None else cols
+            visited = np.unique(np.concatenate([groups[start[k]:start[k + 1]] for k in keys]
+                                               + [np.zeros(0, np.intp)]))
+            add_group_normal_terms(AtA, b, keys, np.ascontiguousarray(dq_g), ds, R, cols, H_f[chunk], g_f[chunk],
+                                    Hqy, scale_at, Hqy.shared_columns(G + 3 * marker[keys]), visited,
+                                    first_frame=lo)
+        _hessian_kernel.shared_normal_terms(AtA, b, ds, R, start, groups, H_ss, SR, RAR, gs_y, gd_y)  # (adds)
     H_yy[:G, :G] = H_ss
     g_y[:G] = gs_y
     for k, mk in enumerate(marker):
@@ -196,20 +202,21 @@ def frame_terms(problem: EndToEndProblem, r: int, q: np.ndarray, y: np.ndarray, 
 
 def add_group_normal_terms(AtA: np.ndarray, b: np.ndarray, keys: np.ndarray, J: np.ndarray, S: np.ndarray,
                             R_WB: np.ndarray, cols: np.ndarray, H: np.ndarray, g: np.ndarray, H_vy: SharedBlocks,
-                            scale_at: np.ndarray, key_at: np.ndarray, scales: np.ndarray | None = None) -> None:
+                            scale_at: np.ndarray, key_at: np.ndarray, scales: np.ndarray | None = None,
+                            first_frame: int = 0) -> None:
     """One column group's Gauss-Newton blocks per frame, added in place (compiled, J read once, no
     (F, Kg, 3, n) temporary): H[f][cols, cols] += J^T AtA J and g[f][cols] += J^T b summed over the
     group's keypoints; into H_vy the coordinates' rows with the scales, J^T AtA S, and with each
     keypoint's offsets, J^T AtA R_WB (where the coordinate's block holds them). ``scales``: the
     scale groups that move the group's keypoints, the only ones visited (default all; S must be zero
-    on the others).
+    on the others). ``first_frame``: the variable of H_vy the F frames start at (H and g are theirs).
 
     Args:
         AtA: (F, K, 3, 3) w rho' J_p^T J_p per keypoint.   b: (F, K, 3) w rho' J_p^T e.
         keys: (Kg,) the group's keypoints.   J: (F, Kg, 3, n) their d p / d coordinates.
         S: (F, K, 3, G) d p / d scales.   R_WB: (F, K, 3, 3) d p / d offset.
         cols: (n,) the group's coordinates.   H: (F, n_q, n_q).   g: (F, n_q).
-        H_vy: (F variables).   scale_at: (n_blocks, G) each scale's column in each block (-1: not
+        H_vy: (at least first_frame + F variables).   scale_at: (n_blocks, G) each scale's column in each block (-1: not
         held).   key_at: (n_blocks, Kg) each keypoint's first offset column in each block (-1).
     """
     F, Kg, _, n = J.shape
@@ -217,10 +224,12 @@ def add_group_normal_terms(AtA: np.ndarray, b: np.ndarray, keys: np.ndarray, J: 
     keys, cols = np.asarray(keys, np.intp), np.asarray(cols, np.intp)
     scales = np.arange(G) if scales is None else np.ascontiguousarray(scales, np.intp)
     row_start, frame_stride, block = H_vy.row_starts(cols)
+    row_start = np.where(row_start >= 0, row_start + first_frame * frame_stride, row_start)
     B = len(H_vy.rows)
     if (AtA.shape != (F, K, 3, 3) or b.shape != (F, K, 3) or S.shape != (F, K, 3, G) or R_WB.shape != (F, K, 3, 3)
             or keys.shape != (Kg,) or cols.shape != (n,) or H.shape != (F, n_q, n_q) or g.shape != (F, n_q)
-            or (B and H_vy.rows[0].shape[0] != F) or scale_at.shape != (B, G) or key_at.shape != (B, Kg)
+            or (B and H_vy.rows[0].shape[0] < first_frame + F) or first_frame < 0
+            or scale_at.shape != (B, G) or key_at.shape != (B, Kg)
             or (Kg and not 0 <= keys.min() <= keys.max() < K) or (n and not 0 <= cols.min() <= cols.max() < n_q)
             or scales.ndim != 1 or (len(scales) and not 0 <= scales.min() <= scales.max() < G)
             or any(not (-1 <= a.min() and a.max() + width <= r.shape[2]) for a, width, r in

@@ -361,12 +361,12 @@ class EndToEndProblem:
                                  kin.d_coordinates, kin.d_scales, kin.d_offsets)
 
     def normal_terms(self, r: int, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray,
-                     workspace: dict | None = None):
-        """The reprojection term of recording r at all its frames' coordinates q (F, n_coordinates)
-        in Gauss-Newton form: its value, then per keypoint sum_c w rho' J^T J (F, K, 3, 3) and
-        sum_c w rho' J^T e (F, K, 3) (J = d uv / d p, :mod:`drakehand.camera_kernels`), and the marker
-        kinematics with Jacobians grouped as ``reprojection(grouped=True)``'s (made in ``workspace``'s
-        arrays, ``drakehand.workspace``: valid until its next use)."""
+                     workspace: dict | None = None, frames: slice = slice(None)):
+        """The reprojection term of recording r's ``frames`` (all by default) at their coordinates q
+        (F, n_coordinates) in Gauss-Newton form: its value, then per keypoint sum_c w rho' J^T J
+        (F, K, 3, 3) and sum_c w rho' J^T e (F, K, 3) (J = d uv / d p, :mod:`drakehand.camera_kernels`),
+        and the marker kinematics with Jacobians grouped as ``reprojection(grouped=True)``'s (made in
+        ``workspace``'s arrays, ``drakehand.workspace``: valid until its next use)."""
         K, n_q = len(self.keypoint_names), self.model.n_coordinates
         groups = [(np.arange(K) if keys is None else keys, np.arange(n_q) if cols is None else cols)
                   for keys, cols in self.column_groups]
@@ -374,8 +374,8 @@ class EndToEndProblem:
                                            with_jacobians=True, jacobian_groups=groups, workspace=workspace)
         rec = self.recordings[r]
         loss = self.config.loss
-        cost, JtJ, Jte = camera_kernels.normal_terms(self._rig_arrays, kin.positions, rec.keypoints.uv,
-                                                     self._scaled_weights[r], loss.kind, loss.scale_px)
+        cost, JtJ, Jte = camera_kernels.normal_terms(self._rig_arrays, kin.positions, rec.keypoints.uv[:, frames],
+                                                     self._scaled_weights[r][:, frames], loss.kind, loss.scale_px)
         return cost, JtJ, Jte, kin
 
     def reprojection_cost(self, r: int, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray) -> float:

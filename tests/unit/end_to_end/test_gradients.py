@@ -143,3 +143,27 @@ def test_compiled_normal_terms_equal_the_reprojection_batch(setup):
     assert problem.reprojection_cost(0, q, scales, offsets) == pytest.approx(batch.cost(), rel=1e-13)
     assert relative_error(JtJ, np.einsum("fckai,fckaj->fkij", A, A)) < 1e-13
     assert relative_error(Jte, np.einsum("fckai,fcka->fki", A, res)) < 1e-12
+
+
+@pytest.mark.parametrize("side", ["right", "both"])
+def test_the_linearisation_by_chunks_of_frames_is_the_one_batch_exactly(side, right_model, both_model, monkeypatch):
+    """Frames linearised a chunk at a time (bounded temporaries) give every block bit for bit as all
+    frames at once: 7-frame and 3-frame chunks of a 20-frame recording, one arm and two arms."""
+    model = right_model if side == "right" else both_model
+    rig = syn.make_rig(seed=1)
+    participant = syn.make_participant(model, "P01", seed=2)
+    task = "grasp_ball" if side == "right" else "bottle_cap"
+    rec = syn.simulate_recording(model, rig, participant, task, duration=20 / 30, repetitions=1, seed=3)
+    problem = EndToEndProblem(model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+    G = model.n_scale_groups
+    y = np.r_[participant.scales, participant.offsets.ravel()]
+    q = rec.coordinates + np.radians(1) * np.random.default_rng(0).normal(size=rec.coordinates.shape)
+    monkeypatch.setattr(linearization, "FRAME_CHUNK", 10**9)
+    whole = linearization.linearize(problem, [q], y, G)
+    for chunk in (7, 3):
+        monkeypatch.setattr(linearization, "FRAME_CHUNK", chunk)
+        parts = linearization.linearize(problem, [q], y, G)
+        for a, b in [*zip(whole.H_bands[0], parts.H_bands[0]), (whole.g_vars[0], parts.g_vars[0]),
+                     (whole.H_yy, parts.H_yy), (whole.g_y, parts.g_y), (whole.H_vy[0].buffer, parts.H_vy[0].buffer)]:
+            assert np.array_equal(a, b), chunk
+    assert np.abs(whole.H_yy).max() > 0 and np.abs(whole.H_vy[0].buffer).max() > 0
