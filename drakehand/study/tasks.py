@@ -151,10 +151,12 @@ def _run(manifest_path: str, participant: str, method: str, out: str, prepared: 
     # every recording prepared apart (so readable): their screened keypoints stand for the files
     all_prepared = method == "two_stage" and all(prepared.get(n) is not None for n in names)
     try:
-        rig, model, recordings = load_inputs(manifest, participant, failures, only=() if all_prepared else None)
+        methods = load_methods_config(manifest.methods)
+        usable_at = (methods.two_stage.triangulation.min_confidence, methods.end_to_end.min_confidence)
+        rig, model, recordings = load_inputs(manifest, participant, failures, only=() if all_prepared else None,
+                                             min_confidences=usable_at)
         if all_prepared:
             recordings = {n: prepared[n].keypoints for n in names}
-        methods = load_methods_config(manifest.methods)
     except (ValueError, OSError) as error:
         return {"state": "failed", "reason": str(error), "failures": failures}
     if not recordings:

@@ -168,6 +168,23 @@ def test_a_broken_recording_is_recorded_and_the_rest_run(study_folder, tmp_path)
     assert saved["participants"]["P01"]["failures"] == info["failures"]
 
 
+def test_a_recording_no_method_can_use_is_set_aside_with_its_cause_and_the_rest_run(study_folder, tmp_path):
+    inputs = tmp_path / "inputs"
+    shutil.copytree(study_folder.parent, inputs)
+    for path in (inputs / "keypoints" / "P01_grasp_ball_1").glob("cam_*.json"):  # scores of another scale
+        document = json.loads(path.read_text())
+        for frame in document["instance_info"]:
+            for instance in frame["instances"]:
+                instance["keypoint_scores"] = [0.1 * s for s in instance["keypoint_scores"]]
+        path.write_text(json.dumps(document))
+    status = run_study(inputs / "manifest.toml", tmp_path / "out", jobs=1, progress=False, report=False)
+    info = status["participants"]["P01"]
+    assert [f["recording"] for f in info["failures"]] == ["P01_grasp_ball_1"]
+    assert "recording 'P01_grasp_ball_1': no keypoint has confidence >= 0.25" in info["failures"][0]["reason"]
+    assert info["two_stage"]["state"] == "done" and info["end_to_end"]["state"] == "done"
+    assert "P01_grasp_ball_1" not in info["end_to_end"]["recordings"] and info["end_to_end"]["recordings"]
+
+
 def test_manifest_errors_name_file_and_field(tmp_path):
     path = tmp_path / "m.toml"
     path.write_text('[study]\nunit = "mm"\n[[recordings]]\nparticipant = "P1"\nname = "a"\n'
