@@ -516,9 +516,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    try:  # the parser imports the options' choices (numpy, Drake): Ctrl-C may come here too
-        args = build_parser().parse_args(argv)
-    except KeyboardInterrupt:
+    try:  # the parser imports the options' choices (numpy, Drake): Ctrl-C there waits for the imports
+        with _ctrl_c_deferred() as interrupted:
+            parser = build_parser()
+        if interrupted:
+            raise KeyboardInterrupt
+        args = parser.parse_args(argv)
+    except (KeyboardInterrupt, ImportError) as error:
+        if not _was_interrupted(error):
+            raise
         print("drakehand: interrupted", file=sys.stderr)
         return 130
     with warnings.catch_warnings():  # warnings as one line each, restored on return
@@ -534,6 +540,9 @@ def _run(args: argparse.Namespace) -> int:
         return code
     except _FailedAfterWork as failed:
         error = failed.__cause__
+        if _was_interrupted(error):
+            print(f"drakehand {args.command}: interrupted", file=sys.stderr)
+            return 130
         if args.traceback:
             traceback.print_exception(error)
         print(f"drakehand {args.command}: failed: {type(error).__name__}: {error} (rerun with --traceback for "
@@ -549,11 +558,45 @@ def _run(args: argparse.Namespace) -> int:
         _silence_stdout()
         return EXIT_OK
     except Exception as error:  # noqa: BLE001 - one line, not a traceback, unless asked for
+        if _was_interrupted(error):
+            print(f"drakehand {args.command}: interrupted", file=sys.stderr)
+            return 130
         if args.traceback:
             traceback.print_exc()
         print(f"drakehand {args.command}: failed: {type(error).__name__}: {error} (rerun with "
               "--traceback for the details)", file=sys.stderr)
         return EXIT_FAILURE
+
+
+@contextmanager
+def _ctrl_c_deferred():
+    """Inside, Ctrl-C is noted in the list yielded instead of raised: a compiled module (pydrake)
+    interrupted in its initialisation logs the interruption as a failure of its own. In the main
+    thread only (elsewhere Python delivers no signal)."""
+    import signal
+    import threading
+
+    noted: list = []
+    if threading.current_thread() is not threading.main_thread():
+        yield noted
+        return
+    previous = signal.signal(signal.SIGINT, lambda *_: noted.append(True))
+    try:
+        yield noted
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _was_interrupted(error: BaseException | None) -> bool:
+    """Ctrl-C, also where a compiled module's initialisation turned it into an ImportError caused by it
+    (pybind11's "initialization failed", as pydrake's modules do)."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, KeyboardInterrupt):
+            return True
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return False
 
 
 def _silence_stdout() -> None:

@@ -62,3 +62,27 @@ def test_ctrl_c_during_a_study_is_clean_and_releases_the_folder(study, tmp_path,
     assert code in (0, 3, 130, -signal.SIGINT), (code, err)
     assert not (out / ".drakehand.lock").exists()  # the next run is not refused
     assert not [p for p in tmp_path.rglob("*") if p.name.endswith(".tmp")]
+
+
+def test_ctrl_c_inside_a_compiled_modules_initialisation_is_an_interruption(monkeypatch, capsys):
+    """pybind11 turns a KeyboardInterrupt during a module's initialisation into "ImportError:
+    initialization failed" caused by it (seen importing pydrake): still exit 130, no traceback."""
+    from drakehand import cli
+
+    def importing(*args, **kwargs):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as error:
+            raise ImportError("initialization failed") from error
+
+    monkeypatch.setattr(cli, "build_parser", importing)
+    assert cli.main(["fit", "--help"]) == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["drakehand: interrupted"]
+    monkeypatch.undo()
+
+    def a_real_import_error(*args, **kwargs):
+        raise ImportError("no module named 'nowhere'")
+
+    monkeypatch.setattr(cli, "build_parser", a_real_import_error)
+    with pytest.raises(ImportError, match="nowhere"):  # not every ImportError is Ctrl-C
+        cli.main(["fit", "--help"])
