@@ -453,11 +453,11 @@ def camera_reprojection_warnings(model: ArmHandModel, rig: CameraRig, q: np.ndar
 
     explained = set()
     for c in bad:
+        if c in explained:  # (named with the camera it was swapped with)
+            continue
         camera = rig.cameras[c]
         line = (f"camera_reprojection: camera '{camera.name}' reprojects a median {medians[c]:.1f} px where the "
                 f"median camera's is {typical:.1f} px: its calibration (pose, intrinsics) or its keypoints?")
-        if c in explained:
-            continue
         transposed = median_error(replace(camera, R_CW=camera.R_CW.T), c)
         swaps = {d: max(median_error(rig.cameras[d], c), median_error(camera, d)) for d in range(len(rig)) if d != c}
         d = min(swaps, key=swaps.get)
