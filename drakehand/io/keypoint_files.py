@@ -33,6 +33,7 @@ from drakehand.base.locations import is_url, location
 from drakehand.base.natural_order import natural_key
 from drakehand.base.options import check_choice
 from drakehand.camera import CameraRig
+from drakehand.io.convention_check import check_convention
 from drakehand.io.keypoint_maps import load_keypoint_map
 from drakehand.keypoints import MAX_CONFIDENCE, Keypoints2D
 from drakehand.model import ArmHandModel
@@ -616,7 +617,9 @@ def read_recording(model: ArmHandModel, rig: CameraRig, source: str | Path, *, f
 
     Raises:
         ValueError: naming the path when its cameras are not the rig's, when its keypoints are not
-            model markers and no keypoint map is given, or when parts do not share frames.
+            model markers and no keypoint map is given, when they fit the model's bones far better
+            in a neighbouring shipped order (``drakehand.io.convention_check``), or when parts do
+            not share frames.
     """
     parts = keypoint_sources(source, keypoint_map) if not isinstance(keypoint_map, KeypointMap) else [
         (Path(source), keypoint_map)]
@@ -638,8 +641,9 @@ def read_recording(model: ArmHandModel, rig: CameraRig, source: str | Path, *, f
                 raise ValueError(f"{path}: keypoints are not model markers; name a keypoint map (e.g. "
                                  "coco_wholebody133, mediapipe_holistic75, openpose_body25b, hand21, or a map "
                                  "file)")
-            keypoints = keypoints.to_markers(
-                model, part_map if isinstance(part_map, KeypointMap) else load_keypoint_map(part_map))
+            part_map = part_map if isinstance(part_map, KeypointMap) else load_keypoint_map(part_map)
+            check_convention(model, rig, keypoints, part_map, str(path))
+            keypoints = keypoints.to_markers(model, part_map)
         mapped.append((path, keypoints))
     if len(mapped) == 1:
         return mapped[0][1]
