@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Callable, Mapping
 
 import numpy as np
@@ -73,8 +73,9 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
         config: options (solver, loss, priors, ...).
         initial: a reconstruction to start from (required when config.initialization == "given");
             by default the two-stage method provides it.
-        two_stage_config: options of the two-stage initialisation (default ``TwoStageConfig``
-            without its standard deviations, with ``config``'s participant priors).
+        two_stage_config: options of the two-stage initialisation (default ``TwoStageConfig`` with
+            ``config``'s participant priors); its standard deviations are never computed (the start
+            does not read them).
         health: the checks a recording passes before it is called converged (``drakehand.health``).
 
     Returns:
@@ -107,8 +108,8 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
         coverage[name] = CameraCoverage.of(rig, keypoints)
         recordings[name], screening[name] = keypoints.screened(rig)
     began = time.perf_counter()
-    two_stage_config = two_stage_config or TwoStageConfig(uncertainty=False, workers=config.workers,
-                                                          priors=config.priors)
+    two_stage_config = replace(two_stage_config, uncertainty=False) if two_stage_config else TwoStageConfig(
+        uncertainty=False, workers=config.workers, priors=config.priors)  # (the start needs no standard deviations)
     with threadpool_limits(limits=1):
         start = _start(model, rig, recordings, config, initial, two_stage_config, participant, health)
         messages = [f"initialised from {start.initial.method} in {time.perf_counter() - began:.1f} s"]

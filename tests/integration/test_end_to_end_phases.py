@@ -73,3 +73,18 @@ def test_standard_deviations_with_every_shared_parameter_held(right_model):
     assert "standard deviations (Laplace approximation)" in result.report.message
     assert "barely tell apart" not in result.report.message
     assert fit.coordinate_sd is not None and np.isfinite(fit.coordinate_sd).any()
+
+
+def test_the_start_computes_no_standard_deviations_even_when_its_config_asks(right_model, monkeypatch):
+    """``drakehand fit`` hands the methods file's two-stage options (standard deviations on) to the
+    start, which reads only its angles, scales and offsets: 8 % of a 10,000-frame fit went there."""
+    rig, rec = recording(right_model)
+
+    def refused(*args, **kwargs):
+        raise AssertionError("the start computed the two-stage standard deviations")
+
+    monkeypatch.setattr(two_stage_pipeline, "ik_coordinate_covariance", refused)
+    monkeypatch.setattr(two_stage_pipeline, "triangulation_covariance", refused)
+    result = fit_end_to_end(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig(uncertainty=False),
+                            two_stage_config=TwoStageConfig())
+    assert TwoStageConfig().uncertainty and result.recordings[0].n_frames == rec.keypoints.n_frames
