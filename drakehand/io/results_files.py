@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import io
 import json
 from pathlib import Path
 from typing import Sequence
@@ -22,6 +21,7 @@ import numpy as np
 import pandas as pd
 
 from drakehand.base.atomic_files import atomic_write_text
+from drakehand.io.table_text import delimited, formatted_rows, json_text
 from drakehand.model import ArmHandModel
 from drakehand.model.opensim_model import to_osim
 from drakehand.result import Reconstruction, RecordingFit, SolverReport
@@ -41,7 +41,7 @@ def angles_table(model: ArmHandModel, fit: RecordingFit, *, with_sd: bool = True
 
 
 def write_angles_csv(model: ArmHandModel, fit: RecordingFit, path: str | Path) -> Path:
-    return atomic_write_text(path, angles_table(model, fit).to_csv(index=False, float_format="%.6g"))
+    return atomic_write_text(path, delimited(angles_table(model, fit), float_format="%.6g"))
 
 
 def write_mot(model: ArmHandModel, fit: RecordingFit, path: str | Path) -> Path:
@@ -52,9 +52,7 @@ def write_mot(model: ArmHandModel, fit: RecordingFit, path: str | Path) -> Path:
         table[coupled.name] = coupled.coefficient * table[coupled.coordinate] + coupled.offset
     header = (f"{Path(path).stem}\nversion=1\nnRows={len(table)}\nnColumns={table.shape[1]}\n"
               "inDegrees=yes\nendheader\n")
-    body = io.StringIO()
-    table.to_csv(body, sep="\t", index=False, float_format="%.6f", na_rep="NaN")
-    return atomic_write_text(path, header + body.getvalue())
+    return atomic_write_text(path, header + delimited(table, sep="\t", float_format="%.6f", na_rep="NaN"))
 
 
 def write_trc(model: ArmHandModel, fit: RecordingFit, scales: np.ndarray, offsets: np.ndarray,
@@ -83,9 +81,10 @@ def write_points_trc(names: Sequence[str], times: np.ndarray, points_m: np.ndarr
         "\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(len(names))),
         "",
     ]
-    for f in range(F):
-        values = "\t".join("NaN" if not np.isfinite(v) else f"{v:.{decimals}f}" for v in 1e3 * points_m[f].ravel())
-        lines.append(f"{f + 1}\t{times[f]:.6f}\t{values}")
+    row = "%d\t%.6f\t" + "\t".join([f"%.{decimals}f"] * (3 * len(names)))
+    mm = np.where(np.isfinite(points_m), 1e3 * points_m, np.nan).reshape(F, -1)  # (infinities: NaN too)
+    rows = ((f + 1, t, *values) for f, (t, values) in enumerate(zip(times.tolist(), mm.tolist())))
+    lines += formatted_rows(row, rows, "NaN")
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
@@ -148,7 +147,7 @@ def reconstruction_to_json(result: Reconstruction) -> str:
             "diagnostics": {k: array(v) for k, v in f.diagnostics.items()},
         } for f in result.recordings],
     }
-    return json.dumps(document, indent=1, allow_nan=False)
+    return json_text(document)
 
 
 def write_reconstruction_json(result: Reconstruction, path: str | Path) -> Path:
