@@ -124,6 +124,22 @@ def backward(L: np.ndarray, C: np.ndarray, Y: np.ndarray, overwrite: bool = Fals
     return X
 
 
+def backward_in_chunks(L: np.ndarray, C: np.ndarray, Y: np.ndarray, chunk: int = 256):
+    """X = L^{-T} Y (N, b, k) for the factor of :func:`factor_and_forward`, ``chunk`` blocks at a time
+    from the last: yields (lo, hi, X[lo:hi]), each a fresh (hi - lo, b, k) array in L's precision
+    (the whole X is never made); Y is only read. Each chunk starts from the next one's first block:
+    x_{hi-1} <- x_{hi-1} - C_hi^T x_hi, then the recursion of :func:`backward`."""
+    later = None
+    for hi in range(len(L), 0, -chunk):
+        lo = max(0, hi - chunk)
+        X = np.array(Y[lo:hi], order="C", dtype=L.dtype)
+        if later is not None:
+            X[-1] -= C[hi].T @ later
+        backward(L[lo:hi], C[lo:hi], X, overwrite=True)
+        later = X[0].copy()
+        yield lo, hi, X
+
+
 def triangular_solve(L: np.ndarray, B: np.ndarray, trans: int = 0) -> np.ndarray:
     """L^{-1} B, or L^{-T} B with ``trans`` = 1, for a lower triangular L (b, b) (LAPACK trtrs)."""
     x, info = dtrtrs(L, B, lower=1, trans=trans)

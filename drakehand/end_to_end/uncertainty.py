@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import block_diag, cho_solve
 
-from drakehand.end_to_end.block_tridiagonal import backward, selected_inverse_diagonal
+from drakehand.end_to_end.block_tridiagonal import backward_in_chunks, selected_inverse_diagonal
 from drakehand.end_to_end.linearization import linearize
 from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
@@ -192,16 +192,19 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         blocks = blocks.reshape(N * per_frame, n_q, n_q)[:c.n]
         vy = np.zeros((c.n, n_q, m))
         if len(active):
-            W = backward(c.L, c.C, system.shared_forward(c).reshape(N, b, -1))  # T^{-1} H_vy
-            W = W.reshape(N * per_frame, n_q, -1)[:c.n]
-            # vy = W S^{-1} on the active parameters' columns: a matrix product into each run of them
-            # (no copy of W S^{-1}: a fresh array of that size costs as much as the product here)
             runs = paired_runs(active, np.arange(len(active)))
-            W_rows, vy_rows = W.reshape(-1, len(active)), vy.reshape(-1, m)
-            for to, source in runs:
-                np.matmul(W_rows, S_inv[:, source], out=vy_rows[:, to])
-            for to, source in runs:  # the shared parameters' share of each frame's block: W S^{-1} W^T
-                blocks = blocks + vy[:, :, to] @ W[:, :, source].transpose(0, 2, 1)
+            # W = T^{-1} H_vy a chunk of frames at a time (never whole: as large as H_vy); vy = W S^{-1}
+            # on the active parameters' columns, a matrix product into each run of them
+            for lo, hi, W in backward_in_chunks(c.L, c.C, system.shared_forward(c).reshape(N, b, -1)):
+                frames = slice(lo * per_frame, min(hi * per_frame, c.n))
+                if frames.stop <= frames.start:  # (padding blocks only)
+                    continue
+                W = W.reshape(-1, n_q, len(active))[:frames.stop - frames.start]
+                W_rows, vy_rows = W.reshape(-1, len(active)), vy[frames].reshape(-1, m)
+                for to, source in runs:
+                    np.matmul(W_rows, S_inv[:, source], out=vy_rows[:, to])
+                for to, source in runs:  # the shared parameters' share of each frame's block: W S^{-1} W^T
+                    blocks[frames] += vy[frames, :, to] @ W[:, :, source].transpose(0, 2, 1)
             vy *= -factor
             vy *= free[:, :, None]
         blocks = blocks * (free[:, :, None] & free[:, None, :]) * factor

@@ -47,6 +47,21 @@ def test_the_factor_and_both_substitutions_match_the_dense_ones(N, b, k, dtype):
     np.testing.assert_allclose(bt.forward(L, C, B), Y, atol=1e-12 if dtype == np.float64 else 1e-5)
 
 
+@pytest.mark.parametrize("chunk", [1, 3, 4, 9, 20])
+def test_the_backward_substitution_in_chunks_is_the_dense_solve(chunk):
+    rng = np.random.default_rng(chunk)
+    N, b, k = 9, 4, 5
+    K, D, E = block_tridiagonal(rng, N, b)
+    B = rng.normal(size=(N, b, k))
+    L, C, Y = bt.factor_and_forward(D, E, B)
+    Y_before = Y.copy()
+    parts = list(bt.backward_in_chunks(L, C, Y, chunk))
+    assert [hi for _, hi, _ in parts] == list(range(N, 0, -chunk)) and parts[-1][0] == 0
+    X = np.concatenate([x for _, _, x in reversed(parts)])
+    np.testing.assert_allclose(X.reshape(N * b, k), np.linalg.solve(K, B.reshape(N * b, k)), atol=1e-9)
+    np.testing.assert_array_equal(Y, Y_before)  # (only read)
+
+
 def test_the_selected_inverse_is_the_dense_inverses_diagonal_blocks():
     rng = np.random.default_rng(11)
     N, b = 6, 4
