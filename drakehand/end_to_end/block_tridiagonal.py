@@ -81,6 +81,15 @@ def padded_length(n: int, group: int) -> int:
     return -(-n // group) * group
 
 
+def factor(D: np.ndarray, E: np.ndarray):
+    """(L, C) of :func:`factor_and_forward` without a right-hand side (D and E overwritten)."""
+    D_memory, E_memory = column_major_blocks(D.transpose(0, 2, 1)), column_major_blocks(E)
+    failed, info = _block_cholesky.factor(D_memory, E_memory)
+    if failed >= 0:
+        raise np.linalg.LinAlgError(f"block {failed}: matrix not positive definite (potrf info {info})")
+    return D_memory.transpose(0, 2, 1), E_memory.transpose(0, 2, 1)
+
+
 def factor_and_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray, overwrite: bool = False):
     """Factor the SPD block tri-diagonal T = L L^T and forward-substitute Y = L^{-1} B (N, b, k).
     Returns (L, C, Y), L and C (N, b, b) (C_0 unused), in D's precision (double, or float32 with E
@@ -94,11 +103,7 @@ def factor_and_forward(D: np.ndarray, E: np.ndarray, B: np.ndarray, overwrite: b
     Raises:
         np.linalg.LinAlgError: a block is not positive definite (in D's precision).
     """
-    D_memory, E_memory = column_major_blocks(D.transpose(0, 2, 1)), column_major_blocks(E)
-    failed, info = _block_cholesky.factor(D_memory, E_memory)
-    if failed >= 0:
-        raise np.linalg.LinAlgError(f"block {failed}: matrix not positive definite (potrf info {info})")
-    L, C = D_memory.transpose(0, 2, 1), E_memory.transpose(0, 2, 1)
+    L, C = factor(D, E)
     return L, C, forward(L, C, B, overwrite)
 
 

@@ -116,9 +116,10 @@ class SharedBlocks:
             out[s] += np.take(d, c, axis=1).ravel() @ r.reshape(-1, len(s))
         return out
 
-    def copy_into(self, out: np.ndarray, columns: np.ndarray, shared: np.ndarray) -> None:
+    def copy_into(self, out: np.ndarray, columns: np.ndarray, shared: np.ndarray, frames: slice = slice(None)) -> None:
         """out (n, len(columns), len(shared)) <- H(columns, shared) for sorted index arrays (slice
-        copies of the blocks; zeros where no block holds an entry)."""
+        copies of the blocks; zeros where no block holds an entry); of the variables ``frames`` only
+        (out then has their number first)."""
         pieces = []  # per block: (its rows' and shared columns' positions in out and in the block)
         for c, s, r in zip(self.columns, self.shared, self.rows):
             _, to_c, from_c = np.intersect1d(columns, c, assume_unique=True, return_indices=True)
@@ -129,7 +130,7 @@ class SharedBlocks:
         for r, to_c, from_c, to_s, from_s in pieces:
             for rows_out, rows_in in paired_runs(to_c, from_c):
                 for cols_out, cols_in in paired_runs(to_s, from_s):
-                    out[:, rows_out, cols_out] = r[:, rows_in, cols_in]
+                    out[:, rows_out, cols_out] = r[frames, rows_in, cols_in]
 
     def take(self, columns: np.ndarray, shared: np.ndarray) -> np.ndarray:
         """H(columns, shared) (n, len(columns), len(shared)), a new array."""

@@ -33,6 +33,7 @@ from scipy.linalg import cho_factor, cho_solve, solve_triangular
 from drakehand.end_to_end import _block_cholesky
 from drakehand.end_to_end.block_tridiagonal import (
     backward,
+    factor,
     factor_and_forward,
     forward,
     grouped_blocks,
@@ -45,6 +46,7 @@ from drakehand.end_to_end.shared_blocks import SharedBlocks
 from drakehand.workspace import scratch
 
 Precision = Literal["float32", "float64"]
+FORWARD_CHUNK = 256  # blocks of an exact chain's L^{-1} H_vy made at a time
 
 
 def solve_step(lin: Linearization, free_v: list, free_y: np.ndarray, damping: float, blocks: list,
@@ -159,7 +161,9 @@ class StepSystem:
             self.transforms.append(transforms)
             self.couplings.append([])  # per decoupled block: (columns, seen, M, smoothness bands)
             b_v.append(self.transform(np.where(free, -g, 0.0), transforms, transpose=True))
-            B_blocks = self._right_hand_sides(r, blocks, seen_y, b_v[-1], Hvy, n, len(Hb) - 1, dtype, workspace)
+            whole = self.decoupled or keep_forward  # (else one exact chain, its L^{-1} H_vy made chunk by chunk)
+            B_blocks = (self._right_hand_sides(r, blocks, seen_y, b_v[-1], Hvy, n, len(Hb) - 1, dtype, workspace)
+                        if whole else [None])
             chains = []
             for index, ((cols, _, _), ys) in enumerate(zip(blocks, seen_y)):
                 B = B_blocks[index]
@@ -169,24 +173,28 @@ class StepSystem:
                 else:
                     bands = [take_columns(take_columns(h, cols), cols, axis=2) for h in Hb]
                 held = ~free[:, cols]
-                if held.any():  # (usually few: their rows zeroed in place)
+                if held.any() and whole:  # (usually few: their rows zeroed in place)
                     B[:n, :, 1:][held] = 0.0
                 own_bands = not lin.dense_off_bands and not (index == 0 and decoupled)  # (theirs: diagonal)
                 D, E, npad = grouped_blocks(bands, free[:, cols], lam[:, cols],
                                             None if workspace is None else (workspace, (r, index)),
                                             diagonal_off_bands=own_bands, dtype=dtype)
                 N, k = D.shape[0], 1 + len(ys)
-                L, C, Y = factor_and_forward(D, E, B.reshape(N, -1, k), overwrite=True)
-                Y = Y.reshape(npad * len(cols), k)
-                product = Y.T @ Y  # (numpy's syrk: with the column L^{-1} b_v, the Schur right-hand side's too)
+                if whole:
+                    L, C, Y = factor_and_forward(D, E, B.reshape(N, -1, k), overwrite=True)
+                    Y = Y.reshape(npad * len(cols), k)
+                    product = Y.T @ Y  # (numpy's syrk: with the column L^{-1} b_v, the Schur right-hand side's too)
+                    Yb = np.ascontiguousarray(Y[:, :1]).reshape(N, -1, 1)
+                else:
+                    L, C = factor(D, E)
+                    product, Yb = self._forward_products(L, C, b_v[-1], Hvy, cols, ys, free[:, cols], n)
                 S[np.ix_(ys, ys)] -= product[1:, 1:]
                 self.b_y[ys] -= product[1:, 0]
-                Yb = np.ascontiguousarray(Y[:, :1]).reshape(N, -1, 1)
-                if self.decoupled or keep_forward:
+                if whole:
                     chains.append(Chain(L, C, Y[:, 1:], Yb, cols, ys, n, npad))
                 else:
                     chains.append(Chain(L, C, None, Yb, cols, ys, n, npad, Hvy, free[:, cols]))
-                del B, Y
+                del B
             self.factors.append(chains)
             if keep_forward:
                 del Hvy
@@ -210,6 +218,36 @@ class StepSystem:
             Hvy.copy_into(B[:n, :, 1:], cols, self.active[ys])  # (slice copies of its blocks)
             out.append(B)
         return out
+
+    def _forward_products(self, L: np.ndarray, C: np.ndarray, b_v: np.ndarray, Hvy: SharedBlocks, cols: np.ndarray,
+                          ys: np.ndarray, free: np.ndarray, n: int) -> tuple:
+        """(Y^T Y (k, k), Yb = L^{-1} b_v (N, b, 1)) of an exact chain, Y = L^{-1} [b_v, H_vy on the
+        active ``ys``] (npad, len(cols), k) made FORWARD_CHUNK blocks at a time (never whole: as large
+        as H_vy), each chunk's recursion from the previous one's last block; ``free`` (n, len(cols))."""
+        N, b = L.shape[:2]
+        per_block, k = b // len(cols), 1 + len(ys)
+        product, Yb = np.zeros((k, k)), np.empty((N, b, 1))
+        shared, earlier = self.active[ys], None
+        chunk = np.empty((min(N, FORWARD_CHUNK) * per_block, len(cols), k))  # (one buffer for every chunk)
+        for lo in range(0, N, FORWARD_CHUNK):
+            hi = min(N, lo + FORWARD_CHUNK)
+            frames = slice(lo * per_block, min(hi * per_block, n))
+            B = chunk[:(hi - lo) * per_block]
+            B.fill(0.0)
+            if frames.stop > frames.start:
+                inside = B[:frames.stop - frames.start]
+                inside[:, :, 0] = b_v[frames, cols]
+                Hvy.copy_into(inside[:, :, 1:], cols, shared, frames)
+                inside[:, :, 1:][~free[frames]] = 0.0
+            Y = B.reshape(hi - lo, b, k)
+            if earlier is not None:
+                Y[0] -= C[lo] @ earlier
+            forward(L[lo:hi], C[lo:hi], Y, overwrite=True)
+            earlier = Y[-1].copy()
+            rows = Y.reshape(-1, k)
+            product += rows.T @ rows
+            Yb[lo:hi] = Y[:, :, :1]
+        return product, Yb
 
     def _first_block_bands(self, r: int, Hb: list, smooth: np.ndarray, free: np.ndarray, blocks: list,
                            decoupled: list, transforms: list, decouplings: list, B_blocks: list,

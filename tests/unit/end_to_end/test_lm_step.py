@@ -72,6 +72,22 @@ def test_one_arm_step_is_the_exact_solution(right_model, damping):
     assert decrease == pytest.approx(lz.predicted_decrease(lin, dV, dy), rel=1e-8)
 
 
+@pytest.mark.parametrize("chunk", [1, 4])
+def test_one_arm_step_made_a_chunk_of_blocks_at_a_time_is_the_exact_solution(right_model, chunk, monkeypatch):
+    """L^{-1} H_vy of the exact chain made ``chunk`` blocks at a time (each from the previous one's
+    last block), some variables held."""
+    monkeypatch.setattr(step_system, "FORWARD_CHUNK", chunk)
+    problem, lin = linearization(right_model, "grasp_ball", seed=7, frames_s=0.8)
+    rng = np.random.default_rng(chunk)
+    free_v = [rng.random(lin.g_vars[0].shape) > 0.1]
+    free_y = rng.random(lin.g_y.size) > 0.1
+    dV, dy, decrease = solve_step(lin, free_v, free_y, 1e-3, lz.step_blocks(problem))
+    dV_ref, dy_ref, _, _ = dense_step(lin, free_v, free_y, 1e-3)
+    np.testing.assert_allclose(dV[0], dV_ref, atol=1e-8 * np.abs(dV_ref).max())
+    np.testing.assert_allclose(dy, dy_ref, atol=1e-8 * np.abs(dy_ref).max())
+    assert decrease == pytest.approx(lz.predicted_decrease(lin, dV, dy), rel=1e-8)
+
+
 @pytest.mark.parametrize("damping", [1e-6, 1e-3, 1e-1])
 def test_two_arm_step_converges_to_the_exact_solution(two_arms, damping):
     problem, lin = two_arms
@@ -210,7 +226,8 @@ def test_a_reused_workspace_gives_the_steps_of_fresh_memory(right_model, two_arm
         np.testing.assert_array_equal(dV[0], dV_fresh[0])
         np.testing.assert_array_equal(dy, dy_fresh)
         assert decrease == decrease_fresh
-    assert {key[-1] for key in workspace} == {"B", "D", "E"}
+    # (one arm's exact chain makes L^{-1} H_vy a chunk at a time: no whole right-hand sides kept)
+    assert {key[-1] for key in workspace} == ({"B", "D", "E"} if arms == "two" else {"D", "E"})
     # (the decoupled chains are assembled and factored in float32, the precision of their conjugate gradients)
     assert {a.dtype for a in workspace.values()} == {np.dtype(np.float32 if arms == "two" else np.float64)}
 
