@@ -125,7 +125,8 @@ class StepSystem:
     def __init__(self, lin: Linearization, free_v: list, free_y: np.ndarray, damping: float, blocks: list,
                  workspace: dict | None = None, keep_forward: bool = False, precision: Precision = "float32"):
         """``keep_forward``: the exact chains keep Y1 = L^{-1} H_vy, and each recording's H_vy is
-        released (``lin.H_vy[r] = None``) once its chain has it (memory stays that of H_vy).
+        released (``lin.H_vy[r] = None``) once its chain has it (memory stays that of H_vy), its
+        bands (``lin.H_bands[r]`` emptied) once factored.
         ``precision``: the decoupled chains' (an exact chain is double).
 
         Raises:
@@ -162,23 +163,31 @@ class StepSystem:
             self.couplings.append([])  # per decoupled block: (columns, seen, M, smoothness bands)
             b_v.append(self.transform(np.where(free, -g, 0.0), transforms, transpose=True))
             whole = self.decoupled or keep_forward  # (else one exact chain, its L^{-1} H_vy made chunk by chunk)
-            B_blocks = (self._right_hand_sides(r, blocks, seen_y, b_v[-1], Hvy, n, len(Hb) - 1, dtype, workspace)
-                        if whole else [None])
+            bandwidth = len(Hb) - 1
+            B_blocks = (self._right_hand_sides(r, blocks, seen_y, b_v[-1], Hvy, n, bandwidth, dtype, workspace)
+                        if self.decoupled else [None] * len(blocks))  # (the first block's bands change them)
             chains = []
             for index, ((cols, _, _), ys) in enumerate(zip(blocks, seen_y)):
-                B = B_blocks[index]
                 if index == 0 and decoupled:
                     bands = self._first_block_bands(r, Hb, smooth, free, blocks, decoupled, transforms,
                                                     decouplings, B_blocks, seen_y)
                 else:
                     bands = [take_columns(take_columns(h, cols), cols, axis=2) for h in Hb]
-                held = ~free[:, cols]
-                if held.any() and whole:  # (usually few: their rows zeroed in place)
-                    B[:n, :, 1:][held] = 0.0
                 own_bands = not lin.dense_off_bands and not (index == 0 and decoupled)  # (theirs: diagonal)
                 D, E, npad = grouped_blocks(bands, free[:, cols], lam[:, cols],
                                             None if workspace is None else (workspace, (r, index)),
                                             diagonal_off_bands=own_bands, dtype=dtype)
+                del bands
+                if keep_forward and not self.decoupled and len(blocks) == 1:  # (one chain: its bands are in
+                    # D and E now, freed before the right-hand sides, as large as H_vy, are made)
+                    Hb.clear()
+                if B_blocks[index] is None and whole:
+                    B_blocks = self._right_hand_sides(r, blocks, seen_y, b_v[-1], Hvy, n, bandwidth, dtype,
+                                                      workspace)
+                B = B_blocks[index]
+                held = ~free[:, cols]
+                if held.any() and whole:  # (usually few: their rows zeroed in place)
+                    B[:n, :, 1:][held] = 0.0
                 N, k = D.shape[0], 1 + len(ys)
                 if whole:
                     L, C, Y = factor_and_forward(D, E, B.reshape(N, -1, k), overwrite=True)

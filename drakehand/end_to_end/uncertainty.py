@@ -57,6 +57,8 @@ from drakehand.model.anthropometry import ratio_prior_rows
 from drakehand.model.keypoint_placement import offset_covariances
 from drakehand.nan_median import nanmedian
 
+SHARE_CHUNK = 512  # frames of the cross-covariances whose explained shares are made at a time
+
 
 @dataclass
 class EndToEndUncertainty:
@@ -190,6 +192,7 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         per_frame = b // n_q
         blocks = np.stack([Z[:, a * n_q:(a + 1) * n_q, a * n_q:(a + 1) * n_q] for a in range(per_frame)], axis=1)
         blocks = blocks.reshape(N * per_frame, n_q, n_q)[:c.n]
+        del Z
         vy = np.zeros((c.n, n_q, m))
         if len(active):
             runs = paired_runs(active, np.arange(len(active)))
@@ -207,7 +210,10 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
                     blocks[frames] += vy[frames, :, to] @ W[:, :, source].transpose(0, 2, 1)
             vy *= -factor
             vy *= free[:, :, None]
-        blocks = blocks * (free[:, :, None] & free[:, None, :]) * factor
+        del c
+        chains.clear()  # (this recording's factors and L^{-1} H_vy freed: memory stays that of one fit)
+        blocks *= free[:, :, None] & free[:, None, :]
+        blocks *= factor
         rows, cols = np.nonzero(at)
         blocks[rows, cols, :] = np.nan
         blocks[rows, :, cols] = np.nan
@@ -215,7 +221,6 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
         vy[:, :, nan_y] = np.nan
         covariances.append(blocks)
         cross.append(vy)
-        chains.clear()  # (this recording's factors and L^{-1} H_vy freed: memory stays that of one fit)
     posterior[nan_y, :] = posterior[:, nan_y] = np.nan
     return EndToEndUncertainty(covariances, shared, cross, float(sigma2), int(dof), time.perf_counter() - start, G,
                                posterior, regularised)
@@ -291,18 +296,30 @@ def strong_correlations(uncertainty: EndToEndUncertainty, coordinate_names, scal
         return [text for _, text in sorted(found, key=lambda t: -t[0])]
     P = np.linalg.pinv(C[np.ix_(known, known)], hermitian=True)
     shared_names = [n for n, k in zip(names, known) if k]
-    for blocks, vy in zip(uncertainty.coordinate_covariance, uncertainty.coordinate_shared_covariance):
-        c = np.nan_to_num(vy[:, :, known], copy=False)  # (F, n_q, k) (the gather's own copy)
+    def shares(vy: np.ndarray, lo: int, hi: int, coordinates=slice(None)) -> np.ndarray:
+        """Frames lo..hi: each shared parameter's share of the explained variance of ``coordinates``
+        (hi - lo, n, k), c P c for c = cov(q, y) (a chunk at a time: never an (F, n_q, k) temporary)."""
+        c = np.nan_to_num(vy[lo:hi, coordinates][:, :, known], copy=False)  # (the gather's own copy)
         part = (c.reshape(-1, len(P)) @ P).reshape(c.shape)  # (one matrix product)
-        part *= c  # each shared parameter's share of the explained variance
+        part *= c
+        return part
+
+    for blocks, vy in zip(uncertainty.coordinate_covariance, uncertainty.coordinate_shared_covariance):
+        F = len(vy)
+        chunks = [(lo, min(F, lo + SHARE_CHUNK)) for lo in range(0, F, SHARE_CHUNK)]
+        explained = np.empty(vy.shape[:2])
+        for lo, hi in chunks:
+            explained[lo:hi] = shares(vy, lo, hi).sum(axis=2)
         var = np.einsum("fii->fi", blocks)
         with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)  # held coordinates: 0 / 0 in every frame
-            r2 = nanmedian(np.where(var > 0, part.sum(axis=2) / var, np.nan), axis=0)  # (n_q,)
+            r2 = nanmedian(np.where(var > 0, explained / var, np.nan), axis=0)  # (n_q,)
             strong = np.flatnonzero(np.nan_to_num(r2) >= threshold**2)
             # (the shares' medians only of the coordinates named: a sort of (F, n_strong, k), not (F, n_q, k))
-            share = nanmedian(np.where((var[:, strong] > 0)[..., None], part[:, strong], np.nan),
-                              axis=0)
+            named = np.empty((F, len(strong), len(P)))
+            for lo, hi in chunks:
+                named[lo:hi] = np.where((var[lo:hi, strong] > 0)[..., None], shares(vy, lo, hi, strong), np.nan)
+            share = nanmedian(named, axis=0)
         for i, share_i in zip(strong, share):
             top = np.argsort(-share_i)[:3]
             found.append((np.sqrt(r2[i]), f"{coordinate_names[i]} vs " + ", ".join(shared_names[j] for j in top)

@@ -127,6 +127,12 @@ def test_the_distal_gauge_is_named(right_model):
     uncertainty = laplace_covariance(problem, out)
     pairs = strong_correlations(uncertainty, right_model.coordinate_names, right_model.scale_group_names,
                                 right_model.marker_names)
+    from drakehand.end_to_end import uncertainty as module
+    for chunk in (1, 5):  # the shares made a few frames at a time: the same lines
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(module, "SHARE_CHUNK", chunk)
+            assert strong_correlations(uncertainty, right_model.coordinate_names, right_model.scale_group_names,
+                                       right_model.marker_names) == pairs
     dip = [p for p in pairs if p.startswith("dip2_flex vs ")]
     assert len(dip) == 1 and "offset[index_" in dip[0], pairs
     assert float(dip[0].rsplit("R^2", 1)[1]) >= 0.81
