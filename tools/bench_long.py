@@ -4,7 +4,8 @@ One synthetic recording per length (the right-arm model, 8 cameras, 30 fps, task
 the default detection noise), each length in a fresh process (its peak memory its own). Per length:
 the two-stage method (with its uncertainty) and its status; the end-to-end fit from its own start as
 ``drakehand fit`` runs it (the two-stage start without uncertainty, the LM, the Laplace standard
-deviations, the checks) with its phases, its status; and the process's peak resident memory.
+deviations, the checks) with its phases, its status; and the process's peak resident memory, and
+its rise over the peak before the fits (the synthetic data, Python and Drake: "fits MB").
 A cost linear in frames shows as a constant time and memory per frame.
 
 Prints a table and writes JSON.
@@ -82,12 +83,12 @@ def main() -> int:
     print(f"\n{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
           "one process per length\n")
     print(f"{'frames':>7} {'two-stage s':>11} {'ms/frame':>8} {'status':>24} {'end-to-end s':>12} {'ms/frame':>8} "
-          f"{'its':>4} {'status':>24} {'peak MB':>8} {'MB/frame':>8}")
+          f"{'its':>4} {'status':>24} {'peak MB':>8} {'fits MB':>8} {'MB/frame':>8}")
     for r in rows:
         print(f"{r['frames']:>7} {r['two_stage_s']:>11.1f} {1000 * r['two_stage_s'] / r['frames']:>8.2f} "
               f"{r['two_stage_status']:>24} {r['end_to_end_s']:>12.1f} {1000 * r['end_to_end_s'] / r['frames']:>8.2f} "
               f"{r['iterations']:>4} {r['end_to_end_status']:>24} {r['peak_mb']:>8.0f} "
-              f"{r['peak_mb'] / r['frames']:>8.3f}")
+              f"{r['peak_mb'] - r['data_peak_mb']:>8.0f} {(r['peak_mb'] - r['data_peak_mb']) / r['frames']:>8.3f}")
     for r in rows:
         for method in ("two_stage", "end_to_end"):
             if r[f"{method}_status"] != "converged":
