@@ -1,7 +1,8 @@
 """One owner per output folder: a lock file holding the owner's PID, host and start time.
 
-``FolderLock(folder)`` is taken with ``with``: the file is created exclusively (``O_CREAT | O_EXCL``,
-atomic on local filesystems), so of two processes starting together exactly one gets it. A lock
+``FolderLock(folder)`` is taken with ``with``: the file is created exclusively (open mode ``x``:
+``O_CREAT | O_EXCL`` on local filesystems; at a URL the store's exclusive create, e.g. S3's
+``If-None-Match: *`` through s3fs), so of two processes starting together exactly one gets it. A lock
 whose owner ran on this host and is no longer alive is stale: it is taken over with a warning. A
 lock held by a live process, or by any process on another host (whose liveness cannot be checked
 from here), is refused with a ``FolderLocked`` naming the owner and the file to delete if that
@@ -19,6 +20,8 @@ import time
 import warnings
 from pathlib import Path
 
+from drakehand.base.locations import is_url, location
+
 LOCK_NAME = ".drakehand.lock"
 
 
@@ -30,13 +33,14 @@ class FolderLock:
     """Exclusive use of ``folder`` (created if missing) while inside ``with``."""
 
     def __init__(self, folder: str | Path, *, purpose: str = "a study"):
-        self.path = Path(folder) / LOCK_NAME
+        self.path = location(folder) / LOCK_NAME  # (a URL's: a universal-pathlib path)
         self.purpose = purpose
         self._owner = {"pid": os.getpid(), "host": socket.gethostname(), "purpose": purpose,
                        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
     def __enter__(self) -> "FolderLock":
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if not is_url(self.path):  # (a store's folders need no making)
+            self.path.parent.mkdir(parents=True, exist_ok=True)
         for _ in range(3):  # a stale lock removed, or a holder that left meanwhile: try again
             if self._create():
                 return self
@@ -70,11 +74,10 @@ class FolderLock:
 
     def _create(self) -> bool:
         try:
-            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            with self.path.open("x") as f:  # (a store may refuse only when the file is committed, on close)
+                json.dump(self._owner, f)
         except FileExistsError:
             return False
-        with os.fdopen(fd, "w") as f:
-            json.dump(self._owner, f)
         return True
 
     def _read_owner(self) -> dict | None:

@@ -60,7 +60,8 @@ def run_study(manifest_path: str | Path, out: str | Path, *, jobs: int = 1, prog
     check_output_apart(out, manifest.inputs(), (*manifest.participants, *STUDY_OUTPUTS), option="out")
     out = check_writable(out)
     if is_url(str(out)):  # the study's status and results read and written through a local mirror
-        with mirror(str(out), ["status.json"]) as local, _failures_after_work():
+        with FolderLock(str(out), purpose="drakehand study run"), mirror(str(out), ["status.json"]) as local, \
+                _failures_after_work():
             return _run_study(manifest, str(out), local.path, lambda: local.push(["status.json"]), jobs=jobs,
                               progress=progress, report=report, engine=engine, scheduler=scheduler)
     with FolderLock(out, purpose="drakehand study run"), _failures_after_work():  # one run per folder at a time

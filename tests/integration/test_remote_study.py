@@ -122,3 +122,19 @@ def test_a_missing_input_in_the_bucket_is_named_and_the_rest_run(bucket, inputs,
     assert failure["recording"] == "P01_asl_b_1" and "s3://study/broken/keypoints/P01_asl_b_1" in failure["reason"]
     assert status["participants"]["P01"]["two_stage"]["reason"] == "no readable recording"
     assert status["participants"]["P02"]["end_to_end"]["state"] == "done"
+
+
+def test_a_second_run_on_a_bucket_folder_is_refused_naming_the_first(bucket, inputs):
+    """The lock is created in the bucket with S3's exclusive create: a second taker is refused, and
+    a study run while another holds the folder does nothing there."""
+    from drakehand.base.folder_lock import FolderLock, FolderLocked
+
+    with FolderLock("s3://study/locked", purpose="drakehand study run"):
+        assert bucket.isfile("study/locked/.drakehand.lock")
+        with pytest.raises(FolderLocked, match=r"s3://study/locked: in use by drakehand study run \(pid "):
+            with FolderLock("s3://study/locked"):
+                pass
+        with pytest.raises(ValueError, match="in use by drakehand study run"):
+            run_study("s3://study/inputs/manifest.toml", "s3://study/locked", jobs=1, progress=False)
+        assert bucket.find("study/locked") == ["study/locked/.drakehand.lock"]
+    assert not bucket.exists("study/locked/.drakehand.lock")

@@ -99,3 +99,27 @@ def test_of_processes_starting_together_exactly_one_gets_it(tmp_path):
         p.join(30)
     outcomes = sorted(results.get(timeout=5) for _ in processes)
     assert outcomes == ["got it", "refused", "refused", "refused"]
+
+
+def test_a_results_folder_at_a_url_is_locked_too():
+    """A store's folder (fsspec's memory filesystem here, S3 in the remote study test): the owner
+    recorded, a second run refused naming the first, a dead owner's lock taken over, the lock
+    removed on exit."""
+    pytest.importorskip("upath")
+    import fsspec
+
+    fs = fsspec.filesystem("memory")
+    url = "memory://locks/out"
+    with FolderLock(url):
+        owner = json.loads(fs.cat(f"/locks/out/{LOCK_NAME}"))
+        assert owner["pid"] == os.getpid()
+        with pytest.raises(FolderLocked, match=rf"memory://locks/out: in use by a study \(pid {os.getpid()} "):
+            with FolderLock(url):
+                pass
+    assert not fs.exists(f"/locks/out/{LOCK_NAME}")
+    fs.pipe(f"/locks/out/{LOCK_NAME}", json.dumps({"pid": dead_pid(), "host": socket.gethostname(),
+                                                     "purpose": "a study", "started": "then"}).encode())
+    with pytest.warns(UserWarning, match="taking over the lock"):
+        with FolderLock(url):
+            assert json.loads(fs.cat(f"/locks/out/{LOCK_NAME}"))["pid"] == os.getpid()
+    assert not fs.exists(f"/locks/out/{LOCK_NAME}")
