@@ -74,7 +74,6 @@ def convention_fit(model: ArmHandModel, rig: CameraRig, keypoints: Keypoints2D, 
         columns: (K,) bool, the columns whose reading is in question; bones with an end from one of
             them are measured (default all).
     """
-    relabelled = Keypoints2D(keypoints.data, keypoints.camera_names, keypoint_map.keypoints, keypoints.fps)
     mapping = keypoint_map.for_model(model)
     column_of = {n: k for k, n in enumerate(keypoint_map.keypoints)}
     markers = [m for m in model.marker_names if mapping.get(m) in column_of]
@@ -84,7 +83,9 @@ def convention_fit(model: ArmHandModel, rig: CameraRig, keypoints: Keypoints2D, 
     if len(bones) < MIN_BONES:
         return ConventionFit(keypoint_map.name, float("nan"), len(bones))
     frames = np.unique(np.linspace(0, keypoints.n_frames - 1, min(SAMPLE_FRAMES, keypoints.n_frames)).astype(int))
-    observed = relabelled.select(frames=frames).to_markers(model, keypoint_map)
+    sample = keypoints.select(frames=frames)
+    observed = Keypoints2D(sample.data, sample.camera_names, keypoint_map.keypoints, sample.fps).to_markers(
+        model, keypoint_map)
     data = observed.data[:, :, model.marker_index(markers)]
     weights = np.where(data[..., 2] >= MIN_CONFIDENCE, data[..., 2], 0.0)
     points = rig.triangulate_dlt(data[..., :2], weights)  # (F, M, 3)
