@@ -5,22 +5,16 @@ Ctrl-C while the command line's modules load is noted and answered once they hav
 half-initialised.
 """
 
-import signal
 import sys
-import threading
+
+from drakehand.base.ctrl_c import ctrl_c_deferred
 
 
 def run() -> int:
     """The ``drakehand`` command (the console script's entry point)."""
-    noted = []
-    deferred = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, lambda *_: noted.append(True)) if deferred else None
-    try:
+    with ctrl_c_deferred() as interrupted:
         from drakehand.cli import main
-    finally:
-        if deferred:
-            signal.signal(signal.SIGINT, previous)
-    if noted:
+    if interrupted:
         print("drakehand: interrupted", file=sys.stderr)
         return 130
     return main()

@@ -16,6 +16,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Sequence
 
+from drakehand.base.ctrl_c import ctrl_c_deferred
+
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_WARNINGS = 0, 1, 2, 3
 EXIT_STATUS_HELP = ("exit status: 0 every recording converged; 3 finished with warnings (see each "
                     "recording's status); 1 a recording did not converge or a fit failed; 2 bad input "
@@ -241,9 +243,10 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_inputs(args: argparse.Namespace, min_confidences: Sequence[float] = ()):
+def _load_inputs(args: argparse.Namespace, min_confidence: float):
     """Calibration, model and keypoints (mapped onto model markers) from the command line, each
-    recording usable at every one of ``min_confidences`` (``Keypoints2D.check_usable``)."""
+    recording usable at ``min_confidence`` (``Keypoints2D.check_usable``: the highest threshold a
+    method reads at; usable there, usable at every lower one)."""
     from drakehand.io.calibration import read_calibration
     from drakehand.io.keypoint_files import keypoint_sources, read_recording
     from drakehand.model import load_model
@@ -259,8 +262,7 @@ def _load_inputs(args: argparse.Namespace, min_confidences: Sequence[float] = ()
             raise ValueError(f"--keypoints: two recordings are named '{name}' (from {spec})")
         recordings[name] = read_recording(model, rig, spec, fps=args.fps, keypoint_map=args.keypoint_map,
                                           align=args.align, camera_names=camera_names)
-        for threshold in sorted(set(min_confidences), reverse=True):
-            recordings[name].check_usable(rig, threshold, name)
+        recordings[name].check_usable(rig, min_confidence, name)
     return rig, model, recordings
 
 
@@ -339,7 +341,7 @@ def _two_stage(args: argparse.Namespace) -> int:
     config = methods.two_stage
     if args.solver:
         config = replace(config, ik=replace(config.ik, solver=args.solver))
-    rig, model, recordings = _load_inputs(args, (config.triangulation.min_confidence,))
+    rig, model, recordings = _load_inputs(args, config.triangulation.min_confidence)
     with _work():
         result = fit_two_stage(model, rig, recordings, config, participant=args.participant,
                                health=methods.health)
@@ -363,7 +365,8 @@ def _fit(args: argparse.Namespace) -> int:
     config = methods.end_to_end if not args.solver else replace(methods.end_to_end, solver=args.solver)
     if config.solver == "ceres":  # an optional extra: without it, say how to install it before reading inputs
         import drakehand.end_to_end.ceres_lowering  # noqa: F401
-    rig, model, recordings = _load_inputs(args, (config.min_confidence, methods.two_stage.triangulation.min_confidence))
+    usable_at = max(config.min_confidence, methods.two_stage.triangulation.min_confidence)  # (the start's too)
+    rig, model, recordings = _load_inputs(args, usable_at)
     with _work():
         result = fit_end_to_end(model, rig, recordings, config, participant=args.participant,
                                 two_stage_config=methods.two_stage, health=methods.health)
@@ -517,7 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     try:  # the parser imports the options' choices (numpy, Drake): Ctrl-C there waits for the imports
-        with _ctrl_c_deferred() as interrupted:
+        with ctrl_c_deferred() as interrupted:
             parser = build_parser()
         if interrupted:
             raise KeyboardInterrupt
@@ -566,25 +569,6 @@ def _run(args: argparse.Namespace) -> int:
         print(f"drakehand {args.command}: failed: {type(error).__name__}: {error} (rerun with "
               "--traceback for the details)", file=sys.stderr)
         return EXIT_FAILURE
-
-
-@contextmanager
-def _ctrl_c_deferred():
-    """Inside, Ctrl-C is noted in the list yielded instead of raised: a compiled module (pydrake)
-    interrupted in its initialisation logs the interruption as a failure of its own. In the main
-    thread only (elsewhere Python delivers no signal)."""
-    import signal
-    import threading
-
-    noted: list = []
-    if threading.current_thread() is not threading.main_thread():
-        yield noted
-        return
-    previous = signal.signal(signal.SIGINT, lambda *_: noted.append(True))
-    try:
-        yield noted
-    finally:
-        signal.signal(signal.SIGINT, previous)
 
 
 def _was_interrupted(error: BaseException | None) -> bool:

@@ -430,7 +430,8 @@ def camera_reprojection_warnings(model: ArmHandModel, rig: CameraRig, q: np.ndar
     """
     counts = np.isfinite(errors).sum(axis=(1, 2))
     medians = np.array([np.median(e[np.isfinite(e)]) if n >= 20 else np.nan for e, n in zip(errors, counts)])
-    reconstructed = keypoints.observed(REPORTED_MIN_CONFIDENCE) & np.isfinite(q).all(axis=1)[None, :, None]
+    observed = keypoints.observed(REPORTED_MIN_CONFIDENCE)
+    reconstructed = observed & np.isfinite(q).all(axis=1)[None, :, None]
     behind = (reconstructed & ~np.isfinite(errors)).sum(axis=(1, 2)) / np.maximum(reconstructed.sum(axis=(1, 2)), 1)
     warnings = [f"camera_reprojection: camera '{rig.names[c]}' sees {behind[c]:.0%} of its keypoints on points "
                 "the reconstruction puts behind it: its pose (a camera at the origin, a translation's sign)?"
@@ -443,7 +444,6 @@ def camera_reprojection_warnings(model: ArmHandModel, rig: CameraRig, q: np.ndar
     if not bad:
         return tuple(warnings)
     positions = marker_positions(model, q, scales, offsets, keypoints.keypoint_names)
-    observed = keypoints.observed(REPORTED_MIN_CONFIDENCE)
 
     def median_error(camera, c: int) -> float:
         uv = project_positions(CameraRig((camera,)), positions)[0]

@@ -129,6 +129,23 @@ def backward(L: np.ndarray, C: np.ndarray, Y: np.ndarray, overwrite: bool = Fals
     return X
 
 
+def forward_in_chunks(L: np.ndarray, C: np.ndarray, right_hand_sides, chunk: int = 256):
+    """Y = L^{-1} B (N, b, k) for the factor of :func:`factor_and_forward`, ``chunk`` blocks at a time
+    from the first (neither B nor Y is ever whole): ``right_hand_sides(lo, hi)`` returns B[lo:hi], a
+    C-contiguous (hi - lo, b, k) array in L's precision that is overwritten; yields (lo, hi,
+    Y[lo:hi]) in its place, valid until the next chunk. Each chunk starts from the previous one's
+    last block: y_lo <- y_lo - C_lo y_{lo-1}, then the recursion of :func:`forward`."""
+    earlier = None
+    for lo in range(0, len(L), chunk):
+        hi = min(len(L), lo + chunk)
+        Y = right_hand_sides(lo, hi)
+        if earlier is not None:
+            Y[0] -= C[lo] @ earlier
+        forward(L[lo:hi], C[lo:hi], Y, overwrite=True)
+        earlier = Y[-1].copy()
+        yield lo, hi, Y
+
+
 def backward_in_chunks(L: np.ndarray, C: np.ndarray, Y: np.ndarray, chunk: int = 256):
     """X = L^{-T} Y (N, b, k) for the factor of :func:`factor_and_forward`, ``chunk`` blocks at a time
     from the last: yields (lo, hi, X[lo:hi]), each a fresh (hi - lo, b, k) array in L's precision

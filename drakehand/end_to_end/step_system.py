@@ -36,6 +36,7 @@ from drakehand.end_to_end.block_tridiagonal import (
     factor,
     factor_and_forward,
     forward,
+    forward_in_chunks,
     grouped_blocks,
     padded_length,
     take_columns,
@@ -231,28 +232,26 @@ class StepSystem:
     def _forward_products(self, L: np.ndarray, C: np.ndarray, b_v: np.ndarray, Hvy: SharedBlocks, cols: np.ndarray,
                           ys: np.ndarray, free: np.ndarray, n: int) -> tuple:
         """(Y^T Y (k, k), Yb = L^{-1} b_v (N, b, 1)) of an exact chain, Y = L^{-1} [b_v, H_vy on the
-        active ``ys``] (npad, len(cols), k) made FORWARD_CHUNK blocks at a time (never whole: as large
-        as H_vy), each chunk's recursion from the previous one's last block; ``free`` (n, len(cols))."""
+        active ``ys``] (npad, len(cols), k) made FORWARD_CHUNK blocks at a time (``forward_in_chunks``:
+        never whole, as large as H_vy); ``free`` (n, len(cols))."""
         N, b = L.shape[:2]
         per_block, k = b // len(cols), 1 + len(ys)
         product, Yb = np.zeros((k, k)), np.empty((N, b, 1))
-        shared, earlier = self.active[ys], None
-        chunk = np.empty((min(N, FORWARD_CHUNK) * per_block, len(cols), k))  # (one buffer for every chunk)
-        for lo in range(0, N, FORWARD_CHUNK):
-            hi = min(N, lo + FORWARD_CHUNK)
+        shared = self.active[ys]
+        buffer = np.empty((min(N, FORWARD_CHUNK) * per_block, len(cols), k))  # (one for every chunk)
+
+        def right_hand_sides(lo: int, hi: int) -> np.ndarray:
             frames = slice(lo * per_block, min(hi * per_block, n))
-            B = chunk[:(hi - lo) * per_block]
+            B = buffer[:(hi - lo) * per_block]
             B.fill(0.0)
             if frames.stop > frames.start:
                 inside = B[:frames.stop - frames.start]
                 inside[:, :, 0] = b_v[frames, cols]
                 Hvy.copy_into(inside[:, :, 1:], cols, shared, frames)
                 inside[:, :, 1:][~free[frames]] = 0.0
-            Y = B.reshape(hi - lo, b, k)
-            if earlier is not None:
-                Y[0] -= C[lo] @ earlier
-            forward(L[lo:hi], C[lo:hi], Y, overwrite=True)
-            earlier = Y[-1].copy()
+            return B.reshape(hi - lo, b, k)
+
+        for lo, hi, Y in forward_in_chunks(L, C, right_hand_sides, FORWARD_CHUNK):
             rows = Y.reshape(-1, k)
             product += rows.T @ rows
             Yb[lo:hi] = Y[:, :, :1]

@@ -25,20 +25,21 @@ METHODS = get_args(Method)
 
 
 def load_inputs(manifest: StudyManifest, participant: str, failures: list,
-                only: Container[str] | None = None, min_confidences: tuple[float, ...] = ()) -> tuple:
+                only: Container[str] | None = None, min_confidence: float | None = None) -> tuple:
     """(rig, model, {recording: Keypoints2D}) of a participant (``only``: of these recordings alone,
-    none for an empty tuple); recordings that cannot be read, or that no method can use at each of
-    ``min_confidences`` (``Keypoints2D.check_usable``), are left out and appended to ``failures`` with
-    the reason. Inputs at URLs are copied into a temporary folder first (``staged_inputs``)."""
+    none for an empty tuple); recordings that cannot be read, or that no method can use at
+    ``min_confidence`` (``Keypoints2D.check_usable``; the highest threshold a method reads at), are
+    left out and appended to ``failures`` with the reason. Inputs at URLs are copied into a
+    temporary folder first (``staged_inputs``)."""
     if _has_urls(manifest, participant):
         with tempfile.TemporaryDirectory(prefix="drakehand-inputs-") as folder:
             staged = staged_inputs(manifest, participant, Path(folder), only, failures)
-            return _read_inputs(staged, participant, failures, only, min_confidences)
-    return _read_inputs(manifest, participant, failures, only, min_confidences)
+            return _read_inputs(staged, participant, failures, only, min_confidence)
+    return _read_inputs(manifest, participant, failures, only, min_confidence)
 
 
 def _read_inputs(manifest: StudyManifest, participant: str, failures: list, only: Container[str] | None,
-                 min_confidences: tuple[float, ...] = ()) -> tuple:
+                 min_confidence: float | None = None) -> tuple:
     model = load_model(manifest.side)
     entries = manifest.recordings_of(participant)
     calibrations = {e.calibration for e in entries}
@@ -55,8 +56,8 @@ def _read_inputs(manifest: StudyManifest, participant: str, failures: list, only
             keypoints = read_recording(model, rig, e.keypoints, fps=manifest.fps,
                                        keypoint_map=manifest.keypoint_map, align=manifest.align,
                                        camera_names=manifest.camera_names)
-            for threshold in sorted(set(min_confidences), reverse=True):
-                keypoints.check_usable(rig, threshold, e.name)
+            if min_confidence is not None:
+                keypoints.check_usable(rig, min_confidence, e.name)
             recordings[e.name] = keypoints
         except ValueError as error:
             failures.append({"recording": e.name, "stage": "read", "reason": str(error)})

@@ -152,9 +152,9 @@ def _run(manifest_path: str, participant: str, method: str, out: str, prepared: 
     all_prepared = method == "two_stage" and all(prepared.get(n) is not None for n in names)
     try:
         methods = load_methods_config(manifest.methods)
-        usable_at = (methods.two_stage.triangulation.min_confidence, methods.end_to_end.min_confidence)
+        usable_at = max(methods.two_stage.triangulation.min_confidence, methods.end_to_end.min_confidence)
         rig, model, recordings = load_inputs(manifest, participant, failures, only=() if all_prepared else None,
-                                             min_confidences=usable_at)
+                                             min_confidence=usable_at)
         if all_prepared:
             recordings = {n: prepared[n].keypoints for n in names}
     except (ValueError, OSError) as error:

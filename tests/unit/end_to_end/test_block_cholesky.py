@@ -48,7 +48,7 @@ def test_the_factor_and_both_substitutions_match_the_dense_ones(N, b, k, dtype):
 
 
 @pytest.mark.parametrize("chunk", [1, 3, 4, 9, 20])
-def test_the_backward_substitution_in_chunks_is_the_dense_solve(chunk):
+def test_the_substitutions_in_chunks_are_the_whole_ones(chunk):
     rng = np.random.default_rng(chunk)
     N, b, k = 9, 4, 5
     K, D, E = block_tridiagonal(rng, N, b)
@@ -60,6 +60,10 @@ def test_the_backward_substitution_in_chunks_is_the_dense_solve(chunk):
     X = np.concatenate([x for _, _, x in reversed(parts)])
     np.testing.assert_allclose(X.reshape(N * b, k), np.linalg.solve(K, B.reshape(N * b, k)), atol=1e-9)
     np.testing.assert_array_equal(Y, Y_before)  # (only read)
+    made = []  # the forward substitution in chunks, each chunk's B made when asked for
+    for lo, hi, part in bt.forward_in_chunks(L, C, lambda lo, hi: B[lo:hi].copy(), chunk):
+        made.append(part.copy())
+    np.testing.assert_allclose(np.concatenate(made), Y, atol=1e-12)
 
 
 def test_the_selected_inverse_is_the_dense_inverses_diagonal_blocks():
