@@ -60,9 +60,8 @@ def test_the_substitutions_in_chunks_are_the_whole_ones(chunk):
     X = np.concatenate([x for _, _, x in reversed(parts)])
     np.testing.assert_allclose(X.reshape(N * b, k), np.linalg.solve(K, B.reshape(N * b, k)), atol=1e-9)
     np.testing.assert_array_equal(Y, Y_before)  # (only read)
-    made = []  # the forward substitution in chunks, each chunk's B made when asked for
-    for lo, hi, part in bt.forward_in_chunks(L, C, lambda lo, hi: B[lo:hi].copy(), chunk):
-        made.append(part.copy())
+    # the forward substitution in chunks, each chunk's B made when asked for
+    made = [part.copy() for _, _, part in bt.forward_in_chunks(L, C, lambda lo, hi: B[lo:hi].copy(), chunk)]
     np.testing.assert_allclose(np.concatenate(made), Y, atol=1e-12)
 
 
