@@ -58,7 +58,8 @@ def side_by_side(model, rig, keypoints, name: str, truth: np.ndarray | None = No
     solutions = {}
     for label, (solver, tolerance) in BACK_ENDS.items():
         solutions[label] = solve_ik(model, prepared.targets, names, scaling.scales, scaling.offsets,
-                                    IKConfig(solver=solver, tolerance=tolerance, lock_thorax_after_frames=lock_after),
+                                    IKConfig(solver=solver, tolerance=tolerance, lock_thorax_after_frames=lock_after,
+                                             continuity_weight=0.0),  # (the markers alone: one optimum)
                                     q_start=prepared.start, held=prepared.held)
     reference = solutions["least_squares"]
     rows = []

@@ -48,6 +48,16 @@ class IKConfig:
         chunk_frames: frames solved together by "least_squares" from one warm start.
         max_iterations: per frame (LM iterations or SNOPT major iterations).
         tolerance: LM function/step tolerance; SNOPT major optimality tolerance.
+        continuity_weight: "least_squares" only: the weight, m^2 per rad^2, of a second pass's pull
+            of every rotation towards the centred median of the first pass's solution over
+            ``continuity_window`` frames (0: no second pass). The default, 1 mm^2 per (4 deg)^2,
+            is felt by rotations that barely move their markers (a finger's last joint whose two
+            markers nearly coincide), whose per-frame optimum the detection noise makes jump; a
+            rotation that moves a marker by centimetres is left to its markers. On a paper-sized
+            synthetic study (132 recordings) it leaves 21 recordings with jumps > 60 deg (52
+            without) and lowers the two-stage error from 2.76 to 2.38 deg; on exact targets it moves
+            a finger by up to 1.7 deg where a grasp turns (``tools/bench_jumps.py``).
+        continuity_window: odd number of frames of that median.
     """
 
     solver: IKSolver = "least_squares"
@@ -58,6 +68,8 @@ class IKConfig:
     chunk_frames: int = 32
     max_iterations: int = 100
     tolerance: float = 1e-8
+    continuity_weight: float = 1e-6 / np.radians(4.0) ** 2
+    continuity_window: int = 9
 
     def __post_init__(self):
         check_choices(self)
@@ -73,6 +85,10 @@ class IKConfig:
             raise ValueError(f"max_rms_error_mm: expected > 0, got {self.max_rms_error_mm}")
         if not 0 < self.tolerance < 1:
             raise ValueError(f"tolerance: expected in (0, 1), got {self.tolerance}")
+        if not (np.isfinite(self.continuity_weight) and self.continuity_weight >= 0):
+            raise ValueError(f"continuity_weight: expected a finite number >= 0, got {self.continuity_weight}")
+        if self.continuity_window < 1 or self.continuity_window % 2 == 0:
+            raise ValueError(f"continuity_window: expected an odd number >= 1, got {self.continuity_window}")
         if self.lock_thorax_after_frames is not None and self.lock_thorax_after_frames < 0:
             raise ValueError(f"lock_thorax_after_frames: expected >= 0, got {self.lock_thorax_after_frames}")
 
@@ -82,7 +98,8 @@ class IKSolution:
     """Per-frame IK results. q: (F, n_coordinates) (NaN where failed); the rest (F,).
     ``solver_success``: the solver returned a pose; ``converged``: it met its tolerance within
     ``max_iterations`` (the poses of frames that reached the limit are kept when their marker
-    error passes, ``ok``)."""
+    error passes, ``ok``); with the continuity pass, ``iterations`` counts both passes (each has
+    ``max_iterations``) and ``converged`` is the second's, ``cost`` includes its pull."""
 
     q: np.ndarray
     ok: np.ndarray
@@ -145,7 +162,8 @@ def solve_ik_together(model: ArmHandModel, targets_W: Sequence[np.ndarray], mark
     start = time.perf_counter()
     if config.solver == "least_squares":
         solved = _solve_least_squares(model, [f.targets for f in frames], marker_names, weights, scales, offsets,
-                                      config, starts, [f.first for f in frames], held)
+                                      config, starts, [f.first for f in frames], held,
+                                      [f.observed.sum(axis=1) >= f.min_markers for f in frames])
     else:
         if config.solver == "opensim":
             from drakehand.two_stage.opensim_ik import solve_opensim
@@ -336,11 +354,12 @@ def _locked(chunk: np.ndarray, first: int, lock: int | None) -> bool:
 
 
 def _solve_least_squares(model, targets, marker_names, weights, scales, offsets, config, q_starts, firsts,
-                         held) -> list:
-    """Per recording (its (F_r, M, 3) targets, start, first frame and held coordinates) the
-    (q, cost, iterations, success) of its chunks (``_chunks``), each warm-started from the one
-    before; the recordings' k-th chunks are solved together in one batch (rows independent); and
-    per frame whether it met the tolerance within the iterations."""
+                         held, usable) -> list:
+    """Per recording (its (F_r, M, 3) targets, start, first frame, held coordinates and (F_r,) frames
+    with enough markers) the (q, cost, iterations, success) of its chunks (``_chunks``), each
+    warm-started from the one before; the recordings' k-th chunks are solved together in one batch
+    (rows independent); and per frame whether it met the tolerance within the iterations. Then the
+    continuity pass (:func:`_continuity_pass`) when ``config.continuity_weight`` > 0."""
     options = bls.LMOptions(max_iterations=config.max_iterations,
                             function_tolerance=config.tolerance, step_tolerance=config.tolerance)
     thorax = _base_index(model)
@@ -378,7 +397,73 @@ def _solve_least_squares(model, targets, marker_names, weights, scales, offsets,
             iterations[chunk], success[chunk], converged[chunk] = result.iterations[part], True, result.converged[part]
             guess[r] = result.x[part][-1]
             at += len(chunk)
+    if config.continuity_weight > 0:
+        fixed = [np.zeros((t.shape[0], model.n_coordinates), bool) for t in targets]
+        for r, plan in enumerate(plans):
+            fixed[r][:, held[r]] = True
+            for chunk, _ in plan:
+                if _locked(chunk, firsts[r], lock):
+                    fixed[r][np.ix_(chunk, thorax)] = True
+        _continuity_pass(model, targets, marker_names, weights, scales, offsets, config, options, out, fixed, usable)
     return [(q, 2.0 * cost, iterations, success, converged) for q, cost, iterations, success, converged in out]
+
+
+CONTINUITY_BATCH = 1024  # frames of the continuity pass solved in one batch
+
+
+def _continuity_pass(model, targets, marker_names, weights, scales, offsets, config, options, out, fixed,
+                     usable) -> None:
+    """The second pass (``IKConfig.continuity_weight``): every frame solved again from its first-pass
+    pose with its rotations pulled towards their centred median over ``continuity_window`` frames of
+    the first pass (of its ``usable`` frames, per recording (F,): those with enough markers);
+    ``fixed`` (per recording (F, n)) the coordinates held there (at their first-pass values).
+    Updates ``out`` (per recording (q, cost, iterations, success, converged)) in place: the pose,
+    the cost (markers and pull), the iterations of both passes, the second's convergence."""
+    from drakehand.two_stage.filtering import median_filter_nan
+
+    sqrt_weight = np.where(model.is_translation, 0.0, np.sqrt(config.continuity_weight))
+    q1 = np.concatenate([o[0] for o in out])
+    reference = np.concatenate([median_filter_nan(np.where(ok[:, None], o[0], np.nan), config.continuity_window)
+                                for o, ok in zip(out, usable)])
+    reference = np.where(np.isfinite(reference), reference, q1)
+    all_targets = np.concatenate(targets)
+    held = np.concatenate(fixed)
+    lower = np.where(held, q1, model.lower_limits)
+    upper = np.where(held, q1, model.upper_limits)
+    markers = marker_residuals(model, all_targets, marker_names, weights, scales, offsets)
+    residuals = _with_pull(markers, reference, sqrt_weight)
+    q, cost = q1.copy(), np.zeros(len(q1))
+    iterations, converged = np.zeros(len(q1), int), np.zeros(len(q1), bool)
+    for start in range(0, len(q1), CONTINUITY_BATCH):
+        part = slice(start, start + CONTINUITY_BATCH)
+        result = bls.solve(_rows_from(residuals, start), q1[part], lower[part], upper[part], options=options)
+        q[part], cost[part], iterations[part], converged[part] = (result.x, result.cost, result.iterations,
+                                                                  result.converged)
+    at = 0
+    for q_r, cost_r, iterations_r, _, converged_r in out:
+        own = slice(at, at + len(q_r))
+        q_r[:], cost_r[:], converged_r[:] = q[own], cost[own], converged[own]
+        iterations_r += iterations[own]
+        at += len(q_r)
+
+
+def _rows_from(residuals, start: int):
+    """``residuals`` of all frames, called with a batch's rows (frames ``start`` + row)."""
+    return lambda x, y, rows: residuals(x, y, start + np.asarray(rows))
+
+
+def _with_pull(markers, reference: np.ndarray, sqrt_weight: np.ndarray):
+    """The marker residuals with the rows sqrt(w) (q - reference) appended (``reference`` (F, n))."""
+    n = reference.shape[1]
+    pull_jacobian = np.diag(sqrt_weight)
+
+    def residuals(x, y, frames):
+        r, J, shared = markers(x, y, frames)
+        pull = sqrt_weight * (x - reference[frames])
+        J_pull = np.broadcast_to(pull_jacobian, (x.shape[0], n, n))
+        return np.concatenate([r, pull], axis=1), np.concatenate([J, J_pull], axis=1), shared
+
+    return residuals
 
 
 # -------------------------------------------------------------------------------------------------

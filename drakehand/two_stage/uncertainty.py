@@ -13,7 +13,10 @@ covariances), so linearised at the solution, with A_m = d p_m / d q (3, n_q),
 (a sandwich), where Sigma_m is the spread of where a model marker sits relative to its keypoint,
 in its body frame R_m (the spread the end-to-end fit's offset prior declares,
 ``drakehand.model.keypoint_placement``; the two-stage fit does not estimate the offsets per
-marker) and Sigma_t the target's triangulation covariance.
+marker) and Sigma_t the target's triangulation covariance. With the IK's continuity pass (each
+rotation pulled with weight lambda towards the median r of the first pass over W frames) the bread is
+N + Lambda and the meat gains Lambda Sigma_r Lambda, the median's own covariance taken as pi / (2 W)
+times the unpulled one (the median of W normal samples).
 
 Left out, each an approximation named: the filter's smoothing (the covariance is the unfiltered
 points'; the median filter and low-pass only reduce the noise), gap-filled targets (they take the
@@ -72,13 +75,15 @@ def _determined(inverse: np.ndarray, S: np.ndarray) -> np.ndarray:
 
 def ik_coordinate_covariance(model: ArmHandModel, q: np.ndarray, targets: np.ndarray, target_covariance: np.ndarray,
                              marker_names, scales: np.ndarray, offsets: np.ndarray, marker_weights: np.ndarray,
-                             held: np.ndarray, *, marker_spread: np.ndarray) -> np.ndarray:
+                             held: np.ndarray, *, marker_spread: np.ndarray, pull: np.ndarray | None = None,
+                             pull_window: int = 1) -> np.ndarray:
     """Per frame (F, n_coordinates, n_coordinates) covariance of the IK solution q (F, n_q) from
     targets (F, K, 3) with covariances (F, K, 3, 3) (NaN: gap-filled, the keypoint's median is
     used); ``held`` (n_q,) coordinates fixed by the fit; NaN in frames that were not solved and
     for coordinates at a joint limit; ``marker_spread`` (K, 3, 3) the covariance of where each model
     marker sits relative to its keypoint, m^2 in the marker's body frame
-    (``drakehand.model.keypoint_placement``)."""
+    (``drakehand.model.keypoint_placement``); ``pull`` (n_q,) the continuity pass's weights (m^2 per
+    rad^2; None: no pass) towards the median over ``pull_window`` frames."""
     F, n_q = q.shape
     solved = np.isfinite(q).all(axis=1)
     out = np.full((F, n_q, n_q), np.nan)
@@ -105,10 +110,17 @@ def ik_coordinate_covariance(model: ArmHandModel, q: np.ndarray, targets: np.nda
     N = N + np.eye(n_q) * ~free[:, :, None]  # held coordinates: identity rows, zero variance below
     N_inv = np.linalg.pinv(N, rcond=RCOND, hermitian=True)
     cov = N_inv @ meat @ N_inv
+    unpulled_inverse = N_inv
+    if pull is not None and np.any(pull > 0):
+        Lambda = np.asarray(pull, float)[None, :] * free  # (B, n_q)
+        reference = np.pi / (2.0 * pull_window) * cov
+        meat = meat + Lambda[:, :, None] * reference * Lambda[:, None, :]
+        pulled_inverse = np.linalg.pinv(N + Lambda[:, :, None] * np.eye(n_q), rcond=RCOND, hermitian=True)
+        cov = pulled_inverse @ meat @ pulled_inverse
     cov = cov * (free[:, :, None] & free[:, None, :])
     # coordinates no observed marker in the frame moves (or only together with others: the
     # pseudo-inverse leaves their direction out), and those at a limit: no estimate
-    unseen = free & (~_determined(N_inv, N) | at_limit)
+    unseen = free & (~_determined(unpulled_inverse, N) | at_limit)
     cov = np.where(unseen[:, :, None] | unseen[:, None, :], np.nan, cov)
     out[solved] = cov
     return out

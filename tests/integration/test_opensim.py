@@ -73,8 +73,8 @@ def test_opensim_and_least_squares_ik_reach_the_same_optimum_on_noisy_targets(op
     noisy = targets[::12] + np.random.default_rng(0).normal(scale=0.003, size=targets[::12].shape)
     noisy[2, 5] = np.nan  # a missing marker is dropped from the costs
     options = dict(tolerance=1e-12)
-    ls = solve_ik(right_model, noisy, names, participant.scales, participant.offsets, IKConfig(**options),
-                  q_start=rec.coordinates[0])
+    ls = solve_ik(right_model, noisy, names, participant.scales, participant.offsets,
+                  IKConfig(continuity_weight=0.0, **options), q_start=rec.coordinates[0])  # (the same problem)
     osim = solve_ik(right_model, noisy, names, participant.scales, participant.offsets,
                     IKConfig(solver="opensim", **options), q_start=rec.coordinates[0])
     assert osim.ok.all()

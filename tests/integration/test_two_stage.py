@@ -19,7 +19,7 @@ def test_clean_keypoints_recover_coordinates_within_two_degrees(right_model, cle
     recordings = {r.name: r.keypoints for r in clean_study.recordings}
     result, stages = fit_two_stage(right_model, clean_study.rig, recordings, participant="P01",
                                    scales=participant.scales, offsets=participant.offsets,
-                                   config=TwoStageConfig(filter=_no_filter()), return_stages=True)
+                                   config=TwoStageConfig(filter=_no_filter(), ik=_markers_alone()), return_stages=True)
     assert result.method == "two_stage" and result.converged
     for fit, rec in zip(result.recordings, clean_study.recordings):
         truth = rec.markers_W[:, right_model.marker_index(rec.keypoints.keypoint_names)]
@@ -29,6 +29,11 @@ def test_clean_keypoints_recover_coordinates_within_two_degrees(right_model, cle
         error_deg = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, ~right_model.is_translation]
         assert error_deg.max() < 1e-3  # and exact angles (measured 1.3e-5 deg)
         assert np.nanmax(fit.diagnostics["reprojection_error_px"]) < 1e-5  # (measured 3e-7 px)
+
+
+def _markers_alone():
+    from drakehand.two_stage.inverse_kinematics import IKConfig
+    return IKConfig(continuity_weight=0.0)  # (no pull towards the frames around: exact)
 
 
 def _no_filter():

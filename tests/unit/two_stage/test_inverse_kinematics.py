@@ -13,12 +13,54 @@ def clean(clean_grasp):
 
 def test_least_squares_recovers_the_coordinates(right_model, clean):
     participant, rec, names, targets = clean
-    sol = solve_ik(right_model, targets, names, participant.scales, participant.offsets)
+    sol = solve_ik(right_model, targets, names, participant.scales, participant.offsets,
+                   IKConfig(continuity_weight=0.0))  # (the markers alone: exact)
     assert sol.ok.all()
     error_deg = np.degrees(np.abs(sol.q - rec.coordinates))
     assert error_deg[:, 3:].max() < 0.01  # well inside the required 2 degrees
     assert 1e3 * np.abs(sol.q - rec.coordinates)[:, :3].max() < 0.01  # thorax translation, mm
     assert np.all(sol.q >= right_model.lower_limits) and np.all(sol.q <= right_model.upper_limits)
+
+
+def test_the_continuity_pass_moves_clean_poses_little(right_model, clean):
+    """On exact targets the pull towards the 9-frame median costs the fingers at most a degree or two
+    where the grasp turns, the arm far less, and on average next to nothing."""
+    participant, rec, names, targets = clean
+    sol = solve_ik(right_model, targets, names, participant.scales, participant.offsets)
+    error_deg = np.degrees(np.abs(sol.q - rec.coordinates))[:, ~right_model.is_translation]
+    arm = right_model.coordinate_index(["elv_angle", "shoulder_elv", "shoulder_rot", "elbow_flexion", "pro_sup"])
+    assert sol.ok.all()
+    assert error_deg.max() < 2.5 and error_deg.mean() < 0.2
+    assert np.degrees(np.abs(sol.q - rec.coordinates))[:, arm].max() < 1.0
+
+
+def test_the_continuity_pass_stops_a_barely_seen_joint_jumping(right_model):
+    """A participant whose little finger's DIP and tip markers sit 5 mm apart (offsets of 2 sd): with
+    1.5 mm of noise on each target, the per-frame optimum of the DIP jumps by more than 60 degrees
+    between frames; pulled towards its 9-frame median it does not, and is nearer the truth."""
+    from drakehand import synthetic as syn
+
+    participant = syn.make_participant(right_model, "P01", seed=0)
+    rig = syn.make_rig(seed=0)
+    rec = syn.simulate_recording(right_model, rig, participant, "asl_a", duration=6.0,
+                                 noise=syn.KeypointNoise.none(), seed=1)
+    names = rec.keypoints.keypoint_names
+    markers = right_model.marker_index(names)
+    tip, dip = names.index("little_tip"), names.index("little_dip")
+    assert 1e3 * np.linalg.norm(rec.markers_W[0, markers[tip]] - rec.markers_W[0, markers[dip]]) < 6.0
+    noisy = rec.markers_W[:, markers] + np.random.default_rng(3).normal(scale=0.0015, size=(len(rec.coordinates),
+                                                                                           len(names), 3))
+    i = right_model.coordinate_index("dip5_flex")
+    results = {}
+    for weight in (0.0, IKConfig().continuity_weight):
+        sol = solve_ik(right_model, noisy, names, participant.scales, participant.offsets,
+                       IKConfig(continuity_weight=weight))
+        assert sol.ok.all()
+        results[weight] = (np.degrees(np.abs(np.diff(sol.q[:, i]))).max(),
+                           np.degrees(np.abs(sol.q[:, i] - rec.coordinates[:, i])).mean())
+    (jump_off, error_off), (jump_on, error_on) = results.values()
+    assert jump_off > 60.0 and jump_on < 60.0
+    assert error_on < 0.7 * error_off
 
 
 def test_snopt_and_least_squares_reach_the_same_per_frame_optimum(right_model, clean):
@@ -28,7 +70,7 @@ def test_snopt_and_least_squares_reach_the_same_per_frame_optimum(right_model, c
     noisy[2, 5] = np.nan  # a missing marker is dropped from the costs
     start = rec.coordinates[0]
     ls = solve_ik(right_model, noisy, names, participant.scales, participant.offsets,
-                  IKConfig(tolerance=1e-12), q_start=start)
+                  IKConfig(tolerance=1e-12, continuity_weight=0.0), q_start=start)
     snopt = solve_ik(right_model, noisy, names, participant.scales, participant.offsets,
                      IKConfig(solver="snopt", tolerance=1e-12), q_start=start)
     assert ls.ok.all() and snopt.solver_success.all()
@@ -44,7 +86,7 @@ def test_frames_at_the_iteration_limit_are_reported_not_converged(right_model, c
     start = rec.coordinates[0] + np.radians(20) * rng.normal(size=rec.coordinates.shape[1])
     for limit in (2, 100):
         sol = solve_ik(right_model, targets[::20], names, participant.scales, participant.offsets,
-                       IKConfig(max_iterations=limit, chunk_frames=1), q_start=start)
+                       IKConfig(max_iterations=limit, chunk_frames=1, continuity_weight=0.0), q_start=start)
         assert np.all(sol.iterations <= limit)
         assert np.all(sol.converged[sol.iterations < limit])  # (stopped by the tolerance)
         if limit == 2:

@@ -1,0 +1,86 @@
+"""Jumps between consecutive frames in the two-stage method, with and without the IK's continuity
+pass (``IKConfig.continuity_weight``), on a paper-sized synthetic study.
+
+The study: 6 participants x 11 tasks x 2 recordings of 15 s (450 frames at 30 fps), the default
+detection noise (dropouts, occlusions, label swaps) and 3 mm keypoint offsets; each participant
+fitted as a study fits one (all its recordings together). Per variant: the recordings with a
+``frame_jump`` (a rotation changing by more than 60 degrees between consecutive trusted frames),
+the jumps per coordinate, the recordings ``implausible``, the mean error against the truth (deg,
+rotations of the trusted frames) and the time.
+
+Prints a table and writes JSON.
+Usage: python tools/bench_jumps.py [--participants 6] [--weights 0,default]
+       [--json out/bench/jumps.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from drakehand import synthetic as syn
+from drakehand.health import frame_jumps
+from drakehand.model import load_model
+from drakehand.two_stage import TwoStageConfig, fit_two_stage
+from drakehand.two_stage.inverse_kinematics import IKConfig
+
+
+def run(model, study, weight: float) -> dict:
+    """The two-stage method on every participant at one continuity weight."""
+    config = TwoStageConfig(ik=IKConfig(continuity_weight=weight))
+    rotations = ~model.is_translation
+    with_jumps, implausible, jumps, errors = 0, 0, Counter(), []
+    began = time.perf_counter()
+    for participant in study.participants:
+        recordings = {r.name: r for r in study.recordings if r.participant == participant.name}
+        result = fit_two_stage(model, study.rig, {n: r.keypoints for n, r in recordings.items()}, config,
+                               participant=participant.name)
+        for fit in result.recordings:
+            found = frame_jumps(model, fit)
+            with_jumps += bool(found)
+            jumps.update(found)
+            implausible += fit.status == "implausible"
+            ok = fit.frame_ok & np.isfinite(fit.coordinates).all(axis=1)
+            truth = recordings[fit.name].coordinates
+            errors.append(float(np.degrees(np.abs(fit.coordinates[ok][:, rotations] - truth[ok][:, rotations]).mean())))
+    return {"weight": weight, "recordings": len(study.recordings), "with_jumps": with_jumps,
+            "implausible": implausible, "jumps": dict(jumps.most_common()), "mae_deg": float(np.mean(errors)),
+            "seconds": time.perf_counter() - began}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--participants", type=int, default=6)
+    parser.add_argument("--weights", default="0,default", help="continuity weights, m^2 per rad^2")
+    parser.add_argument("--json", default="out/bench/jumps.json")
+    args = parser.parse_args()
+    model = load_model("right")
+    study = syn.make_study(model, n_participants=args.participants, recordings_per_task=2, duration=15.0, seed=0)
+    weights = [IKConfig().continuity_weight if w == "default" else float(w) for w in args.weights.split(",")]
+    rows = []
+    for weight in weights:
+        rows.append(run(model, study, weight))
+        print(f"weight {weight:.3g}: done in {rows[-1]['seconds']:.0f} s", flush=True)
+    print(f"\n{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
+          f"{args.participants} participants x {len(syn.TASKS)} tasks x 2 recordings of 450 frames\n")
+    print(f"{'weight m2/rad2':>14} {'with jumps':>11} {'implausible':>11} {'MAE deg':>8} {'s':>5}  jumps by coordinate")
+    for r in rows:
+        print(f"{r['weight']:>14.3g} {r['with_jumps']:>5} / {r['recordings']:<3} {r['implausible']:>11} "
+              f"{r['mae_deg']:>8.2f} {r['seconds']:>5.0f}  "
+              + ", ".join(f"{k} {v}" for k, v in list(r["jumps"].items())[:6]))
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps({"machine": platform.machine(), "cores": os.cpu_count(), "rows": rows},
+                                          indent=1))
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
