@@ -276,8 +276,19 @@ def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.nda
             when they were fitted (None: given, not checked).
         chirality: what each hand's 3D keypoints show (``hand_chirality``, one per side of the
             model), where known.
+
+    A hand whose keypoints show the other hand comes first (``wrong_side``): the scale, limit and
+    jump warnings of such a fit follow from it.
     """
     warnings = []
+    for hand in chirality if config.check_chirality else ():
+        if hand.side not in (None, hand.expected):
+            fix = (f"fit it with the {hand.side} model (--side {hand.side})" if len(model.sides) == 1
+                   else "the detector may have swapped the hands")
+            warnings.append(f"wrong_side: the {hand.expected} hand's keypoints show a {hand.side} hand "
+                            f"(fingers on the {hand.expected} hand's dorsal side in "
+                            f"{100 * hand.dorsal_share:.0f}% of {hand.frames} frames); {fix}, or check "
+                            "the keypoint map's sides; the warnings after this one may be its consequences")
     adult_low, adult_high = adult_scale_range()
     for name, s in zip(model.scale_group_names, scales):
         for bound, which in zip(scale_bounds or (), ("lower", "upper")):
@@ -297,14 +308,6 @@ def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.nda
     if jumps:
         warnings.append(f"frame_jump: jumps > {config.max_jump_deg:g} deg between consecutive frames "
                         f"({', '.join(f'{name} {n}' for name, n in jumps.items())})")
-    for hand in chirality if config.check_chirality else ():
-        if hand.side not in (None, hand.expected):
-            fix = (f"fit it with the {hand.side} model" if len(model.sides) == 1
-                   else "the detector may have swapped the hands")
-            warnings.append(f"chirality: the {hand.expected} hand's keypoints show a {hand.side} hand "
-                            f"(fingers on the {hand.expected} hand's dorsal side in "
-                            f"{100 * hand.dorsal_share:.0f}% of {hand.frames} frames); {fix}, or check "
-                            "the keypoint map's sides")
     return tuple(warnings)
 
 

@@ -1,8 +1,9 @@
 """Which hand 3D keypoints show: a right hand and a left hand are mirror images.
 
-The palm plane through the wrist, the index MCP and the little-finger MCP has a palmar and a dorsal
-side, and which is which flips between a right and a left hand. Fingers flex to the palmar side
-(MCP, PIP and DIP flexion reach 90-100 degrees, hyperextension 0-45), so over a recording the
+The palm plane through the wrist, the index MCP and the little-finger MCP (or, for keypoint sets
+without them, another triangle of palm points: a glove's wrist, thumb-base and middle-knuckle
+markers; the triangle seen in the most frames) has a palmar and a dorsal side, and which is which
+flips between a right and a left hand. Fingers flex to the palmar side (MCP, PIP and DIP flexion reach 90-100 degrees, hyperextension 0-45), so over a recording the
 phalanges lie on the palmar side far more often than on the dorsal one. Measured on the model at
 a flexed pose, that side is known for the model's hand; a recording whose fingers keep to the other
 side shows the other hand (e.g. a left hand fitted with the right model, or a detector's
@@ -19,7 +20,9 @@ import numpy as np
 from drakehand.model.arm_hand import ArmHandModel
 from drakehand.nan_median import nanmedian
 
-PALM = ("wrist", "index_mcp", "little_mcp")
+PALMS = (("wrist", "index_mcp", "little_mcp"), ("wrist", "index_mcp", "ring_mcp"),
+         ("wrist", "middle_mcp", "little_mcp"), ("wrist", "thumb_cmc", "middle_mcp"),
+         ("wrist", "thumb_cmc", "little_mcp"))  # palm triangles: the one seen in the most frames is read
 FINGER_POINTS = tuple(f"{finger}_{joint}" for finger in ("index", "middle", "ring", "little")
                       for joint in ("pip", "dip", "tip"))
 _MIN_DEPTH_M = 0.005  # a frame counts for a side when its fingers are this far off the palm plane
@@ -47,7 +50,8 @@ class Chirality:
 
 def chirality_markers(model: ArmHandModel, side: str) -> tuple[str, ...]:
     """The names of the markers :func:`hand_chirality` reads for the hand on ``side``."""
-    return tuple(m for m in (model.find_marker(side, n) for n in PALM + FINGER_POINTS) if m is not None)
+    palm = tuple(dict.fromkeys(n for triangle in PALMS for n in triangle))
+    return tuple(m for m in (model.find_marker(side, n) for n in palm + FINGER_POINTS) if m is not None)
 
 
 def hand_chirality(model: ArmHandModel, points: np.ndarray, marker_names: Sequence[str],
@@ -59,11 +63,14 @@ def hand_chirality(model: ArmHandModel, points: np.ndarray, marker_names: Sequen
             raise ValueError("side: the two-arm model has two hands; name one ('right' or 'left')")
         side = model.sides[0]
     names = list(marker_names)
-    palm = [model.find_marker(side, n) for n in PALM]
-    if not all(n in names for n in palm):
+    triangles = [t for t in ([model.find_marker(side, n) for n in triangle] for triangle in PALMS)
+                 if all(n in names for n in t)]
+    seen = [int(np.isfinite(points[:, [names.index(n) for n in t]]).all(axis=(1, 2)).sum()) for t in triangles]
+    if not triangles or max(seen) == 0:
         return Chirality(None, 0.0, 0.0, 0, side)
+    palm = triangles[int(np.argmax(seen))]  # (the first of those seen in the most frames)
     fingers = [m for m in (model.find_marker(side, n) for n in FINGER_POINTS) if m in names]
-    palmar = _palmar_sign(model, side)
+    palmar = _palmar_sign(model, side, palm)
     depth = _finger_depth(points[:, [names.index(n) for n in palm]], points[:, [names.index(n) for n in fingers]])
     depth = palmar * depth
     evaluated = np.isfinite(depth)
@@ -83,8 +90,8 @@ def hand_chirality(model: ArmHandModel, points: np.ndarray, marker_names: Sequen
 
 
 def _finger_depth(palm: np.ndarray, fingers: np.ndarray) -> np.ndarray:
-    """(F, 3, 3) wrist, index MCP, little MCP and (F, P, 3) finger points -> (F,) median signed
-    distance (m) of the finger points from the palm plane along (index - wrist) x (little - wrist);
+    """(F, 3, 3) palm triangle a, b, c and (F, P, 3) finger points -> (F,) median signed distance (m)
+    of the finger points from the palm plane along (b - a) x (c - a);
     NaN where the palm or fewer than four finger points are missing."""
     normal = np.cross(palm[:, 1] - palm[:, 0], palm[:, 2] - palm[:, 0])
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -97,16 +104,16 @@ def _finger_depth(palm: np.ndarray, fingers: np.ndarray) -> np.ndarray:
     return out
 
 
-def _palmar_sign(model: ArmHandModel, side: str) -> float:
-    """+1 when the flexed fingers of the model's ``side`` lie along (index - wrist) x (little -
-    wrist), else -1.
+def _palmar_sign(model: ArmHandModel, side: str, palm: Sequence[str]) -> float:
+    """+1 when the flexed fingers of the model's ``side`` lie along (b - a) x (c - a) for the palm
+    triangle of markers ``palm`` = (a, b, c), else -1.
 
     Every digit coordinate at half its upper limit: flexions at 45-50 degrees, abductions at a
     few degrees (they move the fingers within the palm plane's side, not across it)."""
     q = model.neutral_coordinates()
     digits = model.coordinates_in(*model.digit_groups)
     q[digits] = 0.5 * model.upper_limits[digits]
-    names = [model.marker_name(side, n) for n in PALM + FINGER_POINTS]
+    names = list(palm) + [model.marker_name(side, n) for n in FINGER_POINTS]
     positions = model.marker_kinematics(q[None], model.default_scales(), model.default_offsets(),
                                         markers=names, with_jacobians=False).positions
     depth = _finger_depth(positions[:, :3], positions[:, 3:])[0]

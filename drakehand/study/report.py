@@ -430,8 +430,8 @@ def write_html(manifest, out: Path, tables, statistics, figures, problems=()) ->
         warned = conv[conv["warnings"].fillna("").astype(str) != ""]
         if not warned.empty:
             parts.append("<h3>Plausibility warnings</h3><p>A scale at its bound, a joint at a limit in more "
-                         "than a fifth of the frames, jumps between consecutive frames, or the other hand's "
-                         "chirality: the result is there, but check it.</p>")
+                         "than a fifth of the frames, jumps between consecutive frames, or keypoints of the other "
+                         "hand (wrong_side): the result is there, but check it.</p>")
             parts.append(table_html(warned[["recording", "method", "status", "warnings"]], max_rows=500))
         parts.append(table_html(conv))
     if problems:

@@ -82,6 +82,6 @@ def test_a_left_hand_fitted_with_the_right_model_is_not_called_converged(right_m
     for result in (two_stage, end_to_end):
         fit = result.recordings[0]
         assert not fit.converged and fit.severity != "ok"
-        assert any(w.startswith("chirality: the right hand's keypoints show a left hand") for w in fit.warnings)
+        assert any(w.startswith("wrong_side: the right hand's keypoints show a left hand") for w in fit.warnings)
     right = fit_two_stage(left_model, rig, {rec.name: rec.keypoints}).recordings[0]
-    assert not any(w.startswith("chirality") for w in right.warnings)  # the left model: no complaint
+    assert not any(w.startswith("wrong_side") for w in right.warnings)  # the left model: no complaint

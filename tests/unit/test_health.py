@@ -116,11 +116,12 @@ def test_plausibility_checks_name_what_is_wrong(right_model):
     scales[model.scale_group_names.index("fingers")] = 1.4
     warnings = plausibility_warnings(model, _fit(model, q), scales, (0.7, 1.4),
                                      chirality=[Chirality("left", 0.0, 0.8, 90)])
-    assert warnings[0] == "scale_at_bound: fingers scale 1.400 at its upper bound"
-    assert warnings[1].startswith("segment_length: fingers scale 1.400 makes its segments an adult's of 2.37 m")
-    assert warnings[2] == "joint_at_limit: pip3_flex 25% at its lower limit of the trusted frames"
-    assert warnings[3] == "frame_jump: jumps > 60 deg between consecutive frames (dip2_flex 2)"
-    assert warnings[4].startswith("chirality: the right hand's keypoints show a left hand")
+    assert warnings[0].startswith("wrong_side: the right hand's keypoints show a left hand (fingers on the right "
+                                  "hand's dorsal side in 80% of 90 frames); fit it with the left model (--side left)")
+    assert warnings[1] == "scale_at_bound: fingers scale 1.400 at its upper bound"
+    assert warnings[2].startswith("segment_length: fingers scale 1.400 makes its segments an adult's of 2.37 m")
+    assert warnings[3] == "joint_at_limit: pip3_flex 25% at its lower limit of the trusted frames"
+    assert warnings[4] == "frame_jump: jumps > 60 deg between consecutive frames (dip2_flex 2)"
     scales[model.scale_group_names.index("fingers")] = 1.15  # 1.94 m: an adult's
     assert plausibility_warnings(model, _fit(model, np.tile(model.neutral_coordinates(), (100, 1))), scales,
                                  (0.7, 1.4)) == ()
@@ -138,7 +139,7 @@ def test_plausibility_checks_name_what_is_wrong(right_model):
         model, _fit(model, below), model.default_scales(), (0.7, 1.4)))
     fit = with_warnings(_fit(model, q), warnings)
     assert fit.status == "implausible" and fit.severity == "warning" and fit.warnings == warnings
-    assert fit.message.startswith("implausible: scale_at_bound")
+    assert fit.message.startswith("implausible: wrong_side")
     failed = with_warnings(_fit(model, q, status="not_converged"), warnings[:1])
     assert failed.status == "not_converged" and failed.warnings == warnings[:1]
     assert with_warnings(_fit(model, q), ()).status == "converged"

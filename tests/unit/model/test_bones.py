@@ -53,6 +53,26 @@ def test_chirality_tells_a_left_hand_from_a_right_one(right_model, left_model):
     assert hand_chirality(right_model, flat, ("wrist", "index_mcp", "little_mcp")).side is None  # no fingers
 
 
+def test_chirality_without_the_index_and_little_knuckles(right_model, left_model):
+    """A glove's markers (wrist, thumb base, middle knuckle, the fingers' PIPs and tips; no index or
+    little-finger MCP): the palm triangle is the wrist, thumb base and middle knuckle, and the hand
+    is still told, also where every marker is named and those off the glove are never seen (with only
+    the first triangle, or the first whose names are there, nothing is)."""
+    glove = ("wrist", "thumb_cmc", "middle_mcp") + tuple(f"{f}_{j}" for f in ("index", "middle", "ring", "little")
+                                                       for j in ("pip", "tip"))
+    rig = syn.make_rig(seed=0)
+    for model, other in ((right_model, left_model), (left_model, right_model)):
+        participant = syn.make_participant(model, "P01", seed=1)
+        rec = syn.simulate_recording(model, rig, participant, "grasp_bottle", duration=3.0, seed=2)
+        points = rec.markers_W[:, model.marker_index(list(glove))]
+        assert hand_chirality(model, points, glove).side == model.side
+        shown = hand_chirality(other, points, glove)
+        assert (shown.side, shown.expected) == (model.side, other.side)
+        every = np.full_like(rec.markers_W, np.nan)  # every marker named, those off the glove never seen
+        every[:, model.marker_index(list(glove))] = points
+        assert hand_chirality(model, every, model.marker_names).side == model.side
+
+
 def test_chirality_reads_each_hand_of_two_arms(both_model):
     m = both_model
     participant = syn.make_participant(m, "P01", seed=1)
