@@ -3,11 +3,12 @@
 The palm plane through the wrist, the index MCP and the little-finger MCP (or, for keypoint sets
 without them, another triangle of palm points: a glove's wrist, thumb-base and middle-knuckle
 markers; the triangle seen in the most frames) has a palmar and a dorsal side, and which is which
-flips between a right and a left hand. Fingers flex to the palmar side (MCP, PIP and DIP flexion reach 90-100 degrees, hyperextension 0-45), so over a recording the
-phalanges lie on the palmar side far more often than on the dorsal one. Measured on the model at
-a flexed pose, that side is known for the model's hand; a recording whose fingers keep to the other
-side shows the other hand (e.g. a left hand fitted with the right model, or a detector's
-left/right labels swapped). A flat hand throughout leaves the question open.
+flips between a right and a left hand. Fingers flex to the palmar side (MCP, PIP and DIP flexion
+reach 90-100 degrees, hyperextension 0-45), so over a recording the phalanges lie on the palmar
+side far more often than on the dorsal one. Measured on the model at a flexed pose, that side is
+known for the model's hand; a recording whose fingers keep to the other side shows the other hand
+(e.g. a left hand fitted with the right model, or a detector's left/right labels swapped). A flat
+hand throughout leaves the question open.
 """
 
 from __future__ import annotations
