@@ -16,7 +16,9 @@ in its body frame R_m (the spread the end-to-end fit's offset prior declares,
 marker) and Sigma_t the target's triangulation covariance. With the IK's continuity pass (each
 rotation pulled with weight lambda towards the median r of the first pass over W frames) the bread is
 N + Lambda and the meat gains Lambda Sigma_r Lambda, the median's own covariance taken as pi / (2 W)
-times the unpulled one (the median of W normal samples).
+times the unpulled one (the median of W normal samples), for the targets' noise only: the marker
+placement is the same in every frame, so the median carries its error as the frame does, and that
+part keeps the unpulled sandwich.
 
 Left out, each an approximation named: the filter's smoothing (the covariance is the unfiltered
 points'; the median filter and low-pass only reduce the noise), gap-filled targets (they take the
@@ -97,7 +99,8 @@ def ik_coordinate_covariance(model: ArmHandModel, q: np.ndarray, targets: np.nda
     covariance = np.where(np.isfinite(target_covariance), target_covariance, median[None])
     kin = model.marker_kinematics(q[solved], scales, offsets, markers=list(marker_names))
     R = kin.d_offsets  # (B, K, 3, 3) R_WB of each marker's body
-    covariance = covariance[solved] + R @ marker_spread[None] @ np.swapaxes(R, -1, -2)
+    noise = covariance[solved]  # (the targets' own noise, independent from frame to frame)
+    placement = R @ marker_spread[None] @ np.swapaxes(R, -1, -2)  # (the same in every frame)
     A = kin.d_coordinates  # (B, K, 3, n_q)
     v = np.where(observed[solved], marker_weights[None, :], 0.0)  # (B, K)
     at_limit = (q[solved] <= model.lower_limits + 1e-9) | (q[solved] >= model.upper_limits - 1e-9)
@@ -106,21 +109,22 @@ def ik_coordinate_covariance(model: ArmHandModel, q: np.ndarray, targets: np.nda
     B, K = v.shape
     A_t = A.reshape(B, 3 * K, n_q).transpose(0, 2, 1)  # (the sums over keypoints as batched BLAS products)
     N = A_t @ (v[:, :, None, None] * A).reshape(B, 3 * K, n_q)
-    meat = A_t @ ((v**2)[:, :, None, None] * (covariance @ A)).reshape(B, 3 * K, n_q)
+    meat_noise = A_t @ ((v**2)[:, :, None, None] * (noise @ A)).reshape(B, 3 * K, n_q)
+    meat_placement = A_t @ ((v**2)[:, :, None, None] * (placement @ A)).reshape(B, 3 * K, n_q)
     N = N + np.eye(n_q) * ~free[:, :, None]  # held coordinates: identity rows, zero variance below
     N_inv = np.linalg.pinv(N, rcond=RCOND, hermitian=True)
-    cov = N_inv @ meat @ N_inv
-    unpulled_inverse = N_inv
-    if pull is not None and np.any(pull > 0):
+    cov = N_inv @ (meat_noise + meat_placement) @ N_inv
+    if pull is not None and np.any(pull > 0):  # the pull averages the noise over the frames around,
+        # not the placement, which the median carries as the frame does: that part stays unpulled
         Lambda = np.asarray(pull, float)[None, :] * free  # (B, n_q)
-        reference = np.pi / (2.0 * pull_window) * cov
-        meat = meat + Lambda[:, :, None] * reference * Lambda[:, None, :]
+        reference = np.pi / (2.0 * pull_window) * (N_inv @ meat_noise @ N_inv)
         pulled_inverse = np.linalg.pinv(N + Lambda[:, :, None] * np.eye(n_q), rcond=RCOND, hermitian=True)
-        cov = pulled_inverse @ meat @ pulled_inverse
+        cov = (N_inv @ meat_placement @ N_inv
+               + pulled_inverse @ (meat_noise + Lambda[:, :, None] * reference * Lambda[:, None, :]) @ pulled_inverse)
     cov = cov * (free[:, :, None] & free[:, None, :])
     # coordinates no observed marker in the frame moves (or only together with others: the
     # pseudo-inverse leaves their direction out), and those at a limit: no estimate
-    unseen = free & (~_determined(unpulled_inverse, N) | at_limit)
+    unseen = free & (~_determined(N_inv, N) | at_limit)
     cov = np.where(unseen[:, :, None] | unseen[:, None, :], np.nan, cov)
     out[solved] = cov
     return out
