@@ -39,6 +39,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from bench_camera_checks import with_camera  # (a rig with one camera replaced)
 
 from drakehand import synthetic as syn
 from drakehand.camera import CameraRig
@@ -78,12 +79,6 @@ def fit_participant(model, rig: CameraRig, recordings: dict, participant: str) -
             continue
         out[method] = {r.name: r for r in result.recordings}
     return out
-
-
-def with_camera(rig: CameraRig, c: int, camera) -> CameraRig:
-    cameras = list(rig.cameras)
-    cameras[c] = camera
-    return CameraRig(tuple(cameras))
 
 
 def late(keypoints: Keypoints2D, camera: int, frames: int) -> Keypoints2D:

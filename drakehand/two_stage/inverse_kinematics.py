@@ -55,7 +55,7 @@ class IKConfig:
             markers nearly coincide), whose per-frame optimum the detection noise makes jump; a
             rotation that moves a marker by centimetres is left to its markers. On a paper-sized
             synthetic study (132 recordings) it leaves 21 recordings with jumps > 60 deg (52
-            without) and lowers the two-stage error from 2.76 to 2.38 deg; on exact targets it moves
+            without) and lowers the two-stage error from 3.01 to 2.59 deg; on exact targets it moves
             a finger by up to 1.7 deg where a grasp turns (``tools/bench_jumps.py``).
         continuity_window: odd number of frames of that median.
     """
@@ -369,6 +369,8 @@ def _solve_least_squares(model, targets, marker_names, weights, scales, offsets,
             np.zeros(t.shape[0], int), np.zeros(t.shape[0], bool), np.zeros(t.shape[0], bool)) for t in targets]
     guess = list(q_starts)
     locked = [None] * len(targets)  # per recording: the thorax coordinates once its lock starts
+    fixed = [np.broadcast_to(h, (t.shape[0], model.n_coordinates)).copy() for t, h in zip(targets, held)]
+    # (per recording (F, n): the coordinates held in the frame, for the continuity pass)
     for k in range(max(map(len, plans), default=0)):
         rows = [r for r, plan in enumerate(plans) if k < len(plan)]
         x0, lower, upper = [], [], []
@@ -381,6 +383,7 @@ def _solve_least_squares(model, targets, marker_names, weights, scales, offsets,
             if _locked(chunk, firsts[r], lock):
                 locked[r] = guess[r][thorax].copy() if locked[r] is None else locked[r]
                 lo[:, thorax] = hi[:, thorax] = locked[r]
+                fixed[r][np.ix_(chunk, thorax)] = True
             x0.append(np.tile(guess[r], (len(chunk), 1)))
             lower.append(lo)
             upper.append(hi)
@@ -397,31 +400,36 @@ def _solve_least_squares(model, targets, marker_names, weights, scales, offsets,
             iterations[chunk], success[chunk], converged[chunk] = result.iterations[part], True, result.converged[part]
             guess[r] = result.x[part][-1]
             at += len(chunk)
-    if config.continuity_weight > 0:
-        fixed = [np.zeros((t.shape[0], model.n_coordinates), bool) for t in targets]
-        for r, plan in enumerate(plans):
-            fixed[r][:, held[r]] = True
-            for chunk, _ in plan:
-                if _locked(chunk, firsts[r], lock):
-                    fixed[r][np.ix_(chunk, thorax)] = True
-        _continuity_pass(model, targets, marker_names, weights, scales, offsets, config, options, out, fixed, usable)
+    pull = continuity_pull(model, config)
+    if pull is not None:
+        _continuity_pass(model, targets, marker_names, weights, scales, offsets, config, options, out, fixed, usable,
+                         pull)
     return [(q, 2.0 * cost, iterations, success, converged) for q, cost, iterations, success, converged in out]
 
 
 CONTINUITY_BATCH = 1024  # frames of the continuity pass solved in one batch
 
 
+def continuity_pull(model: ArmHandModel, config: IKConfig) -> np.ndarray | None:
+    """(n_coordinates,) the continuity pass's weights (m^2 per rad^2: the rotations'), or None where
+    no pass is made (another solver than "least_squares", or weight 0)."""
+    if config.solver != "least_squares" or config.continuity_weight <= 0:
+        return None
+    return np.where(model.is_translation, 0.0, config.continuity_weight)
+
+
 def _continuity_pass(model, targets, marker_names, weights, scales, offsets, config, options, out, fixed,
-                     usable) -> None:
+                     usable, pull) -> None:
     """The second pass (``IKConfig.continuity_weight``): every frame solved again from its first-pass
     pose with its rotations pulled towards their centred median over ``continuity_window`` frames of
     the first pass (of its ``usable`` frames, per recording (F,): those with enough markers);
     ``fixed`` (per recording (F, n)) the coordinates held there (at their first-pass values).
     Updates ``out`` (per recording (q, cost, iterations, success, converged)) in place: the pose,
-    the cost (markers and pull), the iterations of both passes, the second's convergence."""
+    the cost (markers and pull), the iterations of both passes, the second's convergence; ``pull``
+    (n,) :func:`continuity_pull`'s weights."""
     from drakehand.two_stage.filtering import median_filter_nan
 
-    sqrt_weight = np.where(model.is_translation, 0.0, np.sqrt(config.continuity_weight))
+    sqrt_weight = np.sqrt(pull)
     q1 = np.concatenate([o[0] for o in out])
     reference = np.concatenate([median_filter_nan(np.where(ok[:, None], o[0], np.nan), config.continuity_window)
                                 for o, ok in zip(out, usable)])

@@ -41,6 +41,7 @@ from drakehand.two_stage.filtering import FilterConfig, filter_trajectories
 from drakehand.two_stage.inverse_kinematics import (
     IKConfig,
     IKSolution,
+    continuity_pull,
     initial_poses,
     marker_weight_vector,
     solve_ik_together,
@@ -290,7 +291,8 @@ def _finish_recording(model: ArmHandModel, rig: CameraRig, name: str, prepared: 
                                                  weight_by_confidence=config.triangulation.weight_by_confidence)
         cov = ik_coordinate_covariance(model, solution.q, targets, target_cov, marker_names, scales, offsets,
                                        marker_weight_vector(model, marker_names, config.ik.marker_weights),
-                                       held, marker_spread=marker_spread, **_continuity_pull(model, config.ik))
+                                       held, marker_spread=marker_spread, pull=continuity_pull(model, config.ik),
+                                       pull_window=config.ik.continuity_window)
         with np.errstate(invalid="ignore"):
             fit, uncertain = with_standard_deviations(model, fit, np.sqrt(np.einsum("fii->fi", cov)), health)
         if uncertain:
@@ -303,14 +305,6 @@ def _finish_recording(model: ArmHandModel, rig: CameraRig, name: str, prepared: 
         (stopped,) if stopped else ()) + (camera_warnings(prepared.coverage, health) if prepared.coverage else ()))
     return SolvedRecording(fit, int(solution.iterations.sum()), float(np.nansum(solution.cost)), uncertain_message,
                            solution.seconds, time.perf_counter() - t0)
-
-
-def _continuity_pull(model: ArmHandModel, ik: IKConfig) -> dict:
-    """The IK continuity pass's weights for the covariance (``ik_coordinate_covariance``'s ``pull``,
-    ``pull_window``): on the rotations, for the least-squares IK that makes the pass."""
-    if ik.solver != "least_squares" or ik.continuity_weight <= 0:
-        return {}
-    return {"pull": np.where(model.is_translation, 0.0, ik.continuity_weight), "pull_window": ik.continuity_window}
 
 
 def fit_two_stage(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str, Keypoints2D],

@@ -113,14 +113,15 @@ def ik_coordinate_covariance(model: ArmHandModel, q: np.ndarray, targets: np.nda
     meat_placement = A_t @ ((v**2)[:, :, None, None] * (placement @ A)).reshape(B, 3 * K, n_q)
     N = N + np.eye(n_q) * ~free[:, :, None]  # held coordinates: identity rows, zero variance below
     N_inv = np.linalg.pinv(N, rcond=RCOND, hermitian=True)
-    cov = N_inv @ (meat_noise + meat_placement) @ N_inv
+    from_noise = N_inv @ meat_noise @ N_inv
     if pull is not None and np.any(pull > 0):  # the pull averages the noise over the frames around,
         # not the placement, which the median carries as the frame does: that part stays unpulled
         Lambda = np.asarray(pull, float)[None, :] * free  # (B, n_q)
-        reference = np.pi / (2.0 * pull_window) * (N_inv @ meat_noise @ N_inv)
+        reference = np.pi / (2.0 * pull_window) * from_noise
         pulled_inverse = np.linalg.pinv(N + Lambda[:, :, None] * np.eye(n_q), rcond=RCOND, hermitian=True)
-        cov = (N_inv @ meat_placement @ N_inv
-               + pulled_inverse @ (meat_noise + Lambda[:, :, None] * reference * Lambda[:, None, :]) @ pulled_inverse)
+        meat_noise = meat_noise + Lambda[:, :, None] * reference * Lambda[:, None, :]
+        from_noise = pulled_inverse @ meat_noise @ pulled_inverse
+    cov = N_inv @ meat_placement @ N_inv + from_noise
     cov = cov * (free[:, :, None] & free[:, None, :])
     # coordinates no observed marker in the frame moves (or only together with others: the
     # pseudo-inverse leaves their direction out), and those at a limit: no estimate
