@@ -248,11 +248,11 @@ def _load_inputs(args: argparse.Namespace, min_confidence: float):
     recording usable at ``min_confidence`` (``Keypoints2D.check_usable``: the highest threshold a
     method reads at; usable there, usable at every lower one)."""
     from drakehand.io.calibration import read_calibration
-    from drakehand.io.keypoint_files import keypoint_sources, read_recording
+    from drakehand.io.keypoint_files import keypoint_placement, keypoint_sources, read_recording
     from drakehand.model import load_model
 
     rig = read_calibration(args.calibration, unit=args.unit, force_unit=args.force_unit)
-    model = load_model(args.side)
+    model = load_model(args.side, placement=keypoint_placement(args.keypoints, args.keypoint_map))
     recordings = {}
     camera_names = _pairs(args.camera_names, "--camera-names")
     for spec in args.keypoints:

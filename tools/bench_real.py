@@ -1,7 +1,7 @@
 """Both methods on every shared real recording, and triangulation against aniposelib.
 
     python tools/bench_real.py [--shared ../shared/data] [--out out/bench/real.json] [--quick]
-                               [--aniposelib]
+                               [--aniposelib] [--no-placement]
 
 Recordings (``../shared/data/README.md``):
 
@@ -25,6 +25,10 @@ aniposelib 0.8.0 depends on opencv-contrib-python, which would sit beside drakeh
 opencv-python-headless in one environment; install it without its dependencies:
 ``pip install --no-deps aniposelib==0.8.0 toml && pip install jax==0.10.2 jaxlib==0.10.2 numba``.
 
+The detector recordings are fitted with the model their keypoint maps place
+(``load_model(side, placement=...)``: where OpenPose's and MediaPipe's points sit on the model);
+``--no-placement`` fits them with the points on the model's own markers, as before placements.
+
 Prints a table and writes JSON with the machine and timings.
 """
 
@@ -40,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from drakehand import synthetic
+from drakehand.base.keypoint_maps import KeypointPlacement
 from drakehand.end_to_end import fit_end_to_end
 from drakehand.health import HealthConfig, frame_jumps, limit_fractions
 from drakehand.io.calibration import read_calibration, read_text_calibration
@@ -281,19 +286,28 @@ def main() -> int:
     parser.add_argument("--out", default="out/bench/real.json")
     parser.add_argument("--quick", action="store_true", help="fewer frames")
     parser.add_argument("--aniposelib", action="store_true", help="also triangulate with aniposelib")
+    parser.add_argument("--no-placement", action="store_true",
+                        help="the detectors' points on the model's markers (ignore the maps' placements)")
     args = parser.parse_args()
     shared = Path(args.shared)
     if not shared.is_dir():
         print(f"no shared recordings at {shared.resolve()}")
         return 1
     model = load_model("right")
+
+    def placed(*maps):
+        placement = KeypointPlacement({})
+        for name in maps:
+            placement = placement.merged(load_keypoint_map(name).placement)
+        return model if args.no_placement else load_model("right", placement=placement)
+
     fits, triangulations = [], []
-    rig, kp = pose2sim(shared, model, 40 if args.quick else 100)
+    rig, kp = pose2sim(shared, placed("openpose_body25b", "hand21"), 40 if args.quick else 100)
     triangulations += triangulation_comparison(model, rig, kp, "pose2sim", args.aniposelib)
-    fits += both_methods(model, rig, kp, "pose2sim")
-    rig, kp = handpose3d(shared, model, 100 if args.quick else 378)
+    fits += both_methods(placed("openpose_body25b", "hand21"), rig, kp, "pose2sim")
+    rig, kp = handpose3d(shared, placed("hand21"), 100 if args.quick else 378)
     triangulations += triangulation_comparison(model, rig, kp, "handpose3d", args.aniposelib)
-    fits += both_methods(model, rig, kp, "handpose3d")
+    fits += both_methods(placed("hand21"), rig, kp, "handpose3d")
     rig, kp, truth = glove_mocap(shared, model, 150 if args.quick else 600)
     triangulations += triangulation_comparison(model, rig, kp, "glove_mocap", args.aniposelib, truth)
     fits += both_methods(model, rig, kp, "glove_mocap", truth)
@@ -321,6 +335,7 @@ def main() -> int:
                 f"{g} {v:.1f}" for g, v in r["median_sd_deg"].items()))
         print(f"{'':25}segments " + ", ".join(f"{k} {v['m'] * 100:.1f} cm{'' if v['inside'] else ' (outside)'}"
                                             for k, v in r["segments"].items()))
+        print(f"{'':25}warnings: " + ("; ".join(w[:110] for w in r["warnings"]) or "none"))
     print("\ntriangulation: reprojection over the views kept and over every observed view")
     print(f"{'recording':17} {'method':24} {'kept med':>8} {'kept p90':>8} {'all med':>8} {'all p90':>8} "
           f"{'kept':>6} {'3D med mm':>9} {'3D p90':>7} {'s':>7}")
@@ -332,7 +347,8 @@ def main() -> int:
               f"{r['seconds']:7.2f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(dict(benchmark="real", quick=args.quick, cpu_count=os.cpu_count(),
+    out.write_text(json.dumps(dict(benchmark="real", quick=args.quick, placement=not args.no_placement,
+                                   cpu_count=os.cpu_count(),
                                    machine=platform.platform(), fits=fits, triangulation=triangulations),
                               indent=2, default=float))
     print(f"wrote {out}")

@@ -10,9 +10,13 @@ pixel noise only (no outliers, swaps or dropouts; occluded keypoints keep their 
 fitted by the structured LM from the truth; then the same with the default (realistic) noise.
 Per joint group (and the scales): the fraction of |estimate - truth| <= 1.96 sd, and the
 spread of the standardised errors (1 when calibrated).
+With --offset-sd S (m, default 0.003): the participants' keypoints sit S per component from the
+model's markers (1 mm across a fingertip's axis); the coverage is then given twice, fitted with the
+priors' 3 mm and with the spread declared as a keypoint map's ``[placement] spread_m = S`` would
+(``load_model(placement=...)``). --no-timing skips the timing.
 Prints tables and writes JSON.
 Usage: python tools/bench_uncertainty.py [--frames 450] [--repeats 3] [--seeds 8] [--coverage-frames 60]
-       [--json out/bench/uncertainty.json]
+       [--offset-sd 0.003] [--no-timing] [--json out/bench/uncertainty.json]
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand import synthetic as syn
+from drakehand.base.keypoint_maps import KeypointPlacement
 from drakehand.end_to_end import EndToEndConfig, fit_end_to_end
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndProblem
@@ -66,16 +71,20 @@ def timing(model, frames: int, repeats: int) -> dict:
     return out
 
 
-def coverage(model, seeds: int, frames: int, noise: syn.KeypointNoise) -> dict:
+def coverage(model, seeds: int, frames: int, noise: syn.KeypointNoise, offset_sd: float = 0.003,
+             fit_model=None) -> dict:
+    """``model`` makes the recordings (offsets ``offset_sd`` per component), ``fit_model`` (default
+    ``model``) fits them."""
+    fit_model = fit_model or model
     groups = {g: model.coordinates_in(g) for g in model.coordinate_groups}
     inside = {g: [] for g in [*groups, "scales"]}
     z = {g: [] for g in [*groups, "scales"]}
     for seed in range(seeds):
         rig = syn.make_rig(seed=100 + seed)
-        participant = syn.make_participant(model, "P01", seed=100 + seed)
+        participant = syn.make_participant(model, "P01", seed=100 + seed, offset_sd=offset_sd)
         rec = syn.simulate_recording(model, rig, participant, "asl_l", duration=frames / 30, repetitions=1,
                                      noise=noise, seed=100 + seed)
-        problem = EndToEndProblem(model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
+        problem = EndToEndProblem(fit_model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
         with threadpool_limits(limits=1):
             outcome = solve_lm(problem, [rec.coordinates], participant.scales, participant.offsets)
             uncertainty = laplace_covariance(problem, outcome)
@@ -99,20 +108,32 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--coverage-frames", type=int, default=60)
+    parser.add_argument("--offset-sd", type=float, default=0.003)
+    parser.add_argument("--no-timing", action="store_true")
     parser.add_argument("--json", default="out/bench/uncertainty.json")
     args = parser.parse_args()
     model = load_model("right")
     machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
-    times = timing(model, args.frames, args.repeats)
     print(f"\nstandard deviations of the end-to-end fit; {machine}\n")
-    print(f"{args.frames} frames: fit_end_to_end {times['fit_s']:.2f} s, its structured-LM solve alone "
-          f"{times['lm_s']:.2f} s; covariance {times['covariance_s']:.3f} s = "
-          f"{100 * times['covariance_over_fit']:.1f} % of the fit (target <= 20 %), "
-          f"{100 * times['covariance_over_lm']:.1f} % of the LM solve")
+    times = None
+    if not args.no_timing:
+        times = timing(model, args.frames, args.repeats)
+        print(f"{args.frames} frames: fit_end_to_end {times['fit_s']:.2f} s, its structured-LM solve alone "
+              f"{times['lm_s']:.2f} s; covariance {times['covariance_s']:.3f} s = "
+              f"{100 * times['covariance_over_fit']:.1f} % of the fit (target <= 20 %), "
+              f"{100 * times['covariance_over_lm']:.1f} % of the LM solve")
+    fits = [("", model)]
+    if args.offset_sd != 0.003:
+        declared = load_model("right", placement=KeypointPlacement({}, spread_m=args.offset_sd,
+                                                                   observed=model.marker_names))
+        fits = [(f", offsets {1e3 * args.offset_sd:g} mm, priors' 3 mm", model),
+                (f", offsets {1e3 * args.offset_sd:g} mm, spread declared", declared)]
     cover = {}
-    for label, noise in (("pixel noise only", NOISE_ONLY), ("default noise (outliers, occlusion)",
-                                                            syn.KeypointNoise())):
-        cover[label] = coverage(model, args.seeds, args.coverage_frames, noise)
+    for (label, noise), (declaration, fit_model) in [(n, f) for n in (
+            ("pixel noise only", NOISE_ONLY), ("default noise (outliers, occlusion)", syn.KeypointNoise()))
+            for f in fits]:
+        label += declaration
+        cover[label] = coverage(model, args.seeds, args.coverage_frames, noise, args.offset_sd, fit_model)
         print(f"\ncoverage of the 95 % intervals, {label}; {args.seeds} seeds x {args.coverage_frames} frames")
         print(f"{'group':10} {'coverage':>9} {'sd of z':>8} {'n':>7}")
         for g, row in cover[label].items():

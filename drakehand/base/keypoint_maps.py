@@ -4,11 +4,26 @@ A map is a data file ``<convention>.toml``: the convention's keypoint names in o
 (``[convention].keypoints``) and, per arm side, ``model_marker = "input keypoint"`` (``[right]``,
 ``[left]``). Markers with no input keypoint are simply unobserved. The shipped maps are found by
 name by :func:`drakehand.io.keypoint_maps.load_keypoint_map`.
+
+A map may also say where its detector's points sit on the model (``[placement]``; a user's map in
+the same format)::
+
+    [placement]
+    sources = ["where the numbers come from"]
+    spread_m = 0.005                 # optional: every mapped marker without an entry of its own
+    tip_across_spread_m = 0.001      # optional: a fingertip's spread across its finger's axis
+    [placement.markers]              # model marker (one-arm name) = its detector point's placement
+    shoulder = { offset_m = [0.0, 0.02, -0.01], spread_m = [0.01, 0.01, 0.01] }
+
+``offset_m`` (m) is the detector's point from the model's marker and ``spread_m`` (m) its standard
+deviation between people, per axis, in the marker's body frame of the right-arm model (x anterior,
+y left, z up, as ``arm_hand_parameters.toml``); the left arm takes the mirror image. The model
+applies them with :func:`drakehand.model.keypoint_placement.placed_table`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal, Mapping
 
@@ -16,6 +31,64 @@ from drakehand.base.options import check_choice
 from drakehand.base.strict_toml import TableReader, load_toml
 
 Side = Literal["right", "left"]
+
+
+@dataclass(frozen=True)
+class MarkerPlacement:
+    """One marker's detector point: ``offset_m`` (3,) m from the model's marker, ``spread_m`` (3,) m
+    per axis or None (the map's ``spread_m``, else the fits' priors), in the right-arm model's body
+    frame."""
+
+    offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    spread_m: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class KeypointPlacement:
+    """Where a convention's points sit on the model (``[placement]`` of a map file).
+
+    Attributes:
+        markers: one-arm model marker name -> its point's placement.
+        spread_m: spread per component (m) of every mapped marker without its own ``spread_m``
+            (None: the fits' priors, ``ParticipantPriors.offset_sd_m``).
+        tip_across_spread_m: with ``spread_m``, a fingertip's spread across its finger's axis (m;
+            None: the priors' ``tip_across_sd_m``).
+        observed: the one-arm marker names the map observes (either side): those ``spread_m``
+            applies to.
+        sources: where the numbers come from.
+    """
+
+    markers: Mapping[str, MarkerPlacement]
+    spread_m: float | None = None
+    tip_across_spread_m: float | None = None
+    observed: tuple[str, ...] = ()
+    sources: tuple[str, ...] = ()
+
+    @property
+    def is_empty(self) -> bool:
+        """True when the placement changes nothing (no entries, no spread)."""
+        return not self.markers and self.spread_m is None
+
+    def merged(self, other: "KeypointPlacement") -> "KeypointPlacement":
+        """This placement, and ``other``'s for the markers this one does not observe (the parts of a
+        recording read with several maps: each marker from the first part's map that observes it)."""
+        if other.is_empty:
+            return self
+        if self.is_empty:
+            return replace(other, observed=tuple(dict.fromkeys(self.observed + other.observed)))
+        if (self.spread_m, self.tip_across_spread_m) != (other.spread_m, other.tip_across_spread_m) and \
+                set(other.observed) - set(self.observed):
+            raise ValueError(f"keypoint maps declare different spreads ({self.spread_m} m, {other.spread_m} m) "
+                             "for the parts of one recording: give every marker's spread_m instead")
+        markers = dict(self.markers)
+        for name, placement in other.markers.items():
+            if name not in self.observed:
+                markers[name] = placement
+        return KeypointPlacement(markers, self.spread_m if self.spread_m is not None else other.spread_m,
+                                 self.tip_across_spread_m if self.tip_across_spread_m is not None
+                                 else other.tip_across_spread_m,
+                                 tuple(dict.fromkeys(self.observed + other.observed)),
+                                 tuple(dict.fromkeys(self.sources + other.sources)))
 
 
 @dataclass(frozen=True)
@@ -27,6 +100,7 @@ class KeypointMap:
         description: one line.
         keypoints: input keypoint names in the convention's order.
         right, left: model marker -> input keypoint name, per arm side.
+        placement: where the detector's points sit on the model (empty: on the model's markers).
     """
 
     name: str
@@ -34,6 +108,7 @@ class KeypointMap:
     keypoints: tuple[str, ...]
     right: Mapping[str, str]
     left: Mapping[str, str]
+    placement: KeypointPlacement = KeypointPlacement({})
 
     def for_side(self, side: Side) -> Mapping[str, str]:
         """model marker -> input keypoint for ``side`` ("right" or "left")."""
@@ -101,5 +176,38 @@ class KeypointMap:
                 raise ValueError(f"{path}: [{side}]: input keypoints {unknown} are not in "
                                  "[convention].keypoints")
             sides[side] = mapping
+        observed = tuple(dict.fromkeys([*sides["right"], *sides["left"]]))
+        placement = _read_placement(root.table("placement", required=False), observed, path)
         root.finish()
-        return cls(name, description, keypoints, sides["right"], sides["left"])
+        return cls(name, description, keypoints, sides["right"], sides["left"], placement)
+
+
+def _read_placement(t: TableReader, observed: tuple[str, ...], path: Path) -> KeypointPlacement:
+    sources = tuple(t.str_list("sources", default=[]))
+    spread = t.float("spread_m", default=None)
+    tip_across = t.float("tip_across_spread_m", default=None)
+    for key, value in (("spread_m", spread), ("tip_across_spread_m", tip_across)):
+        if value is not None and not value > 0:
+            raise ValueError(f"{path}: [placement].{key}: expected > 0 m, got {value}")
+    if tip_across is not None and spread is None:
+        raise ValueError(f"{path}: [placement].tip_across_spread_m: only with [placement].spread_m")
+    entries = t.table("markers", required=False)
+    markers = {}
+    for name in entries.keys():
+        if name not in observed:
+            raise ValueError(f"{path}: [placement.markers].{name}: not a marker this map observes "
+                             f"(its [right] / [left] name {sorted(observed)})")
+        e = entries.table(name)
+        offset = e.vector("offset_m", 3, required=False) or (0.0, 0.0, 0.0)
+        marker_spread = e.vector("spread_m", 3, required=False)
+        if marker_spread is not None and not all(v > 0 for v in marker_spread):
+            raise ValueError(f"{path}: [placement.markers].{name}.spread_m: expected 3 numbers > 0 m, got "
+                             f"{list(marker_spread)}")
+        if max(abs(v) for v in offset) > 0.1:
+            raise ValueError(f"{path}: [placement.markers].{name}.offset_m: {list(offset)} m is more than "
+                             "10 cm from the model's marker: metres expected")
+        e.finish()
+        markers[name] = MarkerPlacement(offset, marker_spread)
+    entries.finish()
+    t.finish()
+    return KeypointPlacement(markers, spread, tip_across, observed, sources)

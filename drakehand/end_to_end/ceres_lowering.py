@@ -176,7 +176,7 @@ class _PriorCost(pyceres.CostFunction):
         self.P = len(self.A)
         self.set_num_residuals(self.P + self.n_offsets)
         self.set_parameter_block_sizes([self.G, self.n_offsets])
-        self.wd = np.sqrt(problem.config.offset_prior_weight_px2_per_m2)
+        self.offset_root = problem.offset_prior_root()
 
     def Evaluate(self, parameters, residuals, jacobians):
         residuals[:] = self.problem.prior_residuals(parameters[0], parameters[1])
@@ -189,7 +189,7 @@ class _PriorCost(pyceres.CostFunction):
             if jacobians[1].ctypes.data:
                 J = jacobians[1].reshape(n, self.n_offsets)
                 J[:] = 0.0
-                J[P:] = self.wd * np.eye(self.n_offsets)
+                J[P:] = self.offset_root
         return True
 
 

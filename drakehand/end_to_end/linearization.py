@@ -298,12 +298,11 @@ def linearize(problem: EndToEndProblem, V, y, G, terms=None, reuse: Linearizatio
         bands.append(Hb)
         g_vars.append(g)
         H_vy.append(Hvy)
-    c = problem.config
-    A, b = problem.scale_prior_rows()  # scales: A s - b; offsets: sqrt(w) d
+    A, b = problem.scale_prior_rows()  # scales: A s - b; offsets: R d (problem.offset_prior_root)
     H_yy[:G, :G] += A.T @ A
     g_y[:G] += A.T @ (A @ y[:G] - b)
-    H_yy[np.arange(G, m), np.arange(G, m)] += c.offset_prior_weight_px2_per_m2
-    g_y[G:] += c.offset_prior_weight_px2_per_m2 * y[G:]
+    H_yy[G:, G:] += problem.offset_prior_matrix
+    g_y[G:] += problem.offset_prior_matrix @ y[G:]
     coupled_y = np.zeros(m, bool)
     coupled_y[:G] = True
     for mk in problem.marker_index:

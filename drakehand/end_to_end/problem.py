@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Literal, Sequence, get_args
 
 import numpy as np
+from scipy.linalg import block_diag
 
 from drakehand import camera_kernels
 from drakehand.base.options import check_choices
@@ -36,6 +37,7 @@ from drakehand.end_to_end.losses import RobustLoss
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
 from drakehand.model.anthropometry import ratio_prior_rows
+from drakehand.model.keypoint_placement import prior_weight_roots
 from drakehand.model.priors import PARTICIPANT_PRIORS, ParticipantPriors
 
 TRANSLATION_SCALE_M = 0.3
@@ -324,6 +326,8 @@ class EndToEndProblem:
             for r in self.recordings)
         self._smooth_scale = np.where(model.is_translation, 1.0 / TRANSLATION_SCALE_M, 1.0)
         self._scale_prior = self.scale_prior_rows()
+        self._offset_prior_root = self.offset_prior_root()
+        self.offset_prior_matrix = self._offset_prior_root.T @ self._offset_prior_root  # (3 M, 3 M) px^2/m^2
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -404,10 +408,20 @@ class EndToEndProblem:
         w_s, w_r = np.sqrt(self.config.scale_prior_weight_px2), np.sqrt(self.config.ratio_prior_weight)
         return np.r_[w_s * np.eye(G), w_r * ratio_A], np.r_[w_s * np.ones(G), w_r * ratio_b]
 
+    def offset_prior_root(self) -> np.ndarray:
+        """(3 n_markers, 3 n_markers) R with the offset prior |R d|^2 (d the offsets raveled, m):
+        sqrt(offset_prior_weight_px2_per_m2) per component, weakened or strengthened per marker by
+        its declared spread (``keypoint_placement.prior_weight_roots``; the identity where the model
+        declares none)."""
+        c = self.config
+        roots = prior_weight_roots(self.model.table, c.priors.offset_sd_m, c.priors.tip_across_sd_m)
+        return np.sqrt(c.offset_prior_weight_px2_per_m2) * block_diag(*roots)
+
     def prior_residuals(self, scales: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-        """(P + 3 n_markers,) the scale and ratio priors (``scale_prior_rows``), then the offset prior."""
+        """(P + 3 n_markers,) the scale and ratio priors (``scale_prior_rows``), then the offset prior
+        (``offset_prior_root``)."""
         A, b = self._scale_prior
-        return np.r_[A @ scales - b, np.sqrt(self.config.offset_prior_weight_px2_per_m2) * np.ravel(offsets)]
+        return np.r_[A @ scales - b, self._offset_prior_root @ np.ravel(offsets)]
 
     def coordinates(self, r: int, V: np.ndarray) -> np.ndarray:
         """(F, n_coordinates) coordinates of recording r from its trajectory variables."""

@@ -107,7 +107,7 @@ def build_program(problem: EndToEndProblem, *, frames_per_cost: int = 16) -> End
             "scale and ratio priors")
     if config.offset_prior_weight_px2_per_m2 > 0:
         n = offsets.size
-        prog.AddQuadraticCost(2 * config.offset_prior_weight_px2_per_m2 * np.eye(n), np.zeros(n), 0.0,
+        prog.AddQuadraticCost(2 * problem.offset_prior_matrix, np.zeros(n), 0.0,
                               offsets.ravel()).evaluator().set_description("offset prior")
     return EndToEndProgram(prog, q_vars, scales, offsets, problem,
                            (len(prog.generic_costs()), len(prog.quadratic_costs())))

@@ -149,7 +149,7 @@ def laplace_covariance(problem: EndToEndProblem, outcome: SolverOutcome) -> EndT
     A, _ = problem.scale_prior_rows()
     objective_prior = np.zeros((m, m))
     objective_prior[:G, :G] = A.T @ A
-    objective_prior[np.arange(G, m), np.arange(G, m)] = problem.config.offset_prior_weight_px2_per_m2
+    objective_prior[G:, G:] = problem.offset_prior_matrix
     declared = factor * declared_prior_precision(problem)
     one_block = [(np.arange(n_q), np.zeros(0, int), np.arange(m))]
 

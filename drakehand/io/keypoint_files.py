@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from drakehand.base.atomic_files import atomic_write, atomic_write_text
-from drakehand.base.keypoint_maps import KeypointMap
+from drakehand.base.keypoint_maps import KeypointMap, KeypointPlacement
 from drakehand.base.locations import is_url, location
 from drakehand.base.natural_order import natural_key
 from drakehand.base.options import check_choice
@@ -652,6 +652,33 @@ def read_recording(model: ArmHandModel, rig: CameraRig, source: str | Path, *, f
         raise ValueError(f"{source}: its parts have different frame counts "
                          f"{[(str(p), k.n_frames) for p, k in mapped]}")
     return Keypoints2D.merge_observations(*(_as_markers(model, k) for _, k in mapped))
+
+
+def keypoint_placement(sources: Sequence[str | Path], keypoint_map: str | KeypointMap | None = None
+                       ) -> KeypointPlacement:
+    """Where the detectors of ``sources`` (recordings as :func:`read_recording` takes them) put their
+    points on the model: their keypoint maps' placements, each marker from the first part whose map
+    observes it; load the model with it (``load_model(side, placement=...)``).
+
+    Raises:
+        ValueError: naming the recordings when two of them place their points differently (one model
+            serves every recording of a participant).
+    """
+    found: list[tuple[KeypointPlacement, str]] = []
+    for source in sources:
+        parts = keypoint_sources(source, keypoint_map) if not isinstance(keypoint_map, KeypointMap) else [
+            (Path(source), keypoint_map)]
+        placement = KeypointPlacement({})
+        for _, part_map in parts:
+            if part_map is not None:
+                part_map = part_map if isinstance(part_map, KeypointMap) else load_keypoint_map(part_map)
+                placement = placement.merged(part_map.placement)
+        if not any(placement == other for other, _ in found):
+            found.append((placement, str(source)))
+    if len(found) > 1:
+        raise ValueError(f"recordings {[source for _, source in found]} are read with keypoint maps that place "
+                         "their points differently on the model; one participant's recordings need one placement")
+    return found[0][0] if found else KeypointPlacement({})
 
 
 def _as_markers(model: ArmHandModel, keypoints: Keypoints2D) -> Keypoints2D:

@@ -30,12 +30,14 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import FixedOffsetFrame, RpyFloatingJoint
 
+from drakehand.base.keypoint_maps import KeypointPlacement
 from drakehand.base.options import check_choice
 from drakehand.model import _kinematics_kernel
 from drakehand.model.coupling import coordinate_limits, own_position, plant_coupling, rpy_angular_basis
 from drakehand.model.data_files import ModelVariant
 from drakehand.model.data_files import sdf_path as shipped_sdf_path
 from drakehand.model.joint_tree import read_joint_tree
+from drakehand.model.keypoint_placement import placed_table
 from drakehand.model.table import SIDE_SUFFIX, ModelTable
 from drakehand.workspace import scratch
 
@@ -558,7 +560,7 @@ class ArmHandModel:
         self._marker_group = np.array([group_of_segment[m.body] for m in table.markers])
         X_BM = [f.GetFixedPoseInBodyFrame() for f in self.marker_frames]
         self._marker_R0 = [X.rotation().matrix() for X in X_BM]
-        self._marker_p0 = np.array([m.position for m in table.markers], float)
+        self._marker_p0 = np.array([m.placed_position for m in table.markers], float)
         for marker, X in zip(table.markers, X_BM):
             if not np.allclose(X.translation(), marker.position, atol=1e-9):
                 raise ValueError(
@@ -626,7 +628,8 @@ class _ThoraxColumns:
 
 def load_model(side: ModelVariant = "right", *, table_path: str | Path | None = None,
                sdf_path: str | Path | None = None,
-               shared_scale_groups: Sequence[str] | None = None) -> ArmHandModel:
+               shared_scale_groups: Sequence[str] | None = None,
+               placement: KeypointPlacement | None = None) -> ArmHandModel:
     """Load the arm + hand model.
 
     Args:
@@ -637,11 +640,15 @@ def load_model(side: ModelVariant = "right", *, table_path: str | Path | None = 
         sdf_path: the SDFormat file (default: the shipped ``arm_hand_<side>.sdf``).
         shared_scale_groups: "both" only: scale groups with one scale for both sides (default the
             table's ``[bilateral].shared_scale_groups``, hand and fingers); ``()`` for one per side.
+        placement: where the keypoints' detector puts its points (a keypoint map's ``placement``,
+            :func:`drakehand.model.keypoint_placement.placed_table`); default: on the markers.
     """
     check_choice("side", side, ModelVariant)
     if shared_scale_groups is not None and side != "both":
         raise ValueError("shared_scale_groups: only the two-arm model (side='both') shares scales")
     table = ModelTable.from_toml(table_path)
+    if placement is not None:
+        table = placed_table(table, placement)
     if side == "both":
         table = table.bilateral_table(shared_scale_groups)
     elif table.side != side:

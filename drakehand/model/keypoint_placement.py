@@ -17,13 +17,28 @@ The across-axis spread matters because it is the one the keypoints cannot see: a
 across the flexion plane and the angle of the chain's last joint (DIP, thumb IP) are exactly
 interchangeable (the distal gauge). The angle's error is then that offset over the distal
 phalanx's length, about 3 deg per millimetre.
+
+A detector's points need not sit on the model's markers at all: BlazePose's "shoulder" is near the
+humeral head, not over the acromion. A keypoint map's ``[placement]``
+(:class:`drakehand.base.keypoint_maps.KeypointPlacement`) says where they sit, as a mean offset and
+a spread per axis; :func:`placed_table` moves the markers there and declares the spreads, which
+every function below then reads instead of the priors' (the offsets' covariances, their square
+roots, and ``prior_weight_roots`` for the objectives' offset priors).
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
+from drakehand.base.keypoint_maps import KeypointPlacement
 from drakehand.model.table import ModelTable
+
+_MIRROR = np.diag([1.0, -1.0, 1.0])
+# A fingertip point's spread across its finger's axis (m): the assumption the module's docstring
+# states, the default of ParticipantPriors.tip_across_sd_m and of a placement's tip_across_spread_m.
+TIP_ACROSS_SPREAD_M = 0.001
 
 
 def chain_end_markers(table: ModelTable) -> dict[int, tuple[np.ndarray, np.ndarray]]:
@@ -58,16 +73,69 @@ def tip_axis_blocks(table: ModelTable, value: float, across_value: float) -> np.
 def offset_covariances(table: ModelTable, spread_m: float, tip_across_spread_m: float) -> np.ndarray:
     """(n_markers, 3, 3) covariance of each marker's offset in its body frame, m^2: ``spread_m``^2
     times the identity, except across a fingertip's axis (``chain_end_markers``), where the spread is
-    ``tip_across_spread_m``."""
-    _check_spreads(spread_m, tip_across_spread_m)
-    return tip_axis_blocks(table, spread_m**2, tip_across_spread_m**2)
+    ``tip_across_spread_m``; a marker with a declared spread (``MarkerSpec.spread``) has its own."""
+    S = offset_square_roots(table, spread_m, tip_across_spread_m)
+    return S @ S
 
 
 def offset_square_roots(table: ModelTable, spread_m: float, tip_across_spread_m: float) -> np.ndarray:
     """(n_markers, 3, 3) symmetric square roots S of ``offset_covariances`` (S S = covariance): an
     offset S z with z standard normal (3,) has that covariance."""
     _check_spreads(spread_m, tip_across_spread_m)
-    return tip_axis_blocks(table, spread_m, tip_across_spread_m)
+    blocks = tip_axis_blocks(table, spread_m, tip_across_spread_m)
+    for i, marker in enumerate(table.markers):
+        if marker.spread is not None:
+            blocks[i] = marker.spread
+    return blocks
+
+
+def prior_weight_roots(table: ModelTable, spread_m: float, tip_across_spread_m: float) -> np.ndarray:
+    """(n_markers, 3, 3) L with L^T L the factor an objective's offset prior, made for the priors'
+    spreads (``spread_m``, ``tip_across_spread_m``), takes for each marker's declared one: B S^-1, B
+    the priors' blocks and S the declared (``offset_square_roots``); the identity where nothing is
+    declared. A spread declared wider than the priors' weakens the pull on that offset."""
+    default = tip_axis_blocks(table, spread_m, tip_across_spread_m)
+    declared = offset_square_roots(table, spread_m, tip_across_spread_m)
+    out = np.tile(np.eye(3), (len(table.markers), 1, 1))
+    for i, marker in enumerate(table.markers):
+        if marker.spread is not None:
+            out[i] = default[i] @ np.linalg.inv(declared[i])
+    return out
+
+
+def placed_table(table: ModelTable, placement: KeypointPlacement) -> ModelTable:
+    """A one-arm ``table`` whose markers sit where ``placement``'s detector puts its points: each
+    entry's ``offset_m`` in ``MarkerSpec.placement_offset`` and its spread (its own ``spread_m``, else
+    the placement's ``spread_m`` for a marker it observes, a fingertip's across-axis spread
+    ``tip_across_spread_m``, 1 mm by default) in ``MarkerSpec.spread``; a left table takes the mirror
+    image of the right-arm numbers. Apply it before :meth:`ModelTable.bilateral_table`."""
+    if table.side not in ("right", "left"):
+        raise ValueError(f"placed_table: expected a one-arm table, got side '{table.side}'")
+    if placement.is_empty:
+        return table
+    mirror = _MIRROR if table.side == "left" else np.eye(3)
+    known = set(table.marker_names)
+    unknown = sorted(set(placement.markers) - known)
+    if unknown:
+        raise ValueError(f"keypoint placement: markers {unknown} are not the model's {sorted(known)}")
+    tips = chain_end_markers(table)
+    tip_across = placement.tip_across_spread_m or TIP_ACROSS_SPREAD_M
+    markers = []
+    for i, marker in enumerate(table.markers):
+        entry = placement.markers.get(marker.name)
+        spread = None
+        if entry is not None and entry.spread_m is not None:
+            spread = mirror @ np.diag(entry.spread_m) @ mirror
+        elif placement.spread_m is not None and marker.name in placement.observed:
+            spread = placement.spread_m * np.eye(3)
+            if i in tips:
+                axial = np.outer(tips[i][0], tips[i][0])
+                spread = placement.spread_m * axial + tip_across * (np.eye(3) - axial)
+        offset = np.zeros(3) if entry is None else mirror @ np.asarray(entry.offset_m)
+        markers.append(replace(marker, placement_offset=tuple(float(v) for v in offset),
+                               spread=None if spread is None else tuple(tuple(float(v) for v in row)
+                                                                        for row in spread)))
+    return replace(table, markers=tuple(markers))
 
 
 def _check_spreads(spread_m: float, tip_across_spread_m: float) -> None:

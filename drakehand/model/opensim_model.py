@@ -111,7 +111,7 @@ def to_osim(table: ModelTable, *, scales: Mapping[str, float] | Sequence[float] 
     for marker, offset in zip(table.markers, offsets):
         element = ET.SubElement(markers, "Marker", name=marker.name)
         _text(element, "socket_parent_frame", f"/bodyset/{marker.body}")
-        _text(element, "location", scale_of[group_of[marker.body]] * np.asarray(marker.position) + offset)
+        _text(element, "location", scale_of[group_of[marker.body]] * np.asarray(marker.placed_position) + offset)
         _text(element, "fixed", "false")
     ET.indent(document, space="\t")
     return '<?xml version="1.0" encoding="UTF-8" ?>\n' + ET.tostring(document, encoding="unicode") + "\n"

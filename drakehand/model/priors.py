@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 from drakehand.model.anthropometry import RATIO_PRIORS
+from drakehand.model.keypoint_placement import TIP_ACROSS_SPREAD_M
 
 
 @dataclass(frozen=True)
@@ -35,7 +36,7 @@ class ParticipantPriors:
     """
 
     offset_sd_m: float = 0.003
-    tip_across_sd_m: float = 0.001
+    tip_across_sd_m: float = TIP_ACROSS_SPREAD_M
     scale_sd: float = 0.08
     ratio_sd: Mapping[str, float] = field(default_factory=lambda: dict(RATIO_PRIORS))
 

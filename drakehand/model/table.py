@@ -73,13 +73,26 @@ class SegmentSpec:
 
 @dataclass(frozen=True)
 class MarkerSpec:
-    """A virtual marker at ``position`` (m, unscaled) in the frame of ``body``."""
+    """A virtual marker at ``position`` (m, unscaled) in the frame of ``body``.
+
+    ``placement_offset`` (m, unscaled, the body's frame) is where a detector's keypoint for this
+    marker sits from it, and ``spread`` the (3, 3) symmetric square root of that point's spread
+    between people (m; None: the fits' priors), both from a keypoint map's ``[placement]``
+    (:func:`drakehand.model.keypoint_placement.placed_table`); the fits use ``placed_position``.
+    """
 
     name: str
     body: str
     position: tuple[float, float, float]
     side: str = ""
     base: str = ""
+    placement_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    spread: tuple[tuple[float, float, float], ...] | None = None
+
+    @property
+    def placed_position(self) -> tuple[float, float, float]:
+        """``position + placement_offset`` (m, unscaled): the point the keypoints label."""
+        return tuple(float(p + o) for p, o in zip(self.position, self.placement_offset))
 
 
 @dataclass(frozen=True)
@@ -327,7 +340,10 @@ class ModelTable:
             coordinates=tuple(replace(c, axis=axis(c.axis)) for c in self.coordinates),
             coupled_joints=tuple(replace(c, axis=axis(c.axis)) for c in self.coupled_joints),
             segments=segments,
-            markers=tuple(replace(m, position=point(m.position)) for m in self.markers),
+            markers=tuple(replace(m, position=point(m.position), placement_offset=point(m.placement_offset),
+                                  spread=None if m.spread is None else tuple(
+                                      tuple(float(v) for v in row) for row in _MIRROR @ np.asarray(m.spread) @ _MIRROR))
+                          for m in self.markers),
         )
 
     def bilateral_table(self, shared_scale_groups: Sequence[str] | None = None) -> "ModelTable":
@@ -455,7 +471,7 @@ class ModelTable:
                                   rgba or _COLORS[self.scale_group_base(segment.group)])
         for marker, offset in zip(self.markers, offsets):
             s = scale_of[group_of[marker.body]]
-            p = s * np.asarray(marker.position) + offset
+            p = s * np.asarray(marker.placed_position) + offset
             lines.append(
                 f'    <frame name="marker_{marker.name}" attached_to="{marker.body}">'
                 f'<pose relative_to="{marker.body}">{format_numbers(p)} 0 0 0</pose></frame>'

@@ -14,10 +14,10 @@ import numpy as np
 
 from drakehand.base.locations import content_key, folder_content_keys, is_url, location
 from drakehand.io.calibration import read_calibration
-from drakehand.io.keypoint_files import keypoint_sources, read_recording
+from drakehand.io.keypoint_files import keypoint_placement, keypoint_sources, read_recording
 from drakehand.io.remote_folders import copy_from_store
 from drakehand.io.results_files import read_reconstruction_json
-from drakehand.model import load_model
+from drakehand.model import ArmHandModel, load_model
 from drakehand.study.manifest import RecordingEntry, StudyManifest
 
 Method = Literal["two_stage", "end_to_end"]
@@ -38,9 +38,16 @@ def load_inputs(manifest: StudyManifest, participant: str, failures: list,
     return _read_inputs(manifest, participant, failures, only, min_confidence)
 
 
+def participant_model(manifest: StudyManifest, participant: str) -> ArmHandModel:
+    """The model a participant's recordings are fitted with: the manifest's side, its markers where
+    the recordings' keypoint maps put their detectors' points (``keypoint_placement``)."""
+    sources = [e.keypoints for e in manifest.recordings_of(participant)]
+    return load_model(manifest.side, placement=keypoint_placement(sources, manifest.keypoint_map))
+
+
 def _read_inputs(manifest: StudyManifest, participant: str, failures: list, only: Container[str] | None,
                  min_confidence: float | None = None) -> tuple:
-    model = load_model(manifest.side)
+    model = participant_model(manifest, participant)
     entries = manifest.recordings_of(participant)
     calibrations = {e.calibration for e in entries}
     if len(calibrations) != 1:

@@ -22,8 +22,16 @@ from pathlib import Path
 from drakehand.base.locations import is_url
 from drakehand.base.options import check_choice
 from drakehand.io.remote_folders import mirrored
-from drakehand.model import load_model
-from drakehand.study.inputs import METHODS, Method, load_inputs, load_result, output_keys, result_key, result_path
+from drakehand.study.inputs import (
+    METHODS,
+    Method,
+    load_inputs,
+    load_result,
+    output_keys,
+    participant_model,
+    result_key,
+    result_path,
+)
 from drakehand.study.manifest import StudyManifest
 from drakehand.study.methods_config import load_methods_config
 
@@ -56,7 +64,9 @@ def scale_participant_task(manifest_path: str, prepared: dict):
         if not prepared or any(r is None for r in prepared.values()):
             return None
         manifest = StudyManifest.from_toml(manifest_path)
-        return scale_participant(load_model(manifest.side), prepared, load_methods_config(manifest.methods).two_stage)
+        participant = next(e.participant for e in manifest.recordings if e.name in prepared)
+        return scale_participant(participant_model(manifest, participant), prepared,
+                                 load_methods_config(manifest.methods).two_stage)
     except Exception:  # noqa: BLE001 - the two-stage task does it again, and says why it fails
         return None
 

@@ -22,7 +22,7 @@ from scipy.linalg import block_diag
 from drakehand.model import ArmHandModel
 from drakehand.model.anthropometry import ratio_prior_rows
 from drakehand.model.bones import scales_from_bone_lengths
-from drakehand.model.keypoint_placement import tip_axis_blocks
+from drakehand.model.keypoint_placement import prior_weight_roots, tip_axis_blocks
 from drakehand.model.observability import required_markers
 from drakehand.model.priors import PARTICIPANT_PRIORS, ParticipantPriors
 from drakehand.two_stage import block_least_squares as bls
@@ -174,7 +174,7 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
     n_offsets = 3 * M if config.fit_offsets else 0
     ratio_A, _ = ratio_prior_rows(model, priors.ratio_sd)
     ratio_A = config.marker_noise_m * ratio_A
-    offset_rows = _offset_prior_rows(model, config) if config.fit_offsets else np.zeros((0, 0))  # (3 M, 3 M)
+    offset_rows = _offset_prior_rows(model, config, priors) if config.fit_offsets else np.zeros((0, 0))  # (3M, 3M)
 
     def unpack(y):
         offsets = np.zeros((M, 3))
@@ -275,12 +275,14 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
                          scale_sd)
 
 
-def _offset_prior_rows(model: ArmHandModel, config: ScalingConfig) -> np.ndarray:
+def _offset_prior_rows(model: ArmHandModel, config: ScalingConfig, priors: ParticipantPriors) -> np.ndarray:
     """(3 M, 3 M) W of the offset prior's residuals W d (d the offsets, row-major per marker):
     sqrt(offset_prior_weight_m2_per_m2) per component, sqrt(tip_across_prior_weight_m2_per_m2) across
-    a fingertip's axis."""
+    a fingertip's axis; a marker whose spread the model declares (a keypoint map's placement) has its
+    rows times ``keypoint_placement.prior_weight_roots`` (the priors' spread over the declared)."""
     blocks = tip_axis_blocks(model.table, np.sqrt(config.offset_prior_weight_m2_per_m2),
                              np.sqrt(config.tip_across_prior_weight_m2_per_m2))
+    blocks = blocks @ prior_weight_roots(model.table, priors.offset_sd_m, priors.tip_across_sd_m)
     return block_diag(*blocks) if len(blocks) else np.zeros((0, 0))
 
 

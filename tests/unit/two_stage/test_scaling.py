@@ -4,7 +4,9 @@ triangulations, keeps inconsistent markers out, and lets ratio priors decide wha
 import numpy as np
 import pytest
 
-from drakehand.model.priors import ParticipantPriors
+from drakehand.io.keypoint_maps import load_keypoint_map
+from drakehand.model import load_model
+from drakehand.model.priors import PARTICIPANT_PRIORS, ParticipantPriors
 from drakehand.two_stage.scaling import ScalingConfig, fit_scales
 
 NO_RATIO_PRIORS = ParticipantPriors(ratio_sd={})
@@ -88,7 +90,7 @@ def test_the_offset_prior_is_the_keypoint_placements_precision(both_model):
     from drakehand.two_stage.scaling import _offset_prior_rows
 
     config = ScalingConfig()
-    W = _offset_prior_rows(both_model, config)
+    W = _offset_prior_rows(both_model, config, PARTICIPANT_PRIORS)
     covariances = offset_covariances(both_model.table, 1 / np.sqrt(config.offset_prior_weight_m2_per_m2),
                                      1 / np.sqrt(config.tip_across_prior_weight_m2_per_m2))
     M = both_model.n_markers
@@ -102,3 +104,12 @@ def test_the_offset_prior_is_the_keypoint_placements_precision(both_model):
         assert np.linalg.norm(block @ across) == pytest.approx(np.sqrt(config.tip_across_prior_weight_m2_per_m2))
         assert np.linalg.norm(block @ along) == pytest.approx(np.sqrt(config.offset_prior_weight_m2_per_m2))
     assert config.tip_across_prior_weight_m2_per_m2 == pytest.approx(9 * config.offset_prior_weight_m2_per_m2)
+    # a spread a keypoint map declares (here the shoulders' 10/15/10 mm) weakens those rows by the
+    # priors' 3 mm over it, per axis
+    placed = load_model("both", placement=load_keypoint_map("openpose_body25b").placement)
+    W = _offset_prior_rows(placed, config, PARTICIPANT_PRIORS)
+    for m in placed.marker_index(["shoulder_r", "shoulder_l"]):
+        block = W[3 * m:3 * m + 3, 3 * m:3 * m + 3]
+        spread = np.diag(placed.table.markers[m].spread)
+        np.testing.assert_allclose(block.T @ block, config.offset_prior_weight_m2_per_m2 * np.diag(
+            (PARTICIPANT_PRIORS.offset_sd_m / spread) ** 2), rtol=1e-12)
