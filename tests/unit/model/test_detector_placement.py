@@ -142,3 +142,20 @@ def test_a_users_map_gives_its_placement(tmp_path):
     C = offset_covariances(model.table, 0.003, 0.001)
     np.testing.assert_allclose(C[model.marker_index(["shoulder", "elbow"])], 0.008**2 * np.eye(3)[None].repeat(2, 0))
     np.testing.assert_allclose(C[model.marker_index("wrist")], 0.003**2 * np.eye(3))
+
+
+def test_a_left_parameter_table_takes_the_mirror_image_of_the_placement():
+    """Placing a left table (a user's ``table_path``) equals mirroring the placed right table."""
+    from drakehand.model.keypoint_placement import placed_table
+    from drakehand.model.table import ModelTable
+
+    right = ModelTable.from_toml(None)
+    assert right.side == "right"
+    a = placed_table(right.mirrored(), PLACEMENT).markers
+    b = placed_table(right, PLACEMENT).mirrored().markers
+    assert [m.name for m in a] == [m.name for m in b]
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x.placed_position, y.placed_position, atol=1e-15)
+        assert (x.spread is None) == (y.spread is None)
+        if x.spread is not None:
+            np.testing.assert_allclose(x.spread, y.spread, atol=1e-15)
