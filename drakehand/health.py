@@ -31,11 +31,14 @@ A reconstruction's worst severity decides the command line's exit status: 0 ok, 
 Plausibility checks (:func:`plausibility_warnings`), whatever the status: a scale at its bound
 (the data wanted more: a wrong unit, a wrong keypoint convention, noisy detections lengthening
 short bones) or outside an adult's (segments of a person 1.45-2.00 m tall,
-``drakehand.model.anthropometry``); a joint within ``limit_margin_deg`` of a limit in more than
+``drakehand.model.anthropometry``); a joint within ``limit_margin_deg`` of a limit, with the
+keypoints pushing it beyond (their Gauss-Newton step out of the limit larger than
+``limit_push_sd`` standard deviations and ``limit_push_deg``: :func:`limit_pushes`), in more than
 ``limit_fraction`` of the trusted frames (the model fights the data: a left hand seen by the
-right model, a wrong map; limits the resting pose lies at, such as the elbow's full extension, are
-not suspect); a jump of more than ``max_jump_deg`` between consecutive trusted frames (a flipped
-solution); and a hand whose 3D keypoints show the other hand (``drakehand.model.chirality``).
+right model, a wrong map; a joint resting at its limit, as in a fist, is not suspect, nor limits
+the resting pose lies at, such as the elbow's full extension); a jump of more than ``max_jump_deg``
+between consecutive trusted frames (a flipped solution); and a hand whose 3D keypoints show the
+other hand (``drakehand.model.chirality``).
 A per-frame solver (the two-stage IK) that reached its iteration limit in more than
 ``warn_flagged_fraction`` of the trusted frames is a warning too (:func:`iteration_limit_warning`).
 
@@ -63,6 +66,7 @@ from drakehand.model.anthropometry import ADULT_HEIGHT_M, MODEL_HEIGHT_M, adult_
 from drakehand.model.chirality import Chirality
 from drakehand.model.reprojection import (
     REPORTED_MIN_CONFIDENCE,
+    limit_push,
     marker_positions,
     mean_over_keypoints,
     project_positions,
@@ -93,7 +97,10 @@ class HealthConfig:
         small_change, small_change_window: at the iteration limit, a relative cost change below
             ``small_change`` over the last ``small_change_window`` iterations is a plateau.
         limit_fraction, limit_margin_deg: a joint within the margin of a limit (translations:
-            the margin in cm) in more than this fraction of the trusted frames is a warning.
+            the margin in cm) in more than this fraction of the trusted frames is a warning, counting
+            the frames where the keypoints push it out by more than ``limit_push_sd`` standard
+            deviations of their step and ``limit_push_deg`` (:func:`limit_pushes`; every frame at
+            the limit where that is not known).
         max_jump_deg: a larger change of a rotation between consecutive trusted frames is a warning.
         check_chirality: warn when the hand's 3D keypoints show the other hand than the model's.
         max_outside_image_fraction: a camera with more of its keypoints outside its calibrated
@@ -118,6 +125,8 @@ class HealthConfig:
     small_change_window: int = 10
     limit_fraction: float = 0.2
     limit_margin_deg: float = 1.0
+    limit_push_sd: float = 3.0
+    limit_push_deg: float = 2.0
     max_jump_deg: float = 60.0
     check_chirality: bool = True
     max_coordinate_sd_deg: float = 10.0
@@ -136,7 +145,7 @@ class HealthConfig:
             raise ValueError(f"min_multiview_fraction: expected a fraction, got {self.min_multiview_fraction}")
         if not 0 <= self.limit_fraction <= 1:
             raise ValueError(f"limit_fraction: expected a fraction, got {self.limit_fraction}")
-        for name in ("limit_margin_deg", "max_jump_deg"):
+        for name in ("limit_margin_deg", "max_jump_deg", "limit_push_sd", "limit_push_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
         if self.small_change_window < 1:
@@ -267,7 +276,7 @@ def recording_fit(model: ArmHandModel, rig: CameraRig, name: str, keypoints: Key
 
 def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.ndarray,
                           scale_bounds: tuple[float, float] | None, *,
-                          chirality: Sequence[Chirality] = (),
+                          chirality: Sequence[Chirality] = (), pushes: np.ndarray | None = None,
                           config: HealthConfig = HealthConfig()) -> tuple[str, ...]:
     """One line per failed plausibility check of one recording (module docstring).
 
@@ -276,6 +285,8 @@ def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.nda
             when they were fitted (None: given, not checked).
         chirality: what each hand's 3D keypoints show (``hand_chirality``, one per side of the
             model), where known.
+        pushes: (F, n_coordinates) where the keypoints push a coordinate out of its limit
+            (:func:`limit_pushes`); None: every frame at a limit counts.
 
     A hand whose keypoints show the other hand comes first (``wrong_side``): the scale, limit and
     jump warnings of such a fit follow from it.
@@ -299,11 +310,13 @@ def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.nda
                             f"{s * MODEL_HEIGHT_M:.2f} m height, outside {ADULT_HEIGHT_M[0]}-{ADULT_HEIGHT_M[1]} m "
                             "(noisy detections lengthen short bones; a detector's joint centres may sit "
                             "elsewhere than the model's markers)")
-    at_limit = limit_fractions(model, fit, config)
+    at_limit = limit_fractions(model, fit, config, pushes)
     parts = [f"{name} {100 * share:.0f}% at its {which} limit" for name, (share, which) in at_limit.items()
              if share > config.limit_fraction]
     if parts:
-        warnings.append(f"joint_at_limit: {', '.join(parts)} of the trusted frames")
+        pushed = "" if pushes is None else ", the keypoints pushing beyond it"
+        warnings.append(f"joint_at_limit: {', '.join(parts)} of the trusted frames{pushed} (a wrong side or "
+                        "keypoint map, or the model's limit narrower than this person's)")
     jumps = frame_jumps(model, fit, config)
     if jumps:
         warnings.append(f"frame_jump: jumps > {config.max_jump_deg:g} deg between consecutive frames "
@@ -327,23 +340,52 @@ def iteration_limit_warning(fit: RecordingFit, converged: np.ndarray, max_iterat
             f"(raise {setting}, or hold the coordinates no keypoint sees)")
 
 
-def limit_fractions(model: ArmHandModel, fit: RecordingFit, config: HealthConfig = HealthConfig()
-                    ) -> dict[str, tuple[float, str]]:
+def limit_fractions(model: ArmHandModel, fit: RecordingFit, config: HealthConfig = HealthConfig(),
+                    pushes: np.ndarray | None = None) -> dict[str, tuple[float, str]]:
     """Coordinate -> (share of the trusted frames within ``limit_margin_deg`` of a limit, "lower" or
     "upper") for the coordinates not held; limits the neutral (resting) pose lies at, e.g. the
-    elbow's full extension, are not counted."""
+    elbow's full extension, are not counted. With ``pushes`` (F, n_coordinates) bool
+    (:func:`limit_pushes`), only the frames where the keypoints push the coordinate out."""
     trusted = fit.frame_ok & np.isfinite(fit.coordinates).all(axis=1)
     free = [i for i, n in enumerate(model.coordinate_names) if n not in set(fit.held)]
     if not trusted.any() or not free:
         return {}
     q = fit.coordinates[trusted][:, free]
+    pushed = np.ones_like(q, bool) if pushes is None else pushes[trusted][:, free]
     margin = np.where(model.is_translation[free], 0.01, np.radians(config.limit_margin_deg))
     lower, upper = model.lower_limits[free], model.upper_limits[free]
     neutral = model.neutral_coordinates()[free]
-    at_lower = np.where(neutral <= lower + margin, 0.0, (q <= lower + margin).mean(axis=0))
-    at_upper = np.where(neutral >= upper - margin, 0.0, (q >= upper - margin).mean(axis=0))
+    at_lower = np.where(neutral <= lower + margin, 0.0, ((q <= lower + margin) & pushed).mean(axis=0))
+    at_upper = np.where(neutral >= upper - margin, 0.0, ((q >= upper - margin) & pushed).mean(axis=0))
     return {model.coordinate_names[i]: (float(max(a, b)), "lower" if a >= b else "upper")
             for i, a, b in zip(free, at_lower, at_upper)}
+
+
+def limit_pushes(model: ArmHandModel, rig: CameraRig, keypoints: Keypoints2D, fit: RecordingFit,
+                 scales: np.ndarray, offsets: np.ndarray, config: HealthConfig = HealthConfig()) -> np.ndarray:
+    """(F, n_coordinates) True where a coordinate within ``limit_margin_deg`` of a limit in a
+    trusted frame is pushed out by the keypoints: their Gauss-Newton step from the fit
+    (:func:`drakehand.model.reprojection.limit_push`, the free coordinates together) leaves the limit
+    by more than ``limit_push_sd`` of its standard deviations and ``limit_push_deg`` (translations:
+    that in cm). A fit that sits at a limit because the pose is there (a fist's flexion) is not
+    pushed; one that the limit holds against the data (the other hand's keypoints) is."""
+    q = fit.coordinates
+    free = np.array([n not in set(fit.held) for n in model.coordinate_names])
+    trusted = fit.frame_ok & np.isfinite(q).all(axis=1)
+    margin = np.where(model.is_translation, 0.01, np.radians(config.limit_margin_deg))
+    with np.errstate(invalid="ignore"):
+        low, high = q <= model.lower_limits + margin, q >= model.upper_limits - margin
+    frames = np.flatnonzero(trusted & ((low | high) & free).any(axis=1))
+    out = np.zeros(q.shape, bool)
+    if not len(frames):
+        return out
+    step, sd = limit_push(model, rig, np.where(np.isfinite(q), q, 0.0), scales, offsets, keypoints, frames,
+                          free=free, min_confidence=REPORTED_MIN_CONFIDENCE)
+    least = np.where(model.is_translation, 0.01, np.radians(config.limit_push_deg))
+    out_by = np.maximum(config.limit_push_sd * sd, least)
+    with np.errstate(invalid="ignore"):
+        out[frames] = ((low & (step < -out_by)) | (high & (step > out_by)))[frames]
+    return out
 
 
 def frame_jumps(model: ArmHandModel, fit: RecordingFit, config: HealthConfig = HealthConfig()) -> dict[str, int]:

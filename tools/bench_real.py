@@ -90,6 +90,25 @@ def pose2sim(shared: Path, model, frames: int):
     return rig, markers.select(frames=slice(0, frames))
 
 
+def pose2sim_both_arms(shared: Path, model, frames: int):
+    """The Pose2Sim demo for the two-arm model: OpenPose BODY_25B for the body, both hands from the
+    derived MediaPipe Holistic (its pose landmarks left out)."""
+    demo = shared / "pose2sim_demo"
+    rig = read_calibration(demo / "S00_Calibration" / "Calib_qualisys.toml", unit="m")
+    trial = demo / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial"
+    body = read_openpose({name: trial / "pose-associated" / f"cam{name[-2:]}_json" for name in rig.names},
+                         fps=60, convention="openpose_body25b")
+    holistic = np.load(demo / "derived" / "mediapipe_holistic_balancing.npz")
+    xy = holistic["keypoints2d"].copy()
+    xy[:, :, :33] = np.nan  # the hands only
+    kmap = load_keypoint_map("mediapipe_holistic75")
+    hands = Keypoints2D(np.concatenate([xy, np.isfinite(xy[..., :1]).astype(float)], -1), rig.names, kmap.keypoints,
+                        float(holistic["fps"]))
+    markers = Keypoints2D.merge_observations(body.to_markers(model, load_keypoint_map("openpose_body25b")),
+                                             hands.to_markers(model, kmap))
+    return rig, markers.select(frames=slice(0, frames))
+
+
 def handpose3d(shared: Path, model, frames: int):
     data = np.load(shared / "handpose3d_2cam" / "derived" / "mediapipe_hands_2d.npz")
     rig = read_text_calibration(shared / "handpose3d_2cam" / "camera_parameters", metres_per_unit=HANDPOSE3D_UNIT_M,
@@ -160,8 +179,8 @@ def fit_metrics(model, rig, kp, result, seconds, truth=None, triangulated=None):
     held_groups = {g for g, s in zip(model.scale_group_names, result.scales) if s == 1.0}
     lengths = {}
     for label, name in SEGMENTS.items():
-        bone = bones[name]
-        if bone.group in held_groups:
+        bone = bones.get(name)
+        if bone is None or bone.group in held_groups:  # (the two-arm model's bones are per side)
             continue
         length = bone.length_m * result.scales[model.scale_group_names.index(bone.group)]
         low, high = adult_length_range(model, bone.group, bone.length_m)
@@ -295,16 +314,19 @@ def main() -> int:
         return 1
     model = load_model("right")
 
-    def placed(*maps):
+    def placed(*maps, side="right"):
         placement = KeypointPlacement({})
         for name in maps:
             placement = placement.merged(load_keypoint_map(name).placement)
-        return model if args.no_placement else load_model("right", placement=placement)
+        return load_model(side, placement=None if args.no_placement else placement)
 
     fits, triangulations = [], []
     rig, kp = pose2sim(shared, placed("openpose_body25b", "hand21"), 40 if args.quick else 100)
     triangulations += triangulation_comparison(model, rig, kp, "pose2sim", args.aniposelib)
     fits += both_methods(placed("openpose_body25b", "hand21"), rig, kp, "pose2sim")
+    both = placed("openpose_body25b", "mediapipe_holistic75", side="both")
+    rig, kp = pose2sim_both_arms(shared, both, 40 if args.quick else 100)
+    fits += both_methods(both, rig, kp, "pose2sim_both")
     rig, kp = handpose3d(shared, placed("hand21"), 100 if args.quick else 378)
     triangulations += triangulation_comparison(model, rig, kp, "handpose3d", args.aniposelib)
     fits += both_methods(placed("hand21"), rig, kp, "handpose3d")

@@ -21,6 +21,7 @@ from drakehand.health import (
     HealthConfig,
     SolverVerdict,
     camera_warnings,
+    limit_pushes,
     plausibility_warnings,
     recording_fit,
     uncertain_coordinates_message,
@@ -262,10 +263,11 @@ def _checked_recordings(model: ArmHandModel, rig: CameraRig, problem: EndToEndPr
                 if uncertain:
                     message = uncertain_coordinates_message(rec.name, uncertain, health)
             points = _chirality_points(rig, rec.name, rec.keypoints, chirality_names, start, two_stage_config)
+            pushes = limit_pushes(model, rig, rec.keypoints, fit, outcome.scales, outcome.offsets, health)
             out.append((with_warnings(fit, plausibility_warnings(
                 model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,
                 chirality=[hand_chirality(model, points, chirality_names, side) for side in model.sides],
-                config=health) + camera_warnings(coverage[rec.name], health)), message))
+                pushes=pushes, config=health) + camera_warnings(coverage[rec.name], health)), message))
         return out
 
     with threadpool_limits(limits=1):  # (in worker processes with config.workers > 1)

@@ -74,3 +74,49 @@ def mean_over_keypoints(errors: np.ndarray) -> np.ndarray:
     total = np.nansum(errors, axis=(0, 2))
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(count > 0, total / count, np.nan)
+
+
+def limit_push(model: ArmHandModel, rig: CameraRig, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray,
+               keypoints: Keypoints2D, frames: np.ndarray, *, free: np.ndarray, min_confidence: float = 0.0,
+               prior_sd_rad: float = 0.35, prior_sd_m: float = 0.1, chunk: int = 256
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Where the keypoints alone would move each free coordinate from ``q`` (F, n_coordinates): per
+    frame of ``frames`` one Gauss-Newton step of the reprojection error (all ``free`` coordinates
+    together, no joint limits), and that step's standard deviation under the keypoints' noise.
+
+    The noise: the recording's own, sigma^2 = median |e|^2 / (2 ln 2) over its observations (a 2D
+    Gaussian's), at least 0.5 px; each observation weighted by its confidence and Huber's weight at
+    3 sigma (an outlier pulls as an inlier 3 sigma away). A prior of ``prior_sd_rad`` /
+    ``prior_sd_m`` per coordinate keeps the directions the keypoints leave open still.
+
+    Returns:
+        (step, sd), each (F, n_coordinates) in the coordinates' units (rad, m); NaN outside
+        ``frames`` and for coordinates not free.
+    """
+    F, n = q.shape
+    step, sd = np.full((F, n), np.nan), np.full((F, n), np.nan)
+    frames, free = np.asarray(frames, int), np.flatnonzero(free)
+    names = list(keypoints.keypoint_names)
+    observed = keypoints.observed(min_confidence)
+    errors = reprojection_errors(model, rig, q, scales, offsets, keypoints, min_confidence=min_confidence)
+    values = errors[np.isfinite(errors)]
+    if not len(frames) or not len(free) or not values.size:
+        return step, sd
+    sigma = max(float(np.sqrt(np.median(values**2) / (2 * np.log(2)))), 0.5)
+    prior = np.where(model.is_translation[free], prior_sd_m, prior_sd_rad) ** -2.0
+    for start in range(0, len(frames), chunk):
+        f = frames[start:start + chunk]
+        kin = model.marker_kinematics(q[f], scales, offsets, markers=names)
+        uv, J_pi = rig.project_with_jacobian(kin.positions)  # (C, B, K, 2), (C, B, K, 2, 3)
+        e = uv - np.nan_to_num(keypoints.uv[:, f])
+        norm = np.linalg.norm(e, axis=-1)
+        use = observed[:, f] & rig.in_front(kin.positions) & np.isfinite(norm)
+        w = np.where(use, keypoints.confidence[:, f] * np.minimum(1.0, 3 * sigma / np.maximum(norm, 1e-12)), 0.0)
+        J = np.einsum("cbkij,bkjn->cbkin", J_pi, kin.d_coordinates[..., free])  # (C, B, K, 2, n_free)
+        e = np.where(use[..., None], e, 0.0)
+        H = np.einsum("cbk,cbkin,cbkim->bnm", w, J, J) / sigma**2 + np.diag(prior)
+        g = np.einsum("cbk,cbkin,cbki->bn", w, J, e) / sigma**2
+        H_inv = np.linalg.inv(H)
+        step[np.ix_(f, free)] = -np.einsum("bnm,bm->bn", H_inv, g)
+        sd[np.ix_(f, free)] = np.sqrt(np.einsum("bnn->bn", H_inv))
+    return step, sd

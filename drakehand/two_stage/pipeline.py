@@ -22,6 +22,7 @@ from drakehand.health import (
     SolverVerdict,
     camera_warnings,
     iteration_limit_warning,
+    limit_pushes,
     plausibility_warnings,
     recording_fit,
     uncertain_coordinates_message,
@@ -301,6 +302,7 @@ def _finish_recording(model: ArmHandModel, rig: CameraRig, name: str, prepared: 
                                       "[two_stage.ik] max_iterations", health)
     fit = with_warnings(fit, plausibility_warnings(
         model, fit, scales, scaling.scale_bounds, config=health,
+        pushes=limit_pushes(model, rig, keypoints, fit, scales, offsets, health),
         chirality=[hand_chirality(model, targets, marker_names, side) for side in model.sides]) + (
         (stopped,) if stopped else ()) + (camera_warnings(prepared.coverage, health) if prepared.coverage else ()))
     return SolvedRecording(fit, int(solution.iterations.sum()), float(np.nansum(solution.cost)), uncertain_message,

@@ -120,7 +120,8 @@ def test_plausibility_checks_name_what_is_wrong(right_model):
                                   "hand's dorsal side in 80% of 90 frames); fit it with the left model (--side left)")
     assert warnings[1] == "scale_at_bound: fingers scale 1.400 at its upper bound"
     assert warnings[2].startswith("segment_length: fingers scale 1.400 makes its segments an adult's of 2.37 m")
-    assert warnings[3] == "joint_at_limit: pip3_flex 25% at its lower limit of the trusted frames"
+    assert warnings[3] == ("joint_at_limit: pip3_flex 25% at its lower limit of the trusted frames (a wrong side or "
+                           "keypoint map, or the model's limit narrower than this person's)")
     assert warnings[4] == "frame_jump: jumps > 60 deg between consecutive frames (dip2_flex 2)"
     scales[model.scale_group_names.index("fingers")] = 1.15  # 1.94 m: an adult's
     assert plausibility_warnings(model, _fit(model, np.tile(model.neutral_coordinates(), (100, 1))), scales,
@@ -291,3 +292,41 @@ def test_a_camera_reprojected_far_worse_is_named_with_the_cause(right_model, tru
     [line] = camera_lines(right_model, changed(cam_5=replace(cam["cam_5"], p_CW=np.zeros(3))), recording, participant)
     assert line.startswith("camera_reprojection: camera 'cam_5' sees 100% of its keypoints on points the "
                            "reconstruction puts behind it"), line
+
+
+@pytest.mark.parametrize("beyond_deg, pushed", [(20.0, True), (0.0, False)])
+def test_a_limit_counts_only_where_the_keypoints_push_beyond_it(right_model, beyond_deg, pushed):
+    """Keypoints of a hand whose PIP3 lies ``beyond_deg`` past the model's hyperextension limit (2 px
+    noise, 8 cameras), its fit held at the limit: at 20 deg the keypoints push it out in nearly every
+    frame and the joint_at_limit warning stands; a hand resting exactly at the limit (0 deg) is not
+    pushed, and the same fit gets no warning."""
+    from drakehand.health import limit_pushes, plausibility_warnings
+    from drakehand.keypoints import Keypoints2D
+    from drakehand.model.reprojection import project_markers
+    from drakehand.synthetic import make_rig
+
+    model = right_model
+    rig = make_rig(8, seed=4)
+    rng = np.random.default_rng(5)
+    pip = model.coordinate_index("pip3_flex")
+    F = 40
+    q = np.tile(model.neutral_coordinates(), (F, 1))
+    q[:, model.coordinate_index("pip2_flex")] = np.radians(30.0)
+    truth = q.copy()
+    truth[:, pip] = model.lower_limits[pip] - np.radians(beyond_deg)
+    q[:, pip] = model.lower_limits[pip]
+    names = model.marker_names
+    uv = project_markers(model, rig, truth, model.default_scales(), model.default_offsets(), names)
+    uv = uv + rng.normal(0.0, 2.0, uv.shape)
+    keypoints = Keypoints2D(np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], -1), rig.names, names, 30.0)
+    fit = _fit(model, q)
+    pushes = limit_pushes(model, rig, keypoints, fit, model.default_scales(), model.default_offsets())
+    assert pushes[:, pip].mean() >= 0.9 if pushed else pushes[:, pip].mean() <= 0.05
+    others = np.delete(np.arange(model.n_coordinates), pip)
+    assert pushes[:, others].mean() < 0.01
+    warned = [w for w in plausibility_warnings(model, fit, model.default_scales(), (0.7, 1.4), pushes=pushes)
+              if w.startswith("joint_at_limit")]
+    if pushed:
+        assert warned and re.search(r"pip3_flex (9\d|100)% at its lower limit .*the keypoints pushing", warned[0])
+    else:
+        assert warned == []
