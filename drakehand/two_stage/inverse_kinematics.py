@@ -58,6 +58,12 @@ class IKConfig:
             without) and lowers the two-stage error from 3.01 to 2.59 deg; on exact targets it moves
             a finger by up to 1.7 deg where a grasp turns (``tools/bench_jumps.py``).
         continuity_window: odd number of frames of that median.
+        robust_scale_m: in that second pass, a marker whose target lies farther than this from it
+            at the median pose pulls with Huber's weight (this over the distance): a target that a
+            wrong view put centimetres off no longer turns the finger (0, the default: every marker
+            its full weight). At 5 mm: 18 of 132 recordings of the paper-sized study with jumps
+            (21 without), error 2.55 deg (2.59), no time added; not enough to be the default
+            (``tools/bench_jumps.py --robust``).
     """
 
     solver: IKSolver = "least_squares"
@@ -70,6 +76,7 @@ class IKConfig:
     tolerance: float = 1e-8
     continuity_weight: float = 1e-6 / np.radians(4.0) ** 2
     continuity_window: int = 9
+    robust_scale_m: float = 0.0
 
     def __post_init__(self):
         check_choices(self)
@@ -87,6 +94,8 @@ class IKConfig:
             raise ValueError(f"tolerance: expected in (0, 1), got {self.tolerance}")
         if not (np.isfinite(self.continuity_weight) and self.continuity_weight >= 0):
             raise ValueError(f"continuity_weight: expected a finite number >= 0, got {self.continuity_weight}")
+        if not (np.isfinite(self.robust_scale_m) and self.robust_scale_m >= 0):
+            raise ValueError(f"robust_scale_m: expected a finite number >= 0, got {self.robust_scale_m}")
         if self.continuity_window < 1 or self.continuity_window % 2 == 0:
             raise ValueError(f"continuity_window: expected an odd number >= 1, got {self.continuity_window}")
         if self.lock_thorax_after_frames is not None and self.lock_thorax_after_frames < 0:
@@ -318,9 +327,10 @@ def _rpy_from_matrix(R: np.ndarray) -> np.ndarray:
 # Least squares (batched bounded LM)
 # -------------------------------------------------------------------------------------------------
 def marker_residuals(model, targets, marker_names, weights, scales, offsets):
-    """Residual function for block_least_squares: sqrt(w) (p(q) - t), zero for missing markers."""
+    """Residual function for block_least_squares: sqrt(w) (p(q) - t), zero for missing markers;
+    ``weights`` (M,) per marker or (F, M) per frame and marker."""
     observed = np.isfinite(targets).all(axis=-1)
-    sqrt_w = np.sqrt(weights)[None, :] * observed  # (F, M)
+    sqrt_w = np.sqrt(weights) * observed  # (F, M)
     clean_targets = np.nan_to_num(targets)
 
     def residuals(x, y, frames):
@@ -438,6 +448,10 @@ def _continuity_pass(model, targets, marker_names, weights, scales, offsets, con
     held = np.concatenate(fixed)
     lower = np.where(held, q1, model.lower_limits)
     upper = np.where(held, q1, model.upper_limits)
+    if config.robust_scale_m > 0:  # Huber's weights at the distances from the reference pose
+        kin = model.marker_kinematics(reference, scales, offsets, markers=marker_names, with_jacobians=False)
+        distance = np.linalg.norm(kin.positions - np.nan_to_num(all_targets), axis=-1)  # (F, M)
+        weights = weights[None] * np.minimum(1.0, config.robust_scale_m / np.maximum(distance, 1e-12))
     markers = marker_residuals(model, all_targets, marker_names, weights, scales, offsets)
     residuals = _with_pull(markers, reference, sqrt_weight)
     q, cost = q1.copy(), np.zeros(len(q1))

@@ -63,6 +63,29 @@ def test_the_continuity_pass_stops_a_barely_seen_joint_jumping(right_model):
     assert error_on < 0.7 * error_off
 
 
+def test_the_robust_continuity_pass_lets_an_outlying_target_go(right_model, clean):
+    """Exact targets but the index tip's 3 cm off in every fifth frame (a wrong view's): with Huber's
+    weights at 5 mm from the median pose (``robust_scale_m``) the index finger's joints in those frames
+    stay nearer the truth than with every marker at full weight (5.1 against 10.0 deg measured); the
+    clean frames pay where the grasp moves away from its median (0.83 against 0.55 deg): why it is
+    not the default."""
+    participant, rec, names, targets = clean
+    bad = targets.copy()
+    tip = list(names).index("index_tip")
+    frames = np.arange(2, len(bad) - 2, 5)
+    bad[frames, tip] += np.array([0.0, 0.03, 0.0])
+    index = right_model.coordinates_in("index")
+    errors = {}
+    for scale in (0.0, 0.005):
+        sol = solve_ik(right_model, bad, names, participant.scales, participant.offsets, IKConfig(robust_scale_m=scale))
+        assert sol.ok.all()
+        error = np.degrees(np.abs(sol.q - rec.coordinates))[:, index]
+        errors[scale] = (error[frames].mean(), np.delete(error, frames, axis=0).mean())
+    (bad_full, clean_full), (bad_robust, clean_robust) = errors.values()
+    assert bad_robust < 0.6 * bad_full, errors
+    assert clean_robust < clean_full + 0.5, errors
+
+
 def test_snopt_and_least_squares_reach_the_same_per_frame_optimum(right_model, clean):
     participant, rec, names, targets = clean
     rng = np.random.default_rng(0)
