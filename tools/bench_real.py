@@ -6,7 +6,8 @@
 Recordings (``../shared/data/README.md``):
 
 - ``pose2sim``: the Pose2Sim demo's balancing trial, 4 cameras, OpenPose BODY_25B body and the
-  derived MediaPipe Holistic right hand, merged onto the model's markers;
+  derived MediaPipe Holistic right hand, merged onto the model's markers; ``pose2sim_both``: the same
+  with both hands, fitted with the two-arm model;
 - ``handpose3d``: 2 webcams, MediaPipe hand keypoints only (no confidences), calibration in board
   units (declared 4.2 cm each);
 - ``glove_mocap``: real 3D marker trajectories of a right hand and arm (Qualisys glove), seen by 4
@@ -75,37 +76,28 @@ GLOVE_MAP = {"thumb_mcp": "thumb_middle", "thumb_tip": "thumb_tip", "index_pip":
 
 
 # ------------------------------------------------------------------------------------------------
-def pose2sim(shared: Path, model, frames: int):
+def pose2sim(shared: Path, model, frames: int, *, both_hands: bool = False):
+    """The Pose2Sim demo: OpenPose BODY_25B for the body and the derived MediaPipe Holistic right
+    hand (``both_hands``: both, for the two-arm model; the Holistic pose landmarks left out)."""
     demo = shared / "pose2sim_demo"
     rig = read_calibration(demo / "S00_Calibration" / "Calib_qualisys.toml", unit="m")
     trial = demo / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial"
     body = read_openpose({name: trial / "pose-associated" / f"cam{name[-2:]}_json" for name in rig.names},
                          fps=60, convention="openpose_body25b")
     holistic = np.load(demo / "derived" / "mediapipe_holistic_balancing.npz")
-    xy = holistic["keypoints2d"][:, :, 33:54]  # the right hand, hand21 order; NaN = missing
-    hand = Keypoints2D(np.concatenate([xy, np.isfinite(xy[..., :1]).astype(float)], -1), rig.names, HAND21,
+    if both_hands:
+        kmap = load_keypoint_map("mediapipe_holistic75")
+        xy = holistic["keypoints2d"].copy()
+        xy[:, :, :33] = np.nan  # the hands only
+        names = kmap.keypoints
+    else:
+        kmap = load_keypoint_map("hand21")
+        xy = holistic["keypoints2d"][:, :, 33:54]  # the right hand, hand21 order; NaN = missing
+        names = HAND21
+    hand = Keypoints2D(np.concatenate([xy, np.isfinite(xy[..., :1]).astype(float)], -1), rig.names, names,
                        float(holistic["fps"]))
     markers = Keypoints2D.merge_observations(body.to_markers(model, load_keypoint_map("openpose_body25b")),
-                                             hand.to_markers(model, load_keypoint_map("hand21")))
-    return rig, markers.select(frames=slice(0, frames))
-
-
-def pose2sim_both_arms(shared: Path, model, frames: int):
-    """The Pose2Sim demo for the two-arm model: OpenPose BODY_25B for the body, both hands from the
-    derived MediaPipe Holistic (its pose landmarks left out)."""
-    demo = shared / "pose2sim_demo"
-    rig = read_calibration(demo / "S00_Calibration" / "Calib_qualisys.toml", unit="m")
-    trial = demo / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial"
-    body = read_openpose({name: trial / "pose-associated" / f"cam{name[-2:]}_json" for name in rig.names},
-                         fps=60, convention="openpose_body25b")
-    holistic = np.load(demo / "derived" / "mediapipe_holistic_balancing.npz")
-    xy = holistic["keypoints2d"].copy()
-    xy[:, :, :33] = np.nan  # the hands only
-    kmap = load_keypoint_map("mediapipe_holistic75")
-    hands = Keypoints2D(np.concatenate([xy, np.isfinite(xy[..., :1]).astype(float)], -1), rig.names, kmap.keypoints,
-                        float(holistic["fps"]))
-    markers = Keypoints2D.merge_observations(body.to_markers(model, load_keypoint_map("openpose_body25b")),
-                                             hands.to_markers(model, kmap))
+                                             hand.to_markers(model, kmap))
     return rig, markers.select(frames=slice(0, frames))
 
 
@@ -325,7 +317,7 @@ def main() -> int:
     triangulations += triangulation_comparison(model, rig, kp, "pose2sim", args.aniposelib)
     fits += both_methods(placed("openpose_body25b", "hand21"), rig, kp, "pose2sim")
     both = placed("openpose_body25b", "mediapipe_holistic75", side="both")
-    rig, kp = pose2sim_both_arms(shared, both, 40 if args.quick else 100)
+    rig, kp = pose2sim(shared, both, 40 if args.quick else 100, both_hands=True)
     fits += both_methods(both, rig, kp, "pose2sim_both")
     rig, kp = handpose3d(shared, placed("hand21"), 100 if args.quick else 378)
     triangulations += triangulation_comparison(model, rig, kp, "handpose3d", args.aniposelib)
