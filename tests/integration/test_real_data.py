@@ -82,3 +82,29 @@ def test_real_hand_motion_is_reconstructed_within_the_triangulation_error(bench,
         marker = fits["glove_mocap", method]["marker_error_mm"]
         assert marker["median"] < 2 * own_median and marker["p90"] < 2 * own_p90, (method, marker, own_median)
         assert fits["glove_mocap", method]["frames_trusted"] > 0.95
+
+
+def test_the_detectors_placement_explains_the_pose2sim_shoulders(bench):
+    """The Pose2Sim demo (OpenPose BODY_25B + MediaPipe hand) fitted with the model its maps place
+    (shoulder points on the glenohumeral centre, hips 100 mm from the midline): the end-to-end fit
+    has no segment_length warning and a shoulder-girdle scale of an adult's (0.88 measured), where
+    the points on the model's markers give 0.80 and the warning; the two-stage girdle 0.94 (0.78)."""
+    from drakehand.base.keypoint_maps import KeypointPlacement
+    from drakehand.io.keypoint_maps import load_keypoint_map
+    from drakehand.model import load_model
+    from drakehand.model.anthropometry import adult_scale_range
+
+    placement = KeypointPlacement({})
+    for name in ("openpose_body25b", "hand21"):
+        placement = placement.merged(load_keypoint_map(name).placement)
+    girdle = {}
+    for label, model in (("plain", load_model("right")), ("placed", load_model("right", placement=placement))):
+        rig, kp = bench.pose2sim(SHARED, model, 100)
+        for row in bench.both_methods(model, rig, kp, "pose2sim"):
+            girdle[label, row["method"]] = (row["scales"]["shoulder_girdle"], row["warnings"])
+    low, _ = adult_scale_range()
+    scale, warnings = girdle["placed", "end_to_end"]
+    assert scale >= low and not any(w.startswith("segment_length") for w in warnings), (scale, warnings)
+    assert girdle["placed", "two_stage"][0] >= low, girdle["placed", "two_stage"]
+    for method in ("two_stage", "end_to_end"):  # (the model's markers: the girdle too narrow)
+        assert girdle["placed", method][0] > girdle["plain", method][0] + 0.05, girdle
