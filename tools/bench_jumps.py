@@ -10,7 +10,8 @@ rotations of the trusted frames) and the time.
 
 Prints a table and writes JSON.
 With ``--robust`` scales (m), the last weight again with the continuity pass's Huber weights at
-each (``IKConfig.robust_scale_m``).
+each (``IKConfig.robust_scale_m``); with ``--dip-pip`` weights, with the DIP-PIP coupling prior at
+each (``IKConfig.dip_pip_weight``).
 
 Usage: python tools/bench_jumps.py [--participants 6] [--weights 0,default] [--robust 0.01,0.02]
        [--json out/bench/jumps.json]
@@ -35,9 +36,10 @@ from drakehand.two_stage import TwoStageConfig, fit_two_stage
 from drakehand.two_stage.inverse_kinematics import IKConfig
 
 
-def run(model, study, weight: float, robust: float = 0.0) -> dict:
-    """The two-stage method on every participant at one continuity weight and robust scale (m)."""
-    config = TwoStageConfig(ik=IKConfig(continuity_weight=weight, robust_scale_m=robust))
+def run(model, study, weight: float, robust: float = 0.0, dip_pip: float = 0.0) -> dict:
+    """The two-stage method on every participant at one continuity weight, robust scale (m) and
+    DIP-PIP weight."""
+    config = TwoStageConfig(ik=IKConfig(continuity_weight=weight, robust_scale_m=robust, dip_pip_weight=dip_pip))
     rotations = ~model.is_translation
     with_jumps, implausible, jumps, errors = 0, 0, Counter(), []
     began = time.perf_counter()
@@ -53,7 +55,8 @@ def run(model, study, weight: float, robust: float = 0.0) -> dict:
             ok = fit.frame_ok & np.isfinite(fit.coordinates).all(axis=1)
             truth = recordings[fit.name].coordinates
             errors.append(float(np.degrees(np.abs(fit.coordinates[ok][:, rotations] - truth[ok][:, rotations]).mean())))
-    return {"weight": weight, "robust_scale_m": robust, "recordings": len(study.recordings), "with_jumps": with_jumps,
+    return {"weight": weight, "robust_scale_m": robust, "dip_pip_weight": dip_pip,
+            "recordings": len(study.recordings), "with_jumps": with_jumps,
             "implausible": implausible, "jumps": dict(jumps.most_common()), "mae_deg": float(np.mean(errors)),
             "seconds": time.perf_counter() - began}
 
@@ -64,23 +67,29 @@ def main() -> int:
     parser.add_argument("--weights", default="0,default", help="continuity weights, m^2 per rad^2")
     parser.add_argument("--robust", default="0", help="robust scales of the continuity pass, m (IKConfig."
                         "robust_scale_m), each with the last weight")
+    parser.add_argument("--dip-pip", default="0", help="DIP-PIP weights of the continuity pass, m^2 per rad^2 "
+                        "(IKConfig.dip_pip_weight), each with the last weight")
     parser.add_argument("--json", default="out/bench/jumps.json")
     args = parser.parse_args()
     model = load_model("right")
     study = syn.make_study(model, n_participants=args.participants, recordings_per_task=2, duration=15.0, seed=0)
     weights = [IKConfig().continuity_weight if w == "default" else float(w) for w in args.weights.split(",")]
     robust = [IKConfig().robust_scale_m if r == "default" else float(r) for r in args.robust.split(",")]
-    variants = [(w, 0.0) for w in weights] + [(weights[-1], r) for r in robust if r > 0]
+    variants = ([(w, 0.0, 0.0) for w in weights] + [(weights[-1], r, 0.0) for r in robust if r > 0]
+                + [(weights[-1], 0.0, float(d)) for d in args.dip_pip.split(",") if float(d) > 0])
     rows = []
-    for weight, scale in variants:
-        rows.append(run(model, study, weight, scale))
-        print(f"weight {weight:.3g}, robust {scale:g} m: done in {rows[-1]['seconds']:.0f} s", flush=True)
+    for weight, scale, dip_pip in variants:
+        rows.append(run(model, study, weight, scale, dip_pip))
+        print(f"weight {weight:.3g}, robust {scale:g} m, dip-pip {dip_pip:g}: done in {rows[-1]['seconds']:.0f} s",
+              flush=True)
     print(f"\n{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
           f"{args.participants} participants x {len(syn.TASKS)} tasks x 2 recordings of 450 frames\n")
-    print(f"{'weight m2/rad2':>14} {'robust m':>8} {'with jumps':>11} {'implausible':>11} {'MAE deg':>8} {'s':>5}  "
+    print(f"{'weight m2/rad2':>14} {'robust m':>8} {'dip-pip':>8} {'with jumps':>11} {'implausible':>11} "
+          f"{'MAE deg':>8} {'s':>5}  "
           "jumps by coordinate")
     for r in rows:
-        print(f"{r['weight']:>14.3g} {r['robust_scale_m']:>8g} {r['with_jumps']:>5} / {r['recordings']:<3} "
+        print(f"{r['weight']:>14.3g} {r['robust_scale_m']:>8g} {r['dip_pip_weight']:>8.3g} "
+              f"{r['with_jumps']:>5} / {r['recordings']:<3} "
               f"{r['implausible']:>11} "
               f"{r['mae_deg']:>8.2f} {r['seconds']:>5.0f}  "
               + ", ".join(f"{k} {v}" for k, v in list(r["jumps"].items())[:6]))

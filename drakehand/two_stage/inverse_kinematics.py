@@ -64,6 +64,12 @@ class IKConfig:
             its full weight). At 5 mm: 18 of 132 recordings of the paper-sized study with jumps
             (21 without), error 2.55 deg (2.59), no time added; not enough to be the default
             (``tools/bench_jumps.py --robust``).
+        dip_pip_weight: in that second pass, the weight (m^2 per rad^2) of each finger's DIP flexion
+            pulled towards 2/3 of its PIP flexion (the DIP-PIP coupling of natural flexion: Rijpkema
+            & Girard, SIGGRAPH 1991; Hahn et al., Clin Biomech 1995), felt where the finger's markers
+            leave the DIP open (0: off). The default, 1 mm^2 per (5.7 deg)^2: on the paper-sized
+            study 15 of 132 recordings with jumps (21 without), error 2.41 deg (2.59); 4e-4 gives 11
+            and 2.45 deg (``tools/bench_jumps.py --dip-pip``).
     """
 
     solver: IKSolver = "least_squares"
@@ -77,6 +83,7 @@ class IKConfig:
     continuity_weight: float = 1e-6 / np.radians(4.0) ** 2
     continuity_window: int = 9
     robust_scale_m: float = 0.0
+    dip_pip_weight: float = 1e-6 / np.radians(5.7) ** 2
 
     def __post_init__(self):
         check_choices(self)
@@ -94,6 +101,8 @@ class IKConfig:
             raise ValueError(f"tolerance: expected in (0, 1), got {self.tolerance}")
         if not (np.isfinite(self.continuity_weight) and self.continuity_weight >= 0):
             raise ValueError(f"continuity_weight: expected a finite number >= 0, got {self.continuity_weight}")
+        if not (np.isfinite(self.dip_pip_weight) and self.dip_pip_weight >= 0):
+            raise ValueError(f"dip_pip_weight: expected a finite number >= 0, got {self.dip_pip_weight}")
         if not (np.isfinite(self.robust_scale_m) and self.robust_scale_m >= 0):
             raise ValueError(f"robust_scale_m: expected a finite number >= 0, got {self.robust_scale_m}")
         if self.continuity_window < 1 or self.continuity_window % 2 == 0:
@@ -454,6 +463,8 @@ def _continuity_pass(model, targets, marker_names, weights, scales, offsets, con
         weights = weights[None] * np.minimum(1.0, config.robust_scale_m / np.maximum(distance, 1e-12))
     markers = marker_residuals(model, all_targets, marker_names, weights, scales, offsets)
     residuals = _with_pull(markers, reference, sqrt_weight)
+    if config.dip_pip_weight > 0:
+        residuals = _with_rows(residuals, _dip_pip_rows(model, config.dip_pip_weight))
     q, cost = q1.copy(), np.zeros(len(q1))
     iterations, converged = np.zeros(len(q1), int), np.zeros(len(q1), bool)
     for start in range(0, len(q1), CONTINUITY_BATCH):
@@ -486,6 +497,31 @@ def _with_pull(markers, reference: np.ndarray, sqrt_weight: np.ndarray):
         return np.concatenate([r, pull], axis=1), np.concatenate([J, J_pull], axis=1), shared
 
     return residuals
+
+
+def _dip_pip_rows(model: ArmHandModel, weight: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """The DIP-PIP prior's residuals sqrt(weight) (q_dip - 2/3 q_pip), one per finger the model has
+    both joints of (``dip<k>_flex``, ``pip<k>_flex``, each side): (dip columns, pip columns, sqrt(weight))."""
+    dips = [n for n in model.coordinate_names if n.startswith("dip") and "pip" + n[3:] in model.coordinate_names]
+    return (np.array([model.coordinate_names.index(n) for n in dips], int),
+            np.array([model.coordinate_names.index("pip" + n[3:]) for n in dips], int), float(np.sqrt(weight)))
+
+
+def _with_rows(residuals, rows: tuple[np.ndarray, np.ndarray, float]):
+    """``residuals`` with the DIP-PIP rows (``_dip_pip_rows``) appended, made element by element (each
+    frame's value the same whatever frames are solved with it)."""
+    dip, pip, sqrt_w = rows
+    n = len(dip)
+
+    def extended(x, y, frames):
+        r, J, shared = residuals(x, y, frames)
+        J_rows = np.zeros((x.shape[0], n, x.shape[1]))
+        J_rows[:, np.arange(n), dip] = sqrt_w
+        J_rows[:, np.arange(n), pip] = -sqrt_w * 2.0 / 3.0
+        value = sqrt_w * (x[:, dip] - 2.0 / 3.0 * x[:, pip])
+        return np.concatenate([r, value], axis=1), np.concatenate([J, J_rows], axis=1), shared
+
+    return extended
 
 
 # -------------------------------------------------------------------------------------------------

@@ -26,11 +26,20 @@ def test_the_continuity_pass_moves_clean_poses_little(right_model, clean):
     """On exact targets the pull towards the 9-frame median costs the fingers at most a degree or two
     where the grasp turns, the arm far less, and on average next to nothing."""
     participant, rec, names, targets = clean
-    sol = solve_ik(right_model, targets, names, participant.scales, participant.offsets)
+    sol = solve_ik(right_model, targets, names, participant.scales, participant.offsets, IKConfig(dip_pip_weight=0.0))
     error_deg = np.degrees(np.abs(sol.q - rec.coordinates))[:, ~right_model.is_translation]
     arm = right_model.coordinate_index(["elv_angle", "shoulder_elv", "shoulder_rot", "elbow_flexion", "pro_sup"])
     assert sol.ok.all()
     assert error_deg.max() < 2.5 and error_deg.mean() < 0.2
+    assert np.degrees(np.abs(sol.q - rec.coordinates))[:, arm].max() < 1.0
+    # with the DIP-PIP prior too (the default): this grasp's DIPs are not 2/3 of its PIPs, and the
+    # prior moves them by up to 2.8 deg, the arm not at all
+    sol = solve_ik(right_model, targets, names, participant.scales, participant.offsets)
+    error_deg = np.degrees(np.abs(sol.q - rec.coordinates))[:, ~right_model.is_translation]
+    dips = [i for i, n in enumerate(np.array(right_model.coordinate_names)[~right_model.is_translation])
+            if n.startswith(("dip", "pip"))]
+    assert error_deg.max() < 3.5 and error_deg.mean() < 0.3, (error_deg.max(), error_deg.mean())
+    assert np.delete(error_deg, dips, axis=1).max() < 2.5
     assert np.degrees(np.abs(sol.q - rec.coordinates))[:, arm].max() < 1.0
 
 
@@ -61,6 +70,31 @@ def test_the_continuity_pass_stops_a_barely_seen_joint_jumping(right_model):
     (jump_off, error_off), (jump_on, error_on) = results.values()
     assert jump_off > 60.0 and jump_on < 60.0
     assert error_on < 0.7 * error_off
+
+
+@pytest.mark.parametrize("task", ["asl_a", "grasp_bottle"])
+def test_the_dip_pip_prior_steadies_a_barely_seen_dip(right_model, task):
+    """The participant whose little DIP and tip markers sit 5 mm apart, 1.5 mm of noise per target:
+    the DIP pulled towards 2/3 of its PIP (the default ``dip_pip_weight``) is nearer the truth (5.4 /
+    6.1 deg against 6.9 / 9.9 deg measured), jumps less, and the fingers as a whole gain."""
+    from drakehand import synthetic as syn
+
+    participant = syn.make_participant(right_model, "P01", seed=0)
+    rec = syn.simulate_recording(right_model, syn.make_rig(seed=0), participant, task, duration=6.0,
+                                 noise=syn.KeypointNoise.none(), seed=1)
+    names = rec.keypoints.keypoint_names
+    noisy = rec.markers_W[:, right_model.marker_index(names)] + np.random.default_rng(3).normal(
+        scale=0.0015, size=(len(rec.coordinates), len(names), 3))
+    i = right_model.coordinate_index("dip5_flex")
+    fingers = np.concatenate([right_model.coordinates_in(g) for g in ("index", "middle", "ring", "little")])
+    out = []
+    for weight in (0.0, IKConfig().dip_pip_weight):
+        sol = solve_ik(right_model, noisy, names, participant.scales, participant.offsets,
+                       IKConfig(dip_pip_weight=weight))
+        error = np.degrees(np.abs(sol.q - rec.coordinates))
+        out.append((error[:, i].mean(), np.degrees(np.abs(np.diff(sol.q[:, i]))).max(), error[:, fingers].mean()))
+    (dip_off, jump_off, fingers_off), (dip_on, jump_on, fingers_on) = out
+    assert dip_on < 0.85 * dip_off and jump_on < jump_off and fingers_on < fingers_off, out
 
 
 def test_the_robust_continuity_pass_lets_an_outlying_target_go(right_model, clean):
@@ -127,7 +161,7 @@ def test_joint_limits_hold_when_targets_ask_for_more(right_model, clean):
                                         with_jacobians=False).positions
     for solver in ("least_squares", "snopt"):
         sol = solve_ik(right_model, far, names, participant.scales, participant.offsets,
-                       IKConfig(solver=solver), q_start=rec.coordinates[0])
+                       IKConfig(solver=solver, dip_pip_weight=0.0), q_start=rec.coordinates[0])
         assert np.degrees(sol.q[0, i]) == pytest.approx(90.0, abs=1e-4)
 
 
