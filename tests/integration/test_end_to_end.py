@@ -51,8 +51,8 @@ def realistic_study(right_model):
 
 def test_every_task_converges_with_noise_outliers_and_occlusion(right_model, realistic_study):
     """Every task well below the error of its two-stage start (the default initialisation, given
-    here to measure it): measured 0.39-0.53 of the start's mean error (start 3.5-6.3 deg, fit
-    1.4-2.7 deg)."""
+    here to measure it): measured 0.46-0.68 of the start's mean error (start 2.8-4.7 deg, fit
+    1.4-2.7 deg; 0.39-0.53 of a 3.5-6.3 deg start before the two-stage IK's DIP-PIP prior)."""
     recordings = {r.name: r.keypoints for r in realistic_study.recordings}
     start = fit_two_stage(right_model, realistic_study.rig, recordings, TwoStageConfig(uncertainty=False))
     result = fit_end_to_end(right_model, realistic_study.rig, recordings, initial=start)
@@ -63,7 +63,7 @@ def test_every_task_converges_with_noise_outliers_and_occlusion(right_model, rea
         assert solved.mean() > 0.9, rec.name
         start_error = np.degrees(np.abs(initial.coordinates - rec.coordinates))[solved][:, 6:].mean()
         error = np.degrees(np.abs(fit.coordinates - rec.coordinates))[:, 6:].mean()
-        assert error < 0.65 * start_error and error < 3.0, (rec.name, error, start_error)
+        assert error < 0.75 * start_error and error < 3.0, (rec.name, error, start_error)
         assert np.nanmedian(fit.diagnostics["reprojection_error_px"]) < 6.0
 
 
