@@ -10,12 +10,16 @@ the ratio of two groups' scales: s_a / s_b ~ 1 with a standard deviation of 5 %,
 looser than the few per cent by which adult proportions vary, so it decides only what the data
 leave open.
 
+:func:`dip_pip_pairs` names the joints of the DIP-PIP coupling (in the fingers, DIP flexion about
+:data:`DIP_PIP_RATIO` of PIP flexion: Rijpkema & Girard 1991; Hahn et al. 1995).
+
 :data:`ADULT_LENGTHS_M` gives the range of bone lengths an adult's fit may have, for checks: the
 fractions of height above over heights 1.45-2.00 m, phalanges in proportion to the hand.
 """
 
 from __future__ import annotations
 
+import re
 from typing import Mapping
 
 import numpy as np
@@ -23,6 +27,7 @@ import numpy as np
 from drakehand.model.arm_hand import ArmHandModel
 
 RATIO_PRIORS: Mapping[str, float] = {"fingers/hand": 0.05, "forearm/upper_arm": 0.05}
+DIP_PIP_RATIO = 2.0 / 3.0
 ADULT_HEIGHT_M = (1.45, 2.00)
 # The height the model's default lengths belong to: humerus 0.315 m = 0.186 H, forearm 0.245 m =
 # 0.146 H, hand (wrist to middle fingertip) 0.18 m = 0.108 H give 1.67-1.69 m.
@@ -77,3 +82,17 @@ def adult_length_range(model: ArmHandModel, group: str, length_m: float) -> tupl
         raise ValueError(f"unknown scale group '{group}'")
     low, high = ADULT_HEIGHT_M
     return length_m * low / MODEL_HEIGHT_M, length_m * high / MODEL_HEIGHT_M
+
+
+def dip_pip_pairs(model: ArmHandModel) -> tuple[np.ndarray, np.ndarray]:
+    """(DIP columns, PIP columns) of the model's coordinates, one pair per digit with a middle
+    phalanx (the fingers, not the thumb): the joint of each distal phalanx whose parent is a middle
+    phalanx (segment ``<digit>_middle`` of the parameter table, ``_r`` / ``_l`` after it in the
+    two-arm model's) and that middle phalanx's joint."""
+    segments = {s.name: s for s in model.table.segments}
+    names = model.coordinate_names
+    middle = re.compile(r".+_middle(_[rl])?" if model.table.side == "both" else r".+_middle")
+    pairs = [(s.joints[-1], segments[s.parent].joints[-1]) for s in model.table.segments
+             if s.joints and middle.fullmatch(s.parent) and s.parent in segments and segments[s.parent].joints]
+    pairs = [(dip, pip) for dip, pip in pairs if dip in names and pip in names]
+    return (np.array([names.index(d) for d, _ in pairs], int), np.array([names.index(p) for _, p in pairs], int))

@@ -27,6 +27,7 @@ import numpy as np
 
 from drakehand.base.options import check_choices
 from drakehand.model import ArmHandModel
+from drakehand.model.anthropometry import DIP_PIP_RATIO, dip_pip_pairs
 from drakehand.model.observability import required_markers
 from drakehand.two_stage import block_least_squares as bls
 
@@ -69,7 +70,9 @@ class IKConfig:
             & Girard, SIGGRAPH 1991; Hahn et al., Clin Biomech 1995), felt where the finger's markers
             leave the DIP open (0: off). The default, 1 mm^2 per (5.7 deg)^2: on the paper-sized
             study 15 of 132 recordings with jumps (21 without), error 2.41 deg (2.59); 4e-4 gives 11
-            and 2.45 deg (``tools/bench_jumps.py --dip-pip``).
+            and 2.45 deg (``tools/bench_jumps.py --dip-pip``). Those numbers are of the synthetic
+            world whose keyframes could meet (5 of its recordings' truth jumps > 60 deg); with the
+            keyframes 0.2 s apart (the synthetic default since), 1 of 132 recordings has a jump.
     """
 
     solver: IKSolver = "least_squares"
@@ -437,18 +440,31 @@ def continuity_pull(model: ArmHandModel, config: IKConfig) -> np.ndarray | None:
     return np.where(model.is_translation, 0.0, config.continuity_weight)
 
 
+def dip_pip_prior(model: ArmHandModel, config: IKConfig) -> np.ndarray | None:
+    """(n_fingers, n_coordinates) the continuity pass's DIP-PIP rows, m per rad: each finger's
+    sqrt(``dip_pip_weight``) (q_dip - DIP_PIP_RATIO q_pip) as a row of coefficients
+    (``drakehand.model.anthropometry.dip_pip_pairs``), or None where the pass or the prior is off."""
+    if continuity_pull(model, config) is None or config.dip_pip_weight <= 0:
+        return None
+    dip, pip = dip_pip_pairs(model)
+    rows = np.zeros((len(dip), model.n_coordinates))
+    rows[np.arange(len(dip)), dip] = np.sqrt(config.dip_pip_weight)
+    rows[np.arange(len(dip)), pip] = -np.sqrt(config.dip_pip_weight) * DIP_PIP_RATIO
+    return rows if len(dip) else None
+
+
 def _continuity_pass(model, targets, marker_names, weights, scales, offsets, config, options, out, fixed,
                      usable, pull) -> None:
     """The second pass (``IKConfig.continuity_weight``): every frame solved again from its first-pass
     pose with its rotations pulled towards their centred median over ``continuity_window`` frames of
-    the first pass (of its ``usable`` frames, per recording (F,): those with enough markers);
-    ``fixed`` (per recording (F, n)) the coordinates held there (at their first-pass values).
+    the first pass (of its ``usable`` frames, per recording (F,): those with enough markers), and
+    the DIP-PIP prior's rows (:func:`dip_pip_prior`); ``fixed`` (per recording (F, n)) the
+    coordinates held there (at their first-pass values).
     Updates ``out`` (per recording (q, cost, iterations, success, converged)) in place: the pose,
     the cost (markers and pull), the iterations of both passes, the second's convergence; ``pull``
     (n,) :func:`continuity_pull`'s weights."""
     from drakehand.two_stage.filtering import median_filter_nan
 
-    sqrt_weight = np.sqrt(pull)
     q1 = np.concatenate([o[0] for o in out])
     reference = np.concatenate([median_filter_nan(np.where(ok[:, None], o[0], np.nan), config.continuity_window)
                                 for o, ok in zip(out, usable)])
@@ -461,10 +477,15 @@ def _continuity_pass(model, targets, marker_names, weights, scales, offsets, con
         kin = model.marker_kinematics(reference, scales, offsets, markers=marker_names, with_jacobians=False)
         distance = np.linalg.norm(kin.positions - np.nan_to_num(all_targets), axis=-1)  # (F, M)
         weights = weights[None] * np.minimum(1.0, config.robust_scale_m / np.maximum(distance, 1e-12))
-    markers = marker_residuals(model, all_targets, marker_names, weights, scales, offsets)
-    residuals = _with_pull(markers, reference, sqrt_weight)
-    if config.dip_pip_weight > 0:
-        residuals = _with_rows(residuals, _dip_pip_rows(model, config.dip_pip_weight))
+    pulled = np.flatnonzero(pull > 0)
+    rows = np.sqrt(pull[pulled])[:, None] * np.eye(model.n_coordinates)[pulled]
+    row_targets = np.sqrt(pull[pulled]) * reference[:, pulled]  # (F, k): the pull's rows at the median
+    prior = dip_pip_prior(model, config)
+    if prior is not None:  # (the prior's rows at 0)
+        rows = np.vstack([rows, prior])
+        row_targets = np.hstack([row_targets, np.zeros((len(q1), len(prior)))])
+    residuals = _with_linear_rows(marker_residuals(model, all_targets, marker_names, weights, scales, offsets),
+                                  rows, row_targets)
     q, cost = q1.copy(), np.zeros(len(q1))
     iterations, converged = np.zeros(len(q1), int), np.zeros(len(q1), bool)
     for start in range(0, len(q1), CONTINUITY_BATCH):
@@ -485,43 +506,27 @@ def _rows_from(residuals, start: int):
     return lambda x, y, rows: residuals(x, y, start + np.asarray(rows))
 
 
-def _with_pull(markers, reference: np.ndarray, sqrt_weight: np.ndarray):
-    """The marker residuals with the rows sqrt(w) (q - reference) appended (``reference`` (F, n))."""
-    n = reference.shape[1]
-    pull_jacobian = np.diag(sqrt_weight)
+def _with_linear_rows(markers, rows: np.ndarray, targets: np.ndarray):
+    """The marker residuals with the rows ``rows`` (k, n) x - ``targets`` (F, k) appended, each row
+    of at most two coefficients and made element by element (each frame's value the same whatever
+    frames are solved with it)."""
+    k = rows.shape[0]
+    terms = [np.flatnonzero(row) for row in rows]
+    if any(len(t) > 2 for t in terms):
+        raise ValueError("rows: expected at most two coefficients per row")
+    first = np.array([t[0] for t in terms], int)
+    second = np.array([t[-1] for t in terms], int)
+    a = rows[np.arange(k), first]
+    b = np.where(second != first, rows[np.arange(k), second], 0.0)
+    jacobian = np.asarray(rows, float)
 
     def residuals(x, y, frames):
         r, J, shared = markers(x, y, frames)
-        pull = sqrt_weight * (x - reference[frames])
-        J_pull = np.broadcast_to(pull_jacobian, (x.shape[0], n, n))
-        return np.concatenate([r, pull], axis=1), np.concatenate([J, J_pull], axis=1), shared
-
-    return residuals
-
-
-def _dip_pip_rows(model: ArmHandModel, weight: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """The DIP-PIP prior's residuals sqrt(weight) (q_dip - 2/3 q_pip), one per finger the model has
-    both joints of (``dip<k>_flex``, ``pip<k>_flex``, each side): (dip columns, pip columns, sqrt(weight))."""
-    dips = [n for n in model.coordinate_names if n.startswith("dip") and "pip" + n[3:] in model.coordinate_names]
-    return (np.array([model.coordinate_names.index(n) for n in dips], int),
-            np.array([model.coordinate_names.index("pip" + n[3:]) for n in dips], int), float(np.sqrt(weight)))
-
-
-def _with_rows(residuals, rows: tuple[np.ndarray, np.ndarray, float]):
-    """``residuals`` with the DIP-PIP rows (``_dip_pip_rows``) appended, made element by element (each
-    frame's value the same whatever frames are solved with it)."""
-    dip, pip, sqrt_w = rows
-    n = len(dip)
-
-    def extended(x, y, frames):
-        r, J, shared = residuals(x, y, frames)
-        J_rows = np.zeros((x.shape[0], n, x.shape[1]))
-        J_rows[:, np.arange(n), dip] = sqrt_w
-        J_rows[:, np.arange(n), pip] = -sqrt_w * 2.0 / 3.0
-        value = sqrt_w * (x[:, dip] - 2.0 / 3.0 * x[:, pip])
+        value = a * x[:, first] + b * x[:, second] - targets[frames]
+        J_rows = np.broadcast_to(jacobian, (x.shape[0], k, x.shape[1]))
         return np.concatenate([r, value], axis=1), np.concatenate([J, J_rows], axis=1), shared
 
-    return extended
+    return residuals
 
 
 # -------------------------------------------------------------------------------------------------

@@ -23,8 +23,11 @@ part keeps the unpulled sandwich.
 Left out, each an approximation named: the filter's smoothing (the covariance is the unfiltered
 points'; the median filter and low-pass only reduce the noise), gap-filled targets (they take the
 keypoint's median covariance over the recording), the scales' uncertainty and the correlation of
-the targets between frames. Coordinates held by the fit have standard deviation 0; those at a joint
-limit NaN (the linearisation does not hold there).
+the targets between frames, and the continuity pass's DIP-PIP prior (a pull towards a coupling
+the finger need not follow: its rows in the bread narrow the fingers' intervals to cover 0.83 of
+the true ring and little angles, 0.93 without, on the calibration test's recordings). Coordinates
+held by the fit have standard deviation 0; those at a joint limit NaN (the linearisation does not
+hold there).
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from drakehand import synthetic as syn
-from drakehand.model.anthropometry import adult_length_range, ratio_prior_rows
+from drakehand.model import load_model
+from drakehand.model.anthropometry import adult_length_range, dip_pip_pairs, ratio_prior_rows
 from drakehand.model.bones import bone_lengths, rigid_bones, scales_from_bone_lengths
 from drakehand.model.chirality import hand_chirality
 
@@ -109,3 +110,13 @@ def test_ratio_priors_hold_on_each_side_of_two_arms(both_model):
     pairs = {tuple(m.scale_group_names[i] for i in np.flatnonzero(row > 0).tolist()
                    + np.flatnonzero(row < 0).tolist()) for row in A}
     assert pairs == {("forearm_r", "upper_arm_r"), ("forearm_l", "upper_arm_l"), ("fingers", "hand")}
+
+
+@pytest.mark.parametrize("side", ["right", "left", "both"])
+def test_dip_pip_pairs_are_the_fingers_distal_and_middle_joints(side):
+    """Each finger's DIP with its PIP, on each side the model has; not the thumb's IP and MCP."""
+    model = load_model(side)
+    dips, pips = dip_pip_pairs(model)
+    suffixes = {"right": [""], "left": [""], "both": ["_r", "_l"]}[side]
+    expected = [(f"dip{k}_flex{s}", f"pip{k}_flex{s}") for s in suffixes for k in (2, 3, 4, 5)]
+    assert [(model.coordinate_names[d], model.coordinate_names[p]) for d, p in zip(dips, pips)] == expected
