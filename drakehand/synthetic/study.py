@@ -29,7 +29,7 @@ from drakehand.synthetic.arm_occlusion import arm_occlusion_mask
 from drakehand.synthetic.detections import KeypointNoise, mirror_through_thorax, simulate_detections
 from drakehand.synthetic.objects import SyntheticObject, object_track, occlusion_mask
 from drakehand.synthetic.rig import make_rig
-from drakehand.synthetic.tasks import TASKS, paradigm_of, task_coordinates
+from drakehand.synthetic.tasks import MIN_KEYFRAME_GAP_S, TASKS, paradigm_of, task_coordinates
 
 
 @dataclass(frozen=True)
@@ -115,8 +115,10 @@ def make_participant(model: ArmHandModel, name: str, seed: int, *, scale_range: 
 def simulate_recording(model: ArmHandModel, rig: CameraRig, participant: Participant, task: str,
                        *, name: str | None = None, duration: float = 15.0, fps: float = 30.0,
                        repetitions: int = 3, noise: KeypointNoise = KeypointNoise(),
-                       keypoint_convention: str | None = None, seed: int = 0) -> SyntheticRecording:
-    """One recording of ``task`` by ``participant`` seen by ``rig``, with its ground truth.
+                       keypoint_convention: str | None = None, seed: int = 0,
+                       min_keyframe_gap_s: float = MIN_KEYFRAME_GAP_S) -> SyntheticRecording:
+    """One recording of ``task`` by ``participant`` seen by ``rig``, with its ground truth
+    (``min_keyframe_gap_s``: :func:`drakehand.synthetic.tasks.task_coordinates`'s).
 
     The detected keypoints are the model markers that ``keypoint_convention`` observes (default:
     the reference study's 28 per arm, ``paper28`` or for two arms ``paper56``), named after the
@@ -129,7 +131,8 @@ def simulate_recording(model: ArmHandModel, rig: CameraRig, participant: Partici
         raise ValueError(f"duration, fps: expected at least 2 frames per repetition, got "
                          f"{duration} s at {fps} fps for {repetitions} repetitions")
     times = np.arange(n_frames) / fps
-    q, timeline = task_coordinates(model, task, times, repetitions=repetitions, seed=seed)
+    q, timeline = task_coordinates(model, task, times, repetitions=repetitions, seed=seed,
+                                   min_keyframe_gap_s=min_keyframe_gap_s)
     kinematics = model.marker_kinematics(q, participant.scales, participant.offsets,
                                          with_jacobians=False)
     markers_W = kinematics.positions
@@ -164,10 +167,13 @@ def default_convention(model: ArmHandModel) -> str:
 def make_study(model: ArmHandModel, *, n_participants: int = 2, tasks: Sequence[str] = TASKS,
                recordings_per_task: int = 1, n_cameras: int = 8, duration: float = 15.0,
                fps: float = 30.0, noise: KeypointNoise = KeypointNoise(), seed: int = 0,
-               rig: CameraRig | None = None, tip_across_sd: float | None = None) -> SyntheticStudy:
+               rig: CameraRig | None = None, tip_across_sd: float | None = None,
+               min_keyframe_gap_s: float = MIN_KEYFRAME_GAP_S) -> SyntheticStudy:
     """A whole synthetic study: participants x tasks x recordings, deterministic in ``seed``;
     ``tip_across_sd``: the participants' fingertip offsets across the finger's axis (m,
-    ``make_participant``)."""
+    ``make_participant``); ``min_keyframe_gap_s``: the tasks' keyframe spacing
+    (:func:`drakehand.synthetic.tasks.task_coordinates`; 0: the world of 2026-12-25 and before,
+    where a finger may move 80 deg between frames)."""
     for label, value in (("n_participants", n_participants), ("recordings_per_task", recordings_per_task)):
         if value < 1:
             raise ValueError(f"{label}: expected >= 1, got {value}")
@@ -184,7 +190,7 @@ def make_study(model: ArmHandModel, *, n_participants: int = 2, tasks: Sequence[
             for r in range(recordings_per_task):
                 recordings.append(simulate_recording(
                     model, rig, participant, task, name=f"{participant.name}_{task}_{r + 1}",
-                    duration=duration, fps=fps, noise=noise,
+                    duration=duration, fps=fps, noise=noise, min_keyframe_gap_s=min_keyframe_gap_s,
                     seed=int(np.random.SeedSequence([seed, p, t, r]).generate_state(1)[0])))
     return SyntheticStudy(rig, model.side, participants, tuple(recordings),
                           recordings[0].keypoints.keypoint_names if recordings else (),

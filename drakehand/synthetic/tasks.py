@@ -247,13 +247,24 @@ def _reacher(model: ArmHandModel):
     return reach
 
 
+MIN_KEYFRAME_GAP_S = 0.2  # s between consecutive keyframes, at most 4 % of a repetition
+
+
 def task_coordinates(model: ArmHandModel, task: str, times: np.ndarray, *, repetitions: int = 3,
-                     seed: int = 0) -> tuple[np.ndarray, _Timeline]:
+                     seed: int = 0, min_keyframe_gap_s: float = MIN_KEYFRAME_GAP_S) -> tuple[np.ndarray, _Timeline]:
     """(F, n_coordinates) coordinates (rad, m) of ``repetitions`` repetitions of ``task`` over ``times``.
 
     Minimum-jerk motion between keyframes, small smooth variability on every joint, a seated
-    thorax with slow sway; clipped 4 degrees inside the joint limits.
+    thorax with slow sway; clipped 4 degrees inside the joint limits. Each keyframe's time is
+    jittered by up to 4 % of a repetition; consecutive keyframes are then kept at least
+    ``min_keyframe_gap_s`` apart (at most 4 % of a repetition), so that no joint moves faster than
+    a minimum-jerk movement over that time (80 deg in 0.2 s peaks at 750 deg/s, 25 deg per frame at
+    30 fps). With 0, the jittered times are used as drawn: neighbouring keyframes may then meet or
+    change places, and a finger may move 80 deg from one frame to the next (the world of
+    2026-12-25 and before).
     """
+    if not (np.isfinite(min_keyframe_gap_s) and min_keyframe_gap_s >= 0):
+        raise ValueError(f"min_keyframe_gap_s: expected a finite number >= 0, got {min_keyframe_gap_s}")
     paradigm_of(task)
     bimanual = task in BIMANUAL_TASKS
     if bimanual and set(model.sides) != {"right", "left"}:
@@ -271,6 +282,8 @@ def task_coordinates(model: ArmHandModel, task: str, times: np.ndarray, *, repet
         keyframes += rep.keyframes if r == 0 else rep.keyframes[1:]
         hold += rep.hold
         grasp += rep.grasp
+    if min_keyframe_gap_s > 0:
+        keyframes, hold, grasp = _spaced(keyframes, hold, grasp, min(min_keyframe_gap_s, 0.04 * period))
     names = model.coordinate_names
     q = np.zeros((len(times), len(names)))
     key_t = np.array([k[0] for k in keyframes])
@@ -306,6 +319,20 @@ def task_coordinates(model: ArmHandModel, task: str, times: np.ndarray, *, repet
     margin = np.minimum(np.radians(4.0), 0.1 * (model.upper_limits - model.lower_limits))
     q = np.clip(q, model.lower_limits + margin, model.upper_limits - margin)
     return q, _Timeline(keyframes, hold, grasp)
+
+
+def _spaced(keyframes: list, hold: list, grasp: list, gap: float) -> tuple[list, list, list]:
+    """The keyframes with each at least ``gap`` s after the one before (moved later where not), and
+    the hold and grasp windows' times moved with them (piecewise linearly between keyframes)."""
+    drawn = np.array([k[0] for k in keyframes])
+    spaced = drawn.copy()
+    for k in range(1, len(spaced)):
+        spaced[k] = max(spaced[k], spaced[k - 1] + gap)
+    order = np.argsort(drawn, kind="stable")
+    move = lambda t: float(np.interp(t, drawn[order], spaced[order]))  # noqa: E731
+    return ([(float(t), posture) for t, (_, posture) in zip(spaced, keyframes)],
+            [(move(a), move(b)) for a, b in hold],
+            [(move(w[0]), move(w[1]), *w[2:]) for w in grasp])
 
 
 def _min_jerk(t: np.ndarray, key_t: np.ndarray, values: np.ndarray) -> np.ndarray:

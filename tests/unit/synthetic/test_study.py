@@ -135,3 +135,30 @@ def test_study_layout(right_model):
     assert study.recordings[0].keypoints.camera_names == study.rig.names
     with pytest.raises(ValueError, match="unknown task 'asl_z'"):
         syn.make_study(right_model, tasks=("asl_z",))
+
+
+def test_task_keyframes_are_kept_apart_and_the_world_before_is_kept(right_model):
+    """The paper-sized world's key pinches and drinks: with the keyframes 0.2 s apart no rotation
+    moves more than 30 deg between frames at 30 fps (a minimum-jerk 80 deg over 0.2 s peaks at 25);
+    with ``min_keyframe_gap_s=0`` the keyframes are used as drawn, and in some recordings a finger
+    jumps by more than 60 deg (the world before, kept as a scenario); the windows an object is
+    held in move with the keyframes."""
+    model = right_model
+    times = np.arange(450) / 30.0
+    rotations = ~model.is_translation
+    steps = {}
+    for gap in (0.0, syn.tasks.MIN_KEYFRAME_GAP_S):
+        largest = []
+        for task in ("key_pinch", "drinking", "grasp_bottle"):
+            for seed in range(12):
+                q, timeline = syn.task_coordinates(model, task, times, seed=seed, min_keyframe_gap_s=gap)
+                largest.append(np.degrees(np.abs(np.diff(q[:, rotations], axis=0))).max())
+                key_t = np.array([k[0] for k in timeline.keyframes])
+                if gap > 0:
+                    assert np.all(np.diff(key_t) >= gap - 1e-9)
+                    assert all(key_t[0] <= a < b <= key_t[-1] for a, b, *_ in timeline.grasp)
+        steps[gap] = max(largest)
+    assert steps[syn.tasks.MIN_KEYFRAME_GAP_S] < 30.0, steps
+    assert steps[0.0] > 60.0, steps
+    with pytest.raises(ValueError, match="min_keyframe_gap_s"):
+        syn.task_coordinates(model, "asl_b", times, min_keyframe_gap_s=-1.0)
