@@ -31,14 +31,16 @@ A reconstruction's worst severity decides the command line's exit status: 0 ok, 
 Plausibility checks (:func:`plausibility_warnings`), whatever the status: a scale at its bound
 (the data wanted more: a wrong unit, a wrong keypoint convention, noisy detections lengthening
 short bones) or outside an adult's (segments of a person 1.45-2.00 m tall,
-``drakehand.model.anthropometry``); a joint within ``limit_margin_deg`` of a limit, with the
-keypoints pushing it beyond (their Gauss-Newton step out of the limit larger than
-``limit_push_sd`` standard deviations and ``limit_push_deg``: :func:`limit_pushes`), in more than
-``limit_fraction`` of the trusted frames (the model fights the data: a left hand seen by the
-right model, a wrong map; a joint resting at its limit, as in a fist, is not suspect, nor limits
-the resting pose lies at, such as the elbow's full extension); a jump of more than ``max_jump_deg``
-between consecutive trusted frames (a flipped solution); and a hand whose 3D keypoints show the
-other hand (``drakehand.model.chirality``).
+``drakehand.model.anthropometry``) by more than ``segment_length_sd`` of its standard deviation
+where the end-to-end fit estimates one (a scale the keypoints leave loose, as a shoulder girdle whose
+keypoint is declared 15 mm wide, is not claimed short on its estimate alone); a joint within
+``limit_margin_deg`` of a limit, with the keypoints pushing it beyond (their Gauss-Newton step
+out of the limit larger than ``limit_push_sd`` standard deviations and ``limit_push_deg``:
+:func:`limit_pushes`), in more than ``limit_fraction`` of the trusted frames (the model fights
+the data: a left hand seen by the right model, a wrong map; a joint resting at its limit, as in a
+fist, is not suspect, nor limits the resting pose lies at, such as the elbow's full extension); a
+jump of more than ``max_jump_deg`` between consecutive trusted frames (a flipped solution); and a
+hand whose 3D keypoints show the other hand (``drakehand.model.chirality``).
 A per-frame solver (the two-stage IK) that reached its iteration limit in more than
 ``warn_flagged_fraction`` of the trusted frames is a warning too (:func:`iteration_limit_warning`).
 
@@ -102,6 +104,10 @@ class HealthConfig:
             deviations of their step and ``limit_push_deg`` (:func:`limit_pushes`; every frame at
             the limit where that is not known).
         max_jump_deg: a larger change of a rotation between consecutive trusted frames is a warning.
+        segment_length_sd: a scale outside an adult's range is a warning when the range lies more
+            than this many of the scale's standard deviations away, where the fit gives them (the
+            end-to-end Laplace approximation's; the two-stage scaling's are the noise's share only,
+            and it is judged on its estimate); NaN, as at a bound, counts as 0.
         check_chirality: warn when the hand's 3D keypoints show the other hand than the model's.
         max_outside_image_fraction: a camera with more of its keypoints outside its calibrated
             image (beyond one pixel) is named in a warning.
@@ -128,6 +134,7 @@ class HealthConfig:
     limit_push_sd: float = 3.0
     limit_push_deg: float = 2.0
     max_jump_deg: float = 60.0
+    segment_length_sd: float = 2.0
     check_chirality: bool = True
     max_coordinate_sd_deg: float = 10.0
     max_outside_image_fraction: float = 0.05
@@ -148,6 +155,8 @@ class HealthConfig:
         for name in ("limit_margin_deg", "max_jump_deg", "limit_push_sd", "limit_push_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        if not self.segment_length_sd >= 0:
+            raise ValueError(f"segment_length_sd: expected >= 0, got {self.segment_length_sd}")
         if self.small_change_window < 1:
             raise ValueError(f"small_change_window: expected >= 1, got {self.small_change_window}")
         if not 0 <= self.max_outside_image_fraction <= 1:
@@ -277,12 +286,14 @@ def recording_fit(model: ArmHandModel, rig: CameraRig, name: str, keypoints: Key
 def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.ndarray,
                           scale_bounds: tuple[float, float] | None, *,
                           chirality: Sequence[Chirality] = (), pushes: np.ndarray | None = None,
+                          scale_sd: np.ndarray | None = None,
                           config: HealthConfig = HealthConfig()) -> tuple[str, ...]:
     """One line per failed plausibility check of one recording (module docstring).
 
     Args:
         scales: (n_scale_groups,) the participant's scales, ``scale_bounds`` their (low, high)
-            when they were fitted (None: given, not checked).
+            when they were fitted (None: given, not checked); ``scale_sd`` their standard
+            deviations where estimated (None: not; NaN entries count as 0).
         chirality: what each hand's 3D keypoints show (``hand_chirality``, one per side of the
             model), where known.
         pushes: (F, n_coordinates) where the keypoints push a coordinate out of its limit
@@ -301,12 +312,15 @@ def plausibility_warnings(model: ArmHandModel, fit: RecordingFit, scales: np.nda
                             f"{100 * hand.dorsal_share:.0f}% of {hand.frames} frames); {fix}, or check "
                             "the keypoint map's sides; the warnings after this one may be its consequences")
     adult_low, adult_high = adult_scale_range()
-    for name, s in zip(model.scale_group_names, scales):
+    sds = np.zeros(len(scales)) if scale_sd is None else np.nan_to_num(np.asarray(scale_sd, float))
+    for name, s, sd in zip(model.scale_group_names, scales, sds):
         for bound, which in zip(scale_bounds or (), ("lower", "upper")):
             if abs(s - bound) <= 1e-3 * bound:
                 warnings.append(f"scale_at_bound: {name} scale {s:.3f} at its {which} bound")
-        if scale_bounds is not None and not adult_low <= s <= adult_high:
-            warnings.append(f"segment_length: {name} scale {s:.3f} makes its segments an adult's of "
+        margin = config.segment_length_sd * sd
+        if scale_bounds is not None and not adult_low - margin <= s <= adult_high + margin:
+            spread = f" +- {sd:.3f}" if sd > 0 else ""
+            warnings.append(f"segment_length: {name} scale {s:.3f}{spread} makes its segments an adult's of "
                             f"{s * MODEL_HEIGHT_M:.2f} m height, outside {ADULT_HEIGHT_M[0]}-{ADULT_HEIGHT_M[1]} m "
                             "(noisy detections lengthen short bones; a detector's joint centres may sit "
                             "elsewhere than the model's markers)")

@@ -267,7 +267,8 @@ def _checked_recordings(model: ArmHandModel, rig: CameraRig, problem: EndToEndPr
             out.append((with_warnings(fit, plausibility_warnings(
                 model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,
                 chirality=[hand_chirality(model, points, chirality_names, side) for side in model.sides],
-                pushes=pushes, config=health) + camera_warnings(coverage[rec.name], health)), message))
+                pushes=pushes, scale_sd=None if uncertainty is None else uncertainty.scale_sd, config=health)
+                + camera_warnings(coverage[rec.name], health)), message))
         return out
 
     with threadpool_limits(limits=1):  # (in worker processes with config.workers > 1)

@@ -330,3 +330,29 @@ def test_a_limit_counts_only_where_the_keypoints_push_beyond_it(right_model, bey
         assert warned and re.search(r"pip3_flex (9\d|100)% at its lower limit .*the keypoints pushing", warned[0])
     else:
         assert warned == []
+
+
+def test_a_scale_outside_an_adults_is_claimed_only_beyond_its_standard_deviations(right_model):
+    """segment_length with the fit's scale standard deviations: 0.84 (an adult of 1.42 m, the range
+    from 0.858) is claimed at sd 0.005 and without one, not at sd 0.02 (0.84 + 2 x 0.02 = 0.88);
+    NaN (a scale at its bound) counts as 0."""
+    from drakehand.health import HealthConfig, plausibility_warnings
+
+    model = right_model
+    fit = _fit(model, np.tile(model.neutral_coordinates(), (20, 1)))
+    girdle = model.scale_group_names.index("shoulder_girdle")
+    scales = model.default_scales().copy()
+    scales[girdle] = 0.84
+
+    def claimed(sd, config=HealthConfig()):
+        scale_sd = None if sd is None else np.full(len(scales), sd)
+        return [w for w in plausibility_warnings(model, fit, scales, (0.7, 1.4), scale_sd=scale_sd, config=config)
+                if w.startswith("segment_length")]
+
+    assert claimed(None)[0].startswith("segment_length: shoulder_girdle scale 0.840 makes")
+    assert claimed(0.005)[0].startswith("segment_length: shoulder_girdle scale 0.840 +- 0.005 makes")
+    assert claimed(np.nan) and claimed(None) == claimed(0.0)
+    assert claimed(0.02) == []
+    assert claimed(0.02, HealthConfig(segment_length_sd=0.0))  # the margin is the config's
+    with pytest.raises(ValueError, match="segment_length_sd"):
+        HealthConfig(segment_length_sd=-1.0)
