@@ -14,7 +14,10 @@ Faults, planted in one more participant's recordings (the same seed as the first
   millimetres);
 - ``camera turned 2 deg``: one camera's rotation off by 2 degrees about its vertical axis;
 - ``camera names swapped``: two cameras' names exchanged in the calibration;
-- ``camera 3 frames late``: one camera's detections 3 frames late (its first 3 frames missing).
+- ``camera 3 frames late``: one camera's detections 3 frames late (its first 3 frames missing);
+- ``left/right labels swapped``: the detector's right and left labels exchanged in every camera and
+  frame, on a two-arm participant (the same seed) doing the three bimanual tasks, fitted with the
+  two-arm model.
 
 A hit is a recording that ends with at least one warning, or is refused as bad input (a
 ``ValueError``, the command line's exit 2); per kind, the share of the faulty recordings that kind
@@ -89,6 +92,13 @@ def late(keypoints: Keypoints2D, camera: int, frames: int) -> Keypoints2D:
     return Keypoints2D(data, keypoints.camera_names, keypoints.keypoint_names, keypoints.fps)
 
 
+def labels_swapped(keypoints: Keypoints2D) -> Keypoints2D:
+    """The detections with every ``*_r`` keypoint named ``*_l`` and the other way round."""
+    twin = {"_r": "_l", "_l": "_r"}
+    names = tuple(n[:-2] + twin[n[-2:]] if n[-2:] in twin else n for n in keypoints.keypoint_names)
+    return Keypoints2D(keypoints.data, keypoints.camera_names, names, keypoints.fps)
+
+
 def faults(rig: CameraRig, recordings: dict, left_recordings: dict) -> dict:
     """{fault: (rig, recordings)}: the planted faults of one participant's recordings."""
     from scipy.spatial.transform import Rotation
@@ -141,9 +151,15 @@ def main() -> int:
     first = [r for r in study.recordings if r.participant == study.participants[0].name]
     left = syn.make_study(load_model("left"), n_participants=1, duration=args.duration, seed=0, rig=study.rig)
     planted = faults(study.rig, {r.name: r.keypoints for r in first}, {r.name: r.keypoints for r in left.recordings})
+    both = load_model("both")
+    two_arms = syn.make_study(both, n_participants=1, tasks=syn.BIMANUAL_TASKS, duration=args.duration, seed=0,
+                              rig=study.rig)
+    planted = {fault: (model, rig, recordings) for fault, (rig, recordings) in planted.items()}
+    planted["left/right labels swapped"] = (both, study.rig, {r.name: labels_swapped(r.keypoints)
+                                                              for r in two_arms.recordings})
     hits = {}  # fault -> method -> {"any": n, kind: n, "refused": n, "recordings": n}
-    for fault, (rig, recordings) in planted.items():
-        fits = fit_participant(model, rig, recordings, "P01")
+    for fault, (fault_model, rig, recordings) in planted.items():
+        fits = fit_participant(fault_model, rig, recordings, "P01")
         hits[fault] = {}
         for method in METHODS:
             counts = Counter(recordings=len(recordings))
@@ -174,7 +190,7 @@ def main() -> int:
           f"sound (MAE < {SOUND_MAE_DEG:g} deg): two-stage {n_sound['two_stage']}, end-to-end "
           f"{n_sound['end_to_end']} of {len(study.recordings)}")
     short = {"wrong side": "side", "wrong unit": "unit", "camera turned 2 deg": "turn2",
-             "camera names swapped": "names", "camera 3 frames late": "late3"}
+             "camera names swapped": "names", "camera 3 frames late": "late3", "left/right labels swapped": "lr-swap"}
     print("false: warned among the sound recordings under 3 deg; all: among every sound-world recording")
     header = f"{'kind':<24} {'false':>11} {'all':>11} " + " ".join(f"{short[f]:>11}" for f in hits)
     print(header + "\n" + " " * 25 + " ".join(f"{'2s / e2e':>11}" for _ in range(2 + len(hits))))
