@@ -32,7 +32,7 @@ Plausibility checks (:func:`plausibility_warnings`), whatever the status: a scal
 (the data wanted more: a wrong unit, a wrong keypoint convention, noisy detections lengthening
 short bones) or outside an adult's (segments of a person 1.45-2.00 m tall,
 ``drakehand.model.anthropometry``) by more than ``segment_length_sd`` of its standard deviation
-where the end-to-end fit estimates one (a scale the keypoints leave loose, as a shoulder girdle whose
+where the fit estimates one (a scale the keypoints leave loose, as a shoulder girdle whose
 keypoint is declared 15 mm wide, is not claimed short on its estimate alone); a joint within
 ``limit_margin_deg`` of a limit, with the keypoints pushing it beyond (their Gauss-Newton step
 out of the limit larger than ``limit_push_sd`` standard deviations and ``limit_push_deg``:
@@ -106,8 +106,8 @@ class HealthConfig:
         max_jump_deg: a larger change of a rotation between consecutive trusted frames is a warning.
         segment_length_sd: a scale outside an adult's range is a warning when the range lies more
             than this many of the scale's standard deviations away, where the fit gives them (the
-            end-to-end Laplace approximation's; the two-stage scaling's are the noise's share only,
-            and it is judged on its estimate); NaN, as at a bound, counts as 0.
+            end-to-end Laplace approximation's; the two-stage scaling's Gauss-Newton ones, the
+            noise's share only, so a narrower margin); NaN, as at a bound, counts as 0.
         check_chirality: warn when the hand's 3D keypoints show the other hand than the model's.
         max_outside_image_fraction: a camera with more of its keypoints outside its calibrated
             image (beyond one pixel) is named in a warning.

@@ -175,7 +175,8 @@ def _common_keypoints(names) -> tuple[str, ...]:
 class ParticipantScaling:
     """The participant's scales (n_scale_groups,) and marker offsets (n_markers, 3) m, the verdict
     on their fit, the bounds the plausibility checks hold them to (None when they were given), a
-    one-line account and the seconds it took."""
+    one-line account, the seconds it took and the scales' Gauss-Newton standard deviations (the
+    noise's share only; None when the scales were given)."""
 
     scales: np.ndarray
     offsets: np.ndarray
@@ -183,6 +184,7 @@ class ParticipantScaling:
     scale_bounds: tuple | None
     message: str
     seconds: float
+    scale_sd: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -210,7 +212,7 @@ def scale_participant(model: ArmHandModel, prepared: Mapping[str, PreparedRecord
     held = [r.held for r in prepared.values()]
     with threadpool_limits(limits=1):
         t0 = time.perf_counter()
-        message, verdict, scale_bounds = "given", SolverVerdict("converged"), None
+        message, verdict, scale_bounds, scale_sd = "given", SolverVerdict("converged"), None, None
         if scales is None:
             seen_anywhere = [m for k, m in enumerate(marker_names)
                              if any((np.isfinite(t[:, k]).all(axis=-1)).mean() >= 0.1 for t in targets)]
@@ -220,7 +222,7 @@ def scale_participant(model: ArmHandModel, prepared: Mapping[str, PreparedRecord
             scaled = fit_scales(model, targets, marker_names, config.scaling, priors=config.priors,
                                 starts=[r.start for r in prepared.values()], held=held, held_scales=unmeasured,
                                 views_per_recording=[r.triangulation.n_cameras_used for r in prepared.values()])
-            scales = scaled.scales
+            scales, scale_sd = scaled.scales, scaled.scale_sd
             offsets = scaled.offsets if offsets is None else offsets
             fixed = [g for g, h in zip(model.scale_group_names, unmeasured) if h]
             message = (f"fitted on {scaled.n_frames} frames, RMS {scaled.rms_error_mm:.1f} mm"
@@ -231,7 +233,7 @@ def scale_participant(model: ArmHandModel, prepared: Mapping[str, PreparedRecord
                                         "iterations")
         offsets = model.default_offsets() if offsets is None else np.asarray(offsets, float)
         return ParticipantScaling(np.asarray(scales, float), offsets, verdict, scale_bounds, message,
-                                  time.perf_counter() - t0)
+                                  time.perf_counter() - t0, scale_sd)
 
 
 def solve_recording(model: ArmHandModel, rig: CameraRig, name: str, prepared: PreparedRecording,
@@ -301,7 +303,7 @@ def _finish_recording(model: ArmHandModel, rig: CameraRig, name: str, prepared: 
     stopped = iteration_limit_warning(fit, solution.converged, config.ik.max_iterations, "inverse kinematics",
                                       "[two_stage.ik] max_iterations", health)
     fit = with_warnings(fit, plausibility_warnings(
-        model, fit, scales, scaling.scale_bounds, config=health,
+        model, fit, scales, scaling.scale_bounds, config=health, scale_sd=scaling.scale_sd,
         pushes=limit_pushes(model, rig, keypoints, fit, scales, offsets, health),
         chirality=[hand_chirality(model, targets, marker_names, side) for side in model.sides]) + (
         (stopped,) if stopped else ()) + (camera_warnings(prepared.coverage, health) if prepared.coverage else ()))

@@ -32,7 +32,14 @@ from drakehand.two_stage.inverse_kinematics import initial_pose, marker_residual
 @dataclass(frozen=True)
 class ScalingConfig:
     """Attributes:
-        n_frames: frames used, spread over all recordings among the best-observed ones.
+        n_frames, frames_per_recording: frames used, the larger of ``n_frames`` and
+            ``frames_per_recording`` per recording, spread over all recordings among the
+            best-observed ones. With 40 frames for a 20-recording session (2 per recording, as
+            before) its thumb offsets came out differently when 4 % of the frames of a few
+            recordings changed, and every recording's thumb with them (two-stage error 1.41 / 1.82
+            deg in two such worlds); 120 gives 1.40 / 1.48 deg in about the same time, 300 1.36 /
+            1.42 deg in 1.7-3.4 times it (``tools/bench_end_to_end.py``'s session). A single
+            recording keeps 40 (120 would add 0.7 s to a 2-s 450-frame ``fit_end_to_end``).
         fit_offsets: also fit marker offsets (with the L2 prior below); on synthetic data this
             halves the two-stage joint-angle error (tools/bench_two_stage.py).
         offset_prior_weight_m2_per_m2: lambda of lambda * |offset|^2, m^2 of the objective per m^2
@@ -60,6 +67,7 @@ class ScalingConfig:
     """
 
     n_frames: int = 40
+    frames_per_recording: int = 6
     fit_offsets: bool = True
     offset_prior_weight_m2_per_m2: float = 0.25
     tip_across_prior_weight_m2_per_m2: float = 2.25
@@ -75,6 +83,8 @@ class ScalingConfig:
     def __post_init__(self):
         if self.n_frames < 1:
             raise ValueError(f"n_frames: expected >= 1, got {self.n_frames}")
+        if self.frames_per_recording < 0:
+            raise ValueError(f"frames_per_recording: expected >= 0, got {self.frames_per_recording}")
         for name in ("offset_prior_weight_m2_per_m2", "tip_across_prior_weight_m2_per_m2", "scale_prior_weight_m2"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
@@ -152,7 +162,8 @@ def fit_scales(model: ArmHandModel, targets_per_recording: Sequence[np.ndarray],
     targets_per_recording = _consistent_targets(targets_per_recording, views_per_recording, config)
     available = int(max(np.isfinite(t).all(axis=-1).any(axis=0).sum() for t in targets_per_recording))
     min_markers = required_markers(available, config.min_markers)
-    picks = select_frames(targets_per_recording, config.n_frames, min_markers)
+    picks = select_frames(targets_per_recording,
+                          max(config.n_frames, config.frames_per_recording * len(targets_per_recording)), min_markers)
     if not picks:
         raise ValueError(f"scaling: no frame has {min_markers} or more triangulated markers")
     targets = np.stack([targets_per_recording[r][f] for r, f in picks])  # (B, M, 3)

@@ -113,3 +113,18 @@ def test_the_offset_prior_is_the_keypoint_placements_precision(both_model):
         spread = np.diag(placed.table.markers[m].spread)
         np.testing.assert_allclose(block.T @ block, config.offset_prior_weight_m2_per_m2 * np.diag(
             (PARTICIPANT_PRIORS.offset_sd_m / spread) ** 2), rtol=1e-12)
+
+
+def test_many_recordings_get_frames_each(right_model, session):
+    """The scaling uses the larger of n_frames and frames_per_recording per recording: 12
+    recordings of 10 frames give 72 frames (40 would leave some recordings 3 frames), one
+    recording of 60 frames gives 40; the exact markers' scales come back either way."""
+    scales, points = session
+    config = ScalingConfig(fit_offsets=False)
+    many = fit_scales(right_model, [points[5 * k:5 * k + 10] for k in range(12)], right_model.marker_names, config,
+                      priors=NO_RATIO_PRIORS)
+    one = fit_scales(right_model, [points], right_model.marker_names, config, priors=NO_RATIO_PRIORS)
+    assert (many.n_frames, one.n_frames) == (72, 40)
+    np.testing.assert_allclose(many.scales, scales, atol=1e-4)
+    with pytest.raises(ValueError, match="frames_per_recording"):
+        ScalingConfig(frames_per_recording=-1)
