@@ -72,7 +72,7 @@ class IKConfig:
             study 15 of 132 recordings with jumps (21 without), error 2.41 deg (2.59); 4e-4 gives 11
             and 2.45 deg (``tools/bench_jumps.py --dip-pip``). Those numbers are of the synthetic
             world whose keyframes could meet (5 of its recordings' truth jumps > 60 deg); with the
-            keyframes 0.2 s apart (the synthetic default since), 1 of 132 recordings has a jump.
+            keyframes 0.2 s apart (the synthetic default since), 2 of 132 recordings have one.
     """
 
     solver: IKSolver = "least_squares"
