@@ -402,16 +402,25 @@ def limit_pushes(model: ArmHandModel, rig: CameraRig, keypoints: Keypoints2D, fi
     return out
 
 
-def frame_jumps(model: ArmHandModel, fit: RecordingFit, config: HealthConfig = HealthConfig()) -> dict[str, int]:
-    """Rotation -> number of changes larger than ``max_jump_deg`` between consecutive trusted
-    frames, for the rotations not held that jump at all."""
+def trusted_steps(model: ArmHandModel, fit: RecordingFit, values: np.ndarray | None = None
+                  ) -> tuple[list[int], np.ndarray]:
+    """The rotations not held (coordinate indices) and their absolute changes (P, R) rad between the
+    P pairs of consecutive trusted frames of ``fit``: of its coordinates, or of ``values`` (F, n)
+    over the same pairs (a truth, say)."""
     trusted = fit.frame_ok & np.isfinite(fit.coordinates).all(axis=1)
     consecutive = trusted[1:] & trusted[:-1]
     rotations = [i for i, n in enumerate(model.coordinate_names)
                  if n not in set(fit.held) and not model.is_translation[i]]
-    if not consecutive.any() or not rotations:
+    of = fit.coordinates if values is None else np.asarray(values, float)
+    return rotations, np.abs(np.diff(of[:, rotations], axis=0))[consecutive]
+
+
+def frame_jumps(model: ArmHandModel, fit: RecordingFit, config: HealthConfig = HealthConfig()) -> dict[str, int]:
+    """Rotation -> number of changes larger than ``max_jump_deg`` between consecutive trusted
+    frames, for the rotations not held that jump at all."""
+    rotations, step = trusted_steps(model, fit)
+    if not step.size:
         return {}
-    step = np.abs(np.diff(fit.coordinates[:, rotations], axis=0))[consecutive]
     jumps = (step > np.radians(config.max_jump_deg)).sum(axis=0)
     return {model.coordinate_names[i]: int(n) for i, n in zip(rotations, jumps) if n}
 

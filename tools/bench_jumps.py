@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from drakehand import synthetic as syn
-from drakehand.health import HealthConfig, frame_jumps
+from drakehand.health import HealthConfig, frame_jumps, trusted_steps
 from drakehand.model import load_model
 from drakehand.synthetic.tasks import MIN_KEYFRAME_GAP_S
 from drakehand.two_stage import TwoStageConfig, fit_two_stage
@@ -46,12 +46,8 @@ FALSE_JUMP_TRUTH_DEG = 30.0  # a jump is false where the truth changes by less t
 def false_jumps(model, fit, truth: np.ndarray) -> int:
     """Changes of a rotation (not held) by more than the health check's 60 deg between consecutive
     trusted frames where the truth (F, n) changes by less than ``FALSE_JUMP_TRUTH_DEG``."""
-    trusted = fit.frame_ok & np.isfinite(fit.coordinates).all(axis=1)
-    consecutive = trusted[1:] & trusted[:-1]
-    rotations = [i for i, n in enumerate(model.coordinate_names)
-                 if n not in set(fit.held) and not model.is_translation[i]]
-    fitted = np.abs(np.diff(fit.coordinates[:, rotations], axis=0))[consecutive]
-    true = np.abs(np.diff(truth[:, rotations], axis=0))[consecutive]
+    _, fitted = trusted_steps(model, fit)
+    _, true = trusted_steps(model, fit, truth)
     return int(((fitted > np.radians(HealthConfig().max_jump_deg)) & (true < np.radians(FALSE_JUMP_TRUTH_DEG))).sum())
 
 

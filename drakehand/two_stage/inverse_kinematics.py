@@ -440,17 +440,13 @@ def continuity_pull(model: ArmHandModel, config: IKConfig) -> np.ndarray | None:
     return np.where(model.is_translation, 0.0, config.continuity_weight)
 
 
-def dip_pip_prior(model: ArmHandModel, config: IKConfig) -> np.ndarray | None:
-    """(n_fingers, n_coordinates) the continuity pass's DIP-PIP rows, m per rad: each finger's
-    sqrt(``dip_pip_weight``) (q_dip - DIP_PIP_RATIO q_pip) as a row of coefficients
-    (``drakehand.model.anthropometry.dip_pip_pairs``), or None where the pass or the prior is off."""
-    if continuity_pull(model, config) is None or config.dip_pip_weight <= 0:
-        return None
+def _dip_pip_rows(model: ArmHandModel, weight: float) -> tuple[np.ndarray, np.ndarray]:
+    """The DIP-PIP prior's rows sqrt(weight) (q_dip - DIP_PIP_RATIO q_pip), one per finger
+    (``drakehand.model.anthropometry.dip_pip_pairs``), as :func:`_with_linear_rows` takes them:
+    (columns (k, 2), coefficients (k, 2))."""
     dip, pip = dip_pip_pairs(model)
-    rows = np.zeros((len(dip), model.n_coordinates))
-    rows[np.arange(len(dip)), dip] = np.sqrt(config.dip_pip_weight)
-    rows[np.arange(len(dip)), pip] = -np.sqrt(config.dip_pip_weight) * DIP_PIP_RATIO
-    return rows if len(dip) else None
+    root = np.sqrt(weight)
+    return np.c_[dip, pip], np.tile([root, -root * DIP_PIP_RATIO], (len(dip), 1))
 
 
 def _continuity_pass(model, targets, marker_names, weights, scales, offsets, config, options, out, fixed,
@@ -458,7 +454,7 @@ def _continuity_pass(model, targets, marker_names, weights, scales, offsets, con
     """The second pass (``IKConfig.continuity_weight``): every frame solved again from its first-pass
     pose with its rotations pulled towards their centred median over ``continuity_window`` frames of
     the first pass (of its ``usable`` frames, per recording (F,): those with enough markers), and
-    the DIP-PIP prior's rows (:func:`dip_pip_prior`); ``fixed`` (per recording (F, n)) the
+    the DIP-PIP prior's rows (:func:`_dip_pip_rows`); ``fixed`` (per recording (F, n)) the
     coordinates held there (at their first-pass values).
     Updates ``out`` (per recording (q, cost, iterations, success, converged)) in place: the pose,
     the cost (markers and pull), the iterations of both passes, the second's convergence; ``pull``
@@ -477,15 +473,15 @@ def _continuity_pass(model, targets, marker_names, weights, scales, offsets, con
         kin = model.marker_kinematics(reference, scales, offsets, markers=marker_names, with_jacobians=False)
         distance = np.linalg.norm(kin.positions - np.nan_to_num(all_targets), axis=-1)  # (F, M)
         weights = weights[None] * np.minimum(1.0, config.robust_scale_m / np.maximum(distance, 1e-12))
-    pulled = np.flatnonzero(pull > 0)
-    rows = np.sqrt(pull[pulled])[:, None] * np.eye(model.n_coordinates)[pulled]
-    row_targets = np.sqrt(pull[pulled]) * reference[:, pulled]  # (F, k): the pull's rows at the median
-    prior = dip_pip_prior(model, config)
-    if prior is not None:  # (the prior's rows at 0)
-        rows = np.vstack([rows, prior])
-        row_targets = np.hstack([row_targets, np.zeros((len(q1), len(prior)))])
+    pulled = np.flatnonzero(pull > 0)  # the pull's rows sqrt(w) q at the median, the prior's at 0
+    columns, coefficients = np.c_[pulled, pulled], np.c_[np.sqrt(pull[pulled]), np.zeros(len(pulled))]
+    row_targets = np.sqrt(pull[pulled]) * reference[:, pulled]  # (F, k)
+    if config.dip_pip_weight > 0:
+        prior_columns, prior_coefficients = _dip_pip_rows(model, config.dip_pip_weight)
+        columns, coefficients = np.vstack([columns, prior_columns]), np.vstack([coefficients, prior_coefficients])
+        row_targets = np.hstack([row_targets, np.zeros((len(q1), len(prior_columns)))])
     residuals = _with_linear_rows(marker_residuals(model, all_targets, marker_names, weights, scales, offsets),
-                                  rows, row_targets)
+                                  columns, coefficients, row_targets, model.n_coordinates)
     q, cost = q1.copy(), np.zeros(len(q1))
     iterations, converged = np.zeros(len(q1), int), np.zeros(len(q1), bool)
     for start in range(0, len(q1), CONTINUITY_BATCH):
@@ -506,23 +502,21 @@ def _rows_from(residuals, start: int):
     return lambda x, y, rows: residuals(x, y, start + np.asarray(rows))
 
 
-def _with_linear_rows(markers, rows: np.ndarray, targets: np.ndarray):
-    """The marker residuals with the rows ``rows`` (k, n) x - ``targets`` (F, k) appended, each row
-    of at most two coefficients and made element by element (each frame's value the same whatever
-    frames are solved with it)."""
-    k = rows.shape[0]
-    terms = [np.flatnonzero(row) for row in rows]
-    if any(len(t) > 2 for t in terms):
-        raise ValueError("rows: expected at most two coefficients per row")
-    first = np.array([t[0] for t in terms], int)
-    second = np.array([t[-1] for t in terms], int)
-    a = rows[np.arange(k), first]
-    b = np.where(second != first, rows[np.arange(k), second], 0.0)
-    jacobian = np.asarray(rows, float)
+def _with_linear_rows(markers, columns: np.ndarray, coefficients: np.ndarray, targets: np.ndarray,
+                      n_coordinates: int):
+    """The marker residuals with k rows appended, each c_0 q[j_0] + c_1 q[j_1] - target (``columns``
+    (k, 2) the j's, ``coefficients`` (k, 2) the c's, ``targets`` (F, k)), made element by element
+    (each frame's value the same whatever frames are solved with it)."""
+    k = len(columns)
+    c0, c1 = coefficients[:, 0], coefficients[:, 1]
+    j0, j1 = columns[:, 0], columns[:, 1]
+    jacobian = np.zeros((k, n_coordinates))
+    np.add.at(jacobian, (np.arange(k), j0), c0)
+    np.add.at(jacobian, (np.arange(k), j1), c1)
 
     def residuals(x, y, frames):
         r, J, shared = markers(x, y, frames)
-        value = a * x[:, first] + b * x[:, second] - targets[frames]
+        value = c0 * x[:, j0] + c1 * x[:, j1] - targets[frames]
         J_rows = np.broadcast_to(jacobian, (x.shape[0], k, x.shape[1]))
         return np.concatenate([r, value], axis=1), np.concatenate([J, J_rows], axis=1), shared
 
