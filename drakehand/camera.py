@@ -262,3 +262,14 @@ class CameraRig:
         points = np.full((X.shape[0], 3), np.nan)
         points[enough] = X[enough, :3] / X[enough, 3:4]
         return points.reshape(batch + (3,))
+
+
+def rig_changes(given: CameraRig, refined: CameraRig) -> np.ndarray:
+    """(C, 3) each camera's change from ``given`` to ``refined`` (same order): rotation angle (deg),
+    centre displacement (mm) and focal length fx (%)."""
+    out = []
+    for a, b in zip(given, refined):
+        cosine = np.clip((np.trace(b.R_CW @ a.R_CW.T) - 1.0) / 2.0, -1.0, 1.0)
+        out.append([np.degrees(np.arccos(cosine)), 1e3 * np.linalg.norm(b.center_W - a.center_W),
+                    100.0 * (b.K[0, 0] / a.K[0, 0] - 1.0)])
+    return np.array(out, float).reshape(len(given), 3)

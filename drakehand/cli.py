@@ -327,6 +327,21 @@ def _print_result(result) -> int:
     return _EXIT_OF_SEVERITY[result.severity]
 
 
+def _print_cameras(cameras) -> None:
+    """Each camera's change by the refinement and its median reprojection before and after."""
+    import numpy as np
+
+    print(f"{'camera':12} {'rotation deg':>12} {'centre mm':>10} {'focal %':>8} {'offset frames':>13} "
+          f"{'reproj px given':>15} {'refined':>8}")
+    offsets = np.median(np.stack(list(cameras.time_offsets.values())), axis=0)
+    for c, name in enumerate(cameras.given.names):
+        rotation, centre, focal = cameras.changes[c]
+        print(f"{name:12} {rotation:>12.2f} {centre:>10.1f} {focal:>+8.2f} {offsets[c]:>+13.2f} "
+              f"{cameras.reprojection_before_px[c]:>15.2f} {cameras.reprojection_after_px[c]:>8.2f}"
+              + ("  moved beyond its prior" if name in cameras.moved else ""))
+    print("refined calibration: refined_calibration.toml (metres, with time_offset_frames), cameras.csv")
+
+
 def _two_stage(args: argparse.Namespace) -> int:
     """Triangulate, filter, scale and solve inverse kinematics per frame."""
     from dataclasses import replace
@@ -363,6 +378,10 @@ def _fit(args: argparse.Namespace) -> int:
     out = check_writable_folder(args.out)
     methods = load_methods_config(args.config)
     config = methods.end_to_end if not args.solver else replace(methods.end_to_end, solver=args.solver)
+    if args.refine_cameras:
+        config = replace(config, refine_cameras=True)
+    if args.sync:
+        config = replace(config, sync=args.sync)
     if config.solver == "ceres":  # an optional extra: without it, say how to install it before reading inputs
         import drakehand.end_to_end.ceres_lowering  # noqa: F401
     usable_at = max(config.min_confidence, methods.two_stage.triangulation.min_confidence)  # (the start's too)
@@ -372,6 +391,8 @@ def _fit(args: argparse.Namespace) -> int:
                                 two_stage_config=methods.two_stage, health=methods.health)
         _write_outputs(model, result, out)
     code = _print_result(result)
+    if result.cameras is not None:
+        _print_cameras(result.cameras)
     print(f"outputs: {out / result.method}")
     return code
 
@@ -412,6 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     from importlib.metadata import version
 
     from drakehand.end_to_end.problem import SOLVERS as END_TO_END_SOLVERS
+    from drakehand.end_to_end.problem import SYNCS
     from drakehand.synthetic.tasks import ALL_TASKS
     from drakehand.two_stage.inverse_kinematics import SOLVERS as IK_SOLVERS
 
@@ -514,6 +536,12 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--solver", choices=END_TO_END_SOLVERS,
                      help=f"solver (default from the config: {END_TO_END_SOLVERS[0]}; ceres needs "
                           "pip install 'drakehand[ceres]')")
+    fit.add_argument("--refine-cameras", action="store_true",
+                     help="also fit each camera's pose and focal length about the calibration "
+                          "([end_to_end] refine_cameras); writes refined_calibration.toml")
+    fit.add_argument("--sync", choices=SYNCS,
+                     help="'auto': estimate each camera's time offset, whole frames then a fraction "
+                          "([end_to_end] sync; default from the config: none)")
     fit.set_defaults(run=_fit)
     return parser
 

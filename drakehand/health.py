@@ -51,7 +51,9 @@ detections span ``frame_span_ratio`` times more or fewer frames than the other c
 recorded at another frame rate: every camera is read at one fps). After the fit
 (:func:`camera_reprojection_warnings`): a camera the reconstruction reprojects ``camera_error_ratio``
 times worse than the median camera (a drifted, misplaced or misnamed camera), with the cause where
-a cheap test finds one (its rotation transposed, or two cameras' names swapped).
+a cheap test finds one (its rotation transposed, or two cameras' names swapped). After an end-to-end
+fit (:func:`camera_disagreement_warnings`): a camera its refinement moved, or would move, beyond the
+calibration's priors, and a camera whose keypoints match the body best some frames apart.
 """
 
 from __future__ import annotations
@@ -115,6 +117,13 @@ class HealthConfig:
             than the median camera's is named in a warning.
         camera_error_ratio: a camera whose median reprojection error exceeds this times the median
             camera's (and that + ``outlier_margin_px``) is named in a warning.
+        check_cameras, camera_change_sd, camera_shift_ratio: after an end-to-end fit, a camera that
+            its refinement moves (or, without refinement, would move against the fitted body) by
+            more than ``camera_change_sd`` of the calibration's prior standard deviations
+            (``EndToEndConfig.camera_priors``) is named in a warning; without time offsets
+            estimated, so is a camera whose keypoints match the body some whole frames apart with a
+            median error under ``camera_shift_ratio`` of the one at its own frames
+            (:func:`camera_disagreement_warnings`).
         max_coordinate_sd_deg: where a method estimates standard deviations, a rotation whose
             standard deviation exceeds this in a frame counts in that frame's
             ``n_uncertain_coordinates``, and is named in the report when it does in more than
@@ -140,6 +149,9 @@ class HealthConfig:
     max_outside_image_fraction: float = 0.05
     frame_span_ratio: float = 1.5
     camera_error_ratio: float = 3.0
+    check_cameras: bool = True
+    camera_change_sd: float = 1.0
+    camera_shift_ratio: float = 0.7
 
     def __post_init__(self):
         for name in ("max_median_reprojection", "outlier_ratio", "small_change"):
@@ -165,6 +177,10 @@ class HealthConfig:
             raise ValueError(f"camera_error_ratio: expected > 1, got {self.camera_error_ratio}")
         if not self.frame_span_ratio > 1:
             raise ValueError(f"frame_span_ratio: expected > 1, got {self.frame_span_ratio}")
+        if not self.camera_change_sd > 0:
+            raise ValueError(f"camera_change_sd: expected > 0, got {self.camera_change_sd}")
+        if not 0 < self.camera_shift_ratio < 1:
+            raise ValueError(f"camera_shift_ratio: expected in (0, 1), got {self.camera_shift_ratio}")
 
 
 @dataclass(frozen=True)
@@ -540,6 +556,36 @@ def camera_reprojection_warnings(model: ArmHandModel, rig: CameraRig, q: np.ndar
                      "camera-to-world?")
         warnings.append(line)
     return tuple(warnings)
+
+
+def camera_disagreement_warnings(names: Sequence[str], changes: np.ndarray, moves: np.ndarray, *, refined: bool,
+                                 time_shifts: Mapping[str, int] | None = None,
+                                 config: HealthConfig = HealthConfig()) -> tuple[str, ...]:
+    """The cameras the keypoints place elsewhere than the calibration: those a refinement moved (or,
+    ``refined`` False, would move) by more than ``camera_change_sd`` of the calibration's prior
+    standard deviations, and those whose keypoints match the body best some frames apart.
+
+    Args:
+        names: (C,) the cameras.   changes: (C, 3) each camera's change: rotation (deg), centre
+            (mm), focal length (%).   moves: (C,) its largest change in prior standard deviations.
+        refined: the fit refined the cameras (else the change is what a refinement would make).
+        time_shifts: camera -> the time offset (frames) its keypoints look to have, for the cameras
+            that look unsynchronised (the fit did not estimate offsets).
+    """
+    lines = []
+    for c in np.flatnonzero(np.asarray(moves) > config.camera_change_sd):
+        rotation, centre, focal = changes[c]
+        what = f"rotated {rotation:.1f} deg, moved {centre:.0f} mm, focal length {focal:+.1f} %"
+        lines.append(f"camera_disagrees: camera '{names[c]}' {what} by the fit, beyond the calibration's priors"
+                     if refined else
+                     f"camera_disagrees: camera '{names[c]}' would be {what} by a refinement, beyond the "
+                     "calibration's priors ([end_to_end] refine_cameras = true, --refine-cameras)")
+    for name, d in (time_shifts or {}).items():
+        frames = f"{abs(d)} frame{'s' if abs(d) != 1 else ''} {'late' if d < 0 else 'early'}"
+        lines.append(f"camera_disagrees: camera '{name}' matches the body best {frames} (time offset {d:+d}): "
+                     "not synchronised? "
+                     "([end_to_end] sync = \"auto\", --sync auto)")
+    return tuple(lines)
 
 
 def with_warnings(fit: RecordingFit, warnings: Sequence[str]) -> RecordingFit:

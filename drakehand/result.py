@@ -2,7 +2,8 @@
 
 A :class:`Reconstruction` is one participant session: shared scales and marker offsets, one
 :class:`RecordingFit` per recording (trajectory, per-frame diagnostics, convergence) and the
-solver's :class:`SolverReport`.
+solver's :class:`SolverReport`; where the end-to-end fit refined the cameras, its
+:class:`CameraFit`.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import Mapping
 import numpy as np
 
 from drakehand.base.options import check_choice
+from drakehand.camera import CameraRig, rig_changes
 
 # A recording's status and its severity (the meaning of each: drakehand.health).
 SEVERITY = {"converged": 0, "iteration_limit_small_change": 1, "frames_flagged": 1, "implausible": 1,
@@ -143,6 +145,43 @@ class RecordingFit:
 
 
 @dataclass(frozen=True)
+class CameraFit:
+    """The cameras as the end-to-end fit refined them (``EndToEndConfig.refine_cameras``, ``sync``).
+
+    Attributes:
+        given, refined: the calibration read and the one fitted (same camera order).
+        time_offsets: recording -> (C,) frames (a camera's frame f shows the scene at recording
+            frame f + d; zeros without ``sync``).
+        time_offset_sd: recording -> (C,) their standard deviations given the body (frames).
+        change_sd: (C, 3) standard deviations of each camera's change given the body: rotation
+            (deg), centre (mm), focal length (%).
+        reprojection_before_px, reprojection_after_px: (C,) each camera's median reprojection
+            error of the session with the given calibration (the fit before refinement) and the
+            refined one.
+        moved: the cameras the refinement moved beyond ``HealthConfig.camera_change_sd`` of their
+            prior standard deviations.
+        rounds: refits of the body after the fit, each after a refinement of the cameras.
+        moves: (C,) each camera's largest change in its prior's standard deviations.
+    """
+
+    given: CameraRig
+    refined: CameraRig
+    time_offsets: Mapping[str, np.ndarray]
+    time_offset_sd: Mapping[str, np.ndarray]
+    change_sd: np.ndarray
+    reprojection_before_px: np.ndarray
+    reprojection_after_px: np.ndarray
+    moved: tuple[str, ...] = ()
+    rounds: int = 0
+    moves: np.ndarray | None = None
+
+    @property
+    def changes(self) -> np.ndarray:
+        """(C, 3) each camera's change: rotation (deg), centre (mm), focal length (%)."""
+        return rig_changes(self.given, self.refined)
+
+
+@dataclass(frozen=True)
 class Reconstruction:
     """A participant session reconstructed by one method.
 
@@ -156,6 +195,7 @@ class Reconstruction:
         report: the solver's report (for two-stage: a summary over frames and recordings).
         scale_sd: (6,) standard deviations of the scales, offset_sd: (n_markers, 3) of the offsets
             (m); NaN where not determined, 0 where held; None when the method does not estimate them.
+        cameras: the refined cameras and time offsets, where the fit refined them (else None).
     """
 
     method: str
@@ -169,6 +209,7 @@ class Reconstruction:
     report: SolverReport
     scale_sd: np.ndarray | None = None
     offset_sd: np.ndarray | None = None
+    cameras: CameraFit | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "scales", _frozen(self.scales))

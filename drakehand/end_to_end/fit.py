@@ -10,16 +10,19 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand.base.forked_map import map_in_groups
-from drakehand.camera import CameraRig
+from drakehand.camera import CameraRig, rig_changes
+from drakehand.end_to_end.camera_refinement import BodyTrack, CameraRefinement, perturbed_rig
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import solve_with_program
 from drakehand.end_to_end.program_solver import solve_with_augmented_lagrangian
+from drakehand.end_to_end.time_offsets import body_time_shifts, coarse_time_offsets, shifted, snapped
 from drakehand.end_to_end.uncertainty import laplace_covariance, prior_dominated_directions, strong_correlations
 from drakehand.health import (
     CameraCoverage,
     HealthConfig,
     SolverVerdict,
+    camera_disagreement_warnings,
     camera_warnings,
     limit_pushes,
     plausibility_warnings,
@@ -32,7 +35,7 @@ from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
 from drakehand.model.chirality import chirality_markers, hand_chirality
 from drakehand.model.observability import held_coordinates, held_scales, observed_markers
-from drakehand.result import Reconstruction, SolverReport, status_summary
+from drakehand.result import CameraFit, Reconstruction, SolverReport, status_summary
 from drakehand.side_assignment import assign_sides, swap_groups
 from drakehand.two_stage import TwoStageConfig, fit_two_stage
 from drakehand.two_stage.triangulation import triangulate
@@ -44,6 +47,9 @@ if TYPE_CHECKING:
 # imported when asked for (:func:`_solver`).
 _SOLVE = {"lm": solve_lm, "snopt": solve_with_program, "ipopt": solve_with_program,
           "al": solve_with_augmented_lagrangian}
+
+
+CAMERA_DIRECTIONS = 3  # of the refined cameras' uncertainty propagated to the coordinates (one LM step each)
 
 
 def _solver(name: str) -> Callable[..., SolverOutcome]:
@@ -109,28 +115,53 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
         coverage[name] = CameraCoverage.of(rig, keypoints)
         recordings[name], screening[name] = keypoints.screened(rig)
     began = time.perf_counter()
+    whole_offsets = {name: np.zeros(len(rig), int) for name in recordings}
+    if config.sync == "auto":  # whole frames from the keypoints alone, before anything reads them
+        for name, keypoints in recordings.items():
+            whole_offsets[name] = coarse_time_offsets(rig, keypoints, config.max_time_offset_frames,
+                                                      config.min_confidence)
+            if whole_offsets[name].any():
+                recordings[name] = shifted(keypoints, whole_offsets[name])
+        moved = {n: d for n, d in whole_offsets.items() if d.any()}
+        messages_sync = [f"time offsets (whole frames) of {len(moved)} recording(s): " + "; ".join(
+            f"{n} " + ", ".join(f"{c} {v:+d}" for c, v in zip(rig.names, d) if v) for n, d in list(moved.items())[:3])
+            + ("; ..." if len(moved) > 3 else "")] if moved else ["time offsets: none in whole frames"]
+    else:
+        messages_sync = []
     two_stage_config = replace(two_stage_config, uncertainty=False) if two_stage_config else TwoStageConfig(
         uncertainty=False, workers=config.workers, priors=config.priors)  # (the start needs no standard deviations)
     with threadpool_limits(limits=1):
         start = _start(model, rig, recordings, config, initial, two_stage_config, participant, health)
-        messages = [f"initialised from {start.initial.method} in {time.perf_counter() - began:.1f} s"]
+        messages = messages_sync + [f"initialised from {start.initial.method} in {time.perf_counter() - began:.1f} s"]
         two_arms = config.undo_side_swaps and bool(swap_groups(model, next(iter(recordings.values())).keypoint_names))
         swaps = None
         if two_arms:  # left-right label swaps undone against the start's markers
             solved = {f.name: np.where(f.frame_ok[:, None], f.coordinates, np.nan) for f in start.initial.recordings}
             recordings, swaps = _undo_side_swaps(model, rig, recordings, solved, start.initial.scales,
                                                  start.initial.offsets, two_stage_config, start.triangulated)
+        refining = config.refine_cameras or config.sync == "auto"
+        if refining:  # the cameras refined against the start's body: the fit starts with them
+            rounds = _CameraRounds(model, rig, recordings, config, whole_offsets)
+            rig, recordings = rounds.refine(_start_trajectories(start.initial, list(recordings)), start.initial.scales,
+                                            start.initial.offsets)
         problem, outcome, recordings = _fit(model, rig, recordings, config, start.initial, solve, two_stage_config,
                                             swaps, messages, verbose)
         if two_arms:
             for name in recordings:
                 screening[name]["n_side_swaps"] = swaps[name]
+        cameras = None
+        if refining:
+            rig, recordings, problem, outcome, cameras = rounds.refit(problem, outcome, solve, messages, verbose,
+                                                                      health)
+        disagreements = _camera_checks(model, rig, recordings, problem, outcome, config, health, cameras)
     messages.append(outcome.message)
     uncertainty = _standard_deviations(model, problem, outcome, config, messages)
+    if uncertainty is not None and cameras is not None and config.refine_cameras:
+        rounds.add_camera_variance(uncertainty, problem, outcome, messages)
     verdict = SolverVerdict.from_history(outcome.converged, f"{config.solver}: {outcome.message}",
                                          outcome.history, health)
     fits = _checked_recordings(model, rig, problem, outcome, uncertainty, verdict, screening, coverage, start, config,
-                               two_stage_config, health, messages)
+                               two_stage_config, health, messages, disagreements)
     report = SolverReport(solver=config.solver, status=f"{outcome.status}; {status_summary(fits)}",
                           iterations=outcome.iterations, final_cost=outcome.final_cost,
                           seconds=time.perf_counter() - began, converged=outcome.converged,
@@ -140,7 +171,185 @@ def fit_end_to_end(model: ArmHandModel, rig: CameraRig, recordings: Mapping[str,
                           marker_names=model.marker_names, offsets=outcome.offsets,
                           recordings=tuple(fits), report=report,
                           scale_sd=None if uncertainty is None else uncertainty.scale_sd,
-                          offset_sd=None if uncertainty is None else uncertainty.offset_sd)
+                          offset_sd=None if uncertainty is None else uncertainty.offset_sd, cameras=cameras)
+
+
+def _camera_medians(problem: EndToEndProblem, outcome: SolverOutcome) -> np.ndarray:
+    """(C,) each camera's median reprojection error (px) over the session's used observations."""
+    errors = [problem.reprojection(r, q, outcome.scales, outcome.offsets, jacobians=False).error_px
+              for r, q in enumerate(outcome.q)]  # each (F, C, K)
+    views = np.concatenate([np.moveaxis(e, 1, 0).reshape(problem.n_cameras, -1) for e in errors], axis=1)
+    return np.array([np.median(v[np.isfinite(v)]) if np.isfinite(v).any() else np.nan for v in views])
+
+
+def _camera_checks(model: ArmHandModel, rig: CameraRig, recordings: dict, problem: EndToEndProblem,
+                   outcome: SolverOutcome, config: EndToEndConfig, health: HealthConfig,
+                   cameras: CameraFit | None) -> dict:
+    """name -> the ``camera_disagrees`` lines of each recording (``health.camera_disagreement_warnings``):
+    the refinement's moves where the fit refined the cameras, else (``health.check_cameras``) those
+    of a refinement against the fitted body; without time offsets estimated, the cameras whose
+    keypoints match the body best some whole frames apart."""
+    names = [r.name for r in problem.recordings]
+    lines = {n: () for n in names}
+    if cameras is not None and config.refine_cameras:
+        shared = camera_disagreement_warnings(rig.names, cameras.changes, cameras.moves, refined=True, config=health)
+        lines = {n: shared for n in names}
+    elif health.check_cameras and len(rig) >= 3:
+        rounds = _CameraRounds(model, rig, recordings, replace(config, refine_cameras=True, sync="none"),
+                               {n: np.zeros(len(rig), int) for n in names})
+        rounds.refine(outcome.q, outcome.scales, outcome.offsets)
+        would = rounds.solution
+        shared = camera_disagreement_warnings(rig.names, rig_changes(rig, would.rig), would.moves, refined=False,
+                                              config=health)
+        lines = {n: shared for n in names}
+    if config.sync == "none" and health.check_cameras and len(rig) >= 3:
+        for r, name in enumerate(names):
+            points = model.marker_kinematics(outcome.q[r], outcome.scales, outcome.offsets,
+                                             markers=problem.keypoint_names, with_jacobians=False).positions
+            best, ratio = body_time_shifts(rig, points, problem.recordings[r].keypoints, config.max_time_offset_frames,
+                                           config.min_confidence)
+            late = {rig.names[c]: int(best[c]) for c in range(len(rig))
+                    if best[c] != 0 and ratio[c] < health.camera_shift_ratio}
+            lines[name] = lines[name] + camera_disagreement_warnings(
+                rig.names, np.zeros((len(rig), 3)), np.zeros(len(rig)), refined=False, time_shifts=late, config=health)
+    return lines
+
+
+def _start_trajectories(initial: Reconstruction, names: list) -> list:
+    """Per recording (F, n_coordinates) the start's coordinates, NaN where its frames are not trusted."""
+    return [np.where(initial.recording(n).frame_ok[:, None], initial.recording(n).coordinates, np.nan) for n in names]
+
+
+class _CameraRounds:
+    """The cameras and the body in turn (``drakehand.end_to_end.camera_refinement``): the cameras (and
+    time offsets) refined against the start's body, the fit made with them, then refined against
+    the fit's body; where they still change (:func:`_settled`), the body refitted from where it was,
+    at most ``config.camera_rounds`` times.
+
+    Args:
+        rig: the given calibration.   recordings: the keypoints as the fit reads them (screened,
+            on whole-frame offsets ``whole_offsets``: name -> (C,) frames).
+    """
+
+    def __init__(self, model: ArmHandModel, rig: CameraRig, recordings: dict, config: EndToEndConfig,
+                 whole_offsets: dict):
+        self.model, self.rig, self.base, self.config = model, rig, dict(recordings), config
+        self.names = list(recordings)
+        self.whole = np.array([whole_offsets[n] for n in self.names], float)  # (R, C)
+        self.solution, self.began = None, time.perf_counter()
+
+    def _step(self, trajectories: list, scales: np.ndarray, offsets: np.ndarray, keypoint_names):
+        config = self.config
+        tracks = []
+        for q, name in zip(trajectories, self.names):
+            keypoints = self.base[name].select(keypoints=keypoint_names)
+            points = np.full((len(q), len(keypoint_names), 3), np.nan)
+            solved = np.isfinite(q).all(axis=1)
+            if solved.any():
+                points[solved] = self.model.marker_kinematics(q[solved], scales, offsets, markers=keypoint_names,
+                                                              with_jacobians=False).positions
+            tracks.append(BodyTrack(points, keypoints.uv, np.where(keypoints.observed(config.min_confidence),
+                                                                   keypoints.confidence, 0.0)))
+        refinement = CameraRefinement(self.rig, tracks, config.loss, config.camera_priors,
+                                      refine_poses=config.refine_cameras,
+                                      refine_focal=config.refine_cameras and config.refine_focal_length,
+                                      refine_time=config.sync == "auto", time_offsets=self.whole)
+        return refinement.solve(start=self.solution)
+
+    def _aligned(self, solution) -> dict:
+        if self.config.sync != "auto":
+            return dict(self.base)
+        offsets = snapped(solution.time_offsets)
+        return {n: shifted(self.base[n], offsets[r] - self.whole[r]) for r, n in enumerate(self.names)}
+
+    def refine(self, trajectories: list, scales: np.ndarray, offsets: np.ndarray) -> tuple[CameraRig, dict]:
+        """The cameras refined against a body (per recording (F, n_coordinates), NaN rows unsolved):
+        the refined rig and the keypoints on the recording's frames."""
+        names = self.base[self.names[0]].keypoint_names
+        self.solution = self._step(trajectories, scales, offsets, list(names))
+        return self.solution.rig, self._aligned(self.solution)
+
+    def add_camera_variance(self, uncertainty, problem: EndToEndProblem, outcome: SolverOutcome, messages: list,
+                            directions: int = CAMERA_DIRECTIONS) -> None:
+        """The refined cameras' uncertainty added to the fit's covariance (in place): along each of
+        the ``directions`` least determined directions of the cameras' poses and focal lengths
+        (their covariance given the body, in their priors' units), one standard deviation moves
+        the body's optimum by one Gauss-Newton step from it, whose outer product each frame's and
+        the shared parameters' covariance gain (the linear propagation, truncated to those
+        directions; the time offsets, known to hundredths of a frame, are left out)."""
+        solution = self.solution
+        n = solution.deviations.size
+        covariance = solution.covariance[:n, :n]
+        prior = np.tile(self.config.camera_priors.sd, len(self.rig))
+        values, vectors = np.linalg.eigh(covariance / np.outer(prior, prior))
+        added = [np.zeros(q.shape) for q in outcome.q]
+        began = time.perf_counter()
+        one_step = replace(self.config, max_iterations=1)
+        for value, vector in list(zip(values, vectors.T))[::-1][:directions]:
+            if value <= 0:
+                continue
+            step = np.sqrt(value) * vector * prior
+            rig = perturbed_rig(solution.rig, step.reshape(solution.deviations.shape))
+            moved = solve_lm(_problem(self.model, rig, self._aligned(solution), one_step)[0], outcome.q,
+                             outcome.scales, outcome.offsets)
+            dy = np.r_[moved.scales - outcome.scales, np.ravel(moved.offsets - outcome.offsets)]
+            uncertainty.shared_covariance += np.outer(dy, dy)
+            for r, (q, q0) in enumerate(zip(moved.q, outcome.q)):
+                dq = np.where(problem.held[r], 0.0, q - q0)
+                uncertainty.coordinate_covariance[r] += dq[:, :, None] * dq[:, None, :]
+                added[r] += dq * dq
+        body = np.concatenate([np.einsum("fii->fi", c).ravel() for c in uncertainty.coordinate_covariance])
+        extra = np.concatenate([a.ravel() for a in added])
+        share = np.median(extra[body > 0] / body[body > 0]) if (body > 0).any() else 0.0
+        messages.append(f"the cameras' uncertainty ({directions} directions, {time.perf_counter() - began:.1f} s) "
+                        f"makes a median {100 * share:.2g} % of the coordinates' variance")
+
+    def refit(self, problem: EndToEndProblem, outcome: SolverOutcome, solve: Callable[..., SolverOutcome],
+              messages: list, verbose: bool, health: HealthConfig) -> tuple:
+        """After the fit: the cameras refined against its body, the body refitted where they changed.
+        Returns the rig, the keypoints, the last problem and outcome, and the ``CameraFit``."""
+        refits = 0
+        keypoint_names = list(problem.keypoint_names)
+        for refits in range(self.config.camera_rounds + 1):
+            solution = self._step(outcome.q, outcome.scales, outcome.offsets, keypoint_names)
+            if _settled(self.solution, solution) or refits == self.config.camera_rounds:
+                break
+            self.solution = solution
+            problem = _problem(self.model, solution.rig, self._aligned(solution), self.config)[0]
+            outcome = solve(problem, outcome.q, outcome.scales, outcome.offsets, verbose=verbose)
+        solution = self.solution
+        given = _problem(self.model, self.rig, self._aligned(solution), self.config)[0]
+        before, after = _camera_medians(given, outcome), _camera_medians(problem, outcome)
+        sd = solution.deviation_sd
+        change_sd = np.c_[np.degrees(np.linalg.norm(sd[:, :3], axis=1)), 1e3 * np.linalg.norm(sd[:, 3:6], axis=1),
+                          100.0 * sd[:, 6]]
+        offsets = snapped(solution.time_offsets) if self.config.sync == "auto" else solution.time_offsets
+        moved = tuple(str(n) for n in np.asarray(self.rig.names)[solution.moves > health.camera_change_sd])
+        cameras = CameraFit(self.rig, solution.rig, {n: offsets[r] for r, n in enumerate(self.names)},
+                            {n: solution.time_offset_sd[r] for r, n in enumerate(self.names)}, change_sd, before,
+                            after, moved, refits, solution.moves)
+        changes = cameras.changes
+        worst = int(np.nanargmax(np.where(np.isfinite(before - after), before - after, -np.inf)))
+        messages.append(f"cameras refined ({refits} refit(s) of the body, {time.perf_counter() - self.began:.1f} s): "
+                        f"median reprojection {self.rig.names[worst]} {before[worst]:.2f} -> {after[worst]:.2f} px, "
+                        f"all {np.nanmedian(before):.2f} -> {np.nanmedian(after):.2f} px; largest rotation "
+                        f"{changes[:, 0].max():.2f} deg ({self.rig.names[int(np.argmax(changes[:, 0]))]})"
+                        + (f"; moved beyond their priors: {', '.join(cameras.moved)}" if cameras.moved else ""))
+        return solution.rig, self._aligned(solution), problem, outcome, cameras
+
+
+SETTLED = (0.05, 1e-3, 1e-3, 0.05)  # deg, m, relative focal, frames: a camera change the body is not refitted for
+
+
+def _settled(previous, solution) -> bool:
+    """Each camera parameter changed by under :data:`SETTLED` or half its standard deviation given
+    the body."""
+    change = np.abs(previous.x - solution.x)
+    sd = np.r_[solution.deviation_sd.ravel(), solution.time_offset_sd.ravel()]
+    rotation, centre, focal, frames = SETTLED
+    limit = np.r_[np.tile(np.r_[np.full(3, np.radians(rotation)), np.full(3, centre), focal], len(solution.deviations)),
+                  np.full(solution.time_offsets.size, frames)]
+    return bool(np.all((change <= limit) | (change <= 0.5 * sd)))
 
 
 @dataclass(frozen=True)
@@ -237,10 +446,11 @@ def _standard_deviations(model: ArmHandModel, problem: EndToEndProblem, outcome:
 def _checked_recordings(model: ArmHandModel, rig: CameraRig, problem: EndToEndProblem, outcome: SolverOutcome,
                         uncertainty, verdict: SolverVerdict, screening: dict, coverage: dict, start: _Start,
                         config: EndToEndConfig, two_stage_config: TwoStageConfig, health: HealthConfig,
-                        messages: list) -> list:
+                        messages: list, disagreements: Mapping[str, tuple] = {}) -> list:
     """Each recording's fit with its health checks, standard deviations, plausibility and camera
-    warnings (``coverage``: name -> ``CameraCoverage`` of the keypoints as read; in
-    ``config.workers`` processes); messages on uncertain coordinates are appended to ``messages``."""
+    warnings (``coverage``: name -> ``CameraCoverage`` of the keypoints as read; ``disagreements``:
+    name -> the cameras' ``camera_disagrees`` lines; in ``config.workers`` processes); messages on
+    uncertain coordinates are appended to ``messages``."""
     # the chirality check's keypoints, triangulated: the keypoints' own hand, whatever the fit made of
     # it (each keypoint triangulates alone, so only those the check reads)
     wanted = {n for side in model.sides for n in chirality_markers(model, side)}
@@ -268,7 +478,7 @@ def _checked_recordings(model: ArmHandModel, rig: CameraRig, problem: EndToEndPr
                 model, fit, outcome.scales, config.scale_bounds if config.fit_scales else None,
                 chirality=[hand_chirality(model, points, chirality_names, side) for side in model.sides],
                 pushes=pushes, scale_sd=None if uncertainty is None else uncertainty.scale_sd, config=health)
-                + camera_warnings(coverage[rec.name], health)), message))
+                + camera_warnings(coverage[rec.name], health) + disagreements.get(rec.name, ())), message))
         return out
 
     with threadpool_limits(limits=1):  # (in worker processes with config.workers > 1)

@@ -33,6 +33,7 @@ from scipy.linalg import block_diag
 from drakehand import camera_kernels
 from drakehand.base.options import check_choices
 from drakehand.camera import CameraRig
+from drakehand.end_to_end.camera_refinement import CameraPriors
 from drakehand.end_to_end.losses import RobustLoss
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
@@ -45,6 +46,8 @@ Solver = Literal["lm", "ceres", "snopt", "ipopt", "al"]
 SOLVERS = get_args(Solver)
 Trajectory = Literal["per_frame", "bspline"]
 Initialization = Literal["two_stage", "given"]
+Sync = Literal["none", "auto"]
+SYNCS = get_args(Sync)
 
 
 @dataclass(frozen=True)
@@ -100,6 +103,15 @@ class EndToEndConfig:
         workers: processes that share the recordings' own steps: the two-stage initialisation's
             (when no ``two_stage_config`` is given) and the checks after the fit
             (``drakehand.base.forked_map``); the same results as in one.
+        refine_cameras: also fit each camera's pose, and with ``refine_focal_length`` its focal
+            length, about the given calibration (``camera_priors``; the body and the cameras in
+            turn, ``drakehand.end_to_end.camera_refinement``); the result's ``cameras`` holds them.
+        sync: "none" (the keypoints' frames are simultaneous) or "auto": each recording's cameras'
+            time offsets estimated, in whole frames up to ``max_time_offset_frames`` from the
+            keypoints before the fit (``drakehand.end_to_end.time_offsets``), then to a fraction of
+            a frame with the body.
+        camera_rounds: at most this many camera refinements, each followed by a refit of the body
+            from where it was (fewer when the cameras stop changing).
     """
 
     min_confidence: float = 0.25
@@ -122,6 +134,12 @@ class EndToEndConfig:
     undo_side_swaps: bool = True
     uncertainty: bool = True
     workers: int = 1
+    refine_cameras: bool = False
+    refine_focal_length: bool = False
+    camera_priors: CameraPriors = field(default_factory=CameraPriors)
+    sync: Sync = "none"
+    max_time_offset_frames: int = 30
+    camera_rounds: int = 1
 
     def __post_init__(self):
         check_choices(self)
@@ -148,6 +166,9 @@ class EndToEndConfig:
             raise ValueError(f"knot_spacing_frames: expected >= 1, got {self.knot_spacing_frames}")
         if not (isinstance(self.workers, int) and self.workers >= 1):
             raise ValueError(f"workers: expected an integer >= 1, got {self.workers!r}")
+        for name, least in (("max_time_offset_frames", 1), ("camera_rounds", 0)):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= least):
+                raise ValueError(f"{name}: expected an integer >= {least}, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True)

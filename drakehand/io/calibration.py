@@ -35,7 +35,8 @@ from drakehand.camera import Camera, CameraRig
 Unit = Literal["m", "mm"]
 UNITS = {"m": 1.0, "mm": 1e-3}  # metres per unit
 Flavour = Literal["anipose", "pose2sim"]
-_CAMERA_FIELDS = ("name", "size", "matrix", "distortions", "rotation", "translation", "fisheye")
+_CAMERA_FIELDS = ("name", "size", "matrix", "distortions", "rotation", "translation", "fisheye",
+                  "time_offset_frames")
 # Plausible distance between camera centres for a motion-capture rig, in metres.
 _PLAUSIBLE_SPREAD_M = (0.05, 50.0)
 
@@ -137,6 +138,9 @@ def _read_camera(t: TableReader, key: str, to_metres: float) -> tuple[Camera, li
     _check_intrinsics(K, width, height, f"{t.where}.matrix")
     if t.bool("fisheye", default=False):
         raise ValueError(f"{t.where}.fisheye: fisheye cameras are not supported")
+    offset = t.raw("time_offset_frames", default=0.0)  # (read by read_time_offsets)
+    if not (_is_number(offset) and np.isfinite(float(offset))):
+        raise ValueError(f"{t.where}.time_offset_frames: expected a number of frames, got {offset!r}")
     extras = sorted(set(t.keys()) - set(_CAMERA_FIELDS))
     for extra in extras:
         t.raw(extra)  # tolerated extras are read but unused (reported by the caller)
@@ -309,10 +313,28 @@ def _text_block(blocks, path: Path, label: str, shape: tuple[int, int]) -> np.nd
     return array
 
 
+def read_time_offsets(path: str | Path) -> dict[str, float]:
+    """camera name -> ``time_offset_frames`` of a calibration TOML (0 where a camera has none; frames:
+    the camera's frame f shows the scene at recording frame f + d, as a refined calibration writes
+    them)."""
+    data = load_toml(path)
+    out = {}
+    for key, table in data.items():
+        if isinstance(table, dict) and "matrix" in table:
+            value = table.get("time_offset_frames", 0.0)
+            if not (_is_number(value) and np.isfinite(float(value))):
+                raise ValueError(f"{path}: [{key}].time_offset_frames: expected a number of frames, got {value!r}")
+            out[str(table.get("name", key))] = float(value)
+    return out
+
+
 def write_calibration(rig: CameraRig, path: str | Path, *, unit: Unit = "m",
-                      flavour: Flavour = "anipose") -> None:
+                      flavour: Flavour = "anipose", time_offsets: dict[str, float] | None = None,
+                      metadata: dict | None = None) -> None:
     """Write a rig as an anipose (``[cam_0]``…, 5 distortions) or Pose2Sim (tables named after the
-    cameras, 4 distortions, ``fisheye = false``) TOML, atomically. Translations in ``unit``.
+    cameras, 4 distortions, ``fisheye = false``) TOML, atomically. Translations in ``unit``;
+    ``time_offsets``: camera name -> ``time_offset_frames`` written in its table; ``metadata``: more
+    entries of ``[metadata]``.
 
     Raises:
         ValueError: for an unknown unit or flavour, or Pose2Sim output of a camera with k3 != 0.
@@ -330,6 +352,8 @@ def write_calibration(rig: CameraRig, path: str | Path, *, unit: Unit = "m",
             "rotation": rvec.ravel().tolist(),
             "translation": (camera.p_CW / UNITS[unit]).tolist(),
         }
+        if time_offsets is not None and camera.name in time_offsets:
+            entry["time_offset_frames"] = float(time_offsets[camera.name])
         if flavour == "pose2sim":
             if camera.distortion[4] != 0:
                 raise ValueError(f"camera '{camera.name}': k3 = {camera.distortion[4]} cannot be "
@@ -339,5 +363,5 @@ def write_calibration(rig: CameraRig, path: str | Path, *, unit: Unit = "m",
             document[camera.name] = entry
         else:
             document[f"cam_{i}"] = entry
-    document["metadata"] = {"adjusted": False, "error": 0.0}
+    document["metadata"] = {"adjusted": False, "error": 0.0, **(metadata or {})}
     atomic_write_text(path, tomli_w.dumps(document))

@@ -8,6 +8,8 @@
 - the participant's scaled model, as OpenSim ``.osim`` and SDFormat ``.sdf``, with the fitted marker
   offsets: OpenSim loads the model, the ``.trc`` markers and the ``.mot`` motion together;
 - scales, offsets, solver report and per-frame diagnostics as JSON;
+- where the end-to-end fit refined the cameras, ``refined_calibration.toml`` (the calibration's own
+  format, metres, each camera's ``time_offset_frames``) and ``cameras.csv`` (each camera's change);
 - and a reader for the JSON, so a saved reconstruction can be loaded back.
 """
 
@@ -21,10 +23,11 @@ import numpy as np
 import pandas as pd
 
 from drakehand.base.atomic_files import atomic_write_text
+from drakehand.io.calibration import write_calibration
 from drakehand.io.table_text import delimited, formatted_rows, json_text
 from drakehand.model import ArmHandModel
 from drakehand.model.opensim_model import to_osim
-from drakehand.result import Reconstruction, RecordingFit, SolverReport
+from drakehand.result import CameraFit, Reconstruction, RecordingFit, SolverReport
 
 
 def angles_table(model: ArmHandModel, fit: RecordingFit, *, with_sd: bool = True) -> pd.DataFrame:
@@ -105,7 +108,37 @@ def write_reconstruction_outputs(model: ArmHandModel, result: Reconstruction, fo
         write_mot(model, fit, folder / f"{fit.name}.mot")
         write_trc(model, fit, result.scales, result.offsets, folder / f"{fit.name}_markers.trc")
     write_reconstruction_json(result, folder / "reconstruction.json")
+    if result.cameras is not None:
+        write_camera_outputs(result.cameras, folder)
     return folder
+
+
+def cameras_table(cameras: CameraFit) -> pd.DataFrame:
+    """One row per camera: its change (deg, mm, %) and standard deviations given the body, its median
+    reprojection error (px) with the given and the refined calibration, and its time offset (frames,
+    the median over the recordings)."""
+    changes, sd = cameras.changes, cameras.change_sd
+    offsets = np.median(np.stack(list(cameras.time_offsets.values())), axis=0)
+    return pd.DataFrame({
+        "camera": list(cameras.given.names), "rotation_deg": changes[:, 0], "rotation_sd_deg": sd[:, 0],
+        "centre_mm": changes[:, 1], "centre_sd_mm": sd[:, 1], "focal_percent": changes[:, 2],
+        "focal_sd_percent": sd[:, 2], "reprojection_given_px": cameras.reprojection_before_px,
+        "reprojection_refined_px": cameras.reprojection_after_px, "time_offset_frames": offsets,
+        "moved": [n in cameras.moved for n in cameras.given.names]})
+
+
+def write_camera_outputs(cameras: CameraFit, folder: str | Path) -> None:
+    """``refined_calibration.toml`` (the refined cameras, metres, with each camera's
+    ``time_offset_frames``: the median over the recordings, each recording's under
+    ``[metadata.time_offsets_by_recording]``) and ``cameras.csv`` (:func:`cameras_table`) in ``folder``."""
+    folder = Path(folder)
+    offsets = {n: np.asarray(d, float) for n, d in cameras.time_offsets.items()}
+    median = np.median(np.stack(list(offsets.values())), axis=0)
+    write_calibration(cameras.refined, folder / "refined_calibration.toml", unit="m",
+                      time_offsets=dict(zip(cameras.refined.names, median.tolist())),
+                      metadata={"refined_by": "drakehand fit", "time_offsets_by_recording": {
+                          n: d.tolist() for n, d in offsets.items()}})
+    atomic_write_text(folder / "cameras.csv", cameras_table(cameras).to_csv(index=False, float_format="%.6g"))
 
 
 SCHEMA = "drakehand.reconstruction/5"  # changes whenever the document's fields change

@@ -13,11 +13,16 @@ a file sets what it changes. Unknown keys and wrong types are errors naming the 
     [end_to_end]
     smoothness_weight = 50.0
     offset_prior_weight_px2_per_m2 = 30.0
+    refine_cameras = true              # cameras refined in the fit (drakehand.end_to_end.camera_refinement)
+    sync = "auto"                      # each camera's time offset estimated
     [end_to_end.loss]
     kind = "cauchy"
     scale_px = 8.0
     [end_to_end.priors]                # the participant priors (drakehand.model.priors)
     ratio_sd = { "fingers/hand" = 0.05 }
+    [end_to_end.camera_priors]         # with refine_cameras: how far the calibration may be off
+    rotation_sd_deg = 1.0
+    translation_sd_m = 0.01
 
     [health]                           # what "converged" requires (drakehand.health)
     max_median_reprojection = 0.03

@@ -25,9 +25,9 @@ LAYERS = (
         "drakehand.base",  # the keypoint-map type, the fork pool; nothing else of drakehand
     )),
     ("model", (  # the shared types and the model
-        ("drakehand._camera_kernel", "drakehand.nan_median", "drakehand.workspace", "drakehand.result"),
+        ("drakehand._camera_kernel", "drakehand.nan_median", "drakehand.workspace"),
         "drakehand.camera",
-        ("drakehand.camera_kernels", "drakehand.keypoints"),
+        ("drakehand.camera_kernels", "drakehand.keypoints", "drakehand.result"),  # result: holds refined cameras
         "drakehand.model",
         "drakehand.health",  # what "converged" requires: reads the model's kinematics and limits
     )),

@@ -150,3 +150,20 @@ def test_the_defaults_are_the_numbers_written_here(tmp_path):
             assert priors.tip_across_sd_m == 0.001
             assert priors.scale_sd == 0.08
             assert dict(priors.ratio_sd) == {"fingers/hand": 0.05, "forearm/upper_arm": 0.05}
+
+
+def test_the_documented_example_loads_with_the_camera_options(tmp_path):
+    import drakehand.study.methods_config as module
+
+    example = module.__doc__.split("::\n\n")[1].split("\n\n\n")[0].split("\nA weight")[0]
+    path = tmp_path / "example.toml"
+    path.write_text("\n".join(line[4:] for line in example.splitlines()))
+    config = load_methods_config(path)
+    assert config.end_to_end.refine_cameras and config.end_to_end.sync == "auto"
+    assert config.end_to_end.camera_priors.rotation_sd_deg == 1.0
+    path.write_text('[end_to_end]\nsync = "always"\n')
+    with pytest.raises(ValueError, match=r"sync: expected one of \['none', 'auto'\], got 'always'$"):
+        load_methods_config(path)
+    path.write_text('[end_to_end.camera_priors]\nrotation_sd_deg = 0.0\n')
+    with pytest.raises(ValueError, match=r"camera_priors\.rotation_sd_deg: expected > 0, got 0\.0"):
+        load_methods_config(path)
