@@ -188,7 +188,8 @@ def run_case(model, rig_true, simulation, label, rig, offsets, faulty_cameras, f
            "time_offset_error_max_frames": float(max(time_errors)), "named_beyond_prior": list(cameras.moved),
            "faulty_fit_names": named, "faulty_fit_status": sorted({f.status for f in plain.recordings}),
            "refined_status": sorted({f.status for f in refined.recordings}),
-           "seconds_faulty": plain_s, "seconds_refined": refined_s, "time_ratio": refined_s / plain_s}
+           "seconds_faulty": plain_s, "seconds_refined": refined_s, "time_ratio": refined_s / plain_s,
+           "camera_errors_deg_mm_percent": np.round(error, 3).tolist(), "refined_message": refined.report.message}
     print(f"{label:48} {row['mae_true_deg']:6.3f} {row['mae_faulty_deg']:7.3f} {row['mae_refined_deg']:8.3f} "
           f"{row['faulty_rotation_error_deg']:8.3f} {row['faulty_centre_error_mm']:7.1f} "
           f"{row['faulty_focal_error_percent']:7.2f} {row['time_offset_error_max_frames']:6.2f} "

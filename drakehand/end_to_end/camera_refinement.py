@@ -15,9 +15,12 @@ error with the given calibration; rho the fit's robust loss) plus the priors |om
 |dc| / translation_sd, phi / focal_sd and (d - d0) / time_offset_sd, each squared.
 
 Gauge: the rig and the body can move together unseen (the world's rotation, position and size,
-and the clock). The body holds them here, and the cameras hold them when the body is refitted, so
-the alternation leaves them where the given calibration and the keypoints' frames put them (a
-camera corrected against the others does not drag them along: the body follows the majority).
+and the clock). Against a body fitted to a rig with one camera off, the cameras come out turned with
+that body (by about the wrong camera's share of the rig), so each solution is moved back where the
+calibration puts the world: the rigid motion that best returns the cameras that agree with the
+calibration to their given poses (the rig's mean pose, held robustly: a camera the solution moves
+beyond its prior does not count), and per recording the clock of the cameras on the majority's
+whole-frame offset. The body, refitted, follows.
 
 The step is Gauss-Newton on the (7 C + R C) unknowns, with step halving (a dense system of at most
 a few hundred unknowns; SciPy's least-squares solvers would apply the robust loss to the prior rows
@@ -322,11 +325,50 @@ class CameraRefinement:
         C, P = self.n_cameras, N_CAMERA_PARAMETERS
         x = np.r_[np.zeros(C * P), self.start_offsets.ravel()] if start is None else start.x.copy()
         x, iterations = self._solve(x, max_iterations)
+        x = self._in_given_gauge(x)
         deviations, offsets = self._split(x)
         covariance = self._covariance(x)
         sd_dev, sd_time = self._split(np.sqrt(np.clip(np.diag(covariance), 0.0, None)))
         return CameraSolution(deviations, offsets, sd_dev, sd_time, covariance, perturbed_rig(self.rig, deviations),
                               self._moves(x), iterations)
+
+    def _in_given_gauge(self, x: np.ndarray) -> np.ndarray:
+        """x with the world moved back where the calibration has it (module docstring): the rigid
+        motion that best returns the agreeing cameras to their given poses (the chordal mean of
+        their rotations' changes, then the mean of their centres'), applied to every camera; the
+        agreeing ones those it leaves within their priors (all, at first; at least three). Per
+        recording, the time offsets less the median change of the cameras on the majority's clock."""
+        C, P = self.n_cameras, N_CAMERA_PARAMETERS
+        deviations, offsets = self._split(x.copy())
+        if self.free[:C * P].reshape(C, P)[:, 0].any():
+            rig = perturbed_rig(self.rig, deviations)
+            given_R = np.stack([c.R_CW for c in self.rig])
+            refined_R = np.stack([c.R_CW for c in rig])
+            given_c, refined_c = self.rig.centers_W, rig.centers_W
+            agree = np.ones(C, bool)
+            for _ in range(3):
+                U, _, Vt = np.linalg.svd(np.einsum("cji,cjk->ik", given_R[agree], refined_R[agree]))
+                R_g = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt  # (the world's turn)
+                t_g = np.mean(given_c[agree] - refined_c[agree] @ R_g.T, axis=0)
+                R = refined_R @ R_g.T
+                deviations[:, :3] = Rotation.from_matrix(R @ np.transpose(given_R, (0, 2, 1))).as_rotvec()
+                deviations[:, 3:6] = refined_c @ R_g.T + t_g - given_c
+                moves = self._moves(np.r_[deviations.ravel(), offsets.ravel()])
+                within = moves <= 1.0
+                if within.sum() < 3 or np.array_equal(within, agree):
+                    break
+                agree = within
+        if self.free[C * P:].any():
+            synchronised = self._synchronised(self.start_offsets)
+            change = offsets - self.start_offsets
+            offsets = offsets - np.array([[np.median(c[s])] for c, s in zip(change, synchronised)])
+        return np.r_[deviations.ravel(), offsets.ravel()]
+
+    @staticmethod
+    def _synchronised(offsets: np.ndarray) -> np.ndarray:
+        """(R, C) True for the cameras at their recording's median whole-frame offset (the majority's
+        clock)."""
+        return np.abs(offsets - np.median(offsets, axis=1, keepdims=True)) < 0.5
 
     def _moves(self, x: np.ndarray) -> np.ndarray:
         """(C,) each camera's largest change in prior standard deviations (rotation angle, centre

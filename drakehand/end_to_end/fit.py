@@ -49,7 +49,11 @@ _SOLVE = {"lm": solve_lm, "snopt": solve_with_program, "ipopt": solve_with_progr
           "al": solve_with_augmented_lagrangian}
 
 
-CAMERA_DIRECTIONS = 3  # of the refined cameras' uncertainty propagated to the coordinates (one LM step each)
+# Directions of the refined cameras' uncertainty propagated to the coordinates, one LM step each: on
+# the 4-recording session of tools/bench_cameras.py the three least determined made a median 6e-6 of
+# a coordinate's variance (its cameras known to 0.03 deg and a few mm, shared by every frame), so
+# the least determined one is propagated, its cost a tenth of the fit's.
+CAMERA_DIRECTIONS = 1
 
 
 def _solver(name: str) -> Callable[..., SolverOutcome]:
@@ -290,8 +294,9 @@ class _CameraRounds:
                 continue
             step = np.sqrt(value) * vector * prior
             rig = perturbed_rig(solution.rig, step.reshape(solution.deviations.shape))
-            moved = solve_lm(_problem(self.model, rig, self._aligned(solution), one_step)[0], outcome.q,
-                             outcome.scales, outcome.offsets)
+            perturbed = EndToEndProblem(self.model, rig, {rec.name: rec.keypoints for rec in problem.recordings},
+                                        one_step, held=problem.held, held_scales=problem.held_scales)
+            moved = solve_lm(perturbed, outcome.q, outcome.scales, outcome.offsets)
             dy = np.r_[moved.scales - outcome.scales, np.ravel(moved.offsets - outcome.offsets)]
             uncertainty.shared_covariance += np.outer(dy, dy)
             for r, (q, q0) in enumerate(zip(moved.q, outcome.q)):
