@@ -120,7 +120,8 @@ class HealthConfig:
         check_cameras, camera_change_sd, camera_shift_ratio: after an end-to-end fit, a camera that
             its refinement moves (or, without refinement, would move against the fitted body) by
             more than ``camera_change_sd`` of the calibration's prior standard deviations
-            (``EndToEndConfig.camera_priors``) is named in a warning; without time offsets
+            (``EndToEndConfig.camera_priors``) and ``camera_change_ratio`` times the other cameras'
+            median change is named in a warning; without time offsets
             estimated, so is a camera whose keypoints match the body some whole frames apart with a
             median error under ``camera_shift_ratio`` of the one at its own frames
             (:func:`camera_disagreement_warnings`).
@@ -151,6 +152,7 @@ class HealthConfig:
     camera_error_ratio: float = 3.0
     check_cameras: bool = True
     camera_change_sd: float = 1.0
+    camera_change_ratio: float = 3.0
     camera_shift_ratio: float = 0.7
 
     def __post_init__(self):
@@ -179,6 +181,8 @@ class HealthConfig:
             raise ValueError(f"frame_span_ratio: expected > 1, got {self.frame_span_ratio}")
         if not self.camera_change_sd > 0:
             raise ValueError(f"camera_change_sd: expected > 0, got {self.camera_change_sd}")
+        if not self.camera_change_ratio >= 1:
+            raise ValueError(f"camera_change_ratio: expected >= 1, got {self.camera_change_ratio}")
         if not 0 < self.camera_shift_ratio < 1:
             raise ValueError(f"camera_shift_ratio: expected in (0, 1), got {self.camera_shift_ratio}")
 
@@ -563,7 +567,10 @@ def camera_disagreement_warnings(names: Sequence[str], changes: np.ndarray, move
                                  config: HealthConfig = HealthConfig()) -> tuple[str, ...]:
     """The cameras the keypoints place elsewhere than the calibration: those a refinement moved (or,
     ``refined`` False, would move) by more than ``camera_change_sd`` of the calibration's prior
-    standard deviations, and those whose keypoints match the body best some frames apart.
+    standard deviations and ``camera_change_ratio`` times the other cameras' median change (a camera
+    that disagrees with the rest: on a real rig every camera moves a little with the detector's own
+    errors), and those whose keypoints match the body best some frames apart. Where a refinement
+    moved most cameras beyond their priors, one line says so (``refined`` only).
 
     Args:
         names: (C,) the cameras.   changes: (C, 3) each camera's change: rotation (deg), centre
@@ -573,7 +580,15 @@ def camera_disagreement_warnings(names: Sequence[str], changes: np.ndarray, move
             that look unsynchronised (the fit did not estimate offsets).
     """
     lines = []
-    for c in np.flatnonzero(np.asarray(moves) > config.camera_change_sd):
+    moves = np.asarray(moves, float)
+    others = np.array([np.median(np.delete(moves, c)) if len(moves) > 1 else 0.0 for c in range(len(moves))])
+    beyond = moves > config.camera_change_sd
+    if refined and beyond.sum() > len(moves) / 2:
+        median = np.median(changes, axis=0)
+        lines.append(f"camera_disagrees: the refinement moved {beyond.sum()} of {len(moves)} cameras beyond the "
+                     f"calibration's priors (median {median[0]:.1f} deg, {median[1]:.0f} mm): a calibration off as "
+                     "a whole, or the keypoints' own errors?")
+    for c in np.flatnonzero(beyond & (moves > config.camera_change_ratio * others)):
         rotation, centre, focal = changes[c]
         what = f"rotated {rotation:.1f} deg, moved {centre:.0f} mm, focal length {focal:+.1f} %"
         lines.append(f"camera_disagrees: camera '{names[c]}' {what} by the fit, beyond the calibration's priors"

@@ -80,3 +80,29 @@ def test_input_errors_are_one_line(tmp_path, capsys):
     assert main(["fit", "--calibration", str(missing), "--unit", "m", "--keypoints", "x.npz"]) == 2
     err = capsys.readouterr().err.strip()
     assert err == f"drakehand fit: error: {missing}: file not found"
+
+
+def test_fit_refines_the_cameras_and_writes_the_refined_calibration(tmp_path, capsys):
+    from drakehand.io.calibration import read_time_offsets, write_calibration
+    from drakehand.model import load_model
+    from drakehand.synthetic.files import write_synthetic_study
+
+    model = load_model()
+    demo = tmp_path / "study"
+    study = syn.make_study(model, n_participants=1, tasks=("grasp_ball",), duration=5.0)
+    write_synthetic_study(study, demo)
+    truth = read_calibration(demo / "calibration.toml", unit="mm")
+    cams = list(truth.cameras)
+    c = cams[2]
+    cams[2] = type(c)(c.name, c.K, c.distortion, c.R_CW, c.p_CW + c.R_CW @ np.array([0.0, 0.03, 0.0]), c.image_size)
+    write_calibration(type(truth)(tuple(cams)), demo / "moved.toml", unit="mm")  # cam_3 moved 30 mm
+    status = main(["fit", "--calibration", str(demo / "moved.toml"), "--unit", "mm", "--keypoints",
+                   str(demo / "keypoints" / "P01_grasp_ball_1"), "--fps", "30", "--refine-cameras", "--sync", "auto",
+                   "--out", str(tmp_path / "out")])
+    text = capsys.readouterr().out
+    assert status == 3 and "camera_disagrees: camera 'cam_3'" in text  # moved beyond its prior: named
+    line = next(t for t in text.splitlines() if t.startswith("cam_3 "))
+    assert float(line.split()[2]) > 20 and line.endswith("moved beyond its prior")  # mm
+    refined = read_calibration(tmp_path / "out" / "end_to_end" / "refined_calibration.toml", unit="m")
+    assert np.linalg.norm(refined["cam_3"].center_W - truth["cam_3"].center_W) < 0.012
+    assert set(read_time_offsets(tmp_path / "out" / "end_to_end" / "refined_calibration.toml").values()) == {0.0}

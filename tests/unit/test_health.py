@@ -356,3 +356,22 @@ def test_a_scale_outside_an_adults_is_claimed_only_beyond_its_standard_deviation
     assert claimed(0.02, HealthConfig(segment_length_sd=0.0))  # the margin is the config's
     with pytest.raises(ValueError, match="segment_length_sd"):
         HealthConfig(segment_length_sd=-1.0)
+
+
+def test_camera_disagreement_names_the_camera_that_stands_out():
+    from drakehand.health import camera_disagreement_warnings
+
+    names = [f"cam_{i}" for i in range(1, 9)]
+    changes = np.zeros((8, 3))
+    changes[1] = [1.5, 2.0, 0.0]
+    moves = np.full(8, 0.3)
+    moves[1] = 1.5
+    lines = camera_disagreement_warnings(names, changes, moves, refined=False)
+    assert len(lines) == 1 and lines[0].startswith("camera_disagrees: camera 'cam_2' would be rotated 1.5 deg")
+    moves[:] = 4.0  # every camera far off: a rig-wide mismatch names no camera ...
+    assert camera_disagreement_warnings(names, changes, moves, refined=False) == ()
+    refined = camera_disagreement_warnings(names, changes, moves, refined=True)  # ... and says so when refined
+    assert len(refined) == 1 and "moved 8 of 8 cameras beyond" in refined[0]
+    late = camera_disagreement_warnings(names, changes, np.zeros(8), refined=False, time_shifts={"cam_8": -3})
+    assert late == ("camera_disagrees: camera 'cam_8' matches the body best 3 frames late (time offset -3): not "
+                    "synchronised? ([end_to_end] sync = \"auto\", --sync auto)",)
