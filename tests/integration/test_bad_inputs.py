@@ -290,7 +290,8 @@ MANIFESTS = [  # (id, change of manifest.toml or the study folder, expected mess
 
 CONFIGS = [  # (id, methods TOML text, expected message)
     ("unknown-key", "[end_to_end]\nsmoothnes_weight = 3.0\n",
-     r"m\.toml: \[end_to_end\]: unknown field\(s\) \['smoothnes_weight'\]; known fields: \['camera_priors', 'camera_rounds', 'fit_offsets', "),
+     r"m\.toml: \[end_to_end\]: unknown field\(s\) \['smoothnes_weight'\]; known fields: "
+     r"\['camera_priors', 'camera_rounds', 'fit_offsets', "),
     ("inverted-bounds", "[end_to_end]\nscale_bounds = [1.4, 0.7]\n",
      r"m\.toml: \[end_to_end\]: scale_bounds: expected \(low, high\) with 0 < low < 1 < high"),
     ("negative-iterations", "[end_to_end]\nmax_iterations = -5\n",
