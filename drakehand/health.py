@@ -562,7 +562,8 @@ def camera_reprojection_warnings(model: ArmHandModel, rig: CameraRig, q: np.ndar
     return tuple(warnings)
 
 
-def camera_disagreement_warnings(names: Sequence[str], changes: np.ndarray, moves: np.ndarray, *, refined: bool,
+def camera_disagreement_warnings(names: Sequence[str], changes: np.ndarray | None = None,
+                                 moves: np.ndarray | None = None, *, refined: bool = False,
                                  time_shifts: Mapping[str, int] | None = None,
                                  config: HealthConfig = HealthConfig()) -> tuple[str, ...]:
     """The cameras the keypoints place elsewhere than the calibration: those a refinement moved (or,
@@ -574,13 +575,14 @@ def camera_disagreement_warnings(names: Sequence[str], changes: np.ndarray, move
 
     Args:
         names: (C,) the cameras.   changes: (C, 3) each camera's change: rotation (deg), centre
-            (mm), focal length (%).   moves: (C,) its largest change in prior standard deviations.
+            (mm), focal length (%).   moves: (C,) its largest change in prior standard deviations
+            (None, both: no camera's pose is judged).
         refined: the fit refined the cameras (else the change is what a refinement would make).
         time_shifts: camera -> the time offset (frames) its keypoints look to have, for the cameras
             that look unsynchronised (the fit did not estimate offsets).
     """
     lines = []
-    moves = np.asarray(moves, float)
+    moves = np.zeros(0) if moves is None else np.asarray(moves, float)
     others = np.array([np.median(np.delete(moves, c)) if len(moves) > 1 else 0.0 for c in range(len(moves))])
     beyond = moves > config.camera_change_sd
     if refined and beyond.sum() > len(moves) / 2:

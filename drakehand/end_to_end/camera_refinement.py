@@ -89,8 +89,6 @@ class CameraSolution:
         deviations: (C, 7) each camera's rotation vector (rad), centre displacement (m) and focal
             change from the given calibration.
         time_offsets: (R, C) frames, per recording.
-        deviation_sd: (C, 7), time_offset_sd: (R, C): standard deviations given the body (0 for
-            what was held).
         covariance: (7 C + R C,)^2 the unknowns' covariance given the body (deviations camera by
             camera, then the offsets recording by recording; 0 for what was held).
         rig: the refined cameras.
@@ -101,8 +99,6 @@ class CameraSolution:
 
     deviations: np.ndarray
     time_offsets: np.ndarray
-    deviation_sd: np.ndarray
-    time_offset_sd: np.ndarray
     covariance: np.ndarray
     rig: CameraRig
     moves: np.ndarray
@@ -111,6 +107,21 @@ class CameraSolution:
     @property
     def x(self) -> np.ndarray:
         return np.r_[self.deviations.ravel(), self.time_offsets.ravel()]
+
+    @property
+    def sd(self) -> np.ndarray:
+        """(7 C + R C,) the unknowns' standard deviations given the body (0 for what was held)."""
+        return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+
+    @property
+    def deviation_sd(self) -> np.ndarray:
+        """(C, 7) the deviations' standard deviations given the body."""
+        return self.sd[:self.deviations.size].reshape(self.deviations.shape)
+
+    @property
+    def time_offset_sd(self) -> np.ndarray:
+        """(R, C) the time offsets' standard deviations given the body (frames)."""
+        return self.sd[self.deviations.size:].reshape(self.time_offsets.shape)
 
 
 def perturbed_rig(rig: CameraRig, deviations: np.ndarray) -> CameraRig:
@@ -327,9 +338,7 @@ class CameraRefinement:
         x, iterations = self._solve(x, max_iterations)
         x = self._in_given_gauge(x)
         deviations, offsets = self._split(x)
-        covariance = self._covariance(x)
-        sd_dev, sd_time = self._split(np.sqrt(np.clip(np.diag(covariance), 0.0, None)))
-        return CameraSolution(deviations, offsets, sd_dev, sd_time, covariance, perturbed_rig(self.rig, deviations),
+        return CameraSolution(deviations, offsets, self._covariance(x), perturbed_rig(self.rig, deviations),
                               self._moves(x), iterations)
 
     def _in_given_gauge(self, x: np.ndarray) -> np.ndarray:

@@ -195,28 +195,44 @@ def _camera_checks(model: ArmHandModel, rig: CameraRig, recordings: dict, proble
     keypoints match the body best some whole frames apart."""
     names = [r.name for r in problem.recordings]
     lines = {n: () for n in names}
-    if cameras is not None and config.refine_cameras:
+    checked = health.check_cameras and len(rig) >= 3
+    refined = cameras is not None and config.refine_cameras
+    points = (_body_points(model, outcome.q, outcome.scales, outcome.offsets, problem.keypoint_names)
+              if checked and (not refined or config.sync == "none") else [])
+    if refined:
         shared = camera_disagreement_warnings(rig.names, cameras.changes, cameras.moves, refined=True, config=health)
         lines = {n: shared for n in names}
-    elif health.check_cameras and len(rig) >= 3:
+    elif checked:
         rounds = _CameraRounds(model, rig, recordings, replace(config, refine_cameras=True, sync="none"),
                                {n: np.zeros(len(rig), int) for n in names})
-        rounds.refine(outcome.q, outcome.scales, outcome.offsets)
+        rounds.refine(outcome.q, outcome.scales, outcome.offsets, points)
         would = rounds.solution
         shared = camera_disagreement_warnings(rig.names, rig_changes(rig, would.rig), would.moves, refined=False,
                                               config=health)
         lines = {n: shared for n in names}
-    if config.sync == "none" and health.check_cameras and len(rig) >= 3:
+    if config.sync == "none" and checked:
         for r, name in enumerate(names):
-            points = model.marker_kinematics(outcome.q[r], outcome.scales, outcome.offsets,
-                                             markers=problem.keypoint_names, with_jacobians=False).positions
-            best, ratio = body_time_shifts(rig, points, problem.recordings[r].keypoints, config.max_time_offset_frames,
-                                           config.min_confidence)
+            best, ratio = body_time_shifts(rig, points[r], problem.recordings[r].keypoints,
+                                           config.max_time_offset_frames, config.min_confidence)
             late = {rig.names[c]: int(best[c]) for c in range(len(rig))
                     if best[c] != 0 and ratio[c] < health.camera_shift_ratio}
-            lines[name] = lines[name] + camera_disagreement_warnings(
-                rig.names, np.zeros((len(rig), 3)), np.zeros(len(rig)), refined=False, time_shifts=late, config=health)
+            lines[name] = lines[name] + camera_disagreement_warnings(rig.names, time_shifts=late, config=health)
     return lines
+
+
+def _body_points(model: ArmHandModel, trajectories: list, scales: np.ndarray, offsets: np.ndarray,
+                 keypoint_names) -> list:
+    """Per recording (F, K, 3) m the keypoints' model positions of ``trajectories`` (per recording (F,
+    n_coordinates)); NaN in rows that are not finite (unsolved frames)."""
+    out = []
+    for q in trajectories:
+        points = np.full((len(q), len(keypoint_names), 3), np.nan)
+        solved = np.isfinite(q).all(axis=1)
+        if solved.any():
+            points[solved] = model.marker_kinematics(q[solved], scales, offsets, markers=list(keypoint_names),
+                                                     with_jacobians=False).positions
+        out.append(points)
+    return out
 
 
 def _start_trajectories(initial: Reconstruction, names: list) -> list:
@@ -242,18 +258,18 @@ class _CameraRounds:
         self.whole = np.array([whole_offsets[n] for n in self.names], float)  # (R, C)
         self.solution, self.began = None, time.perf_counter()
 
-    def _step(self, trajectories: list, scales: np.ndarray, offsets: np.ndarray, keypoint_names):
+    def _step(self, trajectories: list, scales: np.ndarray, offsets: np.ndarray, keypoint_names,
+              points: list | None = None):
+        """The cameras refined against the body of ``trajectories`` (``points``: its keypoints' positions,
+        per recording (F, K, 3) m, where already made)."""
         config = self.config
+        if points is None:
+            points = _body_points(self.model, trajectories, scales, offsets, keypoint_names)
         tracks = []
-        for q, name in zip(trajectories, self.names):
+        for p, name in zip(points, self.names):
             keypoints = self.base[name].select(keypoints=keypoint_names)
-            points = np.full((len(q), len(keypoint_names), 3), np.nan)
-            solved = np.isfinite(q).all(axis=1)
-            if solved.any():
-                points[solved] = self.model.marker_kinematics(q[solved], scales, offsets, markers=keypoint_names,
-                                                              with_jacobians=False).positions
-            tracks.append(BodyTrack(points, keypoints.uv, np.where(keypoints.observed(config.min_confidence),
-                                                                   keypoints.confidence, 0.0)))
+            tracks.append(BodyTrack(p, keypoints.uv, np.where(keypoints.observed(config.min_confidence),
+                                                              keypoints.confidence, 0.0)))
         refinement = CameraRefinement(self.rig, tracks, config.loss, config.camera_priors,
                                       refine_poses=config.refine_cameras,
                                       refine_focal=config.refine_cameras and config.refine_focal_length,
@@ -266,11 +282,12 @@ class _CameraRounds:
         offsets = snapped(solution.time_offsets)
         return {n: shifted(self.base[n], offsets[r] - self.whole[r]) for r, n in enumerate(self.names)}
 
-    def refine(self, trajectories: list, scales: np.ndarray, offsets: np.ndarray) -> tuple[CameraRig, dict]:
-        """The cameras refined against a body (per recording (F, n_coordinates), NaN rows unsolved):
-        the refined rig and the keypoints on the recording's frames."""
+    def refine(self, trajectories: list, scales: np.ndarray, offsets: np.ndarray,
+               points: list | None = None) -> tuple[CameraRig, dict]:
+        """The cameras refined against a body (per recording (F, n_coordinates), NaN rows unsolved;
+        ``points``: as :meth:`_step`'s): the refined rig and the keypoints on the recording's frames."""
         names = self.base[self.names[0]].keypoint_names
-        self.solution = self._step(trajectories, scales, offsets, list(names))
+        self.solution = self._step(trajectories, scales, offsets, list(names), points)
         return self.solution.rig, self._aligned(self.solution)
 
     def add_camera_variance(self, uncertainty, problem: EndToEndProblem, outcome: SolverOutcome, messages: list,
@@ -350,7 +367,7 @@ def _settled(previous, solution) -> bool:
     """Each camera parameter changed by under :data:`SETTLED` or half its standard deviation given
     the body."""
     change = np.abs(previous.x - solution.x)
-    sd = np.r_[solution.deviation_sd.ravel(), solution.time_offset_sd.ravel()]
+    sd = solution.sd
     rotation, centre, focal, frames = SETTLED
     limit = np.r_[np.tile(np.r_[np.full(3, np.radians(rotation)), np.full(3, centre), focal], len(solution.deviations)),
                   np.full(solution.time_offsets.size, frames)]
