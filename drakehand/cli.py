@@ -248,22 +248,28 @@ def _load_inputs(args: argparse.Namespace, min_confidence: float):
     recording usable at ``min_confidence`` (``Keypoints2D.check_usable``: the highest threshold a
     method reads at; usable there, usable at every lower one)."""
     from drakehand.io.calibration import read_calibration
-    from drakehand.io.keypoint_files import keypoint_placement, keypoint_sources, read_recording
+    from drakehand.io.keypoint_files import keypoint_placement, keypoint_sources, read_participant
     from drakehand.model import load_model
 
     rig = read_calibration(args.calibration, unit=args.unit, force_unit=args.force_unit)
     model = load_model(args.side, placement=keypoint_placement(args.keypoints, args.keypoint_map))
-    recordings = {}
+    recordings, people = {}, {}
     camera_names = _pairs(args.camera_names, "--camera-names")
     for spec in args.keypoints:
         path = keypoint_sources(spec)[0][0]
         name = path.stem if path.is_file() else path.name
         if name in recordings:
             raise ValueError(f"--keypoints: two recordings are named '{name}' (from {spec})")
-        recordings[name] = read_recording(model, rig, spec, fps=args.fps, keypoint_map=args.keypoint_map,
-                                          align=args.align, camera_names=camera_names)
+        recordings[name], people[name] = read_participant(
+            model, rig, spec, fps=args.fps, keypoint_map=args.keypoint_map, align=args.align,
+            camera_names=camera_names, person=_person(args.person))
         recordings[name].check_usable(rig, min_confidence, name)
-    return rig, model, recordings
+    return rig, model, recordings, people
+
+
+def _person(text: str) -> int | str:
+    """--person: an index, or a name ("auto", "best", "track:N")."""
+    return int(text) if text.isdigit() else text
 
 
 class _FailedAfterWork(Exception):
@@ -309,8 +315,9 @@ def _write_outputs(model, result, out: Path) -> None:
     write_reconstruction_outputs(model, result, out)
 
 
-def _print_result(result) -> int:
-    """Print what the method did; returns the exit status of its worst recording."""
+def _print_result(result, people=None) -> int:
+    """Print what the method did (and, from ``people``, where others were in view); returns the
+    exit status of its worst recording."""
     import numpy as np
 
     print(f"{result.method} ({result.report.solver}): {result.report.status} in "
@@ -324,6 +331,8 @@ def _print_result(result) -> int:
         print(f"{fit.name:28} {fit.status:>24} {fit.frame_ok.mean():>9.1%} {median:>19.2f} {rejected:>8}")
         if fit.message:
             print(f"  {fit.message}")
+        if people and fit.name in people and people[fit.name].several:
+            print(f"  {people[fit.name].summary()}")
     return _EXIT_OF_SEVERITY[result.severity]
 
 
@@ -346,6 +355,7 @@ def _two_stage(args: argparse.Namespace) -> int:
     """Triangulate, filter, scale and solve inverse kinematics per frame."""
     from dataclasses import replace
 
+    from drakehand.association import with_people
     from drakehand.base.atomic_files import check_writable_folder
     from drakehand.study.methods_config import load_methods_config
     from drakehand.two_stage import fit_two_stage
@@ -356,12 +366,12 @@ def _two_stage(args: argparse.Namespace) -> int:
     config = methods.two_stage
     if args.solver:
         config = replace(config, ik=replace(config.ik, solver=args.solver))
-    rig, model, recordings = _load_inputs(args, config.triangulation.min_confidence)
+    rig, model, recordings, people = _load_inputs(args, config.triangulation.min_confidence)
     with _work():
-        result = fit_two_stage(model, rig, recordings, config, participant=args.participant,
-                               health=methods.health)
+        result = with_people(fit_two_stage(model, rig, recordings, config, participant=args.participant,
+                                           health=methods.health), people)
         _write_outputs(model, result, out)
-    code = _print_result(result)
+    code = _print_result(result, people)
     print(f"outputs: {out / result.method}")
     return code
 
@@ -370,6 +380,7 @@ def _fit(args: argparse.Namespace) -> int:
     """Fit trajectories, scales and marker offsets end to end to the 2D keypoints."""
     from dataclasses import replace
 
+    from drakehand.association import with_people
     from drakehand.base.atomic_files import check_writable_folder
     from drakehand.end_to_end import fit_end_to_end
     from drakehand.study.methods_config import load_methods_config
@@ -385,12 +396,12 @@ def _fit(args: argparse.Namespace) -> int:
     if config.solver == "ceres":  # an optional extra: without it, say how to install it before reading inputs
         import drakehand.end_to_end.ceres_lowering  # noqa: F401
     usable_at = max(config.min_confidence, methods.two_stage.triangulation.min_confidence)  # (the start's too)
-    rig, model, recordings = _load_inputs(args, usable_at)
+    rig, model, recordings, people = _load_inputs(args, usable_at)
     with _work():
-        result = fit_end_to_end(model, rig, recordings, config, participant=args.participant,
-                                two_stage_config=methods.two_stage, health=methods.health)
+        result = with_people(fit_end_to_end(model, rig, recordings, config, participant=args.participant,
+                                            two_stage_config=methods.two_stage, health=methods.health), people)
         _write_outputs(model, result, out)
-    code = _print_result(result)
+    code = _print_result(result, people)
     if result.cameras is not None:
         _print_cameras(result.cameras)
     print(f"outputs: {out / result.method}")
@@ -422,6 +433,11 @@ def _add_input_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pair keypoint camera names with calibrated ones where the automatic rule "
                              "(equal names, or equal once case, '_json' and leading zeros are dropped: "
                              "cam01_json = cam_01) does not")
+    parser.add_argument("--person", default="auto", metavar="auto|best|track:N|INDEX",
+                        help="who is the participant where the files hold several people: auto (default: "
+                             "associated across the calibrated views and in time), track:N (another track "
+                             "of that association), best (highest mean score per camera-frame) or an index "
+                             "into each frame's people")
     parser.add_argument("--side", choices=("right", "left", "both"), default="right",
                         help="the arm fitted, or both on one thorax (default right)")
     parser.add_argument("--participant", default="participant")

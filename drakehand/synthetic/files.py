@@ -20,7 +20,7 @@ import tomli_w
 
 from drakehand.base.atomic_files import atomic_write, atomic_write_text
 from drakehand.io.calibration import write_calibration
-from drakehand.io.keypoint_files import write_mmpose_predictions
+from drakehand.io.pose_json import write_mmpose_predictions
 from drakehand.synthetic.study import SyntheticStudy
 
 

@@ -28,8 +28,9 @@ LAYERS = (
         ("drakehand._camera_kernel", "drakehand.nan_median", "drakehand.workspace"),
         "drakehand.camera",
         ("drakehand.camera_kernels", "drakehand.keypoints", "drakehand.result"),  # result: holds refined cameras
-        "drakehand.model",
-        "drakehand.health",  # what "converged" requires: reads the model's kinematics and limits
+        ("drakehand.model", "drakehand.instances"),  # instances: every person a detector returned
+        ("drakehand.health",  # what "converged" requires: reads the model's kinematics and limits
+         "drakehand.association"),  # the participant among the people in view: cameras and instances
     )),
     ("io", (  # files in and out of the model's types
         "drakehand.io",

@@ -62,8 +62,12 @@ def write_openpose(folder, frames, n=25, people_per_frame=1):
 def test_openpose_folders(tmp_path):
     t0 = write_openpose(tmp_path / "cam_10", [0, 1, 2], people_per_frame=2)
     t1 = write_openpose(tmp_path / "cam_2", [0, 2])  # frame 1 absent
+    with pytest.raises(ValueError, match=r"several people in 3 camera-frames; associating the participant needs "
+                                         r"the calibration"):  # no silent guess: the default associates
+        read_openpose({"cam_2": tmp_path / "cam_2", "cam_10": tmp_path / "cam_10"}, fps=60,
+                      convention="openpose_body25b")
     kp = read_openpose({"cam_2": tmp_path / "cam_2", "cam_10": tmp_path / "cam_10"}, fps=60,
-                       convention="openpose_body25b")
+                       convention="openpose_body25b", person="best")
     assert kp.data.shape == (2, 3, 25, 3)
     assert kp.keypoint_names[10] == "RWrist"  # BODY_25B names
     np.testing.assert_allclose(kp.data[1, 2, 5], t0[2][5])
@@ -99,12 +103,13 @@ def test_mmpose_layouts(tmp_path):
     demo = {"meta_info": {"keypoint_id2name": {str(i): f"p{i}" for i in range(21)}},
             "instance_info": [{"frame_id": i, "instances": mmpose_instances(21, 0.5)} for i in range(4)]}
     (tmp_path / "cam_1.json").write_text(json.dumps(demo))
-    kp = read_mmpose([tmp_path / "cam_0.json", tmp_path / "cam_1.json"], fps=30)
+    kp = read_mmpose([tmp_path / "cam_0.json", tmp_path / "cam_1.json"], fps=30, person="best")
     assert kp.camera_names == ("cam_0", "cam_1") and kp.data.shape == (2, 4, 21, 3)
     assert kp.keypoint_names[0] == "p0"  # from meta_info
     np.testing.assert_allclose(kp.data[0, 2, :, :2], video[2]["instances"][0]["keypoints"])
     np.testing.assert_allclose(kp.confidence[0], 0.8)  # the best instance
-    hand = read_mmpose([tmp_path / "cam_0.json"], fps=30, convention="hand21")
+    hand = read_mmpose([tmp_path / "cam_0.json"], fps=30, convention="hand21", person=1)
+    np.testing.assert_allclose(hand.confidence[0], 0.2)  # the second instance
     assert hand.keypoint_names[8] == "index_finger_tip"
     folder = tmp_path / "cam_2"
     folder.mkdir()
@@ -134,7 +139,8 @@ def test_reads_pose2sim_openpose_folders(shared_data):
 
 
 def test_read_keypoints_picks_the_reader_from_the_path(tmp_path):
-    from drakehand.io.keypoint_files import read_keypoints, write_mmpose_predictions
+    from drakehand.io.keypoint_files import read_keypoints
+    from drakehand.io.pose_json import write_mmpose_predictions
 
     kp = make_keypoints(C=2, F=3, K=21)
     np.testing.assert_array_equal(read_keypoints(write_npz(kp, tmp_path / "k.npz")).data, kp.data)

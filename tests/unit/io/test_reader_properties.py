@@ -249,7 +249,7 @@ def check_mmpose(folder, documents, must_read=False):
     for camera, document in documents.items():
         (folder / f"{camera}.json").write_text(json.dumps(document))
     documents = {c: json.loads((folder / f"{c}.json").read_text()) for c in documents}  # as the reader sees them
-    outcome = _check(lambda: read_mmpose({c: folder / f"{c}.json" for c in documents}, fps=30),
+    outcome = _check(lambda: read_mmpose({c: folder / f"{c}.json" for c in documents}, fps=30, person="best"),
                      lambda: expected_mmpose(documents), must_read)
     if outcome is not None and outcome[0] is not None:
         _assert_keypoints(*outcome)
@@ -266,7 +266,7 @@ def check_openpose(folder, documents, must_read=False):
             (folder / camera / openpose_file(number)).write_text(json.dumps(document))
     documents = {c: [(n, json.loads((folder / c / openpose_file(n)).read_text())) for n, _ in files]
                  for c, files in documents.items()}
-    outcome = _check(lambda: read_openpose({c: folder / c for c in documents}, fps=30),
+    outcome = _check(lambda: read_openpose({c: folder / c for c in documents}, fps=30, person="best"),
                      lambda: expected_openpose(documents), must_read)
     if outcome is not None and outcome[0] is not None:
         _assert_keypoints(*outcome)

@@ -1,0 +1,421 @@
+"""The participant among the people in view, found across the calibrated views and in time.
+
+Detectors return every person in view (an experimenter walking through, a second participant, a
+reflection), in no stable order and with scores that say nothing of who is filmed.
+:func:`associate` finds the participant in each camera and frame of an :class:`Instances2D`:
+
+1. **Across views, per frame.** Each pair of cameras and pair of their instances is a hypothesis:
+   the keypoints triangulated from the two views (ray midpoints), reprojected into every camera;
+   each camera's instance nearest the reprojection (median pixel distance over the keypoints both
+   have, below ``gate`` of the image diagonal) joins it. Hypotheses are taken greedily, most
+   cameras first, then lowest error, each instance in one person at most: the frame's people,
+   each triangulated (DLT) from all its views.
+2. **Across time.** People are linked frame to frame into tracks by the Hungarian assignment of
+   their median positions, within ``max_speed`` of a track's last position (plus 0.1 m); a track
+   unseen for ``max_gap_s`` ends.
+3. **The participant** is the track seen in the most camera-frames; a track with at least
+   ``coverage_tie`` of that coverage is preferred where it stays nearer the point the cameras look
+   at (the least-squares meeting point of their optical axes): cameras are aimed at the participant.
+   Tracks are numbered in this order, track 0 the participant (``person="track:N"`` picks another).
+4. **Single views.** Within the participant's track (seen, or in a gap between sightings), a camera
+   left without an instance takes the one nearest the track's reprojection, below ``gate``, unless
+   another person of that frame holds it. Frames where the participant is seen by no camera stay
+   missing.
+
+Scores are not used beyond ``min_confidence`` (which keypoints count): a bystander more confident
+than the participant, or listed first, is still a bystander. Pose2Sim's single-person association
+scores cross-view consistency by triangulation and reprojection in the same spirit (its
+``reproj_error_threshold_association``, 20 px at 1088 x 1920, is 0.9 % of the diagonal).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, replace
+from typing import Mapping
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from drakehand.camera import CameraRig
+from drakehand.instances import ABSENT, Instances2D
+from drakehand.keypoints import Keypoints2D
+from drakehand.nan_median import nanmedian
+from drakehand.result import Reconstruction
+
+_TRACK = re.compile(r"track:(\d+)$")
+
+
+@dataclass(frozen=True)
+class AssociationConfig:
+    """How the participant is found.
+
+    Attributes:
+        min_confidence: keypoints with a lower score are not used to associate.
+        gate: an instance joins a person where its median distance to the person's reprojection is
+            below this fraction of the image diagonal (2 %: 44 px at 1088 x 1920).
+        min_keypoints: keypoints two views (or a view and a person) must share to be compared.
+        max_keypoints: the most-observed keypoints used (at most this many; all for hands).
+        max_speed: m/s, how far a person may move between two sightings.
+        max_gap_s: s, how long a track may go unseen before it ends.
+        coverage_tie: tracks seen in at least this fraction of the most-seen track's camera-frames
+            are told apart by their distance to the point the cameras look at.
+    """
+
+    min_confidence: float = 0.2
+    gate: float = 0.02
+    min_keypoints: int = 3
+    max_keypoints: int = 24
+    max_speed: float = 3.0
+    max_gap_s: float = 0.5
+    coverage_tie: float = 0.8
+
+
+@dataclass(frozen=True)
+class Track:
+    """One person followed in time: id (0 = the participant), first and last frame, the
+    camera-frames it was seen in, its median position (m, world)."""
+
+    id: int
+    first: int
+    last: int
+    camera_frames: int
+    position: np.ndarray
+
+
+@dataclass(frozen=True)
+class Association:
+    """Who was chosen in each camera and frame.
+
+    Attributes:
+        choice: (C, F) the chosen instance (the files' order), ``ABSENT`` where none.
+        counts: (C, F) people detected.
+        tracks: the people followed (empty where the choice was not by association).
+        rule: how the choice was made ("association", "track:N", "best", "index N", "single").
+    """
+
+    choice: np.ndarray
+    counts: np.ndarray
+    tracks: tuple[Track, ...] = ()
+    rule: str = "association"
+
+    @property
+    def other_people(self) -> np.ndarray:
+        """(F,) cameras in which a person other than the chosen one is detected."""
+        return (self.counts - (self.choice >= 0)).clip(0).sum(axis=0)
+
+    @property
+    def several(self) -> bool:
+        """Some camera-frame held more than one person."""
+        return bool((self.counts > 1).any())
+
+    def diagnostics(self) -> dict[str, np.ndarray]:
+        """Per-frame arrays for a :class:`drakehand.result.RecordingFit`: "person_instance" (F, C)
+        the chosen instance (-1 none), "other_people" (F,) cameras showing someone else."""
+        return {"person_instance": self.choice.T.astype(float), "other_people": self.other_people.astype(float)}
+
+    def summary(self) -> str:
+        """One line: frames with another person, how the participant was chosen."""
+        frames = int((self.other_people > 0).sum())
+        if not frames:
+            return "one person in view"
+        text = f"another person in view in {frames} of {self.choice.shape[1]} frames; participant by {self.rule}"
+        if self.tracks:
+            others = [t for t in self.tracks if t.id != 0]
+            if others and len(self.tracks) > 0:
+                near = min(float(np.linalg.norm(t.position - self.tracks[0].position)) for t in others)
+                text += f" ({len(others)} other track{'s' if len(others) > 1 else ''}, the nearest {near:.2f} m away)"
+        return text
+
+
+def choose_person(instances: Instances2D, person: int | str = "auto", rig: CameraRig | None = None,
+                  config: AssociationConfig = AssociationConfig(), where: str = "keypoints"
+                  ) -> tuple[Keypoints2D, Association]:
+    """The participant's keypoints and how they were chosen.
+
+    ``person``: "auto" (the default: :func:`associate` wherever a camera-frame holds several people,
+    else the only one), "track:N" (track N of the association), "best" (highest mean score per
+    camera-frame) or an index into each camera-frame's instances (files' order).
+
+    Raises:
+        ValueError: naming ``where`` for an unknown ``person``, or "auto" / "track:N" with several
+            people and no calibration (``rig``) or fewer than 2 cameras.
+    """
+    counts = instances.counts
+    if person == "best":
+        choice, rule, tracks = instances.best(), "best", ()
+    elif isinstance(person, (int, np.integer)) and not isinstance(person, bool):
+        choice, rule, tracks = instances.index(int(person)), f"index {int(person)}", ()
+    elif person == "auto" or (isinstance(person, str) and _TRACK.match(person)):
+        track = 0 if person == "auto" else int(_TRACK.match(person).group(1))
+        if not (counts > 1).any() and track == 0:
+            choice, rule, tracks = instances.index(0), "single", ()
+        else:
+            if rig is None or len(rig) < 2:
+                several = int((counts > 1).sum())
+                raise ValueError(f"{where}: several people in {several} camera-frames; "
+                                 "associating the participant needs the calibration of 2+ cameras; or choose "
+                                 "person = 'best' or an index")
+            found = associate(instances, rig, config, track=track, where=where)
+            choice, tracks = found.choice, found.tracks
+            rule = "association" if person == "auto" else person
+    else:
+        raise ValueError(f"{where}: person: expected 'auto', 'best', 'track:N' or an index, got {person!r}")
+    return instances.keypoints(choice), Association(choice, counts, tracks, rule)
+
+
+def with_people(result: Reconstruction, people: Mapping[str, "Association"]) -> Reconstruction:
+    """``result`` with each recording's choice of person in its diagnostics
+    (:meth:`Association.diagnostics`); recordings without an association are left as they are."""
+    fits = []
+    for fit in result.recordings:
+        found = people.get(fit.name)
+        if found is not None and found.choice.shape[1] == fit.n_frames:
+            fit = replace(fit, diagnostics={**fit.diagnostics, **found.diagnostics()})
+        fits.append(fit)
+    return replace(result, recordings=tuple(fits))
+
+
+def associate(instances: Instances2D, rig: CameraRig, config: AssociationConfig = AssociationConfig(), *,
+              track: int = 0, where: str = "keypoints") -> Association:
+    """The participant (or track ``track``) in every camera and frame (module docstring);
+    ``instances`` in the rig's camera order."""
+    views, tracks = _tracks(instances, rig, config)
+    if track >= max(len(tracks), 1):
+        raise ValueError(f"{where}: person: track {track} not found; the association found {len(tracks)} tracks")
+    choice = _track_choice(views, tracks, track) if tracks else np.full(instances.data.shape[:2], ABSENT)
+    summaries = tuple(Track(i, t.frames[0], t.frames[-1], t.coverage, t.position) for i, t in enumerate(tracks))
+    return Association(choice, instances.counts, summaries, "association")
+
+
+# -------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Person:
+    """One frame's person: the instance of each camera (C,), ``ABSENT`` where not seen, and its
+    keypoints (K, 3) m."""
+
+    frame: int
+    members: np.ndarray
+    points: np.ndarray
+
+
+@dataclass
+class _Tracked:
+    frames: list
+    people: list
+
+    @property
+    def coverage(self) -> int:
+        return int(sum((p.members >= 0).sum() for p in self.people))
+
+    @property
+    def position(self) -> np.ndarray:
+        return nanmedian(np.stack([nanmedian(p.points, 0) for p in self.people]), 0)
+
+
+class _Views:
+    """The association's view of the instances: the keypoints used, their normalised coordinates
+    and world rays, and each camera's gate in pixels."""
+
+    def __init__(self, instances: Instances2D, rig: CameraRig, config: AssociationConfig):
+        if tuple(instances.camera_names) != tuple(rig.names):
+            raise ValueError(f"instances: cameras {list(instances.camera_names)} are not the rig's {list(rig.names)}")
+        seen = (instances.data[..., 2] >= config.min_confidence).sum(axis=(0, 1, 2))
+        keep = np.sort(np.argsort(-seen, kind="stable")[:config.max_keypoints])
+        data = instances.data[:, :, :, keep]
+        self.valid = data[..., 2] >= config.min_confidence  # (C, F, P, K)
+        self.uv = np.where(self.valid[..., None], data[..., :2], np.nan)
+        self.confidence = np.where(self.valid, data[..., 2], 0.0)
+        xy = rig.undistort(self.uv)
+        d_C = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+        self.rays = np.stack([d @ camera.R_CW for d, camera in zip(d_C, rig)])  # (C, F, P, K, 3) world
+        self.present = instances.present
+        self.gate_px = np.array([config.gate * np.hypot(*camera.image_size) for camera in rig])
+        self.rig, self.config = rig, config
+
+    def errors(self, points: np.ndarray) -> np.ndarray:
+        """(C, N, P) median pixel distance of each camera's instances to ``points`` (N, K, 3)
+        reprojected, in gates; NaN where fewer than ``min_keypoints`` are shared. N indexes frames."""
+        C = len(self.rig)
+        out = np.full((C,) + self.uv.shape[1:3], np.nan)
+        for c, camera in enumerate(self.rig):
+            finite = np.isfinite(points).all(axis=-1) & camera.in_front(np.nan_to_num(points))
+            uv = np.where(finite[..., None], camera.project(np.where(finite[..., None], points, 1.0)), np.nan)
+            d = np.linalg.norm(self.uv[c] - uv[:, None], axis=-1)  # (F, P, K)
+            shared = np.isfinite(d).sum(axis=-1)
+            out[c] = np.where(shared >= self.config.min_keypoints, nanmedian(d, -1), np.nan) / self.gate_px[c]
+        return out
+
+
+def _midpoints(o1, d1, o2, d2) -> np.ndarray:
+    """(..., 3) midpoints of the closest points of rays o1 + s d1 and o2 + t d2 (d: (..., 3));
+    NaN where a ray is missing, nearly parallel to the other, or met behind its camera."""
+    w = o1 - o2
+    a, b, c = (d1 * d1).sum(-1), (d1 * d2).sum(-1), (d2 * d2).sum(-1)
+    d, e = (d1 * w).sum(-1), (d2 * w).sum(-1)
+    den = a * c - b * b
+    ok = den > 1e-9 * a * c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = (b * e - c * d) / den
+        t = (a * e - b * d) / den
+    points = 0.5 * (o1 + s[..., None] * d1 + o2 + t[..., None] * d2)
+    return np.where((ok & (s > 0) & (t > 0))[..., None], points, np.nan)
+
+
+def _frame_people(views: _Views) -> list[list[_Person]]:
+    """Each frame's people (step 1 of the module docstring)."""
+    rig = views.rig
+    C, F, P = views.present.shape
+    centres = rig.centers_W
+    hypotheses = []  # (members (F, C), support (F,), error (F,))
+    for a in range(C):
+        for b in range(a + 1, C):
+            for i in range(P):
+                for j in range(P):
+                    both = views.present[a, :, i] & views.present[b, :, j]
+                    if not both.any():
+                        continue
+                    points = _midpoints(centres[a], views.rays[a, :, i], centres[b], views.rays[b, :, j])
+                    e = views.errors(points)  # (C, F, P)
+                    e = np.where(views.present, e, np.nan)
+                    best = np.where(np.isfinite(e).any(-1), np.nanargmin(np.nan_to_num(e, nan=np.inf), -1), ABSENT)
+                    err = np.take_along_axis(np.nan_to_num(e, nan=np.inf), np.maximum(best, 0)[..., None], -1)[..., 0]
+                    members = np.where(err < 1.0, best, ABSENT).T  # (F, C)
+                    members[:, a] = np.where(members[:, a] == i, i, ABSENT)
+                    members[:, b] = np.where(members[:, b] == j, j, ABSENT)
+                    ok = both & (members[:, a] == i) & (members[:, b] == j)
+                    members[~ok] = ABSENT
+                    support = (members >= 0).sum(axis=1)
+                    mean_err = np.where(support > 0, np.where(members.T >= 0, err, 0.0).sum(0) / np.maximum(support, 1),
+                                        np.inf)
+                    hypotheses.append((members, support, mean_err))
+    frames: list[list[np.ndarray]] = [[] for _ in range(F)]
+    if hypotheses:
+        members = np.stack([h[0] for h in hypotheses], 1)  # (F, H, C)
+        support = np.stack([h[1] for h in hypotheses], 1)
+        error = np.stack([h[2] for h in hypotheses], 1)
+        for f in range(F):
+            order = np.lexsort((error[f], -support[f]))
+            taken = np.zeros((C, P), bool)
+            for h in order:
+                if support[f, h] < 2:
+                    break
+                m = members[f, h].copy()
+                cams = np.flatnonzero(m >= 0)
+                m[cams[taken[cams, m[cams]]]] = ABSENT
+                if (m >= 0).sum() < 2:
+                    continue
+                cams = np.flatnonzero(m >= 0)
+                taken[cams, m[cams]] = True
+                frames[f].append(m)
+    flat = [(f, m) for f in range(F) for m in frames[f]]
+    if not flat:
+        return [[] for _ in range(F)]
+    points = _triangulate(views, np.array([f for f, _ in flat]), np.stack([m for _, m in flat]))
+    out: list[list[_Person]] = [[] for _ in range(F)]
+    for (f, m), p in zip(flat, points):
+        out[f].append(_Person(f, m, p))
+    return out
+
+
+def _triangulate(views: _Views, frames: np.ndarray, members: np.ndarray) -> np.ndarray:
+    """(N, K, 3) the keypoints of people (frame (N,), members (N, C)) triangulated from their views."""
+    c = np.arange(members.shape[1])[:, None]
+    uv = views.uv[c, frames[None], np.maximum(members.T, 0)]  # (C, N, K, 2)
+    weights = np.where((members.T >= 0)[..., None], views.confidence[c, frames[None], np.maximum(members.T, 0)], 0.0)
+    return views.rig.triangulate_dlt(uv, weights)
+
+
+def _tracks(instances: Instances2D, rig: CameraRig, config: AssociationConfig) -> tuple[_Views, list[_Tracked]]:
+    """The people of every frame linked into tracks, in the order of the module docstring (step 3)."""
+    views = _Views(instances, rig, config)
+    per_frame = _frame_people(views)
+    dt = 1.0 / instances.fps
+    max_gap = max(1, int(round(config.max_gap_s * instances.fps)))
+    active: list[_Tracked] = []
+    done: list[_Tracked] = []
+    for f, people in enumerate(per_frame):
+        still = []
+        for t in active:
+            (still if f - t.frames[-1] <= max_gap else done).append(t)
+        active = still
+        if not people:
+            continue
+        here = np.stack([nanmedian(p.points, 0) for p in people])
+        if active:
+            last = np.stack([nanmedian(t.people[-1].points, 0) for t in active])
+            gap = np.array([f - t.frames[-1] for t in active]) * dt
+            cost = np.linalg.norm(last[:, None] - here[None], axis=-1)
+            allowed = np.nan_to_num(cost, nan=np.inf) <= (config.max_speed * gap + 0.1)[:, None]
+            rows, cols = linear_sum_assignment(np.where(allowed, np.nan_to_num(cost, nan=1e6), 1e6))
+            matched = {int(c): int(r) for r, c in zip(rows, cols) if allowed[r, c]}
+        else:
+            matched = {}
+        for k, person in enumerate(people):
+            if k in matched:
+                t = active[matched[k]]
+                t.frames.append(f)
+                t.people.append(person)
+            else:
+                active.append(_Tracked([f], [person]))
+    tracks = done + active
+    if not tracks:
+        return views, []
+    coverage = np.array([t.coverage for t in tracks])
+    look_at = _look_at_point(rig)
+    distance = np.array([np.linalg.norm(t.position - look_at) for t in tracks])
+    distance = np.nan_to_num(distance, nan=np.inf)
+    close = coverage >= config.coverage_tie * coverage.max()
+    first = int(np.flatnonzero(close)[np.argmin(distance[close])])
+    rest = sorted((i for i in range(len(tracks)) if i != first), key=lambda i: (-coverage[i], distance[i]))
+    return views, [tracks[first]] + [tracks[i] for i in rest]
+
+
+def _look_at_point(rig: CameraRig) -> np.ndarray:
+    """(3,) the least-squares meeting point of the cameras' optical axes (m, world)."""
+    A = np.zeros((3, 3))
+    rhs = np.zeros(3)
+    for camera in rig:
+        axis = camera.R_CW[2]  # the optical axis in world
+        projector = np.eye(3) - np.outer(axis, axis)
+        A += projector
+        rhs += projector @ camera.center_W
+    return np.linalg.lstsq(A, rhs, rcond=None)[0]
+
+
+def _track_choice(views: _Views, tracks: list[_Tracked], track: int) -> np.ndarray:
+    """(C, F) the instances of track ``track``, single views filled (step 4 of the module docstring)."""
+    C, F, P = views.present.shape
+    choice = np.full((C, F), ABSENT)
+    chosen = tracks[track]
+    held = np.zeros((C, F, P), bool)  # instances other people of the frame hold
+    for t in tracks:
+        if t is chosen:
+            continue
+        for f, person in zip(t.frames, t.people):
+            cams = np.flatnonzero(person.members >= 0)
+            held[cams, f, person.members[cams]] = True
+    seen = np.array(chosen.frames)
+    for f, person in zip(chosen.frames, chosen.people):
+        choice[:, f] = person.members
+    # the track's keypoints in every frame of its span: those of its nearest sighting
+    span = np.arange(seen[0], seen[-1] + 1)
+    nearest = np.abs(span[:, None] - seen[None]).argmin(axis=1)
+    points = np.stack([chosen.people[k].points for k in nearest])  # (S, K, 3)
+    e = views.errors(_padded(points, span, F))  # (C, F, P)
+    e = np.where(views.present & ~held, e, np.nan)
+    e[:, np.setdiff1d(np.arange(F), span)] = np.nan
+    best = np.nanargmin(np.nan_to_num(e, nan=np.inf), axis=-1)
+    err = np.take_along_axis(np.nan_to_num(e, nan=np.inf), best[..., None], -1)[..., 0]
+    fill = (choice == ABSENT) & (err < 1.0)
+    choice[fill] = best[fill]
+    return choice
+
+
+def _padded(points: np.ndarray, span: np.ndarray, n_frames: int) -> np.ndarray:
+    """(F, K, 3) with ``points`` (S, K, 3) at the frames ``span``, NaN elsewhere."""
+    out = np.full((n_frames,) + points.shape[1:], np.nan)
+    out[span] = points
+    return out
