@@ -1,29 +1,43 @@
 """What "converged" means, the same for both methods, every table and the command line.
 
 A recording's status is ``"converged"`` only when its solver met its tolerance AND the result passes
-the health checks below; otherwise it is named after what happened:
+the health checks below; otherwise it is named after what happened. Where several hold, the status is
+the one listed first (:data:`PRECEDENCE`, this table's order) and the message gives each, in that
+order:
 
-==============================  ========  =====================================================
-status                          severity  when
-==============================  ========  =====================================================
-``converged``                   ok        the solver met its tolerance and every check passed
-``iteration_limit_small_change`` warning  iteration limit, but the cost changed by less than
-                                          ``small_change`` over the last ``small_change_window``
-                                          iterations (the message gives the change)
-``frames_flagged``              warning   more than ``warn_flagged_fraction`` of the frames are not
-                                          trusted (not solved, a reprojection outlier of the rest,
-                                          or seen by fewer than two cameras), at most
-                                          ``max_flagged_fraction``
-``implausible``                 warning   the solver and the checks above passed, but the result
-                                          fails a plausibility check (below); the recording's
-                                          ``warnings`` list each
-``not_converged``               failure   the solver stopped without meeting its tolerance
-``too_many_frames_flagged``     failure   more than ``max_flagged_fraction`` of the frames
-``reprojection_too_large``      failure   the median reprojection error exceeds
-                                          ``max_median_reprojection`` of the image diagonal (e.g. a
-                                          calibration in the wrong unit)
-``failed``                      failure   the method raised an error (the message says which)
-==============================  ========  =====================================================
+================================  ========  ===================================================
+status                            severity  when
+================================  ========  ===================================================
+``failed``                        failure   the method raised an error (the message says which):
+                                            no result to check
+``reprojection_too_large``        failure   the median reprojection error
+                                            (:func:`median_reprojection_error`: over the frames,
+                                            of each frame's mean over its observations, as the
+                                            ``reprojection_error_px`` diagnostic and
+                                            ``drakehand fit`` report it) exceeds
+                                            ``max_median_reprojection`` of the image diagonal (a
+                                            calibration in the wrong unit, a fit that followed
+                                            another person), whatever else holds
+``not_converged``                 failure   the solver stopped without meeting its tolerance
+                                            (frames it left flagged may follow from that)
+``too_many_frames_flagged``       failure   more than ``max_flagged_fraction`` of the frames
+``frames_flagged``                warning   more than ``warn_flagged_fraction`` of the frames are
+                                            not trusted (not solved, a reprojection outlier of the
+                                            rest, or seen by fewer than two cameras), at most
+                                            ``max_flagged_fraction``
+``iteration_limit_small_change``  warning   iteration limit, but the cost changed by less than
+                                            ``small_change`` over the last ``small_change_window``
+                                            iterations (the message gives the change): the result
+                                            is what more iterations would give
+``implausible``                   warning   the solver met its tolerance and the checks above
+                                            passed, but the result fails a plausibility check
+                                            (below); the recording's ``warnings`` list each
+``converged``                     ok        the solver met its tolerance and every check passed
+================================  ========  ===================================================
+
+The order: failures before warnings; a result that contradicts its keypoints as a whole is named so
+whatever the solver said; a solver that stopped short comes before the frames it may have left
+untrusted, and those before a plateau's iteration limit, which more iterations would not change.
 
 A reconstruction's worst severity decides the command line's exit status: 0 ok, 3 warning,
 1 failure (2 is bad input, refused before any fit).
@@ -59,7 +73,7 @@ calibration's priors, and a camera whose keypoints match the body best some fram
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Mapping, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -77,10 +91,13 @@ from drakehand.model.reprojection import (
     reprojection_errors,
 )
 from drakehand.nan_median import nanmedian
-from drakehand.result import SEVERITY, RecordingFit
+from drakehand.result import RecordingFit
 
 # Why a frame is not trusted (bits of the "frame_flags" diagnostic).
 NOT_SOLVED, REPROJECTION_OUTLIER, FEW_VIEWS = 1, 2, 4
+# Every status, the one that names a recording first where several hold (the module docstring's table).
+PRECEDENCE = ("failed", "reprojection_too_large", "not_converged", "too_many_frames_flagged", "frames_flagged",
+              "iteration_limit_small_change", "implausible", "converged")
 
 
 @dataclass(frozen=True)
@@ -88,8 +105,9 @@ class HealthConfig:
     """The checks every reconstruction passes before it is called converged.
 
     Attributes:
-        max_median_reprojection: largest median reprojection error over a recording's observations,
-            as a fraction of the image diagonal (0.02: 51 px at 2048x1536, 29 px at 1280x720).
+        max_median_reprojection: largest median reprojection error of a recording
+            (:func:`median_reprojection_error`), as a fraction of the image diagonal (0.02: 51 px at
+            2048x1536, 29 px at 1280x720).
         warn_flagged_fraction, max_flagged_fraction: fractions of flagged frames that make a
             warning and a failure.
         outlier_ratio, outlier_margin_px: a frame whose median reprojection error (over its
@@ -245,17 +263,16 @@ def assess(verdict: SolverVerdict, solved: np.ndarray, errors_px: np.ndarray, mu
             frame_error > typical + config.outlier_margin_px)
         few_views = solved & (np.asarray(multiview_fraction) < config.min_multiview_fraction)
     flags = flags | np.where(outlier, REPROJECTION_OUTLIER, 0) | np.where(few_views, FEW_VIEWS, 0)
-    reasons: list[tuple[str, str]] = []  # (status, why)
-    if verdict.status != "converged":
-        reasons.append((verdict.status, verdict.message))
-    solved_errors = errors_px[:, solved][np.isfinite(errors_px[:, solved])]
-    median = float(np.median(solved_errors)) if solved_errors.size else np.nan
+    held = [verdict.status]  # every status whose condition holds (the first in PRECEDENCE names it)
+    reasons = [] if verdict.status == "converged" else [(verdict.status, verdict.message)]  # (status, why)
+    median = median_reprojection_error(errors_px)
     limit = config.max_median_reprojection * image_diagonal_px
-    if solved_errors.size and median > limit:
+    if median > limit:
+        held.append("reprojection_too_large")
         reasons.append(("reprojection_too_large",
                         f"median reprojection error {median:.4g} px > {limit:.3g} px "
                         f"({100 * config.max_median_reprojection:g}% of the image diagonal); a calibration "
-                        "in the wrong unit or keypoints of another rig?"))
+                        "in the wrong unit, keypoints of another rig, or of another person in some cameras?"))
     flagged = flags != 0
     fraction = float(flagged.mean()) if F else 1.0
     if fraction > config.warn_flagged_fraction:
@@ -263,13 +280,36 @@ def assess(verdict: SolverVerdict, solved: np.ndarray, errors_px: np.ndarray, mu
             ((flags & NOT_SOLVED).astype(bool).sum(), "not solved"),
             ((flags & REPROJECTION_OUTLIER).astype(bool).sum(), "reprojection outliers of the rest"),
             ((flags & FEW_VIEWS).astype(bool).sum(), "seen by fewer than two cameras")) if n]
-        status = "too_many_frames_flagged" if fraction > config.max_flagged_fraction else "frames_flagged"
-        reasons.append((status, f"{int(flagged.sum())} of {F} frames not trusted ({fraction:.0%}): "
+        which = ["frames_flagged"] + (["too_many_frames_flagged"] if fraction > config.max_flagged_fraction else [])
+        held += which
+        reasons.append((prevailing(which), f"{int(flagged.sum())} of {F} frames not trusted ({fraction:.0%}): "
                         + ", ".join(parts) + _frame_ranges(flagged)))
-    if not reasons:
-        return Assessment("converged", "", flags)
-    status = max(reasons, key=lambda r: SEVERITY[r[0]])[0]
-    return Assessment(status, "; ".join(f"{s}: {why}" if why else s for s, why in reasons), flags)
+    reasons.sort(key=lambda r: PRECEDENCE.index(r[0]))
+    return Assessment(prevailing(held), "; ".join(f"{s}: {why}" if why else s for s, why in reasons), flags)
+
+
+def prevailing(statuses: Iterable[str]) -> str:
+    """Of ``statuses`` (each one's condition holds), the one first in :data:`PRECEDENCE`, which names
+    the recording ("converged" for none).
+
+    Raises:
+        ValueError: for a name that is not a status.
+    """
+    statuses = list(statuses)
+    unknown = [s for s in statuses if s not in PRECEDENCE]
+    if unknown:
+        raise ValueError(f"statuses: expected names of {list(PRECEDENCE)}, got {unknown}")
+    return min(statuses, key=PRECEDENCE.index, default="converged")
+
+
+def median_reprojection_error(errors_px: np.ndarray) -> float:
+    """(C, F, K) reprojection errors px (NaN where not observed) -> the recording's median, px, over its
+    frames of each frame's mean over its observations (the ``reprojection_error_px`` diagnostic; NaN:
+    none observed). A fit that followed another person in half the frames is off by hundreds of px
+    there in the cameras that saw the right one, which the median of single observations misses."""
+    frame_mean = mean_over_keypoints(errors_px)
+    seen = frame_mean[np.isfinite(frame_mean)]
+    return float(np.median(seen)) if seen.size else np.nan
 
 
 def recording_fit(model: ArmHandModel, rig: CameraRig, name: str, keypoints: Keypoints2D, q: np.ndarray,
@@ -280,7 +320,8 @@ def recording_fit(model: ArmHandModel, rig: CameraRig, name: str, keypoints: Key
     the same reprojection diagnostics (over keypoints with confidence >= REPORTED_MIN_CONFIDENCE),
     the health checks, the method's own per-frame ``diagnostics`` and the ``held`` coordinates.
 
-    Diagnostics added: "reprojection_error_px" (mean over the frame's observations),
+    Diagnostics added: "reprojection_error_px" (mean over the frame's observations: its median
+    over the frames is the one the status checks, :func:`median_reprojection_error`),
     "n_observations", "multiview_fraction" (of the observed markers, those seen by 2+ cameras) and
     "frame_flags" (bits NOT_SOLVED, REPROJECTION_OUTLIER, FEW_VIEWS).
     """
@@ -606,11 +647,11 @@ def camera_disagreement_warnings(names: Sequence[str], changes: np.ndarray | Non
 
 
 def with_warnings(fit: RecordingFit, warnings: Sequence[str]) -> RecordingFit:
-    """``fit`` carrying ``warnings``: a converged recording becomes "implausible"; any other keeps
-    its status, its message extended."""
+    """``fit`` carrying ``warnings``: its status "implausible" where that prevails (:data:`PRECEDENCE`:
+    over "converged" only), its message extended."""
     if not warnings:
         return fit
-    status = "implausible" if fit.status == "converged" else fit.status
+    status = prevailing((fit.status, "implausible"))
     message = "; ".join([m for m in (fit.message, "implausible: " + "; ".join(warnings)) if m])
     return replace(fit, status=status, message=message, warnings=tuple(fit.warnings) + tuple(warnings))
 

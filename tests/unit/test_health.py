@@ -75,16 +75,15 @@ def test_flagged_fractions_decide_warning_and_failure():
     assert a.status == "too_many_frames_flagged" and "100 of 100 frames not trusted" in a.message
 
 
-def test_the_worst_reason_names_the_status_and_every_reason_is_listed():
+def test_the_prevailing_reason_names_the_status_and_every_reason_is_listed_in_precedence_order():
     solved = np.ones(100, bool)
     solved[:30] = False
     e = errors(value=6000.0)
     e[:, ~solved] = np.nan
     a = assess(SolverVerdict("not_converged", "snopt: kIterationLimit"), solved, e, np.ones(100), DIAGONAL)
-    assert a.status == "not_converged"  # the first of the equally severe reasons
-    for part in ("not_converged: snopt: kIterationLimit", "reprojection_too_large: median",
-                 "too_many_frames_flagged: 30 of 100"):
-        assert part in a.message
+    assert a.status == "reprojection_too_large"  # three failures: the table's first
+    assert re.fullmatch(r"reprojection_too_large: median reprojection error 6000 px > .*; not_converged: snopt: "
+                        r"kIterationLimit; too_many_frames_flagged: 30 of 100 frames not trusted .*", a.message)
 
 
 def test_config_is_checked():
