@@ -37,6 +37,7 @@ def whole_body_keypoints(model: ArmHandModel, rig: CameraRig, recording: Synthet
     kmap = load_keypoint_map(convention)
     marker_of = {k: m for m, k in kmap.for_model(model).items()}
     column_of = {n: k for k, n in enumerate(recording.keypoints.keypoint_names)}
+    points_W = whole_body_points_W(model, recording.markers_W, convention)
     rng = np.random.default_rng(seed)
     C, F = len(rig), recording.keypoints.n_frames
     data = np.full((C, F, len(kmap.keypoints), 3), np.nan)
@@ -45,14 +46,26 @@ def whole_body_keypoints(model: ArmHandModel, rig: CameraRig, recording: Synthet
         if name in marker_of and marker_of[name] in column_of:
             data[:, :, k] = recording.keypoints.data[:, :, column_of[marker_of[name]]]
             continue
-        anchor, offset = _anchor(name)
-        if anchor is None:
+        if name in marker_of or _anchor(name)[0] is None:
             continue
-        p_W = recording.markers_W[:, model.marker_index([anchor])[0]] + offset  # (F, 3)
-        uv = rig.project(p_W) + rng.normal(0.0, NOISE_PX, (C, F, 2))
+        uv = rig.project(points_W[:, k]) + rng.normal(0.0, NOISE_PX, (C, F, 2))
         data[:, :, k, :2] = uv
         data[:, :, k, 2] = CONFIDENCE
     return Keypoints2D(data, recording.keypoints.camera_names, kmap.keypoints, recording.keypoints.fps)
+
+
+def whole_body_points_W(model: ArmHandModel, markers_W: np.ndarray, convention: str) -> np.ndarray:
+    """(F, K, 3) world positions (m) of ``convention``'s K keypoints on a body whose model markers
+    are at ``markers_W`` (F, n_markers, 3): a marker's keypoint at its marker, a head or leg point
+    on its anchor (the neck, a hip); NaN for the others (e.g. a face's)."""
+    kmap = load_keypoint_map(convention)
+    marker_of = {k: m for m, k in kmap.for_model(model).items()}
+    points = np.full((len(markers_W), len(kmap.keypoints), 3), np.nan)
+    for k, name in enumerate(kmap.keypoints):
+        anchor, offset = (marker_of[name], np.zeros(3)) if name in marker_of else _anchor(name)
+        if anchor is not None:
+            points[:, k] = markers_W[:, model.marker_index([anchor])[0]] + offset
+    return points
 
 
 def _anchor(name: str) -> tuple[str | None, np.ndarray]:
