@@ -199,6 +199,7 @@ class _Person:
     frame: int
     members: np.ndarray
     points: np.ndarray
+    centre: np.ndarray  # (3,) the keypoints' median, m
 
 
 @dataclass
@@ -212,12 +213,12 @@ class _Tracked:
 
     @property
     def position(self) -> np.ndarray:
-        return nanmedian(np.stack([nanmedian(p.points, 0) for p in self.people]), 0)
+        return nanmedian(np.stack([p.centre for p in self.people]), 0)
 
 
 class _Views:
-    """The association's view of the instances: the keypoints used, their normalised coordinates
-    and world rays, and each camera's gate in pixels."""
+    """The association's view of the instances: the keypoints used (pixels, normalised image
+    coordinates, world rays) and each camera's gate in pixels and in normalised units."""
 
     def __init__(self, instances: Instances2D, rig: CameraRig, config: AssociationConfig):
         if tuple(instances.camera_names) != tuple(rig.names):
@@ -228,25 +229,55 @@ class _Views:
         self.valid = data[..., 2] >= config.min_confidence  # (C, F, P, K)
         self.uv = np.where(self.valid[..., None], data[..., :2], np.nan)
         self.confidence = np.where(self.valid, data[..., 2], 0.0)
-        xy = rig.undistort(self.uv)
-        d_C = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+        self.xy = rig.undistort(self.uv)  # (C, F, P, K, 2) normalised
+        d_C = np.concatenate([self.xy, np.ones(self.xy.shape[:-1] + (1,))], axis=-1)
         self.rays = np.stack([d @ camera.R_CW for d, camera in zip(d_C, rig)])  # (C, F, P, K, 3) world
-        self.present = instances.present
+        self.present = instances.present & self.valid.any(-1)
         self.gate_px = np.array([config.gate * np.hypot(*camera.image_size) for camera in rig])
+        # the gate in normalised image units (pixels over the mean focal length)
+        self.gate = self.gate_px / np.array([0.5 * (camera.K[0, 0] + camera.K[1, 1]) for camera in rig])
         self.rig, self.config = rig, config
 
-    def errors(self, points: np.ndarray) -> np.ndarray:
-        """(C, N, P) median pixel distance of each camera's instances to ``points`` (N, K, 3)
-        reprojected, in gates; NaN where fewer than ``min_keypoints`` are shared. N indexes frames."""
+    def errors(self, points: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """How well each camera's instances match ``points`` (N, K, 3) of ``frames`` (N,) reprojected:
+        (C, N, P) the share of the shared keypoints within the gate (above one half: the median
+        distance is within it) and their mean distance, each capped at the gate, in gates; NaN where
+        fewer than ``min_keypoints`` are shared. Distances in the undistorted image plane."""
         C = len(self.rig)
-        out = np.full((C,) + self.uv.shape[1:3], np.nan)
+        share = np.full((C, len(frames), self.uv.shape[2]), np.nan)
+        error = share.copy()
         for c, camera in enumerate(self.rig):
-            finite = np.isfinite(points).all(axis=-1) & camera.in_front(np.nan_to_num(points))
-            uv = np.where(finite[..., None], camera.project(np.where(finite[..., None], points, 1.0)), np.nan)
-            d = np.linalg.norm(self.uv[c] - uv[:, None], axis=-1)  # (F, P, K)
-            shared = np.isfinite(d).sum(axis=-1)
-            out[c] = np.where(shared >= self.config.min_keypoints, nanmedian(d, -1), np.nan) / self.gate_px[c]
-        return out
+            p_C = points @ camera.R_CW.T + camera.p_CW
+            with np.errstate(invalid="ignore", divide="ignore"):
+                xy = np.where((p_C[..., 2:] > 1e-6), p_C[..., :2] / p_C[..., 2:], np.nan)
+            diff = self.xy[c, frames] - xy[:, None]  # (N, P, K, 2)
+            d2 = (diff[..., 0] ** 2 + diff[..., 1] ** 2) / self.gate[c] ** 2
+            shared = np.isfinite(d2)
+            n = shared.sum(-1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                within = (d2 < 1.0).sum(-1)
+                capped = np.sqrt(np.minimum(np.nan_to_num(d2, nan=0.0), 1.0)).sum(-1)
+                enough = n >= self.config.min_keypoints
+                share[c] = np.where(enough, within / n, np.nan)
+                error[c] = np.where(enough, capped / n, np.nan)
+        return share, error
+
+    def pairs(self, a: int, b: int) -> np.ndarray:
+        """(F, P, P) True where instance i of camera ``a`` and j of ``b`` meet the epipolar
+        constraint on over half of their shared keypoints (within the gate of ``b``)."""
+        A, B = self.rig[a], self.rig[b]
+        R = B.R_CW @ A.R_CW.T
+        t = B.p_CW - R @ A.p_CW
+        E = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]) @ R
+        xa = np.concatenate([self.xy[a], np.ones(self.xy.shape[2:4] + (1,))[None].repeat(self.xy.shape[1], 0)], -1)
+        xb = np.concatenate([self.xy[b], np.ones(self.xy.shape[2:4] + (1,))[None].repeat(self.xy.shape[1], 0)], -1)
+        lines = xa @ E.T  # (F, P, K, 3) epipolar lines in b
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = np.abs(np.einsum("fikx,fjkx->fijk", lines, xb)) / np.linalg.norm(lines[..., :2], axis=-1)[:, :, None]
+        d = d / self.gate[b]
+        shared = np.isfinite(d)
+        n = shared.sum(-1)
+        return (n >= self.config.min_keypoints) & ((d < 1.0).sum(-1) * 2 > n)
 
 
 def _midpoints(o1, d1, o2, d2) -> np.ndarray:
@@ -264,59 +295,74 @@ def _midpoints(o1, d1, o2, d2) -> np.ndarray:
     return np.where((ok & (s > 0) & (t > 0))[..., None], points, np.nan)
 
 
+def _joined(share: np.ndarray, error: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(C, N) each camera's instance that joins (over half its keypoints within the gate; the
+    lowest error of those; among ``free`` (C, N, P) only), ``ABSENT`` where none, and its error."""
+    fits = free & (share > 0.5)
+    error = np.where(fits, error, np.inf)
+    best = error.argmin(-1)
+    lowest = np.take_along_axis(error, best[..., None], -1)[..., 0]
+    return np.where(np.isfinite(lowest), best, ABSENT), lowest
+
+
 def _frame_people(views: _Views) -> list[list[_Person]]:
     """Each frame's people (step 1 of the module docstring)."""
     rig = views.rig
     C, F, P = views.present.shape
     centres = rig.centers_W
-    hypotheses = []  # (members (F, C), support (F,), error (F,))
+    # every hypothesis at every frame it is made, camera pair by pair; a pair's instances that an
+    # earlier hypothesis of 3+ cameras already holds are not tried again (the same person)
+    explained = np.zeros((F, C, P), bool)
+    found = []  # (frames, members (n, C), support, error)
     for a in range(C):
         for b in range(a + 1, C):
-            for i in range(P):
-                for j in range(P):
-                    both = views.present[a, :, i] & views.present[b, :, j]
-                    if not both.any():
-                        continue
-                    points = _midpoints(centres[a], views.rays[a, :, i], centres[b], views.rays[b, :, j])
-                    e = views.errors(points)  # (C, F, P)
-                    e = np.where(views.present, e, np.nan)
-                    best = np.where(np.isfinite(e).any(-1), np.nanargmin(np.nan_to_num(e, nan=np.inf), -1), ABSENT)
-                    err = np.take_along_axis(np.nan_to_num(e, nan=np.inf), np.maximum(best, 0)[..., None], -1)[..., 0]
-                    members = np.where(err < 1.0, best, ABSENT).T  # (F, C)
-                    members[:, a] = np.where(members[:, a] == i, i, ABSENT)
-                    members[:, b] = np.where(members[:, b] == j, j, ABSENT)
-                    ok = both & (members[:, a] == i) & (members[:, b] == j)
-                    members[~ok] = ABSENT
-                    support = (members >= 0).sum(axis=1)
-                    mean_err = np.where(support > 0, np.where(members.T >= 0, err, 0.0).sum(0) / np.maximum(support, 1),
-                                        np.inf)
-                    hypotheses.append((members, support, mean_err))
-    frames: list[list[np.ndarray]] = [[] for _ in range(F)]
-    if hypotheses:
-        members = np.stack([h[0] for h in hypotheses], 1)  # (F, H, C)
-        support = np.stack([h[1] for h in hypotheses], 1)
-        error = np.stack([h[2] for h in hypotheses], 1)
-        for f in range(F):
-            order = np.lexsort((error[f], -support[f]))
-            taken = np.zeros((C, P), bool)
-            for h in order:
-                if support[f, h] < 2:
-                    break
-                m = members[f, h].copy()
-                cams = np.flatnonzero(m >= 0)
-                m[cams[taken[cams, m[cams]]]] = ABSENT
-                if (m >= 0).sum() < 2:
-                    continue
-                cams = np.flatnonzero(m >= 0)
-                taken[cams, m[cams]] = True
-                frames[f].append(m)
-    flat = [(f, m) for f in range(F) for m in frames[f]]
-    if not flat:
-        return [[] for _ in range(F)]
-    points = _triangulate(views, np.array([f for f, _ in flat]), np.stack([m for _, m in flat]))
+            epipolar = views.pairs(a, b) & views.present[a][:, :, None] & views.present[b][:, None, :]
+            f, i, j = np.nonzero(epipolar)
+            fresh = ~(explained[f, a, i] & explained[f, b, j])
+            f, i, j = f[fresh], i[fresh], j[fresh]
+            if not len(f):
+                continue
+            points = _midpoints(centres[a], views.rays[a, f, i], centres[b], views.rays[b, f, j])
+            share, error = views.errors(points, f)  # (C, n, P)
+            members, lowest = _joined(share, error, views.present[:, f])
+            n = np.arange(len(f))
+            ok = (members[a, n] == i) & (members[b, n] == j)
+            members = np.where(ok[None], members, ABSENT).T  # (n, C)
+            support = (members >= 0).sum(1)
+            found.append((f, members, support, np.where(members >= 0, lowest.T, 0.0).sum(1) / np.maximum(support, 1)))
+            rows, cols = np.nonzero((members >= 0) & (support >= 3)[:, None])
+            explained[f[rows], cols, members[rows, cols]] = True
     out: list[list[_Person]] = [[] for _ in range(F)]
-    for (f, m), p in zip(flat, points):
-        out[f].append(_Person(f, m, p))
+    if not found:
+        return out
+    frames, members, support, error = (np.concatenate(column) for column in zip(*found))
+    keep = support >= 2
+    frames, members, support, error = frames[keep], members[keep], support[keep], error[keep]
+    order = np.lexsort((error, -support, frames))  # per frame: most cameras, then lowest error
+    frames, members = frames[order], members[order]
+    # greedy per frame, all frames at once: rank r of every frame in turn
+    start = np.searchsorted(frames, frames, side="left")
+    rank = np.arange(len(frames)) - start
+    taken = np.zeros((F, C, P), bool)
+    accepted = []
+    cams = np.arange(C)
+    for r in range(int(rank.max()) + 1 if len(rank) else 0):
+        at = np.flatnonzero(rank == r)
+        f, m = frames[at], members[at].copy()
+        clash = (m >= 0) & taken[f[:, None], cams[None], np.maximum(m, 0)]
+        m[clash] = ABSENT
+        ok = (m >= 0).sum(1) >= 2
+        f, m = f[ok], m[ok]
+        rows, cols = np.nonzero(m >= 0)
+        taken[f[rows], cols, m[rows, cols]] = True
+        accepted += list(zip(f, m))
+    if not accepted:
+        return out
+    accepted.sort(key=lambda fm: fm[0])
+    points = _triangulate(views, np.array([f for f, _ in accepted]), np.stack([m for _, m in accepted]))
+    middles = nanmedian(points, 1)
+    for (f, m), p, centre in zip(accepted, points, middles):
+        out[int(f)].append(_Person(int(f), m, p, centre))
     return out
 
 
@@ -343,9 +389,9 @@ def _tracks(instances: Instances2D, rig: CameraRig, config: AssociationConfig) -
         active = still
         if not people:
             continue
-        here = np.stack([nanmedian(p.points, 0) for p in people])
+        here = np.stack([p.centre for p in people])
         if active:
-            last = np.stack([nanmedian(t.people[-1].points, 0) for t in active])
+            last = np.stack([t.people[-1].centre for t in active])
             gap = np.array([f - t.frames[-1] for t in active]) * dt
             cost = np.linalg.norm(last[:, None] - here[None], axis=-1)
             allowed = np.nan_to_num(cost, nan=np.inf) <= (config.max_speed * gap + 0.1)[:, None]
@@ -404,18 +450,9 @@ def _track_choice(views: _Views, tracks: list[_Tracked], track: int) -> np.ndarr
     span = np.arange(seen[0], seen[-1] + 1)
     nearest = np.abs(span[:, None] - seen[None]).argmin(axis=1)
     points = np.stack([chosen.people[k].points for k in nearest])  # (S, K, 3)
-    e = views.errors(_padded(points, span, F))  # (C, F, P)
-    e = np.where(views.present & ~held, e, np.nan)
-    e[:, np.setdiff1d(np.arange(F), span)] = np.nan
-    best = np.nanargmin(np.nan_to_num(e, nan=np.inf), axis=-1)
-    err = np.take_along_axis(np.nan_to_num(e, nan=np.inf), best[..., None], -1)[..., 0]
-    fill = (choice == ABSENT) & (err < 1.0)
-    choice[fill] = best[fill]
+    share, error = views.errors(points, span)  # (C, S, P)
+    lone = choice[:, span] == ABSENT
+    best, _ = _joined(share, error, views.present[:, span] & ~held[:, span])
+    fill = lone & (best >= 0)
+    choice[:, span] = np.where(fill, best, choice[:, span])
     return choice
-
-
-def _padded(points: np.ndarray, span: np.ndarray, n_frames: int) -> np.ndarray:
-    """(F, K, 3) with ``points`` (S, K, 3) at the frames ``span``, NaN elsewhere."""
-    out = np.full((n_frames,) + points.shape[1:], np.nan)
-    out[span] = points
-    return out

@@ -14,7 +14,7 @@ import numpy as np
 
 from drakehand.base.locations import content_key, folder_content_keys, is_url, location
 from drakehand.io.calibration import read_calibration
-from drakehand.io.keypoint_files import keypoint_placement, keypoint_sources, read_recording
+from drakehand.io.keypoint_files import keypoint_placement, keypoint_sources, read_participant
 from drakehand.io.remote_folders import copy_from_store
 from drakehand.io.results_files import read_reconstruction_json
 from drakehand.model import ArmHandModel, load_model
@@ -25,17 +25,20 @@ METHODS = get_args(Method)
 
 
 def load_inputs(manifest: StudyManifest, participant: str, failures: list,
-                only: Container[str] | None = None, min_confidence: float | None = None) -> tuple:
+                only: Container[str] | None = None, min_confidence: float | None = None,
+                people: dict | None = None) -> tuple:
     """(rig, model, {recording: Keypoints2D}) of a participant (``only``: of these recordings alone,
     none for an empty tuple); recordings that cannot be read, or that no method can use at
     ``min_confidence`` (``Keypoints2D.check_usable``; the highest threshold a method reads at), are
-    left out and appended to ``failures`` with the reason. Inputs at URLs are copied into a
-    temporary folder first (``staged_inputs``)."""
+    left out and appended to ``failures`` with the reason; ``people``, where given, receives how
+    each recording's participant was chosen ({recording: drakehand.association.Association}).
+    Inputs at URLs are copied into a temporary folder first (``staged_inputs``)."""
+    people = {} if people is None else people
     if _has_urls(manifest, participant):
         with tempfile.TemporaryDirectory(prefix="drakehand-inputs-") as folder:
             staged = staged_inputs(manifest, participant, Path(folder), only, failures)
-            return _read_inputs(staged, participant, failures, only, min_confidence)
-    return _read_inputs(manifest, participant, failures, only, min_confidence)
+            return _read_inputs(staged, participant, failures, only, min_confidence, people)
+    return _read_inputs(manifest, participant, failures, only, min_confidence, people)
 
 
 def participant_model(manifest: StudyManifest, participant: str) -> ArmHandModel:
@@ -46,7 +49,7 @@ def participant_model(manifest: StudyManifest, participant: str) -> ArmHandModel
 
 
 def _read_inputs(manifest: StudyManifest, participant: str, failures: list, only: Container[str] | None,
-                 min_confidence: float | None = None) -> tuple:
+                 min_confidence: float | None, people: dict) -> tuple:
     model = participant_model(manifest, participant)
     entries = manifest.recordings_of(participant)
     calibrations = {e.calibration for e in entries}
@@ -60,9 +63,9 @@ def _read_inputs(manifest: StudyManifest, participant: str, failures: list, only
         if (only is not None and e.name not in only) or e.name in unreadable:
             continue
         try:
-            keypoints = read_recording(model, rig, e.keypoints, fps=manifest.fps,
-                                       keypoint_map=manifest.keypoint_map, align=manifest.align,
-                                       camera_names=manifest.camera_names)
+            keypoints, people[e.name] = read_participant(model, rig, e.keypoints, fps=manifest.fps,
+                                                         keypoint_map=manifest.keypoint_map, align=manifest.align,
+                                                         camera_names=manifest.camera_names)
             if min_confidence is not None:
                 keypoints.check_usable(rig, min_confidence, e.name)
             recordings[e.name] = keypoints

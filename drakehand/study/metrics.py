@@ -278,12 +278,16 @@ def smoothness_table(model: ArmHandModel, result: Reconstruction) -> pd.DataFram
 
 def convergence_table(results: Sequence[Reconstruction]) -> pd.DataFrame:
     """Which recordings each method solved: recording, participant, method, converged, status,
-    severity, frames_ok (fraction), warnings (plausibility checks failed, "; "-separated), message."""
+    severity, frames_ok (fraction), frames_with_others (frames where a camera showed another person
+    than the participant; 0 where not known), warnings (plausibility checks failed, "; "-separated),
+    message."""
     rows = []
     for result in results:
         for fit in result.recordings:
+            others = fit.diagnostics.get("other_people")
             rows.append(dict(recording=fit.name, participant=result.participant, method=result.method,
                              converged=bool(fit.converged), status=fit.status, severity=fit.severity,
-                             frames_ok=float(fit.frame_ok.mean()), warnings="; ".join(fit.warnings),
-                             message=fit.message))
+                             frames_ok=float(fit.frame_ok.mean()),
+                             frames_with_others=int((others > 0).sum()) if others is not None else 0,
+                             warnings="; ".join(fit.warnings), message=fit.message))
     return pd.DataFrame(rows)

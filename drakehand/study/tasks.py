@@ -146,6 +146,7 @@ def tables_task(manifest_path: str, participant: str, out: str, after: object = 
 
 def _run(manifest_path: str, participant: str, method: str, out: str, prepared: dict, scaling,
          solved: dict) -> dict:
+    from drakehand.association import with_people
     from drakehand.end_to_end import fit_end_to_end
     from drakehand.io.results_files import write_reconstruction_outputs
     from drakehand.two_stage import fit_two_stage
@@ -163,8 +164,9 @@ def _run(manifest_path: str, participant: str, method: str, out: str, prepared: 
     try:
         methods = load_methods_config(manifest.methods)
         usable_at = max(methods.two_stage.triangulation.min_confidence, methods.end_to_end.min_confidence)
+        people: dict = {}  # how each recording's participant was chosen (not of recordings prepared apart)
         rig, model, recordings = load_inputs(manifest, participant, failures, only=() if all_prepared else None,
-                                             min_confidence=usable_at)
+                                             min_confidence=usable_at, people=people)
         if all_prepared:
             recordings = {n: prepared[n].keypoints for n in names}
     except (ValueError, OSError) as error:
@@ -183,6 +185,7 @@ def _run(manifest_path: str, participant: str, method: str, out: str, prepared: 
         reconstruction = fit_end_to_end(model, rig, recordings, methods.end_to_end, participant=participant,
                                         initial=initial, two_stage_config=methods.two_stage,
                                         health=methods.health)
+    reconstruction = with_people(reconstruction, people)
     write_reconstruction_outputs(model, reconstruction, Path(out) / participant)
     record = {"state": "done", "severity": reconstruction.severity,
               "recordings": {f.name: f.status for f in reconstruction.recordings}}
