@@ -92,12 +92,15 @@ class Association:
         counts: (C, F) people detected.
         tracks: the people followed (empty where the choice was not by association).
         rule: how the choice was made ("association", "track:N", "best", "index N", "single").
+        hands: where a two-hand detector's hands were put on the sides their 3D tracks support
+            (``drakehand.hand_sides``), or None.
     """
 
     choice: np.ndarray
     counts: np.ndarray
     tracks: tuple[Track, ...] = ()
     rule: str = "association"
+    hands: object | None = None  # a drakehand.hand_sides.HandSides where two detected hands were re-sided
 
     @property
     def other_people(self) -> np.ndarray:
@@ -106,26 +109,30 @@ class Association:
 
     @property
     def several(self) -> bool:
-        """Some camera-frame held more than one person."""
-        return bool((self.counts > 1).any())
+        """Some camera-frame held more than one person, or a detected hand changed sides."""
+        return bool((self.counts > 1).any()) or (self.hands is not None and bool(self.hands.moved.any()))
 
     def diagnostics(self) -> dict[str, np.ndarray]:
         """Per-frame arrays for a :class:`drakehand.result.RecordingFit`: "person_instance" (F, C)
         the chosen instance (-1 none), "other_people" (F,) cameras showing someone else."""
-        return {"person_instance": self.choice.T.astype(float), "other_people": self.other_people.astype(float)}
+        out = {"person_instance": self.choice.T.astype(float), "other_people": self.other_people.astype(float)}
+        if self.hands is not None:
+            out["hands_moved"] = self.hands.moved.sum(axis=0).astype(float)
+        return out
 
     def summary(self) -> str:
         """One line: frames with another person, how the participant was chosen."""
         frames = int((self.other_people > 0).sum())
+        hands = f"; {self.hands.summary()}" if self.hands is not None and self.hands.moved.any() else ""
         if not frames:
-            return "one person in view"
+            return "one person in view" + hands
         text = f"another person in view in {frames} of {self.choice.shape[1]} frames; participant by {self.rule}"
         if self.tracks:
             others = [t for t in self.tracks if t.id != 0]
             if others and len(self.tracks) > 0:
                 near = min(float(np.linalg.norm(t.position - self.tracks[0].position)) for t in others)
                 text += f" ({len(others)} other track{'s' if len(others) > 1 else ''}, the nearest {near:.2f} m away)"
-        return text
+        return text + hands
 
 
 def choose_person(instances: Instances2D, person: int | str = "auto", rig: CameraRig | None = None,
@@ -188,6 +195,17 @@ def associate(instances: Instances2D, rig: CameraRig, config: AssociationConfig 
     return Association(choice, instances.counts, summaries, "association")
 
 
+def track_choices(instances: Instances2D, rig: CameraRig, config: AssociationConfig = AssociationConfig()
+                  ) -> tuple[tuple[Track, ...], np.ndarray]:
+    """Every track of the association (steps 1-3 of the module docstring) and (T, C, F) the
+    instance each holds in every camera-frame (single views filled, step 4), ``ABSENT`` elsewhere."""
+    views, tracks = _tracks(instances, rig, config)
+    summaries = tuple(Track(i, t.frames[0], t.frames[-1], t.coverage, t.position) for i, t in enumerate(tracks))
+    choices = np.stack([_track_choice(views, tracks, k) for k in range(len(tracks))]) if tracks else np.zeros(
+        (0,) + instances.data.shape[:2], int)
+    return summaries, choices
+
+
 # -------------------------------------------------------------------------------------------------
 
 
@@ -206,6 +224,16 @@ class _Person:
 class _Tracked:
     frames: list
     people: list
+
+    def predicted(self, frame: int) -> np.ndarray:
+        """(K, 3) where the track's keypoints are expected at ``frame``: the last sighting moved on
+        at the velocity between the last two (the last alone where there is one, or a gap of more
+        than a few frames)."""
+        last = self.people[-1].points
+        if len(self.frames) < 2 or self.frames[-1] - self.frames[-2] > 3:
+            return last
+        step = (last - self.people[-2].points) / (self.frames[-1] - self.frames[-2])
+        return last + np.nan_to_num(step) * min(frame - self.frames[-1], 3)
 
     @property
     def coverage(self) -> int:
@@ -393,8 +421,15 @@ def _tracks(instances: Instances2D, rig: CameraRig, config: AssociationConfig) -
         if active:
             last = np.stack([t.people[-1].centre for t in active])
             gap = np.array([f - t.frames[-1] for t in active]) * dt
-            cost = np.linalg.norm(last[:, None] - here[None], axis=-1)
-            allowed = np.nan_to_num(cost, nan=np.inf) <= (config.max_speed * gap + 0.1)[:, None]
+            allowed = np.nan_to_num(np.linalg.norm(last[:, None] - here[None], axis=-1), nan=np.inf) <= (
+                config.max_speed * gap + 0.1)[:, None]
+            # the cost: each keypoint's move from where the track predicts it (its last sighting
+            # moved on at its last velocity), so that two people close together keep their identity
+            predicted = np.stack([t.predicted(f) for t in active])  # (T, K, 3)
+            points = np.stack([p.points for p in people])  # (N, K, 3)
+            with np.errstate(invalid="ignore"):
+                moves = np.linalg.norm(predicted[:, None] - points[None], axis=-1)  # (T, N, K)
+                cost = np.nanmean(np.where(np.isfinite(moves), moves, np.nan), axis=-1) if moves.size else moves
             rows, cols = linear_sum_assignment(np.where(allowed, np.nan_to_num(cost, nan=1e6), 1e6))
             matched = {int(c): int(r) for r, c in zip(rows, cols) if allowed[r, c]}
         else:

@@ -4,7 +4,7 @@
                                       [--json out/bench/association.json] [--quick]
 
 A synthetic participant (8 cameras, ``drakehand.synthetic.make_rig``; the default detection noise;
-30 fps; the right-arm model; task "drinking") detected as MMPose COCO-WholeBody (133 keypoints) or
+30 fps; task "drinking"; the right-arm model, the two-arm one for OpenPose files) detected as MMPose COCO-WholeBody (133 keypoints) or
 OpenPose BODY_25B files, written once with the participant alone and once with bystanders
 (``drakehand.synthetic.bystanders``) listed in the case's order. Cases: a bystander standing 0.8 m
 beside (high scores: random order, bystander first, alternating; low scores), 0.6 m beside in
@@ -226,7 +226,7 @@ def main() -> int:
     parser.add_argument("--json", default="out/bench/association.json")
     parser.add_argument("--quick", action="store_true", help="two cases, no shared recordings")
     args = parser.parse_args()
-    model = load_model("right")
+    models = {MMPOSE: load_model("right"), OPENPOSE: load_model("both")}  # (BODY_25B's legs hang off both hips)
     rig = syn.make_rig(8, seed=0)
     real = pose2sim(Path(args.shared)) if Path(args.shared).is_dir() and not args.quick else None
     print(f"{args.duration:g} s at 30 fps, 8 cameras; agreement with association / best score / first listed; "
@@ -239,7 +239,7 @@ def main() -> int:
         for i, case in enumerate(CASES):
             if args.quick and i not in QUICK:
                 continue
-            rows.append(run_case(model, rig, args.duration, *case, Path(folder) / f"case_{i}"))
+            rows.append(run_case(models[case[1]], rig, args.duration, *case, Path(folder) / f"case_{i}"))
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),

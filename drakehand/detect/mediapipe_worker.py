@@ -5,7 +5,9 @@ It imports numpy, OpenCV and mediapipe only, never drakehand (which is not insta
 Video mode (landmarks tracked from frame to frame), model complexity 1 (the one whose models ship in
 the wheel), frames in file order. ``--solution hands``: MediaPipe Hands alone (for videos of hands
 without a body; ``--max-hands``), each hand put on the person's side from MediaPipe's handedness,
-which assumes a mirrored image (``--mirrored`` for one that is). Writes, per frame (F frames):
+which assumes a mirrored image (``--mirrored`` for one that is); a second hand called the same side
+goes to the other slot (the fit's reading then puts every hand on the side its 3D track supports,
+``drakehand.hand_sides``). Writes, per frame (F frames):
 - ``keypoints2d`` (F, 75, 2) px: the 33 BlazePose landmarks, then the person's right hand's 21 and
   left hand's 21 (MediaPipe's hand order); NaN where not found;
 - ``depth`` (F, 75): MediaPipe's relative depth of each landmark (image-width units);
@@ -77,7 +79,9 @@ def main() -> int:
                     best = handedness.classification[0]
                     person_right = (best.label == "Left") != args.mirrored  # MediaPipe assumes a mirror
                     slot = 1 if person_right else 2
-                    if not found[slot]:  # two hands called one side: the better-scored one kept
+                    if found[slot]:  # two hands called one side: the other goes to the free slot (its
+                        slot = 3 - slot  # side is then decided by the hands' 3D tracks, drakehand.hand_sides)
+                    if not found[slot]:
                         parts.append((landmarks, slot))
                         found[slot] = True
                         score[slot - 1] = best.score

@@ -53,10 +53,11 @@ def detect_videos(videos: Sequence[str | Path], out: str | Path, *, camera_names
                   solution: Solution = "holistic", max_hands: int = 2, mirrored: bool = False,
                   progress: bool = True, jobs: int | None = None) -> Path:
     """MediaPipe Holistic (``solution`` "hands": MediaPipe Hands alone, for videos of hands without
-    a body, at most ``max_hands``, each put on the person's side from its handedness; ``mirrored``:
-    the videos are mirror images) on each camera's video; writes ``<out>/keypoints.npz`` (the package's
-    .npz, keypoints named as in the ``mediapipe_holistic75`` map: read it with that keypoint map)
-    and each camera's whole output as ``<out>/<camera>.<solution>.npz``. Returns the keypoints path.
+    a body, at most ``max_hands``, each put on the person's side from its handedness, a second hand
+    called the same side on the other; ``mirrored``: the videos are mirror images) on each camera's
+    video; writes ``<out>/keypoints.npz`` (the package's .npz, keypoints named as in the
+    ``mediapipe_holistic75`` map: read it with that keypoint map) and each camera's whole output as
+    ``<out>/<camera>.<solution>.npz``. Returns the keypoints path.
 
     Confidence: a pose landmark's visibility score; a hand landmark's is its hand's handedness
     score with Hands, ``DEFAULT_CONFIDENCE`` with Holistic (which scores neither hand landmarks nor

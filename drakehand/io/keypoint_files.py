@@ -12,6 +12,7 @@ Writers (atomic): ``.npz`` and tidy CSV (MMPose video predictions: ``pose_json``
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -24,6 +25,7 @@ from drakehand.base.keypoint_maps import KeypointMap, KeypointPlacement
 from drakehand.base.locations import is_url, location
 from drakehand.base.natural_order import natural_key
 from drakehand.camera import CameraRig
+from drakehand.hand_sides import reside_hands
 from drakehand.instances import Instances2D
 from drakehand.io.convention_check import check_convention
 from drakehand.io.keypoint_maps import load_keypoint_map
@@ -336,15 +338,19 @@ def read_participant(model: ArmHandModel, rig: CameraRig, source: str | Path, *,
                              + " (name the pairs with camera_names / --camera-names FOUND=CALIBRATED,...)")
         instances = instances.renamed(tuple(match[c] for c in instances.camera_names)).select(rig.names)
         keypoints, found = choose_person(instances, person, rig, association, where=str(path))
-        chosen.append(found)
         if not set(keypoints.keypoint_names) <= set(model.marker_names):
             if part_map is None:
                 raise ValueError(f"{path}: keypoints are not model markers; name a keypoint map (e.g. "
                                  "coco_wholebody133, mediapipe_holistic75, openpose_body25b, hand21, or a map "
                                  "file)")
             part_map = part_map if isinstance(part_map, KeypointMap) else load_keypoint_map(part_map)
+            hands = _two_hands(part_map, keypoints.keypoint_names)
+            if hands is not None:
+                keypoints, sides = reside_hands(model, rig, keypoints, *hands, association)
+                found = replace(found, hands=sides)
             check_convention(model, rig, keypoints, part_map, str(path))
             keypoints = keypoints.to_markers(model, part_map)
+        chosen.append(found)
         mapped.append((path, keypoints))
     found = next((a for a in chosen if a.several), chosen[0])
     if len(mapped) == 1:
@@ -354,6 +360,18 @@ def read_participant(model: ArmHandModel, rig: CameraRig, source: str | Path, *,
         raise ValueError(f"{source}: its parts have different frame counts "
                          f"{[(str(p), k.n_frames) for p, k in mapped]}")
     return Keypoints2D.merge_observations(*(_as_markers(model, k) for _, k in mapped)), found
+
+
+def _two_hands(kmap: KeypointMap, names: Sequence[str]) -> tuple[list[int], list[int], list[str]] | None:
+    """Where ``kmap`` names both hands' 21 keypoints (a two-hand detector): the indices into
+    ``names`` of the right hand's and the left hand's, in one order, and their one-arm marker names."""
+    bases = [b for b in load_keypoint_map("hand21").right if b in kmap.right and b in kmap.left]
+    if len(bases) < len(load_keypoint_map("hand21").right):
+        return None
+    names = list(names)
+    if not all(kmap.right[b] in names and kmap.left[b] in names and kmap.right[b] != kmap.left[b] for b in bases):
+        return None  # (a one-hand map names the same keypoints for either side)
+    return [names.index(kmap.right[b]) for b in bases], [names.index(kmap.left[b]) for b in bases], bases
 
 
 def keypoint_placement(sources: Sequence[str | Path], keypoint_map: str | KeypointMap | None = None

@@ -31,6 +31,7 @@ LAYERS = (
         ("drakehand.model", "drakehand.instances"),  # instances: every person a detector returned
         ("drakehand.health",  # what "converged" requires: reads the model's kinematics and limits
          "drakehand.association"),  # the participant among the people in view: cameras and instances
+        "drakehand.hand_sides",  # detected hands re-sided by their tracks (association) and chirality (model)
     )),
     ("io", (  # files in and out of the model's types
         "drakehand.io",
