@@ -6,10 +6,11 @@
 A synthetic participant (8 cameras, ``drakehand.synthetic.make_rig``; the default detection noise;
 30 fps; task "drinking"; the right-arm model, the two-arm one for OpenPose files) detected as MMPose
 COCO-WholeBody (133 keypoints) or OpenPose BODY_25B files, written once with the participant alone
-and once with bystanders (``drakehand.synthetic.bystanders``) listed in the case's order. Cases: a bystander standing 0.8 m
-beside (high scores: random order, bystander first, alternating; low scores), 0.6 m beside in
-OpenPose files, listed first; crossing in front at 1 m/s (hiding the participant where nearer a
-camera); entering for the middle half; two bystanders (standing and crossing).
+and once with bystanders (``drakehand.synthetic.bystanders``) listed in the case's order. Cases: a
+bystander standing 0.8 m beside (high scores: random order, bystander first, alternating; low
+scores), 0.6 m beside in OpenPose files, listed first; crossing in front at 1 m/s (hiding the
+participant where nearer a camera); entering for the middle half; two bystanders (standing and
+crossing).
 
 Per case, each file read as ``drakehand fit`` reads it (``read_participant``, ``person="auto"``;
 and with ``person="best"`` and ``0``, the choices before association):
