@@ -233,7 +233,7 @@ class _Tracked:
         if len(self.frames) < 2 or self.frames[-1] - self.frames[-2] > 3:
             return last
         step = (last - self.people[-2].points) / (self.frames[-1] - self.frames[-2])
-        return last + np.nan_to_num(step) * min(frame - self.frames[-1], 3)
+        return last + np.where(np.isfinite(step), step, 0.0) * min(frame - self.frames[-1], 3)
 
     @property
     def coverage(self) -> int:
@@ -417,20 +417,21 @@ def _tracks(instances: Instances2D, rig: CameraRig, config: AssociationConfig) -
         active = still
         if not people:
             continue
-        here = np.stack([p.centre for p in people])
         if active:
+            here = np.stack([p.centre for p in people])
             last = np.stack([t.people[-1].centre for t in active])
             gap = np.array([f - t.frames[-1] for t in active]) * dt
-            allowed = np.nan_to_num(np.linalg.norm(last[:, None] - here[None], axis=-1), nan=np.inf) <= (
-                config.max_speed * gap + 0.1)[:, None]
+            reach = np.linalg.norm(last[:, None] - here[None], axis=-1)
+            allowed = np.isfinite(reach) & (reach <= (config.max_speed * gap + 0.1)[:, None])
             # the cost: each keypoint's move from where the track predicts it (its last sighting
             # moved on at its last velocity), so that two people close together keep their identity
             predicted = np.stack([t.predicted(f) for t in active])  # (T, K, 3)
             points = np.stack([p.points for p in people])  # (N, K, 3)
-            with np.errstate(invalid="ignore"):
-                moves = np.linalg.norm(predicted[:, None] - points[None], axis=-1)  # (T, N, K)
-                cost = np.nanmean(np.where(np.isfinite(moves), moves, np.nan), axis=-1) if moves.size else moves
-            rows, cols = linear_sum_assignment(np.where(allowed, np.nan_to_num(cost, nan=1e6), 1e6))
+            moves = np.linalg.norm(predicted[:, None] - points[None], axis=-1)  # (T, N, K)
+            known = np.isfinite(moves)
+            cost = np.where(known, moves, 0.0).sum(-1) / np.maximum(known.sum(-1), 1)
+            cost = np.where(allowed & known.any(-1), cost, 1e6)
+            rows, cols = linear_sum_assignment(cost)
             matched = {int(c): int(r) for r, c in zip(rows, cols) if allowed[r, c]}
         else:
             matched = {}

@@ -108,3 +108,35 @@ def test_the_detectors_placement_explains_the_pose2sim_shoulders(bench):
     assert girdle["placed", "two_stage"][0] >= low, girdle["placed", "two_stage"]
     for method in ("two_stage", "end_to_end"):  # (the model's markers: the girdle too narrow)
         assert girdle["placed", method][0] > girdle["plain", method][0] + 0.05, girdle
+
+
+def test_the_raw_pose2sim_detections_give_pose2sim_s_subject():
+    """The raw OpenPose detections (1-3 people per camera-frame) associated across views and time
+    choose the person Pose2Sim's own association kept, in 398 of its 399 camera-frames (the other:
+    OpenPose split the subject into two skeletons in cam_01, frame 37)."""
+    from drakehand.association import associate
+    from drakehand.io.calibration import read_calibration
+    from drakehand.io.keypoint_files import match_camera_names, read_instances
+
+    demo = SHARED / "pose2sim_demo"
+    rig = read_calibration(demo / "S00_Calibration" / "Calib_qualisys.toml", unit="m")
+    trial = demo / "S00_P00_SingleParticipant" / "S00_P00_T01_BalancingTrial"
+
+    def read(folder):
+        found = read_instances(trial / folder, fps=60, convention="openpose_body25b")
+        names = match_camera_names(found.camera_names, rig.names)
+        return found.renamed([names[c] for c in found.camera_names]).select(rig.names)
+
+    raw, kept = read("pose"), read("pose-associated")
+    assert (raw.counts > 1).sum() >= 200  # two people in most camera-frames of two cameras
+    choice = associate(raw, rig).choice
+    agree = total = 0
+    for c in range(raw.n_cameras):
+        for f in range(raw.n_frames):
+            if not kept.present[c, f, 0]:
+                continue
+            total += 1
+            same = [p for p in range(raw.data.shape[2]) if raw.present[c, f, p]
+                    and np.allclose(np.nan_to_num(raw.data[c, f, p]), np.nan_to_num(kept.data[c, f, 0]))]
+            agree += choice[c, f] in same
+    assert total == 399 and agree >= 0.99 * total
