@@ -16,7 +16,6 @@ from drakehand.synthetic.bystanders import bystander_keypoints, write_mmpose_peo
 from drakehand.synthetic.whole_body import whole_body_keypoints
 
 
-
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     """A 4 s recording of 6 cameras as MMPose COCO-WholeBody files, alone and with a more confident
