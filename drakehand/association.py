@@ -258,8 +258,8 @@ class _Views:
         self.uv = np.where(self.valid[..., None], data[..., :2], np.nan)
         self.confidence = np.where(self.valid, data[..., 2], 0.0)
         self.xy = rig.undistort(self.uv)  # (C, F, P, K, 2) normalised
-        d_C = np.concatenate([self.xy, np.ones(self.xy.shape[:-1] + (1,))], axis=-1)
-        self.rays = np.stack([d @ camera.R_CW for d, camera in zip(d_C, rig)])  # (C, F, P, K, 3) world
+        self.homogeneous = np.concatenate([self.xy, np.ones(self.xy.shape[:-1] + (1,))], axis=-1)
+        self.rays = np.stack([d @ camera.R_CW for d, camera in zip(self.homogeneous, rig)])  # (C, F, P, K, 3) world
         self.present = instances.present & self.valid.any(-1)
         self.gate_px = np.array([config.gate * np.hypot(*camera.image_size) for camera in rig])
         # the gate in normalised image units (pixels over the mean focal length)
@@ -290,22 +290,24 @@ class _Views:
                 error[c] = np.where(enough, capped / n, np.nan)
         return share, error
 
-    def pairs(self, a: int, b: int) -> np.ndarray:
+    def pairs(self, a: int, b: int, wanted: np.ndarray) -> np.ndarray:
         """(F, P, P) True where instance i of camera ``a`` and j of ``b`` meet the epipolar
-        constraint on over half of their shared keypoints (within the gate of ``b``)."""
+        constraint on over half of their shared keypoints (within the gate of ``b``), among the
+        ``wanted`` (F, P, P) ones."""
         A, B = self.rig[a], self.rig[b]
         R = B.R_CW @ A.R_CW.T
         t = B.p_CW - R @ A.p_CW
         E = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]) @ R
-        xa = np.concatenate([self.xy[a], np.ones(self.xy.shape[2:4] + (1,))[None].repeat(self.xy.shape[1], 0)], -1)
-        xb = np.concatenate([self.xy[b], np.ones(self.xy.shape[2:4] + (1,))[None].repeat(self.xy.shape[1], 0)], -1)
-        lines = xa @ E.T  # (F, P, K, 3) epipolar lines in b
-        with np.errstate(invalid="ignore", divide="ignore"):
-            d = np.abs(np.einsum("fikx,fjkx->fijk", lines, xb)) / np.linalg.norm(lines[..., :2], axis=-1)[:, :, None]
-        d = d / self.gate[b]
-        shared = np.isfinite(d)
-        n = shared.sum(-1)
-        return (n >= self.config.min_keypoints) & ((d < 1.0).sum(-1) * 2 > n)
+        out = np.zeros(wanted.shape, bool)
+        for i, j in zip(*np.nonzero(wanted.any(0))):
+            f = np.flatnonzero(wanted[:, i, j])
+            lines = self.homogeneous[a, f, i] @ E.T  # (n, K, 3) epipolar lines in b
+            with np.errstate(invalid="ignore", divide="ignore"):
+                d = np.abs((lines * self.homogeneous[b, f, j]).sum(-1)) / np.hypot(lines[..., 0], lines[..., 1])
+            d = d / self.gate[b]
+            n = np.isfinite(d).sum(-1)
+            out[f, i, j] = (n >= self.config.min_keypoints) & ((d < 1.0).sum(-1) * 2 > n)
+        return out
 
 
 def _midpoints(o1, d1, o2, d2) -> np.ndarray:
@@ -344,10 +346,11 @@ def _frame_people(views: _Views) -> list[list[_Person]]:
     found = []  # (frames, members (n, C), support, error)
     for a in range(C):
         for b in range(a + 1, C):
-            epipolar = views.pairs(a, b) & views.present[a][:, :, None] & views.present[b][:, None, :]
-            f, i, j = np.nonzero(epipolar)
-            fresh = ~(explained[f, a, i] & explained[f, b, j])
-            f, i, j = f[fresh], i[fresh], j[fresh]
+            wanted = views.present[a][:, :, None] & views.present[b][:, None, :] & ~(
+                explained[:, a][:, :, None] & explained[:, b][:, None, :])
+            if not wanted.any():
+                continue
+            f, i, j = np.nonzero(views.pairs(a, b, wanted))
             if not len(f):
                 continue
             points = _midpoints(centres[a], views.rays[a, f, i], centres[b], views.rays[b, f, j])
@@ -423,16 +426,19 @@ def _tracks(instances: Instances2D, rig: CameraRig, config: AssociationConfig) -
             gap = np.array([f - t.frames[-1] for t in active]) * dt
             reach = np.linalg.norm(last[:, None] - here[None], axis=-1)
             allowed = np.isfinite(reach) & (reach <= (config.max_speed * gap + 0.1)[:, None])
-            # the cost: each keypoint's move from where the track predicts it (its last sighting
-            # moved on at its last velocity), so that two people close together keep their identity
-            predicted = np.stack([t.predicted(f) for t in active])  # (T, K, 3)
-            points = np.stack([p.points for p in people])  # (N, K, 3)
-            moves = np.linalg.norm(predicted[:, None] - points[None], axis=-1)  # (T, N, K)
-            known = np.isfinite(moves)
-            cost = np.where(known, moves, 0.0).sum(-1) / np.maximum(known.sum(-1), 1)
-            cost = np.where(allowed & known.any(-1), cost, 1e6)
-            rows, cols = linear_sum_assignment(cost)
-            matched = {int(c): int(r) for r, c in zip(rows, cols) if allowed[r, c]}
+            if (allowed.sum(0) <= 1).all() and (allowed.sum(1) <= 1).all():  # no choice to make
+                matched = {int(c): int(r) for r, c in zip(*np.nonzero(allowed))}
+            else:
+                # the cost: each keypoint's move from where the track predicts it (its last sighting
+                # moved on at its last velocity), so that two people close together keep their identity
+                predicted = np.stack([t.predicted(f) for t in active])  # (T, K, 3)
+                points = np.stack([p.points for p in people])  # (N, K, 3)
+                moves = np.linalg.norm(predicted[:, None] - points[None], axis=-1)  # (T, N, K)
+                known = np.isfinite(moves)
+                cost = np.where(known, moves, 0.0).sum(-1) / np.maximum(known.sum(-1), 1)
+                cost = np.where(allowed & known.any(-1), cost, 1e6)
+                rows, cols = linear_sum_assignment(cost)
+                matched = {int(c): int(r) for r, c in zip(rows, cols) if allowed[r, c]}
         else:
             matched = {}
         for k, person in enumerate(people):

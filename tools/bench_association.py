@@ -26,7 +26,8 @@ and with ``person="best"`` and ``0``, the choices before association):
 On the shared Pose2Sim demo (``--shared``): the raw OpenPose detections (``pose/``, 1-3 people)
 read with the association against Pose2Sim's own (``pose-associated/``): the share of the
 camera-frames where Pose2Sim kept a person in which the same person is chosen, each other
-camera-frame listed, the association time, and the two-stage fit's time on the associated files.
+camera-frame listed, the association time, and the two-stage fit's time on the associated files
+(medians of 3 runs, after a first association).
 
 Prints tables and writes JSON with the machine.
 """
@@ -75,6 +76,7 @@ CASES = (
      "random"),
 )
 QUICK = (0, 5)
+REPEATS = 3  # the Pose2Sim demo's timings: the median of this many runs (its fit takes under a second)
 
 
 def rotations(model) -> np.ndarray:
@@ -181,9 +183,13 @@ def pose2sim(shared: Path) -> dict:
         return found.renamed([names[c] for c in found.camera_names]).select(rig.names)
 
     raw, kept = read("pose"), read("pose-associated")
-    began = time.perf_counter()
-    found = associate(raw, rig)
-    seconds = time.perf_counter() - began
+    found = associate(raw, rig)  # (once before timing: the first call in a process loads what it uses)
+    seconds = []
+    for _ in range(REPEATS):
+        began = time.perf_counter()
+        associate(raw, rig)
+        seconds.append(time.perf_counter() - began)
+    seconds = float(np.median(seconds))
     agree, total, other = 0, 0, []
     for c in range(raw.n_cameras):
         for f in range(raw.n_frames):
@@ -203,9 +209,12 @@ def pose2sim(shared: Path) -> dict:
     model = load_model("right")
     from drakehand.io.keypoint_files import read_recording
     keypoints = read_recording(model, rig, trial / "pose-associated", fps=60, keypoint_map=OPENPOSE)
-    began = time.perf_counter()
-    fit_two_stage(model, rig, {"balancing": keypoints}, participant="P00")
-    two_stage_s = time.perf_counter() - began
+    times = []
+    for _ in range(REPEATS):
+        began = time.perf_counter()
+        fit_two_stage(model, rig, {"balancing": keypoints}, participant="P00")
+        times.append(time.perf_counter() - began)
+    two_stage_s = float(np.median(times))
     row = {"camera_frames_pose2sim_kept": total, "agree": agree, "agreement": agree / max(total, 1),
            "other_camera_frames": other, "people_per_camera_frame": np.bincount(raw.counts.ravel()).tolist(),
            "tracks": [{"id": t.id, "frames": [t.first, t.last], "camera_frames": t.camera_frames,
