@@ -135,6 +135,17 @@ class Association:
         return text + hands
 
 
+def person_choice(value, where: str = "person") -> int | str:
+    """A ``person`` option checked: an index >= 0 (a string of digits too), "auto", "best" or
+    "track:N"; anything else is a ValueError naming ``where``."""
+    if isinstance(value, str) and value.isdigit():
+        return int(value)
+    if (isinstance(value, int) and not isinstance(value, bool) and value >= 0) or value in ("auto", "best") or (
+            isinstance(value, str) and _TRACK.match(value)):
+        return value
+    raise ValueError(f"{where}: expected 'auto', 'best', 'track:N' or an index >= 0, got {value!r}")
+
+
 def choose_person(instances: Instances2D, person: int | str = "auto", rig: CameraRig | None = None,
                   config: AssociationConfig = AssociationConfig(), where: str = "keypoints"
                   ) -> tuple[Keypoints2D, Association]:

@@ -247,6 +247,7 @@ def _load_inputs(args: argparse.Namespace, min_confidence: float):
     """Calibration, model and keypoints (mapped onto model markers) from the command line, each
     recording usable at ``min_confidence`` (``Keypoints2D.check_usable``: the highest threshold a
     method reads at; usable there, usable at every lower one)."""
+    from drakehand.association import person_choice
     from drakehand.io.calibration import read_calibration
     from drakehand.io.keypoint_files import keypoint_placement, keypoint_sources, read_participant
     from drakehand.model import load_model
@@ -262,14 +263,10 @@ def _load_inputs(args: argparse.Namespace, min_confidence: float):
             raise ValueError(f"--keypoints: two recordings are named '{name}' (from {spec})")
         recordings[name], people[name] = read_participant(
             model, rig, spec, fps=args.fps, keypoint_map=args.keypoint_map, align=args.align,
-            camera_names=camera_names, person=_person(args.person))
+            camera_names=camera_names, person=person_choice(args.person, "--person"))
         recordings[name].check_usable(rig, min_confidence, name)
     return rig, model, recordings, people
 
-
-def _person(text: str) -> int | str:
-    """--person: an index, or a name ("auto", "best", "track:N")."""
-    return int(text) if text.isdigit() else text
 
 
 class _FailedAfterWork(Exception):

@@ -65,7 +65,7 @@ def _read_inputs(manifest: StudyManifest, participant: str, failures: list, only
         try:
             keypoints, people[e.name] = read_participant(model, rig, e.keypoints, fps=manifest.fps,
                                                          keypoint_map=manifest.keypoint_map, align=manifest.align,
-                                                         camera_names=manifest.camera_names)
+                                                         camera_names=manifest.camera_names, person=e.person)
             if min_confidence is not None:
                 keypoints.check_usable(rig, min_confidence, e.name)
             recordings[e.name] = keypoints

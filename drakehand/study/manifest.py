@@ -12,6 +12,8 @@ Manifest (TOML; paths relative to the manifest)::
     keypoint_map = "coco_wholebody133" # input convention -> model markers (or a map .toml)
     force_unit = false                 # accept a rig implausible for the unit (normally an error)
     align = "frame_id"                 # or "first_frame" (drakehand.io.keypoint_files)
+    person = "auto"                    # who the participant is where files hold several people:
+                                       # "auto", "track:N", "best" or an index (drakehand.association)
     [study.camera_names]               # optional pairs where names differ beyond the rule
     cam01_json = "cam_01"
     methods = "methods.toml"           # optional method options (drakehand.study.methods_config)
@@ -27,6 +29,7 @@ Manifest (TOML; paths relative to the manifest)::
     paradigm = "posture"               # or "object"
     keypoints = "keypoints/P01_asl_b_1"   # or PATH@MAP+PATH@MAP: parts merged
     calibration = "..."                # optional override
+    person = "track:1"                 # optional override of [study].person
     truth = "truth/P01_asl_b_1.npz"    # optional: coordinates, markers_W, posture_hold
 
 The manifest and every path in it may be URLs (``s3://bucket/study/manifest.toml``; relative
@@ -45,6 +48,7 @@ import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from drakehand.association import person_choice
 from drakehand.base.locations import content_key, folder_content_keys, is_url, joined, location
 from drakehand.base.strict_toml import TableReader, load_toml
 from drakehand.io.file_names import check_file_name
@@ -63,6 +67,7 @@ class RecordingEntry:
     keypoints: Path | str  # a path, or PATH@MAP+PATH@MAP (drakehand.io.keypoint_files.keypoint_sources)
     calibration: Path
     truth: Path | None
+    person: int | str = "auto"  # who the participant is among several people (drakehand.association)
 
 
 @dataclass(frozen=True)
@@ -98,6 +103,7 @@ class StudyManifest:
         methods = joined(base, study.str("methods")) if "methods" in study else None
         force_unit = study.bool("force_unit", default=False)
         align = study.choice("align", ALIGNMENTS, default="frame_id")
+        person = person_choice(study.raw("person", default="auto"), f"{study.where}.person")
         pairs = study.table("camera_names", required=False)
         camera_names = {key: pairs.str(key) for key in pairs.keys()}
         pairs.finish()
@@ -115,7 +121,8 @@ class StudyManifest:
                 paradigm=t.choice("paradigm", ("posture", "object")),
                 keypoints=_keypoints_source(base, t.str("keypoints")),
                 calibration=joined(base, own_calibration),
-                truth=joined(base, t.str("truth")) if "truth" in t else None)
+                truth=joined(base, t.str("truth")) if "truth" in t else None,
+                person=person_choice(t.raw("person", default=person), f"{t.where}.person"))
             if not own_calibration:
                 raise ValueError(f"{t.where}.calibration: missing (no [study].calibration default)")
             t.finish()
@@ -163,7 +170,7 @@ class StudyManifest:
         sizes are not used: touching a file changes nothing, editing it re-runs the participant."""
         h = hashlib.sha256(salt.encode())
         for e in self.recordings_of(participant):
-            h.update(repr((e.name, e.task, e.paradigm, str(e.keypoints))).encode())
+            h.update(repr((e.name, e.task, e.paradigm, str(e.keypoints), e.person)).encode())
             parts = [path for path, _ in keypoint_sources(e.keypoints)]
             parts += [location(m) for _, m in keypoint_sources(e.keypoints) if m and m.endswith(".toml")]
             for p in parts + [e.calibration]:

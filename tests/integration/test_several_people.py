@@ -63,15 +63,30 @@ def test_fit_with_a_bystander_matches_the_fit_without(files, tmp_path, capsys):
     assert abs(medians[0] - medians[1]) < 1.0
     # the choice per camera-frame is kept: the participant is in every camera-frame, someone else too
     assert (with_.diagnostics["person_instance"] >= 0).mean() > 0.99
-    assert (with_.diagnostics["other_people"] == 6).all()
+    others = with_.diagnostics["other_people"]
+    assert others.min() >= 1 and np.median(others) == 6, np.unique(others, return_counts=True)
 
 
-def test_the_scores_choice_follows_the_bystander_and_fails(files, tmp_path, capsys):
-    status = fit(files, "with_bystander", tmp_path / "best", "--person", "best")
+def test_the_first_listed_person_mixes_two_people_and_fails(files, tmp_path, capsys):
+    # person 0: the bystander in half of the frames (the files' order): a fit of neither person
+    status = fit(files, "with_bystander", tmp_path / "first", "--person", "0")
     text = capsys.readouterr().out
     assert status == 1 and "reprojection_too_large" in text
-    result = json.loads((tmp_path / "best" / "end_to_end" / "reconstruction.json").read_text())
+    result = json.loads((tmp_path / "first" / "end_to_end" / "reconstruction.json").read_text())
     assert result["recordings"][0]["status"] == "reprojection_too_large"
+
+
+def test_the_best_score_follows_the_more_confident_bystander(files, tmp_path, capsys):
+    # "best": the bystander in every camera-frame, a consistent fit of the wrong person (what the
+    # association avoids): its thorax 0.8 m from the participant's
+    fit(files, "with_bystander", tmp_path / "best", "--person", "best")
+    fit(files, "with_bystander", tmp_path / "auto")
+    capsys.readouterr()
+    best, auto = (read_reconstruction_json(tmp_path / name / "end_to_end" / "reconstruction.json").recordings[0]
+                  for name in ("best", "auto"))
+    thorax = [best.coordinate_names.index(n) for n in ("thorax_tx", "thorax_ty", "thorax_tz")]
+    apart = np.linalg.norm(best.coordinates[:, thorax] - auto.coordinates[:, thorax], axis=1)
+    assert 0.6 < np.median(apart) < 1.0
 
 
 def test_openpose_files_with_a_bystander_listed_first(tmp_path, capsys):

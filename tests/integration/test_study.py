@@ -197,6 +197,23 @@ def test_manifest_errors_name_file_and_field(tmp_path):
         StudyManifest.from_toml(path)
 
 
+def test_the_participant_among_several_people_is_a_study_option(tmp_path):
+    path = tmp_path / "m.toml"
+    recording = 'participant = "P1"\ntask = "asl_b"\nparadigm = "posture"\ncalibration = "c.toml"\n'
+    path.write_text(f'[study]\nunit = "mm"\nperson = "best"\n[[recordings]]\nname = "a"\nkeypoints = "k"\n{recording}'
+                    f'[[recordings]]\nname = "b"\nkeypoints = "l"\nperson = "track:1"\n{recording}')
+    manifest = StudyManifest.from_toml(path)
+    assert [e.person for e in manifest.recordings] == ["best", "track:1"]
+    digest = manifest.digest("P1")
+    path.write_text(path.read_text().replace('"track:1"', "2"))
+    assert StudyManifest.from_toml(path).recordings[1].person == 2
+    assert StudyManifest.from_toml(path).digest("P1") != digest  # another choice: the results are stale
+    path.write_text(path.read_text().replace("person = 2", 'person = "someone"'))
+    with pytest.raises(ValueError, match=r"m\.toml: \[\[recordings\]\] #2 \('b'\)\.person: expected 'auto', 'best', "
+                                         r"'track:N' or an index >= 0, got 'someone'"):
+        StudyManifest.from_toml(path)
+
+
 def test_each_participants_tables_are_saved_exactly_and_computed_again_only_when_stale(
         first_run, study_folder, monkeypatch, tmp_path):
     from drakehand.study import participant_tables as pt
