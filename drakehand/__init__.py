@@ -11,6 +11,10 @@ The public API, importable from here (loaded on first use, so ``import drakehand
     two_stage = fit_two_stage(model, rig, {"trial_1": keypoints})
     end_to_end = fit_end_to_end(model, rig, {"trial_1": keypoints}, initial=two_stage)
 
+Files with several people in view: ``read_recording(model, rig, "trial_1/", fps=30,
+keypoint_map="coco_wholebody133")`` finds the participant across the calibrated views and in time
+(``read_participant`` also returns how, ``associate`` works on ``read_instances``' people).
+
 The folders are the pipeline, in layers (bottom up; a layer imports only the ones below it):
 ``base`` (the shared mechanics: strict TOML, atomic files, locations, natural order, the
 keypoint-map type, the fork pool); ``model`` with the shared types ``camera``, ``keypoints``,
@@ -52,6 +56,12 @@ _PUBLIC = {
     "read_calibration": "drakehand.io.calibration",
     "write_calibration": "drakehand.io.calibration",
     "read_keypoints": "drakehand.io.keypoint_files",
+    "read_instances": "drakehand.io.keypoint_files",
+    "read_recording": "drakehand.io.keypoint_files",
+    "read_participant": "drakehand.io.keypoint_files",
+    "Instances2D": "drakehand.instances",
+    "AssociationConfig": "drakehand.association",
+    "associate": "drakehand.association",
     "load_keypoint_map": "drakehand.io.keypoint_maps",
     "read_reconstruction_json": "drakehand.io.results_files",
     "write_reconstruction_outputs": "drakehand.io.results_files",

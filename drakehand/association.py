@@ -4,15 +4,19 @@ Detectors return every person in view (an experimenter walking through, a second
 reflection), in no stable order and with scores that say nothing of who is filmed.
 :func:`associate` finds the participant in each camera and frame of an :class:`Instances2D`:
 
-1. **Across views, per frame.** Each pair of cameras and pair of their instances is a hypothesis:
-   the keypoints triangulated from the two views (ray midpoints), reprojected into every camera;
-   each camera's instance nearest the reprojection (median pixel distance over the keypoints both
-   have, below ``gate`` of the image diagonal) joins it. Hypotheses are taken greedily, most
-   cameras first, then lowest error, each instance in one person at most: the frame's people,
-   each triangulated (DLT) from all its views.
+1. **Across views, per frame.** Each pair of cameras and pair of their instances that meets the
+   epipolar constraint (on over half of their shared keypoints, within ``gate``) is a hypothesis:
+   the keypoints triangulated from the two views (ray midpoints), reprojected into every camera
+   (in the undistorted image plane); each camera's instance with over half of its keypoints
+   within ``gate`` of the image diagonal of the reprojection (its median distance within it), the
+   lowest mean distance of those, joins it. Hypotheses are taken greedily, most cameras first,
+   then lowest error, each instance in one person at most: the frame's people, each triangulated
+   (DLT) from all its views. Instance pairs a person of 3+ cameras already holds are not tried
+   again (the same person, from another pair of its views).
 2. **Across time.** People are linked frame to frame into tracks by the Hungarian assignment of
-   their median positions, within ``max_speed`` of a track's last position (plus 0.1 m); a track
-   unseen for ``max_gap_s`` ends.
+   each keypoint's move from where the track predicts it (its last sighting moved on at its last
+   velocity), among the people within ``max_speed`` of a track's last position (plus 0.1 m);
+   a track unseen for ``max_gap_s`` ends.
 3. **The participant** is the track seen in the most camera-frames; a track with at least
    ``coverage_tie`` of that coverage is preferred where it stays nearer the point the cameras look
    at (the least-squares meeting point of their optical axes): cameras are aimed at the participant.
@@ -53,7 +57,8 @@ class AssociationConfig:
     Attributes:
         min_confidence: keypoints with a lower score are not used to associate.
         gate: an instance joins a person where its median distance to the person's reprojection is
-            below this fraction of the image diagonal (2 %: 44 px at 1088 x 1920).
+            below this fraction of the image diagonal (2 %: 44 px at 1088 x 1920, 51 px at
+            2048 x 1536), as :class:`drakehand.health.HealthConfig`'s ``max_median_reprojection``.
         min_keypoints: keypoints two views (or a view and a person) must share to be compared.
         max_keypoints: the most-observed keypoints used (at most this many; all for hands).
         max_speed: m/s, how far a person may move between two sightings.

@@ -16,19 +16,25 @@ from drakehand.synthetic.bystanders import bystander_keypoints, write_mmpose_peo
 from drakehand.synthetic.whole_body import whole_body_keypoints
 
 
+def scene(model, task, convention, distance, folder, *, cameras, duration, seeds):
+    """A synthetic recording's detector keypoints and a more confident bystander's, ``distance`` m
+    away; the rig's calibration written to ``folder``. ``seeds``: of the rig, participant, recording."""
+    rig = syn.make_rig(cameras, seed=seeds[0])
+    participant = syn.make_participant(model, "P01", seeds[1])
+    recording = syn.simulate_recording(model, rig, participant, task, duration=duration, seed=seeds[2],
+                                       keypoint_convention=convention)
+    write_calibration(rig, folder / "calibration.toml", unit="mm")
+    return (recording, whole_body_keypoints(model, rig, recording, convention),
+            bystander_keypoints(model, rig, recording, convention, "still", distance=distance, score="high"))
+
+
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     """A 4 s recording of 6 cameras as MMPose COCO-WholeBody files, alone and with a more confident
     bystander 0.8 m away listed first in half of the frames."""
     folder = tmp_path_factory.mktemp("people")
-    model = load_model("right")
-    rig = syn.make_rig(6, seed=2)
-    participant = syn.make_participant(model, "P01", 1)
-    recording = syn.simulate_recording(model, rig, participant, "grasp_ball", duration=4.0, seed=3,
-                                       keypoint_convention="coco_wholebody133")
-    alone = whole_body_keypoints(model, rig, recording, "coco_wholebody133")
-    other = bystander_keypoints(model, rig, recording, "coco_wholebody133", "still", distance=0.8, score="high")
-    write_calibration(rig, folder / "calibration.toml", unit="mm")
+    _, alone, other = scene(load_model("right"), "grasp_ball", "coco_wholebody133", 0.8, folder, cameras=6,
+                            duration=4.0, seeds=(2, 1, 3))
     write_mmpose_people([alone], folder / "alone" / "trial")
     write_mmpose_people([alone, other], folder / "with_bystander" / "trial", order="alternating")
     return folder
@@ -90,14 +96,8 @@ def test_the_best_score_follows_the_more_confident_bystander(files, tmp_path, ca
 
 
 def test_openpose_files_with_a_bystander_listed_first(tmp_path, capsys):
-    model = load_model("both")
-    rig = syn.make_rig(5, seed=4)
-    participant = syn.make_participant(model, "P01", 2)
-    recording = syn.simulate_recording(model, rig, participant, "ball_pass", duration=2.0, seed=1,
-                                       keypoint_convention="openpose_body25b")
-    alone = whole_body_keypoints(model, rig, recording, "openpose_body25b")
-    other = bystander_keypoints(model, rig, recording, "openpose_body25b", "still", distance=0.6, score="high")
-    write_calibration(rig, tmp_path / "calibration.toml", unit="mm")
+    recording, alone, other = scene(load_model("both"), "ball_pass", "openpose_body25b", 0.6, tmp_path, cameras=5,
+                                    duration=2.0, seeds=(4, 2, 1))
     write_openpose_people([alone, other], tmp_path / "trial", order="bystander_first")
     status = main(["two-stage", "--calibration", str(tmp_path / "calibration.toml"), "--unit", "mm", "--keypoints",
                    str(tmp_path / "trial"), "--fps", "30", "--keypoint-map", "openpose_body25b", "--side", "both",
