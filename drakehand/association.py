@@ -17,7 +17,8 @@ reflection), in no stable order and with scores that say nothing of who is filme
    each keypoint's move from where the track predicts it (its last sighting moved on at its last
    velocity), among the people within ``max_speed`` of a track's last position (plus 0.1 m);
    a track unseen for ``max_gap_s`` ends.
-3. **The participant** is the track seen in the most camera-frames; a track with at least
+3. **The participant** is the track seen in the most camera-frames (tracks that follow one
+   another within ``max_speed``, at most 0.5 m apart, joined first); a track with at least
    ``coverage_tie`` of that coverage is preferred where it stays nearer the point the cameras look
    at (the least-squares meeting point of their optical axes): cameras are aimed at the participant.
    Tracks are numbered in this order, track 0 the participant (``person="track:N"`` picks another).
@@ -48,6 +49,7 @@ from drakehand.nan_median import nanmedian
 from drakehand.result import Reconstruction
 
 _TRACK = re.compile(r"track:(\d+)$")
+MAX_LINK_M = 0.5  # m, the farthest a track may continue another after a gap
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,9 @@ class AssociationConfig:
         max_gap_s: s, how long a track may go unseen before it ends.
         coverage_tie: tracks seen in at least this fraction of the most-seen track's camera-frames
             are told apart by their distance to the point the cameras look at.
+        reside_hands: put two detected hands on the sides their 3D tracks support
+            (:mod:`drakehand.hand_sides`) wherever a keypoint map has both hands; False keeps the
+            detector's labels.
     """
 
     min_confidence: float = 0.2
@@ -74,6 +79,7 @@ class AssociationConfig:
     max_speed: float = 3.0
     max_gap_s: float = 0.5
     coverage_tie: float = 0.8
+    reside_hands: bool = True
 
 
 @dataclass(frozen=True)
@@ -105,11 +111,12 @@ class Association:
     counts: np.ndarray
     tracks: tuple[Track, ...] = ()
     rule: str = "association"
-    hands: object | None = None  # a drakehand.hand_sides.HandSides where two detected hands were re-sided
+    hands: object | None = None  # a drakehand.hand_sides.HandSides (which builds on this module)
 
     @property
     def other_people(self) -> np.ndarray:
-        """(F,) cameras in which a person other than the chosen one is detected."""
+        """(F,) detections of people other than the chosen one (a camera showing three people,
+        one of them chosen, adds two)."""
         return (self.counts - (self.choice >= 0)).clip(0).sum(axis=0)
 
     @property
@@ -119,7 +126,8 @@ class Association:
 
     def diagnostics(self) -> dict[str, np.ndarray]:
         """Per-frame arrays for a :class:`drakehand.result.RecordingFit`: "person_instance" (F, C)
-        the chosen instance (-1 none), "other_people" (F,) cameras showing someone else."""
+        the chosen instance (-1 none), "other_people" (F,) (:attr:`other_people`) and, where hands
+        were re-sided, "hands_moved" (F,) the hands moved to the other side than their label."""
         out = {"person_instance": self.choice.T.astype(float), "other_people": self.other_people.astype(float)}
         if self.hands is not None:
             out["hands_moved"] = self.hands.moved.sum(axis=0).astype(float)
@@ -134,7 +142,7 @@ class Association:
         text = f"another person in view in {frames} of {self.choice.shape[1]} frames; participant by {self.rule}"
         if self.tracks:
             others = [t for t in self.tracks if t.id != 0]
-            if others and len(self.tracks) > 0:
+            if others:
                 near = min(float(np.linalg.norm(t.position - self.tracks[0].position)) for t in others)
                 text += f" ({len(others)} other track{'s' if len(others) > 1 else ''}, the nearest {near:.2f} m away)"
         return text + hands
@@ -176,9 +184,9 @@ def choose_person(instances: Instances2D, person: int | str = "auto", rig: Camer
         else:
             if rig is None or len(rig) < 2:
                 several = int((counts > 1).sum())
-                raise ValueError(f"{where}: several people in {several} camera-frames; "
-                                 "associating the participant needs the calibration of 2+ cameras; or choose "
-                                 "person = 'best' or an index")
+                what = f"several people in {several} camera-frames" if several else f"person {person!r}"
+                raise ValueError(f"{where}: {what}: associating the participant needs the calibration of 2+ "
+                                 "cameras; or choose person = 'best' or an index")
             found = associate(instances, rig, config, track=track, where=where)
             choice, tracks = found.choice, found.tracks
             rule = "association" if person == "auto" else person
@@ -203,10 +211,15 @@ def associate(instances: Instances2D, rig: CameraRig, config: AssociationConfig 
               track: int = 0, where: str = "keypoints") -> Association:
     """The participant (or track ``track``) in every camera and frame (module docstring);
     ``instances`` in the rig's camera order."""
+    if len(rig) < 2:
+        raise ValueError(f"{where}: associating the participant needs the calibration of 2+ cameras, got {len(rig)}")
     views, tracks = _tracks(instances, rig, config)
-    if track >= max(len(tracks), 1):
+    if not tracks:
+        raise ValueError(f"{where}: no person seen by 2+ cameras (with {config.min_keypoints}+ keypoints scored "
+                         f">= {config.min_confidence:g} in each, agreeing within the gate)")
+    if track >= len(tracks):
         raise ValueError(f"{where}: person: track {track} not found; the association found {len(tracks)} tracks")
-    choice = _track_choice(views, tracks, track) if tracks else np.full(instances.data.shape[:2], ABSENT)
+    choice = _track_choice(views, tracks, track)
     summaries = tuple(Track(i, t.frames[0], t.frames[-1], t.coverage, t.position) for i, t in enumerate(tracks))
     return Association(choice, instances.counts, summaries, "association")
 
@@ -243,8 +256,8 @@ class _Tracked:
 
     def predicted(self, frame: int) -> np.ndarray:
         """(K, 3) where the track's keypoints are expected at ``frame``: the last sighting moved on
-        at the velocity between the last two (the last alone where there is one, or a gap of more
-        than a few frames)."""
+        at the velocity between the last two for at most 3 frames (the last sighting alone where
+        there is one, or the two are more than 3 frames apart)."""
         last = self.people[-1].points
         if len(self.frames) < 2 or self.frames[-1] - self.frames[-2] > 3:
             return last
@@ -464,17 +477,39 @@ def _tracks(instances: Instances2D, rig: CameraRig, config: AssociationConfig) -
                 t.people.append(person)
             else:
                 active.append(_Tracked([f], [person]))
-    tracks = done + active
+    tracks = _chained(done + active, dt, config)
     if not tracks:
         return views, []
     coverage = np.array([t.coverage for t in tracks])
     look_at = _look_at_point(rig)
-    distance = np.array([np.linalg.norm(t.position - look_at) for t in tracks])
-    distance = np.nan_to_num(distance, nan=np.inf)
+    distance = np.nan_to_num(np.array([np.linalg.norm(t.position - look_at) for t in tracks]), nan=np.inf)
     close = coverage >= config.coverage_tie * coverage.max()
     first = int(np.flatnonzero(close)[np.argmin(distance[close])])
     rest = sorted((i for i in range(len(tracks)) if i != first), key=lambda i: (-coverage[i], distance[i]))
     return views, [tracks[first]] + [tracks[i] for i in rest]
+
+
+def _chained(tracks: list[_Tracked], dt: float, config: AssociationConfig) -> list[_Tracked]:
+    """Tracks that follow one another joined: in order of their first frame, a track continues the
+    chain that ends before it starts nearest its first sighting, within ``max_speed`` over the gap
+    (plus 0.1 m) and at most ``MAX_LINK_M``: a person unseen by two cameras for a while is one
+    person again when seen."""
+    chains: list[_Tracked] = []
+    for t in sorted(tracks, key=lambda t: t.frames[0]):
+        best, nearest = None, np.inf
+        for chain in chains:
+            gap = t.frames[0] - chain.frames[-1]
+            if gap <= 0:
+                continue
+            apart = float(np.linalg.norm(t.people[0].centre - chain.people[-1].centre))
+            if apart <= min(config.max_speed * gap * dt + 0.1, MAX_LINK_M) and apart < nearest:
+                best, nearest = chain, apart
+        if best is None:
+            chains.append(_Tracked(list(t.frames), list(t.people)))
+        else:
+            best.frames += t.frames
+            best.people += t.people
+    return chains
 
 
 def _look_at_point(rig: CameraRig) -> np.ndarray:

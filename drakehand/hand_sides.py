@@ -20,7 +20,7 @@ Every instance of a track goes to its track's side; an instance in no track keep
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 
@@ -40,8 +40,8 @@ class HandTrack:
     """One hand followed in time: its side, why ("chirality" or "labels"), the detector's labels
     that agree with it (share of its instances), its frames."""
 
-    side: str
-    by: str
+    side: Literal["right", "left"]
+    by: Literal["chirality", "labels"]
     labels_agree: float
     first: int
     last: int
@@ -111,9 +111,11 @@ def reside_hands(model: ArmHandModel, rig: CameraRig, keypoints: Keypoints2D, ri
     sided = np.full((C, F, 2), ABSENT)  # the slot each side takes its hand from
     order = sorted(range(len(summaries)), key=lambda t: -evidence[t][0])
     tracked = np.zeros((C, F, 2), bool)
-    for t in order:
+    for t in order:  # strongest first; an instance a stronger track placed (its single views too) stays
         choice, side = choices[t], evidence[t][1]
         c, f = np.nonzero((choice >= 0) & (sided[:, :, side] == ABSENT))
+        free = ~tracked[c, f, choice[c, f]]
+        c, f = c[free], f[free]
         sided[c, f, side] = choice[c, f]
         tracked[c, f, choice[c, f]] = True
     present = hands.present

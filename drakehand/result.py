@@ -63,8 +63,9 @@ class RecordingFit:
         coordinates: (F, n_coordinates) rad / m, NaN in frames that failed.
         coordinate_names: (n_coordinates,) labels, the model's.
         frame_ok: (F,) True where the frame is solved and trusted (see ``drakehand.health``).
-        diagnostics: per-frame (F,) arrays, e.g. "reprojection_error_px", "n_observations",
-            "frame_flags", "marker_error_mm", "iterations", "ik_converged".
+        diagnostics: per-frame arrays, frames first ((F,) or (F, ...)), e.g.
+            "reprojection_error_px", "n_observations", "frame_flags", "marker_error_mm",
+            "iterations", "ik_converged", "person_instance" (F, C).
         status: "converged" or what happened instead (``drakehand.health``: a warning such as
             "iteration_limit_small_change" or "frames_flagged", or a failure).
         message: why, when the status is not "converged".

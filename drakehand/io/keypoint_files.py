@@ -29,13 +29,14 @@ from drakehand.hand_sides import reside_hands
 from drakehand.instances import Instances2D
 from drakehand.io.convention_check import check_convention
 from drakehand.io.keypoint_maps import load_keypoint_map
-from drakehand.io.pose_json import (
-    ALIGNMENTS,
+from drakehand.io.pose_json import (  # noqa: F401 - ALIGNMENTS, read_mmpose, read_openpose and
+    ALIGNMENTS,  # write_mmpose_predictions are read from here too (they were defined here before)
     Alignment,
     read_mmpose,
     read_mmpose_instances,
     read_openpose,
     read_openpose_instances,
+    write_mmpose_predictions,
 )
 from drakehand.keypoints import Keypoints2D
 from drakehand.model import ArmHandModel
@@ -45,8 +46,6 @@ _CSV_ALIASES = {"camera": ("camera",), "frame": ("frame",),
                 "keypoint": ("keypoint", "landmark", "name", "id", "landmark_id"),
                 "u": ("u", "x"), "v": ("v", "y"), "confidence": ("confidence", "visibility", "score", "likelihood")}
 DEFAULT_CONFIDENCE = 1.0  # the score of a present keypoint where a detector gives none
-__all__ = ["ALIGNMENTS", "Alignment", "read_mmpose", "read_openpose"]  # (read here since before pose_json)
-
 
 def write_npz(keypoints: Keypoints2D, path: str | Path) -> Path:
     """Write ``keypoints``, ``camera_names``, ``keypoint_names``, ``fps`` (no pickles)."""
@@ -315,7 +314,7 @@ def read_participant(model: ArmHandModel, rig: CameraRig, source: str | Path, *,
     are named after the model's markers with the part's keypoint map (unless they already are),
     and the parts merged (:meth:`Keypoints2D.merge_observations`: each marker from the first part
     that saw it). The association returned is the first part's that held several people (else the
-    first part's).
+    first part's; "several" also where hands changed sides).
 
     Raises:
         ValueError: naming the path when its cameras are not the rig's, when its keypoints are not
@@ -344,7 +343,7 @@ def read_participant(model: ArmHandModel, rig: CameraRig, source: str | Path, *,
                                  "coco_wholebody133, mediapipe_holistic75, openpose_body25b, hand21, or a map "
                                  "file)")
             part_map = part_map if isinstance(part_map, KeypointMap) else load_keypoint_map(part_map)
-            hands = _two_hands(part_map, keypoints.keypoint_names)
+            hands = _two_hands(part_map, keypoints.keypoint_names) if association.reside_hands else None
             if hands is not None:
                 keypoints, sides = reside_hands(model, rig, keypoints, *hands, association)
                 found = replace(found, hands=sides)

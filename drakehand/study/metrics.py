@@ -279,7 +279,8 @@ def smoothness_table(model: ArmHandModel, result: Reconstruction) -> pd.DataFram
 def convergence_table(results: Sequence[Reconstruction]) -> pd.DataFrame:
     """Which recordings each method solved: recording, participant, method, converged, status,
     severity, frames_ok (fraction), frames_with_others (frames where a camera showed another person
-    than the participant; 0 where not known), warnings (plausibility checks failed, "; "-separated),
+    than the participant; NaN where not known, e.g. a two-stage result of recordings prepared
+    apart), warnings (plausibility checks failed, "; "-separated),
     message."""
     rows = []
     for result in results:
@@ -288,6 +289,6 @@ def convergence_table(results: Sequence[Reconstruction]) -> pd.DataFrame:
             rows.append(dict(recording=fit.name, participant=result.participant, method=result.method,
                              converged=bool(fit.converged), status=fit.status, severity=fit.severity,
                              frames_ok=float(fit.frame_ok.mean()),
-                             frames_with_others=int((others > 0).sum()) if others is not None else 0,
+                             frames_with_others=float((others > 0).sum()) if others is not None else np.nan,
                              warnings="; ".join(fit.warnings), message=fit.message))
     return pd.DataFrame(rows)

@@ -135,5 +135,32 @@ def test_the_choices_by_hand_and_their_errors(rig):
 def test_the_gate_decides_who_joins(rig):
     # a tighter gate than the detection noise (1 px of 2560) leaves the participant unassociated
     instances, truth, _, _ = scene(rig, seed=6)
-    tight = associate(instances, rig, AssociationConfig(gate=1e-5))
-    assert (tight.choice == ABSENT).all()
+    with pytest.raises(ValueError, match="trial: no person seen by 2\\+ cameras"):
+        associate(instances, rig, AssociationConfig(gate=1e-5), where="trial")
+    with pytest.raises(ValueError, match="trial: associating the participant needs the calibration of 2\\+ cameras, "
+                                         "got 1"):
+        associate(Instances2D(instances.data[:1], instances.camera_names[:1], instances.keypoint_names, FPS),
+                  rig.subset(rig.names[:1]), where="trial")
+
+
+def test_a_participant_lost_by_most_cameras_for_a_while_is_one_track_again(rig):
+    # the participant seen by one camera only in frames 12-31 (longer than max_gap_s): its two
+    # pieces are joined, and together they outweigh a bystander seen by two cameras throughout
+    instances, truth, _, _ = scene(rig, seed=7)
+    data = np.array(instances.data)
+    for c in range(len(rig)):
+        for f in range(F):
+            if truth[c, f] == ABSENT:
+                continue
+            other = 1 - truth[c, f]
+            if c >= 2:
+                data[c, f, other] = [np.nan, np.nan, 0.0]  # the bystander: cameras 0 and 1 only
+            if c >= 1 and 12 <= f < 32:
+                data[c, f, truth[c, f]] = [np.nan, np.nan, 0.0]
+    instances = Instances2D(data, instances.camera_names, instances.keypoint_names, FPS)
+    found = associate(instances, rig)
+    kept = truth.copy()
+    kept[1:, 12:32] = ABSENT
+    assert np.array_equal(found.choice, np.where(instances.present[np.arange(len(rig))[:, None], np.arange(F),
+                                                                   np.maximum(kept, 0)] & (kept >= 0), kept, ABSENT))
+    assert found.tracks[0].first == 0 and found.tracks[0].last == F - 1

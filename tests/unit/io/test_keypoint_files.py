@@ -62,7 +62,7 @@ def write_openpose(folder, frames, n=25, people_per_frame=1):
 def test_openpose_folders(tmp_path):
     t0 = write_openpose(tmp_path / "cam_10", [0, 1, 2], people_per_frame=2)
     t1 = write_openpose(tmp_path / "cam_2", [0, 2])  # frame 1 absent
-    with pytest.raises(ValueError, match=r"several people in 3 camera-frames; associating the participant needs "
+    with pytest.raises(ValueError, match=r"several people in 3 camera-frames: associating the participant needs "
                                          r"the calibration"):  # no silent guess: the default associates
         read_openpose({"cam_2": tmp_path / "cam_2", "cam_10": tmp_path / "cam_10"}, fps=60,
                       convention="openpose_body25b")
