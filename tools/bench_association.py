@@ -49,7 +49,7 @@ from drakehand import synthetic as syn
 from drakehand.association import associate
 from drakehand.end_to_end import fit_end_to_end
 from drakehand.io.calibration import read_calibration
-from drakehand.io.keypoint_files import match_camera_names, read_instances, read_participant
+from drakehand.io.keypoint_files import match_camera_names, read_instances, read_participant, read_recording
 from drakehand.model import load_model
 from drakehand.synthetic.bystanders import (
     bystander_keypoints,
@@ -207,7 +207,6 @@ def pose2sim(shared: Path) -> dict:
                 other.append({"camera": rig.names[c], "frame": f, "pose2sim": same, "chosen": int(found.choice[c, f]),
                               "people": int(raw.counts[c, f])})
     model = load_model("right")
-    from drakehand.io.keypoint_files import read_recording
     keypoints = read_recording(model, rig, trial / "pose-associated", fps=60, keypoint_map=OPENPOSE)
     times = []
     for _ in range(REPEATS):

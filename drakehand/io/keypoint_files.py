@@ -364,8 +364,9 @@ def read_participant(model: ArmHandModel, rig: CameraRig, source: str | Path, *,
 def _two_hands(kmap: KeypointMap, names: Sequence[str]) -> tuple[list[int], list[int], list[str]] | None:
     """Where ``kmap`` names both hands' 21 keypoints (a two-hand detector): the indices into
     ``names`` of the right hand's and the left hand's, in one order, and their one-arm marker names."""
-    bases = [b for b in load_keypoint_map("hand21").right if b in kmap.right and b in kmap.left]
-    if len(bases) < len(load_keypoint_map("hand21").right):
+    hand = load_keypoint_map("hand21").right
+    bases = [b for b in hand if b in kmap.right and b in kmap.left]
+    if len(bases) < len(hand):
         return None
     names = list(names)
     if not all(kmap.right[b] in names and kmap.left[b] in names and kmap.right[b] != kmap.left[b] for b in bases):
