@@ -15,6 +15,13 @@ Files with several people in view: ``read_recording(model, rig, "trial_1/", fps=
 keypoint_map="coco_wholebody133")`` finds the participant across the calibrated views and in time
 (``read_participant`` also returns how, ``associate`` works on ``read_instances``' people).
 
+The end-to-end fit as a Drake ``MathematicalProgram`` that takes your own costs and constraints::
+
+    program = build_program(problem, start=(q0, scales0, offsets0))   # problem: EndToEndProblem
+    add_marker_distance(program, "index_tip", points=centres, lower=radius, upper=radius)
+    result = solve_program(program, "al")   # or "snopt", "ipopt"; "lm" without constraints
+    result.is_success(), result.GetSolution(program.q[0]), result.kkt
+
 The folders are the pipeline, in layers (bottom up; a layer imports only the ones below it):
 ``base`` (the shared mechanics: strict TOML, atomic files, locations, natural order, the
 keypoint-map type, the fork pool); ``model`` with the shared types ``camera``, ``keypoints``,
@@ -70,6 +77,10 @@ _PUBLIC = {
     "EndToEndConfig": "drakehand.end_to_end",
     "EndToEndProblem": "drakehand.end_to_end",
     "fit_end_to_end": "drakehand.end_to_end",
+    "build_program": "drakehand.end_to_end.program_lowering",
+    "add_marker_distance": "drakehand.end_to_end.frame_constraints",
+    "solve_program": "drakehand.end_to_end.program_solver",
+    "ProgramResult": "drakehand.end_to_end.program_result",
     "MethodsConfig": "drakehand.study.methods_config",
     "load_methods_config": "drakehand.study.methods_config",
     "StudyManifest": "drakehand.study.manifest",

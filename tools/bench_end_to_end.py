@@ -26,7 +26,8 @@ from drakehand.end_to_end import fit_end_to_end
 from drakehand.end_to_end.ceres_lowering import solve_with_ceres
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
-from drakehand.end_to_end.program_lowering import build_program, solve_program
+from drakehand.end_to_end.program_lowering import build_program
+from drakehand.end_to_end.program_solver import solve_program
 from drakehand.model import load_model
 from drakehand.two_stage import TwoStageConfig, fit_two_stage
 
@@ -109,7 +110,8 @@ def solvers_side_by_side(model, frames: int = 50, snopt_iterations: int = 300) -
                          final_cost=ceres.final_cost, converged=ceres.converged, status=ceres.status))
         program = build_program(problem)
         program.set_initial_guess(q0, s0, d0)
-        result, seconds = solve_program(program, solver="snopt", max_iterations=snopt_iterations)
+        result = solve_program(program, solver="snopt", max_iterations=snopt_iterations)
+        seconds = result.outcome.seconds
         cost = problem.cost(*program.solution(result))
         rows.append(dict(solver=f"snopt (Drake, {snopt_iterations} major its max)", seconds=seconds,
                          iterations=-1, final_cost=cost, converged=bool(result.is_success()),

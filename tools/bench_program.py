@@ -34,11 +34,12 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand import synthetic as syn
+from drakehand.end_to_end.augmented_lagrangian import solve_augmented_lagrangian
 from drakehand.end_to_end.frame_constraints import add_marker_distance
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
-from drakehand.end_to_end.program_lowering import build_held_program, solve_program
-from drakehand.end_to_end.program_solver import solve_augmented_lagrangian
+from drakehand.end_to_end.program_lowering import build_program
+from drakehand.end_to_end.program_solver import solve_program
 from drakehand.model import load_model
 from drakehand.two_stage import fit_two_stage
 
@@ -112,7 +113,7 @@ def run_program_solver(program, solver: str, args, scaling: bool = True, dense_h
     options = dict(options or {})
     if solver == "ipopt":
         options["max_wall_time"] = float(args.time_limit)
-    result, _ = solve_program(program, solver=solver, max_iterations=max_iterations or args.max_iterations,
+    result = solve_program(program, solver=solver, max_iterations=max_iterations or args.max_iterations,
                               scaling=scaling, dense_hessian=dense_hessian, options=options)
     q, scales, offsets = program.solution(result)
     return q, scales, offsets, f"{count[0]} evaluations", str(result.get_solution_result()).split(".")[-1]
@@ -167,7 +168,7 @@ def main() -> int:
                         q, scales, offsets, iterations, status = out.q, out.scales, out.offsets, out.iterations, \
                             out.status
                     else:
-                        program = build_held_program(problem, q0, init.scales, init.offsets,
+                        program = build_program(problem, start=(q0, init.scales, init.offsets),
                                                      frames_per_cost=frames_per_cost)
                         q, scales, offsets, iterations, status = run_program_solver(
                             program, solver, args, scaling, dense, options, args.options_iterations)
@@ -193,7 +194,7 @@ def main() -> int:
                         q, scales, offsets = out.q, out.scales, out.offsets
                         iterations, status, cost = out.iterations, out.status, out.final_cost
                     else:
-                        program = build_held_program(problem, q0, init.scales, init.offsets)
+                        program = build_program(problem, start=(q0, init.scales, init.offsets))
                         if kind != "none":
                             constrain(program, model, participant, rec, kind, held)
                         if solver == "al":

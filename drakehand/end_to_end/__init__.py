@@ -4,8 +4,9 @@ the 2D keypoints of all cameras and recordings of a participant (:func:`fit_end_
 One problem definition (:mod:`drakehand.end_to_end.problem`), solved by the structured
 Levenberg-Marquardt solver (the default), lowered to Ceres (:mod:`drakehand.end_to_end.ceres_lowering`,
 the optional ``ceres`` extra) and to a Drake ``MathematicalProgram`` for SNOPT / IPOPT and user
-extensions (:mod:`drakehand.end_to_end.program_lowering`). Every solver returns a
-:class:`drakehand.end_to_end.outcome.SolverOutcome`.
+extensions (:mod:`drakehand.end_to_end.program_lowering`, solved by
+:func:`~drakehand.end_to_end.program_solver.solve_program` with "lm", "al", SNOPT or IPOPT). Every
+solver returns a :class:`drakehand.end_to_end.outcome.SolverOutcome`.
 
 The structured LM, in the order a fit runs it:
 

@@ -3,7 +3,7 @@
 A frame constraint is a vectorised function of the same variables in every frame (e.g. a frame's
 coordinates, the scales and some offsets), lower <= c(X_f) <= upper. It enters the program as one
 ordinary Drake constraint binding per frame (SNOPT and IPOPT see them as any other, with the
-function's exact gradients), and solver "al" (``program_solver``) evaluates all frames of it in one
+function's exact gradients), and solver "al" (``augmented_lagrangian``) evaluates all frames of it in one
 call. :func:`add_marker_distance` is one: the distance of a marker to a point per frame (a fingertip
 on a ball's surface) or to another marker (a pinch).
 """

@@ -129,7 +129,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
              offsets0: np.ndarray, *, hold_coordinates: np.ndarray | None = None,
              terms: ExtraTerms | None = None, bounds: Bounds | None = None,
              function_tolerance: float | None = None, initial_damping: float = 1e-4,
-             verbose: bool = False) -> SolverOutcome:
+             max_iterations: int | None = None, verbose: bool = False) -> SolverOutcome:
     """Solve from q0 (per recording (F, n_coordinates)), scales0 (n_scale_groups,) and offsets0
     (n_markers, 3).
 
@@ -138,13 +138,14 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
             (e.g. the hand while the arm is placed, in a coarse-to-fine start), on top of the
             problem's own ``held`` coordinates and ``held_scales``.
         terms: more terms of the objective (e.g. a program's user costs and constraint penalties,
-            ``program_solver``); per-frame variables only.
+            ``augmented_lagrangian``); per-frame variables only.
         bounds: the box of every variable instead of the problem's (limits, held coordinates and
             the config's fixed scales / offsets); equal bounds hold a variable.
         function_tolerance: instead of the config's.
         initial_damping: the first step's damping, relative to the Hessian's diagonal (a solve
             continuing from an earlier one's point starts from that one's final damping,
             ``details["damping"]``).
+        max_iterations: instead of the config's.
 
     ``details["per_iteration"]``: the profile, per iteration (the first entry: the start), of the
     seconds spent linearising, solving for steps and evaluating the cost, and how many times each ran.
@@ -171,7 +172,7 @@ def solve_lm(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray
     iterations = 0
     lin = profile.timed("linearize", linearize, problem, box.V, box.y, G, terms)
     workspace = {}  # the step factorisation's arrays, reused from step to step
-    for iterations in range(1, config.max_iterations + 1):
+    for iterations in range(1, (config.max_iterations if max_iterations is None else max_iterations) + 1):
         profile.next_iteration()
         free_v, free_y = box.free_sets(lin)
         if _projected_gradient_norm(lin, free_v, free_y) < 1e-12:

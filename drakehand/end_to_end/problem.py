@@ -86,7 +86,7 @@ class EndToEndConfig:
         solver: "lm" (default: structured Levenberg-Marquardt, fit.lm_solver), "ceres" (the same
             residuals in pyceres, the optional ``ceres`` extra), "snopt" or "ipopt" (the
             MathematicalProgram lowering), "al" (that program by an augmented Lagrangian around
-            the structured LM, program_solver).
+            the structured LM, augmented_lagrangian).
         trajectory: "per_frame" (a coordinate vector per frame, with the second-difference term) or
             "bspline" (cubic B-spline control points every ``knot_spacing_frames`` frames, the
             second differences taken on the control points); "bspline" needs solver "lm".

@@ -10,23 +10,13 @@ for users to inspect, extend with their own costs and constraints, and solve wit
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue
-from pydrake.solvers import (
-    IpoptSolver,
-    MathematicalProgram,
-    MathematicalProgramResult,
-    SnoptSolver,
-    SolverOptions,
-)
+from pydrake.solvers import MathematicalProgram, MathematicalProgramResult
 
-from drakehand.base.options import check_choice
 from drakehand.end_to_end.linearization import objective_gradient
-from drakehand.end_to_end.outcome import SolverOutcome
 from drakehand.end_to_end.problem import EndToEndProblem
 
 
@@ -66,12 +56,21 @@ class EndToEndProgram:
                 result.GetSolution(self.offsets))
 
 
-def build_program(problem: EndToEndProblem, *, frames_per_cost: int = 16) -> EndToEndProgram:
+def build_program(problem: EndToEndProblem, *, start: tuple | None = None,
+                  frames_per_cost: int = 16) -> EndToEndProgram:
     """The MathematicalProgram of ``problem`` (objective = the problem's sum of squares).
 
-    ``frames_per_cost``: consecutive frames per reprojection cost binding. One frame per binding
-    gives the finest structure; runs of frames evaluate the kinematics batched, which makes each
-    evaluation by SNOPT / IPOPT several times faster (see ``tools/bench_program.py``)."""
+    Args:
+        start: (q per recording (F, n_coordinates), scales (n_scale_groups,), offsets
+            (n_markers, 3)): the initial guess, at which what the config does not fit (scales,
+            offsets) and the problem's held coordinates and scales are fixed (equal bounds).
+            Without it every variable is free and there is no initial guess.
+        frames_per_cost: consecutive frames per reprojection cost binding. One frame per binding
+            gives the finest structure; runs of frames evaluate the kinematics batched, which
+            makes each evaluation by SNOPT / IPOPT several times faster (``tools/bench_program.py``).
+    """
+    if start is not None:
+        return _held_program(problem, *start, frames_per_cost=frames_per_cost)
     if frames_per_cost < 1:
         raise ValueError(f"frames_per_cost: expected a positive number of frames, got {frames_per_cost}")
     model, config = problem.model, problem.config
@@ -198,63 +197,8 @@ def scale_variables(program: EndToEndProgram) -> tuple[list, np.ndarray]:
     return s_q, s_y
 
 
-#: SNOPT keeps a dense quasi-Newton Hessian ("Hessian full memory") up to this many variables
-#: (8 bytes x n^2: 200 MB at 5000), a limited-memory one above.
-FULL_MEMORY_HESSIAN_UP_TO = 5000
-
-ProgramSolver = Literal["snopt", "ipopt"]
-
-
-def solve_program(program: EndToEndProgram, *, solver: ProgramSolver = "snopt", max_iterations: int = 1000,
-                  tolerance: float = 1e-6, warm_start: bool = False, scaling: bool = True,
-                  dense_hessian: bool | None = None, options: dict | None = None
-                  ) -> tuple[MathematicalProgramResult, float]:
-    """Solve with SNOPT or IPOPT from the program's initial guess; returns (result, seconds).
-
-    SNOPT: ``scaling`` sets the variable scaling from the Gauss-Newton diagonal
-    (:func:`scale_variables`) unless the program already has one; ``dense_hessian`` keeps a dense
-    quasi-Newton Hessian (default: up to ``FULL_MEMORY_HESSIAN_UP_TO`` variables). Both are
-    measured in ``tools/bench_program.py``.
-    IPOPT (Drake passes it no variable scaling): ``warm_start`` starts the barrier parameter
-    small and keeps bound-active variables at their bounds (monotone barrier, tiny bound push), so
-    a solution stays where it is; without it IPOPT first moves every variable away from its bounds.
-    ``options`` (solver option name -> value) are set last, over these.
-    """
-    check_choice("solver", solver, ProgramSolver, note="solver 'al': program_solver.solve_augmented_lagrangian")
-    engine = SnoptSolver() if solver == "snopt" else IpoptSolver()
-    solver_options = SolverOptions()
-    sid = engine.solver_id()
-    if solver == "snopt":
-        solver_options.SetOption(sid, "Major iterations limit", int(max_iterations))
-        solver_options.SetOption(sid, "Major optimality tolerance", float(tolerance))
-        solver_options.SetOption(sid, "Iterations limit", int(max_iterations) * 1000)
-        solver_options.SetOption(sid, "Superbasics limit", int(program.prog.num_vars()) + 1)
-        if dense_hessian is None:
-            dense_hessian = program.prog.num_vars() <= FULL_MEMORY_HESSIAN_UP_TO
-        solver_options.SetOption(sid, "Hessian full memory" if dense_hessian else "Hessian limited memory", 1)
-        if scaling and not program.prog.GetVariableScaling():
-            scale_variables(program)
-    else:
-        solver_options.SetOption(sid, "max_iter", int(max_iterations))
-        solver_options.SetOption(sid, "tol", float(tolerance))
-        solver_options.SetOption(sid, "print_level", 0)
-        if warm_start:
-            solver_options.SetOption(sid, "mu_strategy", "monotone")
-            solver_options.SetOption(sid, "mu_init", 1e-8)
-            solver_options.SetOption(sid, "bound_push", 1e-10)
-            solver_options.SetOption(sid, "bound_frac", 1e-10)
-    for key, value in (options or {}).items():
-        solver_options.SetOption(sid, key, value)
-    start = time.perf_counter()
-    result = engine.Solve(program.prog, None, solver_options)
-    return result, time.perf_counter() - start
-
-
-def build_held_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
-                       offsets0: np.ndarray, *, frames_per_cost: int = 16) -> EndToEndProgram:
-    """The program with what the config does not fit and the problem's held coordinates and
-    scales fixed (equal bounds) at the start (q0 per recording (F, n_coordinates), scales0
-    (n_scale_groups,), offsets0 (n_markers, 3)), which is its initial guess."""
+def _held_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
+                  offsets0: np.ndarray, *, frames_per_cost: int) -> EndToEndProgram:
     config = problem.config
     program = build_program(problem, frames_per_cost=frames_per_cost)
     hold_shared_parameters(program, scales0, offsets0, hold_scales=not config.fit_scales,
@@ -268,18 +212,3 @@ def build_held_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: 
         program.prog.AddBoundingBoxConstraint(scales0[held], scales0[held], program.scales[held])
     program.set_initial_guess(q0, scales0, offsets0)
     return program
-
-
-def solve_with_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
-                       offsets0: np.ndarray, *, verbose: bool = False) -> SolverOutcome:
-    """Solve the held program (:func:`build_held_program`) with the config's solver ("snopt" or
-    "ipopt") from the given start. ``verbose`` is accepted for a common signature; the solvers
-    print nothing."""
-    config = problem.config
-    program = build_held_program(problem, q0, scales0, offsets0)
-    result, seconds = solve_program(program, solver=config.solver, max_iterations=config.max_iterations)
-    q, scales, offsets = program.solution(result)
-    status = str(result.get_solution_result()).split(".")[-1]
-    return SolverOutcome(config.solver, q, scales, offsets, bool(result.is_success()), status, -1,
-                         problem.cost(q0, scales0, offsets0), problem.cost(q, scales, offsets),
-                         seconds, f"{config.solver}: {status}")

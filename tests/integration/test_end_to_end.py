@@ -9,7 +9,8 @@ from drakehand.end_to_end import fit_end_to_end
 from drakehand.end_to_end.ceres_lowering import solve_with_ceres
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
-from drakehand.end_to_end.program_lowering import build_program, hold_shared_parameters, solve_program
+from drakehand.end_to_end.program_lowering import build_program, hold_shared_parameters
+from drakehand.end_to_end.program_solver import solve_program
 from drakehand.keypoints import Keypoints2D
 from drakehand.two_stage import TwoStageConfig, fit_two_stage
 
@@ -162,7 +163,7 @@ def test_snopt_and_ipopt_stay_at_the_optimum(program_problem, solver):
     problem, participant, q0, lm = program_problem
     program = _program(problem, participant)
     program.set_initial_guess(lm.q, lm.scales, lm.offsets)
-    result, _ = solve_program(program, solver=solver, max_iterations=60, warm_start=True)
+    result = solve_program(program, solver=solver, max_iterations=60, warm_start=True)
     warm = problem.cost(*program.solution(result))
     assert abs(warm - lm.final_cost) / lm.final_cost < 1e-6
 
@@ -173,7 +174,7 @@ def test_snopt_converges_from_a_cold_start_with_its_scaling(program_problem):
     problem, participant, q0, lm = program_problem
     program = _program(problem, participant)
     program.set_initial_guess([q0], participant.scales, participant.offsets)
-    result, _ = solve_program(program, solver="snopt", max_iterations=1000)
+    result = solve_program(program, solver="snopt", max_iterations=1000)
     assert result.is_success(), result.get_solution_result()
     assert abs(problem.cost(*program.solution(result)) - lm.final_cost) / lm.final_cost < 1e-6
     assert len(program.prog.GetVariableScaling()) == program.prog.num_vars()  # every variable scaled
@@ -183,7 +184,7 @@ def test_ipopt_reports_a_cold_start_it_does_not_finish(program_problem):
     problem, participant, q0, lm = program_problem
     program = _program(problem, participant)
     program.set_initial_guess([q0], participant.scales, participant.offsets)
-    result, _ = solve_program(program, solver="ipopt", max_iterations=100)
+    result = solve_program(program, solver="ipopt", max_iterations=100)
     cold = problem.cost(*program.solution(result))
     start = problem.cost([q0], participant.scales, participant.offsets)
     # From a 2 deg perturbation in 100 iterations IPOPT's limited-memory quasi-Newton ends at 1.25x
@@ -215,7 +216,7 @@ def test_a_user_constraint_holds_in_the_program(program_problem, right_model):
     f = 5
     program.prog.AddConstraint(tip_distance, [0.01], [0.01], program.q[0][f])
     program.set_initial_guess(lm.q, lm.scales, lm.offsets)
-    result, _ = solve_program(program, solver="snopt", max_iterations=300)
+    result = solve_program(program, solver="snopt", max_iterations=300)
     q, scales, offsets = program.solution(result)
     tips = right_model.marker_kinematics(q[0][f], scales, offsets, markers=names,
                                          with_jacobians=False).positions[0]

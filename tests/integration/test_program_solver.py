@@ -9,17 +9,12 @@ from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, Ini
 
 from drakehand import synthetic as syn
 from drakehand.end_to_end import fit_end_to_end
+from drakehand.end_to_end.augmented_lagrangian import solve_augmented_lagrangian, solve_with_augmented_lagrangian
 from drakehand.end_to_end.frame_constraints import add_marker_distance
 from drakehand.end_to_end.lm_solver import Bounds, solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
-from drakehand.end_to_end.program_lowering import (
-    build_held_program,
-    build_program,
-    hold_shared_parameters,
-    solve_program,
-    solve_with_program,
-)
-from drakehand.end_to_end.program_solver import solve_augmented_lagrangian, solve_with_augmented_lagrangian
+from drakehand.end_to_end.program_lowering import build_program, hold_shared_parameters
+from drakehand.end_to_end.program_solver import solve_program, solve_with_program
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +41,7 @@ def test_without_user_terms_it_reaches_the_lm_optimum(right_model, recording):
     problem = EndToEndProblem(right_model, rig, {rec.name: rec.keypoints}, EndToEndConfig())
     scales0, offsets0 = np.ones(right_model.n_scale_groups), right_model.default_offsets()
     lm = solve_lm(problem, [q0], scales0, offsets0)
-    program = build_held_program(problem, [q0], scales0, offsets0)
+    program = build_program(problem, start=([q0], scales0, offsets0))
     result = solve_augmented_lagrangian(program)
     assert lm.converged and result.is_success()
     assert abs(result.get_optimal_cost() - lm.final_cost) / lm.final_cost < 1e-6
@@ -202,7 +197,7 @@ def test_frame_constraints_match_per_frame_ones_and_finite_differences(right_mod
 def test_the_second_order_correction_leaves_a_third_order_constraint_error(right_model, recording):
     """A step h along a direction moves a nonlinear constraint off its linearisation by O(h^2);
     after the correction of the step (solver "al"), by O(h^3): halving h divides it by about 8."""
-    from drakehand.end_to_end import linearization, program_solver
+    from drakehand.end_to_end import augmented_lagrangian, linearization
 
     rig, participant, rec, q0 = recording
     problem, program = _held_program(right_model, rig, participant, rec, [q0])
@@ -210,9 +205,9 @@ def test_the_second_order_correction_leaves_a_third_order_constraint_error(right
                                          markers=["index_tip"], with_jacobians=False).positions[:, 0]
     add_marker_distance(program, "index_tip", points=tips + [0.0, 0.0, 0.05], frames=[2, 3, 4], lower=0.04,
                         upper=0.04)
-    layout = program_solver._layout(program)
-    costs, constraints = program_solver._user_terms(program, layout)
-    terms = program_solver._UserTerms(layout, costs, constraints, 1e4)
+    layout = augmented_lagrangian._layout(program)
+    costs, constraints = augmented_lagrangian._user_terms(program, layout)
+    terms = augmented_lagrangian._UserTerms(layout, costs, constraints, 1e4)
     V, y = layout.scatter(program.prog.GetInitialGuess(program.prog.decision_variables()))
     lin = linearization.linearize(problem, V, y, right_model.n_scale_groups, terms)
     free = [np.ones_like(V[0], bool)]
@@ -280,6 +275,6 @@ def test_snopt_reports_an_infeasible_constraint(right_model, recording):
     rig, participant, rec, q0 = recording
     _, program = _held_program(right_model, rig, participant, rec, [q0])
     _contradiction(program, right_model)
-    result, _ = solve_program(program, solver="snopt", max_iterations=200)
+    result = solve_program(program, solver="snopt", max_iterations=200)
     assert not result.is_success()
     assert str(result.get_solution_result()).endswith("kInfeasibleConstraints"), result.get_solution_result()
