@@ -25,6 +25,9 @@ def test_the_four_notebooks_exist_and_are_jupytext_notebooks():
         third_party = {line.split()[1].split(".")[0] for line in imports} - {
             "drakehand", "numpy", "pandas", "matplotlib", "pydrake", "os", "sys", "pathlib"}
         assert not third_party, f"{path.name} imports {third_party}"
+        if path.stem == "02_the_program":  # the program, its constraints and solvers: the public API only
+            deep = [line for line in imports if line.startswith(("from drakehand.", "import drakehand."))]
+            assert not deep, f"{path.name}: {deep}"
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
