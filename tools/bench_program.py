@@ -9,20 +9,24 @@ Constraints, in every frame the ball is held (frame constraints, equalities per 
 more from the truth, so the constraint fights the detections).
 Per run: wall time, iterations (SNOPT / IPOPT: objective evaluations), final cost relative to the
 best of its row group, the largest violation (m, from the model's kinematics), the status and the
-process's peak memory so far. All start from the two-stage fit.
+peak memory (the process so far; SNOPT / IPOPT: their own process). All start from the two-stage
+fit; SNOPT and IPOPT run in a forked process stopped ``--time-limit`` + 30 s after it started
+(IPOPT stops itself at ``--time-limit``, ``max_wall_time``; SNOPT's "Time limit" is accepted
+and not honoured).
 ``--options-frames N`` adds the measured effect of each SNOPT / IPOPT setting on the unconstrained
 N-frame program, one setting added at a time: the reprojection cost per frame or in runs of 16
 frames, SNOPT's variable scaling from the Gauss-Newton diagonal and its dense quasi-Newton Hessian,
-IPOPT's quasi-Newton memory (limited_memory_max_history).
+IPOPT's quasi-Newton (its initial matrix and memory, ``program_solver.IPOPT_QUASI_NEWTON``).
 Prints a table and writes JSON.
-Usage: python tools/bench_program.py [--frames 50 450] [--program-solvers-up-to 50] [--options-frames 50]
-       [--json out/bench/program.json]
+Usage: python tools/bench_program.py [--frames 50 450] [--time-limit 90]
+       [--options-frames 50] [--json out/bench/program.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import platform
 import resource
@@ -34,7 +38,6 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drakehand import synthetic as syn
-from drakehand.end_to_end.augmented_lagrangian import solve_augmented_lagrangian
 from drakehand.end_to_end.frame_constraints import add_marker_distance
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
@@ -79,15 +82,18 @@ def violation(model, participant, rec, kind: str, frames, q, scales, offsets) ->
     return float(np.abs(np.linalg.norm(p[:, 0] - other, axis=1) - d).max())
 
 
+#: IPOPT's own defaults of what ``program_solver.IPOPT_QUASI_NEWTON`` sets
+IPOPT_OWN = {"limited_memory_initialization": "scalar1", "limited_memory_max_history": 6}
+
 #: the settings compared by --options-frames: (solver, label, frames per cost, scaling, dense Hessian, options)
 SETTINGS = [
     ("snopt", "per-frame costs, no scaling, limited-memory Hessian", 1, False, False, {}),
     ("snopt", "+ variable scaling", 1, True, False, {}),
     ("snopt", "+ dense Hessian", 1, True, True, {}),
     ("snopt", "+ runs of 16 frames (the default)", 16, True, True, {}),
-    ("ipopt", "per-frame costs", 1, False, None, {}),
-    ("ipopt", "+ runs of 16 frames (the default)", 16, False, None, {}),
-    ("ipopt", "+ limited_memory_max_history 50", 16, False, None, {"limited_memory_max_history": 50}),
+    ("ipopt", "per-frame costs, IPOPT's own quasi-Newton (scalar1, 6 pairs)", 1, False, None, IPOPT_OWN),
+    ("ipopt", "+ runs of 16 frames", 16, False, None, IPOPT_OWN),
+    ("ipopt", "+ scalar2 initialisation, 50 pairs (the default)", 16, False, None, {}),
 ]
 
 
@@ -108,15 +114,34 @@ def count_evaluations(program) -> list:
 
 def run_program_solver(program, solver: str, args, scaling: bool = True, dense_hessian: bool | None = None,
                        options: dict | None = None, max_iterations: int | None = None):
-    """(q, scales, offsets, evaluations, status) of SNOPT / IPOPT on the program."""
-    count = count_evaluations(program)
+    """(q, scales, offsets, evaluations, status, peak MB) of SNOPT / IPOPT on the program, solved in
+    a forked process stopped after ``--time-limit`` s (SNOPT accepts a "Time limit" option and does
+    not honour it): a run stopped there returns its start and the status "stopped at the time limit"."""
     options = dict(options or {})
     if solver == "ipopt":
         options["max_wall_time"] = float(args.time_limit)
-    result = solve_program(program, solver=solver, max_iterations=max_iterations or args.max_iterations,
-                              scaling=scaling, dense_hessian=dense_hessian, options=options)
-    q, scales, offsets = program.solution(result)
-    return q, scales, offsets, f"{count[0]} evaluations", str(result.get_solution_result()).split(".")[-1]
+    limit = max_iterations or args.max_iterations
+    receive, send = multiprocessing.get_context("fork").Pipe(duplex=False)
+
+    def solve():
+        count = count_evaluations(program)
+        result = solve_program(program, solver=solver, max_iterations=limit, scaling=scaling,
+                               dense_hessian=dense_hessian, options=options)
+        send.send((program.solution(result), f"{count[0]} evaluations", result.get_solution_result(),
+                   resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+
+    child = multiprocessing.get_context("fork").Process(target=solve)
+    child.start()
+    if receive.poll(args.time_limit + 30):  # IPOPT's own limit first; a margin for its last iteration
+        (q, scales, offsets), evaluations, status, peak = receive.recv()
+        child.join()
+        return q, scales, offsets, evaluations, status, peak
+    child.terminate()
+    child.join()
+    guess = program.prog.GetInitialGuess
+    return ([guess(v) for v in program.q], guess(program.scales), guess(program.offsets),
+            "-", f"stopped at the time limit ({args.time_limit + 30:.0f} s)",
+            resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
 
 
 def with_cost_relative_to_best(group: list) -> list:
@@ -134,10 +159,11 @@ def save(path: str, machine: str, rows: list) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, nargs="+", default=[50, 450])
-    parser.add_argument("--program-solvers-up-to", type=int, default=50,
+    parser.add_argument("--program-solvers-up-to", type=int, default=450,
                         help="run SNOPT and IPOPT on recordings of at most this many frames")
-    parser.add_argument("--max-iterations", type=int, default=300, help="SNOPT major / IPOPT iterations")
-    parser.add_argument("--time-limit", type=float, default=300.0, help="IPOPT wall-time limit (s)")
+    parser.add_argument("--max-iterations", type=int, default=100000, help="SNOPT major / IPOPT iterations")
+    parser.add_argument("--time-limit", type=float, default=90.0,
+                        help="SNOPT / IPOPT time limit (s; IPOPT's max_wall_time, then 30 s more for either)")
     parser.add_argument("--options-frames", type=int, default=0,
                         help="measure each SNOPT / IPOPT setting on the unconstrained program of this many frames")
     parser.add_argument("--options-iterations", type=int, default=300,
@@ -170,13 +196,15 @@ def main() -> int:
                     else:
                         program = build_program(problem, start=(q0, init.scales, init.offsets),
                                                      frames_per_cost=frames_per_cost)
-                        q, scales, offsets, iterations, status = run_program_solver(
+                        q, scales, offsets, iterations, status, peak = run_program_solver(
                             program, solver, args, scaling, dense, options, args.options_iterations)
                     seconds = time.perf_counter() - start
+                if solver == "lm":
+                    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
                 group.append(dict(frames=n, constraint="none", constrained_frames=0, solver=solver, setting=label,
                                   seconds=seconds, iterations=iterations,
                                   final_cost=float(problem.cost(q, scales, offsets)), violation_m=0.0,
-                                  status=status, peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+                                  status=status, peak_mb=peak))
                 print(f"  {n} frames, {solver} {label}: {seconds:.1f} s, {status}", flush=True)
                 save(args.json, machine, rows + group)
             rows += with_cost_relative_to_best(group)
@@ -198,16 +226,17 @@ def main() -> int:
                         if kind != "none":
                             constrain(program, model, participant, rec, kind, held)
                         if solver == "al":
-                            result = solve_augmented_lagrangian(program)
+                            result = solve_program(program, "al")
                             o = result.outcome
                             q, scales, offsets = o.q, o.scales, o.offsets
                             iterations = f"{o.iterations} ({result.outer_iterations} outer)"
                             status, cost = o.status, o.final_cost
                         else:
-                            q, scales, offsets, iterations, status = run_program_solver(program, solver, args)
+                            q, scales, offsets, iterations, status, peak = run_program_solver(program, solver, args)
                             cost = problem.cost(q, scales, offsets)
                     seconds = time.perf_counter() - start
-                peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MB, the process so far
+                if solver in ("lm", "al"):
+                    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MB, the process so far
                 row = dict(frames=n, constraint=kind, constrained_frames=0 if kind == "none" else len(held),
                            solver=solver, setting="", seconds=seconds, iterations=iterations, final_cost=float(cost),
                            violation_m=violation(model, participant, rec, kind, held, q[0], scales,
@@ -227,9 +256,10 @@ def main() -> int:
     for n in args.frames:
         base = [r for r in rows if r["frames"] == n and r["solver"] == "lm" and not r["setting"]]
         for r in rows:
-            if r["frames"] == n and r["solver"] == "al" and r["constraint"] != "none" and base:
-                print(f"{n} frames, {r['constraint']}: solver 'al' {r['seconds'] / base[0]['seconds']:.1f} x the "
-                      f"unconstrained LM (target <= 3 x)")
+            if r["frames"] == n and r["solver"] != "lm" and not r["setting"] and base:
+                target = {"al": "10" if r["constraint"] == "on_surface" else "3"}.get(r["solver"], "30")
+                print(f"{n} frames, {r['constraint']}: {r['solver']} {r['seconds'] / base[0]['seconds']:.1f} x the "
+                      f"unconstrained LM (target <= {target} x), {r['status']}")
     save(args.json, machine, rows)
     print(f"wrote {args.json}")
     return 0

@@ -143,6 +143,8 @@ def _solve_with_drake(program: EndToEndProgram, solver: str, *, max_iterations: 
         code = int(details.status)
         converged = code == 0
         message = f"IPOPT: {details.ConvertStatusToString()}"
+        if status == "kSolverSpecificError":  # e.g. its wall-time limit: say which
+            status = f"IPOPT_STATUS_{code}"
     x = np.asarray(result.get_x_val(), float)
     multipliers = [-np.atleast_1d(np.asarray(result.GetDualSolution(b), float)) for b in _user_constraints(program)]
     try:
