@@ -46,6 +46,8 @@ from pydrake.solvers import (
     LinearMatrixInequalityConstraint,
     PositiveSemidefiniteConstraint,
 )
+from scipy.sparse import coo_matrix
+from scipy.sparse.linalg import lsqr
 
 from drakehand.end_to_end.linearization import ExtraTerms, FrameTermModels, TermModel, VariableRefs, objective_gradient
 from drakehand.end_to_end.lm_solver import Bounds, solve_lm
@@ -56,10 +58,11 @@ from drakehand.end_to_end.program_result import ProgramResult
 
 #: The largest scaled gradient of the Lagrangian (``ProgramResult.kkt["stationarity_scaled"]``) of a
 #: converged solve: one variable's step could still lower the objective by about s^2 / 2 of it
-#: (5e-7 here). Without it an LM whose steps a huge penalty damps to nothing stops at "function
+#: (5e-9 here). Without it an LM whose steps a huge penalty damps to nothing stops at "function
 #: tolerance reached" short of the optimum (a 3-frame contact with 2 LM iterations per multiplier
-#: update: 7.7e-5 above the optimum, scaled gradient 0.13).
-STATIONARITY_TOLERANCE = 1e-3
+#: update: 7.7e-5 above the optimum, scaled gradient 0.13; the 450-frame fingertip on the ball's
+#: surface from a penalty of 1e4: 6e-5 above, 5.9e-4). Converged solves at 450 frames: 9e-6 to 6e-5.
+STATIONARITY_TOLERANCE = 1e-4
 
 _REFUSED = (PositiveSemidefiniteConstraint, LinearMatrixInequalityConstraint, LinearComplementarityConstraint)
 
@@ -355,6 +358,35 @@ class _UserTerms(ExtraTerms):
             g.lam_upper = np.where(np.isfinite(g.upper), up, 0.0)
             g.lam_lower = np.where(~equal & np.isfinite(g.lower), low, 0.0)
 
+    def least_squares_multipliers(self, x: np.ndarray, gradient: np.ndarray, free: np.ndarray,
+                                  active_within: float) -> None:
+        """Set the multipliers to the least-squares solution of gradient + J^T lambda = 0 on the
+        ``free`` variables (x, gradient (num_vars,): the objective's without the constraints),
+        over the rows that hold (equalities, inequalities within ``active_within`` of a bound or
+        with a multiplier); an inequality's multiplier of the wrong sign is 0, the other rows' 0."""
+        pieces, start = [], 0
+        for g in self.groups:
+            c, J = g.evaluate(x)
+            equal = g.lower == g.upper
+            at_upper = ~equal & ((np.abs(c - g.upper) <= active_within) | (g.lam_upper > 0))
+            at_lower = ~equal & ~at_upper & ((np.abs(c - g.lower) <= active_within) | (g.lam_lower > 0))
+            b, r = np.nonzero(equal | at_upper | at_lower)
+            pieces.append((g, b, r, equal[b, r], at_upper[b, r], start))
+            start += len(b)
+        if not start:
+            return
+        rows = np.concatenate([np.repeat(np.arange(len(b)) + s0, g.index.shape[1]) for g, b, _, _, _, s0 in pieces])
+        cols = np.concatenate([g.index[b].ravel() for g, b, *_ in pieces])
+        values = np.concatenate([g.evaluate(x)[1][b, r].ravel() for g, b, r, *_ in pieces])
+        values = np.where(free[cols], values, 0.0)
+        A = coo_matrix((values, (cols, rows)), shape=(len(x), start)).tocsr()  # J^T on the free variables
+        lam = lsqr(A, -np.where(free, gradient, 0.0), atol=1e-14, btol=1e-14, iter_lim=10 * start)[0]
+        for g, b, r, equal, upper, s0 in pieces:
+            value = lam[s0:s0 + len(b)]
+            g.lam_upper, g.lam_lower = np.zeros_like(g.lower), np.zeros_like(g.lower)
+            g.lam_upper[b, r] = np.where(equal, value, np.where(upper, np.maximum(value, 0.0), 0.0))
+            g.lam_lower[b, r] = np.where(equal | upper, 0.0, np.maximum(-value, 0.0))
+
     def multipliers(self) -> list:
         """Per user constraint (in the program's order), (rows,) lambda_upper - lambda_lower."""
         return self._per_constraint([g.lam_upper - g.lam_lower for g in self.groups])
@@ -388,18 +420,24 @@ class _Lagrangian(ExtraTerms):
 
 
 def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance: float = 1e-8,
-                               max_outer_iterations: int = 30, inner_tolerance: float = 1e-10,
-                               max_iterations: int | None = None, verbose: bool = False) -> ProgramResult:
+                               max_outer_iterations: int = 30, inner_tolerance: float = 1e-8,
+                               max_iterations: int | None = None, initial_penalty: float | None = None,
+                               verbose: bool = False) -> ProgramResult:
     """Solve the program from its initial guess (``program.set_initial_guess``).
 
     Args:
         constraint_tolerance: the largest violation accepted (the constraints' units, e.g. m).
         max_outer_iterations: multiplier updates.
         inner_tolerance: the structured LM's relative function tolerance in the inner solves
-            once the constraints hold (looser before); tighter than an unconstrained fit needs,
-            because a cost tolerance t places the variables, and with them the constraints and
-            their multipliers, only to about sqrt(t) (without user constraints: the config's).
+            once the constraints hold (looser before; without user constraints: the config's).
+            At 450 frames 1e-8 ends within 1e-7 of the cost 1e-12 reaches (contact 5e-9,
+            aperture 9e-8, on_surface 3e-7) in 13-14 LM iterations instead of 16-25 at 1e-10
+            (``tools/bench_program.py``); the stop also needs the Lagrangian's scaled gradient
+            below ``STATIONARITY_TOLERANCE``.
         max_iterations: LM iterations per inner solve (default: the config's).
+        initial_penalty: instead of 2 max(f0, 1) / sum(violations^2) (clipped to 1e2..1e12). A
+            large one makes the LM crawl: the fingertip on the ball's surface at 450 frames took
+            100 LM iterations from 1e2, 442 from 1e4 and 1197 (unfinished) from 1e5.
 
     Raises:
         ValueError: for what the structured solver cannot take (new decision variables, cone or
@@ -426,9 +464,10 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
     values = terms.constraint_values(layout.gather(V, y))
     infeasible = terms.infeasibility(values)
     squares = sum(float(np.sum(v**2)) for v in terms.row_violations(values))
-    terms.penalty = float(np.clip(2.0 * max(f0, 1.0) / max(squares, 1e-12), 1e2, 1e12))
+    terms.penalty = float(np.clip(2.0 * max(f0, 1.0) / max(squares, 1e-12), 1e2, 1e12)) if initial_penalty is None \
+        else float(initial_penalty)
     total_iterations, seconds, history, outer = 0, 0.0, [], 0
-    inner = None
+    inner, checked = None, None
     tolerance = inner_tolerance
     for outer in range(1, max_outer_iterations + 1):
         if constraints:  # inexact inner solves while far from feasible, then the full tolerance
@@ -452,14 +491,30 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
             break
         terms.update_multipliers(values)
         if terms.infeasibility(values) <= constraint_tolerance and inner.converged and tolerance <= inner_tolerance:
-            break
+            final = objective(V, y)
+            checked = (V, y, *_stationarity(problem, V, y, _Lagrangian(terms), user_costs, bounds, final))
+            if checked[3] <= STATIONARITY_TOLERANCE:
+                break
+            # feasible but not stationary: the first-order update has stalled (h ~ 0 under a large
+            # penalty); the multipliers that best cancel the objective's gradient instead
+            g_v, g_y, _, _ = objective_gradient(problem, V, y, user_costs)
+            x = layout.gather(V, y)
+            free = (lower < upper) & (x > lower + 1e-12) & (x < upper - 1e-12)
+            terms.least_squares_multipliers(x, layout.gather(g_v, g_y), free, 10 * constraint_tolerance)
+            checked = (V, y, *_stationarity(problem, V, y, _Lagrangian(terms), user_costs, bounds, final))
+            if checked[3] <= STATIONARITY_TOLERANCE:
+                break
+            continue
         if infeasible > max(0.25 * previous, constraint_tolerance):
             terms.penalty *= 10.0
     x = layout.gather(V, y)
     per_constraint = [float(v.max(initial=0.0)) for v in terms.row_violations(values)]
     violation = max(per_constraint, default=0.0)
     final = objective(V, y)
-    stationarity, scaled = _stationarity(problem, V, y, _Lagrangian(terms), user_costs, bounds, final)
+    if checked is not None and checked[0] is V and checked[1] is y:
+        stationarity, scaled = checked[2:]
+    else:
+        stationarity, scaled = _stationarity(problem, V, y, _Lagrangian(terms), user_costs, bounds, final)
     kkt = {"stationarity": stationarity, "stationarity_scaled": scaled,
            "primal": violation, "complementarity": terms.complementarity(values)}
     feasible = terms.infeasibility(values) <= constraint_tolerance
@@ -531,8 +586,9 @@ def _stationarity(problem, V, y, lagrangian, curvature_terms, bounds: Bounds, ob
     gradient of the problem's objective plus ``lagrangian``, H the Gauss-Newton Hessian with
     ``curvature_terms`` (the second: the square root of twice the relative decrease a step of
     variable i alone could still make)."""
-    g_v, g_y, _, _ = objective_gradient(problem, V, y, lagrangian)
-    _, _, d_v, d_y = objective_gradient(problem, V, y, curvature_terms)
+    g_v, g_y, d_v, d_y = objective_gradient(problem, V, y, lagrangian)  # its Hessians are zero
+    if curvature_terms.costs:  # the user's costs' curvature too
+        _, _, d_v, d_y = objective_gradient(problem, V, y, curvature_terms)
     absolute = scaled = 0.0
     for g, d, v, lo, hi in [*zip(g_v, d_v, V, bounds.v_lower, bounds.v_upper),
                             (g_y, d_y, y, bounds.y_lower, bounds.y_upper)]:
