@@ -144,9 +144,15 @@ def run_program_solver(program, solver: str, args, scaling: bool = True, dense_h
             resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
 
 
+#: a row's solution counts as feasible (for the best cost of its group) within this violation (m)
+FEASIBLE_M = 1e-6
+
+
 def with_cost_relative_to_best(group: list) -> list:
-    """The rows of one group with their final cost relative to the group's lowest."""
-    best = min(g["final_cost"] for g in group)
+    """The rows of one group with their final cost relative to the group's lowest among the rows
+    that satisfy the constraint (violation <= ``FEASIBLE_M``)."""
+    best = min((g["final_cost"] for g in group if g["violation_m"] <= FEASIBLE_M),
+               default=min(g["final_cost"] for g in group))
     return [dict(g, cost_relative_to_best=(g["final_cost"] - best) / best) for g in group]
 
 
