@@ -57,12 +57,14 @@ from drakehand.end_to_end.program_lowering import EndToEndProgram, build_program
 from drakehand.end_to_end.program_result import ProgramResult
 
 #: The largest scaled gradient of the Lagrangian (``ProgramResult.kkt["stationarity_scaled"]``) of a
-#: converged solve: one variable's step could still lower the objective by about s^2 / 2 of it
-#: (5e-9 here). Without it an LM whose steps a huge penalty damps to nothing stops at "function
+#: converged solve: one variable's step alone could still lower the objective by about s^2 / 2 of
+#: it (5e-7 here). Without it an LM whose steps a huge penalty damps to nothing stops at "function
 #: tolerance reached" short of the optimum (a 3-frame contact with 2 LM iterations per multiplier
-#: update: 7.7e-5 above the optimum, scaled gradient 0.13; the 450-frame fingertip on the ball's
-#: surface from a penalty of 1e4: 6e-5 above, 5.9e-4). Converged solves at 450 frames: 9e-6 to 6e-5.
-STATIONARITY_TOLERANCE = 1e-4
+#: update: 7.7e-5 above the optimum, scaled gradient 0.13). Converged solves measured: the LM
+#: without constraints 7e-5 (450 frames) and 1.7e-4 (60 frames); "al" at 450 frames 9e-6 to 6e-5.
+#: Not caught: the 450-frame fingertip on the ball's surface from a penalty of 1e4, 6e-5 above the
+#: optimum at 5.9e-4.
+STATIONARITY_TOLERANCE = 1e-3
 
 _REFUSED = (PositiveSemidefiniteConstraint, LinearMatrixInequalityConstraint, LinearComplementarityConstraint)
 
@@ -420,7 +422,7 @@ class _Lagrangian(ExtraTerms):
 
 
 def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance: float = 1e-8,
-                               max_outer_iterations: int = 30, inner_tolerance: float = 1e-8,
+                               max_outer_iterations: int = 30, inner_tolerance: float | None = None,
                                max_iterations: int | None = None, initial_penalty: float | None = None,
                                verbose: bool = False) -> ProgramResult:
     """Solve the program from its initial guess (``program.set_initial_guess``).
@@ -429,7 +431,8 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
         constraint_tolerance: the largest violation accepted (the constraints' units, e.g. m).
         max_outer_iterations: multiplier updates.
         inner_tolerance: the structured LM's relative function tolerance in the inner solves
-            once the constraints hold (looser before; without user constraints: the config's).
+            once the constraints hold (looser before); default 1e-8, without user constraints
+            the config's.
             At 450 frames 1e-8 ends within 1e-7 of the cost 1e-12 reaches (contact 5e-9,
             aperture 9e-8, on_surface 3e-7) in 13-14 LM iterations instead of 16-25 at 1e-10
             (``tools/bench_program.py``); the stop also needs the Lagrangian's scaled gradient
@@ -468,13 +471,15 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
         else float(initial_penalty)
     total_iterations, seconds, history, outer = 0, 0.0, [], 0
     inner, checked = None, None
+    if inner_tolerance is None:
+        inner_tolerance = 1e-8 if constraints else problem.config.function_tolerance
     tolerance = inner_tolerance
     for outer in range(1, max_outer_iterations + 1):
         if constraints:  # inexact inner solves while far from feasible, then the full tolerance
             tolerance = inner_tolerance if infeasible <= constraint_tolerance else max(
                 inner_tolerance, min(1e-4 * 0.1 ** (outer - 1), infeasible))
         inner = solve_lm(problem, V, y[:G], y[G:].reshape(-1, 3), terms=terms, bounds=bounds,
-                         function_tolerance=tolerance if constraints else None,
+                         function_tolerance=tolerance,
                          initial_damping=1e-4 if inner is None else float(np.clip(inner.details["damping"], 1e-9,
                                                                                   1e-4)),
                          max_iterations=max_iterations, verbose=verbose)
@@ -511,13 +516,17 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
     per_constraint = [float(v.max(initial=0.0)) for v in terms.row_violations(values)]
     violation = max(per_constraint, default=0.0)
     final = objective(V, y)
-    if checked is not None and checked[0] is V and checked[1] is y:
+    if checked is not None and checked[0] is V and checked[1] is y:  # computed at this point
         stationarity, scaled = checked[2:]
     else:
         stationarity, scaled = _stationarity(problem, V, y, _Lagrangian(terms), user_costs, bounds, final)
     kkt = {"stationarity": stationarity, "stationarity_scaled": scaled,
            "primal": violation, "complementarity": terms.complementarity(values)}
-    feasible = terms.infeasibility(values) <= constraint_tolerance
+    # feasible: within the tolerance, and (inequalities) no multiplier the penalty would still move
+    # the row by more than the tolerance -- unless the multipliers are the least-squares ones, set
+    # at this point, which the stationarity then checks
+    settled = checked is not None and checked[0] is V and checked[1] is y
+    feasible = (violation if settled else terms.infeasibility(values)) <= constraint_tolerance
     stationary = scaled <= STATIONARITY_TOLERANCE
     converged = bool(inner.converged and feasible and stationary)
     if converged:
