@@ -52,18 +52,13 @@ from scipy.sparse.linalg import lsqr
 from drakehand.end_to_end.linearization import ExtraTerms, FrameTermModels, TermModel, VariableRefs, objective_gradient
 from drakehand.end_to_end.lm_solver import Bounds, solve_lm
 from drakehand.end_to_end.outcome import SolverOutcome
-from drakehand.end_to_end.problem import EndToEndProblem
-from drakehand.end_to_end.program_lowering import EndToEndProgram, build_program
+from drakehand.end_to_end.program_lowering import EndToEndProgram
 from drakehand.end_to_end.program_result import ProgramResult
 
-#: The largest scaled gradient of the Lagrangian (``ProgramResult.kkt["stationarity_scaled"]``) of a
-#: converged solve: one variable's step alone could still lower the objective by about s^2 / 2 of
-#: it (5e-7 here). Without it an LM whose steps a huge penalty damps to nothing stops at "function
-#: tolerance reached" short of the optimum (a 3-frame contact with 2 LM iterations per multiplier
-#: update: 7.7e-5 above the optimum, scaled gradient 0.13). Converged solves measured: the LM
-#: without constraints 7e-5 (450 frames) and 1.7e-4 (60 frames); "al" at 450 frames 9e-6 to 6e-5.
-#: Not caught: the 450-frame fingertip on the ball's surface from a penalty of 1e4, 6e-5 above the
-#: optimum at 5.9e-4.
+#: The largest scaled gradient of the Lagrangian (``kkt["stationarity_scaled"]``) of a converged
+#: solve (one variable alone could still lower the objective by s^2 / 2 of it). Without it an LM
+#: that a huge penalty damps stops short and says converged (3 frames, 2 LM iterations per update:
+#: 7.7e-5 above the optimum at 0.13). Converged: LM 7e-5 to 1.7e-4, "al" 9e-6 to 6e-5 (450 frames).
 STATIONARITY_TOLERANCE = 1e-3
 
 _REFUSED = (PositiveSemidefiniteConstraint, LinearMatrixInequalityConstraint, LinearComplementarityConstraint)
@@ -550,14 +545,6 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
                                      "max_violation_per_constraint": per_constraint})
     index = {prog.decision_variable(i).get_id(): i for i in range(prog.num_vars())}
     return ProgramResult(outcome, x, terms.multipliers(), kkt, outer, _index=index)
-
-
-def solve_with_augmented_lagrangian(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
-                                    offsets0: np.ndarray, *, verbose: bool = False) -> SolverOutcome:
-    """Solver "al" of :func:`~drakehand.end_to_end.fit_end_to_end`: the held program
-    (``build_program``) from the given start, as lowered (no user terms)."""
-    program = build_program(problem, start=(q0, scales0, offsets0))
-    return solve_augmented_lagrangian(program, verbose=verbose).outcome
 
 
 def kkt_residuals(program: EndToEndProgram, x: np.ndarray, multipliers: list) -> dict:

@@ -11,11 +11,10 @@ from threadpoolctl import threadpool_limits
 
 from drakehand.base.forked_map import map_in_groups
 from drakehand.camera import CameraRig, rig_changes
-from drakehand.end_to_end.augmented_lagrangian import solve_with_augmented_lagrangian
 from drakehand.end_to_end.camera_refinement import BodyTrack, CameraRefinement, perturbed_rig
 from drakehand.end_to_end.lm_solver import solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
-from drakehand.end_to_end.program_solver import solve_with_program
+from drakehand.end_to_end.program_solver import solve_with_augmented_lagrangian, solve_with_program
 from drakehand.end_to_end.time_offsets import body_time_shifts, coarse_time_offsets, shifted, snapped
 from drakehand.end_to_end.uncertainty import laplace_covariance, prior_dominated_directions, strong_correlations
 from drakehand.health import (

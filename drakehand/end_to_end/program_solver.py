@@ -183,3 +183,11 @@ def solve_with_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: 
     outcome = solve_program(program, config.solver, max_iterations=config.max_iterations).outcome
     return dataclasses.replace(outcome, initial_cost=problem.cost(q0, scales0, offsets0),
                                final_cost=problem.cost(outcome.q, outcome.scales, outcome.offsets))
+
+
+def solve_with_augmented_lagrangian(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
+                                    offsets0: np.ndarray, *, verbose: bool = False) -> SolverOutcome:
+    """Solver "al" of :func:`~drakehand.end_to_end.fit_end_to_end`: the held program
+    (``build_program``) from the given start, as lowered (no user terms)."""
+    program = build_program(problem, start=(q0, scales0, offsets0))
+    return solve_augmented_lagrangian(program, verbose=verbose).outcome

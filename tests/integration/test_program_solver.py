@@ -9,12 +9,12 @@ from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, Ini
 
 from drakehand import synthetic as syn
 from drakehand.end_to_end import fit_end_to_end
-from drakehand.end_to_end.augmented_lagrangian import solve_augmented_lagrangian, solve_with_augmented_lagrangian
+from drakehand.end_to_end.augmented_lagrangian import solve_augmented_lagrangian
 from drakehand.end_to_end.frame_constraints import add_marker_distance
 from drakehand.end_to_end.lm_solver import Bounds, solve_lm
 from drakehand.end_to_end.problem import EndToEndConfig, EndToEndProblem
 from drakehand.end_to_end.program_lowering import build_program, hold_shared_parameters
-from drakehand.end_to_end.program_solver import solve_program, solve_with_program
+from drakehand.end_to_end.program_solver import solve_program, solve_with_augmented_lagrangian, solve_with_program
 
 
 @pytest.fixture(scope="module")
