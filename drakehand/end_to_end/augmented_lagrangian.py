@@ -172,6 +172,13 @@ class _ConstraintGroup:
     def __post_init__(self):
         self.lam_upper, self.lam_lower = np.zeros_like(self.lower), np.zeros_like(self.lower)
 
+    def set_multipliers(self, lam: np.ndarray) -> None:
+        """From signed multipliers (B, rows) (``ProgramResult.multipliers``' sign: > 0 holds the
+        upper bound, < 0 the lower)."""
+        equal = self.lower == self.upper
+        self.lam_upper = np.where(equal, lam, np.maximum(lam, 0.0))
+        self.lam_lower = np.where(equal, 0.0, np.maximum(-lam, 0.0))
+
 
 def _constraint_groups(constraints: list) -> list:
     families: dict = {}
@@ -368,21 +375,21 @@ class _UserTerms(ExtraTerms):
             at_upper = ~equal & ((np.abs(c - g.upper) <= active_within) | (g.lam_upper > 0))
             at_lower = ~equal & ~at_upper & ((np.abs(c - g.lower) <= active_within) | (g.lam_lower > 0))
             b, r = np.nonzero(equal | at_upper | at_lower)
-            pieces.append((g, b, r, equal[b, r], at_upper[b, r], start))
+            pieces.append((g, b, r, J[b, r], equal[b, r], at_upper[b, r], start))
             start += len(b)
         if not start:
             return
-        rows = np.concatenate([np.repeat(np.arange(len(b)) + s0, g.index.shape[1]) for g, b, _, _, _, s0 in pieces])
+        rows = np.concatenate([np.repeat(np.arange(len(b)) + s0, g.index.shape[1]) for g, b, *_, s0 in pieces])
         cols = np.concatenate([g.index[b].ravel() for g, b, *_ in pieces])
-        values = np.concatenate([g.evaluate(x)[1][b, r].ravel() for g, b, r, *_ in pieces])
+        values = np.concatenate([J.ravel() for _, _, _, J, *_ in pieces])
         values = np.where(free[cols], values, 0.0)
         A = coo_matrix((values, (cols, rows)), shape=(len(x), start)).tocsr()  # J^T on the free variables
         lam = lsqr(A, -np.where(free, gradient, 0.0), atol=1e-14, btol=1e-14, iter_lim=10 * start)[0]
-        for g, b, r, equal, upper, s0 in pieces:
+        for g, b, r, _, equal, upper, s0 in pieces:
             value = lam[s0:s0 + len(b)]
-            g.lam_upper, g.lam_lower = np.zeros_like(g.lower), np.zeros_like(g.lower)
-            g.lam_upper[b, r] = np.where(equal, value, np.where(upper, np.maximum(value, 0.0), 0.0))
-            g.lam_lower[b, r] = np.where(equal | upper, 0.0, np.maximum(-value, 0.0))
+            signed = np.zeros_like(g.lower)  # rows that do not hold, and wrong signs: 0
+            signed[b, r] = np.where(equal, value, np.where(upper, np.maximum(value, 0.0), np.minimum(value, 0.0)))
+            g.set_multipliers(signed)
 
     def multipliers(self) -> list:
         """Per user constraint (in the program's order), (rows,) lambda_upper - lambda_lower."""
@@ -495,8 +502,7 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
             checked = (V, y, *_stationarity(problem, V, y, _Lagrangian(terms), user_costs, bounds, final))
             if checked[3] <= STATIONARITY_TOLERANCE:
                 break
-            # feasible but not stationary: the first-order update has stalled (h ~ 0 under a large
-            # penalty); the multipliers that best cancel the objective's gradient instead
+            # feasible, not stationary: the first-order update stalled (h ~ 0 under a large penalty)
             g_v, g_y, _, _ = objective_gradient(problem, V, y, user_costs)
             x = layout.gather(V, y)
             free = (lower < upper) & (x > lower + 1e-12) & (x < upper - 1e-12)
@@ -515,11 +521,9 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
         stationarity, scaled = checked[2:]
     else:
         stationarity, scaled = _stationarity(problem, V, y, _Lagrangian(terms), user_costs, bounds, final)
-    kkt = {"stationarity": stationarity, "stationarity_scaled": scaled,
-           "primal": violation, "complementarity": terms.complementarity(values)}
-    # feasible: within the tolerance, and (inequalities) no multiplier the penalty would still move
-    # the row by more than the tolerance -- unless the multipliers are the least-squares ones, set
-    # at this point, which the stationarity then checks
+    kkt = _kkt(terms, values, stationarity, scaled)
+    # feasible: within the tolerance and no multiplier the penalty still moves a row by more (unless
+    # the multipliers were set at this point, by least squares, which the stationarity checks)
     settled = checked is not None and checked[0] is V and checked[1] is y
     feasible = (violation if settled else terms.infeasibility(values)) <= constraint_tolerance
     stationary = scaled <= STATIONARITY_TOLERANCE
@@ -544,34 +548,31 @@ def solve_augmented_lagrangian(program: EndToEndProgram, *, constraint_tolerance
                             details={"outer_iterations": outer, "penalty": terms.penalty, "kkt": kkt,
                                      "max_violation_per_constraint": per_constraint})
     index = {prog.decision_variable(i).get_id(): i for i in range(prog.num_vars())}
-    return ProgramResult(outcome, x, terms.multipliers(), kkt, outer, _index=index)
+    return ProgramResult(outcome, x, terms.multipliers(), _index=index)
 
 
 def kkt_residuals(program: EndToEndProgram, x: np.ndarray, multipliers: list) -> dict:
     """The KKT residuals (as ``ProgramResult.kkt``) of the program at x (num_vars,), with
     ``multipliers`` per user constraint (``ProgramResult.multipliers``' order and sign), e.g. of a
-    solution another solver found.
-
-    Raises:
-        ValueError: for programs solver "al" cannot read (see :func:`solve_augmented_lagrangian`).
-    """
+    solution another solver found. Raises ValueError for programs solver "al" cannot read."""
     problem = program.problem
     layout = _layout(program)
     costs, constraints = _user_terms(program, layout)
     bounds, lower, upper = _box(program, layout)
     terms = _UserTerms(layout, costs, constraints, 1.0)
     for g in terms.groups:
-        lam = np.stack([np.asarray(multipliers[i], float).reshape(g.lower.shape[1:]) for i in g.terms])
-        equal = g.lower == g.upper
-        g.lam_upper = np.where(equal, lam, np.maximum(lam, 0.0))
-        g.lam_lower = np.where(equal, 0.0, np.maximum(-lam, 0.0))
+        g.set_multipliers(np.stack([np.asarray(multipliers[i], float).reshape(g.lower.shape[1:]) for i in g.terms]))
     x = np.clip(np.asarray(x, float), lower, upper)
     V, y = layout.scatter(x)
     G = problem.model.n_scale_groups
     user_costs = _UserTerms(layout, costs, [], 1.0)
     objective = problem.cost(V, y[:G], y[G:].reshape(-1, 3)) + user_costs.cost(V, y)
-    values = terms.constraint_values(x)
-    stationarity, scaled = _stationarity(problem, V, y, _Lagrangian(terms), user_costs, bounds, objective)
+    return _kkt(terms, terms.constraint_values(x),
+                *_stationarity(problem, V, y, _Lagrangian(terms), user_costs, bounds, objective))
+
+
+def _kkt(terms: _UserTerms, values: list, stationarity: float, scaled: float) -> dict:
+    """``ProgramResult.kkt`` from the stationarity and the constraints' values per group."""
     return {"stationarity": stationarity, "stationarity_scaled": scaled,
             "primal": max((float(v.max(initial=0.0)) for v in terms.row_violations(values)), default=0.0),
             "complementarity": terms.complementarity(values)}

@@ -26,27 +26,35 @@ class ProgramResult:
         multipliers: per user constraint (in ``prog.GetAllConstraints()`` order, bounding boxes
             left out), (rows,) lambda with grad f + sum lambda grad c = 0 on the free variables:
             > 0 at an active upper bound, < 0 at an active lower bound.
-        kkt: "stationarity" (max |projected gradient of the Lagrangian|), "stationarity_scaled"
-            (max |g_i| / sqrt(H_ii f): g that gradient, H the Gauss-Newton Hessian of the objective
-            f without the constraints; dimensionless, about sqrt(2 x the relative decrease one
-            variable's step could still make)), "primal" (max constraint violation, the
-            constraints' units), "complementarity" (max |lambda h| of inequality rows). NaN where
-            the program has terms they cannot be computed for (decision variables of the user's).
-        outer_iterations: multiplier updates (solver "al"; 0 for the others).
         drake_result: SNOPT's or IPOPT's own ``MathematicalProgramResult`` (None for "lm", "al").
     """
 
     outcome: SolverOutcome
     x: np.ndarray
     multipliers: list
-    kkt: dict
-    outer_iterations: int = 0
     drake_result: object = None
     _index: dict = field(repr=False, default_factory=dict)
 
+    @property
+    def kkt(self) -> dict:
+        """The KKT residuals: "stationarity" (max |projected gradient of the Lagrangian|),
+        "stationarity_scaled" (max |g_i| / sqrt(H_ii f): g that gradient, H the Gauss-Newton
+        Hessian of the objective f without the constraints; dimensionless, about sqrt(2 x the
+        relative decrease one variable's step could still make)), "primal" (max constraint
+        violation, the constraints' units), "complementarity" (max |lambda h| of inequality
+        rows). NaN where the program has terms they cannot be computed for (decision variables of
+        the user's)."""
+        return self.outcome.details["kkt"]
+
+    @property
+    def outer_iterations(self) -> int:
+        """Multiplier updates (solver "al"; 0 for the others)."""
+        return int(self.outcome.details.get("outer_iterations", 0))
+
     def is_success(self) -> bool:
         """The solver met its own tolerances (SNOPT: info 1, IPOPT: Solve_Succeeded, "lm" / "al":
-        the function tolerance with the constraints within theirs)."""
+        the function tolerance, the constraints within theirs and the Lagrangian's scaled gradient
+        within ``augmented_lagrangian.STATIONARITY_TOLERANCE``)."""
         return bool(self.outcome.converged)
 
     def get_solution_result(self) -> str:

@@ -55,7 +55,7 @@ def solve_program(program: EndToEndProgram, solver: ProgramSolverName = "al", *,
         max_iterations: "lm": LM iterations; "al": LM iterations per multiplier update (default:
             the problem's config); SNOPT: major iterations, IPOPT: iterations (default 1000).
         tolerance: "lm" / "al": the LM's relative function tolerance (default: the config's, and
-            1e-10 once the user's constraints hold); SNOPT: major optimality tolerance, IPOPT:
+            1e-8 once the user's constraints hold); SNOPT: major optimality tolerance, IPOPT:
             ``tol`` (default 1e-6).
         constraint_tolerance: the largest violation accepted (the constraints' units): "al"'s
             stop test, SNOPT's major feasibility tolerance, IPOPT's ``constr_viol_tol``.
@@ -146,31 +146,24 @@ def _solve_with_drake(program: EndToEndProgram, solver: str, *, max_iterations: 
         if status == "kSolverSpecificError":  # e.g. its wall-time limit: say which
             status = f"IPOPT_STATUS_{code}"
     x = np.asarray(result.get_x_val(), float)
-    multipliers = [-np.atleast_1d(np.asarray(result.GetDualSolution(b), float)) for b in _user_constraints(program)]
+    constraints = _user_constraints(program)
+    multipliers = [-np.atleast_1d(np.asarray(result.GetDualSolution(b), float)) for b in constraints]
     try:
         kkt = kkt_residuals(program, x, multipliers)
     except ValueError:  # variables or terms of the user's that the residuals are not computed for
-        violation = max((float(np.max(np.maximum(np.maximum(result.EvalBinding(b) - b.evaluator().upper_bound(),
-                                                            b.evaluator().lower_bound() - result.EvalBinding(b)),
-                                                 0.0), initial=0.0)) for b in _user_constraints(program)),
-                        default=0.0)
+        violation = 0.0
+        for b in constraints:
+            c = result.EvalBinding(b)
+            e = b.evaluator()
+            violation = max(violation, float(np.max(np.maximum(np.maximum(c - e.upper_bound(), e.lower_bound() - c),
+                                                               0.0), initial=0.0)))
         kkt = {"stationarity": np.nan, "stationarity_scaled": np.nan, "primal": violation,
                "complementarity": np.nan}
-    initial = _program_cost(program, x0)
+    initial = float(np.sum(prog.EvalBindings(prog.GetAllCosts(), x0)))  # the program's objective at the start
     outcome = SolverOutcome(solver, q, scales, offsets, converged, status, -1, initial,
                             float(result.get_optimal_cost()), seconds, message, details={"kkt": kkt})
     index = {prog.decision_variable(i).get_id(): i for i in range(prog.num_vars())}
-    return ProgramResult(outcome, x, multipliers, kkt, 0, result, index)
-
-
-def _program_cost(program: EndToEndProgram, x: np.ndarray) -> float:
-    """The program's objective (every cost binding) at x (num_vars,)."""
-    prog = program.prog
-    total = 0.0
-    for binding in prog.GetAllCosts():
-        index = np.asarray(prog.FindDecisionVariableIndices(binding.variables()), int)
-        total += float(np.ravel(binding.evaluator().Eval(x[index]))[0])
-    return total
+    return ProgramResult(outcome, x, multipliers, result, index)
 
 
 def solve_with_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
@@ -179,10 +172,8 @@ def solve_with_program(problem: EndToEndProblem, q0: list[np.ndarray], scales0: 
     with the config's solver ("snopt" or "ipopt") from the given start. ``verbose`` is accepted for
     a common signature; the solvers print nothing."""
     config = problem.config
-    program = build_program(problem, start=(q0, scales0, offsets0))
-    outcome = solve_program(program, config.solver, max_iterations=config.max_iterations).outcome
-    return dataclasses.replace(outcome, initial_cost=problem.cost(q0, scales0, offsets0),
-                               final_cost=problem.cost(outcome.q, outcome.scales, outcome.offsets))
+    program = build_program(problem, start=(q0, scales0, offsets0))  # its objective: the problem's cost
+    return solve_program(program, config.solver, max_iterations=config.max_iterations).outcome
 
 
 def solve_with_augmented_lagrangian(problem: EndToEndProblem, q0: list[np.ndarray], scales0: np.ndarray,
